@@ -1,0 +1,18 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>furuta_identifier</name>
+  <version>0.1.0</version>
+  <description>ROS 2 recorder, identifier node and offline FOGWO identification tools for furuta.</description>
+  <maintainer email="furuta@example.org">furuta developers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>furuta_model</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,27 @@
+"""furuta_identifier: recorder, identifier node and offline identification tools."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "furuta_identifier"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="furuta developers",
+    maintainer_email="furuta@example.org",
+    description="ROS 2 recorder, identifier node and offline FOGWO identification for furuta.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+        ],
+    },
+)

@@ -1,0 +1,34 @@
+"""furuta_model: the pure-Python core of furuta (never imports rclpy).
+
+Conventions, written once:
+
+* SI units: angles in rad, rates in rad/s, voltage in V, time in s (float). Bag time stays int
+  nanoseconds until :mod:`furuta_model.io` converts it.
+* theta is the arm angle, counter-clockwise positive; beta the pendulum angle from the *downward*
+  position, counter-clockwise positive (beta = pi is upright).
+* The state order is the paper's: ``x = (theta, omega, beta, beta_dot)``.
+* Arrays are time-major: a signal is ``(n_samples,)``, several are ``(n_samples, n_channels)``;
+  batches of simulations are ``(n_sets, n_experiments, n_samples)``.
+* Default sample period 0.002 s (500 Hz) and GL memory M = 50.
+
+Quick use::
+
+    from furuta_model import simulate, PAPER_PARAMS
+    tr = simulate(PAPER_PARAMS, u, ts=0.002, memory=50)
+"""
+from .bias import CausalBiasCorrector, correct_offline
+from .errors import ConfigError, DataError, FurutaError, InvalidInputError
+from .fractional import gl_derivative, gl_weights
+from .hybrid import BatchTrajectory, Stepper, Trajectory, simulate, simulate_batch, simulate_reference
+from .metrics import Scores, fit_percent, mae, rmse, scores
+from .params import BOUNDS, PAPER_PARAMS, PARAM_NAMES, UNITS, FurutaParams
+
+__all__ = [
+    "BOUNDS", "PAPER_PARAMS", "PARAM_NAMES", "UNITS", "FurutaParams",
+    "Trajectory", "BatchTrajectory", "Stepper", "simulate", "simulate_batch", "simulate_reference",
+    "gl_weights", "gl_derivative",
+    "Scores", "fit_percent", "rmse", "mae", "scores",
+    "CausalBiasCorrector", "correct_offline",
+    "FurutaError", "InvalidInputError", "DataError", "ConfigError",
+]
+__version__ = "0.1.0"

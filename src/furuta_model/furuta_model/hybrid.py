@@ -1,0 +1,355 @@
+"""Simulation of the hybrid fractional-order servo / integer-order pendulum model (Eq. 5–11).
+
+The reference discretisation (every part of the project keeps to it):
+
+* rest before k = 0; the Caputo form applies GL to ``e = omega - omega0``:
+  ``e[k] = (a*omega0 + b*u[k] - Ts^-alpha * sum_{j=1}^{min(k, M-1)} g_j e[k-j]) / (Ts^-alpha - a)``,
+  ``omega[k] = omega0 + e[k]`` (Eq. 8; with ``omega0 = 0`` exactly the paper's form);
+* ``theta[0] = theta0``, ``theta[k] = theta[k-1] + Ts*omega[k]`` for k >= 1;
+* ``beta[0] = beta0``, ``betad[0] = betad0``; for k = 0..N-2:
+  ``betadd[k] = -gl*sin(beta[k]) - d*betad[k] + k*omega[k]*cos(beta[k])``,
+  ``betad[k+1] = betad[k] + Ts*betadd[k]``, ``beta[k+1] = beta[k] + Ts*betad[k+1]`` (Eq. 9–11).
+
+``memory=None`` means full memory (all k past samples).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _kernels
+from .errors import InvalidInputError
+from .fractional import _check_memory, gl_weights
+from .params import PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+
+State = tuple[float, float, float, float]
+
+DEFAULT_TS = 0.002
+DEFAULT_MEMORY = 50
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One simulated (or measured) run; every array has length N.
+
+    Attributes
+    ----------
+    t : ndarray
+        Sample times ``t_k = k * ts`` in s.
+    u : ndarray
+        Input voltage in V.
+    theta, omega : ndarray
+        Arm angle (rad) and velocity (rad/s).
+    beta, beta_dot : ndarray
+        Pendulum angle from the downward position (rad) and its rate (rad/s).
+    ts : float
+        Sample period in s.
+    memory : int or None
+        GL memory length used (None: full memory).
+    diverged : bool
+        True if the simulation blew up; the arrays hold NaN from that sample on.
+    """
+
+    t: NDArray[np.float64]
+    u: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    omega: NDArray[np.float64]
+    beta: NDArray[np.float64]
+    beta_dot: NDArray[np.float64]
+    ts: float
+    memory: int | None
+    diverged: bool = False
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def state(self) -> NDArray[np.float64]:
+        """Return the state history as an ``(N, 4)`` array ``[theta, omega, beta, beta_dot]``."""
+        return np.column_stack([self.theta, self.omega, self.beta, self.beta_dot])
+
+
+def _check_ts(ts: float) -> float:
+    if isinstance(ts, bool) or not isinstance(ts, (int, float, np.floating)) or not math.isfinite(ts) or ts <= 0:
+        raise InvalidInputError(f"ts must be a positive, finite sample period in seconds, got {ts!r}")
+    return float(ts)
+
+
+def _check_u(u: ArrayLike, name: str = "u") -> NDArray[np.float64]:
+    arr = np.asarray(u, dtype=np.float64)
+    if arr.ndim != 1:
+        raise InvalidInputError(f"{name} must be a 1-D array of volts, got shape {arr.shape}")
+    if arr.size == 0:
+        raise InvalidInputError(f"{name} is empty: need at least one sample")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InvalidInputError(f"{name} must be finite: {name}[{i}] = {arr[i]} ({int(bad.sum())} bad samples)")
+    return np.ascontiguousarray(arr)
+
+
+def _check_x0(x0: Sequence[float]) -> State:
+    arr = np.asarray(x0, dtype=np.float64).ravel()
+    if arr.shape != (4,) or not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"x0 must be 4 finite numbers (theta0, omega0, beta0, beta_dot0), got {x0!r}")
+    return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
+
+
+def _memory_int(memory: int | None) -> int:
+    """Memory as the kernels take it: 0 means full memory."""
+    return 0 if memory is None else _check_memory(memory)
+
+
+def simulate(
+    params: ParamsLike,
+    u: ArrayLike,
+    *,
+    ts: float = DEFAULT_TS,
+    memory: int | None = DEFAULT_MEMORY,
+    x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
+) -> Trajectory:
+    """Simulate the hybrid model on an input voltage sequence (compiled fast path).
+
+    Parameters
+    ----------
+    params : FurutaParams or mapping
+        The six parameters ``alpha, a, b, gl, d, k``.
+    u : array_like, shape (N,)
+        Input voltage in V at ``t_k = k * ts``.
+    ts : float
+        Sample period in s.
+    memory : int or None
+        GL memory length M (>= 1); None for full memory.
+    x0 : sequence of 4 floats
+        Initial state ``(theta0, omega0, beta0, beta_dot0)`` in rad and rad/s.
+
+    Returns
+    -------
+    Trajectory
+
+    References
+    ----------
+    Paper Eq. 8–11, made unambiguous as in the module docstring.
+
+    Examples
+    --------
+    >>> from furuta_model import simulate, PAPER_PARAMS
+    >>> tr = simulate(PAPER_PARAMS, [1.0] * 500)
+    >>> round(float(tr.omega[-1]), 3)
+    2.352
+    """
+    p = as_params(params)
+    check_physical(p.to_array())
+    uu = _check_u(u)
+    ts = _check_ts(ts)
+    m = _memory_int(memory)
+    th0, w0, b0, bd0 = _check_x0(x0)
+    n = uu.size
+    theta, omega, beta, betad = (np.empty(n) for _ in range(4))
+    ok = _kernels.simulate_into(p.alpha, p.a, p.b, p.gl, p.d, p.k, uu, n, ts, m, th0, w0, b0, bd0,
+                                theta, omega, beta, betad)
+    return Trajectory(np.arange(n) * ts, uu, theta, omega, beta, betad, ts, memory, not ok)
+
+
+def simulate_reference(
+    params: ParamsLike,
+    u: ArrayLike,
+    *,
+    ts: float = DEFAULT_TS,
+    memory: int | None = DEFAULT_MEMORY,
+    x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
+) -> Trajectory:
+    """Plain-Python implementation of the reference discretisation, line by line (slow; for tests)."""
+    p = as_params(params)
+    check_physical(p.to_array())
+    uu = _check_u(u)
+    ts = _check_ts(ts)
+    th0, w0, b0, bd0 = _check_x0(x0)
+    n = uu.size
+    m = n if memory is None else min(_check_memory(memory), n)
+    g = gl_weights(p.alpha, max(m, 1))
+    h = ts ** (-p.alpha)
+    e = np.zeros(n)
+    theta, omega, beta, betad = (np.zeros(n) for _ in range(4))
+    beta[0], betad[0] = b0, bd0
+    for k in range(n):
+        acc = 0.0
+        for j in range(1, min(k, m - 1) + 1):
+            acc += g[j] * e[k - j]
+        e[k] = (p.a * w0 + p.b * uu[k] - h * acc) / (h - p.a)
+        omega[k] = w0 + e[k]
+        theta[k] = th0 if k == 0 else theta[k - 1] + ts * omega[k]
+        if k < n - 1:
+            bdd = -p.gl * math.sin(beta[k]) - p.d * betad[k] + p.k * omega[k] * math.cos(beta[k])
+            betad[k + 1] = betad[k] + ts * bdd
+            beta[k + 1] = beta[k] + ts * betad[k + 1]
+    return Trajectory(np.arange(n) * ts, uu, theta, omega, beta, betad, ts, memory, False)
+
+
+@dataclass(frozen=True)
+class BatchTrajectory:
+    """Trajectories of many parameter sets over many experiments.
+
+    Arrays have shape ``(n_sets, n_experiments, n_max)``; samples past an experiment's length are NaN.
+    """
+
+    theta: NDArray[np.float64]
+    omega: NDArray[np.float64]
+    beta: NDArray[np.float64]
+    beta_dot: NDArray[np.float64]
+    lengths: NDArray[np.int64]
+    ts: float
+    memory: int | None
+
+
+def _pack_inputs(inputs: Sequence[ArrayLike]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    if isinstance(inputs, np.ndarray) and inputs.ndim == 1:
+        inputs = [inputs]
+    us = [_check_u(u, f"inputs[{i}]") for i, u in enumerate(inputs)]
+    if not us:
+        raise InvalidInputError("inputs is empty: need at least one experiment")
+    lengths = np.array([u.size for u in us], dtype=np.int64)
+    U = np.zeros((len(us), int(lengths.max())))
+    for i, u in enumerate(us):
+        U[i, : u.size] = u
+    return U, lengths
+
+
+def _pack_params(params: ArrayLike | ParamsLike | Sequence[ParamsLike]) -> NDArray[np.float64]:
+    if isinstance(params, FurutaParams) or hasattr(params, "keys"):
+        P = as_params(params).to_array()[None, :]  # type: ignore[arg-type]
+    elif isinstance(params, (list, tuple)) and params and isinstance(params[0], (FurutaParams, dict)):
+        P = np.array([as_params(q).to_array() for q in params])  # type: ignore[arg-type]
+    else:
+        P = np.asarray(params, dtype=np.float64)
+        if P.ndim == 1:
+            P = P[None, :]
+    if P.ndim != 2 or P.shape[1] != len(PARAM_NAMES):
+        raise InvalidInputError(f"params must have shape (n_sets, 6) in order {PARAM_NAMES}, got {P.shape}")
+    return np.ascontiguousarray(P)
+
+
+def _pack_x0(x0s: ArrayLike | None, n_p: int, n_e: int) -> NDArray[np.float64]:
+    if x0s is None:
+        return np.zeros((n_p, n_e, 4))
+    X = np.asarray(x0s, dtype=np.float64)
+    if X.shape == (4,):
+        X = np.broadcast_to(X, (n_p, n_e, 4))
+    elif X.shape == (n_e, 4):
+        X = np.broadcast_to(X[None], (n_p, n_e, 4))
+    elif X.shape != (n_p, n_e, 4):
+        raise InvalidInputError(f"x0 must have shape (4,), (n_experiments, 4) or (n_sets, n_experiments, 4), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise InvalidInputError("x0 must be finite")
+    return np.ascontiguousarray(X)
+
+
+def simulate_batch(
+    params: ArrayLike | Sequence[ParamsLike],
+    inputs: Sequence[ArrayLike],
+    *,
+    ts: float = DEFAULT_TS,
+    memory: int | None = DEFAULT_MEMORY,
+    x0: ArrayLike | None = None,
+) -> BatchTrajectory:
+    """Simulate many parameter sets over many experiments in one compiled, parallel call.
+
+    Parameters
+    ----------
+    params : array_like, shape (n_sets, 6), or a sequence of FurutaParams
+    inputs : sequence of 1-D arrays
+        One voltage sequence per experiment (lengths may differ).
+    ts, memory
+        As in :func:`simulate`.
+    x0 : array_like, optional
+        Initial states: ``(4,)``, ``(n_experiments, 4)`` or ``(n_sets, n_experiments, 4)``.
+
+    Returns
+    -------
+    BatchTrajectory
+        Parameter sets outside the physical ranges, or runs that diverge, give NaN trajectories.
+    """
+    P = _pack_params(params)
+    U, lengths = _pack_inputs(inputs)
+    ts = _check_ts(ts)
+    m = _memory_int(memory)
+    X0 = _pack_x0(x0, P.shape[0], U.shape[0])
+    shape = (P.shape[0], U.shape[0], U.shape[1])
+    theta, omega, beta, betad = (np.full(shape, np.nan) for _ in range(4))
+    _kernels.batch_simulate(P, U, lengths, X0, ts, m, theta, omega, beta, betad)
+    return BatchTrajectory(theta, omega, beta, betad, lengths, ts, memory)
+
+
+class Stepper:
+    """Advance the reference discretisation one sample at a time (for nodes and streaming predictors).
+
+    ``step(u_k)`` consumes the input of sample k and returns the state at sample k,
+    ``(theta[k], omega[k], beta[k], beta_dot[k])``, exactly as :func:`simulate` computes it.
+
+    Parameters
+    ----------
+    params : FurutaParams or mapping
+    ts : float
+    memory : int or None
+        GL memory; None keeps the whole history (memory then grows with time).
+    x0 : initial state ``(theta0, omega0, beta0, beta_dot0)``.
+
+    Examples
+    --------
+    >>> from furuta_model import PAPER_PARAMS
+    >>> s = Stepper(PAPER_PARAMS)
+    >>> s.step(1.0)[1] > 0
+    True
+    """
+
+    def __init__(self, params: ParamsLike, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
+                 x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> None:
+        self.params = as_params(params)
+        check_physical(self.params.to_array())
+        self.ts = _check_ts(ts)
+        self.memory = memory if memory is None else _check_memory(memory)
+        self.reset(x0)
+
+    def reset(self, x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> None:
+        """Restart from rest history at state ``x0`` (sample index back to 0)."""
+        self._th, self._w0, self._bt, self._bd = _check_x0(x0)
+        self.k = 0
+        self._hist: deque[float] = deque(maxlen=None if self.memory is None else max(self.memory - 1, 1))
+        self._g = gl_weights(self.params.alpha, (self.memory or 1024))
+        self._h = self.ts ** (-self.params.alpha)
+        self._den = 1.0 / (self._h - self.params.a)
+
+    def _weights(self, n: int) -> NDArray[np.float64]:
+        if self._g.size < n + 1:
+            self._g = gl_weights(self.params.alpha, 2 * (n + 1))
+        return self._g
+
+    def step(self, u: float) -> State:
+        """Consume ``u[k]`` (V); return the state at sample k."""
+        u = float(u)
+        if not math.isfinite(u):
+            raise InvalidInputError(f"u must be finite, got {u}")
+        p = self.params
+        hist = self._hist
+        kk = len(hist) if self.memory is None else min(len(hist), self.memory - 1)
+        acc = 0.0
+        if kk:
+            g = self._weights(kk)
+            # hist[-1] is e[k-1]
+            past = np.fromiter(hist, dtype=np.float64, count=len(hist))[::-1][:kk]
+            acc = float(np.dot(g[1 : kk + 1], past))
+        e = (p.a * self._w0 + p.b * u - self._h * acc) * self._den
+        hist.append(e)
+        w = self._w0 + e
+        if self.k > 0:
+            self._th += self.ts * w
+        out = (self._th, w, self._bt, self._bd)
+        bdd = -p.gl * math.sin(self._bt) - p.d * self._bd + p.k * w * math.cos(self._bt)
+        self._bd += self.ts * bdd
+        self._bt += self.ts * self._bd
+        self.k += 1
+        return out
