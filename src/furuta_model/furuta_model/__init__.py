@@ -32,3 +32,7 @@ __all__ = [
     "FurutaError", "InvalidInputError", "DataError", "ConfigError",
 ]
 __version__ = "0.1.0"
+from .experiment import Experiment  # noqa: E402
+from .hybrid import batch_cost  # noqa: E402
+
+__all__ += ["Experiment", "batch_cost"]

@@ -353,3 +353,48 @@ class Stepper:
         self._bt += self.ts * self._bd
         self.k += 1
         return out
+
+
+def batch_cost(
+    params: ArrayLike,
+    inputs: Sequence[ArrayLike],
+    theta_meas: Sequence[ArrayLike],
+    beta_meas: Sequence[ArrayLike],
+    *,
+    ts: float = DEFAULT_TS,
+    memory: int | None = DEFAULT_MEMORY,
+    x0: ArrayLike | None = None,
+    start: int | Sequence[int] = 250,
+    w_theta: float = 1.0,
+    w_beta: float = 3.0,
+) -> NDArray[np.float64]:
+    """Output-error cost of Eq. 13 per (parameter set, experiment), fused with the simulation.
+
+    ``J[p, e] = w_theta * sum_{k >= start_e} (theta_e[k] - theta_hat[k])^2 + w_beta * (same for beta)``.
+    Parameter sets outside the physical ranges and diverging runs cost ``inf`` (never NaN, never an
+    exception), so an optimizer can evaluate any proposal.
+
+    Returns
+    -------
+    ndarray, shape (n_sets, n_experiments)
+    """
+    P = _pack_params(params)
+    U, lengths = _pack_inputs(inputs)
+    n_e = U.shape[0]
+    if len(theta_meas) != n_e or len(beta_meas) != n_e:
+        raise InvalidInputError(f"need one theta and one beta record per experiment ({n_e})")
+    Yth = np.zeros_like(U)
+    Ybe = np.zeros_like(U)
+    for i in range(n_e):
+        a = np.asarray(theta_meas[i], dtype=np.float64)
+        b = np.asarray(beta_meas[i], dtype=np.float64)
+        if a.shape != (lengths[i],) or b.shape != (lengths[i],):
+            raise InvalidInputError(f"experiment {i}: theta/beta must have the input's length {lengths[i]}")
+        Yth[i, : a.size] = a
+        Ybe[i, : b.size] = b
+    st = np.broadcast_to(np.asarray(start, dtype=np.int64), (n_e,)).copy()
+    X0 = _pack_x0(x0, P.shape[0], n_e)
+    out = np.empty((P.shape[0], n_e))
+    _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, st, _check_ts(ts), _memory_int(memory),
+                        float(w_theta), float(w_beta), out)
+    return out
