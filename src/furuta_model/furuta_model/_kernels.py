@@ -18,12 +18,24 @@ _RESYNC = 32
 _SMALL = 0.05  # |delta| above this: call libm instead of the series (never in practice at 500 Hz)
 
 
+_I3 = 1.0 / 6.0
+_I5 = 1.0 / 20.0
+_I7 = 1.0 / 42.0
+_I9 = 1.0 / 72.0
+_I11 = 1.0 / 110.0
+_I2 = 0.5
+_I4 = 1.0 / 12.0
+_I6 = 1.0 / 30.0
+_I8 = 1.0 / 56.0
+_I10 = 1.0 / 90.0
+
+
 @nb.njit(cache=True, inline="always")
 def _sincos_small(x):
-    # Taylor series to x^11 / x^10: error < 1e-19 for |x| <= 0.05.
+    # Taylor series to x^11 / x^10 (Horner, multiplications only): error < 1e-19 for |x| <= 0.05.
     x2 = x * x
-    s = x * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0 * (1.0 - x2 / 110.0)))))
-    c = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0 * (1.0 - x2 / 90.0))))
+    s = x * (1.0 - x2 * _I3 * (1.0 - x2 * _I5 * (1.0 - x2 * _I7 * (1.0 - x2 * _I9 * (1.0 - x2 * _I11)))))
+    c = 1.0 - x2 * _I2 * (1.0 - x2 * _I4 * (1.0 - x2 * _I6 * (1.0 - x2 * _I8 * (1.0 - x2 * _I10))))
     return s, c
 
 
@@ -42,18 +54,27 @@ _FM = {"reassoc", "contract"}  # reorder sums only; keep inf/NaN semantics for d
 @nb.njit(cache=True, fastmath=_FM)
 def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta0, betad0,
                   theta, omega, beta, betad):
-    """Simulate ``n`` samples into the four output arrays; return False if the run diverged."""
+    """Simulate ``n`` samples into the four output arrays; return False if the run diverged.
+
+    The servo recursion ``e[k] = c0 + cu*u[k] - sum_{j=1}^{M-1} q_j e[k-j]`` (Eq. 8 with
+    ``q_j = Ts^-alpha g_j / (Ts^-alpha - a)``) runs in transposed direct form: the state ``z`` holds
+    the pending memory sums, so each step is one vectorisable update instead of a serial dot product.
+    Zero initial state is the rest history (e[j] = 0 for j < 0).
+    """
     m = min(memory, n) if memory > 0 else n
     if m < 1:
         m = 1
     g = gl_weights_nb(alpha, m)
-    # reversed weights g_{m-1} .. g_1 so that acc = dot(gr[m-1-kk:], e[k-kk:k])
-    gr = np.empty(max(m - 1, 1))
-    for j in range(1, m):
-        gr[m - 1 - j] = g[j]
     h = ts ** (-alpha)
     den = 1.0 / (h - a)
-    e = np.empty(n)
+    nz = m - 1
+    q = np.empty(nz + 1)
+    for j in range(1, m):
+        q[j - 1] = h * g[j] * den
+    q[nz] = 0.0
+    z = np.zeros(nz + 1)
+    cu = b * den
+    c0 = a * omega0 * den
     th = theta0
     bt = beta0
     bd = betad0
@@ -61,13 +82,10 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
     cb = math.cos(bt)
     ok = True
     for k in range(n):
-        kk = k if k < m - 1 else m - 1
-        acc = 0.0
-        base = m - 1 - kk
-        for i in range(kk):
-            acc += gr[base + i] * e[k - kk + i]
-        ek = (a * omega0 + b * u[k] - h * acc) * den
-        e[k] = ek
+        ek = c0 + cu * u[k] - z[0]
+        # z_i <- z_{i+1} + q_i e[k]  (z_{nz} stays 0)
+        for i in range(nz):
+            z[i] = z[i + 1] + q[i] * ek
         w = omega0 + ek
         if k > 0:
             th = th + ts * w
