@@ -23,6 +23,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "furuta_sim = furuta_sim_node.sim_node:main",
+            "furuta_excite = furuta_sim_node.excite_node:main",
         ],
     },
 )
