@@ -1,0 +1,238 @@
+"""Node-free logic of the simulator node: configuration checks, input conditioning, stepping, sensors.
+
+:class:`SimEngine` wraps the core's :class:`furuta_model.Stepper` (the exact reference discretisation)
+with what a plant in a ROS graph needs: a zero-order hold on the latest command, clamping to
+``voltage_limit``, a ``command_timeout`` after which 0 V is applied, rejection of non-finite commands,
+and optional sensor noise and encoder quantisation. The node only moves messages in and out.
+
+Command handling (documented contract):
+
+* a finite command is clamped to ``[-voltage_limit, voltage_limit]`` and held (ZOH);
+* a NaN or infinite command is rejected: the last valid command stays in force, and the timeout
+  clock is *not* refreshed, so a publisher that only sends garbage ends at 0 V after ``command_timeout``;
+* no valid command for longer than ``command_timeout`` seconds of simulation time -> 0 V (before the
+  first command, 0 V is applied);
+* the applied voltage of each step is reported with the state, so a recording carries the exact input.
+
+Sensors: ``noise_std`` (rad) adds Gaussian noise to the measured angles and ``encoder_counts`` (counts
+per revolution, 0 = none) quantises them; rates are the model's. Both leave the simulated state alone.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping
+
+import numpy as np
+
+from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError, Stepper
+from furuta_model.params import PARAM_NAMES, check_physical
+
+MODES = ("realtime", "lockstep")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Every parameter of the simulator node, in SI units, validated by :meth:`validated`."""
+
+    alpha: float = PAPER_PARAMS.alpha
+    a: float = PAPER_PARAMS.a
+    b: float = PAPER_PARAMS.b
+    gl: float = PAPER_PARAMS.gl
+    d: float = PAPER_PARAMS.d
+    k: float = PAPER_PARAMS.k
+    memory: int = 50
+    theta0: float = 0.0
+    omega0: float = 0.0
+    beta0: float = 0.0
+    beta_dot0: float = 0.0
+    voltage_limit: float = 10.0
+    command_timeout: float = 0.5
+    noise_std: float = 0.0
+    encoder_counts: int = 0
+    seed: int = 0
+    rate_hz: float = 500.0
+    mode: str = "realtime"
+
+    @property
+    def ts(self) -> float:
+        """Sample period in s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def params(self) -> FurutaParams:
+        return FurutaParams(**{n: getattr(self, n) for n in PARAM_NAMES})
+
+    @property
+    def x0(self) -> tuple[float, float, float, float]:
+        return (self.theta0, self.omega0, self.beta0, self.beta_dot0)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any]) -> "SimConfig":
+        """Build and validate from ``{name: value}`` (unknown names are an error)."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(m) - names
+        if unknown:
+            raise InvalidInputError(f"unknown simulator parameters {sorted(unknown)}; known: {sorted(names)}")
+        return replace(cls(), **dict(m)).validated()
+
+    def validated(self) -> "SimConfig":
+        """Return self if every value is valid, else raise :class:`InvalidInputError` naming it."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "mode":
+                if v not in MODES:
+                    raise InvalidInputError(f"mode must be one of {MODES}, got {v!r}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise InvalidInputError(f"{f.name} must be a number, got {v!r}")
+            if not math.isfinite(float(v)):
+                raise InvalidInputError(f"{f.name} must be finite, got {v!r}")
+        try:
+            check_physical(self.params.to_array())
+        except InvalidInputError as e:
+            raise InvalidInputError(str(e).replace("params.", "parameter ")) from None
+        if int(self.memory) != self.memory or self.memory < 1:
+            raise InvalidInputError(f"memory must be an integer >= 1 (GL samples), got {self.memory!r}")
+        if not self.voltage_limit > 0:
+            raise InvalidInputError(f"voltage_limit must be > 0 V, got {self.voltage_limit}")
+        if not self.command_timeout > 0:
+            raise InvalidInputError(f"command_timeout must be > 0 s, got {self.command_timeout}")
+        if not self.noise_std >= 0:
+            raise InvalidInputError(f"noise_std must be >= 0 rad, got {self.noise_std}")
+        if int(self.encoder_counts) != self.encoder_counts or self.encoder_counts < 0:
+            raise InvalidInputError(f"encoder_counts must be an integer >= 0 (0 = no quantisation), "
+                                    f"got {self.encoder_counts!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise InvalidInputError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not 1.0 <= self.rate_hz <= 20000.0:
+            raise InvalidInputError(f"rate_hz must lie in [1, 20000] Hz, got {self.rate_hz}")
+        return self
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """One simulated sample: what the node publishes."""
+
+    k: int
+    t: float                 #: simulation time of the sample, s
+    theta: float             #: measured arm angle, rad (noise/quantisation applied)
+    beta: float              #: measured pendulum angle from downward, rad
+    omega: float             #: arm rate, rad/s
+    beta_dot: float          #: pendulum rate, rad/s
+    u: float                 #: voltage actually applied at this sample, V
+
+
+class SimEngine:
+    """The simulated plant behind the node; see the module docstring for the command contract.
+
+    Parameters
+    ----------
+    config : SimConfig
+    """
+
+    def __init__(self, config: SimConfig) -> None:
+        self.config = config.validated()
+        self._stepper = Stepper(config.params, ts=config.ts, memory=int(config.memory), x0=config.x0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the initial state, simulation time 0, no command (0 V), sensor rng re-seeded."""
+        c = self.config
+        self._stepper = Stepper(c.params, ts=c.ts, memory=int(c.memory), x0=c.x0)
+        self._rng = np.random.default_rng(int(c.seed))
+        self._cmd = 0.0
+        self._cmd_t: float | None = None
+        self._last_state = c.x0
+        self.k = 0
+        self.timed_out = False
+
+    @property
+    def t(self) -> float:
+        """Simulation time of the next sample, s."""
+        return self.k * self.config.ts
+
+    def reconfigure(self, config: SimConfig) -> None:
+        """Apply a new configuration live.
+
+        Model parameters or memory: the model restarts its fractional history from the current state
+        (time and command continue). Initial-state values take effect at the next :meth:`reset`.
+        """
+        config = config.validated()
+        old = self.config
+        self.config = config
+        model_keys = PARAM_NAMES + ("memory",)
+        if any(getattr(old, n) != getattr(config, n) for n in model_keys):
+            k = self._stepper.k
+            x = self._last_state
+            if k > 0:
+                # The pendulum state of the next sample, by the reference update with the old parameters.
+                th, w, be, bd = x
+                bdd = -old.gl * math.sin(be) - old.d * bd + old.k * w * math.cos(be)
+                bd = bd + old.ts * bdd
+                x = (th, w, be + old.ts * bd, bd)
+            self._stepper = Stepper(config.params, ts=config.ts, memory=int(config.memory), x0=x)
+            self._stepper.k = k  # theta then integrates from theta[k-1] on the next step
+        if old.seed != config.seed:
+            self._rng = np.random.default_rng(int(config.seed))
+
+    def command(self, u: float) -> tuple[bool, str | None]:
+        """Take a new command (V) at the current simulation time.
+
+        Returns
+        -------
+        accepted : bool
+            False if the command was rejected (non-finite).
+        warning : str or None
+            Why it was rejected or clamped (the node logs it, throttled).
+        """
+        try:
+            u = float(u)
+        except (TypeError, ValueError):
+            return False, f"rejected voltage command {u!r}: not a number; keeping {self._cmd:g} V"
+        if not math.isfinite(u):
+            return False, f"rejected non-finite voltage command {u}; keeping {self._cmd:g} V"
+        lim = self.config.voltage_limit
+        warning = None
+        if abs(u) > lim:
+            warning = f"voltage command {u:g} V clamped to +/-{lim:g} V (voltage_limit)"
+            u = math.copysign(lim, u)
+        self._cmd = u
+        self._cmd_t = self.t
+        self.timed_out = False
+        return True, warning
+
+    def applied_voltage(self) -> tuple[float, str | None]:
+        """Voltage the next step will apply, and a warning the first time the command times out."""
+        c = self.config
+        if self._cmd_t is None:
+            return 0.0, None
+        if self.t - self._cmd_t > c.command_timeout + 1e-12:
+            if not self.timed_out:
+                self.timed_out = True
+                return 0.0, (f"no valid /furuta/voltage command for {self.t - self._cmd_t:.3f} s "
+                             f"(> command_timeout {c.command_timeout:g} s): applying 0 V")
+            return 0.0, None
+        return self._cmd, None
+
+    def step(self) -> tuple[StepOutput, str | None]:
+        """Advance one sample with the applied voltage; return the measured sample and any warning."""
+        u, warning = self.applied_voltage()
+        t = self.t
+        th, w, be, bd = self._stepper.step(u)
+        self._last_state = (th, w, be, bd)
+        c = self.config
+        mth, mbe = th, be
+        if c.noise_std > 0:
+            mth += c.noise_std * self._rng.standard_normal()
+            mbe += c.noise_std * self._rng.standard_normal()
+        if c.encoder_counts > 0:
+            q = 2.0 * math.pi / c.encoder_counts
+            mth = q * round(mth / q)
+            mbe = q * round(mbe / q)
+        out = StepOutput(k=self.k, t=t, theta=mth, beta=mbe, omega=w, beta_dot=bd, u=u)
+        self.k += 1
+        return out, warning

@@ -1,0 +1,163 @@
+"""ROS 2 simulator node ``furuta_sim``: the hybrid model in place of the real pendulum.
+
+Subscribes ``/furuta/voltage`` (std_msgs/Float64, V, zero-order hold); publishes ``/joint_states``
+(sensor_msgs/JointState: ``arm_joint``, ``pendulum_joint``; position theta, beta from downward in rad;
+velocity omega, beta_dot in rad/s; ``header.stamp`` = simulation time), with each JointState exactly one
+``/furuta/applied_voltage`` (std_msgs/Float64, the voltage applied at that sample after clamping and
+timeout; published just before its JointState, reliable QoS), and ``/clock`` (rosgraph_msgs/Clock).
+
+Modes (parameter ``mode``, read-only once running):
+
+* ``realtime``: a wall-clock timer at ``rate_hz`` steps the model on the latest command;
+* ``lockstep``: exactly one step per received voltage message (message k drives sample k), nothing is
+  published before the first voltage, stamps start at 0 s.
+
+The command contract (clamping, NaN rejection, timeout) is in :mod:`furuta_sim_node.engine`.
+Invalid parameters: at start the node exits with status 2 and the reason; a live change is refused
+(``set_parameters`` returns ``successful=False`` with the reason). ``~/reset`` (std_srvs/Trigger)
+restarts from the initial state at simulation time 0.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import fields, replace
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from furuta_model import InvalidInputError
+
+from . import qos
+from .engine import SimConfig, SimEngine, StepOutput
+
+_READ_ONLY = {"mode", "rate_hz"}
+_DESCRIPTIONS = {
+    "alpha": "servo fractional order (-)", "a": "servo pole coefficient (s^-alpha, < 0)",
+    "b": "servo gain (rad s^-(1+alpha) V^-1)", "gl": "g*l (s^-2)", "d": "pendulum damping (s^-1)",
+    "k": "coupling (s^-1)", "memory": "GL memory length (samples)", "theta0": "initial arm angle (rad)",
+    "omega0": "initial arm rate (rad/s)", "beta0": "initial pendulum angle from downward (rad)",
+    "beta_dot0": "initial pendulum rate (rad/s)", "voltage_limit": "command clamp (V)",
+    "command_timeout": "no command for this long -> 0 V (s)", "noise_std": "angle noise std (rad)",
+    "encoder_counts": "counts per revolution (0 = no quantisation)", "seed": "sensor-noise seed",
+    "rate_hz": "sample rate (Hz), read-only", "mode": "realtime | lockstep, read-only",
+}
+
+
+def _stamp(t: float) -> Time:
+    ns = int(round(t * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+class SimNode(Node):
+    """The simulator node; all arithmetic is in :class:`~furuta_sim_node.engine.SimEngine`.
+
+    Raises
+    ------
+    InvalidInputError
+        If the start parameters are invalid (``main`` turns it into exit status 2).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("furuta_sim", **kwargs)
+        defaults = SimConfig()
+        values = {}
+        for f in fields(SimConfig):
+            desc = ParameterDescriptor(description=_DESCRIPTIONS.get(f.name, ""), read_only=f.name in _READ_ONLY,
+                                       dynamic_typing=f.name != "mode")
+            values[f.name] = self.declare_parameter(f.name, getattr(defaults, f.name), desc).value
+        self.engine = SimEngine(SimConfig.from_mapping(values))
+        cfg = self.engine.config
+        self._pub_js = self.create_publisher(JointState, qos.JOINT_STATES, qos.STREAM)
+        self._pub_u = self.create_publisher(Float64, qos.APPLIED_VOLTAGE, qos.STREAM)
+        self._pub_clock = self.create_publisher(Clock, qos.CLOCK, qos.CLOCK_QOS)
+        self.create_subscription(Float64, qos.VOLTAGE, self._on_voltage, qos.STREAM)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._timer = None
+        if cfg.mode == "realtime":
+            self._timer = self.create_timer(cfg.ts, self._tick)
+        self._js = JointState()
+        self._js.name = list(qos.JOINT_NAMES)
+        self.get_logger().info(
+            f"simulating {cfg.params} memory={cfg.memory} at {cfg.rate_hz:g} Hz, mode={cfg.mode}, "
+            f"voltage_limit={cfg.voltage_limit:g} V, command_timeout={cfg.command_timeout:g} s")
+
+    # -- callbacks -------------------------------------------------------------------------------
+    def _on_voltage(self, msg: Float64) -> None:
+        ok, warning = self.engine.command(msg.data)
+        if warning:
+            self.get_logger().warning(warning, throttle_duration_sec=1.0)
+        if self.engine.config.mode == "lockstep":
+            self._tick()
+
+    def _tick(self) -> None:
+        out, warning = self.engine.step()
+        if warning:
+            self.get_logger().warning(warning)
+        self._publish(out)
+
+    def _publish(self, out: StepOutput) -> None:
+        stamp = _stamp(out.t)
+        self._pub_u.publish(Float64(data=out.u))
+        js = self._js
+        js.header.stamp = stamp
+        js.position = [out.theta, out.beta]
+        js.velocity = [out.omega, out.beta_dot]
+        self._pub_js.publish(js)
+        self._pub_clock.publish(Clock(clock=stamp))
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.engine.reset()
+        response.success = True
+        response.message = "simulator reset to its initial state at simulation time 0"
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        known = {f.name for f in fields(SimConfig)}
+        changes = {p.name: p.value for p in params if p.name in known}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = replace(self.engine.config, **changes).validated()
+        except (InvalidInputError, TypeError) as e:
+            self.get_logger().warning(f"refused parameter change {changes}: {e}")
+            return SetParametersResult(successful=False, reason=str(e))
+        self.engine.reconfigure(new)
+        self.get_logger().info(f"applied parameter change {changes}")
+        return SetParametersResult(successful=True)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry ``furuta_sim``; returns the exit status (2 on invalid parameters)."""
+    rclpy.init(args=args)
+    try:
+        try:
+            node = SimNode()
+        except Exception as e:  # invalid parameters (our checks or rclpy's type checks): say why, exit 2
+            print(f"furuta_sim: invalid parameters: {e}", file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+        return 0
+    finally:
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
