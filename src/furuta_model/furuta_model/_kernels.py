@@ -32,10 +32,11 @@ _I10 = 1.0 / 90.0
 
 @nb.njit(cache=True, inline="always")
 def _sincos_small(x):
-    # Taylor series to x^11 / x^10 (Horner, multiplications only): error < 1e-19 for |x| <= 0.05.
+    # Taylor series to x^7 / x^8 (Horner, multiplications only): relative error < 2e-16 for
+    # |x| <= 0.05, i.e. |beta_dot| <= 25 rad/s at 500 Hz; faster rates fall back to libm.
     x2 = x * x
-    s = x * (1.0 - x2 * _I3 * (1.0 - x2 * _I5 * (1.0 - x2 * _I7 * (1.0 - x2 * _I9 * (1.0 - x2 * _I11)))))
-    c = 1.0 - x2 * _I2 * (1.0 - x2 * _I4 * (1.0 - x2 * _I6 * (1.0 - x2 * _I8 * (1.0 - x2 * _I10))))
+    s = x * (1.0 - x2 * _I3 * (1.0 - x2 * _I5 * (1.0 - x2 * _I7)))
+    c = 1.0 - x2 * _I2 * (1.0 - x2 * _I4 * (1.0 - x2 * _I6 * (1.0 - x2 * _I8)))
     return s, c
 
 
@@ -51,6 +52,60 @@ def gl_weights_nb(alpha, n):
 _FM = {"reassoc", "contract"}  # reorder sums only; keep inf/NaN semantics for divergence checks
 
 
+@nb.njit(cache=True, inline="always")
+def _valid(P, p):
+    return (P[p, 0] > 0.0 and P[p, 0] <= 2.0 and P[p, 1] < 0.0 and P[p, 2] > 0.0 and P[p, 3] > 0.0
+            and P[p, 4] >= 0.0 and math.isfinite(P[p, 5]) and math.isfinite(P[p, 1])
+            and math.isfinite(P[p, 2]) and math.isfinite(P[p, 3]) and math.isfinite(P[p, 4]))
+
+
+@nb.njit(cache=True)
+def _lane_setup(P, p, X0, e, m, ts):
+    """Servo filter taps and initial state of parameter set p on experiment e; ok=False if unphysical."""
+    ok = _valid(P, p)
+    if ok:
+        alpha, a, b, gl, d, kc = P[p, 0], P[p, 1], P[p, 2], P[p, 3], P[p, 4], P[p, 5]
+    else:
+        alpha, a, b, gl, d, kc = 1.0, -1.0, 1.0, 1.0, 0.0, 0.0
+    g = gl_weights_nb(alpha, m)
+    h = ts ** (-alpha)
+    den = 1.0 / (h - a)
+    q = np.zeros(m)
+    for j in range(1, m):
+        q[j - 1] = h * g[j] * den
+    w0 = X0[p, e, 1]
+    return ok, q, b * den, a * w0 * den, w0, gl, d, kc, X0[p, e, 0], X0[p, e, 2], X0[p, e, 3]
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
+    """One sample of the reference discretisation.
+
+    Consumes u[k]; returns theta[k], omega[k], beta[k], beta_dot[k], then the pendulum state advanced
+    to k+1 (beta, beta_dot, sin, cos) and |delta| = |Ts * beta_dot[k+1]|. ``z`` is updated in place.
+    """
+    ek = c0 + cu * uk - z[0]
+    for i in range(nz):
+        z[i] = z[i + 1] + q[i] * ek
+    w = w0 + ek
+    if k > 0:
+        th = th + ts * w
+    bk = bt
+    bdk = bd
+    bdd = -gl * sb - d * bd + kc * w * cb
+    bd = bd + ts * bdd
+    delta = ts * bd
+    bt = bt + delta
+    sd, cd = _sincos_small(delta)
+    sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
+    return th, w, bk, bdk, bt, bd, sb, cb, abs(delta)
+
+
+@nb.njit(cache=True, inline="always")
+def _healthy(th, bd, acc):
+    return abs(bd) < 1e8 and abs(th) < 1e12 and math.isfinite(acc)
+
+
 @nb.njit(cache=True, fastmath=_FM)
 def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta0, betad0,
                   theta, omega, beta, betad):
@@ -64,105 +119,90 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
     m = min(memory, n) if memory > 0 else n
     if m < 1:
         m = 1
-    g = gl_weights_nb(alpha, m)
-    h = ts ** (-alpha)
-    den = 1.0 / (h - a)
+    P = np.array([[alpha, a, b, gl, d, kc]])
+    X0 = np.array([[[theta0, omega0, beta0, betad0]]])
+    ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, 0, X0, 0, m, ts)
+    z = np.zeros(m)
     nz = m - 1
-    q = np.empty(nz + 1)
-    for j in range(1, m):
-        q[j - 1] = h * g[j] * den
-    q[nz] = 0.0
-    z = np.zeros(nz + 1)
-    cu = b * den
-    c0 = a * omega0 * den
-    th = theta0
-    bt = beta0
-    bd = betad0
     sb = math.sin(bt)
     cb = math.cos(bt)
-    ok = True
     for k in range(n):
-        ek = c0 + cu * u[k] - z[0]
-        # z_i <- z_{i+1} + q_i e[k]  (z_{nz} stays 0)
-        for i in range(nz):
-            z[i] = z[i + 1] + q[i] * ek
-        w = omega0 + ek
-        if k > 0:
-            th = th + ts * w
+        th, w, bk, bdk, bt, bd, sb, cb, dl = _step(k, u[k], z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb)
         theta[k] = th
         omega[k] = w
-        beta[k] = bt
-        betad[k] = bd
-        # pendulum: semi-implicit Euler (Eq. 9-11)
-        bdd = -gl * sb - d * bd + kc * w * cb
-        bd = bd + ts * bdd
-        delta = ts * bd
-        bt = bt + delta
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not (-_SMALL < delta < _SMALL):
+        beta[k] = bk
+        betad[k] = bdk
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+            if not (abs(bd) < 1e8 and abs(th) < 1e12 and abs(w) < 1e12):
+                ok = False
+                for j in range(k + 1, n):
+                    theta[j] = np.nan
+                    omega[j] = np.nan
+                    beta[j] = np.nan
+                    betad[j] = np.nan
+                break
             sb = math.sin(bt)
             cb = math.cos(bt)
-        else:
-            sd, cd = _sincos_small(delta)
-            sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
-        if not (abs(bd) < 1e8 and abs(w) < 1e12):
-            ok = False
-            for j in range(k + 1, n):
-                theta[j] = np.nan
-                omega[j] = np.nan
-                beta[j] = np.nan
-                betad[j] = np.nan
-            break
+    if ok and not (abs(bd) < 1e8 and abs(th) < 1e12):
+        ok = False
     return ok
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _cost_one(P, p, X0, e, u, n, yth, ybe, start, ts, memory, w_theta, w_beta):
+    """Eq. 13 cost of parameter set p on experiment e without storing the trajectory; inf if invalid."""
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, p, X0, e, m, ts)
+    if not ok:
+        return np.inf
+    z = np.zeros(m)
+    nz = m - 1
+    sb = math.sin(bt)
+    cb = math.cos(bt)
+    acc = 0.0
+    for k in range(n):
+        th, w, bk, bdk, bt, bd, sb, cb, dl = _step(k, u[k], z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb)
+        if k >= start:
+            acc += w_theta * (yth[k] - th) ** 2 + w_beta * (ybe[k] - bk) ** 2
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+            if not _healthy(th, bd, acc):
+                return np.inf
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+    if not _healthy(th, bd, acc):
+        return np.inf
+    return acc
 
 
 @nb.njit(cache=True, parallel=True)
 def batch_simulate(P, U, lengths, X0, ts, memory, theta, omega, beta, betad):
-    """P: (np, 6); U: (ne, nmax); X0: (np, ne, 4); outputs (np, ne, nmax)."""
+    """P: (np, 6); U: (ne, nmax); X0: (np, ne, 4); outputs (np, ne, nmax); unphysical sets stay NaN."""
     n_p = P.shape[0]
     n_e = U.shape[0]
     for idx in nb.prange(n_p * n_e):
         p = idx // n_e
         e = idx % n_e
-        simulate_into(P[p, 0], P[p, 1], P[p, 2], P[p, 3], P[p, 4], P[p, 5], U[e], lengths[e], ts, memory,
-                      X0[p, e, 0], X0[p, e, 1], X0[p, e, 2], X0[p, e, 3],
-                      theta[p, e], omega[p, e], beta[p, e], betad[p, e])
+        if _valid(P, p):
+            simulate_into(P[p, 0], P[p, 1], P[p, 2], P[p, 3], P[p, 4], P[p, 5], U[e], lengths[e], ts, memory,
+                          X0[p, e, 0], X0[p, e, 1], X0[p, e, 2], X0[p, e, 3],
+                          theta[p, e], omega[p, e], beta[p, e], betad[p, e])
 
 
 @nb.njit(cache=True, parallel=True)
 def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
-    """Fused simulation + Eq. 13 cost per (parameter set, experiment); inf where a run diverges.
+    """Fused simulation + Eq. 13 cost per (parameter set, experiment); inf where invalid or diverged.
 
     ``start[e]`` is the first sample that counts (transient exclusion). ``out``: (np, ne).
+    One serial simulation per (set, experiment) unit, units in parallel: the recursion is
+    latency-bound, so two threads on the two cores overlap best this way (measured: interleaving
+    four sets per unit was slower).
     """
     n_p = P.shape[0]
     n_e = U.shape[0]
-    nmax = U.shape[1]
     for idx in nb.prange(n_p * n_e):
         p = idx // n_e
         e = idx % n_e
-        n = lengths[e]
-        alpha = P[p, 0]
-        a = P[p, 1]
-        if not (alpha > 0.0 and alpha <= 2.0 and a < 0.0 and P[p, 2] > 0.0 and P[p, 3] > 0.0
-                and P[p, 4] >= 0.0 and math.isfinite(P[p, 5])):
-            out[p, e] = np.inf
-            continue
-        th = np.empty(n)
-        om = np.empty(n)
-        be = np.empty(n)
-        bd = np.empty(n)
-        ok = simulate_into(alpha, a, P[p, 2], P[p, 3], P[p, 4], P[p, 5], U[e], n, ts, memory,
-                           X0[p, e, 0], X0[p, e, 1], X0[p, e, 2], X0[p, e, 3], th, om, be, bd)
-        if not ok:
-            out[p, e] = np.inf
-            continue
-        s_th = 0.0
-        s_be = 0.0
-        for k in range(start[e], n):
-            r1 = Yth[e, k] - th[k]
-            r2 = Ybe[e, k] - be[k]
-            s_th += r1 * r1
-            s_be += r2 * r2
-        c = w_theta * s_th + w_beta * s_be
-        out[p, e] = c if math.isfinite(c) else np.inf
-    _ = nmax
+        out[p, e] = _cost_one(P, p, X0, e, U[e], lengths[e], Yth[e], Ybe[e], start[e], ts, memory,
+                              w_theta, w_beta)
