@@ -1,0 +1,423 @@
+"""Composable effect terms: physics the paper's model leaves out, switchable one by one.
+
+Every effect adds exactly one parameter to the paper's six and has a *neutral* value at which it is
+switched off; with every effect neutral the augmented model is exactly the paper's model (the
+reference discretisation of :mod:`furuta_model.hybrid`). One compiled kernel
+(:mod:`furuta_model._kernels_ext`) simulates the base model plus any subset of effects from one
+extended parameter vector of fixed layout (length :data:`N_FULL`):
+
+==  ==========================  ============  ==================  =========  ===========================
+ix  identifier                  parameter     unit                neutral    term (added to the model)
+==  ==========================  ============  ==================  =========  ===========================
+6   arm_coulomb_friction        c_arm         V                   0          servo input ``- c_arm tanh(omega/0.05)``
+7   pendulum_coulomb_friction   c_pend        rad/s^2             0          ``beta_ddot -= c_pend tanh(beta_dot/0.05)``
+8   input_dead_zone             dead_zone     V                   0          ``u -> sign(u) max(|u| - dz, 0)``
+9   input_delay                 delay         s                   0          ``u(t - tau)``, linear interpolation
+10  voltage_saturation          u_sat         V                   +inf       ``u -> clip(u, -u_sat, u_sat)``
+11  arm_acceleration_coupling   k_acc         -                   0          ``beta_ddot += k_acc theta_ddot cos(beta)``
+12  centrifugal_term            k_cf          -                   0          ``beta_ddot += k_cf omega^2 sin(beta) cos(beta)``
+13  pendulum_reaction_on_arm    r_react       s^(1-alpha)         0          ``D^alpha omega += r (beta_ddot cos(beta) - beta_dot^2 sin(beta))``
+14  beta_sensor_offset          beta_off      rad                 0          ``beta_measured = beta + beta_off``
+15  gravity_offset              grav_off      rad                 0          ``-gl sin(beta - grav_off)`` (asymmetric pendulum)
+16  input_offset                u_off         V                   0          ``u -> u + u_off`` (amplifier bias)
+==  ==========================  ============  ==================  =========  ===========================
+
+Indices 0-5 are ``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`). The sign
+smoothings are fixed, not identified: ``EPS_ARM = EPS_PEND = 0.05 rad/s``. The input chain runs delay,
+offset, saturation, dead zone, in that order. ``arm_acceleration_coupling`` sits beside the paper's
+``k omega cos(beta)`` by default; ``EffectStructure(..., replace_coupling=True)`` removes ``k`` (fixed
+at 0), the Lagrangian form. Initial states are in measured units (``beta0`` includes ``beta_off``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _kernels_ext as _kx
+from .errors import InvalidInputError
+from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int
+from .params import BOUNDS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+
+N_FULL: int = _kx.N_FULL
+EPS_ARM: float = _kx.EPS_ARM
+EPS_PEND: float = _kx.EPS_PEND
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One candidate model term.
+
+    Attributes
+    ----------
+    identifier : str
+        Stable name used in every output (``discovery.json``, reports).
+    name : str
+        Physical name for people.
+    subsystem : str
+        ``"servo"``, ``"pendulum"``, ``"input"`` or ``"sensor"``: where the term acts.
+    param : str
+        Name of the one parameter it adds.
+    unit : str
+        Unit of that parameter.
+    index : int
+        Position of the parameter in the extended vector.
+    neutral : float
+        Value that switches the effect off exactly.
+    bounds : tuple of float
+        Search bounds (lower, upper).
+    term : str
+        The term, as added to the model.
+    probe : float
+        A small, physically meaningful value used for first-order (score) screening.
+    """
+
+    identifier: str
+    name: str
+    subsystem: str
+    param: str
+    unit: str
+    index: int
+    neutral: float
+    bounds: tuple[float, float]
+    term: str
+    probe: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"identifier": self.identifier, "name": self.name, "subsystem": self.subsystem,
+                "param": self.param, "unit": self.unit, "neutral": self.neutral,
+                "bounds": list(self.bounds), "term": self.term}
+
+
+_LIB = [
+    Effect("arm_coulomb_friction", "Coulomb (dry) friction of the arm", "servo", "c_arm", "V",
+           _kx.I_C_ARM, 0.0, (0.0, 1.0), "servo input - c_arm*tanh(omega/0.05)", 0.02),
+    Effect("pendulum_coulomb_friction", "Coulomb (dry) friction of the pendulum bearing", "pendulum",
+           "c_pend", "rad/s^2", _kx.I_C_PEND, 0.0, (0.0, 5.0), "beta_ddot - c_pend*tanh(beta_dot/0.05)", 0.05),
+    Effect("input_dead_zone", "Dead zone of the motor input (stiction / amplifier)", "input", "dead_zone", "V",
+           _kx.I_DEAD_ZONE, 0.0, (0.0, 1.0), "u -> sign(u)*max(|u| - dead_zone, 0)", 0.02),
+    Effect("input_delay", "Input (transport) delay", "input", "delay", "s", _kx.I_DELAY, 0.0, (0.0, 0.05),
+           "u(t - delay), linear interpolation between samples", 0.002),
+    Effect("voltage_saturation", "Saturation of the drive voltage", "input", "u_sat", "V", _kx.I_U_SAT,
+           math.inf, (0.05, 15.0), "u -> clip(u, -u_sat, u_sat)", math.nan),
+    Effect("arm_acceleration_coupling", "Pendulum driven by arm acceleration (Lagrangian coupling)",
+           "pendulum", "k_acc", "-", _kx.I_K_ACC, 0.0, (-5.0, 5.0), "beta_ddot + k_acc*theta_ddot*cos(beta)", 0.02),
+    Effect("centrifugal_term", "Centrifugal force of the arm rotation on the pendulum", "pendulum", "k_cf", "-",
+           _kx.I_K_CF, 0.0, (-5.0, 5.0), "beta_ddot + k_cf*omega^2*sin(beta)*cos(beta)", 0.05),
+    Effect("pendulum_reaction_on_arm", "Reaction torque of the pendulum on the arm", "servo", "r_react",
+           "s^(1-alpha)", _kx.I_R_REACT, 0.0, (-2.0, 2.0),
+           "D^alpha omega + r_react*(beta_ddot*cos(beta) - beta_dot^2*sin(beta))", 0.02),
+    Effect("beta_sensor_offset", "Offset of the pendulum encoder zero", "sensor", "beta_off", "rad",
+           _kx.I_BETA_OFF, 0.0, (-0.2, 0.2), "beta_measured = beta + beta_off", 0.002),
+    Effect("gravity_offset", "Pendulum equilibrium offset (asymmetric mass)", "pendulum", "grav_off", "rad",
+           _kx.I_GRAV_OFF, 0.0, (-0.2, 0.2), "-gl*sin(beta - grav_off)", 0.002),
+    Effect("input_offset", "Voltage offset of the amplifier", "input", "u_off", "V", _kx.I_U_OFF, 0.0,
+           (-0.5, 0.5), "u -> u + u_off", 0.005),
+]
+
+#: The effect library by identifier (in layout order).
+EFFECTS: dict[str, Effect] = {e.identifier: e for e in _LIB}
+
+#: Neutral extended vector's effect part (index 6..N_FULL-1); base part is filled by the caller.
+NEUTRAL: NDArray[np.float64] = _kx.NEUTRAL.copy()
+
+#: Names of all extended-vector entries, in layout order.
+FULL_NAMES: tuple[str, ...] = tuple(PARAM_NAMES) + tuple(e.param for e in _LIB)
+
+
+def get_effect(identifier: str) -> Effect:
+    """Look up an effect by identifier (or by its parameter name); clear error if unknown."""
+    if identifier in EFFECTS:
+        return EFFECTS[identifier]
+    for e in _LIB:
+        if e.param == identifier:
+            return e
+    raise InvalidInputError(f"unknown effect {identifier!r}; known: {sorted(EFFECTS)}")
+
+
+def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str, float] | None = None,
+                *, replace_coupling: bool = False) -> NDArray[np.float64]:
+    """Build the extended parameter vector.
+
+    Parameters
+    ----------
+    base_params : FurutaParams, mapping or array of 6
+        ``alpha, a, b, gl, d, k``.
+    effect_params : mapping, optional
+        ``{effect identifier or parameter name: value}``; effects not given stay neutral (off).
+    replace_coupling : bool
+        Set the paper's ``k`` to 0 (the coupling is then only ``k_acc theta_ddot cos(beta)``).
+
+    Returns
+    -------
+    ndarray, shape (N_FULL,)
+    """
+    if isinstance(base_params, (FurutaParams, Mapping)):
+        b = as_params(base_params).to_array()  # type: ignore[arg-type]
+    else:
+        b = np.asarray(base_params, dtype=np.float64).ravel()
+        if b.shape != (6,):
+            raise InvalidInputError(f"base_params must have 6 entries {PARAM_NAMES}, got shape {b.shape}")
+    p = NEUTRAL.copy()
+    p[:6] = b
+    if replace_coupling:
+        p[5] = 0.0
+    for key, v in (effect_params or {}).items():
+        e = get_effect(key)
+        v = float(v)
+        if math.isnan(v):
+            raise InvalidInputError(f"effect parameter {key!r} is NaN")
+        p[e.index] = v
+    return p
+
+
+def check_effect_params(p: NDArray[np.float64]) -> None:
+    """Raise :class:`InvalidInputError` naming the first entry of an extended vector out of range."""
+    check_physical(p[:6])
+    for e in _LIB:
+        v = p[e.index]
+        if e.identifier == "voltage_saturation":
+            if not v > 0:
+                raise InvalidInputError(f"{e.param} ({e.identifier}) must be > 0 V (inf = off), got {v}")
+            continue
+        if not math.isfinite(v):
+            raise InvalidInputError(f"{e.param} ({e.identifier}) must be finite, got {v}")
+        if e.bounds[0] >= 0 and v < 0:
+            raise InvalidInputError(f"{e.param} ({e.identifier}) must be >= 0 {e.unit}, got {v}")
+
+
+def simulate_full(p: ArrayLike, u: ArrayLike, *, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
+                  x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> Trajectory:
+    """Simulate the augmented model from an extended vector ``p`` (shape ``(N_FULL,)``)."""
+    pp = np.ascontiguousarray(p, dtype=np.float64)
+    if pp.shape != (N_FULL,):
+        raise InvalidInputError(f"extended parameter vector must have {N_FULL} entries {FULL_NAMES}, got {pp.shape}")
+    check_effect_params(pp)
+    uu = _check_u(u)
+    ts = _check_ts(ts)
+    m = _memory_int(memory)
+    th0, w0, b0, bd0 = _check_x0(x0)
+    n = uu.size
+    theta, omega, beta, betad = (np.empty(n) for _ in range(4))
+    ok = _kx.simulate_ext_into(pp, uu, n, ts, m, th0, w0, b0, bd0, theta, omega, beta, betad)
+    return Trajectory(np.arange(n) * ts, uu, theta, omega, beta, betad, ts, memory, not ok)
+
+
+def simulate_with_effects(base_params: ParamsLike, effect_params: Mapping[str, float] | None, u: ArrayLike, *,
+                          ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
+                          x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
+                          replace_coupling: bool = False) -> Trajectory:
+    """Simulate the paper's model plus effects (for the simulator node and for planted-truth data).
+
+    Parameters
+    ----------
+    base_params : FurutaParams or mapping
+        The six base parameters.
+    effect_params : mapping or None
+        ``{identifier or parameter name: value}``, e.g. ``{"arm_coulomb_friction": 0.1}`` (V);
+        missing effects are off. Units as in the module table.
+    u : array_like, shape (N,)
+        Commanded voltage, V.
+    ts, memory, x0
+        As in :func:`furuta_model.simulate`; ``x0[2]`` is the *measured* pendulum angle.
+    replace_coupling : bool
+        Drop the paper's ``k omega cos(beta)``.
+
+    Returns
+    -------
+    Trajectory
+        ``beta`` is the measured angle (includes ``beta_sensor_offset``).
+
+    Examples
+    --------
+    >>> from furuta_model import PAPER_PARAMS
+    >>> tr = simulate_with_effects(PAPER_PARAMS, {"input_dead_zone": 0.2}, [0.1] * 100)
+    >>> float(abs(tr.omega).max())
+    0.0
+    """
+    return simulate_full(full_vector(base_params, effect_params, replace_coupling=replace_coupling), u,
+                         ts=ts, memory=memory, x0=x0)
+
+
+def _data_field(data: Any, *names: str) -> Any:
+    for n in names:
+        if hasattr(data, n):
+            return getattr(data, n)
+    raise InvalidInputError(f"prepared data lacks field {names[0]!r} (got {type(data).__name__})")
+
+
+class EffectStructure:
+    """The paper's model plus a set of effects, as a model structure for identification.
+
+    Implements the ``ModelStructure`` protocol of :mod:`furuta_model.structure`: ``name``,
+    ``param_names``, ``bounds`` ``(d, 2)``, ``cost(X, data, x0=None) -> (n, E)`` (inf for invalid or
+    diverged), ``predict(x, exp, x0=None) -> Trajectory``, ``to_dict(x)``, ``base_params(x)``.
+
+    The reduced vector ``x`` is ``[alpha, a, b, gl, d, (k), <one parameter per effect, in the order
+    given>]``; ``k`` is absent when ``replace_coupling`` is True.
+
+    Parameters
+    ----------
+    effects : sequence of str
+        Effect identifiers (see :data:`EFFECTS`).
+    replace_coupling : bool
+        Remove the paper's ``k omega cos(beta)`` (k fixed at 0); sensible with
+        ``arm_acceleration_coupling``.
+    bounds : mapping, optional
+        Overrides ``{parameter name: (lo, hi)}`` for base or effect parameters.
+
+    Examples
+    --------
+    >>> s = EffectStructure(["arm_coulomb_friction"])
+    >>> s.param_names
+    ('alpha', 'a', 'b', 'gl', 'd', 'k', 'c_arm')
+    """
+
+    def __init__(self, effects: Sequence[str] = (), replace_coupling: bool = False,
+                 bounds: Mapping[str, tuple[float, float]] | None = None) -> None:
+        effs = [get_effect(e) for e in effects]
+        ids = [e.identifier for e in effs]
+        if len(set(ids)) != len(ids):
+            raise InvalidInputError(f"effects listed twice: {ids}")
+        self.effects: tuple[Effect, ...] = tuple(effs)
+        self.replace_coupling = bool(replace_coupling)
+        base_names = [n for n in PARAM_NAMES if not (self.replace_coupling and n == "k")]
+        self.param_names: tuple[str, ...] = tuple(base_names) + tuple(e.param for e in effs)
+        b = {n: BOUNDS[n] for n in base_names}
+        b.update({e.param: e.bounds for e in effs})
+        if bounds:
+            for key, v in bounds.items():
+                name = key if key in b else (get_effect(key).param if key in EFFECTS else key)
+                if name not in b:
+                    continue  # bounds of parameters this structure does not have are ignored
+                lo, hi = float(v[0]), float(v[1])
+                if not lo < hi:
+                    raise InvalidInputError(f"bounds[{key!r}]: lower {lo} must be below upper {hi}")
+                b[name] = (lo, hi)
+        self.bounds: NDArray[np.float64] = np.array([b[n] for n in self.param_names], dtype=np.float64)
+        self._idx = np.array([PARAM_NAMES.index(n) for n in base_names] + [e.index for e in effs], dtype=np.int64)
+        tag = "+".join(ids) if ids else "paper"
+        self.name: str = ("paper" if not ids else "paper+" + tag) + ("[no k]" if self.replace_coupling else "")
+
+    def __repr__(self) -> str:
+        return (f"EffectStructure({[e.identifier for e in self.effects]!r}, "
+                f"replace_coupling={self.replace_coupling})")
+
+    @property
+    def identifiers(self) -> tuple[str, ...]:
+        return tuple(e.identifier for e in self.effects)
+
+    @property
+    def dim(self) -> int:
+        return len(self.param_names)
+
+    def expand(self, X: ArrayLike) -> NDArray[np.float64]:
+        """Map reduced vectors ``(n, d)`` (or ``(d,)``) to extended vectors ``(n, N_FULL)``."""
+        Xa = np.asarray(X, dtype=np.float64)
+        one = Xa.ndim == 1
+        Xa = np.atleast_2d(Xa)
+        if Xa.shape[1] != self.dim:
+            raise InvalidInputError(f"{self.name}: parameter vectors must have {self.dim} entries "
+                                    f"{self.param_names}, got shape {Xa.shape}")
+        P = np.empty((Xa.shape[0], N_FULL))
+        P[:] = NEUTRAL
+        P[:, :6] = 0.0
+        P[:, self._idx] = Xa
+        return P[0] if one else P
+
+    def reduce(self, p: ArrayLike) -> NDArray[np.float64]:
+        """Inverse of :meth:`expand` for one extended vector."""
+        return np.asarray(p, dtype=np.float64)[self._idx].copy()
+
+    def initial_guess(self, base_x: ArrayLike, effect_values: Mapping[str, float] | None = None) -> NDArray[np.float64]:
+        """Reduced vector from 6 base parameters, effects at ``effect_values`` or a start inside bounds."""
+        p = full_vector(np.asarray(base_x, dtype=np.float64)[:6], None, replace_coupling=self.replace_coupling)
+        for e in self.effects:
+            v = (effect_values or {}).get(e.identifier, (effect_values or {}).get(e.param, e.neutral))
+            lo, hi = e.bounds
+            if not math.isfinite(v):
+                v = hi
+            p[e.index] = min(max(v, lo), hi)
+        return self.reduce(p)
+
+    def to_dict(self, x: ArrayLike) -> dict[str, float]:
+        """``{parameter name: value}`` of a reduced vector (JSON friendly)."""
+        xa = np.asarray(x, dtype=np.float64).ravel()
+        return {n: float(v) for n, v in zip(self.param_names, xa)}
+
+    def effect_params(self, x: ArrayLike) -> dict[str, float]:
+        """``{effect identifier: value}`` of a reduced vector."""
+        d = self.to_dict(x)
+        return {e.identifier: d[e.param] for e in self.effects}
+
+    def base_params(self, x: ArrayLike) -> FurutaParams:
+        """The six base parameters of a reduced vector (k = 0 when the coupling is replaced)."""
+        return FurutaParams.from_array(self.expand(x)[:6])
+
+    def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Eq. 13 cost per (parameter set, experiment) on prepared data; inf for invalid/diverged.
+
+        ``data`` is a :class:`furuta_model.structure.PreparedData` (fields ``U, lengths, Yth, Ybe, X0,
+        start, ts, memory`` and the weights); ``x0`` overrides its initial states: ``(E, 4)`` or
+        ``(n, E, 4)``.
+        """
+        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
+        lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
+        n_e = U.shape[0]
+        X0 = _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e)
+        w_t, w_b = _weights(data)
+        start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
+        out = np.empty((P.shape[0], n_e))
+        _kx.batch_cost_ext(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
+                           np.ascontiguousarray(_data_field(data, "Ybe")), start,
+                           float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory")),
+                           w_t, w_b, out)
+        return out
+
+    def simulate_batch(self, X: ArrayLike, U: NDArray[np.float64], lengths: NDArray[np.int64],
+                       X0: ArrayLike | None, ts: float, memory: int | None) -> tuple[NDArray[np.float64], ...]:
+        """Trajectories ``(theta, omega, beta, beta_dot)`` each ``(n, E, Nmax)``, NaN where invalid."""
+        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        n_e = U.shape[0]
+        X0a = _pack_x0_any(X0, P.shape[0], n_e)
+        shape = (P.shape[0], n_e, U.shape[1])
+        out = [np.full(shape, np.nan) for _ in range(4)]
+        _kx.batch_simulate_ext(P, np.ascontiguousarray(U, dtype=np.float64),
+                               np.ascontiguousarray(lengths, dtype=np.int64), X0a, float(ts),
+                               _memory_int(memory), *out)
+        return tuple(out)
+
+    def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None,
+                memory: int | None = DEFAULT_MEMORY) -> Trajectory:
+        """Free-run simulation of one experiment (``exp.u``, ``exp.ts``, ``exp.x0``) at ``x``."""
+        p = self.expand(np.asarray(x, dtype=np.float64).ravel())
+        return simulate_full(p, exp.u, ts=exp.ts, memory=memory, x0=exp.x0 if x0 is None else x0)
+
+
+def _weights(data: Any) -> tuple[float, float]:
+    w = getattr(data, "weights", None)
+    if w is not None:
+        if isinstance(w, Mapping):
+            return float(w.get("theta", w.get("w_theta", 1.0))), float(w.get("beta", w.get("w_beta", 3.0)))
+        return float(w[0]), float(w[1])
+    return float(getattr(data, "w_theta", 1.0)), float(getattr(data, "w_beta", 3.0))
+
+
+def _pack_x0_any(x0: ArrayLike | None, n_p: int, n_e: int) -> NDArray[np.float64]:
+    if x0 is None:
+        return np.zeros((n_p, n_e, 4))
+    X = np.asarray(x0, dtype=np.float64)
+    if X.shape == (4,):
+        X = np.broadcast_to(X, (n_p, n_e, 4))
+    elif X.shape == (n_e, 4):
+        X = np.broadcast_to(X[None], (n_p, n_e, 4))
+    elif X.shape == (1, n_e, 4):
+        X = np.broadcast_to(X, (n_p, n_e, 4))
+    elif X.shape != (n_p, n_e, 4):
+        raise InvalidInputError(f"x0 must have shape (4,), (n_experiments, 4) or (n_sets, n_experiments, 4), "
+                                f"got {X.shape}")
+    return np.ascontiguousarray(X)
