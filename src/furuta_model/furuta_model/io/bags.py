@@ -1,0 +1,778 @@
+"""Experiments from and to rosbag2 bags (mcap or sqlite3 storage, format version 9) via ``rosbags``.
+
+Topics (all names are options):
+
+* ``/joint_states`` (``sensor_msgs/msg/JointState``): joint ``arm_joint`` is theta, ``pendulum_joint``
+  is beta from downward; position in rad, velocity in rad/s; the sample times are ``header.stamp``,
+  which must be uniform.
+* the input: ``/furuta/applied_voltage`` (``std_msgs/msg/Float64``, V) when the bag has it, exactly
+  one message per JointState in the same order (paired by order); otherwise ``/furuta/voltage``
+  (``std_msgs/msg/Float64``, V) aligned on the bag's log time: ``u[k]`` is the last voltage logged at
+  or before JointState k was logged (0 V before the first one, which ``source`` reports).
+* extras: every other ``std_msgs/msg/Float64`` topic under ``/furuta/`` (not the voltage topics, not
+  ``/furuta/prediction*``) becomes ``Experiment.extras[<last name>]``, paired by order when it has one
+  message per JointState, otherwise zero-order held on log time.
+
+Bag time stays integer nanoseconds here; the :class:`~furuta_model.experiment.Experiment` has float
+seconds from its first sample, and ``source`` records the original ``t0_ns``/``t1_ns``.
+
+Bad data raises :class:`~furuta_model.errors.DataError` naming the bag, the topic and the time (s from
+the first JointState), and nothing is returned half-done. An importer (CSV logs of real machines) only
+has to write a bag with :func:`write_experiment_bag` or :class:`BagWriter`.
+
+Examples
+--------
+>>> import tempfile, pathlib, numpy as np
+>>> from furuta_model.experiment import Experiment
+>>> e = Experiment("demo", 0.002, np.zeros(5), np.arange(5.0), np.zeros(5))
+>>> d = pathlib.Path(tempfile.mkdtemp()) / "demo"
+>>> _ = write_experiment_bag(d, e)
+>>> read_experiment(d).theta.tolist()
+[0.0, 1.0, 2.0, 3.0, 4.0]
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import shutil
+import struct
+import threading
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from ..errors import DataError, InvalidInputError
+from ..experiment import Experiment
+
+__all__ = [
+    "JOINT_STATE", "FLOAT64", "DEFAULT_JOINT_TOPIC", "DEFAULT_VOLTAGE_TOPIC", "DEFAULT_APPLIED_TOPIC",
+    "read_experiment", "read_experiments", "write_experiment_bag", "BagWriter", "bag_writer",
+    "joint_state_cdr", "float64_cdr", "typestore",
+]
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+FLOAT64 = "std_msgs/msg/Float64"
+DEFAULT_JOINT_TOPIC = "/joint_states"
+DEFAULT_VOLTAGE_TOPIC = "/furuta/voltage"
+DEFAULT_APPLIED_TOPIC = "/furuta/applied_voltage"
+#: Topics under this prefix are never read as extras (the identifier's own output).
+PREDICTION_PREFIX = "/furuta/prediction"
+#: Refuse a gap: a stamp period longer than this many median periods.
+GAP_FACTOR = 1.5
+#: Refuse (or resample) a rate whose period standard deviation exceeds this fraction of the median.
+JITTER_TOLERANCE = 0.01
+
+_STORAGES = ("mcap", "sqlite3")
+_CDR_LE = b"\x00\x01\x00\x00"
+
+
+@functools.lru_cache(maxsize=1)
+def typestore() -> Any:
+    """The ROS 2 Jazzy typestore of ``rosbags`` (cached)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+# --------------------------------------------------------------------------------------------------
+# reading
+# --------------------------------------------------------------------------------------------------
+
+
+class _Bag:
+    """Error context: everything a message needs to name the bag, topic and time."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.t0: int | None = None  # first JointState stamp, ns
+
+    def at(self, stamp_ns: int | None) -> str:
+        if stamp_ns is None or self.t0 is None:
+            return ""
+        return f" at t={(int(stamp_ns) - self.t0) * 1e-9:.6f} s"
+
+    def error(self, msg: str, topic: str | None = None, stamp_ns: int | None = None) -> DataError:
+        where = f", topic {topic}" if topic else ""
+        return DataError(f"bag {self.path}{where}{self.at(stamp_ns)}: {msg}")
+
+
+def _read_metadata(bag: _Bag) -> dict[str, Any]:
+    p = bag.path
+    if not p.exists():
+        raise bag.error("does not exist (give the bag directory, the one holding metadata.yaml)")
+    if not p.is_dir():
+        raise bag.error("is not a rosbag2 bag directory (expected a directory holding metadata.yaml "
+                        "and its .mcap/.db3 files)")
+    meta = p / "metadata.yaml"
+    if not meta.is_file():
+        raise bag.error("metadata.yaml is missing: the bag is incomplete (a recorder that did not close "
+                        "it?) or not a rosbag2 directory; re-record, or reindex it with ROS 2's "
+                        "'ros2 bag reindex'")
+    try:
+        dct = yaml.safe_load(meta.read_text())
+        info = dct["rosbag2_bagfile_information"]
+        files = [p / Path(x).name for x in info["relative_file_paths"]]
+        storage = str(info["storage_identifier"])
+    except Exception as exc:  # noqa: BLE001 - any malformed metadata is a corrupt bag
+        raise bag.error(f"metadata.yaml is corrupt ({type(exc).__name__}: {exc})") from None
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise bag.error(f"data files listed in metadata.yaml are missing: {missing}")
+    return {"info": info, "files": files, "storage": storage}
+
+
+def _sha256_16(files: Sequence[Path]) -> str:
+    h = hashlib.sha256()
+    for f in sorted(files, key=lambda x: x.name):
+        with f.open("rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def _float64_values(raws: Sequence[bytes], topic: str, bag: _Bag, logs: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Decode std_msgs/Float64 CDR payloads (4-byte encapsulation header + one float64)."""
+    out = np.empty(len(raws))
+    for i, r in enumerate(raws):
+        if len(r) < 12:
+            raise bag.error(f"message {i} is not a valid Float64 ({len(r)} bytes)", topic, int(logs[i]))
+        out[i] = struct.unpack_from("<d" if r[1] == 1 else ">d", r, 4)[0]
+    return out
+
+
+def _check_finite(x: NDArray[np.float64], what: str, topic: str, bag: _Bag, stamps: NDArray[np.int64]) -> None:
+    bad = ~np.isfinite(x)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise bag.error(f"{what} is {x[i]} (non-finite) in message {i} ({int(bad.sum())} bad samples)",
+                        topic, int(stamps[i]))
+
+
+def _zoh(log_src: NDArray[np.int64], values: NDArray[np.float64],
+         log_at: NDArray[np.int64]) -> tuple[NDArray[np.float64], int]:
+    """Last value logged at or before each ``log_at``; 0 before the first. Returns (values, n_before)."""
+    order = np.argsort(log_src, kind="stable")
+    ls, vs = log_src[order], values[order]
+    idx = np.searchsorted(ls, log_at, side="right") - 1
+    out = np.where(idx >= 0, vs[np.clip(idx, 0, None)], 0.0)
+    return out.astype(np.float64), int(np.count_nonzero(idx < 0))
+
+
+def read_experiment(
+    path: str | Path,
+    *,
+    joint_topic: str = DEFAULT_JOINT_TOPIC,
+    voltage_topic: str | None = None,
+    applied_topic: str | None = DEFAULT_APPLIED_TOPIC,
+    arm_joint: str = "arm_joint",
+    pendulum_joint: str = "pendulum_joint",
+    resample: bool = False,
+    extra_topics: Sequence[str] | Mapping[str, str] | None = None,
+) -> Experiment:
+    """Read one experiment from a rosbag2 bag directory.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory (holding ``metadata.yaml``).
+    joint_topic : str
+        ``sensor_msgs/msg/JointState`` topic; its ``header.stamp`` gives the sample times.
+    voltage_topic : str, optional
+        Commanded-voltage topic (``std_msgs/msg/Float64``, V), used when the bag has no
+        ``applied_topic``; aligned on log time. Default ``/furuta/voltage``.
+    applied_topic : str or None
+        Applied-voltage topic, one message per JointState, paired by order; preferred when present.
+        None: always use ``voltage_topic``.
+    arm_joint, pendulum_joint : str
+        Joint names of theta and beta in the JointState messages.
+    resample : bool
+        When the stamps are not uniform (period std > 1 % of the median), False refuses the bag and
+        True resamples every channel onto the uniform grid of the median period by linear
+        interpolation (``source["resampled"]`` says which). Gaps are refused either way.
+    extra_topics : sequence of topics, mapping name -> topic, or None
+        None: every other Float64 topic under ``/furuta/`` (see module docstring); a sequence or
+        mapping: exactly these (each must exist and be ``std_msgs/msg/Float64``); ``()``: none.
+
+    Returns
+    -------
+    Experiment
+        Named after the bag directory; ``ts`` is the mean stamp period (s); ``x0`` the first sample
+        (rates from the velocity fields when present, else a forward difference); ``source`` the
+        provenance (bag, storage, topics and pairing, ``t0_ns``/``t1_ns``, message counts, ``sha256``
+        of the data files (16 hex), ``resampled``, ``custom_data``).
+
+    Raises
+    ------
+    DataError
+        Missing path, metadata or topic, wrong message type, missing joint, NaN, non-monotonic or
+        duplicated stamps, gaps, non-uniform rate (unless ``resample``), truncated or corrupt storage.
+        The message names the bag, the topic and the time from the first sample.
+    """
+    from rosbags.rosbag2 import Reader
+
+    p = Path(path).expanduser()
+    bag = _Bag(p)
+    meta = _read_metadata(bag)
+    vtopic = voltage_topic if voltage_topic is not None else DEFAULT_VOLTAGE_TOPIC
+
+    try:
+        reader = Reader(p)
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a corrupt bag
+        raise bag.error(f"cannot open the bag, it is corrupt or truncated ({type(exc).__name__}: {exc})") from None
+    try:
+        topics = {t: (info.msgtype, int(info.msgcount), info.connections) for t, info in reader.topics.items()}
+        counts = {t: c for t, (_, c, _) in topics.items()}
+
+        def need(topic: str, msgtype: str, role: str) -> None:
+            if topic not in topics:
+                raise bag.error(f"{role} topic is missing; the bag has {sorted(topics)}", topic)
+            if topics[topic][0] != msgtype:
+                raise bag.error(f"{role} topic has type {topics[topic][0]}, expected {msgtype}", topic)
+
+        need(joint_topic, JOINT_STATE, "joint-state")
+        if applied_topic is not None and applied_topic in topics:
+            in_topic, pairing = applied_topic, "order"
+        elif vtopic in topics:
+            in_topic, pairing = vtopic, "log_time"
+        else:
+            tried = [t for t in (applied_topic, vtopic) if t is not None]
+            raise bag.error(f"no input topic: none of {tried} is in the bag (it has {sorted(topics)})", tried[-1])
+        need(in_topic, FLOAT64, "input")
+
+        voltage_like = {vtopic, DEFAULT_VOLTAGE_TOPIC, DEFAULT_APPLIED_TOPIC} | ({applied_topic} - {None})
+        ignored: list[str] = []
+        extras_map: dict[str, str] = {}
+        if extra_topics is None:
+            for t, (mt, _, _) in sorted(topics.items()):
+                if not t.startswith("/furuta/") or t in voltage_like or t.startswith(PREDICTION_PREFIX):
+                    continue
+                if mt != FLOAT64:
+                    ignored.append(t)
+                    continue
+                extras_map[t.rsplit("/", 1)[-1]] = t
+        else:
+            items = extra_topics.items() if isinstance(extra_topics, Mapping) else \
+                ((t.rsplit("/", 1)[-1], t) for t in extra_topics)
+            for name, t in items:
+                need(t, FLOAT64, f"extra {name!r}")
+                if name in extras_map:
+                    raise InvalidInputError(f"extra_topics: two topics map to the extra name {name!r}")
+                extras_map[name] = t
+
+        wanted = [joint_topic, in_topic, *extras_map.values()]
+        conns = [c for t in wanted for c in topics[t][2]]
+        raws: dict[str, list[bytes]] = {t: [] for t in wanted}
+        logs: dict[str, list[int]] = {t: [] for t in wanted}
+        last = (None, None)
+        try:
+            for conn, logt, data in reader.messages(connections=conns):
+                raws[conn.topic].append(bytes(data))
+                logs[conn.topic].append(int(logt))
+                last = (conn.topic, int(logt))
+        except Exception as exc:  # noqa: BLE001 - corrupt or truncated storage
+            where = f" after the message on {last[0]} logged at {last[1]} ns" if last[0] else ""
+            raise bag.error(f"the bag's storage is corrupt or truncated{where} "
+                            f"({type(exc).__name__}: {exc})") from None
+    finally:
+        try:
+            reader.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    for t in wanted:
+        if len(raws[t]) != counts[t]:
+            raise bag.error(f"truncated or corrupt bag: metadata.yaml lists {counts[t]} messages, "
+                            f"the storage holds {len(raws[t])}", t)
+
+    # ---- joint states
+    n = len(raws[joint_topic])
+    if n < 2:
+        raise bag.error(f"need at least 2 JointState messages, found {n}", joint_topic)
+    js_log = np.asarray(logs[joint_topic], dtype=np.int64)
+    stamps = np.empty(n, dtype=np.int64)
+    pos = np.empty((n, 2))
+    vel = np.full((n, 2), np.nan)
+    has_vel = np.zeros(n, dtype=bool)
+    ts_store = typestore()
+    index_cache: dict[tuple[str, ...], tuple[int, int]] = {}
+    for i, r in enumerate(raws[joint_topic]):
+        try:
+            m = ts_store.deserialize_cdr(r, JOINT_STATE)
+        except Exception as exc:  # noqa: BLE001
+            raise bag.error(f"message {i} cannot be decoded as JointState ({type(exc).__name__}: {exc})",
+                            joint_topic, int(js_log[i])) from None
+        stamps[i] = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
+        if i == 0:
+            bag.t0 = int(stamps[0])
+        names = tuple(m.name)
+        ij = index_cache.get(names)
+        if ij is None:
+            for jn in (arm_joint, pendulum_joint):
+                if jn not in names:
+                    raise bag.error(f"joint {jn!r} is missing from message {i} (names {list(names)}); "
+                                    "set arm_joint/pendulum_joint", joint_topic, int(stamps[i]))
+            ij = index_cache[names] = (names.index(arm_joint), names.index(pendulum_joint))
+        if len(m.position) != len(names):
+            raise bag.error(f"message {i} has {len(m.position)} positions for {len(names)} joints",
+                            joint_topic, int(stamps[i]))
+        pos[i, 0], pos[i, 1] = m.position[ij[0]], m.position[ij[1]]
+        if len(m.velocity) == len(names):
+            vel[i, 0], vel[i, 1] = m.velocity[ij[0]], m.velocity[ij[1]]
+            has_vel[i] = True
+        elif len(m.velocity):
+            raise bag.error(f"message {i} has {len(m.velocity)} velocities for {len(names)} joints",
+                            joint_topic, int(stamps[i]))
+
+    _check_finite(pos[:, 0], f"position of {arm_joint!r}", joint_topic, bag, stamps)
+    _check_finite(pos[:, 1], f"position of {pendulum_joint!r}", joint_topic, bag, stamps)
+    # A velocity field that is absent (or all NaN, ROS's "unknown") means no rates; partly NaN is bad.
+    notes: list[str] = []
+    velocity_src = "none"
+    if has_vel.all() and not np.isnan(vel).all():
+        _check_finite(vel[:, 0], f"velocity of {arm_joint!r}", joint_topic, bag, stamps)
+        _check_finite(vel[:, 1], f"velocity of {pendulum_joint!r}", joint_topic, bag, stamps)
+        velocity_src = "field"
+    elif has_vel.any() and not np.isnan(vel[has_vel]).all():
+        i = int(np.flatnonzero(~has_vel)[0])
+        raise bag.error(f"message {i} has no velocity while others have", joint_topic, int(stamps[i]))
+    elif has_vel.any():
+        notes.append("velocity fields are all NaN: rates not used")
+
+    # ---- stamps: strictly increasing, no gaps, uniform (or resampled)
+    d = np.diff(stamps)
+    if (d <= 0).any():
+        i = int(np.flatnonzero(d <= 0)[0]) + 1
+        kind = "duplicated stamp (same as the previous message)" if d[i - 1] == 0 else \
+            f"non-monotonic stamp ({-d[i - 1] * 1e-9:.6f} s before the previous message)"
+        raise bag.error(f"{kind} in message {i}", joint_topic, int(stamps[i]))
+    med = float(np.median(d))
+    big = d > GAP_FACTOR * med
+    if big.any():
+        i = int(np.flatnonzero(big)[0])
+        raise bag.error(f"gap of {d[i] * 1e-9:.6f} s between messages {i} and {i + 1} (median period "
+                        f"{med * 1e-9:.6f} s; {int(big.sum())} gaps); split the bag or re-record",
+                        joint_topic, int(stamps[i]))
+    jitter = float(np.std(d)) / med
+    uniform = jitter <= JITTER_TOLERANCE
+    if not uniform and not resample:
+        raise bag.error(f"non-uniform sample rate: period std is {100 * jitter:.2f} % of the median "
+                        f"{med * 1e-9:.6f} s (tolerance {100 * JITTER_TOLERANCE:g} %); pass resample=True "
+                        "to resample onto a uniform grid by linear interpolation", joint_topic, int(stamps[0]))
+
+    # ---- input
+    in_log = np.asarray(logs[in_topic], dtype=np.int64)
+    uvals = _float64_values(raws[in_topic], in_topic, bag, in_log)
+    n_before = 0
+    if pairing == "order":
+        if uvals.size != n:
+            raise bag.error(f"has {uvals.size} messages but {joint_topic} has {n}: the applied voltage must be "
+                            "one message per JointState (pass applied_topic=None to align the commanded "
+                            "voltage on log time instead)", in_topic)
+        _check_finite(uvals, "voltage", in_topic, bag, stamps)
+        u = uvals
+    else:
+        if uvals.size == 0:
+            raise bag.error("has no messages", in_topic)
+        bad = ~np.isfinite(uvals)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            k = int(np.searchsorted(js_log, in_log[i], side="left"))
+            raise bag.error(f"voltage is {uvals[i]} (non-finite) in message {i}, logged "
+                            f"{(in_log[i] - js_log[0]) * 1e-9:.6f} s after the first JointState",
+                            in_topic, int(stamps[min(k, n - 1)]))
+        u, n_before = _zoh(in_log, uvals, js_log)
+        if n_before:
+            notes.append(f"u = 0 V for the first {n_before} samples: no voltage was logged at or before them")
+
+    # ---- extras
+    extras: dict[str, NDArray[np.float64]] = {}
+    extras_src: dict[str, dict[str, Any]] = {}
+    for name, t in extras_map.items():
+        lg = np.asarray(logs[t], dtype=np.int64)
+        vals = _float64_values(raws[t], t, bag, lg)
+        if vals.size == 0:
+            raise bag.error("extra topic has no messages", t)
+        if vals.size == n:
+            _check_finite(vals, "value", t, bag, stamps)
+            extras[name], nb, how = vals, 0, "order"
+        else:
+            bad = ~np.isfinite(vals)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise bag.error(f"value is {vals[i]} (non-finite) in message {i}", t,
+                                int(stamps[min(int(np.searchsorted(js_log, lg[i])), n - 1)]))
+            extras[name], nb = _zoh(lg, vals, js_log)
+            how = "log_time"
+        extras_src[name] = {"topic": t, "pairing": how, "samples_before_first": nb}
+
+    theta, beta = pos[:, 0].copy(), pos[:, 1].copy()
+    omega = vel[:, 0].copy() if velocity_src == "field" else None
+    beta_dot = vel[:, 1].copy() if velocity_src == "field" else None
+
+    resample_info: dict[str, Any] | None = None
+    if uniform:
+        ts = (int(stamps[-1]) - int(stamps[0])) / (n - 1) * 1e-9
+    else:
+        period = int(round(med))
+        m = (int(stamps[-1]) - int(stamps[0])) // period + 1
+        grid = stamps[0] + np.arange(m, dtype=np.int64) * period
+        tg, tsrc = (grid - stamps[0]).astype(np.float64), (stamps - stamps[0]).astype(np.float64)
+
+        def interp(x: NDArray[np.float64]) -> NDArray[np.float64]:
+            return np.interp(tg, tsrc, x)
+
+        theta, beta, u = interp(theta), interp(beta), interp(u)
+        omega = None if omega is None else interp(omega)
+        beta_dot = None if beta_dot is None else interp(beta_dot)
+        extras = {k: interp(v) for k, v in extras.items()}
+        ts = period * 1e-9
+        resample_info = {"method": "linear", "period_ns": period, "n_original": n, "n": int(m),
+                         "period_std_rel": jitter}
+        notes.append(f"resampled {n} samples with period std {100 * jitter:.2f} % of the median onto "
+                     f"{m} uniform samples at {ts:g} s (linear interpolation)")
+
+    custom = meta["info"].get("custom_data") or {}
+    source: dict[str, Any] = {
+        "bag": str(p),
+        "storage": meta["storage"],
+        "rosbag2_version": meta["info"].get("version"),
+        "ros_distro": meta["info"].get("ros_distro"),
+        "joint_topic": joint_topic,
+        "joints": {"theta": arm_joint, "beta": pendulum_joint},
+        "velocity": velocity_src,
+        "input_topic": in_topic,
+        "input_pairing": pairing,
+        "samples_before_first_input": n_before,
+        "extras": extras_src,
+        "ignored_topics": ignored,
+        "t0_ns": int(stamps[0]),
+        "t1_ns": int(stamps[-1]),
+        "log_t0_ns": int(js_log[0]),
+        "log_t1_ns": int(js_log[-1]),
+        "message_counts": counts,
+        "sha256": _sha256_16(meta["files"]),
+        "resampled": not uniform,
+        "resample": resample_info,
+        "period_std_rel": jitter,
+        "custom_data": {str(k): str(v) for k, v in dict(custom).items()},
+        "notes": notes,
+    }
+    x0 = Experiment.initial_state(theta, beta, ts, omega, beta_dot)
+    try:
+        return Experiment(name=p.name, ts=ts, u=u, theta=theta, beta=beta, omega=omega, beta_dot=beta_dot,
+                          x0=x0, source=source, extras=extras)
+    except InvalidInputError as exc:
+        raise bag.error(str(exc)) from None
+
+
+def read_experiments(paths: Iterable[str | Path], **kw: Any) -> list[Experiment]:
+    """Read several bags with the same options as :func:`read_experiment` (all or nothing)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    if not paths:
+        raise InvalidInputError("paths is empty: give at least one bag directory")
+    return [read_experiment(p, **kw) for p in paths]
+
+
+# --------------------------------------------------------------------------------------------------
+# writing
+# --------------------------------------------------------------------------------------------------
+
+
+def float64_cdr(value: float) -> bytes:
+    """CDR (little-endian) bytes of a ``std_msgs/msg/Float64`` holding ``value`` (V or any unit)."""
+    return _CDR_LE + struct.pack("<d", float(value))
+
+
+def joint_state_cdr(stamp_ns: int, names: Sequence[str], position: Sequence[float],
+                    velocity: Sequence[float] = (), effort: Sequence[float] = (),
+                    frame_id: str = "") -> bytes:
+    """CDR bytes of a ``sensor_msgs/msg/JointState`` (positions rad, velocities rad/s, stamp in ns)."""
+    ts = typestore()
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    msg = ts.types[JOINT_STATE](
+        header=ts.types["std_msgs/msg/Header"](
+            stamp=ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=frame_id),
+        name=list(names),
+        position=np.asarray(position, dtype=np.float64),
+        velocity=np.asarray(velocity, dtype=np.float64),
+        effort=np.asarray(effort, dtype=np.float64),
+    )
+    return bytes(ts.serialize_cdr(msg, JOINT_STATE))
+
+
+def _storage_plugin(storage: str) -> Any:
+    from rosbags.rosbag2 import StoragePlugin
+
+    if storage not in _STORAGES:
+        raise InvalidInputError(f"storage must be one of {_STORAGES}, got {storage!r}")
+    return StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+
+
+class BagWriter:
+    """Write a rosbag2 bag (format version 9) from raw CDR bytes; connections are registered lazily.
+
+    For recorders and importers: ``write(topic, msgtype, log_time_ns, data)`` registers the topic on
+    its first message (any type the Jazzy typestore knows), then appends. Thread-safe. Use it as a
+    context manager; :meth:`close` finalises ``metadata.yaml`` so the bag is complete and readable,
+    also when leaving the ``with`` block through an exception or a signal handler calling ``close``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory to create; it must not exist (never overwritten: :class:`DataError`).
+    storage : {"mcap", "sqlite3"}
+    custom_data : mapping of str to str, optional
+        Stored in ``metadata.yaml``'s ``custom_data`` (read back as ``source["custom_data"]``).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp()) / "b"
+    >>> with bag_writer(d) as w:
+    ...     w.write("/furuta/voltage", FLOAT64, 0, float64_cdr(0.5))
+    >>> sorted(x.name for x in d.iterdir())
+    ['b_0.mcap', 'metadata.yaml']
+    """
+
+    def __init__(self, path: str | Path, storage: str = "mcap", *,
+                 custom_data: Mapping[str, str] | None = None) -> None:
+        self.path = Path(path).expanduser()
+        self.storage = storage
+        self._plugin = _storage_plugin(storage)
+        self._custom = {str(k): str(v) for k, v in (custom_data or {}).items()}
+        self._conns: dict[str, tuple[str, Any]] = {}
+        self._counts: dict[str, int] = {}
+        self._writer: Any = None
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def open(self) -> "BagWriter":
+        """Create the bag directory and open the storage."""
+        from rosbags.rosbag2 import Writer
+
+        if self.path.exists():
+            raise DataError(f"bag {self.path}: already exists; refusing to overwrite it (choose a new path)")
+        if not self.path.parent.is_dir():
+            raise DataError(f"bag {self.path}: parent directory {self.path.parent} does not exist")
+        self._writer = Writer(self.path, version=9, storage_plugin=self._plugin)
+        for k, v in self._custom.items():
+            self._writer.set_custom_data(k, v)
+        self._writer.open()
+        return self
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Store ``key: value`` (both str) in the bag's metadata."""
+        with self._lock:
+            self._custom[str(key)] = str(value)
+            if self._writer is not None:
+                self._writer.set_custom_data(str(key), str(value))
+
+    def add_topic(self, topic: str, msgtype: str, *, offered_qos_profiles: Sequence[Any] = ()) -> None:
+        """Register ``topic`` with ``msgtype`` before its first message (optional; :meth:`write` does it)."""
+        with self._lock:
+            self._connection(topic, msgtype, offered_qos_profiles)
+
+    def _connection(self, topic: str, msgtype: str, qos: Sequence[Any] = ()) -> Any:
+        if self._writer is None:
+            raise DataError(f"bag {self.path}: writer is not open (use it as a context manager)")
+        got = self._conns.get(topic)
+        if got is not None:
+            if got[0] != msgtype:
+                raise DataError(f"bag {self.path}, topic {topic}: registered as {got[0]}, cannot write {msgtype}")
+            return got[1]
+        ts = typestore()
+        if msgtype not in ts.types:
+            raise DataError(f"bag {self.path}, topic {topic}: unknown message type {msgtype!r}")
+        conn = self._writer.add_connection(topic, msgtype, typestore=ts, offered_qos_profiles=list(qos))
+        self._conns[topic] = (msgtype, conn)
+        self._counts[topic] = 0
+        return conn
+
+    def write(self, topic: str, msgtype: str, log_time_ns: int, data: bytes | memoryview) -> None:
+        """Append one message: raw CDR ``data`` (with its 4-byte header) logged at ``log_time_ns``."""
+        with self._lock:
+            conn = self._connection(topic, msgtype)
+            self._writer.write(conn, int(log_time_ns), bytes(data))
+            self._counts[topic] += 1
+
+    def write_msg(self, topic: str, msgtype: str, log_time_ns: int, msg: Any) -> None:
+        """Serialise a rosbags message object with the Jazzy typestore and append it."""
+        self.write(topic, msgtype, log_time_ns, typestore().serialize_cdr(msg, msgtype))
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic so far."""
+        return dict(self._counts)
+
+    def close(self) -> None:
+        """Finalise the storage and write ``metadata.yaml`` (idempotent)."""
+        with self._lock:
+            if self._writer is None or self.closed:
+                return
+            self._writer.close()
+            self.closed = True
+
+    def abort(self) -> None:
+        """Stop without finalising and delete the bag directory (nothing half-done is left)."""
+        with self._lock:
+            if self._writer is not None and not self.closed:
+                try:
+                    self._writer.abort()
+                except Exception:  # noqa: BLE001
+                    pass
+            self.closed = True
+            shutil.rmtree(self.path, ignore_errors=True)
+
+    def __enter__(self) -> "BagWriter":
+        return self.open()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        # A recorder interrupted by an exception keeps what it recorded: close, do not abort.
+        self.close()
+
+
+def bag_writer(path: str | Path, storage: str = "mcap", *,
+               custom_data: Mapping[str, str] | None = None) -> BagWriter:
+    """A :class:`BagWriter` for ``with bag_writer(path) as w: w.write(topic, type, t_ns, cdr)``."""
+    return BagWriter(path, storage, custom_data=custom_data)
+
+
+def write_experiment_bag(
+    path: str | Path,
+    exp: Experiment,
+    *,
+    storage: str = "mcap",
+    joint_topic: str = DEFAULT_JOINT_TOPIC,
+    voltage_topic: str | None = DEFAULT_VOLTAGE_TOPIC,
+    applied_topic: str | None = DEFAULT_APPLIED_TOPIC,
+    arm_joint: str = "arm_joint",
+    pendulum_joint: str = "pendulum_joint",
+    stamp0_ns: int = 0,
+    extras: bool = True,
+    custom_data: Mapping[str, str] | None = None,
+) -> Path:
+    """Write an experiment as a bag that :func:`read_experiment` reads back to the same arrays.
+
+    Per sample k, logged at (and stamped with) ``t_k = stamp0_ns + round(k * ts * 1e9)`` ns: a
+    JointState (``arm_joint`` theta, ``pendulum_joint`` beta; velocities omega, beta_dot when the
+    experiment has both), the applied voltage ``u[k]``, the commanded voltage ``u[k]``, and each extra
+    signal on ``/furuta/<name>``, all as ``std_msgs/msg/Float64``.
+
+    Parameters
+    ----------
+    path : str or Path
+        New bag directory (an existing path is never overwritten: :class:`DataError`).
+    exp : Experiment
+    storage : {"mcap", "sqlite3"}
+    joint_topic, voltage_topic, applied_topic : str
+        Topic names; ``voltage_topic``/``applied_topic`` None skips that topic.
+    stamp0_ns : int
+        Stamp of the first sample, ns.
+    extras : bool
+        Write ``exp.extras`` (names must be valid ROS names: letters, digits, underscores).
+    custom_data : mapping of str to str, optional
+        Stored in metadata.yaml (e.g. generator settings, a controller description).
+
+    Returns
+    -------
+    Path
+        The bag directory. On any error the partial directory is removed.
+    """
+    if not isinstance(exp, Experiment):
+        raise InvalidInputError(f"exp must be an Experiment, got {type(exp).__name__}")
+    if applied_topic is None and voltage_topic is None:
+        raise InvalidInputError("need voltage_topic or applied_topic (or both) to record the input")
+    p = Path(path).expanduser()
+    n = exp.n
+    stamps = int(stamp0_ns) + np.rint(np.arange(n) * (exp.ts * 1e9)).astype(np.int64)
+    if n > 1 and (np.diff(stamps) <= 0).any():
+        raise InvalidInputError(f"ts={exp.ts} s is below 1 ns resolution: stamps would repeat")
+    names = (arm_joint, pendulum_joint)
+    with_vel = exp.omega is not None and exp.beta_dot is not None
+    extra_items: list[tuple[str, NDArray[np.float64]]] = []
+    if extras:
+        for k, v in exp.extras.items():
+            if not k or not all(c.isalnum() or c == "_" for c in k) or k[0].isdigit():
+                raise InvalidInputError(f"extra name {k!r} is not a valid ROS topic name part")
+            topic = f"/furuta/{k}"
+            if topic in (voltage_topic, applied_topic, joint_topic) or topic.startswith(PREDICTION_PREFIX):
+                raise InvalidInputError(f"extra {k!r} would be written on reserved topic {topic}")
+            extra_items.append((topic, np.asarray(v, dtype=np.float64)))
+    w = BagWriter(p, storage, custom_data=custom_data)
+    w.open()
+    try:
+        w.add_topic(joint_topic, JOINT_STATE)
+        if applied_topic is not None:
+            w.add_topic(applied_topic, FLOAT64)
+        if voltage_topic is not None:
+            w.add_topic(voltage_topic, FLOAT64)
+        for topic, _ in extra_items:
+            w.add_topic(topic, FLOAT64)
+        js_tmpl = _JointStateTemplate(names)
+        th, be = exp.theta, exp.beta
+        om, bd = exp.omega, exp.beta_dot
+        for k in range(n):
+            t = int(stamps[k])
+            if voltage_topic is not None:
+                w.write(voltage_topic, FLOAT64, t, float64_cdr(exp.u[k]))
+            if applied_topic is not None:
+                w.write(applied_topic, FLOAT64, t, float64_cdr(exp.u[k]))
+            for topic, v in extra_items:
+                w.write(topic, FLOAT64, t, float64_cdr(v[k]))
+            w.write(joint_topic, JOINT_STATE, t,
+                    js_tmpl(t, th[k], be[k], om[k] if with_vel else None, bd[k] if with_vel else None))
+        w.close()
+    except BaseException:
+        w.abort()
+        raise
+    return p
+
+
+class _JointStateTemplate:
+    """Fast CDR encoder for two-joint JointStates (checked against the typestore in the tests)."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        def cdr_string(s: str) -> bytes:
+            b = s.encode() + b"\x00"
+            return struct.pack("<I", len(b)) + b
+
+        self.names = list(names)
+        # header.stamp (8 bytes) is written per message; frame_id "" follows.
+        body = cdr_string("")  # offset 8 .. 13
+        body += b"\x00" * (-(8 + len(body)) % 4)
+        body += struct.pack("<I", len(names))
+        for s in names:
+            body += cdr_string(s)
+            body += b"\x00" * (-(8 + len(body)) % 4)
+        self._mid = body  # after the 8-byte stamp
+        self._off = 8 + len(body)  # CDR offset (from after the encapsulation header) of position's length
+
+    def _seq(self, off: int, vals: Sequence[float] | None) -> tuple[bytes, int]:
+        if vals is None:
+            b = struct.pack("<I", 0)
+            return b, off + 4
+        b = struct.pack("<I", len(vals))
+        off += 4
+        pad = -off % 8
+        b += b"\x00" * pad + struct.pack(f"<{len(vals)}d", *vals)
+        return b, off + pad + 8 * len(vals)
+
+    def __call__(self, stamp_ns: int, theta: float, beta: float, omega: float | None,
+                 beta_dot: float | None) -> bytes:
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        out = [_CDR_LE, struct.pack("<iI", sec, nsec), self._mid]
+        off = self._off
+        b, off = self._seq(off, (theta, beta))
+        out.append(b)
+        b, off = self._seq(off, None if omega is None else (omega, beta_dot))
+        out.append(b)
+        b, off = self._seq(off, None)  # effort
+        out.append(b)
+        return b"".join(out)
+
