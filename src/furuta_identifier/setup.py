@@ -25,6 +25,7 @@ setup(
             "furuta_record = furuta_identifier.recorder:main",
             "furuta_identifier = furuta_identifier.identifier_node:main",
             "furuta-graph = furuta_identifier.graph:main",
+            "furuta-import-csv = furuta_identifier.cli_import:main",
         ],
     },
 )
