@@ -83,6 +83,9 @@ def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
 
     Consumes u[k]; returns theta[k], omega[k], beta[k], beta_dot[k], then the pendulum state advanced
     to k+1 (beta, beta_dot, sin, cos) and |delta| = |Ts * beta_dot[k+1]|. ``z`` is updated in place.
+    The pendulum update is Eq. 10-11 rearranged so that the serial chain from sin(beta[k]) to
+    beta[k+1] is as short as possible:
+    ``Ts*betad[k+1] = (1 - Ts d) Ts*betad[k] - Ts^2 gl sin(beta[k]) + Ts^2 k omega[k] cos(beta[k])``.
     """
     ek = c0 + cu * uk - z[0]
     for i in range(nz):
@@ -92,9 +95,9 @@ def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
         th = th + ts * w
     bk = bt
     bdk = bd
-    bdd = -gl * sb - d * bd + kc * w * cb
-    bd = bd + ts * bdd
-    delta = ts * bd
+    t2 = ts * ts
+    delta = (1.0 - ts * d) * (ts * bd) + (t2 * kc * w) * cb - (t2 * gl) * sb
+    bd = delta / ts
     bt = bt + delta
     sd, cd = _sincos_small(delta)
     sb, cb = sb * cd + cb * sd, cb * cd - sb * sd

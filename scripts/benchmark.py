@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Speed of the core model (issue: the workspace and the core model). Prints the figures the README quotes.
+
+* one batched evaluation of 25 parameter sets x 5 experiments x 15,000 samples (M = 50), cost included;
+* a single 15,000-sample simulation;
+* JIT: compile time in a fresh process with an empty cache, then in a second process (on-disk cache).
+
+Run: ./run bench
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _timeit(fn, repeat: int) -> tuple[float, float]:
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    ts = np.array(ts) * 1e3
+    return float(np.median(ts)), float(np.percentile(ts, 10))
+
+
+def main() -> int:
+    from furuta_model import PAPER_PARAMS, batch_cost, simulate
+    from furuta_model import _kernels
+    from furuta_model.hybrid import _pack_inputs, _pack_x0
+
+    rng = np.random.default_rng(0)
+    n, n_exp, n_set = 15_000, 5, 25
+    t = np.arange(n) * 0.002
+    us = [0.4 * np.sin(2 * np.pi * rng.uniform(0.3, 2) * t) + 0.2 * np.sin(2 * np.pi * rng.uniform(2, 5) * t) for _ in range(n_exp)]
+    truth = [simulate(PAPER_PARAMS, u) for u in us]
+    P = PAPER_PARAMS.to_array() * (1 + 0.05 * rng.standard_normal((n_set, 6)))
+    # the optimizer's hot call: pre-packed arrays straight into the fused kernel
+    U, lengths = _pack_inputs(us)
+    Yth = np.stack([tr.theta for tr in truth])
+    Ybe = np.stack([tr.beta for tr in truth])
+    X0 = _pack_x0(None, n_set, n_exp)
+    start = np.full(n_exp, 250, dtype=np.int64)
+    out = np.empty((n_set, n_exp))
+
+    def batched() -> None:
+        _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, out)
+
+    batched()
+    med, p10 = _timeit(batched, 40)
+    print(f"batched cost, {n_set} sets x {n_exp} experiments x {n} samples, M=50: median {med:.1f} ms (p10 {p10:.1f} ms)  [target <= 15 ms]")
+    med_w, _ = _timeit(lambda: batch_cost(P, us, [tr.theta for tr in truth], [tr.beta for tr in truth]), 10)
+    print(f"  same through the public batch_cost() with argument checks and packing: median {med_w:.1f} ms")
+    u = us[0]
+    simulate(PAPER_PARAMS, u)
+    med, p10 = _timeit(lambda: simulate(PAPER_PARAMS, u), 200)
+    print(f"single simulate(), {n} samples, M=50: median {med:.3f} ms (p10 {p10:.3f} ms)  [target <= 0.5 ms]")
+
+    code = ("import time; t=time.perf_counter(); import numpy as np; from furuta_model import simulate, PAPER_PARAMS, batch_cost; "
+            "u=np.ones(100); simulate(PAPER_PARAMS,u); batch_cost([PAPER_PARAMS.to_array()],[u],[u],[u],start=0); "
+            "print(time.perf_counter()-t)")
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        first = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
+        second = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
+    print(f"JIT: import + first calls with an empty cache {first:.2f} s; second process (on-disk cache) {second:.2f} s")
+    print(f"machine: {os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} (figures are noisy when the machine is busy)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
