@@ -20,6 +20,7 @@ setup(
     entry_points={
         "console_scripts": [
             "furuta-demo = furuta_model.demo:main",
+            "furuta-generate = furuta_model.generate:main",
         ],
     },
 )

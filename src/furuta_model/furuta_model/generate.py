@@ -1,0 +1,433 @@
+"""The paper's 8 experiments (5 train + 3 test, 30 s at 500 Hz each), generated from known parameters.
+
+Each experiment is simulated with the reference discretisation (:func:`furuta_model.simulate`; the
+closed-loop runs step :class:`furuta_model.Stepper` and are then re-simulated from their recorded input
+with :func:`simulate`, so every experiment is exactly ``simulate(params, exp.u, ts, memory)`` before
+measurement effects). The mix (see :data:`PAPER_PLAN`):
+
+* large swings: closed-loop energy pumping (:class:`~furuta_model.excitation.EnergyPump`) toward
+  100-140 deg, some followed by a free decay at 0 V; the recorded ``u`` is what the loop applied;
+* small oscillations: multisine, PRBS and chirp at gentle amplitudes.
+
+Bounded by construction, for any physical parameter set: an open-loop excitation is rescaled (it is
+linear in its amplitude) until its pendulum swing lies within ``[0.25, 1] * small_swing`` (aiming at
+0.7, voltage at most ``voltage_limit``); an energy-pumping run whose swing exceeds ``max_angle`` is
+re-run with a lower energy target. So nothing goes chaotic over the top unless asked
+(``max_angle=None``). Every run starts at rest hanging down with a 0 V lead-in, so the first sample
+*is* the true initial state.
+
+Measurement (applied to the *measured* theta and beta only; the simulation is exact):
+``y = Q(x + drift + noise)`` with ``Q`` rounding to the encoder step ``2*pi/encoder_counts`` (0: no
+quantisation), white Gaussian noise of std ``noise_std`` rad, and on beta only a slow drift of
+amplitude ``drift`` rad (a sinusoid with random period 20-60 s and phase, or a scaled random walk).
+The velocity fields are the model's true rates omega and beta_dot (a real rig's tachometer-free rates
+would be filtered differences; identification uses the angles only).
+
+Same ``seed``, same arrays: each experiment draws from its own child of ``SeedSequence(seed)``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import excitation as ex
+from .errors import DataError, FurutaError, InvalidInputError
+from .experiment import Experiment
+from .hybrid import Stepper, Trajectory, simulate
+from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+
+__all__ = ["ExperimentPlan", "PAPER_PLAN", "generate_experiment", "generate_paper_experiments",
+           "write_paper_bags", "quantize", "main"]
+
+#: Seconds of 0 V before any excitation, so every run starts exactly at rest.
+LEAD_IN = 0.1
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """What one generated experiment does.
+
+    Attributes
+    ----------
+    name : str
+    role : {"train", "test"}
+    kind : {"energy", "multisine", "chirp", "prbs", "step"}
+    amplitude : float
+        Nominal voltage (V): the pump's saturation, or the open-loop amplitude before rescaling.
+    target_angle : float
+        Energy-pumping target swing, rad (ignored by open-loop kinds).
+    pump_until : float
+        Fraction of the record during which the pump runs (then 0 V: free decay).
+    options : mapping
+        The excitation's own options (band, hold time, ...).
+    """
+
+    name: str
+    role: str
+    kind: str
+    amplitude: float
+    target_angle: float = 2.0
+    pump_until: float = 1.0
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+_D = math.radians
+#: The default 8 experiments: exp1..exp5 train, exp6..exp8 test.
+PAPER_PLAN: tuple[ExperimentPlan, ...] = (
+    ExperimentPlan("exp1", "train", "energy", 2.0, target_angle=_D(100), pump_until=0.6),
+    ExperimentPlan("exp2", "train", "multisine", 0.4, options={"f_min": 0.1, "f_max": 2.0}),
+    ExperimentPlan("exp3", "train", "prbs", 0.3, options={"hold": 0.15}),
+    ExperimentPlan("exp4", "train", "energy", 2.5, target_angle=_D(140)),
+    ExperimentPlan("exp5", "train", "chirp", 0.4, options={"f0": 0.1, "f1": 3.0}),
+    ExperimentPlan("exp6", "test", "energy", 2.0, target_angle=_D(120), pump_until=0.5),
+    ExperimentPlan("exp7", "test", "multisine", 0.3, options={"f_min": 0.1, "f_max": 3.0}),
+    ExperimentPlan("exp8", "test", "prbs", 0.25, options={"hold": 0.3}),
+)
+
+
+def quantize(x: NDArray[np.float64], counts: int) -> NDArray[np.float64]:
+    """Round angles (rad) to the encoder step ``2*pi/counts``; ``counts == 0`` returns ``x`` unchanged.
+
+    >>> float(quantize(np.array([0.004]), 2048)[0] / (2 * np.pi / 2048))
+    1.0
+    """
+    if counts == 0:
+        return np.asarray(x, dtype=np.float64).copy()
+    q = 2.0 * math.pi / counts
+    return np.rint(np.asarray(x, dtype=np.float64) / q) * q
+
+
+def _drift(n: int, ts: float, amplitude: float, kind: str, rng: np.random.Generator) -> NDArray[np.float64]:
+    if amplitude == 0:
+        return np.zeros(n)
+    t = np.arange(n) * ts
+    if kind == "sine":
+        period = rng.uniform(20.0, 60.0)
+        phase = rng.uniform(0.0, 2 * math.pi)
+        return amplitude * np.sin(2 * math.pi * t / period + phase)
+    if kind == "walk":
+        w = np.cumsum(rng.standard_normal(n))
+        w -= w[0]
+        peak = float(np.max(np.abs(w)))
+        return amplitude * w / peak if peak > 0 else w
+    raise InvalidInputError(f"drift_kind must be 'sine' or 'walk', got {kind!r}")
+
+
+def _peak(tr: Trajectory) -> float:
+    b = tr.beta
+    return float(np.max(np.abs(b))) if np.all(np.isfinite(b)) else math.inf
+
+
+def _open_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts: float, memory: int | None,
+               small_swing: float, voltage_limit: float, rng: np.random.Generator
+               ) -> tuple[NDArray[np.float64], Trajectory, dict[str, Any]]:
+    shape = np.zeros(n)
+    shape[n_lead:] = ex.make_excitation(plan.kind, n - n_lead, ts, 1.0, rng, **dict(plan.options))
+    amp = float(plan.amplitude)
+    lo, hi = 0.25 * small_swing, small_swing
+    tries = 0
+    while True:
+        u = amp * shape
+        tr = simulate(p, u, ts=ts, memory=memory)
+        pk = _peak(tr)
+        tries += 1
+        if lo <= pk <= hi or tries >= 12:
+            break
+        if pk > hi:
+            amp *= 0.7 * small_swing / pk if math.isfinite(pk) else 0.25
+        else:
+            if amp >= voltage_limit:
+                break
+            amp = min(voltage_limit, amp * (0.7 * small_swing / max(pk, 1e-9)))
+    if pk > hi:
+        raise DataError(f"{plan.name}: cannot keep the {plan.kind} swing below {math.degrees(hi):.0f} deg "
+                        f"with these parameters (reached {math.degrees(pk):.0f} deg)")
+    return u, tr, {"amplitude": amp, "rescaled": tries > 1}
+
+
+def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts: float, memory: int | None,
+                 max_angle: float | None, voltage_limit: float
+                 ) -> tuple[NDArray[np.float64], Trajectory, dict[str, Any]]:
+    limit = math.pi * 0.97 if max_angle is None else min(float(max_angle), math.pi * 0.97)
+    target = min(float(plan.target_angle), 0.95 * limit) if max_angle is not None else float(plan.target_angle)
+    amp = float(plan.amplitude)
+    n_on = int(round(plan.pump_until * n))
+    best: tuple[NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
+    for _ in range(12):
+        pump = ex.EnergyPump(amp, target_angle=target, gl=p.gl)
+        st = Stepper(p, ts=ts, memory=memory)
+        u = np.zeros(n)
+        x: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
+        for i in range(n):
+            if n_lead <= i < n_on:
+                u[i] = pump(x)
+            x = st.step(u[i])
+            if not math.isfinite(x[2]):
+                break
+        tr = simulate(p, u, ts=ts, memory=memory)
+        pk = _peak(tr)
+        if max_angle is not None and pk > limit:
+            target *= 0.9 * limit / pk
+            continue
+        best = (u, tr, {"amplitude": amp, "target_angle": target, "pump_until_s": n_on * ts})
+        # Too weak a coupling for this voltage to reach the target: pump harder (bounded by the limit).
+        if pk < 0.6 * target and amp < voltage_limit:
+            amp = min(voltage_limit, 2.0 * amp)
+            continue
+        return best
+    if best is not None:
+        return best
+    raise DataError(f"{plan.name}: energy pumping overshoots max_angle={math.degrees(limit):.0f} deg "
+                    f"with these parameters even at a {math.degrees(target):.0f} deg target")
+
+
+def generate_experiment(
+    plan: ExperimentPlan,
+    params: ParamsLike = PAPER_PARAMS,
+    *,
+    ts: float = 0.002,
+    duration: float = 30.0,
+    memory: int | None = 50,
+    encoder_counts: int = 2048,
+    noise_std: float = 0.0,
+    drift: float = 0.0,
+    drift_kind: str = "sine",
+    max_angle: float | None = math.radians(150),
+    small_swing: float = math.radians(30),
+    voltage_limit: float = 10.0,
+    rng: Any = None,
+) -> tuple[Experiment, Trajectory]:
+    """Generate one experiment; return it with the exact (unmeasured) simulated trajectory.
+
+    Parameters are those of :func:`generate_paper_experiments`; ``rng`` seeds the excitation, noise
+    and drift of this experiment.
+    """
+    p = as_params(params)
+    check_physical(p.to_array())
+    n = ex.n_samples(duration, ts)
+    n_lead = min(n - 1, int(round(LEAD_IN / ts)))
+    if isinstance(encoder_counts, bool) or not isinstance(encoder_counts, (int, np.integer)) or encoder_counts < 0:
+        raise InvalidInputError(f"encoder_counts must be a non-negative integer, got {encoder_counts!r}")
+    for nm, v in (("noise_std", noise_std), ("drift", drift)):
+        if not (math.isfinite(v) and v >= 0):
+            raise InvalidInputError(f"{nm} must be a finite, non-negative angle in rad, got {v!r}")
+    if max_angle is not None and not 0 < max_angle:
+        raise InvalidInputError(f"max_angle must be positive (rad) or None, got {max_angle!r}")
+    g = np.random.default_rng(rng)
+    g_exc, g_noise, g_drift = g.spawn(3)
+    if plan.kind == "energy":
+        u, tr, info = _closed_loop(plan, p, n, n_lead, ts, memory, max_angle, voltage_limit)
+    elif plan.kind in ex.KINDS:
+        u, tr, info = _open_loop(plan, p, n, n_lead, ts, memory, small_swing, voltage_limit, g_exc)
+    else:
+        raise InvalidInputError(f"plan {plan.name}: unknown kind {plan.kind!r}")
+    if tr.diverged or not np.all(np.isfinite(tr.theta)) or not np.all(np.isfinite(tr.beta)):
+        raise DataError(f"{plan.name}: the simulation diverged with these parameters")
+    d = _drift(n, ts, drift, drift_kind, g_drift)
+    nz = (lambda: g_noise.normal(0.0, noise_std, n)) if noise_std > 0 else (lambda: np.zeros(n))
+    theta_m = quantize(tr.theta + nz(), encoder_counts)
+    beta_m = quantize(tr.beta + d + nz(), encoder_counts)
+    source = {
+        "generator": "furuta_model.generate",
+        "role": plan.role,
+        "kind": plan.kind,
+        "params": p.as_dict(),
+        "ts": ts,
+        "memory": memory,
+        "encoder_counts": int(encoder_counts),
+        "noise_std": float(noise_std),
+        "drift": float(drift),
+        "drift_kind": drift_kind,
+        "lead_in_s": n_lead * ts,
+        "max_beta_deg": math.degrees(_peak(tr)),
+        "velocity": "true rates",
+        **{k: v for k, v in info.items()},
+        "options": dict(plan.options),
+    }
+    exp = Experiment(name=plan.name, ts=ts, u=u, theta=theta_m, beta=beta_m, omega=tr.omega.copy(),
+                     beta_dot=tr.beta_dot.copy(),
+                     x0=Experiment.initial_state(theta_m, beta_m, ts, tr.omega, tr.beta_dot),
+                     source=source)
+    return exp, tr
+
+
+def generate_paper_experiments(
+    params: ParamsLike = PAPER_PARAMS,
+    *,
+    ts: float = 0.002,
+    duration: float = 30.0,
+    memory: int | None = 50,
+    encoder_counts: int = 2048,
+    noise_std: float = 0.0,
+    drift: float = 0.0,
+    seed: int = 0,
+    max_angle: float | None = math.radians(150),
+    drift_kind: str = "sine",
+    plan: Sequence[ExperimentPlan] = PAPER_PLAN,
+) -> list[Experiment]:
+    """Generate the paper's 8 experiments (first 5 train, last 3 test; names exp1..exp8).
+
+    Parameters
+    ----------
+    params : FurutaParams or mapping
+        True parameters (default the paper's Eq. 23 values).
+    ts : float
+        Sample period, s.
+    duration : float
+        Length of each experiment, s.
+    memory : int or None
+        GL memory of the true model (None: full memory).
+    encoder_counts : int
+        Encoder counts per revolution for the measured angles (0: no quantisation).
+    noise_std : float
+        White measurement noise on theta and beta, rad (std).
+    drift : float
+        Amplitude of a slow drift added to the measured beta, rad.
+    seed : int
+        Seed of everything random (phases, PRBS registers, noise, drift).
+    max_angle : float or None
+        Largest pendulum swing allowed in a closed-loop run, rad (None: no limit; may go over the top).
+    drift_kind : {"sine", "walk"}
+    plan : sequence of ExperimentPlan
+        What each experiment does (default :data:`PAPER_PLAN`).
+
+    Returns
+    -------
+    list of Experiment
+        ``source`` holds the role ("train"/"test"), the generator settings and the true parameters.
+
+    Examples
+    --------
+    >>> exps = generate_paper_experiments(duration=2.0)
+    >>> [e.name for e in exps][:3], exps[0].n
+    (['exp1', 'exp2', 'exp3'], 1000)
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
+    seqs = np.random.SeedSequence(int(seed)).spawn(len(plan))
+    out = []
+    for pl, ss in zip(plan, seqs):
+        e, _ = generate_experiment(pl, params, ts=ts, duration=duration, memory=memory,
+                                   encoder_counts=encoder_counts, noise_std=noise_std, drift=drift,
+                                   drift_kind=drift_kind, max_angle=max_angle, rng=np.random.default_rng(ss))
+        src = dict(e.source)
+        src["seed"] = int(seed)
+        out.append(Experiment(e.name, e.ts, e.u, e.theta, e.beta, e.omega, e.beta_dot, e.x0, src, e.extras))
+    return out
+
+
+def write_paper_bags(out_dir: str | Path, params: ParamsLike = PAPER_PARAMS, *, storage: str = "mcap",
+                     overwrite: bool = False, **kw: Any) -> list[Path]:
+    """Generate the 8 experiments and write them as bags ``out_dir/exp1`` ... ``out_dir/exp8``.
+
+    Keyword arguments go to :func:`generate_paper_experiments`. Existing experiment bags are refused
+    (:class:`DataError`, nothing written) unless ``overwrite=True``, which replaces only those
+    directories. The generator settings and true parameters go into each bag's metadata
+    (``custom_data["furuta.generator"]``, JSON).
+
+    Returns
+    -------
+    list of Path
+        The bag directories, train first.
+    """
+    from .io.bags import write_experiment_bag
+
+    out = Path(out_dir).expanduser()
+    exps = generate_paper_experiments(params, **kw)
+    targets = [out / e.name for e in exps]
+    existing = [t for t in targets if t.exists()]
+    if existing and not overwrite:
+        raise DataError(f"{len(existing)} bags already exist ({', '.join(str(t) for t in existing)}); "
+                        "refusing to overwrite them (pass overwrite=True / --overwrite)")
+    out.mkdir(parents=True, exist_ok=True)
+    for t in existing:
+        shutil.rmtree(t)
+    for e, t in zip(exps, targets):
+        meta = json.dumps(dict(e.source), sort_keys=True)
+        write_experiment_bag(t, e, storage=storage, custom_data={"furuta.generator": meta})
+    return targets
+
+
+def _parse_params(args: argparse.Namespace) -> FurutaParams:
+    if args.params and args.params_json:
+        raise InvalidInputError("give --params or --params-json, not both")
+    if args.params_json:
+        try:
+            d = json.loads(Path(args.params_json).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InvalidInputError(f"--params-json {args.params_json}: {exc}") from None
+        if isinstance(d, dict) and "params" in d and isinstance(d["params"], dict):
+            d = d["params"]  # a result.json
+        return as_params(d).validate()
+    if args.params:
+        try:
+            vals = [float(v) for v in args.params.split(",")]
+        except ValueError:
+            raise InvalidInputError(f"--params must be 6 comma-separated numbers {','.join(PARAM_NAMES)}, "
+                                    f"got {args.params!r}") from None
+        return FurutaParams.from_array(vals).validate()
+    return PAPER_PARAMS
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``furuta-generate``: write the paper's 8 experiments as bags (exit 0 on success)."""
+    ap = argparse.ArgumentParser(prog="furuta-generate", description=(
+        "Generate the paper's 8 experiments (exp1-exp5 train, exp6-exp8 test; 30 s at 500 Hz) from known "
+        "parameters as rosbag2 bags: energy-pumping swings and gentle multisine/PRBS/chirp runs, "
+        "with encoder quantisation and optional noise and drift."))
+    ap.add_argument("--out", default="bags/paper", help="output directory (default: bags/paper)")
+    ap.add_argument("--params", help="true parameters alpha,a,b,gl,d,k (default: the paper's values)")
+    ap.add_argument("--params-json", help="JSON file with the six parameters (or a result.json)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+    ap.add_argument("--noise", type=float, default=0.0, help="white noise std on theta and beta, rad")
+    ap.add_argument("--drift", type=float, default=0.0, help="slow drift amplitude on beta, rad")
+    ap.add_argument("--drift-kind", choices=("sine", "walk"), default="sine")
+    ap.add_argument("--encoder-counts", type=int, default=2048, help="counts per revolution (0: none)")
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per experiment (default 30)")
+    ap.add_argument("--ts", type=float, default=0.002, help="sample period, s (default 0.002)")
+    ap.add_argument("--memory", type=int, default=50, help="GL memory of the true model (0: full)")
+    ap.add_argument("--max-angle", type=float, default=150.0,
+                    help="largest swing of the energy-pumping runs, deg (0: no limit)")
+    ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    ap.add_argument("--overwrite", action="store_true", help="replace existing exp1..exp8 bags")
+    args = ap.parse_args(argv)
+    try:
+        p = _parse_params(args)
+        t0 = time.perf_counter()
+        paths = write_paper_bags(
+            args.out, p, storage=args.storage, overwrite=args.overwrite, ts=args.ts,
+            duration=args.duration, memory=None if args.memory == 0 else args.memory,
+            encoder_counts=args.encoder_counts, noise_std=args.noise, drift=args.drift,
+            drift_kind=args.drift_kind, seed=args.seed,
+            max_angle=None if args.max_angle == 0 else math.radians(args.max_angle))
+        el = time.perf_counter() - t0
+    except FurutaError as exc:
+        print(f"furuta-generate: error: {exc}", file=sys.stderr)
+        return 1
+    from .io.bags import read_experiment
+
+    print(f"wrote {len(paths)} bags in {el:.1f} s with params {p.as_dict()}")
+    print(f"{'bag':<28} {'role':<6} {'kind':<10} {'u max V':>8} {'max |beta| deg':>15}")
+    for path in paths:
+        e = read_experiment(path)
+        src = json.loads(e.source["custom_data"]["furuta.generator"])
+        print(f"{str(path):<28} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
+              f"{src['max_beta_deg']:15.1f}")
+    train = " ".join(str(x) for x in paths[:5])
+    test = " ".join(str(x) for x in paths[5:])
+    print(f"identify with: furuta-identify --train {train} --test {test} --out results")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
