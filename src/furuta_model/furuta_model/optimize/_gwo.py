@@ -19,6 +19,7 @@ from ..fractional import gl_weights
 REPAIRS: tuple[str, ...] = ("clip", "reflect", "random")
 VARIANTS: tuple[str, ...] = ("default", "literal")
 METHODS: tuple[str, ...] = ("fogwo", "fogwo-literal", "gwo")
+LEADER_RULES: tuple[str, ...] = ("archive", "reference-code")
 
 RngLike = Union[None, int, np.integer, np.random.Generator, np.random.SeedSequence]
 
@@ -228,6 +229,14 @@ class GWO:
         Run the update in ``[0, 1]^d`` coordinates (``z = (x - lo)/(hi - lo)``). Classical GWO works
         in the original coordinates (False, the default); the ``C * X_p`` term is not
         translation-invariant, so the choice matters when the box is far from the origin.
+    leader_rule : {"archive", "reference-code"}
+        ``"archive"`` (default, the definition): alpha, beta, delta are the three best distinct
+        points seen so far. ``"reference-code"`` reproduces the leader update of Mirjalili's
+        published MATLAB code, only to reproduce Table 4: wolves are scanned in order and a wolf
+        better than alpha replaces alpha *without demoting the old alpha to beta* (likewise for
+        beta), and beta/delta start at the origin with infinite cost. Its beta and delta are
+        therefore often worse than the true second and third best, which slows convergence: on F1
+        it gives the published ~1e-27, the definition ~4e-31 (see the package docstring).
 
     Examples
     --------
@@ -252,7 +261,11 @@ class GWO:
         repair: str = "clip",
         x0: Optional[ArrayLike] = None,
         normalize: bool = False,
+        leader_rule: str = "archive",
     ) -> None:
+        if leader_rule not in LEADER_RULES:
+            raise InvalidInputError(f"leader_rule must be one of {LEADER_RULES}, got {leader_rule!r}")
+        self.leader_rule = leader_rule
         self._bounds = as_bounds(bounds)
         self.n = _positive_int("population", population, 3)
         self.iterations = _positive_int("iterations", iterations, 1)
@@ -409,7 +422,8 @@ class GWO:
         """The configuration, JSON-ready."""
         return {
             "population": self.n, "iterations": self.iterations, "repair": self.repair,
-            "normalize": self.normalize, "bounds": self._bounds.tolist(),
+            "normalize": self.normalize, "leader_rule": self.leader_rule,
+            "bounds": self._bounds.tolist(),
         }
 
     # --- internals -------------------------------------------------------------------------------
@@ -420,21 +434,37 @@ class GWO:
         return np.clip(Z, self._zlo, self._zhi)
 
     def _update_leaders(self, Z: NDArray[np.float64], f: NDArray[np.float64]) -> None:
-        # Archive first, so that on equal cost the older point keeps its rank; drop re-evaluations
-        # of an archived point so the three leaders stay distinct.
-        if self._leader_z.shape[0]:
-            same = np.any(np.all(Z[:, None, :] == self._leader_z[None, :, :], axis=2), axis=1)
-            Z, f = Z[~same], f[~same]
+        if self.leader_rule == "reference-code":
+            self._update_leaders_reference(Z, f)
+            return
+        # Archive first and a stable sort, so that on equal cost the older point keeps its rank.
+        # Walk the sorted candidates and keep the first three distinct points (a wolf re-evaluated
+        # at a leader's position, or several wolves clipped onto the same corner, count once).
         cz = np.concatenate([self._leader_z, Z])
         cf = np.concatenate([self._leader_f, f])
-        # Also drop exact duplicates inside the candidate set (e.g. several wolves clipped to a corner).
-        _, first = np.unique(cz, axis=0, return_index=True)
-        keep = np.sort(first)
-        cz, cf = cz[keep], cf[keep]
-        order = np.argsort(cf, kind="stable")[:3]
-        if order.size < 3:  # fewer than three distinct points seen: repeat the best
-            order = np.concatenate([order, np.repeat(order[:1], 3 - order.size)])
-        self._leader_z, self._leader_f = cz[order].copy(), cf[order].copy()
+        order = np.argsort(cf, kind="stable")
+        chosen: list[int] = []
+        for i in order:
+            if not any(np.array_equal(cz[i], cz[j]) for j in chosen):
+                chosen.append(int(i))
+                if len(chosen) == 3:
+                    break
+        while len(chosen) < 3:  # fewer than three distinct points seen: repeat the best
+            chosen.append(chosen[0])
+        self._leader_z, self._leader_f = cz[chosen].copy(), cf[chosen].copy()
+
+    def _update_leaders_reference(self, Z: NDArray[np.float64], f: NDArray[np.float64]) -> None:
+        # Transcription of GWO.m (Mirjalili 2014): strict comparisons, no demotion.
+        if not self._leader_z.shape[0]:
+            self._leader_z, self._leader_f = np.zeros((3, self.d)), np.full(3, np.inf)
+        lz, lf = self._leader_z, self._leader_f
+        for z, fi in zip(Z, f):
+            if fi < lf[0]:
+                lf[0], lz[0] = fi, z
+            if lf[0] < fi < lf[1]:
+                lf[1], lz[1] = fi, z
+            if fi > lf[0] and fi > lf[1] and fi < lf[2]:
+                lf[2], lz[2] = fi, z
 
     def _after_tell(self, Z: NDArray[np.float64]) -> None:
         """Hook for subclasses (FOGWO's memory)."""
@@ -650,12 +680,12 @@ def make_optimizer(
     """Build the ask/tell optimizer that :func:`minimize` would run (for nodes and custom loops).
 
     ``method`` is ``"fogwo"`` (:class:`FOGWO`, default variant), ``"fogwo-literal"`` or ``"gwo"``;
-    ``options`` go to the class (``alpha_p``, ``alpha_v``, ``memory`` for FOGWO; ``normalize`` for
-    GWO). Unknown options raise :class:`~furuta_model.errors.InvalidInputError`.
+    ``options`` go to the class (``alpha_p``, ``alpha_v``, ``memory`` for FOGWO; ``normalize``,
+    ``leader_rule`` for GWO). Unknown options raise :class:`~furuta_model.errors.InvalidInputError`.
     """
     if method not in METHODS:
         raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
-    allowed = {"gwo": {"normalize"}, "fogwo": {"alpha_p", "alpha_v", "memory"},
+    allowed = {"gwo": {"normalize", "leader_rule"}, "fogwo": {"alpha_p", "alpha_v", "memory"},
                "fogwo-literal": {"alpha_p", "alpha_v", "memory"}}[method]
     unknown = sorted(set(options) - allowed)
     if unknown:
@@ -716,7 +746,8 @@ def minimize(
     x0 : array_like, optional
         Initial guesses (shape (d,) or (m, d)) placed in the initial population.
     **options
-        Method options: ``alpha_p``, ``alpha_v``, ``memory`` (FOGWO), ``normalize`` (GWO).
+        Method options: ``alpha_p``, ``alpha_v``, ``memory`` (FOGWO); ``normalize``,
+        ``leader_rule`` (GWO; see :class:`GWO`).
 
     Returns
     -------
