@@ -347,7 +347,8 @@ def write_paper_bags(out_dir: str | Path, params: ParamsLike = PAPER_PARAMS, *, 
     targets = [out / e.name for e in exps]
     existing = [t for t in targets if t.exists()]
     if existing and not overwrite:
-        raise DataError(f"{len(existing)} bags already exist ({', '.join(str(t) for t in existing)}); "
+        raise DataError(f"{len(existing)} bags already exist ({', '.join(str(t) for t in existing[:3])}"
+                        f"{', ...' if len(existing) > 3 else ''}); "
                         "refusing to overwrite them (pass overwrite=True / --overwrite)")
     out.mkdir(parents=True, exist_ok=True)
     for t in existing:

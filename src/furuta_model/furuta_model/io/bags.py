@@ -223,7 +223,9 @@ def read_experiment(
         reader = Reader(p)
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a corrupt bag
-        raise bag.error(f"cannot open the bag, it is corrupt or truncated ({type(exc).__name__}: {exc})") from None
+        raise bag.error(f"cannot open the bag, it is corrupt or truncated ({type(exc).__name__}: {exc}); "
+                        "an mcap file whose recorder was killed lacks its footer: re-record, or "
+                        "repair it with the mcap CLI ('mcap recover')") from None
     try:
         topics = {t: (info.msgtype, int(info.msgcount), info.connections) for t, info in reader.topics.items()}
         counts = {t: c for t, (_, c, _) in topics.items()}
