@@ -373,10 +373,15 @@ def _parse_params(args: argparse.Namespace) -> FurutaParams:
     if args.params:
         try:
             vals = [float(v) for v in args.params.split(",")]
+            if len(vals) != len(PARAM_NAMES):
+                raise ValueError
         except ValueError:
             raise InvalidInputError(f"--params must be 6 comma-separated numbers {','.join(PARAM_NAMES)}, "
                                     f"got {args.params!r}") from None
-        return FurutaParams.from_array(vals).validate()
+        try:
+            return FurutaParams.from_array(vals).validate()
+        except InvalidInputError as exc:
+            raise InvalidInputError(f"--params {args.params}: {exc}") from None
     return PAPER_PARAMS
 
 
