@@ -443,3 +443,34 @@ def test_too_few_messages(tmp_path):
 def test_core_import_without_rclpy():
     code = "import sys, furuta_model.io.bags, furuta_model.generate; assert 'rclpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+_name = st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(sec=st.integers(-2**31, 2**31 - 1), nsec=st.integers(0, 999_999_999), frame=_name,
+       names=st.lists(_name, max_size=4), data=st.data(), le=st.booleans())
+def test_fast_joint_state_decoder_matches_typestore(sec, nsec, frame, names, data, le):
+    ts = bags.typestore()
+    f = st.floats(allow_nan=False)
+    pos = data.draw(st.lists(f, max_size=4))
+    vel = data.draw(st.lists(f, max_size=4))
+    eff = data.draw(st.lists(f, max_size=4))
+    msg = ts.types[JOINT_STATE](
+        header=ts.types["std_msgs/msg/Header"](stamp=ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                               frame_id=frame),
+        name=names, position=np.array(pos, float), velocity=np.array(vel, float), effort=np.array(eff, float))
+    raw = bytes(ts.serialize_cdr(msg, JOINT_STATE, little_endian=le))
+    dec = bags._JointStateDecoder()
+    for _ in range(2):  # second call goes through the layout cache
+        m = dec(raw)
+        assert m.stamp_ns == sec * 1_000_000_000 + nsec
+        assert m.name == tuple(names)
+        assert list(m.position) == pos and list(m.velocity) == vel
+
+
+def test_fast_decoder_rejects_short_messages():
+    raw = joint_state_cdr(0, NAMES, [1.0, 2.0], [3.0, 4.0])
+    with pytest.raises(Exception):
+        bags._JointStateDecoder()(raw[:-20])

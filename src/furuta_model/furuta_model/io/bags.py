@@ -144,6 +144,78 @@ def _float64_values(raws: Sequence[bytes], topic: str, bag: _Bag, logs: NDArray[
     return out
 
 
+class _JointStateMsg:
+    __slots__ = ("stamp_ns", "name", "position", "velocity")
+
+    def __init__(self, stamp_ns: int, name: tuple[str, ...], position: Sequence[float],
+                 velocity: Sequence[float]) -> None:
+        self.stamp_ns, self.name, self.position, self.velocity = stamp_ns, name, position, velocity
+
+
+class _JointStateDecoder:
+    """Decode JointState CDR: a struct fast path for little-endian messages whose frame_id and names
+    repeat (cached by their bytes), the typestore for anything else. Equivalence is tested."""
+
+    def __init__(self) -> None:
+        self._layouts: dict[bytes, tuple[tuple[str, ...], int]] = {}
+
+    @staticmethod
+    def _layout(r: bytes) -> tuple[tuple[str, ...], int]:
+        # offsets are absolute in r; CDR alignment is relative to the byte after the 4-byte header
+        o = 12
+        (ln,) = struct.unpack_from("<I", r, o)
+        o += 4 + ln
+        o += -(o - 4) % 4
+        (cnt,) = struct.unpack_from("<I", r, o)
+        o += 4
+        names = []
+        for _ in range(cnt):
+            o += -(o - 4) % 4
+            (ln,) = struct.unpack_from("<I", r, o)
+            if ln < 1 or o + 4 + ln > len(r):
+                raise ValueError("bad string length")
+            names.append(r[o + 4: o + 3 + ln].decode())
+            o += 4 + ln
+        o += -(o - 4) % 4
+        return tuple(names), o
+
+    @staticmethod
+    def _f64seq(r: bytes, o: int) -> tuple[tuple[float, ...], int]:
+        o += -(o - 4) % 4
+        (cnt,) = struct.unpack_from("<I", r, o)
+        o += 4
+        if not cnt:
+            return (), o
+        o += -(o - 4) % 8
+        vals = struct.unpack_from(f"<{cnt}d", r, o)
+        return vals, o + 8 * cnt
+
+    def __call__(self, r: bytes) -> _JointStateMsg:
+        if len(r) < 16 or r[:2] != b"\x00\x01":
+            m = typestore().deserialize_cdr(r, JOINT_STATE)
+            return _JointStateMsg(int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec),
+                                  tuple(m.name), m.position, m.velocity)
+        sec, nsec = struct.unpack_from("<iI", r, 4)
+        # the key spans frame_id and the names; its end is found by parsing once per distinct layout
+        hit = None
+        for key, lay in self._layouts.items():
+            if r.startswith(key, 12):
+                hit = lay
+                break
+        if hit is None:
+            hit = self._layout(r)
+            self._layouts[r[12:hit[1]]] = hit
+            if len(self._layouts) > 64:
+                self._layouts.pop(next(iter(self._layouts)))
+        names, o = hit
+        pos, o = self._f64seq(r, o)
+        vel, o = self._f64seq(r, o)
+        _eff, o = self._f64seq(r, o)
+        if o > len(r):
+            raise ValueError("message shorter than its fields")
+        return _JointStateMsg(sec * 1_000_000_000 + nsec, names, pos, vel)
+
+
 def _check_finite(x: NDArray[np.float64], what: str, topic: str, bag: _Bag, stamps: NDArray[np.int64]) -> None:
     bad = ~np.isfinite(x)
     if bad.any():
@@ -300,18 +372,18 @@ def read_experiment(
     pos = np.empty((n, 2))
     vel = np.full((n, 2), np.nan)
     has_vel = np.zeros(n, dtype=bool)
-    ts_store = typestore()
+    decoder = _JointStateDecoder()
     index_cache: dict[tuple[str, ...], tuple[int, int]] = {}
     for i, r in enumerate(raws[joint_topic]):
         try:
-            m = ts_store.deserialize_cdr(r, JOINT_STATE)
+            m = decoder(r)
         except Exception as exc:  # noqa: BLE001
             raise bag.error(f"message {i} cannot be decoded as JointState ({type(exc).__name__}: {exc})",
                             joint_topic, int(js_log[i])) from None
-        stamps[i] = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
+        stamps[i] = m.stamp_ns
         if i == 0:
             bag.t0 = int(stamps[0])
-        names = tuple(m.name)
+        names = m.name
         ij = index_cache.get(names)
         if ij is None:
             for jn in (arm_joint, pendulum_joint):
@@ -538,7 +610,7 @@ class BagWriter:
     >>> with bag_writer(d) as w:
     ...     w.write("/furuta/voltage", FLOAT64, 0, float64_cdr(0.5))
     >>> sorted(x.name for x in d.iterdir())
-    ['b_0.mcap', 'metadata.yaml']
+    ['b.mcap', 'metadata.yaml']
     """
 
     def __init__(self, path: str | Path, storage: str = "mcap", *,
