@@ -9,7 +9,8 @@ paper's budget (25 wolves x 60 iterations) over 10 seeds, for GWO, FOGWO (defaul
 
 Usage::
 
-    ./run python scripts/bench_gwo_mirjalili.py [--runs 30] [--iterations 500] [--ridge] [--no-table4]
+    ./run python scripts/bench_gwo_mirjalili.py [--runs 30] [--iterations 500] [--ridge] [--furuta]
+        [--no-table4] [--methods gwo fogwo ...]
 
 Seeds are 0 .. runs-1 (run i uses rng=i and, for F7, noise seed 1000 + i), so the output is
 reproducible; the timings are not (shared machine).
@@ -99,6 +100,51 @@ def ridge(seeds: int, population: int, iterations: int, methods: tuple[str, ...]
         print(f"{m:<15}{np.median(f):>12.3e}{f.mean():>12.3e}{f.min():>12.3e}{f.max():>12.3e}")
 
 
+class FurutaCost:
+    """Eq. 13 summed over the training experiments (picklable; one batched kernel call)."""
+
+    def __init__(self, exps, memory: int = 50) -> None:
+        self.u = [e.u for e in exps]
+        self.th = [e.theta for e in exps]
+        self.be = [e.beta for e in exps]
+        self.x0 = np.array([e.x0 for e in exps])
+        self.ts = exps[0].ts
+        self.memory = memory
+
+    def __call__(self, P):
+        from furuta_model import batch_cost
+
+        return batch_cost(P, self.u, self.th, self.be, ts=self.ts, memory=self.memory, x0=self.x0,
+                          start=250).sum(axis=1)
+
+
+def furuta(seeds: int, population: int, iterations: int, methods: tuple[str, ...]) -> None:
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.params import bounds_array
+
+    exps = generate_paper_experiments(PAPER_PARAMS, seed=0)[:5]
+    fun = FurutaCost(exps)
+    bounds = bounds_array(None)
+    truth = PAPER_PARAMS.to_array()
+    fun(truth[None])  # JIT warm-up
+    j_true = float(fun(truth[None])[0])
+    print(f"\nFuruta cost (Eq. 13, 5 generated training experiments x {exps[0].n} samples, M = 50, "
+          f"quantised, paper parameters; J(truth) = {j_true:.4g}), {population} wolves x "
+          f"{iterations} iterations, {seeds} seeds, no polish")
+    print(f"{'method':<15}{'median J':>12}{'min J':>12}{'max J':>12}{'max|rel err| med':>18}"
+          f"{'it-to-conv':>12}{'s/run':>8}")
+    for m in methods:
+        t0 = time.perf_counter()
+        rs = [run(m, fun, bounds, population, iterations, s) for s in range(seeds)]
+        dt = (time.perf_counter() - t0) / seeds
+        f = np.array([r.fun for r in rs])
+        rel = np.array([np.max(np.abs(r.x / truth - 1.0)) for r in rs])
+        itc = np.array([r.iterations_to_converge for r in rs])
+        print(f"{m:<15}{np.median(f):>12.4g}{f.min():>12.4g}{f.max():>12.4g}{np.median(rel):>18.3f}"
+              f"{np.median(itc):>8.0f} ±{itc.std():>3.0f}{dt:>8.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=30)
@@ -108,12 +154,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--ridge", action="store_true", help="also run the 6-D ridge study")
     p.add_argument("--ridge-seeds", type=int, default=10)
+    p.add_argument("--furuta", action="store_true",
+                   help="also run the Furuta identification cost at the paper's budget")
+    p.add_argument("--furuta-seeds", type=int, default=5)
     p.add_argument("--no-table4", action="store_true", help="skip the Table 4 comparison")
     a = p.parse_args(argv)
     if not a.no_table4:
         table4(a.runs, a.iterations, a.population, a.dim, tuple(a.methods))
     if a.ridge:
         ridge(a.ridge_seeds, 25, 60, tuple(a.methods))
+    if a.furuta:
+        furuta(a.furuta_seeds, 25, 60, tuple(a.methods))
     return 0
 
 

@@ -30,8 +30,45 @@ Why the default is the default
 ------------------------------
 Eq. 19's weights 1, -alpha, -alpha(1-alpha)/2, ... sum to 0.059 at L = 6, alpha = 0.8, so the
 literal X_frac is about 0.06 X and Eq. 15 becomes X(t+1) ~ 0.4 X_GWO + 0.02 X + 0.3 V: every wolf is
-pulled toward the coordinate origin by ~0.42 per step, and the optimum is not a fixed point. The
-measurement (``./run python scripts/bench_gwo_mirjalili.py --ridge``; MEASURED_PLACEHOLDER)
+pulled toward the coordinate origin by a factor of about 0.7 per step even when it and all leaders
+sit on the optimum (tested), so the optimum is not a fixed point and the result depends on where
+zero is. The default reading uses positive weights (a convex moving average plus momentum) and works
+in [0, 1]^d, so shifting the problem and its box together gives the same run (tested; the literal
+form fails that test).
+
+Measured with ``./run python scripts/bench_gwo_mirjalili.py --ridge --furuta`` (median final best
+cost over seeds 0-9 at 25 wolves x 60 iterations; the Furuta row over seeds 0-4; the F1 row over
+30 runs at 30 x 500):
+
+=====================================  ==========  ===========  ========  ==============
+problem                                GWO         GWO [0,1]    FOGWO     FOGWO literal
+=====================================  ==========  ===========  ========  ==============
+6-D rotated ridge (cond 1e4), shifted  335         458          104       3039
+same ridge, minimiser at the origin    11.9        306          88.5      2.4e-6
+6-D sphere, shifted                    2.7e-3      7.4e-2       1.1e-2    47
+Furuta Eq. 13, 5 generated exps [#]_   1.89e4      2.06e4       1.81e4    7.96e4
+30-D F1 sphere, 30 x 500 (30 runs)     1.5e-31     2.3          1.2       1.3e-105
+=====================================  ==========  ===========  ========  ==============
+
+.. [#] Eq. 13 on the 5 training experiments of :func:`furuta_model.generate.generate_paper_experiments`
+   (seed 0, quantised encoder, paper parameters, M = 50), no polish.
+
+So the literal form is excellent exactly when the optimum is at the origin (F1; the centred ridge)
+and useless elsewhere (30x-4000x worse than the default on the shifted problems, 4.4x on the Furuta
+cost, where it stalls after ~5 iterations); the default is the one that optimises where the optimum
+actually is. Against classical GWO the default is 3x better on the shifted ridge and about even on
+the Furuta cost at this budget (neither converges: J(truth) = 0.24 there, so a least-squares polish
+is what reaches the truth, see :mod:`furuta_model.identification`). GWO in its own coordinates
+benefits from its known pull toward the origin, which is the optimum of F1/F5/F7 and the centre of
+their boxes; in the same [0, 1] frame ("GWO [0,1]") FOGWO beats GWO on every problem above,
+i.e. the fractional memory helps and the frame accounts for the rest.
+
+Mirjalili et al. 2014, Table 4 (30-D, 30 wolves, 500 iterations, 30 runs; mean of the final best):
+F5 27.06 (paper 26.81) and F7 2.29e-3 (paper 2.21e-3) match. F1 gives 3.9e-31 against the paper's
+6.59e-28: the published figure comes from the reference MATLAB code's leader update, which never
+demotes an old alpha to beta (beta/delta are then often worse than the true 2nd/3rd best, which
+slows convergence); ``GWO(leader_rule="reference-code")`` reproduces 1.4e-27. The definition
+(best-so-far archive) is the default; the test suite checks both.
 
 "Iterations to converge" is defined once, in :func:`iterations_to_converge`.
 """
