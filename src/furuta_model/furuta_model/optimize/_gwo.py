@@ -291,7 +291,7 @@ class GWO:
         self._leader_z = np.empty((0, self.d))
         self._leader_f = np.empty(0)
         self._hist_f: list[float] = []
-        self._hist_z: list[NDArray[np.float64]] = []
+        self._hist_x: list[NDArray[np.float64]] = []  # caller's coordinates
         self._hist_mean: list[float] = []
 
     # --- coordinates -----------------------------------------------------------------------------
@@ -394,7 +394,7 @@ class GWO:
         self._after_tell(Z)
         fin = f[np.isfinite(f)]
         self._hist_f.append(float(self._leader_f[0]))
-        self._hist_z.append(self._leader_z[0].copy())
+        self._hist_x.append(self._to_x(self._leader_z[0]))
         self._hist_mean.append(float(fin.mean()) if fin.size else math.nan)
 
     def result(self, *, message: Optional[str] = None, success: Optional[bool] = None) -> OptimizeResult:
@@ -408,7 +408,7 @@ class GWO:
             )
         if success is None:
             success = self.nit >= self.iterations and math.isfinite(self._hist_f[-1])
-        hx = np.array([self._to_x(z) for z in self._hist_z])
+        hx = np.array(self._hist_x)
         return OptimizeResult(
             x=_readonly(self._to_x(self._leader_z[0])), fun=float(self._leader_f[0]),
             nit=self.nit, nfev=self.nfev, success=bool(success), message=message,
