@@ -1,0 +1,71 @@
+# Real-data identification of the QUBE-Servo 2 runs in ../shared/data/qube-servo2 (issue 6).
+#
+#   furuta-import-csv --format qube ../shared/data/qube-servo2/*.csv --out bags/qube
+#   ./run python scripts/study_real_data.py --config src/furuta_identifier/config/qube-servo2.yaml \
+#         --bags bags/qube --out results/qube
+#
+# The runs are closed loop around the unstable upright (a PD controller with a filtered derivative,
+# carried by every imported bag), so the paper's free run cannot fit them. Read by
+# furuta_model.protocols.load_real_config (the 'real_data' section).
+real_data:
+  protocol: closed-loop          # closed-loop | multiple-shooting | free-run (paper, for comparison)
+  structure: physical            # physical (furuta_model._kernels_real) | paper
+  # effects of furuta_model.effects switched on (the others are fixed at 0)
+  effects:
+    - arm_acceleration_coupling  # beta_dd += k_acc theta_dd cos(beta)   (replaces the paper's k omega cos(beta))
+    - centrifugal_term           # beta_dd += k_cf omega^2 sin(beta) cos(beta)
+    - pendulum_reaction_on_arm   # theta_dd += r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
+    - arm_coulomb_friction       # u -= c_arm tanh(omega / 0.05)
+    - pendulum_coulomb_friction  # beta_dd -= c_pend tanh(beta_dot / 0.05)
+    - gravity_offset             # -gl sin(beta - grav_off)
+    - input_offset               # u += u_off
+    - input_delay                # u[k - delay]
+  delay: 2                       # samples (4 ms)
+  start_time: 0.5                # s: predictions and scores start here (after the saturated start)
+  # Used only for experiments that carry no controller (every imported qube bag carries its own,
+  # from the controller.toml beside the CSVs). Same keys as that file.
+  controller: {kp_theta: 6.0, kd_theta: 1.8, kp_alpha: 30.0, kd_alpha: 2.5, tau: 50.0, u_max: 10.0}
+  smoothing:
+    accel_cutoff: 12.0           # Hz: arm acceleration driving the pendulum, pendulum rates
+    velocity_cutoff: 30.0        # Hz: arm rate as initial state
+  multiple_shooting:
+    pendulum_horizon: 50         # samples (0.1 s)
+    servo_horizon: 100           # samples (0.2 s)
+  closed_loop:
+    curriculum: [250, 1000, 3000, null]   # restart horizons fitted in turn; null = one run from 0.5 s
+    max_nfev: 40
+    w_theta: 1.0
+    w_beta: 10.0
+  bounds:                        # this machine: gl ~ 114 from physics, above the paper's bound of 80
+    a: [-30.0, -0.01]
+    b: [1.0, 100.0]
+    gl: [20.0, 300.0]
+    d: [0.0, 5.0]
+    k_acc: [-5.0, 5.0]
+    k_cf: [-5.0, 5.0]
+    r_react: [-2.0, 2.0]
+    c_arm: [0.0, 1.0]
+    c_pend: [0.0, 5.0]
+    u_off: [-0.5, 0.5]
+    grav_off: [-0.2, 0.2]
+  data: ../shared/data/qube-servo2
+  # Fixed split by file order: the first 10 runs train, the last 6 are held out (never tuned on).
+  split:
+    train:
+      - qube_20230828T150615_434_696_394
+      - qube_20230828T150709_610_277_801
+      - qube_20230828T161155_317_133_447
+      - qube_20230828T161301_532_620_833
+      - qube_20230828T161334_640_863_527
+      - qube_20230828T161408_751_866_301
+      - qube_20230828T161441_859_110_994
+      - qube_20230828T161513_963_395_607
+      - qube_20230828T161548_079_356_264
+      - qube_20230828T161622_193_119_120
+    test:
+      - qube_20230828T161658_307_080_776
+      - qube_20230828T161809_536_603_090
+      - qube_20230828T161843_650_565_746
+      - qube_20230828T161918_761_567_321
+      - qube_20230828T161951_872_570_096
+      - qube_20230828T162054_076_821_556

@@ -1,0 +1,258 @@
+"""Compiled kernels of the physical Furuta structure used on real data (closed loop, multiple shooting).
+
+Parameter vector ``p`` (order of :data:`PHYS_NAMES`), SI units, time in s:
+
+=========  ===============================================================  ==============
+a          arm velocity pole: ``theta_dd = a omega + ...`` (``a < 0``)       s^-1
+b          arm input gain                                                    rad s^-2 V^-1
+c_arm      arm Coulomb friction, as a voltage: ``u - c_arm sgn(omega)``      V
+r_react    pendulum reaction on the arm ``r (cos b beta_dd - sin b beta_d^2)``  -
+u_off      amplifier offset, ``u -> u + u_off``                              V
+gl         gravity term ``g l`` (``- gl sin(beta - grav_off)``)              s^-2
+d          pendulum viscous damping                                          s^-1
+c_pend     pendulum Coulomb friction, ``- c_pend sgn(beta_dot)``             rad s^-2
+k_acc      coupling through arm acceleration, ``k_acc cos(beta) theta_dd``   -
+k_cf       centrifugal term, ``k_cf omega^2 sin(beta) cos(beta)``            -
+grav_off   gravity offset (true upright vs the encoder's)                    rad
+=========  ===============================================================  ==============
+
+The names, units and terms are those of :mod:`furuta_model.effects` (``arm_coulomb_friction``,
+``pendulum_reaction_on_arm``, ``input_offset``, ``pendulum_coulomb_friction``,
+``arm_acceleration_coupling``, ``centrifugal_term``, ``gravity_offset``, ``input_delay``), on an
+integer-order servo and without the paper's ``k omega cos(beta)``.
+
+Continuous model (beta from downward, upright at pi)::
+
+    A = a omega + b (u(t - delay Ts) + u_off - c_arm sgn(omega))
+    B = -gl sin(beta - grav_off) - d beta_dot - c_pend sgn(beta_dot) + k_cf omega^2 sin(beta) cos(beta)
+    theta_dd = A + r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
+    beta_dd  = B + k_acc cos(beta) theta_dd            (solved jointly, a 2x2 linear system)
+
+``sgn(v) = tanh(v / SGN_EPS)`` (SGN_EPS = 0.05 rad/s) keeps the cost smooth. Discretisation as the
+project's reference (semi-implicit Euler): ``omega[k+1] = omega[k] + Ts theta_dd[k]``,
+``theta[k+1] = theta[k] + Ts omega[k+1]``, the same for the pendulum. The delay is an integer number
+of samples (``u[k - delay]`` drives step k). With ``alpha = 1`` the servo is the integer-order limit of
+the paper's Eq. 5 (on this machine the fitted order is 1.000 once the delay is modelled).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off")
+PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off")
+PHYS_NAMES: tuple[str, ...] = SERVO_NAMES + PEND_NAMES
+I_R, I_GL, I_KACC = 3, 5, 8
+SGN_EPS = 0.05
+_BIG = 1e6  # |state| above this counts as diverged
+
+
+@njit(cache=True, inline="always")
+def _sgn(v: float) -> float:
+    return math.tanh(v / SGN_EPS)
+
+
+@njit(cache=True)
+def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, delay,
+                    kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max, ts,
+                    th_out, be_out, ubuf):
+    """Simulate plant + logged PD controller from sample k0; fills th_out/be_out/ubuf[k0:], returns ok.
+
+    ``u_log`` supplies the plant inputs issued before k0 (the delay line); from k0 on the
+    controller computes them from the simulated angles, the references and the feedforward.
+    ``(y_th, e_th, y_al, e_al)`` are the derivative-filter states after sample k0 - 1.
+    """
+    a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
+    gl, d, fcp, kc, kcf, boff = p[5], p[6], p[7], p[8], p[9], p[10]
+    n = ff.size
+    th, om, be, bd = theta0, omega0, beta0, betad0
+    for k in range(k0):
+        ubuf[k] = u_log[k]
+    for k in range(k0, n):
+        th_out[k] = th
+        be_out[k] = be
+        # controller on the simulated measurement
+        et = th - tt[k]
+        ea = (be - math.pi) - ta[k]
+        y_th = c * (y_th + g * (et - e_th))
+        e_th = et
+        y_al = c * (y_al + g * (ea - e_al))
+        e_al = ea
+        uc = kp_th * et + kd_th * y_th + kp_al * ea + kd_al * y_al + ff[k]
+        if uc > u_max:
+            uc = u_max
+        elif uc < -u_max:
+            uc = -u_max
+        ubuf[k] = uc
+        if k == n - 1:
+            break
+        j = k - delay
+        u = ubuf[j] if j >= 0 else 0.0
+        cb = math.cos(be)
+        sb = math.sin(be)
+        A = a * om + b * (u + uo - ca * _sgn(om))
+        B = -gl * math.sin(be - boff) - d * bd - fcp * _sgn(bd) + kcf * om * om * sb * cb
+        den = 1.0 - rc * kc * cb * cb
+        thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
+        bdd = B + kc * cb * thdd
+        om = om + ts * thdd
+        th = th + ts * om
+        bd = bd + ts * bdd
+        be = be + ts * bd
+        if not (abs(th) < _BIG and abs(be) < _BIG and abs(om) < _BIG and abs(bd) < _BIG):
+            for i in range(k + 1, n):
+                th_out[i] = np.nan
+                be_out[i] = np.nan
+                ubuf[i] = np.nan
+            return False
+    return True
+
+
+@njit(cache=True)
+def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, delay, GAINS, ts,
+                     w_theta, w_beta, out):
+    """Eq.13-style cost of the closed-loop simulation for every parameter set and experiment.
+
+    ``P (n, 11)``; signals ``(E, Nmax)``; ``X0 (E, 4)``; ``FILT (E, 4)`` = (y_th, e_th, y_al, e_al);
+    ``GAINS (E, 7)`` = (kp_th, kd_th, kp_al, kd_al, g, c, u_max); ``K0 (E,)``. Fills ``out (n, E)``
+    with the sum over k >= k0 of ``w_theta (theta_hat - theta)^2 + w_beta (beta_hat - beta)^2``.
+    """
+    n = P.shape[0]
+    E = FF.shape[0]
+    for e in range(E):
+        N = lengths[e]
+        th = np.empty(N)
+        be = np.empty(N)
+        ub = np.empty(N)
+        for i in range(n):
+            if P[i, 0] >= 0.0 or P[i, I_GL] <= 0.0 or 1.0 - P[i, I_R] * P[i, I_KACC] <= 0.05:
+                out[i, e] = np.inf
+                continue
+            ok = closed_loop_sim(P[i], FF[e, :N], TT[e, :N], TA[e, :N], ULOG[e, :N],
+                                 X0[e, 0], X0[e, 1], X0[e, 2], X0[e, 3], K0[e], delay,
+                                 GAINS[e, 0], GAINS[e, 1], GAINS[e, 2], GAINS[e, 3], GAINS[e, 4], GAINS[e, 5],
+                                 FILT[e, 0], FILT[e, 1], FILT[e, 2], FILT[e, 3], GAINS[e, 6], ts, th, be, ub)
+            if not ok:
+                out[i, e] = np.inf
+                continue
+            s = 0.0
+            for k in range(K0[e], N):
+                dt = th[k] - Y_TH[e, k]
+                db = be[k] - Y_BE[e, k]
+                s += w_theta * dt * dt + w_beta * db * db
+            out[i, e] = s if math.isfinite(s) else np.inf
+
+
+@njit(cache=True)
+def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
+    """Multiple shooting of the pendulum alone, re-initialised every H samples from measurement.
+
+    ``q`` = (gl, d, c_pend, k_acc, k_cf, grav_off); driven by the measured (smoothed) arm acceleration
+    ``thdd`` and velocity ``om``; windows start at ``start, start + H, ...``; ``out[k]`` for
+    k >= start holds the prediction (NaN before). Returns False on divergence.
+    """
+    gl, d, fcp, kc, kcf, boff = q[0], q[1], q[2], q[3], q[4], q[5]
+    n = beta.size
+    for k in range(start):
+        out[k] = np.nan
+    s = start
+    while s < n:
+        be = beta[s]
+        bd = betad[s]
+        e = min(s + H, n)
+        for k in range(s, e):
+            out[k] = be
+            if k == e - 1:
+                break
+            cb = math.cos(be)
+            sb = math.sin(be)
+            bdd = (-gl * math.sin(be - boff) - d * bd - fcp * _sgn(bd) + kcf * om[k] * om[k] * sb * cb
+                   + kc * cb * thdd[k])
+            bd = bd + ts * bdd
+            be = be + ts * bd
+            if not (abs(be) < _BIG and abs(bd) < _BIG):
+                return False
+        s = e
+    return True
+
+
+@njit(cache=True)
+def ms_servo(q, u, delay, beta, betad, betadd, theta, om, start, H, ts, out):
+    """Multiple shooting of the arm alone (horizon H), driven by the measured voltage ``u``.
+
+    ``q`` = (a, b, c_arm, r_react, u_off); the pendulum's reaction uses the measured (smoothed) pendulum
+    signals. Returns False on divergence.
+    """
+    a, b, ca, rc, uo = q[0], q[1], q[2], q[3], q[4]
+    n = theta.size
+    for k in range(start):
+        out[k] = np.nan
+    s = start
+    while s < n:
+        th = theta[s]
+        w = om[s]
+        e = min(s + H, n)
+        for k in range(s, e):
+            out[k] = th
+            if k == e - 1:
+                break
+            j = k - delay
+            uk = u[j] if j >= 0 else 0.0
+            cb = math.cos(beta[k])
+            sb = math.sin(beta[k])
+            thdd = a * w + b * (uk + uo - ca * _sgn(w)) + rc * (cb * betadd[k] - sb * betad[k] * betad[k])
+            w = w + ts * thdd
+            th = th + ts * w
+            if not (abs(th) < _BIG and abs(w) < _BIG):
+                return False
+        s = e
+    return True
+
+
+@njit(cache=True)
+def ms_pendulum_cost(Q, THDD, OM, BETA, BETAD, lengths, start, H, ts, out):
+    """Sum of squared multiple-shooting errors of beta, ``out (n, E)``."""
+    n = Q.shape[0]
+    E = BETA.shape[0]
+    for e in range(E):
+        N = lengths[e]
+        pred = np.empty(N)
+        for i in range(n):
+            if Q[i, 0] <= 0.0:
+                out[i, e] = np.inf
+                continue
+            ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], BETA[e, :N], BETAD[e, :N], start, H, ts, pred)
+            if not ok:
+                out[i, e] = np.inf
+                continue
+            s = 0.0
+            for k in range(start, N):
+                r = pred[k] - BETA[e, k]
+                s += r * r
+            out[i, e] = s if math.isfinite(s) else np.inf
+
+
+@njit(cache=True)
+def ms_servo_cost(Q, U, delay, BETA, BETAD, BETADD, THETA, OM, lengths, start, H, ts, out):
+    """Sum of squared multiple-shooting errors of theta, ``out (n, E)``."""
+    n = Q.shape[0]
+    E = THETA.shape[0]
+    for e in range(E):
+        N = lengths[e]
+        pred = np.empty(N)
+        for i in range(n):
+            if Q[i, 0] >= 0.0 or Q[i, 1] <= 0.0:
+                out[i, e] = np.inf
+                continue
+            ok = ms_servo(Q[i], U[e, :N], delay, BETA[e, :N], BETAD[e, :N], BETADD[e, :N], THETA[e, :N],
+                          OM[e, :N], start, H, ts, pred)
+            if not ok:
+                out[i, e] = np.inf
+                continue
+            s = 0.0
+            for k in range(start, N):
+                r = pred[k] - THETA[e, k]
+                s += r * r
+            out[i, e] = s if math.isfinite(s) else np.inf

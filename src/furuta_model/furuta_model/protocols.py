@@ -1,0 +1,1136 @@
+"""Identification protocols for real, closed-loop data, with the physical Furuta structure.
+
+The paper's free-run output error cannot fit a pendulum balanced at its unstable upright by a
+controller: replaying the logged voltage open loop diverges for any model error. Three protocols
+make such data identifiable; each is a :class:`~furuta_model.structure.ModelStructure` (``name``,
+``param_names``, ``bounds``, ``cost``, ``predict``, ``to_dict``, ``base_params``), so the
+identification pipeline can use them, and each also has ``residuals`` for a least-squares fit
+(:func:`fit`):
+
+* :class:`ClosedLoop` -- *closed-loop output error*: the controller that ran (read from the
+  experiment, see :func:`furuta_model.io.csv_import.controller_of`, or given) is simulated in the
+  loop from the logged references and feedforward; the simulation starts at ``start_time``
+  (default 0.5 s, after the saturated start) from the measured state (angles as measured, rates from
+  a zero-phase smoothed derivative, :class:`Smoothing`) and the controller's derivative-filter
+  states obtained by running it over the measured record up to that sample; the delay line holds
+  the logged plant inputs. Predicts theta and beta; parameters: all of :data:`PHYS_NAMES`.
+* :class:`ShootingPendulum` -- *multiple shooting of the pendulum*: re-initialised from the measured
+  ``(beta, beta_dot)`` every ``horizon`` samples (default 50) and driven by the measured arm
+  velocity and acceleration (zero-phase low-pass ``accel_cutoff``, default 12 Hz).
+  Parameters: :data:`PEND_NAMES`.
+* :class:`ShootingServo` -- *multiple shooting of the arm*: re-initialised from the measured
+  ``(theta, omega)`` every ``horizon`` samples (default 100), driven by the logged applied voltage
+  (delayed) and the pendulum's measured reaction. Parameters: :data:`SERVO_NAMES`.
+
+The free run (the paper's protocol) is :class:`furuta_model.structure.PaperStructure`.
+
+Multiple-shooting figures are always to be read beside :func:`constant_velocity_baseline` (the
+same windows predicted by ``x[s] + (k - s) Ts xdot[s]``): at short horizons that looks good too.
+
+Model and units: :mod:`furuta_model._kernels_real`. ``alpha`` is fixed at 1 (integer-order servo):
+on the QUBE-Servo 2 the fitted order is 1.000 once the 2-sample input delay is modelled.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import signal
+from scipy.optimize import least_squares
+
+from . import _kernels_real as _kr
+from .controller import PDController
+from .errors import ConfigError, InvalidInputError
+from .experiment import Experiment
+from .hybrid import Trajectory
+from .metrics import DEFAULT_TRANSIENT, fit_percent, rmse, transient_samples
+from .params import FurutaParams
+
+__all__ = [
+    "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
+    "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
+    "constant_velocity_baseline", "ProtocolFit", "fit", "bound_warnings", "evaluate", "ExperimentScore",
+    "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
+]
+
+PHYS_NAMES = _kr.PHYS_NAMES
+SERVO_NAMES = _kr.SERVO_NAMES
+PEND_NAMES = _kr.PEND_NAMES
+BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
+
+#: Starting values from physics, not from a fit: a QUBE-Servo 2 arm with a 12.9 cm uniform pendulum
+#: rod on an 8.5 cm arm gives gl = 3 g / (2 Lp) = 114 s^-2, k_acc = 3 Lr / (2 Lp) = 0.99,
+#: k_cf = 0.75; the arm's DC gain is of order 20 rad/s/V with a slow pole.
+NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0,
+                             "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0}
+
+#: Search bounds for real machines (gl well above the paper's 80).
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
+    "a": (-30.0, -0.01), "b": (1.0, 100.0), "c_arm": (0.0, 1.0), "r_react": (-2.0, 2.0), "u_off": (-0.5, 0.5),
+    "gl": (20.0, 300.0), "d": (0.0, 5.0), "c_pend": (0.0, 5.0), "k_acc": (-5.0, 5.0), "k_cf": (-5.0, 5.0),
+    "grav_off": (-0.2, 0.2),
+}
+
+#: Effect identifiers of :mod:`furuta_model.effects` -> the parameter they add here.
+EFFECT_PARAMS: dict[str, str] = {
+    "arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
+    "pendulum_coulomb_friction": "c_pend", "arm_acceleration_coupling": "k_acc",
+    "centrifugal_term": "k_cf", "gravity_offset": "grav_off",
+}
+#: Every effect the physical structure knows (``input_delay`` is the integer ``delay`` option).
+ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS) + ("input_delay",)
+_BAD_RESIDUAL = 10.0  # rad, per sample, for diverged or invalid parameter sets in least squares
+
+
+# ------------------------------------------------------------------------------------------------
+# measured signals
+@dataclass(frozen=True)
+class Smoothing:
+    """Zero-phase smoothing of the measured angles used for rates, accelerations and initial states.
+
+    Attributes
+    ----------
+    accel_cutoff : float
+        Butterworth cut-off (Hz) for the arm acceleration/velocity that drive the pendulum, the
+        pendulum rate/acceleration used for its initial states and the reaction on the arm.
+    velocity_cutoff : float
+        Cut-off (Hz) for the arm rate used as initial state (servo windows, closed-loop start).
+    order : int
+        Filter order (applied forward and backward).
+    """
+
+    accel_cutoff: float = 12.0
+    velocity_cutoff: float = 30.0
+    order: int = 4
+
+    def __post_init__(self) -> None:
+        for nm in ("accel_cutoff", "velocity_cutoff"):
+            v = getattr(self, nm)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InvalidInputError(f"smoothing.{nm} must be a positive frequency in Hz, got {v!r}")
+        if not (isinstance(self.order, int) and 1 <= self.order <= 8):
+            raise InvalidInputError(f"smoothing.order must be an integer 1..8, got {self.order!r}")
+
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any] | None) -> "Smoothing":
+        m = dict(m or {})
+        unknown = set(m) - {"accel_cutoff", "velocity_cutoff", "order"}
+        if unknown:
+            raise ConfigError(f"smoothing: unknown keys {sorted(unknown)} (accel_cutoff, velocity_cutoff, order)")
+        return cls(**m)
+
+
+@dataclass(frozen=True)
+class RealSignals:
+    """Measured signals of one experiment and their smoothed derivatives (rad, rad/s, rad/s^2)."""
+
+    theta: NDArray[np.float64]
+    beta: NDArray[np.float64]
+    u: NDArray[np.float64]
+    omega_v: NDArray[np.float64]
+    omega: NDArray[np.float64]
+    theta_dd: NDArray[np.float64]
+    beta_dot: NDArray[np.float64]
+    beta_dd: NDArray[np.float64]
+    beta_dot_v: NDArray[np.float64]
+
+
+def _lowpass(x: NDArray[np.float64], fc: float, ts: float, order: int) -> NDArray[np.float64]:
+    nyq = 0.5 / ts
+    if fc >= nyq:
+        return x.copy()
+    sos = signal.butter(order, fc / nyq, output="sos")
+    return signal.sosfiltfilt(sos, x)
+
+
+def real_signals(exp: Experiment, smoothing: Smoothing = Smoothing()) -> RealSignals:
+    """Smoothed rates and accelerations of an experiment (zero-phase Butterworth, then central
+    differences); see :class:`Smoothing`."""
+    if exp.n < 30:
+        raise InvalidInputError(f"experiment {exp.name!r} has {exp.n} samples: too short to smooth (need >= 30)")
+    ts = exp.ts
+    o = smoothing.order
+    tha = _lowpass(exp.theta, smoothing.accel_cutoff, ts, o)
+    thv = _lowpass(exp.theta, smoothing.velocity_cutoff, ts, o)
+    bea = _lowpass(exp.beta, smoothing.accel_cutoff, ts, o)
+    bev = _lowpass(exp.beta, smoothing.velocity_cutoff, ts, o)
+    om = np.gradient(tha, ts)
+    bd = np.gradient(bea, ts)
+    return RealSignals(exp.theta, exp.beta, exp.u, np.gradient(thv, ts), om, np.gradient(om, ts), bd,
+                       np.gradient(bd, ts), np.gradient(bev, ts))
+
+
+def _experiments(data: Any) -> tuple[Experiment, ...]:
+    exps = getattr(data, "experiments", data)
+    if isinstance(exps, Experiment):
+        exps = (exps,)
+    exps = tuple(exps)
+    if not exps:
+        raise InvalidInputError("data holds no experiments")
+    for i, e in enumerate(exps):
+        if not isinstance(e, Experiment):
+            raise InvalidInputError(f"data[{i}] must be an Experiment, got {type(e).__name__}")
+    return exps
+
+
+def _data_start(data: Any, e: int, k0: int) -> int:
+    st = getattr(data, "start", None)
+    return max(k0, int(st[e])) if st is not None else k0
+
+
+def _check_int(v: Any, name: str, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < lo:
+        raise InvalidInputError(f"{name} must be an integer >= {lo}, got {v!r}")
+    return int(v)
+
+
+# ------------------------------------------------------------------------------------------------
+# structures
+class _Physical:
+    """Shared parameter handling: a full vector over ``_full`` names, free names chosen by effects."""
+
+    _full: tuple[str, ...] = PHYS_NAMES
+    protocol: str = ""
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
+                 fixed: Mapping[str, float] | None, delay: int, smoothing: Smoothing | Mapping[str, Any] | None,
+                 start_time: float) -> None:
+        effects = ALL_EFFECTS if effects is None else tuple(effects)
+        unknown = [e for e in effects if e not in ALL_EFFECTS]
+        if unknown:
+            raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(ALL_EFFECTS)}")
+        self.effects = effects
+        on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in effects if e in EFFECT_PARAMS}
+        self._vals = {n: (NOMINAL[n] if n in on else 0.0) for n in PHYS_NAMES}
+        for k, v in (fixed or {}).items():
+            if k not in PHYS_NAMES:
+                raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+            self._vals[k] = float(v)
+        self.param_names: tuple[str, ...] = tuple(n for n in self._full if n in on)
+        b = {k: tuple(map(float, v)) for k, v in DEFAULT_BOUNDS.items()}
+        for k, v in (bounds or {}).items():
+            if k not in PHYS_NAMES:
+                if k in ("alpha", "k"):
+                    continue  # paper-only parameters: not part of this structure
+                raise ConfigError(f"bounds: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+            v = tuple(float(t) for t in v)
+            if len(v) != 2 or not v[0] < v[1]:
+                raise ConfigError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
+            b[k] = v  # type: ignore[assignment]
+        self.bounds = np.array([b[n] for n in self.param_names], dtype=np.float64)
+        if "input_delay" in effects:
+            self.delay = _check_int(delay, "delay (samples)", 0)
+        else:
+            self.delay = 0
+        self.smoothing = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
+        if not (math.isfinite(start_time) and start_time >= 0):
+            raise InvalidInputError(f"start_time must be >= 0 s, got {start_time}")
+        self.start_time = float(start_time)
+        self._cache: dict[int, Any] = {}
+
+    # -- parameters
+    def full_vector(self, x: ArrayLike) -> NDArray[np.float64]:
+        """The whole :data:`PHYS_NAMES` vector for a free-parameter vector ``x``."""
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.size != len(self.param_names):
+            raise InvalidInputError(f"x must have {len(self.param_names)} entries {self.param_names}, got {x.size}")
+        v = dict(self._vals)
+        v.update(zip(self.param_names, map(float, x)))
+        return np.array([v[n] for n in PHYS_NAMES])
+
+    def _expand(self, X: ArrayLike, names: tuple[str, ...]) -> NDArray[np.float64]:
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        if X.ndim != 2 or X.shape[1] != len(self.param_names):
+            raise InvalidInputError(f"X must have shape (n, {len(self.param_names)}) in order {self.param_names}, "
+                                    f"got {X.shape}")
+        base = np.array([self._vals[n] for n in names])
+        P = np.tile(base, (X.shape[0], 1))
+        for j, n in enumerate(self.param_names):
+            P[:, names.index(n)] = X[:, j]
+        return np.ascontiguousarray(P)
+
+    def x_init(self, values: Mapping[str, float] | None = None) -> NDArray[np.float64]:
+        """A start vector: ``values`` where given, else the nominal values, clipped into the bounds."""
+        v = dict(self._vals)
+        v.update(values or {})
+        x = np.array([v[n] for n in self.param_names])
+        return np.clip(x, self.bounds[:, 0], self.bounds[:, 1])
+
+    def to_dict(self, x: NDArray[np.float64]) -> dict[str, float]:
+        """Named free-parameter values."""
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.size != len(self.param_names):
+            raise InvalidInputError(f"x must have {len(self.param_names)} entries {self.param_names}, got {x.size}")
+        return {n: float(v) for n, v in zip(self.param_names, x)}
+
+    def base_params(self, x: NDArray[np.float64]) -> FurutaParams:
+        """The paper's six: alpha = 1 (integer order), a, b, gl, d, and k = 0 (the coupling is k_acc)."""
+        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
+        return FurutaParams(alpha=1.0, a=min(f["a"], -1e-9), b=max(f["b"], 1e-9), gl=max(f["gl"], 1e-9),
+                            d=max(f["d"], 0.0), k=0.0)
+
+    def describe(self) -> dict[str, Any]:
+        """What a result records about the structure and protocol."""
+        return {"name": self.name, "protocol": self.protocol, "param_names": list(self.param_names),
+                "effects": list(self.effects), "delay_samples": self.delay,
+                "fixed": {n: v for n, v in self._vals.items() if n not in self.param_names},
+                "bounds": {n: list(map(float, b)) for n, b in zip(self.param_names, self.bounds)},
+                "smoothing": vars(self.smoothing) | {}, "start_time": self.start_time}
+
+    def _signals(self, exp: Experiment) -> RealSignals:
+        key = id(exp)
+        hit = self._cache.get(key)
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        s = real_signals(exp, self.smoothing)
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = (exp, s)
+        return s
+
+    def _k0(self, exp: Experiment) -> int:
+        k0 = transient_samples(exp.ts, self.start_time)
+        if k0 >= exp.n - 2:
+            raise InvalidInputError(f"experiment {exp.name!r} ({exp.n} samples) is shorter than start_time "
+                                    f"{self.start_time} s")
+        return k0
+
+    def residuals(self, x: ArrayLike, data: Any) -> NDArray[np.float64]:
+        """Weighted prediction errors over the counted samples of every experiment (for least squares)."""
+        parts = []
+        for e, exp in enumerate(_experiments(data)):
+            parts.append(self._residual_one(np.asarray(x, dtype=np.float64), exp, e, data))
+        return np.concatenate(parts)
+
+
+class ClosedLoop(_Physical):
+    """Closed-loop output error: plant and the logged controller simulated together.
+
+    Parameters
+    ----------
+    bounds : mapping name -> (lo, hi), optional
+        Overrides of :data:`DEFAULT_BOUNDS`.
+    effects : sequence of str, optional
+        Effects of :data:`ALL_EFFECTS` switched on (default all); the others are fixed at 0.
+    fixed : mapping, optional
+        Values for parameters that are not searched.
+    controller : PDController, optional
+        Used for experiments that do not carry their own (``controller_of``); experiments recorded
+        under different controllers are each simulated with their own.
+    delay : int
+        Input delay in samples (with the ``input_delay`` effect).
+    start_time : float
+        Time (s) the simulation starts from the measured state (default 0.5 s).
+    smoothing : Smoothing or mapping
+    w_theta, w_beta : float, optional
+        Cost weights; default those of the data (``PreparedData.w_theta/w_beta``) else 1 and 10.
+
+    Examples
+    --------
+    >>> s = ClosedLoop()
+    >>> s.param_names[:4]
+    ('a', 'b', 'c_arm', 'r_react')
+    """
+
+    protocol = "closed-loop"
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
+                 fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: int = 2,
+                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
+                 w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
+        self.controller = controller
+        self.w_theta = w_theta
+        self.w_beta = w_beta
+        self.horizon = None if horizon is None else _check_int(horizon, "horizon (samples)", 2)
+        if self.horizon is None:
+            self.name = "physical+closed-loop"
+        else:
+            self.name = f"physical+closed-loop(restart every {self.horizon})"
+            self.protocol = f"closed-loop, restarted from the measurement every {self.horizon} samples"
+
+    def with_horizon(self, horizon: int | None) -> "ClosedLoop":
+        """The same structure with another restart horizon (None: one run from the start sample)."""
+        c = ClosedLoop(None, effects=self.effects, controller=self.controller, delay=self.delay,
+                       start_time=self.start_time, smoothing=self.smoothing, w_theta=self.w_theta,
+                       w_beta=self.w_beta, horizon=horizon)
+        c._vals = dict(self._vals)
+        c.param_names = self.param_names
+        c.bounds = self.bounds.copy()
+        c._cache = self._cache
+        return c
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        d["horizon"] = self.horizon
+        d["controller"] = None if self.controller is None else self.controller.as_dict()
+        d["controller_source"] = "each experiment's own (source/bag), else the config's"
+        d["initial_state"] = (f"measured at t = {self.start_time} s: angles as measured, rates from a "
+                              f"zero-phase {self.smoothing.velocity_cutoff:g} Hz smoothed derivative; controller "
+                              f"filter states from re-running it over the measured record")
+        return d
+
+    def _weights(self, data: Any) -> tuple[float, float]:
+        wt = self.w_theta if self.w_theta is not None else float(getattr(data, "w_theta", 1.0))
+        wb = self.w_beta if self.w_beta is not None else float(getattr(data, "w_beta", 10.0))
+        return wt, wb
+
+    def windows(self, exp: Experiment) -> list[tuple[int, int]]:
+        """Simulation windows ``[s, e)``: one from the start sample, or restarts every ``horizon``."""
+        k0 = self._k0(exp)
+        if self.horizon is None:
+            return [(k0, exp.n)]
+        return [(s, min(s + self.horizon, exp.n)) for s in range(k0, exp.n, self.horizon)]
+
+    def controller_for(self, exp: Experiment) -> PDController:
+        """The experiment's own controller, else the structure's; ConfigError if neither."""
+        from .io.csv_import import controller_of
+
+        c = controller_of(exp)
+        if c is None:
+            c = self.controller
+        if c is None:
+            raise ConfigError(f"experiment {exp.name!r} carries no controller and none is configured: "
+                              f"give the closed-loop protocol a controller (config 'controller:')")
+        return c
+
+    def _setup(self, exp: Experiment) -> dict[str, Any]:
+        key = ("cl", id(exp))
+        hit = self._cache.get(key)  # type: ignore[call-overload]
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        for nm in ("target_theta", "target_alpha", "feedforward"):
+            if nm not in exp.extras:
+                raise ConfigError(f"experiment {exp.name!r} lacks the extra signal {nm!r} that the closed-loop "
+                                  f"protocol needs (import the CSV with furuta-import-csv --format qube)")
+        c = self.controller_for(exp)
+        k0 = self._k0(exp)
+        s = self._signals(exp)
+        tt = np.ascontiguousarray(exp.extras["target_theta"], dtype=np.float64)
+        ta = np.ascontiguousarray(exp.extras["target_alpha"], dtype=np.float64)
+        ff = np.ascontiguousarray(exp.extras["feedforward"], dtype=np.float64)
+        run = c.run(exp.theta, exp.beta - math.pi, ts=exp.ts, target_theta=tt, target_alpha=ta, feedforward=ff)
+        g, cc = c.filter_coefficients(exp.ts)
+        # filter states after sample k - 1, for a (re)start at any sample k >= 1
+        filt_all = np.column_stack([np.r_[0.0, run.d_theta[:-1]], np.r_[0.0, (exp.theta - tt)[:-1]],
+                                    np.r_[0.0, run.d_alpha[:-1]], np.r_[0.0, (exp.beta - math.pi - ta)[:-1]]])
+        x0_all = np.column_stack([exp.theta, s.omega_v, exp.beta, s.beta_dot_v])
+        gains = np.array([c.kp_theta, c.kd_theta, c.kp_alpha, c.kd_alpha, g, cc, c.u_max])
+        out = {"k0": k0, "tt": tt, "ta": ta, "ff": ff, "filt": np.ascontiguousarray(filt_all[k0]), "gains": gains,
+               "x0": np.ascontiguousarray(x0_all[k0]), "filt_all": filt_all, "x0_all": x0_all}
+        self._cache[key] = (exp, out)  # type: ignore[index]
+        return out
+
+    def simulate(self, x: ArrayLike, exp: Experiment, x0: ArrayLike | None = None
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], bool]:
+        """Closed-loop ``(theta, beta, plant_input, ok)``; measured values before the start sample.
+
+        ``x0`` replaces the state ``(theta, omega, beta, beta_dot)`` at the start sample.
+        """
+        p = self.full_vector(x)
+        st = self._setup(exp)
+        k0 = st["k0"]
+        x0v = st["x0"] if x0 is None else np.asarray(x0, dtype=np.float64).ravel()
+        n = exp.n
+        th = np.empty(n)
+        be = np.empty(n)
+        ub = np.empty(n)
+        th[:k0] = exp.theta[:k0]
+        be[:k0] = exp.beta[:k0]
+        ok = False
+        if p[0] < 0 and p[5] > 0 and 1.0 - p[_kr.I_R] * p[_kr.I_KACC] > 0.05:
+            G = st["gains"]
+            ok = True
+            for s, e in self.windows(exp):
+                F = st["filt_all"][s]
+                xs = x0v if s == k0 else st["x0_all"][s]
+                ok &= bool(_kr.closed_loop_sim(p, st["ff"][:e], st["tt"][:e], st["ta"][:e], exp.u[:e], float(xs[0]),
+                                               float(xs[1]), float(xs[2]), float(xs[3]), s, self.delay, G[0], G[1],
+                                               G[2], G[3], G[4], G[5], F[0], F[1], F[2], F[3], G[6], float(exp.ts),
+                                               th[:e], be[:e], ub[:e]))
+                if not ok:
+                    th[s:] = be[s:] = ub[s:] = np.nan
+                    break
+        else:
+            th[k0:] = be[k0:] = np.nan
+            ub[:] = np.nan
+        return th, be, ub, ok
+
+    def cost(self, X: NDArray[np.float64], data: Any, x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Weighted squared errors of theta and beta from the start sample on, ``(n, E)``; inf if invalid."""
+        exps = _experiments(data)
+        P = self._expand(X, PHYS_NAMES)
+        wt, wb = self._weights(data)
+        out = np.empty((P.shape[0], len(exps)))
+        if x0 is not None or self.horizon is not None:
+            X0 = None if x0 is None else np.asarray(x0, dtype=np.float64)
+            Xa = np.atleast_2d(np.asarray(X, dtype=np.float64))
+            for i in range(P.shape[0]):
+                for e, exp in enumerate(exps):
+                    th, be, _, ok = self.simulate(Xa[i], exp, None if X0 is None else X0[i, e])
+                    k = _data_start(data, e, self._k0(exp))
+                    out[i, e] = (wt * np.sum((th[k:] - exp.theta[k:]) ** 2) + wb * np.sum((be[k:] - exp.beta[k:]) ** 2)
+                                 if ok else np.inf)
+            return out
+        for e, exp in enumerate(exps):
+            st = self._setup(exp)
+            n = exp.n
+            k = _data_start(data, e, st["k0"])
+            G, F = st["gains"], st["filt"]
+            one = np.empty((P.shape[0], 1))
+            _kr.closed_loop_cost(P, st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
+                                 exp.theta[None], exp.beta[None], np.array([n], dtype=np.int64), st["x0"][None],
+                                 F[None], np.array([k], dtype=np.int64), self.delay, G[None], float(exp.ts), wt, wb,
+                                 one)
+            if k != st["k0"]:  # counted samples start later than the simulation: recompute exactly
+                for i in range(P.shape[0]):
+                    if np.isfinite(one[i, 0]):
+                        th, be, _, ok = self.simulate(np.asarray(X)[i], exp)
+                        one[i, 0] = wt * np.sum((th[k:] - exp.theta[k:]) ** 2) + wb * np.sum((be[k:] - exp.beta[k:]) ** 2)
+            out[:, e] = one[:, 0]
+        return out
+
+    def _residual_one(self, x: NDArray[np.float64], exp: Experiment, e: int, data: Any) -> NDArray[np.float64]:
+        th, be, _, ok = self.simulate(x, exp)
+        k = _data_start(data, e, self._k0(exp))
+        wt, wb = self._weights(data)
+        if not ok:
+            return np.full(2 * (exp.n - k), _BAD_RESIDUAL)
+        return np.concatenate([math.sqrt(wt) * (th[k:] - exp.theta[k:]), math.sqrt(wb) * (be[k:] - exp.beta[k:])])
+
+    def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
+                memory: int | None = None) -> Trajectory:
+        """Closed-loop prediction as a Trajectory (``u`` = the simulated plant input; rates by central
+        differences of the predicted angles). ``memory`` is ignored (integer-order servo)."""
+        th, be, ub, ok = self.simulate(x, exp, x0)
+        k0 = self._k0(exp)
+        ub[:k0] = exp.u[:k0]
+        return Trajectory(exp.t, ub, th, np.gradient(th, exp.ts), be, np.gradient(be, exp.ts), float(exp.ts),
+                          None, not ok)
+
+
+class _Shooting(_Physical):
+    subsystem = ""
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
+                 fixed: Mapping[str, float] | None, delay: int, smoothing: Smoothing | Mapping[str, Any] | None,
+                 start_time: float, horizon: int) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
+        self.horizon = _check_int(horizon, "horizon (samples)", 2)
+        self.name = f"physical+multiple-shooting({self.subsystem}, H={self.horizon})"
+        self.protocol = f"multiple-shooting ({self.subsystem}, H = {self.horizon} samples)"
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        d["subsystem"] = self.subsystem
+        d["horizon"] = self.horizon
+        return d
+
+    def windows(self, exp: Experiment) -> list[tuple[int, int]]:
+        """The shooting windows ``[s, e)`` of an experiment."""
+        k0 = self._k0(exp)
+        return [(s, min(s + self.horizon, exp.n)) for s in range(k0, exp.n, self.horizon)]
+
+    def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
+        raise NotImplementedError
+
+    def _measured(self, exp: Experiment) -> NDArray[np.float64]:
+        raise NotImplementedError
+
+    def _residual_one(self, x: NDArray[np.float64], exp: Experiment, e: int, data: Any) -> NDArray[np.float64]:
+        pred, ok = self.predict_signal(x, exp)
+        k = _data_start(data, e, self._k0(exp))
+        if not ok:
+            return np.full(exp.n - k, _BAD_RESIDUAL)
+        return pred[k:] - self._measured(exp)[k:]
+
+    def cost(self, X: NDArray[np.float64], data: Any, x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Sum of squared multiple-shooting errors per (set, experiment); ``x0`` is not used (every
+        window starts from the measurement)."""
+        exps = _experiments(data)
+        names = PEND_NAMES if self.subsystem == "pendulum" else SERVO_NAMES
+        Q = self._expand(X, names)
+        out = np.empty((Q.shape[0], len(exps)))
+        for e, exp in enumerate(exps):
+            k = _data_start(data, e, self._k0(exp))
+            one = np.empty((Q.shape[0], 1))
+            self._kernel_cost(Q, exp, one)
+            if k != self._k0(exp):
+                for i in range(Q.shape[0]):
+                    if np.isfinite(one[i, 0]):
+                        pred, _ = self.predict_signal(np.asarray(X)[i], exp)
+                        one[i, 0] = np.sum((pred[k:] - self._measured(exp)[k:]) ** 2)
+            out[:, e] = one[:, 0]
+        return out
+
+    def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
+        raise NotImplementedError
+
+
+class ShootingPendulum(_Shooting):
+    """Multiple shooting of the pendulum: re-initialised every ``horizon`` samples, driven by the
+    measured arm motion (see the module docstring). Parameters :data:`PEND_NAMES` (those switched on).
+
+    Examples
+    --------
+    >>> ShootingPendulum(horizon=50).param_names
+    ('gl', 'd', 'c_pend', 'k_acc', 'k_cf', 'grav_off')
+    """
+
+    subsystem = "pendulum"
+    _full = PEND_NAMES
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
+                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
+                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
+                 delay: int = 2) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon)
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        d["initial_state"] = (f"every window from the measurement: beta as measured, beta_dot from a zero-phase "
+                              f"{self.smoothing.accel_cutoff:g} Hz smoothed derivative; driven by measured arm "
+                              f"velocity and acceleration ({self.smoothing.accel_cutoff:g} Hz)")
+        return d
+
+    def _measured(self, exp: Experiment) -> NDArray[np.float64]:
+        return exp.beta
+
+    def _q(self, x: ArrayLike) -> NDArray[np.float64]:
+        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
+        return np.array([f[n] for n in PEND_NAMES])
+
+    def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
+        """Predicted beta (measured before the start sample) and whether the run stayed finite."""
+        q = self._q(x)
+        s = self._signals(exp)
+        out = np.empty(exp.n)
+        ok = q[0] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, exp.beta, s.beta_dot, self._k0(exp),
+                                                self.horizon, float(exp.ts), out))
+        k0 = self._k0(exp)
+        out[:k0] = exp.beta[:k0]
+        return out, ok
+
+    def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
+        s = self._signals(exp)
+        _kr.ms_pendulum_cost(Q, s.theta_dd[None], s.omega[None], exp.beta[None], s.beta_dot[None],
+                             np.array([exp.n], dtype=np.int64), self._k0(exp), self.horizon, float(exp.ts), out)
+
+    def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
+                memory: int | None = None) -> Trajectory:
+        """Trajectory with the measured theta/omega and the multiple-shooting beta."""
+        be, ok = self.predict_signal(x, exp)
+        s = self._signals(exp)
+        return Trajectory(exp.t, exp.u.copy(), exp.theta.copy(), s.omega.copy(), be, np.gradient(be, exp.ts),
+                          float(exp.ts), None, not ok)
+
+    def baseline(self, exp: Experiment) -> NDArray[np.float64]:
+        """The constant-velocity baseline on the same windows."""
+        return constant_velocity_baseline(exp.beta, self._signals(exp).beta_dot, self.windows(exp), exp.ts)
+
+
+class ShootingServo(_Shooting):
+    """Multiple shooting of the arm: re-initialised every ``horizon`` samples, driven by the logged
+    applied voltage (delayed by ``delay`` samples) and the measured pendulum's reaction.
+
+    Examples
+    --------
+    >>> ShootingServo(horizon=100).param_names
+    ('a', 'b', 'c_arm', 'r_react', 'u_off')
+    """
+
+    subsystem = "servo"
+    _full = SERVO_NAMES
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
+                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None, delay: int = 2,
+                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon)
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        d["initial_state"] = (f"every window from the measurement: theta as measured, omega from a zero-phase "
+                              f"{self.smoothing.velocity_cutoff:g} Hz smoothed derivative; driven by the logged "
+                              f"applied voltage")
+        return d
+
+    def _measured(self, exp: Experiment) -> NDArray[np.float64]:
+        return exp.theta
+
+    def _q(self, x: ArrayLike) -> NDArray[np.float64]:
+        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
+        return np.array([f[n] for n in SERVO_NAMES])
+
+    def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
+        """Predicted theta (measured before the start sample) and whether the run stayed finite."""
+        q = self._q(x)
+        s = self._signals(exp)
+        out = np.empty(exp.n)
+        ok = q[0] < 0 and q[1] > 0 and bool(_kr.ms_servo(q, exp.u, self.delay, exp.beta, s.beta_dot, s.beta_dd,
+                                                          exp.theta, s.omega_v, self._k0(exp), self.horizon,
+                                                          float(exp.ts), out))
+        k0 = self._k0(exp)
+        out[:k0] = exp.theta[:k0]
+        return out, ok
+
+    def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
+        s = self._signals(exp)
+        _kr.ms_servo_cost(Q, exp.u[None], self.delay, exp.beta[None], s.beta_dot[None], s.beta_dd[None],
+                          exp.theta[None], s.omega_v[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
+                          self.horizon, float(exp.ts), out)
+
+    def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
+                memory: int | None = None) -> Trajectory:
+        """Trajectory with the multiple-shooting theta and the measured beta."""
+        th, ok = self.predict_signal(x, exp)
+        s = self._signals(exp)
+        return Trajectory(exp.t, exp.u.copy(), th, np.gradient(th, exp.ts), exp.beta.copy(), s.beta_dot.copy(),
+                          float(exp.ts), None, not ok)
+
+    def baseline(self, exp: Experiment) -> NDArray[np.float64]:
+        """The constant-velocity baseline on the same windows."""
+        return constant_velocity_baseline(exp.theta, self._signals(exp).omega_v, self.windows(exp), exp.ts)
+
+
+def constant_velocity_baseline(y: ArrayLike, ydot: ArrayLike, windows: Sequence[tuple[int, int]],
+                               ts: float) -> NDArray[np.float64]:
+    """Naive multiple-shooting baseline: in each window ``[s, e)``, ``y[s] + (k - s) ts ydot[s]``.
+
+    Samples outside every window keep the measurement.
+
+    Examples
+    --------
+    >>> constant_velocity_baseline([0., 1., 5., 9.], [10., 0., 0., 0.], [(0, 2), (2, 4)], 0.1).tolist()
+    [0.0, 1.0, 5.0, 5.0]
+    """
+    y = np.asarray(y, dtype=np.float64)
+    yd = np.asarray(ydot, dtype=np.float64)
+    out = y.copy()
+    for s, e in windows:
+        out[s:e] = y[s] + ts * np.arange(e - s) * yd[s]
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# fitting and scoring
+@dataclass(frozen=True)
+class ProtocolFit:
+    """Least-squares fit of a protocol structure.
+
+    Attributes
+    ----------
+    x : ndarray
+        Free parameters in ``param_names`` order.
+    params : dict
+        The same, named.
+    fun : float
+        Final cost ``sum(residuals^2)``.
+    nfev : int
+        Residual evaluations.
+    success : bool
+    message : str
+    warnings : tuple of str
+        One per estimate that ended on (within 0.1 % of the range) a bound.
+    structure : dict
+        ``structure.describe()``.
+    """
+
+    x: NDArray[np.float64]
+    params: dict[str, float]
+    fun: float
+    nfev: int
+    success: bool
+    message: str
+    warnings: tuple[str, ...] = ()
+    structure: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"params": self.params, "fun": self.fun, "nfev": self.nfev, "success": self.success,
+                "message": self.message, "warnings": list(self.warnings), "structure": self.structure}
+
+
+def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: float = 1e-3) -> tuple[str, ...]:
+    """Messages for estimates within ``rel`` of the range from a bound (a bound that may be wrong)."""
+    x = np.asarray(x, dtype=np.float64)
+    b = np.asarray(bounds, dtype=np.float64)
+    out = []
+    for n, v, (lo, hi) in zip(names, x, b):
+        tol = rel * (hi - lo)
+        if v <= lo + tol:
+            out.append(f"{n} = {v:.6g} ended on its lower bound {lo:g}: widen the bound or switch the effect off")
+        elif v >= hi - tol:
+            out.append(f"{n} = {v:.6g} ended on its upper bound {hi:g}: widen the bound or switch the effect off")
+    return tuple(out)
+
+
+def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max_nfev: int = 200,
+        ftol: float = 1e-10) -> ProtocolFit:
+    """Fit a protocol structure by bounded least squares (scipy ``least_squares``, trust region).
+
+    Parameters
+    ----------
+    structure : ClosedLoop, ShootingPendulum or ShootingServo
+    data : sequence of Experiment or PreparedData
+        Training experiments.
+    x_init : array_like, optional
+        Start (default ``structure.x_init()``: physics-based nominal values).
+    max_nfev : int
+        Residual evaluation budget.
+
+    Returns
+    -------
+    ProtocolFit
+        With a warning per estimate that ended on a bound (also issued as a ``UserWarning``).
+    """
+    x0 = structure.x_init() if x_init is None else np.asarray(x_init, dtype=np.float64).ravel()
+    lo, hi = structure.bounds[:, 0], structure.bounds[:, 1]
+    # least_squares needs a strictly interior start
+    span = hi - lo
+    x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
+    sol = least_squares(structure.residuals, x0, args=(data,), bounds=(lo, hi), x_scale="jac",
+                        max_nfev=max_nfev, ftol=ftol, xtol=1e-10)
+    warns = bound_warnings(structure.param_names, sol.x, structure.bounds)
+    for w in warns:
+        warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
+    return ProtocolFit(sol.x, structure.to_dict(sol.x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
+                       str(sol.message), warns, structure.describe())
+
+
+@dataclass(frozen=True)
+class ExperimentScore:
+    """Held-out (or training) scores of one experiment under one protocol.
+
+    ``theta_fit``/``beta_fit`` in %, ``theta_rmse``/``beta_rmse`` in rad, NaN where the protocol does
+    not predict that signal; ``*_baseline`` the constant-velocity baseline (multiple shooting only).
+    """
+
+    name: str
+    protocol: str
+    theta_fit: float
+    theta_rmse: float
+    beta_fit: float
+    beta_rmse: float
+    theta_fit_baseline: float = math.nan
+    beta_fit_baseline: float = math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+def evaluate(structure: _Physical, x: ArrayLike, experiments: Sequence[Experiment], *,
+             transient: float | None = None) -> list[ExperimentScore]:
+    """Fit % and RMSE per experiment (samples from ``transient``, default the structure's start time)."""
+    tr = structure.start_time if transient is None else transient
+    out = []
+    nan = math.nan
+    for exp in _experiments(experiments):
+        ts = exp.ts
+        if isinstance(structure, ClosedLoop):
+            th, be, _, ok = structure.simulate(x, exp)
+            out.append(ExperimentScore(exp.name, structure.protocol,
+                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf,
+                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf))
+        elif isinstance(structure, ShootingPendulum):
+            be, ok = structure.predict_signal(x, exp)
+            base = structure.baseline(exp)
+            out.append(ExperimentScore(exp.name, structure.protocol, nan, nan,
+                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf,
+                                       beta_fit_baseline=fit_percent(exp.beta, base, ts=ts, transient=tr)))
+        elif isinstance(structure, ShootingServo):
+            th, ok = structure.predict_signal(x, exp)
+            base = structure.baseline(exp)
+            out.append(ExperimentScore(exp.name, structure.protocol,
+                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf, nan, nan,
+                                       theta_fit_baseline=fit_percent(exp.theta, base, ts=ts, transient=tr)))
+        else:
+            raise InvalidInputError(f"evaluate: unsupported structure {type(structure).__name__}")
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the real-data pipeline (config file -> fits -> held-out table)
+PROTOCOL_NAMES: tuple[str, ...] = ("free-run", "multiple-shooting", "closed-loop")
+_REAL_KEYS = {"protocol", "structure", "effects", "delay", "controller", "start_time", "smoothing",
+              "multiple_shooting", "closed_loop", "bounds", "split", "data", "fixed"}
+
+
+@dataclass(frozen=True)
+class RealDataConfig:
+    """Configuration of real-data identification (``src/furuta_identifier/config/qube-servo2.yaml``).
+
+    Attributes
+    ----------
+    protocol : {"closed-loop", "multiple-shooting", "free-run"}
+        The protocol whose parameters are the result. ``closed-loop`` runs the multiple-shooting
+        fits first (they initialise it); ``multiple-shooting`` stops there; ``free-run`` is the
+        paper's structure and protocol (reported for comparison, it fails on closed-loop data).
+    structure : {"physical", "paper"}
+    effects : tuple of str
+        Effects of :data:`ALL_EFFECTS` switched on.
+    delay : int
+        Input delay, samples.
+    controller : PDController or None
+        For experiments that carry none (each imported bag carries its own).
+    start_time : float
+        Start of every prediction and of the scores, s.
+    smoothing : Smoothing
+    pendulum_horizon, servo_horizon : int
+        Multiple-shooting horizons, samples.
+    curriculum : tuple of (int or None)
+        Closed-loop restart horizons fitted in turn (None: one run from ``start_time``, the reported
+        closed-loop protocol).
+    max_nfev : int
+        Least-squares budget per stage.
+    w_theta, w_beta : float
+        Closed-loop cost weights.
+    bounds : dict
+        Overrides of :data:`DEFAULT_BOUNDS`.
+    fixed : dict
+        Values of parameters not searched.
+    train, test : tuple of str
+        Default split (file stems), used when the caller gives none.
+    data : str or None
+        Default data directory (relative paths are relative to the repository root).
+    """
+
+    protocol: str = "closed-loop"
+    structure: str = "physical"
+    effects: tuple[str, ...] = ALL_EFFECTS
+    delay: int = 2
+    controller: PDController | None = None
+    start_time: float = DEFAULT_TRANSIENT
+    smoothing: Smoothing = Smoothing()
+    pendulum_horizon: int = 50
+    servo_horizon: int = 100
+    curriculum: tuple[int | None, ...] = (250, 1000, 3000, None)
+    max_nfev: int = 40
+    w_theta: float = 1.0
+    w_beta: float = 10.0
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    fixed: Mapping[str, float] = field(default_factory=dict)
+    train: tuple[str, ...] = ()
+    test: tuple[str, ...] = ()
+    data: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOL_NAMES:
+            raise ConfigError(f"config key 'protocol' must be one of {list(PROTOCOL_NAMES)}, got {self.protocol!r}")
+        if self.structure not in ("physical", "paper"):
+            raise ConfigError(f"config key 'structure' must be 'physical' or 'paper', got {self.structure!r}")
+        bad = [e for e in self.effects if e not in ALL_EFFECTS]
+        if bad:
+            raise ConfigError(f"config key 'effects': unknown {bad}; known {list(ALL_EFFECTS)}")
+        for k, lo in (("delay", 0), ("pendulum_horizon", 2), ("servo_horizon", 2), ("max_nfev", 1)):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"config key {k!r} must be an integer >= {lo}, got {v!r}")
+        for h in self.curriculum:
+            if h is not None and (isinstance(h, bool) or not isinstance(h, int) or h < 2):
+                raise ConfigError(f"config key 'closed_loop.curriculum' entries must be integers >= 2 or null, got {h!r}")
+        if not self.curriculum or self.curriculum[-1] is not None:
+            raise ConfigError("config key 'closed_loop.curriculum' must end with null (the full closed-loop run)")
+
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any], *, source: str = "config") -> "RealDataConfig":
+        """Build from the YAML mapping (unknown keys raise, naming the key)."""
+        if not isinstance(m, Mapping):
+            raise ConfigError(f"{source}: must be a mapping, got {type(m).__name__}")
+        unknown = sorted(set(m) - _REAL_KEYS)
+        if unknown:
+            raise ConfigError(f"{source}: unknown key {unknown[0]!r} (known: {sorted(_REAL_KEYS)})")
+        kw: dict[str, Any] = {}
+        for k in ("protocol", "structure", "delay", "start_time", "data"):
+            if k in m:
+                kw[k] = m[k]
+        if "effects" in m:
+            kw["effects"] = tuple(m["effects"] or ())
+        if m.get("controller") is not None:
+            c = m["controller"]
+            if not isinstance(c, Mapping):
+                raise ConfigError(f"{source}: 'controller' must be a mapping of gains (kp_theta, kd_theta, "
+                                  f"kp_alpha, kd_alpha, tau)")
+            kw["controller"] = PDController.from_mapping(c, source=f"{source}: controller")
+        try:
+            kw["smoothing"] = Smoothing.from_mapping(m.get("smoothing"))
+        except (InvalidInputError, TypeError) as e:
+            raise ConfigError(f"{source}: smoothing: {e}") from None
+        ms = dict(m.get("multiple_shooting") or {})
+        for k in ms:
+            if k not in ("pendulum_horizon", "servo_horizon"):
+                raise ConfigError(f"{source}: unknown key 'multiple_shooting.{k}' (pendulum_horizon, servo_horizon)")
+        kw.update(ms)
+        cl = dict(m.get("closed_loop") or {})
+        for k in cl:
+            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta"):
+                raise ConfigError(f"{source}: unknown key 'closed_loop.{k}' (curriculum, max_nfev, w_theta, w_beta)")
+        if "curriculum" in cl:
+            cl["curriculum"] = tuple(cl["curriculum"])
+        kw.update(cl)
+        b = m.get("bounds") or {}
+        try:
+            kw["bounds"] = {str(k): (float(v[0]), float(v[1])) for k, v in b.items()}
+        except (TypeError, ValueError, IndexError, AttributeError):
+            raise ConfigError(f"{source}: 'bounds' must map parameter names to [lower, upper]") from None
+        kw["fixed"] = {str(k): float(v) for k, v in (m.get("fixed") or {}).items()}
+        sp = m.get("split") or {}
+        kw["train"] = tuple(str(s) for s in sp.get("train", ()))
+        kw["test"] = tuple(str(s) for s in sp.get("test", ()))
+        try:
+            return cls(**kw)
+        except TypeError as e:
+            raise ConfigError(f"{source}: {e}") from None
+
+    def structures(self) -> tuple[ShootingServo, ShootingPendulum, ClosedLoop]:
+        """The three physical structures this configuration describes."""
+        common = dict(effects=self.effects, fixed=self.fixed, start_time=self.start_time, smoothing=self.smoothing)
+        try:
+            sv = ShootingServo(self.bounds, horizon=self.servo_horizon, delay=self.delay, **common)  # type: ignore[arg-type]
+            pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay, **common)  # type: ignore[arg-type]
+            cl = ClosedLoop(self.bounds, controller=self.controller, delay=self.delay, w_theta=self.w_theta,
+                            w_beta=self.w_beta, **common)  # type: ignore[arg-type]
+        except InvalidInputError as e:
+            raise ConfigError(str(e)) from None
+        return sv, pe, cl
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
+                                          "servo_horizon", "max_nfev", "w_theta", "w_beta", "data")}
+        d["effects"] = list(self.effects)
+        d["controller"] = None if self.controller is None else self.controller.as_dict()
+        d["smoothing"] = dict(vars(self.smoothing))
+        d["curriculum"] = list(self.curriculum)
+        d["bounds"] = {k: list(v) for k, v in self.bounds.items()}
+        d["fixed"] = dict(self.fixed)
+        d["train"], d["test"] = list(self.train), list(self.test)
+        return d
+
+
+def load_real_config(path: str | Any) -> RealDataConfig:
+    """Read a real-data configuration YAML (a top-level ``real_data:`` section, or the whole file)."""
+    import yaml
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        raw = yaml.safe_load(p.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {p}: {e}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+    if isinstance(raw, Mapping) and "real_data" in raw:
+        raw = raw["real_data"]
+    return RealDataConfig.from_mapping(raw or {}, source=f"config file {p}")
+
+
+@dataclass(frozen=True)
+class RealDataResult:
+    """Fits of every protocol on the training runs and their scores on every run.
+
+    Attributes
+    ----------
+    fits : dict
+        ``{"servo": ProtocolFit, "pendulum": ProtocolFit, "closed_loop": ProtocolFit,
+        "closed_loop_stages": [ProtocolFit, ...]}`` (those that ran).
+    scores : dict
+        ``{protocol key: {"train": [ExperimentScore], "test": [ExperimentScore]}}``.
+    config : dict
+    train, test : tuple of str
+    elapsed : float
+        Wall time, s.
+    """
+
+    fits: dict[str, Any]
+    scores: dict[str, dict[str, list[ExperimentScore]]]
+    config: dict[str, Any]
+    train: tuple[str, ...]
+    test: tuple[str, ...]
+    elapsed: float
+
+    def summary(self, role: str = "test") -> dict[str, dict[str, float]]:
+        """Mean figures per protocol over the ``role`` runs."""
+        out: dict[str, dict[str, float]] = {}
+        for key, sc in self.scores.items():
+            rows = sc.get(role, [])
+            if not rows:
+                continue
+            m: dict[str, float] = {}
+            for f in ("theta_fit", "theta_rmse", "beta_fit", "beta_rmse", "theta_fit_baseline", "beta_fit_baseline"):
+                v = np.array([getattr(r, f) for r in rows], dtype=float)
+                if not np.all(np.isnan(v)):
+                    m[f] = float(np.mean(v))
+            out[key] = m
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        fits: dict[str, Any] = {}
+        for k, v in self.fits.items():
+            fits[k] = [f.as_dict() for f in v] if isinstance(v, list) else v.as_dict()
+        return {"config": self.config, "train": list(self.train), "test": list(self.test),
+                "elapsed_s": self.elapsed, "fits": fits,
+                "scores": {k: {r: [s.as_dict() for s in v] for r, v in sc.items()} for k, sc in self.scores.items()},
+                "summary_test": self.summary("test"), "summary_train": self.summary("train")}
+
+
+def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], config: RealDataConfig | None = None,
+                  *, progress: Any = None) -> RealDataResult:
+    """Identify the physical structure on closed-loop real runs and score every protocol.
+
+    Steps (all on ``train`` only): (1) multiple shooting of the servo (horizon ``servo_horizon``)
+    and (2) of the pendulum (``pendulum_horizon``), each by bounded least squares from the
+    physics-based :data:`NOMINAL` values; (3) unless ``protocol`` is ``multiple-shooting``, the
+    closed-loop output error from (1)+(2) through the restart ``curriculum``, ending with one
+    closed-loop run per experiment from ``start_time``. Then every fitted protocol is scored on
+    ``train`` and ``test`` (multiple shooting beside its constant-velocity baseline).
+
+    ``progress(stage: str, info: str)`` is called between stages (the CLI prints it).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    cfg = config or RealDataConfig()
+    if cfg.structure != "physical":
+        raise ConfigError("identify_real fits the physical structure; the paper's structure and free run go "
+                          "through furuta_model.identification.identify")
+    tr = _experiments(train)
+    te = tuple(test)
+    say = progress or (lambda stage, info: None)
+    sv, pe, cl = cfg.structures()
+    fits: dict[str, Any] = {}
+    scores: dict[str, dict[str, list[ExperimentScore]]] = {}
+
+    def score(key: str, s: _Physical, x: NDArray[np.float64]) -> None:
+        scores[key] = {"train": evaluate(s, x, tr), "test": evaluate(s, x, te) if te else []}
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # bound warnings are kept in the fits
+        say("servo", f"multiple shooting of the arm, H = {sv.horizon}")
+        fits["servo"] = fit(sv, tr)
+        score("servo", sv, fits["servo"].x)
+        say("pendulum", f"multiple shooting of the pendulum, H = {pe.horizon}")
+        fits["pendulum"] = fit(pe, tr)
+        score("pendulum", pe, fits["pendulum"].x)
+        if cfg.protocol == "closed-loop":
+            x = cl.x_init({**fits["servo"].params, **fits["pendulum"].params})
+            stages = []
+            for h in cfg.curriculum:
+                s = cl.with_horizon(h)
+                say("closed-loop", f"closed-loop output error, {'one run' if h is None else f'restarts every {h}'}")
+                f = fit(s, tr, x, max_nfev=cfg.max_nfev)
+                stages.append(f)
+                x = f.x
+            fits["closed_loop_stages"] = stages
+            fits["closed_loop"] = stages[-1]
+            score("closed_loop", cl, x)
+    all_warn = [w for k in ("servo", "pendulum", "closed_loop") if k in fits for w in fits[k].warnings]
+    for w in all_warn:
+        warnings.warn(w, UserWarning, stacklevel=2)
+    return RealDataResult(fits, scores, cfg.as_dict(), tuple(e.name for e in tr), tuple(e.name for e in te),
+                          time.perf_counter() - t0)
