@@ -201,6 +201,30 @@ def test_every_proposal_is_inside_the_bounds(d, lo, log_width, method, repair, s
         f = crng.standard_normal(5) * 10.0 ** crng.integers(-3, 6)
         f[crng.random(5) < 0.2] = np.nan
         opt.tell(f)
+    h = opt.result().history_fun
+    assert np.all(h[1:] <= h[:-1])  # best-so-far never gets worse, whatever the costs
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=30), st.floats(0.0, 0.5))
+def test_iterations_to_converge_is_the_first_index_within_tolerance(values, rtol):
+    h = np.minimum.accumulate(np.asarray(values))
+    i = iterations_to_converge(h, rtol=rtol)
+    tol = rtol * abs(h[-1])
+    assert h[i] - h[-1] <= tol
+    assert np.all(h[:i] - h[-1] > tol)
+
+
+def test_repair_rules_follow_their_definitions():
+    Z = np.array([[-0.5, 0.25, 1.75], [2.5, 1.0, -3.2]])
+    inside = (Z >= 0) & (Z <= 1)
+    clip = GWO([(0.0, 1.0)] * 3, population=3, repair="clip")._repair(Z)
+    np.testing.assert_array_equal(clip, np.clip(Z, 0, 1))
+    refl = GWO([(0.0, 1.0)] * 3, population=3, repair="reflect")._repair(Z)
+    np.testing.assert_allclose(refl, [[0.5, 0.25, 0.25], [0.5, 1.0, 0.8]], atol=1e-12)
+    rnd = GWO([(0.0, 1.0)] * 3, population=3, repair="random", rng=0)._repair(Z)
+    np.testing.assert_array_equal(rnd[inside], Z[inside])  # only violating coordinates move
+    assert np.all((rnd >= 0) & (rnd <= 1)) and not np.any(rnd[~inside] == np.clip(Z, 0, 1)[~inside])
 
 
 @pytest.mark.parametrize("method", METHODS)
