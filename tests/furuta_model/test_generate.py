@@ -160,3 +160,16 @@ def test_cli(tmp_path, capsys):
     pj.write_text(json.dumps({"params": PAPER_PARAMS.as_dict()}))
     assert main(["--out", str(tmp_path / "d"), "--duration", "1", "--params-json", str(pj),
                  "--storage", "sqlite3", "--encoder-counts", "0"]) == 0
+
+
+def test_default_experiments_are_not_hypersensitive(paper_exps):
+    from furuta_model.generate import ExperimentPlan, sensitivity
+
+    for e in paper_exps:
+        sv = sensitivity(e, rel=1e-3)
+        assert sv["rmse_beta"] < 0.03, (e.name, sv)
+        assert sv["fit_truth"] > 98.0
+    # what the bursts avoid: pumping at 140 deg for 15 s makes a 0.01 % error ruin the fit
+    long_pump = ExperimentPlan("x", "train", "energy", 2.5, target_angle=math.radians(140), bursts=((0.1, 15.0),))
+    e, _ = generate_experiment(long_pump)
+    assert sensitivity(e, rel=1e-4)["fit_beta"] < 80.0

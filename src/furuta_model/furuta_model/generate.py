@@ -6,7 +6,9 @@ with :func:`simulate`, so every experiment is exactly ``simulate(params, exp.u, 
 measurement effects). The mix (see :data:`PAPER_PLAN`):
 
 * large swings: closed-loop energy pumping (:class:`~furuta_model.excitation.EnergyPump`) toward
-  100-140 deg, some followed by a free decay at 0 V; the recorded ``u`` is what the loop applied;
+  100-140 deg in short bursts (2.5-3 s) separated by free decays at 0 V; the recorded ``u`` is what the
+  loop applied. Longer pumping at large amplitude makes the record hypersensitive to the parameters
+  (a replayed swing's phase drifts), which no free-run output-error fit survives;
 * small oscillations: multisine, PRBS and chirp at gentle amplitudes.
 
 Bounded by construction, for any physical parameter set: an open-loop excitation is rescaled (it is
@@ -47,7 +49,7 @@ from .hybrid import Stepper, Trajectory, simulate
 from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
 __all__ = ["ExperimentPlan", "PAPER_PLAN", "generate_experiment", "generate_paper_experiments",
-           "write_paper_bags", "quantize", "main"]
+           "write_paper_bags", "quantize", "sensitivity", "main"]
 
 #: Seconds of 0 V before any excitation, so every run starts exactly at rest.
 LEAD_IN = 0.1
@@ -66,8 +68,12 @@ class ExperimentPlan:
         Nominal voltage (V): the pump's saturation, or the open-loop amplitude before rescaling.
     target_angle : float
         Energy-pumping target swing, rad (ignored by open-loop kinds).
-    pump_until : float
-        Fraction of the record during which the pump runs (then 0 V: free decay).
+    bursts : tuple of (start, stop) pairs
+        Energy pumping runs during these windows, s from the start (clipped to the record); 0 V and a
+        free decay in between. Short bursts keep the record informative but not hypersensitive:
+        measured with the paper's parameters, pumping toward 140 deg for 8 s or more makes a 0.01 %
+        parameter change cost 4-65 fit points of beta, 2.5-3 s bursts about 0.2 (see
+        ``docs/generated-data.md``).
     options : mapping
         The excitation's own options (band, hold time, ...).
     """
@@ -77,20 +83,22 @@ class ExperimentPlan:
     kind: str
     amplitude: float
     target_angle: float = 2.0
-    pump_until: float = 1.0
+    bursts: tuple[tuple[float, float], ...] = ((0.1, 3.0),)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
 _D = math.radians
 #: The default 8 experiments: exp1..exp5 train, exp6..exp8 test.
 PAPER_PLAN: tuple[ExperimentPlan, ...] = (
-    ExperimentPlan("exp1", "train", "energy", 2.0, target_angle=_D(100), pump_until=0.6),
+    ExperimentPlan("exp1", "train", "energy", 2.0, target_angle=_D(100),
+                   bursts=((0.1, 2.5), (8.0, 10.5), (16.0, 18.5), (24.0, 26.5))),
     ExperimentPlan("exp2", "train", "multisine", 0.4, options={"f_min": 0.1, "f_max": 2.0}),
     ExperimentPlan("exp3", "train", "prbs", 0.3, options={"hold": 0.15}),
-    ExperimentPlan("exp4", "train", "energy", 2.5, target_angle=_D(140)),
+    ExperimentPlan("exp4", "train", "energy", 2.5, target_angle=_D(140),
+                   bursts=((0.1, 3.0), (10.0, 13.0), (20.0, 23.0))),
     ExperimentPlan("exp5", "train", "chirp", 0.4, options={"f0": 0.1, "f1": 3.0}),
-    ExperimentPlan("exp6", "test", "energy", 2.0, target_angle=_D(120), pump_until=0.5),
-    ExperimentPlan("exp7", "test", "multisine", 0.3, options={"f_min": 0.1, "f_max": 3.0}),
+    ExperimentPlan("exp6", "test", "energy", 2.0, target_angle=_D(120), bursts=((0.1, 2.5), (12.0, 14.5))),
+    ExperimentPlan("exp7", "test", "multisine", 0.45, options={"f_min": 0.1, "f_max": 3.0}),
     ExperimentPlan("exp8", "test", "prbs", 0.25, options={"hold": 0.3}),
 )
 
@@ -161,7 +169,11 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
     limit = math.pi * 0.97 if max_angle is None else min(float(max_angle), math.pi * 0.97)
     target = min(float(plan.target_angle), 0.95 * limit) if max_angle is not None else float(plan.target_angle)
     amp = float(plan.amplitude)
-    n_on = int(round(plan.pump_until * n))
+    t = np.arange(n) * ts
+    on = np.zeros(n, dtype=bool)
+    for a, b in plan.bursts:
+        on |= (t >= a - 0.5 * ts) & (t < b - 0.5 * ts)
+    on[:n_lead] = False
     best: tuple[NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
     for _ in range(12):
         pump = ex.EnergyPump(amp, target_angle=target, gl=p.gl)
@@ -169,7 +181,7 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
         u = np.zeros(n)
         x: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
         for i in range(n):
-            if n_lead <= i < n_on:
+            if on[i]:
                 u[i] = pump(x)
             x = st.step(u[i])
             if not math.isfinite(x[2]):
@@ -179,7 +191,7 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
         if max_angle is not None and pk > limit:
             target *= 0.9 * limit / pk
             continue
-        best = (u, tr, {"amplitude": amp, "target_angle": target, "pump_until_s": n_on * ts})
+        best = (u, tr, {"amplitude": amp, "target_angle": target, "bursts": [list(w) for w in plan.bursts]})
         # Too weak a coupling for this voltage to reach the target: pump harder (bounded by the limit).
         if pk < 0.6 * target and amp < voltage_limit:
             amp = min(voltage_limit, 2.0 * amp)
@@ -326,6 +338,38 @@ def generate_paper_experiments(
     return out
 
 
+def sensitivity(exp: Experiment, params: ParamsLike = PAPER_PARAMS, *, rel: float = 1e-3,
+                memory: int | None = 50) -> dict[str, float]:
+    """How hard an experiment is to fit by free-run output error: the worst beta error when any one
+    parameter is off by ``+-rel`` (relative), replaying the recorded input.
+
+    Returns
+    -------
+    dict
+        ``rmse_beta`` (rad): the largest RMSE of beta (against the measured beta) over the 12
+        perturbed runs; ``fit_beta`` (%): the lowest beta fit among them; ``rmse_truth`` and
+        ``fit_truth``: the same at the unperturbed parameters (the quantisation/noise floor).
+    """
+    from .metrics import fit_percent
+
+    p = as_params(params)
+    x = p.to_array()
+    tr = simulate(p, exp.u, ts=exp.ts, memory=memory)
+    out = {"rmse_truth": float(np.sqrt(np.mean((tr.beta - exp.beta) ** 2))),
+           "fit_truth": float(fit_percent(exp.beta, tr.beta, ts=exp.ts)), "rmse_beta": 0.0, "fit_beta": 100.0}
+    for j in range(x.size):
+        for sg in (1.0, -1.0):
+            y = x.copy()
+            y[j] *= 1.0 + sg * rel
+            b = simulate(FurutaParams.from_array(y), exp.u, ts=exp.ts, memory=memory, x0=exp.x0).beta
+            if not np.all(np.isfinite(b)):
+                out["rmse_beta"], out["fit_beta"] = math.inf, -math.inf
+                continue
+            out["rmse_beta"] = max(out["rmse_beta"], float(np.sqrt(np.mean((b - exp.beta) ** 2))))
+            out["fit_beta"] = min(out["fit_beta"], float(fit_percent(exp.beta, b, ts=exp.ts)))
+    return out
+
+
 def write_paper_bags(out_dir: str | Path, params: ParamsLike = PAPER_PARAMS, *, storage: str = "mcap",
                      overwrite: bool = False, **kw: Any) -> list[Path]:
     """Generate the 8 experiments and write them as bags ``out_dir/exp1`` ... ``out_dir/exp8``.
@@ -406,6 +450,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="largest swing of the energy-pumping runs, deg (0: no limit)")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     ap.add_argument("--overwrite", action="store_true", help="replace existing exp1..exp8 bags")
+    ap.add_argument("--sensitivity", type=float, metavar="REL", default=None,
+                    help="also report each experiment's worst beta RMSE/fit when one parameter is off by "
+                         "REL (relative, e.g. 0.001): how hard it is to fit by free-run output error")
     args = ap.parse_args(argv)
     try:
         p = _parse_params(args)
@@ -423,12 +470,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .io.bags import read_experiment
 
     print(f"wrote {len(paths)} bags in {el:.1f} s with params {p.as_dict()}")
-    print(f"{'bag':<28} {'role':<6} {'kind':<10} {'u max V':>8} {'max |beta| deg':>15}")
+    head = f"{'bag':<28} {'role':<6} {'kind':<10} {'u max V':>8} {'max |beta| deg':>15}"
+    if args.sensitivity:
+        head += f" {'beta fit %':>10} {'fit % at +-' + format(args.sensitivity, 'g'):>14} {'rmse rad':>9}"
+    print(head)
     for path in paths:
         e = read_experiment(path)
         src = json.loads(e.source["custom_data"]["furuta.generator"])
-        print(f"{str(path):<28} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
-              f"{src['max_beta_deg']:15.1f}")
+        line = (f"{str(path):<28} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
+                f"{src['max_beta_deg']:15.1f}")
+        if args.sensitivity:
+            sv = sensitivity(e, p, rel=args.sensitivity, memory=None if args.memory == 0 else args.memory)
+            line += f" {sv['fit_truth']:10.2f} {sv['fit_beta']:14.2f} {sv['rmse_beta']:9.4f}"
+        print(line)
     train = " ".join(str(x) for x in paths[:5])
     test = " ".join(str(x) for x in paths[5:])
     print(f"identify with: furuta-identify --train {train} --test {test} --out results")
