@@ -125,7 +125,7 @@ def test_write_options_and_read_many(tmp_path):
 
 
 @settings(max_examples=40, deadline=None)
-@given(stamp=st.integers(0, 2**62), th=st.floats(allow_nan=False, width=64), be=st.floats(allow_nan=False),
+@given(stamp=st.integers(0, 2**31 * 10**9 - 1), th=st.floats(allow_nan=False, width=64), be=st.floats(allow_nan=False),
        vel=st.booleans(), names=st.sampled_from([NAMES, ("a", "bb"), ("arm", "pendulum_joint_long_name")]))
 def test_fast_joint_state_encoder_matches_typestore(stamp, th, be, vel, names):
     enc = bags._JointStateTemplate(names)

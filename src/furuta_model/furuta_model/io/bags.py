@@ -765,6 +765,8 @@ def write_experiment_bag(
     p = Path(path).expanduser()
     n = exp.n
     stamps = int(stamp0_ns) + np.rint(np.arange(n) * (exp.ts * 1e9)).astype(np.int64)
+    if stamps[0] < 0 or stamps[-1] >= 2**31 * 1_000_000_000:
+        raise InvalidInputError(f"stamp0_ns={stamp0_ns}: stamps must lie in [0, 2**31) s (ROS Time.sec is int32)")
     if n > 1 and (np.diff(stamps) <= 0).any():
         raise InvalidInputError(f"ts={exp.ts} s is below 1 ns resolution: stamps would repeat")
     names = (arm_joint, pendulum_joint)
@@ -789,18 +791,35 @@ def write_experiment_bag(
         for topic, _ in extra_items:
             w.add_topic(topic, FLOAT64)
         js_tmpl = _JointStateTemplate(names)
-        th, be = exp.theta, exp.beta
-        om, bd = exp.omega, exp.beta_dot
+        th, be = exp.theta.tolist(), exp.beta.tolist()
+        om = exp.omega.tolist() if with_vel else None  # type: ignore[union-attr]
+        bd = exp.beta_dot.tolist() if with_vel else None  # type: ignore[union-attr]
+
+        def f64_rows(x: NDArray[np.float64]) -> list[bytes]:
+            buf = np.empty((n, 12), dtype=np.uint8)
+            buf[:, :4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+            buf[:, 4:] = np.ascontiguousarray(x, dtype="<f8").view(np.uint8).reshape(n, 8)
+            return [r.tobytes() for r in buf]
+
+        # One pass per sample, in the order a recorder sees them; connections resolved once.
+        streams: list[tuple[Any, list[bytes]]] = []
+        if voltage_topic is not None:
+            streams.append((w._connection(voltage_topic, FLOAT64), f64_rows(exp.u)))
+        if applied_topic is not None:
+            streams.append((w._connection(applied_topic, FLOAT64), f64_rows(exp.u)))
+        for topic, v in extra_items:
+            streams.append((w._connection(topic, FLOAT64), f64_rows(v)))
+        js_conn = w._connection(joint_topic, JOINT_STATE)
+        raw_write = w._writer.write
+        st_list = stamps.tolist()
         for k in range(n):
-            t = int(stamps[k])
-            if voltage_topic is not None:
-                w.write(voltage_topic, FLOAT64, t, float64_cdr(exp.u[k]))
-            if applied_topic is not None:
-                w.write(applied_topic, FLOAT64, t, float64_cdr(exp.u[k]))
-            for topic, v in extra_items:
-                w.write(topic, FLOAT64, t, float64_cdr(v[k]))
-            w.write(joint_topic, JOINT_STATE, t,
-                    js_tmpl(t, th[k], be[k], om[k] if with_vel else None, bd[k] if with_vel else None))
+            t = st_list[k]
+            for conn, rows in streams:
+                raw_write(conn, t, rows[k])
+            raw_write(js_conn, t, js_tmpl(t, th[k], be[k], om[k] if om is not None else None,
+                                          bd[k] if bd is not None else None))
+        for topic in w._counts:
+            w._counts[topic] += n
         w.close()
     except BaseException:
         w.abort()
