@@ -137,3 +137,12 @@ def test_theta_gain_pulls_arm_back():
     # at the target energy, only the arm term acts
     b = 1.0
     assert pump((0.5, 0.0, b, 0.0)) == pytest.approx(-0.5)
+
+
+def test_burst_mask():
+    from furuta_model.excitation import burst_mask
+
+    m = burst_mask(1000, TS, [(0.1, 0.2), (1.0, 5.0)])
+    assert m.sum() == 50 + 500 and m[50] and not m[100] and m[500] and m[-1]
+    with pytest.raises(InvalidInputError):
+        burst_mask(10, TS, [(0.3, 0.1)])

@@ -25,7 +25,8 @@ from scipy import signal
 
 from .errors import InvalidInputError
 
-__all__ = ["KINDS", "make_excitation", "multisine", "chirp", "prbs", "step", "EnergyPump", "n_samples"]
+__all__ = ["KINDS", "make_excitation", "multisine", "chirp", "prbs", "step", "EnergyPump", "n_samples",
+           "burst_mask"]
 
 #: Names accepted by :func:`make_excitation` (open loop). ``"energy"`` is closed loop: :class:`EnergyPump`.
 KINDS: tuple[str, ...] = ("multisine", "chirp", "prbs", "step")
@@ -199,6 +200,26 @@ def step(n: int, ts: float, amplitude: float, *, t_step: float = 0.5,
     if t_end is not None:
         on &= t < t_end - 0.5 * ts
     return np.where(on, amplitude, 0.0)
+
+
+def burst_mask(n: int, ts: float, bursts: Sequence[tuple[float, float]]) -> NDArray[np.bool_]:
+    """Samples inside any ``(start, stop)`` window (s, stop exclusive): where a closed-loop pump runs.
+
+    Energy pumping in short bursts (2.5-3 s, free decays at 0 V between) keeps large swings without
+    making the record hypersensitive to the parameters (see :mod:`furuta_model.generate`).
+
+    >>> burst_mask(10, 0.1, [(0.2, 0.5)]).nonzero()[0].tolist()
+    [2, 3, 4]
+    """
+    n, ts = _check_n_ts(n, ts)
+    t = np.arange(n) * ts
+    on = np.zeros(n, dtype=bool)
+    for w in bursts:
+        a, b = (float(v) for v in w)
+        if not (math.isfinite(a) and math.isfinite(b) and b > a):
+            raise InvalidInputError(f"each burst must be (start, stop) seconds with stop > start, got {w!r}")
+        on |= (t >= a - 0.5 * ts) & (t < b - 0.5 * ts)
+    return on
 
 
 _FUNCS = {"multisine": multisine, "chirp": chirp, "prbs": prbs, "step": step}

@@ -169,10 +169,7 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
     limit = math.pi * 0.97 if max_angle is None else min(float(max_angle), math.pi * 0.97)
     target = min(float(plan.target_angle), 0.95 * limit) if max_angle is not None else float(plan.target_angle)
     amp = float(plan.amplitude)
-    t = np.arange(n) * ts
-    on = np.zeros(n, dtype=bool)
-    for a, b in plan.bursts:
-        on |= (t >= a - 0.5 * ts) & (t < b - 0.5 * ts)
+    on = ex.burst_mask(n, ts, plan.bursts)
     on[:n_lead] = False
     best: tuple[NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
     for _ in range(12):
