@@ -26,6 +26,8 @@ setup(
             "furuta_identifier = furuta_identifier.identifier_node:main",
             "furuta-graph = furuta_identifier.graph:main",
             "furuta-import-csv = furuta_identifier.cli_import:main",
+            "furuta-identify = furuta_identifier.cli_identify:main",
+            "furuta-study = furuta_identifier.cli_study:main",
         ],
     },
 )

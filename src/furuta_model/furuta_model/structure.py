@@ -196,6 +196,20 @@ class PreparedData:
             np.ascontiguousarray(self.X0[idx]), np.ascontiguousarray(self.start[idx]),
             self.ts, self.memory, self.w_theta, self.w_beta, self.transient)
 
+    def truncate(self, n: int) -> "PreparedData":
+        """The first ``n`` samples of every experiment (at least one counted sample each is kept)."""
+        if int(n) != n or n < 2:
+            raise InvalidInputError(f"truncate needs n >= 2 samples, got {n!r}")
+        lengths = np.minimum(self.lengths, np.maximum(int(n), self.start + 1))
+        nmax = int(lengths.max())
+        exps = tuple(e if e.n <= L else Experiment(
+            e.name, e.ts, e.u[:L], e.theta[:L], e.beta[:L], None if e.omega is None else e.omega[:L],
+            None if e.beta_dot is None else e.beta_dot[:L], e.x0, e.source,
+            {k: np.asarray(v)[:L] for k, v in e.extras.items()}) for e, L in zip(self.experiments, lengths))
+        return PreparedData(exps, self.names, np.ascontiguousarray(self.U[:, :nmax]), lengths.astype(np.int64),
+                            np.ascontiguousarray(self.Yth[:, :nmax]), np.ascontiguousarray(self.Ybe[:, :nmax]),
+                            self.X0, self.start, self.ts, self.memory, self.w_theta, self.w_beta, self.transient)
+
     def with_memory(self, memory: int | None) -> "PreparedData":
         """The same data evaluated with another GL memory length."""
         memory = None if memory is None else _check_memory(memory)
@@ -376,9 +390,18 @@ class PaperStructure:
         """Predicted theta and beta ``(n, E, Nmax)``, NaN-padded; NaN rows for unphysical sets."""
         X = self._check_X(X)
         shape = (X.shape[0], data.n_experiments, data.U.shape[1])
+        ok = _physical_rows(X)
+        X0 = data.x0_batch(X.shape[0], x0)
+        m = _memory_int(data.memory)
+        if ok.all():
+            out = tuple(np.full(shape, np.nan) for _ in range(4))
+            if self.horizon is None:
+                _kernels.batch_simulate(X, data.U, data.lengths, X0, data.ts, m, *out)
+            else:
+                _ms_simulate(X, data.U, data.lengths, X0, data.Ybe, data.rates[1], self.horizon, data.ts, m, *out)
+            return out[0], out[2]
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
-        ok = _physical_rows(X)
         if ok.any():
             Xo = np.ascontiguousarray(X[ok])
             sub = tuple(np.full((Xo.shape[0],) + shape[1:], np.nan) for _ in range(4))

@@ -1,0 +1,25 @@
+# furuta-identify defaults (also the identifier node's identification settings).
+# Every key is optional; an unknown key is an error that names it. Flat form works too:
+#   furuta-identify --config my.yaml  with  "population: 40" on its own.
+/**:
+  ros__parameters:
+    optimizer: fogwo          # fogwo | fogwo-literal | gwo | de
+    population: 25            # wolves (the paper: 25)
+    iterations: 60            # iterations (the paper: 60)
+    memory: 50                # GL memory M, samples ("full" for full memory); M*Ts < 1 s gets a warning
+    polish: true              # least-squares polish from the best wolf (false: the paper's protocol)
+    polish_max_nfev: 100
+    w_theta: 1.0              # Eq. 13 weights
+    w_beta: 3.0
+    transient: 0.5            # s excluded from cost and metrics
+    protocol: free-run        # free-run | multiple-shooting
+    horizon: 500              # multiple-shooting segment, samples
+    estimate_x0: false        # initial states as nuisance parameters
+    x0_free: [beta, beta_dot]
+    x0_span: {theta: 0.005, omega: 0.5, beta: 0.005, beta_dot: 0.5}
+    curriculum: false         # gentle experiments (small max |beta|) first, then all
+    drift_order: -1           # -1 off, 0 offset, 1 offset + slope on beta per experiment
+    starts: 1                 # independent optimizer starts (multi-start)
+    workers: 1                # processes (multi-start runs or swarm evaluation)
+    bias_mode: zero-phase     # zero-phase | causal (offline bias-corrected figures)
+    bias_cutoff: 0.1          # Hz

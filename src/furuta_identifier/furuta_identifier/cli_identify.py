@@ -1,0 +1,171 @@
+"""``furuta-identify``: identify the Furuta model from rosbag2 bags, offline (no ROS needed).
+
+::
+
+    furuta-identify --train BAG... --test BAG... --out DIR [--optimizer fogwo|gwo] [--population 25]
+                    [--iterations 60] [--memory 50] [--seed N] [--config FILE] [--no-polish]
+                    [--workers N] [--scheduler ADDRESS]
+
+Writes ``result.json``, ``report.md`` and PNG figures into DIR and prints where they are. Exit status
+0 on success, 1 on bad data or configuration (the reason on stderr, no traceback), 2 on bad usage.
+This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Sequence, TextIO
+
+__all__ = ["main", "build_parser", "ProgressBar"]
+
+
+class ProgressBar:
+    """Plain-text progress bar on a stream (stderr): ``stage [#####.....] 30/60 best J=1.23``."""
+
+    def __init__(self, stream: TextIO | None = None, width: int = 30) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self._stage: str | None = None
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last = -1
+
+    def __call__(self, stage: str, done: int, total: int, best: float) -> None:
+        if stage != self._stage:
+            if self._stage is not None and self._tty:
+                self.stream.write("\n")
+            self._stage = stage
+            self._last = -1
+        total = max(int(total), 1)
+        frac = min(max(done / total, 0.0), 1.0)
+        step = int(frac * 20)
+        if not self._tty and step == self._last and done != total:
+            return  # in a log file: one line per 5 %
+        self._last = step
+        n = int(round(frac * self.width))
+        bar = "#" * n + "." * (self.width - n)
+        best_s = f" best J={best:.6g}" if best == best and best != float("inf") else ""
+        line = f"{stage:>18} [{bar}] {done}/{total}{best_s}"
+        self.stream.write(("\r" + line) if self._tty else (line + "\n"))
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._stage is not None and self._tty:
+            self.stream.write("\n")
+            self.stream.flush()
+        self._stage = None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="furuta-identify",
+        description="Identify the hybrid fractional-order Furuta model (FOGWO + least-squares polish) "
+                    "from rosbag2 bags; write result.json, report.md and figures.")
+    p.add_argument("--train", nargs="+", required=True, metavar="BAG", help="training bags (the paper: 5)")
+    p.add_argument("--test", nargs="+", default=[], metavar="BAG", help="held-out bags (the paper: 3)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--optimizer", choices=["fogwo", "fogwo-literal", "gwo", "de"], default=None,
+                   help="global search (default fogwo)")
+    p.add_argument("--population", type=int, default=None, help="wolves (default 25)")
+    p.add_argument("--iterations", type=int, default=None, help="iterations (default 60)")
+    p.add_argument("--memory", default=None, help="GL memory M in samples, or 'full' (default 50)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: drawn and recorded)")
+    p.add_argument("--config", default=None, metavar="FILE", help="YAML configuration (see config/default.yaml)")
+    p.add_argument("--no-polish", action="store_true", help="no least-squares polish: the paper's protocol")
+    p.add_argument("--protocol", choices=["free-run", "multiple-shooting"], default=None,
+                   help="prediction protocol (default free-run)")
+    p.add_argument("--horizon", type=int, default=None, help="multiple-shooting segment length, samples")
+    p.add_argument("--estimate-x0", action="store_true", help="estimate initial states as nuisance parameters")
+    p.add_argument("--curriculum", action="store_true", help="gentle experiments first, then all")
+    p.add_argument("--drift-order", type=int, default=None, help="beta drift per experiment: -1 off, 0, 1")
+    p.add_argument("--starts", type=int, default=None, help="independent optimizer starts (multi-start)")
+    p.add_argument("--workers", type=int, default=None, help="processes for multi-start / evaluation")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler address")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from furuta_model.errors import FurutaError
+
+    bar = None if args.quiet else ProgressBar()
+    try:
+        from furuta_model.identification import identify, load_config
+        from furuta_model.io.bags import read_experiments
+        from furuta_model.io.results import write_result
+        from furuta_model.report import make_figures, render_markdown
+
+        memory: object = None
+        if args.memory is not None:
+            memory = None if str(args.memory).lower() == "full" else _int_arg(args.memory, "--memory")
+        overrides = dict(optimizer=args.optimizer, population=args.population, iterations=args.iterations,
+                         seed=args.seed, workers=args.workers, scheduler=args.scheduler, protocol=args.protocol,
+                         horizon=args.horizon, drift_order=args.drift_order, starts=args.starts,
+                         polish=False if args.no_polish else None,
+                         estimate_x0=True if args.estimate_x0 else None,
+                         curriculum=True if args.curriculum else None)
+        if args.memory is not None:
+            overrides["memory"] = memory if memory is not None else "full"
+        cfg = load_config(args.config, **overrides)
+        t0 = time.perf_counter()
+        train = read_experiments(args.train)
+        test = read_experiments(args.test) if args.test else []
+        t_read = time.perf_counter() - t0
+        result = identify(train, test, cfg, progress=bar)
+        if bar is not None:
+            bar.close()
+        out = Path(args.out)
+        t1 = time.perf_counter()
+        cmd = "furuta-identify " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+        import dataclasses
+
+        result = dataclasses.replace(result, timing={**result.timing, "read": t_read})
+        out.mkdir(parents=True, exist_ok=True)
+        figs = [] if args.no_figures else [f.name for f in make_figures(result, out)]
+        result = dataclasses.replace(result, timing={**result.timing, "report": time.perf_counter() - t1})
+        rep = out / "report.md"
+        rep.write_text(render_markdown(result, command=cmd, figures=figs))
+        res_path = write_result(result, out)
+    except FurutaError as exc:
+        if bar is not None:
+            bar.close()
+        print(f"furuta-identify: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        if bar is not None:
+            bar.close()
+        print(f"furuta-identify: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("furuta-identify: interrupted", file=sys.stderr)
+        return 130
+    st = result.summary("test")
+    p = result.params
+    print(f"params: alpha={p.alpha:.5f} a={p.a:.4f} b={p.b:.4f} gl={p.gl:.4f} d={p.d:.4f} k={p.k:.4f}")
+    print(f"cost J={result.cost:.6g} ({result.cost_per_sample:.3g} per sample), "
+          f"optimise+polish {result.elapsed_s:.2f} s (JIT {result.timing['jit']:.2f} s)")
+    if st:
+        print(f"test fit: theta {st['theta_fit']:.2f} %, beta {st['beta_fit']:.2f} %, "
+              f"beta corrected {st['beta_corrected_fit']:.2f} %")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {res_path}")
+    print(f"wrote {rep}")
+    return 0
+
+
+def _int_arg(v: str, name: str) -> int:
+    from furuta_model.errors import ConfigError
+
+    try:
+        return int(v)
+    except ValueError:
+        raise ConfigError(f"{name} must be an integer or 'full', got {v!r}") from None
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

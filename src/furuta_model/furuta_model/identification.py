@@ -1,0 +1,1227 @@
+"""Identification pipeline: global search (FOGWO, GWO, DE), least-squares polish, metrics.
+
+``identify(train, test, config)`` fits a model structure (default: the paper's six parameters,
+:class:`~furuta_model.structure.PaperStructure`) to training experiments by minimising Eq. 13, then
+scores the fit on every experiment. It only talks to the model through the
+:class:`~furuta_model.structure.ModelStructure` protocol, so structures with extra effects or other
+prediction protocols plug in unchanged.
+
+The default pipeline is FOGWO (25 wolves x 60 iterations, the paper's budget) followed by a
+least-squares polish from the best wolf (``scipy.optimize.least_squares`` on the weighted residual
+vector of Eq. 13, bounds respected). At the paper's budget neither GWO nor FOGWO converges on this
+problem (the servo parameters lie on a ridge, corr(a, b) ~ -0.9997) while the problem is locally very
+well posed, so the polish reaches the truth where the swarm alone does not. ``polish=False`` is the
+paper's protocol; every result carries both figures ("without polish" is the swarm's best).
+
+Options beyond the paper, for data the paper's protocol cannot fit:
+
+* ``protocol="multiple-shooting"``: the pendulum re-initialised from the measurement every ``horizon``
+  samples (data near the unstable upright; closed loop).
+* ``estimate_x0``: each experiment's initial state (default beta0 and beta_dot0) as nuisance
+  parameters within a small box around the measured one (a sub-count beta0 error near the top raises
+  the cost 20-fold).
+* ``curriculum``: fit the gentlest experiments (smallest max |beta|) first, then all from there.
+* ``drift_order`` 0 or 1: a per-experiment polynomial drift on the measured beta, estimated with the
+  parameters by variable projection (eliminated in closed form at every evaluation), instead of only
+  correcting after the fact (0.02 rad of drift biases alpha by about -0.007).
+
+Costs are raw Eq. 13 sums (rad^2) and also per counted sample.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import bias as _bias
+from .errors import ConfigError, InvalidInputError
+from .experiment import Experiment
+from .hybrid import Trajectory
+from .metrics import Scores, scores
+from .optimize import OptimizeResult, iterations_to_converge
+from .optimize import minimize as _gwo_minimize
+from .params import FurutaParams
+from .structure import ModelStructure, PaperStructure, PreparedData, batch_outputs, multiple_shooting
+
+__all__ = [
+    "IdentificationConfig", "IdentificationResult", "ExperimentMetrics", "PolishResult", "Objective",
+    "identify", "load_config", "OPTIMIZERS", "PROTOCOLS", "STATE_NAMES",
+]
+
+OPTIMIZERS: tuple[str, ...] = ("fogwo", "fogwo-literal", "gwo", "de")
+PROTOCOLS: tuple[str, ...] = ("free-run", "multiple-shooting")
+STATE_NAMES: tuple[str, ...] = ("theta", "omega", "beta", "beta_dot")
+BIAS_MODES: tuple[str, ...] = ("zero-phase", "causal")
+_DEFAULT_X0_SPAN = {"theta": 0.005, "omega": 0.5, "beta": 0.005, "beta_dot": 0.5}
+_NAN_PENALTY = 10.0  # rad: residual that replaces a diverged/invalid prediction sample in the polish
+
+ProgressFn = Callable[[str, int, int, float], None]
+
+
+# --------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """Everything that determines an identification run; recorded in full in every result.
+
+    Attributes
+    ----------
+    optimizer : {"fogwo", "fogwo-literal", "gwo", "de"}
+        Global search: FOGWO (translation-invariant reading, default), FOGWO as printed, classical
+        GWO, or scipy's ``differential_evolution`` (same population and iterations).
+    population, iterations : int
+        Swarm size and iterations (the paper: 25 x 60).
+    memory : int or None
+        GL memory length M in samples (None: full memory). Identified a, b, alpha only mean
+        something together with M and ts.
+    seed : int or None
+        Random seed; None draws one (recorded in the result).
+    polish : bool
+        Least-squares polish from the best wolf (default True); False is the paper's protocol.
+    polish_max_nfev : int
+        Budget of residual evaluations of the polish.
+    w_theta, w_beta : float
+        Weights of Eq. 13.
+    transient : float
+        Leading time excluded from costs and metrics, s.
+    protocol : {"free-run", "multiple-shooting"}
+        Prediction protocol; ``horizon`` is the multiple-shooting segment length in samples.
+    estimate_x0 : bool
+        Estimate the initial states ``x0_free`` of every experiment as nuisance parameters, within
+        ``x0_span`` (rad, rad/s half-widths) of the measured ones. Test experiments' initial states
+        are then estimated too, with the parameters fixed.
+    curriculum : bool
+        Fit the ``curriculum_gentle`` gentlest training experiments first (default: half, rounded
+        up), then all of them from there.
+    drift_order : int
+        -1: off; 0: a constant; 1: offset + slope, per training experiment, on beta.
+    bounds : mapping name -> (lo, hi)
+        Overrides of the structure's bounds, by parameter name.
+    workers : int
+        Processes for multi-start runs (``starts > 1``) or for the swarm's evaluations.
+    starts : int
+        Independent optimizer runs (seeds spawned from ``seed``); the best polished one is kept.
+    scheduler : str or None
+        Address of a dask.distributed scheduler to run the starts on instead of local processes.
+    bias_mode : {"zero-phase", "causal"}
+        Offline form of the bias correction (Eq. 24-25) for the corrected beta figures.
+    bias_cutoff : float
+        Cut-off of the bias low-pass, Hz.
+    optimizer_options : mapping
+        Passed to the optimizer (e.g. ``memory`` L of FOGWO, ``repair``).
+    """
+
+    optimizer: str = "fogwo"
+    population: int = 25
+    iterations: int = 60
+    memory: Optional[int] = 50
+    seed: Optional[int] = None
+    polish: bool = True
+    polish_max_nfev: int = 100
+    w_theta: float = 1.0
+    w_beta: float = 3.0
+    transient: float = 0.5
+    protocol: str = "free-run"
+    horizon: int = 500
+    estimate_x0: bool = False
+    x0_free: tuple[str, ...] = ("beta", "beta_dot")
+    x0_span: Mapping[str, float] = field(default_factory=lambda: dict(_DEFAULT_X0_SPAN))
+    curriculum: bool = False
+    curriculum_gentle: Optional[int] = None
+    drift_order: int = -1
+    bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    workers: int = 1
+    starts: int = 1
+    scheduler: Optional[str] = None
+    bias_mode: str = "zero-phase"
+    bias_cutoff: float = 0.1
+    optimizer_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        def bad(key: str, want: str) -> ConfigError:
+            return ConfigError(f"config key {key!r} must be {want}, got {getattr(self, key)!r}")
+
+        if self.optimizer not in OPTIMIZERS:
+            raise bad("optimizer", f"one of {list(OPTIMIZERS)}")
+        for key, lo in (("population", 5), ("iterations", 0), ("polish_max_nfev", 1), ("horizon", 2),
+                        ("workers", 1), ("starts", 1)):
+            v = getattr(self, key)
+            if not _is_int(v) or v < lo:
+                raise bad(key, f"an integer >= {lo}")
+            object.__setattr__(self, key, int(v))
+        if self.memory is not None:
+            if not _is_int(self.memory) or self.memory < 1:
+                raise bad("memory", "an integer >= 1 or null (full memory)")
+            object.__setattr__(self, "memory", int(self.memory))
+        if self.seed is not None:
+            if not _is_int(self.seed) or self.seed < 0:
+                raise bad("seed", "a non-negative integer or null")
+            object.__setattr__(self, "seed", int(self.seed))
+        for key in ("polish", "estimate_x0", "curriculum"):
+            if not isinstance(getattr(self, key), bool):
+                raise bad(key, "true or false")
+        for key in ("w_theta", "w_beta", "transient", "bias_cutoff"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise bad(key, "a finite number >= 0")
+            object.__setattr__(self, key, float(v))
+        if self.w_theta + self.w_beta <= 0:
+            raise ConfigError("config keys 'w_theta' and 'w_beta' must not both be 0")
+        if self.bias_cutoff <= 0:
+            raise bad("bias_cutoff", "a cut-off frequency > 0 Hz")
+        if self.protocol not in PROTOCOLS:
+            raise bad("protocol", f"one of {list(PROTOCOLS)}")
+        xf = tuple(self.x0_free) if not isinstance(self.x0_free, str) else (self.x0_free,)
+        if not xf or any(s not in STATE_NAMES for s in xf) or len(set(xf)) != len(xf):
+            raise bad("x0_free", f"a non-empty list of distinct names from {list(STATE_NAMES)}")
+        object.__setattr__(self, "x0_free", tuple(s for s in STATE_NAMES if s in xf))
+        if not isinstance(self.x0_span, Mapping):
+            raise bad("x0_span", f"a mapping from {list(STATE_NAMES)} to half-widths")
+        span = dict(_DEFAULT_X0_SPAN)
+        for k, v in self.x0_span.items():
+            if k not in STATE_NAMES:
+                raise ConfigError(f"config key 'x0_span.{k}' is unknown; state names are {list(STATE_NAMES)}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"config key 'x0_span.{k}' must be a positive number, got {v!r}")
+            span[k] = float(v)
+        object.__setattr__(self, "x0_span", span)
+        if self.curriculum_gentle is not None and (not _is_int(self.curriculum_gentle) or self.curriculum_gentle < 1):
+            raise bad("curriculum_gentle", "a positive integer or null")
+        if not _is_int(self.drift_order) or not -1 <= self.drift_order <= 3:
+            raise bad("drift_order", "-1 (off), 0 (offset), 1 (offset + slope), up to 3")
+        if not isinstance(self.bounds, Mapping):
+            raise bad("bounds", "a mapping name -> [lo, hi]")
+        bd: dict[str, tuple[float, float]] = {}
+        for k, v in self.bounds.items():
+            try:
+                lo, hi = (float(t) for t in v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"config key 'bounds.{k}' must be a pair [lo, hi], got {v!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ConfigError(f"config key 'bounds.{k}' must have finite lo < hi, got {v!r}")
+            bd[str(k)] = (lo, hi)
+        object.__setattr__(self, "bounds", bd)
+        if self.scheduler is not None and not isinstance(self.scheduler, str):
+            raise bad("scheduler", "a scheduler address string or null")
+        if self.bias_mode not in BIAS_MODES:
+            raise bad("bias_mode", f"one of {list(BIAS_MODES)}")
+        if not isinstance(self.optimizer_options, Mapping):
+            raise bad("optimizer_options", "a mapping")
+        object.__setattr__(self, "optimizer_options", dict(self.optimizer_options))
+
+    # -- construction --------------------------------------------------------------------------
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any]) -> "IdentificationConfig":
+        """Build from a plain mapping; an unknown key raises :class:`ConfigError` naming it.
+
+        A ROS-style file (``/**: ros__parameters: {...}`` or ``node: ros__parameters: {...}``) is
+        unwrapped, and its dotted keys (``bounds.gl: [5, 150]``) are nested.
+        """
+        if not isinstance(m, Mapping):
+            raise ConfigError(f"configuration must be a mapping of keys, got {type(m).__name__}")
+        m = dict(m)
+        if len(m) == 1:
+            (only,) = m.values()
+            if isinstance(only, Mapping) and "ros__parameters" in only:
+                m = dict(only["ros__parameters"] or {})
+        if "identification" in m and isinstance(m["identification"], Mapping) and len(m) == 1:
+            m = dict(m["identification"])
+        nested: dict[str, Any] = {}
+        for k, v in m.items():
+            k = str(k)
+            if "." in k:
+                head, tail = k.split(".", 1)
+                nested.setdefault(head, {})
+                if not isinstance(nested[head], dict):
+                    raise ConfigError(f"config key {head!r} given both as a value and as {k!r}")
+                nested[head][tail] = v
+            else:
+                if k in nested and isinstance(nested[k], dict) and isinstance(v, Mapping):
+                    nested[k].update(v)
+                else:
+                    nested[k] = v
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(nested) - names)
+        if unknown:
+            raise ConfigError(f"unknown config key {unknown[0]!r} (known keys: {sorted(names)})")
+        if isinstance(nested.get("memory"), str) and nested["memory"].lower() in ("full", "none", "null"):
+            nested["memory"] = None
+        if "x0_free" in nested and isinstance(nested["x0_free"], (list, tuple)):
+            nested["x0_free"] = tuple(nested["x0_free"])
+        try:
+            return cls(**nested)
+        except TypeError as exc:  # pragma: no cover - dataclass arity errors
+            raise ConfigError(str(exc)) from None
+
+    def replace(self, **changes: Any) -> "IdentificationConfig":
+        """A copy with some fields changed (validated again); None values are ignored."""
+        ch = {k: v for k, v in changes.items() if v is not None}
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(ch) - names)
+        if unknown:
+            raise ConfigError(f"unknown config key {unknown[0]!r}")
+        return dataclasses.replace(self, **ch)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain (JSON/YAML-ready) dict of every field."""
+        d: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, tuple):
+                v = list(v)
+            elif isinstance(v, Mapping):
+                v = {k: (list(t) if isinstance(t, tuple) else t) for k, t in v.items()}
+            d[f.name] = v
+        return d
+
+
+def load_config(path: str | os.PathLike[str] | None = None, **overrides: Any) -> IdentificationConfig:
+    """Read a YAML configuration file (flat or ROS ``ros__parameters`` form) and apply overrides.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable or malformed file (named), unknown or invalid keys.
+    """
+    base: dict[str, Any] = {}
+    if path is not None:
+        import yaml
+
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {str(p)!r}: {exc.strerror or exc}") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {str(p)!r} is not valid YAML: {exc}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, Mapping):
+            raise ConfigError(f"config file {str(p)!r} must hold a mapping of keys, got {type(loaded).__name__}")
+        try:
+            cfg = IdentificationConfig.from_mapping(loaded)
+        except ConfigError as exc:
+            raise ConfigError(f"config file {str(p)!r}: {exc}") from None
+        base = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    return IdentificationConfig.from_mapping(base)
+
+
+# --------------------------------------------------------------------------------------------------
+# The objective: structure parameters + nuisance initial states, drift by variable projection
+# --------------------------------------------------------------------------------------------------
+
+class Objective:
+    """Eq. 13 over prepared data as a function of one vector ``v = [p | x0 nuisances]``.
+
+    Picklable (a top-level class), so process pools and dask can evaluate it. ``v`` holds the
+    structure's ``d`` parameters (unless ``p_fixed`` is given) followed by, if ``x0_free`` is
+    non-empty, ``len(x0_free)`` initial-state entries per experiment (experiment-major). With
+    ``drift_order >= 0`` a polynomial of that order in t is removed from every experiment's beta
+    residual by least squares (variable projection), so the drift costs no search dimensions.
+
+    Parameters
+    ----------
+    structure : ModelStructure
+    data : PreparedData
+    x0_free : sequence of state names
+        Initial-state entries estimated per experiment ("theta", "omega", "beta", "beta_dot").
+    x0_span : mapping name -> half-width
+        Box around the measured initial state (rad, rad/s).
+    drift_order : int
+        -1 off; else the polynomial order of the beta drift.
+    p_fixed : array, optional
+        Structure parameters held fixed (then ``v`` is only the nuisances).
+    bounds : array (d, 2), optional
+        Structure parameter bounds (default ``structure.bounds``).
+    """
+
+    def __init__(self, structure: ModelStructure, data: PreparedData, *, x0_free: Sequence[str] = (),
+                 x0_span: Mapping[str, float] | None = None, drift_order: int = -1,
+                 p_fixed: ArrayLike | None = None, bounds: ArrayLike | None = None) -> None:
+        self.structure = structure
+        self.data = data
+        self.x0_idx = np.array([STATE_NAMES.index(s) for s in x0_free], dtype=np.int64)
+        span = dict(_DEFAULT_X0_SPAN)
+        span.update(x0_span or {})
+        self.x0_span = np.array([span[STATE_NAMES[i]] for i in self.x0_idx])
+        self.drift_order = int(drift_order)
+        self.p_fixed = None if p_fixed is None else np.asarray(p_fixed, dtype=np.float64).ravel()
+        pb = np.asarray(structure.bounds if bounds is None else bounds, dtype=np.float64)
+        self.d = len(structure.param_names)
+        E = data.n_experiments
+        nb = [] if self.p_fixed is not None else [pb]
+        if self.x0_idx.size:
+            centre = data.X0[:, self.x0_idx]  # (E, q)
+            lo = centre - self.x0_span
+            hi = centre + self.x0_span
+            nb.append(np.stack([lo.ravel(), hi.ravel()], axis=1))
+        self.bounds = np.concatenate(nb, axis=0) if nb else np.zeros((0, 2))
+        self.nsets = 0  # parameter sets simulated (every experiment of one set counts once)
+        self._Q: list[NDArray[np.float64]] | None = None
+        self._mask_cache: NDArray[np.bool_] | None = None
+        self._m = int(data.n_counted.sum())
+        self.names = (() if self.p_fixed is not None else tuple(structure.param_names)) + tuple(
+            f"{STATE_NAMES[i]}0[{data.names[e]}]" for e in range(E) for i in self.x0_idx)
+        _ = E
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    def on(self, data: PreparedData) -> "Objective":
+        """The same objective (structure, nuisances, drift, bounds) on other data of the same experiments."""
+        o = Objective.__new__(Objective)
+        o.__dict__.update(self.__dict__)
+        o.data = data
+        o.nsets = 0
+        o._Q = None
+        o._mask_cache = None
+        o._m = int(data.n_counted.sum())
+        return o
+
+    @property
+    def dim(self) -> int:
+        """Length of ``v``."""
+        return int(self.bounds.shape[0])
+
+    @property
+    def n_residuals(self) -> int:
+        """Length of the weighted residual vector (2 per counted sample)."""
+        return 2 * self._m
+
+    def split(self, V: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Structure parameters ``(n, d)`` and initial states ``(n, E, 4)`` (None: the measured)."""
+        V = np.atleast_2d(np.asarray(V, dtype=np.float64))
+        n = V.shape[0]
+        if self.p_fixed is not None:
+            P = np.broadcast_to(self.p_fixed, (n, self.p_fixed.size)).copy()
+            rest = V
+        else:
+            P = np.ascontiguousarray(V[:, : self.d])
+            rest = V[:, self.d:]
+        if not self.x0_idx.size:
+            return P, None
+        X0 = self.data.x0_batch(n).copy()
+        X0[:, :, self.x0_idx] = rest.reshape(n, self.data.n_experiments, self.x0_idx.size)
+        return P, X0
+
+    def join(self, p: ArrayLike | None, x0: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Inverse of :meth:`split` for one vector (x0 None: the measured states)."""
+        parts = [] if self.p_fixed is not None else [np.asarray(p, dtype=np.float64).ravel()]
+        if self.x0_idx.size:
+            X0 = self.data.X0 if x0 is None else np.asarray(x0, dtype=np.float64).reshape(self.data.n_experiments, 4)
+            parts.append(X0[:, self.x0_idx].ravel())
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    # -- drift ---------------------------------------------------------------------------------
+    def _basis(self) -> list[NDArray[np.float64]]:
+        if self._Q is None:
+            Q = []
+            for e in range(self.data.n_experiments):
+                k0, n = int(self.data.start[e]), int(self.data.lengths[e])
+                t = np.arange(k0, n) * self.data.ts
+                tn = 2.0 * (t - t[0]) / max(t[-1] - t[0], 1e-12) - 1.0
+                Q.append(np.linalg.qr(np.polynomial.legendre.legvander(tn, self.drift_order))[0])
+            self._Q = Q
+        return self._Q
+
+    def drift(self, v: ArrayLike) -> NDArray[np.float64]:
+        """Drift coefficients per experiment ``(E, order + 1)``: beta_meas - beta_hat ~ sum c_j t^j.
+
+        ``c_0`` in rad, ``c_1`` in rad/s, ... (t from the experiment's first sample, in s).
+        """
+        if self.drift_order < 0:
+            return np.zeros((self.data.n_experiments, 0))
+        P, X0 = self.split(v)
+        _, be = batch_outputs(self.structure, P, self.data, X0)
+        self.nsets += 1
+        out = np.zeros((self.data.n_experiments, self.drift_order + 1))
+        for e in range(self.data.n_experiments):
+            k0, n = int(self.data.start[e]), int(self.data.lengths[e])
+            r = self.data.Ybe[e, k0:n] - be[0, e, k0:n]
+            t = np.arange(k0, n) * self.data.ts
+            A = np.vander(t, self.drift_order + 1, increasing=True)
+            if np.all(np.isfinite(r)):
+                out[e] = np.linalg.lstsq(A, r, rcond=None)[0]
+            else:
+                out[e] = np.nan
+        return out
+
+    # -- evaluation ----------------------------------------------------------------------------
+    def per_experiment(self, V: ArrayLike) -> NDArray[np.float64]:
+        """Cost ``(n, E)`` (inf for invalid or diverged)."""
+        P, X0 = self.split(V)
+        self.nsets += P.shape[0]
+        if self.drift_order < 0:
+            c = np.asarray(self.structure.cost(P, self.data, X0), dtype=np.float64)
+            return np.where(np.isfinite(c), c, np.inf)
+        R = self._residual_blocks(P, X0)
+        out = np.empty((P.shape[0], self.data.n_experiments))
+        for e, (rt, rb) in enumerate(R):
+            out[:, e] = (rt ** 2).sum(axis=1) + (rb ** 2).sum(axis=1)
+        return np.where(np.isfinite(out), out, np.inf)
+
+    def __call__(self, V: ArrayLike) -> NDArray[np.float64]:
+        """Total cost ``(n,)`` for a population ``V`` of shape ``(n, dim)``."""
+        c = self.per_experiment(V).sum(axis=1)
+        return np.where(np.isfinite(c), c, np.inf)
+
+    def _mask(self) -> NDArray[np.bool_]:
+        if self._mask_cache is None:
+            k = np.arange(self.data.U.shape[1])[None, :]
+            self._mask_cache = (k >= self.data.start[:, None]) & (k < self.data.lengths[:, None])
+        return self._mask_cache
+
+    def _residual_pair(self, P: NDArray[np.float64], X0: NDArray[np.float64] | None
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Weighted theta and beta residuals ``(n, m)`` over the counted samples (experiment-major)."""
+        th, be = batch_outputs(self.structure, P, self.data, X0)
+        d = self.data
+        mask = self._mask()
+        rt = math.sqrt(d.w_theta) * (d.Yth[None] - th)[:, mask]
+        rb = (d.Ybe[None] - be)[:, mask]
+        if self.drift_order >= 0:
+            Q = self._basis()
+            off = 0
+            for e in range(d.n_experiments):
+                q = Q[e]
+                sl = slice(off, off + q.shape[0])
+                off += q.shape[0]
+                blk = rb[:, sl]
+                good = np.all(np.isfinite(blk), axis=1)
+                if good.any():
+                    g = blk[good]
+                    blk[good] = g - (g @ q) @ q.T
+        return rt, math.sqrt(d.w_beta) * rb
+
+    def _residual_blocks(self, P: NDArray[np.float64], X0: NDArray[np.float64] | None
+                         ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        rt, rb = self._residual_pair(P, X0)
+        out = []
+        off = 0
+        for m in self.data.n_counted:
+            out.append((rt[:, off: off + m], rb[:, off: off + m]))
+            off += int(m)
+        return out
+
+    def residuals(self, V: ArrayLike) -> NDArray[np.float64]:
+        """Weighted residual vectors ``(n, n_residuals)``; NaN samples replaced by a large penalty."""
+        P, X0 = self.split(V)
+        self.nsets += P.shape[0]
+        rt, rb = self._residual_pair(P, X0)
+        r = np.concatenate([rt, rb], axis=1)
+        r[~np.isfinite(r)] = _NAN_PENALTY
+        return r
+
+
+# --------------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PolishResult:
+    """Outcome of the least-squares polish (``scipy.optimize.least_squares``, trf, bounds)."""
+
+    x: NDArray[np.float64]
+    fun: float
+    x_start: NDArray[np.float64]
+    fun_start: float
+    nfev: int
+    njev: int
+    evaluations: int
+    status: int
+    message: str
+    success: bool
+    active_bounds: tuple[str, ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"x": self.x.tolist(), "fun": float(self.fun), "x_start": self.x_start.tolist(),
+                "fun_start": float(self.fun_start), "nfev": self.nfev, "njev": self.njev,
+                "evaluations": self.evaluations, "status": self.status, "message": self.message,
+                "success": self.success, "active_bounds": list(self.active_bounds)}
+
+
+@dataclass(frozen=True)
+class ExperimentMetrics:
+    """Scores of one experiment under one parameter set (fit %, RMSE and MAE in rad or rad/s)."""
+
+    name: str
+    bag: str
+    role: str
+    protocol: str
+    n_samples: int
+    cost: float
+    theta: Scores
+    omega: Optional[Scores]
+    beta: Scores
+    beta_corrected: Scores
+    x0: tuple[float, float, float, float]
+    x0_estimated: bool
+    drift: tuple[float, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"bag": self.bag, "name": self.name, "role": self.role, "protocol": self.protocol,
+                "n_samples": self.n_samples, "cost": self.cost,
+                "theta": self.theta.as_dict(), "omega": None if self.omega is None else self.omega.as_dict(),
+                "beta": self.beta.as_dict(), "beta_corrected": self.beta_corrected.as_dict(),
+                "x0": list(self.x0), "x0_estimated": self.x0_estimated, "drift": list(self.drift)}
+
+
+@dataclass(frozen=True)
+class StartRecord:
+    """One optimizer start of a multi-start run."""
+
+    seed: int
+    fun: float
+    polished_fun: Optional[float]
+    nfev: int
+
+
+@dataclass(frozen=True)
+class IdentificationResult:
+    """Everything an identification run produced (serialise with :mod:`furuta_model.io.results`).
+
+    Attributes
+    ----------
+    params : FurutaParams
+        The paper's six parameters of the final estimate (polished unless ``config.polish`` is off).
+    named_params : dict
+        Every parameter of the structure by name.
+    x : ndarray
+        The structure's parameter vector.
+    cost, cost_per_sample : float
+        Eq. 13 on the training data (rad^2) and divided by the counted samples.
+    n_cost_samples : int
+        Counted samples per output (sum over training experiments).
+    optimizer : OptimizeResult
+        The (best) global search, with its history.
+    polish : PolishResult or None
+    evaluations : int
+        Parameter sets simulated over all training experiments, polish and curriculum included
+        (the JIT warm-up excluded).
+    iterations, iterations_to_converge : int
+        Of the global search (the final stage of a curriculum).
+    experiments : tuple of ExperimentMetrics
+        Per experiment (train then test), final estimate.
+    experiments_unpolished : tuple of ExperimentMetrics
+        The same under the swarm's best, i.e. the paper's protocol (equal to ``experiments`` without
+        polish).
+    unpolished_params, unpolished_named, unpolished_cost
+        The swarm's best.
+    timing : dict
+        Wall times in s: read, jit, optimise, polish, report (report filled by the caller).
+    elapsed_s : float
+        optimise + polish.
+    seed : int
+    config : IdentificationConfig
+    provenance : tuple of dict
+        Per experiment: name, role, source (bag path, topics, hash, ...).
+    structure_name, protocol : str
+    bounds : ndarray (d, 2)
+    param_names : tuple of str
+    x0 : dict name -> 4-tuple
+        Initial states used per experiment (estimated or measured).
+    drift : dict name -> tuple
+        Drift coefficients per training experiment (rad, rad/s, ...); empty when off.
+    warnings : tuple of str
+        Estimates on a bound, short memory, diverged predictions, failed polish...
+    starts : tuple of StartRecord
+    curriculum : dict or None
+        Gentle experiments and the stage-1 estimate, when a curriculum ran.
+    memory, ts : GL memory and sample period the parameters belong to.
+    """
+
+    params: FurutaParams
+    named_params: dict[str, float]
+    x: NDArray[np.float64]
+    cost: float
+    cost_per_sample: float
+    n_cost_samples: int
+    optimizer: OptimizeResult
+    polish: Optional[PolishResult]
+    evaluations: int
+    iterations: int
+    iterations_to_converge: int
+    experiments: tuple[ExperimentMetrics, ...]
+    experiments_unpolished: tuple[ExperimentMetrics, ...]
+    unpolished_params: FurutaParams
+    unpolished_named: dict[str, float]
+    unpolished_cost: float
+    timing: dict[str, float]
+    elapsed_s: float
+    seed: int
+    config: IdentificationConfig
+    provenance: tuple[dict[str, Any], ...]
+    structure_name: str
+    protocol: str
+    bounds: NDArray[np.float64]
+    param_names: tuple[str, ...]
+    x0: dict[str, tuple[float, float, float, float]]
+    drift: dict[str, tuple[float, ...]]
+    warnings: tuple[str, ...]
+    starts: tuple[StartRecord, ...]
+    curriculum: Optional[dict[str, Any]]
+    memory: Optional[int]
+    ts: float
+    structure: Any = field(default=None, repr=False, compare=False)
+    train: tuple[Experiment, ...] = field(default=(), repr=False, compare=False)
+    test: tuple[Experiment, ...] = field(default=(), repr=False, compare=False)
+
+    def summary(self, role: str = "test", polished: bool = True) -> dict[str, float]:
+        """Mean fits over the experiments of ``role`` (``theta_fit``, ``beta_fit``, ``beta_corrected_fit``)."""
+        ms = [m for m in (self.experiments if polished else self.experiments_unpolished) if m.role == role]
+        if not ms:
+            return {}
+        return {"theta_fit": float(np.mean([m.theta.fit for m in ms])),
+                "beta_fit": float(np.mean([m.beta.fit for m in ms])),
+                "beta_corrected_fit": float(np.mean([m.beta_corrected.fit for m in ms])),
+                "theta_rmse": float(np.mean([m.theta.rmse for m in ms])),
+                "beta_rmse": float(np.mean([m.beta.rmse for m in ms])),
+                "n": len(ms)}
+
+    def predict(self, exp: Experiment, *, polished: bool = True) -> Trajectory:
+        """Prediction of an experiment with the final (or the swarm's) estimate, as the metrics used."""
+        if self.structure is None:
+            raise InvalidInputError("this result carries no structure (deserialised?): cannot predict")
+        x = self.x if polished else np.array([self.unpolished_named[n] for n in self.param_names])
+        x0 = self.x0.get(exp.name) if polished else None
+        return self.structure.predict(x, exp, x0, memory=self.memory)
+
+
+# --------------------------------------------------------------------------------------------------
+# Global search
+# --------------------------------------------------------------------------------------------------
+
+def _de_minimize(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]], bounds: NDArray[np.float64], *,
+                 population: int, iterations: int, seed: int, callback: Any = None,
+                 x0: ArrayLike | None = None) -> OptimizeResult:
+    """scipy ``differential_evolution`` with the swarm's budget, reported as an :class:`OptimizeResult`."""
+    from scipy.optimize import differential_evolution
+    from scipy.stats import qmc
+
+    rng = np.random.default_rng(seed)
+    d = bounds.shape[0]
+    init = qmc.scale(qmc.LatinHypercube(d=d, seed=rng).random(population), bounds[:, 0], bounds[:, 1])
+    if x0 is not None:
+        xs = np.atleast_2d(np.asarray(x0, dtype=np.float64))
+        init[: xs.shape[0]] = np.clip(xs, bounds[:, 0], bounds[:, 1])
+    hist_f: list[float] = []
+    hist_x: list[NDArray[np.float64]] = []
+    hist_m: list[float] = []
+    nfev = [0]
+    best: list[Any] = [np.inf, init[0].copy()]
+    stopped = [False]
+
+    def f(XT: NDArray[np.float64]) -> NDArray[np.float64]:
+        X = np.atleast_2d(XT.T)
+        c = np.asarray(fun(X), dtype=np.float64)
+        c = np.where(np.isfinite(c), c, np.inf)
+        nfev[0] += X.shape[0]
+        i = int(np.argmin(c))
+        if c[i] < best[0]:
+            best[0], best[1] = float(c[i]), X[i].copy()
+        fin = c[np.isfinite(c)]
+        if not hist_f:  # the initial population: history index 0
+            hist_f.append(best[0])
+            hist_x.append(best[1].copy())
+            hist_m.append(float(fin.mean()) if fin.size else float("nan"))
+        else:
+            hist_m[-1] = float(fin.mean()) if fin.size else float("nan")
+        return np.where(np.isfinite(c), c, 1e300)
+
+    def cb(intermediate_result: Any = None) -> bool:
+        hist_f.append(best[0])
+        hist_x.append(best[1].copy())
+        hist_m.append(hist_m[-1] if hist_m else float("nan"))
+        if callback is not None and callback(None):
+            stopped[0] = True
+            return True
+        return False
+
+    res = differential_evolution(f, bounds, maxiter=max(iterations, 1), init=init, rng=rng, polish=False,
+                                 vectorized=True, updating="deferred", tol=0.0, atol=0.0, callback=cb)
+    hf = np.array(hist_f, dtype=np.float64)
+    return OptimizeResult(
+        x=np.asarray(best[1], dtype=np.float64), fun=float(best[0]), nit=int(res.nit), nfev=int(nfev[0]),
+        success=bool(np.isfinite(best[0]) and not stopped[0]), message=str(res.message),
+        history_fun=hf, history_x=np.array(hist_x), history_mean=np.array(hist_m, dtype=np.float64),
+        iterations_to_converge=iterations_to_converge(hf), method="de", seed=int(seed),
+        options={"population": population, "iterations": iterations, "strategy": "best1bin",
+                 "init": "latinhypercube", "updating": "deferred", "polish": False})
+
+
+def _search(objective: Objective, config: IdentificationConfig, seed: int, *, workers: Any = 1,
+            progress: ProgressFn | None = None, stage: str = "optimise",
+            x_init: ArrayLike | None = None) -> OptimizeResult:
+    total = config.iterations
+    if config.optimizer == "de":
+        it = [0]
+
+        def cb_de(_: Any) -> bool:
+            it[0] += 1
+            if progress is not None:
+                progress(stage, it[0], total, float("nan"))
+            return False
+        return _de_minimize(objective, objective.bounds, population=config.population,
+                            iterations=config.iterations, seed=seed, callback=cb_de, x0=x_init)
+
+    def cb(r: OptimizeResult) -> bool:
+        if progress is not None:
+            progress(stage, int(r.nit), total, float(r.fun))
+        return False
+
+    opts = dict(config.optimizer_options)
+    return _gwo_minimize(objective, objective.bounds, method=config.optimizer, population=config.population,
+                         iterations=config.iterations, rng=seed, workers=workers, callback=cb, x0=x_init,
+                         **opts)
+
+
+# --------------------------------------------------------------------------------------------------
+# Polish
+# --------------------------------------------------------------------------------------------------
+
+def _lsq(objective: Objective, v0: NDArray[np.float64], max_nfev: int) -> tuple[NDArray[np.float64], float, float, Any]:
+    from scipy.optimize import least_squares
+
+    b = objective.bounds
+    lo, span = b[:, 0], b[:, 1] - b[:, 0]
+    z0 = np.clip((np.clip(v0, b[:, 0], b[:, 1]) - lo) / span, 1e-12, 1 - 1e-12)
+    cache: dict[str, Any] = {"z": None, "r": None}
+
+    def fun(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        if cache["z"] is not None and np.array_equal(z, cache["z"]):
+            return cache["r"]
+        r = objective.residuals(lo + z * span)[0]
+        cache["z"], cache["r"] = z.copy(), r
+        return r
+
+    def jac(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        r0 = fun(z)
+        h = 1e-7
+        steps = np.where(z + h <= 1.0, h, -h)
+        Z = np.repeat(z[None, :], z.size, axis=0)
+        Z[np.arange(z.size), np.arange(z.size)] += steps
+        R = objective.residuals(lo + Z * span)
+        return ((R - r0[None, :]) / steps[:, None]).T
+
+    r_start = fun(z0)
+    f_start = float(r_start @ r_start)
+    res = least_squares(fun, z0, jac=jac, bounds=(0.0, 1.0), method="trf", x_scale="jac",
+                        max_nfev=max_nfev, ftol=1e-8, xtol=1e-8, gtol=1e-8)
+    r = fun(res.x)
+    f = float(r @ r)
+    if not f <= f_start:  # never return worse than the start
+        return lo + z0 * span, f_start, f_start, res
+    return lo + res.x * span, f, f_start, res
+
+
+def polish(objective: Objective, v0: ArrayLike, *, max_nfev: int = 100,
+           horizons: Sequence[float] = (1.5, 5.0)) -> PolishResult:
+    """Least-squares polish of ``objective`` from ``v0`` (``scipy.optimize.least_squares``, trf, bounds).
+
+    Works in normalised ``[0, 1]`` coordinates with a batched forward-difference Jacobian (all
+    ``dim`` perturbed sets in one structure call). Output error over long records is very
+    nonlinear far from the optimum (a wrong pendulum frequency slips whole periods), so the polish
+    first fits the leading ``horizons`` seconds of every experiment (after the transient) and then
+    the whole records, each stage from the previous one; the short stages are cheap.
+    """
+    v0 = np.asarray(v0, dtype=np.float64).ravel()
+    b = objective.bounds
+    v = np.clip(v0, b[:, 0], b[:, 1])
+    n0 = objective.nsets
+    extra = 0
+    data = objective.data
+    nmax = int(data.lengths.max())
+    for h in horizons:
+        n_h = int(data.start.max()) + int(round(h / data.ts))
+        if n_h >= 0.6 * nmax:
+            continue
+        sub = objective.on(data.truncate(n_h))
+        v, _, _, _ = _lsq(sub, v, max_nfev)
+        extra += sub.nsets
+    x, f, _, res = _lsq(objective, v, max_nfev)
+    r0 = objective.residuals(v0[None, :])[0]
+    f0 = float(r0 @ r0)
+    if not f <= f0:
+        x, f = v0, f0
+    names = objective.names
+    zz = (x - b[:, 0]) / (b[:, 1] - b[:, 0])
+    active = tuple(names[i] for i in np.flatnonzero((zz <= 1e-9) | (zz >= 1 - 1e-9)) if i < len(names))
+    return PolishResult(x=x, fun=f, x_start=v0, fun_start=f0, nfev=int(res.nfev), njev=int(res.njev or 0),
+                        evaluations=objective.nsets - n0 + extra, status=int(res.status),
+                        message=str(res.message), success=bool(res.status > 0), active_bounds=active)
+
+
+# --------------------------------------------------------------------------------------------------
+# One start (top-level for process pools / dask)
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _StartOut:
+    seed: int
+    opt: OptimizeResult
+    pol: Optional[PolishResult]
+    nsets: int
+    t_opt: float
+    t_pol: float
+
+
+def _run_start(objective: Objective, config: IdentificationConfig, seed: int, workers: Any = 1,
+               progress: ProgressFn | None = None, stage: str = "optimise",
+               x_init: ArrayLike | None = None) -> _StartOut:
+    objective.nsets = 0
+    t0 = time.perf_counter()
+    opt = _search(objective, config, seed, workers=workers, progress=progress, stage=stage, x_init=x_init)
+    t1 = time.perf_counter()
+    n_opt = max(objective.nsets, int(opt.nfev))  # with process workers the count lives in the children
+    objective.nsets = 0
+    pol = None
+    if config.polish and np.isfinite(opt.fun):
+        if progress is not None:
+            progress("polish", 0, 1, float(opt.fun))
+        pol = polish(objective, opt.x, max_nfev=config.polish_max_nfev)
+        if progress is not None:
+            progress("polish", 1, 1, float(pol.fun))
+    t2 = time.perf_counter()
+    return _StartOut(seed, opt, pol, n_opt + objective.nsets, t1 - t0, t2 - t1)
+
+
+def _start_job(args: tuple[Objective, IdentificationConfig, int, Any]) -> _StartOut:
+    objective, config, seed, x_init = args
+    return _run_start(objective, config, seed, 1, None, "optimise", x_init)
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------
+
+def _bag_of(exp: Experiment) -> str:
+    src = exp.source or {}
+    for k in ("bag", "path", "file"):
+        if k in src and src[k]:
+            return str(src[k])
+    return exp.name
+
+
+def _exp_metrics(structure: ModelStructure, x: NDArray[np.float64], exp: Experiment, role: str,
+                 config: IdentificationConfig, protocol: str, x0: Sequence[float] | None, estimated: bool,
+                 drift: Sequence[float] = ()) -> ExperimentMetrics:
+    ts, tr_s = exp.ts, config.transient
+    try:
+        tr = structure.predict(x, exp, x0, memory=config.memory)
+        th, be, om = tr.theta, tr.beta, tr.omega
+    except InvalidInputError:
+        th = be = om = np.full(exp.n, np.nan)
+    nanS = Scores(float("-inf"), float("nan"), float("nan"))
+
+    def sc(y: NDArray[np.float64], yh: NDArray[np.float64]) -> Scores:
+        if not np.all(np.isfinite(yh)):
+            return nanS
+        return scores(y, yh, ts=ts, transient=tr_s)
+
+    s_th = sc(exp.theta, th)
+    s_be = sc(exp.beta, be)
+    s_om = sc(exp.omega, om) if exp.omega is not None else None
+    if np.all(np.isfinite(be)):
+        corr = _bias.correct_offline(exp.beta, be, ts=ts, cutoff=config.bias_cutoff, mode=config.bias_mode)  # type: ignore[arg-type]
+        s_bc = sc(exp.beta, corr)
+    else:
+        s_bc = nanS
+    k0 = int(np.ceil(tr_s / ts - 1e-9))
+    cost = float(config.w_theta * np.sum((exp.theta[k0:] - th[k0:]) ** 2)
+                 + config.w_beta * np.sum((exp.beta[k0:] - be[k0:]) ** 2))
+    x0u = tuple(float(v) for v in (exp.x0 if x0 is None else np.asarray(x0).ravel()))
+    return ExperimentMetrics(exp.name, _bag_of(exp), role, protocol, exp.n, cost if np.isfinite(cost) else float("inf"),
+                             s_th, s_om, s_be, s_bc, x0u, estimated, tuple(float(c) for c in drift))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------------
+# The pipeline
+# --------------------------------------------------------------------------------------------------
+
+def _as_experiments(items: Sequence[Any], role: str) -> tuple[list[Experiment], float]:
+    exps: list[Experiment] = []
+    t0 = time.perf_counter()
+    paths = [it for it in items if not isinstance(it, Experiment)]
+    if paths:
+        from .io.bags import read_experiment  # engineer C's reader
+    for it in items:
+        if isinstance(it, Experiment):
+            exps.append(it)
+        elif isinstance(it, (str, os.PathLike)):
+            exps.append(read_experiment(it))
+        else:
+            raise InvalidInputError(f"{role} items must be Experiments or bag paths, got {type(it).__name__}")
+    return exps, time.perf_counter() - t0
+
+
+def _resolve_bounds(structure: ModelStructure, overrides: Mapping[str, tuple[float, float]]) -> NDArray[np.float64]:
+    b = np.array(structure.bounds, dtype=np.float64, copy=True)
+    names = list(structure.param_names)
+    for k, (lo, hi) in overrides.items():
+        if k not in names:
+            raise ConfigError(f"config key 'bounds.{k}': {k!r} is not a parameter of structure "
+                              f"{structure.name!r} (parameters: {names})")
+        b[names.index(k)] = (lo, hi)
+    return b
+
+
+def _executor(config: IdentificationConfig) -> tuple[Any, Callable[[], None]]:
+    if config.scheduler:
+        try:
+            from distributed import Client
+        except ImportError:  # pragma: no cover
+            raise ConfigError("scheduler given but dask.distributed is not installed") from None
+        try:
+            client = Client(config.scheduler, timeout=10)
+        except (OSError, TimeoutError) as exc:
+            raise ConfigError(f"cannot connect to the dask scheduler at {config.scheduler!r}: {exc}") from None
+        return client.get_executor(), client.close
+    if config.workers > 1:
+        ex = ProcessPoolExecutor(max_workers=config.workers)
+        return ex, lambda: ex.shutdown(wait=True)
+    return None, lambda: None
+
+
+def identify(
+    train: Sequence[Experiment | str | os.PathLike[str]],
+    test: Sequence[Experiment | str | os.PathLike[str]] = (),
+    config: IdentificationConfig | None = None,
+    *,
+    structure: ModelStructure | None = None,
+    progress: ProgressFn | None = None,
+) -> IdentificationResult:
+    """Identify a model structure from training experiments and score it on all experiments.
+
+    Parameters
+    ----------
+    train : sequence of Experiment or bag paths
+        Training experiments (the paper: 5).
+    test : sequence of Experiment or bag paths
+        Held-out experiments (the paper: 3); may be empty.
+    config : IdentificationConfig, optional
+        Defaults: FOGWO 25 x 60, M = 50, polish on.
+    structure : ModelStructure, optional
+        Default :class:`PaperStructure` with ``config.bounds``.
+    progress : callable, optional
+        ``progress(stage, done, total, best_cost)`` during the search and polish.
+
+    Returns
+    -------
+    IdentificationResult
+
+    References
+    ----------
+    Paper Eq. 13 (cost), Algorithm 2 (FOGWO identification), Eq. 24-25 (bias correction).
+    """
+    config = config or IdentificationConfig()
+    train_e, t_read_a = _as_experiments(list(train), "train")
+    test_e, t_read_b = _as_experiments(list(test), "test")
+    if not train_e:
+        raise InvalidInputError("train is empty: need at least one training experiment")
+    names = [e.name for e in train_e + test_e]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise InvalidInputError(f"experiment names must be unique across train and test, repeated: {dup}")
+    seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % (2**32))
+    base = structure if structure is not None else PaperStructure()
+    bounds = _resolve_bounds(base, config.bounds)
+    if not np.array_equal(bounds, np.asarray(base.bounds)):
+        if isinstance(base, PaperStructure):
+            base = PaperStructure(bounds, horizon=base.horizon)
+        else:
+            base.bounds = bounds  # type: ignore[misc]
+    struct = multiple_shooting(base, config.horizon) if config.protocol == "multiple-shooting" else base
+    protocol = getattr(struct, "protocol", "free-run" if config.protocol == "free-run" else
+                       f"multiple-shooting (H={config.horizon} samples)")
+    data = PreparedData.from_experiments(train_e, memory=config.memory, transient=config.transient,
+                                         w_theta=config.w_theta, w_beta=config.w_beta)
+    x0_free = config.x0_free if config.estimate_x0 else ()
+    kw = dict(x0_free=x0_free, x0_span=config.x0_span, drift_order=config.drift_order, bounds=bounds)
+    obj = Objective(struct, data, **kw)  # type: ignore[arg-type]
+
+    # JIT warm-up, outside the timed optimisation
+    t0 = time.perf_counter()
+    mid = bounds.mean(axis=1)
+    warm = data.subset([0])
+    struct.cost(mid[None, :], warm)
+    batch_outputs(struct, mid[None, :], warm)
+    t_jit = time.perf_counter() - t0
+
+    seeds = [seed] if config.starts == 1 else [
+        int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(config.starts)]
+    curriculum_info: dict[str, Any] | None = None
+    total_sets = 0
+    t_opt = t_pol = 0.0
+    x_init = None
+    if config.curriculum and data.n_experiments > 1:
+        maxb = np.array([float(np.max(np.abs(e.beta))) for e in train_e])
+        order = np.argsort(maxb, kind="stable")
+        n_g = config.curriculum_gentle or int(math.ceil(data.n_experiments / 2))
+        n_g = min(max(n_g, 1), data.n_experiments)
+        gentle = [int(i) for i in order[:n_g]]
+        gobj = Objective(struct, data.subset(gentle), **kw)  # type: ignore[arg-type]
+        st1 = _run_start(gobj, config, seeds[0], 1, progress, "curriculum (gentle)")
+        total_sets += st1.nsets
+        t_opt += st1.t_opt
+        t_pol += st1.t_pol
+        v1 = st1.pol.x if st1.pol is not None else st1.opt.x
+        p1, x01 = gobj.split(v1)
+        X0full = data.X0.copy()
+        if x01 is not None:
+            X0full[gentle] = x01[0]
+        x_init = obj.join(p1[0], X0full)
+        curriculum_info = {"gentle": [train_e[i].name for i in gentle], "max_abs_beta": maxb.tolist(),
+                           "stage1_params": base.to_dict(p1[0]), "stage1_cost": float(
+                               st1.pol.fun if st1.pol is not None else st1.opt.fun)}
+
+    executor, close = _executor(config) if (config.starts > 1 or config.workers > 1 or config.scheduler) else (None, lambda: None)
+    try:
+        if config.starts == 1:
+            st = _run_start(obj, config, seeds[0], executor if executor is not None else 1, progress,
+                            "optimise", x_init)
+            outs = [st]
+        elif executor is not None:
+            jobs = [(obj, config, s, x_init) for s in seeds]
+            t_s = time.perf_counter()
+            outs = []
+            for i, o in enumerate(executor.map(_start_job, jobs)):
+                outs.append(o)
+                if progress is not None:
+                    progress("starts", i + 1, len(seeds), float(o.pol.fun if o.pol else o.opt.fun))
+            wall = time.perf_counter() - t_s
+            # wall time of the parallel starts: split it between search and polish by their sums
+            so, sp = sum(o.t_opt for o in outs), sum(o.t_pol for o in outs)
+            frac = so / max(so + sp, 1e-12)
+            outs = [dataclasses.replace(o, t_opt=0.0, t_pol=0.0) for o in outs]
+            t_opt += wall * frac
+            t_pol += wall * (1 - frac)
+        else:
+            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init)
+                    for i, s in enumerate(seeds)]
+    finally:
+        close()
+    for o in outs:
+        total_sets += o.nsets
+        t_opt += o.t_opt
+        t_pol += o.t_pol
+
+    def final_fun(o: _StartOut) -> float:
+        return float(o.pol.fun) if o.pol is not None else float(o.opt.fun)
+
+    best = min(outs, key=final_fun)
+    v_un = np.asarray(best.opt.x, dtype=np.float64)
+    v_fin = best.pol.x if best.pol is not None else v_un
+    if not np.isfinite(final_fun(best)):
+        warnings_ = ["no finite cost was found: every parameter set the search tried diverged or was unphysical"]
+    else:
+        warnings_ = []
+
+    p_un, x0_un = obj.split(v_un)
+    p_fin, x0_fin = obj.split(v_fin)
+    p_fin, p_un = p_fin[0], p_un[0]
+    t_ev0 = time.perf_counter()
+    cost_fin = float(obj(v_fin[None, :])[0])
+    cost_un = float(obj(v_un[None, :])[0])
+    drift = obj.drift(v_fin) if config.drift_order >= 0 else np.zeros((data.n_experiments, 0))
+    n_counted = int(data.n_counted.sum())
+
+    # test initial states, estimated with the parameters fixed, when asked
+    x0_map: dict[str, tuple[float, float, float, float]] = {}
+    for i, e in enumerate(train_e):
+        x0_map[e.name] = tuple(float(v) for v in (x0_fin[0, i] if x0_fin is not None else data.X0[i]))  # type: ignore[misc]
+    x0_map_un: dict[str, tuple[float, float, float, float]] = {}
+    for i, e in enumerate(train_e):
+        x0_map_un[e.name] = tuple(float(v) for v in (x0_un[0, i] if x0_un is not None else data.X0[i]))  # type: ignore[misc]
+    test_data = None
+    if test_e:
+        test_data = PreparedData.from_experiments(test_e, memory=config.memory, transient=config.transient,
+                                                  w_theta=config.w_theta, w_beta=config.w_beta)
+    for label, pv, xm in (("final", p_fin, x0_map), ("unpolished", p_un, x0_map_un)):
+        if test_data is not None and config.estimate_x0:
+            tobj = Objective(struct, test_data, x0_free=x0_free, x0_span=config.x0_span, p_fixed=pv)
+            vt = tobj.join(None)
+            pr = polish(tobj, vt, max_nfev=config.polish_max_nfev)
+            total_sets += tobj.nsets
+            _, X0t = tobj.split(pr.x)
+            for i, e in enumerate(test_e):
+                xm[e.name] = tuple(float(v) for v in X0t[0, i])  # type: ignore[assignment]
+        elif test_data is not None:
+            for i, e in enumerate(test_e):
+                xm[e.name] = tuple(float(v) for v in test_data.X0[i])  # type: ignore[assignment]
+        _ = label
+
+    def metrics_for(pv: NDArray[np.float64], xm: Mapping[str, Any], with_drift: bool) -> tuple[ExperimentMetrics, ...]:
+        ms = []
+        for i, e in enumerate(train_e):
+            dr = drift[i] if (with_drift and drift.size) else ()
+            ms.append(_exp_metrics(struct, pv, e, "train", config, protocol, xm[e.name], bool(x0_free), dr))
+        for e in test_e:
+            ms.append(_exp_metrics(struct, pv, e, "test", config, protocol, xm[e.name], bool(x0_free)))
+        return tuple(ms)
+
+    exp_fin = metrics_for(p_fin, x0_map, True)
+    exp_un = metrics_for(p_un, x0_map_un, False) if best.pol is not None else exp_fin
+    _ = t_ev0
+
+    # warnings
+    b_lo, b_hi = bounds[:, 0], bounds[:, 1]
+    tol = 1e-6 * (b_hi - b_lo)
+    for j, nm in enumerate(struct.param_names):
+        if p_fin[j] <= b_lo[j] + tol[j] or p_fin[j] >= b_hi[j] - tol[j]:
+            side = "lower" if p_fin[j] <= b_lo[j] + tol[j] else "upper"
+            warnings_.append(f"estimate of {nm} = {p_fin[j]:.6g} ends on its {side} bound "
+                             f"[{b_lo[j]:.6g}, {b_hi[j]:.6g}]: widen the bound or question the structure")
+    if best.pol is not None and best.pol.active_bounds:
+        nuis = [n for n in best.pol.active_bounds if n not in struct.param_names]
+        if nuis:
+            warnings_.append(f"initial-state estimates on the edge of their box: {nuis} (raise x0_span)")
+    mem_s = (config.memory if config.memory is not None else max(e.n for e in train_e)) * data.ts
+    if mem_s < 0.99:
+        warnings_.append(f"GL memory M*Ts = {config.memory} x {data.ts:g} s = {mem_s:.3g} s is short (< 1 s): alpha, a "
+                         f"and b describe the truncated model, not the physical fractional servo")
+    for m in exp_fin:
+        if not np.isfinite(m.theta.fit) or not np.isfinite(m.beta.fit):
+            warnings_.append(f"prediction of {m.role} experiment {m.name!r} diverged or is not finite")
+    if best.pol is not None and not best.pol.success:
+        warnings_.append(f"least-squares polish did not converge: {best.pol.message}")
+    if config.protocol == "free-run" and not config.estimate_x0:
+        hot = [e.name for e in train_e if float(np.max(np.abs(e.beta))) > 2.6]
+        if hot:
+            warnings_.append(f"training experiments {hot} pass near the upright (|beta| > 2.6 rad): free-run output "
+                             f"error is extremely sensitive there; consider estimate_x0, curriculum or multiple-shooting")
+
+    it2c = int(best.opt.iterations_to_converge)
+    prov = tuple({"name": e.name, "role": r, "bag": _bag_of(e), "n_samples": e.n, "ts": e.ts,
+                  "source": dict(e.source)} for r, es in (("train", train_e), ("test", test_e)) for e in es)
+    timing = {"read": t_read_a + t_read_b, "jit": t_jit, "optimise": t_opt, "polish": t_pol, "report": 0.0}
+    starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets))
+                   for o in outs)
+    return IdentificationResult(
+        params=struct.base_params(p_fin), named_params=struct.to_dict(p_fin), x=np.asarray(p_fin),
+        cost=cost_fin, cost_per_sample=cost_fin / max(n_counted, 1), n_cost_samples=n_counted,
+        optimizer=best.opt, polish=best.pol, evaluations=int(total_sets), iterations=int(best.opt.nit),
+        iterations_to_converge=it2c, experiments=exp_fin, experiments_unpolished=exp_un,
+        unpolished_params=struct.base_params(p_un), unpolished_named=struct.to_dict(p_un), unpolished_cost=cost_un,
+        timing=timing, elapsed_s=t_opt + t_pol, seed=int(seed), config=config, provenance=prov,
+        structure_name=struct.name, protocol=protocol, bounds=bounds, param_names=tuple(struct.param_names),
+        x0=x0_map, drift={train_e[i].name: tuple(float(c) for c in drift[i]) for i in range(drift.shape[0])
+                          } if drift.size else {},
+        warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=data.ts,
+        structure=struct, train=tuple(train_e), test=tuple(test_e))
