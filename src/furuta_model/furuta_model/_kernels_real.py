@@ -57,12 +57,14 @@ def _sgn(v: float) -> float:
 @njit(cache=True)
 def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, delay,
                     kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max, ts,
-                    th_out, be_out, ubuf):
+                    th_out, be_out, ubuf, quant):
     """Simulate plant + logged PD controller from sample k0; fills th_out/be_out/ubuf[k0:], returns ok.
 
     ``u_log`` supplies the plant inputs issued before k0 (the delay line); from k0 on the
     controller computes them from the simulated angles, the references and the feedforward.
-    ``(y_th, e_th, y_al, e_al)`` are the derivative-filter states after sample k0 - 1.
+    ``(y_th, e_th, y_al, e_al)`` are the derivative-filter states after sample k0 - 1. ``quant`` > 0
+    rounds the angles the controller sees to multiples of ``quant`` rad (the encoder resolution; the
+    outputs stay unquantised), 0 feeds it the exact simulated angles.
     """
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
     gl, d, fcp, kc, kcf, boff = p[5], p[6], p[7], p[8], p[9], p[10]
@@ -74,8 +76,12 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, del
         th_out[k] = th
         be_out[k] = be
         # controller on the simulated measurement
-        et = th - tt[k]
-        ea = (be - math.pi) - ta[k]
+        if quant > 0.0:
+            et = quant * math.floor(th / quant + 0.5) - tt[k]
+            ea = quant * math.floor((be - math.pi) / quant + 0.5) - ta[k]
+        else:
+            et = th - tt[k]
+            ea = (be - math.pi) - ta[k]
         y_th = c * (y_th + g * (et - e_th))
         e_th = et
         y_al = c * (y_al + g * (ea - e_al))
@@ -112,7 +118,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, del
 
 @njit(cache=True)
 def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, delay, GAINS, ts,
-                     w_theta, w_beta, out):
+                     w_theta, w_beta, out, quant):
     """Eq.13-style cost of the closed-loop simulation for every parameter set and experiment.
 
     ``P (n, 11)``; signals ``(E, Nmax)``; ``X0 (E, 4)``; ``FILT (E, 4)`` = (y_th, e_th, y_al, e_al);
@@ -133,7 +139,7 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, del
             ok = closed_loop_sim(P[i], FF[e, :N], TT[e, :N], TA[e, :N], ULOG[e, :N],
                                  X0[e, 0], X0[e, 1], X0[e, 2], X0[e, 3], K0[e], delay,
                                  GAINS[e, 0], GAINS[e, 1], GAINS[e, 2], GAINS[e, 3], GAINS[e, 4], GAINS[e, 5],
-                                 FILT[e, 0], FILT[e, 1], FILT[e, 2], FILT[e, 3], GAINS[e, 6], ts, th, be, ub)
+                                 FILT[e, 0], FILT[e, 1], FILT[e, 2], FILT[e, 3], GAINS[e, 6], ts, th, be, ub, quant)
             if not ok:
                 out[i, e] = np.inf
                 continue

@@ -341,8 +341,12 @@ class ClosedLoop(_Physical):
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
                  fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: int = 2,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None) -> None:
+                 w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None,
+                 quantization: float = 0.0) -> None:
         super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
+        if not (math.isfinite(quantization) and quantization >= 0):
+            raise InvalidInputError(f"quantization must be >= 0 rad (0: off), got {quantization}")
+        self.quantization = float(quantization)
         self.controller = controller
         self.w_theta = w_theta
         self.w_beta = w_beta
@@ -357,7 +361,7 @@ class ClosedLoop(_Physical):
         """The same structure with another restart horizon (None: one run from the start sample)."""
         c = ClosedLoop(None, effects=self.effects, controller=self.controller, delay=self.delay,
                        start_time=self.start_time, smoothing=self.smoothing, w_theta=self.w_theta,
-                       w_beta=self.w_beta, horizon=horizon)
+                       w_beta=self.w_beta, horizon=horizon, quantization=self.quantization)
         c._vals = dict(self._vals)
         c.param_names = self.param_names
         c.bounds = self.bounds.copy()
@@ -367,6 +371,7 @@ class ClosedLoop(_Physical):
     def describe(self) -> dict[str, Any]:
         d = super().describe()
         d["horizon"] = self.horizon
+        d["quantization"] = self.quantization
         d["controller"] = None if self.controller is None else self.controller.as_dict()
         d["controller_source"] = "each experiment's own (source/bag), else the config's"
         d["initial_state"] = (f"measured at t = {self.start_time} s: angles as measured, rates from a "
@@ -451,7 +456,7 @@ class ClosedLoop(_Physical):
                 ok &= bool(_kr.closed_loop_sim(p, st["ff"][:e], st["tt"][:e], st["ta"][:e], exp.u[:e], float(xs[0]),
                                                float(xs[1]), float(xs[2]), float(xs[3]), s, self.delay, G[0], G[1],
                                                G[2], G[3], G[4], G[5], F[0], F[1], F[2], F[3], G[6], float(exp.ts),
-                                               th[:e], be[:e], ub[:e]))
+                                               th[:e], be[:e], ub[:e], self.quantization))
                 if not ok:
                     th[s:] = be[s:] = ub[s:] = np.nan
                     break
@@ -485,7 +490,7 @@ class ClosedLoop(_Physical):
             _kr.closed_loop_cost(P, st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
                                  exp.theta[None], exp.beta[None], np.array([n], dtype=np.int64), st["x0"][None],
                                  F[None], np.array([k], dtype=np.int64), self.delay, G[None], float(exp.ts), wt, wb,
-                                 one)
+                                 one, self.quantization)
             if k != st["k0"]:  # counted samples start later than the simulation: recompute exactly
                 for i in range(P.shape[0]):
                     if np.isfinite(one[i, 0]):
