@@ -8,8 +8,8 @@ then computes exactly the arithmetic of :func:`furuta_model._kernels.simulate_in
 index  name                     term                                                            neutral
 =====  =======================  ==============================================================  =======
 0-5    alpha, a, b, gl, d, k    the paper's model (see :mod:`furuta_model.params`)              --
-6      c_arm        [V]         servo: ``D^alpha w = a w + b (u - c_arm tanh(w / EPS_ARM))``    0
-7      c_pend       [rad/s^2]   pendulum: ``- c_pend tanh(beta_dot / EPS_PEND)``                0
+6      c_arm        [V]         servo: ``D^alpha w = a w + b (u - c_arm sg(w, EPS_ARM))``         0
+7      c_pend       [rad/s^2]   pendulum: ``- c_pend sg(beta_dot, EPS_PEND)``                    0
 8      dead_zone    [V]         ``u -> sign(u) max(|u| - dz, 0)``                              0
 9      delay        [s]         ``u(t - tau)``, linear interpolation between samples            0
 10     u_sat        [V]         ``u -> clip(u, -u_sat, u_sat)``                                  +inf
@@ -21,11 +21,13 @@ index  name                     term                                            
 16     u_off        [V]         ``u -> u + u_off`` (amplifier bias)                               0
 =====  =======================  ==============================================================  =======
 
+Smoothed sign: ``sg(x, eps) = x / sqrt(x^2 + eps^2)`` (algebraic sigmoid; vectorises, unlike tanh).
+
 Input chain (order): delay -> offset -> saturation -> dead zone. ``u[j]`` for ``j < 0`` is ``u[0]``.
 
 Time discretisation of the effect terms (explicit where the base model is explicit):
 
-* arm Coulomb friction is linearly implicit in ``omega[k]`` (tanh linearised at ``omega[k-1]``), which
+* arm Coulomb friction is linearly implicit in ``omega[k]`` (sg linearised at ``omega[k-1]``), which
   keeps the step stable for any ``c_arm`` with the sharp ``EPS_ARM``;
 * ``theta_ddot[k] = (omega[k] - omega[k-1]) / Ts`` with ``omega[-1] = omega0``;
 * the reaction on the arm at sample k uses ``beta_ddot[k-1]`` (0 at k = 0) and ``beta[k], beta_dot[k]``.
@@ -86,6 +88,14 @@ def gl_weights_nb(alpha, n):
 
 
 @nb.njit(cache=True, inline="always")
+def smooth_sign(x, eps):
+    """Smoothed sign ``x / sqrt(x^2 + eps^2)`` and its derivative (cheap, vectorisable)."""
+    r = 1.0 / math.sqrt(x * x + eps * eps)
+    s = x * r
+    return s, eps * eps * r * r * r
+
+
+@nb.njit(cache=True, inline="always")
 def shape_input(v, u_off, u_sat, dz):
     """Static input chain after the delay: offset, saturation, dead zone (V -> V)."""
     v = v + u_off
@@ -119,13 +129,12 @@ def delayed_input(u, k, i_del, f_del):
 def servo_step(rhs, den, h, a, b, c_arm, w_prev, e_prev):
     """Solve the GL step for ``e[k]`` given ``rhs = a w0 + b u_eff + reaction - h acc``.
 
-    With arm Coulomb friction ``-b c_arm tanh(w / EPS_ARM)`` the tanh is linearised at ``w_prev``
+    With arm Coulomb friction ``-b c_arm sg(w, EPS_ARM)`` the smoothed sign is linearised at ``w_prev``
     (linearly implicit Euler). ``den = 1 / (h - a)``.
     """
     if c_arm == 0.0:
         return rhs * den
-    tq = math.tanh(w_prev / EPS_ARM)
-    sl = (1.0 - tq * tq) / EPS_ARM
+    tq, sl = smooth_sign(w_prev, EPS_ARM)
     bc = b * c_arm
     return (rhs - bc * tq + bc * sl * e_prev) / (h - a + bc * sl)
 
@@ -136,7 +145,7 @@ def pendulum_accel(sb, cb, bd, w, wdot, gl, d, kc, c_pend, k_acc, k_cf, cgo, sgo
     sg = sb * cgo - cb * sgo
     bdd = -gl * sg - d * bd + kc * w * cb
     if c_pend != 0.0:
-        bdd = bdd - c_pend * math.tanh(bd / EPS_PEND)
+        bdd = bdd - c_pend * smooth_sign(bd, EPS_PEND)[0]
     if k_acc != 0.0:
         bdd = bdd + k_acc * wdot * cb
     if k_cf != 0.0:
@@ -303,3 +312,267 @@ def batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_be
             s_be += r2 * r2
         c = w_theta * s_th + w_beta * s_be
         out[p, e] = c if math.isfinite(c) else np.inf
+
+
+_L = 8  # parameter sets simulated side by side in SIMD lanes (as in furuta_model._kernels)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _lanes_cost_ext(P, p0, X0, e, u, n, yth, ybe, start, ts, memory, w_theta, w_beta, out, store, TH, BE):
+    """Cost of extended parameter sets p0 .. p0+_L-1 on experiment e, side by side.
+
+    Same maths as :func:`simulate_ext_into`. An effect is computed only if some lane of the group has
+    it switched on (group-level fast path), so a group of base-model vectors costs what the base
+    kernel costs. With ``store`` the predicted theta and (measured) beta go to ``TH[p, e, k]``,
+    ``BE[p, e, k]`` (NaN for invalid or diverged sets).
+    """
+    n_p = P.shape[0]
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    nz = m - 1
+    Q = np.zeros((nz + 1, _L))
+    Z = np.zeros((nz + 1, _L))
+    cu = np.empty(_L)
+    c0 = np.empty(_L)
+    dn = np.empty(_L)
+    dd_ = np.empty(_L)
+    w0 = np.empty(_L)
+    gl = np.empty(_L)
+    dd = np.empty(_L)
+    kc = np.empty(_L)
+    bc = np.zeros(_L)
+    cp = np.zeros(_L)
+    ka = np.zeros(_L)
+    kf = np.zeros(_L)
+    rr = np.zeros(_L)
+    bo = np.zeros(_L)
+    cg = np.ones(_L)
+    sg = np.zeros(_L)
+    th = np.empty(_L)
+    bt = np.empty(_L)
+    bd = np.empty(_L)
+    sb = np.empty(_L)
+    cb = np.empty(_L)
+    ek = np.empty(_L)
+    wp = np.empty(_L)
+    ep = np.zeros(_L)
+    bp = np.zeros(_L)
+    sth = np.zeros(_L)
+    sbe = np.zeros(_L)
+    ww = np.empty(_L)
+    sgr = np.empty(_L)
+    bdv = np.empty(_L)
+    bad = np.zeros(_L, dtype=np.bool_)
+    f_arm = False
+    f_pend = False
+    f_acc = False
+    f_cf = False
+    f_re = False
+    f_go = False
+    f_in = False
+    for l in range(_L):
+        p = p0 + l
+        if p >= n_p:
+            p = n_p - 1
+        if not params_valid(P[p]):
+            bad[l] = True
+        pl = P[p]
+        if bad[l]:
+            alpha, a, b, g_l, d_, k_ = 1.0, -1.0, 1.0, 1.0, 0.0, 0.0
+        else:
+            alpha, a, b, g_l, d_, k_ = pl[0], pl[1], pl[2], pl[3], pl[4], pl[5]
+            bc[l] = b * pl[I_C_ARM]
+            cp[l] = pl[I_C_PEND]
+            ka[l] = pl[I_K_ACC]
+            kf[l] = pl[I_K_CF]
+            rr[l] = pl[I_R_REACT]
+            bo[l] = pl[I_BETA_OFF]
+            cg[l] = math.cos(pl[I_GRAV_OFF])
+            sg[l] = math.sin(pl[I_GRAV_OFF])
+            f_arm = f_arm or bc[l] != 0.0
+            f_pend = f_pend or cp[l] != 0.0
+            f_acc = f_acc or ka[l] != 0.0
+            f_cf = f_cf or kf[l] != 0.0
+            f_re = f_re or rr[l] != 0.0
+            f_go = f_go or pl[I_GRAV_OFF] != 0.0
+            f_in = f_in or (pl[I_DELAY] != 0.0 or pl[I_DEAD_ZONE] != 0.0 or pl[I_U_OFF] != 0.0
+                            or pl[I_U_SAT] < np.inf)
+        g = gl_weights_nb(alpha, m)
+        h = ts ** (-alpha)
+        den = 1.0 / (h - a)
+        for j in range(1, m):
+            Q[j - 1, l] = h * g[j] * den
+        cu[l] = b * den
+        dn[l] = den
+        dd_[l] = h - a
+        w0[l] = X0[p, e, 1]
+        wp[l] = w0[l]
+        c0[l] = a * w0[l] * den
+        gl[l] = g_l
+        dd[l] = d_
+        kc[l] = k_
+        th[l] = X0[p, e, 0]
+        bt[l] = X0[p, e, 2] - bo[l]
+        bd[l] = X0[p, e, 3]
+        sb[l] = math.sin(bt[l])
+        cb[l] = math.cos(bt[l])
+    if f_in:
+        UE = np.empty((n, _L))
+        for l in range(_L):
+            p = p0 + l
+            if p >= n_p:
+                p = n_p - 1
+            pl = P[p]
+            if bad[l]:
+                for k in range(n):
+                    UE[k, l] = 0.0
+                continue
+            sdel = pl[I_DELAY] / ts
+            i_del = int(math.floor(sdel))
+            f_del = sdel - i_del
+            for k in range(n):
+                UE[k, l] = shape_input(delayed_input(u, k, i_del, f_del), pl[I_U_OFF], pl[I_U_SAT],
+                                       pl[I_DEAD_ZONE])
+    else:
+        UE = np.empty((1, _L))
+    for k in range(n):
+        if f_in:
+            for l in range(_L):
+                ek[l] = c0[l] + cu[l] * UE[k, l] - Z[0, l]
+        else:
+            uk = u[k]
+            for l in range(_L):
+                ek[l] = c0[l] + cu[l] * uk - Z[0, l]
+        if f_re:
+            for l in range(_L):
+                ek[l] = ek[l] + rr[l] * (bp[l] * cb[l] - bd[l] * bd[l] * sb[l]) * dn[l]
+        if f_arm:
+            for l in range(_L):
+                tq, sl = smooth_sign(wp[l], EPS_ARM)
+                ek[l] = (ek[l] * dd_[l] + bc[l] * (sl * ep[l] - tq)) / (dd_[l] + bc[l] * sl)
+        for i in range(nz):
+            for l in range(_L):
+                Z[i, l] = Z[i + 1, l] + Q[i, l] * ek[l]
+        count = k >= start
+        yt = yth[k]
+        yb = ybe[k]
+        for l in range(_L):
+            w = w0[l] + ek[l]
+            ww[l] = w
+            if k > 0:
+                th[l] = th[l] + ts * w
+        if store:
+            for l in range(_L):
+                p = p0 + l
+                if p < n_p:
+                    TH[p, e, k] = th[l]
+                    BE[p, e, k] = bt[l] + bo[l]
+        for l in range(_L):
+            if count:
+                r1 = yt - th[l]
+                r2 = yb - (bt[l] + bo[l])
+                sth[l] += r1 * r1
+                sbe[l] += r2 * r2
+        if f_go:
+            for l in range(_L):
+                sgr[l] = sb[l] * cg[l] - cb[l] * sg[l]
+        else:
+            for l in range(_L):
+                sgr[l] = sb[l]
+        for l in range(_L):
+            bdv[l] = -gl[l] * sgr[l] - dd[l] * bd[l] + kc[l] * ww[l] * cb[l]
+        if f_pend:
+            for l in range(_L):
+                bdv[l] = bdv[l] - cp[l] * smooth_sign(bd[l], EPS_PEND)[0]
+        if f_acc:
+            for l in range(_L):
+                bdv[l] = bdv[l] + ka[l] * ((ww[l] - wp[l]) / ts) * cb[l]
+        if f_cf:
+            for l in range(_L):
+                bdv[l] = bdv[l] + kf[l] * ww[l] * ww[l] * sb[l] * cb[l]
+        big = 0.0
+        for l in range(_L):
+            bdd = bdv[l]
+            bp[l] = bdd
+            wp[l] = ww[l]
+            ep[l] = ek[l]
+            bd[l] = bd[l] + ts * bdd
+            delta = ts * bd[l]
+            bt[l] = bt[l] + delta
+            sd, cd = _sincos_small(delta)
+            s_, c_ = sb[l], cb[l]
+            sb[l] = s_ * cd + c_ * sd
+            cb[l] = c_ * cd - s_ * sd
+            big = max(big, abs(delta))
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not big < _SMALL:
+            alldead = True
+            for l in range(_L):
+                if not (abs(bd[l]) < 1e8 and abs(th[l]) < 1e12 and abs(wp[l]) < 1e12
+                        and math.isfinite(sth[l] + sbe[l])):
+                    bad[l] = True
+                    bd[l] = 0.0
+                    bt[l] = 0.0
+                    th[l] = 0.0
+                    wp[l] = 0.0
+                    bp[l] = 0.0
+                    ep[l] = 0.0
+                    for i in range(nz + 1):
+                        Z[i, l] = 0.0
+                alldead = alldead and bad[l]
+                sb[l] = math.sin(bt[l])
+                cb[l] = math.cos(bt[l])
+            if alldead:
+                break
+    for l in range(_L):
+        p = p0 + l
+        if p < n_p:
+            c = w_theta * sth[l] + w_beta * sbe[l]
+            out[p, e] = c if (not bad[l] and math.isfinite(c)) else np.inf
+            if store and not (not bad[l] and math.isfinite(c)):
+                for k in range(n):
+                    TH[p, e, k] = np.nan
+                    BE[p, e, k] = np.nan
+
+
+@nb.njit(cache=True, parallel=True)
+def batch_cost_lanes(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
+    """As :func:`batch_cost_ext`, parameter sets in groups of _L SIMD lanes (the fast path)."""
+    n_p = P.shape[0]
+    n_e = U.shape[0]
+    n_c = (n_p + _L - 1) // _L
+    d3 = np.zeros((1, 1, 1))
+    for idx in nb.prange(n_c * n_e):
+        c = idx // n_e
+        e = idx % n_e
+        _lanes_cost_ext(P, c * _L, X0, e, U[e], lengths[e], Yth[e], Ybe[e], start[e], ts, memory,
+                        w_theta, w_beta, out, False, d3, d3)
+
+
+@nb.njit(cache=True, parallel=True)
+def batch_simulate_lanes(P, U, lengths, X0, ts, memory, TH, BE):
+    """Predicted theta and measured beta ``(np, ne, nmax)`` in SIMD lanes; NaN rows where invalid.
+
+    Samples past each length are left untouched (pre-fill with NaN).
+    """
+    n_p = P.shape[0]
+    n_e = U.shape[0]
+    n_c = (n_p + _L - 1) // _L
+    out = np.empty((n_p, n_e))
+    st = np.zeros(n_e, dtype=np.int64)
+    for idx in nb.prange(n_c * n_e):
+        c = idx // n_e
+        e = idx % n_e
+        _lanes_cost_ext(P, c * _L, X0, e, U[e], lengths[e], U[e], U[e], st[e], ts, memory,
+                        1.0, 1.0, out, True, TH, BE)
+
+
+@nb.njit(cache=True)
+def input_chain(p, u, ts, out):
+    """The effective input ``out[k]`` (V) of the augmented model for commanded ``u`` (delay, offset,
+    saturation, dead zone), exactly as :func:`simulate_ext_into` applies it."""
+    sdel = p[I_DELAY] / ts
+    i_del = int(math.floor(sdel))
+    f_del = sdel - i_del
+    for k in range(u.size):
+        out[k] = shape_input(delayed_input(u, k, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])

@@ -9,8 +9,8 @@ extended parameter vector of fixed layout (length :data:`N_FULL`):
 ==  ==========================  ============  ==================  =========  ===========================
 ix  identifier                  parameter     unit                neutral    term (added to the model)
 ==  ==========================  ============  ==================  =========  ===========================
-6   arm_coulomb_friction        c_arm         V                   0          servo input ``- c_arm tanh(omega/0.05)``
-7   pendulum_coulomb_friction   c_pend        rad/s^2             0          ``beta_ddot -= c_pend tanh(beta_dot/0.05)``
+6   arm_coulomb_friction        c_arm         V                   0          servo input ``- c_arm sg(omega)``
+7   pendulum_coulomb_friction   c_pend        rad/s^2             0          ``beta_ddot -= c_pend sg(beta_dot)``
 8   input_dead_zone             dead_zone     V                   0          ``u -> sign(u) max(|u| - dz, 0)``
 9   input_delay                 delay         s                   0          ``u(t - tau)``, linear interpolation
 10  voltage_saturation          u_sat         V                   +inf       ``u -> clip(u, -u_sat, u_sat)``
@@ -22,8 +22,9 @@ ix  identifier                  parameter     unit                neutral    ter
 16  input_offset                u_off         V                   0          ``u -> u + u_off`` (amplifier bias)
 ==  ==========================  ============  ==================  =========  ===========================
 
-Indices 0-5 are ``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`). The sign
-smoothings are fixed, not identified: ``EPS_ARM = EPS_PEND = 0.05 rad/s``. The input chain runs delay,
+Indices 0-5 are ``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`). The smoothed
+sign is ``sg(x) = x / sqrt(x^2 + eps^2)`` with fixed (not identified) ``eps = EPS_ARM = EPS_PEND =
+0.05 rad/s``. The input chain runs delay,
 offset, saturation, dead zone, in that order. ``arm_acceleration_coupling`` sits beside the paper's
 ``k omega cos(beta)`` by default; ``EffectStructure(..., replace_coupling=True)`` removes ``k`` (fixed
 at 0), the Lagrangian form. Initial states are in measured units (``beta0`` includes ``beta_off``).
@@ -94,9 +95,9 @@ class Effect:
 
 _LIB = [
     Effect("arm_coulomb_friction", "Coulomb (dry) friction of the arm", "servo", "c_arm", "V",
-           _kx.I_C_ARM, 0.0, (0.0, 1.0), "servo input - c_arm*tanh(omega/0.05)", 0.02),
+           _kx.I_C_ARM, 0.0, (0.0, 1.0), "servo input - c_arm*omega/sqrt(omega^2 + 0.05^2)", 0.02),
     Effect("pendulum_coulomb_friction", "Coulomb (dry) friction of the pendulum bearing", "pendulum",
-           "c_pend", "rad/s^2", _kx.I_C_PEND, 0.0, (0.0, 5.0), "beta_ddot - c_pend*tanh(beta_dot/0.05)", 0.05),
+           "c_pend", "rad/s^2", _kx.I_C_PEND, 0.0, (0.0, 5.0), "beta_ddot - c_pend*beta_dot/sqrt(beta_dot^2 + 0.05^2)", 0.05),
     Effect("input_dead_zone", "Dead zone of the motor input (stiction / amplifier)", "input", "dead_zone", "V",
            _kx.I_DEAD_ZONE, 0.0, (0.0, 1.0), "u -> sign(u)*max(|u| - dead_zone, 0)", 0.02),
     Effect("input_delay", "Input (transport) delay", "input", "delay", "s", _kx.I_DELAY, 0.0, (0.0, 0.05),
@@ -372,7 +373,8 @@ class EffectStructure:
         w_t, w_b = _weights(data)
         start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
         out = np.empty((P.shape[0], n_e))
-        _kx.batch_cost_ext(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
+        fn = _kx.batch_cost_lanes if P.shape[0] >= 4 else _kx.batch_cost_ext
+        fn(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
                            np.ascontiguousarray(_data_field(data, "Ybe")), start,
                            float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory")),
                            w_t, w_b, out)
@@ -391,7 +393,25 @@ class EffectStructure:
                                _memory_int(memory), *out)
         return tuple(out)
 
-    def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None,
+    def trajectories(self, X: ArrayLike, data: Any,
+                     x0: ArrayLike | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Predicted (measured-unit) theta and beta ``(n, E, Nmax)`` on prepared data, NaN-padded.
+
+        The fast path of :class:`furuta_model.structure.SupportsTrajectories`.
+        """
+        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
+        lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
+        n_e = U.shape[0]
+        X0a = _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e)
+        shape = (P.shape[0], n_e, U.shape[1])
+        th = np.full(shape, np.nan)
+        be = np.full(shape, np.nan)
+        _kx.batch_simulate_lanes(P, U, lengths, X0a, float(_data_field(data, "ts")),
+                                 _memory_int(_data_field(data, "memory")), th, be)
+        return th, be
+
+    def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None, *,
                 memory: int | None = DEFAULT_MEMORY) -> Trajectory:
         """Free-run simulation of one experiment (``exp.u``, ``exp.ts``, ``exp.x0``) at ``x``."""
         p = self.expand(np.asarray(x, dtype=np.float64).ravel())
@@ -399,6 +419,8 @@ class EffectStructure:
 
 
 def _weights(data: Any) -> tuple[float, float]:
+    if hasattr(data, "w_theta") and hasattr(data, "w_beta"):
+        return float(data.w_theta), float(data.w_beta)
     w = getattr(data, "weights", None)
     if w is not None:
         if isinstance(w, Mapping):
