@@ -46,22 +46,27 @@ problem                                GWO         GWO [0,1]    FOGWO     FOGWO 
 6-D rotated ridge (cond 1e4), shifted  335         458          104       3039
 same ridge, minimiser at the origin    11.9        306          88.5      2.4e-6
 6-D sphere, shifted                    2.7e-3      7.4e-2       1.1e-2    47
-Furuta Eq. 13, 5 generated exps [#]_   1.89e4      2.06e4       1.81e4    7.96e4
+Furuta Eq. 13, 5 generated exps [#]_   7.9e3       1.1e3        473       3.6e4
 30-D F1 sphere, 30 x 500 (30 runs)     1.5e-31     2.3          1.2       1.3e-105
 =====================================  ==========  ===========  ========  ==============
 
 .. [#] Eq. 13 on the 5 training experiments of :func:`furuta_model.generate.generate_paper_experiments`
-   (seed 0, quantised encoder, paper parameters, M = 50), no polish.
+   (seed 0, quantised encoder, paper parameters, M = 50; J(truth) = 0.22), no polish; generator as
+   of commit 3451a12 (an earlier generator with long energy pumping gave 1.9e4 / 2.1e4 / 1.8e4 /
+   8.0e4: the same order, less separated).
 
 So the literal form is excellent exactly when the optimum is at the origin (F1; the centred ridge)
-and useless elsewhere (30x-4000x worse than the default on the shifted problems, 4.4x on the Furuta
-cost, where it stalls after ~5 iterations); the default is the one that optimises where the optimum
-actually is. Against classical GWO the default is 3x better on the shifted ridge and about even on
-the Furuta cost at this budget (neither converges: J(truth) = 0.24 there, so a least-squares polish
-is what reaches the truth, see :mod:`furuta_model.identification`). GWO in its own coordinates
-benefits from its known pull toward the origin, which is the optimum of F1/F5/F7 and the centre of
-their boxes; in the same [0, 1] frame ("GWO [0,1]") FOGWO beats GWO on every problem above,
-i.e. the fractional memory helps and the frame accounts for the rest.
+and useless elsewhere (30x-4000x worse than the default on the shifted problems, 76x on the Furuta
+cost, where its best cost stops improving after 1-5 iterations); the default is the one that
+optimises where the optimum actually is. Against classical GWO the default is 3x better on the
+shifted ridge and 17x better on the Furuta cost at the paper's budget, but neither converges there
+(J(truth) = 0.22): a least-squares polish from the best wolf is what reaches the truth (see
+:mod:`furuta_model.identification`). The coordinate frame matters
+through GWO's ``C X_p`` term, which pulls toward the origin: that helps on F1/F5/F7 and the centred
+ridge (their optimum is the origin) and hurts on the Furuta box (7.9e3 in the caller's coordinates,
+where ``a`` lies in [-60, -0.5], against 1.1e3 in [0, 1]). In the same [0, 1] frame ("GWO [0,1]")
+FOGWO beats GWO on every problem above (also on F5 and F7: medians 203 vs 4260, 0.021 vs 0.031), so
+the fractional memory itself helps. Five or ten seeds only: read these as orders of magnitude.
 
 Mirjalili et al. 2014, Table 4 (30-D, 30 wolves, 500 iterations, 30 runs; mean of the final best):
 F5 27.06 (paper 26.81) and F7 2.29e-3 (paper 2.21e-3) match. F1 gives 3.9e-31 against the paper's
