@@ -474,3 +474,44 @@ def test_fast_decoder_rejects_short_messages():
     raw = joint_state_cdr(0, NAMES, [1.0, 2.0], [3.0, 4.0])
     with pytest.raises(Exception):
         bags._JointStateDecoder()(raw[:-20])
+
+
+def test_velocity_all_nan_is_absent_partial_nan_is_bad(tmp_path):
+    js = uniform(10)
+    with bag_writer(tmp_path / "a") as w:
+        for t in js:
+            w.write("/joint_states", JOINT_STATE, int(t),
+                    joint_state_cdr(int(t), NAMES, [0.0, float(t) * 1e-9], [np.nan, np.nan]))
+            w.write("/furuta/applied_voltage", FLOAT64, int(t), float64_cdr(0.0))
+    r = read_experiment(tmp_path / "a")
+    assert r.omega is None and r.source["velocity"] == "none" and r.x0[3] == pytest.approx(1.0)
+    with bag_writer(tmp_path / "b") as w:
+        for i, t in enumerate(js):
+            w.write("/joint_states", JOINT_STATE, int(t),
+                    joint_state_cdr(int(t), NAMES, [0.0, 0.0], [0.0, np.nan if i == 4 else 0.0]))
+            w.write("/furuta/applied_voltage", FLOAT64, int(t), float64_cdr(0.0))
+    with pytest.raises(DataError, match="velocity of 'pendulum_joint'") as ei:
+        read_experiment(tmp_path / "b")
+    _assert_names(ei, tmp_path / "b", "/joint_states", 4 * 0.002)
+
+
+def test_nan_extra_and_name_collision(tmp_path):
+    js = uniform(10)
+    bad = np.zeros(10)
+    bad[3] = np.inf
+    p = write_custom(tmp_path / "b", js, topics={"/furuta/applied_voltage": (js, np.zeros(10)),
+                                                 "/furuta/ref": (js, bad)})
+    with pytest.raises(DataError, match="non-finite") as ei:
+        read_experiment(p)
+    _assert_names(ei, p, "/furuta/ref", 3 * 0.002)
+    q = write_custom(tmp_path / "c", js, topics={"/furuta/applied_voltage": (js, np.zeros(10)),
+                                                 "/furuta/a/x": (js, np.ones(10)), "/furuta/b/x": (js, np.ones(10)),
+                                                 "/furuta/y": (js, np.ones(10))})
+    assert set(read_experiment(q).extras) == {"a_x", "b_x", "y"}
+
+
+def test_source_is_json(tmp_path):
+    import json
+
+    r = read_experiment(write_experiment_bag(tmp_path / "b", make_exp(20)))
+    assert json.loads(json.dumps(r.source))["sha256"] == r.source["sha256"]

@@ -322,13 +322,18 @@ def read_experiment(
         ignored: list[str] = []
         extras_map: dict[str, str] = {}
         if extra_topics is None:
+            found = []
             for t, (mt, _, _) in sorted(topics.items()):
                 if not t.startswith("/furuta/") or t in voltage_like or t.startswith(PREDICTION_PREFIX):
                     continue
                 if mt != FLOAT64:
                     ignored.append(t)
                     continue
-                extras_map[t.rsplit("/", 1)[-1]] = t
+                found.append(t)
+            last = [t.rsplit("/", 1)[-1] for t in found]
+            for t, nm in zip(found, last):
+                # two topics with one last name (/furuta/a/x, /furuta/b/x): name both by their path
+                extras_map[nm if last.count(nm) == 1 else t[len("/furuta/"):].replace("/", "_")] = t
         else:
             items = extra_topics.items() if isinstance(extra_topics, Mapping) else \
                 ((t.rsplit("/", 1)[-1], t) for t in extra_topics)
