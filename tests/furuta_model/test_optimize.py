@@ -337,7 +337,14 @@ def test_dask_executor_gives_the_same_result():
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         res = minimize(sphere, b, workers=client.get_executor(), **kw)
+        res2 = minimize(sphere, b, workers=client, **kw)
     np.testing.assert_array_equal(res.history_x, ref.history_x)
+    np.testing.assert_array_equal(res2.history_x, ref.history_x)
+
+
+def test_process_pool_needs_a_picklable_cost():
+    with pytest.raises(InvalidInputError, match="picklable"):
+        minimize(lambda X: sphere(X), [(-1.0, 1.0)], population=3, iterations=1, rng=0, workers=2)
 
 
 # --------------------------------------------------------------------------------------------------

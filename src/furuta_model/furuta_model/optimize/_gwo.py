@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Sequence, Union
@@ -639,8 +640,21 @@ class _Evaluator:
         elif isinstance(workers, (int, np.integer)) and not isinstance(workers, bool):
             if workers < 1:
                 raise InvalidInputError(f"workers must be >= 1 or an executor, got {workers}")
+            try:
+                pickle.dumps(fun)
+            except Exception as exc:  # noqa: BLE001 - any pickling failure means the same thing
+                raise InvalidInputError(
+                    f"workers={workers} evaluates fun in other processes, so fun must be picklable "
+                    f"(a top-level function or an instance of a top-level class): {exc}"
+                ) from None
             self._own = ProcessPoolExecutor(max_workers=int(workers))
             self._map, self.n_chunks = self._own.map, int(workers)
+        elif callable(getattr(workers, "get_executor", None)):  # a dask.distributed Client
+            ex = workers.get_executor()
+            self._map = ex.map
+            info = workers.scheduler_info() if callable(getattr(workers, "scheduler_info", None)) else {}
+            n_threads = sum(int(w.get("nthreads", 1)) for w in dict(info.get("workers", {})).values())
+            self.n_chunks = max(1, n_threads or os.cpu_count() or 1)
         elif callable(getattr(workers, "map", None)):
             self._map = workers.map
             self.n_chunks = int(getattr(workers, "_max_workers", None) or os.cpu_count() or 1)
@@ -736,7 +750,8 @@ def minimize(
         with that many processes for the run and splits each population into that many chunks; any
         object with ``map(fn, iterable)`` (a ``concurrent.futures`` executor, or
         ``dask.distributed.Client.get_executor()``) is used as is, with one chunk per worker
-        (``_max_workers`` if it has one, else the CPU count).
+        (``_max_workers`` if it has one, else the CPU count); a ``dask.distributed.Client`` itself
+        is used through its executor, one chunk per worker thread of the cluster.
     callback : callable, optional
         ``callback(intermediate: OptimizeResult) -> bool`` after the initial evaluation and after
         every iteration; returning True (or raising StopIteration) stops the run, and ``message``
