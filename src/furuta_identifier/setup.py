@@ -22,6 +22,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "furuta-demo = furuta_identifier.demo:main",
             "furuta_record = furuta_identifier.recorder:main",
             "furuta_identifier = furuta_identifier.identifier_node:main",
             "furuta-graph = furuta_identifier.graph:main",

@@ -19,7 +19,6 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "furuta-demo = furuta_model.demo:main",
             "furuta-generate = furuta_model.generate:main",
         ],
     },
