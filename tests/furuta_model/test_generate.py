@@ -147,7 +147,7 @@ def test_cli(tmp_path, capsys):
     assert main(["--out", str(out), "--duration", "1", "--seed", "2", "--noise", "0.001",
                  "--params", "0.9,-14,36,25,0.8,5.5"]) == 0
     text = capsys.readouterr().out
-    assert "wrote 8 bags" in text and "furuta-identify --train" in text
+    assert "wrote 8 mcap bags" in text and "furuta-identify --train" in text
     r = read_experiment(out / "exp8")
     assert json.loads(r.source["custom_data"]["furuta.generator"])["params"]["gl"] == 25.0
     assert main(["--out", str(out), "--duration", "1"]) == 1

@@ -49,7 +49,7 @@ from .hybrid import Stepper, Trajectory, simulate
 from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
 __all__ = ["ExperimentPlan", "PAPER_PLAN", "generate_experiment", "generate_paper_experiments",
-           "write_paper_bags", "quantize", "sensitivity", "main"]
+           "write_paper_bags", "write_generated_bags", "quantize", "sensitivity", "main"]
 
 #: Seconds of 0 V before any excitation, so every run starts exactly at rest.
 LEAD_IN = 0.1
@@ -381,11 +381,23 @@ def write_paper_bags(out_dir: str | Path, params: ParamsLike = PAPER_PARAMS, *, 
     list of Path
         The bag directories, train first.
     """
+    return write_generated_bags(generate_paper_experiments(params, **kw), out_dir, storage=storage,
+                                overwrite=overwrite)
+
+
+def write_generated_bags(exps: Sequence[Experiment], out_dir: str | Path, *, storage: str = "mcap",
+                         overwrite: bool = False) -> list[Path]:
+    """Write experiments as bags ``out_dir/<name>``, their ``source`` as ``custom_data["furuta.generator"]``.
+
+    Existing bags are refused (:class:`DataError`, nothing written) unless ``overwrite=True``, which
+    replaces only those directories.
+    """
     from .io.bags import write_experiment_bag
 
     out = Path(out_dir).expanduser()
-    exps = generate_paper_experiments(params, **kw)
     targets = [out / e.name for e in exps]
+    if len(set(targets)) != len(targets):
+        raise InvalidInputError("experiment names must be unique to become bag directories")
     existing = [t for t in targets if t.exists()]
     if existing and not overwrite:
         raise DataError(f"{len(existing)} bags already exist ({', '.join(str(t) for t in existing[:3])}"
@@ -393,7 +405,7 @@ def write_paper_bags(out_dir: str | Path, params: ParamsLike = PAPER_PARAMS, *, 
                         "refusing to overwrite them (pass overwrite=True / --overwrite)")
     out.mkdir(parents=True, exist_ok=True)
     for t in existing:
-        shutil.rmtree(t)
+        shutil.rmtree(t) if t.is_dir() else t.unlink()
     for e, t in zip(exps, targets):
         meta = json.dumps(dict(e.source), sort_keys=True)
         write_experiment_bag(t, e, storage=storage, custom_data={"furuta.generator": meta})
@@ -454,34 +466,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         p = _parse_params(args)
         t0 = time.perf_counter()
-        paths = write_paper_bags(
-            args.out, p, storage=args.storage, overwrite=args.overwrite, ts=args.ts,
-            duration=args.duration, memory=None if args.memory == 0 else args.memory,
+        exps = generate_paper_experiments(
+            p, ts=args.ts, duration=args.duration, memory=None if args.memory == 0 else args.memory,
             encoder_counts=args.encoder_counts, noise_std=args.noise, drift=args.drift,
             drift_kind=args.drift_kind, seed=args.seed,
             max_angle=None if args.max_angle == 0 else math.radians(args.max_angle))
-        el = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        paths = write_generated_bags(exps, args.out, storage=args.storage, overwrite=args.overwrite)
+        t2 = time.perf_counter()
     except FurutaError as exc:
         print(f"furuta-generate: error: {exc}", file=sys.stderr)
         return 1
-    from .io.bags import read_experiment
-
-    print(f"wrote {len(paths)} bags in {el:.1f} s with params {p.as_dict()}")
-    head = f"{'bag':<28} {'role':<6} {'kind':<10} {'u max V':>8} {'max |beta| deg':>15}"
+    print(f"generated {len(exps)} experiments in {t1 - t0:.1f} s, wrote {len(paths)} {args.storage} bags "
+          f"in {t2 - t1:.1f} s; true params {p.as_dict()}")
+    w = max(len(str(x)) for x in paths) + 2
+    head = f"{'bag':<{w}} {'role':<6} {'kind':<10} {'u max V':>8} {'max |beta| deg':>15}"
     if args.sensitivity:
         head += f" {'beta fit %':>10} {'fit % at +-' + format(args.sensitivity, 'g'):>14} {'rmse rad':>9}"
     print(head)
-    for path in paths:
-        e = read_experiment(path)
-        src = json.loads(e.source["custom_data"]["furuta.generator"])
-        line = (f"{str(path):<28} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
+    for path, e in zip(paths, exps):
+        src = e.source
+        line = (f"{str(path):<{w}} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
                 f"{src['max_beta_deg']:15.1f}")
         if args.sensitivity:
             sv = sensitivity(e, p, rel=args.sensitivity, memory=None if args.memory == 0 else args.memory)
             line += f" {sv['fit_truth']:10.2f} {sv['fit_beta']:14.2f} {sv['rmse_beta']:9.4f}"
         print(line)
-    train = " ".join(str(x) for x in paths[:5])
-    test = " ".join(str(x) for x in paths[5:])
+    train = " ".join(str(x) for x, e in zip(paths, exps) if e.source["role"] == "train")
+    test = " ".join(str(x) for x, e in zip(paths, exps) if e.source["role"] == "test")
     print(f"identify with: furuta-identify --train {train} --test {test} --out results")
     return 0
 
