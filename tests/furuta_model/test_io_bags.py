@@ -515,3 +515,20 @@ def test_source_is_json(tmp_path):
 
     r = read_experiment(write_experiment_bag(tmp_path / "b", make_exp(20)))
     assert json.loads(json.dumps(r.source))["sha256"] == r.source["sha256"]
+
+
+@settings(max_examples=12, deadline=None)
+@given(n=st.integers(2, 60), ts=st.sampled_from([0.001, 0.002, 0.005, 0.01]), stamp0=st.integers(0, 10**18),
+       storage=st.sampled_from(["mcap", "sqlite3"]), vel=st.booleans(), seed=st.integers(0, 2**31))
+def test_round_trip_property(tmp_path_factory, n, ts, stamp0, storage, vel, seed):
+    g = np.random.default_rng(seed)
+    arr = lambda: g.normal(0, 10, n)  # noqa: E731
+    e = Experiment("p", ts, arr(), arr(), arr(), arr() if vel else None, arr() if vel else None,
+                   extras={"sig": arr()})
+    p = write_experiment_bag(tmp_path_factory.mktemp("rt") / "b", e, storage=storage, stamp0_ns=stamp0)
+    r = read_experiment(p)
+    assert r.ts == ts and r.n == n and r.source["t0_ns"] == stamp0
+    for nm in ("u", "theta", "beta", "omega", "beta_dot"):
+        a, b = getattr(r, nm), getattr(e, nm)
+        assert (a is None and b is None) or np.array_equal(a, b)
+    np.testing.assert_array_equal(r.extras["sig"], e.extras["sig"])
