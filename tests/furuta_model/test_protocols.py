@@ -1,0 +1,210 @@
+"""Closed-loop and multiple-shooting protocols: planted-truth recovery, cost/residual agreement,
+baseline maths, configuration, bad input."""
+from __future__ import annotations
+
+import math
+import pathlib
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import signal
+
+from furuta_model import protocols as P
+from furuta_model.controller import PDController
+from furuta_model.errors import ConfigError, InvalidInputError
+from furuta_model.experiment import Experiment
+from furuta_model.structure import ModelStructure
+
+CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
+REPO = pathlib.Path(__file__).resolve().parents[2]
+TS = 0.002
+
+
+def _truth(seed: int) -> dict[str, float]:
+    rng = np.random.default_rng(seed)
+    # near what the QUBE-Servo 2 gives (the loop must stay balanced), each entry drawn +-5 %
+    base = {"a": -3.0, "b": 24.0, "c_arm": 0.035, "r_react": 0.24, "u_off": -0.03, "gl": 128.0, "d": 0.27,
+            "c_pend": 0.13, "k_acc": 1.02, "k_cf": 1.26, "grav_off": 0.003}
+    return {k: v * rng.uniform(0.95, 1.05) for k, v in base.items()}
+
+
+def _planted(seed: int, n: int = 4000) -> tuple[Experiment, dict[str, float]]:
+    """A closed-loop run of the physical model with the QUBE controller and known parameters."""
+    rng = np.random.default_rng(seed)
+    truth = _truth(seed)
+    # like the logged runs: slow target ramps (0.25 rad/s) and a smoothed random feedforward
+    slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
+    tt = np.cumsum(slopes) * TS
+    ff = signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.5, 0.5, n // 10 + 1), 10)[:n])
+    extras = {"target_theta": tt, "target_alpha": np.zeros(n), "feedforward": ff}
+    src = {"controller": CTRL.as_dict()}
+    dummy = Experiment("dummy", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
+    sim = P.ClosedLoop(start_time=0.0)
+    x = sim.x_init(truth)
+    th, be, ub, ok = sim.simulate(x, dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    assert ok
+    exp = Experiment(f"planted{seed}", TS, ub, th, be, source=src, extras=extras)
+    return exp, truth
+
+
+@pytest.fixture(scope="module")
+def planted() -> list[tuple[Experiment, dict[str, float]]]:
+    return [_planted(s) for s in (1, 2)]
+
+
+def test_structures_satisfy_the_protocol() -> None:
+    for s in (P.ClosedLoop(), P.ShootingPendulum(), P.ShootingServo()):
+        assert isinstance(s, ModelStructure)
+        assert s.bounds.shape == (len(s.param_names), 2)
+        assert s.protocol
+
+
+def test_closed_loop_recovers_planted_parameters(planted) -> None:
+    exps = [e for e, _ in planted]
+    # the same truth for both runs: refit the second with the first's truth
+    truth = planted[0][1]
+    s0 = P.ClosedLoop(start_time=0.0)
+    e2 = planted[1][0]
+    th, be, ub, _ = s0.simulate(s0.x_init(truth), e2, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    exps = [exps[0], Experiment("b", TS, ub, th, be, source=e2.source, extras=e2.extras)]
+    s = P.ClosedLoop()
+    rng = np.random.default_rng(7)
+    start = s.x_init({k: v * rng.uniform(0.9, 1.1) for k, v in truth.items()})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f = P.fit(s, exps, start, max_nfev=60)
+    for k in ("a", "b", "gl", "k_acc", "r_react"):
+        assert f.params[k] == pytest.approx(truth[k], rel=0.03), k
+    assert f.params["d"] == pytest.approx(truth["d"], rel=0.15)  # weakly determined around the upright
+    sc = P.evaluate(s, f.x, exps)
+    assert min(x.theta_fit for x in sc) > 99 and min(x.beta_fit for x in sc) > 99
+
+
+def test_multiple_shooting_recovers_planted_pendulum_and_servo(planted) -> None:
+    exp, truth = planted[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fp = P.fit(P.ShootingPendulum(horizon=50), [exp])
+        fs = P.fit(P.ShootingServo(horizon=100), [exp])
+    # smoothing the drive (12 Hz) and the initial rates biases the estimates a little
+    assert fp.params["gl"] == pytest.approx(truth["gl"], rel=0.05)
+    assert fp.params["k_acc"] == pytest.approx(truth["k_acc"], rel=0.05)
+    assert fs.params["b"] == pytest.approx(truth["b"], rel=0.05)
+    pe = P.evaluate(P.ShootingPendulum(horizon=50), fp.x, [exp])[0]
+    sv = P.evaluate(P.ShootingServo(horizon=100), fs.x, [exp])[0]
+    # noise-free data, yet about 97 %: the zero-phase smoothing of the drive and of the initial rates
+    # limits multiple shooting (the real runs give 96.4 %)
+    assert pe.beta_fit > 95 and pe.beta_fit > pe.beta_fit_baseline + 50
+    assert sv.theta_fit > 95 and sv.theta_fit > sv.theta_fit_baseline
+
+
+@pytest.mark.parametrize("make", [lambda: P.ClosedLoop(), lambda: P.ClosedLoop(horizon=700),
+                                  lambda: P.ShootingPendulum(horizon=40), lambda: P.ShootingServo(horizon=90)])
+def test_cost_is_the_sum_of_squared_residuals(planted, make) -> None:
+    s = make()
+    exps = [e for e, _ in planted]
+    X = np.array([s.x_init(planted[0][1]), s.x_init()])
+    c = s.cost(X, exps)
+    assert c.shape == (2, 2)
+    for i in range(2):
+        r = np.concatenate([s._residual_one(X[i], e, j, exps) for j, e in enumerate(exps)])
+        if np.all(np.isfinite(c[i])):
+            assert c[i].sum() == pytest.approx(np.sum(r ** 2), rel=1e-9)
+
+
+def test_cost_is_inf_for_invalid_parameters(planted) -> None:
+    exps = [planted[0][0]]
+    for s in (P.ClosedLoop(), P.ShootingServo()):
+        x = s.x_init()
+        x[s.param_names.index("a")] = 0.5  # unstable arm
+        assert np.isinf(s.cost(x[None], exps)).all()
+    s = P.ShootingPendulum()
+    x = s.x_init()
+    x[s.param_names.index("gl")] = -1.0
+    assert np.isinf(s.cost(x[None], exps)).all()
+
+
+def test_closed_loop_starts_from_the_logged_controller(planted) -> None:
+    exp, truth = planted[0]
+    s = P.ClosedLoop()
+    th, be, ub, ok = s.simulate(s.x_init(truth), exp)
+    k0 = 250
+    # the first simulated command uses the measured state and the re-run filter: the logged one
+    assert ub[k0] == pytest.approx(exp.u[k0], abs=1e-12)
+    assert np.array_equal(th[:k0], exp.theta[:k0])
+    # quantising what the controller sees changes nothing at a measured (already quantised) start
+    q = 2 * math.pi / 2048
+    e2 = Experiment("q", TS, exp.u, np.round(exp.theta / q) * q, np.round((exp.beta - math.pi) / q) * q + math.pi,
+                    source=exp.source, extras=exp.extras)
+    _, _, uq, _ = P.ClosedLoop(quantization=q).simulate(s.x_init(truth), e2)
+    _, _, u0, _ = P.ClosedLoop().simulate(s.x_init(truth), e2)
+    assert uq[k0] == pytest.approx(u0[k0], abs=1e-9)
+
+
+def test_effects_switch_parameters_off() -> None:
+    s = P.ClosedLoop(effects=["arm_acceleration_coupling", "input_delay"])
+    assert s.param_names == ("a", "b", "gl", "d", "k_acc")
+    full = dict(zip(P.PHYS_NAMES, s.full_vector(s.x_init())))
+    assert full["r_react"] == 0.0 and full["c_arm"] == 0.0 and full["k_cf"] == 0.0
+    assert P.ShootingServo(effects=[]).delay == 0
+    assert s.base_params(s.x_init()).alpha == 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(y0=st.floats(-3, 3), v=st.floats(-5, 5), h=st.integers(2, 60))
+def test_baseline_is_exact_on_constant_velocity(y0: float, v: float, h: int) -> None:
+    n = 300
+    y = y0 + v * TS * np.arange(n)
+    w = [(s, min(s + h, n)) for s in range(0, n, h)]
+    np.testing.assert_allclose(P.constant_velocity_baseline(y, np.full(n, v), w, TS), y, atol=1e-12)
+
+
+def test_bound_warnings() -> None:
+    w = P.bound_warnings(("gl", "d"), [80.0, 1.0], [[5.0, 80.0], [0.0, 5.0]])
+    assert len(w) == 1 and "gl" in w[0] and "upper bound 80" in w[0]
+
+
+def test_shipped_config_loads() -> None:
+    cfg = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
+    assert cfg.protocol == "closed-loop" and cfg.delay == 2
+    assert cfg.bounds["gl"][1] > 80
+    assert len(cfg.train) == 10 and len(cfg.test) == 6 and not set(cfg.train) & set(cfg.test)
+    sv, pe, cl = cfg.structures()
+    assert (sv.horizon, pe.horizon) == (100, 50) and cl.controller == CTRL
+
+
+@pytest.mark.parametrize("m, msg", [
+    ({"protocol": "open-loop"}, "protocol"),
+    ({"effects": ["telepathy"]}, "unknown"),
+    ({"nonsense": 1}, "unknown key 'nonsense'"),
+    ({"closed_loop": {"curriculum": [250]}}, "must end with null"),
+    ({"multiple_shooting": {"horizon": 5}}, "multiple_shooting.horizon"),
+    ({"controller": {"kp_theta": 1}}, "lacks keys"),
+    ({"bounds": {"gl": 3}}, "bounds"),
+])
+def test_bad_configs(m, msg) -> None:
+    with pytest.raises(ConfigError, match=msg):
+        P.RealDataConfig.from_mapping(m)
+
+
+def test_bad_inputs(planted) -> None:
+    exp = planted[0][0]
+    with pytest.raises(InvalidInputError, match="horizon"):
+        P.ShootingPendulum(horizon=1)
+    with pytest.raises(ConfigError, match="unknown effects"):
+        P.ClosedLoop(effects=["magic"])
+    with pytest.raises(ConfigError, match="bounds.gl"):
+        P.ClosedLoop(bounds={"gl": (5.0, 1.0)})
+    bare = Experiment("bare", TS, exp.u, exp.theta, exp.beta)
+    with pytest.raises(ConfigError, match="lacks the extra signal 'target_theta'"):
+        P.ClosedLoop().cost(P.ClosedLoop().x_init()[None], [bare])
+    noctl = Experiment("noctl", TS, exp.u, exp.theta, exp.beta, extras=exp.extras)
+    with pytest.raises(ConfigError, match="carries no controller"):
+        P.ClosedLoop().cost(P.ClosedLoop().x_init()[None], [noctl])
+    # a configured controller serves runs that carry none
+    assert np.isfinite(P.ClosedLoop(controller=CTRL).cost(P.ClosedLoop().x_init(planted[0][1])[None], [noctl])).all()
+    with pytest.raises(InvalidInputError, match="X must have shape"):
+        P.ShootingServo().cost(np.zeros((1, 3)), [exp])
