@@ -1,0 +1,80 @@
+"""The real QUBE-Servo 2 runs end to end: CSV -> bags (CLI) -> protocol fits -> held-out figures."""
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+import warnings
+
+import numpy as np
+import pytest
+
+from furuta_identifier.cli_import import main as import_main
+from furuta_model import protocols as P
+from furuta_model.io.bags import read_experiment
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+QUBE = REPO.parent / "shared" / "data" / "qube-servo2"
+CSVS = sorted(QUBE.glob("*.csv"))
+pytestmark = pytest.mark.skipif(len(CSVS) < 16, reason=f"real QUBE-Servo 2 data (16 CSVs) not found at {QUBE}")
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> list:
+    out = tmp_path_factory.mktemp("qube")
+    # two training runs and one held-out run, as in the config's split (train first, test last)
+    files = [CSVS[0], CSVS[1], CSVS[-1]]
+    assert import_main(["--format", "qube", *map(str, files), "--out", str(out)]) == 0
+    return [read_experiment(out / f.stem) for f in files]
+
+
+def test_cli_writes_one_bag_per_csv_with_the_controller(bags, capsys) -> None:
+    for e in bags:
+        assert e.n == 10000 and set(e.extras) >= {"target_theta", "target_alpha", "feedforward", "saturation"}
+        assert (pathlib.Path(e.source["bag"]) / "controller.toml").is_file()
+
+
+def test_cli_errors_are_reported(tmp_path, capsys) -> None:
+    assert import_main(["--format", "qube", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o")]) == 2
+    assert "nope.csv" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n3,4\n")
+    (tmp_path / "controller.toml").write_text((QUBE / "controller.toml").read_text())
+    assert import_main(["--format", "qube", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "missing columns" in capsys.readouterr().err
+
+
+def test_fast_fits_beat_the_baseline_on_a_held_out_run(bags) -> None:
+    train, test = bags[:2], bags[2:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pe, sv = P.ShootingPendulum(horizon=50), P.ShootingServo(horizon=100)
+        fp, fs = P.fit(pe, train), P.fit(sv, train)
+        (p,) = P.evaluate(pe, fp.x, test)
+        (s,) = P.evaluate(sv, fs.x, test)
+        # well below the targets (96.5 / 96 with 10 training runs), far above the naive baseline
+        assert p.beta_fit > 93 and p.beta_fit > p.beta_fit_baseline + 40
+        assert s.theta_fit > 93 and s.theta_fit > s.theta_fit_baseline + 20
+        assert 90 < fp.params["gl"] < 160 and fp.params["k_acc"] > 0.5  # gl far above the paper's bound of 80
+        cl = P.ClosedLoop()
+        x = cl.x_init({**fp.params, **fs.params})
+        for h in (1000, None):
+            x = P.fit(cl.with_horizon(h), train, x, max_nfev=12).x
+        (c,) = P.evaluate(cl, x, test)
+    assert c.theta_fit > 85 and c.beta_fit > 80
+
+
+@pytest.mark.slow
+def test_full_study_reaches_the_held_out_figures(tmp_path) -> None:
+    spec = importlib.util.spec_from_file_location("study_real_data", REPO / "scripts" / "study_real_data.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--out", str(tmp_path), "--no-paper"]) == 0
+    import json
+
+    r = json.loads((tmp_path / "real_data.json").read_text())
+    s = r["summary_test"]
+    assert len(r["test"]) == 6 and not set(r["train"]) & set(r["test"])
+    assert s["pendulum"]["beta_fit"] > 96.0 and s["pendulum"]["beta_fit_baseline"] < 50
+    assert s["servo"]["theta_fit"] > 95.5 and s["servo"]["theta_fit_baseline"] < 60
+    assert s["closed_loop"]["theta_fit"] > 90 and s["closed_loop"]["beta_fit"] > 87
+    assert np.isfinite(s["closed_loop"]["beta_rmse"])
