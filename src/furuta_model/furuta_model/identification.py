@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 import os
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -899,7 +900,7 @@ def _run_start(objective: Objective, config: IdentificationConfig, seed: int, wo
         if progress is not None:
             progress("polish", 1, 1, float(pol.fun))
     t2 = time.perf_counter()
-    return _StartOut(seed, opt, pol, n_opt + objective.nsets, t1 - t0, t2 - t1)
+    return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1)
 
 
 def _start_job(args: tuple[Objective, IdentificationConfig, int, Any]) -> _StartOut:
@@ -994,7 +995,8 @@ def _executor(config: IdentificationConfig) -> tuple[Any, Callable[[], None]]:
             raise ConfigError(f"cannot connect to the dask scheduler at {config.scheduler!r}: {exc}") from None
         return client.get_executor(), client.close
     if config.workers > 1:
-        ex = ProcessPoolExecutor(max_workers=config.workers)
+        # spawn, not fork: the numba kernels run on an OpenMP thread pool, which cannot survive fork()
+        ex = ProcessPoolExecutor(max_workers=config.workers, mp_context=multiprocessing.get_context("spawn"))
         return ex, lambda: ex.shutdown(wait=True)
     return None, lambda: None
 
