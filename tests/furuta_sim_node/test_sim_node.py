@@ -16,7 +16,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from furuta_model import PAPER_PARAMS, simulate  # noqa: E402
+from furuta_model import PAPER_PARAMS, Stepper, simulate  # noqa: E402
 from furuta_sim_node import qos  # noqa: E402
 from furuta_sim_node.sim_node import SimNode  # noqa: E402
 from furuta_sim_node.testing import RosHarness  # noqa: E402
@@ -67,13 +67,17 @@ def test_lockstep_equals_core_exactly_and_reset() -> None:
         rng = np.random.default_rng(0)
         u = 0.8 * rng.standard_normal(200)
         _drive_lockstep(h, probe, u)
-        ref = simulate(PAPER_PARAMS, u, ts=0.002, memory=20, x0=(0, 0, 0.3, 0))
         pos = np.array([m.position for m in probe.js])
         vel = np.array([m.velocity for m in probe.js])
-        np.testing.assert_array_equal(pos[:, 0], ref.theta)
-        np.testing.assert_array_equal(pos[:, 1], ref.beta)
-        np.testing.assert_array_equal(vel[:, 0], ref.omega)
-        np.testing.assert_array_equal(vel[:, 1], ref.beta_dot)
+        st = Stepper(PAPER_PARAMS, ts=0.002, memory=20, x0=(0, 0, 0.3, 0))
+        x = np.array([st.step(v) for v in u])  # the core's stepper, bit for bit
+        np.testing.assert_array_equal(pos, x[:, [0, 2]])
+        np.testing.assert_array_equal(vel, x[:, [1, 3]])
+        ref = simulate(PAPER_PARAMS, u, ts=0.002, memory=20, x0=(0, 0, 0.3, 0))  # compiled: to rounding
+        np.testing.assert_allclose(pos[:, 0], ref.theta, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(pos[:, 1], ref.beta, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(vel[:, 0], ref.omega, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(vel[:, 1], ref.beta_dot, rtol=1e-12, atol=1e-14)
         np.testing.assert_array_equal(probe.u, u)
         assert list(probe.js[0].name) == ["arm_joint", "pendulum_joint"]
         np.testing.assert_allclose([_stamp(m) for m in probe.js], np.arange(200) * 0.002, atol=1e-9)
@@ -86,7 +90,7 @@ def test_lockstep_equals_core_exactly_and_reset() -> None:
         probe.js.clear()
         probe.u.clear()
         _drive_lockstep(h, probe, u[:10])
-        np.testing.assert_array_equal([m.position[1] for m in probe.js], ref.beta[:10])
+        np.testing.assert_array_equal([m.position[1] for m in probe.js], x[:10, 2])
         assert _stamp(probe.js[0]) == 0.0
         assert sim.engine.k == 10
 

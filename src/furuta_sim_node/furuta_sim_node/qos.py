@@ -14,3 +14,45 @@ STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=Rel
                     durability=DurabilityPolicy.VOLATILE)
 #: /clock: reliable publisher (compatible with rclpy's best-effort time-source subscription).
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+
+def make_executor(context=None):
+    """The executor the nodes spin in: ``SingleThreadedExecutor``.
+
+    Not the MultiThreadedExecutor, which drops messages at 500 Hz here; ``rclpy.experimental.
+    EventsExecutor`` was tried for lockstep and received nothing in the simulator (measured), so it is
+    not used.
+    """
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(context=context)
+
+
+class StopFlag:
+    """SIGINT/SIGTERM set a flag instead of interrupting a callback half-way.
+
+    Use with ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``: a step that has published
+    its applied voltage then always publishes its JointState too, so a bag never ends on half a pair.
+    """
+
+    def __init__(self) -> None:
+        import signal
+
+        self.signum: int | None = None
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._handler)
+
+    def _handler(self, signum: int, frame: object) -> None:
+        self.signum = signum
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+
+def init_without_signal_handlers(args=None) -> None:
+    """``rclpy.init`` leaving SIGINT/SIGTERM to :class:`StopFlag`."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

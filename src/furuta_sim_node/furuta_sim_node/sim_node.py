@@ -13,6 +13,9 @@ Modes (parameter ``mode``, read-only once running):
   published before the first voltage, stamps start at 0 s.
 
 The command contract (clamping, NaN rejection, timeout) is in :mod:`furuta_sim_node.engine`.
+``wait_for_subscribers`` (realtime, default 0): do not step until ``/joint_states`` and
+``/furuta/applied_voltage`` each have that many matched subscribers, so a recorder started first holds
+both topics from sample 0 (the bag pairs them by order).
 Invalid parameters: at start the node exits with status 2 and the reason; a live change is refused
 (``set_parameters`` returns ``successful=False`` with the reason). ``~/reset`` (std_srvs/Trigger)
 restarts from the initial state at simulation time 0.
@@ -20,13 +23,14 @@ restarts from the initial state at simulation time 0.
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import fields, replace
 from typing import Any
 
 import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -81,6 +85,13 @@ class SimNode(Node):
         self.create_subscription(Float64, qos.VOLTAGE, self._on_voltage, qos.STREAM)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._wait_subs = int(self.declare_parameter(
+            "wait_for_subscribers", 0,
+            ParameterDescriptor(description="realtime: start stepping only once /joint_states and "
+                                "/furuta/applied_voltage each have this many matched subscribers",
+                                read_only=True)).value)
+        self._gate_open = self._wait_subs <= 0
+        self.stop_stepping = False
         self._timer = None
         if cfg.mode == "realtime":
             self._timer = self.create_timer(cfg.ts, self._tick)
@@ -92,13 +103,28 @@ class SimNode(Node):
 
     # -- callbacks -------------------------------------------------------------------------------
     def _on_voltage(self, msg: Float64) -> None:
+        if self.stop_stepping:
+            return
         ok, warning = self.engine.command(msg.data)
         if warning:
             self.get_logger().warning(warning, throttle_duration_sec=1.0)
         if self.engine.config.mode == "lockstep":
-            self._tick()
+            self._step()
 
     def _tick(self) -> None:
+        if self.stop_stepping:
+            return
+        if not self._gate_open:
+            # realtime start gate: a recorder must catch both topics from the same (first) sample,
+            # since the bag pairs JointState and applied voltage by order
+            if (self._pub_js.get_subscription_count() < self._wait_subs
+                    or self._pub_u.get_subscription_count() < self._wait_subs):
+                return
+            self._gate_open = True
+            self.get_logger().info(f"{self._wait_subs} subscriber(s) matched: starting at t = 0")
+        self._step()
+
+    def _step(self) -> None:
         out, warning = self.engine.step()
         if warning:
             self.get_logger().warning(warning)
@@ -137,18 +163,29 @@ class SimNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Console entry ``furuta_sim``; returns the exit status (2 on invalid parameters)."""
-    rclpy.init(args=args)
+    """Console entry ``furuta_sim``; returns the exit status (2 on invalid parameters).
+
+    SIGINT/SIGTERM stop the spin between callbacks (:class:`~furuta_sim_node.qos.StopFlag`), so the
+    last step's applied voltage and JointState are both published.
+    """
+    qos.init_without_signal_handlers(args)
+    stop = qos.StopFlag()
     try:
         try:
             node = SimNode()
         except Exception as e:  # invalid parameters (our checks or rclpy's type checks): say why, exit 2
             print(f"furuta_sim: invalid parameters: {e}", file=sys.stderr)
             return 2
-        executor = SingleThreadedExecutor()
+        executor = qos.make_executor()
         executor.add_node(node)
         try:
-            executor.spin()
+            while not stop and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+            # keep the publishers alive a moment so reliable delivery of the last samples completes
+            node.stop_stepping = True
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end and rclpy.ok():
+                executor.spin_once(timeout_sec=0.05)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:

@@ -1,0 +1,381 @@
+"""``furuta-graph``: bring up the simulator + driver + recorder (+ predictor) graph with one command.
+
+``launch``/``ros2 launch`` are not installable here, so this plain-Python supervisor starts the
+console scripts as child processes (``python -m <module> --ros-args -p name:=value ...``) on one
+ROS domain, shows progress, and stops them cleanly: on Ctrl-C (SIGINT) or SIGTERM every child gets
+SIGINT in the order driver -> predictor -> simulator -> recorder (the recorder last so it records
+everything and closes the bag), escalating to SIGTERM/SIGKILL after a timeout. Child output goes to
+``<bag>.logs/<node>.log``.
+
+Commands::
+
+    furuta-graph run --out BAG [--mode lockstep|realtime] [--kind multisine] [--amplitude 0.5]
+                     [--duration 30] [--seed 0] [--storage mcap] [--predictor] [--params FILE]
+                     [--sim k=v ...] [--excite k=v ...]
+    furuta-graph paper --out DIR [--seed N] [--params FILE] [--duration 30] [--jobs 1]
+
+``paper`` produces the 8 experiments DIR/exp1..exp8 through the graph in lockstep (gentle open-loop
+excitations and two energy-pumping swing-ups, :data:`PAPER_DESIGN`), each a bag that
+``furuta_model.io.bags.read_experiment`` reads. ``--params`` is a YAML/JSON file with the model's
+``alpha, a, b, gl, d, k`` (a flat mapping, a ``params`` key or the ``/**: ros__parameters:`` form).
+Exit status: 0 when every run completed, 1 when a child failed, 130 on Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+SIM = "furuta_sim_node.sim_node"
+EXCITE = "furuta_sim_node.excite_node"
+RECORD = "furuta_identifier.recorder"
+IDENT = "furuta_identifier.identifier_node"
+
+#: The 8 experiments of ``furuta-graph paper`` (30 s each at 500 Hz by default): gentle open-loop
+#: inputs that keep the pendulum well below the horizontal, and two closed-loop swing-ups.
+PAPER_DESIGN: tuple[dict[str, Any], ...] = (
+    {"kind": "multisine", "amplitude": 0.5, "f_min": 0.1, "f_max": 2.0},
+    {"kind": "chirp", "amplitude": 0.5, "f0": 0.1, "f1": 2.0},
+    {"kind": "prbs", "amplitude": 0.3, "hold": 0.2},
+    {"kind": "step", "amplitude": 0.3, "t_step": 0.5},
+    {"kind": "multisine", "amplitude": 0.3, "f_min": 0.2, "f_max": 3.0},
+    {"kind": "prbs", "amplitude": 0.4, "hold": 0.1},
+    {"kind": "swingup", "amplitude": 2.0, "target_angle": 2.0},
+    {"kind": "swingup", "amplitude": 2.5, "target_angle": 2.5},
+)
+
+
+class GraphError(RuntimeError):
+    """A child failed or the graph could not be brought up; the message names the child and its log."""
+
+
+def _ros_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_ros_value(x) if not isinstance(x, str) else json.dumps(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def ros_args(params: Mapping[str, Any]) -> list[str]:
+    """``--ros-args -p name:=value ...`` for a parameter mapping."""
+    out = ["--ros-args"]
+    for k, v in params.items():
+        out += ["-p", f"{k}:={_ros_value(v)}"]
+    return out
+
+
+def load_params_file(path: str | os.PathLike[str]) -> dict[str, float]:
+    """The six model parameters from a YAML/JSON file (flat, ``params:`` key, result.json or ros__parameters)."""
+    import yaml
+
+    from furuta_model.params import PARAM_NAMES
+
+    p = Path(path)
+    if not p.is_file():
+        raise GraphError(f"--params file {str(p)!r} does not exist")
+    data = yaml.safe_load(p.read_text())
+    for key in ("params", "ros__parameters"):
+        if isinstance(data, Mapping) and key not in data and len(data) == 1:
+            inner = next(iter(data.values()))
+            if isinstance(inner, Mapping) and key in inner:
+                data = inner
+        if isinstance(data, Mapping) and key in data and isinstance(data[key], Mapping):
+            data = data[key]
+    if not isinstance(data, Mapping) or any(n not in data for n in PARAM_NAMES):
+        raise GraphError(f"--params file {str(p)!r} must give {list(PARAM_NAMES)}")
+    return {n: float(data[n]) for n in PARAM_NAMES}
+
+
+def _kv(items: Sequence[str] | None, what: str) -> dict[str, Any]:
+    import yaml
+
+    out: dict[str, Any] = {}
+    for it in items or ():
+        if "=" not in it:
+            raise GraphError(f"{what} entries must be name=value, got {it!r}")
+        k, v = it.split("=", 1)
+        out[k] = yaml.safe_load(v)
+    return out
+
+
+@dataclass
+class Child:
+    """One supervised child process."""
+
+    name: str
+    module: str
+    params: dict[str, Any]
+    log: Path
+    proc: subprocess.Popen | None = None
+    on_line: Any = None
+    _thread: threading.Thread | None = field(default=None, repr=False)
+
+    def start(self, env: Mapping[str, str]) -> None:
+        cmd = [sys.executable, "-m", self.module] + ros_args(self.params)
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(env),
+                                     start_new_session=True, text=True, bufsize=1)
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        with open(self.log, "a") as f:
+            for line in self.proc.stdout:
+                f.write(line)
+                f.flush()
+                if self.on_line is not None:
+                    self.on_line(self, line.rstrip("\n"))
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """SIGINT, then SIGTERM, then SIGKILL; return the exit status."""
+        if self.proc is None:
+            return None
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if self.proc.poll() is not None:
+                break
+            try:
+                self.proc.send_signal(sig)
+                self.proc.wait(timeout=wait)
+            except subprocess.TimeoutExpired:
+                continue
+            except ProcessLookupError:
+                break
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        return self.proc.poll()
+
+
+class Graph:
+    """A set of children on one ROS domain, stopped in reverse start order (recorder last)."""
+
+    def __init__(self, log_dir: Path, domain_id: int | None = None, verbose: bool = True) -> None:
+        self.log_dir = log_dir
+        self.children: list[Child] = []
+        self.env = dict(os.environ)
+        self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        if domain_id is not None:
+            self.env["ROS_DOMAIN_ID"] = str(domain_id)
+        self.verbose = verbose
+
+    def add(self, name: str, module: str, params: dict[str, Any], on_line: Any = None) -> Child:
+        c = Child(name, module, params, self.log_dir / f"{name}.log", on_line=on_line)
+        self.children.append(c)
+        return c
+
+    def start(self) -> None:
+        for c in self.children:
+            c.start(self.env)
+
+    def stop(self, order: Sequence[str] = ("excite", "identifier", "sim", "record")) -> dict[str, int | None]:
+        rc: dict[str, int | None] = {}
+        ranked = sorted(self.children, key=lambda c: order.index(c.name) if c.name in order else -1)
+        for c in ranked:
+            if c.name == "record" and len(ranked) > 1:
+                time.sleep(0.5)  # the last messages of the others reach the recorder before it closes
+            rc[c.name] = c.stop()
+        return rc
+
+
+def _say(msg: str) -> None:
+    print(f"[furuta-graph] {msg}", file=sys.stderr, flush=True)
+
+
+def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, Any] | None = None,
+                   mode: str = "lockstep", storage: str = "mcap", predictor: Mapping[str, Any] | None = None,
+                   domain_id: int | None = None, label: str = "", timeout: float | None = None,
+                   stop_event: threading.Event | None = None) -> dict[str, Any]:
+    """Run sim + excite + record (+ predictor) once; return a summary. Raises :class:`GraphError`.
+
+    The driver waits for the simulator and the recorder; when it exits 0 the graph drains for 1 s
+    and is stopped (recorder last, bag closed).
+    """
+    out = Path(out)
+    if out.exists():
+        raise GraphError(f"output bag {str(out)!r} already exists: refusing to overwrite it")
+    log_dir = out.parent / f"{out.name}.logs"
+    g = Graph(log_dir, domain_id)
+    lockstep = mode == "lockstep"
+    duration = float(excite.get("duration", 30.0))
+    t_start = time.monotonic()
+
+    def on_excite(child: Child, line: str) -> None:
+        if "progress" in line or "ERROR" in line:
+            _say(f"{label}{line.split(']: ', 1)[-1]}")
+
+    rec = g.add("record", RECORD, {"output": str(out), "storage": storage})
+    simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1})
+    if predictor is not None:
+        g.add("identifier", IDENT, dict(predictor))
+    ex = g.add("excite", EXCITE, {**dict(excite), "lockstep": lockstep, "wait_for_recorder": True,
+                                  "min_subscribers": 3 if predictor is not None else 2},
+               on_line=on_excite)
+    status = "ok"
+    try:
+        g.start()
+        limit = timeout if timeout is not None else 60.0 + (duration * 3.0 if lockstep else duration * 1.5)
+        while ex.running():
+            if stop_event is not None and stop_event.is_set():
+                status = "interrupted"
+                break
+            for c in (rec, simc):
+                if not c.running():
+                    raise GraphError(f"{label}{c.name} exited early with status {c.proc.returncode}; see {c.log}")
+            if time.monotonic() - t_start > limit:
+                raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
+            time.sleep(0.05)
+        if status == "ok":
+            if ex.proc.returncode != 0:
+                raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
+            time.sleep(1.0)  # drain: the last JointStates reach the recorder
+    finally:
+        rcs = g.stop()
+    wall = time.monotonic() - t_start
+    if rcs.get("record") not in (0, None):
+        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
+    if not (out / "metadata.yaml").is_file():
+        raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {rec.log}")
+    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs}
+
+
+def _install_sigterm(stop: threading.Event) -> None:
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _model(args: argparse.Namespace) -> dict[str, Any]:
+    sim = load_params_file(args.params) if args.params else {}
+    sim.update(_kv(getattr(args, "sim", None), "--sim"))
+    return sim
+
+
+def cmd_run(args: argparse.Namespace, stop: threading.Event) -> int:
+    excite = {"kind": args.kind, "amplitude": args.amplitude, "duration": args.duration, "seed": args.seed}
+    excite.update(_kv(args.excite, "--excite"))
+    predictor = None
+    if args.predictor:
+        predictor = dict(_model(args)) if args.params else {}
+        predictor = {k: v for k, v in predictor.items() if k in ("alpha", "a", "b", "gl", "d", "k")}
+    res = run_experiment(Path(args.out), excite=excite, sim=_model(args), mode=args.mode, storage=args.storage,
+                         predictor=predictor, domain_id=args.domain_id, stop_event=stop)
+    _say(f"bag {res['bag']} closed after {res['wall_s']:.1f} s wall ({res['status']})")
+    return 0 if res["status"] == "ok" else 130
+
+
+def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    existing = [f"exp{i}" for i in range(1, 9) if (out / f"exp{i}").exists()]
+    if existing:
+        raise GraphError(f"{out} already holds {existing}: refusing to overwrite; choose a new --out")
+    sim = _model(args)
+    t0 = time.monotonic()
+    base_domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    jobs = max(1, int(args.jobs))
+
+    def one(i: int) -> dict[str, Any]:
+        design = dict(PAPER_DESIGN[i])
+        design.update(duration=args.duration, seed=args.seed * 100 + i + 1)
+        if design["kind"] == "swingup" and "gl" in sim:
+            design["model_gl"] = sim["gl"]
+        dom = (base_domain + i) % 100 + 1  # a fresh domain per run: no stale graph state from the last
+        return run_experiment(out / f"exp{i + 1}", excite=design, sim=sim, mode="lockstep",
+                              storage=args.storage, domain_id=dom, label=f"exp{i + 1}: ", stop_event=stop)
+
+    results: list[dict[str, Any] | None] = [None] * 8
+    errors: list[str] = []
+
+    def worker(idx: Sequence[int]) -> None:
+        for i in idx:
+            if stop.is_set():
+                return
+            try:
+                results[i] = one(i)
+                _say(f"exp{i + 1}/8 ({PAPER_DESIGN[i]['kind']}) done in {results[i]['wall_s']:.1f} s")
+            except GraphError as e:
+                errors.append(str(e))
+                stop.set()
+
+    threads = [threading.Thread(target=worker, args=(list(range(j, 8, jobs)),)) for j in range(jobs)]
+    for t in threads:
+        t.start()
+    try:
+        for t in threads:
+            while t.is_alive():
+                t.join(timeout=0.2)
+    except KeyboardInterrupt:
+        stop.set()
+        for t in threads:
+            t.join()
+        return 130
+    if errors:
+        raise GraphError("; ".join(errors))
+    if stop.is_set():
+        return 130
+    manifest = {"design": [dict(d, duration=args.duration, seed=args.seed * 100 + i + 1)
+                           for i, d in enumerate(PAPER_DESIGN)],
+                "sim": sim, "seed": args.seed, "wall_s": time.monotonic() - t0,
+                "bags": [r["bag"] for r in results if r]}
+    (out / "graph_manifest.json").write_text(json.dumps(manifest, indent=2))
+    _say(f"8 experiments in {out} after {manifest['wall_s']:.1f} s wall")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="furuta-graph", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--out", required=True, help="bag directory (run) or output directory (paper)")
+    common.add_argument("--params", help="YAML/JSON with the model's alpha, a, b, gl, d, k")
+    common.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
+    common.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID for the children")
+    common.add_argument("--duration", type=float, default=30.0, help="experiment length, s")
+    common.add_argument("--seed", type=int, default=0)
+    r = sub.add_parser("run", parents=[common], help="one experiment: sim + excite + record (+ predictor)")
+    r.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    r.add_argument("--kind", default="multisine", choices=("multisine", "chirp", "prbs", "step", "swingup"))
+    r.add_argument("--amplitude", type=float, default=0.5, help="V")
+    r.add_argument("--predictor", action="store_true", help="also run the identifier node's predictor")
+    r.add_argument("--sim", nargs="*", help="extra simulator parameters name=value")
+    r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
+    p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")
+    p.add_argument("--jobs", type=int, default=1, help="experiments run in parallel (own ROS domains)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry ``furuta-graph``."""
+    args = build_parser().parse_args(argv)
+    stop = threading.Event()
+    _install_sigterm(stop)
+    try:
+        return cmd_run(args, stop) if args.command == "run" else cmd_paper(args, stop)
+    except KeyboardInterrupt:
+        stop.set()
+        _say("interrupted: every child stopped, bags closed")
+        return 130
+    except GraphError as e:
+        _say(f"error: {e}")
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,254 @@
+"""ROS 2 recorder ``furuta_record``: topics into a rosbag2 bag (MCAP or SQLite3) written with ``rosbags``.
+
+Parameters
+----------
+output : str
+    Bag directory to create. An existing path is refused (exit status 2): a bag is never overwritten.
+storage : str
+    ``mcap`` (default) or ``sqlite3``.
+topics : string array
+    Topics to record (default ``/joint_states``, ``/furuta/voltage``, ``/furuta/applied_voltage``,
+    ``/furuta/prediction``, ``/furuta/prediction_corrected``).
+types : string array
+    Extra ``topic=pkg/msg/Type`` pairs for topics whose type is not known statically; others are
+    found by graph discovery.
+idle_timeout : float
+    Stop by itself (exit 0) after this many seconds without a message, once one has arrived (0: never).
+duration : float
+    Stop by itself after this many seconds of recording (0: never).
+
+Design:
+
+* subscriptions are ``raw=True``: the CDR bytes DDS delivered are written as they are (rclpy's
+  ``serialize_message`` adds junk bytes to JointState here), with the receive time in ns as the bag
+  timestamp (as ``ros2 bag record`` does);
+* the message types of the default topics are known statically, so their subscriptions exist from the
+  start; for other topics the graph is polled every 0.1 s and the subscription is created as soon as
+  the type is known. A message is never dropped for want of a bag connection: it is buffered until
+  the connection exists;
+* bags are written by :class:`furuta_model.io.bags.BagWriter` (the project's one bag writer);
+  the writer runs in the executor thread; a 2000-deep reliable queue absorbs stalls (4 s at 500 Hz);
+* SIGINT/SIGTERM set a flag that ends the spin between callbacks, and the bag is closed in a
+  ``finally`` so metadata.yaml is written and the bag is complete and readable. Per-topic counts are
+  logged at the end.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+DEFAULT_TOPICS = ("/joint_states", "/furuta/voltage", "/furuta/applied_voltage",
+                  "/furuta/prediction", "/furuta/prediction_corrected")
+
+#: Types known statically, so no message of these topics waits for discovery.
+KNOWN_TYPES: dict[str, str] = {
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/furuta/voltage": "std_msgs/msg/Float64",
+    "/furuta/applied_voltage": "std_msgs/msg/Float64",
+    "/furuta/prediction": "sensor_msgs/msg/JointState",
+    "/furuta/prediction_corrected": "sensor_msgs/msg/JointState",
+    "/furuta/identified_params": "std_msgs/msg/Float64MultiArray",
+    "/clock": "rosgraph_msgs/msg/Clock",
+}
+
+STORAGES = ("mcap", "sqlite3")
+
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+
+
+class RecorderError(RuntimeError):
+    """A recorder setup problem (bad output path, storage, topic or type); the message says which."""
+
+
+def _msg_class(type_name: str) -> Any:
+    try:
+        pkg, kind, name = type_name.split("/")
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ValueError, ImportError, AttributeError):
+        raise RecorderError(f"unknown message type {type_name!r} (expected pkg/msg/Type, importable)") from None
+
+
+class BagSink:
+    """The bag side of the recorder (no ROS), over :class:`furuta_model.io.bags.BagWriter`.
+
+    Messages of a topic whose type is not registered yet are buffered, never dropped, and flushed in
+    order when :meth:`add_topic` registers it.
+
+    Parameters
+    ----------
+    output : path
+        Bag directory to create; must not exist.
+    storage : {"mcap", "sqlite3"}
+    """
+
+    def __init__(self, output: str | os.PathLike[str], storage: str = "mcap") -> None:
+        from furuta_model.errors import FurutaError
+        from furuta_model.io.bags import BagWriter
+
+        if storage not in STORAGES:
+            raise RecorderError(f"storage must be one of {STORAGES}, got {storage!r}")
+        if not str(output):
+            raise RecorderError("parameter 'output' (bag directory) is required")
+        self.path = Path(output)
+        try:
+            self._writer = BagWriter(self.path, storage).open()
+        except FurutaError as e:
+            raise RecorderError(f"output: {e}") from None
+        self._types: dict[str, str] = {}
+        self._pending: dict[str, list[tuple[int, bytes]]] = {}
+        self.closed = False
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic."""
+        return self._writer.counts
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        """Register ``topic`` with its type and flush anything buffered for it."""
+        if topic in self._types:
+            return
+        try:
+            self._writer.add_topic(topic, msgtype)
+        except Exception as e:  # type not in the Jazzy typestore
+            raise RecorderError(f"cannot record {topic} of type {msgtype}: {e}") from None
+        self._types[topic] = msgtype
+        for ts, data in self._pending.pop(topic, []):
+            self._writer.write(topic, msgtype, ts, data)
+
+    def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
+        """Write one serialised message (buffered while ``topic`` has no type yet)."""
+        if self.closed:
+            return
+        ty = self._types.get(topic)
+        if ty is None:
+            self._pending.setdefault(topic, []).append((timestamp_ns, bytes(data)))
+            return
+        self._writer.write(topic, ty, timestamp_ns, data)
+
+    def close(self) -> None:
+        """Close the bag (idempotent): writes metadata.yaml so the bag is complete."""
+        if not self.closed:
+            self.closed = True
+            self._writer.close()
+
+
+class RecorderNode(Node):
+    """The recorder node; ``sink`` is the open :class:`BagSink` and ``stop_reason`` is set on a self-stop."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("furuta_record", **kwargs)
+        output = self.declare_parameter("output", "").value
+        storage = self.declare_parameter("storage", "mcap").value
+        topics = list(self.declare_parameter("topics", list(DEFAULT_TOPICS)).value)
+        extra = list(self.declare_parameter("types", [""]).value)
+        self.idle_timeout = float(self.declare_parameter("idle_timeout", 0.0).value)
+        self.duration = float(self.declare_parameter("duration", 0.0).value)
+        if not output:
+            raise RecorderError("parameter 'output' (bag directory to create) is required")
+        if not topics or any(not t.startswith("/") for t in topics):
+            raise RecorderError(f"topics must be absolute topic names, got {topics}")
+        self.types = dict(KNOWN_TYPES)
+        for item in extra:
+            if not item:
+                continue
+            if "=" not in item:
+                raise RecorderError(f"types entries must be 'topic=pkg/msg/Type', got {item!r}")
+            t, ty = item.split("=", 1)
+            _msg_class(ty)
+            self.types[t] = ty
+        self.sink = BagSink(output, storage)
+        self.topics = topics
+        self._subs: dict[str, Any] = {}
+        self.stop_reason: str | None = None
+        self._t0 = time.monotonic()
+        self._t_last: float | None = None
+        for t in topics:
+            if t in self.types:
+                self._subscribe(t, self.types[t])
+        self._discover_timer = None
+        if len(self._subs) < len(topics):
+            self._discover_timer = self.create_timer(0.1, self._discover)
+        self.create_timer(0.1, self._check_stop)
+        self.get_logger().info(f"recording {topics} into {output} ({storage})")
+
+    def _subscribe(self, topic: str, type_name: str) -> None:
+        cls = _msg_class(type_name)
+        self.sink.add_topic(topic, type_name)
+        clock = self.get_clock()
+
+        def cb(data: bytes, topic: str = topic) -> None:
+            self.sink.write(topic, clock.now().nanoseconds, data)
+            self._t_last = time.monotonic()
+
+        self._subs[topic] = self.create_subscription(cls, topic, cb, RECORD_QOS, raw=True)
+
+    def _discover(self) -> None:
+        missing = [t for t in self.topics if t not in self._subs]
+        if not missing:
+            self._discover_timer.cancel()
+            return
+        for name, types in self.get_topic_names_and_types():
+            if name in missing and types:
+                self.get_logger().info(f"discovered {name} ({types[0]})")
+                self._subscribe(name, types[0])
+
+    def _check_stop(self) -> None:
+        now = time.monotonic()
+        if self.idle_timeout > 0 and self._t_last is not None and now - self._t_last > self.idle_timeout:
+            self.stop_reason = f"no message for {self.idle_timeout:g} s (idle_timeout)"
+        elif self.duration > 0 and now - self._t0 > self.duration:
+            self.stop_reason = f"recorded for {self.duration:g} s (duration)"
+
+    def summary(self) -> str:
+        c = self.sink.counts
+        return f"bag {self.sink.path}: " + ", ".join(f"{t}={c.get(t, 0)}" for t in self.topics)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry ``furuta_record``: 0 after a clean stop (signal or self-stop), 2 on bad parameters."""
+    import signal
+
+    from rclpy.signals import SignalHandlerOptions
+
+    # SIGINT/SIGTERM only set a flag: a callback is never cut half-way, the bag is closed below
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop.append(signum))
+    node = None
+    try:
+        try:
+            node = RecorderNode()
+        except Exception as e:
+            print(f"furuta_record: {e}", file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            while rclpy.ok() and node.stop_reason is None and not stop:
+                executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            node.sink.close()
+            msg = f"closed {node.summary()}" + (f" ({node.stop_reason})" if node.stop_reason else "")
+            print(f"furuta_record: {msg}", file=sys.stderr, flush=True)
+            executor.shutdown()
+            node.destroy_node()
+        return 0
+    finally:
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,267 @@
+"""ROS 2 experiment driver ``furuta_excite``: publishes ``/furuta/voltage`` from an excitation, then exits 0.
+
+Kinds (parameter ``kind``): ``multisine``, ``chirp``, ``prbs``, ``step`` (open loop, from
+:func:`furuta_model.excitation.make_excitation`, the same signals the offline generator uses) and
+``swingup`` (closed loop: :class:`furuta_model.excitation.EnergyPump` on the latest ``/joint_states``).
+
+Two pacing modes:
+
+* ``lockstep: false``: a wall-clock timer at ``rate_hz`` publishes sample i at tick i; a final 0 V is
+  sent at the end (``final_zero``) so a real-time simulator does not hold the last voltage;
+* ``lockstep: true`` (with the simulator in lockstep mode): voltage k+1 is sent only after JointState k
+  arrived, so nothing queues or reorders and the run is deterministic and faster than real time. For
+  ``swingup`` voltage k+1 is computed from JointState k; voltage 0 from ``initial_state`` (the state the
+  simulator starts in), exactly as ``EnergyPump.run`` does offline.
+
+Before the first sample the driver waits (up to ``wait_timeout`` s) until ``/furuta/voltage`` has a
+subscriber matched (with ``wait_for_recorder``: two, the simulator and the recorder, and a subscriber
+on ``/furuta/applied_voltage``; at least ``min_subscribers`` in any case),
+then ``settle`` s more for discovery to complete on the other side. Exit status: 0 at the end, 1 when
+the graph is not there in time or the simulator stops answering (``step_timeout`` s), 2 on invalid
+parameters. Progress is logged every 10 % of the run.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from furuta_model import InvalidInputError
+from furuta_model.excitation import KINDS, EnergyPump, make_excitation, n_samples
+
+from . import qos
+
+ALL_KINDS = tuple(KINDS) + ("swingup",)
+
+
+@dataclass(frozen=True)
+class ExciteConfig:
+    """Driver parameters (SI units)."""
+
+    kind: str = "multisine"
+    amplitude: float = 0.5            # V (peak)
+    duration: float = 30.0            # s
+    seed: int = 0
+    rate_hz: float = 500.0
+    lockstep: bool = False
+    f_min: float = 0.1                # multisine band, Hz
+    f_max: float = 2.0
+    f0: float = 0.1                   # chirp start/end, Hz
+    f1: float = 2.0
+    hold: float = 0.1                 # prbs clock period, s
+    offset: float = 0.0               # prbs mean level, V
+    t_step: float = 0.5               # step time, s
+    target_angle: float = 2.0         # swingup target swing, rad from downward
+    gain: float = 50.0                # swingup energy gain, V s^2
+    theta_gain: float = 0.0           # swingup arm pull, V/rad
+    model_gl: float = 24.83           # swingup's assumed g*l, s^-2
+    initial_state: tuple = (0.0, 0.0, 0.0, 0.0)
+    final_zero: bool = True
+    wait_for_recorder: bool = False
+    min_subscribers: int = 1          # matched /furuta/voltage subscriptions to wait for
+    wait_timeout: float = 20.0        # s
+    settle: float = 0.5               # s
+    step_timeout: float = 5.0         # s
+
+    @property
+    def ts(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def validated(self) -> "ExciteConfig":
+        if self.kind not in ALL_KINDS:
+            raise InvalidInputError(f"kind must be one of {ALL_KINDS}, got {self.kind!r}")
+        for name in ("amplitude", "duration", "rate_hz", "wait_timeout", "step_timeout", "settle"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InvalidInputError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.duration <= 0 or self.rate_hz <= 0:
+            raise InvalidInputError(f"duration and rate_hz must be > 0, got {self.duration!r}, {self.rate_hz!r}")
+        if len(self.initial_state) != 4 or not all(math.isfinite(float(v)) for v in self.initial_state):
+            raise InvalidInputError(f"initial_state must be 4 finite numbers, got {list(self.initial_state)!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise InvalidInputError(f"seed must be an integer >= 0, got {self.seed!r}")
+        return self
+
+    def signal(self) -> np.ndarray | None:
+        """The open-loop voltage sequence (V), or None for the closed-loop swing-up."""
+        n = n_samples(self.duration, self.ts)
+        if self.kind == "swingup":
+            return None
+        opts: dict[str, Any] = {
+            "multisine": {"f_min": self.f_min, "f_max": self.f_max},
+            "chirp": {"f0": self.f0, "f1": self.f1},
+            "prbs": {"hold": self.hold, "offset": self.offset},
+            "step": {"t_step": self.t_step},
+        }[self.kind]
+        return make_excitation(self.kind, n, self.ts, self.amplitude, rng=int(self.seed), **opts)
+
+    def pump(self) -> EnergyPump:
+        return EnergyPump(self.amplitude, target_angle=self.target_angle, gl=self.model_gl, gain=self.gain,
+                          theta_gain=self.theta_gain)
+
+
+class ExciteNode(Node):
+    """The driver; ``done`` becomes True at the end, ``error`` holds why it gave up (or None)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("furuta_excite", **kwargs)
+        d = ExciteConfig()
+        vals: dict[str, Any] = {}
+        for name in ExciteConfig.__dataclass_fields__:
+            default = getattr(d, name)
+            if name == "initial_state":
+                default = [float(v) for v in default]
+            dyn = isinstance(default, float)
+            vals[name] = self.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=dyn)).value
+        vals["initial_state"] = tuple(float(v) for v in vals["initial_state"])
+        self.config = ExciteConfig(**vals).validated()
+        c = self.config
+        self.u = c.signal()
+        self.n = n_samples(c.duration, c.ts)
+        self._pump = c.pump() if self.u is None else None
+        self._pub = self.create_publisher(Float64, qos.VOLTAGE, qos.STREAM)
+        self._state: tuple[float, float, float, float] | None = None
+        self._n_js = 0
+        if c.lockstep or c.kind == "swingup":
+            self.create_subscription(JointState, qos.JOINT_STATES, self._on_js, qos.STREAM)
+        self.sent = 0
+        self.done = False
+        self.error: str | None = None
+        self.applied: list[float] = []
+        self._t_ready: float | None = None
+        self._t_start = time.monotonic()
+        self._t_last = time.monotonic()
+        self._next_report = 0.1
+        self._timer = self.create_timer(0.01 if c.lockstep else c.ts, self._tick)
+        self.get_logger().info(f"{c.kind} amplitude={c.amplitude:g} V duration={c.duration:g} s "
+                               f"({self.n} samples at {c.rate_hz:g} Hz), seed={c.seed}, "
+                               f"{'lockstep' if c.lockstep else 'realtime'}")
+
+    # -- readiness ---------------------------------------------------------------------------------
+    def _graph_ready(self) -> bool:
+        c = self.config
+        # matched subscriptions (not the graph cache, which can still list a node that just exited)
+        if self._pub.get_subscription_count() < max(c.min_subscribers, 2 if c.wait_for_recorder else 1):
+            return False
+        if c.wait_for_recorder and self.count_subscribers(qos.APPLIED_VOLTAGE) < 1:
+            return False
+        if c.lockstep and self.count_publishers(qos.JOINT_STATES) < 1:
+            return False
+        return True
+
+    def _ready(self) -> bool:
+        now = time.monotonic()
+        if self._t_ready is None:
+            if self._graph_ready():
+                self._t_ready = now
+            elif now - self._t_start > self.config.wait_timeout:
+                self._fail(f"no simulator{' / recorder' if self.config.wait_for_recorder else ''} on "
+                           f"{qos.VOLTAGE} after {self.config.wait_timeout:g} s (wait_timeout)")
+            return False
+        return now - self._t_ready >= self.config.settle
+
+    # -- sending -------------------------------------------------------------------------------------
+    def _value(self, i: int) -> float:
+        if self.u is not None:
+            return float(self.u[i])
+        x = self._state if self._state is not None else self.config.initial_state
+        return self._pump(x)  # type: ignore[misc]
+
+    def _send(self) -> None:
+        v = self._value(self.sent)
+        self._pub.publish(Float64(data=v))
+        self.applied.append(v)
+        self.sent += 1
+        self._t_last = time.monotonic()
+        if self.sent >= self._next_report * self.n:
+            self.get_logger().info(f"progress {100.0 * self.sent / self.n:.0f} % ({self.sent}/{self.n})")
+            self._next_report += 0.1
+
+    def _on_js(self, msg: JointState) -> None:
+        try:
+            self._state = (msg.position[0], msg.velocity[0], msg.position[1], msg.velocity[1])
+        except IndexError:
+            self.get_logger().warning("JointState without two positions and velocities ignored",
+                                      throttle_duration_sec=1.0)
+            return
+        if not self.config.lockstep or self.done or self.sent == 0:
+            return
+        self._n_js += 1
+        if self._n_js >= self.n:
+            self._finish()
+        elif self._n_js == self.sent:
+            self._send()
+
+    def _tick(self) -> None:
+        if self.done:
+            return
+        if self.sent == 0:
+            if self._ready():
+                self._send()
+            return
+        if self.config.lockstep:
+            if time.monotonic() - self._t_last > self.config.step_timeout:
+                self._fail(f"no JointState {self._n_js} within {self.config.step_timeout:g} s "
+                           f"(step_timeout): is the simulator running in lockstep mode?")
+            return
+        if self.sent < self.n:
+            self._send()
+        else:
+            if self.config.final_zero:
+                self._pub.publish(Float64(data=0.0))
+            self._finish()
+
+    def _finish(self) -> None:
+        self.done = True
+        dt = time.monotonic() - (self._t_ready or self._t_start)
+        self.get_logger().info(f"done: {self.sent} samples in {dt:.2f} s wall")
+
+    def _fail(self, why: str) -> None:
+        self.error = why
+        self.done = True
+        self.get_logger().error(why)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry ``furuta_excite``: 0 at the end of the excitation, 1 on a graph failure, 2 on bad params."""
+    qos.init_without_signal_handlers(args)
+    stop = qos.StopFlag()
+    try:
+        try:
+            node = ExciteNode()
+        except Exception as e:
+            print(f"furuta_excite: invalid parameters: {e}", file=sys.stderr)
+            return 2
+        executor = qos.make_executor()
+        executor.add_node(node)
+        try:
+            while not node.done and rclpy.ok() and not stop:
+                executor.spin_once(timeout_sec=0.1)
+            if stop:
+                return 130
+            # let the last messages leave before the process goes away
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end and rclpy.ok():
+                executor.spin_once(timeout_sec=0.05)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 130
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+        return 1 if node.error else 0
+    finally:
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
