@@ -32,9 +32,11 @@ Time discretisation of the effect terms (explicit where the base model is explic
 * ``theta_ddot[k] = (omega[k] - omega[k-1]) / Ts`` with ``omega[-1] = omega0``;
 * the reaction on the arm at sample k uses ``beta_ddot[k-1]`` (0 at k = 0) and ``beta[k], beta_dot[k]``.
 
-The small ``inline="always"`` functions (:func:`shape_input`, :func:`delayed_input`,
-:func:`servo_step`, :func:`pendulum_accel`) are the effect terms; another kernel (closed loop,
-multiple shooting) can call them sample by sample.
+The small ``inline="always"`` functions are the effect terms; another kernel (closed loop, multiple
+shooting) can call them sample by sample: :func:`step_ext` (one whole sample, the arithmetic of
+``furuta_model._kernels._step`` plus the terms), :func:`shape_input` / :func:`delayed_input` (input
+chain), :func:`smooth_sign`, and :func:`servo_step` / :func:`pendulum_accel` (the same terms in
+acceleration form, for kernels with another integration scheme).
 """
 from __future__ import annotations
 
@@ -70,11 +72,24 @@ _SMALL = 0.05
 _FM = {"reassoc", "contract"}
 
 
+_I3 = 1.0 / 6.0
+_I5 = 1.0 / 20.0
+_I7 = 1.0 / 42.0
+_I9 = 1.0 / 72.0
+_I11 = 1.0 / 110.0
+_I2 = 0.5
+_I4 = 1.0 / 12.0
+_I6 = 1.0 / 30.0
+_I8 = 1.0 / 56.0
+_I10 = 1.0 / 90.0
+
+
 @nb.njit(cache=True, inline="always")
 def _sincos_small(x):
+    # Taylor series to x^11 / x^10, multiplications only (as furuta_model._kernels): < 1e-19 for |x| <= 0.05
     x2 = x * x
-    s = x * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0 * (1.0 - x2 / 110.0)))))
-    c = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0 * (1.0 - x2 / 90.0))))
+    s = x * (1.0 - x2 * _I3 * (1.0 - x2 * _I5 * (1.0 - x2 * _I7 * (1.0 - x2 * _I9 * (1.0 - x2 * _I11)))))
+    c = 1.0 - x2 * _I2 * (1.0 - x2 * _I4 * (1.0 - x2 * _I6 * (1.0 - x2 * _I8 * (1.0 - x2 * _I10))))
     return s, c
 
 
@@ -154,10 +169,22 @@ def pendulum_accel(sb, cb, bd, w, wdot, gl, d, kc, c_pend, k_acc, k_cf, cgo, sgo
 
 
 @nb.njit(cache=True)
+def input_chain(p, u, ts, out):
+    """The effective input ``out[k]`` (V) of the augmented model for commanded ``u`` (delay, offset,
+    saturation, dead zone), exactly as :func:`simulate_ext_into` applies it."""
+    sdel = p[I_DELAY] / ts
+    i_del = int(math.floor(sdel))
+    f_del = sdel - i_del
+    for k in range(u.size):
+        out[k] = shape_input(delayed_input(u, k, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])
+
+
+@nb.njit(cache=True)
 def params_valid(p):
     """Physical ranges of the extended vector (base as in the core; effects by sign)."""
     if not (p[0] > 0.0 and p[0] <= 2.0 and p[1] < 0.0 and p[2] > 0.0 and p[3] > 0.0
-            and p[4] >= 0.0 and math.isfinite(p[5])):
+            and p[4] >= 0.0 and math.isfinite(p[5]) and math.isfinite(p[1]) and math.isfinite(p[2])
+            and math.isfinite(p[3]) and math.isfinite(p[4])):
         return False
     if not (p[I_C_ARM] >= 0.0 and p[I_C_PEND] >= 0.0 and p[I_DEAD_ZONE] >= 0.0 and p[I_DELAY] >= 0.0
             and p[I_U_SAT] > 0.0 and math.isfinite(p[I_DELAY])):
@@ -168,118 +195,228 @@ def params_valid(p):
     return True
 
 
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb,
+             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
+    """One sample of the augmented model (the arithmetic of ``furuta_model._kernels._step`` plus terms).
+
+    ``uk`` is the effective input (after :func:`shape_input`), ``bc = b c_arm``, ``hma = h - a``,
+    ``den = 1/(h - a)``. Returns ``theta[k], omega[k], beta[k], beta_dot[k]`` (physical beta), the
+    pendulum state advanced to k+1, ``|delta|``, and ``e[k]``, ``beta_ddot[k]`` for the next step's
+    friction and reaction terms. Every term whose coefficient is 0 is skipped, so the neutral vector
+    computes exactly the base step.
+    """
+    ek = c0 + cu * uk - z[0]
+    if r_re != 0.0:
+        ek = ek + r_re * (bdd_prev * cb - bd * bd * sb) * den
+    if bc != 0.0:
+        tq, sl = smooth_sign(w_prev, EPS_ARM)
+        ek = (ek * hma + bc * (sl * e_prev - tq)) / (hma + bc * sl)
+    for i in range(nz):
+        z[i] = z[i + 1] + q[i] * ek
+    w = w0 + ek
+    if k > 0:
+        th = th + ts * w
+    bk = bt
+    bdk = bd
+    t2 = ts * ts
+    if sgo != 0.0:
+        sgr = sb * cgo - cb * sgo
+    else:
+        sgr = sb
+    delta = (1.0 - ts * d) * (ts * bd) + (t2 * kc * w) * cb - (t2 * gl) * sgr
+    if c_pend != 0.0:
+        delta = delta - t2 * c_pend * smooth_sign(bd, EPS_PEND)[0]
+    if k_acc != 0.0:
+        delta = delta + t2 * k_acc * ((w - w_prev) / ts) * cb
+    if k_cf != 0.0:
+        delta = delta + t2 * k_cf * w * w * sb * cb
+    bd = delta / ts
+    bdd = (bd - bdk) / ts if r_re != 0.0 else 0.0
+    bt = bt + delta
+    sd, cd = _sincos_small(delta)
+    sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
+    return th, w, bk, bdk, bt, bd, sb, cb, abs(delta), ek, bdd
+
+
+@nb.njit(cache=True, inline="always")
+def _healthy(th, bd, w, acc):
+    return abs(bd) < 1e8 and abs(th) < 1e12 and abs(w) < 1e12 and math.isfinite(acc)
+
+
 @nb.njit(cache=True, fastmath=_FM)
+def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+         mode, theta, omega, beta, betad):
+    """Core loop. mode 0: cost only (returned); 1: also store theta/beta(measured); 2: all four states.
+
+    Returns the Eq. 13 cost from ``start`` (0 when ``yth`` is not used) or inf if diverged.
+    """
+    alpha, a, b, gl, d, kc = p[0], p[1], p[2], p[3], p[4], p[5]
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    g = gl_weights_nb(alpha, m)
+    h = ts ** (-alpha)
+    den = 1.0 / (h - a)
+    q = np.zeros(m)
+    for j in range(1, m):
+        q[j - 1] = h * g[j] * den
+    cu = b * den
+    c0 = a * omega0 * den
+    z = np.zeros(m)
+    nz = m - 1
+    bc = b * p[I_C_ARM]
+    hma = h - a
+    c_pend = p[I_C_PEND]
+    k_acc = p[I_K_ACC]
+    k_cf = p[I_K_CF]
+    r_re = p[I_R_REACT]
+    boff = p[I_BETA_OFF]
+    goff = p[I_GRAV_OFF]
+    cgo = math.cos(goff)
+    sgo = math.sin(goff)
+    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
+    if input_on:
+        ue = np.empty(n)
+        input_chain(p, u[:n], ts, ue)
+    else:
+        ue = u
+    th = theta0
+    bt = beta0 - boff
+    bd = betad0
+    sb = math.sin(bt)
+    cb = math.cos(bt)
+    w = omega0
+    w_prev = omega0
+    e_prev = 0.0
+    bdd_prev = 0.0
+    acc = 0.0
+    for k in range(n):
+        th, w, bk, bdk, bt, bd, sb, cb, dl, e_prev, bdd_prev = step_ext(
+            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, sb, cb,
+            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+        w_prev = w
+        if mode >= 1:
+            theta[k] = th
+            beta[k] = bk + boff
+            if mode == 2:
+                omega[k] = w
+                betad[k] = bdk
+        if k >= start:
+            acc += w_theta * (yth[k] - th) ** 2 + w_beta * (ybe[k] - (bk + boff)) ** 2
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+            if not _healthy(th, bd, w, acc):
+                if mode >= 1:
+                    for j in range(k + 1, n):
+                        theta[j] = np.nan
+                        beta[j] = np.nan
+                        if mode == 2:
+                            omega[j] = np.nan
+                            betad[j] = np.nan
+                return np.inf
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+    if not _healthy(th, bd, w, acc):
+        return np.inf
+    return acc
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _cost_run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta):
+    """Cost-only copy of :func:`_run` (no stores in the loop, which measured faster)."""
+    alpha, a, b, gl, d, kc = p[0], p[1], p[2], p[3], p[4], p[5]
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    g = gl_weights_nb(alpha, m)
+    h = ts ** (-alpha)
+    den = 1.0 / (h - a)
+    q = np.zeros(m)
+    for j in range(1, m):
+        q[j - 1] = h * g[j] * den
+    cu = b * den
+    c0 = a * omega0 * den
+    z = np.zeros(m)
+    nz = m - 1
+    bc = b * p[I_C_ARM]
+    hma = h - a
+    c_pend = p[I_C_PEND]
+    k_acc = p[I_K_ACC]
+    k_cf = p[I_K_CF]
+    r_re = p[I_R_REACT]
+    boff = p[I_BETA_OFF]
+    goff = p[I_GRAV_OFF]
+    cgo = math.cos(goff)
+    sgo = math.sin(goff)
+    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
+    if input_on:
+        ue = np.empty(n)
+        input_chain(p, u[:n], ts, ue)
+    else:
+        ue = u
+    th = theta0
+    bt = beta0 - boff
+    bd = betad0
+    sb = math.sin(bt)
+    cb = math.cos(bt)
+    w = omega0
+    w_prev = omega0
+    e_prev = 0.0
+    bdd_prev = 0.0
+    acc = 0.0
+    for k in range(n):
+        th, w, bk, bdk, bt, bd, sb, cb, dl, e_prev, bdd_prev = step_ext(
+            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, sb, cb,
+            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+        w_prev = w
+        if k >= start:
+            acc += w_theta * (yth[k] - th) ** 2 + w_beta * (ybe[k] - (bk + boff)) ** 2
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+            if not _healthy(th, bd, w, acc):
+                return np.inf
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+    if not _healthy(th, bd, w, acc):
+        return np.inf
+    return acc
+
+
+@nb.njit(cache=True)
 def simulate_ext_into(p, u, n, ts, memory, theta0, omega0, beta0, betad0, theta, omega, beta, betad):
     """Simulate ``n`` samples of the augmented model; return False if the run diverged.
 
     ``beta`` receives the *measured* pendulum angle (physical angle + ``beta_off``); ``beta0`` is in
     the same measured units.
     """
-    alpha = p[0]
-    a = p[1]
-    b = p[2]
-    gl = p[3]
-    d = p[4]
-    kc = p[5]
-    c_arm = p[I_C_ARM]
-    c_pend = p[I_C_PEND]
-    dz = p[I_DEAD_ZONE]
-    tau = p[I_DELAY]
-    u_sat = p[I_U_SAT]
-    k_acc = p[I_K_ACC]
-    k_cf = p[I_K_CF]
-    r_re = p[I_R_REACT]
-    boff = p[I_BETA_OFF]
-    goff = p[I_GRAV_OFF]
-    u_off = p[I_U_OFF]
-    cgo = math.cos(goff)
-    sgo = math.sin(goff)
-    # input chain, once per run (fast path: untouched when every input effect is off)
-    input_on = tau != 0.0 or dz != 0.0 or u_off != 0.0 or u_sat < np.inf
-    if input_on:
-        sdel = tau / ts
-        i_del = int(math.floor(sdel))
-        f_del = sdel - i_del
-        ue = np.empty(n)
-        for k in range(n):
-            ue[k] = shape_input(delayed_input(u, k, i_del, f_del), u_off, u_sat, dz)
-    else:
-        ue = u
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
-    g = gl_weights_nb(alpha, m)
-    gr = np.empty(max(m - 1, 1))
-    for j in range(1, m):
-        gr[m - 1 - j] = g[j]
-    h = ts ** (-alpha)
-    den = 1.0 / (h - a)
-    e = np.empty(n)
-    th = theta0
-    bt = beta0 - boff
-    bd = betad0
-    sb = math.sin(bt)
-    cb = math.cos(bt)
-    w_prev = omega0
-    e_prev = 0.0
-    bdd_prev = 0.0
-    ok = True
-    for k in range(n):
-        kk = k if k < m - 1 else m - 1
-        acc = 0.0
-        base = m - 1 - kk
-        for i in range(kk):
-            acc += gr[base + i] * e[k - kk + i]
-        if r_re != 0.0:
-            rhs = a * omega0 + b * ue[k] + r_re * (bdd_prev * cb - bd * bd * sb) - h * acc
-        else:
-            rhs = a * omega0 + b * ue[k] - h * acc
-        ek = servo_step(rhs, den, h, a, b, c_arm, w_prev, e_prev)
-        e[k] = ek
-        w = omega0 + ek
-        if k > 0:
-            th = th + ts * w
-        theta[k] = th
-        omega[k] = w
-        beta[k] = bt + boff
-        betad[k] = bd
-        wdot = (w - w_prev) / ts
-        bdd = pendulum_accel(sb, cb, bd, w, wdot, gl, d, kc, c_pend, k_acc, k_cf, cgo, sgo)
-        bdd_prev = bdd
-        w_prev = w
-        e_prev = ek
-        bd = bd + ts * bdd
-        delta = ts * bd
-        bt = bt + delta
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not (-_SMALL < delta < _SMALL):
-            sb = math.sin(bt)
-            cb = math.cos(bt)
-        else:
-            sd, cd = _sincos_small(delta)
-            sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
-        if not (abs(bd) < 1e8 and abs(w) < 1e12):
-            ok = False
-            for j in range(k + 1, n):
-                theta[j] = np.nan
-                omega[j] = np.nan
-                beta[j] = np.nan
-                betad[j] = np.nan
-            break
-    return ok
+    c = _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, u, u, n, 0.0, 0.0, 2,
+             theta, omega, beta, betad)
+    return math.isfinite(c)
 
 
 @nb.njit(cache=True, parallel=True)
 def batch_simulate_ext(P, U, lengths, X0, ts, memory, theta, omega, beta, betad):
-    """P: (np, N_FULL); U: (ne, nmax); X0: (np, ne, 4); outputs (np, ne, nmax), NaN if invalid."""
+    """P: (np, N_FULL); U: (ne, nmax); X0: (np, ne, 4); outputs (np, ne, nmax); invalid sets stay NaN."""
     n_p = P.shape[0]
     n_e = U.shape[0]
     for idx in nb.prange(n_p * n_e):
         p = idx // n_e
         e = idx % n_e
-        if not params_valid(P[p]):
-            continue
-        simulate_ext_into(P[p], U[e], lengths[e], ts, memory, X0[p, e, 0], X0[p, e, 1], X0[p, e, 2],
-                          X0[p, e, 3], theta[p, e], omega[p, e], beta[p, e], betad[p, e])
+        if params_valid(P[p]):
+            _run(P[p], U[e], lengths[e], ts, memory, X0[p, e, 0], X0[p, e, 1], X0[p, e, 2], X0[p, e, 3],
+                 U[e], U[e], lengths[e], 0.0, 0.0, 2, theta[p, e], omega[p, e], beta[p, e], betad[p, e])
+
+
+@nb.njit(cache=True, parallel=True)
+def batch_outputs_ext(P, U, lengths, X0, ts, memory, theta, beta):
+    """Predicted theta and measured beta only, ``(np, ne, nmax)``; invalid sets stay NaN (pre-fill)."""
+    n_p = P.shape[0]
+    n_e = U.shape[0]
+    for idx in nb.prange(n_p * n_e):
+        p = idx // n_e
+        e = idx % n_e
+        if params_valid(P[p]):
+            _run(P[p], U[e], lengths[e], ts, memory, X0[p, e, 0], X0[p, e, 1], X0[p, e, 2], X0[p, e, 3],
+                 U[e], U[e], lengths[e], 0.0, 0.0, 1, theta[p, e], theta[p, e], beta[p, e], beta[p, e])
 
 
 @nb.njit(cache=True, parallel=True)
@@ -290,289 +427,10 @@ def batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_be
     for idx in nb.prange(n_p * n_e):
         p = idx // n_e
         e = idx % n_e
-        n = lengths[e]
         if not params_valid(P[p]):
             out[p, e] = np.inf
             continue
-        th = np.empty(n)
-        om = np.empty(n)
-        be = np.empty(n)
-        bd = np.empty(n)
-        ok = simulate_ext_into(P[p], U[e], n, ts, memory, X0[p, e, 0], X0[p, e, 1], X0[p, e, 2],
-                               X0[p, e, 3], th, om, be, bd)
-        if not ok:
-            out[p, e] = np.inf
-            continue
-        s_th = 0.0
-        s_be = 0.0
-        for k in range(start[e], n):
-            r1 = Yth[e, k] - th[k]
-            r2 = Ybe[e, k] - be[k]
-            s_th += r1 * r1
-            s_be += r2 * r2
-        c = w_theta * s_th + w_beta * s_be
-        out[p, e] = c if math.isfinite(c) else np.inf
+        out[p, e] = _cost_run(P[p], U[e], lengths[e], ts, memory, X0[p, e, 0], X0[p, e, 1], X0[p, e, 2],
+                              X0[p, e, 3], Yth[e], Ybe[e], start[e], w_theta, w_beta)
 
 
-_L = 8  # parameter sets simulated side by side in SIMD lanes (as in furuta_model._kernels)
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _lanes_cost_ext(P, p0, X0, e, u, n, yth, ybe, start, ts, memory, w_theta, w_beta, out, store, TH, BE):
-    """Cost of extended parameter sets p0 .. p0+_L-1 on experiment e, side by side.
-
-    Same maths as :func:`simulate_ext_into`. An effect is computed only if some lane of the group has
-    it switched on (group-level fast path), so a group of base-model vectors costs what the base
-    kernel costs. With ``store`` the predicted theta and (measured) beta go to ``TH[p, e, k]``,
-    ``BE[p, e, k]`` (NaN for invalid or diverged sets).
-    """
-    n_p = P.shape[0]
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
-    nz = m - 1
-    Q = np.zeros((nz + 1, _L))
-    Z = np.zeros((nz + 1, _L))
-    cu = np.empty(_L)
-    c0 = np.empty(_L)
-    dn = np.empty(_L)
-    dd_ = np.empty(_L)
-    w0 = np.empty(_L)
-    gl = np.empty(_L)
-    dd = np.empty(_L)
-    kc = np.empty(_L)
-    bc = np.zeros(_L)
-    cp = np.zeros(_L)
-    ka = np.zeros(_L)
-    kf = np.zeros(_L)
-    rr = np.zeros(_L)
-    bo = np.zeros(_L)
-    cg = np.ones(_L)
-    sg = np.zeros(_L)
-    th = np.empty(_L)
-    bt = np.empty(_L)
-    bd = np.empty(_L)
-    sb = np.empty(_L)
-    cb = np.empty(_L)
-    ek = np.empty(_L)
-    wp = np.empty(_L)
-    ep = np.zeros(_L)
-    bp = np.zeros(_L)
-    sth = np.zeros(_L)
-    sbe = np.zeros(_L)
-    ww = np.empty(_L)
-    sgr = np.empty(_L)
-    bdv = np.empty(_L)
-    bad = np.zeros(_L, dtype=np.bool_)
-    f_arm = False
-    f_pend = False
-    f_acc = False
-    f_cf = False
-    f_re = False
-    f_go = False
-    f_in = False
-    for l in range(_L):
-        p = p0 + l
-        if p >= n_p:
-            p = n_p - 1
-        if not params_valid(P[p]):
-            bad[l] = True
-        pl = P[p]
-        if bad[l]:
-            alpha, a, b, g_l, d_, k_ = 1.0, -1.0, 1.0, 1.0, 0.0, 0.0
-        else:
-            alpha, a, b, g_l, d_, k_ = pl[0], pl[1], pl[2], pl[3], pl[4], pl[5]
-            bc[l] = b * pl[I_C_ARM]
-            cp[l] = pl[I_C_PEND]
-            ka[l] = pl[I_K_ACC]
-            kf[l] = pl[I_K_CF]
-            rr[l] = pl[I_R_REACT]
-            bo[l] = pl[I_BETA_OFF]
-            cg[l] = math.cos(pl[I_GRAV_OFF])
-            sg[l] = math.sin(pl[I_GRAV_OFF])
-            f_arm = f_arm or bc[l] != 0.0
-            f_pend = f_pend or cp[l] != 0.0
-            f_acc = f_acc or ka[l] != 0.0
-            f_cf = f_cf or kf[l] != 0.0
-            f_re = f_re or rr[l] != 0.0
-            f_go = f_go or pl[I_GRAV_OFF] != 0.0
-            f_in = f_in or (pl[I_DELAY] != 0.0 or pl[I_DEAD_ZONE] != 0.0 or pl[I_U_OFF] != 0.0
-                            or pl[I_U_SAT] < np.inf)
-        g = gl_weights_nb(alpha, m)
-        h = ts ** (-alpha)
-        den = 1.0 / (h - a)
-        for j in range(1, m):
-            Q[j - 1, l] = h * g[j] * den
-        cu[l] = b * den
-        dn[l] = den
-        dd_[l] = h - a
-        w0[l] = X0[p, e, 1]
-        wp[l] = w0[l]
-        c0[l] = a * w0[l] * den
-        gl[l] = g_l
-        dd[l] = d_
-        kc[l] = k_
-        th[l] = X0[p, e, 0]
-        bt[l] = X0[p, e, 2] - bo[l]
-        bd[l] = X0[p, e, 3]
-        sb[l] = math.sin(bt[l])
-        cb[l] = math.cos(bt[l])
-    if f_in:
-        UE = np.empty((n, _L))
-        for l in range(_L):
-            p = p0 + l
-            if p >= n_p:
-                p = n_p - 1
-            pl = P[p]
-            if bad[l]:
-                for k in range(n):
-                    UE[k, l] = 0.0
-                continue
-            sdel = pl[I_DELAY] / ts
-            i_del = int(math.floor(sdel))
-            f_del = sdel - i_del
-            for k in range(n):
-                UE[k, l] = shape_input(delayed_input(u, k, i_del, f_del), pl[I_U_OFF], pl[I_U_SAT],
-                                       pl[I_DEAD_ZONE])
-    else:
-        UE = np.empty((1, _L))
-    for k in range(n):
-        if f_in:
-            for l in range(_L):
-                ek[l] = c0[l] + cu[l] * UE[k, l] - Z[0, l]
-        else:
-            uk = u[k]
-            for l in range(_L):
-                ek[l] = c0[l] + cu[l] * uk - Z[0, l]
-        if f_re:
-            for l in range(_L):
-                ek[l] = ek[l] + rr[l] * (bp[l] * cb[l] - bd[l] * bd[l] * sb[l]) * dn[l]
-        if f_arm:
-            for l in range(_L):
-                tq, sl = smooth_sign(wp[l], EPS_ARM)
-                ek[l] = (ek[l] * dd_[l] + bc[l] * (sl * ep[l] - tq)) / (dd_[l] + bc[l] * sl)
-        for i in range(nz):
-            for l in range(_L):
-                Z[i, l] = Z[i + 1, l] + Q[i, l] * ek[l]
-        count = k >= start
-        yt = yth[k]
-        yb = ybe[k]
-        for l in range(_L):
-            w = w0[l] + ek[l]
-            ww[l] = w
-            if k > 0:
-                th[l] = th[l] + ts * w
-        if store:
-            for l in range(_L):
-                p = p0 + l
-                if p < n_p:
-                    TH[p, e, k] = th[l]
-                    BE[p, e, k] = bt[l] + bo[l]
-        for l in range(_L):
-            if count:
-                r1 = yt - th[l]
-                r2 = yb - (bt[l] + bo[l])
-                sth[l] += r1 * r1
-                sbe[l] += r2 * r2
-        if f_go:
-            for l in range(_L):
-                sgr[l] = sb[l] * cg[l] - cb[l] * sg[l]
-        else:
-            for l in range(_L):
-                sgr[l] = sb[l]
-        for l in range(_L):
-            bdv[l] = -gl[l] * sgr[l] - dd[l] * bd[l] + kc[l] * ww[l] * cb[l]
-        if f_pend:
-            for l in range(_L):
-                bdv[l] = bdv[l] - cp[l] * smooth_sign(bd[l], EPS_PEND)[0]
-        if f_acc:
-            for l in range(_L):
-                bdv[l] = bdv[l] + ka[l] * ((ww[l] - wp[l]) / ts) * cb[l]
-        if f_cf:
-            for l in range(_L):
-                bdv[l] = bdv[l] + kf[l] * ww[l] * ww[l] * sb[l] * cb[l]
-        big = 0.0
-        for l in range(_L):
-            bdd = bdv[l]
-            bp[l] = bdd
-            wp[l] = ww[l]
-            ep[l] = ek[l]
-            bd[l] = bd[l] + ts * bdd
-            delta = ts * bd[l]
-            bt[l] = bt[l] + delta
-            sd, cd = _sincos_small(delta)
-            s_, c_ = sb[l], cb[l]
-            sb[l] = s_ * cd + c_ * sd
-            cb[l] = c_ * cd - s_ * sd
-            big = max(big, abs(delta))
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not big < _SMALL:
-            alldead = True
-            for l in range(_L):
-                if not (abs(bd[l]) < 1e8 and abs(th[l]) < 1e12 and abs(wp[l]) < 1e12
-                        and math.isfinite(sth[l] + sbe[l])):
-                    bad[l] = True
-                    bd[l] = 0.0
-                    bt[l] = 0.0
-                    th[l] = 0.0
-                    wp[l] = 0.0
-                    bp[l] = 0.0
-                    ep[l] = 0.0
-                    for i in range(nz + 1):
-                        Z[i, l] = 0.0
-                alldead = alldead and bad[l]
-                sb[l] = math.sin(bt[l])
-                cb[l] = math.cos(bt[l])
-            if alldead:
-                break
-    for l in range(_L):
-        p = p0 + l
-        if p < n_p:
-            c = w_theta * sth[l] + w_beta * sbe[l]
-            out[p, e] = c if (not bad[l] and math.isfinite(c)) else np.inf
-            if store and not (not bad[l] and math.isfinite(c)):
-                for k in range(n):
-                    TH[p, e, k] = np.nan
-                    BE[p, e, k] = np.nan
-
-
-@nb.njit(cache=True, parallel=True)
-def batch_cost_lanes(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
-    """As :func:`batch_cost_ext`, parameter sets in groups of _L SIMD lanes (the fast path)."""
-    n_p = P.shape[0]
-    n_e = U.shape[0]
-    n_c = (n_p + _L - 1) // _L
-    d3 = np.zeros((1, 1, 1))
-    for idx in nb.prange(n_c * n_e):
-        c = idx // n_e
-        e = idx % n_e
-        _lanes_cost_ext(P, c * _L, X0, e, U[e], lengths[e], Yth[e], Ybe[e], start[e], ts, memory,
-                        w_theta, w_beta, out, False, d3, d3)
-
-
-@nb.njit(cache=True, parallel=True)
-def batch_simulate_lanes(P, U, lengths, X0, ts, memory, TH, BE):
-    """Predicted theta and measured beta ``(np, ne, nmax)`` in SIMD lanes; NaN rows where invalid.
-
-    Samples past each length are left untouched (pre-fill with NaN).
-    """
-    n_p = P.shape[0]
-    n_e = U.shape[0]
-    n_c = (n_p + _L - 1) // _L
-    out = np.empty((n_p, n_e))
-    st = np.zeros(n_e, dtype=np.int64)
-    for idx in nb.prange(n_c * n_e):
-        c = idx // n_e
-        e = idx % n_e
-        _lanes_cost_ext(P, c * _L, X0, e, U[e], lengths[e], U[e], U[e], st[e], ts, memory,
-                        1.0, 1.0, out, True, TH, BE)
-
-
-@nb.njit(cache=True)
-def input_chain(p, u, ts, out):
-    """The effective input ``out[k]`` (V) of the augmented model for commanded ``u`` (delay, offset,
-    saturation, dead zone), exactly as :func:`simulate_ext_into` applies it."""
-    sdel = p[I_DELAY] / ts
-    i_del = int(math.floor(sdel))
-    f_del = sdel - i_del
-    for k in range(u.size):
-        out[k] = shape_input(delayed_input(u, k, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])

@@ -373,8 +373,7 @@ class EffectStructure:
         w_t, w_b = _weights(data)
         start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
         out = np.empty((P.shape[0], n_e))
-        fn = _kx.batch_cost_lanes if P.shape[0] >= 4 else _kx.batch_cost_ext
-        fn(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
+        _kx.batch_cost_ext(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
                            np.ascontiguousarray(_data_field(data, "Ybe")), start,
                            float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory")),
                            w_t, w_b, out)
@@ -407,7 +406,7 @@ class EffectStructure:
         shape = (P.shape[0], n_e, U.shape[1])
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
-        _kx.batch_simulate_lanes(P, U, lengths, X0a, float(_data_field(data, "ts")),
+        _kx.batch_outputs_ext(P, U, lengths, X0a, float(_data_field(data, "ts")),
                                  _memory_int(_data_field(data, "memory")), th, be)
         return th, be
 

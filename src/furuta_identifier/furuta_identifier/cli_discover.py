@@ -1,0 +1,290 @@
+"""``furuta-discover``: the discrepancy workflow from bags: which effect is missing, with evidence.
+
+::
+
+    furuta-discover --train BAG... --test BAG... --out DIR [--seed N] [--max-effects K] [--config FILE]
+                    [--memory M] [--candidates ID,ID,...] [--no-figures] [--quiet]
+
+Writes ``discovery.json``, ``report.md`` and PNG figures into DIR. Progress goes to stderr. Exit
+status 0 on success, 1 on bad data or configuration (reason on stderr), 2 on bad usage. This module
+never imports rclpy.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ["main", "build_parser", "render_report", "make_figures"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="furuta-discover",
+        description="Find where the paper's model and the data disagree, name the missing effect(s) from "
+                    "a library, add them and show the held-out gap shrink; write discovery.json, report.md "
+                    "and figures.")
+    p.add_argument("--train", nargs="+", required=True, metavar="BAG", help="training bags")
+    p.add_argument("--test", nargs="+", required=True, metavar="BAG", help="held-out bags")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--seed", type=int, default=0, help="seed of the base identification (default 0)")
+    p.add_argument("--max-effects", type=int, default=3, help="name at most K effects (default 3)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="YAML identification configuration, as furuta-identify's (base identification)")
+    p.add_argument("--memory", default=None, help="GL memory M in samples, or 'full' (default: config's, 50)")
+    p.add_argument("--candidates", default=None, help="comma-separated effect identifiers (default: all)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return p
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        return f"{v:.{nd}f}" if abs(v) >= 10 ** (-nd) or v == 0 else f"{v:.3g}"
+    return str(v)
+
+
+def render_report(d: dict[str, Any], *, command: str = "", figures: Sequence[str] = ()) -> str:
+    """Markdown report from ``discovery.json``'s content (readable in two minutes)."""
+    from furuta_model.effects import EFFECTS
+
+    L: list[str] = ["# Discrepancy report", ""]
+    b, f = d["base"]["test"], d["final"]["test"]
+    named = d["named_effects"]
+    if named:
+        L.append(f"**Missing physics found: {', '.join('`' + n + '`' for n in named)}.** "
+                 f"Held-out fit went from θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} % (paper's model) "
+                 f"to θ {f['theta_fit']:.2f} % / β {f['beta_fit']:.2f} % with "
+                 f"{'it' if len(named) == 1 else 'them'} added.")
+    else:
+        L.append(f"**No effect from the library is supported by the data.** The paper's model fits the held-out "
+                 f"data at θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} %.")
+    if d["unexplained"]:
+        L += ["", "**Unexplained structure remains** (the library does not account for it):"]
+        for u in d["unexplained"]:
+            L.append(f"- {u['channel']}: {u['evidence']}")
+    else:
+        L += ["", "No structured residual beyond the noise floor remains (whiteness/slow-structure check)."]
+    L += ["", f"Decision rule: {d['criterion']}.", ""]
+    L += ["## What was tried", "",
+          "| effect | where | score test | ΔBIC | held-out cost drop | θ fit before → after | β fit before → after | kept |",
+          "|---|---|---|---|---|---|---|---|"]
+    for s in d["steps"]:
+        ev = s["evidence"]
+        L.append(f"| `{s['effect']}`{' (' + s['variant'] + ')' if s.get('variant') else ''} | {ev.get('subsystem')} | "
+                 f"{_fmt(ev.get('score_test'), 1)} | {_fmt(ev.get('delta_bic'), 1)} | "
+                 f"{100 * ev.get('heldout_cost_drop', 0):.2f} % | "
+                 f"{s['test_before']['theta_fit']:.2f} → {s['test_after']['theta_fit']:.2f} | "
+                 f"{s['test_before']['beta_fit']:.2f} → {s['test_after']['beta_fit']:.2f} | "
+                 f"{'**yes**' if s['kept'] else 'no'} |")
+    if not d["steps"]:
+        L.append("| (none: max-effects 0) | | | | | | | |")
+    L += ["", "## Evidence", ""]
+    for s in d["steps"]:
+        if not s["kept"]:
+            continue
+        e = EFFECTS[s["effect"]]
+        ev = s["evidence"]
+        added = ", ".join(f"{k} = {v:.4g}" for k, v in s["added_params"].items())
+        L.append(f"- **`{s['effect']}`** ({e.name}; term `{e.term}`; {added} {e.unit}). It acts in the "
+                 f"{e.subsystem}. First-order score statistic {_fmt(ev.get('score_test'), 1)} (χ²(1) under no "
+                 f"effect); equation-error regression t = {_fmt(ev.get('regression_t'), 1)}; binned equation "
+                 f"error against {ev.get('signature_state')} has structure {_fmt(ev.get('binned_structure'), 3)} "
+                 f"(std of bin means / std). Training BIC improved by {-ev['delta_bic']:.1f}; held-out Eq. 13 cost "
+                 f"fell by {100 * ev['heldout_cost_drop']:.1f} %.")
+    an = d["analysis"]["base"]
+    L += ["", "## Where the paper's model disagreed (held-out residuals, base model)", "",
+          "| channel | fit % | RMS (rad) | autocorr. outside 99 % | input cross-corr. outside 99 % | slow ratio |",
+          "|---|---|---|---|---|---|"]
+    for ch, st in an.get("subsystems", {}).items():
+        L.append(f"| {ch} | {_fmt(st.get('fit'))} | {st['rms']:.3g} | {100 * st['autocorr_outside']:.0f} % | "
+                 f"{100 * st['crosscorr_outside']:.0f} % | {st['slow_ratio']:.3g} |")
+    segs = an.get("segments", [])
+    if segs:
+        L += ["", "Worst time segments: " + "; ".join(
+            f"{s['experiment']} {s['t0']:.1f}–{s['t1']:.1f} s (θ RMS {s['theta_rms']:.3g}, β RMS {s['beta_rms']:.3g} rad)"
+            for s in segs) + "."]
+    reg = an.get("regression", {})
+    for sub, r in reg.items():
+        terms = ", ".join(f"`{k}` (t = {v['t']:.0f})" for k, v in sorted(r.get("terms", {}).items(),
+                                                                         key=lambda kv: -abs(kv[1]["t"])))
+        L.append(f"- Sparse regression of the {sub} equation error (RMS {r['rms']:.3g} {r['unit']}): "
+                 f"{terms or 'no term survives'}; R² = {r['r2']:.2f}.")
+    L += ["", "## Parameters", "", "| parameter | paper's model | final model |", "|---|---|---|"]
+    bp, fp = d["base"]["params"], d["final_params"]
+    for k in fp:
+        L.append(f"| {k} | {_fmt(bp.get(k), 5) if k in bp else '-'} | {_fmt(fp[k], 5)} |")
+    if d["final"].get("replace_coupling"):
+        L.append("\nThe paper's k·ω·cos β was replaced by the arm-acceleration coupling (k fixed at 0).")
+    if figures:
+        L += ["", "## Figures", ""] + [f"![{fg}]({fg})" for fg in figures]
+    L += ["", "## Effect library (parametrisation)", "", "| identifier | parameter | unit | off at | term |",
+          "|---|---|---|---|---|"]
+    for k, e in EFFECTS.items():
+        L.append(f"| `{k}` | {e.param} | {e.unit} | {e.neutral} | `{e.term}` |")
+    L += ["", f"Run time {d['timing'].get('total_s', float('nan')):.1f} s (base identification "
+              f"{d['timing'].get('base_identification_s', float('nan')):.1f} s); seed {d['seed']}, memory M = {d['memory']}."]
+    if command:
+        L += ["", f"Command: `{command}`"]
+    return "\n".join(L) + "\n"
+
+
+def make_figures(res: Any, test: Sequence[Any], out: Path) -> list[Path]:
+    """Residual against the state that gave the effect away, and model vs data before/after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from furuta_model.discrepancy import SIGNATURE
+    from furuta_model.effects import EFFECTS
+
+    paths: list[Path] = []
+    steps = [s for s in res.steps if s.kept] or list(res.steps[:1])
+    Pb = res.analysis_base.get("_plot")
+    Pf = res.analysis_final.get("_plot")
+    for s in steps:
+        e = EFFECTS[s.effect]
+        sub = "servo" if e.subsystem in ("servo", "input") else "pendulum"
+        state = SIGNATURE.get(s.effect, "omega")
+        fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        for a_, P, lab in ((ax[0], Pb, "paper's model"), (ax[1], Pf, "with " + ", ".join(res.named_effects or ("-",)))):
+            if P is None:
+                continue
+            x, y = P[state], P[sub]
+            k = np.linspace(0, x.size - 1, min(4000, x.size)).astype(int)
+            a_.plot(x[k], y[k], ".", ms=1.5, alpha=0.3, color="0.5")
+            q = np.quantile(x, np.linspace(0, 1, 41))
+            idx = np.clip(np.searchsorted(q, x, side="right") - 1, 0, q.size - 2)
+            cnt = np.bincount(idx, minlength=q.size - 1)
+            m = np.bincount(idx, weights=y, minlength=q.size - 1) / np.maximum(cnt, 1)
+            c = np.bincount(idx, weights=x, minlength=q.size - 1) / np.maximum(cnt, 1)
+            a_.plot(c[cnt > 0], m[cnt > 0], "r-", lw=2, label="binned mean")
+            a_.axhline(0, color="k", lw=0.5)
+            a_.set_title(lab)
+            a_.set_xlabel(state)
+            lo, hi = np.percentile(y, [1, 99])
+            a_.set_ylim(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo))
+        ax[0].set_ylabel(f"{sub} equation error ({'V' if sub == 'servo' else 'rad/s²'})")
+        ax[0].legend(loc="best")
+        fig.suptitle(f"{s.effect}: {sub} equation error against {state} (training data)")
+        fig.tight_layout()
+        p = out / f"residual_{s.effect}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    exp = test[0]
+    sb, sf = res.base.structure, res.final.structure
+    tb = sb.predict(res.base.x, exp, memory=res.memory)
+    tf = sf.predict(res.final.x, exp, memory=res.memory)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    t = exp.t
+    for a_, y, yb, yf, nm in ((ax[0], exp.theta, tb.theta, tf.theta, "θ (rad)"),
+                              (ax[1], exp.beta, tb.beta, tf.beta, "β (rad)")):
+        a_.plot(t, y, "k-", lw=1.2, label="measured")
+        a_.plot(t, yb, "C1--", lw=1, label=f"paper's model")
+        a_.plot(t, yf, "C0-", lw=1, label="final model")
+        a_.set_ylabel(nm)
+    ax[0].legend(loc="best")
+    ax[1].set_xlabel("t (s)")
+    fig.suptitle(f"Held-out experiment {exp.name}: model vs data before and after")
+    fig.tight_layout()
+    p = out / "model_vs_data.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def _jsonable(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return o
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from furuta_model.errors import ConfigError, FurutaError
+
+    def progress(msg: str) -> None:
+        if not args.quiet:
+            print(f"[furuta-discover] {msg}", file=sys.stderr, flush=True)
+
+    try:
+        from furuta_model.discrepancy import discover
+        from furuta_model.identification import load_config
+        from furuta_model.io.bags import read_experiments
+
+        if args.max_effects < 0:
+            raise ConfigError(f"--max-effects must be >= 0, got {args.max_effects}")
+        cfg = load_config(args.config) if args.config else None
+        memory: Any = 50 if cfg is None else cfg.memory
+        if args.memory is not None:
+            if str(args.memory).lower() == "full":
+                memory = None
+            else:
+                try:
+                    memory = int(args.memory)
+                except ValueError:
+                    raise ConfigError(f"--memory must be an integer or 'full', got {args.memory!r}") from None
+        cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
+        t0 = time.perf_counter()
+        progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")
+        train = read_experiments(args.train)
+        test = read_experiments(args.test)
+        progress(f"read in {time.perf_counter() - t0:.1f} s")
+        res = discover(train, test, max_effects=args.max_effects, seed=args.seed, memory=memory,
+                       candidates=cands, config=cfg, progress=progress,
+                       **({} if cfg is None else {"transient": cfg.transient, "w_theta": cfg.w_theta,
+                                                  "w_beta": cfg.w_beta}))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        d = _jsonable(res.as_dict())
+        d["train"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in train]
+        d["test_experiments"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in test]
+        figs = [] if args.no_figures else [p.name for p in make_figures(res, test, out)]
+        cmd = "furuta-discover " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+        (out / "discovery.json").write_text(json.dumps(d, indent=1, allow_nan=False))
+        (out / "report.md").write_text(render_report(d, command=cmd, figures=figs))
+    except (FurutaError, OSError) as exc:
+        print(f"furuta-discover: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("furuta-discover: interrupted", file=sys.stderr)
+        return 130
+    b, f = res.base.test, res.final.test
+    print(f"named effects: {', '.join(res.named_effects) or 'none'}")
+    print(f"held-out fit: theta {b['theta_fit']:.2f} -> {f['theta_fit']:.2f} %, "
+          f"beta {b['beta_fit']:.2f} -> {f['beta_fit']:.2f} %")
+    if res.unexplained:
+        print(f"unexplained: {', '.join(u['channel'] for u in res.unexplained)}")
+    print(f"wrote {out / 'discovery.json'}")
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
