@@ -29,6 +29,7 @@ setup(
             "furuta-import-csv = furuta_identifier.cli_import:main",
             "furuta-identify = furuta_identifier.cli_identify:main",
             "furuta-study = furuta_identifier.cli_study:main",
+            "furuta-discover = furuta_identifier.cli_discover:main",
         ],
     },
 )
