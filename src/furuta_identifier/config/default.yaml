@@ -23,3 +23,5 @@
     workers: 1                # processes (multi-start runs or swarm evaluation)
     bias_mode: zero-phase     # zero-phase | causal (offline bias-corrected figures)
     bias_cutoff: 0.1          # Hz
+    restarts: 2               # fresh starts while the weighted training fit is below restart_below_fit
+    restart_below_fit: 90.0   # %

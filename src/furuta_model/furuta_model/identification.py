@@ -116,6 +116,9 @@ class IdentificationConfig:
         Processes for multi-start runs (``starts > 1``) or for the swarm's evaluations.
     starts : int
         Independent optimizer runs (seeds spawned from ``seed``); the best polished one is kept.
+    restarts, restart_below_fit : int, float
+        Safety net: while the best weighted training fit ``100 (1 - sqrt(J / J_mean))`` is below
+        ``restart_below_fit`` % (the swarm missed the basin), run up to ``restarts`` fresh starts.
     scheduler : str or None
         Address of a dask.distributed scheduler to run the starts on instead of local processes.
     bias_mode : {"zero-phase", "causal"}
@@ -147,6 +150,8 @@ class IdentificationConfig:
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     workers: int = 1
     starts: int = 1
+    restarts: int = 2
+    restart_below_fit: float = 90.0
     scheduler: Optional[str] = None
     bias_mode: str = "zero-phase"
     bias_cutoff: float = 0.1
@@ -159,7 +164,7 @@ class IdentificationConfig:
         if self.optimizer not in OPTIMIZERS:
             raise bad("optimizer", f"one of {list(OPTIMIZERS)}")
         for key, lo in (("population", 5), ("iterations", 0), ("polish_max_nfev", 1), ("horizon", 2),
-                        ("workers", 1), ("starts", 1)):
+                        ("workers", 1), ("starts", 1), ("restarts", 0)):
             v = getattr(self, key)
             if not _is_int(v) or v < lo:
                 raise bad(key, f"an integer >= {lo}")
@@ -175,6 +180,10 @@ class IdentificationConfig:
         for key in ("polish", "estimate_x0", "curriculum"):
             if not isinstance(getattr(self, key), bool):
                 raise bad(key, "true or false")
+        if isinstance(self.restart_below_fit, bool) or not isinstance(self.restart_below_fit, (int, float)) \
+                or not self.restart_below_fit <= 100:
+            raise bad("restart_below_fit", "a fit in % (<= 100)")
+        object.__setattr__(self, "restart_below_fit", float(self.restart_below_fit))
         for key in ("w_theta", "w_beta", "transient", "bias_cutoff"):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -1001,6 +1010,23 @@ def _executor(config: IdentificationConfig) -> tuple[Any, Callable[[], None]]:
     return None, lambda: None
 
 
+def _reference_cost(data: PreparedData) -> float:
+    """Eq. 13 of the mean-only model: the denominator of a weighted fit."""
+    j = 0.0
+    for e in range(data.n_experiments):
+        k0, n = int(data.start[e]), int(data.lengths[e])
+        th, be = data.Yth[e, k0:n], data.Ybe[e, k0:n]
+        j += data.w_theta * float(np.sum((th - th.mean()) ** 2)) + data.w_beta * float(np.sum((be - be.mean()) ** 2))
+    return j
+
+
+def _weighted_fit(j: float, j_ref: float) -> float:
+    """``100 (1 - sqrt(J / J_ref))``, the Eq. 13-weighted analogue of the fit in %."""
+    if not np.isfinite(j) or j_ref <= 0:
+        return float("-inf")
+    return 100.0 * (1.0 - math.sqrt(j / j_ref))
+
+
 def identify(
     train: Sequence[Experiment | str | os.PathLike[str]],
     test: Sequence[Experiment | str | os.PathLike[str]] = (),
@@ -1119,13 +1145,23 @@ def identify(
                     for i, s in enumerate(seeds)]
     finally:
         close()
+
+    def final_fun(o: _StartOut) -> float:
+        return float(o.pol.fun) if o.pol is not None else float(o.opt.fun)
+
+    # Safety net: a start whose weighted training fit is poor (the swarm missed the basin) is
+    # followed by fresh starts, up to config.restarts of them.
+    j_ref = _reference_cost(data)
+    n_restarts = 0
+    while (config.restarts > n_restarts and
+           _weighted_fit(min(final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
+        n_restarts += 1
+        rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])
+        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None))
     for o in outs:
         total_sets += o.nsets
         t_opt += o.t_opt
         t_pol += o.t_pol
-
-    def final_fun(o: _StartOut) -> float:
-        return float(o.pol.fun) if o.pol is not None else float(o.opt.fun)
 
     best = min(outs, key=final_fun)
     v_un = np.asarray(best.opt.x, dtype=np.float64)
