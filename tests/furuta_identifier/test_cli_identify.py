@@ -1,0 +1,107 @@
+"""furuta-identify end to end on generated bags: files, exit codes, no rclpy."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from furuta_model import PAPER_PARAMS, Experiment, simulate
+from furuta_model.io.bags import write_experiment_bag
+from furuta_identifier.cli_identify import ProgressBar, main
+
+TS = 0.002
+Q = 2 * np.pi / 2048
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bags")
+    paths = []
+    for i, (amp, f) in enumerate([(0.4, 0.7), (0.3, 1.2), (0.35, 0.5)]):
+        n = 2500
+        t = np.arange(n) * TS
+        u = amp * np.sin(2 * np.pi * f * t) + 0.15 * np.sin(2 * np.pi * 2.1 * t)
+        tr = simulate(PAPER_PARAMS, u, ts=TS)
+        e = Experiment(f"run{i}", TS, u, np.round(tr.theta / Q) * Q, np.round(tr.beta / Q) * Q, tr.omega, tr.beta_dot)
+        p = d / f"run{i}"
+        write_experiment_bag(p, e)
+        paths.append(str(p))
+    return paths
+
+
+def test_cli_writes_result_report_and_figures(bags, tmp_path, capsys) -> None:
+    out = tmp_path / "out"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("polish_max_nfev: 20\nrestarts: 0\n")
+    rc = main(["--train", bags[0], bags[1], "--test", bags[2], "--out", str(out), "--population", "10",
+               "--iterations", "8", "--seed", "3", "--config", str(cfg)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "result.json" in cap.out and "report.md" in cap.out
+    assert "optimise" in cap.err  # the progress bar
+    d = json.loads((out / "result.json").read_text())
+    assert d["seed"] == 3 and d["config"]["population"] == 10 and d["config"]["polish_max_nfev"] == 20
+    assert [e["bag"] for e in d["experiments"]] == bags
+    assert d["timing"]["read"] > 0 and d["timing"]["report"] > 0
+    for f in ("report.md", "fig3_servo.png", "fig4_pendulum.png", "fig5_bias.png", "convergence.png"):
+        assert (out / f).exists(), f
+
+
+def test_cli_no_polish_is_the_paper_protocol(bags, tmp_path, capsys) -> None:
+    out = tmp_path / "o"
+    rc = main(["--train", bags[0], "--test", bags[2], "--out", str(out), "--population", "8", "--iterations",
+               "3", "--seed", "1", "--no-polish", "--no-figures", "--quiet"])
+    assert rc == 0
+    d = json.loads((out / "result.json").read_text())
+    assert d["polish"] is None and d["config"]["polish"] is False
+    assert d["params"] == d["without_polish"]["params"]
+
+
+def test_cli_errors_exit_nonzero_without_traceback(bags, tmp_path, capsys) -> None:
+    rc = main(["--train", str(tmp_path / "nope"), "--out", str(tmp_path / "x"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "error" in err and "Traceback" not in err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("wolves: 3\n")
+    rc = main(["--train", bags[0], "--out", str(tmp_path / "x"), "--config", str(bad), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "wolves" in err
+    with pytest.raises(SystemExit) as ei:
+        main(["--out", "x"])
+    assert ei.value.code == 2
+
+
+def test_progress_bar_plain_text() -> None:
+    import io
+
+    s = io.StringIO()
+    bar = ProgressBar(s)
+    for i in range(0, 61):
+        bar("optimise", i, 60, 1.0 / (i + 1))
+    bar("polish", 1, 1, 0.1)
+    lines = s.getvalue().splitlines()
+    assert 15 <= len(lines) <= 30 and lines[-1].strip().startswith("polish")
+    assert "[" in lines[0] and "60/60" in lines[-2]
+
+
+def test_cli_module_does_not_import_rclpy() -> None:
+    code = ("import sys, furuta_identifier.cli_identify, furuta_model.identification, furuta_model.report; "
+            "print('rclpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_cli_installed_entry_point(bags, tmp_path) -> None:
+    import shutil
+
+    exe = shutil.which("furuta-identify")
+    if exe is None:
+        pytest.skip("furuta-identify not installed on PATH (run through ./run)")
+    out = subprocess.run([exe, "--train", bags[0], "--out", str(tmp_path / "e"), "--population", "6",
+                          "--iterations", "2", "--no-polish", "--no-figures", "--quiet", "--seed", "0"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "e" / "result.json").exists()

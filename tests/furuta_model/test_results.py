@@ -1,0 +1,97 @@
+"""result.json contract (keys checked from outside) and the markdown/figure report."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from furuta_model import PAPER_PARAMS, Experiment, simulate
+from furuta_model.errors import DataError
+from furuta_model.identification import IdentificationConfig, identify
+from furuta_model.io.results import read_result, result_to_dict, write_result
+from furuta_model.report import FIGURES, render_markdown, write_report
+
+TS = 0.002
+Q = 2 * np.pi / 2048
+
+
+def _exp(name: str, amp: float, f: float, n: int = 2000) -> Experiment:
+    t = np.arange(n) * TS
+    u = amp * np.sin(2 * np.pi * f * t) + 0.2 * np.sin(2 * np.pi * 1.7 * t)
+    tr = simulate(PAPER_PARAMS, u, ts=TS)
+    return Experiment(name, TS, u, np.round(tr.theta / Q) * Q, np.round(tr.beta / Q) * Q, tr.omega, None,
+                      (0.0, 0.0, 0.0, 0.0), {"bag": f"/bags/{name}"})
+
+
+@pytest.fixture(scope="module")
+def result():
+    cfg = IdentificationConfig(seed=0, population=10, iterations=6, polish_max_nfev=10, restarts=0)
+    return identify([_exp("tr1", 0.4, 0.7), _exp("tr2", 0.3, 1.1)], [_exp("te1", 0.35, 0.5)], cfg)
+
+
+def test_result_dict_has_the_contract_keys(result) -> None:
+    d = result_to_dict(result)
+    for k in ("params", "cost", "iterations", "iterations_to_converge", "evaluations", "seed", "elapsed_s",
+              "config", "experiments", "summary", "timing"):
+        assert k in d, k
+    assert set(d["params"]) == {"alpha", "a", "b", "gl", "d", "k"}
+    assert all(isinstance(v, float) for v in d["params"].values())
+    assert set(d["timing"]) >= {"read", "jit", "optimise", "polish", "report"}
+    assert math.isclose(d["elapsed_s"], d["timing"]["optimise"] + d["timing"]["polish"])
+    assert d["config"]["population"] == 10 and d["config"]["optimizer"] == "fogwo"
+    assert [e["role"] for e in d["experiments"]] == ["train", "train", "test"]
+    for e in d["experiments"]:
+        assert e["bag"].startswith("/bags/")
+        for sub in ("theta", "beta", "beta_corrected"):
+            assert set(e[sub]) >= {"fit", "rmse", "mae"}
+    st = d["summary"]["test"]
+    assert set(st) >= {"theta_fit", "beta_fit", "beta_corrected_fit"}
+    assert st["theta_fit"] == pytest.approx(d["experiments"][2]["theta"]["fit"])
+    assert isinstance(d["iterations"], int) and isinstance(d["evaluations"], int) and isinstance(d["seed"], int)
+    assert "without_polish" in d and set(d["without_polish"]["params"]) == set(d["params"])
+
+
+def test_write_and_read_round_trip(result, tmp_path) -> None:
+    p = write_result(result, tmp_path / "out")
+    assert p.name == "result.json"
+    d = json.loads(p.read_text())  # strict JSON (no NaN/Infinity)
+    assert d == read_result(tmp_path / "out")
+    assert d["params"] == pytest.approx(result.params.as_dict())
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(DataError, match="not valid JSON"):
+        read_result(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(DataError, match="lacks key"):
+        read_result(tmp_path / "other.json")
+
+
+def test_non_finite_numbers_become_null(result) -> None:
+    import dataclasses
+
+    m = result.experiments[0]
+    bad = dataclasses.replace(m, beta=dataclasses.replace(m.beta, fit=float("-inf"), rmse=float("nan")))
+    r = dataclasses.replace(result, experiments=(bad,) + result.experiments[1:])
+    d = result_to_dict(r)
+    assert d["experiments"][0]["beta"]["fit"] is None
+    json.dumps(d, allow_nan=False)
+
+
+def test_report_markdown_and_figures(result, tmp_path) -> None:
+    p = write_report(result, tmp_path, command="furuta-identify --train a --test b --out x")
+    text = p.read_text()
+    for f in FIGURES:
+        assert (tmp_path / f).stat().st_size > 5000
+        assert f"]({f})" in text
+    assert "free-run" in text and "Without polish" in text and "furuta-identify --train" in text
+    assert "| alpha |" in text and "s^-alpha" in text
+    assert "M*Ts" in text  # the short-memory warning
+
+
+def test_report_warns_on_bounds(tmp_path) -> None:
+    cfg = IdentificationConfig(seed=0, population=8, iterations=4, polish_max_nfev=5, restarts=0,
+                               bounds={"gl": (5.0, 20.0)})
+    r = identify([_exp("tr1", 0.4, 0.7)], [], cfg)
+    text = render_markdown(r, figures=())
+    assert "gl" in text and "upper bound" in text
