@@ -171,5 +171,22 @@ def test_default_experiments_are_not_hypersensitive(paper_exps):
         assert sv["fit_truth"] > 98.0
     # what the bursts avoid: pumping at 140 deg for 15 s makes a 0.01 % error ruin the fit
     long_pump = ExperimentPlan("x", "train", "energy", 2.5, target_angle=math.radians(140), bursts=((0.1, 15.0),))
-    e, _ = generate_experiment(long_pump)
+    e, _ = generate_experiment(long_pump, min_fit=-math.inf)
     assert sensitivity(e, rel=1e-4)["fit_beta"] < 80.0
+    # ... and what the guard does with it: shorter bursts until 0.1 % errors leave >= 97 %
+    e, _ = generate_experiment(long_pump)
+    assert e.source["worst_beta_fit_at_0.1pct"] >= 97.0
+    assert sensitivity(e, rel=1e-3)["fit_beta"] > 96.0
+    assert e.source["bursts"][0][1] < 15.0 and e.source["max_beta_deg"] > 90
+
+
+@pytest.mark.parametrize("x", [[0.9, -15, 37, 80, 0.05, 5.4], [0.75, -5, 20, 60, 0.2, 15]])
+def test_guard_on_lightly_damped_or_fast_pendulums(x):
+    from furuta_model.generate import sensitivity
+
+    p = FurutaParams.from_array(x)
+    for e in generate_paper_experiments(p):
+        if e.source["kind"] == "energy":
+            assert e.source["worst_beta_fit_at_0.1pct"] >= 97.0
+            assert sensitivity(e, p, rel=1e-3)["fit_beta"] > 96.0
+            assert np.max(np.abs(e.beta)) < math.radians(150.5)

@@ -1,14 +1,17 @@
 """The paper's 8 experiments (5 train + 3 test, 30 s at 500 Hz each), generated from known parameters.
 
 Each experiment is simulated with the reference discretisation (:func:`furuta_model.simulate`; the
-closed-loop runs step :class:`furuta_model.Stepper` and are then re-simulated from their recorded input
+closed-loop runs choose their voltages in a compiled loop of the same recursion with
+:class:`~furuta_model.excitation.EnergyPump`'s law and are then re-simulated from their recorded input
 with :func:`simulate`, so every experiment is exactly ``simulate(params, exp.u, ts, memory)`` before
 measurement effects). The mix (see :data:`PAPER_PLAN`):
 
 * large swings: closed-loop energy pumping (:class:`~furuta_model.excitation.EnergyPump`) toward
-  100-140 deg in short bursts (2.5-3 s) separated by free decays at 0 V; the recorded ``u`` is what the
-  loop applied. Longer pumping at large amplitude makes the record hypersensitive to the parameters
-  (a replayed swing's phase drifts), which no free-run output-error fit survives;
+  100-140 deg in short bursts (2.5-3 s), each followed by 2 s of braking toward 15 deg and a free
+  decay at 0 V; the recorded ``u`` is what the loop applied. Longer pumping at large amplitude makes
+  the record hypersensitive to the parameters (a replayed swing's phase drifts), which no free-run
+  output-error fit survives, so a guard shortens the bursts until a 0.1 % change of any one parameter
+  still leaves a beta fit of ``min_fit`` (97 %);
 * small oscillations: multisine, PRBS and chirp at gentle amplitudes.
 
 Bounded by construction, for any physical parameter set: an open-loop excitation is rescaled (it is
@@ -39,13 +42,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
 from . import excitation as ex
 from .errors import DataError, FurutaError, InvalidInputError
 from .experiment import Experiment
-from .hybrid import Stepper, Trajectory, simulate
+from .fractional import gl_weights
+from .hybrid import Trajectory, simulate, simulate_batch
 from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
 __all__ = ["ExperimentPlan", "PAPER_PLAN", "generate_experiment", "generate_paper_experiments",
@@ -68,6 +73,11 @@ class ExperimentPlan:
         Nominal voltage (V): the pump's saturation, or the open-loop amplitude before rescaling.
     target_angle : float
         Energy-pumping target swing, rad (ignored by open-loop kinds).
+    brake : float
+        After each burst the pump runs this many seconds toward ``brake_angle`` (removing energy),
+        so the swing does not linger at a large amplitude when the pendulum is lightly damped.
+    brake_angle : float
+        Swing the brake settles toward, rad.
     bursts : tuple of (start, stop) pairs
         Energy pumping runs during these windows, s from the start (clipped to the record); 0 V and a
         free decay in between. Short bursts keep the record informative but not hypersensitive:
@@ -84,6 +94,8 @@ class ExperimentPlan:
     amplitude: float
     target_angle: float = 2.0
     bursts: tuple[tuple[float, float], ...] = ((0.1, 3.0),)
+    brake: float = 2.0
+    brake_angle: float = math.radians(15)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -163,41 +175,115 @@ def _open_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts: f
     return u, tr, {"amplitude": amp, "rescaled": tries > 1}
 
 
+@nb.njit(cache=True)
+def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, ts: float, m: int,
+               g: NDArray[np.float64], on: NDArray[np.bool_], brake: NDArray[np.bool_], amp: float,
+               e_on: float, e_brake: float, gl_ctrl: float, gain: float, kick: float,
+               u: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """Closed-loop run of the reference discretisation from rest with EnergyPump's law (no theta term).
+
+    u[i] is computed from the state of sample i-1 (sample 0 from rest), as :meth:`EnergyPump.run`
+    does; the recorded run is re-simulated with :func:`simulate` afterwards, so this loop only has to
+    choose the voltages.
+    """
+    n = u.size
+    h = ts ** (-alpha)
+    den = 1.0 / (h - a)
+    e = np.zeros(n)
+    th = 0.0
+    w = 0.0
+    bt = 0.0
+    bd = 0.0
+    for i in range(n):
+        ui = 0.0
+        if on[i] or brake[i]:
+            target = e_on if on[i] else e_brake
+            err = target - (0.5 * bd * bd + gl_ctrl * (1.0 - math.cos(bt)))
+            sgn = bd * math.cos(bt)
+            if sgn == 0.0:
+                ui = kick if err > 0 else 0.0
+            else:
+                ui = gain * err * (1.0 if sgn > 0 else -1.0)
+            ui = min(amp, max(-amp, ui))
+        u[i] = ui
+        acc = 0.0
+        jmax = min(i, m - 1)
+        for j in range(1, jmax + 1):
+            acc += g[j] * e[i - j]
+        e[i] = (b * ui - h * acc) * den
+        w = e[i]
+        if i > 0:
+            th += ts * w
+        bdd = -gl * math.sin(bt) - d * bd + k * w * math.cos(bt)
+        bd += ts * bdd
+        bt += ts * bd
+        if not math.isfinite(bt):
+            for r in range(i + 1, n):
+                u[r] = 0.0
+            return
+
+
+def _worst_fit(p: FurutaParams, u: NDArray[np.float64], beta: NDArray[np.float64], ts: float,
+               memory: int | None, rel: float) -> float:
+    """Lowest beta fit (%) of the exact trajectory when one parameter is off by +-rel."""
+    from .metrics import fit_percent
+
+    x = p.to_array()
+    P = np.repeat(x[None, :], 2 * x.size, axis=0)
+    for j in range(x.size):
+        P[2 * j, j] *= 1.0 + rel
+        P[2 * j + 1, j] *= 1.0 - rel
+    B = simulate_batch(P, [u], ts=ts, memory=memory).beta[:, 0, :]
+    worst = 100.0
+    for b in B:
+        worst = min(worst, float(fit_percent(beta, b, ts=ts)) if np.all(np.isfinite(b)) else -math.inf)
+    return worst
+
+
 def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts: float, memory: int | None,
-                 max_angle: float | None, voltage_limit: float
+                 max_angle: float | None, voltage_limit: float, min_fit: float
                  ) -> tuple[NDArray[np.float64], Trajectory, dict[str, Any]]:
     limit = math.pi * 0.97 if max_angle is None else min(float(max_angle), math.pi * 0.97)
     target = min(float(plan.target_angle), 0.95 * limit) if max_angle is not None else float(plan.target_angle)
     amp = float(plan.amplitude)
-    on = ex.burst_mask(n, ts, plan.bursts)
-    on[:n_lead] = False
-    best: tuple[NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
-    for _ in range(12):
+    scale = 1.0
+    m = n if memory is None else int(memory)
+    g = gl_weights(p.alpha, max(m, 1))
+    best: tuple[float, NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
+    for _ in range(16):
+        bursts = [(a, a + (b - a) * scale) for a, b in plan.bursts]
+        on = ex.burst_mask(n, ts, bursts)
+        brake = ex.burst_mask(n, ts, [(b, b + plan.brake * scale) for _, b in bursts]) & ~on \
+            if plan.brake > 0 else np.zeros(n, dtype=bool)
+        on[:n_lead] = brake[:n_lead] = False
         pump = ex.EnergyPump(amp, target_angle=target, gl=p.gl)
-        st = Stepper(p, ts=ts, memory=memory)
+        stop = ex.EnergyPump(amp, target_angle=plan.brake_angle, gl=p.gl)
         u = np.zeros(n)
-        x: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
-        for i in range(n):
-            if on[i]:
-                u[i] = pump(x)
-            x = st.step(u[i])
-            if not math.isfinite(x[2]):
-                break
+        _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, ts, m, g, on, brake, amp, float(pump.target_energy),
+                   float(stop.target_energy), pump.gl, pump.gain, float(pump.kick), u)
         tr = simulate(p, u, ts=ts, memory=memory)
         pk = _peak(tr)
         if max_angle is not None and pk > limit:
             target *= 0.9 * limit / pk
             continue
-        best = (u, tr, {"amplitude": amp, "target_angle": target, "bursts": [list(w) for w in plan.bursts]})
         # Too weak a coupling for this voltage to reach the target: pump harder (bounded by the limit).
         if pk < 0.6 * target and amp < voltage_limit:
             amp = min(voltage_limit, 2.0 * amp)
             continue
-        return best
-    if best is not None:
-        return best
-    raise DataError(f"{plan.name}: energy pumping overshoots max_angle={math.degrees(limit):.0f} deg "
-                    f"with these parameters even at a {math.degrees(target):.0f} deg target")
+        fit = _worst_fit(p, u, tr.beta, ts, memory, 1e-3) if min_fit > -math.inf else math.nan
+        info = {"amplitude": amp, "target_angle": target, "bursts": [list(w) for w in bursts],
+                "brake_s": plan.brake * scale, "worst_beta_fit_at_0.1pct": fit}
+        if best is None or fit > best[0]:
+            best = (fit, u, tr, info)
+        if not fit < min_fit:
+            break
+        # Hypersensitive (a replayed large swing drifts in phase): shorter bursts, a little lower.
+        scale *= 0.7
+        target *= 0.95
+    if best is None:
+        raise DataError(f"{plan.name}: energy pumping overshoots max_angle={math.degrees(limit):.0f} deg "
+                        f"with these parameters even at a {math.degrees(target):.0f} deg target")
+    return best[1], best[2], best[3]
 
 
 def generate_experiment(
@@ -214,12 +300,14 @@ def generate_experiment(
     max_angle: float | None = math.radians(150),
     small_swing: float = math.radians(30),
     voltage_limit: float = 10.0,
+    min_fit: float = 97.0,
     rng: Any = None,
 ) -> tuple[Experiment, Trajectory]:
     """Generate one experiment; return it with the exact (unmeasured) simulated trajectory.
 
     Parameters are those of :func:`generate_paper_experiments`; ``rng`` seeds the excitation, noise
-    and drift of this experiment.
+    and drift of this experiment; ``small_swing`` (rad) bounds the open-loop runs' swing and
+    ``voltage_limit`` (V) their amplitude and the pump's.
     """
     p = as_params(params)
     check_physical(p.to_array())
@@ -235,7 +323,7 @@ def generate_experiment(
     g = np.random.default_rng(rng)
     g_exc, g_noise, g_drift = g.spawn(3)
     if plan.kind == "energy":
-        u, tr, info = _closed_loop(plan, p, n, n_lead, ts, memory, max_angle, voltage_limit)
+        u, tr, info = _closed_loop(plan, p, n, n_lead, ts, memory, max_angle, voltage_limit, min_fit)
     elif plan.kind in ex.KINDS:
         u, tr, info = _open_loop(plan, p, n, n_lead, ts, memory, small_swing, voltage_limit, g_exc)
     else:
@@ -283,6 +371,7 @@ def generate_paper_experiments(
     max_angle: float | None = math.radians(150),
     drift_kind: str = "sine",
     plan: Sequence[ExperimentPlan] = PAPER_PLAN,
+    min_fit: float = 97.0,
 ) -> list[Experiment]:
     """Generate the paper's 8 experiments (first 5 train, last 3 test; names exp1..exp8).
 
@@ -309,6 +398,10 @@ def generate_paper_experiments(
     drift_kind : {"sine", "walk"}
     plan : sequence of ExperimentPlan
         What each experiment does (default :data:`PAPER_PLAN`).
+    min_fit : float
+        Hypersensitivity guard for the closed-loop runs, %: their bursts are shortened (and the target
+        lowered a little) until every one-parameter change of 0.1 % still leaves a beta fit of at least
+        ``min_fit`` against the exact trajectory (``-inf``: no guard). The fit reached is in ``source``.
 
     Returns
     -------
@@ -328,7 +421,8 @@ def generate_paper_experiments(
     for pl, ss in zip(plan, seqs):
         e, _ = generate_experiment(pl, params, ts=ts, duration=duration, memory=memory,
                                    encoder_counts=encoder_counts, noise_std=noise_std, drift=drift,
-                                   drift_kind=drift_kind, max_angle=max_angle, rng=np.random.default_rng(ss))
+                                   drift_kind=drift_kind, max_angle=max_angle, min_fit=min_fit,
+                                   rng=np.random.default_rng(ss))
         src = dict(e.source)
         src["seed"] = int(seed)
         out.append(Experiment(e.name, e.ts, e.u, e.theta, e.beta, e.omega, e.beta_dot, e.x0, src, e.extras))
