@@ -13,9 +13,10 @@ Modes (parameter ``mode``, read-only once running):
   published before the first voltage, stamps start at 0 s.
 
 The command contract (clamping, NaN rejection, timeout) is in :mod:`furuta_sim_node.engine`.
-``wait_for_subscribers`` (realtime, default 0): do not step until ``/joint_states`` and
-``/furuta/applied_voltage`` each have that many matched subscribers, so a recorder started first holds
-both topics from sample 0 (the bag pairs them by order).
+``wait_for_subscribers`` (default 0): do not step until ``/joint_states`` and
+``/furuta/applied_voltage`` each have that many matched subscribers (plus 0.2 s for discovery to
+settle), so a recorder started first holds both topics from sample 0 (the bag pairs them by order).
+In lockstep the voltages that arrive before are queued, never dropped, and then drive samples 0, 1, ...
 Invalid parameters: at start the node exits with status 2 and the reason; a live change is refused
 (``set_parameters`` returns ``successful=False`` with the reason). ``~/reset`` (std_srvs/Trigger)
 restarts from the initial state at simulation time 0.
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 from dataclasses import fields, replace
 from typing import Any
 
@@ -92,9 +94,9 @@ class SimNode(Node):
                                 read_only=True)).value)
         self._gate_open = self._wait_subs <= 0
         self.stop_stepping = False
-        self._timer = None
-        if cfg.mode == "realtime":
-            self._timer = self.create_timer(cfg.ts, self._tick)
+        self._gate_t: float | None = None
+        self._backlog: deque[float] = deque()
+        self._timer = self.create_timer(cfg.ts if cfg.mode == "realtime" else 0.01, self._tick)
         self._js = JointState()
         self._js.name = list(qos.JOINT_NAMES)
         self.get_logger().info(
@@ -105,24 +107,52 @@ class SimNode(Node):
     def _on_voltage(self, msg: Float64) -> None:
         if self.stop_stepping:
             return
-        ok, warning = self.engine.command(msg.data)
+        if self.engine.config.mode == "lockstep":
+            # one step per message, in order; held back (never dropped) until the start gate opens
+            self._backlog.append(msg.data)
+            if self._gate():
+                self._drain()
+            return
+        self._command(msg.data)
+
+    def _command(self, u: float) -> None:
+        ok, warning = self.engine.command(u)
         if warning:
             self.get_logger().warning(warning, throttle_duration_sec=1.0)
-        if self.engine.config.mode == "lockstep":
+
+    def _drain(self) -> None:
+        while self._backlog:
+            self._command(self._backlog.popleft())
             self._step()
+
+    def _gate(self) -> bool:
+        """Start gate: every wanted subscriber matched on both output topics (then 0.2 s to settle)."""
+        if self._gate_open:
+            return True
+        now = time.monotonic()
+        if self._gate_t is None:
+            if (self._pub_js.get_subscription_count() < self._wait_subs
+                    or self._pub_u.get_subscription_count() < self._wait_subs):
+                return False
+            self._gate_t = now
+        if now - self._gate_t < 0.2:
+            return False
+        self._gate_open = True
+        self.get_logger().info(f"{self._wait_subs} subscriber(s) matched on {qos.JOINT_STATES} and "
+                               f"{qos.APPLIED_VOLTAGE}: starting at t = 0")
+        return True
 
     def _tick(self) -> None:
         if self.stop_stepping:
             return
-        if not self._gate_open:
-            # realtime start gate: a recorder must catch both topics from the same (first) sample,
-            # since the bag pairs JointState and applied voltage by order
-            if (self._pub_js.get_subscription_count() < self._wait_subs
-                    or self._pub_u.get_subscription_count() < self._wait_subs):
-                return
-            self._gate_open = True
-            self.get_logger().info(f"{self._wait_subs} subscriber(s) matched: starting at t = 0")
-        self._step()
+        if self.engine.config.mode == "lockstep":  # the gate timer: drain what waited for the gate
+            if self._backlog and self._gate():
+                self._drain()
+            return
+        # realtime: a recorder must catch both topics from the same (first) sample, since the bag
+        # pairs JointState and applied voltage by order
+        if self._gate():
+            self._step()
 
     def _step(self) -> None:
         out, warning = self.engine.step()
