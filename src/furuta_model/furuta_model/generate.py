@@ -558,6 +558,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "REL (relative, e.g. 0.001): how hard it is to fit by free-run output error")
     args = ap.parse_args(argv)
     try:
+        return _run(args)
+    except BrokenPipeError:  # output piped into head & co.
+        return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
         p = _parse_params(args)
         t0 = time.perf_counter()
         exps = generate_paper_experiments(

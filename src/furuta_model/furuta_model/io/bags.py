@@ -515,6 +515,10 @@ def read_experiment(
         notes.append(f"resampled {n} samples with period std {100 * jitter:.2f} % of the median onto "
                      f"{m} uniform samples at {ts:g} s (linear interpolation)")
 
+    if velocity_src == "field" and u[0] != 0.0:
+        notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it, while the reference "
+                     "discretisation's omega0 is the rest level before sample 0 (0 for a run started "
+                     "at rest); x0 takes omega[0] as measured")
     custom = meta["info"].get("custom_data") or {}
     source: dict[str, Any] = {
         "bag": str(p),
