@@ -532,3 +532,16 @@ def test_round_trip_property(tmp_path_factory, n, ts, stamp0, storage, vel, seed
         a, b = getattr(r, nm), getattr(e, nm)
         assert (a is None and b is None) or np.array_equal(a, b)
     np.testing.assert_array_equal(r.extras["sig"], e.extras["sig"])
+
+
+def test_trailing_bytes_are_tolerated(tmp_path):
+    # rclpy's serialize_message appends 4 junk bytes to a JointState; the typestore refuses those
+    js = uniform(10)
+    with bag_writer(tmp_path / "b") as w:
+        for i, t in enumerate(js):
+            w.write("/joint_states", JOINT_STATE, int(t),
+                    joint_state_cdr(int(t), NAMES, [i, -i], [0.0, 0.0]) + b" \x01\x00\x00")
+            w.write("/furuta/applied_voltage", FLOAT64, int(t), float64_cdr(i) + b"\x00" * 4)
+    r = read_experiment(tmp_path / "b")
+    np.testing.assert_array_equal(r.theta, np.arange(10.0))
+    np.testing.assert_array_equal(r.u, np.arange(10.0))
