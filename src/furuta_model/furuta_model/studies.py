@@ -1,0 +1,370 @@
+"""The paper's studies, reproduced on generated data with known truth (Tables II, IV, V and Sec. IV-B).
+
+Each study returns a :class:`StudyResult` (a markdown section with its table, and the raw numbers);
+``furuta-study NAME --out DIR`` writes ``DIR/study_NAME.md``, ``DIR/study_NAME.json`` and an index
+``DIR/report.md`` of every study in DIR.
+
+* ``ablation`` (Table II): GWO, FOGWO as printed, FOGWO (default reading) and scipy's
+  differential evolution, each with and without the least-squares polish, over >= 10 seeds.
+* ``ts`` (Table IV): Ts = 0.001 / 0.002 / 0.005 s at fixed M = 50, data regenerated at each Ts, both
+  from the discrete model itself and from a finely simulated fractional plant (1 s memory).
+* ``alpha-sensitivity``: +-5 % on alpha, the other parameters fixed, and re-fitted.
+* ``alpha-per-dataset``: alpha identified from each training experiment alone; its spread.
+* ``bias`` (Table V): base vs bias-corrected beta (zero-phase and causal), data with and without
+  drift, identification with and without the drift term.
+
+Where our numbers differ from the paper's the section says why (see ``docs/paper-notes.md``).
+All studies use ``restarts=0`` so that each method is measured on its own.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from . import bias as _bias
+from .errors import InvalidInputError
+from .experiment import Experiment
+from .identification import IdentificationConfig, IdentificationResult, Objective, identify, polish
+from .metrics import scores
+from .params import PAPER_PARAMS, FurutaParams
+from .structure import PaperStructure, PreparedData
+
+__all__ = ["STUDIES", "StudyResult", "run_study", "ablation", "ts_study", "alpha_sensitivity",
+           "alpha_per_dataset", "bias_study"]
+
+PAPER = {
+    "table2": {"gwo": (96.4, 91.2, 58), "fogwo": (98.9, 94.2, 43)},
+    "table4": {0.001: (0.020, 0.0108, 0.9109), 0.002: (0.021, 0.0105, 0.9111), 0.005: (0.024, 0.0121, 0.9118)},
+    "table5": {"base": (98.3, 0.0289), "corrected": (98.5, 0.0262)},
+    "alpha_std": 0.004,
+    "alpha_5pct_servo_drop": 1.8,
+}
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    """One study: its markdown section and the numbers behind it."""
+
+    name: str
+    markdown: str
+    data: dict[str, Any] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+
+
+def _gen(params: FurutaParams = PAPER_PARAMS, **kw: Any) -> list[Experiment]:
+    from .generate import generate_paper_experiments
+
+    return generate_paper_experiments(params, **kw)
+
+
+def _compact(r: IdentificationResult, truth: FurutaParams | None = None) -> dict[str, Any]:
+    d: dict[str, Any] = {
+        "params": r.params.as_dict(), "unpolished_params": r.unpolished_params.as_dict(),
+        "cost": r.cost, "unpolished_cost": r.unpolished_cost, "cost_per_sample": r.cost_per_sample,
+        "test": r.summary("test"), "test_unpolished": r.summary("test", polished=False),
+        "train": r.summary("train"), "train_unpolished": r.summary("train", polished=False),
+        "iterations_to_converge": r.iterations_to_converge, "elapsed_s": r.elapsed_s,
+        "optimise_s": r.timing["optimise"], "polish_s": r.timing["polish"], "evaluations": r.evaluations,
+        "seed": r.seed, "warnings": list(r.warnings),
+    }
+    if truth is not None:
+        for key, p in (("error", r.params), ("unpolished_error", r.unpolished_params)):
+            d[key] = {k: (v - getattr(truth, k)) if k == "alpha" else (v / getattr(truth, k) - 1)
+                      for k, v in p.as_dict().items()}
+    return d
+
+
+def _job(args: tuple[Sequence[Experiment], Sequence[Experiment], IdentificationConfig, FurutaParams | None]
+         ) -> dict[str, Any]:
+    train, test, cfg, truth = args
+    return _compact(identify(train, test, cfg), truth)
+
+
+def _map(fn: Callable[[Any], Any], jobs: list[Any], executor: Any, progress: Callable[[str, int, int, float], None] | None,
+         stage: str) -> list[Any]:
+    out = []
+    it = executor.map(fn, jobs) if executor is not None else map(fn, jobs)
+    for i, o in enumerate(it):
+        out.append(o)
+        if progress is not None:
+            progress(stage, i + 1, len(jobs), float("nan"))
+    return out
+
+
+def _ms(vals: Sequence[float], nd: int = 2) -> str:
+    v = np.array([x for x in vals if x is not None], dtype=float)
+    if v.size == 0 or not np.all(np.isfinite(v)):
+        bad = int(np.sum(~np.isfinite(v))) if v.size else len(vals)
+        fin = v[np.isfinite(v)] if v.size else v
+        if fin.size == 0:
+            return "diverged"
+        return f"{fin.mean():.{nd}f} ± {fin.std():.{nd}f} [{fin.min():.{nd}f}, {fin.max():.{nd}f}] ({bad} diverged)"
+    return f"{v.mean():.{nd}f} ± {v.std():.{nd}f} [{v.min():.{nd}f}, {v.max():.{nd}f}]"
+
+
+def _mg(vals: Sequence[float]) -> str:
+    v = np.array(vals, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "n/a"
+    return f"{np.median(v):.4g} (median) [{v.min():.3g}, {v.max():.3g}]"
+
+
+def _within(err: Mapping[str, float]) -> bool:
+    return abs(err["alpha"]) <= 0.005 and all(abs(v) <= 0.02 for k, v in err.items() if k != "alpha")
+
+
+def _budget(quick: bool) -> dict[str, Any]:
+    return {"population": 10, "iterations": 8, "polish_max_nfev": 20} if quick else {}
+
+
+# --------------------------------------------------------------------------------------------------
+
+def ablation(*, seeds: int = 10, data_seed: int = 0, duration: float = 30.0, quick: bool = False,
+             executor: Any = None, progress: Any = None) -> StudyResult:
+    """Table II: every optimizer with and without the polish, over ``seeds`` seeds."""
+    t0 = time.perf_counter()
+    exps = _gen(PAPER_PARAMS, seed=data_seed, duration=duration)
+    train, test = exps[:5], exps[5:]
+    methods = ("gwo", "fogwo-literal", "fogwo", "de")
+    jobs = [(train, test, IdentificationConfig(optimizer=m, seed=s, restarts=0, **_budget(quick)), PAPER_PARAMS)
+            for m in methods for s in range(seeds)]
+    res = _map(_job, jobs, executor, progress, "ablation")
+    by: dict[str, list[dict[str, Any]]] = {m: res[i * seeds:(i + 1) * seeds] for i, m in enumerate(methods)}
+    L = ["## Ablation: GWO vs FOGWO (literal, default) vs differential evolution (Table II)", "",
+         f"Paper parameters, {len(train)} train + {len(test)} test experiments of {duration:g} s (generated, "
+         f"2048-count quantisation), budget {jobs[0][2].population} x {jobs[0][2].iterations}, {seeds} seeds "
+         "each. Fits on the test experiments, mean ± std [min, max]. 'within targets': |alpha error| <= 0.005 "
+         "and the others within 2 %. Iterations to converge: the first iteration within 1 % of the run's "
+         "final best (the swarm; the polish does not change it).", "",
+         "| method | polish | test theta fit % | test beta fit % | train J | iterations to converge | "
+         "within targets |", "|---|---|---|---|---|---|---:|"]
+    rows = {}
+    for m in methods:
+        rs = by[m]
+        for pol in (False, True):
+            key = "test" if pol else "test_unpolished"
+            err = "error" if pol else "unpolished_error"
+            th = [r[key]["theta_fit"] for r in rs]
+            be = [r[key]["beta_fit"] for r in rs]
+            J = [r["cost"] if pol else r["unpolished_cost"] for r in rs]
+            it = [r["iterations_to_converge"] for r in rs]
+            ok = sum(_within(r[err]) for r in rs)
+            rows[f"{m}/{'polish' if pol else 'no-polish'}"] = {"theta_fit": th, "beta_fit": be, "cost": J,
+                                                                "iterations_to_converge": it, "within": ok}
+            L.append(f"| {m} | {'yes' if pol else 'no'} | {_ms(th)} | {_ms(be)} | {_mg(J)} | {_ms(it, 1)} | "
+                     f"{ok}/{len(rs)} |")
+    g, f = PAPER["table2"]["gwo"], PAPER["table2"]["fogwo"]
+    L += ["", f"The paper (Table II, one run each, 'iterations to converge' undefined): GWO {g[0]} % / {g[1]} % / "
+          f"{g[2]} iterations, FOGWO {f[0]} % / {f[1]} % / {f[2]} iterations (26 % fewer; 30 % elsewhere in the "
+          "paper).", "",
+          "Why ours differ: at this budget neither swarm converges (the best cost still falls near the last "
+          "iteration; the servo parameters lie on a ridge, corr(a, b) ~ -0.9997), so the swarm-only figures "
+          "depend on the seed and 'iterations to converge' sits near the end of the run; literal FOGWO "
+          "(Eq. 18-19 as printed) contracts every wolf toward the coordinate origin and stalls; the "
+          "least-squares polish from the best wolf reaches the noise floor from any of them whose best wolf "
+          "lies in the right basin. The paper's fits are not reproducible as a property of the optimizer alone.", ""]
+    return StudyResult("ablation", "\n".join(L), {"rows": rows, "runs": by, "paper": PAPER["table2"]},
+                       time.perf_counter() - t0)
+
+
+def _decimate(e: Experiment, r: int, name: str | None = None) -> Experiment:
+    sl = slice(None, None, r)
+    return Experiment(name or e.name, e.ts * r, e.u[sl], e.theta[sl], e.beta[sl],
+                      None if e.omega is None else e.omega[sl], None if e.beta_dot is None else e.beta_dot[sl],
+                      e.x0, dict(e.source, decimated_by=r), {k: np.asarray(v)[sl] for k, v in e.extras.items()})
+
+
+def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, executor: Any = None,
+             progress: Any = None, ts_values: Sequence[float] = (0.001, 0.002, 0.005)) -> StudyResult:
+    """Table IV: identification at several Ts with M = 50, data regenerated at each Ts."""
+    t0 = time.perf_counter()
+    fine = 0.0005
+    jobs, keys = [], []
+    for ts in ts_values:
+        disc = _gen(PAPER_PARAMS, ts=ts, duration=duration, memory=50, seed=0)
+        r = int(round(ts / fine))
+        plant = [_decimate(e, r) for e in _gen(PAPER_PARAMS, ts=fine, duration=duration,
+                                                memory=int(round(1.0 / fine)), seed=0)]
+        for src, exps in (("discrete model, M = 50 at this Ts", disc), ("fractional plant (0.5 ms, 1 s memory)", plant)):
+            for s in range(seeds):
+                jobs.append((exps[:5], exps[5:], IdentificationConfig(seed=s, memory=50, restarts=0, **_budget(quick)),
+                             PAPER_PARAMS))
+                keys.append((src, ts))
+    res = _map(_job, jobs, executor, progress, "ts")
+    L = ["## Sensitivity to the sample period Ts at fixed M = 50 (Table IV)", "",
+         f"Default pipeline (FOGWO + polish), {seeds} seed(s) per row, test RMSE in rad. Two data sources: the "
+         "discrete model itself at each Ts (its truth is the paper's parameters with M = 50 samples, i.e. a "
+         "different memory in seconds at each Ts), and a fractional plant simulated at 0.5 ms with 1 s of "
+         "memory and sampled at Ts.", "",
+         "| data | Ts (s) | M·Ts (s) | alpha | a | b | b/(-a) | gl | d | k | test theta RMSE | test beta RMSE | "
+         "test theta fit % | test beta fit % |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = []
+    for key in dict.fromkeys(keys):
+        rs = [r for r, k in zip(res, keys) if k == key]
+        P = {n: float(np.mean([r["params"][n] for r in rs])) for n in PAPER_PARAMS.as_dict()}
+        th_r = float(np.mean([r["test"]["theta_rmse"] for r in rs]))
+        be_r = float(np.mean([r["test"]["beta_rmse"] for r in rs]))
+        th_f = float(np.mean([r["test"]["theta_fit"] for r in rs]))
+        be_f = float(np.mean([r["test"]["beta_fit"] for r in rs]))
+        rows.append({"data": key[0], "ts": key[1], "params": P, "theta_rmse": th_r, "beta_rmse": be_r,
+                     "theta_fit": th_f, "beta_fit": be_f, "alpha_all": [r["params"]["alpha"] for r in rs]})
+        L.append(f"| {key[0]} | {key[1]:g} | {50 * key[1]:g} | {P['alpha']:.4f} | {P['a']:.3f} | {P['b']:.3f} | "
+                 f"{P['b'] / -P['a']:.4f} | {P['gl']:.3f} | {P['d']:.4f} | {P['k']:.4f} | {th_r:.5f} | {be_r:.5f} | "
+                 f"{th_f:.2f} | {be_f:.2f} |")
+    L += ["", "The paper (Table IV): " + "; ".join(f"Ts {k:g} s: servo RMSE {v[0]}, pendulum RMSE {v[1]}, alpha {v[2]}"
+                                                 for k, v in PAPER["table4"].items()) + ".", "",
+          "Why ours differ: with the discrete model as the truth, identification returns the generating "
+          "parameters at every Ts (RMSE at the quantisation floor, 0.9 mrad), which says nothing about Ts. "
+          "From a fractional plant, a fixed M = 50 is a different memory in seconds at each Ts, and alpha, a, b "
+          "move with it (alpha describes the truncated model; only the DC gain b/(-a) is stable); the paper's "
+          "near-constant alpha (0.9109-0.9118) is not what a fractional plant gives. A physical reading of "
+          "alpha needs M ≈ 1 s / Ts.", ""]
+    return StudyResult("ts", "\n".join(L), {"rows": rows, "paper": {str(k): v for k, v in PAPER["table4"].items()}},
+                       time.perf_counter() - t0)
+
+
+def alpha_sensitivity(*, duration: float = 30.0, quick: bool = False, executor: Any = None,
+                      progress: Any = None, rel: float = 0.05) -> StudyResult:
+    """+-5 % on alpha: the servo fit drop with the other parameters fixed, and with them re-fitted."""
+    t0 = time.perf_counter()
+    exps = _gen(PAPER_PARAMS, duration=duration, seed=0)
+    train, test = exps[:5], exps[5:]
+    r = identify(train, test, IdentificationConfig(seed=0, restarts=0, **_budget(quick)))
+    x = r.x.copy()
+    struct = PaperStructure()
+    data = PreparedData.from_experiments(train)
+    L = ["## Sensitivity to ±5 % in alpha", "",
+         f"From the identified parameters (alpha = {x[0]:.4f}), alpha scaled by 1 - {rel:g}, 1, 1 + {rel:g}: "
+         "test fits with the other five parameters fixed, and with them re-fitted by least squares on the "
+         "training data (alpha pinned).", "",
+         "| alpha | others | test theta fit % | test omega fit % | test beta fit % | servo (theta) fit drop, points |",
+         "|---:|---|---:|---:|---:|---:|"]
+    rows = []
+    base_th = None
+    for fac in (1.0, 1 - rel, 1 + rel):
+        for mode in (("fixed",) if fac == 1.0 else ("fixed", "re-fitted")):
+            y = x.copy()
+            y[0] = x[0] * fac
+            if mode == "re-fitted":
+                b = struct.bounds.copy()
+                b[0] = (y[0] - 1e-9, y[0] + 1e-9)
+                obj = Objective(PaperStructure(b), data, bounds=b)
+                y = polish(obj, np.clip(y, b[:, 0], b[:, 1]), max_nfev=50).x
+            th, om, be = [], [], []
+            for e in test:
+                tr = struct.predict(y, e, memory=r.memory)
+                th.append(scores(e.theta, tr.theta, ts=e.ts).fit)
+                be.append(scores(e.beta, tr.beta, ts=e.ts).fit)
+                if e.omega is not None:
+                    om.append(scores(e.omega, tr.omega, ts=e.ts).fit)
+            tf, of, bf = float(np.mean(th)), float(np.mean(om)) if om else float("nan"), float(np.mean(be))
+            if base_th is None:
+                base_th = tf
+            rows.append({"alpha": float(y[0]), "factor": fac, "others": mode, "params": y.tolist(),
+                         "theta_fit": tf, "omega_fit": of, "beta_fit": bf, "theta_drop": base_th - tf})
+            L.append(f"| {y[0]:.4f} | {mode} | {tf:.2f} | {of:.2f} | {bf:.2f} | {base_th - tf:.2f} |")
+    L += ["", f"The paper: ±5 % in alpha degrades the servo fit by about {PAPER['alpha_5pct_servo_drop']} %.", "",
+          "Why ours differ: with the others fixed the drop depends on the excitation and on M (the servo's "
+          "DC gain under truncated memory moves with alpha); with the others re-fitted most of the loss "
+          "is recovered along the (alpha, a, b) ridge, so alpha alone is weakly determined by fit and a "
+          "'±5 % costs 1.8 %' figure is not a measure of its physical significance.", ""]
+    return StudyResult("alpha-sensitivity", "\n".join(L), {"rows": rows, "identified": r.params.as_dict()},
+                       time.perf_counter() - t0)
+
+
+def alpha_per_dataset(*, duration: float = 30.0, quick: bool = False, executor: Any = None,
+                      progress: Any = None, seed: int = 0) -> StudyResult:
+    """alpha identified from each training experiment alone (default pipeline) and its spread."""
+    t0 = time.perf_counter()
+    exps = _gen(PAPER_PARAMS, duration=duration, seed=0)
+    train, test = exps[:5], exps[5:]
+    jobs = [([e], test, IdentificationConfig(seed=seed, restarts=0, **_budget(quick)), PAPER_PARAMS) for e in train]
+    res = _map(_job, jobs, executor, progress, "alpha-per-dataset")
+    L = ["## alpha identified per training dataset", "",
+         "Default pipeline on each training experiment alone; test fits on the 3 test experiments.", "",
+         "| dataset | excitation | alpha | a | b | gl | d | k | test theta fit % | test beta fit % |",
+         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    al = []
+    for e, r in zip(train, res):
+        P = r["params"]
+        al.append(P["alpha"])
+        kind = e.source.get("excitation", e.source.get("kind", ""))
+        L.append(f"| {e.name} | {kind} | {P['alpha']:.4f} | {P['a']:.3f} | {P['b']:.3f} | {P['gl']:.3f} | "
+                 f"{P['d']:.4f} | {P['k']:.4f} | {r['test']['theta_fit']:.2f} | {r['test']['beta_fit']:.2f} |")
+    std = float(np.std(al, ddof=1)) if len(al) > 1 else float("nan")
+    L += ["", f"alpha mean {np.mean(al):.4f}, standard deviation {std:.4f} (true {PAPER_PARAMS.alpha}); the paper: "
+          f"σ_alpha = {PAPER['alpha_std']}.", "",
+          "Why ours may differ: one 30 s experiment determines alpha only as well as its excitation spans the "
+          "servo's bandwidth; gentle runs leave the (alpha, a, b) ridge flat, swings pin it. The spread is a "
+          "property of the experiments, reported here per dataset rather than as one number.", ""]
+    return StudyResult("alpha-per-dataset", "\n".join(L), {"alpha": al, "std": std, "runs": res},
+                       time.perf_counter() - t0)
+
+
+def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = None, progress: Any = None,
+               drift: float = 0.02, seeds: int = 1) -> StudyResult:
+    """Table V: base vs corrected beta (zero-phase and causal), drift in the data or not, drift term or not."""
+    t0 = time.perf_counter()
+    rows = []
+    L = ["## Bias correction (Table V)", "",
+         f"Default pipeline; data with no drift and with a slow {drift:g} rad drift on the measured beta (train "
+         "and test); identification without and with a per-experiment drift term (order 1). Test beta fit % and "
+         "RMSE (rad): the model's own prediction, then corrected by Eq. 24-25 (0.1 Hz Butterworth) zero-phase "
+         "and causal. The corrected figures use the measurement.", "",
+         "| drift in data (rad) | drift term | alpha error | base fit % | base RMSE | zero-phase fit % | "
+         "zero-phase RMSE | causal fit % | causal RMSE |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for dr in (0.0, drift):
+        exps = _gen(PAPER_PARAMS, duration=duration, seed=0, drift=dr)
+        train, test = exps[:5], exps[5:]
+        for order in (-1, 1):
+            stats = []
+            for s in range(seeds):
+                r = identify(train, test, IdentificationConfig(seed=s, drift_order=order, restarts=0, **_budget(quick)))
+                per = []
+                for e in test:
+                    tr = r.predict(e)
+                    base = scores(e.beta, tr.beta, ts=e.ts)
+                    zp = scores(e.beta, _bias.correct_offline(e.beta, tr.beta, ts=e.ts, mode="zero-phase"), ts=e.ts)
+                    ca = scores(e.beta, _bias.correct_offline(e.beta, tr.beta, ts=e.ts, mode="causal"), ts=e.ts)
+                    per.append((base.fit, base.rmse, zp.fit, zp.rmse, ca.fit, ca.rmse))
+                stats.append((r.params.alpha - PAPER_PARAMS.alpha,) + tuple(np.mean(per, axis=0)))
+                if progress is not None:
+                    progress("bias", len(rows) * seeds + s + 1, 4 * seeds, float("nan"))
+            m = np.mean(stats, axis=0)
+            rows.append({"drift": dr, "drift_order": order, "alpha_error": m[0], "base_fit": m[1], "base_rmse": m[2],
+                         "zero_phase_fit": m[3], "zero_phase_rmse": m[4], "causal_fit": m[5], "causal_rmse": m[6]})
+            L.append(f"| {dr:g} | {'order 1' if order >= 0 else 'off'} | {m[0]:+.4f} | {m[1]:.2f} | {m[2]:.5f} | "
+                     f"{m[3]:.2f} | {m[4]:.5f} | {m[5]:.2f} | {m[6]:.5f} |")
+    pb, pc = PAPER["table5"]["base"], PAPER["table5"]["corrected"]
+    L += ["", f"The paper (Table V): base {pb[0]} % / {pb[1]} rad, corrected {pc[0]} % / {pc[1]} rad (+0.2 points).", "",
+          "Why ours differ: without drift (quantisation only) the model already sits at the noise floor and the "
+          "correction gains nothing; with drift the zero-phase correction gains more than the causal one "
+          "(filter lag), and a drift term estimated with the parameters removes the bias the drift puts on "
+          "alpha instead of only hiding it afterwards. The paper's 0.0289 rad RMSE at 98.3 % implies "
+          "std(beta) of about 1.7 rad (swing-up data), not its Table III pendulum data.", ""]
+    return StudyResult("bias", "\n".join(L), {"rows": rows, "paper": PAPER["table5"]}, time.perf_counter() - t0)
+
+
+STUDIES: dict[str, Callable[..., StudyResult]] = {
+    "ablation": ablation,
+    "ts": ts_study,
+    "alpha-sensitivity": alpha_sensitivity,
+    "alpha-per-dataset": alpha_per_dataset,
+    "bias": bias_study,
+}
+
+
+def run_study(name: str, **kw: Any) -> StudyResult:
+    """Run a study by name (see :data:`STUDIES`); keyword options are the study function's."""
+    if name not in STUDIES:
+        raise InvalidInputError(f"unknown study {name!r}; choose from {sorted(STUDIES)}")
+    fn = STUDIES[name]
+    import inspect
+
+    allowed = set(inspect.signature(fn).parameters)
+    return fn(**{k: v for k, v in kw.items() if k in allowed and v is not None})
+
