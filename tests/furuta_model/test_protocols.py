@@ -26,7 +26,7 @@ TS = 0.002
 def _truth(seed: int) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     # near what the QUBE-Servo 2 gives (the loop must stay balanced), each entry drawn +-5 %
-    base = {"a": -3.0, "b": 24.0, "c_arm": 0.035, "r_react": 0.24, "u_off": -0.03, "gl": 128.0, "d": 0.27,
+    base = {"a": -3.0, "b": 24.0, "c_arm": 0.035, "r_react": 0.24, "u_off": -0.03, "delay": 0.003, "gl": 128.0, "d": 0.27,
             "c_pend": 0.13, "k_acc": 1.02, "k_cf": 1.26, "grav_off": 0.003}
     return {k: v * rng.uniform(0.95, 1.05) for k, v in base.items()}
 
@@ -76,7 +76,7 @@ def test_closed_loop_recovers_planted_parameters(planted) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         f = P.fit(s, exps, start, max_nfev=60)
-    for k in ("a", "b", "gl", "k_acc", "r_react"):
+    for k in ("a", "b", "gl", "k_acc", "r_react", "delay"):
         assert f.params[k] == pytest.approx(truth[k], rel=0.03), k
     assert f.params["d"] == pytest.approx(truth["d"], rel=0.15)  # weakly determined around the upright
     sc = P.evaluate(s, f.x, exps)
@@ -146,10 +146,11 @@ def test_closed_loop_starts_from_the_logged_controller(planted) -> None:
 
 def test_effects_switch_parameters_off() -> None:
     s = P.ClosedLoop(effects=["arm_acceleration_coupling", "input_delay"])
-    assert s.param_names == ("a", "b", "gl", "d", "k_acc")
+    assert s.param_names == ("a", "b", "delay", "gl", "d", "k_acc")
     full = dict(zip(P.PHYS_NAMES, s.full_vector(s.x_init())))
-    assert full["r_react"] == 0.0 and full["c_arm"] == 0.0 and full["k_cf"] == 0.0
-    assert P.ShootingServo(effects=[]).delay == 0
+    assert full["r_react"] == 0.0 and full["c_arm"] == 0.0 and full["k_cf"] == 0.0 and full["delay"] == 0.004
+    off = P.ShootingServo(effects=[])
+    assert off.param_names == ("a", "b") and dict(zip(P.PHYS_NAMES, off.full_vector(off.x_init())))["delay"] == 0
     assert s.base_params(s.x_init()).alpha == 1.0
 
 
@@ -169,7 +170,7 @@ def test_bound_warnings() -> None:
 
 def test_shipped_config_loads() -> None:
     cfg = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
-    assert cfg.protocol == "closed-loop" and cfg.delay == 2
+    assert cfg.protocol == "closed-loop" and cfg.delay == pytest.approx(0.004)
     assert cfg.bounds["gl"][1] > 80
     assert len(cfg.train) == 10 and len(cfg.test) == 6 and not set(cfg.train) & set(cfg.test)
     sv, pe, cl = cfg.structures()

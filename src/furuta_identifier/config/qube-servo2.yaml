@@ -19,8 +19,8 @@ real_data:
     - pendulum_coulomb_friction  # beta_dd -= c_pend tanh(beta_dot / 0.05)
     - gravity_offset             # -gl sin(beta - grav_off)
     - input_offset               # u += u_off
-    - input_delay                # u[k - delay]
-  delay: 2                       # samples (4 ms)
+    - input_delay                # u(t - delay), linear interpolation between samples
+  delay: 0.004                   # s: start value of the fitted input delay (2 samples)
   start_time: 0.5                # s: predictions and scores start here (after the saturated start)
   # Used only for experiments that carry no controller (every imported qube bag carries its own,
   # from the controller.toml beside the CSVs). Same keys as that file.
@@ -31,6 +31,7 @@ real_data:
   multiple_shooting:
     pendulum_horizon: 50         # samples (0.1 s)
     servo_horizon: 100           # samples (0.2 s)
+    initial_angle: smoothed      # window start angles from the smoothed signals (measured | smoothed)
   closed_loop:
     curriculum: [250, 1000, 3000, null]   # restart horizons fitted in turn; null = one run from 0.5 s
     max_nfev: 40
@@ -47,6 +48,7 @@ real_data:
     c_arm: [0.0, 1.0]
     c_pend: [0.0, 5.0]
     u_off: [-0.5, 0.5]
+    delay: [0.0, 0.02]
     grav_off: [-0.2, 0.2]
   data: ../shared/data/qube-servo2
   # Fixed split by file order: the first 10 runs train, the last 6 are held out (never tuned on).

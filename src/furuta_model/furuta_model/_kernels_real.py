@@ -8,6 +8,7 @@ b          arm input gain                                                    rad
 c_arm      arm Coulomb friction, as a voltage: ``u - c_arm sgn(omega)``      V
 r_react    pendulum reaction on the arm ``r (cos b beta_dd - sin b beta_d^2)``  -
 u_off      amplifier offset, ``u -> u + u_off``                              V
+delay      input delay ``u(t - delay)``, linear interpolation between samples s
 gl         gravity term ``g l`` (``- gl sin(beta - grav_off)``)              s^-2
 d          pendulum viscous damping                                          s^-1
 c_pend     pendulum Coulomb friction, ``- c_pend sgn(beta_dot)``             rad s^-2
@@ -23,16 +24,18 @@ integer-order servo and without the paper's ``k omega cos(beta)``.
 
 Continuous model (beta from downward, upright at pi)::
 
-    A = a omega + b (u(t - delay Ts) + u_off - c_arm sgn(omega))
+    A = a omega + b (u(t - delay) + u_off - c_arm sgn(omega))
     B = -gl sin(beta - grav_off) - d beta_dot - c_pend sgn(beta_dot) + k_cf omega^2 sin(beta) cos(beta)
     theta_dd = A + r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
     beta_dd  = B + k_acc cos(beta) theta_dd            (solved jointly, a 2x2 linear system)
 
 ``sgn(v) = tanh(v / SGN_EPS)`` (SGN_EPS = 0.05 rad/s) keeps the cost smooth. Discretisation as the
 project's reference (semi-implicit Euler): ``omega[k+1] = omega[k] + Ts theta_dd[k]``,
-``theta[k+1] = theta[k] + Ts omega[k+1]``, the same for the pendulum. The delay is an integer number
-of samples (``u[k - delay]`` drives step k). With ``alpha = 1`` the servo is the integer-order limit of
-the paper's Eq. 5 (on this machine the fitted order is 1.000 once the delay is modelled).
+``theta[k+1] = theta[k] + Ts omega[k+1]``, the same for the pendulum. Step k is driven by
+``u(t_k - delay)``: with ``delay = (m + f) Ts`` (integer m, 0 <= f < 1),
+``(1 - f) u[k - m] + f u[k - m - 1]`` (0 V before the record). With ``alpha = 1`` the servo is the
+integer-order limit of the paper's Eq. 5 (on this machine the fitted order is 1.000 once the delay
+is modelled).
 """
 from __future__ import annotations
 
@@ -41,10 +44,11 @@ import math
 import numpy as np
 from numba import njit
 
-SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off")
+SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay")
 PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off")
 PHYS_NAMES: tuple[str, ...] = SERVO_NAMES + PEND_NAMES
-I_R, I_GL, I_KACC = 3, 5, 8
+I_R, I_DELAY, I_GL, I_KACC = 3, 5, 6, 9
+MAX_DELAY_SAMPLES = 50
 SGN_EPS = 0.05
 _BIG = 1e6  # |state| above this counts as diverged
 
@@ -54,8 +58,16 @@ def _sgn(v: float) -> float:
     return math.tanh(v / SGN_EPS)
 
 
+@njit(cache=True, inline="always")
+def _delayed(ubuf, k, m, f):
+    j = k - m
+    u0 = ubuf[j] if j >= 0 else 0.0
+    u1 = ubuf[j - 1] if j >= 1 else 0.0
+    return (1.0 - f) * u0 + f * u1
+
+
 @njit(cache=True)
-def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, delay,
+def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
                     kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max, ts,
                     th_out, be_out, ubuf, quant):
     """Simulate plant + logged PD controller from sample k0; fills th_out/be_out/ubuf[k0:], returns ok.
@@ -67,7 +79,10 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, del
     outputs stay unquantised), 0 feeds it the exact simulated angles.
     """
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
-    gl, d, fcp, kc, kcf, boff = p[5], p[6], p[7], p[8], p[9], p[10]
+    gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
+    dl = p[5] / ts
+    m = int(math.floor(dl))
+    f = dl - m
     n = ff.size
     th, om, be, bd = theta0, omega0, beta0, betad0
     for k in range(k0):
@@ -94,8 +109,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, del
         ubuf[k] = uc
         if k == n - 1:
             break
-        j = k - delay
-        u = ubuf[j] if j >= 0 else 0.0
+        u = _delayed(ubuf, k, m, f)
         cb = math.cos(be)
         sb = math.sin(be)
         A = a * om + b * (u + uo - ca * _sgn(om))
@@ -117,11 +131,11 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0, del
 
 
 @njit(cache=True)
-def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, delay, GAINS, ts,
+def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAINS, ts,
                      w_theta, w_beta, out, quant):
     """Eq.13-style cost of the closed-loop simulation for every parameter set and experiment.
 
-    ``P (n, 11)``; signals ``(E, Nmax)``; ``X0 (E, 4)``; ``FILT (E, 4)`` = (y_th, e_th, y_al, e_al);
+    ``P (n, 12)``; signals ``(E, Nmax)``; ``X0 (E, 4)``; ``FILT (E, 4)`` = (y_th, e_th, y_al, e_al);
     ``GAINS (E, 7)`` = (kp_th, kd_th, kp_al, kd_al, g, c, u_max); ``K0 (E,)``. Fills ``out (n, E)``
     with the sum over k >= k0 of ``w_theta (theta_hat - theta)^2 + w_beta (beta_hat - beta)^2``.
     """
@@ -133,11 +147,12 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, del
         be = np.empty(N)
         ub = np.empty(N)
         for i in range(n):
-            if P[i, 0] >= 0.0 or P[i, I_GL] <= 0.0 or 1.0 - P[i, I_R] * P[i, I_KACC] <= 0.05:
+            if (P[i, 0] >= 0.0 or P[i, I_GL] <= 0.0 or 1.0 - P[i, I_R] * P[i, I_KACC] <= 0.05
+                    or not 0.0 <= P[i, I_DELAY] <= MAX_DELAY_SAMPLES * ts):
                 out[i, e] = np.inf
                 continue
             ok = closed_loop_sim(P[i], FF[e, :N], TT[e, :N], TA[e, :N], ULOG[e, :N],
-                                 X0[e, 0], X0[e, 1], X0[e, 2], X0[e, 3], K0[e], delay,
+                                 X0[e, 0], X0[e, 1], X0[e, 2], X0[e, 3], K0[e],
                                  GAINS[e, 0], GAINS[e, 1], GAINS[e, 2], GAINS[e, 3], GAINS[e, 4], GAINS[e, 5],
                                  FILT[e, 0], FILT[e, 1], FILT[e, 2], FILT[e, 3], GAINS[e, 6], ts, th, be, ub, quant)
             if not ok:
@@ -153,7 +168,7 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, del
 
 @njit(cache=True)
 def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
-    """Multiple shooting of the pendulum alone, re-initialised every H samples from measurement.
+    """Multiple shooting of the pendulum alone, re-initialised every H samples from ``beta``, ``betad``.
 
     ``q`` = (gl, d, c_pend, k_acc, k_cf, grav_off); driven by the measured (smoothed) arm acceleration
     ``thdd`` and velocity ``om``; windows start at ``start, start + H, ...``; ``out[k]`` for
@@ -185,13 +200,16 @@ def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
 
 
 @njit(cache=True)
-def ms_servo(q, u, delay, beta, betad, betadd, theta, om, start, H, ts, out):
+def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
     """Multiple shooting of the arm alone (horizon H), driven by the measured voltage ``u``.
 
-    ``q`` = (a, b, c_arm, r_react, u_off); the pendulum's reaction uses the measured (smoothed) pendulum
+    ``q`` = (a, b, c_arm, r_react, u_off, delay); the pendulum's reaction uses the measured (smoothed) pendulum
     signals. Returns False on divergence.
     """
     a, b, ca, rc, uo = q[0], q[1], q[2], q[3], q[4]
+    dl = q[5] / ts
+    m = int(math.floor(dl))
+    f = dl - m
     n = theta.size
     for k in range(start):
         out[k] = np.nan
@@ -204,8 +222,7 @@ def ms_servo(q, u, delay, beta, betad, betadd, theta, om, start, H, ts, out):
             out[k] = th
             if k == e - 1:
                 break
-            j = k - delay
-            uk = u[j] if j >= 0 else 0.0
+            uk = _delayed(u, k, m, f)
             cb = math.cos(beta[k])
             sb = math.sin(beta[k])
             thdd = a * w + b * (uk + uo - ca * _sgn(w)) + rc * (cb * betadd[k] - sb * betad[k] * betad[k])
@@ -218,8 +235,8 @@ def ms_servo(q, u, delay, beta, betad, betadd, theta, om, start, H, ts, out):
 
 
 @njit(cache=True)
-def ms_pendulum_cost(Q, THDD, OM, BETA, BETAD, lengths, start, H, ts, out):
-    """Sum of squared multiple-shooting errors of beta, ``out (n, E)``."""
+def ms_pendulum_cost(Q, THDD, OM, BETA0, BETAD, BETA, lengths, start, H, ts, out):
+    """Sum of squared multiple-shooting errors of beta, ``out (n, E)``; windows start from ``BETA0``."""
     n = Q.shape[0]
     E = BETA.shape[0]
     for e in range(E):
@@ -229,7 +246,7 @@ def ms_pendulum_cost(Q, THDD, OM, BETA, BETAD, lengths, start, H, ts, out):
             if Q[i, 0] <= 0.0:
                 out[i, e] = np.inf
                 continue
-            ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], BETA[e, :N], BETAD[e, :N], start, H, ts, pred)
+            ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], BETA0[e, :N], BETAD[e, :N], start, H, ts, pred)
             if not ok:
                 out[i, e] = np.inf
                 continue
@@ -241,18 +258,18 @@ def ms_pendulum_cost(Q, THDD, OM, BETA, BETAD, lengths, start, H, ts, out):
 
 
 @njit(cache=True)
-def ms_servo_cost(Q, U, delay, BETA, BETAD, BETADD, THETA, OM, lengths, start, H, ts, out):
-    """Sum of squared multiple-shooting errors of theta, ``out (n, E)``."""
+def ms_servo_cost(Q, U, BETA, BETAD, BETADD, THETA0, OM, THETA, lengths, start, H, ts, out):
+    """Sum of squared multiple-shooting errors of theta, ``out (n, E)``; windows start from ``THETA0``."""
     n = Q.shape[0]
     E = THETA.shape[0]
     for e in range(E):
         N = lengths[e]
         pred = np.empty(N)
         for i in range(n):
-            if Q[i, 0] >= 0.0 or Q[i, 1] <= 0.0:
+            if Q[i, 0] >= 0.0 or Q[i, 1] <= 0.0 or not 0.0 <= Q[i, 5] <= MAX_DELAY_SAMPLES * ts:
                 out[i, e] = np.inf
                 continue
-            ok = ms_servo(Q[i], U[e, :N], delay, BETA[e, :N], BETAD[e, :N], BETADD[e, :N], THETA[e, :N],
+            ok = ms_servo(Q[i], U[e, :N], BETA[e, :N], BETAD[e, :N], BETADD[e, :N], THETA0[e, :N],
                           OM[e, :N], start, H, ts, pred)
             if not ok:
                 out[i, e] = np.inf

@@ -16,7 +16,10 @@ identification pipeline can use them, and each also has ``residuals`` for a leas
   the logged plant inputs. Predicts theta and beta; parameters: all of :data:`PHYS_NAMES`.
 * :class:`ShootingPendulum` -- *multiple shooting of the pendulum*: re-initialised from the measured
   ``(beta, beta_dot)`` every ``horizon`` samples (default 50) and driven by the measured arm
-  velocity and acceleration (zero-phase low-pass ``accel_cutoff``, default 12 Hz).
+  velocity and acceleration (zero-phase low-pass ``accel_cutoff``, default 12 Hz). The initial
+  angle is by default the smoothed one (``initial_angle="smoothed"``: half an encoder count of
+  error in a raw initial angle grows over a window near the unstable upright; measured on the
+  training runs, 96.9 % against 96.3 % with the raw angle).
   Parameters: :data:`PEND_NAMES`.
 * :class:`ShootingServo` -- *multiple shooting of the arm*: re-initialised from the measured
   ``(theta, omega)`` every ``horizon`` samples (default 100), driven by the logged applied voltage
@@ -28,7 +31,7 @@ Multiple-shooting figures are always to be read beside :func:`constant_velocity_
 same windows predicted by ``x[s] + (k - s) Ts xdot[s]``): at short horizons that looks good too.
 
 Model and units: :mod:`furuta_model._kernels_real`. ``alpha`` is fixed at 1 (integer-order servo):
-on the QUBE-Servo 2 the fitted order is 1.000 once the 2-sample input delay is modelled.
+on the QUBE-Servo 2 the fitted order is 1.000 once the input delay (about 2 samples) is modelled.
 """
 from __future__ import annotations
 
@@ -65,12 +68,13 @@ BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
 #: Starting values from physics, not from a fit: a QUBE-Servo 2 arm with a 12.9 cm uniform pendulum
 #: rod on an 8.5 cm arm gives gl = 3 g / (2 Lp) = 114 s^-2, k_acc = 3 Lr / (2 Lp) = 0.99,
 #: k_cf = 0.75; the arm's DC gain is of order 20 rad/s/V with a slow pole.
-NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0,
+NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0, "delay": 0.004,
                              "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0}
 
 #: Search bounds for real machines (gl well above the paper's 80).
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "a": (-30.0, -0.01), "b": (1.0, 100.0), "c_arm": (0.0, 1.0), "r_react": (-2.0, 2.0), "u_off": (-0.5, 0.5),
+    "delay": (0.0, 0.02),
     "gl": (20.0, 300.0), "d": (0.0, 5.0), "c_pend": (0.0, 5.0), "k_acc": (-5.0, 5.0), "k_cf": (-5.0, 5.0),
     "grav_off": (-0.2, 0.2),
 }
@@ -79,10 +83,10 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
 EFFECT_PARAMS: dict[str, str] = {
     "arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
     "pendulum_coulomb_friction": "c_pend", "arm_acceleration_coupling": "k_acc",
-    "centrifugal_term": "k_cf", "gravity_offset": "grav_off",
+    "centrifugal_term": "k_cf", "gravity_offset": "grav_off", "input_delay": "delay",
 }
-#: Every effect the physical structure knows (``input_delay`` is the integer ``delay`` option).
-ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS) + ("input_delay",)
+#: Every effect the physical structure knows.
+ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS)
 _BAD_RESIDUAL = 10.0  # rad, per sample, for diverged or invalid parameter sets in least squares
 
 
@@ -137,6 +141,8 @@ class RealSignals:
     beta_dot: NDArray[np.float64]
     beta_dd: NDArray[np.float64]
     beta_dot_v: NDArray[np.float64]
+    theta_v: NDArray[np.float64]
+    beta_a: NDArray[np.float64]
 
 
 def _lowpass(x: NDArray[np.float64], fc: float, ts: float, order: int) -> NDArray[np.float64]:
@@ -161,7 +167,7 @@ def real_signals(exp: Experiment, smoothing: Smoothing = Smoothing()) -> RealSig
     om = np.gradient(tha, ts)
     bd = np.gradient(bea, ts)
     return RealSignals(exp.theta, exp.beta, exp.u, np.gradient(thv, ts), om, np.gradient(om, ts), bd,
-                       np.gradient(bd, ts), np.gradient(bev, ts))
+                       np.gradient(bd, ts), np.gradient(bev, ts), thv, bea)
 
 
 def _experiments(data: Any) -> tuple[Experiment, ...]:
@@ -197,7 +203,7 @@ class _Physical:
     protocol: str = ""
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
-                 fixed: Mapping[str, float] | None, delay: int, smoothing: Smoothing | Mapping[str, Any] | None,
+                 fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
                  start_time: float) -> None:
         effects = ALL_EFFECTS if effects is None else tuple(effects)
         unknown = [e for e in effects if e not in ALL_EFFECTS]
@@ -222,10 +228,10 @@ class _Physical:
                 raise ConfigError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
             b[k] = v  # type: ignore[assignment]
         self.bounds = np.array([b[n] for n in self.param_names], dtype=np.float64)
-        if "input_delay" in effects:
-            self.delay = _check_int(delay, "delay (samples)", 0)
-        else:
-            self.delay = 0
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not 0 <= delay <= 0.1:
+            raise InvalidInputError(f"delay must be a start value in s within [0, 0.1], got {delay!r}")
+        if "input_delay" in effects and "delay" not in (fixed or {}):
+            self._vals["delay"] = float(delay)
         self.smoothing = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
         if not (math.isfinite(start_time) and start_time >= 0):
             raise InvalidInputError(f"start_time must be >= 0 s, got {start_time}")
@@ -276,7 +282,7 @@ class _Physical:
     def describe(self) -> dict[str, Any]:
         """What a result records about the structure and protocol."""
         return {"name": self.name, "protocol": self.protocol, "param_names": list(self.param_names),
-                "effects": list(self.effects), "delay_samples": self.delay,
+                "effects": list(self.effects),
                 "fixed": {n: v for n, v in self._vals.items() if n not in self.param_names},
                 "bounds": {n: list(map(float, b)) for n, b in zip(self.param_names, self.bounds)},
                 "smoothing": vars(self.smoothing) | {}, "start_time": self.start_time}
@@ -321,8 +327,8 @@ class ClosedLoop(_Physical):
     controller : PDController, optional
         Used for experiments that do not carry their own (``controller_of``); experiments recorded
         under different controllers are each simulated with their own.
-    delay : int
-        Input delay in samples (with the ``input_delay`` effect).
+    delay : float
+        Start value of the input delay in s (the ``input_delay`` effect; fitted like the others).
     start_time : float
         Time (s) the simulation starts from the measured state (default 0.5 s).
     smoothing : Smoothing or mapping
@@ -339,7 +345,7 @@ class ClosedLoop(_Physical):
     protocol = "closed-loop"
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
-                 fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: int = 2,
+                 fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: float = 0.004,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
                  w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None,
                  quantization: float = 0.0) -> None:
@@ -359,7 +365,7 @@ class ClosedLoop(_Physical):
 
     def with_horizon(self, horizon: int | None) -> "ClosedLoop":
         """The same structure with another restart horizon (None: one run from the start sample)."""
-        c = ClosedLoop(None, effects=self.effects, controller=self.controller, delay=self.delay,
+        c = ClosedLoop(None, effects=self.effects, controller=self.controller,
                        start_time=self.start_time, smoothing=self.smoothing, w_theta=self.w_theta,
                        w_beta=self.w_beta, horizon=horizon, quantization=self.quantization)
         c._vals = dict(self._vals)
@@ -447,14 +453,15 @@ class ClosedLoop(_Physical):
         th[:k0] = exp.theta[:k0]
         be[:k0] = exp.beta[:k0]
         ok = False
-        if p[0] < 0 and p[5] > 0 and 1.0 - p[_kr.I_R] * p[_kr.I_KACC] > 0.05:
+        if (p[0] < 0 and p[_kr.I_GL] > 0 and 1.0 - p[_kr.I_R] * p[_kr.I_KACC] > 0.05
+                and 0 <= p[_kr.I_DELAY] <= _kr.MAX_DELAY_SAMPLES * exp.ts):
             G = st["gains"]
             ok = True
             for s, e in self.windows(exp):
                 F = st["filt_all"][s]
                 xs = x0v if s == k0 else st["x0_all"][s]
                 ok &= bool(_kr.closed_loop_sim(p, st["ff"][:e], st["tt"][:e], st["ta"][:e], exp.u[:e], float(xs[0]),
-                                               float(xs[1]), float(xs[2]), float(xs[3]), s, self.delay, G[0], G[1],
+                                               float(xs[1]), float(xs[2]), float(xs[3]), s, G[0], G[1],
                                                G[2], G[3], G[4], G[5], F[0], F[1], F[2], F[3], G[6], float(exp.ts),
                                                th[:e], be[:e], ub[:e], self.quantization))
                 if not ok:
@@ -489,7 +496,7 @@ class ClosedLoop(_Physical):
             one = np.empty((P.shape[0], 1))
             _kr.closed_loop_cost(P, st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
                                  exp.theta[None], exp.beta[None], np.array([n], dtype=np.int64), st["x0"][None],
-                                 F[None], np.array([k], dtype=np.int64), self.delay, G[None], float(exp.ts), wt, wb,
+                                 F[None], np.array([k], dtype=np.int64), G[None], float(exp.ts), wt, wb,
                                  one, self.quantization)
             if k != st["k0"]:  # counted samples start later than the simulation: recompute exactly
                 for i in range(P.shape[0]):
@@ -522,10 +529,13 @@ class _Shooting(_Physical):
     subsystem = ""
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
-                 fixed: Mapping[str, float] | None, delay: int, smoothing: Smoothing | Mapping[str, Any] | None,
-                 start_time: float, horizon: int) -> None:
+                 fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
+                 start_time: float, horizon: int, initial_angle: str = "measured") -> None:
         super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
         self.horizon = _check_int(horizon, "horizon (samples)", 2)
+        if initial_angle not in ("measured", "smoothed"):
+            raise InvalidInputError(f"initial_angle must be 'measured' or 'smoothed', got {initial_angle!r}")
+        self.initial_angle = initial_angle
         self.name = f"physical+multiple-shooting({self.subsystem}, H={self.horizon})"
         self.protocol = f"multiple-shooting ({self.subsystem}, H = {self.horizon} samples)"
 
@@ -533,6 +543,7 @@ class _Shooting(_Physical):
         d = super().describe()
         d["subsystem"] = self.subsystem
         d["horizon"] = self.horizon
+        d["initial_angle"] = self.initial_angle
         return d
 
     def windows(self, exp: Experiment) -> list[tuple[int, int]]:
@@ -592,8 +603,11 @@ class ShootingPendulum(_Shooting):
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 delay: int = 2) -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon)
+                 delay: float = 0.004, initial_angle: str = "smoothed") -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle)
+
+    def _beta0(self, exp: Experiment) -> NDArray[np.float64]:
+        return self._signals(exp).beta_a if self.initial_angle == "smoothed" else exp.beta
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
@@ -614,7 +628,7 @@ class ShootingPendulum(_Shooting):
         q = self._q(x)
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, exp.beta, s.beta_dot, self._k0(exp),
+        ok = q[0] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, self._beta0(exp), s.beta_dot, self._k0(exp),
                                                 self.horizon, float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.beta[:k0]
@@ -622,8 +636,8 @@ class ShootingPendulum(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_pendulum_cost(Q, s.theta_dd[None], s.omega[None], exp.beta[None], s.beta_dot[None],
-                             np.array([exp.n], dtype=np.int64), self._k0(exp), self.horizon, float(exp.ts), out)
+        _kr.ms_pendulum_cost(Q, s.theta_dd[None], s.omega[None], self._beta0(exp)[None], s.beta_dot[None],
+                             exp.beta[None], np.array([exp.n], dtype=np.int64), self._k0(exp), self.horizon, float(exp.ts), out)
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
                 memory: int | None = None) -> Trajectory:
@@ -635,12 +649,12 @@ class ShootingPendulum(_Shooting):
 
     def baseline(self, exp: Experiment) -> NDArray[np.float64]:
         """The constant-velocity baseline on the same windows."""
-        return constant_velocity_baseline(exp.beta, self._signals(exp).beta_dot, self.windows(exp), exp.ts)
+        return constant_velocity_baseline(self._beta0(exp), self._signals(exp).beta_dot, self.windows(exp), exp.ts)
 
 
 class ShootingServo(_Shooting):
     """Multiple shooting of the arm: re-initialised every ``horizon`` samples, driven by the logged
-    applied voltage (delayed by ``delay`` samples) and the measured pendulum's reaction.
+    applied voltage (delayed by ``delay``) and the measured pendulum's reaction.
 
     Examples
     --------
@@ -652,9 +666,13 @@ class ShootingServo(_Shooting):
     _full = SERVO_NAMES
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
-                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None, delay: int = 2,
-                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None) -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon)
+                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None, delay: float = 0.004,
+                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
+                 initial_angle: str = "smoothed") -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle)
+
+    def _theta0(self, exp: Experiment) -> NDArray[np.float64]:
+        return self._signals(exp).theta_v if self.initial_angle == "smoothed" else exp.theta
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
@@ -675,8 +693,8 @@ class ShootingServo(_Shooting):
         q = self._q(x)
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] < 0 and q[1] > 0 and bool(_kr.ms_servo(q, exp.u, self.delay, exp.beta, s.beta_dot, s.beta_dd,
-                                                          exp.theta, s.omega_v, self._k0(exp), self.horizon,
+        ok = q[0] < 0 and q[1] > 0 and 0 <= q[5] <= _kr.MAX_DELAY_SAMPLES * exp.ts and bool(_kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
+                                                          self._theta0(exp), s.omega_v, self._k0(exp), self.horizon,
                                                           float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.theta[:k0]
@@ -684,8 +702,8 @@ class ShootingServo(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_servo_cost(Q, exp.u[None], self.delay, exp.beta[None], s.beta_dot[None], s.beta_dd[None],
-                          exp.theta[None], s.omega_v[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
+        _kr.ms_servo_cost(Q, exp.u[None], exp.beta[None], s.beta_dot[None], s.beta_dd[None],
+                          self._theta0(exp)[None], s.omega_v[None], exp.theta[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
                           self.horizon, float(exp.ts), out)
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
@@ -698,7 +716,7 @@ class ShootingServo(_Shooting):
 
     def baseline(self, exp: Experiment) -> NDArray[np.float64]:
         """The constant-velocity baseline on the same windows."""
-        return constant_velocity_baseline(exp.theta, self._signals(exp).omega_v, self.windows(exp), exp.ts)
+        return constant_velocity_baseline(self._theta0(exp), self._signals(exp).omega_v, self.windows(exp), exp.ts)
 
 
 def constant_velocity_baseline(y: ArrayLike, ydot: ArrayLike, windows: Sequence[tuple[int, int]],
@@ -880,8 +898,8 @@ class RealDataConfig:
     structure : {"physical", "paper"}
     effects : tuple of str
         Effects of :data:`ALL_EFFECTS` switched on.
-    delay : int
-        Input delay, samples.
+    delay : float
+        Start value of the input delay, s (fitted with the ``input_delay`` effect).
     controller : PDController or None
         For experiments that carry none (each imported bag carries its own).
     start_time : float
@@ -909,12 +927,13 @@ class RealDataConfig:
     protocol: str = "closed-loop"
     structure: str = "physical"
     effects: tuple[str, ...] = ALL_EFFECTS
-    delay: int = 2
+    delay: float = 0.004
     controller: PDController | None = None
     start_time: float = DEFAULT_TRANSIENT
     smoothing: Smoothing = Smoothing()
     pendulum_horizon: int = 50
     servo_horizon: int = 100
+    initial_angle: str = "smoothed"
     curriculum: tuple[int | None, ...] = (250, 1000, 3000, None)
     max_nfev: int = 40
     w_theta: float = 1.0
@@ -933,13 +952,18 @@ class RealDataConfig:
         bad = [e for e in self.effects if e not in ALL_EFFECTS]
         if bad:
             raise ConfigError(f"config key 'effects': unknown {bad}; known {list(ALL_EFFECTS)}")
-        for k, lo in (("delay", 0), ("pendulum_horizon", 2), ("servo_horizon", 2), ("max_nfev", 1)):
+        if isinstance(self.delay, bool) or not isinstance(self.delay, (int, float)) or not 0 <= self.delay <= 0.1:
+            raise ConfigError(f"config key 'delay' must be a start value in s within [0, 0.1], got {self.delay!r}")
+        for k, lo in (("pendulum_horizon", 2), ("servo_horizon", 2), ("max_nfev", 1)):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"config key {k!r} must be an integer >= {lo}, got {v!r}")
         for h in self.curriculum:
             if h is not None and (isinstance(h, bool) or not isinstance(h, int) or h < 2):
                 raise ConfigError(f"config key 'closed_loop.curriculum' entries must be integers >= 2 or null, got {h!r}")
+        if self.initial_angle not in ("measured", "smoothed"):
+            raise ConfigError(f"config key 'multiple_shooting.initial_angle' must be 'measured' or 'smoothed', "
+                              f"got {self.initial_angle!r}")
         if not self.curriculum or self.curriculum[-1] is not None:
             raise ConfigError("config key 'closed_loop.curriculum' must end with null (the full closed-loop run)")
 
@@ -969,8 +993,9 @@ class RealDataConfig:
             raise ConfigError(f"{source}: smoothing: {e}") from None
         ms = dict(m.get("multiple_shooting") or {})
         for k in ms:
-            if k not in ("pendulum_horizon", "servo_horizon"):
-                raise ConfigError(f"{source}: unknown key 'multiple_shooting.{k}' (pendulum_horizon, servo_horizon)")
+            if k not in ("pendulum_horizon", "servo_horizon", "initial_angle"):
+                raise ConfigError(f"{source}: unknown key 'multiple_shooting.{k}' (pendulum_horizon, servo_horizon, "
+                                  f"initial_angle)")
         kw.update(ms)
         cl = dict(m.get("closed_loop") or {})
         for k in cl:
@@ -997,8 +1022,10 @@ class RealDataConfig:
         """The three physical structures this configuration describes."""
         common = dict(effects=self.effects, fixed=self.fixed, start_time=self.start_time, smoothing=self.smoothing)
         try:
-            sv = ShootingServo(self.bounds, horizon=self.servo_horizon, delay=self.delay, **common)  # type: ignore[arg-type]
-            pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay, **common)  # type: ignore[arg-type]
+            sv = ShootingServo(self.bounds, horizon=self.servo_horizon, delay=self.delay,
+                               initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
+            pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay,
+                                  initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
             cl = ClosedLoop(self.bounds, controller=self.controller, delay=self.delay, w_theta=self.w_theta,
                             w_beta=self.w_beta, **common)  # type: ignore[arg-type]
         except InvalidInputError as e:
@@ -1007,7 +1034,7 @@ class RealDataConfig:
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
-                                          "servo_horizon", "max_nfev", "w_theta", "w_beta", "data")}
+                                          "servo_horizon", "initial_angle", "max_nfev", "w_theta", "w_beta", "data")}
         d["effects"] = list(self.effects)
         d["controller"] = None if self.controller is None else self.controller.as_dict()
         d["smoothing"] = dict(vars(self.smoothing))
