@@ -220,7 +220,7 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     rec = g.add("record", RECORD, {"output": str(out), "storage": storage})
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1})
     if predictor is not None:
-        g.add("identifier", IDENT, dict(predictor))
+        g.add("identifier", IDENT, {"pairing": "order" if lockstep else "latest", **dict(predictor)})
     ex = g.add("excite", EXCITE, {**dict(excite), "lockstep": lockstep, "wait_for_recorder": True,
                                   "min_subscribers": 3 if predictor is not None else 2},
                on_line=on_excite)

@@ -1,0 +1,126 @@
+"""furuta-graph: argument plumbing, refusals, and the graph end to end with the predictor and the
+identifier node in their own processes."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+from rosbags.highlevel import AnyReader  # noqa: E402
+
+from furuta_identifier import graph  # noqa: E402
+from furuta_model import PAPER_PARAMS, correct_offline, simulate  # noqa: E402
+from furuta_model.io.bags import read_experiment  # noqa: E402
+from furuta_sim_node.testing import free_domain_id  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+
+def test_ros_args_and_params_file(tmp_path) -> None:
+    assert graph.ros_args({"mode": "lockstep", "a": -15.0, "lockstep": True, "topics": ["/x", "/y"]}) == [
+        "--ros-args", "-p", "mode:=lockstep", "-p", "a:=-15.0", "-p", "lockstep:=true", "-p", 'topics:=["/x","/y"]']
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters:\n" + "".join(f"    {k}: {v}\n" for k, v in PAPER_PARAMS.as_dict().items()))
+    assert graph.load_params_file(f) == PAPER_PARAMS.as_dict()
+    j = tmp_path / "r.json"
+    j.write_text(json.dumps({"params": PAPER_PARAMS.as_dict(), "other": 1}))
+    assert graph.load_params_file(j) == PAPER_PARAMS.as_dict()
+    with pytest.raises(graph.GraphError, match="does not exist"):
+        graph.load_params_file(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("alpha: 1\n")
+    with pytest.raises(graph.GraphError, match="must give"):
+        graph.load_params_file(bad)
+
+
+def test_refuses_to_overwrite(tmp_path) -> None:
+    (tmp_path / "b").mkdir()
+    with pytest.raises(graph.GraphError, match="already exists"):
+        graph.run_experiment(tmp_path / "b", excite={"duration": 1.0})
+    (tmp_path / "p" / "exp3").mkdir(parents=True)
+    assert graph.main(["paper", "--out", str(tmp_path / "p")]) == 1
+
+
+def test_graph_with_predictor_then_identifier_node_on_the_bag(tmp_path) -> None:
+    bag = tmp_path / "exp"
+    dom = free_domain_id(41)
+    graph.run_experiment(bag, excite={"kind": "multisine", "amplitude": 0.5, "duration": 3.0, "seed": 2},
+                         mode="lockstep", predictor={}, domain_id=dom)
+    e = read_experiment(bag)
+    # the predictor ran beside the measurements: it equals the offline prediction from the first state
+    pred: dict[int, tuple[float, float]] = {}
+    corr: dict[int, float] = {}
+    with AnyReader([bag]) as r:
+        for conn, _, raw in r.messages():
+            if conn.topic.startswith("/furuta/prediction"):
+                m = r.deserialize(raw, conn.msgtype)
+                k = round((m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec) / 0.002)
+                if conn.topic == "/furuta/prediction":
+                    pred[k] = (m.position[0], m.position[1])
+                else:
+                    corr[k] = m.position[0]
+    assert len(pred) > 0.9 * e.n and 0 in pred, f"predictions for {len(pred)} of {e.n} samples"
+    ref = simulate(PAPER_PARAMS, e.u, ts=0.002, memory=50, x0=(e.theta[0], e.omega[0], e.beta[0], e.beta_dot[0]))
+    ks = np.array(sorted(pred))
+    ph = np.array([pred[k] for k in ks])
+    np.testing.assert_allclose(ph[:, 0], ref.theta[ks], atol=1e-9)
+    np.testing.assert_allclose(ph[:, 1], ref.beta[ks], atol=1e-9)
+    if len(corr) == e.n:
+        bc = np.array([corr[k] for k in range(e.n)])
+        np.testing.assert_allclose(bc, correct_offline(e.beta, ref.beta, ts=0.002, mode="causal"), atol=1e-9)
+
+    # the identifier node, in its own process, identifies that bag and publishes the parameters
+    out = tmp_path / "ident"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(dom))
+    node = subprocess.Popen([sys.executable, "-m", "furuta_identifier.identifier_node", "--ros-args",
+                             "-p", f'train_bags:=["{bag}"]', "-p", "population:=8", "-p", "iterations:=5",
+                             "-p", f"out_dir:={out}", "-p", "predict:=false"], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        client = subprocess.run([sys.executable, "-c", _CLIENT], env=env, capture_output=True, text=True,
+                                timeout=180)
+        assert client.returncode == 0, client.stdout + client.stderr
+        got = json.loads(client.stdout.strip().splitlines()[-1])
+        assert got["label"] == "alpha,a,b,gl,d,k" and len(got["data"]) == 6
+        assert (out / "result.json").is_file()
+    finally:
+        node.send_signal(2)
+        try:
+            node.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            node.kill()
+    assert node.returncode == 0
+
+
+_CLIENT = r'''
+import json, sys, time
+import rclpy
+from rclpy.node import Node
+from std_srvs.srv import Trigger
+from std_msgs.msg import Float64MultiArray
+from furuta_identifier.identifier_node import LATCHED
+rclpy.init()
+n = Node("client")
+cli = n.create_client(Trigger, "/furuta_identifier/identify")
+if not cli.wait_for_service(timeout_sec=30.0):
+    sys.exit("no ~/identify service")
+fut = cli.call_async(Trigger.Request())
+rclpy.spin_until_future_complete(n, fut, timeout_sec=10.0)
+r = fut.result()
+if not r.success:
+    sys.exit("identify refused: " + r.message)
+got = []
+n.create_subscription(Float64MultiArray, "/furuta/identified_params", got.append, LATCHED)
+end = time.monotonic() + 150
+while not got and time.monotonic() < end:
+    rclpy.spin_once(n, timeout_sec=0.1)
+if not got:
+    sys.exit("no /furuta/identified_params")
+print(json.dumps({"label": got[0].layout.dim[0].label, "data": list(got[0].data)}))
+'''
