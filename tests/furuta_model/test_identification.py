@@ -96,14 +96,14 @@ def test_recovery_random_truth_paper_budget(seed: int) -> None:
 
 def test_same_seed_same_result_and_no_polish_is_the_swarm() -> None:
     exps = make_exps(PAPER_PARAMS, 2000, [0.4, 0.5], seed=2)
-    cfg = IdentificationConfig(seed=5, population=10, iterations=8, polish=False)
+    cfg = IdentificationConfig(seed=5, population=10, iterations=8, polish=False, restarts=0)
     a = identify(exps[:1], exps[1:], cfg)
     b = identify(exps[:1], exps[1:], cfg)
     assert a.params == b.params and a.cost == b.cost
     assert a.polish is None
     assert a.params == a.unpolished_params and a.experiments == a.experiments_unpolished
     assert a.cost == pytest.approx(a.optimizer.fun, rel=1e-12)
-    assert a.evaluations == 10 * 9
+    assert a.evaluations == 10 * 9 + 2  # the swarm + the two final cost evaluations
 
 
 @pytest.mark.parametrize("method", ["gwo", "fogwo-literal", "de"])
@@ -251,3 +251,15 @@ def test_input_errors() -> None:
         identify(exps, exps)
     with pytest.raises(InvalidInputError, match="Experiments or bag paths"):
         identify([42], [])
+
+
+@pytest.mark.slow
+def test_multistart_on_a_dask_cluster_matches_local() -> None:
+    distributed = pytest.importorskip("distributed")
+    exps = make_exps(PAPER_PARAMS, 1500, [0.4], seed=8)
+    cfg = IdentificationConfig(seed=9, population=8, iterations=4, starts=2, polish=False, restarts=0)
+    local = identify(exps, [], cfg)
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None) as cl:
+        r = identify(exps, [], cfg.replace(scheduler=cl.scheduler_address))
+    assert r.params == local.params
+    assert [s.seed for s in r.starts] == [s.seed for s in local.starts]

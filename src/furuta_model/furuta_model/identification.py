@@ -1178,6 +1178,7 @@ def identify(
     cost_fin = float(obj(v_fin[None, :])[0])
     cost_un = float(obj(v_un[None, :])[0])
     drift = obj.drift(v_fin) if config.drift_order >= 0 else np.zeros((data.n_experiments, 0))
+    total_sets += 2 + (1 if config.drift_order >= 0 else 0)  # the final and the swarm's cost, the drift fit
     n_counted = int(data.n_counted.sum())
 
     # test initial states, estimated with the parameters fixed, when asked
