@@ -83,9 +83,9 @@ def table(result, paper=None) -> str:
     s = result.summary("test")
     st = result.summary("train")
     lines = ["| protocol (held-out runs: mean of {n}) | theta fit % | theta RMSE (deg) | beta fit % | "
-             "beta RMSE (deg) | baseline theta fit % | baseline beta fit % | train theta / beta fit % |".format(
-                 n=len(result.test)),
-             "|---|---|---|---|---|---|---|---|"]
+             "beta RMSE (deg) | baseline theta fit % | baseline beta fit % | held-out median theta / beta fit % | "
+             "train theta / beta fit % |".format(n=len(result.test)),
+             "|---|---|---|---|---|---|---|---|---|"]
     names = {"closed_loop": "closed loop (PD controller in the loop, one run from 0.5 s)",
              "servo": f"multiple shooting, servo (H = {result.config['servo_horizon']})",
              "pendulum": f"multiple shooting, pendulum (H = {result.config['pendulum_horizon']})"}
@@ -94,10 +94,13 @@ def table(result, paper=None) -> str:
         if k not in s:
             continue
         m, t = s[k], st.get(k, {})
+        rows = result.scores[k]["test"]
+        med = {f: float(np.median([getattr(r, f) for r in rows])) for f in ("theta_fit", "beta_fit")}
         lines.append(f"| {names[k]} | {_f(m.get('theta_fit', math.nan))} | "
                      f"{_f(m.get('theta_rmse', math.nan) * deg, 2)} | {_f(m.get('beta_fit', math.nan))} | "
                      f"{_f(m.get('beta_rmse', math.nan) * deg, 2)} | {_f(m.get('theta_fit_baseline', math.nan))} | "
-                     f"{_f(m.get('beta_fit_baseline', math.nan))} | {_f(t.get('theta_fit', math.nan))} / "
+                     f"{_f(m.get('beta_fit_baseline', math.nan))} | {_f(med['theta_fit'])} / {_f(med['beta_fit'])} | "
+                     f"{_f(t.get('theta_fit', math.nan))} / "
                      f"{_f(t.get('beta_fit', math.nan))} |")
     if paper is not None:
         te = paper["scores"]["test"]
@@ -106,6 +109,8 @@ def table(result, paper=None) -> str:
         mtr = lambda f: float(np.mean([r[f] for r in tr])) if tr else math.nan  # noqa: E731
         lines.append(f"| free run, paper's structure (FOGWO + polish) | {_f(mt('theta_fit'))} | "
                      f"{_f(mt('theta_rmse') * deg, 2)} | {_f(mt('beta_fit'))} | {_f(mt('beta_rmse') * deg, 2)} | - | - | "
+                     f"{_f(float(np.median([r['theta_fit'] for r in te])))} / "
+                     f"{_f(float(np.median([r['beta_fit'] for r in te])))} | "
                      f"{_f(mtr('theta_fit'))} / {_f(mtr('beta_fit'))} |")
     return "\n".join(lines)
 
@@ -135,6 +140,42 @@ def params_table(result) -> str:
                 for k in ("servo", "pendulum", "closed_loop")]
         lines.append(f"| {n} | " + " | ".join(_f(v, 4) for v in vals) + f" | [{b[n][0]:g}, {b[n][1]:g}] |")
     return "\n".join(lines)
+
+
+def plot(result, cfg, test, path: Path) -> None:
+    """Measured vs predicted on the first held-out run: closed loop (theta, beta) and multiple
+    shooting of the pendulum beside its baseline (a 2 s zoom)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sv, pe, cl = cfg.structures()
+    e = test[0]
+    t = e.t
+    th, be, _, _ = cl.simulate(result.fits["closed_loop"].x, e)
+    bms, _ = pe.predict_signal(result.fits["pendulum"].x, e)
+    base = pe.baseline(e)
+    deg = 180 / math.pi
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), constrained_layout=True)
+    k0 = int(round(cfg.start_time / e.ts))
+    ax[0].plot(t, e.theta * deg, "k", lw=0.8, label="measured")
+    ax[0].plot(t[k0:], th[k0:] * deg, "C0", lw=0.8, label="closed loop (one run from 0.5 s)")
+    ax[0].set_ylabel("theta (deg)")
+    ax[1].plot(t, (e.beta - math.pi) * deg, "k", lw=0.8, label="measured")
+    ax[1].plot(t[k0:], (be[k0:] - math.pi) * deg, "C0", lw=0.8, label="closed loop")
+    ax[1].set_ylabel("beta - pi (deg)")
+    z = (t >= 8.0) & (t < 10.0)
+    ax[2].plot(t[z], (e.beta[z] - math.pi) * deg, "k", lw=1, label="measured")
+    ax[2].plot(t[z], (bms[z] - math.pi) * deg, "C1", lw=1, label=f"multiple shooting H = {pe.horizon}")
+    ax[2].plot(t[z], (base[z] - math.pi) * deg, "C7", lw=0.8, ls=":", label="constant-velocity baseline")
+    ax[2].set_ylabel("beta - pi (deg)")
+    ax[2].set_xlabel("t (s)")
+    for a in ax:
+        a.legend(loc="upper right", fontsize=8)
+    ax[0].set_title(f"held-out run {e.name}")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -191,6 +232,9 @@ def main(argv=None) -> int:
         (out / "real_data.json").write_text(json.dumps(d, indent=1, default=float))
         (out / "real_data.md").write_text(text + "\n")
         print(f"wrote {out / 'real_data.json'} and {out / 'real_data.md'}")
+        if test and "closed_loop" in res.fits:
+            plot(res, cfg, test, out / "real_data_heldout.png")
+            print(f"wrote {out / 'real_data_heldout.png'}")
     return 0
 
 
