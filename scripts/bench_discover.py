@@ -58,6 +58,12 @@ def row(label: str, planted: str, r, tf, el: float) -> str:
             f"gap(true-base, θ+β) {gap:6.2f}  unexplained={len(r.unexplained)}  {el:5.1f} s")
 
 
+def _timed(f) -> float:
+    t = time.perf_counter()
+    f()
+    return time.perf_counter() - t
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--experiments", type=int, default=6)
@@ -65,7 +71,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clean-seeds", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-speed", action="store_true")
-    ap.add_argument("--only", default=None)
+    ap.add_argument("--only", default=None, help="comma-separated effects to plant (default: all)")
+    ap.add_argument("--speed-only", action="store_true", help="only the speed targets")
     a = ap.parse_args(argv)
     rng = np.random.default_rng(a.seed)
     n, dur = a.experiments, a.duration
@@ -73,6 +80,8 @@ def main(argv=None) -> int:
           f"within PLANT_RANGES)", flush=True)
     n_ok = n_all = 0
     only = a.only.split(",") if a.only else list(EFFECTS)
+    if a.speed_only:
+        only, a.clean_seeds = [], 0
     for i, ident in enumerate(only):
         base = random_params(rng)
         v = draw_magnitude(ident, rng, amplitude=0.35)
@@ -97,7 +106,7 @@ def main(argv=None) -> int:
         ({"arm_coulomb_friction": 0.06, "input_delay": 0.01}, "friction + delay"),
         ({"pendulum_coulomb_friction": 0.3, "beta_sensor_offset": 0.01}, "pendulum friction + offset"),
     ]
-    for j, (eff, lab) in enumerate(cases):
+    for j, (eff, lab) in enumerate([] if a.speed_only else cases):
         base = random_params(rng)
         r, tf, el = one(base, eff, n, dur, a.seed + 2000 + j)
         print(row(lab, ",".join(eff), r, tf, el), flush=True)
@@ -105,16 +114,28 @@ def main(argv=None) -> int:
         print("\n# speed (noisy: shared machine)", flush=True)
         from furuta_model.identification import IdentificationConfig, identify
 
-        ex = planted_experiments(PAPER_PARAMS, {"arm_coulomb_friction": 0.06}, n_experiments=8, duration=30.0,
-                                 seed=7)
-        cfg = IdentificationConfig(seed=1, polish=False)
+        ex = planted_experiments(PAPER_PARAMS, {}, n_experiments=6, duration=30.0, seed=7)
+        cfg = IdentificationConfig(seed=1, polish=False, restarts=0)
         for lab, st in (("base (paper)", None), ("base + arm_coulomb_friction", EffectStructure(["arm_coulomb_friction"])),
                         ("base + input_delay", EffectStructure(["input_delay"])),
                         ("base + 3 effects", EffectStructure(["arm_coulomb_friction", "input_delay", "centrifugal_term"]))):
             identify(ex[:1], [], cfg.replace(iterations=2, population=5), structure=st)  # JIT warm-up
             t = time.perf_counter()
             identify(ex[:6], [], cfg, structure=st)
-            print(f"FOGWO 25 x 60 on 6 x 30 s, {lab:<30}: {time.perf_counter() - t:6.2f} s", flush=True)
+            print(f"FOGWO 25 x 60 on 6 x 30 s (clean data), {lab:<30}: {time.perf_counter() - t:6.2f} s", flush=True)
+        from furuta_model.structure import PaperStructure, PreparedData
+
+        data = PreparedData.from_experiments(ex)
+        X = np.repeat(PAPER_PARAMS.to_array()[None, :], 25, axis=0) * np.random.default_rng(0).uniform(0.98, 1.02, (25, 6))
+        for lab, st in (("paper", PaperStructure()), ("+arm_coulomb_friction", EffectStructure(["arm_coulomb_friction"])),
+                        ("+input_delay", EffectStructure(["input_delay"])),
+                        ("+arm_acceleration_coupling", EffectStructure(["arm_acceleration_coupling"]))):
+            Xs = X if lab == "paper" else np.column_stack([X, np.full(25, 0.01)])
+            st.cost(Xs[:1], data)
+            best = min(_timed(lambda: st.cost(Xs, data)) for _ in range(5))
+            print(f"cost of 25 sets x 6 x 30 s, {lab:<28}: {1e3 * best:7.1f} ms", flush=True)
+        ex = planted_experiments(PAPER_PARAMS, {"arm_coulomb_friction": 0.06}, n_experiments=8, duration=30.0,
+                                 seed=7)
         t = time.perf_counter()
         r = discover(ex[:6], ex[6:], seed=1)
         print(f"full discovery run on 8 experiments of 30 s (6 train + 2 test): {time.perf_counter() - t:.1f} s, "

@@ -653,7 +653,8 @@ def _identify_base(train: Sequence[Experiment], config: Any, seed: int, memory: 
 
     if config is None:
         # the least-squares polish is this module's (fit_structure), the same for every structure compared
-        config = IdentificationConfig(seed=seed, memory=memory, polish=False)
+        # (no restarts either: a poor base fit is what a missing effect looks like, not a missed basin)
+        config = IdentificationConfig(seed=seed, memory=memory, polish=False, restarts=0)
     elif isinstance(config, Mapping):
         config = IdentificationConfig.from_mapping({**dict(config), "seed": seed, "memory": memory})
     else:
