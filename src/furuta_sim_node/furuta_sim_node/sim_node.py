@@ -8,7 +8,8 @@ timeout; published just before its JointState, reliable QoS), and ``/clock`` (ro
 
 Modes (parameter ``mode``, read-only once running):
 
-* ``realtime``: a wall-clock timer at ``rate_hz`` steps the model on the latest command;
+* ``realtime``: a wall-clock timer at ``rate_hz`` steps the model on the latest command; a late tick
+  takes the steps it missed (up to 25), so simulation time keeps to wall time on a loaded machine;
 * ``lockstep``: exactly one step per received voltage message (message k drives sample k), nothing is
   published before the first voltage, stamps start at 0 s.
 
@@ -45,6 +46,8 @@ from . import qos
 from .engine import SimConfig, SimEngine, StepOutput
 
 _READ_ONLY = {"mode", "rate_hz"}
+#: Realtime: most steps one timer tick may take to catch up with wall time (25 = 50 ms at 500 Hz).
+MAX_CATCH_UP = 25
 _DESCRIPTIONS = {
     "alpha": "servo fractional order (-)", "a": "servo pole coefficient (s^-alpha, < 0)",
     "b": "servo gain (rad s^-(1+alpha) V^-1)", "gl": "g*l (s^-2)", "d": "pendulum damping (s^-1)",
@@ -95,6 +98,7 @@ class SimNode(Node):
         self._gate_open = self._wait_subs <= 0
         self.stop_stepping = False
         self._gate_t: float | None = None
+        self._t_origin: float | None = None
         self._backlog: deque[float] = deque()
         self._timer = self.create_timer(cfg.ts if cfg.mode == "realtime" else 0.01, self._tick)
         self._js = JointState()
@@ -151,7 +155,20 @@ class SimNode(Node):
             return
         # realtime: a recorder must catch both topics from the same (first) sample, since the bag
         # pairs JointState and applied voltage by order
-        if self._gate():
+        if not self._gate():
+            return
+        now = time.monotonic()
+        if self._t_origin is None:
+            self._t_origin = now - self.engine.t
+        # catch up when a tick came late (a loaded machine), so simulation time keeps to wall time;
+        # at most MAX_CATCH_UP steps a tick, beyond which the lag is accepted and logged
+        due = int((now - self._t_origin) / self.engine.config.ts) + 1 - self.engine.k
+        if due > MAX_CATCH_UP:
+            self._t_origin += (due - MAX_CATCH_UP) * self.engine.config.ts
+            self.get_logger().warning(f"realtime: {due} samples behind wall time; dropping "
+                                      f"{due - MAX_CATCH_UP} periods of lag", throttle_duration_sec=5.0)
+            due = MAX_CATCH_UP
+        for _ in range(max(due, 0)):
             self._step()
 
     def _step(self) -> None:
@@ -172,6 +189,7 @@ class SimNode(Node):
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.engine.reset()
+        self._t_origin = None
         response.success = True
         response.message = "simulator reset to its initial state at simulation time 0"
         self.get_logger().info(response.message)
