@@ -56,92 +56,6 @@ def load_runs(cfg, stems, bags: str | None, data: str | None):
     return out
 
 
-def paper_free_run(train, test, seed: int):
-    """The paper's structure and protocol (FOGWO 25 x 60 + polish), gl bound widened to 300."""
-    from furuta_model.identification import IdentificationConfig, identify
-
-    cfg = IdentificationConfig(seed=seed, bounds={"gl": (5.0, 300.0)}, transient=0.5)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = identify(train, test, cfg)
-    rows = {"train": [], "test": []}
-    for m in res.experiments:
-        rows[m.role].append({"name": m.name, "theta_fit": m.theta.fit, "beta_fit": m.beta.fit,
-                             "theta_rmse": m.theta.rmse, "beta_rmse": m.beta.rmse})
-    return {"params": res.params.as_dict(), "scores": rows, "warnings": list(res.warnings)}
-
-
-def _f(v: float, nd: int = 1) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "-"
-    if isinstance(v, float) and math.isinf(v):
-        return "diverged"
-    return f"{v:.{nd}f}"
-
-
-def table(result, paper=None) -> str:
-    s = result.summary("test")
-    st = result.summary("train")
-    lines = ["| protocol (held-out runs: mean of {n}) | theta fit % | theta RMSE (deg) | beta fit % | "
-             "beta RMSE (deg) | baseline theta fit % | baseline beta fit % | held-out median theta / beta fit % | "
-             "train theta / beta fit % |".format(n=len(result.test)),
-             "|---|---|---|---|---|---|---|---|---|"]
-    names = {"closed_loop": "closed loop (PD controller in the loop, one run from 0.5 s)",
-             "servo": f"multiple shooting, servo (H = {result.config['servo_horizon']})",
-             "pendulum": f"multiple shooting, pendulum (H = {result.config['pendulum_horizon']})"}
-    deg = 180.0 / math.pi
-    for k in ("closed_loop", "servo", "pendulum"):
-        if k not in s:
-            continue
-        m, t = s[k], st.get(k, {})
-        rows = result.scores[k]["test"]
-        med = {f: float(np.median([getattr(r, f) for r in rows])) for f in ("theta_fit", "beta_fit")}
-        lines.append(f"| {names[k]} | {_f(m.get('theta_fit', math.nan))} | "
-                     f"{_f(m.get('theta_rmse', math.nan) * deg, 2)} | {_f(m.get('beta_fit', math.nan))} | "
-                     f"{_f(m.get('beta_rmse', math.nan) * deg, 2)} | {_f(m.get('theta_fit_baseline', math.nan))} | "
-                     f"{_f(m.get('beta_fit_baseline', math.nan))} | {_f(med['theta_fit'])} / {_f(med['beta_fit'])} | "
-                     f"{_f(t.get('theta_fit', math.nan))} / "
-                     f"{_f(t.get('beta_fit', math.nan))} |")
-    if paper is not None:
-        te = paper["scores"]["test"]
-        mt = lambda f: float(np.mean([r[f] for r in te])) if te else math.nan  # noqa: E731
-        tr = paper["scores"]["train"]
-        mtr = lambda f: float(np.mean([r[f] for r in tr])) if tr else math.nan  # noqa: E731
-        lines.append(f"| free run, paper's structure (FOGWO + polish) | {_f(mt('theta_fit'))} | "
-                     f"{_f(mt('theta_rmse') * deg, 2)} | {_f(mt('beta_fit'))} | {_f(mt('beta_rmse') * deg, 2)} | - | - | "
-                     f"{_f(float(np.median([r['theta_fit'] for r in te])))} / "
-                     f"{_f(float(np.median([r['beta_fit'] for r in te])))} | "
-                     f"{_f(mtr('theta_fit'))} / {_f(mtr('beta_fit'))} |")
-    return "\n".join(lines)
-
-
-def per_run_table(result) -> str:
-    lines = ["| run | role | CL theta % | CL beta % | MS servo theta % (baseline) | MS pendulum beta % (baseline) |",
-             "|---|---|---|---|---|---|"]
-    for role, names in (("train", result.train), ("test", result.test)):
-        for i, n in enumerate(names):
-            def g(k, f):
-                sc = result.scores.get(k, {}).get(role, [])
-                return getattr(sc[i], f) if i < len(sc) else math.nan
-            lines.append(f"| {n} | {role} | {_f(g('closed_loop', 'theta_fit'))} | {_f(g('closed_loop', 'beta_fit'))} | "
-                         f"{_f(g('servo', 'theta_fit'))} ({_f(g('servo', 'theta_fit_baseline'))}) | "
-                         f"{_f(g('pendulum', 'beta_fit'))} ({_f(g('pendulum', 'beta_fit_baseline'))}) |")
-    return "\n".join(lines)
-
-
-def params_table(result) -> str:
-    lines = ["| parameter | servo MS | pendulum MS | closed loop | bounds |", "|---|---|---|---|---|"]
-    from furuta_model.protocols import DEFAULT_BOUNDS, PHYS_NAMES
-
-    b = dict(DEFAULT_BOUNDS)
-    b.update({k: tuple(v) for k, v in result.config["bounds"].items()})
-    for n in PHYS_NAMES:
-        vals = [result.fits[k].params.get(n, math.nan) if k in result.fits else math.nan
-                for k in ("servo", "pendulum", "closed_loop")]
-        lines.append(f"| {n} | " + " | ".join(_f(v, 4) for v in vals) + f" | [{b[n][0]:g}, {b[n][1]:g}] |")
-    return "\n".join(lines)
-
-
 def plot(result, cfg, test, path: Path) -> None:
     """Measured vs predicted on the first held-out run: closed loop (theta, beta) and multiple
     shooting of the pendulum beside its baseline (a 2 s zoom)."""
@@ -191,7 +105,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from furuta_model.errors import FurutaError
-    from furuta_model.protocols import identify_real, load_real_config
+    from furuta_model.protocols import identify_real, load_real_config, paper_free_run, render_markdown
 
     try:
         cfg = load_real_config(args.config)
@@ -216,13 +130,7 @@ def main(argv=None) -> int:
     except FurutaError as e:
         print(f"study_real_data: error: {e}", file=sys.stderr)
         return 2
-    md = ["## Held-out figures", "", table(res, paper), "", "## Per run", "", per_run_table(res), "",
-          "## Parameters (fitted on the training runs)", "", params_table(res), ""]
-    warn = [w for k in ("servo", "pendulum", "closed_loop") if k in res.fits for w in res.fits[k].warnings]
-    if warn:
-        md += ["## Warnings", ""] + [f"- {w}" for w in warn] + [""]
-    md.append(f"Elapsed {res.elapsed:.0f} s for the physical protocols (shared 2-core machine: noisy).")
-    text = "\n".join(md)
+    text = render_markdown(res, paper)
     print(text)
     if args.out:
         out = Path(args.out)

@@ -58,6 +58,7 @@ __all__ = [
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
+    "render_markdown", "paper_free_run", "is_real_data_config",
 ]
 
 PHYS_NAMES = _kr.PHYS_NAMES
@@ -1166,3 +1167,116 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
         warnings.warn(w, UserWarning, stacklevel=2)
     return RealDataResult(fits, scores, cfg.as_dict(), tuple(e.name for e in tr), tuple(e.name for e in te),
                           time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------------------
+# the held-out table as text (the CLIs print or write it)
+def paper_free_run(train: Sequence[Experiment], test: Sequence[Experiment], seed: int = 0) -> dict[str, Any]:
+    """The paper's structure and protocol (FOGWO 25 x 60 + polish, gl bound widened to 300) for comparison."""
+    from .identification import IdentificationConfig, identify
+
+    cfg = IdentificationConfig(seed=seed, bounds={"gl": (5.0, 300.0)}, transient=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = identify(train, test, cfg)
+    rows = {"train": [], "test": []}
+    for m in res.experiments:
+        rows[m.role].append({"name": m.name, "theta_fit": m.theta.fit, "beta_fit": m.beta.fit,
+                             "theta_rmse": m.theta.rmse, "beta_rmse": m.beta.rmse})
+    return {"params": res.params.as_dict(), "scores": rows, "warnings": list(res.warnings)}
+
+
+def _f(v: float, nd: int = 1) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "diverged"
+    return f"{v:.{nd}f}"
+
+
+def _table(result, paper=None) -> str:
+    s = result.summary("test")
+    st = result.summary("train")
+    lines = ["| protocol (held-out runs: mean of {n}) | theta fit % | theta RMSE (deg) | beta fit % | "
+             "beta RMSE (deg) | baseline theta fit % | baseline beta fit % | held-out median theta / beta fit % | "
+             "train theta / beta fit % |".format(n=len(result.test)),
+             "|---|---|---|---|---|---|---|---|---|"]
+    names = {"closed_loop": "closed loop (PD controller in the loop, one run from 0.5 s)",
+             "servo": f"multiple shooting, servo (H = {result.config['servo_horizon']})",
+             "pendulum": f"multiple shooting, pendulum (H = {result.config['pendulum_horizon']})"}
+    deg = 180.0 / math.pi
+    for k in ("closed_loop", "servo", "pendulum"):
+        if k not in s:
+            continue
+        m, t = s[k], st.get(k, {})
+        rows = result.scores[k]["test"]
+        med = {f: float(np.median([getattr(r, f) for r in rows])) for f in ("theta_fit", "beta_fit")}
+        lines.append(f"| {names[k]} | {_f(m.get('theta_fit', math.nan))} | "
+                     f"{_f(m.get('theta_rmse', math.nan) * deg, 2)} | {_f(m.get('beta_fit', math.nan))} | "
+                     f"{_f(m.get('beta_rmse', math.nan) * deg, 2)} | {_f(m.get('theta_fit_baseline', math.nan))} | "
+                     f"{_f(m.get('beta_fit_baseline', math.nan))} | {_f(med['theta_fit'])} / {_f(med['beta_fit'])} | "
+                     f"{_f(t.get('theta_fit', math.nan))} / "
+                     f"{_f(t.get('beta_fit', math.nan))} |")
+    if paper is not None:
+        te = paper["scores"]["test"]
+        mt = lambda f: float(np.mean([r[f] for r in te])) if te else math.nan  # noqa: E731
+        tr = paper["scores"]["train"]
+        mtr = lambda f: float(np.mean([r[f] for r in tr])) if tr else math.nan  # noqa: E731
+        lines.append(f"| free run, paper's structure (FOGWO + polish) | {_f(mt('theta_fit'))} | "
+                     f"{_f(mt('theta_rmse') * deg, 2)} | {_f(mt('beta_fit'))} | {_f(mt('beta_rmse') * deg, 2)} | - | - | "
+                     f"{_f(float(np.median([r['theta_fit'] for r in te])))} / "
+                     f"{_f(float(np.median([r['beta_fit'] for r in te])))} | "
+                     f"{_f(mtr('theta_fit'))} / {_f(mtr('beta_fit'))} |")
+    return "\n".join(lines)
+
+
+def _per_run_table(result) -> str:
+    lines = ["| run | role | CL theta % | CL beta % | MS servo theta % (baseline) | MS pendulum beta % (baseline) |",
+             "|---|---|---|---|---|---|"]
+    for role, names in (("train", result.train), ("test", result.test)):
+        for i, n in enumerate(names):
+            def g(k, f):
+                sc = result.scores.get(k, {}).get(role, [])
+                return getattr(sc[i], f) if i < len(sc) else math.nan
+            lines.append(f"| {n} | {role} | {_f(g('closed_loop', 'theta_fit'))} | {_f(g('closed_loop', 'beta_fit'))} | "
+                         f"{_f(g('servo', 'theta_fit'))} ({_f(g('servo', 'theta_fit_baseline'))}) | "
+                         f"{_f(g('pendulum', 'beta_fit'))} ({_f(g('pendulum', 'beta_fit_baseline'))}) |")
+    return "\n".join(lines)
+
+
+def _params_table(result) -> str:
+    lines = ["| parameter | servo MS | pendulum MS | closed loop | bounds |", "|---|---|---|---|---|"]
+    b = dict(DEFAULT_BOUNDS)
+    b.update({k: tuple(v) for k, v in result.config["bounds"].items()})
+    for n in PHYS_NAMES:
+        vals = [result.fits[k].params.get(n, math.nan) if k in result.fits else math.nan
+                for k in ("servo", "pendulum", "closed_loop")]
+        lines.append(f"| {n} | " + " | ".join(_f(v, 4) for v in vals) + f" | [{b[n][0]:g}, {b[n][1]:g}] |")
+    return "\n".join(lines)
+
+
+
+def render_markdown(result: RealDataResult, paper: Mapping[str, Any] | None = None) -> str:
+    """The held-out table, the per-run table, the parameters and the warnings, as Markdown text.
+
+    ``paper`` is :func:`paper_free_run`'s output (the paper's structure under free run), or None.
+    """
+    md = ["## Held-out figures", "", _table(result, paper), "", "## Per run", "", _per_run_table(result), "",
+          "## Parameters (fitted on the training runs)", "", _params_table(result), ""]
+    warn = [w for k in ("servo", "pendulum", "closed_loop") if k in result.fits for w in result.fits[k].warnings]
+    if warn:
+        md += ["## Warnings", ""] + [f"- {w}" for w in warn] + [""]
+    md.append(f"Elapsed {result.elapsed:.0f} s for the physical protocols (timings on a shared machine are noisy).")
+    return "\n".join(md)
+
+
+def is_real_data_config(path: str | Any) -> bool:
+    """True if a YAML file holds a ``real_data:`` section (for ``furuta-identify --config``)."""
+    import yaml
+    from pathlib import Path
+
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(raw, Mapping) and "real_data" in raw
