@@ -141,3 +141,18 @@ def test_structure_bad_inputs():
 def test_structure_replace_coupling_drops_k():
     s = EffectStructure(["arm_acceleration_coupling"], replace_coupling=True)
     assert "k" not in s.param_names and s.bounds.shape == (6, 2)
+
+
+def test_effect_structure_plugs_into_identification():
+    from furuta_model.discrepancy import planted_experiments
+    from furuta_model.identification import IdentificationConfig, identify
+    from furuta_model.structure import ModelStructure, SupportsTrajectories
+
+    s = EffectStructure(["pendulum_coulomb_friction"])
+    assert isinstance(s, ModelStructure) and isinstance(s, SupportsTrajectories)
+    ex = planted_experiments(PAPER_PARAMS, {"pendulum_coulomb_friction": 0.3}, n_experiments=3, duration=6.0, seed=2)
+    cfg = IdentificationConfig(seed=0, population=12, iterations=15, restarts=0)
+    bounds = {n: (v * 0.9, v * 1.1) if v > 0 else (v * 1.1, v * 0.9) for n, v in PAPER_PARAMS.as_dict().items()}
+    res = identify(ex[:2], ex[2:], cfg.replace(bounds=bounds), structure=s)
+    assert res.named_params["c_pend"] == pytest.approx(0.3, rel=0.05)
+    assert res.summary("test")["beta_fit"] > 98
