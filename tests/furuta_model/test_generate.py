@@ -187,6 +187,24 @@ def test_guard_on_lightly_damped_or_fast_pendulums(x):
     p = FurutaParams.from_array(x)
     for e in generate_paper_experiments(p):
         if e.source["kind"] == "energy":
-            assert e.source["worst_beta_fit_at_0.1pct"] >= 97.0
+            assert e.source["worst_beta_fit_at_0.1pct"] >= 97.0 and e.source["sensitivity_guard_met"]
             assert sensitivity(e, p, rel=1e-3)["fit_beta"] > 96.0
+            assert np.max(np.abs(e.beta)) > math.radians(60)
             assert np.max(np.abs(e.beta)) < math.radians(150.5)
+
+
+def test_compiled_pump_loop_follows_energy_pump_run():
+    from furuta_model import Stepper
+    from furuta_model.excitation import EnergyPump
+    from furuta_model.fractional import gl_weights
+    from furuta_model.generate import _pump_loop
+
+    p = PAPER_PARAMS
+    n = 1000
+    pump = EnergyPump(2.0, target_angle=2.0, gl=p.gl)
+    u1 = pump.run(Stepper(p), n)
+    u2 = np.zeros(n)
+    _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, 0.002, 50, gl_weights(p.alpha, 50), np.ones(n, bool),
+               np.zeros(n, bool), 2.0, pump.target_energy, pump.target_energy, pump.gl, pump.gain, pump.kick, u2)
+    # same law, same one-sample delay; only summation rounding differs (a bang-bang law amplifies it later)
+    np.testing.assert_allclose(u1, u2, atol=1e-9)

@@ -7,7 +7,7 @@ with :func:`simulate`, so every experiment is exactly ``simulate(params, exp.u, 
 measurement effects). The mix (see :data:`PAPER_PLAN`):
 
 * large swings: closed-loop energy pumping (:class:`~furuta_model.excitation.EnergyPump`) toward
-  100-140 deg in short bursts (2.5-3 s), each followed by 2 s of braking toward 15 deg and a free
+  100-140 deg in short bursts (2.5-3 s), each followed by 2 s of braking toward 5 deg and a free
   decay at 0 V; the recorded ``u`` is what the loop applied. Longer pumping at large amplitude makes
   the record hypersensitive to the parameters (a replayed swing's phase drifts), which no free-run
   output-error fit survives, so a guard shortens the bursts until a 0.1 % change of any one parameter
@@ -77,7 +77,8 @@ class ExperimentPlan:
         After each burst the pump runs this many seconds toward ``brake_angle`` (removing energy),
         so the swing does not linger at a large amplitude when the pendulum is lightly damped.
     brake_angle : float
-        Swing the brake settles toward, rad.
+        Swing the brake settles toward, rad (small: a lightly damped pendulum left swinging keeps
+        accumulating phase error).
     bursts : tuple of (start, stop) pairs
         Energy pumping runs during these windows, s from the start (clipped to the record); 0 V and a
         free decay in between. Short bursts keep the record informative but not hypersensitive:
@@ -95,7 +96,7 @@ class ExperimentPlan:
     target_angle: float = 2.0
     bursts: tuple[tuple[float, float], ...] = ((0.1, 3.0),)
     brake: float = 2.0
-    brake_angle: float = math.radians(15)
+    brake_angle: float = math.radians(5)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -194,12 +195,14 @@ def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, 
     w = 0.0
     bt = 0.0
     bd = 0.0
+    xb = 0.0  # beta, beta_dot of the previous sample: what the controller has seen
+    xbd = 0.0
     for i in range(n):
         ui = 0.0
         if on[i] or brake[i]:
             target = e_on if on[i] else e_brake
-            err = target - (0.5 * bd * bd + gl_ctrl * (1.0 - math.cos(bt)))
-            sgn = bd * math.cos(bt)
+            err = target - (0.5 * xbd * xbd + gl_ctrl * (1.0 - math.cos(xb)))
+            sgn = xbd * math.cos(xb)
             if sgn == 0.0:
                 ui = kick if err > 0 else 0.0
             else:
@@ -214,6 +217,8 @@ def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, 
         w = e[i]
         if i > 0:
             th += ts * w
+        xb = bt
+        xbd = bd
         bdd = -gl * math.sin(bt) - d * bd + k * w * math.cos(bt)
         bd += ts * bdd
         bt += ts * bd
@@ -249,11 +254,13 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
     scale = 1.0
     m = n if memory is None else int(memory)
     g = gl_weights(p.alpha, max(m, 1))
+    shortest = min(b - a for a, b in plan.bursts)
+    min_burst = min(shortest, max(0.5, 2 * math.pi / math.sqrt(p.gl)))
     best: tuple[float, NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
-    for _ in range(16):
+    for _ in range(40):
         bursts = [(a, a + (b - a) * scale) for a, b in plan.bursts]
         on = ex.burst_mask(n, ts, bursts)
-        brake = ex.burst_mask(n, ts, [(b, b + plan.brake * scale) for _, b in bursts]) & ~on \
+        brake = ex.burst_mask(n, ts, [(b, b + plan.brake) for _, b in bursts]) & ~on \
             if plan.brake > 0 else np.zeros(n, dtype=bool)
         on[:n_lead] = brake[:n_lead] = False
         pump = ex.EnergyPump(amp, target_angle=target, gl=p.gl)
@@ -272,14 +279,21 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
             continue
         fit = _worst_fit(p, u, tr.beta, ts, memory, 1e-3) if min_fit > -math.inf else math.nan
         info = {"amplitude": amp, "target_angle": target, "bursts": [list(w) for w in bursts],
-                "brake_s": plan.brake * scale, "worst_beta_fit_at_0.1pct": fit}
+                "brake_s": plan.brake, "worst_beta_fit_at_0.1pct": fit,
+                "sensitivity_guard_met": bool(not fit < min_fit)}
         if best is None or fit > best[0]:
             best = (fit, u, tr, info)
         if not fit < min_fit:
             break
-        # Hypersensitive (a replayed large swing drifts in phase): shorter bursts, a little lower.
-        scale *= 0.7
-        target *= 0.95
+        # Hypersensitive (a replayed large swing drifts in phase): shorter bursts (down to a pendulum
+        # period or 0.5 s), then lower targets (down to 45 deg).
+        if scale * shortest * 0.7 >= min_burst:
+            scale *= 0.7
+            target *= 0.95
+        elif target * 0.9 >= math.radians(45):
+            target *= 0.9
+        else:
+            break
     if best is None:
         raise DataError(f"{plan.name}: energy pumping overshoots max_angle={math.degrees(limit):.0f} deg "
                         f"with these parameters even at a {math.degrees(target):.0f} deg target")
