@@ -77,6 +77,15 @@ def test_two_effects_at_once():
     _gap_shrinks(r)
 
 
+def test_structure_outside_the_library_is_unexplained_not_misnamed():
+    # pendulum friction planted, only servo/input candidates offered: nothing may be named, and the
+    # pendulum residual must be reported as unexplained
+    servo_only = ["arm_coulomb_friction", "input_dead_zone", "input_delay", "voltage_saturation", "input_offset"]
+    r = _run({"pendulum_coulomb_friction": 0.3}, seed=27, candidates=servo_only)
+    assert r.named_effects == ()
+    assert [u["channel"] for u in r.unexplained] == ["pendulum (beta)"]
+
+
 def test_max_effects_zero_only_analyses():
     r = _run({"arm_coulomb_friction": 0.06}, seed=26, max_effects=0)
     assert r.named_effects == () and r.steps == ()
