@@ -193,7 +193,7 @@ def test_curriculum_and_multiple_shooting_run() -> None:
 
 def test_multistart_in_processes_matches_in_process() -> None:
     exps = make_exps(PAPER_PARAMS, 1500, [0.4], seed=8)
-    cfg = IdentificationConfig(seed=9, population=8, iterations=4, starts=2, polish=False)
+    cfg = IdentificationConfig(seed=9, population=8, iterations=4, starts=2, polish=False, restarts=0)
     a = identify(exps, [], cfg)
     b = identify(exps, [], cfg.replace(workers=2))
     assert [s.seed for s in a.starts] == [s.seed for s in b.starts]

@@ -81,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--curriculum", action="store_true", help="gentle experiments first, then all")
     p.add_argument("--drift-order", type=int, default=None, help="beta drift per experiment: -1 off, 0, 1")
     p.add_argument("--starts", type=int, default=None, help="independent optimizer starts (multi-start)")
-    p.add_argument("--workers", type=int, default=None, help="processes for multi-start / evaluation")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler address")
+    p.add_argument("--workers", type=int, default=None, help="processes running the --starts in parallel")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler running the --starts")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

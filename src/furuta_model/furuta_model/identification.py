@@ -113,7 +113,7 @@ class IdentificationConfig:
     bounds : mapping name -> (lo, hi)
         Overrides of the structure's bounds, by parameter name.
     workers : int
-        Processes for multi-start runs (``starts > 1``) or for the swarm's evaluations.
+        Processes for multi-start runs (``starts > 1``); a single run uses the kernels' threads.
     starts : int
         Independent optimizer runs (seeds spawned from ``seed``); the best polished one is kept.
     restarts, restart_below_fit : int, float
@@ -1119,11 +1119,14 @@ def identify(
                            "stage1_params": base.to_dict(p1[0]), "stage1_cost": float(
                                st1.pol.fun if st1.pol is not None else st1.opt.fun)}
 
-    executor, close = _executor(config) if (config.starts > 1 or config.workers > 1 or config.scheduler) else (None, lambda: None)
+    # Processes (or a dask cluster) run independent starts. A single run is not split across
+    # processes: its batched evaluation is already parallel in the compiled kernels, and shipping the
+    # data to other processes every generation costs more than it saves.
+    use_pool = config.starts > 1 and (config.workers > 1 or bool(config.scheduler))
+    executor, close = _executor(config) if use_pool else (None, lambda: None)
     try:
         if config.starts == 1:
-            st = _run_start(obj, config, seeds[0], executor if executor is not None else 1, progress,
-                            "optimise", x_init)
+            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init)
             outs = [st]
         elif executor is not None:
             jobs = [(obj, config, s, x_init) for s in seeds]
@@ -1238,6 +1241,9 @@ def identify(
     for m in exp_fin:
         if not np.isfinite(m.theta.fit) or not np.isfinite(m.beta.fit):
             warnings_.append(f"prediction of {m.role} experiment {m.name!r} diverged or is not finite")
+    if config.starts == 1 and (config.workers > 1 or config.scheduler):
+        warnings_.append("workers/scheduler only run independent starts: set starts > 1 to use them "
+                         "(a single run is already parallel in the compiled kernels)")
     if best.pol is not None and not best.pol.success:
         warnings_.append(f"least-squares polish did not converge: {best.pol.message}")
     if config.protocol == "free-run" and not config.estimate_x0:
