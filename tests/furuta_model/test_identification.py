@@ -191,6 +191,7 @@ def test_curriculum_and_multiple_shooting_run() -> None:
     assert all("multiple-shooting" in m.protocol for m in r2.experiments)
 
 
+@pytest.mark.slow
 def test_multistart_in_processes_matches_in_process() -> None:
     exps = make_exps(PAPER_PARAMS, 1500, [0.4], seed=8)
     cfg = IdentificationConfig(seed=9, population=8, iterations=4, starts=2, polish=False, restarts=0)
