@@ -36,3 +36,13 @@ from .experiment import Experiment  # noqa: E402
 from .hybrid import batch_cost  # noqa: E402
 
 __all__ += ["Experiment", "batch_cost"]
+from .excitation import EnergyPump, make_excitation  # noqa: E402
+from .generate import generate_paper_experiments, write_paper_bags  # noqa: E402
+from .io.bags import read_experiment, read_experiments, write_experiment_bag  # noqa: E402
+from .optimize import FOGWO, GWO, OptimizeResult, iterations_to_converge  # noqa: E402
+
+__all__ += [
+    "EnergyPump", "make_excitation", "generate_paper_experiments", "write_paper_bags",
+    "read_experiment", "read_experiments", "write_experiment_bag",
+    "GWO", "FOGWO", "OptimizeResult", "iterations_to_converge",
+]
