@@ -899,7 +899,8 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
                         n_experiments: int = 8, duration: float = 30.0, ts: float = 0.002,
                         memory: int | None = 50, seed: int = 0, encoder_counts: int = 2048,
                         noise_std: float = 0.0, amplitude: tuple[float, float] = (0.35, 0.6),
-                        replace_coupling: bool = False, prefix: str = "exp") -> list[Experiment]:
+                        replace_coupling: bool = False, prefix: str = "exp",
+                        max_swing: float = 0.6) -> list[Experiment]:
     """Generate experiments from the *augmented* model with planted effects (known truth).
 
     Parameters
@@ -916,7 +917,10 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
     noise_std : float
         Extra white measurement noise, rad.
     amplitude : (lo, hi)
-        Peak input voltage range, V (drawn per experiment).
+        Peak input voltage range, V (drawn per experiment); scaled down until the pendulum swings at
+        most ``max_swing`` rad, so any physical parameters give gentle, identifiable data.
+    max_swing : float
+        Largest pendulum swing from its start, rad.
     replace_coupling : bool
         True model without the paper's ``k omega cos(beta)``.
 
@@ -933,9 +937,15 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
     out = []
     for i in range(int(n_experiments)):
         A = float(rng.uniform(*amplitude))
-        u = excitation(n, ts, A, rng)
+        u1 = excitation(n, ts, 1.0, rng)
         x0 = (0.0, 0.0, float(p[_kx.I_BETA_OFF]), 0.0)
-        tr = simulate_full(p, u, ts=ts, memory=memory, x0=x0)
+        for _ in range(8):  # keep the swing gentle (free-run output error needs it), whatever the parameters
+            u = A * u1
+            tr = simulate_full(p, u, ts=ts, memory=memory, x0=x0)
+            sw = float(np.max(np.abs(tr.beta - x0[2]))) if not tr.diverged else math.inf
+            if sw <= max_swing:
+                break
+            A *= 0.8 * max_swing / sw if math.isfinite(sw) else 0.3
         th, be = tr.theta.copy(), tr.beta.copy()
         if noise_std > 0:
             th += rng.normal(0, noise_std, n)
@@ -945,6 +955,7 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
             be = np.round(be / q) * q
         src = {"generator": "furuta_model.discrepancy.planted_experiments", "seed": int(seed),
                "true_params": dict(zip(("alpha", "a", "b", "gl", "d", "k"), map(float, p[:6]))),
-               "true_effects": {k: float(v) for k, v in (effects or {}).items()}, "diverged": bool(tr.diverged)}
+               "true_effects": {k: float(v) for k, v in (effects or {}).items()}, "diverged": bool(tr.diverged),
+               "amplitude": A}
         out.append(Experiment(f"{prefix}{i}", ts, u, th, be, x0=(float(th[0]), 0.0, float(be[0]), 0.0), source=src))
     return out
