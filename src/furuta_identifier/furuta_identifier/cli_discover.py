@@ -262,13 +262,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                   "w_beta": cfg.w_beta}))
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        d = _jsonable(res.as_dict())
+        raw = res.as_dict()
+        d = _jsonable(raw)
         d["train"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in train]
         d["test_experiments"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in test]
         figs = [] if args.no_figures else [p.name for p in make_figures(res, test, out)]
         cmd = "furuta-discover " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
         (out / "discovery.json").write_text(json.dumps(d, indent=1, allow_nan=False))
-        (out / "report.md").write_text(render_report(d, command=cmd, figures=figs))
+        raw["seed"], raw["timing"] = d["seed"], d["timing"]
+        (out / "report.md").write_text(render_report(raw, command=cmd, figures=figs))
     except (FurutaError, OSError) as exc:
         print(f"furuta-discover: error: {exc}", file=sys.stderr)
         return 1

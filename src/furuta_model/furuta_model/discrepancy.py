@@ -675,6 +675,15 @@ def _refit(cur: Fit, e: Effect, train: _Data, test: _Data, replace: bool, max_nf
     return fit_structure(s, train, x0, max_nfev=max_nfev, test=test)
 
 
+def _rel_drop(before: float, after: float) -> float:
+    """Relative drop of the held-out cost; a diverged (inf) model replaced by a finite one counts 1."""
+    if not math.isfinite(after):
+        return -math.inf if math.isfinite(before) else 0.0
+    if not math.isfinite(before):
+        return 1.0
+    return (before - after) / before if before > 0 else 0.0
+
+
 def _evidence(e: Effect, score: float, analysis: Mapping[str, Any]) -> dict[str, Any]:
     reg = analysis.get("regression", {})
     sub = "servo" if e.subsystem in ("servo", "input") else "pendulum"
@@ -809,7 +818,7 @@ def discover(
         kept_any = False
         for f, e, variant in fits[:2]:
             dbic = f.bic - cur.bic
-            drop = (cur.test_cost - f.test_cost) / cur.test_cost if cur.test_cost > 0 else 0.0
+            drop = _rel_drop(cur.test_cost, f.test_cost)
             kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP)
             ev = _evidence(e, scores[e.identifier], analysis)
             ev.update({"delta_bic": dbic, "heldout_cost_drop": drop, "train_cost_before": cur.cost,
