@@ -90,8 +90,14 @@ def test_recovery_random_truth_paper_budget(seed: int) -> None:
     e = rel_err(r, p)
     assert e["alpha"] < 0.005, (x, e)
     assert max(v for k, v in e.items() if k != "alpha") < 0.02, (x, e)
+    # quantisation bounds the fit: fit <= 100 (1 - sigma_q / std y); with small swings (a low servo
+    # gain) that floor lies below 99 %, so the target is the lesser of the two
+    sq = Q / math.sqrt(12)
+    floor_th = np.mean([100 * (1 - sq / np.std(t.theta[250:])) for t in exps[5:]])
+    floor_be = np.mean([100 * (1 - sq / np.std(t.beta[250:])) for t in exps[5:]])
     st = r.summary("test")
-    assert st["theta_fit"] >= 99.0 and st["beta_fit"] >= 97.0, st
+    assert st["theta_fit"] >= min(99.0, floor_th - 0.5), (st, floor_th)
+    assert st["beta_fit"] >= min(97.0, floor_be - 0.5), (st, floor_be)
 
 
 def test_same_seed_same_result_and_no_polish_is_the_swarm() -> None:
