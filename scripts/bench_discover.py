@@ -25,9 +25,13 @@ from furuta_model.discrepancy import (EFFECTS, PLANT_RANGES, _Data, _fits, disco
 from furuta_model.effects import EffectStructure
 
 
+SPREAD = 0.15
+NOISE = 0.0
+
+
 def random_params(rng: np.random.Generator) -> FurutaParams:
-    """Random true base parameters around the paper's (+-15 %, alpha in [0.85, 0.97])."""
-    p = PAPER_PARAMS.to_array() * rng.uniform(0.85, 1.15, 6)
+    """Random true base parameters around the paper's (+-SPREAD, alpha in [0.85, 0.97])."""
+    p = PAPER_PARAMS.to_array() * rng.uniform(1 - SPREAD, 1 + SPREAD, 6)
     p[0] = rng.uniform(0.85, 0.97)
     return FurutaParams.from_array(p)
 
@@ -39,7 +43,7 @@ def true_fit(base: FurutaParams, effects: dict[str, float], test, memory: int = 
 
 
 def one(base: FurutaParams, effects: dict[str, float], n: int, dur: float, seed: int, n_test: int = 2):
-    ex = planted_experiments(base, effects, n_experiments=n, duration=dur, seed=seed)
+    ex = planted_experiments(base, effects, n_experiments=n, duration=dur, seed=seed, noise_std=NOISE)
     tr, te = ex[:-n_test], ex[-n_test:]
     t = time.perf_counter()
     r = discover(tr, te, seed=seed)
@@ -72,12 +76,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--only", default=None, help="comma-separated effects to plant (default: all)")
+    ap.add_argument("--spread", type=float, default=0.15, help="relative spread of the true base parameters")
+    ap.add_argument("--noise", type=float, default=0.0, help="extra white measurement noise, rad")
     ap.add_argument("--speed-only", action="store_true", help="only the speed targets")
     a = ap.parse_args(argv)
+    global SPREAD, NOISE
+    SPREAD, NOISE = a.spread, a.noise
     rng = np.random.default_rng(a.seed)
     n, dur = a.experiments, a.duration
     print(f"# planted single effects ({n - 2} train + 2 test experiments of {dur:g} s; magnitudes random "
-          f"within PLANT_RANGES)", flush=True)
+          f"within PLANT_RANGES; base parameters +-{100 * SPREAD:g} %; extra noise {NOISE:g} rad; seed {a.seed})",
+          flush=True)
     n_ok = n_all = 0
     only = a.only.split(",") if a.only else list(EFFECTS)
     if a.speed_only:
