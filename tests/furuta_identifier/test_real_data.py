@@ -1,6 +1,7 @@
 """The real QUBE-Servo 2 runs end to end: CSV -> bags (CLI) -> protocol fits -> held-out figures."""
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import pathlib
 import warnings
@@ -55,12 +56,12 @@ def test_fast_fits_beat_the_baseline_on_a_held_out_run(bags) -> None:
         assert p.beta_fit > 93 and p.beta_fit > p.beta_fit_baseline + 40
         assert s.theta_fit > 93 and s.theta_fit > s.theta_fit_baseline + 20
         assert 90 < fp.params["gl"] < 160 and fp.params["k_acc"] > 0.5  # gl far above the paper's bound of 80
-        cl = P.ClosedLoop()
-        x = cl.x_init({**fp.params, **fs.params})
-        for h in (1000, None):
-            x = P.fit(cl.with_horizon(h), train, x, max_nfev=12).x
-        (c,) = P.evaluate(cl, x, test)
+        # the pipeline of the shipped config, with a shorter curriculum
+        cfg = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
+        res = P.identify_real(train, test, dataclasses.replace(cfg, curriculum=(250, None), max_nfev=15))
+        (c,) = res.scores["closed_loop"]["test"]
     assert c.theta_fit > 85 and c.beta_fit > 80
+    assert "Held-out figures" in P.render_markdown(res)
 
 
 @pytest.mark.slow
