@@ -43,7 +43,7 @@ from .effects import EFFECTS, Effect, EffectStructure, full_vector, get_effect, 
 from .errors import InvalidInputError
 from .experiment import Experiment
 from .metrics import DEFAULT_TRANSIENT, fit_percent, transient_samples
-from .params import PARAM_NAMES, FurutaParams, ParamsLike, as_params
+from .params import ParamsLike, as_params
 
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
@@ -840,7 +840,7 @@ def discover(
         if not kept_any:
             break
         analysis = analyse_residuals(cur, tr_e, te_e, memory=memory, transient=transient)
-    final_analysis = analysis if cur is not base or not steps else analysis
+    final_analysis = analysis  # computed on ``cur`` (recomputed after every kept effect)
     unexplained = unexplained_structure(cur, final_analysis)
     named = tuple(s.effect for s in steps if s.kept)
     return DiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), analysis_base, final_analysis,
