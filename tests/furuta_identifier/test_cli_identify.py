@@ -105,3 +105,19 @@ def test_cli_installed_entry_point(bags, tmp_path) -> None:
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "e" / "result.json").exists()
+
+
+@pytest.mark.slow
+def test_furuta_study_quick_writes_tables(tmp_path, capsys) -> None:
+    from furuta_identifier.cli_study import main as study_main
+
+    rc = study_main(["ablation", "--out", str(tmp_path), "--quick", "--duration", "3", "--seeds", "1", "--quiet"])
+    assert rc == 0
+    md = (tmp_path / "study_ablation.md").read_text()
+    for m in ("gwo", "fogwo-literal", "fogwo", "de"):
+        assert f"| {m} | yes |" in md and f"| {m} | no |" in md
+    d = json.loads((tmp_path / "study_ablation.json").read_text())
+    assert set(d["data"]["rows"]) >= {"gwo/polish", "fogwo/no-polish"}
+    assert "Ablation" in (tmp_path / "report.md").read_text()
+    with pytest.raises(SystemExit):
+        study_main(["nope", "--out", str(tmp_path)])

@@ -158,6 +158,16 @@ def ablation(*, seeds: int = 10, data_seed: int = 0, duration: float = 30.0, qui
             L.append(f"| {m} | {'yes' if pol else 'no'} | {_ms(th)} | {_ms(be)} | {_mg(J)} | {_ms(it, 1)} | "
                      f"{ok}/{len(rs)} |")
     g, f = PAPER["table2"]["gwo"], PAPER["table2"]["fogwo"]
+    med = {m: float(np.median(rows[f"{m}/no-polish"]["cost"])) for m in methods}
+    order = sorted(methods, key=lambda m: med[m])
+    it_g = float(np.mean(rows["gwo/no-polish"]["iterations_to_converge"]))
+    it_f = float(np.mean(rows["fogwo/no-polish"]["iterations_to_converge"]))
+    L += ["", "Measured here: median training J of the swarm alone, best first: "
+          + ", ".join(f"{m} {med[m]:.4g}" for m in order)
+          + f"; mean iterations to converge GWO {it_g:.1f}, FOGWO {it_f:.1f} "
+          + (f"({100 * (1 - it_f / it_g):.0f} % fewer)" if it_f < it_g else "(not fewer)")
+          + f"; with the polish {sum(rows[f'{m}/polish']['within'] for m in methods)}/{len(methods) * seeds} "
+          "runs reach the targets.", ""]
     L += ["", f"The paper (Table II, one run each, 'iterations to converge' undefined): GWO {g[0]} % / {g[1]} % / "
           f"{g[2]} iterations, FOGWO {f[0]} % / {f[1]} % / {f[2]} iterations (26 % fewer; 30 % elsewhere in the "
           "paper).", "",
@@ -267,11 +277,16 @@ def alpha_sensitivity(*, duration: float = 30.0, quick: bool = False, executor: 
             rows.append({"alpha": float(y[0]), "factor": fac, "others": mode, "params": y.tolist(),
                          "theta_fit": tf, "omega_fit": of, "beta_fit": bf, "theta_drop": base_th - tf})
             L.append(f"| {y[0]:.4f} | {mode} | {tf:.2f} | {of:.2f} | {bf:.2f} | {base_th - tf:.2f} |")
-    L += ["", f"The paper: ±5 % in alpha degrades the servo fit by about {PAPER['alpha_5pct_servo_drop']} %.", "",
-          "Why ours differ: with the others fixed the drop depends on the excitation and on M (the servo's "
-          "DC gain under truncated memory moves with alpha); with the others re-fitted most of the loss "
-          "is recovered along the (alpha, a, b) ridge, so alpha alone is weakly determined by fit and a "
-          "'±5 % costs 1.8 %' figure is not a measure of its physical significance.", ""]
+    fx = [r_["theta_drop"] for r_ in rows if r_["others"] == "fixed" and r_["factor"] != 1.0]
+    rf = [r_["theta_drop"] for r_ in rows if r_["others"] == "re-fitted"]
+    L += ["", f"The paper: ±5 % in alpha degrades the servo fit by about {PAPER['alpha_5pct_servo_drop']} %. Measured "
+          f"here: {min(fx):.2f}-{max(fx):.2f} points with the other parameters fixed, "
+          f"{min(rf):.2f}-{max(rf):.2f} points once they are re-fitted.", "",
+          "Reading: the fixed-parameter drop depends on the excitation and on M (under truncated memory the "
+          "servo's DC gain moves with alpha), so it agrees with the paper only for similar data; re-fitting "
+          "recovers almost all of it along the (alpha, a, b) ridge, so the drop is not a measure of alpha's "
+          "physical significance: alpha is well determined by the data (see alpha-per-dataset), not by this "
+          "sensitivity.", ""]
     return StudyResult("alpha-sensitivity", "\n".join(L), {"rows": rows, "identified": r.params.as_dict()},
                        time.perf_counter() - t0)
 
