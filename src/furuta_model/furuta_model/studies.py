@@ -327,7 +327,8 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
     rows = []
     L = ["## Bias correction (Table V)", "",
          f"Default pipeline; data with no drift and with a slow {drift:g} rad drift on the measured beta (train "
-         "and test); identification without and with a per-experiment drift term (order 1). Test beta fit % and "
+         "and test; the generator's drift is a sine of 20-60 s period); identification without and with a "
+         "per-experiment polynomial drift term (order 1 and 3). Test beta fit % and "
          "RMSE (rad): the model's own prediction, then corrected by Eq. 24-25 (0.1 Hz Butterworth) zero-phase "
          "and causal. The corrected figures use the measurement.", "",
          "| drift in data (rad) | drift term | alpha error | base fit % | base RMSE | zero-phase fit % | "
@@ -335,7 +336,7 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
     for dr in (0.0, drift):
         exps = _gen(PAPER_PARAMS, duration=duration, seed=0, drift=dr)
         train, test = exps[:5], exps[5:]
-        for order in (-1, 1):
+        for order in (-1, 1, 3):
             stats = []
             for s in range(seeds):
                 r = identify(train, test, IdentificationConfig(seed=s, drift_order=order, restarts=0, **_budget(quick)))
@@ -348,19 +349,32 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
                     per.append((base.fit, base.rmse, zp.fit, zp.rmse, ca.fit, ca.rmse))
                 stats.append((r.params.alpha - PAPER_PARAMS.alpha,) + tuple(np.mean(per, axis=0)))
                 if progress is not None:
-                    progress("bias", len(rows) * seeds + s + 1, 4 * seeds, float("nan"))
+                    progress("bias", len(rows) * seeds + s + 1, 6 * seeds, float("nan"))
             m = np.mean(stats, axis=0)
             rows.append({"drift": dr, "drift_order": order, "alpha_error": m[0], "base_fit": m[1], "base_rmse": m[2],
                          "zero_phase_fit": m[3], "zero_phase_rmse": m[4], "causal_fit": m[5], "causal_rmse": m[6]})
-            L.append(f"| {dr:g} | {'order 1' if order >= 0 else 'off'} | {m[0]:+.4f} | {m[1]:.2f} | {m[2]:.5f} | "
+            L.append(f"| {dr:g} | {f'order {order}' if order >= 0 else 'off'} | {m[0]:+.4f} | {m[1]:.2f} | {m[2]:.5f} | "
                      f"{m[3]:.2f} | {m[4]:.5f} | {m[5]:.2f} | {m[6]:.5f} |")
     pb, pc = PAPER["table5"]["base"], PAPER["table5"]["corrected"]
+
+    def row(dr: float, order: int) -> dict[str, Any]:
+        return next(r_ for r_ in rows if r_["drift"] == dr and r_["drift_order"] == order)
+
+    r0, r1 = row(0.0, -1), row(drift, -1)
+    best_order = min((1, 3), key=lambda o: abs(row(drift, o)["alpha_error"]))
+    rb = row(drift, best_order)
     L += ["", f"The paper (Table V): base {pb[0]} % / {pb[1]} rad, corrected {pc[0]} % / {pc[1]} rad (+0.2 points).", "",
-          "Why ours differ: without drift (quantisation only) the model already sits at the noise floor and the "
-          "correction gains nothing; with drift the zero-phase correction gains more than the causal one "
-          "(filter lag), and a drift term estimated with the parameters removes the bias the drift puts on "
-          "alpha instead of only hiding it afterwards. The paper's 0.0289 rad RMSE at 98.3 % implies "
-          "std(beta) of about 1.7 rad (swing-up data), not its Table III pendulum data.", ""]
+          f"Measured here: without drift the correction changes the fit by {r0['zero_phase_fit'] - r0['base_fit']:+.2f} "
+          f"points (zero-phase) and {r0['causal_fit'] - r0['base_fit']:+.2f} (causal): quantisation only leaves no slow "
+          f"bias to remove. With {drift:g} rad of drift it gains {r1['zero_phase_fit'] - r1['base_fit']:+.2f} points "
+          f"zero-phase and {r1['causal_fit'] - r1['base_fit']:+.2f} causal (the causal filter lags). The drift biases "
+          f"alpha by {r1['alpha_error'] - r0['alpha_error']:+.4f} against the drift-free data; the drift term of order "
+          f"{best_order} leaves {rb['alpha_error'] - r0['alpha_error']:+.4f} (a polynomial only captures the slow part "
+          f"of a sine drift over {duration:g} s, and the test experiments' drift is never estimated, so their base fit "
+          "does not improve).", "",
+          "Why ours differ from the paper: its 0.0289 rad RMSE at 98.3 % implies std(beta) of about 1.7 rad "
+          "(swing-up data), not the data of its Table III, and its +0.2 points come from a slow error of "
+          "unknown origin; here the gain is a function of the drift planted in the data.", ""]
     return StudyResult("bias", "\n".join(L), {"rows": rows, "paper": PAPER["table5"]}, time.perf_counter() - t0)
 
 
