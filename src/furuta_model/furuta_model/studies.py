@@ -188,6 +188,22 @@ def _decimate(e: Experiment, r: int, name: str | None = None) -> Experiment:
                       e.x0, dict(e.source, decimated_by=r), {k: np.asarray(v)[sl] for k, v in e.extras.items()})
 
 
+def _ts_reading(rows: list[dict[str, Any]]) -> str:
+    def rng_of(src: str, f: Callable[[dict[str, Any]], float]) -> tuple[float, float]:
+        v = [f(r) for r in rows if r["data"].startswith(src)]
+        return min(v), max(v)
+
+    da = rng_of("discrete", lambda r: r["params"]["alpha"])
+    pa = rng_of("fractional", lambda r: r["params"]["alpha"])
+    pg = rng_of("fractional", lambda r: r["params"]["b"] / -r["params"]["a"])
+    return (f"Measured here: from the discrete model itself alpha comes back as {da[0]:.4f}-{da[1]:.4f} across Ts "
+            f"(true {PAPER_PARAMS.alpha}), which says nothing about Ts; from the fractional plant alpha moves over "
+            f"{pa[0]:.4f}-{pa[1]:.4f} while the DC gain b/(-a) stays within {pg[0]:.3f}-{pg[1]:.3f}: with M fixed in "
+            "samples the memory in seconds changes with Ts, and alpha describes the truncated model. The "
+            "paper's near-constant alpha (0.9109-0.9118) is not what a fractional plant gives at fixed M; a "
+            "physical reading of alpha needs M of about 1 s / Ts.")
+
+
 def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, executor: Any = None,
              progress: Any = None, ts_values: Sequence[float] = (0.001, 0.002, 0.005)) -> StudyResult:
     """Table IV: identification at several Ts with M = 50, data regenerated at each Ts."""
@@ -227,12 +243,7 @@ def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, exe
                  f"{th_f:.2f} | {be_f:.2f} |")
     L += ["", "The paper (Table IV): " + "; ".join(f"Ts {k:g} s: servo RMSE {v[0]}, pendulum RMSE {v[1]}, alpha {v[2]}"
                                                  for k, v in PAPER["table4"].items()) + ".", "",
-          "Why ours differ: with the discrete model as the truth, identification returns the generating "
-          "parameters at every Ts (RMSE at the quantisation floor, 0.9 mrad), which says nothing about Ts. "
-          "From a fractional plant, a fixed M = 50 is a different memory in seconds at each Ts, and alpha, a, b "
-          "move with it (alpha describes the truncated model; only the DC gain b/(-a) is stable); the paper's "
-          "near-constant alpha (0.9109-0.9118) is not what a fractional plant gives. A physical reading of "
-          "alpha needs M ≈ 1 s / Ts.", ""]
+          _ts_reading(rows), ""]
     return StudyResult("ts", "\n".join(L), {"rows": rows, "paper": {str(k): v for k, v in PAPER["table4"].items()}},
                        time.perf_counter() - t0)
 
