@@ -21,10 +21,8 @@ import json
 import math
 import sys
 import time
-import warnings
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
