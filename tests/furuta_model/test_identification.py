@@ -270,3 +270,10 @@ def test_multistart_on_a_dask_cluster_matches_local() -> None:
         r = identify(exps, [], cfg.replace(scheduler=cl.scheduler_address))
     assert r.params == local.params
     assert [s.seed for s in r.starts] == [s.seed for s in local.starts]
+
+
+def test_test_data_must_share_the_sample_period() -> None:
+    e = make_exps(PAPER_PARAMS, 1000, [0.4], seed=0)[0]
+    other = Experiment("slow", 0.004, e.u, e.theta, e.beta)
+    with pytest.raises(InvalidInputError, match="sample period"):
+        identify([e], [other])

@@ -1067,6 +1067,10 @@ def identify(
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise InvalidInputError(f"experiment names must be unique across train and test, repeated: {dup}")
+    for e in test_e:
+        if abs(e.ts - train_e[0].ts) > 1e-9 * train_e[0].ts:
+            raise InvalidInputError(f"test experiment {e.name!r} has ts={e.ts} s but the training data {train_e[0].ts} s: "
+                                    "identified parameters belong to one sample period (resample it)")
     seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % (2**32))
     base = structure if structure is not None else PaperStructure()
     bounds = _resolve_bounds(base, config.bounds)
