@@ -169,7 +169,9 @@ def test_bound_warnings() -> None:
 
 
 def test_shipped_config_loads() -> None:
-    cfg = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
+    path = REPO / "src/furuta_identifier/config/qube-servo2.yaml"
+    assert P.is_real_data_config(path) and not P.is_real_data_config(REPO / "nope.yaml")
+    cfg = P.load_real_config(path)
     assert cfg.protocol == "closed-loop" and cfg.delay == pytest.approx(0.004)
     assert cfg.bounds["gl"][1] > 80
     assert len(cfg.train) == 10 and len(cfg.test) == 6 and not set(cfg.train) & set(cfg.test)
