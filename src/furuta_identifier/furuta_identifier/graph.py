@@ -14,9 +14,14 @@ Commands::
                      [--sim k=v ...] [--excite k=v ...]
     furuta-graph paper --out DIR [--seed N] [--params FILE] [--duration 30] [--jobs 1]
 
-``paper`` produces the 8 experiments DIR/exp1..exp8 through the graph in lockstep (gentle open-loop
-excitations and two energy-pumping swing-ups, :data:`PAPER_DESIGN`), each a bag that
-``furuta_model.io.bags.read_experiment`` reads. ``--params`` is a YAML/JSON file with the model's
+``paper`` produces the 8 experiments DIR/exp1..exp8 (exp1-5 train, exp6-8 test) through the graph in
+lockstep, each a bag that ``furuta_model.io.bags.read_experiment`` reads, plus
+``DIR/graph_manifest.json`` (roles, design, wall time). ``--design generate`` (default) takes the
+voltages of :mod:`furuta_model.generate`'s plan (gentle multisine/PRBS/chirp and guarded
+energy-pumping bursts; the closed-loop voltages as the offline loop chose them) and replays them
+through the simulator, so each bag equals the offline generator's experiment (before its measurement
+effects; the simulator quantises to ``--encoder-counts``). ``--design live`` runs
+:data:`LIVE_DESIGN` with the swing-ups closed through the graph. ``--params`` is a YAML/JSON file with the model's
 ``alpha, a, b, gl, d, k`` (a flat mapping, a ``params`` key or the ``/**: ros__parameters:`` form).
 Exit status: 0 when every run completed, 1 when a child failed, 130 on Ctrl-C.
 """
@@ -39,9 +44,9 @@ EXCITE = "furuta_sim_node.excite_node"
 RECORD = "furuta_identifier.recorder"
 IDENT = "furuta_identifier.identifier_node"
 
-#: The 8 experiments of ``furuta-graph paper`` (30 s each at 500 Hz by default): gentle open-loop
-#: inputs that keep the pendulum well below the horizontal, and two closed-loop swing-ups.
-PAPER_DESIGN: tuple[dict[str, Any], ...] = (
+#: ``furuta-graph paper --design live``: 8 experiments with the swing-ups closed through the graph (the
+#: driver's EnergyPump reads /joint_states): gentle open-loop inputs and two energy-pumping runs.
+LIVE_DESIGN: tuple[dict[str, Any], ...] = (
     {"kind": "multisine", "amplitude": 0.5, "f_min": 0.1, "f_max": 2.0},
     {"kind": "chirp", "amplitude": 0.5, "f0": 0.1, "f1": 2.0},
     {"kind": "prbs", "amplitude": 0.3, "hold": 0.2},
@@ -249,7 +254,44 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
     if not (out / "metadata.yaml").is_file():
         raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {rec.log}")
-    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs}
+    counts = _recorded_counts(rec.log)
+    if status == "ok" and lockstep:
+        want = _expected_samples(excite)
+        got = (counts.get("/joint_states"), counts.get("/furuta/applied_voltage"))
+        if got != (want, want):
+            raise GraphError(f"{label}bag {out} is incomplete: {got[0]} JointStates and {got[1]} applied "
+                             f"voltages recorded, {want} expected; see {rec.log}")
+    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts}
+
+
+def _recorded_counts(log: Path) -> dict[str, int]:
+    """Per-topic counts from the recorder's closing line (``closed bag ...: /t=N, ...``)."""
+    try:
+        lines = [ln for ln in log.read_text().splitlines() if "closed bag" in ln]
+    except OSError:
+        return {}
+    if not lines:
+        return {}
+    out: dict[str, int] = {}
+    for part in lines[-1].split(": ", 2)[-1].split(" (")[0].split(", "):
+        if "=" in part:
+            t, n = part.rsplit("=", 1)
+            try:
+                out[t.strip()] = int(n)
+            except ValueError:
+                pass
+    return out
+
+
+def _expected_samples(excite: Mapping[str, Any]) -> int:
+    if excite.get("kind") == "sequence":
+        import numpy as np
+
+        f = str(excite["signal_file"])
+        return int(np.load(f).size if f.endswith(".npy") else np.loadtxt(f, ndmin=1).size)
+    from furuta_model.excitation import n_samples
+
+    return n_samples(float(excite.get("duration", 30.0)), 1.0 / float(excite.get("rate_hz", 500.0)))
 
 
 def _install_sigterm(stop: threading.Event) -> None:
@@ -279,6 +321,36 @@ def cmd_run(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0 if res["status"] == "ok" else 130
 
 
+def _paper_runs(args: argparse.Namespace, sim: Mapping[str, Any], sig_dir: Path) -> list[dict[str, Any]]:
+    """The 8 runs: name, role, kind and the driver's parameters."""
+    runs: list[dict[str, Any]] = []
+    if args.design == "generate":
+        from furuta_model import PAPER_PARAMS, FurutaParams
+        from furuta_model.generate import PAPER_PLAN, generate_paper_experiments
+        from furuta_model.params import PARAM_NAMES
+
+        p = FurutaParams(**{n: float(sim.get(n, getattr(PAPER_PARAMS, n))) for n in PARAM_NAMES})
+        mem = int(sim.get("memory", 50))
+        exps = generate_paper_experiments(p, duration=args.duration, memory=mem, encoder_counts=0,
+                                          seed=args.seed)
+        sig_dir.mkdir(parents=True, exist_ok=True)
+        import numpy as np
+
+        for plan, e in zip(PAPER_PLAN, exps):
+            f = sig_dir / f"{e.name}.npy"
+            np.save(f, e.u)
+            runs.append({"name": e.name, "role": plan.role, "kind": plan.kind,
+                         "excite": {"kind": "sequence", "signal_file": str(f), "window": args.window}})
+    else:
+        for i, d in enumerate(LIVE_DESIGN):
+            design = dict(d, duration=args.duration, seed=args.seed * 100 + i + 1)
+            if design["kind"] == "swingup" and "gl" in sim:
+                design["model_gl"] = sim["gl"]
+            runs.append({"name": f"exp{i + 1}", "role": "train" if i < 5 else "test", "kind": d["kind"],
+                         "excite": design})
+    return runs
+
+
 def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -286,20 +358,33 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     if existing:
         raise GraphError(f"{out} already holds {existing}: refusing to overwrite; choose a new --out")
     sim = _model(args)
+    sim.setdefault("encoder_counts", args.encoder_counts)
     t0 = time.monotonic()
-    base_domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    runs = _paper_runs(args, sim, out / "signals")
+    t_design = time.monotonic() - t0
+    # default: a base derived from the pid, so two supervisors on one machine do not share domains
+    base_domain = args.domain_id if args.domain_id is not None else os.getpid() % 97
     jobs = max(1, int(args.jobs))
 
     def one(i: int) -> dict[str, Any]:
-        design = dict(PAPER_DESIGN[i])
-        design.update(duration=args.duration, seed=args.seed * 100 + i + 1)
-        if design["kind"] == "swingup" and "gl" in sim:
-            design["model_gl"] = sim["gl"]
         dom = (base_domain + i) % 100 + 1  # a fresh domain per run: no stale graph state from the last
-        return run_experiment(out / f"exp{i + 1}", excite=design, sim=sim, mode="lockstep",
-                              storage=args.storage, domain_id=dom, label=f"exp{i + 1}: ", stop_event=stop)
+        r = runs[i]
+        try:
+            return run_experiment(out / r["name"], excite=r["excite"], sim=sim, mode="lockstep",
+                                  storage=args.storage, domain_id=dom, label=f"{r['name']}: ", stop_event=stop)
+        except GraphError as e:
+            if stop.is_set():
+                raise
+            # one retry on a fresh domain (a foreign node on the domain, a discovery hiccup)
+            _say(f"{e}; retrying once")
+            import shutil
 
-    results: list[dict[str, Any] | None] = [None] * 8
+            shutil.rmtree(out / r["name"], ignore_errors=True)
+            return run_experiment(out / r["name"], excite=r["excite"], sim=sim, mode="lockstep",
+                                  storage=args.storage, domain_id=(dom + 50) % 100 + 1, label=f"{r['name']}: ",
+                                  stop_event=stop)
+
+    results: list[dict[str, Any] | None] = [None] * len(runs)
     errors: list[str] = []
 
     def worker(idx: Sequence[int]) -> None:
@@ -308,12 +393,13 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
                 return
             try:
                 results[i] = one(i)
-                _say(f"exp{i + 1}/8 ({PAPER_DESIGN[i]['kind']}) done in {results[i]['wall_s']:.1f} s")
+                _say(f"{runs[i]['name']}/{len(runs)} ({runs[i]['role']}, {runs[i]['kind']}) done in "
+                     f"{results[i]['wall_s']:.1f} s")
             except GraphError as e:
                 errors.append(str(e))
                 stop.set()
 
-    threads = [threading.Thread(target=worker, args=(list(range(j, 8, jobs)),)) for j in range(jobs)]
+    threads = [threading.Thread(target=worker, args=(list(range(j, len(runs), jobs)),)) for j in range(jobs)]
     for t in threads:
         t.start()
     try:
@@ -329,12 +415,14 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
         raise GraphError("; ".join(errors))
     if stop.is_set():
         return 130
-    manifest = {"design": [dict(d, duration=args.duration, seed=args.seed * 100 + i + 1)
-                           for i, d in enumerate(PAPER_DESIGN)],
-                "sim": sim, "seed": args.seed, "wall_s": time.monotonic() - t0,
-                "bags": [r["bag"] for r in results if r]}
+    manifest = {"design": args.design, "runs": [{k: v for k, v in r.items()} for r in runs], "sim": sim,
+                "seed": args.seed, "duration": args.duration, "design_s": round(t_design, 2),
+                "wall_s": round(time.monotonic() - t0, 2),
+                "train": [str(out / r["name"]) for r in runs if r["role"] == "train"],
+                "test": [str(out / r["name"]) for r in runs if r["role"] == "test"]}
     (out / "graph_manifest.json").write_text(json.dumps(manifest, indent=2))
-    _say(f"8 experiments in {out} after {manifest['wall_s']:.1f} s wall")
+    _say(f"{len(runs)} experiments in {out} after {manifest['wall_s']:.1f} s wall "
+         f"(train: exp1-exp5, test: exp6-exp8)")
     return 0
 
 
@@ -358,6 +446,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
     p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")
     p.add_argument("--jobs", type=int, default=1, help="experiments run in parallel (own ROS domains)")
+    p.add_argument("--design", default="generate", choices=("generate", "live"),
+                   help="generate: furuta_model.generate's plan (its voltages replayed through the graph; "
+                        "default); live: LIVE_DESIGN, swing-ups closed through the graph")
+    p.add_argument("--window", type=int, default=50,
+                   help="open-loop runs: voltages in flight ahead of the JointStates (1: strict k+1 after k)")
+    p.add_argument("--encoder-counts", type=int, default=2048,
+                   help="simulator encoder quantisation, counts/rev (0: none; default 2048 as the generator)")
     return ap
 
 

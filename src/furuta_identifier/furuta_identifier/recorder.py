@@ -62,7 +62,8 @@ KNOWN_TYPES: dict[str, str] = {
 
 STORAGES = ("mcap", "sqlite3")
 
-RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.RELIABLE,
+#: Reliable keep-all: the writer keeps what the recorder has not acknowledged (no overwrite, no loss).
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 
 

@@ -2,14 +2,18 @@
 
 Kinds (parameter ``kind``): ``multisine``, ``chirp``, ``prbs``, ``step`` (open loop, from
 :func:`furuta_model.excitation.make_excitation`, the same signals the offline generator uses) and
-``swingup`` (closed loop: :class:`furuta_model.excitation.EnergyPump` on the latest ``/joint_states``).
+``swingup`` (closed loop: :class:`furuta_model.excitation.EnergyPump` on the latest ``/joint_states``)
+and ``sequence`` (replay the volts in ``signal_file``, ``.npy`` or one-column text; ``duration`` is
+then the file's length).
 
 Two pacing modes:
 
 * ``lockstep: false``: a wall-clock timer at ``rate_hz`` publishes sample i at tick i; a final 0 V is
   sent at the end (``final_zero``) so a real-time simulator does not hold the last voltage;
 * ``lockstep: true`` (with the simulator in lockstep mode): voltage k+1 is sent only after JointState k
-  arrived, so nothing queues or reorders and the run is deterministic and faster than real time. For
+  arrived, so nothing queues or reorders and the run is deterministic and faster than real time
+  (``window`` > 1, open loop only: up to ``window`` voltages in flight ahead of the JointStates, which
+  the simulator still takes one step each, in order: the same run, without the round-trip wait). For
   ``swingup`` voltage k+1 is computed from JointState k; voltage 0 from ``initial_state`` (the state the
   simulator starts in), exactly as ``EnergyPump.run`` does offline.
 
@@ -41,7 +45,7 @@ from furuta_model.excitation import KINDS, EnergyPump, make_excitation, n_sample
 
 from . import qos
 
-ALL_KINDS = tuple(KINDS) + ("swingup",)
+ALL_KINDS = tuple(KINDS) + ("swingup", "sequence")
 
 
 @dataclass(frozen=True)
@@ -66,12 +70,14 @@ class ExciteConfig:
     theta_gain: float = 0.0           # swingup arm pull, V/rad
     model_gl: float = 24.83           # swingup's assumed g*l, s^-2
     initial_state: tuple = (0.0, 0.0, 0.0, 0.0)
+    signal_file: str = ""             # kind "sequence": a .npy (or one-column text) file of volts
     final_zero: bool = True
     wait_for_recorder: bool = False
     min_subscribers: int = 1          # matched /furuta/voltage subscriptions to wait for
     wait_timeout: float = 20.0        # s
     settle: float = 0.5               # s
     step_timeout: float = 5.0         # s
+    window: int = 1                   # lockstep, open loop: voltages in flight ahead of the JointStates
 
     @property
     def ts(self) -> float:
@@ -90,10 +96,31 @@ class ExciteConfig:
             raise InvalidInputError(f"initial_state must be 4 finite numbers, got {list(self.initial_state)!r}")
         if int(self.seed) != self.seed or self.seed < 0:
             raise InvalidInputError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if int(self.window) != self.window or not 1 <= self.window <= 500:
+            raise InvalidInputError(f"window must be an integer in [1, 500], got {self.window!r}")
+        if self.kind == "sequence" and not self.signal_file:
+            raise InvalidInputError("kind 'sequence' needs parameter signal_file (a .npy or text file of volts)")
         return self
+
+    def _load_sequence(self) -> np.ndarray:
+        from pathlib import Path
+
+        p = Path(self.signal_file)
+        if not p.is_file():
+            raise InvalidInputError(f"signal_file {self.signal_file!r} does not exist")
+        try:
+            u = np.load(p) if p.suffix == ".npy" else np.loadtxt(p, ndmin=1)
+        except (OSError, ValueError) as e:
+            raise InvalidInputError(f"signal_file {self.signal_file!r} unreadable: {e}") from None
+        u = np.asarray(u, dtype=np.float64).ravel()
+        if u.size == 0 or not np.all(np.isfinite(u)):
+            raise InvalidInputError(f"signal_file {self.signal_file!r} must hold finite volts, at least one")
+        return u
 
     def signal(self) -> np.ndarray | None:
         """The open-loop voltage sequence (V), or None for the closed-loop swing-up."""
+        if self.kind == "sequence":
+            return self._load_sequence()
         n = n_samples(self.duration, self.ts)
         if self.kind == "swingup":
             return None
@@ -127,8 +154,10 @@ class ExciteNode(Node):
         self.config = ExciteConfig(**vals).validated()
         c = self.config
         self.u = c.signal()
-        self.n = n_samples(c.duration, c.ts)
+        self.n = n_samples(c.duration, c.ts) if self.u is None else int(self.u.size)
         self._pump = c.pump() if self.u is None else None
+        # closed loop: voltage k+1 needs JointState k, so no window
+        self._window = 1 if self._pump is not None else int(c.window)
         self._pub = self.create_publisher(Float64, qos.VOLTAGE, qos.STREAM)
         self._state: tuple[float, float, float, float] | None = None
         self._n_js = 0
@@ -143,7 +172,7 @@ class ExciteNode(Node):
         self._t_last = time.monotonic()
         self._next_report = 0.1
         self._timer = self.create_timer(0.01 if c.lockstep else c.ts, self._tick)
-        self.get_logger().info(f"{c.kind} amplitude={c.amplitude:g} V duration={c.duration:g} s "
+        self.get_logger().info(f"{c.kind} amplitude={c.amplitude:g} V duration={self.n * c.ts:g} s "
                                f"({self.n} samples at {c.rate_hz:g} Hz), seed={c.seed}, "
                                f"{'lockstep' if c.lockstep else 'realtime'}")
 
@@ -187,6 +216,11 @@ class ExciteNode(Node):
             self.get_logger().info(f"progress {100.0 * self.sent / self.n:.0f} % ({self.sent}/{self.n})")
             self._next_report += 0.1
 
+    def _fill(self) -> None:
+        """Lockstep: keep ``window`` voltages ahead of the JointStates received (1: strictly k+1 after k)."""
+        while self.sent < self.n and self.sent - self._n_js < self._window:
+            self._send()
+
     def _on_js(self, msg: JointState) -> None:
         try:
             self._state = (msg.position[0], msg.velocity[0], msg.position[1], msg.velocity[1])
@@ -199,15 +233,18 @@ class ExciteNode(Node):
         self._n_js += 1
         if self._n_js >= self.n:
             self._finish()
-        elif self._n_js == self.sent:
-            self._send()
+        else:
+            self._fill()
 
     def _tick(self) -> None:
         if self.done:
             return
         if self.sent == 0:
             if self._ready():
-                self._send()
+                if self.config.lockstep:
+                    self._fill()
+                else:
+                    self._send()
             return
         if self.config.lockstep:
             if time.monotonic() - self._t_last > self.config.step_timeout:

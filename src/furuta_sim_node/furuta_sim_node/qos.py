@@ -9,8 +9,9 @@ JOINT_STATES = "/joint_states"
 CLOCK = "/clock"
 JOINT_NAMES = ("arm_joint", "pendulum_joint")
 
-#: Reliable, volatile, a deep queue: at 500 Hz a subscriber that stalls for 2 s still loses nothing.
-STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+#: Reliable, volatile, keep-all: a slow reader (a recorder writing a bag) applies back-pressure to the
+#: writer instead of losing samples that a keep-last history would overwrite before they were acked.
+STREAM = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.VOLATILE)
 #: /clock: reliable publisher (compatible with rclpy's best-effort time-source subscription).
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
