@@ -108,3 +108,11 @@ def test_bad_construction(kw, match) -> None:
     args = {"params": PAPER_PARAMS} | kw
     with pytest.raises(InvalidInputError, match=match):
         StreamingPredictor(**args)
+
+
+def test_streaming_never_imports_rclpy() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, furuta_model.streaming; assert 'rclpy' not in sys.modules, 'rclpy imported'"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -1,0 +1,98 @@
+"""The simulator's Node-free engine: command contract (clamp, NaN, timeout), sensors, config checks."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from furuta_model import PAPER_PARAMS, InvalidInputError, Stepper
+from furuta_sim_node.engine import SimConfig, SimEngine
+
+
+@settings(max_examples=50, deadline=None)
+@given(cmds=st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(float("nan"))),
+                     min_size=1, max_size=40),
+       limit=st.floats(0.1, 20.0))
+def test_applied_voltage_is_clamped_last_valid_command(cmds, limit) -> None:
+    eng = SimEngine(SimConfig(voltage_limit=limit, command_timeout=100.0))
+    last = 0.0
+    for c in cmds:
+        ok, _ = eng.command(c)
+        assert ok == math.isfinite(c)
+        if math.isfinite(c):
+            last = max(-limit, min(limit, c))
+        out, _ = eng.step()
+        assert out.u == last and abs(out.u) <= limit
+        assert all(math.isfinite(v) for v in (out.theta, out.beta, out.omega, out.beta_dot))
+
+
+def test_steps_equal_the_core_stepper_bit_for_bit() -> None:
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1, 1, 300)
+    eng = SimEngine(SimConfig(memory=30, beta0=0.2, theta0=0.1))
+    ref = Stepper(PAPER_PARAMS, ts=0.002, memory=30, x0=(0.1, 0, 0.2, 0))
+    for v in u:
+        eng.command(v)
+        out, _ = eng.step()
+        assert (out.theta, out.omega, out.beta, out.beta_dot) == ref.step(v)
+
+
+def test_timeout_warns_once_and_applies_zero() -> None:
+    eng = SimEngine(SimConfig(command_timeout=0.01))  # 5 samples at 500 Hz
+    eng.command(1.0)
+    us, warnings = [], []
+    for _ in range(12):
+        out, w = eng.step()
+        us.append(out.u)
+        warnings.append(w)
+    assert us[:6] == [1.0] * 6 and set(us[6:]) == {0.0}
+    assert sum(w is not None for w in warnings) == 1 and "command_timeout" in next(w for w in warnings if w)
+    eng.command(float("nan"))  # a rejected command does not refresh the timeout
+    assert eng.step()[0].u == 0.0
+    eng.command(0.5)
+    assert eng.step()[0].u == 0.5
+
+
+def test_noise_and_quantisation_touch_only_the_measurement() -> None:
+    clean = SimEngine(SimConfig())
+    noisy = SimEngine(SimConfig(noise_std=0.01, encoder_counts=2048, seed=3))
+    again = SimEngine(SimConfig(noise_std=0.01, encoder_counts=2048, seed=3))
+    q = 2 * math.pi / 2048
+    for k in range(200):
+        for e in (clean, noisy, again):
+            e.command(0.5 * math.sin(k / 20))
+        a, b, c = clean.step()[0], noisy.step()[0], again.step()[0]
+        assert b == c  # same seed, same measurement
+        assert b.omega == a.omega and b.beta_dot == a.beta_dot  # the state itself is untouched
+        assert abs(b.theta / q - round(b.theta / q)) < 1e-9
+        assert abs(b.beta - a.beta) < 0.06
+
+
+def test_reset_and_live_model_change() -> None:
+    eng = SimEngine(SimConfig())
+    for _ in range(100):
+        eng.command(0.5)
+        eng.step()
+    st = eng._last_state
+    eng.reconfigure(SimConfig(gl=30.0))
+    out, _ = eng.step()
+    # the new model continues from the current state (time continues, no jump)
+    assert out.k == 100 and abs(out.theta - st[0]) < 0.01 and abs(out.beta - st[2]) < 0.01
+    eng.reset()
+    assert eng.k == 0 and eng.step()[0].theta == 0.0
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"a": 1.0}, "a must be negative"), ({"b": -1.0}, "b must be positive"), ({"memory": 0}, "memory"),
+    ({"memory": 2.5}, "memory"), ({"voltage_limit": 0.0}, "voltage_limit"), ({"command_timeout": -1.0}, "command_timeout"),
+    ({"noise_std": -0.1}, "noise_std"), ({"encoder_counts": -5}, "encoder_counts"), ({"rate_hz": 0.0}, "rate_hz"),
+    ({"mode": "fast"}, "mode"), ({"alpha": float("nan")}, "alpha must be finite"), ({"seed": -1}, "seed"),
+    ({"theta0": True}, "theta0 must be a number")])
+def test_invalid_config_names_the_parameter(kw, match) -> None:
+    with pytest.raises(InvalidInputError, match=match):
+        SimConfig.from_mapping(kw)
+    with pytest.raises(InvalidInputError, match="unknown simulator parameters"):
+        SimConfig.from_mapping({"speed": 1.0})

@@ -1,0 +1,38 @@
+"""Launch files (for a full ROS install; ``launch`` is not installable here): they parse, and every
+executable they start is a registered console script of its package."""
+from __future__ import annotations
+
+import ast
+import pathlib
+import re
+
+ROOT = pathlib.Path(__file__).resolve().parents[2] / "src"
+
+
+def _console_scripts(pkg: str) -> set[str]:
+    text = (ROOT / pkg / "setup.py").read_text()
+    return set(re.findall(r'"([\w\-]+) = [\w.]+:main"', text))
+
+
+def test_launch_files_parse_and_name_real_executables() -> None:
+    files = sorted((ROOT / "furuta_sim_node" / "launch").glob("*.launch.py"))
+    assert files
+    for f in files:
+        tree = ast.parse(f.read_text())
+        assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
+        for call in ast.walk(tree):
+            if isinstance(call, ast.Call) and getattr(call.func, "id", None) == "Node":
+                kw = {k.arg: k.value.value for k in call.keywords if isinstance(k.value, ast.Constant)}
+                assert kw["executable"] in _console_scripts(kw["package"]), (f.name, kw)
+
+
+def test_sim_config_yaml_is_ros_parameters_form_with_every_parameter() -> None:
+    import yaml
+
+    from furuta_sim_node.engine import SimConfig
+    from dataclasses import fields
+
+    d = yaml.safe_load((ROOT / "furuta_sim_node" / "config" / "sim.yaml").read_text())
+    params = d["/**"]["ros__parameters"]
+    assert set(params) == {f.name for f in fields(SimConfig)}
+    SimConfig.from_mapping(params)
