@@ -189,7 +189,10 @@ def make_figures(res: Any, test: Sequence[Any], out: Path) -> list[Path]:
     tf = sf.predict(res.final.x, exp, memory=res.memory)
     fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     t = exp.t
-    for a_, y, yb, yf, nm in ((ax[0], exp.theta, tb.theta, tf.theta, "θ (rad)"),
+    k0 = int(np.ceil(0.5 / exp.ts))
+    thb = tb.theta + np.mean((exp.theta - tb.theta)[k0:])  # theta0 estimated, as in the fits
+    thf = tf.theta + np.mean((exp.theta - tf.theta)[k0:])
+    for a_, y, yb, yf, nm in ((ax[0], exp.theta, thb, thf, "θ (rad)"),
                               (ax[1], exp.beta, tb.beta, tf.beta, "β (rad)")):
         a_.plot(t, y, "k-", lw=1.2, label="measured")
         a_.plot(t, yb, "C1--", lw=1, label=f"paper's model")

@@ -25,7 +25,10 @@ a channel whose final held-out residual fails the whiteness test, is dominated b
 quantisation floor.
 
 Information criterion: ``BIC = N ln(SSE/N) + d ln N`` with ``N`` the number of counted residual
-samples (theta and beta) and ``SSE`` the Eq. 13 cost.
+samples (theta and beta) and ``SSE`` the Eq. 13 cost. In every cost, fit and residual of this module
+the initial arm angle theta0 of each experiment is estimated in closed form (theta feeds nothing back,
+so the best theta0 removes the mean theta residual): a single noisy first sample would otherwise
+offset theta for the whole run, and effects would be named for fixing that offset.
 """
 from __future__ import annotations
 
@@ -104,21 +107,43 @@ class _Data:
         self.yth = self.Yth[self.mask]
         self.ybe = self.Ybe[self.mask]
         self.sw = np.array([math.sqrt(self.w_theta), math.sqrt(self.w_beta)])
+        self.counts = self.mask.sum(axis=1).astype(np.int64)
+        self.seg_start = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
 
     @property
     def n_experiments(self) -> int:
         return len(self.experiments)
 
     def residuals(self, struct: EffectStructure, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Weighted residual vectors ``(n, n_res)`` (theta block then beta block); 10 rad where NaN."""
-        th, be = struct.trajectories(X, self)
-        R = np.concatenate([self.sw[0] * (self.yth[None, :] - th[:, self.mask]),
-                            self.sw[1] * (self.ybe[None, :] - be[:, self.mask])], axis=1)
+        """Weighted residual vectors ``(n, n_res)`` (theta block then beta block); 10 rad where NaN.
+
+        theta0 of every experiment is estimated in closed form (variable projection): theta enters
+        nothing else in the model, so the best initial arm angle removes the mean theta residual of
+        the experiment. One noisy first sample would otherwise offset theta for the whole run.
+        """
+        th, be = struct.trajectories(np.atleast_2d(X), self)
+        rt = self.yth[None, :] - th[:, self.mask]
+        rt -= np.repeat(np.add.reduceat(rt, self.seg_start, axis=1) / self.counts, self.counts, axis=1)
+        R = np.concatenate([self.sw[0] * rt, self.sw[1] * (self.ybe[None, :] - be[:, self.mask])], axis=1)
         R[~np.isfinite(R)] = 10.0
         return R
 
+    def theta_offsets(self, struct: EffectStructure, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The estimated theta0 correction of each experiment, rad (see :meth:`residuals`)."""
+        th, _ = struct.trajectories(np.atleast_2d(x), self)
+        rt = self.yth - th[0][self.mask]
+        return np.add.reduceat(rt, self.seg_start) / self.counts
+
     def cost(self, struct: EffectStructure, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        return struct.cost(np.atleast_2d(X), self).sum(axis=1)
+        """Eq. 13 with theta0 estimated (see :meth:`residuals`), per parameter set; inf if invalid."""
+        X = np.atleast_2d(X)
+        out = np.empty(X.shape[0])
+        for i in range(0, X.shape[0], 16):
+            R = self.residuals(struct, X[i:i + 16])
+            out[i:i + 16] = np.einsum("ij,ij->i", R, R)
+        bad = ~np.isfinite(struct.cost(X, self)).all(axis=1)
+        out[bad] = np.inf
+        return out
 
 
 @dataclass(frozen=True)
@@ -173,9 +198,10 @@ def _bic(cost: float, n: int, d: int) -> float:
 
 def _fits(struct: EffectStructure, x: NDArray[np.float64], data: _Data) -> dict[str, Any]:
     th, be = struct.trajectories(x[None, :], data)
+    off = data.theta_offsets(struct, x)
     tf, bf = [], []
     for i, e in enumerate(data.experiments):
-        tf.append(fit_percent(e.theta, th[0, i, :e.n], ts=e.ts, transient=data.transient))
+        tf.append(fit_percent(e.theta, th[0, i, :e.n] + off[i], ts=e.ts, transient=data.transient))
         bf.append(fit_percent(e.beta, be[0, i, :e.n], ts=e.ts, transient=data.transient))
     return {"theta_fit": float(np.mean(tf)), "beta_fit": float(np.mean(bf)),
             "theta_fits": [float(v) for v in tf], "beta_fits": [float(v) for v in bf]}
@@ -453,6 +479,7 @@ def analyse_residuals(fit: Fit, train: Sequence[Experiment], test: Sequence[Expe
         tr = s.predict(fit.x, e, memory=memory)
         k0 = transient_samples(e.ts, transient)
         rt = (e.theta - tr.theta)[k0:]
+        rt = rt - rt.mean()  # theta0 estimated, as in the fits
         rb = (e.beta - tr.beta)[k0:]
         res_th.append(rt)
         res_be.append(rb)
@@ -799,6 +826,11 @@ def discover(
         remaining = [c for c in cands if c not in cur.effects]
         if not remaining:
             break
+        # null refit: the current structure alone gets the same extra iterations a candidate gets, so
+        # progress of the local fit along the servo's alpha-a-b ridge is never credited to an effect
+        null = fit_structure(cur.structure, tr, cur.x, max_nfev=max_nfev * 2, test=te)
+        if null.cost < cur.cost:
+            cur = null
         scores = score_candidates(tr, cur, remaining)
         top = sorted(remaining, key=lambda c: -scores[c])[:max(int(n_refit), 1)]
         say(f"round {rnd + 1}: score test ranks " + ", ".join(f"{c} ({scores[c]:.3g})" for c in top))
@@ -832,7 +864,9 @@ def discover(
             say(f"  {'KEPT' if kept else 'rejected'} {e.identifier}: dBIC {dbic:.1f}, held-out cost drop "
                 f"{100 * drop:.2f} %")
             if kept:
-                cur = f
+                # polish the kept model to convergence before the next round compares against it
+                f2 = fit_structure(f.structure, tr, f.x, max_nfev=max_nfev * 4, test=te)
+                cur = f2 if f2.cost < f.cost else f
                 kept_any = True
                 break
             if dbic >= -BIC_MARGIN:
