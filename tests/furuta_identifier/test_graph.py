@@ -124,3 +124,20 @@ if not got:
     sys.exit("no /furuta/identified_params")
 print(json.dumps({"label": got[0].layout.dim[0].label, "data": list(got[0].data)}))
 '''
+
+
+@pytest.mark.slow
+def test_paper_command_writes_the_generator_experiments(tmp_path) -> None:
+    from furuta_model.generate import generate_paper_experiments
+
+    out = tmp_path / "paper"
+    assert graph.main(["paper", "--out", str(out), "--duration", "1.0", "--seed", "4",
+                       "--domain-id", str(free_domain_id(60))]) == 0
+    man = json.loads((out / "graph_manifest.json").read_text())
+    assert len(man["train"]) == 5 and len(man["test"]) == 3
+    ref = generate_paper_experiments(duration=1.0, memory=50, encoder_counts=2048, seed=4)
+    for r in ref:
+        e = read_experiment(out / r.name)
+        np.testing.assert_array_equal(e.u, r.u)
+        np.testing.assert_array_equal(e.theta, r.theta)
+        np.testing.assert_array_equal(e.beta, r.beta)

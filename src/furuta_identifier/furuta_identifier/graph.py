@@ -445,7 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sim", nargs="*", help="extra simulator parameters name=value")
     r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
     p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")
-    p.add_argument("--jobs", type=int, default=1, help="experiments run in parallel (own ROS domains)")
+    p.add_argument("--jobs", type=int, default=2, help="experiments run in parallel (own ROS domains; default 2)")
     p.add_argument("--design", default="generate", choices=("generate", "live"),
                    help="generate: furuta_model.generate's plan (its voltages replayed through the graph; "
                         "default); live: LIVE_DESIGN, swing-ups closed through the graph")
