@@ -56,7 +56,9 @@ def row(label: str, planted: str, r, tf, el: float) -> str:
     b, f = r.base.test, r.final.test
     gap = (tf["theta_fit"] - b["theta_fit"]) + (tf["beta_fit"] - b["beta_fit"])
     named = ",".join(r.named_effects) or "-"
-    ok = "OK " if set(r.named_effects) == set(planted.split(",") if planted != "-" else []) else "BAD"
+    right = set(r.named_effects) == set(planted.split(",") if planted != "-" else [])
+    # the target covers effects that move the held-out fit by >= 0.5 points (true vs base model)
+    ok = "OK " if right else ("n/a" if planted != "-" and gap < 0.5 and not r.named_effects else "BAD")
     return (f"{ok} {label:<28} named={named:<44} base θ/β {b['theta_fit']:6.2f}/{b['beta_fit']:6.2f}  "
             f"final {f['theta_fit']:6.2f}/{f['beta_fit']:6.2f}  true {tf['theta_fit']:6.2f}/{tf['beta_fit']:6.2f}  "
             f"gap(true-base, θ+β) {gap:6.2f}  unexplained={len(r.unexplained)}  {el:5.1f} s")
@@ -87,7 +89,7 @@ def main(argv=None) -> int:
     print(f"# planted single effects ({n - 2} train + 2 test experiments of {dur:g} s; magnitudes random "
           f"within PLANT_RANGES; base parameters +-{100 * SPREAD:g} %; extra noise {NOISE:g} rad; seed {a.seed})",
           flush=True)
-    n_ok = n_all = 0
+    n_ok = n_all = n_small = 0
     only = a.only.split(",") if a.only else list(EFFECTS)
     if a.speed_only:
         only, a.clean_seeds = [], 0
@@ -96,9 +98,11 @@ def main(argv=None) -> int:
         v = draw_magnitude(ident, rng, amplitude=0.35)
         r, tf, el = one(base, {ident: v}, n, dur, a.seed + 100 + i)
         print(row(f"{ident}={v:.4g}", ident, r, tf, el), flush=True)
+        tf_gap = (tf["theta_fit"] - r.base.test["theta_fit"]) + (tf["beta_fit"] - r.base.test["beta_fit"])
         n_all += 1
         n_ok += set(r.named_effects) == {ident}
-    print(f"single effects named right: {n_ok}/{n_all}", flush=True)
+        n_small += tf_gap < 0.5 and set(r.named_effects) != {ident}
+    print(f"single effects named right: {n_ok}/{n_all} ({n_small} missed below the 0.5-point target)", flush=True)
     print(f"\n# clean data, {a.clean_seeds} seeds", flush=True)
     false = 0
     for s in range(a.clean_seeds):
