@@ -198,8 +198,9 @@ def _ts_reading(rows: list[dict[str, Any]]) -> str:
     pg = rng_of("fractional", lambda r: r["params"]["b"] / -r["params"]["a"])
     return (f"Measured here: from the discrete model itself alpha comes back as {da[0]:.4f}-{da[1]:.4f} across Ts "
             f"(true {PAPER_PARAMS.alpha}), which says nothing about Ts; from the fractional plant alpha moves over "
-            f"{pa[0]:.4f}-{pa[1]:.4f} while the DC gain b/(-a) stays within {pg[0]:.3f}-{pg[1]:.3f}: with M fixed in "
-            "samples the memory in seconds changes with Ts, and alpha describes the truncated model. The "
+            f"{pa[0]:.4f}-{pa[1]:.4f} (the bounds are 0.70-1.05) and the DC gain b/(-a) over {pg[0]:.3f}-{pg[1]:.3f}: "
+            "with M fixed in samples the memory in seconds changes with Ts, and alpha, a, b describe the "
+            "truncated model, not the plant. The "
             "paper's near-constant alpha (0.9109-0.9118) is not what a fractional plant gives at fixed M; a "
             "physical reading of alpha needs M of about 1 s / Ts.")
 
