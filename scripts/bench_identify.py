@@ -9,9 +9,14 @@ Prints, after JIT warm-up:
 
 Timings are wall-clock and noisy on a shared machine: run it on a quiet one.
 
+With ``--random-truth N`` it instead checks recovery: N true parameter sets drawn uniformly inside the
+bounds (``--seed`` seeds the draw), the paper's 8 experiments generated from each, the default pipeline
+on 5 train + 3 test; it prints the errors (alpha absolute, the others in %) and the held-out fits.
+
 Usage::
 
     ./run python scripts/bench_identify.py [--repeat 3] [--seed 0] [--json out.json]
+    ./run python scripts/bench_identify.py --random-truth 6 --seed 5
 """
 from __future__ import annotations
 
@@ -30,7 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
+    ap.add_argument("--random-truth", type=int, default=0, metavar="N",
+                    help="check recovery on N random true parameter sets instead of timing")
     args = ap.parse_args(argv)
+    if args.random_truth:
+        return random_truth(args.random_truth, args.seed)
 
     from furuta_model import PAPER_PARAMS
     from furuta_model.generate import generate_paper_experiments
@@ -87,6 +96,33 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"batched_eval_ms": ev_ms, "jit_s": jit, "load": load, "runs": rows}, fh, indent=2)
+    return 0
+
+
+def random_truth(n: int, seed: int) -> int:
+    from furuta_model import BOUNDS, FurutaParams
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.identification import IdentificationConfig, identify
+
+    rng = np.random.default_rng(seed)
+    lo = np.array([BOUNDS[k][0] for k in BOUNDS])
+    hi = np.array([BOUNDS[k][1] for k in BOUNDS])
+    worst_a, worst_o, ok = 0.0, 0.0, 0
+    for i in range(n):
+        x = lo + (hi - lo) * rng.random(6)
+        p = FurutaParams.from_array(x)
+        exps = generate_paper_experiments(p, seed=i)
+        r = identify(exps[:5], exps[5:], IdentificationConfig(seed=i))
+        err = {k: 100 * (v / getattr(p, k) - 1) for k, v in r.params.as_dict().items()}
+        err["alpha"] = r.params.alpha - p.alpha
+        st = r.summary("test")
+        oth = max(abs(v) for k, v in err.items() if k != "alpha")
+        worst_a, worst_o = max(worst_a, abs(err["alpha"])), max(worst_o, oth)
+        ok += abs(err["alpha"]) <= 0.005 and oth <= 2.0
+        print(f"truth {np.round(x, 3).tolist()}: alpha error {err['alpha']:+.5f}, others max {oth:.3f} %, "
+              f"test fit theta {st['theta_fit']:.2f} %, beta {st['beta_fit']:.2f} %, {r.elapsed_s:.1f} s", flush=True)
+    print(f"{ok}/{n} within targets (alpha +-0.005, others 2 %); worst alpha error {worst_a:.5f}, "
+          f"worst other {worst_o:.3f} %")
     return 0
 
 
