@@ -121,3 +121,29 @@ def test_furuta_study_quick_writes_tables(tmp_path, capsys) -> None:
     assert "Ablation" in (tmp_path / "report.md").read_text()
     with pytest.raises(SystemExit):
         study_main(["nope", "--out", str(tmp_path)])
+
+
+def test_real_data_config_routes_to_the_physical_protocols(bags, tmp_path, monkeypatch, capsys) -> None:
+    """A config with a real_data: section goes to furuta_model.protocols.identify_real (stubbed here)."""
+    import furuta_model.protocols as P
+
+    seen = {}
+
+    class Res:
+        def as_dict(self):
+            return {"fits": {}, "summary_test": {"closed_loop": {"theta_fit": 93.0}}}
+
+    def fake_identify_real(train, test, config, *, progress=None):
+        seen["n"] = (len(train), len(test))
+        progress("servo", "stub")
+        return Res()
+
+    monkeypatch.setattr(P, "identify_real", fake_identify_real)
+    monkeypatch.setattr(P, "render_markdown", lambda res, paper=None: "## Held-out figures\n")
+    cfg = tmp_path / "real.yaml"
+    cfg.write_text("real_data:\n  protocol: closed-loop\n")
+    rc = main(["--train", bags[0], "--test", bags[1], "--out", str(tmp_path / "r"), "--config", str(cfg)])
+    assert rc == 0 and seen["n"] == (1, 1)
+    d = json.loads((tmp_path / "r" / "real_data.json").read_text())
+    assert d["kind"] == "real-data" and d["bags"]["train"] == [bags[0]]
+    assert "Held-out" in (tmp_path / "r" / "report.md").read_text()

@@ -6,7 +6,10 @@
                     [--iterations 60] [--memory 50] [--seed N] [--config FILE] [--no-polish]
                     [--workers N] [--scheduler ADDRESS]
 
-Writes ``result.json``, ``report.md`` and PNG figures into DIR and prints where they are. Exit status
+Writes ``result.json``, ``report.md`` and PNG figures into DIR and prints where they are. A
+``--config`` file with a ``real_data:`` section (``config/qube-servo2.yaml``) runs the physical
+structure's protocols (:func:`furuta_model.protocols.identify_real`) instead and writes
+``real_data.json`` and ``report.md``. Exit status
 0 on success, 1 on bad data or configuration (the reason on stderr, no traceback), 2 on bad usage.
 This module never imports rclpy.
 """
@@ -92,6 +95,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from furuta_model.errors import FurutaError
 
+    if args.config is not None:
+        from furuta_model.protocols import is_real_data_config
+
+        if is_real_data_config(args.config):
+            return _main_real(args)
     bar = None if args.quiet else ProgressBar()
     try:
         from furuta_model.identification import identify, load_config
@@ -154,6 +162,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {res_path}")
+    print(f"wrote {rep}")
+    return 0
+
+
+def _main_real(args: argparse.Namespace) -> int:
+    """A config with a ``real_data:`` section: the physical structure and protocols of
+    :func:`furuta_model.protocols.identify_real` (closed loop, multiple shooting) on the given bags.
+
+    Writes ``real_data.json`` and ``report.md`` (the held-out tables) into ``--out``.
+    """
+    import json
+
+    from furuta_model.errors import FurutaError
+    from furuta_model.io.bags import read_experiments
+    from furuta_model.io.results import _clean
+    from furuta_model.protocols import identify_real, load_real_config, render_markdown
+
+    t0 = time.perf_counter()
+    try:
+        cfg = load_real_config(args.config)
+        train = read_experiments(args.train)
+        test = read_experiments(args.test) if args.test else []
+        say = (lambda st, info: None) if args.quiet else (
+            lambda st, info: print(f"[{time.perf_counter() - t0:7.1f} s] {st}: {info}", file=sys.stderr, flush=True))
+        res = identify_real(train, test, cfg, progress=say)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        d = dict(res.as_dict())
+        d["kind"] = "real-data"
+        d["bags"] = {"train": list(args.train), "test": list(args.test)}
+        jpath = out / "real_data.json"
+        jpath.write_text(json.dumps(_clean(d), indent=1, allow_nan=False) + "\n")
+        rep = out / "report.md"
+        rep.write_text("# Real-data identification report\n\n" + render_markdown(res) + "\n")
+    except (FurutaError, OSError) as exc:
+        print(f"furuta-identify: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {jpath}")
     print(f"wrote {rep}")
     return 0
 
