@@ -68,6 +68,11 @@ def render_report(d: dict[str, Any], *, command: str = "", figures: Sequence[str
     else:
         L.append(f"**No effect from the library is supported by the data.** The paper's model fits the held-out "
                  f"data at θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} %.")
+    if min(b["theta_fit"], b["beta_fit"]) < 50 and not named:
+        L += ["", "The paper's model in free run does not describe this data at all (held-out fit below 50 %), "
+                  "so there is no baseline to improve on: free-run output error needs gentle open-loop experiments. "
+                  "Data balanced at the upright by a controller need the closed-loop or multiple-shooting "
+                  "protocols (`furuta_model.protocols`, docs/real-data.md)."]
     if d["unexplained"]:
         L += ["", "**Unexplained structure remains** (the library does not account for it):"]
         for u in d["unexplained"]:
