@@ -46,3 +46,10 @@ __all__ += [
     "read_experiment", "read_experiments", "write_experiment_bag",
     "GWO", "FOGWO", "OptimizeResult", "iterations_to_converge",
 ]
+from . import protocols  # noqa: E402
+from .controller import PDController  # noqa: E402
+from .discrepancy import DiscoveryResult, discover, planted_experiments  # noqa: E402
+from .effects import EFFECTS, Effect, EffectStructure, simulate_with_effects  # noqa: E402
+
+__all__ += ["protocols", "PDController", "DiscoveryResult", "discover", "planted_experiments",
+            "EFFECTS", "Effect", "EffectStructure", "simulate_with_effects"]
