@@ -53,3 +53,8 @@ from .effects import EFFECTS, Effect, EffectStructure, simulate_with_effects  # 
 
 __all__ += ["protocols", "PDController", "DiscoveryResult", "discover", "planted_experiments",
             "EFFECTS", "Effect", "EffectStructure", "simulate_with_effects"]
+from .identification import IdentificationConfig, IdentificationResult, identify, load_config  # noqa: E402
+from .structure import ModelStructure, MultipleShooting, PaperStructure, PreparedData  # noqa: E402
+
+__all__ += ["IdentificationConfig", "IdentificationResult", "identify", "load_config",
+            "ModelStructure", "MultipleShooting", "PaperStructure", "PreparedData"]

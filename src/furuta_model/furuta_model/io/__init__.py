@@ -6,3 +6,6 @@ carries float seconds from its first sample.
 from .bags import BagWriter, bag_writer, read_experiment, read_experiments, write_experiment_bag
 
 __all__ = ["BagWriter", "bag_writer", "read_experiment", "read_experiments", "write_experiment_bag"]
+from .results import read_result, result_to_dict, write_result  # noqa: E402
+
+__all__ += ["read_result", "result_to_dict", "write_result"]
