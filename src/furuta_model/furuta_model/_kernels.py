@@ -77,6 +77,14 @@ def _lane_setup(P, p, X0, e, m, ts):
     return ok, q, b * den, a * w0 * den, w0, gl, d, kc, X0[p, e, 0], X0[p, e, 2], X0[p, e, 3]
 
 
+@nb.njit(cache=True, fastmath=_FM)
+def _z_update(z, q, nz, ek):
+    # transposed direct form: z_i <- z_{i+1} + q_i e[k] (z_{nz} stays 0). Kept out of numba's IR
+    # inlining so that LLVM sees a plain loop and vectorises it (inlined, it stayed scalar: 3x slower).
+    for i in range(nz):
+        z[i] = z[i + 1] + q[i] * ek
+
+
 @nb.njit(cache=True, inline="always", fastmath=_FM)
 def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
     """One sample of the reference discretisation.
@@ -88,8 +96,7 @@ def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
     ``Ts*betad[k+1] = (1 - Ts d) Ts*betad[k] - Ts^2 gl sin(beta[k]) + Ts^2 k omega[k] cos(beta[k])``.
     """
     ek = c0 + cu * uk - z[0]
-    for i in range(nz):
-        z[i] = z[i + 1] + q[i] * ek
+    _z_update(z, q, nz, ek)
     w = w0 + ek
     if k > 0:
         th = th + ts * w
