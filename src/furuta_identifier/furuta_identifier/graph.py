@@ -246,7 +246,7 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if status == "ok":
             if ex.proc.returncode != 0:
                 raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
-            time.sleep(1.0)  # drain: the last JointStates reach the recorder
+            time.sleep(0.5)  # drain to the recorder; the count check below verifies
     finally:
         rcs = g.stop()
     wall = time.monotonic() - t_start
