@@ -4,6 +4,14 @@
 
     furuta-discover --train BAG... --test BAG... --out DIR [--seed N] [--max-effects K] [--config FILE]
                     [--memory M] [--candidates ID,ID,...] [--no-figures] [--quiet]
+                    [--protocol free-run|multiple-shooting] [--horizon H] [--servo-horizon H]
+
+``--protocol free-run`` (the default) is the paper's free-run output error; ``multiple-shooting``
+runs the loop per subsystem under multiple shooting (``furuta_model.discrepancy.discover_shooting``),
+for closed-loop data such as the QUBE-Servo 2 runs. A ``--config`` file with a ``real_data:`` section
+(``src/furuta_identifier/config/qube-servo2.yaml``) selects multiple shooting and supplies its
+horizons, smoothing, start time and bounds (its ``effects:`` list is not used: the loop starts from
+the paper's structure); explicit flags win.
 
 Writes ``discovery.json``, ``report.md`` and PNG figures into DIR. Progress goes to stderr. Exit
 status 0 on success, 1 on bad data or configuration (reason on stderr), 2 on bad usage. This module
@@ -20,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["main", "build_parser", "render_report", "make_figures"]
+__all__ = ["main", "build_parser", "render_report", "make_figures", "render_report_shooting", "make_figures_shooting"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="YAML identification configuration, as furuta-identify's (base identification)")
     p.add_argument("--memory", default=None, help="GL memory M in samples, or 'full' (default: config's, 50)")
     p.add_argument("--candidates", default=None, help="comma-separated effect identifiers (default: all)")
+    p.add_argument("--protocol", choices=("free-run", "multiple-shooting"), default=None,
+                   help="free-run (paper, default) or multiple-shooting per subsystem (closed-loop data; default "
+                        "when --config has a real_data: section)")
+    p.add_argument("--horizon", type=int, default=None, metavar="H",
+                   help="pendulum multiple-shooting horizon in samples (default 50, or the config's)")
+    p.add_argument("--servo-horizon", type=int, default=None, metavar="H",
+                   help="servo multiple-shooting horizon in samples (default 100, or the config's)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
@@ -214,6 +229,127 @@ def make_figures(res: Any, test: Sequence[Any], out: Path) -> list[Path]:
     return paths
 
 
+def render_report_shooting(d: dict[str, Any], *, command: str = "", figures: Sequence[str] = ()) -> str:
+    """Markdown report of a multiple-shooting discovery (``discovery.json`` content)."""
+    from furuta_model.effects import EFFECTS
+
+    pr = d["protocol"]
+    b, f = d["base"]["test"], d["final"]["test"]
+    named = d["named_effects"]
+    L: list[str] = ["# Discrepancy report (multiple shooting)", "",
+                    f"Protocol: each subsystem identified on its own under multiple shooting, re-initialised from the "
+                    f"measurement every {pr['pendulum_horizon']} samples (pendulum, driven by the measured arm motion) "
+                    f"and {pr['servo_horizon']} samples (servo, driven by the logged voltage); base = the paper's "
+                    f"pendulum (gl, d, k·ω·cos β) and the paper's servo at α = 1. Every fit is read beside the naive "
+                    f"baseline ({pr['baseline']}).", ""]
+    if named:
+        L.append(f"**Missing physics found, in order: {', '.join('`' + n + '`' for n in named)}.** Held-out "
+                 f"multiple-shooting fit went from θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} % (paper's "
+                 f"structure) to θ {f['theta_fit']:.2f} % / β {f['beta_fit']:.2f} %; the constant-velocity "
+                 f"baseline gives θ {b['baseline']['theta_fit']:.2f} % / β {b['baseline']['beta_fit']:.2f} %.")
+    else:
+        L.append(f"**No effect from the library is supported by the data.** The paper's structure fits the held-out "
+                 f"windows at θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} % (baseline θ "
+                 f"{b['baseline']['theta_fit']:.2f} % / β {b['baseline']['beta_fit']:.2f} %).")
+    if d["unexplained"]:
+        L += ["", "**Residual above the encoder floor remains** (the library does not account for it):"]
+        for u in d["unexplained"]:
+            L.append(f"- {u['channel']}: {u['evidence']}")
+    if pr.get("not_hostable_under_multiple_shooting"):
+        L += ["", "Not tried (no term under this protocol): "
+              + ", ".join(f"`{c}`" for c in pr["not_hostable_under_multiple_shooting"]) + "."]
+    L += ["", f"Decision rule: {d['criterion']}.", "",
+          "## Step by step (held-out multiple-shooting fit %, baseline in brackets)", "",
+          "| step | effect | subsystem | ΔBIC (train) | held-out cost drop | θ fit before → after | β fit before → after | kept |",
+          "|---|---|---|---|---|---|---|---|"]
+    for i, st in enumerate(d["steps"], 1):
+        ev, tb, ta = st["evidence"], st["test_before"], st["test_after"]
+        L.append(f"| {i} | `{st['effect']}`{' (' + st['variant'] + ')' if st.get('variant') else ''} | {st['subsystem']} | "
+                 f"{ev['delta_bic']:.1f} | {100 * ev['heldout_cost_drop']:.2f} % | "
+                 f"{tb['theta_fit']:.2f} → {ta['theta_fit']:.2f} [{ta['theta_baseline']:.2f}] | "
+                 f"{tb['beta_fit']:.2f} → {ta['beta_fit']:.2f} [{ta['beta_baseline']:.2f}] | "
+                 f"{'**yes**' if st['kept'] else 'no'} |")
+    if not d["steps"]:
+        L.append("| - | (none tried: max-effects 0) | | | | | | |")
+    L += ["", "## Evidence", ""]
+    for st in d["steps"]:
+        if not st["kept"]:
+            continue
+        e = EFFECTS[st["effect"]]
+        ev = st["evidence"]
+        added = ", ".join(f"{k} = {v:.4g}" for k, v in st["added_params"].items())
+        rk = ", ".join(f"`{r['effect']}` {r['delta_bic']:.0f}" for r in ev.get("ranking", [])[:4])
+        L.append(f"- **`{st['effect']}`** ({e.name}; {added}), {st['subsystem']}: training windows' squared error "
+                 f"{ev['train_cost_before']:.4g} → {ev['train_cost_after']:.4g} rad² (ΔBIC {ev['delta_bic']:.1f}; "
+                 f"ranking that round, ΔBIC: {rk}); held-out {ev['test_cost_before']:.4g} → "
+                 f"{ev['test_cost_after']:.4g} rad² ({100 * ev['heldout_cost_drop']:.1f} % lower).")
+    L += ["", "## Parameters", "", "| parameter | paper's structure (MS fit) | final |", "|---|---|---|"]
+    bp, fp = d["base"]["params"], d["final_params"]
+    for k in dict.fromkeys(list(bp) + list(fp)):
+        L.append(f"| {k} | {_fmt(bp.get(k), 4)} | {_fmt(fp.get(k), 4)} |")
+    warns = [w for sub in d["final"]["subsystems"].values() for w in sub.get("warnings", [])]
+    if warns:
+        L += ["", "Bound warnings: " + "; ".join(warns) + "."]
+    if figures:
+        L += ["", "## Figures", ""] + [f"![{fg}]({fg})" for fg in figures]
+    L += ["", f"Run time {d['timing'].get('total_s', float('nan')):.1f} s."]
+    if command:
+        L += ["", f"Command: `{command}`"]
+    return "\n".join(L) + "\n"
+
+
+def make_figures_shooting(res: Any, train: Sequence[Any], test: Sequence[Any], out: Path) -> list[Path]:
+    """Held-out run: measured vs the paper's and the final structure under multiple shooting, and the
+    pendulum residual against the measured arm acceleration before/after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from furuta_model.discrepancy import _ShootData
+
+    pr = res.protocol
+    paths: list[Path] = []
+    H = {"pendulum": pr["pendulum_horizon"], "servo": pr["servo_horizon"]}
+    D = {s: _ShootData(test[:1], s, H[s], pr["smoothing"], pr["start_time"]) for s in H}
+    exp = test[0]
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for a_, s, nm in ((ax[0], "servo", "θ (rad)"), (ax[1], "pendulum", "β (rad)")):
+        y = D[s].sig[0]["y"]
+        a_.plot(exp.t, y, "k-", lw=1.2, label="measured")
+        a_.plot(exp.t, D[s].series(res.base[s].params)[0], "C1--", lw=1, label="paper's structure")
+        a_.plot(exp.t, D[s].series(res.final[s].params)[0], "C0-", lw=1, label="final")
+        a_.set_ylabel(nm)
+    ax[0].legend(loc="best")
+    ax[1].set_xlabel("t (s)")
+    fig.suptitle(f"Held-out {exp.name}: multiple shooting (H = {H['pendulum']} pendulum, {H['servo']} servo)")
+    fig.tight_layout()
+    p = out / "model_vs_data.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    Dt = _ShootData(train, "pendulum", H["pendulum"], pr["smoothing"], pr["start_time"])
+    x = Dt.g("thdd")[Dt.mask]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for a_, prm, lab in ((ax[0], res.base["pendulum"].params, "paper's structure"),
+                         (ax[1], res.final["pendulum"].params, "final")):
+        r = (Dt.Y - Dt.predict(prm))[Dt.mask]
+        k = np.linspace(0, x.size - 1, min(5000, x.size)).astype(int)
+        a_.plot(x[k], r[k], ".", ms=1.5, alpha=0.3, color="0.5")
+        a_.axhline(0, color="k", lw=0.5)
+        a_.set_title(lab)
+        a_.set_xlabel("measured arm acceleration θ̈ (rad/s², smoothed)")
+    ax[0].set_ylabel("β window error, measured − model (rad)")
+    fig.suptitle("Pendulum multiple-shooting error against arm acceleration (training windows)")
+    fig.tight_layout()
+    p = out / "residual_pendulum_vs_theta_ddot.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
 def _jsonable(o: Any) -> Any:
     import numpy as np
 
@@ -248,6 +384,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         if args.max_effects < 0:
             raise ConfigError(f"--max-effects must be >= 0, got {args.max_effects}")
+        for nm in ("horizon", "servo_horizon"):
+            v = getattr(args, nm)
+            if v is not None and v < 2:
+                raise ConfigError(f"--{nm.replace('_', '-')} must be an integer >= 2 samples, got {v}")
+        real = None
+        if args.config:
+            from furuta_model.protocols import is_real_data_config, load_real_config
+
+            if is_real_data_config(args.config):
+                real = load_real_config(args.config)
+        protocol = args.protocol or ("multiple-shooting" if real is not None else "free-run")
+        if protocol == "multiple-shooting":
+            return _main_shooting(args, argv, real, progress)
+        if real is not None:
+            raise ConfigError(f"--config {args.config} is a real_data: configuration; with --protocol free-run give "
+                              f"an identification configuration (or none)")
+        if args.horizon is not None or args.servo_horizon is not None:
+            raise ConfigError("--horizon/--servo-horizon need --protocol multiple-shooting")
         cfg = load_config(args.config) if args.config else None
         memory: Any = 50 if cfg is None else cfg.memory
         if args.memory is not None:
@@ -289,6 +443,52 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"named effects: {', '.join(res.named_effects) or 'none'}")
     print(f"held-out fit: theta {b['theta_fit']:.2f} -> {f['theta_fit']:.2f} %, "
           f"beta {b['beta_fit']:.2f} -> {f['beta_fit']:.2f} %")
+    if res.unexplained:
+        print(f"unexplained: {', '.join(u['channel'] for u in res.unexplained)}")
+    print(f"wrote {out / 'discovery.json'}")
+    print(f"wrote {out / 'report.md'}")
+    return 0
+
+
+def _main_shooting(args: argparse.Namespace, argv: Sequence[str] | None, real: Any, progress: Any) -> int:
+    """``--protocol multiple-shooting``: the loop per subsystem (FurutaError propagates to main)."""
+    from furuta_model.discrepancy import discover_shooting
+    from furuta_model.io.bags import read_experiments
+
+    if args.memory is not None:
+        from furuta_model.errors import ConfigError
+
+        raise ConfigError("--memory has no meaning under --protocol multiple-shooting (integer-order servo)")
+    kw: dict[str, Any] = {}
+    if real is not None:
+        kw = dict(horizon=real.pendulum_horizon, servo_horizon=real.servo_horizon, smoothing=real.smoothing,
+                  start_time=real.start_time, bounds=dict(real.bounds))
+    if args.horizon is not None:
+        kw["horizon"] = args.horizon
+    if args.servo_horizon is not None:
+        kw["servo_horizon"] = args.servo_horizon
+    cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
+    t0 = time.perf_counter()
+    progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")
+    train = read_experiments(args.train)
+    test = read_experiments(args.test)
+    progress(f"read in {time.perf_counter() - t0:.1f} s")
+    res = discover_shooting(train, test, max_effects=args.max_effects, seed=args.seed, candidates=cands,
+                            progress=progress, **kw)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    d = _jsonable(res.as_dict())
+    d["train"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in train]
+    d["test_experiments"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in test]
+    figs = [] if args.no_figures else [p.name for p in make_figures_shooting(res, train, test, out)]
+    cmd = "furuta-discover " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+    (out / "discovery.json").write_text(json.dumps(d, indent=1, allow_nan=False))
+    (out / "report.md").write_text(render_report_shooting(d, command=cmd, figures=figs))
+    b, f = d["base"]["test"], d["final"]["test"]
+    print(f"named effects: {', '.join(res.named_effects) or 'none'}")
+    print(f"held-out multiple-shooting fit: theta {b['theta_fit']:.2f} -> {f['theta_fit']:.2f} % "
+          f"(baseline {b['baseline']['theta_fit']:.2f} %), beta {b['beta_fit']:.2f} -> {f['beta_fit']:.2f} % "
+          f"(baseline {b['baseline']['beta_fit']:.2f} %)")
     if res.unexplained:
         print(f"unexplained: {', '.join(u['channel'] for u in res.unexplained)}")
     print(f"wrote {out / 'discovery.json'}")

@@ -51,7 +51,8 @@ from .params import ParamsLike, as_params
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
     "fit_structure", "analyse_residuals", "score_candidates", "unexplained_structure", "planted_experiments",
-    "PLANT_RANGES", "equation_errors",
+    "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "ShootingFit",
+    "ShootingStep", "ShootingDiscoveryResult", "discover_shooting", "fit_shooting", "shooting_bounds",
 ]
 
 #: BIC must improve by more than this (training data).
@@ -1002,3 +1003,555 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
                "amplitude": A}
         out.append(Experiment(f"{prefix}{i}", ts, u, th, be, x0=(float(th[0]), 0.0, float(be[0]), 0.0), source=src))
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# multiple-shooting protocol (closed-loop data, issue 6)
+# ------------------------------------------------------------------------------------------------
+#
+# On data balanced at the upright by a controller the free-run base model fits nothing, so the loop
+# above has no baseline to improve on. Under multiple shooting each subsystem is identified on its
+# own, re-initialised from the measurement every H samples and driven by the measured signals of the
+# other subsystem (furuta_model.protocols: same signals, windows and start states as
+# ShootingPendulum / ShootingServo):
+#
+# * pendulum, base = the paper's Eq. 10: beta_dd = -gl sin(beta) - d beta_dot + k omega cos(beta),
+#   omega the measured (smoothed) arm rate; candidates add k_acc cos(beta) theta_dd (beside or
+#   replacing k omega cos(beta)), k_cf omega^2 sin(beta) cos(beta), -c_pend sg(beta_dot),
+#   -gl sin(beta - grav_off);
+# * servo, base = the paper's servo at alpha = 1 (integer order: the Caputo memory cannot be restarted
+#   from a measured state at every window): theta_dd = a omega + b u; candidates add -b c_arm sg(omega),
+#   r_react (cos(beta) beta_dd - sin(beta) beta_dot^2) (measured pendulum), u(t - delay), u + u_off,
+#   the dead zone sign(u) max(|u| - dz, 0), in the effect library's input-chain order.
+#
+# sg(v) = tanh(v / 0.05) as in furuta_model._kernels_real. Each subsystem is a separate Gaussian
+# regression with its own noise variance, so the joint BIC is the sum of the per-subsystem BICs and a
+# candidate's Delta BIC is that of its subsystem: candidates of both subsystems are ranked together.
+
+#: Effects of the library each multiple-shooting subsystem can host -> the parameter they add.
+SHOOTING_EFFECTS: dict[str, dict[str, str]] = {
+    "pendulum": {"arm_acceleration_coupling": "k_acc", "centrifugal_term": "k_cf",
+                 "pendulum_coulomb_friction": "c_pend", "gravity_offset": "grav_off"},
+    "servo": {"arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
+              "input_delay": "delay", "input_dead_zone": "dead_zone"},
+}
+#: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
+SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
+_SHOOT_SGN_EPS = 0.05
+_SHOOT_BAD = 10.0  # rad: residual of a diverged window
+
+
+def shooting_bounds(overrides: Mapping[str, Sequence[float]] | None = None) -> dict[str, tuple[float, float]]:
+    """Search bounds of the multiple-shooting loop: the real-data bounds of
+    :data:`furuta_model.protocols.DEFAULT_BOUNDS` (gl up to 300: the paper's 80 excludes real machines),
+    the paper's bound for ``k`` (``params.BOUNDS``), the library's for ``dead_zone``; then ``overrides``."""
+    from .params import BOUNDS
+    from .protocols import DEFAULT_BOUNDS
+
+    b = {k: (float(v[0]), float(v[1])) for k, v in DEFAULT_BOUNDS.items()}
+    b["k"] = (float(BOUNDS["k"][0]), float(BOUNDS["k"][1]))
+    b["dead_zone"] = (0.0, 1.0)
+    for k, v in (overrides or {}).items():
+        if k not in b:
+            continue  # parameters of other structures (alpha, ...)
+        v = tuple(float(t) for t in v)
+        if len(v) != 2 or not v[0] < v[1]:
+            raise InvalidInputError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
+        b[k] = v  # type: ignore[assignment]
+    return b
+
+
+_SHOOT_START: dict[str, float] = {"gl": 24.83, "d": 0.832, "k": 5.42, "a": -15.0, "b": 37.1, "k_acc": 0.0,
+                                  "k_cf": 0.0, "c_pend": 0.0, "grav_off": 0.0, "c_arm": 0.0, "r_react": 0.0,
+                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0}
+
+
+class _ShootData:
+    """Windows of one subsystem over a set of experiments, packed for vectorised simulation."""
+
+    def __init__(self, exps: Sequence[Experiment], subsystem: str, horizon: int, smoothing: Any,
+                 start_time: float) -> None:
+        from .protocols import Smoothing, constant_velocity_baseline, real_signals
+
+        if subsystem not in SHOOTING_BASE:
+            raise InvalidInputError(f"subsystem must be 'pendulum' or 'servo', got {subsystem!r}")
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 2:
+            raise InvalidInputError(f"horizon must be an integer >= 2 samples, got {horizon!r}")
+        self.subsystem = subsystem
+        self.horizon = H = int(horizon)
+        self.experiments = tuple(exps)
+        self.ts = float(exps[0].ts)
+        self.start_time = float(start_time)
+        sm = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
+        self.smoothing = sm
+        idx, mask, rows, y0, yd0, meas = [], [], [], [], [], []
+        self.sig: list[dict[str, NDArray[np.float64]]] = []
+        self.windows: list[list[tuple[int, int]]] = []
+        self.baseline_fit: list[float] = []
+        for i, e in enumerate(exps):
+            if abs(e.ts - self.ts) > 1e-9 * self.ts:
+                raise InvalidInputError(f"experiment {e.name!r} has ts={e.ts}, others {self.ts}: resample")
+            k0 = transient_samples(e.ts, start_time)
+            if k0 >= e.n - H:
+                raise InvalidInputError(f"experiment {e.name!r} ({e.n} samples) is too short for start_time "
+                                        f"{start_time} s and horizon {H}")
+            s = real_signals(e, sm)
+            if subsystem == "pendulum":
+                d = {"thdd": s.theta_dd, "om": s.omega, "x0": s.beta_a, "xd0": s.beta_dot, "y": e.beta}
+            else:
+                d = {"u": e.u, "be": e.beta, "bd": s.beta_dot, "bdd": s.beta_dd, "x0": s.theta_v,
+                     "xd0": s.omega_v, "y": e.theta}
+            self.sig.append(d)
+            wins = [(st, min(st + H, e.n)) for st in range(k0, e.n, H)]
+            self.windows.append(wins)
+            base = constant_velocity_baseline(d["x0"], d["xd0"], wins, e.ts)
+            self.baseline_fit.append(float(fit_percent(d["y"], base, ts=e.ts, transient=start_time)))
+            for st, en in wins:
+                j = st + np.arange(H)
+                mask.append(j < en)
+                idx.append(np.minimum(j, e.n - 1))
+                rows.append(i)
+                y0.append(d["x0"][st])
+                yd0.append(d["xd0"][st])
+        self.idx = np.array(idx)
+        self.mask = np.array(mask)
+        self.rows = np.array(rows)
+        self.y0 = np.array(y0)
+        self.yd0 = np.array(yd0)
+        self.Y = self._gather("y")
+        self.n_res = int(self.mask.sum())
+        self._g: dict[str, NDArray[np.float64]] = {}
+
+    def _gather(self, key: str) -> NDArray[np.float64]:
+        out = np.empty(self.idx.shape)
+        for i, d in enumerate(self.sig):
+            r = self.rows == i
+            out[r] = d[key][self.idx[r]]
+        return out
+
+    def g(self, key: str) -> NDArray[np.float64]:
+        if key not in self._g:
+            self._g[key] = self._gather(key)
+        return self._g[key]
+
+    def _servo_input(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        delay = p.get("delay", 0.0)
+        if delay == 0.0:
+            U = self.g("u").copy()
+        else:
+            dl = delay / self.ts
+            m = int(math.floor(dl))
+            f = dl - m
+            U = np.empty(self.idx.shape)
+            for i, d in enumerate(self.sig):
+                u = d["u"]
+                k = np.arange(u.size)
+                u0 = np.where(k - m >= 0, u[np.clip(k - m, 0, None)], 0.0)
+                u1 = np.where(k - m - 1 >= 0, u[np.clip(k - m - 1, 0, None)], 0.0)
+                ud = (1.0 - f) * u0 + f * u1
+                r = self.rows == i
+                U[r] = ud[self.idx[r]]
+        U = U + p.get("u_off", 0.0)
+        dz = p.get("dead_zone", 0.0)
+        if dz > 0.0:
+            U = np.sign(U) * np.maximum(np.abs(U) - dz, 0.0)
+        return U
+
+    def predict(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """Predicted angle in every window ``(W, H)`` (NaN where a window diverged)."""
+        W, H = self.idx.shape
+        ts = self.ts
+        x = self.y0.copy()
+        v = self.yd0.copy()
+        out = np.empty((W, H))
+        eps = _SHOOT_SGN_EPS
+        if self.subsystem == "pendulum":
+            TDD, OM = self.g("thdd"), self.g("om")
+            gl, d, k = p["gl"], p["d"], p.get("k", 0.0)
+            kacc, kcf, cp, go = p.get("k_acc", 0.0), p.get("k_cf", 0.0), p.get("c_pend", 0.0), p.get("grav_off", 0.0)
+            for j in range(H):
+                out[:, j] = x
+                if j == H - 1:
+                    break
+                cb = np.cos(x)
+                acc = -gl * np.sin(x - go) - d * v + k * OM[:, j] * cb
+                if kacc:
+                    acc += kacc * cb * TDD[:, j]
+                if kcf:
+                    acc += kcf * OM[:, j] ** 2 * np.sin(x) * cb
+                if cp:
+                    acc -= cp * np.tanh(v / eps)
+                v = v + ts * acc
+                x = x + ts * v
+        else:
+            U = self._servo_input(p)
+            a, b = p["a"], p["b"]
+            ca, rc = p.get("c_arm", 0.0), p.get("r_react", 0.0)
+            if rc:
+                BE, BD, BDD = self.g("be"), self.g("bd"), self.g("bdd")
+                REACT = rc * (np.cos(BE) * BDD - np.sin(BE) * BD ** 2)
+            for j in range(H):
+                out[:, j] = x
+                if j == H - 1:
+                    break
+                acc = a * v + b * U[:, j]
+                if ca:
+                    acc -= b * ca * np.tanh(v / eps)
+                if rc:
+                    acc += REACT[:, j]
+                v = v + ts * acc
+                x = x + ts * v
+        out[~np.isfinite(out) | (np.abs(out) > 1e6)] = np.nan
+        return out
+
+    def residuals(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        r = (self.predict(p) - self.Y)[self.mask]
+        r[~np.isfinite(r)] = _SHOOT_BAD
+        return r
+
+    def series(self, p: Mapping[str, float]) -> list[NDArray[np.float64]]:
+        """Per experiment the predicted signal on the whole record (measured outside the windows)."""
+        P = self.predict(p)
+        out = []
+        for i, d in enumerate(self.sig):
+            y = np.array(d["y"], dtype=np.float64)
+            r = np.flatnonzero(self.rows == i)
+            y[self.idx[r][self.mask[r]]] = P[r][self.mask[r]]
+            out.append(y)
+        return out
+
+    def fits(self, p: Mapping[str, float]) -> dict[str, Any]:
+        f = [float(fit_percent(d["y"], s, ts=self.ts, transient=self.start_time))
+             for d, s in zip(self.sig, self.series(p))]
+        return {"fit": float(np.mean(f)), "fits": f, "baseline_fit": float(np.mean(self.baseline_fit)),
+                "baseline_fits": list(self.baseline_fit)}
+
+
+@dataclass(frozen=True)
+class ShootingFit:
+    """One subsystem's structure fitted under multiple shooting (training) and scored (held-out).
+
+    ``cost``/``test_cost`` are sums of squared window errors (rad^2); ``bic`` on the training windows;
+    ``train``/``test``: mean fit % of the angle, per-experiment fits and the constant-velocity baseline.
+    """
+
+    subsystem: str
+    effects: tuple[str, ...]
+    replace_coupling: bool
+    params: dict[str, float]
+    cost: float
+    bic: float
+    test_cost: float
+    train: dict[str, Any]
+    test: dict[str, Any]
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(self.params)
+
+
+def _shoot_names(subsystem: str, effects: Sequence[str], replace: bool) -> tuple[str, ...]:
+    base = tuple(n for n in SHOOTING_BASE[subsystem] if not (replace and n == "k"))
+    return base + tuple(SHOOTING_EFFECTS[subsystem][e] for e in effects)
+
+
+def fit_shooting(subsystem: str, effects: Sequence[str], train: _ShootData, test: _ShootData | None,
+                 start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]], *,
+                 replace_coupling: bool = False, max_nfev: int = 100) -> ShootingFit:
+    """Bounded least-squares fit (scipy ``least_squares``) of a subsystem structure under multiple
+    shooting, from ``start`` (missing names: the paper's values / the effect's neutral value)."""
+    from scipy.optimize import least_squares
+
+    from .protocols import bound_warnings
+
+    names = _shoot_names(subsystem, effects, replace_coupling)
+    B = np.array([bounds[n] for n in names], dtype=np.float64)
+    lo, hi = B[:, 0], B[:, 1]
+    span = hi - lo
+    x0 = np.array([start.get(n, _SHOOT_START[n]) for n in names], dtype=np.float64)
+    x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
+    fixed = {"k": 0.0} if replace_coupling else {}
+
+    def P(x: NDArray[np.float64]) -> dict[str, float]:
+        return {**fixed, **dict(zip(names, map(float, x)))}
+
+    sol = least_squares(lambda x: train.residuals(P(x)), x0, bounds=(lo, hi), x_scale="jac",
+                        max_nfev=max_nfev, ftol=1e-10, xtol=1e-10)
+    p = P(sol.x)
+    r = train.residuals(p)
+    cost = float(r @ r)
+    tc = math.nan
+    tf: dict[str, Any] = {}
+    if test is not None:
+        rt = test.residuals(p)
+        tc = float(rt @ rt)
+        tf = test.fits(p)
+    return ShootingFit(subsystem, tuple(effects), bool(replace_coupling), p, cost,
+                       _bic(cost, train.n_res, len(names)), tc, train.fits(p), tf,
+                       bound_warnings(names, sol.x, B))
+
+
+def _shoot_scan(pname: str, bounds: Mapping[str, tuple[float, float]]) -> NDArray[np.float64]:
+    lo, hi = bounds[pname]
+    if lo >= 0:
+        return np.concatenate([[lo], lo + (hi - lo) * np.geomspace(1e-3, 0.6, 12)])
+    g = max(abs(lo), abs(hi)) * np.geomspace(1e-3, 0.6, 8)
+    return np.clip(np.concatenate([-g[::-1], [0.0], g]), lo, hi)
+
+
+def _shoot_refit(cur: ShootingFit, effect: str, train: _ShootData, test: _ShootData,
+                 bounds: Mapping[str, tuple[float, float]], replace: bool, max_nfev: int) -> ShootingFit:
+    """Add ``effect`` to ``cur``: a 1-D scan of its parameter with the others fixed, then the joint fit."""
+    pname = SHOOTING_EFFECTS[cur.subsystem][effect]
+    start = dict(cur.params)
+    if replace:
+        start["k"] = 0.0
+    best, bv = math.inf, 0.0
+    for v in _shoot_scan(pname, bounds):
+        r = train.residuals({**start, pname: float(v)})
+        c = float(r @ r)
+        if c < best:
+            best, bv = c, float(v)
+    start[pname] = bv
+    return fit_shooting(cur.subsystem, list(cur.effects) + [effect], train, test, start, bounds,
+                        replace_coupling=replace or cur.replace_coupling, max_nfev=max_nfev)
+
+
+def _shoot_base(subsystem: str, train: _ShootData, test: _ShootData,
+                bounds: Mapping[str, tuple[float, float]], max_nfev: int) -> ShootingFit:
+    """The paper's subsystem from a few starts (the paper's values, and a grid over the gravity term or
+    the input gain: least squares alone can stall far from the machine's values); the lowest cost wins."""
+    starts: list[dict[str, float]] = [{}]
+    key = "gl" if subsystem == "pendulum" else "b"
+    lo, hi = bounds[key]
+    starts += [{key: float(v)} for v in np.geomspace(lo, hi, 6)[1:-1]]
+    fits = [fit_shooting(subsystem, [], train, test, s, bounds, max_nfev=max_nfev) for s in starts]
+    return min(fits, key=lambda f: f.cost)
+
+
+@dataclass(frozen=True)
+class ShootingStep:
+    """One candidate considered under multiple shooting (kept or not)."""
+
+    effect: str
+    subsystem: str
+    variant: str
+    evidence: dict[str, Any]
+    score: float
+    added_params: dict[str, float]
+    test_before: dict[str, float]
+    test_after: dict[str, float]
+    kept: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"effect": self.effect, "subsystem": self.subsystem, "variant": self.variant,
+                "evidence": self.evidence, "score": self.score, "added_params": self.added_params,
+                "test_before": self.test_before, "test_after": self.test_after, "kept": self.kept}
+
+
+SHOOTING_CRITERION = (f"per round every library effect the subsystems can host is refitted under multiple "
+                      f"shooting; candidates are ranked by Delta BIC of their subsystem on the training windows "
+                      f"(the joint BIC of two independent Gaussian regressions is the sum of theirs); keep an "
+                      f"effect only if its BIC improves by more than {BIC_MARGIN:g} AND its subsystem's held-out "
+                      f"multiple-shooting cost drops by more than {100 * HELDOUT_MIN_DROP:g} %")
+
+
+@dataclass(frozen=True)
+class ShootingDiscoveryResult:
+    """What the multiple-shooting discrepancy loop found (``as_dict`` is ``discovery.json``)."""
+
+    base: dict[str, ShootingFit]
+    final: dict[str, ShootingFit]
+    steps: tuple[ShootingStep, ...]
+    named_effects: tuple[str, ...]
+    unexplained: tuple[dict[str, Any], ...]
+    protocol: dict[str, Any]
+    criterion: str = SHOOTING_CRITERION
+    timing: dict[str, float] = field(default_factory=dict)
+    seed: int = 0
+
+    @staticmethod
+    def _tf(fits: Mapping[str, ShootingFit], role: str) -> dict[str, Any]:
+        s, p = fits["servo"], fits["pendulum"]
+        ds, dp = (s.test, p.test) if role == "test" else (s.train, p.train)
+        return {"theta_fit": ds.get("fit"), "beta_fit": dp.get("fit"),
+                "theta_fits": ds.get("fits"), "beta_fits": dp.get("fits"),
+                "baseline": {"theta_fit": ds.get("baseline_fit"), "beta_fit": dp.get("baseline_fit")}}
+
+    def as_dict(self) -> dict[str, Any]:
+        def sub(f: ShootingFit) -> dict[str, Any]:
+            return {"effects": list(f.effects), "replace_coupling": f.replace_coupling, "params": f.params,
+                    "cost": f.cost, "test_cost": f.test_cost, "bic": f.bic, "warnings": list(f.warnings)}
+
+        fp: dict[str, float] = {}
+        for k in ("servo", "pendulum"):
+            fp.update(self.final[k].params)
+        bp: dict[str, float] = {}
+        for k in ("servo", "pendulum"):
+            bp.update(self.base[k].params)
+        return {
+            "protocol": self.protocol,
+            "base": {"test": self._tf(self.base, "test"), "train": self._tf(self.base, "train"), "params": bp,
+                     "subsystems": {k: sub(v) for k, v in self.base.items()}},
+            "steps": [s.as_dict() for s in self.steps],
+            "named_effects": list(self.named_effects),
+            "unexplained": list(self.unexplained),
+            "final_params": fp,
+            "final": {"test": self._tf(self.final, "test"), "train": self._tf(self.final, "train"),
+                      "effects": [e for k in ("pendulum", "servo") for e in self.final[k].effects],
+                      "replace_coupling": self.final["pendulum"].replace_coupling,
+                      "subsystems": {k: sub(v) for k, v in self.final.items()}},
+            "criterion": self.criterion,
+            "effect_library": {k: EFFECTS[k].as_dict() for s in SHOOTING_EFFECTS.values() for k in s},
+            "seed": self.seed, "timing": self.timing,
+        }
+
+
+def discover_shooting(
+    train: Sequence[Experiment | str],
+    test: Sequence[Experiment | str],
+    *,
+    max_effects: int = 3,
+    horizon: int = 50,
+    servo_horizon: int = 100,
+    smoothing: Any = None,
+    start_time: float = DEFAULT_TRANSIENT,
+    bounds: Mapping[str, Sequence[float]] | None = None,
+    candidates: Sequence[str] | None = None,
+    max_nfev: int = 100,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> ShootingDiscoveryResult:
+    """The discrepancy loop under multiple shooting per subsystem (for closed-loop data).
+
+    Base: the paper's pendulum (``gl, d, k``, coupling ``k omega cos(beta)`` with the measured arm rate)
+    under pendulum multiple shooting with horizon ``horizon``, and the paper's servo at ``alpha = 1``
+    (``a, b``) under servo multiple shooting with horizon ``servo_horizon``; signals, windows and start
+    states those of :class:`furuta_model.protocols.ShootingPendulum` / ``ShootingServo``. Each round
+    refits every remaining candidate of :data:`SHOOTING_EFFECTS` (``arm_acceleration_coupling`` both
+    beside and replacing ``k omega cos(beta)``, the lower BIC wins) and keeps the best by the rule of
+    :data:`SHOOTING_CRITERION` (the same thresholds as :func:`discover`).
+
+    Parameters
+    ----------
+    train, test : sequence of Experiment or bag paths
+    max_effects : int
+        At most this many effects are named (over both subsystems).
+    horizon, servo_horizon : int
+        Pendulum and servo shooting horizons, samples.
+    smoothing : protocols.Smoothing or mapping, optional
+        Cut-offs of the smoothed drive signals and start states (default ``Smoothing()``: 12 / 30 Hz).
+    start_time : float
+        First counted sample, s.
+    bounds : mapping, optional
+        Overrides of :func:`shooting_bounds`.
+    candidates : sequence of str, optional
+        Effect identifiers to consider (default every one in :data:`SHOOTING_EFFECTS`).
+    max_nfev : int
+        Least-squares budget of each fit.
+    seed : int
+        Recorded only: the loop is deterministic.
+    progress : callable, optional
+
+    Returns
+    -------
+    ShootingDiscoveryResult
+        ``test`` fits are means over the held-out experiments (%), each beside the constant-velocity
+        baseline on the same windows.
+    """
+    if isinstance(max_effects, bool) or int(max_effects) != max_effects or max_effects < 0:
+        raise InvalidInputError(f"max_effects must be an integer >= 0, got {max_effects!r}")
+    t0 = time.perf_counter()
+    say = progress or (lambda m: None)
+    tr_e, te_e = _exps(train, "train"), _exps(test, "test")
+    known = {e: s for s, m in SHOOTING_EFFECTS.items() for e in m}
+    cands = list(known) if candidates is None else list(candidates)
+    for c in cands:
+        get_effect(c)
+    hosted = [c for c in cands if c in known]
+    skipped = [c for c in cands if c not in known]
+    bnd = shooting_bounds(bounds)
+    H = {"pendulum": horizon, "servo": servo_horizon}
+    trd = {s: _ShootData(tr_e, s, H[s], smoothing, start_time) for s in H}
+    ted = {s: _ShootData(te_e, s, H[s], smoothing, start_time) for s in H}
+    base = {s: _shoot_base(s, trd[s], ted[s], bnd, max_nfev) for s in H}
+    say(f"base (paper's structure, multiple shooting): held-out theta {base['servo'].test['fit']:.2f} % "
+        f"(baseline {base['servo'].test['baseline_fit']:.2f} %), beta {base['pendulum'].test['fit']:.2f} % "
+        f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
+    cur = dict(base)
+    steps: list[ShootingStep] = []
+
+    def fig(f: Mapping[str, ShootingFit]) -> dict[str, float]:
+        return {"theta_fit": f["servo"].test["fit"], "beta_fit": f["pendulum"].test["fit"],
+                "theta_baseline": f["servo"].test["baseline_fit"], "beta_baseline": f["pendulum"].test["baseline_fit"]}
+
+    for rnd in range(int(max_effects)):
+        fits: list[tuple[ShootingFit, str, str]] = []
+        for c in hosted:
+            s = known[c]
+            if c in cur[s].effects:
+                continue
+            f = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, False, max_nfev)
+            variant = ""
+            if c == "arm_acceleration_coupling" and not cur[s].replace_coupling:
+                variant = "beside k*omega*cos(beta)"
+                fr = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, True, max_nfev)
+                if fr.bic < f.bic:
+                    f, variant = fr, "replacing k*omega*cos(beta)"
+            fits.append((f, c, variant))
+            say(f"round {rnd + 1}: refit +{c}{' (' + variant + ')' if variant else ''}: "
+                f"dBIC {f.bic - cur[s].bic:.1f}, held-out cost {cur[s].test_cost:.4g} -> {f.test_cost:.4g}")
+        if not fits:
+            break
+        fits.sort(key=lambda t: t[0].bic - cur[t[0].subsystem].bic)
+        kept_any = False
+        for f, c, variant in fits[:2]:
+            s = f.subsystem
+            dbic = f.bic - cur[s].bic
+            drop = _rel_drop(cur[s].test_cost, f.test_cost)
+            kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP)
+            pname = SHOOTING_EFFECTS[s][c]
+            added = {pname: f.params[pname]}
+            if variant.startswith("replacing"):
+                added["k"] = 0.0
+            after = dict(cur)
+            after[s] = f
+            ev = {"subsystem": s, "delta_bic": dbic, "heldout_cost_drop": drop, "train_cost_before": cur[s].cost,
+                  "train_cost_after": f.cost, "test_cost_before": cur[s].test_cost, "test_cost_after": f.test_cost,
+                  "train_fit_before": cur[s].train["fit"], "train_fit_after": f.train["fit"],
+                  "n_train_residuals": trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
+                  "ranking": [{"effect": cc, "subsystem": ff.subsystem, "variant": vv,
+                               "delta_bic": ff.bic - cur[ff.subsystem].bic} for ff, cc, vv in fits]}
+            steps.append(ShootingStep(c, s, variant, ev, float(-dbic), added, fig(cur), fig(after), kept))
+            say(f"  {'KEPT' if kept else 'rejected'} {c} ({s}): dBIC {dbic:.1f}, held-out cost drop {100 * drop:.2f} %")
+            if kept:
+                cur = after
+                kept_any = True
+                break
+            if dbic >= -BIC_MARGIN:
+                break
+        if not kept_any:
+            break
+    unexplained = []
+    for s, ch in (("servo", "servo (theta)"), ("pendulum", "pendulum (beta)")):
+        d = ted[s]
+        res = [y - m for y, m in zip(d.series(cur[s].params), (dd["y"] for dd in d.sig))]
+        k0 = transient_samples(d.ts, start_time)
+        rms = float(np.sqrt(np.mean(np.concatenate([r[k0:] for r in res]) ** 2)))
+        q = min(_quant_step(dd["y"]) for dd in d.sig)
+        floor = 3.0 * q / math.sqrt(12.0)
+        if rms > floor:
+            unexplained.append({"channel": ch, "rms": rms, "noise_floor": floor, "fit": cur[s].test["fit"],
+                                "evidence": (f"held-out multiple-shooting residual RMS {rms:.3g} rad is above three "
+                                             f"quantisation standard deviations ({floor:.3g} rad, encoder step "
+                                             f"{q:.3g} rad) after the last kept effect")})
+    named = tuple(st.effect for st in steps if st.kept)
+    proto = {"name": "multiple-shooting", "pendulum_horizon": int(horizon), "servo_horizon": int(servo_horizon),
+             "start_time": float(start_time), "smoothing": dict(vars(trd["pendulum"].smoothing)),
+             "servo_alpha": 1.0, "bounds": {k: list(v) for k, v in bnd.items()},
+             "candidates": hosted, "not_hostable_under_multiple_shooting": skipped,
+             "baseline": "constant velocity from the same window start state: x[s] + (k - s) Ts xdot[s]",
+             "initial_state": "every window from the smoothed measurement (as protocols.ShootingPendulum/Servo)"}
+    return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, SHOOTING_CRITERION,
+                                   {"total_s": time.perf_counter() - t0}, int(seed))

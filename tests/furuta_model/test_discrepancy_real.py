@@ -1,0 +1,134 @@
+"""The discrepancy loop under multiple shooting (closed-loop data): agreement with the protocols'
+shooting kernels, planted closed-loop truth, the real QUBE-Servo 2 runs, the CLI route, bad input."""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from furuta_model import protocols as P
+from furuta_model.controller import PDController
+from furuta_model.discrepancy import _ShootData, discover_shooting, shooting_bounds
+from furuta_model.errors import InvalidInputError
+from furuta_model.experiment import Experiment
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+QUBE = REPO.parent / "shared" / "data" / "qube-servo2"
+CONFIG = REPO / "src/furuta_identifier/config/qube-servo2.yaml"
+CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
+TS = 0.002
+
+
+def _planted(seed: int, truth: dict[str, float], effects: list[str], n: int = 5000) -> Experiment:
+    """A closed-loop run of the physical model (QUBE controller), effects not listed switched off."""
+    rng = np.random.default_rng(seed)
+    slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
+    tt = np.cumsum(slopes) * TS
+    ff = signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.6, 0.6, n // 10 + 1), 10)[:n])
+    extras = {"target_theta": tt, "target_alpha": np.zeros(n), "feedforward": ff}
+    src = {"controller": CTRL.as_dict()}
+    dummy = Experiment("dummy", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
+    sim = P.ClosedLoop(start_time=0.0, effects=effects)
+    th, be, ub, ok = sim.simulate(sim.x_init(truth), dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    assert ok
+    return Experiment(f"planted{seed}", TS, ub, th, be, source=src, extras=extras)
+
+
+@pytest.fixture(scope="module")
+def coupled() -> tuple[list[Experiment], float]:
+    """Closed-loop data whose pendulum is driven through arm acceleration (random magnitude)."""
+    k_acc = float(np.random.default_rng(7).uniform(0.8, 1.2))
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": k_acc}
+    return [_planted(s, truth, ["arm_acceleration_coupling"]) for s in (11, 12, 13)], k_acc
+
+
+def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
+    exps, _ = coupled
+    pe, sv = P.ShootingPendulum(horizon=50), P.ShootingServo(horizon=100)
+    xp = pe.x_init({"k_cf": 0.7, "c_pend": 0.2, "grav_off": 0.01})
+    dp = _ShootData(exps, "pendulum", 50, None, 0.5)
+    xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02})
+    ds = _ShootData(exps, "servo", 100, None, 0.5)
+    for i, e in enumerate(exps):
+        ref, _ = pe.predict_signal(xp, e)
+        got = dp.series({**pe.to_dict(xp), "k": 0.0})[i]
+        assert np.max(np.abs(got[250:] - ref[250:])) < 1e-12
+        ref, _ = sv.predict_signal(xs, e)
+        got = ds.series(sv.to_dict(xs))[i]
+        assert np.max(np.abs(got[250:] - ref[250:])) < 1e-12
+
+
+def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> None:
+    exps, k_acc = coupled
+    res = discover_shooting(exps[:2], exps[2:], max_effects=1)
+    assert res.named_effects == ("arm_acceleration_coupling",)
+    assert abs(res.final["pendulum"].params["k_acc"] - k_acc) < 0.05 * k_acc
+    b, f = res.base["pendulum"].test, res.final["pendulum"].test
+    assert f["fit"] > 96.0 and f["fit"] > b["fit"] + 5 and f["fit"] > f["baseline_fit"] + 30
+    d = res.as_dict()
+    assert set(d["steps"][0]) >= {"effect", "evidence", "score", "added_params", "test_before", "test_after", "kept"}
+    assert d["final"]["test"]["baseline"]["beta_fit"] < d["final"]["test"]["beta_fit"]
+    json.dumps(d)
+
+
+def test_bad_inputs(coupled) -> None:
+    exps, _ = coupled
+    with pytest.raises(InvalidInputError, match="horizon"):
+        discover_shooting(exps[:1], exps[1:2], horizon=1)
+    with pytest.raises(InvalidInputError, match="max_effects"):
+        discover_shooting(exps[:1], exps[1:2], max_effects=-1)
+    with pytest.raises(InvalidInputError, match="test is empty"):
+        discover_shooting(exps[:1], [])
+    with pytest.raises(InvalidInputError, match="bounds.gl"):
+        shooting_bounds({"gl": (5.0, 1.0)})
+    with pytest.raises(InvalidInputError, match="magic"):
+        discover_shooting(exps[:1], exps[1:2], candidates=["magic"])
+
+
+CSVS = sorted(QUBE.glob("*.csv"))
+real = pytest.mark.skipif(len(CSVS) < 16, reason=f"real QUBE-Servo 2 data (16 CSVs) not found at {QUBE}")
+
+
+@real
+def test_real_data_names_arm_acceleration_coupling_first() -> None:
+    from furuta_model.io.csv_import import read_qube_csv
+
+    cfg = P.load_real_config(CONFIG)
+    train = [read_qube_csv(QUBE / f"{s}.csv") for s in cfg.train[:3]]
+    test = [read_qube_csv(QUBE / f"{s}.csv") for s in cfg.test[:2]]
+    res = discover_shooting(train, test, max_effects=2, horizon=cfg.pendulum_horizon,
+                            servo_horizon=cfg.servo_horizon, smoothing=cfg.smoothing, bounds=dict(cfg.bounds))
+    assert res.named_effects[0] == "arm_acceleration_coupling"
+    b, f = res.base["pendulum"].test, res.final["pendulum"].test
+    assert f["fit"] > b["fit"] + 30 and f["fit"] > 95 and f["fit"] > f["baseline_fit"] + 40
+    assert 0.8 < res.final["pendulum"].params["k_acc"] < 1.3  # Lagrangian value 3 Lr / (2 Lp) = 0.99
+
+
+@real
+def test_cli_multiple_shooting_on_real_bags(tmp_path, capsys) -> None:
+    from furuta_identifier.cli_discover import main as discover_main
+    from furuta_identifier.cli_import import main as import_main
+
+    cfg = P.load_real_config(CONFIG)
+    stems = [cfg.train[0], cfg.train[1], cfg.test[0]]
+    assert import_main(["--format", "qube", *(str(QUBE / f"{s}.csv") for s in stems), "--out", str(tmp_path)]) == 0
+    out = tmp_path / "disc"
+    rc = discover_main(["--config", str(CONFIG), "--train", str(tmp_path / stems[0]), str(tmp_path / stems[1]),
+                        "--test", str(tmp_path / stems[2]), "--out", str(out), "--max-effects", "1", "--quiet"])
+    assert rc == 0
+    d = json.loads((out / "discovery.json").read_text())
+    assert d["named_effects"] == ["arm_acceleration_coupling"]
+    assert d["protocol"]["pendulum_horizon"] == 50 and d["protocol"]["servo_horizon"] == 100
+    assert d["final"]["test"]["beta_fit"] > d["base"]["test"]["beta_fit"]
+    assert set(d) >= {"base", "steps", "named_effects", "unexplained", "final_params", "final"}
+    assert (out / "report.md").read_text().count("baseline") >= 1 and (out / "model_vs_data.png").is_file()
+    # --horizon needs the multiple-shooting protocol; the free-run route refuses a real_data: config
+    assert discover_main(["--train", "x", "--test", "y", "--out", str(out), "--horizon", "50"]) == 1
+    assert "--horizon" in capsys.readouterr().err
+    assert discover_main(["--protocol", "free-run", "--config", str(CONFIG), "--train", "x", "--test", "y",
+                          "--out", str(out)]) == 1
+    assert "real_data" in capsys.readouterr().err
