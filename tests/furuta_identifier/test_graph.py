@@ -39,6 +39,16 @@ def test_ros_args_and_params_file(tmp_path) -> None:
         graph.load_params_file(bad)
 
 
+def test_params_option_forms() -> None:
+    want = {"alpha": 0.9, "a": -14.0, "b": 35.0, "gl": 26.0, "d": 0.9, "k": 5.0}
+    assert graph.parse_params("0.9,-14,35,26,0.9,5") == want
+    assert graph.parse_params("alpha=0.9,a=-14,b=35,gl=26,d=0.9,k=5") == want
+    for bad, msg in [("1,2,3", "6 comma-separated"), ("0.9,14,35,26,0.9,5", "a must be negative"),
+                     ("alpha=1", "exactly")]:
+        with pytest.raises(graph.GraphError, match=msg):
+            graph.parse_params(bad)
+
+
 def test_refuses_to_overwrite(tmp_path) -> None:
     (tmp_path / "b").mkdir()
     with pytest.raises(graph.GraphError, match="already exists"):

@@ -302,8 +302,44 @@ def _install_sigterm(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def parse_params(text: str) -> dict[str, float]:
+    """``--params``: a YAML/JSON file, six comma-separated numbers ``alpha,a,b,gl,d,k`` (as
+    ``furuta-generate``), or ``name=value`` pairs separated by commas; checked to be physical."""
+    from furuta_model import FurutaParams, InvalidInputError
+    from furuta_model.params import PARAM_NAMES
+
+    if Path(text).expanduser().is_file():
+        d = load_params_file(Path(text).expanduser())
+    else:
+        parts = [x.strip() for x in text.split(",") if x.strip()]
+        try:
+            if all("=" in x for x in parts):
+                kv = dict(x.split("=", 1) for x in parts)
+                d = {k.strip(): float(v) for k, v in kv.items()}
+            else:
+                vals = [float(x) for x in parts]
+                if len(vals) != 6:
+                    raise ValueError
+                d = dict(zip(PARAM_NAMES, vals))
+        except ValueError:
+            raise GraphError(f"--params must be a parameter file, 6 comma-separated numbers "
+                             f"{','.join(PARAM_NAMES)} or name=value pairs, got {text!r}") from None
+        if set(d) != set(PARAM_NAMES):
+            raise GraphError(f"--params must give exactly {list(PARAM_NAMES)}, got {sorted(d)}")
+    try:
+        FurutaParams(**d).validate()
+    except InvalidInputError as e:
+        raise GraphError(f"--params: {e}") from None
+    return d
+
+
 def _model(args: argparse.Namespace) -> dict[str, Any]:
-    sim = load_params_file(args.params) if args.params else {}
+    text = args.params or getattr(args, "params_json", None)
+    sim: dict[str, Any] = parse_params(text) if text else {}
+    if getattr(args, "memory", None) is not None:
+        sim["memory"] = int(args.memory)
+    if getattr(args, "noise", None):
+        sim["noise_std"] = float(args.noise)
     sim.update(_kv(getattr(args, "sim", None), "--sim"))
     return sim
 
@@ -432,7 +468,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, help="bag directory (run) or output directory (paper)")
-    common.add_argument("--params", help="YAML/JSON with the model's alpha, a, b, gl, d, k")
+    common.add_argument("--params", help="the model: a YAML/JSON file (flat, params:, ros__parameters or a "
+                        "result.json), 6 comma-separated numbers alpha,a,b,gl,d,k, or name=value pairs")
+    common.add_argument("--params-json", help="same as --params with a JSON file (as furuta-generate)")
+    common.add_argument("--memory", type=int, default=None, help="GL memory of the simulator (default 50)")
+    common.add_argument("--noise", type=float, default=0.0, help="simulator angle noise std, rad")
     common.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
     common.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID for the children")
     common.add_argument("--duration", type=float, default=30.0, help="experiment length, s")
