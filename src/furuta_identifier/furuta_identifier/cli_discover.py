@@ -87,7 +87,8 @@ def render_report(d: dict[str, Any], *, command: str = "", figures: Sequence[str
         L += ["", "The paper's model in free run does not describe this data at all (held-out fit below 50 %), "
                   "so there is no baseline to improve on: free-run output error needs gentle open-loop experiments. "
                   "Data balanced at the upright by a controller need the closed-loop or multiple-shooting "
-                  "protocols (`furuta_model.protocols`, docs/real-data.md)."]
+                  "protocols (`furuta_model.protocols`, docs/real-data.md): run "
+                  "`furuta-discover --protocol multiple-shooting` (or `--config` with a `real_data:` section)."]
     if d["unexplained"]:
         L += ["", "**Unexplained structure remains** (the library does not account for it):"]
         for u in d["unexplained"]:
