@@ -58,3 +58,6 @@ from .structure import ModelStructure, MultipleShooting, PaperStructure, Prepare
 
 __all__ += ["IdentificationConfig", "IdentificationResult", "identify", "load_config",
             "ModelStructure", "MultipleShooting", "PaperStructure", "PreparedData"]
+from .streaming import Prediction, StreamingPredictor  # noqa: E402
+
+__all__ += ["Prediction", "StreamingPredictor"]
