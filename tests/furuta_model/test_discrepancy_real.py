@@ -83,6 +83,8 @@ def test_bad_inputs(coupled) -> None:
         discover_shooting(exps[:1], exps[1:2], max_effects=-1)
     with pytest.raises(InvalidInputError, match="test is empty"):
         discover_shooting(exps[:1], [])
+    with pytest.raises(InvalidInputError, match="min_fit_gain"):
+        discover_shooting(exps[:1], exps[1:2], min_fit_gain=-1.0)
     with pytest.raises(InvalidInputError, match="bounds.gl"):
         shooting_bounds({"gl": (5.0, 1.0)})
     with pytest.raises(InvalidInputError, match="magic"):

@@ -5,6 +5,7 @@
     furuta-discover --train BAG... --test BAG... --out DIR [--seed N] [--max-effects K] [--config FILE]
                     [--memory M] [--candidates ID,ID,...] [--no-figures] [--quiet]
                     [--protocol free-run|multiple-shooting] [--horizon H] [--servo-horizon H]
+                    [--min-fit-gain POINTS]
 
 ``--protocol free-run`` (the default) is the paper's free-run output error; ``multiple-shooting``
 runs the loop per subsystem under multiple shooting (``furuta_model.discrepancy.discover_shooting``),
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pendulum multiple-shooting horizon in samples (default 50, or the config's)")
     p.add_argument("--servo-horizon", type=int, default=None, metavar="H",
                    help="servo multiple-shooting horizon in samples (default 100, or the config's)")
+    p.add_argument("--min-fit-gain", type=float, default=None, metavar="POINTS",
+                   help="multiple shooting only: also require the subsystem's held-out fit to rise by more than "
+                        "this many points (default 0: the free-run loop's rule)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
@@ -401,8 +405,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if real is not None:
             raise ConfigError(f"--config {args.config} is a real_data: configuration; with --protocol free-run give "
                               f"an identification configuration (or none)")
-        if args.horizon is not None or args.servo_horizon is not None:
-            raise ConfigError("--horizon/--servo-horizon need --protocol multiple-shooting")
+        if args.horizon is not None or args.servo_horizon is not None or args.min_fit_gain is not None:
+            raise ConfigError("--horizon/--servo-horizon/--min-fit-gain need --protocol multiple-shooting")
         cfg = load_config(args.config) if args.config else None
         memory: Any = 50 if cfg is None else cfg.memory
         if args.memory is not None:
@@ -468,6 +472,8 @@ def _main_shooting(args: argparse.Namespace, argv: Sequence[str] | None, real: A
         kw["horizon"] = args.horizon
     if args.servo_horizon is not None:
         kw["servo_horizon"] = args.servo_horizon
+    if args.min_fit_gain is not None:
+        kw["min_fit_gain"] = args.min_fit_gain
     cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
     t0 = time.perf_counter()
     progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")

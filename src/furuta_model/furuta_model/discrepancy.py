@@ -1420,6 +1420,7 @@ def discover_shooting(
     bounds: Mapping[str, Sequence[float]] | None = None,
     candidates: Sequence[str] | None = None,
     max_nfev: int = 100,
+    min_fit_gain: float = 0.0,
     seed: int = 0,
     progress: ProgressFn | None = None,
 ) -> ShootingDiscoveryResult:
@@ -1450,6 +1451,11 @@ def discover_shooting(
         Effect identifiers to consider (default every one in :data:`SHOOTING_EFFECTS`).
     max_nfev : int
         Least-squares budget of each fit.
+    min_fit_gain : float
+        Optional third condition (fit points, default 0: the free-run loop's rule): the subsystem's
+        held-out fit must also rise by more than this. On noise-free planted data the error floor is
+        the smoothing of the start states, and a 2 % drop of a tiny cost can be a physically
+        negligible term (docs/discrepancy.md).
     seed : int
         Recorded only: the loop is deterministic.
     progress : callable, optional
@@ -1462,6 +1468,8 @@ def discover_shooting(
     """
     if isinstance(max_effects, bool) or int(max_effects) != max_effects or max_effects < 0:
         raise InvalidInputError(f"max_effects must be an integer >= 0, got {max_effects!r}")
+    if not (isinstance(min_fit_gain, (int, float)) and math.isfinite(min_fit_gain) and min_fit_gain >= 0):
+        raise InvalidInputError(f"min_fit_gain must be >= 0 fit points, got {min_fit_gain!r}")
     t0 = time.perf_counter()
     say = progress or (lambda m: None)
     tr_e, te_e = _exps(train, "train"), _exps(test, "test")
@@ -1510,14 +1518,15 @@ def discover_shooting(
             s = f.subsystem
             dbic = f.bic - cur[s].bic
             drop = _rel_drop(cur[s].test_cost, f.test_cost)
-            kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP)
+            gain = float(f.test["fit"] - cur[s].test["fit"])
+            kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP and (min_fit_gain == 0 or gain > min_fit_gain))
             pname = SHOOTING_EFFECTS[s][c]
             added = {pname: f.params[pname]}
             if variant.startswith("replacing"):
                 added["k"] = 0.0
             after = dict(cur)
             after[s] = f
-            ev = {"subsystem": s, "delta_bic": dbic, "heldout_cost_drop": drop, "train_cost_before": cur[s].cost,
+            ev = {"subsystem": s, "delta_bic": dbic, "heldout_cost_drop": drop, "heldout_fit_gain": gain, "train_cost_before": cur[s].cost,
                   "train_cost_after": f.cost, "test_cost_before": cur[s].test_cost, "test_cost_after": f.test_cost,
                   "train_fit_before": cur[s].train["fit"], "train_fit_after": f.train["fit"],
                   "n_train_residuals": trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
@@ -1547,11 +1556,13 @@ def discover_shooting(
                                              f"quantisation standard deviations ({floor:.3g} rad, encoder step "
                                              f"{q:.3g} rad) after the last kept effect")})
     named = tuple(st.effect for st in steps if st.kept)
-    proto = {"name": "multiple-shooting", "pendulum_horizon": int(horizon), "servo_horizon": int(servo_horizon),
+    crit = SHOOTING_CRITERION + (f" AND its subsystem's held-out fit rises by more than {min_fit_gain:g} points"
+                                 if min_fit_gain > 0 else "")
+    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon), "servo_horizon": int(servo_horizon),
              "start_time": float(start_time), "smoothing": dict(vars(trd["pendulum"].smoothing)),
              "servo_alpha": 1.0, "bounds": {k: list(v) for k, v in bnd.items()},
              "candidates": hosted, "not_hostable_under_multiple_shooting": skipped,
              "baseline": "constant velocity from the same window start state: x[s] + (k - s) Ts xdot[s]",
              "initial_state": "every window from the smoothed measurement (as protocols.ShootingPendulum/Servo)"}
-    return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, SHOOTING_CRITERION,
+    return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, crit,
                                    {"total_s": time.perf_counter() - t0}, int(seed))
