@@ -75,6 +75,17 @@ def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> No
     json.dumps(d)
 
 
+def test_planted_arm_friction_is_named_after_the_coupling() -> None:
+    rng = np.random.default_rng(3)
+    c_arm = float(rng.uniform(0.05, 0.12))
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "c_arm": c_arm}
+    exps = [_planted(s, truth, ["arm_acceleration_coupling", "arm_coulomb_friction"]) for s in (21, 22, 23)]
+    res = discover_shooting(exps[:2], exps[2:], max_effects=2)
+    assert res.named_effects == ("arm_acceleration_coupling", "arm_coulomb_friction")
+    assert abs(res.final["servo"].params["c_arm"] - c_arm) < 0.3 * c_arm
+    assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
+
+
 def test_bad_inputs(coupled) -> None:
     exps, _ = coupled
     with pytest.raises(InvalidInputError, match="horizon"):

@@ -1526,7 +1526,8 @@ def discover_shooting(
                 added["k"] = 0.0
             after = dict(cur)
             after[s] = f
-            ev = {"subsystem": s, "delta_bic": dbic, "heldout_cost_drop": drop, "heldout_fit_gain": gain, "train_cost_before": cur[s].cost,
+            ev = {"subsystem": s, "delta_bic": dbic, "heldout_cost_drop": drop, "heldout_fit_gain": gain,
+                  "train_cost_before": cur[s].cost,
                   "train_cost_after": f.cost, "test_cost_before": cur[s].test_cost, "test_cost_after": f.test_cost,
                   "train_fit_before": cur[s].train["fit"], "train_fit_after": f.train["fit"],
                   "n_train_residuals": trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
@@ -1558,7 +1559,8 @@ def discover_shooting(
     named = tuple(st.effect for st in steps if st.kept)
     crit = SHOOTING_CRITERION + (f" AND its subsystem's held-out fit rises by more than {min_fit_gain:g} points"
                                  if min_fit_gain > 0 else "")
-    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon), "servo_horizon": int(servo_horizon),
+    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
+             "servo_horizon": int(servo_horizon),
              "start_time": float(start_time), "smoothing": dict(vars(trd["pendulum"].smoothing)),
              "servo_alpha": 1.0, "bounds": {k: list(v) for k, v in bnd.items()},
              "candidates": hosted, "not_hostable_under_multiple_shooting": skipped,
