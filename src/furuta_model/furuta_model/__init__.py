@@ -61,3 +61,6 @@ __all__ += ["IdentificationConfig", "IdentificationResult", "identify", "load_co
 from .streaming import Prediction, StreamingPredictor  # noqa: E402
 
 __all__ += ["Prediction", "StreamingPredictor"]
+from .discrepancy import ShootingDiscoveryResult, discover_shooting  # noqa: E402
+
+__all__ += ["ShootingDiscoveryResult", "discover_shooting"]
