@@ -42,6 +42,7 @@ from typing import Any, Mapping, Sequence
 SIM = "furuta_sim_node.sim_node"
 EXCITE = "furuta_sim_node.excite_node"
 RECORD = "furuta_identifier.recorder"
+RECORD_IDLE_S = 4.0  # lockstep: the recorder closes after this long without a message
 IDENT = "furuta_identifier.identifier_node"
 
 #: ``furuta-graph paper --design live``: 8 experiments with the swing-ups closed through the graph (the
@@ -222,7 +223,13 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if "progress" in line or "ERROR" in line:
             _say(f"{label}{line.split(']: ', 1)[-1]}")
 
-    rec = g.add("record", RECORD, {"output": str(out), "storage": storage})
+    # In lockstep the recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S: the
+    # simulator stays alive until then, so samples still queued in its keep-all history are delivered
+    # (stopping it after a fixed drain lost the tail of the bag under load).
+    rec_params: dict[str, Any] = {"output": str(out), "storage": storage}
+    if lockstep:
+        rec_params["idle_timeout"] = RECORD_IDLE_S
+    rec = g.add("record", RECORD, rec_params)
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1})
     if predictor is not None:
         g.add("identifier", IDENT, {"pairing": "order" if lockstep else "latest", **dict(predictor)})
@@ -246,7 +253,15 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if status == "ok":
             if ex.proc.returncode != 0:
                 raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
-            time.sleep(0.5)  # drain to the recorder; the count check below verifies
+            if lockstep:
+                # wait for the recorder to go idle and close the bag (bounded); the count check verifies
+                t_drain = time.monotonic()
+                while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
+                    if stop_event is not None and stop_event.is_set():
+                        break
+                    time.sleep(0.05)
+            else:
+                time.sleep(0.5)  # drain to the recorder; the count check below verifies
     finally:
         rcs = g.stop()
     wall = time.monotonic() - t_start
