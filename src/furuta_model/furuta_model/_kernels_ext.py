@@ -67,39 +67,8 @@ EPS_PEND = 0.05
 NEUTRAL = np.zeros(N_FULL)
 NEUTRAL[I_U_SAT] = np.inf
 
-_RESYNC = 32
-_SMALL = 0.05
-_FM = {"reassoc", "contract"}
-
-
-_I3 = 1.0 / 6.0
-_I5 = 1.0 / 20.0
-_I7 = 1.0 / 42.0
-_I9 = 1.0 / 72.0
-_I11 = 1.0 / 110.0
-_I2 = 0.5
-_I4 = 1.0 / 12.0
-_I6 = 1.0 / 30.0
-_I8 = 1.0 / 56.0
-_I10 = 1.0 / 90.0
-
-
-@nb.njit(cache=True, inline="always")
-def _sincos_small(x):
-    # Taylor series to x^11 / x^10, multiplications only (as furuta_model._kernels): < 1e-19 for |x| <= 0.05
-    x2 = x * x
-    s = x * (1.0 - x2 * _I3 * (1.0 - x2 * _I5 * (1.0 - x2 * _I7 * (1.0 - x2 * _I9 * (1.0 - x2 * _I11)))))
-    c = 1.0 - x2 * _I2 * (1.0 - x2 * _I4 * (1.0 - x2 * _I6 * (1.0 - x2 * _I8 * (1.0 - x2 * _I10))))
-    return s, c
-
-
-@nb.njit(cache=True)
-def gl_weights_nb(alpha, n):
-    g = np.empty(n)
-    g[0] = 1.0
-    for j in range(n - 1):
-        g[j + 1] = (1.0 - (1.0 + alpha) / (j + 1)) * g[j]
-    return g
+# the series, resync period and GL weights are the core kernel's own, so both stay in step
+from ._kernels import _FM, _RESYNC, _SMALL, _sincos_small, gl_weights_nb  # noqa: E402
 
 
 @nb.njit(cache=True, inline="always")
