@@ -68,7 +68,7 @@ NEUTRAL = np.zeros(N_FULL)
 NEUTRAL[I_U_SAT] = np.inf
 
 # the series, resync period and GL weights are the core kernel's own, so both stay in step
-from ._kernels import _FM, _RESYNC, _SMALL, _sincos_small, gl_weights_nb  # noqa: E402
+from ._kernels import _FM, _RESYNC, _SMALL, _sincos_small, _z_update, gl_weights_nb  # noqa: E402
 
 
 @nb.njit(cache=True, inline="always")
@@ -181,8 +181,7 @@ def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb,
     if bc != 0.0:
         tq, sl = smooth_sign(w_prev, EPS_ARM)
         ek = (ek * hma + bc * (sl * e_prev - tq)) / (hma + bc * sl)
-    for i in range(nz):
-        z[i] = z[i + 1] + q[i] * ek
+    _z_update(z, q, nz, ek)
     w = w0 + ek
     if k > 0:
         th = th + ts * w
@@ -213,13 +212,9 @@ def _healthy(th, bd, w, acc):
     return abs(bd) < 1e8 and abs(th) < 1e12 and abs(w) < 1e12 and math.isfinite(acc)
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
-         mode, theta, omega, beta, betad):
-    """Core loop. mode 0: cost only (returned); 1: also store theta/beta(measured); 2: all four states.
-
-    Returns the Eq. 13 cost from ``start`` (0 when ``yth`` is not used) or inf if diverged.
-    """
+@nb.njit(cache=True)
+def _prepare(p, u, n, ts, memory, omega0):
+    """Servo taps, effect coefficients and the shaped input of one run (shared by the two loops)."""
     alpha, a, b, gl, d, kc = p[0], p[1], p[2], p[3], p[4], p[5]
     m = min(memory, n) if memory > 0 else n
     if m < 1:
@@ -250,6 +245,19 @@ def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_
         input_chain(p, u[:n], ts, ue)
     else:
         ue = u
+    return (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+            ue)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+         mode, theta, omega, beta, betad):
+    """Core loop. mode 0: cost only (returned); 1: also store theta/beta(measured); 2: all four states.
+
+    Returns the Eq. 13 cost from ``start`` (0 when ``yth`` is not used) or inf if diverged.
+    """
+    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+     ue) = _prepare(p, u, n, ts, memory, omega0)
     th = theta0
     bt = beta0 - boff
     bd = betad0
@@ -293,36 +301,8 @@ def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_
 @nb.njit(cache=True, fastmath=_FM)
 def _cost_run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta):
     """Cost-only copy of :func:`_run` (no stores in the loop, which measured faster)."""
-    alpha, a, b, gl, d, kc = p[0], p[1], p[2], p[3], p[4], p[5]
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
-    g = gl_weights_nb(alpha, m)
-    h = ts ** (-alpha)
-    den = 1.0 / (h - a)
-    q = np.zeros(m)
-    for j in range(1, m):
-        q[j - 1] = h * g[j] * den
-    cu = b * den
-    c0 = a * omega0 * den
-    z = np.zeros(m)
-    nz = m - 1
-    bc = b * p[I_C_ARM]
-    hma = h - a
-    c_pend = p[I_C_PEND]
-    k_acc = p[I_K_ACC]
-    k_cf = p[I_K_CF]
-    r_re = p[I_R_REACT]
-    boff = p[I_BETA_OFF]
-    goff = p[I_GRAV_OFF]
-    cgo = math.cos(goff)
-    sgo = math.sin(goff)
-    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
-    if input_on:
-        ue = np.empty(n)
-        input_chain(p, u[:n], ts, ue)
-    else:
-        ue = u
+    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+     ue) = _prepare(p, u, n, ts, memory, omega0)
     th = theta0
     bt = beta0 - boff
     bd = betad0
