@@ -86,14 +86,13 @@ def _z_update(z, q, nz, ek):
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
+def _step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb):
     """One sample of the reference discretisation.
 
-    Consumes u[k]; returns theta[k], omega[k], beta[k], beta_dot[k], then the pendulum state advanced
-    to k+1 (beta, beta_dot, sin, cos) and |delta| = |Ts * beta_dot[k+1]|. ``z`` is updated in place.
-    The pendulum update is Eq. 10-11 rearranged so that the serial chain from sin(beta[k]) to
-    beta[k+1] is as short as possible:
-    ``Ts*betad[k+1] = (1 - Ts d) Ts*betad[k] - Ts^2 gl sin(beta[k]) + Ts^2 k omega[k] cos(beta[k])``.
+    Consumes u[k]; returns theta[k], omega[k], beta[k], then the pendulum state advanced to k+1:
+    beta, ``dl = Ts*beta_dot`` (carried scaled, so no division sits on the serial chain), sin, cos.
+    ``z`` is updated in place. Eq. 10-11 rearranged, with ``c_d = 1 - Ts d``, ``c_g = Ts^2 gl``,
+    ``c_k = Ts^2 k``: ``Ts*betad[k+1] = c_d Ts*betad[k] + c_k omega[k] cos(beta[k]) - c_g sin(beta[k])``.
     """
     ek = c0 + cu * uk - z[0]
     _z_update(z, q, nz, ek)
@@ -101,19 +100,17 @@ def _step(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb):
     if k > 0:
         th = th + ts * w
     bk = bt
-    bdk = bd
-    t2 = ts * ts
-    delta = (1.0 - ts * d) * (ts * bd) + (t2 * kc * w) * cb - (t2 * gl) * sb
-    bd = delta / ts
-    bt = bt + delta
-    sd, cd = _sincos_small(delta)
+    dl = c_d * dl + (c_k * w) * cb - c_g * sb
+    bt = bt + dl
+    sd, cd = _sincos_small(dl)
     sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
-    return th, w, bk, bdk, bt, bd, sb, cb, abs(delta)
+    return th, w, bk, bt, dl, sb, cb
 
 
 @nb.njit(cache=True, inline="always")
-def _healthy(th, bd, acc):
-    return abs(bd) < 1e8 and abs(th) < 1e12 and math.isfinite(acc)
+def _healthy(th, dl, acc):
+    # dl = Ts*beta_dot: |beta_dot| < 1e8 rad/s at any Ts below 1e4 s
+    return abs(dl) < 1e4 and abs(th) < 1e12 and math.isfinite(acc)
 
 
 @nb.njit(cache=True, fastmath=_FM)
@@ -134,16 +131,20 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
     ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, 0, X0, 0, m, ts)
     z = np.zeros(m)
     nz = m - 1
+    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    inv_ts = 1.0 / ts
+    dl = ts * bd
     sb = math.sin(bt)
     cb = math.cos(bt)
     for k in range(n):
-        th, w, bk, bdk, bt, bd, sb, cb, dl = _step(k, u[k], z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb)
+        bd_k = dl * inv_ts if k > 0 else bd
+        th, w, bk, bt, dl, sb, cb = _step(k, u[k], z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb)
         theta[k] = th
         omega[k] = w
         beta[k] = bk
-        betad[k] = bdk
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
-            if not (abs(bd) < 1e8 and abs(th) < 1e12 and abs(w) < 1e12):
+        betad[k] = bd_k
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not abs(dl) < _SMALL:
+            if not (abs(dl) < 1e4 and abs(th) < 1e12 and abs(w) < 1e12):
                 ok = False
                 for j in range(k + 1, n):
                     theta[j] = np.nan
@@ -153,7 +154,7 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
                 break
             sb = math.sin(bt)
             cb = math.cos(bt)
-    if ok and not (abs(bd) < 1e8 and abs(th) < 1e12):
+    if ok and not (abs(dl) < 1e4 and abs(th) < 1e12):
         ok = False
     return ok
 
@@ -169,19 +170,21 @@ def _cost_one(P, p, X0, e, u, n, yth, ybe, start, ts, memory, w_theta, w_beta):
         return np.inf
     z = np.zeros(m)
     nz = m - 1
+    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    dl = ts * bd
     sb = math.sin(bt)
     cb = math.cos(bt)
     acc = 0.0
     for k in range(n):
-        th, w, bk, bdk, bt, bd, sb, cb, dl = _step(k, u[k], z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb)
+        th, w, bk, bt, dl, sb, cb = _step(k, u[k], z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb)
         if k >= start:
             acc += w_theta * (yth[k] - th) ** 2 + w_beta * (ybe[k] - bk) ** 2
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
-            if not _healthy(th, bd, acc):
+        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not abs(dl) < _SMALL:
+            if not _healthy(th, dl, acc):
                 return np.inf
             sb = math.sin(bt)
             cb = math.cos(bt)
-    if not _healthy(th, bd, acc):
+    if not _healthy(th, dl, acc):
         return np.inf
     return acc
 
