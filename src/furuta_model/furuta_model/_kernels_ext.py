@@ -165,13 +165,14 @@ def params_valid(p):
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb,
+def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
              bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
     """One sample of the augmented model (the arithmetic of ``furuta_model._kernels._step`` plus terms).
 
     ``uk`` is the effective input (after :func:`shape_input`), ``bc = b c_arm``, ``hma = h - a``,
-    ``den = 1/(h - a)``. Returns ``theta[k], omega[k], beta[k], beta_dot[k]`` (physical beta), the
-    pendulum state advanced to k+1, ``|delta|``, and ``e[k]``, ``beta_ddot[k]`` for the next step's
+    ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel). Returns
+    ``theta[k], omega[k], beta[k], beta_dot[k]`` (physical beta), the pendulum state advanced to k+1
+    (beta, beta_dot, Ts*beta_dot, sin, cos), ``|delta|``, and ``e[k]``, ``beta_ddot[k]`` for the next step's
     friction and reaction terms. Every term whose coefficient is 0 is skipped, so the neutral vector
     computes exactly the base step.
     """
@@ -192,7 +193,8 @@ def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb,
         sgr = sb * cgo - cb * sgo
     else:
         sgr = sb
-    delta = (1.0 - ts * d) * (ts * bd) + (t2 * kc * w) * cb - (t2 * gl) * sgr
+    # dlp = Ts*beta_dot[k] carried from the previous step, exactly as the core kernel does
+    delta = (1.0 - ts * d) * dlp + (t2 * kc * w) * cb - (t2 * gl) * sgr
     if c_pend != 0.0:
         delta = delta - t2 * c_pend * smooth_sign(bd, EPS_PEND)[0]
     if k_acc != 0.0:
@@ -204,7 +206,7 @@ def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, sb, cb,
     bt = bt + delta
     sd, cd = _sincos_small(delta)
     sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
-    return th, w, bk, bdk, bt, bd, sb, cb, abs(delta), ek, bdd
+    return th, w, bk, bdk, bt, bd, delta, sb, cb, abs(delta), ek, bdd
 
 
 @nb.njit(cache=True, inline="always")
@@ -267,10 +269,11 @@ def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_
     w_prev = omega0
     e_prev = 0.0
     bdd_prev = 0.0
+    dlp = ts * bd
     acc = 0.0
     for k in range(n):
-        th, w, bk, bdk, bt, bd, sb, cb, dl, e_prev, bdd_prev = step_ext(
-            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, sb, cb,
+        th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
+            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
         w_prev = w
         if mode >= 1:
@@ -312,10 +315,11 @@ def _cost_run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, star
     w_prev = omega0
     e_prev = 0.0
     bdd_prev = 0.0
+    dlp = ts * bd
     acc = 0.0
     for k in range(n):
-        th, w, bk, bdk, bt, bd, sb, cb, dl, e_prev, bdd_prev = step_ext(
-            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, sb, cb,
+        th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
+            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
         w_prev = w
         if k >= start:
