@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -54,15 +54,15 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.params import PARAM_NAMES
 from furuta_model.streaming import StreamingPredictor
-from furuta_sim_node import qos
 
-JOINT_STATES = qos.JOINT_STATES
+JOINT_STATES = "/joint_states"
 PREDICTION = "/furuta/prediction"
 PREDICTION_CORRECTED = "/furuta/prediction_corrected"
 IDENTIFIED = "/furuta/identified_params"
 LABEL = ",".join(PARAM_NAMES)
 
-STREAM = qos.STREAM
+STREAM = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -110,7 +110,7 @@ class IdentifierNode(Node):
         self._pairing = decl("pairing", "latest").value
         gap = float(decl("gap_periods", 5.0, dyn).value)
         cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
-        input_topic = decl("input_topic", qos.VOLTAGE).value
+        input_topic = decl("input_topic", "/furuta/voltage").value
         if self._pairing not in ("latest", "order"):
             raise FurutaError(f"pairing must be 'latest' or 'order', got {self._pairing!r}")
         self.predictor = StreamingPredictor(self._model(), ts=self._ts, memory=self._memory(),
@@ -323,15 +323,21 @@ class IdentifierNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_identifier``: 0 on a clean stop, 2 on invalid start parameters."""
-    qos.init_without_signal_handlers(args)
-    stop = qos.StopFlag()
+    import signal
+
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop.append(signum))
     try:
         try:
             node = IdentifierNode()
         except Exception as e:
             print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
             return 2
-        executor = qos.make_executor()
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
             while rclpy.ok() and not stop:
