@@ -15,7 +15,23 @@ c_pend     pendulum Coulomb friction, ``- c_pend sgn(beta_dot)``             rad
 k_acc      coupling through arm acceleration, ``k_acc cos(beta) theta_dd``   -
 k_cf       centrifugal term, ``k_cf omega^2 sin(beta) cos(beta)``            -
 grav_off   gravity offset (true upright vs the encoder's)                    rad
+k_th       position-dependent torque on the arm, ``- k_th theta`` (as a       V rad^-1
+           voltage): a cable or a tilted base pulling the arm to theta = 0
+v_arm      speed over which the arm's Coulomb friction builds up,             rad s^-1
+           ``c_arm tanh(omega / v_arm)`` (neutral: 0.05, the fixed smoothing)
+dead_zone  amplifier dead zone ``u -> sign(u) max(|u| - dead_zone, 0)``       V
+c_s        arm stiction: extra breakaway friction                             V
+           ``c_s exp(-(omega / 0.1)^2) tanh(omega / v_arm)``
+mu         the pendulum's inertia about the arm axis, ``J_p sin^2(beta)``,    -
+           relative to the arm's: ``(1 + mu sin^2 b) theta_dd + 2 mu sin b cos b omega beta_dot``
+c_q        quadratic (air) drag of the arm, ``- c_q omega |omega|``           rad^-1
+v_pend     the same build-up speed for the pendulum's Coulomb friction        rad s^-1
+           (neutral 0.05)
+d_q        quadratic drag of the pendulum, ``- d_q beta_dot |beta_dot|``      rad^-1
 =========  ===============================================================  ==============
+
+Every parameter from ``k_th`` on is switched off at its neutral value (:data:`NEUTRAL`, else 0), at
+which the kernels reproduce the 12-parameter structure exactly.
 
 The names, units and terms are those of :mod:`furuta_model.effects` (``arm_coulomb_friction``,
 ``pendulum_reaction_on_arm``, ``input_offset``, ``pendulum_coulomb_friction``,
@@ -24,12 +40,15 @@ integer-order servo and without the paper's ``k omega cos(beta)``.
 
 Continuous model (beta from downward, upright at pi)::
 
-    A = a omega + b (u(t - delay) + u_off - c_arm sgn(omega))
-    B = -gl sin(beta - grav_off) - d beta_dot - c_pend sgn(beta_dot) + k_cf omega^2 sin(beta) cos(beta)
-    theta_dd = A + r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
+    A = a omega + b (dz(u(t - delay) + u_off) - k_th theta - F(omega)) - c_q omega |omega|
+        - 2 mu sin(beta) cos(beta) omega beta_dot
+    F(omega) = (c_arm + c_s exp(-(omega / 0.1)^2)) tanh(omega / v_arm)
+    B = -gl sin(beta - grav_off) - d beta_dot - c_pend tanh(beta_dot / v_pend) - d_q beta_dot |beta_dot|
+        + k_cf omega^2 sin(beta) cos(beta)
+    (1 + mu sin^2 beta) theta_dd = A + r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
     beta_dd  = B + k_acc cos(beta) theta_dd            (solved jointly, a 2x2 linear system)
 
-``sgn(v) = tanh(v / SGN_EPS)`` (SGN_EPS = 0.05 rad/s) keeps the cost smooth. Discretisation as the
+``tanh(v / 0.05)`` (:data:`SGN_EPS`, the neutral ``v_arm``/``v_pend``) keeps the cost smooth. Discretisation as the
 project's reference (semi-implicit Euler): ``omega[k+1] = omega[k] + Ts theta_dd[k]``,
 ``theta[k+1] = theta[k] + Ts omega[k+1]``, the same for the pendulum. Step k is driven by
 ``u(t_k - delay)``: with ``delay = (m + f) Ts`` (integer m, 0 <= f < 1),
@@ -44,18 +63,52 @@ import math
 import numpy as np
 from numba import njit
 
-SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay")
-PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off")
-PHYS_NAMES: tuple[str, ...] = SERVO_NAMES + PEND_NAMES
+SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay",
+                                "k_th", "v_arm", "dead_zone", "c_s", "mu", "c_q")
+PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q")
+#: Order of the full vector ``p``: the 12 parameters of the first structure, then the extensions.
+PHYS_NAMES: tuple[str, ...] = SERVO_NAMES[:6] + PEND_NAMES[:6] + SERVO_NAMES[6:] + PEND_NAMES[6:]
 I_R, I_DELAY, I_GL, I_KACC = 3, 5, 6, 9
 MAX_DELAY_SAMPLES = 50
 SGN_EPS = 0.05
+V_STRIBECK = 0.1  # rad/s: speed below which the stiction excess c_s acts
+#: Values that switch a parameter off where that is not 0 (friction build-up speeds).
+NEUTRAL: dict[str, float] = {"v_arm": SGN_EPS, "v_pend": SGN_EPS}
+I_VARM, I_MU, I_VPEND = PHYS_NAMES.index("v_arm"), PHYS_NAMES.index("mu"), PHYS_NAMES.index("v_pend")
 _BIG = 1e6  # |state| above this counts as diverged
 
 
 @njit(cache=True, inline="always")
-def _sgn(v: float) -> float:
-    return math.tanh(v / SGN_EPS)
+def _dead_zone(u: float, dz: float) -> float:
+    if dz <= 0.0:
+        return u
+    if u > dz:
+        return u - dz
+    if u < -dz:
+        return u + dz
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om):
+    """Arm acceleration from the motor, friction, drag and the position-dependent torque."""
+    fr = (ca + cs * math.exp(-(om / V_STRIBECK) ** 2)) * math.tanh(om / va) if cs != 0.0 else ca * math.tanh(om / va)
+    return a * om + b * (_dead_zone(u + uo, dz) - kth * th - fr) - cq * om * abs(om)
+
+
+@njit(cache=True)
+def valid(p, ts):
+    """Whether a full parameter vector is simulable (stable arm pole, positive gravity and build-up
+    speeds, an invertible joint solve, a delay inside the buffer)."""
+    return (p[0] < 0.0 and p[1] > 0.0 and p[I_GL] > 0.0 and 1.0 - p[I_R] * p[I_KACC] > 0.05
+            and 0.0 <= p[I_DELAY] <= MAX_DELAY_SAMPLES * ts and p[I_VARM] > 0.0 and p[I_VPEND] > 0.0
+            and p[I_MU] >= 0.0)
+
+
+@njit(cache=True)
+def servo_valid(q, ts):
+    """:func:`valid` for a :data:`SERVO_NAMES` vector."""
+    return q[0] < 0.0 and q[1] > 0.0 and 0.0 <= q[5] <= MAX_DELAY_SAMPLES * ts and q[7] > 0.0 and q[10] >= 0.0
 
 
 @njit(cache=True, inline="always")
@@ -80,6 +133,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
     """
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
     gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
+    kth, va, dz, cs, mu, cq, vp, dq = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19]
     dl = p[5] / ts
     m = int(math.floor(dl))
     f = dl - m
@@ -112,9 +166,10 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
         u = _delayed(ubuf, k, m, f)
         cb = math.cos(be)
         sb = math.sin(be)
-        A = a * om + b * (u + uo - ca * _sgn(om))
-        B = -gl * math.sin(be - boff) - d * bd - fcp * _sgn(bd) + kcf * om * om * sb * cb
-        den = 1.0 - rc * kc * cb * cb
+        A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
+        B = (-gl * math.sin(be - boff) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+             + kcf * om * om * sb * cb)
+        den = 1.0 + mu * sb * sb - rc * kc * cb * cb
         thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
         bdd = B + kc * cb * thdd
         om = om + ts * thdd
@@ -147,8 +202,7 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAI
         be = np.empty(N)
         ub = np.empty(N)
         for i in range(n):
-            if (P[i, 0] >= 0.0 or P[i, I_GL] <= 0.0 or 1.0 - P[i, I_R] * P[i, I_KACC] <= 0.05
-                    or not 0.0 <= P[i, I_DELAY] <= MAX_DELAY_SAMPLES * ts):
+            if not valid(P[i], ts):
                 out[i, e] = np.inf
                 continue
             ok = closed_loop_sim(P[i], FF[e, :N], TT[e, :N], TA[e, :N], ULOG[e, :N],
@@ -170,11 +224,11 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAI
 def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
     """Multiple shooting of the pendulum alone, re-initialised every H samples from ``beta``, ``betad``.
 
-    ``q`` = (gl, d, c_pend, k_acc, k_cf, grav_off); driven by the measured (smoothed) arm acceleration
+    ``q`` = the :data:`PEND_NAMES` values; driven by the measured (smoothed) arm acceleration
     ``thdd`` and velocity ``om``; windows start at ``start, start + H, ...``; ``out[k]`` for
     k >= start holds the prediction (NaN before). Returns False on divergence.
     """
-    gl, d, fcp, kc, kcf, boff = q[0], q[1], q[2], q[3], q[4], q[5]
+    gl, d, fcp, kc, kcf, boff, vp, dq = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
     n = beta.size
     for k in range(start):
         out[k] = np.nan
@@ -189,8 +243,8 @@ def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
                 break
             cb = math.cos(be)
             sb = math.sin(be)
-            bdd = (-gl * math.sin(be - boff) - d * bd - fcp * _sgn(bd) + kcf * om[k] * om[k] * sb * cb
-                   + kc * cb * thdd[k])
+            bdd = (-gl * math.sin(be - boff) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+                   + kcf * om[k] * om[k] * sb * cb + kc * cb * thdd[k])
             bd = bd + ts * bdd
             be = be + ts * bd
             if not (abs(be) < _BIG and abs(bd) < _BIG):
@@ -203,10 +257,11 @@ def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
 def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
     """Multiple shooting of the arm alone (horizon H), driven by the measured voltage ``u``.
 
-    ``q`` = (a, b, c_arm, r_react, u_off, delay); the pendulum's reaction uses the measured (smoothed) pendulum
+    ``q`` = the :data:`SERVO_NAMES` values; the pendulum's reaction uses the measured (smoothed) pendulum
     signals. Returns False on divergence.
     """
     a, b, ca, rc, uo = q[0], q[1], q[2], q[3], q[4]
+    kth, va, dz, cs, mu, cq = q[6], q[7], q[8], q[9], q[10], q[11]
     dl = q[5] / ts
     m = int(math.floor(dl))
     f = dl - m
@@ -225,7 +280,8 @@ def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
             uk = _delayed(u, k, m, f)
             cb = math.cos(beta[k])
             sb = math.sin(beta[k])
-            thdd = a * w + b * (uk + uo - ca * _sgn(w)) + rc * (cb * betadd[k] - sb * betad[k] * betad[k])
+            thdd = ((_arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, uk, th, w) - 2.0 * mu * sb * cb * w * betad[k]
+                     + rc * (cb * betadd[k] - sb * betad[k] * betad[k])) / (1.0 + mu * sb * sb))
             w = w + ts * thdd
             th = th + ts * w
             if not (abs(th) < _BIG and abs(w) < _BIG):
@@ -243,7 +299,7 @@ def ms_pendulum_cost(Q, THDD, OM, BETA0, BETAD, BETA, lengths, start, H, ts, out
         N = lengths[e]
         pred = np.empty(N)
         for i in range(n):
-            if Q[i, 0] <= 0.0:
+            if Q[i, 0] <= 0.0 or Q[i, 6] <= 0.0:
                 out[i, e] = np.inf
                 continue
             ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], BETA0[e, :N], BETAD[e, :N], start, H, ts, pred)
@@ -266,7 +322,7 @@ def ms_servo_cost(Q, U, BETA, BETAD, BETADD, THETA0, OM, THETA, lengths, start, 
         N = lengths[e]
         pred = np.empty(N)
         for i in range(n):
-            if Q[i, 0] >= 0.0 or Q[i, 1] <= 0.0 or not 0.0 <= Q[i, 5] <= MAX_DELAY_SAMPLES * ts:
+            if not servo_valid(Q[i], ts):
                 out[i, e] = np.inf
                 continue
             ok = ms_servo(Q[i], U[e, :N], BETA[e, :N], BETAD[e, :N], BETADD[e, :N], THETA0[e, :N],

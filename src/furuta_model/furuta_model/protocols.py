@@ -54,7 +54,7 @@ from .metrics import DEFAULT_TRANSIENT, fit_percent, rmse, transient_samples
 from .params import FurutaParams
 
 __all__ = [
-    "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
+    "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
@@ -69,8 +69,14 @@ BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
 #: Starting values from physics, not from a fit: a QUBE-Servo 2 arm with a 12.9 cm uniform pendulum
 #: rod on an 8.5 cm arm gives gl = 3 g / (2 Lp) = 114 s^-2, k_acc = 3 Lr / (2 Lp) = 0.99,
 #: k_cf = 0.75; the arm's DC gain is of order 20 rad/s/V with a slow pole.
+#: The extensions (``k_th`` on) start from their neutral value or a small one; mu = J_p / J_arm is
+#: about 0.3 for the same geometry.
 NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0, "delay": 0.004,
-                             "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0}
+                             "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0,
+                             "k_th": 0.0, "v_arm": 0.1, "dead_zone": 0.02, "c_s": 0.02, "mu": 0.3, "c_q": 0.01,
+                             "v_pend": 0.1, "d_q": 0.01}
+#: Values at which a parameter is switched off (0 unless listed).
+NEUTRAL: dict[str, float] = dict(_kr.NEUTRAL)
 
 #: Search bounds for real machines (gl well above the paper's 80).
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
@@ -78,6 +84,8 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "delay": (0.0, 0.02),
     "gl": (20.0, 300.0), "d": (0.0, 5.0), "c_pend": (0.0, 5.0), "k_acc": (-5.0, 5.0), "k_cf": (-5.0, 5.0),
     "grav_off": (-0.2, 0.2),
+    "k_th": (-2.0, 2.0), "v_arm": (0.01, 3.0), "dead_zone": (0.0, 1.0), "c_s": (0.0, 1.0), "mu": (0.0, 2.0),
+    "c_q": (0.0, 5.0), "v_pend": (0.01, 3.0), "d_q": (0.0, 5.0),
 }
 
 #: Effect identifiers of :mod:`furuta_model.effects` -> the parameter they add here.
@@ -85,6 +93,11 @@ EFFECT_PARAMS: dict[str, str] = {
     "arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
     "pendulum_coulomb_friction": "c_pend", "arm_acceleration_coupling": "k_acc",
     "centrifugal_term": "k_cf", "gravity_offset": "grav_off", "input_delay": "delay",
+    # found on the QUBE-Servo 2 runs by the equation-error analysis of docs/real-data.md
+    "arm_spring": "k_th", "arm_friction_transition": "v_arm",
+    # further candidates (same names as furuta_model.effects where the term is the same)
+    "input_dead_zone": "dead_zone", "arm_stiction": "c_s", "arm_inertia_variation": "mu",
+    "arm_quadratic_drag": "c_q", "pendulum_friction_transition": "v_pend", "pendulum_quadratic_drag": "d_q",
 }
 #: Every effect the physical structure knows.
 ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS)
@@ -212,7 +225,7 @@ class _Physical:
             raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(ALL_EFFECTS)}")
         self.effects = effects
         on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in effects if e in EFFECT_PARAMS}
-        self._vals = {n: (NOMINAL[n] if n in on else 0.0) for n in PHYS_NAMES}
+        self._vals = {n: (NOMINAL[n] if n in on else NEUTRAL.get(n, 0.0)) for n in PHYS_NAMES}
         for k, v in (fixed or {}).items():
             if k not in PHYS_NAMES:
                 raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
@@ -454,8 +467,7 @@ class ClosedLoop(_Physical):
         th[:k0] = exp.theta[:k0]
         be[:k0] = exp.beta[:k0]
         ok = False
-        if (p[0] < 0 and p[_kr.I_GL] > 0 and 1.0 - p[_kr.I_R] * p[_kr.I_KACC] > 0.05
-                and 0 <= p[_kr.I_DELAY] <= _kr.MAX_DELAY_SAMPLES * exp.ts):
+        if _kr.valid(p, float(exp.ts)):
             G = st["gains"]
             ok = True
             for s, e in self.windows(exp):
@@ -629,7 +641,7 @@ class ShootingPendulum(_Shooting):
         q = self._q(x)
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, self._beta0(exp), s.beta_dot, self._k0(exp),
+        ok = q[0] > 0 and q[6] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, self._beta0(exp), s.beta_dot, self._k0(exp),
                                                 self.horizon, float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.beta[:k0]
@@ -694,7 +706,7 @@ class ShootingServo(_Shooting):
         q = self._q(x)
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] < 0 and q[1] > 0 and 0 <= q[5] <= _kr.MAX_DELAY_SAMPLES * exp.ts and bool(_kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
+        ok = bool(_kr.servo_valid(q, float(exp.ts))) and bool(_kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
                                                           self._theta0(exp), s.omega_v, self._k0(exp), self.horizon,
                                                           float(exp.ts), out))
         k0 = self._k0(exp)
