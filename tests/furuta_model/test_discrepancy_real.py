@@ -48,10 +48,11 @@ def coupled() -> tuple[list[Experiment], float]:
 
 def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
     exps, _ = coupled
-    pe, sv = P.ShootingPendulum(horizon=50), P.ShootingServo(horizon=100)
-    xp = pe.x_init({"k_cf": 0.7, "c_pend": 0.2, "grav_off": 0.01})
+    pe = P.ShootingPendulum(horizon=50, effects=[*P.ALL_EFFECTS[:8], "base_tilt"])
+    xp = pe.x_init({"k_cf": 0.7, "c_pend": 0.2, "grav_off": 0.01, "g_th": -0.01})
     dp = _ShootData(exps, "pendulum", 50, None, 0.5)
-    xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02})
+    sv = P.ShootingServo(horizon=100, effects=[*P.ALL_EFFECTS[:8], "arm_spring"])
+    xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02, "k_th": 0.2})
     ds = _ShootData(exps, "servo", 100, None, 0.5)
     for i, e in enumerate(exps):
         ref, _ = pe.predict_signal(xp, e)
@@ -84,6 +85,18 @@ def test_planted_arm_friction_is_named_after_the_coupling() -> None:
     assert res.named_effects == ("arm_acceleration_coupling", "arm_coulomb_friction")
     assert abs(res.final["servo"].params["c_arm"] - c_arm) < 0.3 * c_arm
     assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
+
+
+def test_planted_arm_spring_is_named_after_the_coupling() -> None:
+    """A position-dependent torque on the arm (random magnitude), hidden in closed-loop data."""
+    k_th = float(np.random.default_rng(4).uniform(0.15, 0.3))
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "k_th": k_th}
+    exps = [_planted(s, truth, ["arm_acceleration_coupling", "arm_spring"]) for s in (31, 32, 33)]
+    res = discover_shooting(exps[:2], exps[2:], max_effects=2)
+    assert res.named_effects == ("arm_acceleration_coupling", "arm_spring")
+    assert abs(res.final["servo"].params["k_th"] - k_th) < 0.2 * k_th
+    assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
+    assert res.as_dict()["effect_library"]["arm_spring"]["param"] == "k_th"
 
 
 def test_bad_inputs(coupled) -> None:

@@ -154,6 +154,59 @@ def test_effects_switch_parameters_off() -> None:
     assert s.base_params(s.x_init()).alpha == 1.0
 
 
+_BASE = ["arm_acceleration_coupling", "centrifugal_term", "pendulum_reaction_on_arm", "arm_coulomb_friction",
+         "pendulum_coulomb_friction", "gravity_offset", "input_offset", "input_delay"]
+_EXTENSIONS = {"arm_spring": 0.2, "arm_friction_transition": 0.3, "input_dead_zone": 0.05, "arm_stiction": 0.05,
+               "arm_inertia_variation": 0.3, "arm_quadratic_drag": 0.05, "pendulum_friction_transition": 0.3,
+               "pendulum_quadratic_drag": 0.05, "base_tilt": -0.01}
+
+
+@pytest.mark.parametrize("effect", sorted(_EXTENSIONS))
+def test_extension_terms_are_exact_at_neutral_and_act_away_from_it(planted, effect) -> None:
+    exp, truth = planted[0]
+    name = P.EFFECT_PARAMS[effect]
+    on = P.ClosedLoop(effects=_BASE + [effect])
+    off = P.ClosedLoop(effects=_BASE)
+    neutral = P.NEUTRAL.get(name, 0.0)
+    th0, be0, u0, ok0 = off.simulate(off.x_init(truth), exp)
+    th1, be1, u1, ok1 = on.simulate(on.x_init({**truth, name: neutral}), exp)
+    assert ok0 and ok1
+    assert np.array_equal(th0, th1) and np.array_equal(be0, be1) and np.array_equal(u0, u1)
+    th2, be2, _, ok2 = on.simulate(on.x_init({**truth, name: neutral + _EXTENSIONS[effect]}), exp)
+    assert ok2 and max(np.max(np.abs(th2 - th0)), np.max(np.abs(be2 - be0))) > 1e-6
+    # the same term in the subsystem that hosts it (multiple shooting)
+    sub = P.ShootingServo if name in P.SERVO_NAMES else P.ShootingPendulum
+    s_on, s_off = sub(effects=_BASE + [effect]), sub(effects=_BASE)
+    r0, _ = s_off.predict_signal(s_off.x_init(truth), exp)
+    r1, _ = s_on.predict_signal(s_on.x_init({**truth, name: neutral}), exp)
+    r2, _ = s_on.predict_signal(s_on.x_init({**truth, name: neutral + _EXTENSIONS[effect]}), exp)
+    assert np.array_equal(r0, r1) and np.max(np.abs(r2 - r0)) > 1e-7
+
+
+def test_closed_loop_recovers_a_planted_spring_and_tilt() -> None:
+    """Data whose arm is pulled towards theta = 0 and whose upright moves with the arm angle (random
+    magnitudes): the closed-loop fit with both terms switched on recovers them."""
+    rng = np.random.default_rng(11)
+    k_th, g_th = float(rng.uniform(0.1, 0.3)), float(rng.uniform(-0.012, -0.004))
+    truth = {**_truth(3), "k_th": k_th, "g_th": g_th}
+    eff = _BASE + ["arm_spring", "base_tilt"]
+    sim = P.ClosedLoop(start_time=0.0, effects=eff)
+    exps = []
+    for seed in (5, 6):
+        e, _ = _planted(seed)
+        th, be, ub, ok = sim.simulate(sim.x_init(truth), e, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+        assert ok
+        exps.append(Experiment(f"s{seed}", TS, ub, th, be, source=e.source, extras=e.extras))
+    s = P.ClosedLoop(effects=eff)
+    start = s.x_init({**{k: v * rng.uniform(0.95, 1.05) for k, v in truth.items()}, "k_th": 0.0, "g_th": 0.0})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f = P.fit(s, exps, start, max_nfev=60)
+    assert f.params["k_th"] == pytest.approx(k_th, rel=0.1)
+    assert f.params["g_th"] == pytest.approx(g_th, rel=0.15)
+    assert min(x.theta_fit for x in P.evaluate(s, f.x, exps)) > 99
+
+
 @settings(max_examples=40, deadline=None)
 @given(y0=st.floats(-3, 3), v=st.floats(-5, 5), h=st.integers(2, 60))
 def test_baseline_is_exact_on_constant_velocity(y0: float, v: float, h: int) -> None:

@@ -280,11 +280,12 @@ def render_report_shooting(d: dict[str, Any], *, command: str = "", figures: Seq
     for st in d["steps"]:
         if not st["kept"]:
             continue
-        e = EFFECTS[st["effect"]]
+        lib = d.get("effect_library", {}).get(st["effect"])
+        ename = lib["name"] if lib else EFFECTS[st["effect"]].name
         ev = st["evidence"]
         added = ", ".join(f"{k} = {v:.4g}" for k, v in st["added_params"].items())
         rk = ", ".join(f"`{r['effect']}` {r['delta_bic']:.0f}" for r in ev.get("ranking", [])[:4])
-        L.append(f"- **`{st['effect']}`** ({e.name}; {added}), {st['subsystem']}: training windows' squared error "
+        L.append(f"- **`{st['effect']}`** ({ename}; {added}), {st['subsystem']}: training windows' squared error "
                  f"{ev['train_cost_before']:.4g} → {ev['train_cost_after']:.4g} rad² (ΔBIC {ev['delta_bic']:.1f}; "
                  f"ranking that round, ΔBIC: {rk}); held-out {ev['test_cost_before']:.4g} → "
                  f"{ev['test_cost_after']:.4g} rad² ({100 * ev['heldout_cost_drop']:.1f} % lower).")

@@ -65,7 +65,7 @@ from numba import njit
 
 SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay",
                                 "k_th", "v_arm", "dead_zone", "c_s", "mu", "c_q")
-PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q")
+PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q", "g_th")
 #: Order of the full vector ``p``: the 12 parameters of the first structure, then the extensions.
 PHYS_NAMES: tuple[str, ...] = SERVO_NAMES[:6] + PEND_NAMES[:6] + SERVO_NAMES[6:] + PEND_NAMES[6:]
 I_R, I_DELAY, I_GL, I_KACC = 3, 5, 6, 9
@@ -133,7 +133,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
     """
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
     gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
-    kth, va, dz, cs, mu, cq, vp, dq = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19]
+    kth, va, dz, cs, mu, cq, vp, dq, gth = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20]
     dl = p[5] / ts
     m = int(math.floor(dl))
     f = dl - m
@@ -167,7 +167,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
         cb = math.cos(be)
         sb = math.sin(be)
         A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
-        B = (-gl * math.sin(be - boff) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+        B = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
              + kcf * om * om * sb * cb)
         den = 1.0 + mu * sb * sb - rc * kc * cb * cb
         thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
@@ -221,14 +221,14 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAI
 
 
 @njit(cache=True)
-def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
+def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
     """Multiple shooting of the pendulum alone, re-initialised every H samples from ``beta``, ``betad``.
 
     ``q`` = the :data:`PEND_NAMES` values; driven by the measured (smoothed) arm acceleration
     ``thdd`` and velocity ``om``; windows start at ``start, start + H, ...``; ``out[k]`` for
     k >= start holds the prediction (NaN before). Returns False on divergence.
     """
-    gl, d, fcp, kc, kcf, boff, vp, dq = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]
+    gl, d, fcp, kc, kcf, boff, vp, dq, gth = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8]
     n = beta.size
     for k in range(start):
         out[k] = np.nan
@@ -243,7 +243,7 @@ def ms_pendulum(q, thdd, om, beta, betad, start, H, ts, out):
                 break
             cb = math.cos(be)
             sb = math.sin(be)
-            bdd = (-gl * math.sin(be - boff) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+            bdd = (-gl * math.sin(be - boff - gth * theta[k]) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
                    + kcf * om[k] * om[k] * sb * cb + kc * cb * thdd[k])
             bd = bd + ts * bdd
             be = be + ts * bd
@@ -291,7 +291,7 @@ def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
 
 
 @njit(cache=True)
-def ms_pendulum_cost(Q, THDD, OM, BETA0, BETAD, BETA, lengths, start, H, ts, out):
+def ms_pendulum_cost(Q, THDD, OM, THETA, BETA0, BETAD, BETA, lengths, start, H, ts, out):
     """Sum of squared multiple-shooting errors of beta, ``out (n, E)``; windows start from ``BETA0``."""
     n = Q.shape[0]
     E = BETA.shape[0]
@@ -302,7 +302,7 @@ def ms_pendulum_cost(Q, THDD, OM, BETA0, BETAD, BETA, lengths, start, H, ts, out
             if Q[i, 0] <= 0.0 or Q[i, 6] <= 0.0:
                 out[i, e] = np.inf
                 continue
-            ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], BETA0[e, :N], BETAD[e, :N], start, H, ts, pred)
+            ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], THETA[e, :N], BETA0[e, :N], BETAD[e, :N], start, H, ts, pred)
             if not ok:
                 out[i, e] = np.inf
                 continue

@@ -51,7 +51,7 @@ from .params import ParamsLike, as_params
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
     "fit_structure", "analyse_residuals", "score_candidates", "unexplained_structure", "planted_experiments",
-    "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "ShootingFit",
+    "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "ShootingFit",
     "ShootingStep", "ShootingDiscoveryResult", "discover_shooting", "fit_shooting", "shooting_bounds",
 ]
 
@@ -1018,11 +1018,12 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
 # * pendulum, base = the paper's Eq. 10: beta_dd = -gl sin(beta) - d beta_dot + k omega cos(beta),
 #   omega the measured (smoothed) arm rate; candidates add k_acc cos(beta) theta_dd (beside or
 #   replacing k omega cos(beta)), k_cf omega^2 sin(beta) cos(beta), -c_pend sg(beta_dot),
-#   -gl sin(beta - grav_off);
+#   -gl sin(beta - grav_off), -gl sin(beta - grav_off - g_th theta) (base_tilt, from the physical structure);
 # * servo, base = the paper's servo at alpha = 1 (integer order: the Caputo memory cannot be restarted
 #   from a measured state at every window): theta_dd = a omega + b u; candidates add -b c_arm sg(omega),
 #   r_react (cos(beta) beta_dd - sin(beta) beta_dot^2) (measured pendulum), u(t - delay), u + u_off,
-#   the dead zone sign(u) max(|u| - dz, 0), in the effect library's input-chain order.
+#   the dead zone sign(u) max(|u| - dz, 0), in the effect library's input-chain order, and the
+#   position-dependent torque -b k_th theta (arm_spring, from the physical structure).
 #
 # sg(v) = tanh(v / 0.05) as in furuta_model._kernels_real. Each subsystem is a separate Gaussian
 # regression with its own noise variance, so the joint BIC is the sum of the per-subsystem BICs and a
@@ -1031,9 +1032,19 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
 #: Effects of the library each multiple-shooting subsystem can host -> the parameter they add.
 SHOOTING_EFFECTS: dict[str, dict[str, str]] = {
     "pendulum": {"arm_acceleration_coupling": "k_acc", "centrifugal_term": "k_cf",
-                 "pendulum_coulomb_friction": "c_pend", "gravity_offset": "grav_off"},
+                 "pendulum_coulomb_friction": "c_pend", "gravity_offset": "grav_off", "base_tilt": "g_th"},
     "servo": {"arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
-              "input_delay": "delay", "input_dead_zone": "dead_zone"},
+              "input_delay": "delay", "input_dead_zone": "dead_zone", "arm_spring": "k_th"},
+}
+#: Candidates of the shooting loop that the free-run library (:data:`furuta_model.effects.EFFECTS`)
+#: does not hold: they come from the physical structure (:mod:`furuta_model._kernels_real`).
+SHOOTING_ONLY_EFFECTS: dict[str, dict[str, Any]] = {
+    "arm_spring": {"identifier": "arm_spring", "name": "position-dependent torque on the arm (a cable, a tilted base)",
+                   "subsystem": "servo", "param": "k_th", "unit": "V/rad", "neutral": 0.0,
+                   "bounds": [-2.0, 2.0], "term": "servo input - k_th*theta"},
+    "base_tilt": {"identifier": "base_tilt", "name": "tilted base: the pendulum's upright moves with the arm angle",
+                  "subsystem": "pendulum", "param": "g_th", "unit": "rad/rad", "neutral": 0.0,
+                  "bounds": [-0.2, 0.2], "term": "-gl*sin(beta - grav_off - g_th*theta)"},
 }
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
@@ -1063,7 +1074,7 @@ def shooting_bounds(overrides: Mapping[str, Sequence[float]] | None = None) -> d
 
 _SHOOT_START: dict[str, float] = {"gl": 24.83, "d": 0.832, "k": 5.42, "a": -15.0, "b": 37.1, "k_acc": 0.0,
                                   "k_cf": 0.0, "c_pend": 0.0, "grav_off": 0.0, "c_arm": 0.0, "r_react": 0.0,
-                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0}
+                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0, "k_th": 0.0, "g_th": 0.0}
 
 
 class _ShootData:
@@ -1097,7 +1108,8 @@ class _ShootData:
                                         f"{start_time} s and horizon {H}")
             s = real_signals(e, sm)
             if subsystem == "pendulum":
-                d = {"thdd": s.theta_dd, "om": s.omega, "x0": s.beta_a, "xd0": s.beta_dot, "y": e.beta}
+                d = {"thdd": s.theta_dd, "om": s.omega, "th": s.theta_v, "x0": s.beta_a, "xd0": s.beta_dot,
+                     "y": e.beta}
             else:
                 d = {"u": e.u, "be": e.beta, "bd": s.beta_dot, "bdd": s.beta_dd, "x0": s.theta_v,
                      "xd0": s.omega_v, "y": e.theta}
@@ -1169,12 +1181,14 @@ class _ShootData:
             TDD, OM = self.g("thdd"), self.g("om")
             gl, d, k = p["gl"], p["d"], p.get("k", 0.0)
             kacc, kcf, cp, go = p.get("k_acc", 0.0), p.get("k_cf", 0.0), p.get("c_pend", 0.0), p.get("grav_off", 0.0)
+            gth = p.get("g_th", 0.0)
+            TH = self.g("th") if gth else None
             for j in range(H):
                 out[:, j] = x
                 if j == H - 1:
                     break
                 cb = np.cos(x)
-                acc = -gl * np.sin(x - go) - d * v + k * OM[:, j] * cb
+                acc = -gl * np.sin(x - go - gth * TH[:, j] if gth else x - go) - d * v + k * OM[:, j] * cb
                 if kacc:
                     acc += kacc * cb * TDD[:, j]
                 if kcf:
@@ -1186,7 +1200,7 @@ class _ShootData:
         else:
             U = self._servo_input(p)
             a, b = p["a"], p["b"]
-            ca, rc = p.get("c_arm", 0.0), p.get("r_react", 0.0)
+            ca, rc, kth = p.get("c_arm", 0.0), p.get("r_react", 0.0), p.get("k_th", 0.0)
             if rc:
                 BE, BD, BDD = self.g("be"), self.g("bd"), self.g("bdd")
                 REACT = rc * (np.cos(BE) * BDD - np.sin(BE) * BD ** 2)
@@ -1197,6 +1211,8 @@ class _ShootData:
                 acc = a * v + b * U[:, j]
                 if ca:
                     acc -= b * ca * np.tanh(v / eps)
+                if kth:
+                    acc -= b * kth * x
                 if rc:
                     acc += REACT[:, j]
                 v = v + ts * acc
@@ -1403,7 +1419,8 @@ class ShootingDiscoveryResult:
                       "replace_coupling": self.final["pendulum"].replace_coupling,
                       "subsystems": {k: sub(v) for k, v in self.final.items()}},
             "criterion": self.criterion,
-            "effect_library": {k: EFFECTS[k].as_dict() for s in SHOOTING_EFFECTS.values() for k in s},
+            "effect_library": {k: (EFFECTS[k].as_dict() if k in EFFECTS else dict(SHOOTING_ONLY_EFFECTS[k]))
+                               for s in SHOOTING_EFFECTS.values() for k in s},
             "seed": self.seed, "timing": self.timing,
         }
 
@@ -1476,7 +1493,8 @@ def discover_shooting(
     known = {e: s for s, m in SHOOTING_EFFECTS.items() for e in m}
     cands = list(known) if candidates is None else list(candidates)
     for c in cands:
-        get_effect(c)
+        if c not in SHOOTING_ONLY_EFFECTS:
+            get_effect(c)
     hosted = [c for c in cands if c in known]
     skipped = [c for c in cands if c not in known]
     bnd = shooting_bounds(bounds)

@@ -1,0 +1,115 @@
+#!/usr/bin/env python
+"""Choose the real-data structure by cross-validation over the *training* runs only.
+
+Each candidate is the config's effect list plus some extra effects of
+:data:`furuta_model.protocols.ALL_EFFECTS`. The training runs are split into ``--folds`` groups
+(run i goes to group i mod K); every candidate is identified (:func:`identify_real`, the config's
+protocol) on K - 1 groups and scored closed loop on the group left out. The held-out runs of the
+config's split are never read. The table gives the mean validation fit of theta and beta per
+candidate: a term earns its place when validation improves, not when the training fit does.
+
+Usage (from the repository root)::
+
+    ./run python scripts/cv_real_structure.py --config src/furuta_identifier/config/qube-servo2.yaml \\
+        --base-effects arm_acceleration_coupling centrifugal_term pendulum_reaction_on_arm \\
+            arm_coulomb_friction pendulum_coulomb_friction gravity_offset input_offset input_delay \\
+        --candidate "" --candidate arm_spring --candidate "arm_spring arm_friction_transition" \\
+        --candidate "arm_spring arm_friction_transition base_tilt" --out results/cv
+
+``--base-effects`` replaces the config's effect list (default: keep it); each ``--candidate`` is a
+space-separated list of effects added to it ("" = the base alone). About 30-50 s per fit on this
+2-core machine, so K x candidates fits in all.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "scripts"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
+    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
+    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+    ap.add_argument("--folds", type=int, default=2)
+    ap.add_argument("--base-effects", nargs="*", default=None)
+    ap.add_argument("--candidate", action="append", default=None,
+                    help="extra effects, space separated (repeat; '' = the base alone)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+
+    from study_real_data import load_runs
+
+    from furuta_model.errors import FurutaError
+    from furuta_model.protocols import ALL_EFFECTS, identify_real, load_real_config
+
+    try:
+        cfg = load_real_config(args.config)
+    except FurutaError as e:
+        print(f"cv_real_structure: error: {e}", file=sys.stderr)
+        return 2
+    base = tuple(args.base_effects) if args.base_effects is not None else tuple(cfg.effects)
+    cands = args.candidate if args.candidate else [""]
+    sets = []
+    for c in cands:
+        extra = tuple(c.split())
+        bad = [e for e in base + extra if e not in ALL_EFFECTS]
+        if bad:
+            print(f"cv_real_structure: unknown effects {bad}; known {list(ALL_EFFECTS)}", file=sys.stderr)
+            return 2
+        sets.append(extra)
+    if args.folds < 2 or args.folds > len(cfg.train):
+        print(f"cv_real_structure: --folds must be in [2, {len(cfg.train)}]", file=sys.stderr)
+        return 2
+    runs = load_runs(cfg, list(cfg.train), args.bags, args.data)
+    groups = [[r for i, r in enumerate(runs) if i % args.folds == g] for g in range(args.folds)]
+    rows = []
+    t0 = time.perf_counter()
+    for extra in sets:
+        c = dataclasses.replace(cfg, effects=base + tuple(e for e in extra if e not in base), protocol="closed-loop")
+        th, be, th_tr, be_tr = [], [], [], []
+        for g in range(args.folds):
+            tr = [r for h in range(args.folds) if h != g for r in groups[h]]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = identify_real(tr, groups[g], c)
+            th += [s.theta_fit for s in res.scores["closed_loop"]["test"]]
+            be += [s.beta_fit for s in res.scores["closed_loop"]["test"]]
+            th_tr.append(res.summary("train")["closed_loop"]["theta_fit"])
+            be_tr.append(res.summary("train")["closed_loop"]["beta_fit"])
+            print(f"[{time.perf_counter() - t0:6.0f} s] +{' +'.join(extra) or ' (base)'} fold {g + 1}/{args.folds}: "
+                  f"validation theta/beta {np.mean(th[-len(groups[g]):]):.2f} / {np.mean(be[-len(groups[g]):]):.2f} %",
+                  flush=True)
+        rows.append({"extra": list(extra), "val_theta": float(np.mean(th)), "val_beta": float(np.mean(be)),
+                     "val_theta_median": float(np.median(th)), "val_beta_median": float(np.median(be)),
+                     "train_theta": float(np.mean(th_tr)), "train_beta": float(np.mean(be_tr))})
+    lines = [f"Cross-validation over the {len(runs)} training runs ({args.folds} folds, run i in fold i mod "
+             f"{args.folds}); closed loop, one run from {cfg.start_time} s; base effects: {', '.join(base)}.", "",
+             "| added to the base | validation theta fit % | validation beta fit % | fit-set theta / beta fit % |",
+             "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {' + '.join(r['extra']) or '(base)'} | {r['val_theta']:.2f} | {r['val_beta']:.2f} | "
+                     f"{r['train_theta']:.2f} / {r['train_beta']:.2f} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "cv.json").write_text(json.dumps({"base": list(base), "folds": args.folds, "rows": rows}, indent=1))
+        (out / "cv.md").write_text(text + "\n")
+        print(f"wrote {out / 'cv.json'} and {out / 'cv.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
