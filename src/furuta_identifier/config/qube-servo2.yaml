@@ -20,6 +20,10 @@ real_data:
     - gravity_offset             # -gl sin(beta - grav_off)
     - input_offset               # u += u_off
     - input_delay                # u(t - delay), linear interpolation between samples
+    # chosen by cross-validation over the training runs (scripts/cv_real_structure.py, docs/real-data.md):
+    - arm_spring                 # u -= k_th theta: a torque pulling the arm to theta = 0 (cable, tilted base)
+    - arm_friction_transition    # arm friction c_arm tanh(omega / v_arm) with v_arm fitted (0.05 rad/s otherwise)
+    - base_tilt                  # -gl sin(beta - grav_off - g_th theta): the upright moves with the arm angle
   delay: 0.004                   # s: start value of the fitted input delay (2 samples)
   start_time: 0.5                # s: predictions and scores start here (after the saturated start)
   # Used only for experiments that carry no controller (every imported qube bag carries its own,
@@ -50,6 +54,9 @@ real_data:
     u_off: [-0.5, 0.5]
     delay: [0.0, 0.02]
     grav_off: [-0.2, 0.2]
+    k_th: [-2.0, 2.0]
+    v_arm: [0.01, 3.0]
+    g_th: [-0.2, 0.2]
   data: ../shared/data/qube-servo2
   # Fixed split by file order: the first 10 runs train, the last 6 are held out (never tuned on).
   split:

@@ -1263,6 +1263,8 @@ def _params_table(result) -> str:
     for n in PHYS_NAMES:
         vals = [result.fits[k].params.get(n, math.nan) if k in result.fits else math.nan
                 for k in ("servo", "pendulum", "closed_loop")]
+        if all(math.isnan(v) for v in vals):
+            continue  # switched off in every protocol
         lines.append(f"| {n} | " + " | ".join(_f(v, 4) for v in vals) + f" | [{b[n][0]:g}, {b[n][1]:g}] |")
     return "\n".join(lines)
 
