@@ -65,7 +65,7 @@ from numba import njit
 
 SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay",
                                 "k_th", "v_arm", "dead_zone", "c_s", "mu", "c_q")
-PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q", "g_th")
+PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q", "g_th", "k_w")
 #: Order of the full vector ``p``: the 12 parameters of the first structure, then the extensions.
 PHYS_NAMES: tuple[str, ...] = SERVO_NAMES[:6] + PEND_NAMES[:6] + SERVO_NAMES[6:] + PEND_NAMES[6:]
 I_R, I_DELAY, I_GL, I_KACC = 3, 5, 6, 9
@@ -133,7 +133,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
     """
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
     gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
-    kth, va, dz, cs, mu, cq, vp, dq, gth = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20]
+    kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
     dl = p[5] / ts
     m = int(math.floor(dl))
     f = dl - m
@@ -168,7 +168,7 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
         sb = math.sin(be)
         A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
         B = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-             + kcf * om * om * sb * cb)
+             + kcf * om * om * sb * cb + kw * om * cb)
         den = 1.0 + mu * sb * sb - rc * kc * cb * cb
         thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
         bdd = B + kc * cb * thdd
@@ -228,7 +228,7 @@ def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
     ``thdd`` and velocity ``om``; windows start at ``start, start + H, ...``; ``out[k]`` for
     k >= start holds the prediction (NaN before). Returns False on divergence.
     """
-    gl, d, fcp, kc, kcf, boff, vp, dq, gth = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8]
+    gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8], q[9]
     n = beta.size
     for k in range(start):
         out[k] = np.nan
@@ -244,7 +244,7 @@ def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
             cb = math.cos(be)
             sb = math.sin(be)
             bdd = (-gl * math.sin(be - boff - gth * theta[k]) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-                   + kcf * om[k] * om[k] * sb * cb + kc * cb * thdd[k])
+                   + kcf * om[k] * om[k] * sb * cb + kc * cb * thdd[k] + kw * om[k] * cb)
             bd = bd + ts * bdd
             be = be + ts * bd
             if not (abs(be) < _BIG and abs(bd) < _BIG):

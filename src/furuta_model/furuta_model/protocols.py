@@ -74,7 +74,7 @@ BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
 NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0, "delay": 0.004,
                              "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0,
                              "k_th": 0.0, "v_arm": 0.1, "dead_zone": 0.02, "c_s": 0.02, "mu": 0.3, "c_q": 0.01,
-                             "v_pend": 0.1, "d_q": 0.01, "g_th": 0.0}
+                             "v_pend": 0.1, "d_q": 0.01, "g_th": 0.0, "k_w": 0.0}
 #: Values at which a parameter is switched off (0 unless listed).
 NEUTRAL: dict[str, float] = dict(_kr.NEUTRAL)
 
@@ -85,7 +85,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "gl": (20.0, 300.0), "d": (0.0, 5.0), "c_pend": (0.0, 5.0), "k_acc": (-5.0, 5.0), "k_cf": (-5.0, 5.0),
     "grav_off": (-0.2, 0.2),
     "k_th": (-2.0, 2.0), "v_arm": (0.01, 3.0), "dead_zone": (0.0, 1.0), "c_s": (0.0, 1.0), "mu": (0.0, 2.0),
-    "c_q": (0.0, 5.0), "v_pend": (0.01, 3.0), "d_q": (0.0, 5.0), "g_th": (-0.2, 0.2),
+    "c_q": (0.0, 5.0), "v_pend": (0.01, 3.0), "d_q": (0.0, 5.0), "g_th": (-0.2, 0.2), "k_w": (-5.0, 5.0),
 }
 
 #: Effect identifiers of :mod:`furuta_model.effects` -> the parameter they add here.
@@ -97,7 +97,7 @@ EFFECT_PARAMS: dict[str, str] = {
     "arm_spring": "k_th", "arm_friction_transition": "v_arm",
     # further candidates (same names as furuta_model.effects where the term is the same)
     "input_dead_zone": "dead_zone", "arm_stiction": "c_s", "arm_inertia_variation": "mu",
-    "arm_quadratic_drag": "c_q", "pendulum_friction_transition": "v_pend", "pendulum_quadratic_drag": "d_q", "base_tilt": "g_th",
+    "arm_quadratic_drag": "c_q", "pendulum_friction_transition": "v_pend", "pendulum_quadratic_drag": "d_q", "base_tilt": "g_th", "arm_velocity_coupling": "k_w",
 }
 #: Every effect the physical structure knows.
 ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS)
