@@ -9,6 +9,7 @@ Usage (from the repository root)::
                                                    # reads bags written by furuta-import-csv
     ./run python scripts/study_real_data.py --config ... --train A B --test C   # other split (stems)
     ./run python scripts/study_real_data.py --config ... --no-paper    # skip the paper's free run
+    ./run python scripts/study_real_data.py --config ... --without base_tilt   # one term off
 
 Writes ``OUT/real_data.json`` (every fit, every score, the config) and ``OUT/real_data.md`` (the
 table), and prints the table. The split is the config's (first 10 runs train, last 6 test); nothing
@@ -99,6 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--test", nargs="*", default=None, help="held-out run stems (default: the config's split)")
     ap.add_argument("--out", default=None, help="output directory for real_data.json / real_data.md")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper's free-run fit")
+    ap.add_argument("--without", nargs="+", default=(), metavar="EFFECT",
+                    help="switch these effects of the config off (e.g. --without base_tilt)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the paper's FOGWO run")
     args = ap.parse_args(argv)
 
@@ -107,6 +110,13 @@ def main(argv=None) -> int:
 
     try:
         cfg = load_real_config(args.config)
+        if args.without:
+            unknown = sorted(set(args.without) - set(cfg.effects))
+            if unknown:
+                raise SystemExit(f"study_real_data: --without {unknown}: not among the config's effects {list(cfg.effects)}")
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, effects=tuple(e for e in cfg.effects if e not in args.without))
         train_s = args.train or list(cfg.train)
         test_s = args.test if args.test is not None else list(cfg.test)
         if not train_s:

@@ -76,6 +76,7 @@ def test_full_study_reaches_the_held_out_figures(tmp_path) -> None:
     s = r["summary_test"]
     assert len(r["test"]) == 6 and not set(r["train"]) & set(r["test"])
     assert s["pendulum"]["beta_fit"] > 96.0 and s["pendulum"]["beta_fit_baseline"] < 50
-    assert s["servo"]["theta_fit"] > 95.5 and s["servo"]["theta_fit_baseline"] < 60
-    assert s["closed_loop"]["theta_fit"] > 90 and s["closed_loop"]["beta_fit"] > 87
+    assert s["servo"]["theta_fit"] > 96.5 and s["servo"]["theta_fit_baseline"] < 60
+    # with the arm spring, friction build-up speed and base tilt (95.9 / 91.3 measured)
+    assert s["closed_loop"]["theta_fit"] > 94.5 and s["closed_loop"]["beta_fit"] > 90
     assert np.isfinite(s["closed_loop"]["beta_rmse"])
