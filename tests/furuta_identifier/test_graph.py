@@ -75,15 +75,19 @@ def test_graph_with_predictor_then_identifier_node_on_the_bag(tmp_path) -> None:
                     pred[k] = (m.position[0], m.position[1])
                 else:
                     corr[k] = m.position[0]
-    assert len(pred) > 0.9 * e.n and 0 in pred, f"predictions for {len(pred)} of {e.n} samples"
+    # every sample has both predictions: the predictor holds its output until the recorder is matched,
+    # and the driver stays alive until the recorder is done, so the order-paired predictor gets every
+    # voltage. A 0.9 bound here tolerated a real loss (1202 of 1500 once): when the driver exited 0.3 s
+    # after its last voltage, a reader lagging under load lost the voltages it had not taken yet
+    # (measured at the recorder: the last 187 of 1500), and the predictor has no input for those samples.
+    assert len(pred) == e.n and len(corr) == e.n, f"predictions for {len(pred)} and {len(corr)} of {e.n} samples"
     ref = simulate(PAPER_PARAMS, e.u, ts=0.002, memory=50, x0=(e.theta[0], e.omega[0], e.beta[0], e.beta_dot[0]))
     ks = np.array(sorted(pred))
     ph = np.array([pred[k] for k in ks])
     np.testing.assert_allclose(ph[:, 0], ref.theta[ks], atol=1e-9)
     np.testing.assert_allclose(ph[:, 1], ref.beta[ks], atol=1e-9)
-    if len(corr) == e.n:
-        bc = np.array([corr[k] for k in range(e.n)])
-        np.testing.assert_allclose(bc, correct_offline(e.beta, ref.beta, ts=0.002, mode="causal"), atol=1e-9)
+    bc = np.array([corr[k] for k in range(e.n)])
+    np.testing.assert_allclose(bc, correct_offline(e.beta, ref.beta, ts=0.002, mode="causal"), atol=1e-9)
 
     # the identifier node, in its own process, identifies that bag and publishes the parameters
     out = tmp_path / "ident"

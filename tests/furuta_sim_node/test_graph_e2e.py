@@ -54,10 +54,19 @@ def test_lockstep_bag_equals_offline_simulation(tmp_path, kind, amplitude) -> No
 
 def test_realtime_bag_within_zoh_error(tmp_path) -> None:
     bag = tmp_path / "rt"
-    run_experiment(bag, excite={"kind": "multisine", "amplitude": 0.5, "duration": 3.0, "seed": 1},
-                   mode="realtime", domain_id=free_domain_id(12))
+    res = run_experiment(bag, excite={"kind": "multisine", "amplitude": 0.5, "duration": 3.0, "seed": 1},
+                         mode="realtime", domain_id=free_domain_id(12))
     e = read_experiment(bag)
-    assert e.n > 1400
+    # A real-time bag's length is wall time x 500 Hz from the simulator's start to its stop, less the
+    # lag it drops when a tick is > 50 ms late: it measures the machine's load, not the graph. The old
+    # bound (n > 1400 for 1500 commands) failed at 1167-1398 under load because the driver could start
+    # before the simulator's start gate opened (fixed in the driver: it waits for the simulator's first
+    # /clock), and even then it would not say whether anything was lost. What must hold under any load:
+    # the recorder holds every sample the simulator published, and the bag holds the whole excitation,
+    # from rest before the first command to the final 0 V after the last.
+    assert e.n == res["published"], f"{e.n} samples recorded, the simulator published {res['published']}"
+    assert res["counts"]["/furuta/voltage"] == 1501  # every command and the final 0 V
+    assert e.u[0] == 0.0 and e.u[-1] == 0.0, "the bag must start before the first command and end after the last"
     assert e.source["t0_ns"] == 0 if "t0_ns" in e.source else True
     # the sim starts at rest at sample 0 and the recorder holds every sample: with the recorded applied
     # voltage as input, the recorded states are the offline simulation
@@ -78,6 +87,9 @@ def test_realtime_bag_within_zoh_error(tmp_path) -> None:
         pos += int(hits[0])
         idx.append(pos)
     assert np.all(np.diff(idx) > 0)
+    # the first and last commands applied are the excitation's ends, within the ZOH error (under load a
+    # command can be overtaken by the next before the simulator steps; 50 commands = 0.1 s is generous)
+    assert idx[0] < 50 and idx[-1] >= 1450, (idx[0], idx[-1])
     # how many commands got at least one sample depends on load (measured: 100 % on a quiet machine,
     # about 55 % at load 10 on 2 cores); the structure above holds regardless
     assert len(runs) > 100

@@ -4,8 +4,28 @@
 console scripts as child processes (``python -m <module> --ros-args -p name:=value ...``) on one
 ROS domain, shows progress, and stops them cleanly: on Ctrl-C (SIGINT) or SIGTERM every child gets
 SIGINT in the order driver -> predictor -> simulator -> recorder (the recorder last so it records
-everything and closes the bag), escalating to SIGTERM/SIGKILL after a timeout. Child output goes to
-``<bag>.logs/<node>.log``.
+everything and closes the bag; the simulator only stops stepping then, and keeps its publishers until
+the recorder has closed, a second SIGINT), escalating to SIGTERM/SIGKILL after a timeout. Child output
+goes to ``<bag>.logs/<node>.log``.
+
+Start and end of a run (why no sample is lost, measured under load on 2 cores):
+
+* start: the simulator steps only once ``/joint_states`` has every reader matched (recorder, lockstep
+  driver, predictor) and ``/furuta/applied_voltage`` the recorder; the driver starts only once
+  ``/furuta/voltage`` has every reader matched, its own ``/joint_states`` reader is matched, and in
+  real time once the simulator is stepping (its first ``/clock``: before, the driver could start up
+  to seconds before the simulator and the bag missed the start of the excitation); the predictor holds
+  its predictions until both prediction topics are matched. All counts are matched endpoints
+  (``Publisher.get_subscription_count`` / ``Subscription.get_publisher_count``), not the graph cache;
+* end: a reader loses the messages it has not yet taken when their publisher goes away (Fast DDS
+  here: the driver exiting 0.3 s after its last voltage lost the last 187 of 1500 voltages at the
+  recorder in lockstep, and an order-paired predictor that lags loses its last inputs, so the last
+  predictions). So no publisher of a recorded topic exits before the recorder: the driver stays alive
+  after ``done`` (``linger``), a real-time simulator is told to stop stepping and keeps its
+  publishers, and the recorder closes the bag itself once nothing has arrived for ``RECORD_IDLE_S``;
+  then the others are stopped. The recorder's per-topic counts are then checked against what was sent
+  (lockstep: every topic, predictions included; real time: the simulator's published count and every
+  voltage), and an incomplete bag is an error.
 
 Commands::
 
@@ -42,7 +62,9 @@ from typing import Any, Mapping, Sequence
 SIM = "furuta_sim_node.sim_node"
 EXCITE = "furuta_sim_node.excite_node"
 RECORD = "furuta_identifier.recorder"
-RECORD_IDLE_S = 4.0  # lockstep: the recorder closes after this long without a message
+RECORD_IDLE_S = 4.0  # the recorder closes after this long without a message
+#: s a driver or simulator keeps its publishers after its end (the supervisor stops it before that)
+LINGER_S = RECORD_IDLE_S + 60.0
 IDENT = "furuta_identifier.identifier_node"
 
 #: ``furuta-graph paper --design live``: 8 experiments with the swing-ups closed through the graph (the
@@ -125,6 +147,9 @@ class Child:
     log: Path
     proc: subprocess.Popen | None = None
     on_line: Any = None
+    #: the first SIGINT only stops its work (the publishers stay for the readers); a second ends it
+    lingers: bool = False
+    signalled: int = 0
     _thread: threading.Thread | None = field(default=None, repr=False)
 
     def start(self, env: Mapping[str, str]) -> None:
@@ -147,6 +172,15 @@ class Child:
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
+    def signal(self, sig: int = signal.SIGINT) -> None:
+        """Send ``sig`` without waiting."""
+        if self.running():
+            try:
+                self.proc.send_signal(sig)
+                self.signalled += 1
+            except ProcessLookupError:
+                pass
+
     def stop(self, timeout: float = 10.0) -> int | None:
         """SIGINT, then SIGTERM, then SIGKILL; return the exit status."""
         if self.proc is None:
@@ -156,6 +190,7 @@ class Child:
                 break
             try:
                 self.proc.send_signal(sig)
+                self.signalled += 1
                 self.proc.wait(timeout=wait)
             except subprocess.TimeoutExpired:
                 continue
@@ -178,8 +213,9 @@ class Graph:
             self.env["ROS_DOMAIN_ID"] = str(domain_id)
         self.verbose = verbose
 
-    def add(self, name: str, module: str, params: dict[str, Any], on_line: Any = None) -> Child:
-        c = Child(name, module, params, self.log_dir / f"{name}.log", on_line=on_line)
+    def add(self, name: str, module: str, params: dict[str, Any], on_line: Any = None,
+            lingers: bool = False) -> Child:
+        c = Child(name, module, params, self.log_dir / f"{name}.log", on_line=on_line, lingers=lingers)
         self.children.append(c)
         return c
 
@@ -190,11 +226,20 @@ class Graph:
     def stop(self, order: Sequence[str] = ("excite", "identifier", "sim", "record")) -> dict[str, int | None]:
         rc: dict[str, int | None] = {}
         ranked = sorted(self.children, key=lambda c: order.index(c.name) if c.name in order else -1)
+        later: list[Child] = []
         for c in ranked:
             if c.name == "record" and len(ranked) > 1:
                 time.sleep(0.5)  # the last messages of the others reach the recorder before it closes
+            if c.lingers and c.running():
+                # stop its work now, but keep its publishers until the recorder has taken everything
+                if c.signalled == 0:
+                    c.signal(signal.SIGINT)
+                later.append(c)
+                continue
             rc[c.name] = c.stop()
-        return rc
+        for c in later:
+            rc[c.name] = c.stop()
+        return {c.name: rc.get(c.name) for c in ranked}
 
 
 def _say(msg: str) -> None:
@@ -207,8 +252,9 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
                    stop_event: threading.Event | None = None) -> dict[str, Any]:
     """Run sim + excite + record (+ predictor) once; return a summary. Raises :class:`GraphError`.
 
-    The driver waits for the simulator and the recorder; when it exits 0 the graph drains for 1 s
-    and is stopped (recorder last, bag closed).
+    The driver waits for the simulator, the recorder and the predictor (see the module docstring);
+    once it is done (real time: the simulator then stops stepping) the recorder closes the bag when
+    idle, the others are stopped, and the recorded counts are checked.
     """
     out = Path(out)
     if out.exists():
@@ -219,28 +265,36 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     duration = float(excite.get("duration", 30.0))
     t_start = time.monotonic()
 
+    driver_done = threading.Event()
+
     def on_excite(child: Child, line: str) -> None:
         if "progress" in line or "ERROR" in line:
             _say(f"{label}{line.split(']: ', 1)[-1]}")
+        if "]: done: " in line:
+            driver_done.set()
 
-    # In lockstep the recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S: the
-    # simulator stays alive until then, so samples still queued in its keep-all history are delivered
-    # (stopping it after a fixed drain lost the tail of the bag under load).
-    rec_params: dict[str, Any] = {"output": str(out), "storage": storage}
-    if lockstep:
-        rec_params["idle_timeout"] = RECORD_IDLE_S
-    rec = g.add("record", RECORD, rec_params)
-    simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1})
+    # The recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S while every
+    # publisher is still alive, so messages not yet taken are delivered (stopping the simulator or
+    # letting the driver exit after a fixed drain lost the tail of the bag under load).
+    rec = g.add("record", RECORD, {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S})
+    # every reader of /joint_states must be matched before sample 0: the recorder, the driver when it
+    # reads the state (lockstep, swing-up) and the predictor (order pairing needs JointState 0)
+    js_readers = 1 + int(lockstep or excite.get("kind") == "swingup") + int(predictor is not None)
+    simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1,
+                              "wait_for_joint_state_subscribers": js_readers, "linger": LINGER_S},
+                 lingers=True)
     if predictor is not None:
-        g.add("identifier", IDENT, {"pairing": "order" if lockstep else "latest", **dict(predictor)})
+        g.add("identifier", IDENT, {"pairing": "order" if lockstep else "latest", "wait_for_subscribers": 1,
+                                    **dict(predictor)})
     ex = g.add("excite", EXCITE, {**dict(excite), "lockstep": lockstep, "wait_for_recorder": True,
-                                  "min_subscribers": 3 if predictor is not None else 2},
+                                  "min_subscribers": 3 if predictor is not None else 2, "linger": LINGER_S},
                on_line=on_excite)
     status = "ok"
     try:
         g.start()
         limit = timeout if timeout is not None else 60.0 + (duration * 3.0 if lockstep else duration * 1.5)
-        while ex.running():
+        # the driver stays alive after its end (its publisher kept for the readers): "done" is its log line
+        while ex.running() and not driver_done.is_set():
             if stop_event is not None and stop_event.is_set():
                 status = "interrupted"
                 break
@@ -251,17 +305,18 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
                 raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
             time.sleep(0.05)
         if status == "ok":
-            if ex.proc.returncode != 0:
+            if not driver_done.is_set() and ex.proc.returncode != 0:
                 raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
-            if lockstep:
-                # wait for the recorder to go idle and close the bag (bounded); the count check verifies
-                t_drain = time.monotonic()
-                while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
-                    if stop_event is not None and stop_event.is_set():
-                        break
-                    time.sleep(0.05)
-            else:
-                time.sleep(0.5)  # drain to the recorder; the count check below verifies
+            if not lockstep:
+                time.sleep(0.5)  # the final 0 V is applied for a few samples
+                simc.signal(signal.SIGINT)  # stop stepping; its publishers stay until the recorder is done
+            # wait for the recorder to go idle and close the bag (bounded); the count check verifies
+            t_drain = time.monotonic()
+            while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
+                if stop_event is not None and stop_event.is_set():
+                    status = "interrupted"
+                    break
+                time.sleep(0.05)
     finally:
         rcs = g.stop()
     wall = time.monotonic() - t_start
@@ -270,13 +325,23 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     if not (out / "metadata.yaml").is_file():
         raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {rec.log}")
     counts = _recorded_counts(rec.log)
-    if status == "ok" and lockstep:
+    published = _published_count(simc.log)
+    if status == "ok":
         want = _expected_samples(excite)
-        got = (counts.get("/joint_states"), counts.get("/furuta/applied_voltage"))
-        if got != (want, want):
-            raise GraphError(f"{label}bag {out} is incomplete: {got[0]} JointStates and {got[1]} applied "
-                             f"voltages recorded, {want} expected; see {rec.log}")
-    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts}
+        if lockstep:
+            expected = {t: want for t in ("/joint_states", "/furuta/applied_voltage", "/furuta/voltage")}
+            if predictor is not None:
+                expected.update({"/furuta/prediction": want, "/furuta/prediction_corrected": want})
+        else:
+            # real time: the simulator's own count, and every voltage (with the final 0 V)
+            expected = {"/joint_states": published, "/furuta/applied_voltage": published,
+                        "/furuta/voltage": want + int(bool(excite.get("final_zero", True)))}
+        missing = {t: (counts.get(t), n) for t, n in expected.items() if counts.get(t) != n}
+        if missing:
+            raise GraphError(f"{label}bag {out} is incomplete: " + ", ".join(
+                f"{t} {got} recorded, {n} expected" for t, (got, n) in missing.items()) + f"; see {rec.log}")
+    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts,
+            "published": published}
 
 
 def _recorded_counts(log: Path) -> dict[str, int]:
@@ -296,6 +361,18 @@ def _recorded_counts(log: Path) -> dict[str, int]:
             except ValueError:
                 pass
     return out
+
+
+def _published_count(log: Path) -> int | None:
+    """Samples the simulator published, from its closing line (``furuta_sim: N samples published``)."""
+    try:
+        lines = [ln for ln in log.read_text().splitlines() if "samples published" in ln]
+    except OSError:
+        return None
+    try:
+        return int(lines[-1].split("furuta_sim: ", 1)[1].split()[0]) if lines else None
+    except (IndexError, ValueError):
+        return None
 
 
 def _expected_samples(excite: Mapping[str, Any]) -> int:

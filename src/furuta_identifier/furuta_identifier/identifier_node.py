@@ -27,6 +27,12 @@ beta and their rates; stamp = the measurement's) and ``/furuta/prediction_correc
 or ``order`` (the k-th input message drives the k-th JointState: exact with a lockstep simulator).
 A gap or reset of the stamps re-initialises the predictor from the measured state and is logged.
 Per-sample latency (JointState in -> both predictions published) is kept; ``latency_stats()``.
+``wait_for_subscribers`` (default 0): hold the predictions back, in order, until both prediction
+topics have that many matched subscribers (plus 0.2 s for discovery to settle), then publish them and
+carry on; the graph uses 1, so a recorder whose subscriptions are matched late (a separate discovery
+event from the simulator's and the driver's, which the run does not wait for) still records the
+prediction of every sample. After ``wait_timeout`` s (20) of holding the node warns and publishes
+anyway. Held predictions are not in the latency statistics.
 """
 from __future__ import annotations
 
@@ -111,6 +117,8 @@ class IdentifierNode(Node):
         gap = float(decl("gap_periods", 5.0, dyn).value)
         cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
         input_topic = decl("input_topic", "/furuta/voltage").value
+        self._wait_subs = int(decl("wait_for_subscribers", 0).value)
+        self._wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
         if self._pairing not in ("latest", "order"):
             raise FurutaError(f"pairing must be 'latest' or 'order', got {self._pairing!r}")
         self.predictor = StreamingPredictor(self._model(), ts=self._ts, memory=self._memory(),
@@ -133,6 +141,11 @@ class IdentifierNode(Node):
         self._js_queue: deque[JointState] = deque()
         self.latencies: deque[float] = deque(maxlen=100_000)
         self.n_predictions = 0
+        # predictions held until the outputs are matched (wait_for_subscribers)
+        self._held: deque[tuple[JointState, JointState]] = deque()
+        self._outputs_open = self._wait_subs <= 0
+        self._t_matched: float | None = None
+        self._t_first_held: float | None = None
         if self._predict:
             self._pub_pred = self.create_publisher(JointState, PREDICTION, STREAM)
             self._pub_corr = self.create_publisher(JointState, PREDICTION_CORRECTED, STREAM)
@@ -142,6 +155,7 @@ class IdentifierNode(Node):
             self._msg_pred.name = ["arm_joint", "pendulum_joint"]
             self._msg_corr = JointState()
             self._msg_corr.name = ["pendulum_joint"]
+            self._release_timer = None if self._outputs_open else self.create_timer(0.05, self._release)
         self.get_logger().info(f"model {self._model()}; predictor {'on (' + self._pairing + ')' if self._predict else 'off'}")
 
     # -- parameters ------------------------------------------------------------------------------
@@ -296,17 +310,51 @@ class IdentifierNode(Node):
             return
         if pr.reset_reason is not None and pr.reset_reason != "start":
             self.get_logger().warning(f"predictor re-initialised from the measured state: {pr.reset_reason}")
-        mp = self._msg_pred
+        held = not self._outputs_open and not self._release()
+        # held messages are kept, so they cannot be the reused ones
+        mp = JointState(name=list(self._msg_pred.name)) if held else self._msg_pred
         mp.header.stamp = msg.header.stamp
         mp.position = [pr.theta, pr.beta]
         mp.velocity = [pr.omega, pr.beta_dot]
-        self._pub_pred.publish(mp)
-        mc = self._msg_corr
+        mc = JointState(name=list(self._msg_corr.name)) if held else self._msg_corr
         mc.header.stamp = msg.header.stamp
         mc.position = [pr.beta_corrected]
-        self._pub_corr.publish(mc)
         self.n_predictions += 1
+        if held:
+            if self._t_first_held is None:
+                self._t_first_held = time.monotonic()
+            self._held.append((mp, mc))
+            return
+        self._pub_pred.publish(mp)
+        self._pub_corr.publish(mc)
         self.latencies.append(time.perf_counter() - t0)
+
+    def _release(self) -> bool:
+        """Open the outputs once both have ``wait_for_subscribers`` matched subscribers (+0.2 s) or after
+        ``wait_timeout`` s of holding; publish what was held, in order. True when open."""
+        if self._outputs_open:
+            return True
+        now = time.monotonic()
+        if self._t_matched is None and (self._pub_pred.get_subscription_count() >= self._wait_subs
+                                        and self._pub_corr.get_subscription_count() >= self._wait_subs):
+            self._t_matched = now
+        if self._t_matched is not None and now - self._t_matched >= 0.2:
+            why = f"{self._wait_subs} subscriber(s) matched on {PREDICTION} and {PREDICTION_CORRECTED}"
+        elif self._t_first_held is not None and now - self._t_first_held > self._wait_timeout:
+            why = f"no {self._wait_subs} matched subscriber(s) after {self._wait_timeout:g} s (wait_timeout)"
+            self.get_logger().warning(f"{why}: publishing the predictions anyway")
+        else:
+            return False
+        self._outputs_open = True
+        if self._release_timer is not None:
+            self._release_timer.cancel()
+        n = len(self._held)
+        while self._held:
+            mp, mc = self._held.popleft()
+            self._pub_pred.publish(mp)
+            self._pub_corr.publish(mc)
+        self.get_logger().info(f"{why}: publishing ({n} held prediction(s) released)")
+        return True
 
     def latency_stats(self) -> dict[str, float]:
         """Per-sample latency (s) over the kept window: n, p50, p99, max."""

@@ -28,9 +28,13 @@ Design:
   the connection exists;
 * bags are written by :class:`furuta_model.io.bags.BagWriter` (the project's one bag writer);
   the writer runs in the executor thread; a 2000-deep reliable queue absorbs stalls (4 s at 500 Hz);
-* SIGINT/SIGTERM set a flag that ends the spin between callbacks, and the bag is closed in a
-  ``finally`` so metadata.yaml is written and the bag is complete and readable. Per-topic counts are
-  logged at the end.
+* SIGINT/SIGTERM set a flag that ends the spin between callbacks; what the subscriptions already
+  hold is still written (until nothing has arrived for 0.2 s, at most 2 s: a message not taken is
+  lost once its publisher goes away), and the bag is closed in a ``finally`` so metadata.yaml is
+  written and the bag is complete and readable. Per-topic counts are logged at the end;
+* each subscription logs ``matched TOPIC (N publisher(s))`` when its matched-publisher count rises
+  (``Subscription.get_publisher_count``, the reader's side of the match), so a log shows when every
+  recorded topic was connected.
 """
 from __future__ import annotations
 
@@ -170,6 +174,7 @@ class RecorderNode(Node):
         self.sink = BagSink(output, storage)
         self.topics = topics
         self._subs: dict[str, Any] = {}
+        self._matched: dict[str, int] = {}
         self.stop_reason: str | None = None
         self._t0 = time.monotonic()
         self._t_last: float | None = None
@@ -204,6 +209,11 @@ class RecorderNode(Node):
                 self._subscribe(name, types[0])
 
     def _check_stop(self) -> None:
+        for t, sub in self._subs.items():
+            n = sub.get_publisher_count()
+            if n > self._matched.get(t, 0):
+                self.get_logger().info(f"matched {t} ({n} publisher(s))")
+            self._matched[t] = n
         now = time.monotonic()
         if self.idle_timeout > 0 and self._t_last is not None and now - self._t_last > self.idle_timeout:
             self.stop_reason = f"no message for {self.idle_timeout:g} s (idle_timeout)"
@@ -238,6 +248,15 @@ def main(args: list[str] | None = None) -> int:
         try:
             while rclpy.ok() and node.stop_reason is None and not stop:
                 executor.spin_once(timeout_sec=0.1)
+            if stop:
+                # write what already arrived (bounded: a publisher may still be streaming)
+                end = quiet = time.monotonic()
+                end += 2.0
+                while rclpy.ok() and time.monotonic() < end and time.monotonic() - quiet < 0.2:
+                    last = node._t_last
+                    executor.spin_once(timeout_sec=0.05)
+                    if node._t_last != last:
+                        quiet = time.monotonic()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:

@@ -19,10 +19,24 @@ Two pacing modes:
 
 Before the first sample the driver waits (up to ``wait_timeout`` s) until ``/furuta/voltage`` has a
 subscriber matched (with ``wait_for_recorder``: two, the simulator and the recorder, and a subscriber
-on ``/furuta/applied_voltage``; at least ``min_subscribers`` in any case),
-then ``settle`` s more for discovery to complete on the other side. Exit status: 0 at the end, 1 when
-the graph is not there in time or the simulator stops answering (``step_timeout`` s), 2 on invalid
-parameters. Progress is logged every 10 % of the run.
+on ``/furuta/applied_voltage``; at least ``min_subscribers`` in any case), until its own
+``/joint_states`` subscription (lockstep, swing-up) is matched to the simulator's publisher, and, in
+real time with ``wait_for_recorder``, until a ``/clock`` message has arrived: a real-time simulator
+with ``wait_for_subscribers`` steps (and publishes ``/clock``) only once its outputs are matched to
+the recorder, so the excitation never starts before the recorder holds the simulator's samples (it
+used to, by up to seconds when discovery was slow, and the bag then missed the start of the run).
+Then ``settle`` s more for discovery to complete on the other side. In lockstep the first JointState
+may take up to ``wait_timeout`` s (the simulator holds step 0 until its own start gate opens), every
+later one ``step_timeout`` s.
+
+At the end the driver waits (at most 5 s) until every matched subscription has acknowledged its
+voltages, then stays alive ``linger`` s (or until SIGINT/SIGTERM) before it exits 0: a subscriber
+that has not yet *taken* a message loses it when the publisher goes away (measured here with Fast
+DDS: up to the last 0.4 s of a run, e.g. a recorder or an order-paired predictor that lags under
+load), so a supervisor that needs every voltage sets ``linger`` long and stops the driver once the
+readers are done. Exit status: 0 at the end, 1 when the graph is not there in time or the simulator
+stops answering (``step_timeout`` s), 2 on invalid parameters. Progress is logged every 10 % of the
+run; the end is logged as ``done: N samples ...``.
 """
 from __future__ import annotations
 
@@ -36,7 +50,9 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.duration import Duration
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -78,6 +94,7 @@ class ExciteConfig:
     settle: float = 0.5               # s
     step_timeout: float = 5.0         # s
     window: int = 1                   # lockstep, open loop: voltages in flight ahead of the JointStates
+    linger: float = 0.3               # s alive after the end (publisher kept, so readers get the tail)
 
     @property
     def ts(self) -> float:
@@ -86,7 +103,7 @@ class ExciteConfig:
     def validated(self) -> "ExciteConfig":
         if self.kind not in ALL_KINDS:
             raise InvalidInputError(f"kind must be one of {ALL_KINDS}, got {self.kind!r}")
-        for name in ("amplitude", "duration", "rate_hz", "wait_timeout", "step_timeout", "settle"):
+        for name in ("amplitude", "duration", "rate_hz", "wait_timeout", "step_timeout", "settle", "linger"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InvalidInputError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -161,8 +178,15 @@ class ExciteNode(Node):
         self._pub = self.create_publisher(Float64, qos.VOLTAGE, qos.STREAM)
         self._state: tuple[float, float, float, float] | None = None
         self._n_js = 0
+        self._js_sub = None
         if c.lockstep or c.kind == "swingup":
-            self.create_subscription(JointState, qos.JOINT_STATES, self._on_js, qos.STREAM)
+            self._js_sub = self.create_subscription(JointState, qos.JOINT_STATES, self._on_js, qos.STREAM)
+        # real time: the simulator's first /clock says it is stepping, i.e. its start gate (outputs
+        # matched to the recorder) is open; not in lockstep, where it publishes nothing before voltage 0
+        self._clock_seen = False
+        self._waiting_for = ""
+        if c.wait_for_recorder and not c.lockstep:
+            self.create_subscription(Clock, qos.CLOCK, self._on_clock, qos.CLOCK_QOS)
         self.sent = 0
         self.done = False
         self.error: str | None = None
@@ -178,15 +202,26 @@ class ExciteNode(Node):
 
     # -- readiness ---------------------------------------------------------------------------------
     def _graph_ready(self) -> bool:
+        """True once the graph is there; else ``self._waiting_for`` says what is missing."""
         c = self.config
+        want = max(c.min_subscribers, 2 if c.wait_for_recorder else 1)
         # matched subscriptions (not the graph cache, which can still list a node that just exited)
-        if self._pub.get_subscription_count() < max(c.min_subscribers, 2 if c.wait_for_recorder else 1):
-            return False
-        if c.wait_for_recorder and self.count_subscribers(qos.APPLIED_VOLTAGE) < 1:
-            return False
-        if c.lockstep and self.count_publishers(qos.JOINT_STATES) < 1:
-            return False
-        return True
+        if self._pub.get_subscription_count() < want:
+            self._waiting_for = f"{want} matched subscriber(s) on {qos.VOLTAGE}"
+        elif c.wait_for_recorder and self.count_subscribers(qos.APPLIED_VOLTAGE) < 1:
+            self._waiting_for = f"a subscriber on {qos.APPLIED_VOLTAGE}"
+        # our own reader matched to the simulator's writer (the graph cache's count_publishers is not
+        # a match: JointState 0 could be lost and the lockstep run would stall)
+        elif self._js_sub is not None and self._js_sub.get_publisher_count() < 1:
+            self._waiting_for = f"a matched publisher on {qos.JOINT_STATES}"
+        elif c.wait_for_recorder and not c.lockstep and not self._clock_seen:
+            self._waiting_for = f"the simulator stepping (a {qos.CLOCK} message)"
+        else:
+            return True
+        return False
+
+    def _on_clock(self, msg: Clock) -> None:
+        self._clock_seen = True
 
     def _ready(self) -> bool:
         now = time.monotonic()
@@ -194,8 +229,9 @@ class ExciteNode(Node):
             if self._graph_ready():
                 self._t_ready = now
             elif now - self._t_start > self.config.wait_timeout:
-                self._fail(f"no simulator{' / recorder' if self.config.wait_for_recorder else ''} on "
-                           f"{qos.VOLTAGE} after {self.config.wait_timeout:g} s (wait_timeout)")
+                self._fail(f"no simulator{' / recorder' if self.config.wait_for_recorder else ''} ready "
+                           f"after {self.config.wait_timeout:g} s (wait_timeout): still waiting for "
+                           f"{self._waiting_for}")
             return False
         return now - self._t_ready >= self.config.settle
 
@@ -247,7 +283,11 @@ class ExciteNode(Node):
                     self._send()
             return
         if self.config.lockstep:
-            if time.monotonic() - self._t_last > self.config.step_timeout:
+            # JointState 0 waits for the simulator's start gate (its outputs matched), which can take
+            # a late discovery round after we started: wait_timeout for it, step_timeout for the rest
+            limit = self.config.step_timeout if self._n_js else max(self.config.step_timeout,
+                                                                    self.config.wait_timeout)
+            if time.monotonic() - self._t_last > limit:
                 self._fail(f"no JointState {self._n_js} within {self.config.step_timeout:g} s "
                            f"(step_timeout): is the simulator running in lockstep mode?")
             return
@@ -286,10 +326,15 @@ def main(args: list[str] | None = None) -> int:
                 executor.spin_once(timeout_sec=0.1)
             if stop:
                 return 130
-            # let the last messages leave before the process goes away
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end and rclpy.ok():
-                executor.spin_once(timeout_sec=0.05)
+            if node.error is None:
+                # every matched reader has the voltages (acknowledged) ...
+                if not node._pub.wait_for_all_acked(Duration(seconds=5.0)):
+                    node.get_logger().warning("not every subscriber acknowledged the last voltages within 5 s")
+                # ... and the publisher stays until they have taken them (a reader loses what it has
+                # not taken when the publisher goes away); a signal ends the wait, the run is complete
+                end = time.monotonic() + node.config.linger
+                while time.monotonic() < end and rclpy.ok() and not stop:
+                    executor.spin_once(timeout_sec=0.05)
         except (KeyboardInterrupt, ExternalShutdownException):
             return 130
         finally:

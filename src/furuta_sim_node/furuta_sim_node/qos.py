@@ -41,11 +41,13 @@ class StopFlag:
         import signal
 
         self.signum: int | None = None
+        self.count = 0  # signals received (a second one can end a linger)
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, self._handler)
 
     def _handler(self, signum: int, frame: object) -> None:
         self.signum = signum
+        self.count += 1
 
     def __bool__(self) -> bool:
         return self.signum is not None

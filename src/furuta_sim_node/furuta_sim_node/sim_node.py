@@ -17,10 +17,21 @@ The command contract (clamping, NaN rejection, timeout) is in :mod:`furuta_sim_n
 ``wait_for_subscribers`` (default 0): do not step until ``/joint_states`` and
 ``/furuta/applied_voltage`` each have that many matched subscribers (plus 0.2 s for discovery to
 settle), so a recorder started first holds both topics from sample 0 (the bag pairs them by order).
-In lockstep the voltages that arrive before are queued, never dropped, and then drive samples 0, 1, ...
+``wait_for_joint_state_subscribers`` (default 0: the same number) raises the count for
+``/joint_states`` alone: it usually has more readers than the recorder (a lockstep driver, a
+predictor), and a count of 1 was met by whichever matched first, so the recorder (or an order-paired
+predictor) could miss the first JointStates. In lockstep the voltages that arrive before are queued,
+never dropped, and then drive samples 0, 1, ...
 Invalid parameters: at start the node exits with status 2 and the reason; a live change is refused
 (``set_parameters`` returns ``successful=False`` with the reason). ``~/reset`` (std_srvs/Trigger)
 restarts from the initial state at simulation time 0.
+
+Stopping: the first SIGINT/SIGTERM stops the stepping between callbacks (a step's applied voltage and
+its JointState are always both published); the publishers then stay alive ``linger`` s (default 0.3)
+or until a second signal, so readers still take the last samples (a reader loses what it has not
+taken when the publisher goes away: a supervisor that needs the tail sets ``linger`` long and signals
+again once the recorder is done). The number of samples published is printed at exit
+(``furuta_sim: N samples published``), so a recording can be checked against it.
 """
 from __future__ import annotations
 
@@ -95,7 +106,16 @@ class SimNode(Node):
             ParameterDescriptor(description="realtime: start stepping only once /joint_states and "
                                 "/furuta/applied_voltage each have this many matched subscribers",
                                 read_only=True)).value)
-        self._gate_open = self._wait_subs <= 0
+        self._wait_js = int(self.declare_parameter(
+            "wait_for_joint_state_subscribers", 0,
+            ParameterDescriptor(description="matched /joint_states subscribers to wait for (0: "
+                                "wait_for_subscribers); the recorder plus a lockstep driver and a predictor",
+                                read_only=True)).value) or self._wait_subs
+        self._linger = float(self.declare_parameter(
+            "linger", 0.3, ParameterDescriptor(description="s the publishers stay after a stop signal",
+                                               read_only=True, dynamic_typing=True)).value)
+        self.n_published = 0
+        self._gate_open = self._wait_subs <= 0 and self._wait_js <= 0
         self.stop_stepping = False
         self._gate_t: float | None = None
         self._t_origin: float | None = None
@@ -135,15 +155,15 @@ class SimNode(Node):
             return True
         now = time.monotonic()
         if self._gate_t is None:
-            if (self._pub_js.get_subscription_count() < self._wait_subs
+            if (self._pub_js.get_subscription_count() < self._wait_js
                     or self._pub_u.get_subscription_count() < self._wait_subs):
                 return False
             self._gate_t = now
         if now - self._gate_t < 0.2:
             return False
         self._gate_open = True
-        self.get_logger().info(f"{self._wait_subs} subscriber(s) matched on {qos.JOINT_STATES} and "
-                               f"{qos.APPLIED_VOLTAGE}: starting at t = 0")
+        self.get_logger().info(f"{self._wait_js} subscriber(s) matched on {qos.JOINT_STATES} and "
+                               f"{self._wait_subs} on {qos.APPLIED_VOLTAGE}: starting at t = 0")
         return True
 
     def _tick(self) -> None:
@@ -186,6 +206,7 @@ class SimNode(Node):
         js.velocity = [out.omega, out.beta_dot]
         self._pub_js.publish(js)
         self._pub_clock.publish(Clock(clock=stamp))
+        self.n_published += 1
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.engine.reset()
@@ -214,7 +235,8 @@ def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_sim``; returns the exit status (2 on invalid parameters).
 
     SIGINT/SIGTERM stop the spin between callbacks (:class:`~furuta_sim_node.qos.StopFlag`), so the
-    last step's applied voltage and JointState are both published.
+    last step's applied voltage and JointState are both published; then ``linger`` (see the module
+    docstring).
     """
     qos.init_without_signal_handlers(args)
     stop = qos.StopFlag()
@@ -229,11 +251,12 @@ def main(args: list[str] | None = None) -> int:
         try:
             while not stop and rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)
-            # keep the publishers alive a moment so reliable delivery of the last samples completes
+            # keep the publishers alive so readers take the last samples; a second signal ends it
             node.stop_stepping = True
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end and rclpy.ok():
+            end = time.monotonic() + node._linger
+            while time.monotonic() < end and rclpy.ok() and stop.count < 2:
                 executor.spin_once(timeout_sec=0.05)
+            print(f"furuta_sim: {node.n_published} samples published", file=sys.stderr, flush=True)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
