@@ -27,7 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def planted_check(n_sets: int, max_effects: int = 4, min_fit_gain: float = 0.0) -> int:
+def planted_check(n_sets: int, max_effects: int = 4, min_fit_gain: float | None = None) -> int:
     """Print what the multiple-shooting loop names on ``n_sets`` planted closed-loop data sets."""
     import math
 
@@ -59,7 +59,8 @@ def planted_check(n_sets: int, max_effects: int = 4, min_fit_gain: float = 0.0) 
                 raise RuntimeError(f"planted set {seed}: the closed loop diverged")
             exps.append(Experiment(f"planted{seed}_{r}", ts, ub, q * np.round(th / q), q * np.round(be / q),
                                    source=src, extras=extras))
-        res = discover_shooting(exps[:3], exps[3:], max_effects=max_effects, min_fit_gain=min_fit_gain)
+        kw = {} if min_fit_gain is None else {"min_fit_gain": min_fit_gain}
+        res = discover_shooting(exps[:3], exps[3:], max_effects=max_effects, **kw)
         ok_ = res.named_effects == ("arm_acceleration_coupling",)
         wrong += not ok_
         steps = "; ".join(f"{s.effect} {'kept' if s.kept else 'rejected'} "
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the planted false-name check on N generated data sets instead")
     a = ap.parse_args(argv)
     if a.planted:
-        return planted_check(a.planted, min_fit_gain=a.min_fit_gain or 0.0)
+        return planted_check(a.planted, min_fit_gain=a.min_fit_gain)
 
     from furuta_identifier.cli_discover import main as discover_main
     from furuta_identifier.cli_import import main as import_main

@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="servo multiple-shooting horizon in samples (default 100, or the config's)")
     p.add_argument("--min-fit-gain", type=float, default=None, metavar="POINTS",
                    help="multiple shooting only: also require the subsystem's held-out fit to rise by more than "
-                        "this many points (default 0: the free-run loop's rule)")
+                        "this many points (default 0.05; 0 gives the free-run loop's rule)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p

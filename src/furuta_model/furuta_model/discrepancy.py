@@ -51,7 +51,7 @@ from .params import ParamsLike, as_params
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
     "fit_structure", "analyse_residuals", "score_candidates", "unexplained_structure", "planted_experiments",
-    "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "ShootingFit",
+    "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "SHOOTING_MIN_FIT_GAIN", "ShootingFit",
     "ShootingStep", "ShootingDiscoveryResult", "discover_shooting", "fit_shooting", "shooting_bounds",
 ]
 
@@ -1049,6 +1049,8 @@ SHOOTING_ONLY_EFFECTS: dict[str, dict[str, Any]] = {
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
 _SHOOT_SGN_EPS = 0.05
+#: Default third keep condition of the multiple-shooting loop (held-out fit points of the subsystem).
+SHOOTING_MIN_FIT_GAIN = 0.05
 _SHOOT_BAD = 10.0  # rad: residual of a diverged window
 
 
@@ -1437,7 +1439,7 @@ def discover_shooting(
     bounds: Mapping[str, Sequence[float]] | None = None,
     candidates: Sequence[str] | None = None,
     max_nfev: int = 100,
-    min_fit_gain: float = 0.0,
+    min_fit_gain: float = SHOOTING_MIN_FIT_GAIN,
     seed: int = 0,
     progress: ProgressFn | None = None,
 ) -> ShootingDiscoveryResult:
@@ -1469,10 +1471,11 @@ def discover_shooting(
     max_nfev : int
         Least-squares budget of each fit.
     min_fit_gain : float
-        Optional third condition (fit points, default 0: the free-run loop's rule): the subsystem's
-        held-out fit must also rise by more than this. On noise-free planted data the error floor is
-        the smoothing of the start states, and a 2 % drop of a tiny cost can be a physically
-        negligible term (docs/discrepancy.md).
+        Third condition (fit points, default :data:`SHOOTING_MIN_FIT_GAIN` = 0.05; 0 gives the
+        free-run loop's rule): the subsystem's held-out fit must also rise by more than this. Under
+        multiple shooting the error floor is the smoothing of the start states and drive signals, so a
+        2 % drop of a tiny cost can be a physically negligible term: on noise-free planted data the
+        false names fall from 3 of 8 sets to 1 of 8 with 0.05 (docs/discrepancy.md).
     seed : int
         Recorded only: the loop is deterministic.
     progress : callable, optional
