@@ -37,10 +37,16 @@ def generate_launch_description() -> LaunchDescription:
     lockstep = PythonExpression(["'", arg("mode"), "' == 'lockstep'"])
     record = Node(package="furuta_identifier", executable="furuta_record", name="furuta_record",
                   parameters=[{"output": arg("output"), "storage": arg("storage")}])
+    # every reader of /joint_states is matched before sample 0 (as furuta-graph does): the recorder,
+    # the driver when it reads the state (lockstep, swing-up) and the predictor
+    js_readers = PythonExpression(["1 + int('", arg("mode"), "' == 'lockstep' or '", arg("kind"),
+                                   "' == 'swingup') + int('", arg("predictor"), "' == 'true')"])
     sim = Node(package="furuta_sim_node", executable="furuta_sim", name="furuta_sim",
-               parameters=[arg("sim_params"), {"mode": arg("mode"), "wait_for_subscribers": 1}])
+               parameters=[arg("sim_params"), {"mode": arg("mode"), "wait_for_subscribers": 1,
+                                               "wait_for_joint_state_subscribers": js_readers}])
     predictor = Node(package="furuta_identifier", executable="furuta_identifier", name="furuta_identifier",
-                     parameters=[{"pairing": PythonExpression(["'order' if ", lockstep, " else 'latest'"])}],
+                     parameters=[{"pairing": PythonExpression(["'order' if ", lockstep, " else 'latest'"]),
+                                  "wait_for_subscribers": 1}],
                      condition=IfCondition(arg("predictor")))
     excite = Node(package="furuta_sim_node", executable="furuta_excite", name="furuta_excite",
                   parameters=[{"kind": arg("kind"), "amplitude": arg("amplitude"), "duration": arg("duration"),
