@@ -76,27 +76,21 @@ def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> No
     json.dumps(d)
 
 
-def test_planted_arm_friction_is_named_after_the_coupling() -> None:
-    rng = np.random.default_rng(3)
-    c_arm = float(rng.uniform(0.05, 0.12))
-    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "c_arm": c_arm}
-    exps = [_planted(s, truth, ["arm_acceleration_coupling", "arm_coulomb_friction"]) for s in (21, 22, 23)]
+@pytest.mark.parametrize("effect, param, lo, hi, seeds, tol", [
+    ("arm_coulomb_friction", "c_arm", 0.05, 0.12, (21, 22, 23), 0.3),
+    # a position-dependent torque on the arm: from the physical structure, not the free-run library
+    ("arm_spring", "k_th", 0.15, 0.3, (31, 32, 33), 0.2),
+])
+def test_planted_servo_term_is_named_after_the_coupling(effect, param, lo, hi, seeds, tol) -> None:
+    """A servo term of random magnitude hidden in closed-loop data beside the coupling."""
+    value = float(np.random.default_rng(seeds[0]).uniform(lo, hi))
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, param: value}
+    exps = [_planted(s, truth, ["arm_acceleration_coupling", effect]) for s in seeds]
     res = discover_shooting(exps[:2], exps[2:], max_effects=2)
-    assert res.named_effects == ("arm_acceleration_coupling", "arm_coulomb_friction")
-    assert abs(res.final["servo"].params["c_arm"] - c_arm) < 0.3 * c_arm
+    assert res.named_effects == ("arm_acceleration_coupling", effect)
+    assert abs(res.final["servo"].params[param] - value) < tol * value
     assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
-
-
-def test_planted_arm_spring_is_named_after_the_coupling() -> None:
-    """A position-dependent torque on the arm (random magnitude), hidden in closed-loop data."""
-    k_th = float(np.random.default_rng(4).uniform(0.15, 0.3))
-    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "k_th": k_th}
-    exps = [_planted(s, truth, ["arm_acceleration_coupling", "arm_spring"]) for s in (31, 32, 33)]
-    res = discover_shooting(exps[:2], exps[2:], max_effects=2)
-    assert res.named_effects == ("arm_acceleration_coupling", "arm_spring")
-    assert abs(res.final["servo"].params["k_th"] - k_th) < 0.2 * k_th
-    assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
-    assert res.as_dict()["effect_library"]["arm_spring"]["param"] == "k_th"
+    assert res.as_dict()["effect_library"][effect]["param"] == param
 
 
 def test_bad_inputs(coupled) -> None:
