@@ -592,6 +592,9 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry ``furuta-graph``."""
     args = build_parser().parse_args(argv)
     stop = threading.Event()
+    # Ctrl-C must stop the graph even when SIGINT came in ignored: a shell without job control starts
+    # background commands with SIGINT ignored, and Python then keeps it ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     _install_sigterm(stop)
     try:
         return cmd_run(args, stop) if args.command == "run" else cmd_paper(args, stop)
