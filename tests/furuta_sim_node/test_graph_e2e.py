@@ -121,3 +121,34 @@ def test_graph_stops_cleanly_on_sigint(tmp_path) -> None:
     # no child left behind
     ps = subprocess.run(["pgrep", "-f", str(bag)], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux only")
+def test_killed_supervisor_leaves_no_child_and_a_closed_bag(tmp_path) -> None:
+    """SIGKILL of furuta-graph (no chance to stop anything): the children get SIGTERM from the kernel,
+    the recorder closes the bag with what it has, the simulator stops and exits, nothing is left."""
+    bag = tmp_path / "killed"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain_id(15)))
+    p = subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", "run", "--out", str(bag),
+                          "--duration", "600", "--mode", "realtime"], env=env,
+                         stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        sim_log = tmp_path / "killed.logs" / "sim.log"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and "starting at t = 0" not in (
+                sim_log.read_text() if sim_log.exists() else ""):
+            time.sleep(0.2)
+        assert "starting at t = 0" in sim_log.read_text()
+        time.sleep(2.0)
+        p.kill()
+        p.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and subprocess.run(["pgrep", "-f", str(bag)],
+                                                             capture_output=True).returncode == 0:
+            time.sleep(0.2)
+        left = subprocess.run(["pgrep", "-af", str(bag)], capture_output=True, text=True).stdout.strip()
+    finally:
+        subprocess.run(["pkill", "-KILL", "-f", str(bag)], capture_output=True)
+    assert left == "", left
+    assert (bag / "metadata.yaml").is_file()
+    assert read_experiment(bag).n > 500  # about 2 s at 500 Hz reached the bag

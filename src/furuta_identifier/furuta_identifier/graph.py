@@ -137,6 +137,30 @@ def _kv(items: Sequence[str] | None, what: str) -> dict[str, Any]:
     return out
 
 
+def _parent_death_signal() -> Any:
+    """A ``preexec_fn`` that has Linux send the child SIGTERM when the supervisor dies (even by SIGKILL),
+    so no simulator keeps publishing and no recorder keeps its bag open after it; None elsewhere.
+
+    libc is resolved here, in the parent: the function the child runs between fork and exec is one
+    C call (``prctl(PR_SET_PDEATHSIG, SIGTERM)``)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+    def set_pdeathsig() -> None:
+        prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+    return set_pdeathsig
+
+
+_PREEXEC = _parent_death_signal()
+
+
 @dataclass
 class Child:
     """One supervised child process."""
@@ -156,7 +180,7 @@ class Child:
         cmd = [sys.executable, "-m", self.module] + ros_args(self.params)
         self.log.parent.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(env),
-                                     start_new_session=True, text=True, bufsize=1)
+                                     start_new_session=True, text=True, bufsize=1, preexec_fn=_PREEXEC)
         self._thread = threading.Thread(target=self._pump, daemon=True)
         self._thread.start()
 

@@ -35,6 +35,7 @@ again once the recorder is done). The number of samples published is printed at 
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import deque
@@ -238,6 +239,7 @@ def main(args: list[str] | None = None) -> int:
     last step's applied voltage and JointState are both published; then ``linger`` (see the module
     docstring).
     """
+    parent = os.getppid()
     qos.init_without_signal_handlers(args)
     stop = qos.StopFlag()
     try:
@@ -251,10 +253,11 @@ def main(args: list[str] | None = None) -> int:
         try:
             while not stop and rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)
-            # keep the publishers alive so readers take the last samples; a second signal ends it
+            # keep the publishers alive so readers take the last samples; a second signal ends it, and
+            # so does the death of the process that started us (nobody is left to send that signal)
             node.stop_stepping = True
             end = time.monotonic() + node._linger
-            while time.monotonic() < end and rclpy.ok() and stop.count < 2:
+            while time.monotonic() < end and rclpy.ok() and stop.count < 2 and os.getppid() == parent:
                 executor.spin_once(timeout_sec=0.05)
             print(f"furuta_sim: {node.n_published} samples published", file=sys.stderr, flush=True)
         except (KeyboardInterrupt, ExternalShutdownException):
