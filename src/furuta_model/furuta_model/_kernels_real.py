@@ -28,6 +28,9 @@ c_q        quadratic (air) drag of the arm, ``- c_q omega |omega|``           ra
 v_pend     the same build-up speed for the pendulum's Coulomb friction        rad s^-1
            (neutral 0.05)
 d_q        quadratic drag of the pendulum, ``- d_q beta_dot |beta_dot|``      rad^-1
+g_th       base tilt: the upright moves with the arm angle,                   rad rad^-1
+           ``- gl sin(beta - grav_off - g_th theta)``
+k_w        the paper's coupling through arm velocity, ``+ k_w omega cos(beta)``  s^-1
 =========  ===============================================================  ==============
 
 Every parameter from ``k_th`` on is switched off at its neutral value (:data:`NEUTRAL`, else 0), at
@@ -35,16 +38,17 @@ which the kernels reproduce the 12-parameter structure exactly.
 
 The names, units and terms are those of :mod:`furuta_model.effects` (``arm_coulomb_friction``,
 ``pendulum_reaction_on_arm``, ``input_offset``, ``pendulum_coulomb_friction``,
-``arm_acceleration_coupling``, ``centrifugal_term``, ``gravity_offset``, ``input_delay``), on an
-integer-order servo and without the paper's ``k omega cos(beta)``.
+``arm_acceleration_coupling``, ``centrifugal_term``, ``gravity_offset``, ``input_delay``,
+``input_dead_zone``), on an integer-order servo; the paper's ``k omega cos(beta)`` is the optional
+``k_w`` (``arm_velocity_coupling``).
 
 Continuous model (beta from downward, upright at pi)::
 
     A = a omega + b (dz(u(t - delay) + u_off) - k_th theta - F(omega)) - c_q omega |omega|
         - 2 mu sin(beta) cos(beta) omega beta_dot
     F(omega) = (c_arm + c_s exp(-(omega / 0.1)^2)) tanh(omega / v_arm)
-    B = -gl sin(beta - grav_off) - d beta_dot - c_pend tanh(beta_dot / v_pend) - d_q beta_dot |beta_dot|
-        + k_cf omega^2 sin(beta) cos(beta)
+    B = -gl sin(beta - grav_off - g_th theta) - d beta_dot - c_pend tanh(beta_dot / v_pend)
+        - d_q beta_dot |beta_dot| + k_cf omega^2 sin(beta) cos(beta) + k_w omega cos(beta)
     (1 + mu sin^2 beta) theta_dd = A + r_react (cos(beta) beta_dd - sin(beta) beta_dot^2)
     beta_dd  = B + k_acc cos(beta) theta_dd            (solved jointly, a 2x2 linear system)
 
