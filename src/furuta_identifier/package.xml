@@ -7,12 +7,12 @@
   <maintainer email="furuta@example.org">furuta developers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>furuta_model</exec_depend>
+  <exec_depend>furuta_sim_node</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <test_depend>python3-pytest</test_depend>
-  <test_depend>furuta_sim_node</test_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

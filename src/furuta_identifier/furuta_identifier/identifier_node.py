@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -60,15 +60,15 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.params import PARAM_NAMES
 from furuta_model.streaming import StreamingPredictor
+from furuta_sim_node import qos
 
-JOINT_STATES = "/joint_states"
+JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
 PREDICTION_CORRECTED = "/furuta/prediction_corrected"
 IDENTIFIED = "/furuta/identified_params"
 LABEL = ",".join(PARAM_NAMES)
 
-STREAM = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                    durability=DurabilityPolicy.VOLATILE)
+STREAM = qos.STREAM
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -116,7 +116,7 @@ class IdentifierNode(Node):
         self._pairing = decl("pairing", "latest").value
         gap = float(decl("gap_periods", 5.0, dyn).value)
         cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
-        input_topic = decl("input_topic", "/furuta/voltage").value
+        input_topic = decl("input_topic", qos.VOLTAGE).value
         self._wait_subs = int(decl("wait_for_subscribers", 0).value)
         self._wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
         if self._pairing not in ("latest", "order"):
@@ -371,21 +371,15 @@ class IdentifierNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_identifier``: 0 on a clean stop, 2 on invalid start parameters."""
-    import signal
-
-    from rclpy.signals import SignalHandlerOptions
-
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.append(signum))
+    qos.init_without_signal_handlers(args)
+    stop = qos.StopFlag()
     try:
         try:
             node = IdentifierNode()
         except Exception as e:
             print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
             return 2
-        executor = SingleThreadedExecutor()
+        executor = qos.make_executor()
         executor.add_node(node)
         try:
             while rclpy.ok() and not stop:

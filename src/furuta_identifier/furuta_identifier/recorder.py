@@ -46,9 +46,10 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from furuta_sim_node import qos
 
 DEFAULT_TOPICS = ("/joint_states", "/furuta/voltage", "/furuta/applied_voltage",
                   "/furuta/prediction", "/furuta/prediction_corrected")
@@ -67,8 +68,7 @@ KNOWN_TYPES: dict[str, str] = {
 STORAGES = ("mcap", "sqlite3")
 
 #: Reliable keep-all: the writer keeps what the recorder has not acknowledged (no overwrite, no loss).
-RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
+RECORD_QOS = qos.STREAM
 
 
 class RecorderError(RuntimeError):
@@ -227,15 +227,9 @@ class RecorderNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_record``: 0 after a clean stop (signal or self-stop), 2 on bad parameters."""
-    import signal
-
-    from rclpy.signals import SignalHandlerOptions
-
     # SIGINT/SIGTERM only set a flag: a callback is never cut half-way, the bag is closed below
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.append(signum))
+    qos.init_without_signal_handlers(args)
+    stop = qos.StopFlag()
     node = None
     try:
         try:
@@ -243,7 +237,7 @@ def main(args: list[str] | None = None) -> int:
         except Exception as e:
             print(f"furuta_record: {e}", file=sys.stderr)
             return 2
-        executor = SingleThreadedExecutor()
+        executor = qos.make_executor()
         executor.add_node(node)
         try:
             while rclpy.ok() and node.stop_reason is None and not stop:
