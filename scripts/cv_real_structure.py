@@ -17,7 +17,9 @@ Usage (from the repository root)::
         --candidate "arm_spring arm_friction_transition base_tilt" --out results/cv
 
 ``--base-effects`` replaces the config's effect list (default: keep it); each ``--candidate`` is a
-space-separated list of effects added to it ("" = the base alone). About 30-50 s per fit on this
+space-separated list of effects added to it ("" = the base alone). A token ``KEY=VALUE`` in a
+candidate overrides a field of the configuration instead (a fitting choice such as ``w_beta=30`` or
+``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms. About 30-50 s per fit on this
 2-core machine, so K x candidates fits in all.
 """
 from __future__ import annotations
@@ -60,14 +62,33 @@ def main(argv=None) -> int:
         return 2
     base = tuple(args.base_effects) if args.base_effects is not None else tuple(cfg.effects)
     cands = args.candidate if args.candidate else [""]
+    import yaml
+
+    fields = {f.name for f in dataclasses.fields(cfg)} - {"effects", "train", "test", "data", "protocol"}
     sets = []
     for c in cands:
-        extra = tuple(c.split())
+        toks = c.split()
+        extra = tuple(t for t in toks if "=" not in t)
+        over = {}
+        for t in toks:
+            if "=" in t:
+                k, v = t.split("=", 1)
+                if k not in fields:
+                    print(f"cv_real_structure: unknown config field {k!r}; known {sorted(fields)}", file=sys.stderr)
+                    return 2
+                v = yaml.safe_load(v)
+                over[k] = tuple(v) if isinstance(v, list) else v
         bad = [e for e in base + extra if e not in ALL_EFFECTS]
         if bad:
             print(f"cv_real_structure: unknown effects {bad}; known {list(ALL_EFFECTS)}", file=sys.stderr)
             return 2
-        sets.append(extra)
+        try:
+            c_cfg = dataclasses.replace(cfg, effects=base + tuple(e for e in extra if e not in base),
+                                        protocol="closed-loop", **over)
+        except (FurutaError, TypeError) as e:
+            print(f"cv_real_structure: candidate {c!r}: {e}", file=sys.stderr)
+            return 2
+        sets.append((toks, c_cfg))
     if args.folds < 2 or args.folds > len(cfg.train):
         print(f"cv_real_structure: --folds must be in [2, {len(cfg.train)}]", file=sys.stderr)
         return 2
@@ -75,8 +96,7 @@ def main(argv=None) -> int:
     groups = [[r for i, r in enumerate(runs) if i % args.folds == g] for g in range(args.folds)]
     rows = []
     t0 = time.perf_counter()
-    for extra in sets:
-        c = dataclasses.replace(cfg, effects=base + tuple(e for e in extra if e not in base), protocol="closed-loop")
+    for extra, c in sets:
         th, be, th_tr, be_tr = [], [], [], []
         for g in range(args.folds):
             tr = [r for h in range(args.folds) if h != g for r in groups[h]]

@@ -80,3 +80,29 @@ def test_full_study_reaches_the_held_out_figures(tmp_path) -> None:
     # with the arm spring, friction build-up speed and base tilt (95.9 / 91.3 measured)
     assert s["closed_loop"]["theta_fit"] > 94.5 and s["closed_loop"]["beta_fit"] > 90
     assert np.isfinite(s["closed_loop"]["beta_rmse"])
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("candidate, message", [
+    ("w_gamma=3", "unknown config field 'w_gamma'"),
+    ("arm_warp", "unknown effects ['arm_warp']"),
+    ("max_nfev=0", "max_nfev"),
+])
+def test_cv_script_rejects_bad_candidates_before_reading_data(candidate, message, tmp_path, capsys) -> None:
+    # no data is read: a bad candidate fails in the argument check, not after minutes of fitting
+    rc = _script("cv_real_structure").main(["--data", str(tmp_path / "none"), "--candidate", candidate])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_diagnosis_script_needs_a_split(tmp_path, capsys) -> None:
+    cfg = tmp_path / "nosplit.yaml"
+    cfg.write_text("real_data:\n  protocol: closed-loop\n  effects: [input_delay]\n")
+    assert _script("diagnose_real_beta").main(["--config", str(cfg)]) == 2
+    assert "needs a split" in capsys.readouterr().err

@@ -68,7 +68,8 @@ BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
 
 #: Starting values from physics, not from a fit: a QUBE-Servo 2 arm with a 12.9 cm uniform pendulum
 #: rod on an 8.5 cm arm gives gl = 3 g / (2 Lp) = 114 s^-2, k_acc = 3 Lr / (2 Lp) = 0.99,
-#: k_cf = 0.75; the arm's DC gain is of order 20 rad/s/V with a slow pole.
+#: k_cf = 0.75 (Quanser's textbook model; the exact slender rod, whose own inertia also turns with the
+#: arm, gives 1); the arm's DC gain is of order 20 rad/s/V with a slow pole.
 #: The extensions (``k_th`` on) start from their neutral value or a small one; mu = J_p / J_arm is
 #: about 0.3 for the same geometry.
 NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0, "delay": 0.004,
