@@ -9,7 +9,8 @@ This script measures why, in two parts that are kept apart:
    excited phase; and a 2-fold test over the training runs of whether *any* linear filter of the
    references, the feedforward and the simulated angles (two-sided, +-0.6 s) predicts the error of
    validation runs. If it does not, the error is not a linear, deterministic function of what the
-   simulation knows.
+   simulation knows. And jackknife standard errors of the closed-loop estimates (leave one training
+   run out, refit from the full estimate): how closely the training runs pin each parameter.
 2. **Diagnosis with the held-out runs** (never used to choose anything; printed so that a reader
    can see how far the target is from the estimate): the held-out fit of a pooled fit over all 16
    runs (what the structure can do when the held-out runs are in the fit set), and, for the
@@ -111,6 +112,26 @@ def _linear_correction(cfg, runs, lags: int = 60, dec: int = 5) -> list[str]:
     return lines
 
 
+def _jackknife(cl, x, runs, max_nfev: int) -> tuple[list[str], dict[str, float]]:
+    """Leave-one-run-out refits of the closed loop from ``x``; jackknife standard errors."""
+    from furuta_model.protocols import fit
+
+    X = []
+    for i in range(len(runs)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            X.append(fit(cl, [r for j, r in enumerate(runs) if j != i], x, max_nfev=max_nfev).x)
+    X = np.array(X)
+    n = len(runs)
+    se = np.sqrt((n - 1) / n * np.sum((X - X.mean(axis=0)) ** 2, axis=0))
+    lines = ["| parameter | estimate | jackknife standard error | relative |", "|---|---|---|---|"]
+    rel = {}
+    for name, v, e in zip(cl.param_names, x, se):
+        rel[name] = float(e / abs(v)) if v != 0 else math.inf
+        lines.append(f"| {name} | {v:.4g} | {e:.2g} | {100 * rel[name]:.1f} % |")
+    return lines, rel
+
+
 def _sensitivity(cl, x, run) -> list[str]:
     """Refit one parameter at a time on ``run`` from the training estimate ``x``."""
     from scipy.optimize import least_squares
@@ -184,6 +205,10 @@ def main(argv=None) -> int:
            "angles (two-sided filters over +-0.6 s, ridge least squares, fitted on one half of the training "
            "runs, applied to the other):", ""]
     md += _linear_correction(cfg, train)
+    say(f"jackknife over the {len(train)} training runs")
+    md += ["", f"Jackknife standard errors of the closed-loop estimate (each training run left out in turn, "
+           f"refitted from the full estimate, at most {cfg.max_nfev} evaluations):", ""]
+    md += _jackknife(cl, x, train, cfg.max_nfev)[0]
     say("pooled fit over all runs (diagnosis only)")
     scores_tr = evaluate(cl, x, test)
     full = _fit_quiet(cfg, train + test).fits["closed_loop"].x

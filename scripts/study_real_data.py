@@ -10,6 +10,7 @@ Usage (from the repository root)::
     ./run python scripts/study_real_data.py --config ... --train A B --test C   # other split (stems)
     ./run python scripts/study_real_data.py --config ... --no-paper    # skip the paper's free run
     ./run python scripts/study_real_data.py --config ... --without base_tilt   # one term off
+    ./run python scripts/study_real_data.py --config ... --leave-one-out    # every run held out once
 
 Writes ``OUT/real_data.json`` (every fit, every score, the config) and ``OUT/real_data.md`` (the
 table), and prints the table. The split is the config's (first 10 runs train, last 6 test); nothing
@@ -91,6 +92,50 @@ def plot(result, cfg, test, path: Path) -> None:
     plt.close(fig)
 
 
+def _leave_one_out(cfg, runs, out_dir) -> int:
+    """Every run held out once, the physical protocols fitted on all the others."""
+    import warnings
+
+    import numpy as np
+
+    from furuta_model.protocols import identify_real
+
+    if len(runs) < 3:
+        raise SystemExit("study_real_data: --leave-one-out needs at least 3 runs")
+    rows = []
+    t0 = time.perf_counter()
+    for i, r in enumerate(runs):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            res = identify_real([q for j, q in enumerate(runs) if j != i], [r], cfg)
+        row = {"run": r.name}
+        for key, sig in (("closed_loop", "theta_fit"), ("closed_loop", "beta_fit"), ("servo", "theta_fit"),
+                         ("pendulum", "beta_fit")):
+            if key in res.scores:
+                row[f"{key}.{sig}"] = float(getattr(res.scores[key]["test"][0], sig))
+        print(f"[{time.perf_counter() - t0:6.0f} s] {i + 1}/{len(runs)} {r.name} held out: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in row.items() if k != "run"), flush=True)
+        row["fitted_on"] = list(res.train)
+        rows.append(row)
+    keys = [k for k in rows[0] if k not in ("run", "fitted_on")]
+    lines = [f"Leave one run out over {len(runs)} runs: each run predicted by the protocols fitted on the "
+             f"{len(runs) - 1} others (fit %).", "", "| held-out run | " + " | ".join(keys) + " |",
+             "|---|" + "---|" * len(keys)]
+    for row in rows:
+        lines.append(f"| `{row['run']}` | " + " | ".join(f"{row[k]:.1f}" for k in keys) + " |")
+    mean = {k: float(np.mean([row[k] for row in rows])) for k in keys}
+    lines.append("| mean | " + " | ".join(f"{mean[k]:.2f}" for k in keys) + " |")
+    text = "\n".join(lines)
+    print(text)
+    if out_dir:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "leave_one_out.json").write_text(json.dumps({"rows": rows, "mean": mean}, indent=1))
+        (out / "leave_one_out.md").write_text(text + "\n")
+        print(f"wrote {out / 'leave_one_out.json'} and {out / 'leave_one_out.md'}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
@@ -103,6 +148,9 @@ def main(argv=None) -> int:
     ap.add_argument("--without", nargs="+", default=(), metavar="EFFECT",
                     help="switch these effects of the config off (e.g. --without base_tilt)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the paper's FOGWO run")
+    ap.add_argument("--leave-one-out", action="store_true",
+                    help="instead of the split: hold every run of train + test out once, fitted on all the others "
+                         "(one identification per run; writes leave_one_out.json / .md)")
     args = ap.parse_args(argv)
 
     from furuta_model.errors import FurutaError
@@ -126,6 +174,8 @@ def main(argv=None) -> int:
         test = load_runs(cfg, test_s, args.bags, args.data)
         print(f"loaded {len(train)} training and {len(test)} held-out runs in {time.perf_counter() - t0:.1f} s",
               flush=True)
+        if args.leave_one_out:
+            return _leave_one_out(cfg, train + test, args.out)
         t1 = time.perf_counter()
         res = identify_real(train, test, cfg,
                             progress=lambda st, info: print(f"[{time.perf_counter() - t1:6.1f} s] {st}: {info}",

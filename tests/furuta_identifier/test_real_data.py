@@ -106,3 +106,24 @@ def test_diagnosis_script_needs_a_split(tmp_path, capsys) -> None:
     cfg.write_text("real_data:\n  protocol: closed-loop\n  effects: [input_delay]\n")
     assert _script("diagnose_real_beta").main(["--config", str(cfg)]) == 2
     assert "needs a split" in capsys.readouterr().err
+
+
+def test_leave_one_out_holds_every_run_out_once(tmp_path) -> None:
+    import json
+
+    import yaml
+
+    doc = yaml.safe_load((REPO / "src/furuta_identifier/config/qube-servo2.yaml").read_text())
+    doc["real_data"]["closed_loop"].update(curriculum=[250, None], max_nfev=10)  # a short pipeline
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    stems = [CSVS[0].stem, CSVS[1].stem, CSVS[-1].stem]
+    rc = _script("study_real_data").main(["--config", str(cfg), "--data", str(QUBE), "--train", *stems[:2],
+                                          "--test", stems[2], "--leave-one-out", "--out", str(tmp_path)])
+    assert rc == 0
+    r = json.loads((tmp_path / "leave_one_out.json").read_text())
+    assert [row["run"] for row in r["rows"]] == stems
+    for row in r["rows"]:  # each run predicted by a fit on the two others
+        assert sorted(row["fitted_on"]) == sorted(set(stems) - {row["run"]})
+        assert row["closed_loop.theta_fit"] > 80 and row["pendulum.beta_fit"] > 90
+    assert r["mean"]["servo.theta_fit"] == pytest.approx(np.mean([row["servo.theta_fit"] for row in r["rows"]]))
