@@ -39,10 +39,10 @@ sys.path.insert(0, str(REPO / "scripts"))
 
 
 def main(argv=None) -> int:
+    from study_real_data import add_data_arguments, load_config, load_runs
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
-    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
-    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+    add_data_arguments(ap)
     ap.add_argument("--folds", type=int, default=2)
     ap.add_argument("--base-effects", nargs="*", default=None)
     ap.add_argument("--candidate", action="append", default=None,
@@ -50,15 +50,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
-    from study_real_data import load_runs
-
     from furuta_model.errors import FurutaError
-    from furuta_model.protocols import ALL_EFFECTS, identify_real, load_real_config
+    from furuta_model.protocols import ALL_EFFECTS, identify_real
 
-    try:
-        cfg = load_real_config(args.config)
-    except FurutaError as e:
-        print(f"cv_real_structure: error: {e}", file=sys.stderr)
+    cfg = load_config(args.config, "cv_real_structure")
+    if cfg is None:
         return 2
     base = tuple(args.base_effects) if args.base_effects is not None else tuple(cfg.effects)
     cands = args.candidate if args.candidate else [""]

@@ -164,22 +164,17 @@ def _sensitivity(cl, x, run) -> list[str]:
 
 
 def main(argv=None) -> int:
+    from study_real_data import add_data_arguments, load_config, load_runs
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
-    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
-    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+    add_data_arguments(ap)
     ap.add_argument("--out", default=None, help="directory for diagnosis.md")
     args = ap.parse_args(argv)
 
-    from study_real_data import load_runs
+    from furuta_model.protocols import evaluate
 
-    from furuta_model.errors import FurutaError
-    from furuta_model.protocols import evaluate, load_real_config
-
-    try:
-        cfg = load_real_config(args.config)
-    except FurutaError as e:
-        print(f"diagnose_real_beta: error: {e}", file=sys.stderr)
+    cfg = load_config(args.config, "diagnose_real_beta")
+    if cfg is None:
         return 2
     if not cfg.train or not cfg.test:
         print("diagnose_real_beta: the config needs a split (split.train and split.test)", file=sys.stderr)

@@ -34,6 +34,25 @@ def _resolve(p: str) -> Path:
     return q if q.is_absolute() else (REPO / q).resolve()
 
 
+def add_data_arguments(ap) -> None:
+    """The options every real-data script shares: the config and where the runs are."""
+    ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
+    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
+    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+
+
+def load_config(path, prog: str):
+    """The config's real-data section, or None after printing ``prog: error: ...`` to stderr."""
+    from furuta_model.errors import FurutaError
+    from furuta_model.protocols import load_real_config
+
+    try:
+        return load_real_config(path)
+    except FurutaError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return None
+
+
 def load_runs(cfg, stems, bags: str | None, data: str | None):
     from furuta_model.controller import PDController
     from furuta_model.io.csv_import import find_controller_file, read_qube_csv
@@ -138,9 +157,7 @@ def _leave_one_out(cfg, runs, out_dir) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
-    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
-    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+    add_data_arguments(ap)
     ap.add_argument("--train", nargs="+", default=None, help="training run stems (default: the config's split)")
     ap.add_argument("--test", nargs="*", default=None, help="held-out run stems (default: the config's split)")
     ap.add_argument("--out", default=None, help="output directory for real_data.json / real_data.md")
