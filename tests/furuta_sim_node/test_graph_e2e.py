@@ -22,6 +22,24 @@ from furuta_sim_node.testing import free_domain_id  # noqa: E402
 pytestmark = pytest.mark.ros
 
 
+def _long_graph_run(bag, domain: int, **popen) -> subprocess.Popen:
+    """furuta-graph recording a 600 s realtime run to ``bag`` (the tests stop it long before)."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain_id(domain)))
+    return subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", "run", "--out", str(bag),
+                             "--duration", "600", "--mode", "realtime"], env=env, **popen)
+
+
+def _wait_for_text(path, text: str, timeout: float = 30.0) -> str:
+    """Poll the log ``path`` until it contains ``text``; returns what it holds then."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = path.read_text() if path.exists() else ""
+        if text in got:
+            return got
+        time.sleep(0.2)
+    return path.read_text() if path.exists() else ""
+
+
 def _stepper_run(u, x0=(0.0, 0.0, 0.0, 0.0), memory=50):
     s = Stepper(PAPER_PARAMS, ts=0.002, memory=memory, x0=x0)
     return np.array([s.step(v) for v in u])
@@ -97,16 +115,10 @@ def test_realtime_bag_within_zoh_error(tmp_path) -> None:
 
 def test_graph_stops_cleanly_on_sigint(tmp_path) -> None:
     bag = tmp_path / "long"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain_id(13)))
-    p = subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", "run", "--out", str(bag),
-                          "--duration", "600", "--mode", "realtime"], env=env,
-                         stderr=subprocess.PIPE, text=True)
+    p = _long_graph_run(bag, 13, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 30
         log = tmp_path / "long.logs" / "record.log"
-        while time.monotonic() < deadline and "progress" not in (
-                (tmp_path / "long.logs" / "excite.log").read_text() if (tmp_path / "long.logs" / "excite.log").exists() else ""):
-            time.sleep(0.2)
+        _wait_for_text(tmp_path / "long.logs" / "excite.log", "progress")
         time.sleep(1.0)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=60)
@@ -128,17 +140,9 @@ def test_killed_supervisor_leaves_no_child_and_a_closed_bag(tmp_path) -> None:
     """SIGKILL of furuta-graph (no chance to stop anything): the children get SIGTERM from the kernel,
     the recorder closes the bag with what it has, the simulator stops and exits, nothing is left."""
     bag = tmp_path / "killed"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain_id(15)))
-    p = subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", "run", "--out", str(bag),
-                          "--duration", "600", "--mode", "realtime"], env=env,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
+    p = _long_graph_run(bag, 15, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        sim_log = tmp_path / "killed.logs" / "sim.log"
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and "starting at t = 0" not in (
-                sim_log.read_text() if sim_log.exists() else ""):
-            time.sleep(0.2)
-        assert "starting at t = 0" in sim_log.read_text()
+        assert "starting at t = 0" in _wait_for_text(tmp_path / "killed.logs" / "sim.log", "starting at t = 0")
         time.sleep(2.0)
         p.kill()
         p.wait(timeout=10)
