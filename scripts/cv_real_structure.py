@@ -19,8 +19,8 @@ Usage (from the repository root)::
 ``--base-effects`` replaces the config's effect list (default: keep it); each ``--candidate`` is a
 space-separated list of effects added to it ("" = the base alone). A token ``KEY=VALUE`` in a
 candidate overrides a field of the configuration instead (a fitting choice such as ``w_beta=30`` or
-``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms. About 30-50 s per fit on this
-2-core machine, so K x candidates fits in all.
+``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms.
+About 30-50 s per fit on this 2-core machine, so K x candidates fits in all.
 """
 from __future__ import annotations
 
@@ -60,7 +60,9 @@ def main(argv=None) -> int:
     cands = args.candidate if args.candidate else [""]
     import yaml
 
-    fields = {f.name for f in dataclasses.fields(cfg)} - {"effects", "train", "test", "data", "protocol"}
+    # scalar and mapping fields only (smoothing and controller are typed objects, not YAML values)
+    fields = {f.name for f in dataclasses.fields(cfg)} - {"effects", "train", "test", "data", "protocol",
+                                                           "smoothing", "controller", "structure"}
     sets = []
     for c in cands:
         toks = c.split()
