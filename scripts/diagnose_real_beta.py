@@ -21,7 +21,7 @@ Usage (from the repository root, bags from ``furuta-import-csv --format qube``):
 
     ./run python scripts/diagnose_real_beta.py --bags bags/qube --out results/qube-diagnosis
 
-About 3 minutes on the 2-core machine.
+1.5-3 minutes on the 2-core machine (97 s quiet, 165 s beside another fit).
 """
 from __future__ import annotations
 
@@ -41,15 +41,16 @@ sys.path.insert(0, str(REPO / "scripts"))
 EXCITATION = (4.0, 16.0)
 
 
-def _fit_quiet(cfg, runs):
+def _closed_loop_estimate(cfg, runs) -> np.ndarray:
+    """The config's pipeline on ``runs``: the final closed-loop estimate (bound warnings silenced)."""
     from furuta_model.protocols import identify_real
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return identify_real(runs, [], cfg)
+        return identify_real(runs, [], cfg).fits["closed_loop"].x
 
 
-def _phase_table(cl, x, runs) -> tuple[list[str], dict[str, float]]:
+def _phase_table(cl, x, runs) -> list[str]:
     """RMS beta error (mrad) per phase, pooled over runs, and the share of the error power."""
     acc = {"quiet (balancing only)": [0.0, 0], "excited": [0.0, 0]}
     amp = {"quiet (balancing only)": [0.0, 0], "excited": [0.0, 0]}
@@ -69,12 +70,10 @@ def _phase_table(cl, x, runs) -> tuple[list[str], dict[str, float]]:
     lines = ["| phase | share of samples | beta error RMS (mrad) | beta signal RMS (mrad) | share of the error power |",
              "|---|---|---|---|---|"]
     n_all = sum(v[1] for v in acc.values())
-    out = {}
     for name, (s, n) in acc.items():
-        out[name] = s / total
         lines.append(f"| {name} | {100 * n / n_all:.0f} % | {1e3 * math.sqrt(s / n):.2f} | "
                      f"{1e3 * math.sqrt(amp[name][0] / amp[name][1]):.1f} | {100 * s / total:.0f} % |")
-    return lines, out
+    return lines
 
 
 def _lagged(sig: np.ndarray, lags: int, dec: int) -> np.ndarray:
@@ -89,7 +88,7 @@ def _linear_correction(cfg, runs, lags: int = 60, dec: int = 5) -> list[str]:
     for g in range(2):
         tr = [r for i, r in enumerate(runs) if i % 2 != g]
         va = [r for i, r in enumerate(runs) if i % 2 == g]
-        x = _fit_quiet(cfg, tr).fits["closed_loop"].x
+        x = _closed_loop_estimate(cfg, tr)
 
         def feats(r):
             th, be, _, _ = cl.simulate(x, r)
@@ -112,7 +111,7 @@ def _linear_correction(cfg, runs, lags: int = 60, dec: int = 5) -> list[str]:
     return lines
 
 
-def _jackknife(cl, x, runs, max_nfev: int) -> tuple[list[str], dict[str, float]]:
+def _jackknife(cl, x, runs, max_nfev: int) -> list[str]:
     """Leave-one-run-out refits of the closed loop from ``x``; jackknife standard errors."""
     from furuta_model.protocols import fit
 
@@ -125,11 +124,10 @@ def _jackknife(cl, x, runs, max_nfev: int) -> tuple[list[str], dict[str, float]]
     n = len(runs)
     se = np.sqrt((n - 1) / n * np.sum((X - X.mean(axis=0)) ** 2, axis=0))
     lines = ["| parameter | estimate | jackknife standard error | relative |", "|---|---|---|---|"]
-    rel = {}
     for name, v, e in zip(cl.param_names, x, se):
-        rel[name] = float(e / abs(v)) if v != 0 else math.inf
-        lines.append(f"| {name} | {v:.4g} | {e:.2g} | {100 * rel[name]:.1f} % |")
-    return lines, rel
+        rel = e / abs(v) if v != 0 else math.inf
+        lines.append(f"| {name} | {v:.4g} | {e:.2g} | {100 * rel:.1f} % |")
+    return lines
 
 
 def _sensitivity(cl, x, run) -> list[str]:
@@ -188,13 +186,12 @@ def main(argv=None) -> int:
     test = load_runs(cfg, list(cfg.test), args.bags, args.data)
     sv, pe, cl = cfg.structures()
     say(f"fitting the {len(train)} training runs")
-    x = _fit_quiet(cfg, train).fits["closed_loop"].x
+    x = _closed_loop_estimate(cfg, train)
     md = ["# Closed-loop beta error on the real runs (`scripts/diagnose_real_beta.py`)", "",
           f"## 1. Training runs only ({len(train)} runs)", "",
           f"Beta error of the closed loop fitted on the training runs, by phase (excitation "
           f"{EXCITATION[0]:g}-{EXCITATION[1]:g} s; scores from {cfg.start_time:g} s):", ""]
-    lines, _ = _phase_table(cl, x, train)
-    md += lines
+    md += _phase_table(cl, x, train)
     say("2-fold linear-correction test over the training runs")
     md += ["", "Best linear correction of the beta error from the references, the feedforward and the simulated "
            "angles (two-sided filters over +-0.6 s, ridge least squares, fitted on one half of the training "
@@ -203,10 +200,10 @@ def main(argv=None) -> int:
     say(f"jackknife over the {len(train)} training runs")
     md += ["", f"Jackknife standard errors of the closed-loop estimate (each training run left out in turn, "
            f"refitted from the full estimate, at most {cfg.max_nfev} evaluations):", ""]
-    md += _jackknife(cl, x, train, cfg.max_nfev)[0]
+    md += _jackknife(cl, x, train, cfg.max_nfev)
     say("pooled fit over all runs (diagnosis only)")
     scores_tr = evaluate(cl, x, test)
-    full = _fit_quiet(cfg, train + test).fits["closed_loop"].x
+    full = _closed_loop_estimate(cfg, train + test)
     scores_all = evaluate(cl, full, test)
     md += ["", "## 2. Diagnosis with the held-out runs (nothing here chose anything)", "",
            "| held-out run | beta fit %, trained on the training runs | beta fit %, fitted on all runs |",
