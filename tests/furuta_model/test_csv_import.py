@@ -1,6 +1,7 @@
 """CSV import: qube and generic formats, bag round trips with the controller, every bad-CSV error."""
 from __future__ import annotations
 
+import json
 import math
 import pathlib
 
@@ -10,17 +11,19 @@ import pytest
 from furuta_model.controller import PDController
 from furuta_model.errors import ConfigError, DataError
 from furuta_model.io.bags import read_experiment
-from furuta_model.io.csv_import import (QUBE_COLUMNS, controller_of, import_csv, parse_column_map,
-                                        read_generic_csv, read_qube_csv)
+from furuta_model.io.csv_import import (CONTROLLER_CHECK_TOL, QUBE_COLUMNS, controller_of, import_csv,
+                                        parse_column_map, read_generic_csv, read_qube_csv)
 
 QUBE = pathlib.Path(__file__).resolve().parents[2].parent / "shared" / "data" / "qube-servo2"
 CSVS = sorted(QUBE.glob("*.csv"))
+QUBE2 = QUBE.parent / "qube-servo2-controller2"
+CSVS2 = sorted(QUBE2.glob("*.csv"))
 CTRL = "kp_theta = 6.0\nkd_theta = 1.8\nkp_alpha = 30.0\nkd_alpha = 2.5\ntau = 50.0\n"
 
 
-def _qube_csv(path: pathlib.Path, n: int = 50, seed: int = 0) -> dict[str, np.ndarray]:
+def _qube_csv(path: pathlib.Path, n: int = 50, seed: int = 0, ctrl: str = CTRL) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
-    c = PDController.from_toml_text(CTRL)
+    c = PDController.from_toml_text(ctrl)
     cols = {"t": 0.002 * np.arange(n), "target_theta": np.zeros(n), "target_alpha": np.zeros(n),
             "theta": np.round(rng.normal(0, 0.05, n) / 0.003) * 0.003,
             "alpha": np.round(rng.normal(0, 0.02, n) / 0.003) * 0.003, "feedforward": rng.uniform(-0.5, 0.5, n)}
@@ -70,17 +73,60 @@ def test_import_round_trip_with_controller(tmp_path: pathlib.Path) -> None:
 def test_different_controllers_travel_with_their_runs(tmp_path: pathlib.Path) -> None:
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
+    ctrl_b = CTRL.replace("kp_alpha = 30.0", "kp_alpha = 40.0")
     _qube_csv(tmp_path / "a" / "ra.csv")
-    _qube_csv(tmp_path / "b" / "rb.csv")
+    _qube_csv(tmp_path / "b" / "rb.csv", ctrl=ctrl_b)
     (tmp_path / "a" / "controller.toml").write_text(CTRL)
-    (tmp_path / "b" / "controller.toml").write_text(CTRL.replace("kp_alpha = 30.0", "kp_alpha = 40.0"))
+    (tmp_path / "b" / "controller.toml").write_text(ctrl_b)
     out = tmp_path / "bags"
     import_csv([tmp_path / "a" / "ra.csv", tmp_path / "b" / "rb.csv"], out)
     assert controller_of(read_experiment(out / "ra")).kp_alpha == 30.0
     assert controller_of(read_experiment(out / "rb")).kp_alpha == 40.0
     # --controller overrides the file beside the CSVs
-    import_csv([tmp_path / "a" / "ra.csv"], tmp_path / "bags2", controller=tmp_path / "b" / "controller.toml")
-    assert controller_of(read_experiment(tmp_path / "bags2" / "ra")).kp_alpha == 40.0
+    import_csv([tmp_path / "b" / "rb.csv"], tmp_path / "bags2", controller=tmp_path / "b" / "controller.toml")
+    assert controller_of(read_experiment(tmp_path / "bags2" / "rb")).kp_alpha == 40.0
+
+
+def test_importer_checks_the_controller_against_control_output(tmp_path: pathlib.Path) -> None:
+    _qube_csv(tmp_path / "ra.csv")
+    (tmp_path / "controller.toml").write_text(CTRL)
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(CTRL.replace("kp_theta = 6.0", "kp_theta = 6.06"))  # 1 % off in one gain
+    # the right controller: agreement to round-off, recorded in the bag
+    (b,) = import_csv([tmp_path / "ra.csv"], tmp_path / "ok")
+    chk = json.loads(read_experiment(b).source["custom_data"]["controller_check"])
+    assert chk["ok"] is True and chk["max_abs_V"] < 1e-12 and chk["tol_V"] == CONTROLLER_CHECK_TOL
+    # a wrong one: an error naming the run and the size of the mismatch, and no bag written
+    with pytest.warns(UserWarning, match="max mismatch"):
+        e = read_qube_csv(tmp_path / "ra.csv", controller=PDController.from_toml(wrong), controller_check="warn")
+    size = e.source["controller_check"]["max_abs_V"]
+    assert 1e-4 < size < 1.0
+    with pytest.raises(DataError, match=rf"ra\.csv: the controller .* max mismatch {size:.3g} V at row \d+"):
+        import_csv([tmp_path / "ra.csv"], tmp_path / "bad", controller=wrong)
+    assert not (tmp_path / "bad").exists()
+    # the flag downgrades it to a warning; the bag records the failed check
+    with pytest.warns(UserWarning, match=rf"ra\.csv: .* max mismatch {size:.3g} V"):
+        (b,) = import_csv([tmp_path / "ra.csv"], tmp_path / "warned", controller=wrong, controller_mismatch="warn")
+    chk = json.loads(read_experiment(b).source["custom_data"]["controller_check"])
+    assert chk["ok"] is False and chk["max_abs_V"] == pytest.approx(size)
+    with pytest.raises(ConfigError, match="controller_mismatch"):
+        import_csv([tmp_path / "ra.csv"], tmp_path / "x", controller_mismatch="ignore")
+
+
+def test_cli_controller_mismatch_flag(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from furuta_identifier.cli_import import main
+
+    _qube_csv(tmp_path / "ra.csv")
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(CTRL.replace("kd_alpha = 2.5", "kd_alpha = 3.0"))
+    assert main([str(tmp_path / "ra.csv"), "--controller", str(wrong), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "ra.csv" in err and "max mismatch" in err
+    assert main([str(tmp_path / "ra.csv"), "--controller", str(wrong), "--out", str(tmp_path / "o"),
+                 "--allow-controller-mismatch"]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "max mismatch" in err
+    assert (tmp_path / "o" / "ra" / "metadata.yaml").is_file()
 
 
 def test_qube_needs_a_controller(tmp_path: pathlib.Path) -> None:
@@ -160,3 +206,13 @@ def test_real_run_round_trip(tmp_path: pathlib.Path) -> None:
     # the logged plant input is the clipped commanded voltage, exactly
     np.testing.assert_array_equal(e.u, np.clip(e0.extras["voltage"], -10, 10))
     assert controller_of(e) == PDController.from_toml(QUBE / "controller.toml")
+
+
+@pytest.mark.skipif(not (CSVS and CSVS2), reason=f"real QUBE-Servo 2 data not found at {QUBE} and {QUBE2}")
+def test_real_runs_reject_the_other_controllers_file(tmp_path: pathlib.Path) -> None:
+    # each data set's own controller.toml reproduces its control_output; the other's is an error
+    for csvs, own, other in ((CSVS, QUBE, QUBE2), (CSVS2, QUBE2, QUBE)):
+        e = read_qube_csv(csvs[0], controller=PDController.from_toml(own / "controller.toml"))
+        assert e.source["controller_check"]["max_abs_V"] < 1e-12
+        with pytest.raises(DataError, match=rf"{csvs[0].stem}\.csv: .* max mismatch \d"):
+            import_csv(csvs[:1], tmp_path / own.name, controller=other / "controller.toml")

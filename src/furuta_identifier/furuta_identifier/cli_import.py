@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "other fields become extras) or a YAML file of them")
     p.add_argument("--ts", type=float, default=None, help="sample period in s when the CSV has no time column")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    p.add_argument("--allow-controller-mismatch", action="store_true",
+                   help="qube: import even if re-running the controller on the logged angles and references "
+                        "does not reproduce control_output (a warning instead of an error; the bag records "
+                        "the check)")
     return p
 
 
@@ -45,12 +49,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from furuta_model.io.csv_import import import_csv
 
+    import warnings
+
     try:
-        bags = import_csv(args.csv, args.out, fmt=args.fmt, columns=args.columns, controller=args.controller,
-                          ts=args.ts, storage=args.storage)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            bags = import_csv(args.csv, args.out, fmt=args.fmt, columns=args.columns, controller=args.controller,
+                              ts=args.ts, storage=args.storage,
+                              controller_mismatch="warn" if args.allow_controller_mismatch else "error")
     except FurutaError as e:
         print(f"furuta-import-csv: error: {e}", file=sys.stderr)
         return 2
+    for w in caught:
+        print(f"furuta-import-csv: warning: {w.message}", file=sys.stderr)
     for b in bags:
         print(f"wrote {b}")
     print(f"{len(bags)} bag(s) in {args.out}")

@@ -43,7 +43,8 @@ from ..errors import ConfigError, DataError
 from ..experiment import Experiment
 
 __all__ = ["QUBE_COLUMNS", "read_csv_table", "read_qube_csv", "read_generic_csv", "parse_column_map",
-           "write_bag", "import_csv", "find_controller_file", "controller_of", "CONTROLLER_FILE"]
+           "write_bag", "import_csv", "find_controller_file", "controller_of", "CONTROLLER_FILE",
+           "check_controller", "CONTROLLER_CHECK_TOL"]
 
 QUBE_COLUMNS: tuple[str, ...] = ("t", "target_theta", "target_alpha", "theta", "alpha", "control_output",
                                  "feedforward", "plant_input", "saturation")
@@ -51,6 +52,10 @@ QUBE_COLUMNS: tuple[str, ...] = ("t", "target_theta", "target_alpha", "theta", "
 CONTROLLER_FILE = "controller.toml"
 _CORE_FIELDS = ("t", "theta", "beta", "alpha", "u", "omega", "beta_dot")
 _UNIFORM_TOL = 1e-6  # relative tolerance on the sample period
+#: Largest |logged control_output - re-run controller| (V) accepted as agreement. The qube logs carry
+#: 17 significant digits; the right controller reproduces them to about 1e-14 V, a gain off by 1 %
+#: by millivolts and more, so 1e-6 V is far above round-off and far below any wrong controller.
+CONTROLLER_CHECK_TOL = 1e-6
 
 
 def read_csv_table(path: str | Path) -> dict[str, NDArray[np.float64]]:
@@ -111,7 +116,8 @@ def _uniform_ts(t: NDArray[np.float64], p: Path, col: str) -> float:
 
 
 def read_qube_csv(path: str | Path, *, controller: PDController | None = None,
-                  controller_text: str | None = None) -> Experiment:
+                  controller_text: str | None = None, controller_check: str = "error",
+                  controller_tol: float = CONTROLLER_CHECK_TOL) -> Experiment:
     """Read one QUBE-Servo 2 log (format ``qube``, see the module docstring).
 
     Parameters
@@ -124,6 +130,12 @@ def read_qube_csv(path: str | Path, *, controller: PDController | None = None,
     controller_text : str, optional
         The controller description in the data set's own format, kept verbatim in
         ``source["controller_text"]``.
+    controller_check : {"error", "warn", "off"}
+        With a ``controller``: re-run it on the logged angles and references and compare with
+        ``control_output`` (:func:`check_controller`, result in ``source["controller_check"]``); a
+        mismatch beyond ``controller_tol`` V is a :class:`DataError` (``"warn"``: a warning).
+    controller_tol : float
+        Tolerance of that check, V.
 
     Returns
     -------
@@ -153,10 +165,63 @@ def read_qube_csv(path: str | Path, *, controller: PDController | None = None,
     }
     if controller is not None:
         source["controller"] = {"format": CONTROLLER_FORMAT, **controller.as_dict()}
+        if controller_check != "off":
+            source["controller_check"] = check_controller(
+                controller, tab, ts, run=str(p), tol=controller_tol, on_mismatch=controller_check)
     if controller_text is not None:
         source["controller_text"] = controller_text
     return Experiment(p.stem, ts, u, theta, beta, x0=Experiment.initial_state(theta, beta, ts),
                       source=source, extras=extras)
+
+
+def check_controller(controller: PDController, tab: Mapping[str, NDArray[np.float64]], ts: float, *,
+                     run: str = "run", tol: float = CONTROLLER_CHECK_TOL, on_mismatch: str = "error") -> dict[str, Any]:
+    """Re-run ``controller`` on a qube log's angles and references and compare with ``control_output``.
+
+    Parameters
+    ----------
+    controller : PDController
+        The controller said to have run.
+    tab : mapping
+        The log's columns (``theta``, ``alpha``, ``target_theta``, ``target_alpha``, ``control_output``).
+    ts : float
+        Sample period, s.
+    run : str
+        Name of the run, for the message.
+    tol : float
+        Largest accepted ``max |control_output - re-run|`` in V (default :data:`CONTROLLER_CHECK_TOL`).
+    on_mismatch : {"error", "warn"}
+        A mismatch beyond ``tol`` raises :class:`DataError` naming the run and the mismatch, or
+        (``"warn"``) issues a ``UserWarning`` with the same text and is recorded as failed.
+
+    Returns
+    -------
+    dict
+        ``{"ok", "max_abs_V", "rms_V", "row", "tol_V", "controller"}``; ``row`` is the CSV row (header
+        = 1) of the largest mismatch. :func:`write_bag` stores it in the bag's metadata.
+    """
+    if on_mismatch not in ("error", "warn"):
+        raise ConfigError(f"on_mismatch must be 'error' or 'warn', got {on_mismatch!r}")
+    if not (math.isfinite(tol) and tol >= 0):
+        raise ConfigError(f"controller check tolerance must be >= 0 V, got {tol!r}")
+    r = controller.run(tab["theta"], tab["alpha"], ts=ts, target_theta=tab["target_theta"],
+                       target_alpha=tab["target_alpha"])
+    diff = np.abs(r.control_output - tab["control_output"])
+    i = int(np.argmax(diff))
+    out = {"ok": bool(diff[i] <= tol), "max_abs_V": float(diff[i]), "rms_V": float(np.sqrt(np.mean(diff ** 2))),
+           "row": i + 2, "tol_V": float(tol), "controller": controller.as_dict()}
+    if not out["ok"]:
+        gains = ", ".join(f"{k} {v:g}" for k, v in controller.as_dict().items() if k != "u_max")
+        msg = (f"{run}: the controller ({gains}) does not reproduce the logged control_output: max mismatch "
+               f"{diff[i]:.3g} V at row {i + 2} (RMS {out['rms_V']:.3g} V, tolerance {tol:g} V); wrong "
+               f"controller file? (furuta-import-csv --controller FILE, or --allow-controller-mismatch "
+               f"to import anyway with a warning)")
+        if on_mismatch == "error":
+            raise DataError(msg)
+        import warnings
+
+        warnings.warn(msg, UserWarning, stacklevel=3)
+    return out
 
 
 def parse_column_map(spec: str | Mapping[str, str]) -> dict[str, str]:
@@ -263,6 +328,11 @@ def write_bag(out_dir: str | Path, exp: Experiment, *, controller_text: str | No
     if controller_text is not None:
         custom["controller"] = controller_text
         custom["controller_format"] = CONTROLLER_FORMAT
+    chk = exp.source.get("controller_check")
+    if isinstance(chk, Mapping):  # the importer's re-run of the controller against control_output
+        import json
+
+        custom["controller_check"] = json.dumps({k: v for k, v in chk.items() if k != "controller"}, sort_keys=True)
     # The commanded voltage rides as the extra "voltage" on /furuta/voltage: the bag writer's own
     # voltage topic would repeat the applied voltage, so it is switched off here.
     has_cmd = "voltage" in exp.extras
@@ -275,7 +345,7 @@ def write_bag(out_dir: str | Path, exp: Experiment, *, controller_text: str | No
 
 def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "qube",
                columns: str | Mapping[str, str] | None = None, controller: str | Path | None = None,
-               ts: float | None = None, storage: str = "mcap") -> list[Path]:
+               ts: float | None = None, storage: str = "mcap", controller_mismatch: str = "error") -> list[Path]:
     """Convert CSV logs to bags, one per file at ``out_dir/<file stem>/`` (the CLI's work).
 
     Parameters
@@ -293,7 +363,14 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
     ts : float, optional
         Sample period for ``generic`` CSVs without a time column.
     storage : {"mcap", "sqlite3"}
+    controller_mismatch : {"error", "warn"}
+        ``qube``: every run's ``control_output`` is compared with the controller re-run on its logged
+        angles and references (:func:`check_controller`); a mismatch is an error naming the run and
+        its size before any bag is written, or (``"warn"``) a warning. The bag's metadata records
+        the check (``controller_check``).
     """
+    if controller_mismatch not in ("error", "warn"):
+        raise ConfigError(f"controller_mismatch must be 'error' or 'warn', got {controller_mismatch!r}")
     if fmt not in ("qube", "generic"):
         raise ConfigError(f"unknown CSV format {fmt!r}; use 'qube' or 'generic'")
     if fmt == "generic" and columns is None:
@@ -308,9 +385,8 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
     for s in stems:
         if (out / s).exists():
             raise DataError(f"{out / s} already exists: choose another --out or remove it (bags are never overwritten)")
-    out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    for p in paths:
+    exps: list[tuple[Experiment, str | None]] = []
+    for p in paths:  # read (and check) every run before writing any bag
         cfile = Path(controller) if controller is not None else find_controller_file(p)
         ctrl = text = None
         if cfile is not None:
@@ -320,11 +396,12 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
             raise ConfigError(f"{p}: no controller.toml beside it and no --controller given; the qube runs "
                               f"are closed loop and the controller that ran must travel with them")
         if fmt == "qube":
-            exp = read_qube_csv(p, controller=ctrl, controller_text=text)
+            exp = read_qube_csv(p, controller=ctrl, controller_text=text, controller_check=controller_mismatch)
         else:
             exp = read_generic_csv(p, columns, ts=ts)  # type: ignore[arg-type]
-        written.append(write_bag(out, exp, controller_text=text, storage=storage))
-    return written
+        exps.append((exp, text))
+    out.mkdir(parents=True, exist_ok=True)
+    return [write_bag(out, exp, controller_text=text, storage=storage) for exp, text in exps]
 
 
 def controller_of(exp: Experiment) -> PDController | None:
