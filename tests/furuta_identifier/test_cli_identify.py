@@ -140,6 +140,11 @@ def test_real_data_config_routes_to_the_physical_protocols(bags, tmp_path, monke
 
     monkeypatch.setattr(P, "identify_real", fake_identify_real)
     monkeypatch.setattr(P, "render_markdown", lambda res, paper=None: "## Held-out figures\n")
+    import furuta_model.io.results as R  # result.json of the stub: only its routing is checked here
+
+    monkeypatch.setattr(R, "real_result_to_dict", lambda res, **kw: {
+        "params": {"a": -1.0}, "protocol": {"name": "closed-loop"}, "warnings": [], "cost": 0.0, "experiments": [],
+        "summary": {"test": {"n": 1, "theta_fit": 93.0, "beta_fit": None}}})
     cfg = tmp_path / "real.yaml"
     cfg.write_text("real_data:\n  protocol: closed-loop\n")
     rc = main(["--train", bags[0], "--test", bags[1], "--out", str(tmp_path / "r"), "--config", str(cfg)])

@@ -8,8 +8,10 @@
 
 Writes ``result.json``, ``report.md`` and PNG figures into DIR and prints where they are. A
 ``--config`` file with a ``real_data:`` section (``config/qube-servo2.yaml``) runs the physical
-structure's protocols (:func:`furuta_model.protocols.identify_real`) instead and writes
-``real_data.json`` and ``report.md``. Exit status
+structure's protocols (:func:`furuta_model.protocols.identify_real`) instead and writes the same
+``result.json`` schema (:func:`furuta_model.io.results.real_result_to_dict`: the main protocol's
+parameters, ``structure``, ``protocol``, ``summary.test`` with the closed-loop, servo and pendulum
+figures, ``config`` with the bags used), plus ``real_data.json`` (every fit) and ``report.md``. Exit status
 0 on success, 1 on bad data or configuration (the reason on stderr, no traceback), 2 on bad usage.
 This module never imports rclpy.
 """
@@ -170,13 +172,14 @@ def _main_real(args: argparse.Namespace) -> int:
     """A config with a ``real_data:`` section: the physical structure and protocols of
     :func:`furuta_model.protocols.identify_real` (closed loop, multiple shooting) on the given bags.
 
-    Writes ``real_data.json`` and ``report.md`` (the held-out tables) into ``--out``.
+    Writes ``result.json`` (the common schema), ``real_data.json`` (every fit and score) and
+    ``report.md`` (the held-out tables) into ``--out``.
     """
     import json
 
     from furuta_model.errors import FurutaError
     from furuta_model.io.bags import read_experiments
-    from furuta_model.io.results import _clean
+    from furuta_model.io.results import _clean, real_result_to_dict, write_result
     from furuta_model.protocols import identify_real, load_real_config, render_markdown
 
     t0 = time.perf_counter()
@@ -184,9 +187,11 @@ def _main_real(args: argparse.Namespace) -> int:
         cfg = load_real_config(args.config)
         train = read_experiments(args.train)
         test = read_experiments(args.test) if args.test else []
+        t_read = time.perf_counter() - t0
         say = (lambda st, info: None) if args.quiet else (
             lambda st, info: print(f"[{time.perf_counter() - t0:7.1f} s] {st}: {info}", file=sys.stderr, flush=True))
         res = identify_real(train, test, cfg, progress=say)
+        t1 = time.perf_counter()
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         d = dict(res.as_dict())
@@ -196,9 +201,21 @@ def _main_real(args: argparse.Namespace) -> int:
         jpath.write_text(json.dumps(_clean(d), indent=1, allow_nan=False) + "\n")
         rep = out / "report.md"
         rep.write_text("# Real-data identification report\n\n" + render_markdown(res) + "\n")
+        result = real_result_to_dict(res, train=train, test=test, config_file=args.config,
+                                     timing={"read": t_read, "report": time.perf_counter() - t1})
+        res_path = write_result(result, out)
     except (FurutaError, OSError) as exc:
         print(f"furuta-identify: error: {exc}", file=sys.stderr)
         return 1
+    st = result["summary"]["test"]
+    print("params: " + " ".join(f"{k}={v:.5g}" for k, v in result["params"].items()))
+    if st.get("n"):
+        def pc(v: object) -> str:
+            return "-" if v is None else f"{v:.2f} %"
+        print(f"test fit ({result['protocol']['name']}): theta {pc(st['theta_fit'])}, beta {pc(st['beta_fit'])}")
+    for w in result["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {res_path}")
     print(f"wrote {jpath}")
     print(f"wrote {rep}")
     return 0

@@ -13,6 +13,18 @@ over the test experiments; ``elapsed_s`` is the wall time of optimisation plus p
 numbers (a diverged prediction's fit of -inf) are written as ``null``: JSON has no infinities.
 More keys (named parameters of extended structures, the swarm's figures "without polish", history,
 warnings, provenance) follow; readers must ignore keys they do not know.
+
+A real-data configuration (``furuta-identify --config qube-servo2.yaml``) writes the same schema through
+:func:`real_result_to_dict`: ``params`` are the main protocol's fitted parameters (the physical
+structure's names), ``structure`` is ``{"name": "physical", "effects": [...], "values": {every
+parameter of the structure}}``, ``protocol`` names the main protocol and its horizons, ``config``
+records the bags actually used (``train``/``test``) beside the configuration's own split (``split``),
+each experiment carries its scores under every protocol (``closed_loop``, ``servo``, ``pendulum``) plus
+the main protocol's as ``theta``/``beta``, and ``summary.test`` has the main protocol's headline
+``theta_fit``/``beta_fit`` plus ``summary.test.closed_loop``, ``.servo`` and ``.pendulum``.
+
+:func:`load_model` reads any ``result.json`` (paper or physical) into an :class:`IdentifiedModel`, which
+the streaming predictor, the identifier node and the simulator take.
 """
 from __future__ import annotations
 
@@ -20,13 +32,16 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..errors import DataError
 
-__all__ = ["result_to_dict", "write_result", "read_result", "RESULT_FILE"]
+__all__ = ["result_to_dict", "write_result", "read_result", "RESULT_FILE", "real_result_to_dict", "IdentifiedModel",
+           "load_model", "STRUCTURES"]
 
 RESULT_FILE = "result.json"
 SCHEMA = "furuta.identification/1"
@@ -152,3 +167,297 @@ def read_result(path: str | os.PathLike[str]) -> dict[str, Any]:
         if k not in d:
             raise DataError(f"result file {str(p)!r} lacks key {k!r}: not a furuta identification result")
     return d  # type: ignore[no-any-return]
+
+
+# ------------------------------------------------------------------------------------------------
+# real-data results (the physical structure's protocols) in the same schema
+#: protocol key of RealDataResult -> the config's protocol name it is the result of
+_MAIN_KEY = {"closed-loop": "closed_loop", "multiple-shooting": "pendulum"}
+_PROTOCOL_KEYS = ("closed_loop", "servo", "pendulum")
+
+
+def _score(s: Any) -> dict[str, Any]:
+    """One ExperimentScore as ``{"theta": {"fit", "rmse", "fit_baseline"}, "beta": {...}}`` (None: not predicted)."""
+    out: dict[str, Any] = {}
+    for sig in ("theta", "beta"):
+        fit = getattr(s, f"{sig}_fit")
+        if isinstance(fit, float) and math.isnan(fit):
+            out[sig] = None
+            continue
+        out[sig] = {"fit": fit, "rmse": getattr(s, f"{sig}_rmse"), "fit_baseline": getattr(s, f"{sig}_fit_baseline")}
+    return out
+
+
+def _mean_of(rows: list[dict[str, Any]], key: str, sig: str, sub: str) -> float | None:
+    vals = [r[key][sig][sub] for r in rows if r.get(key) and r[key].get(sig)]
+    vals = [v for v in vals if v is not None]
+    if not vals or any(not math.isfinite(v) for v in vals):
+        return None
+    return float(np.mean(vals))
+
+
+def _real_summary(exps: list[dict[str, Any]], role: str, main: str) -> dict[str, Any]:
+    rows = [e for e in exps if e["role"] == role]
+    out: dict[str, Any] = {"n": len(rows), "protocol": main}
+    for key in _PROTOCOL_KEYS:
+        if not any(key in r for r in rows):
+            continue
+        m: dict[str, Any] = {}
+        for sig in ("theta", "beta"):
+            for sub in ("fit", "rmse", "fit_baseline"):
+                v = _mean_of(rows, key, sig, sub)
+                if v is not None:
+                    m[f"{sig}_{sub}"] = v
+        out[key] = m
+    head = out.get(main, {})
+    out["theta_fit"] = head.get("theta_fit")
+    out["beta_fit"] = head.get("beta_fit")
+    out["theta_rmse"] = head.get("theta_rmse")
+    out["beta_rmse"] = head.get("beta_rmse")
+    return out
+
+
+def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any],
+                        config_file: str | os.PathLike[str] | None = None,
+                        timing: Mapping[str, float] | None = None) -> dict[str, Any]:
+    """``result.json`` of a real-data identification (:func:`furuta_model.protocols.identify_real`).
+
+    Parameters
+    ----------
+    result : RealDataResult
+    train, test : sequence of Experiment
+        The experiments it was fitted and scored on, in order (their ``source["bag"]`` is recorded
+        as the bag actually used, and each one's own controller).
+    config_file : path, optional
+        The YAML it came from.
+    timing : mapping, optional
+        Extra wall times in s (``read``, ``report``); ``optimise`` is the pipeline's own.
+    """
+    from ..io.csv_import import controller_of
+    from ..protocols import PHYS_NAMES, RealDataConfig
+
+    cfg = dict(result.config)
+    main_proto = str(cfg.get("protocol", "closed-loop"))
+    main = _MAIN_KEY.get(main_proto)
+    if main is None or main not in result.fits:
+        raise DataError(f"real-data result has no fit of its main protocol {main_proto!r}")
+    rc = RealDataConfig(**{k: v for k, v in _config_kwargs(cfg).items()})
+    sv, pe, cl = rc.structures()
+    if main == "closed_loop":
+        fit_main = result.fits["closed_loop"]
+        x = np.asarray(fit_main.x, dtype=np.float64)
+        names = tuple(cl.param_names)
+        full = cl.full_vector(x)
+        cost = float(fit_main.fun)
+    else:  # multiple shooting: the servo's and the pendulum's fits together
+        merged = {**result.fits["servo"].params, **result.fits["pendulum"].params}
+        names = tuple(n for n in cl.param_names if n in merged)
+        full = cl.full_vector(cl.x_init(merged))
+        cost = float(result.fits["servo"].fun + result.fits["pendulum"].fun)
+    values = dict(zip(PHYS_NAMES, map(float, full)))
+    params = {n: values[n] for n in names}
+    stages = [result.fits[k] for k in ("servo", "pendulum") if k in result.fits]
+    stages += list(result.fits.get("closed_loop_stages", []))
+    evaluations = int(sum(f.nfev for f in stages))
+
+    def bag_of(e: Any) -> str:
+        return str((e.source or {}).get("bag", e.name))
+
+    exps: list[dict[str, Any]] = []
+    for role, group in (("train", list(train)), ("test", list(test))):
+        for i, e in enumerate(group):
+            c = controller_of(e)
+            row: dict[str, Any] = {"name": e.name, "bag": bag_of(e), "role": role, "n_samples": e.n, "ts": e.ts,
+                                   "controller": None if c is None else c.as_dict()}
+            for key in _PROTOCOL_KEYS:
+                sc = result.scores.get(key, {}).get(role, [])
+                if i < len(sc):
+                    row[key] = _score(sc[i])
+            head = row.get(main) or {}
+            row["theta"] = head.get("theta")
+            row["beta"] = head.get("beta")
+            row["beta_corrected"] = None  # the slow-drift correction is a free-run (paper) figure
+            exps.append(row)
+    tm = {"read": 0.0, "optimise": float(result.elapsed), "report": 0.0, **dict(timing or {})}
+    split = {"train": list(cfg.get("train", [])), "test": list(cfg.get("test", []))}
+    config = {**cfg, "file": None if config_file is None else os.fspath(config_file), "split": split,
+              "train": [bag_of(e) for e in train], "test": [bag_of(e) for e in test]}
+    warns = [w for k in ("servo", "pendulum", "closed_loop") if k in result.fits for w in result.fits[k].warnings]
+    fits: dict[str, Any] = {}
+    for k, v in result.fits.items():
+        fits[k] = [f.as_dict() for f in v] if isinstance(v, list) else v.as_dict()
+    d: dict[str, Any] = {
+        "schema": SCHEMA,
+        "kind": "real-data",
+        "params": params,
+        "param_names": list(names),
+        "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
+        "structure": {"name": "physical", "effects": list(rc.effects), "values": values,
+                      "param_names": list(PHYS_NAMES), "integer_order": True},
+        "protocol": {"name": main_proto, "key": main, "start_time": rc.start_time,
+                     "pendulum_horizon": rc.pendulum_horizon, "servo_horizon": rc.servo_horizon,
+                     "curriculum": list(rc.curriculum)},
+        "controller": None if rc.controller is None else rc.controller.as_dict(),
+        "memory": None,
+        "ts": float(train[0].ts) if len(train) else None,
+        "cost": cost,
+        "iterations": len(stages),
+        "evaluations": evaluations,
+        "seed": None,
+        "deterministic": True,
+        "elapsed_s": float(result.elapsed),
+        "timing": tm,
+        "config": config,
+        "experiments": exps,
+        "summary": {"test": _real_summary(exps, "test", main), "train": _real_summary(exps, "train", main)},
+        "fits": fits,
+        "warnings": warns,
+        "provenance": [{"bag": bag_of(e), "role": r} for r, g in (("train", train), ("test", test)) for e in g],
+    }
+    return _clean(d)  # type: ignore[no-any-return]
+
+
+def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """RealDataConfig keyword arguments back from its ``as_dict()``."""
+    from ..controller import PDController
+    from ..protocols import Smoothing
+
+    kw = {k: cfg[k] for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon", "servo_horizon",
+                              "initial_angle", "max_nfev", "w_theta", "w_beta", "data") if k in cfg}
+    if "effects" in cfg:
+        kw["effects"] = tuple(cfg["effects"])
+    if cfg.get("controller"):
+        kw["controller"] = PDController.from_mapping(cfg["controller"])
+    if cfg.get("smoothing"):
+        kw["smoothing"] = Smoothing.from_mapping(cfg["smoothing"])
+    if "curriculum" in cfg:
+        kw["curriculum"] = tuple(cfg["curriculum"])
+    kw["bounds"] = {k: tuple(v) for k, v in (cfg.get("bounds") or {}).items()}
+    kw["fixed"] = dict(cfg.get("fixed") or {})
+    return kw
+
+
+# ------------------------------------------------------------------------------------------------
+# any identified model, from its result.json
+#: Structures a result can hold.
+STRUCTURES: tuple[str, ...] = ("paper", "physical")
+
+
+@dataclass(frozen=True)
+class IdentifiedModel:
+    """An identified model as the predictor, the nodes and the simulator take it.
+
+    Attributes
+    ----------
+    structure : {"paper", "physical"}
+        ``paper``: the six-parameter fractional model (:class:`~furuta_model.hybrid.Stepper`);
+        ``physical``: the real-data structure of :mod:`furuta_model._kernels_real` (integer order).
+    params : dict
+        Every parameter the structure uses, by name (paper: ``alpha .. k``; physical: all of
+        :data:`~furuta_model._kernels_real.PHYS_NAMES`, switched-off effects at their neutral value).
+    effects : tuple of str
+        Effects switched on (physical), empty for the paper's model.
+    ts : float
+        Sample period the parameters belong to, s.
+    memory : int or None
+        GL memory (paper; None = full memory), None for the integer-order physical servo.
+    controller : dict or None
+        The configuration's controller gains (for closed-loop prediction of runs that carry none).
+    source : str
+        Where it came from (a path, or ``"parameters"``).
+    """
+
+    structure: str
+    params: Mapping[str, float]
+    effects: tuple[str, ...] = ()
+    ts: float = 0.002
+    memory: int | None = 50
+    controller: Mapping[str, float] | None = None
+    source: str = "parameters"
+    summary: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.structure not in STRUCTURES:
+            raise DataError(f"model structure must be one of {list(STRUCTURES)}, got {self.structure!r}")
+        if not (isinstance(self.ts, (int, float)) and math.isfinite(self.ts) and self.ts > 0):
+            raise DataError(f"model ts must be a positive sample period in s, got {self.ts!r}")
+
+    @classmethod
+    def paper(cls, params: Any, *, ts: float = 0.002, memory: int | None = 50,
+              source: str = "parameters") -> "IdentifiedModel":
+        """The paper's model with ``params`` (a FurutaParams or a mapping of the six)."""
+        from ..params import as_params
+
+        p = as_params(params)
+        return cls("paper", p.as_dict(), (), float(ts), memory, None, source)
+
+    def paper_params(self) -> Any:
+        """The six as :class:`~furuta_model.params.FurutaParams` (paper structure only)."""
+        from ..params import FurutaParams
+
+        if self.structure != "paper":
+            raise DataError(f"model from {self.source} is the {self.structure} structure, not the paper's six")
+        return FurutaParams(**{k: float(self.params[k]) for k in ("alpha", "a", "b", "gl", "d", "k")})
+
+    def vector(self) -> NDArray[np.float64]:
+        """The physical structure's full parameter vector, in ``PHYS_NAMES`` order."""
+        from .._kernels_real import NEUTRAL, PHYS_NAMES
+
+        if self.structure != "physical":
+            raise DataError(f"model from {self.source} is the paper's structure, not the physical one")
+        return np.array([float(self.params.get(n, NEUTRAL.get(n, 0.0))) for n in PHYS_NAMES])
+
+    def describe(self) -> str:
+        """One line for logs."""
+        if self.structure == "paper":
+            return f"paper model {self.paper_params()} (M = {self.memory}, Ts = {self.ts:g} s) from {self.source}"
+        on = ", ".join(self.effects) or "no effects"
+        return f"physical model ({len(self.effects)} effects: {on}; Ts = {self.ts:g} s) from {self.source}"
+
+
+
+def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedModel:
+    """An :class:`IdentifiedModel` from a ``result.json`` dict (either structure)."""
+    from .._kernels_real import PHYS_NAMES
+
+    st = d.get("structure")
+    ts = float(d.get("ts") or 0.002)
+    summary = (d.get("summary") or {}).get("test") or {}
+    if isinstance(st, Mapping) and st.get("name") == "physical":
+        vals = dict(st.get("values") or {})
+        vals.update({k: float(v) for k, v in (d.get("params") or {}).items()})
+        unknown = sorted(set(vals) - set(PHYS_NAMES))
+        if unknown:
+            raise DataError(f"{source}: unknown physical parameters {unknown}; known {list(PHYS_NAMES)}")
+        bad = [k for k, v in vals.items() if v is None or not math.isfinite(float(v))]
+        if bad:
+            raise DataError(f"{source}: parameters {bad} are not finite numbers")
+        return IdentifiedModel("physical", {k: float(v) for k, v in vals.items()}, tuple(st.get("effects") or ()),
+                               ts, None, d.get("controller"), source, summary)
+    p = d.get("params") or {}
+    missing = [k for k in ("alpha", "a", "b", "gl", "d", "k") if k not in p]
+    if missing:
+        raise DataError(f"{source}: params lack {missing}: neither the paper's six nor a physical structure")
+    mem = d.get("memory", 50)
+    try:
+        return IdentifiedModel.paper({k: float(p[k]) for k in ("alpha", "a", "b", "gl", "d", "k")}, ts=ts,
+                                     memory=None if mem is None or int(mem) <= 0 else int(mem), source=source)
+    except Exception as e:  # FurutaError from the parameter checks
+        raise DataError(f"{source}: {e}") from None
+
+
+def load_model(path: str | os.PathLike[str]) -> IdentifiedModel:
+    """Read any identified model (paper or physical) from a ``result.json`` or its directory.
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = (d / "result.json").write_text(json.dumps({"params": {"alpha": 0.9, "a": -15, "b": 37, "gl": 24.8,
+    ...     "d": 0.83, "k": 5.4}, "cost": 0, "experiments": [], "summary": {}, "memory": 50, "ts": 0.002}))
+    >>> load_model(d).structure
+    'paper'
+    """
+    p = Path(path)
+    d = read_result(p)
+    return model_from_dict(d, source=str(p / RESULT_FILE if p.is_dir() else p))
