@@ -20,6 +20,7 @@ setup(
     entry_points={
         "console_scripts": [
             "furuta-generate = furuta_model.generate:main",
+            "furuta-bag = furuta_model.io.bag_repair:main",
         ],
     },
 )

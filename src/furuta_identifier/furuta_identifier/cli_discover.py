@@ -32,6 +32,12 @@ from typing import Any, Sequence
 __all__ = ["main", "build_parser", "render_report", "make_figures", "render_report_shooting", "make_figures_shooting"]
 
 
+def _version() -> str:
+    from furuta_identifier.cli_common import version_string
+
+    return version_string("furuta-discover")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="furuta-discover",
@@ -59,6 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "this many points (default 0.05; 0 gives the free-run loop's rule)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--overwrite", action="store_true",
+                   help="reuse a non-empty --out: removes what furuta-discover wrote there before (and only that)")
+    p.add_argument("--joints", default=None, metavar="ARM,PENDULUM",
+                   help="JointState names of theta and beta (default arm_joint,pendulum_joint)")
+    p.add_argument("--version", action="version", version=_version())
     return p
 
 
@@ -377,6 +388,28 @@ def _jsonable(o: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from furuta_model.errors import FurutaError
+
+    from furuta_identifier.cli_common import OutputDir, joint_names, warn_interrupted
+
+    # refused before any work: --out a file or a folder of earlier results (without --overwrite)
+    try:
+        outdir = OutputDir(args.out, "furuta-discover", args.overwrite)
+        args.read_kw = joint_names(args.joints)
+    except FurutaError as exc:
+        print(f"furuta-discover: error: {exc}", file=sys.stderr)
+        return 2
+    warn_interrupted(args.train + args.test, "furuta-discover")
+    outdir.prepare()
+    rc = 1
+    try:
+        rc = _run(args, argv)
+    finally:
+        outdir.finish(rc == 0)
+    return rc
+
+
+def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     from furuta_model.errors import ConfigError, FurutaError
 
     def progress(msg: str) -> None:
@@ -421,8 +454,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
         t0 = time.perf_counter()
         progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")
-        train = read_experiments(args.train)
-        test = read_experiments(args.test)
+        train = read_experiments(args.train, **args.read_kw)
+        test = read_experiments(args.test, **args.read_kw)
         progress(f"read in {time.perf_counter() - t0:.1f} s")
         res = discover(train, test, max_effects=args.max_effects, seed=args.seed, memory=memory,
                        candidates=cands, config=cfg, progress=progress,
@@ -478,8 +511,8 @@ def _main_shooting(args: argparse.Namespace, argv: Sequence[str] | None, real: A
     cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
     t0 = time.perf_counter()
     progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")
-    train = read_experiments(args.train)
-    test = read_experiments(args.test)
+    train = read_experiments(args.train, **args.read_kw)
+    test = read_experiments(args.test, **args.read_kw)
     progress(f"read in {time.perf_counter() - t0:.1f} s")
     res = discover_shooting(train, test, max_effects=args.max_effects, seed=args.seed, candidates=cands,
                             progress=progress, **kw)

@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import Sequence, TextIO
 
+from furuta_identifier.cli_common import OutputDir, add_version, check_population, joint_names, warn_interrupted
+
 __all__ = ["main", "build_parser", "ProgressBar"]
 
 
@@ -90,11 +92,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler running the --starts")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true",
+                   help="reuse a non-empty --out: removes what furuta-identify wrote there before (and only that)")
+    p.add_argument("--joints", default=None, metavar="ARM,PENDULUM",
+                   help="JointState names of theta and beta (default arm_joint,pendulum_joint)")
+    add_version(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from furuta_model.errors import FurutaError
+
+    # refused before any work: --out a file or someone else's results, an absurd population
+    try:
+        outdir = OutputDir(args.out, "furuta-identify", args.overwrite)
+        check_population(args.population)
+        joint_names(args.joints)
+    except FurutaError as exc:
+        print(f"furuta-identify: error: {exc}", file=sys.stderr)
+        return 2
+    warn_interrupted(args.train + args.test, "furuta-identify")
+    outdir.prepare()
+    rc = 1
+    try:
+        rc = _run(args, argv)
+    finally:
+        outdir.finish(rc == 0)
+    return rc
+
+
+def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     from furuta_model.errors import FurutaError
 
     if args.config is not None:
@@ -122,8 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             overrides["memory"] = memory if memory is not None else "full"
         cfg = load_config(args.config, **overrides)
         t0 = time.perf_counter()
-        train = read_experiments(args.train)
-        test = read_experiments(args.test) if args.test else []
+        train = read_experiments(args.train, **joint_names(args.joints))
+        test = read_experiments(args.test, **joint_names(args.joints)) if args.test else []
         t_read = time.perf_counter() - t0
         result = identify(train, test, cfg, progress=bar)
         if bar is not None:
@@ -185,8 +213,8 @@ def _main_real(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         cfg = load_real_config(args.config)
-        train = read_experiments(args.train)
-        test = read_experiments(args.test) if args.test else []
+        train = read_experiments(args.train, **joint_names(args.joints))
+        test = read_experiments(args.test, **joint_names(args.joints)) if args.test else []
         t_read = time.perf_counter() - t0
         say = (lambda st, info: None) if args.quiet else (
             lambda st, info: print(f"[{time.perf_counter() - t0:7.1f} s] {st}: {info}", file=sys.stderr, flush=True))

@@ -28,6 +28,10 @@ Design:
   the connection exists;
 * bags are written by :class:`furuta_model.io.bags.BagWriter` (the project's one bag writer);
   the writer runs in the executor thread; a 2000-deep reliable queue absorbs stalls (4 s at 500 Hz);
+* crash tolerance: every ``FLUSH_PERIOD_S`` (0.25 s) the pending MCAP chunk is closed and written
+  (SQLite3: committed), so a recorder killed by SIGKILL leaves a bag whose every message up to the
+  last flush (and the complete records after it) ``furuta-bag repair DIR`` turns into a valid bag,
+  marked ``furuta.interrupted`` in its ``custom_data``;
 * SIGINT/SIGTERM set a flag that ends the spin between callbacks; what the subscriptions already
   hold is still written (until nothing has arrived for 0.2 s, at most 2 s: a message not taken is
   lost once its publisher goes away), and the bag is closed in a ``finally`` so metadata.yaml is
@@ -66,6 +70,8 @@ KNOWN_TYPES: dict[str, str] = {
 }
 
 STORAGES = ("mcap", "sqlite3")
+#: s between flushes to disk: a recorder killed by SIGKILL loses at most this much (``furuta-bag repair``)
+FLUSH_PERIOD_S = 0.25
 
 #: Reliable keep-all: the writer keeps what the recorder has not acknowledged (no overwrite, no loss).
 RECORD_QOS = qos.STREAM
@@ -140,6 +146,11 @@ class BagSink:
             return
         self._writer.write(topic, ty, timestamp_ns, data)
 
+    def flush(self) -> None:
+        """Put what was written on disk, so a killed recorder leaves a bag ``furuta-bag repair`` recovers."""
+        if not self.closed:
+            self._writer.flush()
+
     def close(self) -> None:
         """Close the bag (idempotent): writes metadata.yaml so the bag is complete."""
         if not self.closed:
@@ -185,6 +196,7 @@ class RecorderNode(Node):
         if len(self._subs) < len(topics):
             self._discover_timer = self.create_timer(0.1, self._discover)
         self.create_timer(0.1, self._check_stop)
+        self.create_timer(FLUSH_PERIOD_S, self.sink.flush)
         self.get_logger().info(f"recording {topics} into {output} ({storage})")
 
     def _subscribe(self, topic: str, type_name: str) -> None:

@@ -33,10 +33,13 @@ Examples
 from __future__ import annotations
 
 import functools
+import io
 import hashlib
+import os
 import shutil
 import struct
 import threading
+import time
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Iterable, Mapping, Sequence
@@ -67,6 +70,13 @@ GAP_FACTOR = 1.5
 JITTER_TOLERANCE = 0.01
 
 _STORAGES = ("mcap", "sqlite3")
+#: File a :class:`BagWriter` keeps in the bag directory while it is open (removed by ``close``): a bag
+#: that still has it was not closed, and ``furuta-bag repair`` takes its storage and custom_data from it.
+RECORDING_MARK = "furuta-recording.yaml"
+#: ``custom_data`` key a repaired (interrupted) bag carries: what was recovered and what was lost.
+INTERRUPTED_KEY = "furuta.interrupted"
+#: ``ros_distro`` in metadata.yaml: the message definitions and type hashes are Jazzy's.
+ROS_DISTRO = "jazzy"
 _CDR_LE = b"\x00\x01\x00\x00"
 
 
@@ -109,9 +119,11 @@ def _read_metadata(bag: _Bag) -> dict[str, Any]:
                         "and its .mcap/.db3 files)")
     meta = p / "metadata.yaml"
     if not meta.is_file():
-        raise bag.error("metadata.yaml is missing: the bag is incomplete (a recorder that did not close "
-                        "it?) or not a rosbag2 directory; re-record, or reindex it with ROS 2's "
-                        "'ros2 bag reindex'")
+        killed = (p / RECORDING_MARK).is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3"))
+        raise bag.error("metadata.yaml is missing: " + (
+            f"the bag was not closed (its writer was killed?); 'furuta-bag repair {p}' makes it a valid "
+            "bag holding every message that reached the disk, marked as interrupted" if killed else
+            "not a rosbag2 directory"))
     try:
         dct = yaml.safe_load(meta.read_text())
         info = dct["rosbag2_bagfile_information"]
@@ -275,7 +287,8 @@ def read_experiment(
         Named after the bag directory; ``ts`` is the mean stamp period (s); ``x0`` the first sample
         (rates from the velocity fields when present, else a forward difference); ``source`` the
         provenance (bag, storage, topics and pairing, ``t0_ns``/``t1_ns``, message counts, ``sha256``
-        of the data files (16 hex), ``resampled``, ``custom_data``).
+        of the data files (16 hex), ``resampled``, ``custom_data``, ``interrupted``: the repair note
+        of a bag whose writer was killed and that ``furuta-bag repair`` made valid, else None).
 
     Raises
     ------
@@ -296,8 +309,7 @@ def read_experiment(
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a corrupt bag
         raise bag.error(f"cannot open the bag, it is corrupt or truncated ({type(exc).__name__}: {exc}); "
-                        "an mcap file whose recorder was killed lacks its footer: re-record, or "
-                        "repair it with the mcap CLI ('mcap recover')") from None
+                        "'furuta-bag verify' tells more; re-record it") from None
     try:
         topics = {t: (info.msgtype, int(info.msgcount), info.connections) for t, info in reader.topics.items()}
         counts = {t: c for t, (_, c, _) in topics.items()}
@@ -394,7 +406,8 @@ def read_experiment(
             for jn in (arm_joint, pendulum_joint):
                 if jn not in names:
                     raise bag.error(f"joint {jn!r} is missing from message {i} (names {list(names)}); "
-                                    "set arm_joint/pendulum_joint", joint_topic, int(stamps[i]))
+                                    "map them with arm_joint/pendulum_joint (furuta-identify/furuta-discover "
+                                    "--joints ARM,PENDULUM)", joint_topic, int(stamps[i]))
             ij = index_cache[names] = (names.index(arm_joint), names.index(pendulum_joint))
         if len(m.position) != len(names):
             raise bag.error(f"message {i} has {len(m.position)} positions for {len(names)} joints",
@@ -447,6 +460,14 @@ def read_experiment(
     in_log = np.asarray(logs[in_topic], dtype=np.int64)
     uvals = _float64_values(raws[in_topic], in_topic, bag, in_log)
     n_before = 0
+    custom = {str(k): str(v) for k, v in dict(meta["info"].get("custom_data") or {}).items()}
+    interrupted = custom.get(INTERRUPTED_KEY)
+    if interrupted is not None:
+        notes.append(f"interrupted recording (custom_data {INTERRUPTED_KEY}): {interrupted}")
+        if pairing == "order" and uvals.size == n + 1:
+            # the writer died between a step's applied voltage and its JointState
+            uvals, in_log = uvals[:n], in_log[:n]
+            notes.append("the last applied voltage had no JointState (cut by the interruption): dropped")
     if pairing == "order":
         if uvals.size != n:
             raise bag.error(f"has {uvals.size} messages but {joint_topic} has {n}: the applied voltage must be "
@@ -519,7 +540,6 @@ def read_experiment(
         notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it, while the reference "
                      "discretisation's omega0 is the rest level before sample 0 (0 for a run started "
                      "at rest); x0 takes omega[0] as measured")
-    custom = meta["info"].get("custom_data") or {}
     source: dict[str, Any] = {
         "bag": str(p),
         "storage": meta["storage"],
@@ -542,7 +562,8 @@ def read_experiment(
         "resampled": not uniform,
         "resample": resample_info,
         "period_std_rel": jitter,
-        "custom_data": {str(k): str(v) for k, v in dict(custom).items()},
+        "custom_data": custom,
+        "interrupted": interrupted,
         "notes": notes,
     }
     x0 = Experiment.initial_state(theta, beta, ts, omega, beta_dot)
@@ -551,6 +572,17 @@ def read_experiment(
                           x0=x0, source=source, extras=extras)
     except InvalidInputError as exc:
         raise bag.error(str(exc)) from None
+
+
+def interrupted_note(path: str | Path) -> str | None:
+    """The ``custom_data`` note of an interrupted recording (a bag ``furuta-bag repair`` made valid),
+    from ``metadata.yaml`` alone; None for a complete bag or one that cannot be read (the reader says why)."""
+    try:
+        info = yaml.safe_load((Path(path).expanduser() / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        note = (info.get("custom_data") or {}).get(INTERRUPTED_KEY)
+    except Exception:  # noqa: BLE001 - read_experiment reports unreadable bags properly
+        return None
+    return None if note is None else str(note)
 
 
 def read_experiments(paths: Iterable[str | Path], **kw: Any) -> list[Experiment]:
@@ -596,6 +628,47 @@ def _storage_plugin(storage: str) -> Any:
     return StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
 
 
+def stream_qos() -> Any:
+    """The offered QoS of every furuta publisher as a rosbags ``Qos``: reliable, keep-all, volatile
+    (``furuta_sim_node.qos.STREAM``), written to each topic's ``offered_qos_profiles`` so a player
+    re-offers keep-all instead of its default."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    # rmw's "infinite" duration, as Jazzy's rosbag2 writes the default deadline/lifespan/lease
+    inf = QosTime(9223372036, 854775807)
+    return Qos(QosHistory.KEEP_ALL, 0, QosReliability.RELIABLE, QosDurability.VOLATILE, inf, inf,
+               QosLiveliness.AUTOMATIC, inf, False)
+
+
+def _install_storage_hooks(storage: Any) -> None:
+    """Make rosbags' storage writer write what Jazzy's rosbag2 writes (rosbags 0.11 leaves it out):
+    the type hash beside the QoS in each MCAP channel's metadata (``topic_type_hash``, as
+    rosbag2_storage_mcap does), and ``ros_distro: jazzy`` in the metadata stored inside the file."""
+    if hasattr(storage, "channels") and hasattr(storage, "channel_stats"):  # McapWriter
+        from rosbags.rosbag2 import storage_mcap as sm
+
+        def add_connection(connection: Any, offered_qos_profiles: str) -> None:
+            md = io.BytesIO()
+            sm.write_string(md, "offered_qos_profiles")
+            sm.write_string(md, offered_qos_profiles)
+            sm.write_string(md, "topic_type_hash")
+            sm.write_string(md, str(connection.digest))
+            storage.channels.append(sm.Channel(connection.id, connection.msgtype, connection.topic,
+                                               connection.ext.serialization_format, md.getvalue()))
+            storage.channel_stats[connection.id] = 0
+            sm.write_channel(storage.chunk.bio, storage.channels[-1], storage.schemas)
+
+        storage.add_connection = add_connection
+    close = storage.close
+
+    def close_jazzy(version: int, metadata: str) -> None:
+        if hasattr(storage, "cursor"):  # Sqlite3Writer: its schema table names the distro too
+            storage.cursor.execute("UPDATE schema SET ros_distro = ?", (ROS_DISTRO,))
+        close(version, metadata.replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}"))
+
+    storage.close = close_jazzy
+
+
 class BagWriter:
     """Write a rosbag2 bag (format version 9) from raw CDR bytes; connections are registered lazily.
 
@@ -635,7 +708,11 @@ class BagWriter:
         self.closed = False
 
     def open(self) -> "BagWriter":
-        """Create the bag directory and open the storage."""
+        """Create the bag directory and open the storage.
+
+        The directory also gets :data:`RECORDING_MARK` (storage, ``custom_data``, start time) until
+        :meth:`close`: a bag whose writer was killed keeps it, and :func:`furuta_model.io.bag_repair.repair`
+        reads it back."""
         from rosbags.rosbag2 import Writer
 
         if self.path.exists():
@@ -646,7 +723,33 @@ class BagWriter:
         for k, v in self._custom.items():
             self._writer.set_custom_data(k, v)
         self._writer.open()
+        _install_storage_hooks(self._writer.storage)
+        self._started_ns = time.time_ns()
+        self._write_mark()
         return self
+
+    def _write_mark(self) -> None:
+        mark = {"storage": self.storage, "writer": "furuta_model.io.bags.BagWriter",
+                "started_wall_ns": self._started_ns, "pid": os.getpid(), "custom_data": dict(self._custom)}
+        tmp = self.path / (RECORDING_MARK + ".tmp")
+        tmp.write_text(yaml.safe_dump(mark, sort_keys=True))
+        tmp.replace(self.path / RECORDING_MARK)
+
+    def flush(self) -> None:
+        """Put every message written so far on disk (the OS's, not only this process's buffers).
+
+        MCAP: the pending chunk is closed and the file flushed, so a killed writer leaves complete
+        chunks; SQLite3: the transaction is committed. Cheap enough to call a few times a second."""
+        with self._lock:
+            st = None if self._writer is None or self.closed else self._writer.storage
+            if st is None:
+                return
+            if hasattr(st, "close_chunk"):  # rosbags McapWriter
+                if st.chunk.bio.tell():
+                    st.close_chunk()
+                st.bio.flush()
+            elif hasattr(st, "conn"):  # rosbags Sqlite3Writer
+                st.conn.commit()
 
     def set_custom_data(self, key: str, value: str) -> None:
         """Store ``key: value`` (both str) in the bag's metadata."""
@@ -654,13 +757,18 @@ class BagWriter:
             self._custom[str(key)] = str(value)
             if self._writer is not None:
                 self._writer.set_custom_data(str(key), str(value))
+                if not self.closed:
+                    self._write_mark()
 
-    def add_topic(self, topic: str, msgtype: str, *, offered_qos_profiles: Sequence[Any] = ()) -> None:
-        """Register ``topic`` with ``msgtype`` before its first message (optional; :meth:`write` does it)."""
+    def add_topic(self, topic: str, msgtype: str, *, offered_qos_profiles: Sequence[Any] | None = None) -> None:
+        """Register ``topic`` with ``msgtype`` before its first message (optional; :meth:`write` does it).
+
+        ``offered_qos_profiles``: rosbags ``Qos`` tuples of the topic's publishers (what a player
+        re-offers); None: :data:`STREAM_QOS`, the keep-all reliable profile every furuta publisher uses."""
         with self._lock:
             self._connection(topic, msgtype, offered_qos_profiles)
 
-    def _connection(self, topic: str, msgtype: str, qos: Sequence[Any] = ()) -> Any:
+    def _connection(self, topic: str, msgtype: str, qos: Sequence[Any] | None = None) -> Any:
         if self._writer is None:
             raise DataError(f"bag {self.path}: writer is not open (use it as a context manager)")
         got = self._conns.get(topic)
@@ -671,6 +779,8 @@ class BagWriter:
         ts = typestore()
         if msgtype not in ts.types:
             raise DataError(f"bag {self.path}, topic {topic}: unknown message type {msgtype!r}")
+        if qos is None:
+            qos = [stream_qos()]
         conn = self._writer.add_connection(topic, msgtype, typestore=ts, offered_qos_profiles=list(qos))
         self._conns[topic] = (msgtype, conn)
         self._counts[topic] = 0
@@ -699,6 +809,10 @@ class BagWriter:
                 return
             self._writer.close()
             self.closed = True
+            meta = self.path / "metadata.yaml"
+            # rosbags writes 'ros_distro: rosbags'; the bag's types are Jazzy's (the typestore used)
+            meta.write_text(meta.read_text().replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}"))
+            (self.path / RECORDING_MARK).unlink(missing_ok=True)
 
     def abort(self) -> None:
         """Stop without finalising and delete the bag directory (nothing half-done is left)."""
