@@ -111,3 +111,17 @@ def test_furuta_bag_has_help_and_version() -> None:
     with pytest.raises(SystemExit) as ex:
         bag_repair.main(["--version"])
     assert ex.value.code == 0
+
+
+@pytest.mark.parametrize("field,value,what", [("theta", 1e300, "beyond any encoder"),
+                                              ("u", 1e300, "beyond the data's limit"),
+                                              ("beta", 4.0, "more than half a turn"),
+                                              ("omega", 1e4, "rad/s is beyond")])
+def test_bag_reader_refuses_non_physical_values_naming_the_message(tmp_path, field, value, what) -> None:
+    n = 100
+    arrays = {k: np.zeros(n) for k in ("u", "theta", "beta", "omega", "beta_dot")}
+    arrays[field][40:] = value
+    e = Experiment("x", TS, arrays["u"], arrays["theta"], arrays["beta"], arrays["omega"], arrays["beta_dot"])
+    bag = write_experiment_bag(tmp_path / "b", e)
+    with pytest.raises(DataError, match=f"message 40: .*{what}"):
+        read_experiment(bag)

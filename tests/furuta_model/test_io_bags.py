@@ -190,10 +190,10 @@ def test_applied_preferred_and_paired_by_order(tmp_path):
     js = uniform(n)
     # applied messages all logged late and at one instant: order, not time, pairs them
     at = np.full(n, js[-1] + 10**9)
-    p = write_custom(tmp_path / "b", js, topics={"/furuta/applied_voltage": (at, np.arange(n) * 0.5),
+    p = write_custom(tmp_path / "b", js, topics={"/furuta/applied_voltage": (at, np.arange(n) * 0.25),
                                                  "/furuta/voltage": (js, np.full(n, 9.0))})
     r = read_experiment(p)
-    np.testing.assert_array_equal(r.u, np.arange(n) * 0.5)
+    np.testing.assert_array_equal(r.u, np.arange(n) * 0.25)
     assert r.source["input_topic"] == "/furuta/applied_voltage"
     r2 = read_experiment(p, applied_topic=None)
     assert np.all(r2.u == 9.0) and r2.source["input_pairing"] == "log_time"
@@ -522,7 +522,8 @@ def test_source_is_json(tmp_path):
        storage=st.sampled_from(["mcap", "sqlite3"]), vel=st.booleans(), seed=st.integers(0, 2**31))
 def test_round_trip_property(tmp_path_factory, n, ts, stamp0, storage, vel, seed):
     g = np.random.default_rng(seed)
-    arr = lambda: g.normal(0, 10, n)  # noqa: E731
+    # any values inside the physical range (steps below half a turn, |u| <= 10 V) round-trip exactly
+    arr = lambda: g.uniform(-1.5, 1.5, n)  # noqa: E731
     e = Experiment("p", ts, arr(), arr(), arr(), arr() if vel else None, arr() if vel else None,
                    extras={"sig": arr()})
     p = write_experiment_bag(tmp_path_factory.mktemp("rt") / "b", e, storage=storage, stamp0_ns=stamp0)

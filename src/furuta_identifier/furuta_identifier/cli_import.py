@@ -19,6 +19,12 @@ from typing import Sequence
 from furuta_model.errors import FurutaError
 
 
+def _version() -> str:
+    from furuta_identifier.cli_common import version_string
+
+    return version_string("furuta-import-csv")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="furuta-import-csv",
@@ -37,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "other fields become extras) or a YAML file of them")
     p.add_argument("--ts", type=float, default=None, help="sample period in s when the CSV has no time column")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    p.add_argument("--voltage-limit", type=float, default=10.0, metavar="V",
+                   help="refuse a run whose applied voltage exceeds +/-V (default 10 V, the QUBE-Servo 2's limit)")
+    p.add_argument("--version", action="version", version=_version())
     p.add_argument("--allow-controller-mismatch", action="store_true",
                    help="qube: import even if re-running the controller on the logged angles and references "
                         "does not reproduce control_output (a warning instead of an error; the bag records "
@@ -56,8 +65,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.simplefilter("always", UserWarning)
             bags = import_csv(args.csv, args.out, fmt=args.fmt, columns=args.columns, controller=args.controller,
                               ts=args.ts, storage=args.storage,
-                              controller_mismatch="warn" if args.allow_controller_mismatch else "error")
-    except FurutaError as e:
+                              controller_mismatch="warn" if args.allow_controller_mismatch else "error",
+                              voltage_limit=args.voltage_limit)
+    except (FurutaError, OSError) as e:
         print(f"furuta-import-csv: error: {e}", file=sys.stderr)
         return 2
     for w in caught:

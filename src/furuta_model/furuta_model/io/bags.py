@@ -33,6 +33,7 @@ Examples
 from __future__ import annotations
 
 import functools
+import math
 import io
 import hashlib
 import os
@@ -54,7 +55,8 @@ from ..experiment import Experiment
 __all__ = [
     "JOINT_STATE", "FLOAT64", "DEFAULT_JOINT_TOPIC", "DEFAULT_VOLTAGE_TOPIC", "DEFAULT_APPLIED_TOPIC",
     "read_experiment", "read_experiments", "write_experiment_bag", "BagWriter", "bag_writer",
-    "joint_state_cdr", "float64_cdr", "typestore",
+    "joint_state_cdr", "float64_cdr", "typestore", "interrupted_note", "physical_range_problem",
+    "RECORDING_MARK", "INTERRUPTED_KEY", "VOLTAGE_LIMIT", "MAX_ANGLE", "stream_qos",
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -236,6 +238,55 @@ def _check_finite(x: NDArray[np.float64], what: str, topic: str, bag: _Bag, stam
                         topic, int(stamps[i]))
 
 
+#: Default limit on the applied voltage, V: the QUBE-Servo 2's amplifier and the simulator's
+#: ``voltage_limit``; a bag may state its own in ``custom_data["furuta.voltage_limit"]``.
+VOLTAGE_LIMIT = 10.0
+#: No encoder counter reaches this angle (rad; 160,000 turns): anything beyond is not a measurement.
+MAX_ANGLE = 1.0e6
+
+
+def physical_range_problem(ts: float, theta: NDArray[np.float64], beta: NDArray[np.float64],
+                           u: NDArray[np.float64] | None = None, omega: NDArray[np.float64] | None = None,
+                           beta_dot: NDArray[np.float64] | None = None,
+                           voltage_limit: float | None = VOLTAGE_LIMIT) -> tuple[int, str] | None:
+    """The first non-physical sample, as ``(index, what)``, or None.
+
+    Non-physical: ``|u|`` above ``voltage_limit`` (V; None: not checked), an angle beyond
+    :data:`MAX_ANGLE`, an angle step between two samples of more than half a turn (pi rad: an
+    encoder read every ``ts`` cannot tell a larger step from its opposite, so no encoder at 500 Hz
+    records it) and a rate beyond pi/ts (1571 rad/s at 500 Hz) in the velocity fields.
+    """
+    checks: list[tuple[int, str]] = []
+
+    def first(mask: NDArray[np.bool_], what: Any) -> None:
+        if mask.any():
+            i = int(np.flatnonzero(mask)[0])
+            checks.append((i, what(i)))
+
+    rate_max = math.pi / ts
+    for name, x in (("theta", theta), ("beta", beta)):
+        x = np.asarray(x, dtype=np.float64)
+        first(np.abs(x) > MAX_ANGLE, lambda i, x=x, name=name: f"{name} = {x[i]:g} rad is beyond any encoder's "
+              f"range (|angle| <= {MAX_ANGLE:g} rad)")
+        if x.size > 1:
+            with np.errstate(invalid="ignore", over="ignore"):
+                step = np.abs(np.diff(x))
+            first(np.concatenate([[False], step > math.pi]), lambda i, x=x, name=name: (
+                f"{name} moves {x[i] - x[i - 1]:g} rad in one sample of {ts:g} s: more than half a turn, "
+                f"which an encoder read every {ts:g} s cannot record"))
+    for name, x in (("omega", omega), ("beta_dot", beta_dot)):
+        if x is not None:
+            x = np.asarray(x, dtype=np.float64)
+            first(np.abs(x) > rate_max, lambda i, x=x, name=name: (
+                f"{name} = {x[i]:g} rad/s is beyond what an encoder read every {ts:g} s records "
+                f"(|rate| <= pi/ts = {rate_max:.0f} rad/s)"))
+    if u is not None and voltage_limit is not None:
+        uu = np.asarray(u, dtype=np.float64)
+        first(np.abs(uu) > voltage_limit * (1 + 1e-9), lambda i: (
+            f"voltage {uu[i]:g} V is beyond the data's limit of +/-{voltage_limit:g} V"))
+    return min(checks) if checks else None
+
+
 def _zoh(log_src: NDArray[np.int64], values: NDArray[np.float64],
          log_at: NDArray[np.int64]) -> tuple[NDArray[np.float64], int]:
     """Last value logged at or before each ``log_at``; 0 before the first. Returns (values, n_before)."""
@@ -256,6 +307,7 @@ def read_experiment(
     pendulum_joint: str = "pendulum_joint",
     resample: bool = False,
     extra_topics: Sequence[str] | Mapping[str, str] | None = None,
+    voltage_limit: float | None = None,
 ) -> Experiment:
     """Read one experiment from a rosbag2 bag directory.
 
@@ -280,6 +332,10 @@ def read_experiment(
     extra_topics : sequence of topics, mapping name -> topic, or None
         None: every other Float64 topic under ``/furuta/`` (see module docstring); a sequence or
         mapping: exactly these (each must exist and be ``std_msgs/msg/Float64``); ``()``: none.
+    voltage_limit : float, optional
+        |u| above this (V) is refused; default the bag's ``custom_data["furuta.voltage_limit"]``, else
+        :data:`VOLTAGE_LIMIT` (10 V). Angles and rates beyond what an encoder read at the bag's rate
+        records are refused too (:func:`physical_range_problem`).
 
     Returns
     -------
@@ -464,10 +520,15 @@ def read_experiment(
     interrupted = custom.get(INTERRUPTED_KEY)
     if interrupted is not None:
         notes.append(f"interrupted recording (custom_data {INTERRUPTED_KEY}): {interrupted}")
-        if pairing == "order" and uvals.size == n + 1:
-            # the writer died between a step's applied voltage and its JointState
-            uvals, in_log = uvals[:n], in_log[:n]
-            notes.append("the last applied voltage had no JointState (cut by the interruption): dropped")
+        if pairing == "order" and uvals.size != n and min(uvals.size, n) >= 2:
+            # the writer died with messages of one topic still queued: both streams are prefixes from
+            # sample 0, so the common prefix pairs; the rest of the longer one has no partner
+            m = min(uvals.size, n)
+            notes.append(f"interrupted: {n} JointStates and {uvals.size} applied voltages recorded; the first "
+                         f"{m} of each are paired, the rest dropped")
+            n = m
+            uvals, in_log = uvals[:m], in_log[:m]
+            stamps, pos, vel, js_log = stamps[:m], pos[:m], vel[:m], js_log[:m]
     if pairing == "order":
         if uvals.size != n:
             raise bag.error(f"has {uvals.size} messages but {joint_topic} has {n}: the applied voltage must be "
@@ -513,6 +574,17 @@ def read_experiment(
     theta, beta = pos[:, 0].copy(), pos[:, 1].copy()
     omega = vel[:, 0].copy() if velocity_src == "field" else None
     beta_dot = vel[:, 1].copy() if velocity_src == "field" else None
+    # non-physical values are refused here, at the boundary, naming the message
+    if voltage_limit is None:
+        try:
+            voltage_limit = float(custom.get("furuta.voltage_limit", VOLTAGE_LIMIT))
+        except ValueError:
+            voltage_limit = VOLTAGE_LIMIT
+    bad_range = physical_range_problem(float(med) * 1e-9, theta, beta, u, omega, beta_dot, voltage_limit)
+    if bad_range is not None:
+        i, what = bad_range
+        topic = in_topic if what.startswith("voltage") else joint_topic
+        raise bag.error(f"non-physical value in message {i}: {what}", topic, int(stamps[i]))
 
     resample_info: dict[str, Any] | None = None
     if uniform:

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from ..controller import CONTROLLER_FORMAT, PDController
 from ..errors import ConfigError, DataError
 from ..experiment import Experiment
+from .bags import VOLTAGE_LIMIT
 
 __all__ = ["QUBE_COLUMNS", "read_csv_table", "read_qube_csv", "read_generic_csv", "parse_column_map",
            "write_bag", "import_csv", "find_controller_file", "controller_of", "CONTROLLER_FILE",
@@ -56,6 +57,7 @@ _UNIFORM_TOL = 1e-6  # relative tolerance on the sample period
 #: 17 significant digits; the right controller reproduces them to about 1e-14 V, a gain off by 1 %
 #: by millivolts and more, so 1e-6 V is far above round-off and far below any wrong controller.
 CONTROLLER_CHECK_TOL = 1e-6
+
 
 
 def read_csv_table(path: str | Path) -> dict[str, NDArray[np.float64]]:
@@ -345,7 +347,8 @@ def write_bag(out_dir: str | Path, exp: Experiment, *, controller_text: str | No
 
 def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "qube",
                columns: str | Mapping[str, str] | None = None, controller: str | Path | None = None,
-               ts: float | None = None, storage: str = "mcap", controller_mismatch: str = "error") -> list[Path]:
+               ts: float | None = None, storage: str = "mcap", controller_mismatch: str = "error",
+               voltage_limit: float = VOLTAGE_LIMIT) -> list[Path]:
     """Convert CSV logs to bags, one per file at ``out_dir/<file stem>/`` (the CLI's work).
 
     Parameters
@@ -368,6 +371,13 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
         angles and references (:func:`check_controller`); a mismatch is an error naming the run and
         its size before any bag is written, or (``"warn"``) a warning. The bag's metadata records
         the check (``controller_check``).
+    voltage_limit : float
+        |u| above this (V) is refused, naming the file and row; default 10 V, the QUBE-Servo 2's
+        limit. Angles and rates an encoder read at the data's rate cannot record are refused too
+        (:func:`furuta_model.io.bags.physical_range_problem`).
+
+    Every file is read and checked before the first bag is written, and if writing one fails the
+    bags this call wrote are removed: all of them or none.
     """
     if controller_mismatch not in ("error", "warn"):
         raise ConfigError(f"controller_mismatch must be 'error' or 'warn', got {controller_mismatch!r}")
@@ -382,6 +392,13 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
     if dup:
         raise ConfigError(f"several CSVs share the stem(s) {dup}: bags are named by stem, import them separately")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file: give a directory (one bag per CSV is written inside it)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"--out {str(out)!r}: {str(parent)!r} is a file, not a directory")
+            break
     for s in stems:
         if (out / s).exists():
             raise DataError(f"{out / s} already exists: choose another --out or remove it (bags are never overwritten)")
@@ -399,9 +416,33 @@ def import_csv(paths: Sequence[str | Path], out_dir: str | Path, *, fmt: str = "
             exp = read_qube_csv(p, controller=ctrl, controller_text=text, controller_check=controller_mismatch)
         else:
             exp = read_generic_csv(p, columns, ts=ts)  # type: ignore[arg-type]
+        _check_physical(exp, Path(p), voltage_limit)
         exps.append((exp, text))
+    made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    return [write_bag(out, exp, controller_text=text, storage=storage) for exp, text in exps]
+    written: list[Path] = []
+    try:
+        for exp, text in exps:
+            written.append(write_bag(out, exp, controller_text=text, storage=storage))
+    except BaseException:
+        import shutil
+
+        for d in written:
+            shutil.rmtree(d, ignore_errors=True)
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    return written
+
+
+def _check_physical(exp: Experiment, p: Path, voltage_limit: float) -> None:
+    """Refuse a run with a non-physical value, naming the file and the CSV row (header = row 1)."""
+    from .bags import physical_range_problem
+
+    bad = physical_range_problem(exp.ts, exp.theta, exp.beta, exp.u, exp.omega, exp.beta_dot, voltage_limit)
+    if bad is not None:
+        i, what = bad
+        raise DataError(f"{p}: row {i + 2}: {what}; nothing was imported")
 
 
 def controller_of(exp: Experiment) -> PDController | None:
