@@ -22,14 +22,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
+
+import numpy as np
+from numpy.typing import NDArray
 
 from .bias import DEFAULT_CUTOFF, CausalBiasCorrector
 from .errors import InvalidInputError
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 
-__all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS"]
+__all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
+           "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
 DEFAULT_GAP_PERIODS = 5.0
@@ -54,6 +58,11 @@ class Prediction:
     reset_reason : str or None
         Why the predictor re-initialised on this sample from the measured state (``"start"``, a gap, a
         stamp jump back, divergence, an explicit reset), or None when it simply stepped.
+    horizon : int
+        Samples between the state the prediction started from and this sample (k-step-ahead mode:
+        H once the stream is H samples long; 0 in the other modes).
+    error_theta, error_beta : float
+        Measured minus predicted angle, rad (the residual; NaN in open-loop mode).
     """
 
     k: int
@@ -65,6 +74,9 @@ class Prediction:
     beta_corrected: float
     bias: float
     reset_reason: Optional[str] = None
+    horizon: int = 0
+    error_theta: float = math.nan
+    error_beta: float = math.nan
 
 
 def _finite(name: str, v: float) -> float:
@@ -121,6 +133,7 @@ class StreamingPredictor:
         self._last_meas: tuple[float, float] | None = None
         self._pending_reason: str | None = "start"
         self.n_resets = 0
+        self.n_fallbacks = 0
 
     @property
     def initialised(self) -> bool:
@@ -152,8 +165,11 @@ class StreamingPredictor:
         return None
 
     def update(self, stamp: float, u: float, *, theta: float, beta: float,
-               omega: float | None = None, beta_dot: float | None = None) -> Prediction:
+               omega: float | None = None, beta_dot: float | None = None, target_theta: float = 0.0,
+               target_alpha: float = 0.0, feedforward: float = 0.0) -> Prediction:
         """Consume one measured sample and the input that drove it; return the prediction.
+
+        (``target_theta``, ``target_alpha``, ``feedforward``: the other modes' loop inputs, unused here.)
 
         Parameters
         ----------
@@ -206,3 +222,507 @@ class StreamingPredictor:
         self._pending_reason = None
         if reason != "start":
             self.n_resets += 1
+
+
+# ================================================================================================
+# Prediction modes beside the open-loop run: k-step-ahead ("horizon") and model + controller
+# ("closed_loop"), over the paper's model or the physical structure of an identified result.
+MODES: tuple[str, ...] = ("open_loop", "horizon", "closed_loop")
+#: Default horizon H (samples) and state-estimation window W (samples) of the k-step-ahead predictor.
+DEFAULT_HORIZON = 50
+DEFAULT_WINDOW = 50
+_FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the state (rad, rad/s)
+_MAX_DELAY_PAD = 2  # samples of input history kept before a window beyond the model's delay
+
+
+def _interrupt_reason(last: float | None, stamp: float, ts: float, gap_periods: float,
+                      pending: str | None) -> str | None:
+    """Why a stream must re-initialise at ``stamp`` (None: it continues)."""
+    if last is None:
+        return pending or "start"
+    dt = stamp - last
+    if dt <= 0.0:
+        return f"stamp jumped back or repeated ({last:.6f} s -> {stamp:.6f} s)"
+    if dt > gap_periods * ts:
+        return f"gap of {dt:.6f} s (> {gap_periods:g} periods of {ts:g} s)"
+    return None
+
+
+class _History:
+    """The last samples of a stream in contiguous arrays (the window the kernels run over).
+
+    Channels: ``theta, beta, u`` and, for a controller in the loop, ``target_theta, target_alpha,
+    feedforward`` and the controller's derivative-filter states after each sample.
+    """
+
+    CHANNELS = ("theta", "beta", "u", "tt", "ta", "ff", "y_th", "e_th", "y_al", "e_al", "u_sim")
+
+    def __init__(self, keep: int) -> None:
+        self.keep = int(keep)
+        self.cap = max(4 * self.keep, 1024)
+        self.a = {c: np.zeros(self.cap) for c in self.CHANNELS}
+        self.n = 0  # samples held (the newest at n - 1)
+        self.total = 0  # samples since the last reset
+
+    def clear(self) -> None:
+        self.n = 0
+        self.total = 0
+
+    def append(self, **values: float) -> None:
+        if self.n == self.cap:  # keep the last `keep` samples, move them to the front
+            for v in self.a.values():
+                v[: self.keep] = v[self.n - self.keep: self.n]
+            self.n = self.keep
+        for c, v in values.items():
+            self.a[c][self.n] = v
+        self.n += 1
+        self.total += 1
+
+    def window(self, c: str, i0: int, i1: int) -> NDArray[np.float64]:
+        """Samples ``i0 .. i1 - 1`` (indices into the held ones); before the first held sample, 0 V for
+        the inputs (as the kernels take the time before a record) and the first value otherwise."""
+        if i0 >= 0:
+            return self.a[c][i0:i1]
+        arr = self.a[c]
+        pad = 0.0 if c in ("u", "u_sim", "ff") else arr[0]
+        return np.concatenate([np.full(-i0, pad), arr[0:i1]])
+
+
+class _PaperPlant:
+    """The paper's six-parameter model over a window (:func:`furuta_model.hybrid.simulate`)."""
+
+    delay_samples = 0
+    controlled = False
+
+    def __init__(self, params: FurutaParams, ts: float, memory: int | None) -> None:
+        self.params, self.ts, self.memory = params, ts, memory
+
+    def run(self, h: _History, a: int, x0: NDArray[np.float64], steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """Angles at samples ``a .. a + steps`` from state ``x0`` at ``a``, driven by the held inputs."""
+        from .hybrid import simulate
+
+        tr = simulate(self.params, h.window("u", a, a + steps + 1), ts=self.ts, memory=self.memory,
+                      x0=tuple(map(float, x0)))
+        return tr.theta, tr.beta, not tr.diverged
+
+
+class _PhysicalPlant:
+    """The physical structure over a window: :func:`furuta_model._kernels_real.closed_loop_sim`, with the
+    run's controller in the loop (``controller``), or with a zero controller and the applied voltage as
+    feed-forward (open loop: the same kernel, so the same step equations)."""
+
+    def __init__(self, vector: NDArray[np.float64], ts: float, controller: Any = None) -> None:
+        from . import _kernels_real as kr
+
+        self._kr = kr
+        self.p = np.ascontiguousarray(vector, dtype=np.float64)
+        if not kr.valid(self.p, ts):
+            raise InvalidInputError("physical parameters are not simulable (a < 0, b > 0, gl > 0, delay within "
+                                    f"{kr.MAX_DELAY_SAMPLES} samples, 1 - r_react k_acc > 0.05 needed)")
+        self.ts = ts
+        self.controller = controller
+        self.controlled = controller is not None
+        self.delay_samples = int(math.floor(self.p[kr.I_DELAY] / ts)) + _MAX_DELAY_PAD
+        if self.controlled:
+            g, c = controller.filter_coefficients(ts)
+            self._gains = (controller.kp_theta, controller.kd_theta, controller.kp_alpha, controller.kd_alpha, g, c,
+                           controller.u_max)
+        else:
+            self._gains = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e300)
+
+    def run(self, h: _History, a: int, x0: NDArray[np.float64], steps: int,
+            filt: tuple[float, float, float, float] | None = None, u_channel: str = "u",
+            u_out: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """Angles at samples ``a .. a + steps`` from ``x0`` at ``a``; inputs before ``a`` (the delay line)
+        from the held channel ``u_channel``; ``u_out`` receives the plant inputs of ``a .. a + steps``."""
+        D = self.delay_samples
+        i0, i1 = a - D, a + steps + 1
+        u = np.ascontiguousarray(h.window(u_channel, i0, i1))
+        n = i1 - i0
+        th, be, ub = np.empty(n), np.empty(n), np.empty(n)
+        G = self._gains
+        if self.controlled:
+            ff = np.ascontiguousarray(h.window("ff", i0, i1))
+            tt = np.ascontiguousarray(h.window("tt", i0, i1))
+            ta = np.ascontiguousarray(h.window("ta", i0, i1))
+            if filt is None:  # the filter states after sample a - 1, from the measured record
+                j = max(a - 1, 0)
+                filt = (h.a["y_th"][j], h.a["e_th"][j], h.a["y_al"][j], h.a["e_al"][j]) if a > 0 else (0.0,) * 4
+        else:
+            ff, tt, ta = u, u, u  # zero gains: the controller's output is the feed-forward, the applied voltage
+            filt = (0.0, 0.0, 0.0, 0.0)
+        ok = self._kr.closed_loop_sim(self.p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]), float(x0[3]), D,
+                                      G[0], G[1], G[2], G[3], G[4], G[5], float(filt[0]), float(filt[1]),
+                                      float(filt[2]), float(filt[3]), G[6], self.ts, th, be, ub, 0.0)
+        if u_out is not None:
+            u_out[:] = ub[D:]
+        return th[D:], be[D:], bool(ok)
+
+
+def make_plant(model: Any, *, ts: float | None = None, controller: Any = None, memory: int | None = DEFAULT_MEMORY) -> Any:
+    """The window simulator of an :class:`~furuta_model.io.results.IdentifiedModel`, a FurutaParams or
+    a mapping of the paper's six; ``controller`` (a :class:`~furuta_model.controller.PDController`)
+    closes the loop (physical structure only)."""
+    from .io.results import IdentifiedModel
+
+    if isinstance(model, IdentifiedModel):
+        tsv = float(ts if ts is not None else model.ts)
+        if model.structure == "physical":
+            return _PhysicalPlant(model.vector(), tsv, controller)
+        if controller is not None:
+            raise InvalidInputError("a controller in the loop needs the physical structure; the paper's model "
+                                    "is driven by the voltage")
+        return _PaperPlant(model.paper_params(), tsv, model.memory)
+    if controller is not None:
+        raise InvalidInputError("a controller in the loop needs the physical structure (a result.json of it)")
+    p = as_params(model)
+    check_physical(p.to_array())
+    return _PaperPlant(p, float(ts if ts is not None else DEFAULT_TS), memory)
+
+
+def _pd_filter(g: float, c: float, y: float, e_prev: float, e: float) -> float:
+    """One step of the controller's derivative filter ``y[k] = c (y[k-1] + g (e[k] - e[k-1]))``
+    (:meth:`furuta_model.controller.PDController.run` is the reference; a test pins the two together)."""
+    return c * (y + g * (e - e_prev))
+
+
+class _Stream:
+    """What the k-step-ahead and the closed-loop predictors share: the input checks, the interruption
+    rule, the held history (with the controller's filter states on the measured angles), the
+    moving-horizon state estimate."""
+
+    def __init__(self, plant: Any, ts: float, window: int, keep: int, gap_periods: float, iterations: int) -> None:
+        self.plant = plant
+        self.ts = _finite("ts", ts)
+        if self.ts <= 0:
+            raise InvalidInputError(f"ts must be a positive sample period in s, got {ts}")
+        self.window = _check_samples(window, "window", 2)
+        self.iterations = _check_samples(iterations, "iterations", 0)
+        gp = _finite("gap_periods", gap_periods)
+        if gp <= 1.0:
+            raise InvalidInputError(f"gap_periods must be > 1 sample period, got {gap_periods}")
+        self.gap_periods = gp
+        self.h = _History(keep + plant.delay_samples + 2)
+        self._last_stamp: float | None = None
+        self._pending: str | None = "start"
+        self._guess: NDArray[np.float64] | None = None  # state estimate at the next window's start
+        self.n_resets = 0
+        self.n_fallbacks = 0
+        self.jacobian_every = 10
+        self._J: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._J_age = 0
+        c = getattr(plant, "controller", None)
+        self._gc = None if c is None else c.filter_coefficients(self.ts)
+
+    def reset(self, reason: str = "reset requested") -> None:
+        """Forget the stream: the next sample starts afresh from its measured state."""
+        self._last_stamp = None
+        self._pending = reason
+
+    def _ingest(self, stamp: float, u: float, th: float, be: float, refs: tuple[float, float, float]) -> str | None:
+        reason = _interrupt_reason(self._last_stamp, stamp, self.ts, self.gap_periods, self._pending)
+        if reason is not None:
+            self.h.clear()
+            self._guess = None
+            self._J = None
+            self._pending = None
+            if reason != "start":
+                self.n_resets += 1
+        tt, ta, ff = refs
+        vals = dict(theta=th, beta=be, u=u, tt=tt, ta=ta, ff=ff)
+        if self._gc is not None:  # filter states after this sample, from the measured angles (the real loop's)
+            g, c = self._gc
+            e_th, e_al = th - tt, (be - math.pi) - ta
+            h, n = self.h, self.h.n
+            y_th0, e_th0, y_al0, e_al0 = ((h.a["y_th"][n - 1], h.a["e_th"][n - 1], h.a["y_al"][n - 1], h.a["e_al"][n - 1])
+                                          if n else (0.0, 0.0, 0.0, 0.0))
+            vals.update(y_th=_pd_filter(g, c, y_th0, e_th0, e_th), e_th=e_th, y_al=_pd_filter(g, c, y_al0, e_al0, e_al),
+                        e_al=e_al)
+        self.h.append(**vals)
+        self._last_stamp = stamp
+        return reason
+
+    def _first_guess(self, i: int, omega: float | None, beta_dot: float | None) -> NDArray[np.float64]:
+        a = self.h.a
+        return np.array([a["theta"][i], omega or 0.0, a["beta"][i], beta_dot or 0.0])
+
+    def estimate(self, a: int, s: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Moving-horizon estimate of the state at sample ``a``: Gauss-Newton on the initial state so
+        that the model over ``a .. s`` follows the measured angles (``iterations`` steps from ``x``).
+
+        The sensitivity (Jacobian, by forward differences) is refreshed every ``jacobian_every``
+        samples and reused in between (the window moves by one sample, the sensitivity hardly): the
+        steps stay Gauss-Newton-like, warm-started from the previous sample's estimate."""
+        if s - a < 2:
+            return x
+        yth = self.h.a["theta"][a: s + 1]
+        ybe = self.h.a["beta"][a: s + 1]
+        steps = s - a
+        for _ in range(self.iterations):
+            th, be, ok = self.plant.run(self.h, a, x, steps)
+            if not ok:
+                return x
+            r = np.concatenate([yth - th, ybe - be])
+            if self._J is None or self._J[0].shape[0] != r.size or self._J_age >= self.jacobian_every:
+                J = self._jacobian(a, x, steps, th, be)
+                if J is None:
+                    return x
+                A = J.T @ J
+                A[np.diag_indices(4)] *= 1.0 + 1e-6  # Levenberg damping: a flat direction stays put
+                try:
+                    self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(4)))
+                except np.linalg.LinAlgError:
+                    return x
+                self._J_age = 0
+            J, Ainv = self._J
+            dx = Ainv @ (J.T @ r)
+            if not np.all(np.isfinite(dx)):
+                return x
+            x = x + dx
+        self._J_age += 1
+        return x
+
+    def _jacobian(self, a: int, x: NDArray[np.float64], steps: int, th: NDArray[np.float64],
+                  be: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        J = np.empty((2 * (steps + 1), 4))
+        for j in range(4):
+            xj = x.copy()
+            xj[j] += _FD_STEP[j]
+            th2, be2, ok2 = self.plant.run(self.h, a, xj, steps)
+            if not ok2:
+                return None
+            J[: steps + 1, j] = (th2 - th) / _FD_STEP[j]
+            J[steps + 1:, j] = (be2 - be) / _FD_STEP[j]
+        return J
+
+
+def _check_samples(v: Any, name: str, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < lo:
+        raise InvalidInputError(f"{name} must be an integer >= {lo} (samples), got {v!r}")
+    return int(v)
+
+
+class HorizonPredictor(_Stream):
+    """k-step-ahead prediction ``y(t | t - H)`` in step with a measurement stream (MATLAB's
+    ``predict(sys, data, H)`` for a nonlinear model).
+
+    At each measured sample t: the state at ``s = t - H`` is estimated from the measured angles of the
+    ``window`` samples up to s (a moving-horizon fit of the initial state at ``s - window``, the model
+    driven by the inputs applied then), and the model, started there and driven by the inputs applied
+    since, gives the prediction at t. Only measurements up to ``t - H`` enter the prediction of
+    ``y(t)``; the residual ``y(t) - y(t | t - H)`` is what a user watches for a model going stale.
+    Until ``H + window`` samples have arrived the horizon and the window are as long as the data allow
+    (``Prediction.horizon`` says which). A prediction that does not stay finite is replaced by the
+    naive one, ``y(t - H)`` held (counted in :attr:`n_fallbacks`, noted in ``reset_reason``).
+
+    Parameters
+    ----------
+    model : IdentifiedModel, FurutaParams or mapping
+        The paper's model (driven by the voltage) or a physical structure (a ``result.json``).
+    horizon : int
+        H, samples (50 = 0.1 s at 500 Hz).
+    controller : PDController, optional
+        The run's controller in the loop inside the window (physical structure): the inputs are then
+        the references and the feed-forward of :meth:`update`, the voltage only fills the delay line.
+        Without it the model is driven by the applied voltage (open loop).
+    window : int
+        Samples of measurement the state estimate at each window start is fitted to.
+    iterations : int
+        Gauss-Newton steps of that estimate per sample (warm-started from the previous sample's).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from furuta_model import PAPER_PARAMS, simulate
+    >>> u = 0.3 * np.sin(np.arange(300) * 0.01)
+    >>> tr = simulate(PAPER_PARAMS, u, memory=1)  # memory 1: the state is the four numbers, so exact
+    >>> hp = HorizonPredictor(PAPER_PARAMS, horizon=20, window=10, memory=1)
+    >>> out = [hp.update(0.002 * k, u[k], theta=tr.theta[k], beta=tr.beta[k]) for k in range(300)]
+    >>> out[-1].horizon, bool(abs(out[-1].beta - tr.beta[-1]) < 1e-9)
+    (20, True)
+    """
+
+    def __init__(self, model: Any, *, horizon: int = DEFAULT_HORIZON, ts: float | None = None,
+                 memory: int | None = DEFAULT_MEMORY, controller: Any = None, window: int = DEFAULT_WINDOW,
+                 iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS) -> None:
+        plant = make_plant(model, ts=ts, controller=controller, memory=memory)
+        self.horizon = _check_samples(horizon, "horizon", 1)
+        super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations)
+
+    def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
+               beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
+               feedforward: float = 0.0) -> Prediction:
+        """Consume measured sample t (and the input applied at it); return ``y(t | t - H)``.
+
+        The physical structure's step from t - 1 to t uses the input of t - 1 (and earlier, with the
+        delay), so ``u`` may be the voltage the controller computes from this very sample; the paper's
+        model uses ``u[t]`` (its servo is backward Euler), as the simulator publishes it.
+        """
+        stamp = _finite("stamp", stamp)
+        vals = [_finite(n, v) for n, v in (("u", u), ("theta", theta), ("beta", beta), ("target_theta", target_theta),
+                                            ("target_alpha", target_alpha), ("feedforward", feedforward))]
+        w = None if omega is None else _finite("omega", omega)
+        bd = None if beta_dot is None else _finite("beta_dot", beta_dot)
+        reason = self._ingest(stamp, vals[0], vals[1], vals[2], (vals[3], vals[4], vals[5]))
+        h = self.h
+        t = h.n - 1
+        k = h.total - 1
+        s = t - min(self.horizon, k)
+        a = s - min(self.window, s - (t - k))
+        if self._guess is None or reason is not None:
+            self._guess = self._first_guess(a, w, bd)
+        x = self.estimate(a, s, self._guess)
+        th, be, ok = self.plant.run(h, a, x, t - a)
+        if ok and math.isfinite(th[-1]) and math.isfinite(be[-1]):
+            # warm start of the next sample's window (one sample later): the state there, by the scheme's
+            # own differences (theta[k+1] = theta[k] + Ts omega[k+1], the same for beta)
+            if t - a >= 1 and a + 1 <= s:
+                self._guess = np.array([th[1], (th[1] - th[0]) / self.ts, be[1], (be[1] - be[0]) / self.ts])
+            else:
+                self._guess = x
+            pt, pb = float(th[-1]), float(be[-1])
+            pw = float((th[-1] - th[-2]) / self.ts) if th.size > 1 else x[1]
+            pbd = float((be[-1] - be[-2]) / self.ts) if be.size > 1 else x[3]
+        else:
+            self.n_fallbacks += 1
+            self._guess = None
+            pt, pb, pw, pbd = float(h.a["theta"][s]), float(h.a["beta"][s]), 0.0, 0.0
+            reason = (reason + "; " if reason else "") + "prediction diverged: y(t - H) held"
+        return Prediction(k=k, stamp=stamp, theta=pt, omega=pw, beta=pb, beta_dot=pbd, beta_corrected=pb, bias=0.0,
+                          reset_reason=reason, horizon=t - s, error_theta=vals[1] - pt, error_beta=vals[2] - pb)
+
+
+class FreeRunPredictor(_Stream):
+    """The physical structure run alongside the stream from one estimated state (a free run): with the
+    run's ``controller`` in the loop (mode ``closed_loop``: what model and controller together do,
+    driven by the references and the feed-forward) or driven by the applied voltage (open loop).
+
+    The first ``window`` samples fit the initial state (moving-horizon estimate, as
+    :class:`HorizonPredictor`); meanwhile the prediction is the model from that estimate. From then
+    on the model advances one sample per measurement and never sees a measurement again, unless it
+    diverges or the stream is interrupted (re-initialised, ``reset_reason`` says why).
+    :meth:`forecast` runs the loop ahead over references that are known in advance.
+
+    Parameters
+    ----------
+    model : IdentifiedModel
+        A physical structure (``result.json`` of a real-data configuration).
+    controller : PDController or None
+        The controller of the run (``furuta_model.io.csv_import.controller_of``, a controller file).
+    """
+
+    def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None, window: int = DEFAULT_WINDOW,
+                 iterations: int = 3, gap_periods: float = DEFAULT_GAP_PERIODS) -> None:
+        plant = make_plant(model, ts=ts, controller=controller)
+        if not isinstance(plant, _PhysicalPlant):
+            raise InvalidInputError("the free-run predictor steps the physical structure; for the paper's model "
+                                    "use StreamingPredictor (open loop)")
+        super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations)
+        self.jacobian_every = 1
+        self._x: NDArray[np.float64] | None = None  # simulated state at the newest sample
+        self._filt: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # after the sample before it
+        self._a0 = 0  # the sample (count since the stream started) the initial state is estimated at
+
+    def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
+               beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
+               feedforward: float = 0.0) -> Prediction:
+        """Consume one measured sample; return the free-run prediction at it."""
+        stamp = _finite("stamp", stamp)
+        vals = [_finite(n, v) for n, v in (("u", u), ("theta", theta), ("beta", beta), ("target_theta", target_theta),
+                                            ("target_alpha", target_alpha), ("feedforward", feedforward))]
+        w = None if omega is None else _finite("omega", omega)
+        bd = None if beta_dot is None else _finite("beta_dot", beta_dot)
+        reason = self._ingest(stamp, vals[0], vals[1], vals[2], (vals[3], vals[4], vals[5]))
+        h = self.h
+        t = h.n - 1
+        h.a["u_sim"][t] = vals[0]  # until the loop is anchored, the delay line holds the applied inputs
+        if reason is not None:
+            self._x = None
+            self._a0 = h.total - 1
+            self._guess = self._first_guess(t, w, bd)
+        if self._x is None:
+            pt, pw, pb, pbd, reason = self._warm(t, reason)
+        else:
+            pt, pw, pb, pbd, why = self._advance(t)
+            if why:
+                self.n_resets += 1
+                reason = (reason + "; " if reason else "") + why
+        return Prediction(k=h.total - 1, stamp=stamp, theta=pt, omega=pw, beta=pb, beta_dot=pbd, beta_corrected=pb,
+                          bias=0.0, reset_reason=reason, horizon=h.total - 1 if self._x is not None else 0,
+                          error_theta=vals[1] - pt, error_beta=vals[2] - pb)
+
+    def _warm(self, t: int, reason: str | None) -> tuple[float, float, float, float, str | None]:
+        """Estimate the initial state from the first ``window`` samples (the model from the estimate)."""
+        h = self.h
+        a = max(self._a0 - (h.total - h.n), 0)  # its index among the held samples
+        x = self.estimate(a, t, self._guess)
+        self._guess = x
+        th, be, ok = self.plant.run(h, a, x, t - a)
+        if not ok:
+            return float(h.a["theta"][t]), 0.0, float(h.a["beta"][t]), 0.0, reason
+        pw = (th[-1] - th[-2]) / self.ts if t > a else x[1]
+        pbd = (be[-1] - be[-2]) / self.ts if t > a else x[3]
+        if t - a >= self.window:  # anchored: from here on the model runs free
+            self._x = np.array([th[-1], pw, be[-1], pbd])
+            self._filt = self._sim_filter(t - 1) if t >= 1 else (0.0, 0.0, 0.0, 0.0)
+        return float(th[-1]), float(pw), float(be[-1]), float(pbd), reason
+
+    def _sim_filter(self, j: int) -> tuple[float, float, float, float]:
+        """Filter states after sample ``j`` from the measured record (the loop's state when it is anchored)."""
+        a = self.h.a
+        return (a["y_th"][j], a["e_th"][j], a["y_al"][j], a["e_al"][j])
+
+    def _advance(self, t: int) -> tuple[float, float, float, float, str | None]:
+        """One sample of the free run, from the simulated state at t - 1 to t."""
+        h = self.h
+        x = self._x
+        uo = np.empty(2)
+        th, be, ok = self.plant.run(h, t - 1, x, 1, filt=self._filt, u_channel="u_sim", u_out=uo)
+        if not ok or not (math.isfinite(th[-1]) and math.isfinite(be[-1])):
+            self._x = None
+            self._a0 = h.total - 1
+            self._guess = self._first_guess(t, None, None)
+            self._J = None
+            return float(h.a["theta"][t]), 0.0, float(h.a["beta"][t]), 0.0, "prediction diverged: re-initialising"
+        h.a["u_sim"][t - 1] = uo[0]
+        h.a["u_sim"][t] = uo[1]
+        if self._gc is not None:  # the simulated loop's own filter states after t - 1
+            g, c = self._gc
+            y_th, e_th, y_al, e_al = self._filt
+            et, ea = x[0] - h.a["tt"][t - 1], (x[2] - math.pi) - h.a["ta"][t - 1]
+            self._filt = (_pd_filter(g, c, y_th, e_th, et), et, _pd_filter(g, c, y_al, e_al, ea), ea)
+        self._x = np.array([th[1], (th[1] - th[0]) / self.ts, be[1], (be[1] - be[0]) / self.ts])
+        return float(th[1]), float(self._x[1]), float(be[1]), float(self._x[3]), None
+
+
+def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAULT_HORIZON, controller: Any = None,
+                   ts: float | None = None, memory: int | None = DEFAULT_MEMORY,
+                   gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
+                   window: int = DEFAULT_WINDOW) -> Any:
+    """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
+
+    * ``open_loop``: the model from the first measured state, driven by the voltage
+      (:class:`StreamingPredictor` for the paper's model, :class:`FreeRunPredictor` without a
+      controller for the physical structure);
+    * ``horizon``: :class:`HorizonPredictor` (``controller`` in the loop inside each window, if given);
+    * ``closed_loop``: :class:`FreeRunPredictor` with ``controller`` (required; physical structure).
+    """
+    from .io.results import IdentifiedModel
+
+    if mode not in MODES:
+        raise InvalidInputError(f"mode must be one of {list(MODES)}, got {mode!r}")
+    physical = isinstance(model, IdentifiedModel) and model.structure == "physical"
+    if mode == "horizon":
+        return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller, window=window,
+                                gap_periods=gap_periods)
+    if mode == "closed_loop":
+        if controller is None:
+            raise InvalidInputError("closed_loop mode needs the run's controller (a controller file, as "
+                                    "furuta-import-csv takes)")
+        return FreeRunPredictor(model, controller=controller, ts=ts, window=window, gap_periods=gap_periods)
+    if physical:
+        return FreeRunPredictor(model, ts=ts, window=window, gap_periods=gap_periods)
+    params = model.paper_params() if isinstance(model, IdentifiedModel) else model
+    mem = model.memory if isinstance(model, IdentifiedModel) else memory
+    tsv = ts if ts is not None else (model.ts if isinstance(model, IdentifiedModel) else DEFAULT_TS)
+    return StreamingPredictor(params, ts=tsv, memory=mem, gap_periods=gap_periods, cutoff=cutoff)

@@ -1,0 +1,167 @@
+"""Prediction modes of the streaming core (no ROS): k-step-ahead over the paper's model and the physical
+structure (open loop and with the controller in the loop), the closed-loop free run, the model loader."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from furuta_model import PAPER_PARAMS, InvalidInputError, simulate
+from furuta_model import protocols as P
+from furuta_model.controller import PDController
+from furuta_model.experiment import Experiment
+from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
+from furuta_model.streaming import (FreeRunPredictor, HorizonPredictor, StreamingPredictor, _pd_filter,
+                                    make_predictor)
+
+TS = 0.002
+CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
+TRUTH = {"a": -3.0, "b": 24.0, "c_arm": 0.035, "r_react": 0.24, "u_off": -0.03, "delay": 0.003, "gl": 128.0,
+         "d": 0.27, "c_pend": 0.13, "k_acc": 1.02, "k_cf": 1.26, "grav_off": 0.003}
+
+
+def physical_model() -> IdentifiedModel:
+    s = P.ClosedLoop(start_time=0.0)
+    full = s.full_vector(s.x_init(TRUTH))
+    return IdentifiedModel("physical", dict(zip(P.PHYS_NAMES, map(float, full))), tuple(P.ALL_EFFECTS), TS, None)
+
+
+def closed_loop_run(n: int = 3000, seed: int = 1) -> Experiment:
+    """A noise-free closed-loop run of the physical model with the QUBE controller (the kernel's own)."""
+    rng = np.random.default_rng(seed)
+    slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
+    tt = np.cumsum(slopes) * TS
+    ff = signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.5, 0.5, n // 10 + 1), 10)[:n])
+    extras = {"target_theta": tt, "target_alpha": np.zeros(n), "feedforward": ff}
+    src = {"controller": CTRL.as_dict()}
+    dummy = Experiment("dummy", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
+    sim = P.ClosedLoop(start_time=0.0)
+    th, be, ub, ok = sim.simulate(sim.x_init(TRUTH), dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    assert ok
+    return Experiment("planted", TS, ub, th, be, source=src, extras=extras)
+
+
+def stream(pred, exp: Experiment, k0: int = 0) -> list:
+    x = exp.extras
+    return [pred.update(k * TS, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=x["target_theta"][k],
+                        target_alpha=x["target_alpha"][k], feedforward=x["feedforward"][k]) for k in range(k0, exp.n)]
+
+
+def test_paper_horizon_is_the_model_started_h_samples_earlier() -> None:
+    """Memory 1: the state is the four numbers, so the moving-horizon estimate is exact and
+    y(t | t - H) of the true model is the measurement."""
+    rng = np.random.default_rng(0)
+    n, H = 400, 30
+    u = 0.3 * np.sin(2 * np.pi * 0.8 * np.arange(n) * TS) + 0.05 * rng.standard_normal(n)
+    tr = simulate(PAPER_PARAMS, u, memory=1, x0=(0.1, 0.0, 0.2, 0.0))
+    hp = HorizonPredictor(PAPER_PARAMS, horizon=H, window=20, memory=1)
+    out = [hp.update(k * TS, u[k], theta=tr.theta[k], beta=tr.beta[k]) for k in range(n)]
+    assert len(out) == n and [o.k for o in out] == list(range(n))
+    assert [o.horizon for o in out[H:]] == [H] * (n - H) and out[5].horizon == 5  # shorter until H samples
+    # an exact model: y(t | t - H) is the measurement itself, whatever the state estimate started from
+    np.testing.assert_allclose([o.beta for o in out[60:]], tr.beta[60:], rtol=0, atol=1e-9)
+    np.testing.assert_allclose([o.theta for o in out[60:]], tr.theta[60:], rtol=0, atol=1e-9)
+    # the same predictor with the wrong input sequence is off: the inputs since t - H do enter
+    hp2 = HorizonPredictor(PAPER_PARAMS, horizon=H, window=20, memory=1)
+    out2 = [hp2.update(k * TS, u[k] if k % 50 < 40 else 0.0, theta=tr.theta[k], beta=tr.beta[k]) for k in range(n)]
+    assert np.max(np.abs([o.beta - b for o, b in zip(out2[60:], tr.beta[60:])])) > 1e-4
+    errs = np.array([o.error_beta for o in out[60:]])
+    assert np.max(np.abs(errs)) < 1e-6 and hp.n_fallbacks == 0
+
+
+@pytest.mark.parametrize("loop", ["open", "controller"])
+def test_physical_horizon_is_exact_on_noise_free_data(loop: str) -> None:
+    exp = closed_loop_run()
+    hp = HorizonPredictor(physical_model(), horizon=50, controller=CTRL if loop == "controller" else None)
+    out = stream(hp, exp)
+    assert len(out) == exp.n and hp.n_fallbacks == 0
+    e = np.array([[o.error_theta, o.error_beta] for o in out[200:]])
+    assert np.max(np.abs(e)) < 1e-5  # the estimate and the kernel agree with the data's kernel
+    # far better than the naive prediction y(t - H) held
+    naive = np.abs(exp.beta[250:] - exp.beta[200:-50]).max()
+    assert naive > 100 * np.abs(e[50:, 1]).max()
+
+
+def test_closed_loop_free_run_follows_the_planted_loop() -> None:
+    exp = closed_loop_run()
+    fp = FreeRunPredictor(physical_model(), controller=CTRL, window=40)
+    out = stream(fp, exp)
+    assert [o.horizon for o in out[:40]] == [0] * 40 and out[-1].horizon > 2000  # anchored after the window
+    be = np.array([o.beta for o in out])
+    assert np.max(np.abs(be[40:] - exp.beta[40:])) < 1e-9 and fp.n_resets == 0
+
+
+def test_open_loop_physical_is_a_free_run_driven_by_the_voltage() -> None:
+    exp = closed_loop_run(n=600)
+    pr = make_predictor(physical_model(), "open_loop")
+    assert isinstance(pr, FreeRunPredictor) and pr.plant.controlled is False
+    out = stream(pr, exp)
+    assert abs(out[100].beta - exp.beta[100]) < 1e-5  # before the unstable open loop parts from the data
+
+
+def test_derivative_filter_is_the_controllers() -> None:
+    rng = np.random.default_rng(2)
+    e = rng.standard_normal(200)
+    run = CTRL.run(e, np.zeros(200), ts=TS)
+    g, c = CTRL.filter_coefficients(TS)
+    y, ep, ys = 0.0, 0.0, []
+    for v in e:
+        y = _pd_filter(g, c, y, ep, v)
+        ep = v
+        ys.append(y)
+    np.testing.assert_allclose(ys, run.d_theta, rtol=0, atol=1e-12)
+
+
+def test_divergence_falls_back_to_the_held_measurement() -> None:
+    exp = closed_loop_run(n=400)
+    m = physical_model()
+    wild = IdentifiedModel("physical", {**m.params, "b": 1e9}, m.effects, TS, None)  # |theta| > 1e6 rad in 0.1 s
+    hp = HorizonPredictor(wild, horizon=50, iterations=0)
+    out = stream(hp, exp)
+    assert len(out) == exp.n and all(math.isfinite(o.beta) for o in out)
+    assert hp.n_fallbacks > 0
+    fb = [i for i, o in enumerate(out) if o.reset_reason and "held" in o.reset_reason]
+    assert fb and out[fb[-1]].beta == exp.beta[fb[-1] - 50]
+
+
+def test_gap_restarts_the_horizon() -> None:
+    exp = closed_loop_run(n=400)
+    hp = HorizonPredictor(physical_model(), horizon=50)
+    x = exp.extras
+    out = []
+    for k in range(exp.n):
+        stamp = k * TS + (1.0 if k >= 200 else 0.0)
+        out.append(hp.update(stamp, exp.u[k], theta=exp.theta[k], beta=exp.beta[k],
+                             target_theta=x["target_theta"][k], feedforward=x["feedforward"][k]))
+    assert "gap" in out[200].reset_reason and out[200].horizon == 0 and out[250].horizon == 50
+    assert hp.n_resets == 1
+
+
+def test_make_predictor_modes_and_errors() -> None:
+    paper = IdentifiedModel.paper(PAPER_PARAMS)
+    assert isinstance(make_predictor(paper, "open_loop"), StreamingPredictor)
+    assert isinstance(make_predictor(paper, "horizon", horizon=10), HorizonPredictor)
+    with pytest.raises(InvalidInputError, match="controller"):
+        make_predictor(paper, "closed_loop", controller=CTRL)
+    with pytest.raises(InvalidInputError, match="controller"):
+        make_predictor(physical_model(), "closed_loop")
+    with pytest.raises(InvalidInputError, match="mode"):
+        make_predictor(paper, "sideways")
+    with pytest.raises(InvalidInputError, match="horizon"):
+        HorizonPredictor(paper, horizon=0)
+
+
+def test_model_from_dict_paper_and_bad() -> None:
+    m = model_from_dict({"params": PAPER_PARAMS.as_dict(), "memory": 50, "ts": 0.002})
+    assert m.structure == "paper" and m.paper_params() == PAPER_PARAMS
+    with pytest.raises(Exception, match="params lack"):
+        model_from_dict({"params": {"a": 1.0}})
+    with pytest.raises(Exception, match="unknown physical"):
+        model_from_dict({"params": {}, "structure": {"name": "physical", "values": {"zz": 1.0}}})
+
+
+def test_load_model_of_a_missing_file(tmp_path) -> None:
+    with pytest.raises(Exception, match="cannot read"):
+        load_model(tmp_path / "nope.json")
