@@ -59,6 +59,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from furuta_identifier import graph_guard
+
 SIM = "furuta_sim_node.sim_node"
 EXCITE = "furuta_sim_node.excite_node"
 RECORD = "furuta_identifier.recorder"
@@ -183,6 +185,7 @@ class Child:
                                      start_new_session=True, text=True, bufsize=1, preexec_fn=_PREEXEC)
         self._thread = threading.Thread(target=self._pump, daemon=True)
         self._thread.start()
+        graph_guard.register(self)
 
     def _pump(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None
@@ -233,8 +236,9 @@ class Graph:
         self.children: list[Child] = []
         self.env = dict(os.environ)
         self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        if domain_id is not None:
-            self.env["ROS_DOMAIN_ID"] = str(domain_id)
+        # one furuta graph per ROS domain: a held domain is refused (or a free one taken and named)
+        self.domain_id, self._domain_lock = graph_guard.hold_domain(domain_id, say=_say)
+        self.env["ROS_DOMAIN_ID"] = str(self.domain_id)
         self.verbose = verbose
 
     def add(self, name: str, module: str, params: dict[str, Any], on_line: Any = None,
@@ -249,6 +253,8 @@ class Graph:
 
     def stop(self, order: Sequence[str] = ("excite", "identifier", "sim", "record")) -> dict[str, int | None]:
         rc: dict[str, int | None] = {}
+        if graph_guard.failed_child(self.children):  # a failed start: stop the rest at once
+            graph_guard.kill_all(grace=3.0, children=self.children)
         ranked = sorted(self.children, key=lambda c: order.index(c.name) if c.name in order else -1)
         later: list[Child] = []
         for c in ranked:
@@ -263,6 +269,8 @@ class Graph:
             rc[c.name] = c.stop()
         for c in later:
             rc[c.name] = c.stop()
+        graph_guard.release_domain(self._domain_lock)
+        self._domain_lock = None
         return {c.name: rc.get(c.name) for c in ranked}
 
 
@@ -621,13 +629,15 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     _install_sigterm(stop)
     try:
-        return cmd_run(args, stop) if args.command == "run" else cmd_paper(args, stop)
+        graph_guard.check_args(args)  # before anything starts; then --out is claimed atomically
+        with graph_guard.claim_out(Path(args.out), exist_ok=args.command == "paper"):
+            return cmd_run(args, stop) if args.command == "run" else cmd_paper(args, stop)
     except KeyboardInterrupt:
         stop.set()
-        _say("interrupted: every child stopped, bags closed")
+        _say(graph_guard.finish_interrupted())  # says which children or bags are not done, if any
         return 130
     except GraphError as e:
-        _say(f"error: {e}")
+        _say(graph_guard.explain_failure(str(e), Path(args.out) if args.command == "run" else None))
         return 1
 
 

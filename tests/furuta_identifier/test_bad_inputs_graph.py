@@ -1,0 +1,106 @@
+"""Adversarial cases for ``furuta-graph`` (issue 15): isolation, atomic --out, failed starts, Ctrl-C."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from furuta_identifier import graph_guard
+
+pytestmark = pytest.mark.ros
+
+
+def _graph(*args: str, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+
+
+def _alive_with(needle: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                if needle.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_graph_duration_zero_fails_fast_and_leaves_nothing(tmp_path) -> None:
+    out = tmp_path / "b"
+    t0 = time.monotonic()
+    g = _graph("run", "--out", str(out), "--duration", "0")
+    _, err = g.communicate(timeout=60)
+    assert g.returncode == 1 and "--duration must be > 0" in err
+    assert time.monotonic() - t0 < 5.0
+    assert not out.exists() and not (tmp_path / "b.logs").exists()
+
+
+def test_graph_bad_sim_value_gives_the_reason_and_removes_what_it_made(tmp_path) -> None:
+    out = tmp_path / "b"
+    g = _graph("run", "--out", str(out), "--duration", "2", "--sim", "voltage_limit=-3")
+    _, err = g.communicate(timeout=120)
+    assert g.returncode == 1
+    assert "voltage_limit must be > 0" in err, err  # the child's reason, on the supervisor's stderr
+    assert not out.exists() and not (tmp_path / "b.logs").exists(), "the corrected rerun would fail"
+    assert not _alive_with(str(out))
+
+
+def test_graph_out_is_claimed_atomically(tmp_path) -> None:
+    out = tmp_path / "b"
+    with graph_guard.claim_out(out):  # as a first run that has just claimed it
+        g = _graph("run", "--out", str(out), "--duration", "1")
+        _, err = g.communicate(timeout=60)
+    assert g.returncode == 1 and "being written by another furuta-graph run" in err
+    assert not out.exists()
+
+
+def test_graph_refuses_a_domain_held_by_another_graph(tmp_path) -> None:
+    dom, fd = graph_guard.hold_domain(None)  # a free domain, held as a live graph holds it
+    try:
+        g = _graph("run", "--out", str(tmp_path / "b"), "--duration", "1", "--domain-id", str(dom))
+        _, err = g.communicate(timeout=60)
+    finally:
+        graph_guard.release_domain(fd)
+    assert g.returncode == 1 and f"ROS domain {dom} is in use by another furuta graph" in err
+    assert not (tmp_path / "b").exists()
+
+
+def test_graph_picks_a_free_domain_and_says_which(tmp_path) -> None:
+    dom, fd = graph_guard.hold_domain(None)
+    try:
+        g = _graph("run", "--out", str(tmp_path / "b"), "--duration", "0.5", env={"ROS_DOMAIN_ID": str(dom)})
+        _, err = g.communicate(timeout=180)
+    finally:
+        graph_guard.release_domain(fd)
+    assert f"ROS domain {dom} is in use by another furuta graph" in err and "running on domain" in err
+    assert g.returncode == 0, err
+
+
+def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path) -> None:
+    out = tmp_path / "b"
+    g = _graph("run", "--out", str(out), "--duration", "30")
+    log = tmp_path / "b.logs" / "record.log"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and not (log.is_file() and "matched" in log.read_text()):
+        time.sleep(0.1)
+    assert log.is_file(), "the graph did not start"
+    for _ in range(3):
+        g.send_signal(signal.SIGINT)
+        time.sleep(0.3)
+    _, err = g.communicate(timeout=120)
+    assert g.returncode == 130, err
+    alive = _alive_with(str(out))
+    if "every child stopped" in err:
+        assert not alive, f"said every child stopped while {alive} live: {err}"
+    else:
+        assert "still alive" in err
+    for pid in alive:  # never leave a stray simulator behind a failed test
+        os.kill(pid, signal.SIGKILL)
+    assert not alive
