@@ -39,8 +39,9 @@ def make_exps(params: FurutaParams, n: int, amps: list[float], seed: int = 0, dr
         if drift:
             t = np.arange(n) * TS
             be = be + drift * np.sin(2 * np.pi * t / (n * TS) + i)
+        # x0 is the measured first sample (omega[0] already responds to u[0]), as a bag's velocity fields give it
         out.append(Experiment(f"e{i}", TS, u, th, be, None, None,
-                              (float(th[0]), x0[1], float(be[0]), x0[3]),
+                              (float(th[0]), float(tr.omega[0]), float(be[0]), float(tr.beta_dot[0])),
                               {"bag": f"/virtual/e{i}"}))
     return out
 
@@ -66,7 +67,7 @@ def test_default_pipeline_recovers_paper_params_short_data() -> None:
     assert r.optimizer.nfev == 25 * 61
     assert r.iterations == 60 and 0 <= r.iterations_to_converge <= 60
     assert math.isclose(r.cost_per_sample * r.n_cost_samples, r.cost)
-    assert set(r.timing) == {"read", "jit", "optimise", "polish", "report"}
+    assert set(r.timing) == {"read", "jit", "optimise", "polish", "uncertainty", "report"}
     assert r.elapsed_s == pytest.approx(r.timing["optimise"] + r.timing["polish"])
     assert [m.role for m in r.experiments] == ["train"] * 3 + ["test"]
     assert r.experiments[0].bag == "/virtual/e0"
@@ -102,7 +103,7 @@ def test_recovery_random_truth_paper_budget(seed: int) -> None:
 
 def test_same_seed_same_result_and_no_polish_is_the_swarm() -> None:
     exps = make_exps(PAPER_PARAMS, 2000, [0.4, 0.5], seed=2)
-    cfg = IdentificationConfig(seed=5, population=10, iterations=8, polish=False, restarts=0)
+    cfg = IdentificationConfig(seed=5, population=10, iterations=8, polish=False, restarts=0, uncertainty="none")
     a = identify(exps[:1], exps[1:], cfg)
     b = identify(exps[:1], exps[1:], cfg)
     assert a.params == b.params and a.cost == b.cost

@@ -14,9 +14,12 @@
     transient: 0.5            # s excluded from cost and metrics
     protocol: free-run        # free-run | multiple-shooting
     horizon: 500              # multiple-shooting segment, samples
-    estimate_x0: false        # initial states as nuisance parameters
-    x0_free: [beta, beta_dot]
-    x0_span: {theta: 0.005, omega: 0.5, beta: 0.005, beta_dot: 0.5}
+    estimate_x0: auto         # first-sample states as nuisances: auto (records not starting at rest), true, false
+    # x0_free: [theta, omega, beta, beta_dot]   # which states (default: all four with auto, beta, beta_dot with true)
+    # x0_span: {theta: 0.5, omega: 10.0, beta: 0.3, beta_dot: 5.0}   # half-widths of their boxes (auto's defaults)
+    checks: true              # refuse training data that cannot determine the parameters
+    uncertainty: jacobian     # jacobian | bootstrap | none: standard errors and correlations in result.json
+    bootstrap_samples: 20     # re-fits of the bootstrap
     curriculum: false         # gentle experiments (small max |beta|) first, then all
     drift_order: -1           # -1 off, 0 offset, 1 offset + slope on beta per experiment
     starts: 1                 # independent optimizer starts (multi-start)

@@ -84,7 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", choices=["free-run", "multiple-shooting"], default=None,
                    help="prediction protocol (default free-run)")
     p.add_argument("--horizon", type=int, default=None, help="multiple-shooting segment length, samples")
-    p.add_argument("--estimate-x0", action="store_true", help="estimate initial states as nuisance parameters")
+    x0 = p.add_mutually_exclusive_group()
+    x0.add_argument("--estimate-x0", action="store_true",
+                    help="estimate every record's first-sample state in the search and the polish (default: "
+                         "automatic, only for records that do not start at rest, in the polish)")
+    x0.add_argument("--measured-x0", action="store_true",
+                    help="take every record's first sample as measured, never estimate it")
+    p.add_argument("--uncertainty", choices=["jacobian", "bootstrap", "none"], default=None,
+                   help="parameter standard errors and correlations: from the Jacobian (default), a bootstrap "
+                        "over training experiments, or none")
+    p.add_argument("--no-checks", action="store_true",
+                   help="fit even training data that cannot determine the parameters (zero, constant or "
+                        "saturated input, angles that barely move)")
     p.add_argument("--curriculum", action="store_true", help="gentle experiments first, then all")
     p.add_argument("--drift-order", type=int, default=None, help="beta drift per experiment: -1 off, 0, 1")
     p.add_argument("--starts", type=int, default=None, help="independent optimizer starts (multi-start)")
@@ -144,7 +155,8 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
                          seed=args.seed, workers=args.workers, scheduler=args.scheduler, protocol=args.protocol,
                          horizon=args.horizon, drift_order=args.drift_order, starts=args.starts,
                          polish=False if args.no_polish else None,
-                         estimate_x0=True if args.estimate_x0 else None,
+                         estimate_x0=True if args.estimate_x0 else (False if args.measured_x0 else None),
+                         uncertainty=args.uncertainty, checks=False if args.no_checks else None,
                          curriculum=True if args.curriculum else None)
         if args.memory is not None:
             overrides["memory"] = memory if memory is not None else "full"

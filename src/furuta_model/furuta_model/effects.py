@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _kernels_ext as _kx
 from .errors import InvalidInputError
+from .initial_state import pre_sample_state, pre_sample_states
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int
 from .params import BOUNDS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
@@ -369,7 +370,8 @@ class EffectStructure:
         U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
         lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
         n_e = U.shape[0]
-        X0 = _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e)
+        X0 = pre_sample_states(P, _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e),
+                               U[:, 0], float(_data_field(data, "ts")))
         w_t, w_b = _weights(data)
         start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
         out = np.empty((P.shape[0], n_e))
@@ -402,7 +404,8 @@ class EffectStructure:
         U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
         lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
         n_e = U.shape[0]
-        X0a = _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e)
+        X0a = pre_sample_states(P, _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e),
+                                U[:, 0], float(_data_field(data, "ts")))
         shape = (P.shape[0], n_e, U.shape[1])
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
@@ -412,9 +415,14 @@ class EffectStructure:
 
     def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None, *,
                 memory: int | None = DEFAULT_MEMORY) -> Trajectory:
-        """Free-run simulation of one experiment (``exp.u``, ``exp.ts``, ``exp.x0``) at ``x``."""
+        """Free-run simulation of one experiment (``exp.u``, ``exp.ts``, ``exp.x0``) at ``x``.
+
+        ``x0`` (default ``exp.x0``) is the measured first sample (:mod:`furuta_model.initial_state`).
+        """
         p = self.expand(np.asarray(x, dtype=np.float64).ravel())
-        return simulate_full(p, exp.u, ts=exp.ts, memory=memory, x0=exp.x0 if x0 is None else x0)
+        x0m = pre_sample_state(p[0], p[1], p[2], exp.x0 if x0 is None else x0,
+                               float(exp.u[0]) if len(exp.u) else 0.0, exp.ts)
+        return simulate_full(p, exp.u, ts=exp.ts, memory=memory, x0=x0m)
 
 
 def _weights(data: Any) -> tuple[float, float]:

@@ -27,8 +27,9 @@ class Experiment:
     omega, beta_dot : ndarray or None
         Measured rates in rad/s when the source has them.
     x0 : tuple of 4 floats
-        Initial state (theta0, omega0, beta0, beta_dot0) taken from the first sample (rates from the
-        velocity field, else a finite difference).
+        The measured first sample ``(theta[0], omega[0], beta[0], beta_dot[0])`` (rates from the
+        velocity fields, else fitted to the first angles); see :meth:`initial_state` and
+        :mod:`furuta_model.initial_state` for how the model's pre-sample state follows from it.
     source : dict
         Provenance: bag path, topics, time range (ns), content hash, storage, ...
     extras : dict of str to ndarray
@@ -78,7 +79,17 @@ class Experiment:
     def initial_state(theta: NDArray[np.float64], beta: NDArray[np.float64], ts: float,
                       omega: NDArray[np.float64] | None = None,
                       beta_dot: NDArray[np.float64] | None = None) -> tuple[float, float, float, float]:
-        """First-sample state: rates from the velocity fields, else a forward difference."""
-        w0 = float(omega[0]) if omega is not None else float((theta[1] - theta[0]) / ts) if theta.size > 1 else 0.0
-        bd0 = float(beta_dot[0]) if beta_dot is not None else float((beta[1] - beta[0]) / ts) if beta.size > 1 else 0.0
+        """The measured first sample ``(theta[0], omega[0], beta[0], beta_dot[0])``.
+
+        Rates come from the velocity fields when recorded, else from the slope at t = 0 of a
+        quadratic over the first samples (:func:`furuta_model.initial_state.first_rates`). This is
+        what a recording's ``x0`` means everywhere; the model's state before sample 0 is derived
+        from it (:mod:`furuta_model.initial_state`).
+        """
+        from .initial_state import first_rates
+
+        if omega is None or beta_dot is None:
+            w_fit, bd_fit = first_rates(np.asarray(theta, dtype=np.float64), np.asarray(beta, dtype=np.float64), ts)
+        w0 = float(omega[0]) if omega is not None else w_fit
+        bd0 = float(beta_dot[0]) if beta_dot is not None else bd_fit
         return (float(theta[0]), w0, float(beta[0]), bd0)

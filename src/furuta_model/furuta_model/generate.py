@@ -18,8 +18,19 @@ Bounded by construction, for any physical parameter set: an open-loop excitation
 linear in its amplitude) until its pendulum swing lies within ``[0.25, 1] * small_swing`` (aiming at
 0.7, voltage at most ``voltage_limit``); an energy-pumping run whose swing exceeds ``max_angle`` is
 re-run with a lower energy target. So nothing goes chaotic over the top unless asked
-(``max_angle=None``). Every run starts at rest hanging down with a 0 V lead-in, so the first sample
-*is* the true initial state.
+(``max_angle=None``).
+
+How a recording starts (``start``, the three cases a real recording can begin with):
+
+* ``"rest"`` (default): at rest hanging down with a 0 V lead-in of :data:`LEAD_IN` s, so the first
+  sample *is* the true initial state and the history before it is rest;
+* ``"input"``: at rest, but the excitation starts at sample 0 (``u[0] != 0``, as a multisine or PRBS
+  started at t = 0 does), so ``omega[0]`` already responds to ``u[0]``;
+* ``"moving"``: the run started earlier and the recording late: the first :data:`PRE_ROLL` s (drawn
+  per experiment) are simulated and cut off, so the record begins mid-motion (``omega``, ``beta_dot``
+  and ``beta`` away from rest, ``theta`` wherever the arm was) with an unknown history.
+
+In every case ``Experiment.x0`` is the measured first sample (see :mod:`furuta_model.initial_state`).
 
 Measurement (applied to the *measured* theta and beta only; the simulation is exact):
 ``y = Q(x + drift + noise)`` with ``Q`` rounding to the encoder step ``2*pi/encoder_counts`` (0: no
@@ -33,6 +44,7 @@ Same ``seed``, same arrays: each experiment draws from its own child of ``SeedSe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shutil
@@ -53,11 +65,15 @@ from .fractional import gl_weights
 from .hybrid import Trajectory, simulate, simulate_batch
 from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
-__all__ = ["ExperimentPlan", "PAPER_PLAN", "generate_experiment", "generate_paper_experiments",
+__all__ = ["ExperimentPlan", "PAPER_PLAN", "STARTS", "generate_experiment", "generate_paper_experiments",
            "write_paper_bags", "write_generated_bags", "quantize", "sensitivity", "main"]
 
-#: Seconds of 0 V before any excitation, so every run starts exactly at rest.
+#: Seconds of 0 V before any excitation, so every run starts exactly at rest (``start="rest"``).
 LEAD_IN = 0.1
+#: Range of the cut-off pre-roll of a ``start="moving"`` record, s (drawn per experiment).
+PRE_ROLL = (0.7, 2.0)
+#: How a generated recording starts: see the module docstring.
+STARTS: tuple[str, ...] = ("rest", "input", "moving")
 
 
 @dataclass(frozen=True)
@@ -316,17 +332,34 @@ def generate_experiment(
     voltage_limit: float = 10.0,
     min_fit: float = 97.0,
     rng: Any = None,
+    start: str = "rest",
 ) -> tuple[Experiment, Trajectory]:
     """Generate one experiment; return it with the exact (unmeasured) simulated trajectory.
 
     Parameters are those of :func:`generate_paper_experiments`; ``rng`` seeds the excitation, noise
     and drift of this experiment; ``small_swing`` (rad) bounds the open-loop runs' swing and
-    ``voltage_limit`` (V) their amplitude and the pump's.
+    ``voltage_limit`` (V) their amplitude and the pump's; ``start`` is how the recording begins
+    (``"rest"``, ``"input"`` or ``"moving"``, see the module docstring). With ``"moving"`` the returned
+    trajectory is the recorded part of a longer simulation (its history is not ``simulate``'s rest).
     """
     p = as_params(params)
     check_physical(p.to_array())
-    n = ex.n_samples(duration, ts)
-    n_lead = min(n - 1, int(round(LEAD_IN / ts)))
+    if start not in STARTS:
+        raise InvalidInputError(f"start must be one of {list(STARTS)}, got {start!r}")
+    n_rec = ex.n_samples(duration, ts)
+    g = np.random.default_rng(rng)
+    g_exc, g_noise, g_drift = g.spawn(3)
+    n_pre = 0
+    if start == "moving":
+        # drawn from its own stream so that "rest" and "input" runs keep their exact arrays
+        g_pre = np.random.default_rng(g.spawn(1)[0])
+        n_pre = int(round(g_pre.uniform(*PRE_ROLL) / ts))
+    n = n_rec + n_pre
+    n_lead = min(n - 1, int(round(LEAD_IN / ts))) if start == "rest" else 0
+    if start == "input" and plan.bursts:
+        # the pump's first burst begins at sample 0, as the open-loop kinds do without a lead-in
+        t_first = min(a for a, _ in plan.bursts)
+        plan = dataclasses.replace(plan, bursts=tuple((a - t_first, b - t_first) for a, b in plan.bursts))
     if isinstance(encoder_counts, bool) or not isinstance(encoder_counts, (int, np.integer)) or encoder_counts < 0:
         raise InvalidInputError(f"encoder_counts must be a non-negative integer, got {encoder_counts!r}")
     for nm, v in (("noise_std", noise_std), ("drift", drift)):
@@ -334,8 +367,6 @@ def generate_experiment(
             raise InvalidInputError(f"{nm} must be a finite, non-negative angle in rad, got {v!r}")
     if max_angle is not None and not 0 < max_angle:
         raise InvalidInputError(f"max_angle must be positive (rad) or None, got {max_angle!r}")
-    g = np.random.default_rng(rng)
-    g_exc, g_noise, g_drift = g.spawn(3)
     if plan.kind == "energy":
         u, tr, info = _closed_loop(plan, p, n, n_lead, ts, memory, max_angle, voltage_limit, min_fit)
     elif plan.kind in ex.KINDS:
@@ -344,6 +375,12 @@ def generate_experiment(
         raise InvalidInputError(f"plan {plan.name}: unknown kind {plan.kind!r}")
     if tr.diverged or not np.all(np.isfinite(tr.theta)) or not np.all(np.isfinite(tr.beta)):
         raise DataError(f"{plan.name}: the simulation diverged with these parameters")
+    if n_pre:
+        cut = slice(n_pre, None)
+        u = u[cut].copy()
+        tr = Trajectory(tr.t[:n_rec].copy(), u, tr.theta[cut].copy(), tr.omega[cut].copy(), tr.beta[cut].copy(),
+                        tr.beta_dot[cut].copy(), tr.ts, tr.memory, tr.diverged)
+        n = n_rec
     d = _drift(n, ts, drift, drift_kind, g_drift)
     nz = (lambda: g_noise.normal(0.0, noise_std, n)) if noise_std > 0 else (lambda: np.zeros(n))
     theta_m = quantize(tr.theta + nz(), encoder_counts)
@@ -360,6 +397,8 @@ def generate_experiment(
         "drift": float(drift),
         "drift_kind": drift_kind,
         "lead_in_s": n_lead * ts,
+        "start": start,
+        "pre_roll_s": n_pre * ts,
         "max_beta_deg": math.degrees(_peak(tr)),
         "velocity": "true rates",
         **{k: v for k, v in info.items()},
@@ -386,6 +425,7 @@ def generate_paper_experiments(
     drift_kind: str = "sine",
     plan: Sequence[ExperimentPlan] = PAPER_PLAN,
     min_fit: float = 97.0,
+    start: str | Sequence[str] = "rest",
 ) -> list[Experiment]:
     """Generate the paper's 8 experiments (first 5 train, last 3 test; names exp1..exp8).
 
@@ -416,6 +456,9 @@ def generate_paper_experiments(
         Hypersensitivity guard for the closed-loop runs, %: their bursts are shortened (and the target
         lowered a little) until every one-parameter change of 0.1 % still leaves a beta fit of at least
         ``min_fit`` against the exact trajectory (``-inf``: no guard). The fit reached is in ``source``.
+    start : str or sequence of str
+        How each recording begins: ``"rest"``, ``"input"``, ``"moving"`` (module docstring), one for
+        all or one per experiment; ``"mixed"`` cycles through the three.
 
     Returns
     -------
@@ -431,12 +474,18 @@ def generate_paper_experiments(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
     seqs = np.random.SeedSequence(int(seed)).spawn(len(plan))
+    if isinstance(start, str):
+        starts = [STARTS[i % len(STARTS)] for i in range(len(plan))] if start == "mixed" else [start] * len(plan)
+    else:
+        starts = list(start)
+        if len(starts) != len(plan):
+            raise InvalidInputError(f"start needs one entry per experiment ({len(plan)}), got {len(starts)}")
     out = []
-    for pl, ss in zip(plan, seqs):
+    for pl, ss, st in zip(plan, seqs, starts):
         e, _ = generate_experiment(pl, params, ts=ts, duration=duration, memory=memory,
                                    encoder_counts=encoder_counts, noise_std=noise_std, drift=drift,
                                    drift_kind=drift_kind, max_angle=max_angle, min_fit=min_fit,
-                                   rng=np.random.default_rng(ss))
+                                   rng=np.random.default_rng(ss), start=st)
         src = dict(e.source)
         src["seed"] = int(seed)
         out.append(Experiment(e.name, e.ts, e.u, e.theta, e.beta, e.omega, e.beta_dot, e.x0, src, e.extras))
@@ -565,6 +614,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--memory", type=int, default=50, help="GL memory of the true model (0: full)")
     ap.add_argument("--max-angle", type=float, default=150.0,
                     help="largest swing of the energy-pumping runs, deg (0: no limit)")
+    ap.add_argument("--start", choices=STARTS + ("mixed",), default="rest",
+                    help="how each recording begins: rest (0 V lead-in, default), input (excitation from "
+                         "sample 0), moving (recording started late, mid-motion), mixed (the three in turn)")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     ap.add_argument("--overwrite", action="store_true", help="replace existing exp1..exp8 bags")
     ap.add_argument("--sensitivity", type=float, metavar="REL", default=None,
@@ -584,7 +636,7 @@ def _run(args: argparse.Namespace) -> int:
         exps = generate_paper_experiments(
             p, ts=args.ts, duration=args.duration, memory=None if args.memory == 0 else args.memory,
             encoder_counts=args.encoder_counts, noise_std=args.noise, drift=args.drift,
-            drift_kind=args.drift_kind, seed=args.seed,
+            drift_kind=args.drift_kind, seed=args.seed, start=args.start,
             max_angle=None if args.max_angle == 0 else math.radians(args.max_angle))
         t1 = time.perf_counter()
         paths = write_generated_bags(exps, args.out, storage=args.storage, overwrite=args.overwrite)

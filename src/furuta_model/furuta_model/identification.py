@@ -41,11 +41,16 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
 from . import bias as _bias
 from .errors import ConfigError, InvalidInputError
 from .experiment import Experiment
 from .hybrid import Trajectory
+from . import uncertainty as _unc
+from .identifiability import check_excitation
+from .initial_state import needs_estimate
+from .uncertainty import Uncertainty
 from .metrics import Scores, scores
 from .optimize import OptimizeResult, iterations_to_converge
 from .optimize import minimize as _gwo_minimize
@@ -61,7 +66,12 @@ OPTIMIZERS: tuple[str, ...] = ("fogwo", "fogwo-literal", "gwo", "de")
 PROTOCOLS: tuple[str, ...] = ("free-run", "multiple-shooting")
 STATE_NAMES: tuple[str, ...] = ("theta", "omega", "beta", "beta_dot")
 BIAS_MODES: tuple[str, ...] = ("zero-phase", "causal")
+UNCERTAINTY_METHODS: tuple[str, ...] = ("jacobian", "bootstrap", "none")
 _DEFAULT_X0_SPAN = {"theta": 0.005, "omega": 0.5, "beta": 0.005, "beta_dot": 0.5}
+#: Boxes of the automatic first-sample estimate: wide enough for a record that starts mid-motion,
+#: whose unknown servo history (the GL memory before sample 0) shifts the equivalent first sample by
+#: up to 0.2 rad and 4.4 rad/s (measured on energy-pumping records cut 0.7-2 s after their start).
+_AUTO_X0_SPAN = {"theta": 0.5, "omega": 10.0, "beta": 0.3, "beta_dot": 5.0}
 _NAN_PENALTY = 10.0  # rad: residual that replaces a diverged/invalid prediction sample in the polish
 
 ProgressFn = Callable[[str, int, int, float], None]
@@ -101,10 +111,21 @@ class IdentificationConfig:
         Leading time excluded from costs and metrics, s.
     protocol : {"free-run", "multiple-shooting"}
         Prediction protocol; ``horizon`` is the multiple-shooting segment length in samples.
-    estimate_x0 : bool
-        Estimate the initial states ``x0_free`` of every experiment as nuisance parameters, within
-        ``x0_span`` (rad, rad/s half-widths) of the measured ones. Test experiments' initial states
-        are then estimated too, with the parameters fixed.
+    estimate_x0 : bool or "auto"
+        Estimate the first-sample states ``x0_free`` of every experiment as nuisance parameters,
+        within ``x0_span`` (rad, rad/s half-widths) of the measured ones; test experiments' with the
+        parameters fixed. ``True``: in the search and the polish; ``"auto"`` (default): only for
+        records that do not start at rest (:func:`furuta_model.initial_state.needs_estimate`: a
+        voltage at k = 0, motion, a late start), and only in the polish, so a record from rest costs
+        nothing extra. ``x0_free`` defaults to beta, beta_dot with ``True`` and to all four states
+        with ``"auto"``.
+    checks : bool
+        Refuse data that cannot determine the parameters (zero, constant or saturated input, angles
+        that barely move) before the search (:func:`check_excitation`).
+    uncertainty : {"jacobian", "bootstrap", "none"}
+        Standard errors and correlations of the estimates: from the polish's Jacobian scaled by the
+        residual variance, or from ``bootstrap_samples`` re-fits on training sets resampled by
+        experiment (the Jacobian figure on top).
     curriculum : bool
         Fit the ``curriculum_gentle`` gentlest training experiments first (default: half, rounded
         up), then all of them from there.
@@ -141,9 +162,9 @@ class IdentificationConfig:
     transient: float = 0.5
     protocol: str = "free-run"
     horizon: int = 500
-    estimate_x0: bool = False
-    x0_free: tuple[str, ...] = ("beta", "beta_dot")
-    x0_span: Mapping[str, float] = field(default_factory=lambda: dict(_DEFAULT_X0_SPAN))
+    estimate_x0: Any = "auto"
+    x0_free: Optional[tuple[str, ...]] = None
+    x0_span: Optional[Mapping[str, float]] = None
     curriculum: bool = False
     curriculum_gentle: Optional[int] = None
     drift_order: int = -1
@@ -156,6 +177,22 @@ class IdentificationConfig:
     bias_mode: str = "zero-phase"
     bias_cutoff: float = 0.1
     optimizer_options: Mapping[str, Any] = field(default_factory=dict)
+    checks: bool = True
+    uncertainty: str = "jacobian"
+    bootstrap_samples: int = 20
+
+    @property
+    def free_states(self) -> tuple[str, ...]:
+        """The state names estimated when estimation is on (``x0_free`` or its mode's default)."""
+        if self.x0_free is not None:
+            return tuple(self.x0_free)
+        return ("beta", "beta_dot") if self.estimate_x0 is True else STATE_NAMES
+
+    @property
+    def state_spans(self) -> dict[str, float]:
+        """Half-widths of the first-sample boxes: ``x0_span`` over its mode's defaults."""
+        base = _DEFAULT_X0_SPAN if self.estimate_x0 is True else _AUTO_X0_SPAN
+        return {**base, **(self.x0_span or {})}
 
     def __post_init__(self) -> None:
         def bad(key: str, want: str) -> ConfigError:
@@ -177,9 +214,15 @@ class IdentificationConfig:
             if not _is_int(self.seed) or self.seed < 0:
                 raise bad("seed", "a non-negative integer or null")
             object.__setattr__(self, "seed", int(self.seed))
-        for key in ("polish", "estimate_x0", "curriculum"):
+        for key in ("polish", "curriculum", "checks"):
             if not isinstance(getattr(self, key), bool):
                 raise bad(key, "true or false")
+        if not (isinstance(self.estimate_x0, bool) or self.estimate_x0 == "auto"):
+            raise bad("estimate_x0", "true, false or \"auto\"")
+        if self.uncertainty not in UNCERTAINTY_METHODS:
+            raise bad("uncertainty", f"one of {list(UNCERTAINTY_METHODS)}")
+        if not _is_int(self.bootstrap_samples) or self.bootstrap_samples < 2:
+            raise bad("bootstrap_samples", "an integer >= 2")
         if isinstance(self.restart_below_fit, bool) or not isinstance(self.restart_below_fit, (int, float)) \
                 or not self.restart_below_fit <= 100:
             raise bad("restart_below_fit", "a fit in % (<= 100)")
@@ -195,20 +238,21 @@ class IdentificationConfig:
             raise bad("bias_cutoff", "a cut-off frequency > 0 Hz")
         if self.protocol not in PROTOCOLS:
             raise bad("protocol", f"one of {list(PROTOCOLS)}")
-        xf = tuple(self.x0_free) if not isinstance(self.x0_free, str) else (self.x0_free,)
-        if not xf or any(s not in STATE_NAMES for s in xf) or len(set(xf)) != len(xf):
-            raise bad("x0_free", f"a non-empty list of distinct names from {list(STATE_NAMES)}")
-        object.__setattr__(self, "x0_free", tuple(s for s in STATE_NAMES if s in xf))
-        if not isinstance(self.x0_span, Mapping):
+        if self.x0_free is not None:
+            xf = tuple(self.x0_free) if not isinstance(self.x0_free, str) else (self.x0_free,)
+            if not xf or any(s not in STATE_NAMES for s in xf) or len(set(xf)) != len(xf):
+                raise bad("x0_free", f"a non-empty list of distinct names from {list(STATE_NAMES)}")
+            object.__setattr__(self, "x0_free", tuple(s for s in STATE_NAMES if s in xf))
+        if self.x0_span is not None and not isinstance(self.x0_span, Mapping):
             raise bad("x0_span", f"a mapping from {list(STATE_NAMES)} to half-widths")
-        span = dict(_DEFAULT_X0_SPAN)
-        for k, v in self.x0_span.items():
+        span: dict[str, float] = {}
+        for k, v in (self.x0_span or {}).items():
             if k not in STATE_NAMES:
                 raise ConfigError(f"config key 'x0_span.{k}' is unknown; state names are {list(STATE_NAMES)}")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"config key 'x0_span.{k}' must be a positive number, got {v!r}")
             span[k] = float(v)
-        object.__setattr__(self, "x0_span", span)
+        object.__setattr__(self, "x0_span", span if self.x0_span is not None else None)
         if self.curriculum_gentle is not None and (not _is_int(self.curriculum_gentle) or self.curriculum_gentle < 1):
             raise bad("curriculum_gentle", "a positive integer or null")
         if not _is_int(self.drift_order) or not -1 <= self.drift_order <= 3:
@@ -655,6 +699,10 @@ class IdentificationResult:
     curriculum : dict or None
         Gentle experiments and the stage-1 estimate, when a curriculum ran.
     memory, ts : GL memory and sample period the parameters belong to.
+    uncertainty : Uncertainty or None
+        Standard errors and correlations of the estimates (``config.uncertainty``; None when off).
+    estimated_x0 : tuple of str
+        The first-sample states estimated per experiment (empty: the measured first samples).
     """
 
     params: FurutaParams
@@ -692,6 +740,8 @@ class IdentificationResult:
     structure: Any = field(default=None, repr=False, compare=False)
     train: tuple[Experiment, ...] = field(default=(), repr=False, compare=False)
     test: tuple[Experiment, ...] = field(default=(), repr=False, compare=False)
+    uncertainty: Optional[Uncertainty] = None
+    estimated_x0: tuple[str, ...] = ()
 
     def summary(self, role: str = "test", polished: bool = True) -> dict[str, float]:
         """Mean fits over the experiments of ``role`` (``theta_fit``, ``beta_fit``, ``beta_corrected_fit``)."""
@@ -821,24 +871,77 @@ def _lsq(objective: Objective, v0: NDArray[np.float64], max_nfev: int) -> tuple[
         cache["z"], cache["r"] = z.copy(), r
         return r
 
+    groups = _jacobian_groups(objective)
+
     def jac(z: NDArray[np.float64]) -> NDArray[np.float64]:
-        r0 = fun(z)
-        h = 1e-7
-        steps = np.where(z + h <= 1.0, h, -h)
-        Z = np.repeat(z[None, :], z.size, axis=0)
-        Z[np.arange(z.size), np.arange(z.size)] += steps
-        R = objective.residuals(lo + Z * span)
-        return ((R - r0[None, :]) / steps[:, None]).T
+        return _fd_jacobian_z(objective, z, lo, span, fun(z), 1e-7, groups)
 
     r_start = fun(z0)
     f_start = float(r_start @ r_start)
-    res = least_squares(fun, z0, jac=jac, bounds=(0.0, 1.0), method="trf", x_scale="jac",
-                        max_nfev=max_nfev, ftol=1e-8, xtol=1e-8, gtol=1e-8)
+    # The trust-region steps factor a tall (samples x parameters) Jacobian. Multi-threaded OpenBLAS
+    # on a loaded 2-core machine spins instead of working (measured: a 147,500 x 20 Gram matrix 9.8 s
+    # threaded at load 10, 0.01 s on one thread); the heavy work here is the compiled simulation.
+    with threadpool_limits(limits=1, user_api="blas"):
+        res = least_squares(fun, z0, jac=jac, bounds=(0.0, 1.0), method="trf", x_scale="jac",
+                            max_nfev=max_nfev, ftol=1e-8, xtol=1e-8, gtol=1e-8)
     r = fun(res.x)
     f = float(r @ r)
     if not f <= f_start:  # never return worse than the start
         return lo + z0 * span, f_start, f_start, res
     return lo + res.x * span, f, f_start, res
+
+
+def _fd_jacobian_z(objective: Objective, z: NDArray[np.float64], lo: NDArray[np.float64], span: NDArray[np.float64],
+                   r0: NDArray[np.float64], h: float, groups: list[tuple[list[int], list[Any]]]) -> NDArray[np.float64]:
+    """Forward-difference Jacobian in normalised coordinates ``v = lo + z span``.
+
+    One perturbed set per group of columns that touch disjoint residuals (an experiment's initial
+    state moves only that experiment's samples), all in one batched call.
+    """
+    steps = np.where(z + h <= 1.0, h, -h)
+    Z = np.repeat(z[None, :], len(groups), axis=0)
+    for g, (cols, _) in enumerate(groups):
+        Z[g, cols] += steps[cols]
+    R = objective.residuals(lo + Z * span) - r0[None, :]
+    J = np.zeros((r0.size, z.size))
+    for g, (cols, rows) in enumerate(groups):
+        for c, rr in zip(cols, rows):
+            J[rr, c] = R[g, rr] / steps[c]
+    return J
+
+
+def jacobian(objective: Objective, v: ArrayLike, h: float = 1e-6) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted residuals at ``v`` and their Jacobian ``d r / d v`` (forward differences)."""
+    b = objective.bounds
+    lo, span = b[:, 0], b[:, 1] - b[:, 0]
+    v = np.asarray(v, dtype=np.float64).ravel()
+    z = (v - lo) / span
+    r0 = objective.residuals(v[None, :])[0]
+    Jz = _fd_jacobian_z(objective, z, lo, span, r0, h, _jacobian_groups(objective))
+    return r0, Jz / span[None, :]
+
+
+def _jacobian_groups(objective: Objective) -> list[tuple[list[int], list[Any]]]:
+    """Columns of ``v`` that can be perturbed together, each with the residual rows it moves.
+
+    A structure parameter moves every residual (its own group); the initial-state entry of one
+    state moves only its experiment's residuals, so that state's entries of all experiments share a
+    group (a Curtis-Powell-Reid colouring of the block-diagonal nuisance Jacobian).
+    """
+    every = slice(None)
+    d = 0 if objective.p_fixed is not None else objective.d
+    groups: list[tuple[list[int], list[Any]]] = [([j], [every]) for j in range(d)]
+    q = int(objective.x0_idx.size)
+    if not q:
+        return groups
+    m = np.asarray(objective.data.n_counted, dtype=np.int64)
+    off = np.concatenate([[0], np.cumsum(m)])
+    tot = int(off[-1])
+    rows = [np.concatenate([np.arange(off[e], off[e + 1]), tot + np.arange(off[e], off[e + 1])])
+            for e in range(m.size)]
+    for s in range(q):
+        groups.append(([d + e * q + s for e in range(m.size)], rows))
+    return groups
 
 
 def polish(objective: Objective, v0: ArrayLike, *, max_nfev: int = 100,
@@ -894,7 +997,8 @@ class _StartOut:
 
 def _run_start(objective: Objective, config: IdentificationConfig, seed: int, workers: Any = 1,
                progress: ProgressFn | None = None, stage: str = "optimise",
-               x_init: ArrayLike | None = None) -> _StartOut:
+               x_init: ArrayLike | None = None, polish_objective: Objective | None = None) -> _StartOut:
+    """Search with ``objective``, then polish (with ``polish_objective``'s nuisances where given)."""
     objective.nsets = 0
     t0 = time.perf_counter()
     opt = _search(objective, config, seed, workers=workers, progress=progress, stage=stage, x_init=x_init)
@@ -905,16 +1009,24 @@ def _run_start(objective: Objective, config: IdentificationConfig, seed: int, wo
     if config.polish and np.isfinite(opt.fun):
         if progress is not None:
             progress("polish", 0, 1, float(opt.fun))
-        pol = polish(objective, opt.x, max_nfev=config.polish_max_nfev)
+        if polish_objective is None:
+            pol = polish(objective, opt.x, max_nfev=config.polish_max_nfev)
+        else:
+            p_opt, x0_opt = objective.split(opt.x)
+            polish_objective.nsets = 0
+            # nuisances start from the search's initial states (measured, or a previous estimate)
+            x0_start = objective.data.X0 if x0_opt is None else x0_opt[0]
+            pol = polish(polish_objective, polish_objective.join(p_opt[0], x0_start), max_nfev=config.polish_max_nfev)
+            objective.nsets += polish_objective.nsets
         if progress is not None:
             progress("polish", 1, 1, float(pol.fun))
     t2 = time.perf_counter()
     return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1)
 
 
-def _start_job(args: tuple[Objective, IdentificationConfig, int, Any]) -> _StartOut:
-    objective, config, seed, x_init = args
-    return _run_start(objective, config, seed, 1, None, "optimise", x_init)
+def _start_job(args: tuple[Objective, IdentificationConfig, int, Any, Optional[Objective]]) -> _StartOut:
+    objective, config, seed, x_init, pobj = args
+    return _run_start(objective, config, seed, 1, None, "optimise", x_init, pobj)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1084,9 +1196,19 @@ def identify(
                        f"multiple-shooting (H={config.horizon} samples)")
     data = PreparedData.from_experiments(train_e, memory=config.memory, transient=config.transient,
                                          w_theta=config.w_theta, w_beta=config.w_beta)
-    x0_free = config.x0_free if config.estimate_x0 else ()
-    kw = dict(x0_free=x0_free, x0_span=config.x0_span, drift_order=config.drift_order, bounds=bounds)
+    if config.checks:
+        check_excitation(train_e)  # raises when nothing in the training data determines the parameters
+    # Initial states: estimated where the records do not start at rest (auto), in the polish only
+    # (auto estimates in the polish: without one, as in the paper's protocol, the first samples stand)
+    est = config.estimate_x0
+    auto = est == "auto" and config.polish
+    x0_free = config.free_states if (est is True or (auto and needs_estimate(train_e))) else ()
+    x0_free_test = config.free_states if (est is True or (auto and needs_estimate(test_e))) else ()
+    search_free = x0_free if est is True else ()
+    kw = dict(x0_free=search_free, x0_span=config.state_spans, drift_order=config.drift_order, bounds=bounds)
     obj = Objective(struct, data, **kw)  # type: ignore[arg-type]
+    pobj = Objective(struct, data, **{**kw, "x0_free": x0_free}) if x0_free != search_free else None  # type: ignore[arg-type]
+    fobj = pobj if pobj is not None else obj  # the objective of the final (polished) vector
 
     # JIT warm-up, outside the timed optimisation
     t0 = time.perf_counter()
@@ -1130,10 +1252,10 @@ def identify(
     executor, close = _executor(config) if use_pool else (None, lambda: None)
     try:
         if config.starts == 1:
-            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init)
+            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj)
             outs = [st]
         elif executor is not None:
-            jobs = [(obj, config, s, x_init) for s in seeds]
+            jobs = [(obj, config, s, x_init, pobj) for s in seeds]
             t_s = time.perf_counter()
             outs = []
             for i, o in enumerate(executor.map(_start_job, jobs)):
@@ -1148,7 +1270,7 @@ def identify(
             t_opt += wall * frac
             t_pol += wall * (1 - frac)
         else:
-            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init)
+            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj)
                     for i, s in enumerate(seeds)]
     finally:
         close()
@@ -1164,7 +1286,19 @@ def identify(
            _weighted_fit(min(final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
         n_restarts += 1
         rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])
-        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None))
+        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj))
+    # A record that starts mid-motion misleads a search run on its measured first samples (their
+    # unknown history shifts the equivalent initial state far outside the noise). Search once more
+    # from the states the first polish estimated, then polish again; keep the better. Only when the
+    # polish had to move far (its cost fell more than 3-fold), i.e. the search was misled.
+    if pobj is not None:
+        b1 = min(outs, key=final_fun)
+        misled = b1.pol is not None and np.isfinite(final_fun(b1)) and b1.pol.fun_start > 3.0 * b1.pol.fun
+        if misled:
+            _, X0e = pobj.split(b1.pol.x)
+            obj2 = Objective(struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **kw)  # type: ignore[arg-type]
+            rs = int(np.random.SeedSequence([seed, 7907]).generate_state(1)[0])
+            outs.append(_run_start(obj2, config, rs, 1, progress, "optimise (estimated x0)", None, pobj))
     for o in outs:
         total_sets += o.nsets
         t_opt += o.t_opt
@@ -1172,19 +1306,23 @@ def identify(
 
     best = min(outs, key=final_fun)
     v_un = np.asarray(best.opt.x, dtype=np.float64)
-    v_fin = best.pol.x if best.pol is not None else v_un
+    if best.pol is not None:
+        v_fin = best.pol.x
+    else:
+        fobj = obj
+        v_fin = v_un
     if not np.isfinite(final_fun(best)):
         warnings_ = ["no finite cost was found: every parameter set the search tried diverged or was unphysical"]
     else:
         warnings_ = []
 
     p_un, x0_un = obj.split(v_un)
-    p_fin, x0_fin = obj.split(v_fin)
+    p_fin, x0_fin = fobj.split(v_fin)
     p_fin, p_un = p_fin[0], p_un[0]
     t_ev0 = time.perf_counter()
-    cost_fin = float(obj(v_fin[None, :])[0])
+    cost_fin = float(fobj(v_fin[None, :])[0])
     cost_un = float(obj(v_un[None, :])[0])
-    drift = obj.drift(v_fin) if config.drift_order >= 0 else np.zeros((data.n_experiments, 0))
+    drift = fobj.drift(v_fin) if config.drift_order >= 0 else np.zeros((data.n_experiments, 0))
     total_sets += 2 + (1 if config.drift_order >= 0 else 0)  # the final and the swarm's cost, the drift fit
     n_counted = int(data.n_counted.sum())
 
@@ -1200,8 +1338,8 @@ def identify(
         test_data = PreparedData.from_experiments(test_e, memory=config.memory, transient=config.transient,
                                                   w_theta=config.w_theta, w_beta=config.w_beta)
     for label, pv, xm in (("final", p_fin, x0_map), ("unpolished", p_un, x0_map_un)):
-        if test_data is not None and config.estimate_x0:
-            tobj = Objective(struct, test_data, x0_free=x0_free, x0_span=config.x0_span, p_fixed=pv)
+        if test_data is not None and x0_free_test:
+            tobj = Objective(struct, test_data, x0_free=x0_free_test, x0_span=config.state_spans, p_fixed=pv)
             vt = tobj.join(None)
             pr = polish(tobj, vt, max_nfev=config.polish_max_nfev)
             total_sets += tobj.nsets
@@ -1219,12 +1357,20 @@ def identify(
             dr = drift[i] if (with_drift and drift.size) else ()
             ms.append(_exp_metrics(struct, pv, e, "train", config, protocol, xm[e.name], bool(x0_free), dr))
         for e in test_e:
-            ms.append(_exp_metrics(struct, pv, e, "test", config, protocol, xm[e.name], bool(x0_free)))
+            ms.append(_exp_metrics(struct, pv, e, "test", config, protocol, xm[e.name], bool(x0_free_test)))
         return tuple(ms)
 
     exp_fin = metrics_for(p_fin, x0_map, True)
     exp_un = metrics_for(p_un, x0_map_un, False) if best.pol is not None else exp_fin
     _ = t_ev0
+    unc: Optional[Uncertainty] = None
+    if config.uncertainty != "none" and np.isfinite(cost_fin):
+        t_u = time.perf_counter()
+        unc = _uncertainty(fobj, v_fin, struct, data, config, seed, x0_fin, p_fin, kw, x0_free)
+        total_sets += fobj.nsets
+        timing_unc = time.perf_counter() - t_u
+    else:
+        timing_unc = 0.0
 
     # warnings
     b_lo, b_hi = bounds[:, 0], bounds[:, 1]
@@ -1250,7 +1396,12 @@ def identify(
                          "(a single run is already parallel in the compiled kernels)")
     if best.pol is not None and not best.pol.success:
         warnings_.append(f"least-squares polish did not converge: {best.pol.message}")
-    if config.protocol == "free-run" and not config.estimate_x0:
+    if unc is not None and unc.undetermined:
+        warnings_.append(f"the data do not determine {', '.join(unc.undetermined)} (standard error above half the "
+                         f"value or a near-null direction of the Jacobian): add experiments that excite them")
+    if config.checks:
+        warnings_.extend(check_excitation(train_e))
+    if config.protocol == "free-run" and not x0_free:
         hot = [e.name for e in train_e if float(np.max(np.abs(e.beta))) > 2.6]
         if hot:
             warnings_.append(f"training experiments {hot} pass near the upright (|beta| > 2.6 rad): free-run output "
@@ -1259,7 +1410,8 @@ def identify(
     it2c = int(best.opt.iterations_to_converge)
     prov = tuple({"name": e.name, "role": r, "bag": _bag_of(e), "n_samples": e.n, "ts": e.ts,
                   "source": dict(e.source)} for r, es in (("train", train_e), ("test", test_e)) for e in es)
-    timing = {"read": t_read_a + t_read_b, "jit": t_jit, "optimise": t_opt, "polish": t_pol, "report": 0.0}
+    timing = {"read": t_read_a + t_read_b, "jit": t_jit, "optimise": t_opt, "polish": t_pol,
+              "uncertainty": timing_unc, "report": 0.0}
     starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets))
                    for o in outs)
     return IdentificationResult(
@@ -1273,4 +1425,31 @@ def identify(
         x0=x0_map, drift={train_e[i].name: tuple(float(c) for c in drift[i]) for i in range(drift.shape[0])
                           } if drift.size else {},
         warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=data.ts,
-        structure=struct, train=tuple(train_e), test=tuple(test_e))
+        structure=struct, train=tuple(train_e), test=tuple(test_e), uncertainty=unc,
+        estimated_x0=tuple(x0_free))
+
+
+def _uncertainty(fobj: Objective, v_fin: NDArray[np.float64], struct: ModelStructure, data: PreparedData,
+                 config: IdentificationConfig, seed: int, x0_fin: NDArray[np.float64] | None,
+                 p_fin: NDArray[np.float64], kw: Mapping[str, Any], x0_free: Sequence[str]) -> Uncertainty:
+    """Jacobian (and, when asked, bootstrap) uncertainty of the final estimate."""
+    fobj.nsets = 0
+    r, J = jacobian(fobj, v_fin)
+    m = r.size // 2
+    channel = np.repeat(np.array([0, 1], dtype=np.int64), m)
+    names = tuple(struct.param_names)
+    d = 0 if fobj.p_fixed is not None else fobj.d
+    unc = _unc.from_jacobian(J, r, channel, names, np.asarray(p_fin), d)
+    if config.uncertainty != "bootstrap":
+        return unc
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 104729]))
+    E = data.n_experiments
+    samples = []
+    for _ in range(config.bootstrap_samples):
+        idx = [int(i) for i in rng.integers(0, E, E)]
+        bobj = Objective(struct, data.subset(idx), **{**kw, "x0_free": tuple(x0_free)})  # type: ignore[arg-type]
+        v0 = bobj.join(p_fin, None if x0_fin is None else x0_fin[0][idx])
+        pr = polish(bobj, v0, max_nfev=max(20, config.polish_max_nfev // 3), horizons=())
+        samples.append(bobj.split(pr.x)[0][0])
+        fobj.nsets += bobj.nsets
+    return _unc.from_samples(np.array(samples), names, np.asarray(p_fin), unc)

@@ -30,6 +30,7 @@ from . import _kernels
 from .errors import InvalidInputError
 from .experiment import Experiment
 from .fractional import _check_memory
+from .initial_state import pre_sample_state, pre_sample_states
 from .hybrid import DEFAULT_MEMORY, Trajectory, simulate
 from .metrics import DEFAULT_TRANSIENT, transient_samples
 from .params import PARAM_NAMES, FurutaParams, bounds_array, check_physical
@@ -375,7 +376,7 @@ class PaperStructure:
         """Eq. 13 per (set, experiment), fused with the simulation (see :meth:`ModelStructure.cost`)."""
         X = self._check_X(X)
         out = np.empty((X.shape[0], data.n_experiments))
-        X0 = data.x0_batch(X.shape[0], x0)
+        X0 = pre_sample_states(X, data.x0_batch(X.shape[0], x0), data.U[:, 0], data.ts)
         if self.horizon is None:
             _kernels.batch_cost(X, data.U, data.lengths, X0, data.Yth, data.Ybe, data.start, data.ts,
                                 _memory_int(data.memory), data.w_theta, data.w_beta, out)
@@ -391,7 +392,7 @@ class PaperStructure:
         X = self._check_X(X)
         shape = (X.shape[0], data.n_experiments, data.U.shape[1])
         ok = _physical_rows(X)
-        X0 = data.x0_batch(X.shape[0], x0)
+        X0 = pre_sample_states(X, data.x0_batch(X.shape[0], x0), data.U[:, 0], data.ts)
         m = _memory_int(data.memory)
         if ok.all():
             out = tuple(np.full(shape, np.nan) for _ in range(4))
@@ -405,8 +406,7 @@ class PaperStructure:
         if ok.any():
             Xo = np.ascontiguousarray(X[ok])
             sub = tuple(np.full((Xo.shape[0],) + shape[1:], np.nan) for _ in range(4))
-            X0 = np.ascontiguousarray(data.x0_batch(X.shape[0], x0)[ok])
-            m = _memory_int(data.memory)
+            X0 = np.ascontiguousarray(X0[ok])
             if self.horizon is None:
                 _kernels.batch_simulate(Xo, data.U, data.lengths, X0, data.ts, m, *sub)
             else:
@@ -416,9 +416,14 @@ class PaperStructure:
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
                 memory: int | None = DEFAULT_MEMORY) -> Trajectory:
-        """Simulation of ``exp.u`` from ``x0`` (default ``exp.x0``), free run or multiple shooting."""
+        """Simulation of ``exp.u`` from ``x0`` (default ``exp.x0``), free run or multiple shooting.
+
+        ``x0`` is a measured first sample, as every initial state over recorded data is
+        (:mod:`furuta_model.initial_state`).
+        """
         p = self.base_params(x)
         x0t = exp.x0 if x0 is None else tuple(np.asarray(x0, dtype=float).ravel())
+        x0t = pre_sample_state(p.alpha, p.a, p.b, x0t, float(exp.u[0]) if exp.n else 0.0, exp.ts)
         if self.horizon is None:
             return simulate(p, exp.u, ts=exp.ts, memory=memory, x0=x0t)
         check_physical(p.to_array())

@@ -133,7 +133,11 @@ def result_to_dict(result: Any) -> dict[str, Any]:
         "drift": {k: list(v) for k, v in r.drift.items()},
         "warnings": list(r.warnings),
         "provenance": list(r.provenance),
+        "estimated_x0": list(getattr(r, "estimated_x0", ())),
     }
+    unc = getattr(r, "uncertainty", None)
+    if unc is not None:
+        d["uncertainty"] = unc.as_dict()
     return _clean(d)  # type: ignore[no-any-return]
 
 
