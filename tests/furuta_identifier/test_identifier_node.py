@@ -112,9 +112,9 @@ def test_prediction_matches_offline_and_gap_reinitialises() -> None:
     tr = simulate(truth, u, ts=TS, memory=50)
     beta_meas = tr.beta + 0.02  # a constant offset the bias correction removes
     with RosHarness(free_domain_id(23)) as h:
-        node = _node(h, pairing="order")
+        node = _node(h, pairing="order", on_lag="hold_order")  # the burst below runs far behind: keep every sample
         c = h.node("feeder")
-        pu = c.create_publisher(Float64, "/furuta/voltage", STREAM)
+        pu = c.create_publisher(Float64, "/furuta/applied_voltage", STREAM)  # the default input
         pj = c.create_publisher(JointState, "/joint_states", STREAM)
         pred: list[JointState] = []
         corr: list[JointState] = []
@@ -155,7 +155,7 @@ def test_prediction_matches_offline_and_gap_reinitialises() -> None:
         np.testing.assert_allclose(ph[cut:, 1], ref2.beta, atol=1e-12)
         assert node.predictor.n_resets == 1
         s = node.latency_stats()
-        assert s["n"] == n and s["p99"] < 0.01  # generous here (shared CI machine); see bench_predictor.py
+        assert s["n"] == n and node.n_dropped == 0  # latency from arrival includes the burst's queueing here
 
         # a live model change is validated and applied
         cli = c.create_client(SetParameters, "/furuta_identifier/set_parameters")

@@ -16,23 +16,52 @@ with ``message``). On success the node writes ``out_dir/result.json``
 ``"alpha,a,b,gl,d,k"``, reliable + transient-local so a late subscriber gets them) and sets its own
 ``alpha`` .. ``k`` parameters, which the predictor then uses.
 
+Any identified model
+--------------------
+``model`` (a ``result.json``, paper or physical, :func:`furuta_model.io.results.load_model`) replaces
+``alpha`` .. ``k``. ``config`` (a YAML as ``furuta-identify --config`` takes): with a ``real_data:``
+section, ``~/identify`` runs the real-data pipeline (:func:`furuta_model.protocols.identify_real`,
+the physical structure with the controller in the loop), writes the common ``result.json`` and swaps
+the predictor to the physical model; otherwise it configures the paper's pipeline. Bound hits are
+logged as warnings; a failed identification (an error, a non-finite cost, or a training fit below
+``min_train_fit`` %, default 0) is logged as an error and does not replace the model in use. Every
+model change (an identification, ``model``, or any number of ``alpha`` .. ``k`` changes before the
+next measurement) is one atomic swap: one re-initialisation. ``~/reset`` (std_srvs/Trigger) restarts
+the predictor from the next measurement.
+
 Streaming prediction (``predict``, default true)
 -----------------------------------------------
-Subscribes ``input_topic`` (default ``/furuta/voltage``, std_msgs/Float64) and ``/joint_states``; for
-every JointState it steps :class:`furuta_model.streaming.StreamingPredictor` (model ``alpha`` .. ``k``,
-``memory``, ``ts``) and publishes ``/furuta/prediction`` (JointState, both joints: predicted theta,
-beta and their rates; stamp = the measurement's) and ``/furuta/prediction_corrected`` (JointState,
-``pendulum_joint``: beta with the causal bias correction of Eq. 24–25 from the measured beta).
-``pairing``: ``latest`` (default; the input in force when the JointState arrives, a zero-order hold)
-or ``order`` (the k-th input message drives the k-th JointState: exact with a lockstep simulator).
-A gap or reset of the stamps re-initialises the predictor from the measured state and is logged.
-Per-sample latency (JointState in -> both predictions published) is kept; ``latency_stats()``.
-``wait_for_subscribers`` (default 0): hold the predictions back, in order, until both prediction
-topics have that many matched subscribers (plus 0.2 s for discovery to settle), then publish them and
-carry on; the graph uses 1, so a recorder whose subscriptions are matched late (a separate discovery
-event from the simulator's and the driver's, which the run does not wait for) still records the
-prediction of every sample. After ``wait_timeout`` s (20) of holding the node warns and publishes
-anyway. Held predictions are not in the latency statistics.
+``mode``: ``open_loop`` (the model from the first measured state, driven by the input: a simulator, a
+stable system), ``horizon`` (k-step-ahead: for each measurement y(t), the model started from the
+estimated state ``horizon`` samples earlier and driven by the inputs since gives y(t | t - H),
+:class:`furuta_model.streaming.HorizonPredictor`; with a controller known, physical structure, the
+controller closes the loop inside the window) or ``closed_loop`` (model and the run's controller run
+free beside the machine, :class:`furuta_model.streaming.FreeRunPredictor`). Each JointState on
+``/joint_states`` gives exactly one ``/furuta/prediction`` (JointState, both joints: predicted theta,
+beta and rates; stamp = the measurement's) and one ``/furuta/prediction_error`` (JointState, position
+= measured - predicted), unless it is dropped to catch up (below); ``open_loop`` with the paper's
+model also publishes ``/furuta/prediction_corrected`` (JointState, ``pendulum_joint``: beta with the
+causal bias correction of Eq. 24-25). Inputs: ``input_topic`` (default ``/furuta/applied_voltage``,
+the voltage the plant got, as identification uses) and, with a controller in the loop,
+``/furuta/target_theta``, ``/furuta/target_alpha``, ``/furuta/feedforward`` (std_msgs/Float64; a
+topic nobody publishes counts as 0). ``controller_file`` (a ``controller.toml`` as the importer
+takes) names the controller; else the model's configuration's.
+
+``pairing``: ``order`` (default: the k-th message of each input with the k-th JointState; std_msgs/
+Float64 carries no stamp, and every publisher here sends one input per JointState in order, so this
+is pairing by sample and a lagging node never pairs the wrong voltage) or ``latest`` (the input in
+force when the JointState is processed, for inputs at another rate).
+
+Timing: the latency of a prediction is measured from the measurement's arrival at the node (the
+middleware's receive time, so queueing in the node is included) to its prediction published;
+``latency_stats()``. When a measurement is processed more than ``lag_budget`` s (0.05) after it
+arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up`` (default), drops
+measurements until it is within budget, then re-initialises from the latest one (counted in
+``n_dropped``, logged); ``on_lag: hold_order`` predicts every measurement in order however late.
+``wait_for_subscribers`` (default 0): hold each prediction topic's messages back, in order, until that
+topic has that many matched subscribers (plus 0.2 s for discovery to settle), then publish them and
+carry on; the graph uses 1. Each topic opens on its own, so an unread topic never holds the others
+back; after ``wait_timeout`` s (20) of holding a topic opens anyway, with a warning.
 """
 from __future__ import annotations
 
@@ -58,13 +87,18 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
+from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import PARAM_NAMES
-from furuta_model.streaming import StreamingPredictor
+from furuta_model.streaming import DEFAULT_HORIZON, DEFAULT_WINDOW, MODES, make_predictor
 from furuta_sim_node import qos
 
 JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
 PREDICTION_CORRECTED = "/furuta/prediction_corrected"
+PREDICTION_ERROR = "/furuta/prediction_error"
+#: The loop's other inputs (std_msgs/Float64, one a sample), as furuta-import-csv writes them.
+REFERENCE_TOPICS = ("/furuta/target_theta", "/furuta/target_alpha", "/furuta/feedforward")
+_CHANNELS = ("u", "tt", "ta", "ff")
 IDENTIFIED = "/furuta/identified_params"
 LABEL = ",".join(PARAM_NAMES)
 
@@ -93,15 +127,78 @@ def check_bags(paths: list[str], role: str) -> list[str]:
     return out
 
 
+class _Outlet:
+    """One prediction topic with its own hold-back gate (``wait_for_subscribers``)."""
+
+    def __init__(self, node: Node, topic: str, wait_subs: int, wait_timeout: float) -> None:
+        self.topic = topic
+        self.pub = node.create_publisher(JointState, topic, STREAM)
+        self.wait_subs = wait_subs
+        self.wait_timeout = wait_timeout
+        self.open = wait_subs <= 0
+        self.held: deque[JointState] = deque()
+        self._t_matched: float | None = None
+        self._t_first_held: float | None = None
+        self._log = node.get_logger()
+
+    def publish(self, msg: JointState) -> bool:
+        """Publish, or hold (a copy is kept: the message objects are reused). True if published."""
+        if not self.open and not self.release():
+            if self._t_first_held is None:
+                self._t_first_held = time.monotonic()
+            held = JointState(name=list(msg.name), position=list(msg.position), velocity=list(msg.velocity))
+            held.header.stamp = msg.header.stamp
+            self.held.append(held)
+            return False
+        self.pub.publish(msg)
+        return True
+
+    def release(self) -> bool:
+        """Open once ``wait_subs`` subscribers are matched (+0.2 s) or after ``wait_timeout`` s of holding."""
+        if self.open:
+            return True
+        now = time.monotonic()
+        if self._t_matched is None and self.pub.get_subscription_count() >= self.wait_subs:
+            self._t_matched = now
+        if self._t_matched is not None and now - self._t_matched >= 0.2:
+            why = f"{self.wait_subs} subscriber(s) matched on {self.topic}"
+        elif self._t_first_held is not None and now - self._t_first_held > self.wait_timeout:
+            why = f"no {self.wait_subs} matched subscriber(s) on {self.topic} after {self.wait_timeout:g} s"
+            self._log.warning(f"{why} (wait_timeout): publishing anyway")
+        else:
+            return False
+        self.open = True
+        n = len(self.held)
+        while self.held:
+            self.pub.publish(self.held.popleft())
+        self._log.info(f"{why}: publishing ({n} held prediction(s) released)")
+        return True
+
+
+def _stamp_s(msg: JointState) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def _received_ns(info: Any) -> int:
+    """The middleware's receive time (ns, system clock) of a message, else now."""
+    try:
+        v = int(info["received_timestamp"])
+        if v > 0:
+            return v
+    except (TypeError, KeyError, ValueError):
+        pass
+    return time.time_ns()
+
+
 class IdentifierNode(Node):
-    """Bag-mode identification service plus the streaming predictor (a thin adapter over the core)."""
+    """Identification behind a service plus the streaming predictor (a thin adapter over the core)."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("furuta_identifier", **kwargs)
         dyn = ParameterDescriptor(dynamic_typing=True)
         decl = self.declare_parameter
-        self._train = decl("train_bags", [""]).value
-        self._test = decl("test_bags", [""]).value
+        decl("train_bags", [""])
+        decl("test_bags", [""])
         decl("optimizer", "fogwo")
         decl("population", 25)
         decl("iterations", 60)
@@ -109,25 +206,41 @@ class IdentifierNode(Node):
         decl("seed", 0)
         decl("polish", True)
         decl("out_dir", "furuta_identified")
+        decl("config", "")
+        decl("model", "")
+        decl("min_train_fit", 0.0, dyn)
         for n in PARAM_NAMES:
             decl(n, float(getattr(PAPER_PARAMS, n)), dyn)
         self._ts = float(decl("ts", 0.002, dyn).value)
         self._predict = bool(decl("predict", True).value)
-        self._pairing = decl("pairing", "latest").value
-        gap = float(decl("gap_periods", 5.0, dyn).value)
-        cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
-        input_topic = decl("input_topic", qos.VOLTAGE).value
-        self._wait_subs = int(decl("wait_for_subscribers", 0).value)
-        self._wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
+        self._mode = str(decl("mode", "open_loop").value)
+        self._horizon = int(decl("horizon", DEFAULT_HORIZON).value)
+        self._window = int(decl("window", DEFAULT_WINDOW).value)
+        self._pairing = decl("pairing", "order").value
+        self._gap = float(decl("gap_periods", 5.0, dyn).value)
+        self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
+        input_topic = decl("input_topic", qos.APPLIED_VOLTAGE).value
+        controller_file = str(decl("controller_file", "").value)
+        self._lag_budget = float(decl("lag_budget", 0.05, dyn).value)
+        self._on_lag = str(decl("on_lag", "catch_up").value)
+        wait_subs = int(decl("wait_for_subscribers", 0).value)
+        wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
         if self._pairing not in ("latest", "order"):
             raise FurutaError(f"pairing must be 'latest' or 'order', got {self._pairing!r}")
-        self.predictor = StreamingPredictor(self._model(), ts=self._ts, memory=self._memory(),
-                                            gap_periods=gap, cutoff=cutoff)
+        if self._mode not in MODES:
+            raise FurutaError(f"mode must be one of {list(MODES)}, got {self._mode!r}")
+        if self._on_lag not in ("catch_up", "hold_order"):
+            raise FurutaError(f"on_lag must be 'catch_up' or 'hold_order', got {self._on_lag!r}")
+        self._controller = self._load_controller(controller_file)
+        self.model: IdentifiedModel = self._initial_model()
+        self.predictor = self._make_predictor(self.model)
+        self._pending: tuple[IdentifiedModel, str] | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._pub_params = self.create_publisher(Float64MultiArray, IDENTIFIED, LATCHED)
         self._pub_progress = self.create_publisher(String, "~/progress", 10)
         self.create_service(Trigger, "~/identify", self._on_identify)
+        self.create_service(Trigger, "~/reset", self._on_reset)
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
         self._finished: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
@@ -135,51 +248,115 @@ class IdentifierNode(Node):
         self.last_error: str | None = None
         self.create_timer(0.05, self._poll_worker)
 
-        self._u = 0.0
-        self._have_u = False
-        self._u_queue: deque[float] = deque()
-        self._js_queue: deque[JointState] = deque()
+        self._latest = {c: 0.0 for c in _CHANNELS}
+        self._queues: dict[str, deque[float]] = {c: deque() for c in _CHANNELS}
+        self._js_queue: deque[tuple[JointState, int]] = deque()
+        self._ref_live = {c: False for c in _CHANNELS[1:]}
+        self._ref_checked = -1e9
         self.latencies: deque[float] = deque(maxlen=100_000)
         self.n_predictions = 0
-        # predictions held until the outputs are matched (wait_for_subscribers)
-        self._held: deque[tuple[JointState, JointState]] = deque()
-        self._outputs_open = self._wait_subs <= 0
-        self._t_matched: float | None = None
-        self._t_first_held: float | None = None
+        self.n_measurements = 0
+        self.n_dropped = 0
+        self._lagging = False
+        self._dropped_run = 0
         if self._predict:
-            self._pub_pred = self.create_publisher(JointState, PREDICTION, STREAM)
-            self._pub_corr = self.create_publisher(JointState, PREDICTION_CORRECTED, STREAM)
-            self.create_subscription(Float64, input_topic, self._on_input, STREAM)
+            self._out_pred = _Outlet(self, PREDICTION, wait_subs, wait_timeout)
+            self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
+            self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
+            self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", m), STREAM)
+            for c, topic in zip(_CHANNELS[1:], REFERENCE_TOPICS):
+                self.create_subscription(Float64, topic, lambda m, c=c: self._on_input(c, m), STREAM)
             self.create_subscription(JointState, JOINT_STATES, self._on_js, STREAM)
-            self._msg_pred = JointState()
-            self._msg_pred.name = ["arm_joint", "pendulum_joint"]
-            self._msg_corr = JointState()
-            self._msg_corr.name = ["pendulum_joint"]
-            self._release_timer = None if self._outputs_open else self.create_timer(0.05, self._release)
-        self.get_logger().info(f"model {self._model()}; predictor {'on (' + self._pairing + ')' if self._predict else 'off'}")
+            self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
+            self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
+            self._msg_corr = JointState(name=["pendulum_joint"])
+            self._outlets = (self._out_pred, self._out_err, self._out_corr)
+            if wait_subs > 0:
+                self._release_timer = self.create_timer(0.05, self._release)
+        self.get_logger().info(f"model: {self.model.describe()}; predictor "
+                               f"{'off' if not self._predict else self._mode + ' (' + self._pairing + ')'}")
 
-    # -- parameters ------------------------------------------------------------------------------
-    def _model(self) -> FurutaParams:
+    # -- models ----------------------------------------------------------------------------------
+    def _load_controller(self, path: str) -> Any:
+        if not path:
+            return None
+        from furuta_model.controller import PDController
+
+        return PDController.from_toml(Path(path).expanduser())
+
+    def _initial_model(self) -> IdentifiedModel:
+        path = str(self.get_parameter("model").value)
+        if path:
+            return load_model(Path(path).expanduser())
+        return IdentifiedModel.paper(self._paper_params(), ts=self._ts, memory=self._memory())
+
+    def _paper_params(self) -> FurutaParams:
         return FurutaParams(**{n: float(self.get_parameter(n).value) for n in PARAM_NAMES})
 
     def _memory(self) -> int | None:
         m = int(self.get_parameter("memory").value)
         return None if m <= 0 else m
 
+    def _controller_for(self, model: IdentifiedModel) -> Any:
+        if model.structure != "physical" or self._mode == "open_loop":
+            return None
+        if self._controller is not None:
+            return self._controller
+        if model.controller:
+            from furuta_model.controller import PDController
+
+            return PDController.from_mapping(model.controller)
+        if self._mode == "closed_loop":
+            raise FurutaError("closed_loop mode needs the run's controller: set controller_file (a controller.toml "
+                              "as furuta-import-csv takes) or use a model whose configuration has one")
+        return None
+
+    def _make_predictor(self, model: IdentifiedModel) -> Any:
+        return make_predictor(model, self._mode, horizon=self._horizon, controller=self._controller_for(model),
+                              ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
+                              gap_periods=self._gap, cutoff=self._cutoff, window=self._window)
+
+    def _swap(self, model: IdentifiedModel, why: str) -> None:
+        """Replace model and predictor at once (one re-initialisation, from the next measurement)."""
+        self.predictor = self._make_predictor(model)
+        self.model = model
+        self.get_logger().info(f"predictor model now {model.describe()} ({why}); re-initialising on the next "
+                               f"measurement")
+
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         changed = {p.name: p.value for p in params}
-        model_changes = {k: v for k, v in changed.items() if k in PARAM_NAMES}
-        if not model_changes:
-            return SetParametersResult(successful=True)
         try:
-            cur = self._model().as_dict()
+            if "model" in changed:
+                path = str(changed["model"])
+                m = (load_model(Path(path).expanduser()) if path else
+                     IdentifiedModel.paper(self._paper_params(), ts=self._ts, memory=self._memory()))
+                self._make_predictor(m)  # refuse what cannot run before accepting it
+                self._pending = (m, f"model parameter set to {path or 'the paper parameters'}")
+                return SetParametersResult(successful=True)
+            model_changes = {k: v for k, v in changed.items() if k in PARAM_NAMES}
+            if not model_changes:
+                return SetParametersResult(successful=True)
+            base = self._pending[0] if self._pending is not None else self.model
+            cur = base.params if base.structure == "paper" else self._paper_params().as_dict()
+            cur = {k: float(cur[k]) for k in PARAM_NAMES}
             cur.update({k: float(v) for k, v in model_changes.items()})
             p = FurutaParams(**cur).validate()
+            m = IdentifiedModel.paper(p, ts=self._ts, memory=self._memory())
         except (FurutaError, TypeError, ValueError) as e:
             return SetParametersResult(successful=False, reason=str(e))
-        self.predictor.set_params(p, reason=f"model parameters changed to {p}")
-        self.get_logger().info(f"predictor model now {p}; re-initialising on the next measurement")
+        # applied at the next measurement: changes made one by one become one swap
+        self._pending = (m, f"parameters {', '.join(sorted(model_changes))} changed")
         return SetParametersResult(successful=True)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.predictor.reset("reset requested (~/reset)")
+        for q in self._queues.values():
+            q.clear()
+        self._js_queue.clear()
+        response.success = True
+        response.message = "predictor re-initialises from the next measurement"
+        self.get_logger().info(response.message)
+        return response
 
     # -- identification ----------------------------------------------------------------------------
     def _on_identify(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -203,24 +380,36 @@ class IdentifierNode(Node):
             self._worker = threading.Thread(target=self._work, args=(train, test, config, out_dir), daemon=True,
                                             name="identify")
             self._worker.start()
+        kind = "real-data pipeline" if isinstance(config, tuple) else "paper pipeline"
         response.success = True
-        response.message = (f"identification started on {len(train)} training and {len(test)} test bag(s); "
+        response.message = (f"identification ({kind}) started on {len(train)} training and {len(test)} test bag(s); "
                             f"progress on {self.get_name()}/progress")
         self.get_logger().info(response.message)
         return response
 
     def _config(self) -> Any:
-        from furuta_model.identification import IdentificationConfig
+        """The paper's IdentificationConfig, or ``("real", RealDataConfig, path)`` for a real-data YAML."""
+        from furuta_model.identification import IdentificationConfig, load_config
+        from furuta_model.protocols import is_real_data_config, load_real_config
 
+        path = str(self.get_parameter("config").value)
+        if path:
+            p = Path(path).expanduser()
+            if not p.is_file():
+                raise FurutaError(f"config file {path!r} does not exist")
+            if is_real_data_config(p):
+                return ("real", load_real_config(p), str(p))
         seed = int(self.get_parameter("seed").value)
         mem = int(self.get_parameter("memory").value)
+        kw = dict(optimizer=str(self.get_parameter("optimizer").value),
+                  population=int(self.get_parameter("population").value),
+                  iterations=int(self.get_parameter("iterations").value),
+                  memory=None if mem <= 0 else mem, seed=None if seed < 0 else seed,
+                  polish=bool(self.get_parameter("polish").value))
         try:
-            return IdentificationConfig(
-                optimizer=str(self.get_parameter("optimizer").value),
-                population=int(self.get_parameter("population").value),
-                iterations=int(self.get_parameter("iterations").value),
-                memory=None if mem <= 0 else mem, seed=None if seed < 0 else seed,
-                polish=bool(self.get_parameter("polish").value))
+            if path:
+                return load_config(path, **{**kw, "memory": kw["memory"] if kw["memory"] is not None else "full"})
+            return IdentificationConfig(**kw)
         except (FurutaError, ValueError, TypeError) as e:
             raise FurutaError(f"invalid optimizer settings: {e}") from None
 
@@ -228,28 +417,53 @@ class IdentifierNode(Node):
         self._pub_progress.publish(String(data=json.dumps(payload)))
 
     def _work(self, train: list[str], test: list[str], config: Any, out_dir: str) -> None:
-        from furuta_model.identification import identify
         from furuta_model.io.bags import read_experiment
-        from furuta_model.io.results import write_result
 
         try:
             self._progress({"stage": "read", "done": 0, "total": len(train) + len(test)})
             tr = [read_experiment(p) for p in train]
             te = [read_experiment(p) for p in test]
-            last = [0.0]
-
-            def progress(stage: str, done: int, total: int, best: float) -> None:
-                now = time.monotonic()
-                if now - last[0] > 0.2 or done >= total:
-                    last[0] = now
-                    self._progress({"stage": stage, "done": int(done), "total": int(total),
-                                    "best_cost": float(best) if math.isfinite(best) else None})
-
-            result = identify(tr, te, config, progress=progress)
-            path = write_result(result, out_dir)
-            self._finished.put(("ok", (result, path)))
+            if isinstance(config, tuple):
+                d, path = self._work_real(tr, te, config[1], config[2], out_dir)
+            else:
+                d, path = self._work_paper(tr, te, config, out_dir)
+            self._finished.put(("ok", (d, path)))
         except Exception as e:  # a bad bag, a config error, anything: report it, the node lives on
             self._finished.put(("error", f"{type(e).__name__}: {e}"))
+
+    def _work_paper(self, tr: list[Any], te: list[Any], config: Any, out_dir: str) -> tuple[dict[str, Any], Path]:
+        from furuta_model.identification import identify
+        from furuta_model.io.results import result_to_dict, write_result
+
+        last = [0.0]
+
+        def progress(stage: str, done: int, total: int, best: float) -> None:
+            now = time.monotonic()
+            if now - last[0] > 0.2 or done >= total:
+                last[0] = now
+                self._progress({"stage": stage, "done": int(done), "total": int(total),
+                                "best_cost": float(best) if math.isfinite(best) else None})
+
+        result = identify(tr, te, config, progress=progress)
+        self.last_result = result
+        d = result_to_dict(result)
+        return d, write_result(d, out_dir)
+
+    def _work_real(self, tr: list[Any], te: list[Any], cfg: Any, cfg_path: str,
+                   out_dir: str) -> tuple[dict[str, Any], Path]:
+        import warnings
+
+        from furuta_model.io.results import real_result_to_dict, write_result
+        from furuta_model.protocols import identify_real
+
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # bound hits are in the result; the node logs them
+            res = identify_real(tr, te, cfg, progress=lambda st, info: self._progress({"stage": st, "info": info}))
+        d = real_result_to_dict(res, train=tr, test=te, config_file=cfg_path,
+                                timing={"read": 0.0, "report": 0.0, "node_total": time.perf_counter() - t0})
+        self.last_result = res
+        return d, write_result(d, out_dir)
 
     def _poll_worker(self) -> None:
         try:
@@ -257,107 +471,153 @@ class IdentifierNode(Node):
         except queue.Empty:
             return
         if kind == "error":
-            self.last_error = payload
-            self.get_logger().error(f"identification failed: {payload}")
-            self._progress({"stage": "error", "message": payload})
+            self._fail(payload)
             return
-        result, path = payload
-        self.last_result = result
+        d, path = payload
+        for w in d.get("warnings", []):
+            self.get_logger().warning(f"identification: {w}")
+        why = _failed_fit(d, float(self.get_parameter("min_train_fit").value))
+        if why is not None:
+            self._fail(f"{why}; wrote {path} for inspection, model in use unchanged")
+            return
+        try:
+            model = model_from_dict(d, source=str(path))
+            if self._predict:
+                self._pending = None
+                self._swap(model, f"identified, {path}")
+            else:
+                self.model = model
+        except FurutaError as e:
+            self._fail(f"the identified model cannot run: {e}")
+            return
         self.last_error = None
-        p: FurutaParams = result.params
-        self._pub_params.publish(params_message(p))
-        self.set_parameters([Parameter(n, value=float(getattr(p, n))) for n in PARAM_NAMES])
-        self.get_logger().info(f"identified {p}; wrote {path}")
-        self._progress({"stage": "done", "params": p.as_dict(), "result": str(path)})
+        if model.structure == "paper":
+            p = model.paper_params()
+            self._pub_params.publish(params_message(p))
+            # one atomic parameter change: the callback sees all six at once (and the model is already in)
+            self.set_parameters_atomically([Parameter(n, value=float(getattr(p, n))) for n in PARAM_NAMES])
+            self._pending = None
+        else:
+            self._pub_params.publish(physical_params_message(model))
+        self.get_logger().info(f"identified {model.describe()}; wrote {path}")
+        self._progress({"stage": "done", "params": d["params"], "result": str(path)})
+
+    def _fail(self, message: str) -> None:
+        self.last_error = message
+        self.get_logger().error(f"identification failed: {message}")
+        self._progress({"stage": "error", "message": message})
 
     # -- streaming prediction --------------------------------------------------------------------
-    def _on_input(self, msg: Float64) -> None:
+    def _on_input(self, channel: str, msg: Float64) -> None:
         v = float(msg.data)
         if not math.isfinite(v):
-            self.get_logger().warning(f"ignored non-finite input {v}", throttle_duration_sec=1.0)
+            self.get_logger().warning(f"ignored non-finite {channel} input {v}", throttle_duration_sec=1.0)
             return
+        if channel != "u":
+            self._ref_live[channel] = True
         if self._pairing == "order":
-            self._u_queue.append(v)
+            self._queues[channel].append(v)
             self._drain()
         else:
-            self._u = v
-            self._have_u = True
+            self._latest[channel] = v
 
-    def _on_js(self, msg: JointState) -> None:
+    def _on_js(self, msg: JointState, info: Any) -> None:
+        self.n_measurements += 1
+        arrived = _received_ns(info)
         if self._pairing == "order":
-            self._js_queue.append(msg)
+            self._js_queue.append((msg, arrived))
             self._drain()
         else:
-            self._predict_one(msg, self._u)
+            self._process(msg, arrived, dict(self._latest))
+
+    def _needs_refs(self) -> bool:
+        return bool(getattr(getattr(self.predictor, "plant", None), "controlled", False))
+
+    def _ref_channels(self) -> list[str]:
+        """Reference channels paired by order: those somebody publishes (checked once a second)."""
+        if not self._needs_refs():
+            return []
+        now = time.monotonic()
+        if now - self._ref_checked > 1.0:
+            self._ref_checked = now
+            for c, topic in zip(_CHANNELS[1:], REFERENCE_TOPICS):
+                self._ref_live[c] = self._ref_live[c] or self.count_publishers(topic) > 0
+        return [c for c in _CHANNELS[1:] if self._ref_live[c]]
 
     def _drain(self) -> None:
-        while self._u_queue and self._js_queue:
-            self._predict_one(self._js_queue.popleft(), self._u_queue.popleft())
+        refs = self._ref_channels()
+        q = self._queues
+        while self._js_queue and q["u"] and all(q[c] for c in refs):
+            msg, arrived = self._js_queue.popleft()
+            vals = {"u": q["u"].popleft(), "tt": 0.0, "ta": 0.0, "ff": 0.0}
+            for c in refs:
+                vals[c] = q[c].popleft()
+            self._process(msg, arrived, vals)
 
-    def _predict_one(self, msg: JointState, u: float) -> None:
-        t0 = time.perf_counter()
+    def _process(self, msg: JointState, arrived_ns: int, vals: dict[str, float]) -> None:
+        lag = 1e-9 * (time.time_ns() - arrived_ns)
+        if lag > self._lag_budget:
+            if not self._lagging:
+                self._lagging = True
+                self.get_logger().warning(f"{lag * 1e3:.1f} ms behind the measurements (lag_budget "
+                                          f"{self._lag_budget * 1e3:.0f} ms): "
+                                          + ("dropping to catch up" if self._on_lag == "catch_up" else
+                                             "holding the order (on_lag: hold_order)"))
+            if self._on_lag == "catch_up":
+                self.n_dropped += 1
+                self._dropped_run += 1
+                return
+        elif self._lagging:
+            self._lagging = False
+            if self._dropped_run:
+                self.predictor.reset(f"caught up: {self._dropped_run} measurement(s) dropped")
+                self.get_logger().warning(f"caught up after dropping {self._dropped_run} measurement(s) "
+                                          f"({self.n_dropped} in all); re-initialising from the latest")
+                self._dropped_run = 0
+            else:
+                self.get_logger().info("back within the lag budget")
+        if self._pending is not None:
+            model, why = self._pending
+            self._pending = None
+            self._swap(model, why)
+        self._predict_one(msg, vals)
+        self.latencies.append(1e-9 * (time.time_ns() - arrived_ns))
+
+    def _predict_one(self, msg: JointState, vals: dict[str, float]) -> None:
         try:
             names = list(msg.name)
             ia = names.index("arm_joint") if "arm_joint" in names else 0
             ip = names.index("pendulum_joint") if "pendulum_joint" in names else 1
             vel = msg.velocity
-            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-            pr = self.predictor.update(stamp, u, theta=msg.position[ia], beta=msg.position[ip],
+            pr = self.predictor.update(_stamp_s(msg), vals["u"], theta=msg.position[ia], beta=msg.position[ip],
                                        omega=vel[ia] if len(vel) > max(ia, ip) else None,
-                                       beta_dot=vel[ip] if len(vel) > max(ia, ip) else None)
+                                       beta_dot=vel[ip] if len(vel) > max(ia, ip) else None,
+                                       target_theta=vals["tt"], target_alpha=vals["ta"], feedforward=vals["ff"])
         except (FurutaError, IndexError, ValueError) as e:
             self.get_logger().warning(f"skipped a JointState: {e}", throttle_duration_sec=1.0)
             return
         if pr.reset_reason is not None and pr.reset_reason != "start":
-            self.get_logger().warning(f"predictor re-initialised from the measured state: {pr.reset_reason}")
-        held = not self._outputs_open and not self._release()
-        # held messages are kept, so they cannot be the reused ones
-        mp = JointState(name=list(self._msg_pred.name)) if held else self._msg_pred
-        mp.header.stamp = msg.header.stamp
+            self.get_logger().warning(f"predictor re-initialised: {pr.reset_reason}")
+        mp, me = self._msg_pred, self._msg_err
+        mp.header.stamp = me.header.stamp = msg.header.stamp
         mp.position = [pr.theta, pr.beta]
         mp.velocity = [pr.omega, pr.beta_dot]
-        mc = JointState(name=list(self._msg_corr.name)) if held else self._msg_corr
-        mc.header.stamp = msg.header.stamp
-        mc.position = [pr.beta_corrected]
+        me.position = [msg.position[ia] - pr.theta, msg.position[ip] - pr.beta]
         self.n_predictions += 1
-        if held:
-            if self._t_first_held is None:
-                self._t_first_held = time.monotonic()
-            self._held.append((mp, mc))
-            return
-        self._pub_pred.publish(mp)
-        self._pub_corr.publish(mc)
-        self.latencies.append(time.perf_counter() - t0)
+        self._out_pred.publish(mp)
+        self._out_err.publish(me)
+        if self._mode == "open_loop" and self.model.structure == "paper":
+            mc = self._msg_corr
+            mc.header.stamp = msg.header.stamp
+            mc.position = [pr.beta_corrected]
+            self._out_corr.publish(mc)
 
-    def _release(self) -> bool:
-        """Open the outputs once both have ``wait_for_subscribers`` matched subscribers (+0.2 s) or after
-        ``wait_timeout`` s of holding; publish what was held, in order. True when open."""
-        if self._outputs_open:
-            return True
-        now = time.monotonic()
-        if self._t_matched is None and (self._pub_pred.get_subscription_count() >= self._wait_subs
-                                        and self._pub_corr.get_subscription_count() >= self._wait_subs):
-            self._t_matched = now
-        if self._t_matched is not None and now - self._t_matched >= 0.2:
-            why = f"{self._wait_subs} subscriber(s) matched on {PREDICTION} and {PREDICTION_CORRECTED}"
-        elif self._t_first_held is not None and now - self._t_first_held > self._wait_timeout:
-            why = f"no {self._wait_subs} matched subscriber(s) after {self._wait_timeout:g} s (wait_timeout)"
-            self.get_logger().warning(f"{why}: publishing the predictions anyway")
-        else:
-            return False
-        self._outputs_open = True
-        if self._release_timer is not None:
+    def _release(self) -> None:
+        if all(o.release() for o in self._outlets):
             self._release_timer.cancel()
-        n = len(self._held)
-        while self._held:
-            mp, mc = self._held.popleft()
-            self._pub_pred.publish(mp)
-            self._pub_corr.publish(mc)
-        self.get_logger().info(f"{why}: publishing ({n} held prediction(s) released)")
-        return True
 
     def latency_stats(self) -> dict[str, float]:
-        """Per-sample latency (s) over the kept window: n, p50, p99, max."""
+        """Latency (s) from each measurement's arrival to its prediction published: n, p50, p99, max."""
         if not self.latencies:
             return {"n": 0, "p50": math.nan, "p99": math.nan, "max": math.nan}
         a = np.asarray(self.latencies)
@@ -367,6 +627,29 @@ class IdentifierNode(Node):
     def busy(self) -> bool:
         """True while an identification runs."""
         return self._worker is not None and self._worker.is_alive()
+
+
+def _failed_fit(d: dict[str, Any], min_fit: float) -> str | None:
+    """Why a result must not replace the model in use (None: it may)."""
+    cost = d.get("cost")
+    if cost is None or not math.isfinite(float(cost)):
+        return "the identification ended with a non-finite cost"
+    tr = (d.get("summary") or {}).get("train") or {}
+    for k in ("theta_fit", "beta_fit"):
+        v = tr.get(k)
+        if v is None or not math.isfinite(float(v)) or float(v) < min_fit:
+            return (f"training {k.split('_')[0]} fit {v if v is None else round(float(v), 2)} % is below "
+                    f"min_train_fit {min_fit:g} %: a failed fit")
+    return None
+
+
+def physical_params_message(model: IdentifiedModel) -> Float64MultiArray:
+    """``/furuta/identified_params`` for a physical model: every parameter, labels in the dim."""
+    names = sorted(model.params)
+    m = Float64MultiArray()
+    m.layout.dim = [MultiArrayDimension(label=",".join(names), size=len(names), stride=len(names))]
+    m.data = [float(model.params[n]) for n in names]
+    return m
 
 
 def main(args: list[str] | None = None) -> int:
@@ -389,7 +672,8 @@ def main(args: list[str] | None = None) -> int:
                 executor.spin_once(timeout_sec=0.05)
             s = node.latency_stats()
             if s["n"]:
-                print(f"furuta_identifier: {node.n_predictions} predictions, latency p50 {1e3 * s['p50']:.3f} ms, "
+                print(f"furuta_identifier: {node.n_predictions} predictions for {node.n_measurements} measurements "
+                      f"({node.n_dropped} dropped to catch up), latency from arrival p50 {1e3 * s['p50']:.3f} ms, "
                       f"p99 {1e3 * s['p99']:.3f} ms", file=sys.stderr, flush=True)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass

@@ -1,0 +1,134 @@
+"""The digital twin's figures on held-out real QUBE-Servo 2 runs (issue 13), through the streaming core.
+
+    ./run furuta-identify --config src/furuta_identifier/config/qube-servo2.yaml \\
+          --train bags/qube/<10 training runs> --test bags/qube/<6 held-out runs> --out results/qube-twin
+    ./run python scripts/eval_twin_real.py --model results/qube-twin/result.json [--bags bags/qube] \\
+          [--horizon 50] [--out results/qube-twin/twin.json]
+
+Every held-out run of the model's ``config.test`` (or ``--runs``) is fed sample by sample, as the
+identifier node does, to
+
+* ``horizon`` mode (:class:`furuta_model.streaming.HorizonPredictor`, H samples, the run's controller
+  in the loop inside each window): fit of y(t | t - H) against y(t), beside the naive baseline
+  y(t - H) held, the number of predictions per measurement, fallbacks (diverged predictions);
+* ``closed_loop`` mode (:class:`furuta_model.streaming.FreeRunPredictor` with the run's controller,
+  started at ``--start`` s): the largest |beta error| over the whole run and the fits.
+
+Fits are MATLAB's ``compare`` fit from ``--start`` (default 0.5 s, as the real-data tables) plus H.
+Prints a table and the machine load; ``--out`` writes the figures as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def stream(pred, exp, k0: int = 0) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """Feed an experiment to a predictor from sample k0; predicted theta, beta, count, p99 latency (s)."""
+    x = exp.extras
+    zeros = np.zeros(exp.n)
+    tt, ta, ff = (x.get(n, zeros) for n in ("target_theta", "target_alpha", "feedforward"))
+    th, be, lat = [], [], []
+    for k in range(k0, exp.n):
+        t0 = time.perf_counter()
+        p = pred.update(k * exp.ts, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=tt[k],
+                        target_alpha=ta[k], feedforward=ff[k])
+        lat.append(time.perf_counter() - t0)
+        th.append(p.theta)
+        be.append(p.beta)
+    return np.array(th), np.array(be), len(th), float(np.percentile(lat, 99))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="result.json of furuta-identify --config qube-servo2.yaml")
+    ap.add_argument("--bags", default="bags/qube", help="directory of the imported runs (furuta-import-csv)")
+    ap.add_argument("--runs", nargs="*", default=None, help="run stems (default: the model's held-out runs)")
+    ap.add_argument("--horizon", type=int, default=50, help="H, samples")
+    ap.add_argument("--window", type=int, default=50, help="state-estimation window, samples")
+    ap.add_argument("--start", type=float, default=0.5, help="s: scoring (and the closed loop) start here")
+    ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--out", default=None, help="write the figures as JSON here")
+    a = ap.parse_args(argv)
+
+    from furuta_model.errors import FurutaError
+    from furuta_model.io.bags import read_experiment
+    from furuta_model.io.csv_import import controller_of
+    from furuta_model.io.results import load_model, read_result
+    from furuta_model.metrics import fit_percent
+    from furuta_model.streaming import FreeRunPredictor, HorizonPredictor
+
+    try:
+        model = load_model(a.model)
+        runs = a.runs if a.runs else [Path(b).name for b in read_result(a.model)["config"]["test"]]
+        if not runs:
+            raise FurutaError("no held-out runs: the model has no config.test; give --runs")
+        H = a.horizon
+        rows = []
+        for stem in runs:
+            exp = read_experiment(Path(a.bags) / stem)
+            ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
+            k0 = int(round(a.start / exp.ts))
+            hp = HorizonPredictor(model, horizon=H, controller=ctrl, window=a.window)
+            th, be, n_pred, p99 = stream(hp, exp)
+            s = slice(k0 + H, exp.n)
+            sb = slice(k0, exp.n - H)
+            row = {"run": stem, "n_measurements": exp.n, "n_predictions": n_pred, "fallbacks": hp.n_fallbacks,
+                   "horizon.theta_fit": fit_percent(exp.theta[s], th[s], transient=0),
+                   "horizon.beta_fit": fit_percent(exp.beta[s], be[s], transient=0),
+                   "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),
+                   "naive.beta_fit": fit_percent(exp.beta[s], exp.beta[sb], transient=0),
+                   "horizon.max_abs_beta_err_deg": float(np.max(np.abs(exp.beta[s] - be[s]))) * 180 / math.pi,
+                   "horizon.core_p99_ms": 1e3 * p99}
+            if not a.no_closed_loop and ctrl is not None:
+                fp = FreeRunPredictor(model, controller=ctrl, window=a.window)
+                cth, cbe, _, _ = stream(fp, exp, k0)
+                y_th, y_be = exp.theta[k0:], exp.beta[k0:]
+                row.update({"closed_loop.theta_fit": fit_percent(y_th, cth, transient=0),
+                            "closed_loop.beta_fit": fit_percent(y_be, cbe, transient=0),
+                            "closed_loop.max_abs_beta_err_deg": float(np.max(np.abs(y_be - cbe))) * 180 / math.pi,
+                            "closed_loop.resets": fp.n_resets})
+            rows.append(row)
+            print(_line(row), flush=True)
+    except (FurutaError, OSError, KeyError) as e:
+        print(f"eval_twin_real: error: {e}", file=sys.stderr)
+        return 1
+    keys = [k for k in rows[0] if k != "run"]
+    mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
+    print(_line({"run": f"mean of {len(rows)}", **mean}))
+    load = os.getloadavg()[0]
+    print(f"horizon H = {H} samples, window {a.window}; model {model.describe()}; load (1 min) {load:.2f}")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "horizon": H, "window": a.window,
+                                           "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
+        print(f"wrote {a.out}")
+    return 0
+
+
+def _ctrl(d):
+    from furuta_model.controller import PDController
+
+    return PDController.from_mapping(d)
+
+
+def _line(r: dict) -> str:
+    def g(k: str, nd: int = 2) -> str:
+        v = r.get(k)
+        return "-" if v is None else f"{v:.{nd}f}"
+
+    return (f"{r['run']:<36} horizon theta {g('horizon.theta_fit')} beta {g('horizon.beta_fit')} "
+            f"(naive {g('naive.theta_fit')} / {g('naive.beta_fit')}), predictions {g('n_predictions', 0)}/"
+            f"{g('n_measurements', 0)}, fallbacks {g('fallbacks', 0)} | closed loop theta {g('closed_loop.theta_fit')} "
+            f"beta {g('closed_loop.beta_fit')} max |beta err| {g('closed_loop.max_abs_beta_err_deg')} deg")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
