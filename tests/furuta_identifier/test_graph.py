@@ -149,9 +149,15 @@ def test_paper_command_writes_the_generator_experiments(tmp_path) -> None:
                        "--domain-id", str(free_domain_id(60))]) == 0
     man = json.loads((out / "graph_manifest.json").read_text())
     assert len(man["train"]) == 5 and len(man["test"]) == 3
+    # one graph per job, started once: exp1-4 and exp5-8 (the default --jobs 2)
+    assert sorted(p.name for p in out.glob("*.logs")) == ["exp1-exp4.logs", "exp5-exp8.logs"]
     ref = generate_paper_experiments(duration=1.0, memory=50, encoder_counts=2048, seed=4)
     for r in ref:
         e = read_experiment(out / r.name)
-        np.testing.assert_array_equal(e.u, r.u)
-        np.testing.assert_array_equal(e.theta, r.theta)
-        np.testing.assert_array_equal(e.beta, r.beta)
+        assert e.n == r.n == 500
+        # bit for bit, velocities too (the simulator computes blocks with the compiled simulate)
+        for f in ("u", "theta", "beta", "omega", "beta_dot"):
+            np.testing.assert_array_equal(getattr(e, f), getattr(r, f), err_msg=f"{r.name} {f}")
+        # stamps from simulation time 0 in every bag (the simulator is reset between; the reader
+        # refuses gaps and repeated stamps)
+        assert e.source["t0_ns"] == 0

@@ -96,3 +96,42 @@ def test_invalid_config_names_the_parameter(kw, match) -> None:
         SimConfig.from_mapping(kw)
     with pytest.raises(InvalidInputError, match="unknown simulator parameters"):
         SimConfig.from_mapping({"speed": 1.0})
+
+
+def test_step_block_is_the_compiled_simulation_bit_for_bit_and_keeps_the_command_contract() -> None:
+    """Blocks (open loop) give simulate()'s samples exactly, velocities included, whatever the block
+    boundaries; clamping and NaN rejection apply per sample as in step(); a reset starts over."""
+    from furuta_model import simulate
+
+    rng = np.random.default_rng(3)
+    u = 0.8 * rng.standard_normal(700)
+    u[100], u[101], u[400] = np.nan, 30.0, -np.inf
+    cfg = SimConfig(mode="lockstep", voltage_limit=5.0, encoder_counts=2048, beta0=0.2, memory=50)
+    eng = SimEngine(cfg)
+    outs = []
+    for a, b in ((0, 7), (7, 300), (300, 301), (301, 700)):  # a block shorter than the memory too
+        got, warnings = eng.step_block(u[a:b])
+        outs += got
+    one = SimEngine(cfg)  # the contract, one sample at a time
+    want_u = []
+    for v in u:
+        one.command(v)
+        want_u.append(one.step()[0].u)
+    applied = np.array([o.u for o in outs])
+    np.testing.assert_array_equal(applied, want_u)
+    assert applied[100] == applied[99] and applied[101] == 5.0 and applied[400] == applied[399]
+    tr = simulate(PAPER_PARAMS, applied, ts=0.002, memory=50, x0=(0, 0, 0.2, 0))
+    q = 2 * math.pi / 2048
+    np.testing.assert_array_equal([o.omega for o in outs], tr.omega)
+    np.testing.assert_array_equal([o.beta_dot for o in outs], tr.beta_dot)
+    np.testing.assert_array_equal([o.theta for o in outs], q * np.round(tr.theta / q))
+    np.testing.assert_array_equal([o.beta for o in outs], q * np.round(tr.beta / q))
+    assert [o.k for o in outs] == list(range(700)) and eng.k == 700
+    # a single step after blocks continues the same trajectory (the Stepper replays the history)
+    eng.command(0.3)
+    nxt = eng.step()[0]
+    ref = simulate(PAPER_PARAMS, np.r_[applied, 0.3], ts=0.002, memory=50, x0=(0, 0, 0.2, 0))
+    assert nxt.k == 700 and abs(nxt.omega - ref.omega[-1]) < 1e-12
+    eng.reset()
+    again, _ = eng.step_block(u[:50])
+    assert [o.omega for o in again] == [o.omega for o in outs[:50]]

@@ -73,3 +73,43 @@ def test_no_simulator_is_a_clear_failure() -> None:
     p = subprocess.run([sys.executable, "-m", "furuta_sim_node.excite_node", "--ros-args", "-p", "lockstep:=true",
                         "-p", "wait_timeout:=5.0"], capture_output=True, text=True, timeout=60, env=env)
     assert p.returncode == 1 and "no simulator" in p.stderr and "wait_timeout" in p.stderr
+
+
+@pytest.mark.parametrize("block, window", [(64, 200), (1, 1)])
+def test_several_sequences_in_turn_reset_the_simulator_between_them(tmp_path, block, window) -> None:
+    """signal_files: each experiment is sent whole (blocks paced on /clock, or strictly k+1 after
+    JointState k), the simulator is reset in between, and every sample is stepped once."""
+    from furuta_model import simulate
+
+    rng = np.random.default_rng(5)
+    us = [0.5 * rng.standard_normal(n) for n in (300, 173)]
+    files = []
+    for i, u in enumerate(us):
+        files.append(str(tmp_path / f"u{i}.npy"))
+        np.save(files[-1], u)
+    with RosHarness(free_domain_id(55 + (block > 1))) as h:
+        sim = h.add(SimNode(context=h.context, parameter_overrides=[Parameter("mode", value="lockstep")]))
+        states: list = []
+        probe = h.node("probe")
+        from sensor_msgs.msg import JointState
+
+        from furuta_sim_node import qos
+        probe.create_subscription(JointState, qos.JOINT_STATES, states.append, qos.STREAM)
+        ex = h.add(ExciteNode(context=h.context, parameter_overrides=[
+            Parameter("lockstep", value=True), Parameter("kind", value="sequence"),
+            Parameter("signal_files", value=files), Parameter("block", value=block),
+            Parameter("window", value=window)]))
+        assert h.spin_until(lambda: ex.done, 60.0)
+        assert ex.error is None, ex.error
+        assert h.spin_until(lambda: len(states) == 473, 10.0), len(states)
+    np.testing.assert_array_equal(ex.applied, np.r_[us[0], us[1]])
+    assert sim.engine.k == 173, "the second experiment starts at sample 0"
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states]
+    assert stamps[:300] == [k * 2_000_000 for k in range(300)] and stamps[300] == 0
+    for u, part in ((us[0], states[:300]), (us[1], states[300:])):
+        ref = simulate(PAPER_PARAMS, u, ts=0.002, memory=50)
+        w = np.array([m.velocity[0] for m in part])
+        if block > 1:  # blocks: the compiled simulation exactly
+            np.testing.assert_array_equal(w, ref.omega)
+        else:  # one at a time: the Stepper, to rounding
+            np.testing.assert_allclose(w, ref.omega, rtol=0, atol=1e-12)

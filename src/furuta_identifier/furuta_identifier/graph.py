@@ -199,6 +199,14 @@ class Child:
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
+    def cpu_seconds(self) -> float | None:
+        """CPU time (user + system, s) the running child has used (Linux ``/proc``; None elsewhere)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (AttributeError, OSError, ValueError, IndexError):
+            return None
+
     def signal(self, sig: int = signal.SIGINT) -> None:
         """Send ``sig`` without waiting."""
         if self.running():
@@ -258,7 +266,7 @@ class Graph:
         ranked = sorted(self.children, key=lambda c: order.index(c.name) if c.name in order else -1)
         later: list[Child] = []
         for c in ranked:
-            if c.name == "record" and len(ranked) > 1:
+            if c.name == "record" and len(ranked) > 1 and c.running():
                 time.sleep(0.5)  # the last messages of the others reach the recorder before it closes
             if c.lingers and c.running():
                 # stop its work now, but keep its publishers until the recorder has taken everything
@@ -382,10 +390,12 @@ def _recorded_counts(log: Path) -> dict[str, int]:
         lines = [ln for ln in log.read_text().splitlines() if "closed bag" in ln]
     except OSError:
         return {}
-    if not lines:
-        return {}
+    return _recorded_counts_line(lines[-1]) if lines else {}
+
+
+def _recorded_counts_line(line: str) -> dict[str, int]:
     out: dict[str, int] = {}
-    for part in lines[-1].split(": ", 2)[-1].split(" (")[0].split(", "):
+    for part in line.split(": ", 2)[-1].split(" (")[0].split(", "):
         if "=" in part:
             t, n = part.rsplit("=", 1)
             try:
@@ -393,6 +403,128 @@ def _recorded_counts(log: Path) -> dict[str, int]:
             except ValueError:
                 pass
     return out
+
+
+def _closed_bags(log: Path) -> dict[str, dict[str, int]]:
+    """Per-bag, per-topic counts from a recorder's ``closed bag PATH: /t=N, ...`` lines (the last per bag)."""
+    try:
+        lines = [ln for ln in log.read_text().splitlines() if "closed bag " in ln]
+    except OSError:
+        return {}
+    out: dict[str, dict[str, int]] = {}
+    for ln in lines:
+        path = ln.split("closed bag ", 1)[1].split(": ", 1)[0]
+        out[path] = _recorded_counts_line(ln)
+    return out
+
+
+def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Mapping[str, Any] | None = None,
+                  storage: str = "mcap", block: int = 500, window: int = 2000, domain_id: int | None = None,
+                  label: str = "", stop_event: threading.Event | None = None,
+                  timeout: float | None = None) -> dict[str, Any]:
+    """Record several open-loop experiments through one graph, started once: bag ``outs[i]`` holds the
+    voltages of ``signal_files[i]`` (a .npy) replayed in lockstep. Raises :class:`GraphError`.
+
+    The driver sends each experiment in blocks of ``block`` voltages (``/furuta/voltage_block``; 1:
+    one ``/furuta/voltage`` a sample, k+1 after JointState k when ``window`` is 1), at most ``window``
+    ahead of the simulator, and resets the simulator (``~/reset``) between experiments once it has
+    stepped the last one's every voltage; the recorder starts a new bag per experiment (by count:
+    ``samples_per_bag``) and stops by itself after the last. Each bag then holds one JointState and
+    one applied voltage per sample, from simulation time 0, as a graph started for it alone would.
+    """
+    import numpy as np
+
+    from furuta_sim_node import qos
+
+    outs = [Path(o) for o in outs]
+    for o in outs:
+        if o.exists():
+            raise GraphError(f"output bag {str(o)!r} already exists: refusing to overwrite it")
+    lengths = [int(np.load(f, mmap_mode="r").size) for f in signal_files]
+    log_dir = outs[0].parent / (f"{outs[0].name}.logs" if len(outs) == 1 else f"{outs[0].name}-{outs[-1].name}.logs")
+    g = Graph(log_dir, domain_id)
+    block = max(1, int(block))
+    topics = [qos.JOINT_STATES, qos.APPLIED_VOLTAGE] + ([qos.VOLTAGE] if block == 1 else [])
+    driver_done = threading.Event()
+    t_start = time.monotonic()
+    names = [o.name for o in outs]
+
+    def on_excite(child: Child, line: str) -> None:
+        text = line.split("]: ", 1)[-1]
+        if "ERROR" in line:
+            _say(f"{label}{text}")
+        elif text.startswith("experiment "):
+            i = int(text.split()[1].split("/")[0]) - 1
+            _say(f"{label}{names[i]} streamed: {text.split(': ', 1)[-1]}")
+        if "]: done: " in line:
+            driver_done.set()
+
+    rec = g.add("record", RECORD, {"outputs": [str(o) for o in outs], "samples_per_bag": lengths,
+                                   "topics": topics, "storage": storage, "idle_timeout": RECORD_IDLE_S})
+    # blocks: the driver paces on /clock, so the recorder is the one /joint_states reader
+    simc = g.add("sim", SIM, {**dict(sim or {}), "mode": "lockstep", "wait_for_subscribers": 1,
+                              "wait_for_joint_state_subscribers": 1 + int(block == 1), "linger": LINGER_S},
+                 lingers=True)
+    ex = g.add("excite", EXCITE, {"kind": "sequence", "signal_files": [str(f) for f in signal_files],
+                                  "lockstep": True, "block": block, "window": max(1, int(window)),
+                                  "wait_for_recorder": True, "min_subscribers": 1 if block > 1 else 2,
+                                  "step_timeout": 30.0, "linger": LINGER_S}, on_line=on_excite)
+    status = "ok"
+    total_s = sum(lengths) / float((sim or {}).get("rate_hz", 500.0))
+    limit = timeout if timeout is not None else 90.0 + 3.0 * total_s
+    cpu: dict[str, float | None] = {}  # CPU s of each child at the end of the stream (Linux)
+    t_recorded = None
+    try:
+        g.start()
+        while ex.running() and not driver_done.is_set():
+            if stop_event is not None and stop_event.is_set():
+                status = "interrupted"
+                break
+            for c in (rec, simc):
+                if not c.running():
+                    raise GraphError(f"{label}{c.name} exited early with status {c.proc.returncode}; see {c.log}")
+            if time.monotonic() - t_start > limit:
+                raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
+            time.sleep(0.05)
+        if status == "ok":
+            if not driver_done.is_set():
+                raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
+            # the recorder closes each bag once full and stops after the last (or after RECORD_IDLE_S
+            # without a message, when something is missing: the count check then says what)
+            t_drain = time.monotonic()
+            cpu = {c.name: c.cpu_seconds() for c in (simc, ex)}
+            while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
+                if stop_event is not None and stop_event.is_set():
+                    status = "interrupted"
+                    break
+                cpu["record"] = rec.cpu_seconds() or cpu.get("record")
+                time.sleep(0.05)
+            t_recorded = time.monotonic()
+            if not rec.running():  # every bag closed: nothing more is needed from the others
+                ex.signal(signal.SIGINT)
+                simc.signal(signal.SIGINT)
+    finally:
+        rcs = g.stop()
+    wall = time.monotonic() - t_start
+    if rcs.get("record") not in (0, None):
+        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
+    closed = _closed_bags(rec.log)
+    results = []
+    for o, n in zip(outs, lengths):
+        if not (o / "metadata.yaml").is_file():
+            if status != "ok":
+                continue
+            raise GraphError(f"{label}bag {o} was not closed (no metadata.yaml); see {rec.log}")
+        counts = closed.get(str(o), {})
+        if status == "ok":
+            missing = {t: counts.get(t) for t in topics if counts.get(t) != n}
+            if missing:
+                raise GraphError(f"{label}bag {o} is incomplete: " + ", ".join(
+                    f"{t} {got} recorded, {n} expected" for t, got in missing.items()) + f"; see {rec.log}")
+        results.append({"bag": str(o), "counts": counts, "samples": n})
+    return {"bags": results, "wall_s": wall, "status": status, "exit_codes": rcs,
+            "published": _published_count(simc.log), "log_dir": str(log_dir),
+            "recorded_s": (t_recorded or time.monotonic()) - t_start, "cpu_s": cpu}
 
 
 def _published_count(log: Path) -> int | None:
@@ -500,7 +632,8 @@ def _paper_runs(args: argparse.Namespace, sim: Mapping[str, Any], sig_dir: Path)
             f = sig_dir / f"{e.name}.npy"
             np.save(f, e.u)
             runs.append({"name": e.name, "role": plan.role, "kind": plan.kind,
-                         "excite": {"kind": "sequence", "signal_file": str(f), "window": args.window}})
+                         "excite": {"kind": "sequence", "signal_file": str(f), "window": args.window,
+                                    "block": args.block}})
     else:
         for i, d in enumerate(LIVE_DESIGN):
             design = dict(d, duration=args.duration, seed=args.seed * 100 + i + 1)
@@ -544,10 +677,43 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
                                   storage=args.storage, domain_id=(dom + 50) % 100 + 1, label=f"{r['name']}: ",
                                   stop_event=stop)
 
+    def shared(idx: Sequence[int], attempt: int = 0) -> dict[str, Any]:
+        """Open-loop runs idx through one graph started once (blocks, ~/reset, a bag per experiment)."""
+        dom = (base_domain + idx[0] + 50 * attempt) % 100 + 1
+        names = "+".join(runs[i]["name"] for i in idx)
+        try:
+            return run_sequences([out / runs[i]["name"] for i in idx],
+                                 [Path(runs[i]["excite"]["signal_file"]) for i in idx], sim=sim,
+                                 storage=args.storage, block=args.block, window=args.window, domain_id=dom,
+                                 label=f"{names}: ", stop_event=stop)
+        except GraphError as e:
+            if stop.is_set() or attempt:
+                raise
+            _say(f"{e}; retrying once")
+            import shutil
+
+            for i in idx:
+                shutil.rmtree(out / runs[i]["name"], ignore_errors=True)
+            return shared(idx, attempt + 1)
+
     results: list[dict[str, Any] | None] = [None] * len(runs)
     errors: list[str] = []
 
     def worker(idx: Sequence[int]) -> None:
+        if args.design == "generate":  # open loop: one graph for this share of the runs
+            if not idx or stop.is_set():
+                return
+            try:
+                res = shared(idx)
+            except GraphError as e:
+                errors.append(str(e))
+                stop.set()
+                return
+            for i in idx:
+                results[i] = {"wall_s": res["wall_s"]}
+            _say(f"{', '.join(runs[i]['name'] for i in idx)} done in {res['wall_s']:.1f} s (one graph; "
+                 f"logs in {res['log_dir']})")
+            return
         for i in idx:
             if stop.is_set():
                 return
@@ -559,7 +725,11 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
                 errors.append(str(e))
                 stop.set()
 
-    threads = [threading.Thread(target=worker, args=(list(range(j, len(runs), jobs)),)) for j in range(jobs)]
+    if args.design == "generate":  # contiguous shares: exp1-4 and exp5-8 with two jobs
+        shares = [list(range(len(runs)))[j * len(runs) // jobs:(j + 1) * len(runs) // jobs] for j in range(jobs)]
+    else:
+        shares = [list(range(j, len(runs), jobs)) for j in range(jobs)]
+    threads = [threading.Thread(target=worker, args=(sh,)) for sh in shares]
     for t in threads:
         t.start()
     try:
@@ -609,12 +779,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sim", nargs="*", help="extra simulator parameters name=value")
     r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
     p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")
-    p.add_argument("--jobs", type=int, default=2, help="experiments run in parallel (own ROS domains; default 2)")
+    p.add_argument("--jobs", type=int, default=2,
+                   help="graphs run in parallel, each on its own ROS domain (default 2); with --design "
+                        "generate each records its share of the experiments, started once")
     p.add_argument("--design", default="generate", choices=("generate", "live"),
                    help="generate: furuta_model.generate's plan (its voltages replayed through the graph; "
                         "default); live: LIVE_DESIGN, swing-ups closed through the graph")
-    p.add_argument("--window", type=int, default=50,
-                   help="open-loop runs: voltages in flight ahead of the JointStates (1: strict k+1 after k)")
+    p.add_argument("--window", type=int, default=2000,
+                   help="open-loop runs: voltages in flight ahead of the simulator (1 with --block 1: "
+                        "strict k+1 after JointState k)")
+    p.add_argument("--block", type=int, default=500,
+                   help="open-loop runs (--design generate): voltages a message on /furuta/voltage_block "
+                        "(1: one a message on /furuta/voltage, paced on every JointState)")
     p.add_argument("--encoder-counts", type=int, default=2048,
                    help="simulator encoder quantisation, counts/rev (0: none; default 2048 as the generator)")
     return ap

@@ -16,6 +16,12 @@ idle_timeout : float
     Stop by itself (exit 0) after this many seconds without a message, once one has arrived (0: never).
 duration : float
     Stop by itself after this many seconds of recording (0: never).
+outputs, samples_per_bag : string array, integer array
+    A new bag per experiment (instead of ``output``): bag ``outputs[j]`` takes the next
+    ``samples_per_bag[j]`` messages of every recorded topic, in arrival order per topic (one graph
+    records several experiments, the simulator reset between them; see :class:`SplitSink`). Every
+    bag is created at start; each is closed once it holds its messages of every topic, and the
+    recorder stops by itself when the last one is.
 
 Design:
 
@@ -158,6 +164,97 @@ class BagSink:
             self._writer.close()
 
 
+class SplitSink:
+    """Several bags in turn, one per experiment, split by message count (no ROS).
+
+    ``outputs[j]`` takes messages ``sum(samples[:j])`` .. ``sum(samples[:j+1]) - 1`` of each topic.
+    A count, not a time, marks the boundary: the topics arrive on separate subscriptions in no fixed
+    order between them, but each in order, and every experiment has one message a sample on each.
+    Messages beyond the last bag's count go to the last bag (its counts then show the excess).
+
+    Parameters
+    ----------
+    outputs : sequence of paths
+        Bag directories to create; none may exist (all are created at once, so a clash fails first).
+    samples : sequence of int
+        Messages per topic in each bag (same length as ``outputs``).
+    storage : {"mcap", "sqlite3"}
+    on_close : callable, optional
+        Called with each :class:`BagSink` once it is closed.
+    """
+
+    def __init__(self, outputs: Any, samples: Any, storage: str = "mcap", on_close: Any = None) -> None:
+        outputs, samples = [str(o) for o in outputs], [int(n) for n in samples]
+        if not outputs or len(outputs) != len(samples) or min(samples) < 1:
+            raise RecorderError(f"outputs and samples_per_bag must be of one length, counts >= 1; got "
+                                f"{len(outputs)} outputs and samples_per_bag {samples}")
+        taken = [o for o in outputs if Path(o).exists()]
+        if taken:
+            raise RecorderError(f"outputs {taken} already exist: a bag is never overwritten")
+        self._limits = samples
+        self._on_close = on_close
+        self.sinks: list[BagSink] = [BagSink(o, storage) for o in outputs]
+        self.paths = [b.path for b in self.sinks]
+        self._bag: dict[str, int] = {}  # topic -> index of the bag its next message goes to
+        self._n: list[dict[str, int]] = [{} for _ in self.sinks]  # messages per topic in each bag
+        self._topics: list[str] = []
+
+    @property
+    def complete(self) -> bool:
+        """Every bag closed with its messages of every topic."""
+        return self.sinks[-1].closed
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic, all bags together."""
+        out: dict[str, int] = {}
+        for b in self.sinks:
+            for t, n in b.counts.items():
+                out[t] = out.get(t, 0) + n
+        return out
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        if topic not in self._bag:
+            self._bag[topic] = 0
+            self._topics.append(topic)
+        for b in self.sinks:
+            if not b.closed:
+                b.add_topic(topic, msgtype)
+
+    def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
+        j = self._bag.get(topic, 0)
+        self.sinks[j].write(topic, timestamp_ns, data)
+        n = self._n[j][topic] = self._n[j].get(topic, 0) + 1
+        if n == self._limits[j]:
+            if j < len(self.sinks) - 1:
+                self._bag[topic] = j + 1
+            self._close_filled()
+
+    def _close_filled(self) -> None:
+        """Close, in order, every bag each topic has filled."""
+        for j, b in enumerate(self.sinks):
+            if b.closed:
+                continue
+            if all(self._n[j].get(t, 0) >= self._limits[j] for t in self._topics):
+                b.close()
+                if self._on_close is not None:
+                    self._on_close(b)
+            else:
+                return
+
+    def flush(self) -> None:
+        for b in self.sinks:
+            b.flush()
+
+    def close(self) -> None:
+        """Close every bag still open (idempotent)."""
+        for b in self.sinks:
+            if not b.closed:
+                b.close()
+                if self._on_close is not None:
+                    self._on_close(b)
+
+
 class RecorderNode(Node):
     """The recorder node; ``sink`` is the open :class:`BagSink` and ``stop_reason`` is set on a self-stop."""
 
@@ -169,7 +266,9 @@ class RecorderNode(Node):
         extra = list(self.declare_parameter("types", [""]).value)
         self.idle_timeout = float(self.declare_parameter("idle_timeout", 0.0).value)
         self.duration = float(self.declare_parameter("duration", 0.0).value)
-        if not output:
+        outputs = [o for o in self.declare_parameter("outputs", [""]).value if o]
+        per_bag = list(self.declare_parameter("samples_per_bag", [0]).value)
+        if not output and not outputs:
             raise RecorderError("parameter 'output' (bag directory to create) is required")
         if not topics or any(not t.startswith("/") for t in topics):
             raise RecorderError(f"topics must be absolute topic names, got {topics}")
@@ -182,8 +281,12 @@ class RecorderNode(Node):
             t, ty = item.split("=", 1)
             _msg_class(ty)
             self.types[t] = ty
-        self.sink = BagSink(output, storage)
         self.topics = topics
+        if outputs:
+            self.sink: Any = SplitSink(outputs, per_bag, storage, on_close=self._bag_closed)
+            output = f"{len(outputs)} bags, {outputs[0]} .. {outputs[-1]}"
+        else:
+            self.sink = BagSink(output, storage)
         self._subs: dict[str, Any] = {}
         self._matched: dict[str, int] = {}
         self.stop_reason: str | None = None
@@ -231,10 +334,18 @@ class RecorderNode(Node):
             self.stop_reason = f"no message for {self.idle_timeout:g} s (idle_timeout)"
         elif self.duration > 0 and now - self._t0 > self.duration:
             self.stop_reason = f"recorded for {self.duration:g} s (duration)"
+        elif getattr(self.sink, "complete", False):
+            self.stop_reason = "every bag complete"
 
-    def summary(self) -> str:
-        c = self.sink.counts
-        return f"bag {self.sink.path}: " + ", ".join(f"{t}={c.get(t, 0)}" for t in self.topics)
+    def summary(self, sink: Any = None) -> str:
+        sink = self.sink if sink is None else sink
+        if isinstance(sink, SplitSink):
+            return f"{len(sink.paths)} bags {sink.paths[0]} .. {sink.paths[-1]}"
+        c = sink.counts
+        return f"bag {sink.path}: " + ", ".join(f"{t}={c.get(t, 0)}" for t in self.topics)
+
+    def _bag_closed(self, sink: BagSink) -> None:
+        print(f"furuta_record: closed {self.summary(sink)}", file=sys.stderr, flush=True)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -16,16 +16,23 @@ Command handling (documented contract):
 
 Sensors: ``noise_std`` (rad) adds Gaussian noise to the measured angles and ``encoder_counts`` (counts
 per revolution, 0 = none) quantises them; rates are the model's. Both leave the simulated state alone.
+
+Two ways to step, one model: :meth:`SimEngine.step` advances the core's :class:`~furuta_model.Stepper`
+one sample (closed loop, real time); :meth:`SimEngine.step_block` takes a block of commands known
+ahead (open loop) and computes its samples with the core's compiled :func:`~furuta_model.simulate` on
+every applied voltage since the reset, so a replayed open-loop experiment is bit for bit the offline
+generator's, velocities included (the Stepper's memory sum rounds differently, by about 1e-16). The
+per-block cost is one compiled run over the history (under 1 ms for 30 s at 500 Hz).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError, Stepper
+from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError, Stepper, simulate
 from furuta_model.params import PARAM_NAMES, check_physical
 
 MODES = ("realtime", "lockstep")
@@ -113,9 +120,9 @@ class SimConfig:
         return self
 
 
-@dataclass(frozen=True)
-class StepOutput:
-    """One simulated sample: what the node publishes."""
+class StepOutput(NamedTuple):
+    """One simulated sample: what the node publishes (a NamedTuple: a frozen dataclass cost more
+    than the model step itself, at 500 samples a block)."""
 
     k: int
     t: float                 #: simulation time of the sample, s
@@ -136,6 +143,7 @@ class SimEngine:
 
     def __init__(self, config: SimConfig) -> None:
         self.config = config.validated()
+        self._ts = self.config.ts
         self._stepper = Stepper(config.params, ts=config.ts, memory=int(config.memory), x0=config.x0)
         self.reset()
 
@@ -149,11 +157,17 @@ class SimEngine:
         self._last_state = c.x0
         self.k = 0
         self.timed_out = False
+        self._x0 = c.x0
+        self._u_hist: list[float] = []   # applied voltages since the reset
+        # blocks may use simulate: lockstep (real time never gets blocks, and would grow the history
+        # without bound) and the model is still the reset's (no live change)
+        self._compiled_ok = c.mode == "lockstep"
+        self._stepper_synced = True      # the Stepper has consumed every sample since the reset
 
     @property
     def t(self) -> float:
         """Simulation time of the next sample, s."""
-        return self.k * self.config.ts
+        return self.k * self._ts
 
     def reconfigure(self, config: SimConfig) -> None:
         """Apply a new configuration live.
@@ -164,8 +178,11 @@ class SimEngine:
         config = config.validated()
         old = self.config
         self.config = config
+        self._ts = config.ts
         model_keys = PARAM_NAMES + ("memory",)
         if any(getattr(old, n) != getattr(config, n) for n in model_keys):
+            self._sync_stepper(old)
+            self._compiled_ok = False
             k = self._stepper.k
             x = self._last_state
             if k > 0:
@@ -218,21 +235,81 @@ class SimEngine:
             return 0.0, None
         return self._cmd, None
 
-    def step(self) -> tuple[StepOutput, str | None]:
-        """Advance one sample with the applied voltage; return the measured sample and any warning."""
-        u, warning = self.applied_voltage()
-        t = self.t
-        th, w, be, bd = self._stepper.step(u)
-        self._last_state = (th, w, be, bd)
+    def _measure(self, th: float, be: float) -> tuple[float, float]:
         c = self.config
-        mth, mbe = th, be
         if c.noise_std > 0:
-            mth += c.noise_std * self._rng.standard_normal()
-            mbe += c.noise_std * self._rng.standard_normal()
+            th += c.noise_std * self._rng.standard_normal()
+            be += c.noise_std * self._rng.standard_normal()
         if c.encoder_counts > 0:
             q = 2.0 * math.pi / c.encoder_counts
-            mth = q * round(mth / q)
-            mbe = q * round(mbe / q)
-        out = StepOutput(k=self.k, t=t, theta=mth, beta=mbe, omega=w, beta_dot=bd, u=u)
+            th = q * round(th / q)
+            be = q * round(be / q)
+        return th, be
+
+    def _sync_stepper(self, config: SimConfig | None = None) -> None:
+        """After blocks: replay their applied voltages into a fresh Stepper, so single steps continue."""
+        if self._stepper_synced:
+            return
+        c = config or self.config
+        self._stepper = Stepper(c.params, ts=c.ts, memory=int(c.memory), x0=self._x0)
+        for u in self._u_hist:
+            self._stepper.step(u)
+        self._stepper_synced = True
+
+    def step(self) -> tuple[StepOutput, str | None]:
+        """Advance one sample with the applied voltage; return the measured sample and any warning."""
+        self._sync_stepper()
+        u, warning = self.applied_voltage()
+        t = self.k * self._ts
+        th, w, be, bd = state = self._stepper.step(u)
+        self._last_state = state
+        if self._compiled_ok:
+            self._u_hist.append(u)
+        mth, mbe = self._measure(th, be)
+        out = StepOutput(self.k, t, mth, mbe, w, bd, u)
         self.k += 1
         return out, warning
+
+    def step_block(self, commands: Any) -> tuple[list[StepOutput], list[str]]:
+        """Take one command per sample and step them all; return the samples and the warnings.
+
+        The same contract as :meth:`command` then :meth:`step` for each (clamping, NaN rejection,
+        timeout, sensors), with the states from the compiled :func:`~furuta_model.simulate` over every
+        applied voltage since the reset (see the module docstring). After a live model change the
+        block is stepped by the Stepper instead (the compiled run starts from the reset's state).
+        """
+        warnings: list[str] = []
+        if not self._compiled_ok:
+            outs = []
+            for u in commands:
+                _, w1 = self.command(u)
+                out, w2 = self.step()
+                outs.append(out)
+                warnings += [w for w in (w1, w2) if w]
+            return outs, warnings
+        k0 = self.k
+        applied: list[float] = []
+        for u in commands:
+            _, w1 = self.command(u)
+            a, w2 = self.applied_voltage()
+            applied.append(a)
+            self.k += 1
+            warnings += [w for w in (w1, w2) if w]
+        self._u_hist += applied
+        self._stepper_synced = False
+        c = self.config
+        n = len(self._u_hist)
+        # padded to the memory length with (causally irrelevant) zeros, so the compiled run uses the
+        # memory M it uses on a whole experiment, whatever the block
+        u = np.zeros(max(n, int(c.memory)))
+        u[:n] = self._u_hist
+        tr = simulate(c.params, u, ts=c.ts, memory=int(c.memory), x0=self._x0)
+        th, om, be, bd = (x[k0:n].tolist() for x in (tr.theta, tr.omega, tr.beta, tr.beta_dot))
+        ts = self._ts
+        outs = []
+        for i, a in enumerate(applied):
+            mth, mbe = self._measure(th[i], be[i])
+            outs.append(StepOutput(k0 + i, (k0 + i) * ts, mth, mbe, om[i], bd[i], a))
+        if applied:
+            self._last_state = (th[-1], om[-1], be[-1], bd[-1])
+        return outs, warnings

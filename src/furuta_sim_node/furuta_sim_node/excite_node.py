@@ -4,7 +4,9 @@ Kinds (parameter ``kind``): ``multisine``, ``chirp``, ``prbs``, ``step`` (open l
 :func:`furuta_model.excitation.make_excitation`, the same signals the offline generator uses) and
 ``swingup`` (closed loop: :class:`furuta_model.excitation.EnergyPump` on the latest ``/joint_states``)
 and ``sequence`` (replay the volts in ``signal_file``, ``.npy`` or one-column text; ``duration`` is
-then the file's length).
+then the file's length; ``signal_files``: several such files, one experiment each, in turn, with
+the simulator reset through ``reset_service`` (std_srvs/Trigger) before every one after the first,
+so one graph records several experiments).
 
 Two pacing modes:
 
@@ -15,7 +17,13 @@ Two pacing modes:
   (``window`` > 1, open loop only: up to ``window`` voltages in flight ahead of the JointStates, which
   the simulator still takes one step each, in order: the same run, without the round-trip wait). For
   ``swingup`` voltage k+1 is computed from JointState k; voltage 0 from ``initial_state`` (the state the
-  simulator starts in), exactly as ``EnergyPump.run`` does offline.
+  simulator starts in), exactly as ``EnergyPump.run`` does offline. ``block`` > 1 (open loop only):
+  ``block`` voltages a message on ``/furuta/voltage_block`` (std_msgs/Float64MultiArray) instead of
+  one a message on ``/furuta/voltage``, paced on the simulator's ``/clock`` (one a message, after its
+  steps) instead of on every JointState: the same samples for a fraction of the messages.
+  Between two experiments of ``signal_files`` the driver waits until the simulator has stepped every
+  voltage of the last one (its last JointState or ``/clock``: nothing else is in flight then, so no
+  stale progress is read after the reset), calls the reset and waits for the answer.
 
 Before the first sample the driver waits (up to ``wait_timeout`` s) until ``/furuta/voltage`` has a
 subscriber matched (with ``wait_for_recorder``: two, the simulator and the recorder, and a subscriber
@@ -54,7 +62,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 
 from furuta_model import InvalidInputError
 from furuta_model.excitation import KINDS, EnergyPump, make_excitation, n_samples
@@ -94,6 +102,9 @@ class ExciteConfig:
     settle: float = 0.5               # s
     step_timeout: float = 5.0         # s
     window: int = 1                   # lockstep, open loop: voltages in flight ahead of the JointStates
+    block: int = 1                    # lockstep, open loop: voltages a message (> 1: /furuta/voltage_block)
+    signal_files: tuple = ()          # kind "sequence": several files, one experiment each, in turn
+    reset_service: str = "/furuta_sim/reset"  # called between the experiments of signal_files
     linger: float = 0.3               # s alive after the end (publisher kept, so readers get the tail)
 
     @property
@@ -113,31 +124,46 @@ class ExciteConfig:
             raise InvalidInputError(f"initial_state must be 4 finite numbers, got {list(self.initial_state)!r}")
         if int(self.seed) != self.seed or self.seed < 0:
             raise InvalidInputError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if int(self.window) != self.window or not 1 <= self.window <= 500:
-            raise InvalidInputError(f"window must be an integer in [1, 500], got {self.window!r}")
-        if self.kind == "sequence" and not self.signal_file:
-            raise InvalidInputError("kind 'sequence' needs parameter signal_file (a .npy or text file of volts)")
+        if int(self.window) != self.window or not 1 <= self.window <= 100_000:
+            raise InvalidInputError(f"window must be an integer in [1, 100000], got {self.window!r}")
+        if int(self.block) != self.block or not 1 <= self.block <= 10_000:
+            raise InvalidInputError(f"block must be an integer in [1, 10000], got {self.block!r}")
+        if self.kind == "sequence" and not (self.signal_file or self.signal_files):
+            raise InvalidInputError("kind 'sequence' needs parameter signal_file or signal_files "
+                                    "(.npy or text files of volts)")
+        if self.signal_files and self.kind != "sequence":
+            raise InvalidInputError(f"signal_files needs kind 'sequence', got kind {self.kind!r}")
+        if len(self.signal_files) > 1 and not self.lockstep:
+            raise InvalidInputError("several signal_files need lockstep (the simulator is reset between them)")
         return self
 
-    def _load_sequence(self) -> np.ndarray:
+    @staticmethod
+    def _load_sequence(name: str) -> np.ndarray:
         from pathlib import Path
 
-        p = Path(self.signal_file)
+        p = Path(name)
         if not p.is_file():
-            raise InvalidInputError(f"signal_file {self.signal_file!r} does not exist")
+            raise InvalidInputError(f"signal_file {name!r} does not exist")
         try:
             u = np.load(p) if p.suffix == ".npy" else np.loadtxt(p, ndmin=1)
         except (OSError, ValueError) as e:
-            raise InvalidInputError(f"signal_file {self.signal_file!r} unreadable: {e}") from None
+            raise InvalidInputError(f"signal_file {name!r} unreadable: {e}") from None
         u = np.asarray(u, dtype=np.float64).ravel()
         if u.size == 0 or not np.all(np.isfinite(u)):
-            raise InvalidInputError(f"signal_file {self.signal_file!r} must hold finite volts, at least one")
+            raise InvalidInputError(f"signal_file {name!r} must hold finite volts, at least one")
         return u
+
+    def signals(self) -> list[np.ndarray | None]:
+        """One voltage sequence (V) per experiment: several for ``signal_files``, else one (None for
+        the closed-loop swing-up)."""
+        if self.kind == "sequence" and self.signal_files:
+            return [self._load_sequence(f) for f in self.signal_files]
+        return [self.signal()]
 
     def signal(self) -> np.ndarray | None:
         """The open-loop voltage sequence (V), or None for the closed-loop swing-up."""
         if self.kind == "sequence":
-            return self._load_sequence()
+            return self._load_sequence(self.signal_file)
         n = n_samples(self.duration, self.ts)
         if self.kind == "swingup":
             return None
@@ -165,55 +191,85 @@ class ExciteNode(Node):
             default = getattr(d, name)
             if name == "initial_state":
                 default = [float(v) for v in default]
+            elif name == "signal_files":
+                default = [""]  # a typed empty string array
             dyn = isinstance(default, float)
             vals[name] = self.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=dyn)).value
         vals["initial_state"] = tuple(float(v) for v in vals["initial_state"])
+        vals["signal_files"] = tuple(f for f in vals["signal_files"] if f)
         self.config = ExciteConfig(**vals).validated()
         c = self.config
-        self.u = c.signal()
-        self.n = n_samples(c.duration, c.ts) if self.u is None else int(self.u.size)
-        self._pump = c.pump() if self.u is None else None
-        # closed loop: voltage k+1 needs JointState k, so no window
-        self._window = 1 if self._pump is not None else int(c.window)
-        self._pub = self.create_publisher(Float64, qos.VOLTAGE, qos.STREAM)
+        #: one voltage sequence per experiment (None: the closed-loop swing-up)
+        self.signals = c.signals()
+        self.lengths = [n_samples(c.duration, c.ts) if u is None else int(u.size) for u in self.signals]
+        self._pump = c.pump() if self.signals[0] is None else None
+        # closed loop: voltage k+1 needs JointState k, so no window and no blocks
+        self._block = int(c.block) if self._pump is None and c.lockstep else 1
+        self._window = 1 if self._pump is not None else max(int(c.window), self._block)
+        if self._block > 1:
+            self._pub = self.create_publisher(Float64MultiArray, qos.VOLTAGE_BLOCK, qos.STREAM)
+        else:
+            self._pub = self.create_publisher(Float64, qos.VOLTAGE, qos.STREAM)
         self._state: tuple[float, float, float, float] | None = None
-        self._n_js = 0
         self._js_sub = None
-        if c.lockstep or c.kind == "swingup":
+        if (c.lockstep and self._block == 1) or c.kind == "swingup":
             self._js_sub = self.create_subscription(JointState, qos.JOINT_STATES, self._on_js, qos.STREAM)
         # real time: the simulator's first /clock says it is stepping, i.e. its start gate (outputs
-        # matched to the recorder) is open; not in lockstep, where it publishes nothing before voltage 0
+        # matched to the recorder) is open; not in lockstep, where it publishes nothing before voltage 0.
+        # Blocks: the simulator's /clock (one per message, after its steps) is the progress
         self._clock_seen = False
         self._waiting_for = ""
-        if c.wait_for_recorder and not c.lockstep:
-            self.create_subscription(Clock, qos.CLOCK, self._on_clock, qos.CLOCK_QOS)
-        self.sent = 0
+        self._clock_sub = None
+        if (c.wait_for_recorder and not c.lockstep) or self._block > 1:
+            self._clock_sub = self.create_subscription(Clock, qos.CLOCK, self._on_clock, qos.CLOCK_QOS)
+        self._reset = None
+        if len(self.signals) > 1:
+            from std_srvs.srv import Trigger
+
+            self._reset = self.create_client(Trigger, c.reset_service)
+        self._reset_future: Any = None
+        self.exp = 0             # experiment being sent
+        self.u = self.signals[0]
+        self.n = self.lengths[0]
+        self.sent = 0            # of this experiment
+        self._n_js = 0           # samples of this experiment the simulator has stepped
+        self.total_sent = 0
         self.done = False
         self.error: str | None = None
         self.applied: list[float] = []
         self._t_ready: float | None = None
         self._t_start = time.monotonic()
+        self._t_exp = self._t_start
         self._t_last = time.monotonic()
+        self._total = sum(self.lengths)
         self._next_report = 0.1
         self._timer = self.create_timer(0.01 if c.lockstep else c.ts, self._tick)
-        self.get_logger().info(f"{c.kind} amplitude={c.amplitude:g} V duration={self.n * c.ts:g} s "
-                               f"({self.n} samples at {c.rate_hz:g} Hz), seed={c.seed}, "
-                               f"{'lockstep' if c.lockstep else 'realtime'}")
+        what = (f"{len(self.signals)} sequences ({self._total} samples)" if len(self.signals) > 1 else
+                f"amplitude={c.amplitude:g} V duration={self.n * c.ts:g} s ({self.n} samples at {c.rate_hz:g} Hz)")
+        self.get_logger().info(f"{c.kind} {what}, seed={c.seed}, "
+                               f"{'lockstep' if c.lockstep else 'realtime'}"
+                               + (f", blocks of {self._block} on {qos.VOLTAGE_BLOCK}" if self._block > 1 else ""))
 
     # -- readiness ---------------------------------------------------------------------------------
     def _graph_ready(self) -> bool:
         """True once the graph is there; else ``self._waiting_for`` says what is missing."""
         c = self.config
-        want = max(c.min_subscribers, 2 if c.wait_for_recorder else 1)
+        # blocks: the recorder does not read them (it records the applied voltages), the simulator does
+        want = max(c.min_subscribers, 2 if c.wait_for_recorder and self._block == 1 else 1)
+        topic = qos.VOLTAGE_BLOCK if self._block > 1 else qos.VOLTAGE
         # matched subscriptions (not the graph cache, which can still list a node that just exited)
         if self._pub.get_subscription_count() < want:
-            self._waiting_for = f"{want} matched subscriber(s) on {qos.VOLTAGE}"
+            self._waiting_for = f"{want} matched subscriber(s) on {topic}"
         elif c.wait_for_recorder and self.count_subscribers(qos.APPLIED_VOLTAGE) < 1:
             self._waiting_for = f"a subscriber on {qos.APPLIED_VOLTAGE}"
         # our own reader matched to the simulator's writer (the graph cache's count_publishers is not
         # a match: JointState 0 could be lost and the lockstep run would stall)
         elif self._js_sub is not None and self._js_sub.get_publisher_count() < 1:
             self._waiting_for = f"a matched publisher on {qos.JOINT_STATES}"
+        elif self._block > 1 and self._clock_sub.get_publisher_count() < 1:
+            self._waiting_for = f"a matched publisher on {qos.CLOCK}"
+        elif self._reset is not None and not self._reset.service_is_ready():
+            self._waiting_for = f"the service {c.reset_service}"
         elif c.wait_for_recorder and not c.lockstep and not self._clock_seen:
             self._waiting_for = f"the simulator stepping (a {qos.CLOCK} message)"
         else:
@@ -222,6 +278,14 @@ class ExciteNode(Node):
 
     def _on_clock(self, msg: Clock) -> None:
         self._clock_seen = True
+        if self._block == 1 or self.sent == 0 or self._reset_future is not None or self.done:
+            return
+        # the simulator's clock is the time of the last sample it stepped: samples 0..k of this experiment
+        stepped = round((msg.clock.sec + 1e-9 * msg.clock.nanosec) * self.config.rate_hz) + 1
+        if stepped > self._n_js:
+            self._n_js = stepped
+            self._t_last = time.monotonic()
+            self._progress()
 
     def _ready(self) -> bool:
         now = time.monotonic()
@@ -243,19 +307,36 @@ class ExciteNode(Node):
         return self._pump(x)  # type: ignore[misc]
 
     def _send(self) -> None:
-        v = self._value(self.sent)
-        self._pub.publish(Float64(data=v))
-        self.applied.append(v)
-        self.sent += 1
+        if self._block > 1:
+            vals = self.u[self.sent:self.sent + self._block].tolist()  # type: ignore[index]
+            self._pub.publish(Float64MultiArray(data=vals))
+            self.applied.extend(vals)
+            self.sent += len(vals)
+            self.total_sent += len(vals)
+        else:
+            v = self._value(self.sent)
+            self._pub.publish(Float64(data=v))
+            self.applied.append(v)
+            self.sent += 1
+            self.total_sent += 1
         self._t_last = time.monotonic()
-        if self.sent >= self._next_report * self.n:
-            self.get_logger().info(f"progress {100.0 * self.sent / self.n:.0f} % ({self.sent}/{self.n})")
-            self._next_report += 0.1
+        if self.total_sent >= self._next_report * self._total:
+            self.get_logger().info(f"progress {100.0 * self.total_sent / self._total:.0f} % "
+                                   f"({self.total_sent}/{self._total})")
+            while self._next_report * self._total <= self.total_sent:
+                self._next_report += 0.1
 
     def _fill(self) -> None:
-        """Lockstep: keep ``window`` voltages ahead of the JointStates received (1: strictly k+1 after k)."""
+        """Lockstep: keep ``window`` voltages ahead of what the simulator stepped (1: strictly k+1 after k)."""
         while self.sent < self.n and self.sent - self._n_js < self._window:
             self._send()
+
+    def _progress(self) -> None:
+        """Lockstep: the simulator stepped ``self._n_js`` samples of this experiment."""
+        if self._n_js >= self.n:
+            self._end_experiment()
+        else:
+            self._fill()
 
     def _on_js(self, msg: JointState) -> None:
         try:
@@ -264,18 +345,48 @@ class ExciteNode(Node):
             self.get_logger().warning("JointState without two positions and velocities ignored",
                                       throttle_duration_sec=1.0)
             return
-        if not self.config.lockstep or self.done or self.sent == 0:
+        if not self.config.lockstep or self.done or self.sent == 0 or self._reset_future is not None:
             return
         self._n_js += 1
-        if self._n_js >= self.n:
+        self._progress()
+
+    def _end_experiment(self) -> None:
+        """Every voltage of this experiment stepped: the end, or reset the simulator for the next."""
+        if len(self.signals) > 1:
+            now = time.monotonic()
+            self.get_logger().info(f"experiment {self.exp + 1}/{len(self.signals)} done: {self.n} samples "
+                                   f"in {now - self._t_exp:.2f} s wall")
+            self._t_exp = now
+        if self.exp + 1 >= len(self.signals):
             self._finish()
-        else:
-            self._fill()
+            return
+        from std_srvs.srv import Trigger
+
+        self._reset_future = self._reset.call_async(Trigger.Request())  # type: ignore[union-attr]
+        self._t_last = time.monotonic()
+
+    def _next_experiment(self) -> None:
+        fut, self._reset_future = self._reset_future, None
+        res = fut.result()
+        if res is None or not res.success:
+            self._fail(f"simulator reset failed: {getattr(res, 'message', 'no answer')}")
+            return
+        self.exp += 1
+        self.u, self.n = self.signals[self.exp], self.lengths[self.exp]
+        self.sent = self._n_js = 0
+        self._state = None
+        self._fill()
 
     def _tick(self) -> None:
         if self.done:
             return
-        if self.sent == 0:
+        if self._reset_future is not None:
+            if self._reset_future.done():
+                self._next_experiment()
+            elif time.monotonic() - self._t_last > self.config.step_timeout:
+                self._fail(f"no answer from {self.config.reset_service} within {self.config.step_timeout:g} s")
+            return
+        if self.sent == 0 and self.exp == 0:
             if self._ready():
                 if self.config.lockstep:
                     self._fill()
@@ -285,8 +396,8 @@ class ExciteNode(Node):
         if self.config.lockstep:
             # JointState 0 waits for the simulator's start gate (its outputs matched), which can take
             # a late discovery round after we started: wait_timeout for it, step_timeout for the rest
-            limit = self.config.step_timeout if self._n_js else max(self.config.step_timeout,
-                                                                    self.config.wait_timeout)
+            limit = self.config.step_timeout if (self._n_js or self.exp) else max(self.config.step_timeout,
+                                                                                  self.config.wait_timeout)
             if time.monotonic() - self._t_last > limit:
                 self._fail(f"no JointState {self._n_js} within {self.config.step_timeout:g} s "
                            f"(step_timeout): is the simulator running in lockstep mode?")
@@ -301,7 +412,7 @@ class ExciteNode(Node):
     def _finish(self) -> None:
         self.done = True
         dt = time.monotonic() - (self._t_ready or self._t_start)
-        self.get_logger().info(f"done: {self.sent} samples in {dt:.2f} s wall")
+        self.get_logger().info(f"done: {self.total_sent} samples in {dt:.2f} s wall")
 
     def _fail(self, why: str) -> None:
         self.error = why
@@ -327,8 +438,9 @@ def main(args: list[str] | None = None) -> int:
             if stop:
                 return 130
             if node.error is None:
-                # every matched reader has the voltages (acknowledged) ...
-                if not node._pub.wait_for_all_acked(Duration(seconds=5.0)):
+                # every matched reader has the voltages (acknowledged; blocks: the simulator, their only
+                # reader, stepped them all) ...
+                if node._block == 1 and not node._pub.wait_for_all_acked(Duration(seconds=5.0)):
                     node.get_logger().warning("not every subscriber acknowledged the last voltages within 5 s")
                 # ... and the publisher stays until they have taken them (a reader loses what it has
                 # not taken when the publisher goes away); a signal ends the wait, the run is complete

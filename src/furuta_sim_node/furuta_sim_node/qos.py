@@ -4,6 +4,8 @@ from __future__ import annotations
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 VOLTAGE = "/furuta/voltage"
+#: lockstep, open loop: std_msgs/Float64MultiArray, a block of voltages (V), one simulator step each, in order
+VOLTAGE_BLOCK = "/furuta/voltage_block"
 APPLIED_VOLTAGE = "/furuta/applied_voltage"
 JOINT_STATES = "/joint_states"
 CLOCK = "/clock"
@@ -19,15 +21,46 @@ CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=Re
 
 
 def make_executor(context=None):
-    """The executor the nodes spin in: ``SingleThreadedExecutor``.
+    """The executor the nodes spin in: ``rclpy.experimental.EventsExecutor`` where rclpy has it
+    (Jazzy since rclpy 7.1.4), else ``SingleThreadedExecutor``.
 
-    Not the MultiThreadedExecutor, which drops messages at 500 Hz here; ``rclpy.experimental.
-    EventsExecutor`` was tried for lockstep and received nothing in the simulator (measured), so it is
-    not used.
+    Measured here (``scripts/bench_graph.py --profile``): a raw subscription callback costs about
+    4x less CPU under the EventsExecutor, and the recorder (two messages a sample) is what bounds a
+    lockstep run. Never the MultiThreadedExecutor, which drops messages at 500 Hz here.
     """
-    from rclpy.executors import SingleThreadedExecutor
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        from rclpy.executors import SingleThreadedExecutor
 
-    return SingleThreadedExecutor(context=context)
+        return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
+
+
+def publish_reliably(pub, msg, timeout: float = 30.0) -> float:
+    """``pub.publish(msg)``, retried while the writer's keep-all history is full; returns the seconds
+    it waited (0.0 when the first write went through).
+
+    Keep-all is bounded in practice (Fast DDS: 5000 unacknowledged samples a writer, then the write
+    blocks 0.1 s and fails with ``RCLError``, a ``RuntimeError``; nothing is written then). A
+    simulator stepping a block of voltages outruns the recorder, so a failed write is back-pressure,
+    not loss: wait and write the same message again. Raises the error after ``timeout`` s.
+    """
+    import time
+
+    try:
+        pub.publish(msg)
+        return 0.0
+    except RuntimeError:
+        t0 = time.monotonic()
+    while True:
+        time.sleep(0.001)
+        try:
+            pub.publish(msg)
+            return time.monotonic() - t0
+        except RuntimeError:
+            if time.monotonic() - t0 > timeout:
+                raise
 
 
 class StopFlag:

@@ -10,8 +10,12 @@ Modes (parameter ``mode``, read-only once running):
 
 * ``realtime``: a wall-clock timer at ``rate_hz`` steps the model on the latest command; a late tick
   takes the steps it missed (up to 25), so simulation time keeps to wall time on a loaded machine;
-* ``lockstep``: exactly one step per received voltage message (message k drives sample k), nothing is
-  published before the first voltage, stamps start at 0 s.
+* ``lockstep``: exactly one step per received voltage (message k of ``/furuta/voltage`` drives sample
+  k), nothing is published before the first voltage, stamps start at 0 s. An open-loop driver may
+  instead send blocks on ``/furuta/voltage_block`` (std_msgs/Float64MultiArray, one step per element,
+  in order; do not mix the two topics in one run): the samples go out exactly as if sent one by one,
+  only the per-message costs are paid once a block. ``/clock`` goes out once per voltage message,
+  after its steps (per sample with single voltages), so a driver can pace itself on it.
 
 The command contract (clamping, NaN rejection, timeout) is in :mod:`furuta_sim_node.engine`.
 ``wait_for_subscribers`` (default 0): do not step until ``/joint_states`` and
@@ -49,10 +53,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from furuta_model import InvalidInputError
+from furuta_model.io.bags import _JointStateTemplate, float64_cdr
 
 from . import qos
 from .engine import SimConfig, SimEngine, StepOutput
@@ -100,6 +105,8 @@ class SimNode(Node):
         self._pub_u = self.create_publisher(Float64, qos.APPLIED_VOLTAGE, qos.STREAM)
         self._pub_clock = self.create_publisher(Clock, qos.CLOCK, qos.CLOCK_QOS)
         self.create_subscription(Float64, qos.VOLTAGE, self._on_voltage, qos.STREAM)
+        if cfg.mode == "lockstep":
+            self.create_subscription(Float64MultiArray, qos.VOLTAGE_BLOCK, self._on_voltage_block, qos.STREAM)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._wait_subs = int(self.declare_parameter(
@@ -116,14 +123,18 @@ class SimNode(Node):
             "linger", 0.3, ParameterDescriptor(description="s the publishers stay after a stop signal",
                                                read_only=True, dynamic_typing=True)).value)
         self.n_published = 0
+        self.n_waited, self.t_waited = 0, 0.0  # samples whose write waited for a full history, and how long
+        self._t_last: float | None = None  # simulation time of the last sample published
         self._gate_open = self._wait_subs <= 0 and self._wait_js <= 0
         self.stop_stepping = False
         self._gate_t: float | None = None
         self._t_origin: float | None = None
-        self._backlog: deque[float] = deque()
+        #: lockstep: the voltages of each message not yet stepped (held until the start gate opens)
+        self._backlog: deque[Any] = deque()
         self._timer = self.create_timer(cfg.ts if cfg.mode == "realtime" else 0.01, self._tick)
-        self._js = JointState()
-        self._js.name = list(qos.JOINT_NAMES)
+        # serialised here (CDR, as furuta_model.io.bags writes bags) and published as bytes: building
+        # a JointState message and letting rclpy convert it cost 2.5x more than the model step
+        self._js_cdr = _JointStateTemplate(qos.JOINT_NAMES)
         self.get_logger().info(
             f"simulating {cfg.params} memory={cfg.memory} at {cfg.rate_hz:g} Hz, mode={cfg.mode}, "
             f"voltage_limit={cfg.voltage_limit:g} V, command_timeout={cfg.command_timeout:g} s")
@@ -134,11 +145,18 @@ class SimNode(Node):
             return
         if self.engine.config.mode == "lockstep":
             # one step per message, in order; held back (never dropped) until the start gate opens
-            self._backlog.append(msg.data)
+            self._backlog.append((False, (msg.data,)))
             if self._gate():
                 self._drain()
             return
         self._command(msg.data)
+
+    def _on_voltage_block(self, msg: Float64MultiArray) -> None:
+        if self.stop_stepping:
+            return
+        self._backlog.append((True, msg.data))  # array('d'): one step per element, in order
+        if self._gate():
+            self._drain()
 
     def _command(self, u: float) -> None:
         ok, warning = self.engine.command(u)
@@ -147,8 +165,18 @@ class SimNode(Node):
 
     def _drain(self) -> None:
         while self._backlog:
-            self._command(self._backlog.popleft())
-            self._step()
+            block, values = self._backlog.popleft()
+            if block:  # known ahead: the engine computes the block at once (compiled, as offline)
+                outs, warnings = self.engine.step_block(values)
+                for w in dict.fromkeys(warnings):
+                    self.get_logger().warning(w, throttle_duration_sec=1.0)
+                for out in outs:
+                    self._publish(out)
+            else:
+                for u in values:
+                    self._command(u)
+                    self._step()
+            self._publish_clock()
 
     def _gate(self) -> bool:
         """Start gate: every wanted subscriber matched on both output topics (then 0.2 s to settle)."""
@@ -191,6 +219,7 @@ class SimNode(Node):
             due = MAX_CATCH_UP
         for _ in range(max(due, 0)):
             self._step()
+            self._publish_clock()
 
     def _step(self) -> None:
         out, warning = self.engine.step()
@@ -199,15 +228,19 @@ class SimNode(Node):
         self._publish(out)
 
     def _publish(self, out: StepOutput) -> None:
-        stamp = _stamp(out.t)
-        self._pub_u.publish(Float64(data=out.u))
-        js = self._js
-        js.header.stamp = stamp
-        js.position = [out.theta, out.beta]
-        js.velocity = [out.omega, out.beta_dot]
-        self._pub_js.publish(js)
-        self._pub_clock.publish(Clock(clock=stamp))
+        # a full keep-all history is back-pressure from a slow reader: wait, never drop (qos)
+        w = qos.publish_reliably(self._pub_u, float64_cdr(out.u))
+        w += qos.publish_reliably(self._pub_js, self._js_cdr(int(round(out.t * 1e9)), out.theta, out.beta,
+                                                             out.omega, out.beta_dot))
+        if w:
+            self.n_waited += 1
+            self.t_waited += w
         self.n_published += 1
+        self._t_last = out.t
+
+    def _publish_clock(self) -> None:
+        if self._t_last is not None:
+            self._pub_clock.publish(Clock(clock=_stamp(self._t_last)))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.engine.reset()
@@ -259,7 +292,8 @@ def main(args: list[str] | None = None) -> int:
             end = time.monotonic() + node._linger
             while time.monotonic() < end and rclpy.ok() and stop.count < 2 and os.getppid() == parent:
                 executor.spin_once(timeout_sec=0.05)
-            print(f"furuta_sim: {node.n_published} samples published", file=sys.stderr, flush=True)
+            print(f"furuta_sim: {node.n_published} samples published ({node.n_waited} waited "
+                  f"{node.t_waited:.2f} s for a full writer history)", file=sys.stderr, flush=True)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
