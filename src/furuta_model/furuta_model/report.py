@@ -198,6 +198,36 @@ def _exp_table(ms: Sequence[Any]) -> list[str]:
     return rows
 
 
+def _x0_line(r: Any) -> str:
+    est = tuple(getattr(r, "estimated_x0", ()))
+    if est:
+        return (f"first-sample states estimated per experiment ({', '.join(est)}), because "
+                + ("the configuration asks for it" if r.config.estimate_x0 is True else
+                   "some records do not start at rest (a voltage at k = 0, motion, or a late start)"))
+    return "the measured first samples (every record starts at rest)" if r.config.estimate_x0 == "auto" else \
+        "the measured first samples"
+
+
+def _uncertainty_lines(unc: Any) -> list[str]:
+    from .uncertainty import tradeoffs
+
+    how = ("the Jacobian at the estimate, scaled by each channel's residual variance (linearised; coloured "
+           "residuals make it optimistic)" if unc.method == "jacobian" else
+           f"{unc.details.get('samples', '?')} re-fits on training sets resampled by experiment (bootstrap)")
+    L = ["", f"± std: standard errors from {how}.", "", "Correlation of the estimates:", "",
+         "| | " + " | ".join(unc.names) + " |", "|---|" + "---:|" * len(unc.names)]
+    for i, n in enumerate(unc.names):
+        L.append(f"| {n} | " + " | ".join(f"{unc.corr[i, j]:+.3f}" for j in range(len(unc.names))) + " |")
+    tr = tradeoffs(unc)
+    if tr:
+        L += ["", "Trade-offs: " + "; ".join(f"{a} and {b} (corr {c:+.4f})" for a, b, c in tr) +
+              ": the data pin down a combination of these better than each alone, so read them together "
+              "(with the same M and Ts)."]
+    if unc.undetermined:
+        L += ["", f"Not determined by these data: {', '.join(unc.undetermined)}."]
+    return L
+
+
 def render_markdown(result: Any, *, command: str | None = None, figures: Sequence[str] = FIGURES) -> str:
     """The text of ``report.md``."""
     r = result
@@ -212,20 +242,26 @@ def render_markdown(result: Any, *, command: str | None = None, figures: Sequenc
           f"- Optimizer: {c.optimizer}, {c.population} x {c.iterations} (seed {r.seed}, {c.starts} start(s)); "
           f"polish: {'least squares from the best wolf' if c.polish else 'off (the paper protocol)'}.",
           f"- Cost: Eq. 13, w_theta = {c.w_theta:g}, w_beta = {c.w_beta:g}, first {c.transient:g} s excluded.",
-          f"- Initial states: {'estimated (' + ', '.join(c.x0_free) + ')' if c.estimate_x0 else 'first measured sample'}; "
+          f"- Initial states: {_x0_line(r)}; "
           f"drift term: {'order ' + str(c.drift_order) if c.drift_order >= 0 else 'off'}; "
           f"curriculum: {'on' if c.curriculum else 'off'}.",
           f"- Training: {', '.join(e.name for e in r.train)}; test: {', '.join(e.name for e in r.test) or 'none'}.",
           ""]
     if r.warnings:
         L += ["## Warnings", ""] + [f"- {w}" for w in r.warnings] + [""]
+    unc = getattr(r, "uncertainty", None)
+    sd = dict(zip(unc.names, unc.std)) if unc is not None else {}
     L += ["## Parameters", "",
-          "| parameter | estimate | unit | lower bound | upper bound | without polish |", "|---|---:|---|---:|---:|---:|"]
+          "| parameter | estimate | ± std | unit | lower bound | upper bound | without polish |",
+          "|---|---:|---:|---|---:|---:|---:|"]
     for j, n in enumerate(r.param_names):
         lo, hi = np.asarray(r.bounds)[j]
         flag = " (on bound)" if any(n in w and "bound" in w for w in r.warnings) else ""
-        L.append(f"| {n} | {_g(r.named_params[n], 7)}{flag} | {UNITS.get(n, '')} | {_g(lo)} | {_g(hi)} "
+        pm = _g(sd[n], 2) if n in sd else "n/a"
+        L.append(f"| {n} | {_g(r.named_params[n], 7)}{flag} | {pm} | {UNITS.get(n, '')} | {_g(lo)} | {_g(hi)} "
                  f"| {_g(r.unpolished_named[n], 7)} |")
+    if unc is not None:
+        L += _uncertainty_lines(unc)
     L += ["", f"J (training, raw Eq. 13) = {_g(r.cost)} rad^2 over {r.n_cost_samples} samples per output, "
           f"{_g(r.cost_per_sample, 4)} rad^2 per sample; without polish J = {_g(r.unpolished_cost)}.",
           f"Iterations: {r.iterations}; iterations to converge (first within 1 % of the final best): "

@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from . import bias as _bias
-from .errors import InvalidInputError
+from .errors import FurutaError, InvalidInputError
 from .experiment import Experiment
 from .identification import IdentificationConfig, IdentificationResult, Objective, identify, polish
 from .metrics import scores
@@ -68,7 +68,8 @@ def _compact(r: IdentificationResult, truth: FurutaParams | None = None) -> dict
         "train": r.summary("train"), "train_unpolished": r.summary("train", polished=False),
         "iterations_to_converge": r.iterations_to_converge, "elapsed_s": r.elapsed_s,
         "optimise_s": r.timing["optimise"], "polish_s": r.timing["polish"], "evaluations": r.evaluations,
-        "seed": r.seed, "warnings": list(r.warnings),
+        "seed": r.seed, "warnings": list(r.warnings), "estimated_x0": list(r.estimated_x0),
+        "std": None if r.uncertainty is None else dict(zip(r.uncertainty.names, map(float, r.uncertainty.std))),
     }
     if truth is not None:
         for key, p in (("error", r.params), ("unpolished_error", r.unpolished_params)):
@@ -390,7 +391,117 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
     return StudyResult("bias", "\n".join(L), {"rows": rows, "paper": PAPER["table5"]}, time.perf_counter() - t0)
 
 
+def _draw_truth(rng: np.random.Generator) -> FurutaParams:
+    """True parameters uniform inside the bounds (Table I and ours on d, k)."""
+    from .params import BOUNDS
+
+    lo = np.array([BOUNDS[k][0] for k in BOUNDS])
+    hi = np.array([BOUNDS[k][1] for k in BOUNDS])
+    return FurutaParams.from_array(lo + (hi - lo) * rng.random(6))
+
+
+def _truth_job(args: tuple[int, str, float, float, int, bool]) -> dict[str, Any]:
+    i, start, duration, noise, data_seed, quick = args
+    truth = _draw_truth(np.random.default_rng([data_seed, i]))
+    try:
+        exps = _gen(truth, seed=data_seed * 1000 + i, duration=duration, start=start, noise_std=noise)
+    except FurutaError as exc:  # a truth the generator cannot excite within its limits
+        return {"i": i, "start": start, "truth": truth.as_dict(), "skipped": str(exc)}
+    cfg = IdentificationConfig(seed=i, **_budget(quick))
+    d = _compact(identify(exps[:5], exps[5:], cfg), truth)
+    d.update(i=i, start=start, truth=truth.as_dict())
+    return d
+
+
+def random_truth(*, seeds: int = 20, duration: float = 30.0, quick: bool = False, executor: Any = None,
+                 progress: Any = None, starts: Sequence[str] = ("rest", "input", "moving"),
+                 data_seed: int = 11) -> StudyResult:
+    """Recovery of random true parameters from recordings that start at rest, with a voltage at k = 0,
+    or mid-motion (the default command line, which is not told which)."""
+    t0 = time.perf_counter()
+    jobs = [(i, st, duration, 0.0, data_seed, quick) for st in starts for i in range(seeds)]
+    res = _map(_truth_job, jobs, executor, progress, "random truth")
+    L = ["## Random truths, every start condition", "",
+         f"{seeds} true parameter sets drawn uniformly inside the bounds (Table I, and ours on d and k); for each, "
+         f"the paper's 8 experiments of {duration:g} s generated with 2048-count quantisation (no other noise) "
+         "and every recording starting the same way: at rest after a 0 V lead-in (`rest`), at rest with the "
+         "excitation from sample 0 (`input`, u[0] != 0), or cut 0.7-2 s into the run (`moving`: the history "
+         "before the first sample unknown). The default pipeline on exp1-5, scored on exp6-8; it estimates the "
+         "first-sample states of records that do not start at rest on its own. Targets: |alpha error| <= "
+         "0.005, the other five within 2 %, held-out fit theta >= 99 %, beta >= 97 %.", "",
+         "| start | draws | within parameter targets | held-out theta fit % | held-out beta fit % | worst alpha error "
+         "| worst other error % | x0 estimated | identify s |", "|---|---:|---:|---|---|---:|---:|---:|---|"]
+    rows: dict[str, Any] = {}
+    for st in starts:
+        rs = [r for r in res if r["start"] == st and "skipped" not in r]
+        sk = sum(1 for r in res if r["start"] == st and "skipped" in r)
+        ok = sum(_within(r["error"]) for r in rs)
+        fits_ok = sum(r["test"]["theta_fit"] >= 99.0 and r["test"]["beta_fit"] >= 97.0 for r in rs)
+        wa = max((abs(r["error"]["alpha"]) for r in rs), default=float("nan"))
+        wo = max((100 * max(abs(v) for k, v in r["error"].items() if k != "alpha") for r in rs), default=float("nan"))
+        est = sum(bool(r["estimated_x0"]) for r in rs)
+        rows[st] = {"n": len(rs), "skipped": sk, "within": ok, "fits_ok": fits_ok, "worst_alpha": wa,
+                    "worst_other_pct": wo, "x0_estimated": est}
+        L.append(f"| {st} | {len(rs)}{f' (+{sk} skipped)' if sk else ''} | {ok}/{len(rs)} | "
+                 f"{_ms([r['test']['theta_fit'] for r in rs])} | {_ms([r['test']['beta_fit'] for r in rs])} | "
+                 f"{wa:.5f} | {wo:.3f} | {est}/{len(rs)} | {_ms([r['elapsed_s'] for r in rs], 1)} |")
+    L += ["", "Held-out fits on both targets: " + ", ".join(f"{st} {rows[st]['fits_ok']}/{rows[st]['n']}" for st in starts)
+          + ". Before the initial-state convention (issue 11), a record with u[0] != 0 gave alpha 0.987 for a "
+          "true 0.908 and a 28 % off: the first sample's measured velocity was taken as the history's.", ""]
+    return StudyResult("random-truth", "\n".join(L), {"rows": rows, "runs": res}, time.perf_counter() - t0)
+
+
+def _coverage_job(args: tuple[int, float, float, int, bool]) -> dict[str, Any]:
+    i, duration, noise, data_seed, quick = args
+    truth = _draw_truth(np.random.default_rng([data_seed, i]))
+    try:
+        exps = _gen(truth, seed=data_seed * 1000 + i, duration=duration, noise_std=noise, encoder_counts=0)
+    except FurutaError as exc:
+        return {"i": i, "truth": truth.as_dict(), "skipped": str(exc)}
+    d = _compact(identify(exps[:5], exps[5:], IdentificationConfig(seed=i, **_budget(quick))), truth)
+    d.update(i=i, truth=truth.as_dict())
+    return d
+
+
+def coverage(*, seeds: int = 50, duration: float = 10.0, quick: bool = False, executor: Any = None,
+             progress: Any = None, noise: float = 0.002, data_seed: int = 7) -> StudyResult:
+    """Do the Jacobian standard errors mean what they say? 95 % intervals against the truth."""
+    t0 = time.perf_counter()
+    jobs = [(i, duration, noise, data_seed, quick) for i in range(seeds)]
+    res = [r for r in _map(_coverage_job, jobs, executor, progress, "coverage") if "skipped" not in r]
+    names = list(PAPER_PARAMS.as_dict())
+    z = {n: [] for n in names}
+    for r in res:
+        for n in names:
+            err = r["params"][n] - r["truth"][n]
+            sd = (r["std"] or {}).get(n, float("nan"))
+            z[n].append(err / sd if sd and np.isfinite(sd) and sd > 0 else float("nan"))
+    L = ["## Do the standard errors cover the truth?", "",
+         f"{len(res)} true parameter sets drawn uniformly inside the bounds; the paper's 8 experiments of {duration:g} s "
+         f"with white measurement noise of {noise:g} rad on theta and beta (no quantisation), identified by the default "
+         "command line (FOGWO + polish, Jacobian standard errors). For each parameter: how often the 95 % interval "
+         "estimate +- 1.96 std holds the truth (ideal 95 %), and the spread of (estimate - truth) / std (ideal 1).", "",
+         "| parameter | 95 % interval covers the truth | std of (error / standard error) | median standard error |",
+         "|---|---:|---:|---:|"]
+    rows = {}
+    for n in names:
+        zz = np.array(z[n], dtype=float)
+        zz = zz[np.isfinite(zz)]
+        cov = float(np.mean(np.abs(zz) <= 1.96)) if zz.size else float("nan")
+        sds = [r["std"][n] for r in res if r["std"]]
+        rows[n] = {"coverage": cov, "z_std": float(np.std(zz)) if zz.size else float("nan"),
+                   "median_std": float(np.median(sds)) if sds else float("nan"), "n": int(zz.size)}
+        L.append(f"| {n} | {100 * cov:.0f} % ({int(np.sum(np.abs(zz) <= 1.96))}/{zz.size}) | {rows[n]['z_std']:.2f} | "
+                 f"{rows[n]['median_std']:.3g} |")
+    L += ["", "With white noise the residuals are white and the linearised covariance is the right one; on a real "
+          "machine the residuals are coloured (unmodelled dynamics, drift) and the same figure is optimistic: use "
+          "`--uncertainty bootstrap` (re-fits over training experiments resampled with replacement) there.", ""]
+    return StudyResult("coverage", "\n".join(L), {"rows": rows, "runs": res}, time.perf_counter() - t0)
+
+
 STUDIES: dict[str, Callable[..., StudyResult]] = {
+    "random-truth": random_truth,
+    "coverage": coverage,
     "ablation": ablation,
     "ts": ts_study,
     "alpha-sensitivity": alpha_sensitivity,
