@@ -1,12 +1,18 @@
-"""Per-sample latency of the streaming predictor at 500 Hz.
+"""End-to-end latency of the streaming predictor at 500 Hz: measurement published -> prediction received.
 
-    ./run python scripts/bench_predictor.py [--seconds 20]
+    ./run python scripts/bench_predictor.py [--seconds 20] [--mode horizon] [--horizon 50]
+        [--model results/qube-twin/result.json --bag bags/qube/<run>]
 
-Two figures: (1) the core's :class:`furuta_model.streaming.StreamingPredictor.update` alone, timed
-over 20,000 samples; (2) the identifier node in this process, fed by ``furuta_sim`` (realtime, 500 Hz,
-its own process, driven by a multisine): time from the JointState callback's entry to both
-predictions published, p50/p99/max, and predictions vs JointStates received. Target: p99 < 1 ms.
-Figures depend on load (quoted in the output).
+The identifier node runs in its own process (``python -m furuta_identifier.identifier_node``, as
+``furuta-graph`` starts it). This process replays a run at 500 Hz in real time: for each sample the
+loop inputs (references, feed-forward), the applied voltage, then the JointState; it records when it
+published each JointState and when the middleware delivered the prediction with that stamp
+(``received_timestamp`` of the message info). Without ``--bag``, a noise-free multisine run of the
+paper's model is replayed (``--model`` then defaults to the paper's parameters).
+
+Prints (JSON): the core's per-sample cost for the mode alone, the end-to-end latency p50/p99/max,
+predictions received per JointState sent, the node's own counts (from its exit line) and the 1-minute
+load average before and after. Target (issue 13): p99 <= 5 ms at load <= 2.
 """
 from __future__ import annotations
 
@@ -20,71 +26,148 @@ import time
 import numpy as np
 
 
-def core_latency(n: int = 20000) -> dict[str, float]:
+def experiment(bag: str | None, seconds: float):
+    """The run to replay (a bag, or the paper's model on a multisine) cut to ``seconds``."""
     from furuta_model import PAPER_PARAMS, simulate
-    from furuta_model.streaming import StreamingPredictor
+    from furuta_model.experiment import Experiment
+    from furuta_model.io.bags import read_experiment
 
-    u = 0.4 * np.sin(2 * np.pi * 0.7 * np.arange(n) * 0.002)
+    if bag:
+        return read_experiment(bag)
+    n = int(seconds / 0.002) + 1
+    t = np.arange(n) * 0.002
+    u = 0.4 * np.sin(2 * np.pi * 0.7 * t) + 0.2 * np.sin(2 * np.pi * 2.3 * t)
     tr = simulate(PAPER_PARAMS, u)
-    sp = StreamingPredictor(PAPER_PARAMS)
-    lat = np.empty(n)
-    for k in range(n):
+    zeros = np.zeros(n)
+    return Experiment("multisine", 0.002, u, tr.theta, tr.beta, extras={"target_theta": zeros, "target_alpha": zeros,
+                                                                         "feedforward": zeros})
+
+
+def core_cost(exp, model, mode: str, horizon: int, n: int = 3000) -> dict[str, float]:
+    """Per-sample cost of the core predictor of this mode alone (no ROS)."""
+    from furuta_model.io.csv_import import controller_of
+    from furuta_model.streaming import make_predictor
+
+    ctrl = controller_of(exp) if model.structure == "physical" and mode != "open_loop" else None
+    pr = make_predictor(model, mode, horizon=horizon, controller=ctrl)
+    x = exp.extras
+    lat = []
+    for k in range(min(n, exp.n)):
         t0 = time.perf_counter()
-        sp.update(k * 0.002, u[k], theta=tr.theta[k], beta=tr.beta[k], omega=tr.omega[k], beta_dot=tr.beta_dot[k])
-        lat[k] = time.perf_counter() - t0
-    return {"n": n, "p50_ms": round(1e3 * float(np.percentile(lat, 50)), 4),
-            "p99_ms": round(1e3 * float(np.percentile(lat, 99)), 4), "max_ms": round(1e3 * float(lat.max()), 4)}
+        pr.update(k * 0.002, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=x["target_theta"][k],
+                  target_alpha=x["target_alpha"][k], feedforward=x["feedforward"][k])
+        lat.append(time.perf_counter() - t0)
+    a = np.array(lat[200:])
+    return {"n": int(a.size), "p50_ms": round(1e3 * float(np.percentile(a, 50)), 4),
+            "p99_ms": round(1e3 * float(np.percentile(a, 99)), 4)}
 
 
-def node_latency(seconds: float, domain_id: int) -> dict[str, float]:
+def replay(exp, node_args: list[str], seconds: float, domain_id: int, refs: bool) -> dict[str, object]:
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-
-    from furuta_identifier.identifier_node import IdentifierNode
-
-    env = dict(os.environ)
-    py = sys.executable
-    sim = subprocess.Popen([py, "-m", "furuta_sim_node.sim_node", "--ros-args", "-p", "command_timeout:=1000.0"],
-                           env=env, stderr=subprocess.DEVNULL)
-    exc = subprocess.Popen([py, "-m", "furuta_sim_node.excite_node", "--ros-args", "-p", f"duration:={seconds + 5}"],
-                           env=env, stderr=subprocess.DEVNULL)
-    rclpy.init()
-    node = IdentifierNode()
-    n_js = [0]
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
 
-    node.create_subscription(JointState, "/joint_states", lambda m: n_js.__setitem__(0, n_js[0] + 1), 1000)
+    from furuta_identifier.identifier_node import REFERENCE_TOPICS
+    from furuta_sim_node.qos import STREAM
+
+    proc = subprocess.Popen([sys.executable, "-m", "furuta_identifier.identifier_node", "--ros-args", *node_args],
+                            env=dict(os.environ), stderr=subprocess.PIPE, text=True)
+    rclpy.init()
+    node = rclpy.create_node("bench_predictor")
+    pub_u = node.create_publisher(Float64, "/furuta/applied_voltage", STREAM)
+    pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
+    pub_j = node.create_publisher(JointState, "/joint_states", STREAM)
+    sent: dict[int, int] = {}
+    got: dict[int, int] = {}
+
+    def on_pred(msg: JointState, info) -> None:
+        k = int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / 0.002))
+        try:
+            got[k] = int(info["received_timestamp"])
+        except (TypeError, KeyError):
+            got[k] = time.time_ns()
+
+    node.create_subscription(JointState, "/furuta/prediction", on_pred, STREAM)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
+    x = exp.extras
+    n = min(exp.n, int(seconds / 0.002))
     try:
         end = time.monotonic() + 30
-        while node.n_predictions == 0 and time.monotonic() < end:
+        while time.monotonic() < end and not (pub_j.get_subscription_count() and pub_u.get_subscription_count()
+                                              and node.count_publishers("/furuta/prediction")
+                                              and all(p.get_subscription_count() for p in pub_r)):
             ex.spin_once(timeout_sec=0.05)
-        node.latencies.clear()
-        n0, j0 = node.n_predictions, n_js[0]
-        t_end = time.monotonic() + seconds
+        t_end = time.monotonic() + 1.0  # discovery settles
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
-        s = node.latency_stats()
-        out = {"predictions": node.n_predictions - n0, "joint_states": n_js[0] - j0,
-               "p50_ms": round(1e3 * s["p50"], 4), "p99_ms": round(1e3 * s["p99"], 4),
-               "max_ms": round(1e3 * s["max"], 4), "resets": node.predictor.n_resets}
+        load0 = os.getloadavg()[0]
+        t0 = time.monotonic()
+        for k in range(n):
+            for p, name in zip(pub_r, ("target_theta", "target_alpha", "feedforward")):
+                p.publish(Float64(data=float(x[name][k])))
+            pub_u.publish(Float64(data=float(exp.u[k])))
+            m = JointState(name=["arm_joint", "pendulum_joint"], position=[float(exp.theta[k]), float(exp.beta[k])])
+            st = k * 0.002
+            m.header.stamp.sec, m.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
+            pub_j.publish(m)
+            sent[k] = time.time_ns()
+            while True:  # serve the prediction subscription until the next sample is due
+                left = t0 + (k + 1) * 0.002 - time.monotonic()
+                if left <= 0:
+                    break
+                ex.spin_once(timeout_sec=left)
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end and len(got) < n:
+            ex.spin_once(timeout_sec=0.05)
+        load1 = os.getloadavg()[0]
     finally:
-        for p in (exc, sim):
-            p.send_signal(2)
-            p.wait(timeout=20)
+        proc.send_signal(2)
+        try:
+            _, err = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
         node.destroy_node()
         rclpy.try_shutdown()
-    return out
+    lat = np.array([got[k] - sent[k] for k in sent if k in got]) * 1e-6
+    exit_line = [ln for ln in (err or "").splitlines() if "predictions for" in ln]
+    return {"joint_states_sent": n, "predictions_received": len(got), "wall_s": round(time.monotonic() - t0, 2),
+            "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+            "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+            "max_ms": round(float(lat.max()), 3) if lat.size else None,
+            "node": exit_line[-1] if exit_line else None, "load_avg_1min_before": load0, "load_avg_1min_after": load1}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--mode", default="horizon", choices=["open_loop", "horizon", "closed_loop"])
+    ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--model", default=None, help="result.json (default: the paper's parameters)")
+    ap.add_argument("--bag", default=None, help="run to replay (default: a simulated multisine)")
+    ap.add_argument("--on-lag", default="hold_order", choices=["catch_up", "hold_order"],
+                    help="the node's on_lag (hold_order: every measurement predicted, so every latency counted)")
     ap.add_argument("--domain-id", type=int, default=92)
-    a = ap.parse_args()
-    out = {"core": core_latency(), "node": node_latency(a.seconds, a.domain_id), "load_avg_1min": os.getloadavg()[0]}
+    a = ap.parse_args(argv)
+
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.io.results import IdentifiedModel, load_model
+
+    model = load_model(a.model) if a.model else IdentifiedModel.paper(PAPER_PARAMS)
+    exp = experiment(a.bag, a.seconds)
+    node_args = ["-p", f"mode:={a.mode}", "-p", f"horizon:={a.horizon}", "-p", "pairing:=order",
+                 "-p", f"on_lag:={a.on_lag}"]
+    if a.model:
+        node_args += ["-p", f"model:={a.model}"]
+    if a.bag and a.mode != "open_loop":
+        node_args += ["-p", f"controller_file:={os.path.join(a.bag, 'controller.toml')}"]
+    out = {"mode": a.mode, "horizon": a.horizon, "model": model.describe(), "run": exp.name,
+           "core": core_cost(exp, model, a.mode, a.horizon),
+           "end_to_end": replay(exp, node_args, a.seconds, a.domain_id,
+                                refs=model.structure == "physical" and a.mode != "open_loop")}
     print(json.dumps(out, indent=2))
     return 0
 

@@ -78,7 +78,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -264,8 +264,8 @@ class IdentifierNode(Node):
             self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
             self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
             self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", m), STREAM)
-            for c, topic in zip(_CHANNELS[1:], REFERENCE_TOPICS):
-                self.create_subscription(Float64, topic, lambda m, c=c: self._on_input(c, m), STREAM)
+            self._ref_subs: list[Any] = []
+            self._ensure_ref_subscriptions()
             self.create_subscription(JointState, JOINT_STATES, self._on_js, STREAM)
             self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
             self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
@@ -316,10 +316,18 @@ class IdentifierNode(Node):
                               ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
                               gap_periods=self._gap, cutoff=self._cutoff, window=self._window)
 
+    def _ensure_ref_subscriptions(self) -> None:
+        """Subscribe the loop's references once a predictor needs them (three callbacks a sample saved else)."""
+        if self._needs_refs() and not self._ref_subs:
+            self._ref_subs = [self.create_subscription(Float64, topic, lambda m, c=c: self._on_input(c, m), STREAM)
+                              for c, topic in zip(_CHANNELS[1:], REFERENCE_TOPICS)]
+
     def _swap(self, model: IdentifiedModel, why: str) -> None:
         """Replace model and predictor at once (one re-initialisation, from the next measurement)."""
         self.predictor = self._make_predictor(model)
         self.model = model
+        if self._predict:
+            self._ensure_ref_subscriptions()
         self.get_logger().info(f"predictor model now {model.describe()} ({why}); re-initialising on the next "
                                f"measurement")
 
@@ -662,7 +670,10 @@ def main(args: list[str] | None = None) -> int:
         except Exception as e:
             print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
             return 2
-        executor = qos.make_executor()
+        # SingleThreadedExecutor, not qos.make_executor()'s EventsExecutor: the JointState callback takes the
+        # message info (its receive time, for honest latency), which the EventsExecutor of this rclpy
+        # fails on ("SystemError: null argument to internal routine", measured)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
             while rclpy.ok() and not stop:
