@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError, correct_offline, simulate
+from furuta_model.initial_state import pre_sample_state
 from furuta_model.streaming import StreamingPredictor
 
 TS = 0.002
@@ -42,7 +43,10 @@ def test_matches_offline_prediction_exactly(seed: int, memory: int) -> None:
     u, th, be, w, bd = _measured(truth, n, rng, x0)
     sp = StreamingPredictor(model, ts=TS, memory=memory)
     out = _stream(sp, np.arange(n) * TS, u, th, be, w, bd)
-    ref = simulate(model, u, ts=TS, memory=memory, x0=(th[0], w[0], be[0], bd[0]))
+    # the predictor starts from the measured first sample, i.e. the model's pre-sample state that gives it
+    x0m = pre_sample_state(model.alpha, model.a, model.b, (th[0], w[0], be[0], bd[0]), u[0], TS)
+    ref = simulate(model, u, ts=TS, memory=memory, x0=x0m)
+    assert ref.omega[0] == pytest.approx(w[0], abs=1e-12)
     corr = correct_offline(be, ref.beta, ts=TS, mode="causal")
     np.testing.assert_allclose([o.theta for o in out], ref.theta, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose([o.beta for o in out], ref.beta, rtol=1e-12, atol=1e-12)
@@ -69,7 +73,9 @@ def test_gap_or_reset_reinitialises_from_measured_state(kind: str) -> None:
     assert [i for i, _ in reasons] == [0, cut]
     assert ("gap" in reasons[1][1]) if kind == "gap" else ("back" in reasons[1][1])
     assert sp.n_resets == 1
-    ref = simulate(PAPER_PARAMS, u[cut:], ts=TS, x0=(th[cut], w[cut], be[cut], bd[cut]))
+    p = PAPER_PARAMS
+    ref = simulate(p, u[cut:], ts=TS, x0=pre_sample_state(p.alpha, p.a, p.b, (th[cut], w[cut], be[cut], bd[cut]),
+                                                         u[cut], TS))
     np.testing.assert_allclose([o.beta for o in out[cut:]], ref.beta, rtol=1e-12, atol=1e-12)
     assert out[cut].k == 0 and out[-1].k == n - cut - 1
 

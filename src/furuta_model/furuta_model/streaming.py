@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from .bias import DEFAULT_CUTOFF, CausalBiasCorrector
 from .errors import InvalidInputError
+from .initial_state import pre_sample_state
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 
@@ -199,7 +200,7 @@ class StreamingPredictor:
                 w = 0.0
             if bd is None:
                 bd = 0.0
-            self._start(reason, (th, w, be, bd))
+            self._start(reason, (th, w, be, bd), u)
         x = self._stepper.step(u)
         if not all(math.isfinite(v) for v in x) or abs(x[2]) > 1e6 or abs(x[0]) > 1e9:
             # The model blew up (unstable parameters for this input): restart from the measurement.
@@ -208,7 +209,7 @@ class StreamingPredictor:
             if bd is None:
                 bd = (be - self._last_meas[1]) / (stamp - self._last_stamp) if self._last_meas else 0.0
             reason = "prediction diverged"
-            self._start(reason, (th, w, be, bd))
+            self._start(reason, (th, w, be, bd), u)
             x = self._stepper.step(u)
         corrected = self._bias.update(be, x[2])
         self._last_stamp = stamp
@@ -216,8 +217,11 @@ class StreamingPredictor:
         return Prediction(k=self._stepper.k - 1, stamp=stamp, theta=x[0], omega=x[1], beta=x[2],
                           beta_dot=x[3], beta_corrected=corrected, bias=corrected - x[2], reset_reason=reason)
 
-    def _start(self, reason: str, x0: tuple[float, float, float, float]) -> None:
-        self._stepper.reset(x0)
+    def _start(self, reason: str, x0: tuple[float, float, float, float], u: float) -> None:
+        # x0 is this sample's measurement, with u already acting on omega; the stepper starts from the
+        # state before the sample (furuta_model.initial_state)
+        p = self.params
+        self._stepper.reset(pre_sample_state(p.alpha, p.a, p.b, x0, u, self.ts))
         self._bias.reset()
         self._pending_reason = None
         if reason != "start":
