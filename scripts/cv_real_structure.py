@@ -92,10 +92,14 @@ def main(argv=None) -> int:
         return 2
     runs = load_runs(cfg, list(cfg.train), args.bags, args.data)
     groups = [[r for i, r in enumerate(runs) if i % args.folds == g] for g in range(args.folds)]
+    from cross_controller_real import controller_groups
+
+    by_ctrl, _ = controller_groups(runs)  # runs of several controllers: validation per controller too
+    ctrl_of = {r.name: g for g, rs in by_ctrl.items() for r in rs}
     rows = []
     t0 = time.perf_counter()
     for extra, c in sets:
-        th, be, th_tr, be_tr = [], [], [], []
+        th, be, th_tr, be_tr, names = [], [], [], [], []
         for g in range(args.folds):
             tr = [r for h in range(args.folds) if h != g for r in groups[h]]
             with warnings.catch_warnings():
@@ -103,6 +107,7 @@ def main(argv=None) -> int:
                 res = identify_real(tr, groups[g], c)
             th += [s.theta_fit for s in res.scores["closed_loop"]["test"]]
             be += [s.beta_fit for s in res.scores["closed_loop"]["test"]]
+            names += [s.name for s in res.scores["closed_loop"]["test"]]
             th_tr.append(res.summary("train")["closed_loop"]["theta_fit"])
             be_tr.append(res.summary("train")["closed_loop"]["beta_fit"])
             print(f"[{time.perf_counter() - t0:6.0f} s] +{' +'.join(extra) or ' (base)'} fold {g + 1}/{args.folds}: "
@@ -110,14 +115,19 @@ def main(argv=None) -> int:
                   flush=True)
         rows.append({"extra": list(extra), "val_theta": float(np.mean(th)), "val_beta": float(np.mean(be)),
                      "val_theta_median": float(np.median(th)), "val_beta_median": float(np.median(be)),
-                     "train_theta": float(np.mean(th_tr)), "train_beta": float(np.mean(be_tr))})
+                     "train_theta": float(np.mean(th_tr)), "train_beta": float(np.mean(be_tr)),
+                     "val_by_controller": {g: [float(np.mean([v for v, n in zip(x, names) if ctrl_of[n] == g]))
+                                               for x in (th, be)] for g in by_ctrl}})
     lines = [f"Cross-validation over the {len(runs)} training runs ({args.folds} folds, run i in fold i mod "
              f"{args.folds}); closed loop, one run from {cfg.start_time} s; base effects: {', '.join(base)}.", "",
-             "| added to the base | validation theta fit % | validation beta fit % | fit-set theta / beta fit % |",
-             "|---|---|---|---|"]
+             "| added to the base | validation theta fit % | validation beta fit % | fit-set theta / beta fit % |"
+             + "".join(f" validation theta / beta, controller {g} |" for g in by_ctrl if len(by_ctrl) > 1),
+             "|---|---|---|---|" + "---|" * (len(by_ctrl) if len(by_ctrl) > 1 else 0)]
     for r in rows:
         lines.append(f"| {' + '.join(r['extra']) or '(base)'} | {r['val_theta']:.2f} | {r['val_beta']:.2f} | "
-                     f"{r['train_theta']:.2f} / {r['train_beta']:.2f} |")
+                     f"{r['train_theta']:.2f} / {r['train_beta']:.2f} |"
+                     + "".join(f" {v[0]:.2f} / {v[1]:.2f} |" for v in r["val_by_controller"].values()
+                               if len(by_ctrl) > 1))
     text = "\n".join(lines)
     print(text)
     if args.out:

@@ -37,8 +37,10 @@ def _resolve(p: str) -> Path:
 def add_data_arguments(ap) -> None:
     """The options every real-data script shares: the config and where the runs are."""
     ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
-    ap.add_argument("--bags", default=None, help="directory of bags written by furuta-import-csv")
-    ap.add_argument("--data", default=None, help="directory of the CSVs (default: the config's 'data')")
+    ap.add_argument("--bags", nargs="+", default=None,
+                    help="directories of bags written by furuta-import-csv (each run is looked up in them in turn)")
+    ap.add_argument("--data", nargs="+", default=None,
+                    help="directories of the CSVs (default: the config's 'data')")
 
 
 def load_config(path, prog: str):
@@ -53,7 +55,18 @@ def load_config(path, prog: str):
         return None
 
 
-def load_runs(cfg, stems, bags: str | None, data: str | None):
+def _dirs(d) -> list[str]:
+    return [d] if isinstance(d, (str, Path)) else list(d)
+
+
+def data_dirs(cfg, data=None) -> list[Path]:
+    """The CSV directories: ``data`` (one or several) or the config's ``data`` (one or several)."""
+    return [_resolve(str(d)) for d in _dirs(data or cfg.data or "../shared/data/qube-servo2")]
+
+
+def load_runs(cfg, stems, bags=None, data=None):
+    """Runs by stem (or path) from bag directories ``bags`` or CSV directories ``data`` (one or several
+    each; a stem is looked up in them in turn), each with the controller that ran it."""
     from furuta_model.controller import PDController
     from furuta_model.io.csv_import import find_controller_file, read_qube_csv
 
@@ -62,13 +75,16 @@ def load_runs(cfg, stems, bags: str | None, data: str | None):
         if bags is not None:
             from furuta_model.io.bags import read_experiment
 
-            p = Path(s) if Path(s).exists() else Path(bags) / s
-            out.append(read_experiment(p))
+            hits = [Path(s)] if Path(s).exists() else [Path(b) / s for b in _dirs(bags) if (Path(b) / s).exists()]
+            if not hits:
+                raise SystemExit(f"study_real_data: no bag {s} in {_dirs(bags)}")
+            out.append(read_experiment(hits[0]))
         else:
-            d = _resolve(data or cfg.data or "../shared/data/qube-servo2")
-            f = Path(s) if str(s).endswith(".csv") else d / f"{s}.csv"
-            if not f.is_file():
-                raise SystemExit(f"study_real_data: {f} not found (is the data set at {d}?)")
+            dirs = data_dirs(cfg, data)
+            cands = [Path(s)] if str(s).endswith(".csv") else [d / f"{s}.csv" for d in dirs]
+            f = next((c for c in cands if c.is_file()), None)
+            if f is None:
+                raise SystemExit(f"study_real_data: {s} not found (is the data set in {[str(d) for d in dirs]}?)")
             cf = find_controller_file(f)
             ctrl = PDController.from_toml(cf) if cf else None
             out.append(read_qube_csv(f, controller=ctrl))

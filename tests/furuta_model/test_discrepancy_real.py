@@ -51,8 +51,10 @@ def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
     pe = P.ShootingPendulum(horizon=50, effects=[*P.ALL_EFFECTS[:8], "base_tilt"])
     xp = pe.x_init({"k_cf": 0.7, "c_pend": 0.2, "grav_off": 0.01, "g_th": -0.01})
     dp = _ShootData(exps, "pendulum", 50, None, 0.5)
-    sv = P.ShootingServo(horizon=100, effects=[*P.ALL_EFFECTS[:8], "arm_spring"])
-    xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02, "k_th": 0.2})
+    sv = P.ShootingServo(horizon=100, effects=[*P.ALL_EFFECTS[:8], "arm_spring", "arm_friction_transition",
+                                               "arm_stiction"])
+    xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02, "k_th": 0.2, "v_arm": 0.3,
+                    "c_s": 0.05})
     ds = _ShootData(exps, "servo", 100, None, 0.5)
     for i, e in enumerate(exps):
         ref, _ = pe.predict_signal(xp, e)
@@ -91,6 +93,28 @@ def test_planted_servo_term_is_named_after_the_coupling(effect, param, lo, hi, s
     assert abs(res.final["servo"].params[param] - value) < tol * value
     assert res.final["servo"].test["fit"] > res.base["servo"].test["fit"]
     assert res.as_dict()["effect_library"][effect]["param"] == param
+
+
+@pytest.mark.parametrize("effect, param, lo, hi, seeds, c_arm, tol", [
+    # small forces on the arm at low speed (issue 14), beside the arm's dry friction
+    ("arm_friction_transition", "v_arm", 0.3, 0.8, (41, 42, 43), 0.1, 0.5),
+    ("arm_stiction", "c_s", 0.1, 0.2, (51, 52, 53), 0.05, 0.2),
+])
+def test_planted_low_speed_arm_friction_is_named(effect, param, lo, hi, seeds, c_arm, tol) -> None:
+    """A low-speed friction term of random magnitude on top of Coulomb friction is named after it, and
+    the held-out closed loop of the final model (each run with its own controller) beats the base's."""
+    value = float(np.random.default_rng(seeds[0]).uniform(lo, hi))
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "c_arm": c_arm, param: value}
+    exps = [_planted(s, truth, ["arm_acceleration_coupling", "arm_coulomb_friction", effect]) for s in seeds]
+    res = discover_shooting(exps[:2], exps[2:], max_effects=4)
+    assert res.named_effects == ("arm_acceleration_coupling", "arm_coulomb_friction", effect)
+    assert abs(res.final["servo"].params[param] - value) < tol * value
+    cl = res.closed_loop
+    assert cl["final"]["theta_fit"] > 90.0 and cl["final"]["theta_fit"] > cl["base"]["theta_fit"]
+    d = res.as_dict()
+    assert d["effect_library"][effect]["param"] == param
+    assert [st["closed_loop_after"] is not None for st in d["steps"]] == [True] * len(d["steps"])
+    json.dumps(d)
 
 
 def test_bad_inputs(coupled) -> None:
@@ -146,9 +170,13 @@ def test_cli_multiple_shooting_on_real_bags(tmp_path, capsys) -> None:
     assert d["final"]["test"]["beta_fit"] > d["base"]["test"]["beta_fit"]
     assert set(d) >= {"base", "steps", "named_effects", "unexplained", "final_params", "final"}
     assert (out / "report.md").read_text().count("baseline") >= 1 and (out / "model_vs_data.png").is_file()
+    # the bags carry their controllers: the held-out closed loop of the base and the final model is reported
+    cl = d["closed_loop"]
+    assert cl["final"]["beta_fit"] is not None and cl["final"]["runs"] == [stems[2]]
+    assert "Closed loop on the held-out runs" in (out / "report.md").read_text()
     # --horizon needs the multiple-shooting protocol; the free-run route refuses a real_data: config
-    assert discover_main(["--train", "x", "--test", "y", "--out", str(out), "--horizon", "50"]) == 1
+    assert discover_main(["--train", "x", "--test", "y", "--out", str(tmp_path / "disc2"), "--horizon", "50"]) == 1
     assert "--horizon" in capsys.readouterr().err
     assert discover_main(["--protocol", "free-run", "--config", str(CONFIG), "--train", "x", "--test", "y",
-                          "--out", str(out)]) == 1
+                          "--out", str(tmp_path / "disc3")]) == 1
     assert "real_data" in capsys.readouterr().err

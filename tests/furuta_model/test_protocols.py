@@ -232,6 +232,55 @@ def test_shipped_config_loads() -> None:
     assert (sv.horizon, pe.horizon) == (100, 50) and cl.controller == CTRL
 
 
+def test_two_controller_configs_load() -> None:
+    both = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2-both.yaml")
+    c2 = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2-controller2.yaml")
+    assert both.controller is None  # each run must carry its own
+    assert c2.controller == PDController(2.0, 2.0, 35.0, 3.0, 50.0)
+    assert isinstance(both.data, tuple) and len(both.data) == 2 and isinstance(c2.data, str)
+    assert len(both.train) == 15 and len(both.test) == 9 and not set(both.train) & set(both.test)
+    assert set(c2.train) <= set(both.train) and set(c2.test) <= set(both.test)
+    ship = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
+    assert set(ship.train) <= set(both.train) and set(ship.test) <= set(both.test)
+    assert both.as_dict()["per_run"] == list(both.per_run)
+
+
+def test_per_run_nuisance_values_are_recovered() -> None:
+    """Offsets that differ from run to run (planted) come back per run; the shared parameters too,
+    and a run not in the fit is predicted with the mean."""
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0}
+    eff = ["arm_acceleration_coupling", "gravity_offset", "input_offset"]
+    offs = [(-0.01, 0.05), (0.004, -0.03), (0.012, 0.0)]
+    exps = []
+    for seed, (g, u) in zip((61, 62, 63), offs):
+        rng = np.random.default_rng(seed)
+        n = 3000
+        slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
+        ff = signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.6, 0.6, n // 10 + 1), 10)[:n])
+        extras = {"target_theta": np.cumsum(slopes) * TS, "target_alpha": np.zeros(n), "feedforward": ff}
+        src = {"controller": CTRL.as_dict()}
+        dummy = Experiment("d", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
+        sim = P.ClosedLoop(start_time=0.0, effects=eff)
+        th, be, ub, ok = sim.simulate(sim.x_init({**truth, "grav_off": g, "u_off": u}), dummy,
+                                      x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+        assert ok
+        exps.append(Experiment(f"run{seed}", TS, ub, th, be, source=src, extras=extras))
+    cl = P.ClosedLoop(effects=eff, start_time=0.2)
+    f = P.fit_per_run(cl.with_horizon(500), exps, ["grav_off", "u_off"], cl.x_init({**truth, "gl": 110, "b": 20}),
+                      max_nfev=40)
+    f = P.fit_per_run(cl, exps, ["grav_off", "u_off"], f.x,
+                      {p: [f.per_run[e.name][p] for e in exps] for p in ("grav_off", "u_off")}, max_nfev=40)
+    for e, (g, u) in zip(exps, offs):
+        assert f.per_run[e.name]["grav_off"] == pytest.approx(g, abs=2e-4)
+        assert f.per_run[e.name]["u_off"] == pytest.approx(u, abs=5e-3)
+    assert f.params["gl"] == pytest.approx(120.0, rel=0.01) and f.params["b"] == pytest.approx(22.0, rel=0.02)
+    assert f.params["grav_off"] == pytest.approx(np.mean([g for g, _ in offs]), abs=2e-4)
+    with pytest.raises(ConfigError, match="per_run"):
+        P.fit_per_run(cl, exps, ["k_th"])
+    with pytest.raises(ConfigError, match="per_run"):
+        P.RealDataConfig.from_mapping({"effects": ["gravity_offset"], "closed_loop": {"per_run": ["u_off"]}})
+
+
 @pytest.mark.parametrize("m, msg", [
     ({"protocol": "open-loop"}, "protocol"),
     ({"effects": ["telepathy"]}, "unknown"),

@@ -267,6 +267,16 @@ def render_report_shooting(d: dict[str, Any], *, command: str = "", figures: Seq
         L.append(f"**No effect from the library is supported by the data.** The paper's structure fits the held-out "
                  f"windows at θ {b['theta_fit']:.2f} % / β {b['beta_fit']:.2f} % (baseline θ "
                  f"{b['baseline']['theta_fit']:.2f} % / β {b['baseline']['beta_fit']:.2f} %).")
+    cl = d.get("closed_loop")
+    if cl:
+        def _g(m: dict[str, Any], k: str) -> str:
+            return "diverged" if m.get(k) is None else f"{m[k]:.2f} %"
+
+        L += ["", f"Closed loop on the held-out runs (the same parameters with each run's own controller in the "
+                  f"loop, from {pr['start_time']:g} s; reported, not used to choose): θ fit {_g(cl['base'], 'theta_fit')} → "
+                  f"{_g(cl['final'], 'theta_fit')}, β fit {_g(cl['base'], 'beta_fit')} → {_g(cl['final'], 'beta_fit')} "
+                  f"(gap to 100 %: θ {_g(cl['base'], 'theta_gap')} → {_g(cl['final'], 'theta_gap')}, β "
+                  f"{_g(cl['base'], 'beta_gap')} → {_g(cl['final'], 'beta_gap')})."]
     if d["unexplained"]:
         L += ["", "**Residual above the encoder floor remains** (the library does not account for it):"]
         for u in d["unexplained"]:
@@ -276,15 +286,18 @@ def render_report_shooting(d: dict[str, Any], *, command: str = "", figures: Seq
               + ", ".join(f"`{c}`" for c in pr["not_hostable_under_multiple_shooting"]) + "."]
     L += ["", f"Decision rule: {d['criterion']}.", "",
           "## Step by step (held-out multiple-shooting fit %, baseline in brackets)", "",
-          "| step | effect | subsystem | ΔBIC (train) | held-out cost drop | θ fit before → after | β fit before → after | kept |",
-          "|---|---|---|---|---|---|---|---|"]
+          "| step | effect | subsystem | ΔBIC (train) | held-out cost drop | θ fit before → after | β fit before → after | kept |"
+          + (" held-out closed loop θ / β after |" if cl else ""),
+          "|---|---|---|---|---|---|---|---|" + ("---|" if cl else "")]
     for i, st in enumerate(d["steps"], 1):
         ev, tb, ta = st["evidence"], st["test_before"], st["test_after"]
+        ca = st.get("closed_loop_after")
         L.append(f"| {i} | `{st['effect']}`{' (' + st['variant'] + ')' if st.get('variant') else ''} | {st['subsystem']} | "
                  f"{ev['delta_bic']:.1f} | {100 * ev['heldout_cost_drop']:.2f} % | "
                  f"{tb['theta_fit']:.2f} → {ta['theta_fit']:.2f} [{ta['theta_baseline']:.2f}] | "
                  f"{tb['beta_fit']:.2f} → {ta['beta_fit']:.2f} [{ta['beta_baseline']:.2f}] | "
-                 f"{'**yes**' if st['kept'] else 'no'} |")
+                 f"{'**yes**' if st['kept'] else 'no'} |"
+                 + (f" {_g(ca, 'theta_fit')} / {_g(ca, 'beta_fit')} |" if cl and ca else (" - |" if cl else "")))
     if not d["steps"]:
         L.append("| - | (none tried: max-effects 0) | | | | | | |")
     L += ["", "## Evidence", ""]
@@ -527,6 +540,11 @@ def _main_shooting(args: argparse.Namespace, argv: Sequence[str] | None, real: A
     (out / "report.md").write_text(render_report_shooting(d, command=cmd, figures=figs))
     b, f = d["base"]["test"], d["final"]["test"]
     print(f"named effects: {', '.join(res.named_effects) or 'none'}")
+    if d.get("closed_loop"):
+        cb, cf = d["closed_loop"]["base"], d["closed_loop"]["final"]
+        g = lambda m, k: "diverged" if m.get(k) is None else f"{m[k]:.2f} %"  # noqa: E731
+        print(f"held-out closed loop (each run with its own controller): theta {g(cb, 'theta_fit')} -> "
+              f"{g(cf, 'theta_fit')}, beta {g(cb, 'beta_fit')} -> {g(cf, 'beta_fit')}")
     print(f"held-out multiple-shooting fit: theta {b['theta_fit']:.2f} -> {f['theta_fit']:.2f} % "
           f"(baseline {b['baseline']['theta_fit']:.2f} %), beta {b['beta_fit']:.2f} -> {f['beta_fit']:.2f} % "
           f"(baseline {b['baseline']['beta_fit']:.2f} %)")

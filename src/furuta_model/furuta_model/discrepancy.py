@@ -1034,7 +1034,9 @@ SHOOTING_EFFECTS: dict[str, dict[str, str]] = {
     "pendulum": {"arm_acceleration_coupling": "k_acc", "centrifugal_term": "k_cf",
                  "pendulum_coulomb_friction": "c_pend", "gravity_offset": "grav_off", "base_tilt": "g_th"},
     "servo": {"arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
-              "input_delay": "delay", "input_dead_zone": "dead_zone", "arm_spring": "k_th"},
+              "input_delay": "delay", "input_dead_zone": "dead_zone", "arm_spring": "k_th",
+              # small forces on the arm at low speed (issue 14: the second controller's weak arm loop)
+              "arm_friction_transition": "v_arm", "arm_stiction": "c_s"},
 }
 #: Candidates of the shooting loop that the free-run library (:data:`furuta_model.effects.EFFECTS`)
 #: does not hold: they come from the physical structure (:mod:`furuta_model._kernels_real`).
@@ -1045,10 +1047,18 @@ SHOOTING_ONLY_EFFECTS: dict[str, dict[str, Any]] = {
     "base_tilt": {"identifier": "base_tilt", "name": "tilted base: the pendulum's upright moves with the arm angle",
                   "subsystem": "pendulum", "param": "g_th", "unit": "rad/rad", "neutral": 0.0,
                   "bounds": [-0.2, 0.2], "term": "-gl*sin(beta - grav_off - g_th*theta)"},
+    "arm_friction_transition": {"identifier": "arm_friction_transition",
+                                "name": "speed over which the arm's dry friction builds up", "subsystem": "servo",
+                                "param": "v_arm", "unit": "rad/s", "neutral": 0.05, "bounds": [0.01, 3.0],
+                                "term": "servo input - (c_arm + ...)*tanh(omega/v_arm) instead of tanh(omega/0.05)"},
+    "arm_stiction": {"identifier": "arm_stiction", "name": "breakaway (static) friction of the arm above its dry "
+                     "friction", "subsystem": "servo", "param": "c_s", "unit": "V", "neutral": 0.0,
+                     "bounds": [0.0, 1.0], "term": "servo input - c_s*exp(-(omega/0.1)^2)*tanh(omega/v_arm)"},
 }
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
 _SHOOT_SGN_EPS = 0.05
+_SHOOT_V_STRIBECK = 0.1  # rad/s, furuta_model._kernels_real.V_STRIBECK
 #: Default third keep condition of the multiple-shooting loop (held-out fit points of the subsystem).
 SHOOTING_MIN_FIT_GAIN = 0.05
 _SHOOT_BAD = 10.0  # rad: residual of a diverged window
@@ -1076,7 +1086,8 @@ def shooting_bounds(overrides: Mapping[str, Sequence[float]] | None = None) -> d
 
 _SHOOT_START: dict[str, float] = {"gl": 24.83, "d": 0.832, "k": 5.42, "a": -15.0, "b": 37.1, "k_acc": 0.0,
                                   "k_cf": 0.0, "c_pend": 0.0, "grav_off": 0.0, "c_arm": 0.0, "r_react": 0.0,
-                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0, "k_th": 0.0, "g_th": 0.0}
+                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0, "k_th": 0.0, "g_th": 0.0,
+                                  "v_arm": _SHOOT_SGN_EPS, "c_s": 0.0}
 
 
 class _ShootData:
@@ -1203,6 +1214,7 @@ class _ShootData:
             U = self._servo_input(p)
             a, b = p["a"], p["b"]
             ca, rc, kth = p.get("c_arm", 0.0), p.get("r_react", 0.0), p.get("k_th", 0.0)
+            va, cs = p.get("v_arm", eps), p.get("c_s", 0.0)  # as furuta_model._kernels_real._arm_drive
             if rc:
                 BE, BD, BDD = self.g("be"), self.g("bd"), self.g("bdd")
                 REACT = rc * (np.cos(BE) * BDD - np.sin(BE) * BD ** 2)
@@ -1211,8 +1223,9 @@ class _ShootData:
                 if j == H - 1:
                     break
                 acc = a * v + b * U[:, j]
-                if ca:
-                    acc -= b * ca * np.tanh(v / eps)
+                if ca or cs:
+                    fr = ca + cs * np.exp(-(v / _SHOOT_V_STRIBECK) ** 2) if cs else ca
+                    acc -= b * fr * np.tanh(v / va)
                 if kth:
                     acc -= b * kth * x
                 if rc:
@@ -1361,11 +1374,13 @@ class ShootingStep:
     test_before: dict[str, float]
     test_after: dict[str, float]
     kept: bool
+    closed_loop_after: Optional[dict[str, Any]] = None
 
     def as_dict(self) -> dict[str, Any]:
         return {"effect": self.effect, "subsystem": self.subsystem, "variant": self.variant,
                 "evidence": self.evidence, "score": self.score, "added_params": self.added_params,
-                "test_before": self.test_before, "test_after": self.test_after, "kept": self.kept}
+                "test_before": self.test_before, "test_after": self.test_after, "kept": self.kept,
+                "closed_loop_after": self.closed_loop_after}
 
 
 SHOOTING_CRITERION = (f"per round every library effect the subsystems can host is refitted under multiple "
@@ -1388,6 +1403,7 @@ class ShootingDiscoveryResult:
     criterion: str = SHOOTING_CRITERION
     timing: dict[str, float] = field(default_factory=dict)
     seed: int = 0
+    closed_loop: Optional[dict[str, Any]] = None
 
     @staticmethod
     def _tf(fits: Mapping[str, ShootingFit], role: str) -> dict[str, Any]:
@@ -1424,7 +1440,49 @@ class ShootingDiscoveryResult:
             "effect_library": {k: (EFFECTS[k].as_dict() if k in EFFECTS else dict(SHOOTING_ONLY_EFFECTS[k]))
                                for s in SHOOTING_EFFECTS.values() for k in s},
             "seed": self.seed, "timing": self.timing,
+            "closed_loop": self.closed_loop,
         }
+
+
+def closed_loop_heldout(params: Mapping[str, float], experiments: Sequence[Experiment], *,
+                        start_time: float = DEFAULT_TRANSIENT, smoothing: Any = None) -> Optional[dict[str, Any]]:
+    """Closed-loop figures of a multiple-shooting model on held-out runs, or None if a run lacks its
+    controller or references.
+
+    The two subsystems' parameters (names of :data:`SHOOTING_EFFECTS`; the paper's ``k omega cos(beta)``
+    is the physical structure's ``k_w``) are put together in :class:`furuta_model.protocols.ClosedLoop`
+    (every other term at its neutral value) and each run is simulated from ``start_time`` with its own
+    controller in the loop, as in ``docs/real-data.md``. Returns ``theta_fit``/``beta_fit`` (mean %),
+    ``theta_gap``/``beta_gap`` (100 - fit, None if a run diverged), per-run fits (None: diverged)
+    and ``diverged`` (how many runs).
+    """
+    from . import _kernels_real as _kr
+    from .errors import FurutaError
+    from .io.csv_import import controller_of
+    from .protocols import ALL_EFFECTS, ClosedLoop
+
+    try:
+        if not experiments or any(controller_of(e) is None for e in experiments) or any(
+                k not in e.extras for e in experiments for k in ("target_theta", "target_alpha", "feedforward")):
+            return None
+    except FurutaError:
+        return None
+    cl = ClosedLoop(effects=ALL_EFFECTS, start_time=start_time, smoothing=smoothing)
+    vals = {n: float(_kr.NEUTRAL.get(n, 0.0)) for n in cl.param_names}
+    vals.update({("k_w" if k == "k" else k): float(v) for k, v in params.items()})
+    x = np.array([vals[n] for n in cl.param_names])
+    th_f: list[Optional[float]] = []
+    be_f: list[Optional[float]] = []
+    for e in experiments:
+        th, be, _, ok = cl.simulate(x, e)
+        th_f.append(float(fit_percent(e.theta, th, ts=e.ts, transient=start_time)) if ok else None)
+        be_f.append(float(fit_percent(e.beta, be, ts=e.ts, transient=start_time)) if ok else None)
+    div = sum(v is None for v in th_f)
+    mt = None if div else float(np.mean(th_f))  # type: ignore[arg-type]
+    mb = None if div else float(np.mean(be_f))  # type: ignore[arg-type]
+    return {"theta_fit": mt, "beta_fit": mb, "theta_gap": None if mt is None else 100.0 - mt,
+            "beta_gap": None if mb is None else 100.0 - mb, "theta_fits": th_f, "beta_fits": be_f,
+            "diverged": div, "runs": [e.name for e in experiments]}
 
 
 def discover_shooting(
@@ -1510,6 +1568,27 @@ def discover_shooting(
         f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
     cur = dict(base)
     steps: list[ShootingStep] = []
+    sm = trd["pendulum"].smoothing
+
+    def cl_fig(f: Mapping[str, ShootingFit]) -> Optional[dict[str, Any]]:
+        return closed_loop_heldout({**f["servo"].params, **f["pendulum"].params}, te_e, start_time=start_time,
+                                   smoothing=sm)
+
+    cl_base = cl_fig(cur)
+    if cl_base is not None:
+        say(f"base, closed loop on the held-out runs (each with its own controller): theta {_pct(cl_base['theta_fit'])}, "
+            f"beta {_pct(cl_base['beta_fit'])}")
+    # a refit depends only on its subsystem's current fit and the candidate: refits of the subsystem that
+    # did not change in the last round are reused (the loop is deterministic, the figures are the same)
+    memo: dict[tuple[str, str, bool], tuple[ShootingFit, ShootingFit]] = {}
+
+    def refit(s: str, c: str, replace: bool) -> ShootingFit:
+        hit = memo.get((s, c, replace))
+        if hit is not None and hit[0] is cur[s]:
+            return hit[1]
+        f = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, replace, max_nfev)
+        memo[(s, c, replace)] = (cur[s], f)
+        return f
 
     def fig(f: Mapping[str, ShootingFit]) -> dict[str, float]:
         return {"theta_fit": f["servo"].test["fit"], "beta_fit": f["pendulum"].test["fit"],
@@ -1521,11 +1600,11 @@ def discover_shooting(
             s = known[c]
             if c in cur[s].effects:
                 continue
-            f = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, False, max_nfev)
+            f = refit(s, c, False)
             variant = ""
             if c == "arm_acceleration_coupling" and not cur[s].replace_coupling:
                 variant = "beside k*omega*cos(beta)"
-                fr = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, True, max_nfev)
+                fr = refit(s, c, True)
                 if fr.bic < f.bic:
                     f, variant = fr, "replacing k*omega*cos(beta)"
             fits.append((f, c, variant))
@@ -1554,8 +1633,10 @@ def discover_shooting(
                   "n_train_residuals": trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
                   "ranking": [{"effect": cc, "subsystem": ff.subsystem, "variant": vv,
                                "delta_bic": ff.bic - cur[ff.subsystem].bic} for ff, cc, vv in fits]}
-            steps.append(ShootingStep(c, s, variant, ev, float(-dbic), added, fig(cur), fig(after), kept))
-            say(f"  {'KEPT' if kept else 'rejected'} {c} ({s}): dBIC {dbic:.1f}, held-out cost drop {100 * drop:.2f} %")
+            cla = cl_fig(after) if cl_base is not None else None
+            steps.append(ShootingStep(c, s, variant, ev, float(-dbic), added, fig(cur), fig(after), kept, cla))
+            say(f"  {'KEPT' if kept else 'rejected'} {c} ({s}): dBIC {dbic:.1f}, held-out cost drop {100 * drop:.2f} %"
+                + (f"; closed loop theta {_pct(cla['theta_fit'])}, beta {_pct(cla['beta_fit'])}" if cla else ""))
             if kept:
                 cur = after
                 kept_any = True
@@ -1587,5 +1668,16 @@ def discover_shooting(
              "candidates": hosted, "not_hostable_under_multiple_shooting": skipped,
              "baseline": "constant velocity from the same window start state: x[s] + (k - s) Ts xdot[s]",
              "initial_state": "every window from the smoothed measurement (as protocols.ShootingPendulum/Servo)"}
+    cl = None
+    if cl_base is not None:
+        kept_steps = [st for st in steps if st.kept]
+        cl = {"base": cl_base, "final": kept_steps[-1].closed_loop_after if kept_steps else cl_base,
+              "protocol": "closed loop: the final servo and pendulum parameters together in "
+                          "protocols.ClosedLoop, each held-out run simulated with its own controller from "
+                          f"{start_time:g} s (chosen by nothing: reported only)"}
     return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, crit,
-                                   {"total_s": time.perf_counter() - t0}, int(seed))
+                                   {"total_s": time.perf_counter() - t0}, int(seed), cl)
+
+
+def _pct(v: Optional[float]) -> str:
+    return "diverged" if v is None else f"{v:.2f} %"

@@ -56,7 +56,7 @@ from .params import FurutaParams
 __all__ = [
     "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
-    "constant_velocity_baseline", "ProtocolFit", "fit", "bound_warnings", "evaluate", "ExperimentScore",
+    "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
     "render_markdown", "paper_free_run", "is_real_data_config",
 ]
@@ -784,10 +784,12 @@ class ProtocolFit:
     message: str
     warnings: tuple[str, ...] = ()
     structure: dict[str, Any] = field(default_factory=dict)
+    per_run: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {"params": self.params, "fun": self.fun, "nfev": self.nfev, "success": self.success,
-                "message": self.message, "warnings": list(self.warnings), "structure": self.structure}
+                "message": self.message, "warnings": list(self.warnings), "structure": self.structure,
+                "per_run": self.per_run}
 
 
 def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: float = 1e-3) -> tuple[str, ...]:
@@ -835,6 +837,75 @@ def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max
         warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
     return ProtocolFit(sol.x, structure.to_dict(sol.x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
                        str(sol.message), warns, structure.describe())
+
+
+def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Sequence[str],
+                x_init: ArrayLike | None = None, start: Mapping[str, Sequence[float]] | None = None, *,
+                max_nfev: int = 200, ftol: float = 1e-10) -> ProtocolFit:
+    """:func:`fit` with some parameters free per training run (nuisance values, one per run).
+
+    Parameters ``per_run`` (of ``structure.param_names``) take one value per experiment in the fit;
+    the others are shared. The returned ``x``/``params`` hold the shared values and, for the
+    per-run ones, their mean over the training runs: the value a run not seen in the fit is
+    predicted with. ``per_run`` of the result maps each run to its own values. Used where a
+    quantity differs from run to run (the pendulum encoder's zero, the arm's offset) and would
+    otherwise pull the shared parameters towards whatever absorbs it.
+
+    ``start`` gives per-run start values ``{name: [value per run]}`` (default: ``x_init``'s).
+    """
+    exps = _experiments(data)
+    names = structure.param_names
+    unknown = [p for p in per_run if p not in names]
+    if unknown:
+        raise ConfigError(f"per_run: {unknown} are not free parameters of {structure.name} ({list(names)})")
+    pr = [names.index(p) for p in per_run]
+    sh = [j for j in range(len(names)) if j not in pr]
+    E, m = len(exps), len(pr)
+    x0 = structure.x_init() if x_init is None else np.asarray(x_init, dtype=np.float64).ravel()
+    P0 = np.tile(x0[pr], (E, 1))
+    for i, p in enumerate(per_run):
+        if start and p in start and len(start[p]) == E:
+            P0[:, i] = np.asarray(start[p], dtype=np.float64)
+    lo = np.r_[structure.bounds[sh, 0], np.tile(structure.bounds[pr, 0], E)]
+    hi = np.r_[structure.bounds[sh, 1], np.tile(structure.bounds[pr, 1], E)]
+    z0 = np.r_[x0[sh], P0.ravel()]
+    span = hi - lo
+    z0 = np.clip(z0, lo + 1e-6 * span, hi - 1e-6 * span)
+
+    def x_of(z: NDArray[np.float64], e: int) -> NDArray[np.float64]:
+        x = np.empty(len(names))
+        x[sh] = z[:len(sh)]
+        x[pr] = z[len(sh) + e * m:len(sh) + (e + 1) * m]
+        return x
+
+    def res(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.concatenate([structure._residual_one(x_of(z, e), exp, e, data) for e, exp in enumerate(exps)])
+
+    # experiment e's residuals depend on the shared values and its own: a sparse Jacobian, so finite
+    # differences perturb every run's nuisance values at once
+    sizes = [structure._residual_one(x_of(z0, e), exp, e, data).size for e, exp in enumerate(exps)]
+    from scipy.sparse import lil_matrix
+
+    J = lil_matrix((sum(sizes), z0.size), dtype=int)
+    r0 = 0
+    for e, n in enumerate(sizes):
+        J[r0:r0 + n, :len(sh)] = 1
+        J[r0:r0 + n, len(sh) + e * m:len(sh) + (e + 1) * m] = 1
+        r0 += n
+    sol = least_squares(res, z0, bounds=(lo, hi), x_scale="jac", jac_sparsity=J, max_nfev=max_nfev, ftol=ftol,
+                        xtol=1e-10)
+    Pr = sol.x[len(sh):].reshape(E, m)
+    x = np.empty(len(names))
+    x[sh] = sol.x[:len(sh)]
+    x[pr] = Pr.mean(axis=0)
+    warns = bound_warnings([names[j] for j in sh], sol.x[:len(sh)], structure.bounds[sh])
+    for w in warns:
+        warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
+    desc = structure.describe()
+    desc["per_run"] = {"names": list(per_run), "unseen_runs": "mean over the training runs"}
+    return ProtocolFit(x, structure.to_dict(x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
+                       str(sol.message), warns, desc,
+                       {exp.name: {p: float(Pr[e, i]) for i, p in enumerate(per_run)} for e, exp in enumerate(exps)})
 
 
 @dataclass(frozen=True)
@@ -926,6 +997,9 @@ class RealDataConfig:
         closed-loop protocol).
     max_nfev : int
         Least-squares budget per stage.
+    per_run : tuple of str
+        Closed-loop parameters fitted with one value per training run (:func:`fit_per_run`); a run
+        not in the fit is predicted with their mean. Empty: every parameter shared.
     w_theta, w_beta : float
         Closed-loop cost weights.
     bounds : dict
@@ -934,8 +1008,9 @@ class RealDataConfig:
         Values of parameters not searched.
     train, test : tuple of str
         Default split (file stems), used when the caller gives none.
-    data : str or None
-        Default data directory (relative paths are relative to the repository root).
+    data : str, tuple of str or None
+        Default data directory, or several (runs of several controllers; each run is looked up in
+        them in turn). Relative paths are relative to the repository root.
     """
 
     protocol: str = "closed-loop"
@@ -950,13 +1025,14 @@ class RealDataConfig:
     initial_angle: str = "smoothed"
     curriculum: tuple[int | None, ...] = (250, 1000, 3000, None)
     max_nfev: int = 40
+    per_run: tuple[str, ...] = ()
     w_theta: float = 1.0
     w_beta: float = 10.0
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     fixed: Mapping[str, float] = field(default_factory=dict)
     train: tuple[str, ...] = ()
     test: tuple[str, ...] = ()
-    data: str | None = None
+    data: str | tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOL_NAMES:
@@ -980,6 +1056,11 @@ class RealDataConfig:
                               f"got {self.initial_angle!r}")
         if not self.curriculum or self.curriculum[-1] is not None:
             raise ConfigError("config key 'closed_loop.curriculum' must end with null (the full closed-loop run)")
+        on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in self.effects}
+        bad = [p for p in self.per_run if p not in on or p in self.fixed]
+        if bad:
+            raise ConfigError(f"config key 'closed_loop.per_run': {bad} are not fitted parameters of the configured "
+                              f"structure (switched-on effects' parameters and {list(BASE_NAMES)})")
 
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any], *, source: str = "config") -> "RealDataConfig":
@@ -993,6 +1074,8 @@ class RealDataConfig:
         for k in ("protocol", "structure", "delay", "start_time", "data"):
             if k in m:
                 kw[k] = m[k]
+        if isinstance(kw.get("data"), (list, tuple)):  # runs of several data sets (one per controller)
+            kw["data"] = tuple(str(d) for d in kw["data"])
         if "effects" in m:
             kw["effects"] = tuple(m["effects"] or ())
         if m.get("controller") is not None:
@@ -1013,10 +1096,13 @@ class RealDataConfig:
         kw.update(ms)
         cl = dict(m.get("closed_loop") or {})
         for k in cl:
-            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta"):
-                raise ConfigError(f"{source}: unknown key 'closed_loop.{k}' (curriculum, max_nfev, w_theta, w_beta)")
+            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta", "per_run"):
+                raise ConfigError(f"{source}: unknown key 'closed_loop.{k}' (curriculum, max_nfev, w_theta, w_beta, "
+                                  f"per_run)")
         if "curriculum" in cl:
             cl["curriculum"] = tuple(cl["curriculum"])
+        if "per_run" in cl:
+            cl["per_run"] = tuple(str(v) for v in (cl["per_run"] or ()))
         kw.update(cl)
         b = m.get("bounds") or {}
         try:
@@ -1049,6 +1135,7 @@ class RealDataConfig:
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
                                           "servo_horizon", "initial_angle", "max_nfev", "w_theta", "w_beta", "data")}
+        d["per_run"] = list(self.per_run)
         d["effects"] = list(self.effects)
         d["controller"] = None if self.controller is None else self.controller.as_dict()
         d["smoothing"] = dict(vars(self.smoothing))
@@ -1166,10 +1253,16 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
         if cfg.protocol == "closed-loop":
             x = cl.x_init({**fits["servo"].params, **fits["pendulum"].params})
             stages = []
+            start: dict[str, list[float]] | None = None
             for h in cfg.curriculum:
                 s = cl.with_horizon(h)
-                say("closed-loop", f"closed-loop output error, {'one run' if h is None else f'restarts every {h}'}")
-                f = fit(s, tr, x, max_nfev=cfg.max_nfev)
+                say("closed-loop", f"closed-loop output error, {'one run' if h is None else f'restarts every {h}'}"
+                    + (f", {', '.join(cfg.per_run)} per training run" if cfg.per_run else ""))
+                if cfg.per_run:
+                    f = fit_per_run(s, tr, cfg.per_run, x, start, max_nfev=cfg.max_nfev)
+                    start = {p: [f.per_run[e.name][p] for e in tr] for p in cfg.per_run}
+                else:
+                    f = fit(s, tr, x, max_nfev=cfg.max_nfev)
                 stages.append(f)
                 x = f.x
             fits["closed_loop_stages"] = stages
