@@ -16,6 +16,7 @@ from std_srvs.srv import Trigger  # noqa: E402
 from furuta_identifier.identifier_node import LATCHED, STREAM, IdentifierNode  # noqa: E402
 from furuta_model import PAPER_PARAMS, FurutaParams, correct_offline, simulate  # noqa: E402
 from furuta_model.experiment import Experiment  # noqa: E402
+from furuta_model.initial_state import pre_sample_state  # noqa: E402
 from furuta_model.io.bags import write_experiment_bag  # noqa: E402
 from furuta_sim_node.testing import RosHarness, free_domain_id  # noqa: E402
 
@@ -142,16 +143,18 @@ def test_prediction_matches_offline_and_gap_reinitialises() -> None:
                 h.spin_for(0.01)
         assert h.spin_until(lambda: len(corr) >= n, 20.0), (len(pred), len(corr))
         ph = np.array([m.position for m in pred])
-        ref = simulate(PAPER_PARAMS, u[:cut], ts=TS, memory=50,
-                       x0=(tr.theta[0], tr.omega[0], beta_meas[0], tr.beta_dot[0]))
+        # started from the measured sample, i.e. the model's pre-sample state (furuta_model.initial_state)
+        P = PAPER_PARAMS
+        ref = simulate(P, u[:cut], ts=TS, memory=50, x0=pre_sample_state(
+            P.alpha, P.a, P.b, (tr.theta[0], tr.omega[0], beta_meas[0], tr.beta_dot[0]), u[0], TS))
         np.testing.assert_allclose(ph[:cut, 0], ref.theta, atol=1e-12)
         np.testing.assert_allclose(ph[:cut, 1], ref.beta, atol=1e-12)
         bc = np.array([m.position[0] for m in corr])
         np.testing.assert_allclose(bc[:cut], correct_offline(beta_meas[:cut], ref.beta, ts=TS, mode="causal"),
                                    atol=1e-10)
         # after the gap the predictor restarts from the measured state
-        ref2 = simulate(PAPER_PARAMS, u[cut:], ts=TS, memory=50,
-                        x0=(tr.theta[cut], tr.omega[cut], beta_meas[cut], tr.beta_dot[cut]))
+        ref2 = simulate(P, u[cut:], ts=TS, memory=50, x0=pre_sample_state(
+            P.alpha, P.a, P.b, (tr.theta[cut], tr.omega[cut], beta_meas[cut], tr.beta_dot[cut]), u[cut], TS))
         np.testing.assert_allclose(ph[cut:, 1], ref2.beta, atol=1e-12)
         assert node.predictor.n_resets == 1
         s = node.latency_stats()
