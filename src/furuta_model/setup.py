@@ -13,13 +13,15 @@ setup(
     ],
     install_requires=["setuptools", "numpy", "scipy", "numba", "rosbags", "pyyaml", "matplotlib"],
     zip_safe=True,
+    # colcon test runs pytest for packages that declare it (setup.cfg [tool:pytest] points it at tests/)
+    extras_require={"test": ["pytest"]},
     maintainer="furuta developers",
     maintainer_email="furuta@example.org",
     description="Fractional-order hybrid Furuta pendulum model and FOGWO identification (pure Python).",
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "furuta-generate = furuta_model.generate:main",
+            "furuta-generate = furuta_model.cli:furuta_generate",
             "furuta-bag = furuta_model.io.bag_repair:main",
         ],
     },

@@ -17,14 +17,16 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
+    # colcon test runs pytest for packages that declare it (setup.cfg [tool:pytest] points it at tests/)
+    extras_require={"test": ["pytest"]},
     maintainer="furuta developers",
     maintainer_email="furuta@example.org",
     description="ROS 2 simulator node and experiment driver for the furuta model.",
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "furuta_sim = furuta_sim_node.sim_node:main",
-            "furuta_excite = furuta_sim_node.excite_node:main",
+            "furuta_sim = furuta_sim_node.cli:furuta_sim",
+            "furuta_excite = furuta_sim_node.cli:furuta_excite",
         ],
     },
 )

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,9 +155,25 @@ def test_import_refuses_non_physical_values_naming_the_row(tmp_path, capsys, col
     assert not (out / "r").exists()
 
 
-def test_every_offline_console_script_has_help_and_version() -> None:
-    for mod in ("furuta_identifier.cli_identify", "furuta_identifier.cli_discover", "furuta_identifier.cli_import",
-                "furuta_model.io.bag_repair"):
+def _console_scripts() -> list[str]:
+    import re
+
+    root = Path(__file__).resolve().parents[2] / "src"
+    return sorted(n for f in root.glob("*/setup.py") for n in re.findall(r'"([\w\-]+) = [\w.]+:\w+"', f.read_text()))
+
+
+def test_every_console_script_has_help_and_version_without_starting_anything() -> None:
+    bindir = Path(sys.executable).parent
+    scripts = _console_scripts()
+    assert "furuta_sim" in scripts and "furuta-bag" in scripts and len(scripts) >= 12
+    for name in scripts:
+        exe = bindir / name
+        assert exe.exists(), f"{name} is not installed in {bindir}"
         for flag in ("--help", "--version"):
-            r = subprocess.run([sys.executable, "-m", mod, flag], capture_output=True, text=True, timeout=120)
-            assert r.returncode == 0 and r.stdout.strip(), (mod, flag, r.stderr)
+            t0 = time.monotonic()
+            r = subprocess.run([str(exe), flag], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and r.stdout.strip(), (name, flag, r.stderr[-500:])
+            if flag == "--version":
+                assert "furuta" in r.stdout and "0." in r.stdout, (name, r.stdout)
+            # furuta_sim --help used to start a 500 Hz simulation (and never return)
+            assert "simulating" not in r.stdout + r.stderr and time.monotonic() - t0 < 60

@@ -104,3 +104,32 @@ def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path)
     for pid in alive:  # never leave a stray simulator behind a failed test
         os.kill(pid, signal.SIGKILL)
     assert not alive
+
+
+CONFIG = Path(__file__).resolve().parents[2] / "src" / "furuta_identifier" / "config"
+
+
+def test_node_refuses_a_parameter_it_does_not_have_listing_those_it_has(tmp_path) -> None:
+    r = subprocess.run([sys.executable, "-m", "furuta_sim_node.sim_node", "--ros-args", "-p", "voltage_limt:=5.0"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2 and "no parameter(s) voltage_limt" in r.stderr and "voltage_limit" in r.stderr
+    assert "samples published" not in r.stderr  # it never started simulating
+
+
+def test_identifier_node_params_honoured_key_by_key_and_memory_full_does_not_kill_it(tmp_path) -> None:
+    node = [sys.executable, "-m", "furuta_identifier.identifier_node", "--ros-args"]
+    # default.yaml is an identification config, not the node's parameter file: refused, naming both
+    r = subprocess.run(node + ["--params-file", str(CONFIG / "default.yaml")], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert r.returncode == 2 and "w_theta" in r.stderr and "config:=FILE" in r.stderr and "train_bags" in r.stderr
+    # its own parameter file is accepted key by key, and memory: full keeps the node alive
+    p = subprocess.Popen(node + ["--params-file", str(CONFIG / "identifier.yaml"), "-p", "memory:=full",
+                                 "-p", "predict:=false"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=tmp_path)
+    try:
+        time.sleep(8.0)
+        assert p.poll() is None, p.communicate()[1]
+    finally:
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    assert "InvalidParameterTypeException" not in err and "invalid parameters" not in err

@@ -156,3 +156,38 @@ def test_killed_supervisor_leaves_no_child_and_a_closed_bag(tmp_path) -> None:
     assert left == "", left
     assert (bag / "metadata.yaml").is_file()
     assert read_experiment(bag).n > 500  # about 2 s at 500 Hz reached the bag
+
+
+def test_paper_graph_stops_cleanly_on_sigint_between_and_within_experiments(tmp_path) -> None:
+    """Ctrl-C while one graph records several experiments: exit 130, nothing left running, the
+    finished experiment's bag complete, the one in progress closed with what it had (a prefix of the
+    generator's, no sample lost before the stop), no bag for experiments that had not begun."""
+    from furuta_model.generate import generate_paper_experiments
+
+    out = tmp_path / "paper"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(free_domain_id(16)))
+    p = subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", "paper", "--out", str(out),
+                          "--duration", "30", "--jobs", "1", "--seed", "2"], env=env,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        log = _wait_for_text(out / "exp1-exp8.logs" / "excite.log", "experiment 1/8 done", timeout=180)
+        assert "experiment 1/8 done" in log
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    ps = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert ps.stdout.strip() == "", "no child left behind"
+    bags = sorted(d.name for d in out.iterdir() if d.name.startswith("exp") and not d.name.endswith(".logs"))
+    assert bags[0] == "exp1" and len(bags) < 8, bags
+    ref = {r.name: r for r in generate_paper_experiments(duration=30.0, memory=50, encoder_counts=2048, seed=2)}
+    for name in bags:
+        assert (out / name / "metadata.yaml").is_file(), f"{name} not closed"
+        e = read_experiment(out / name)
+        r = ref[name]
+        if name == "exp1":
+            assert e.n == r.n
+        for f in ("u", "theta", "beta", "omega", "beta_dot"):
+            np.testing.assert_array_equal(getattr(e, f), getattr(r, f)[:e.n], err_msg=f"{name} {f}")

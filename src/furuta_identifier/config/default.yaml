@@ -1,5 +1,8 @@
-# furuta-identify defaults (also the identifier node's identification settings).
-# Every key is optional; an unknown key is an error that names it. Flat form works too:
+# The identification settings: furuta-identify --config FILE, and the identifier node's config:=FILE
+# (ros2 run furuta_identifier furuta_identifier --ros-args -p config:=.../default.yaml), which hands the
+# file to the same loader, so every key below is honoured. Not a parameter file of the node's own
+# parameters (those: config/identifier.yaml); given as --params-file it is refused, naming the node's
+# parameters. Every key is optional; an unknown key is an error that names it. Flat form works too:
 #   furuta-identify --config my.yaml  with  "population: 40" on its own.
 /**:
   ros__parameters:

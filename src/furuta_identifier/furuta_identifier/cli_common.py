@@ -30,9 +30,9 @@ MAX_POPULATION = 100_000
 
 
 def version_string(prog: str) -> str:
-    from furuta_model import __version__
+    from furuta_model.cli import version_string as v
 
-    return f"{prog} {__version__} (furuta)"
+    return v(prog)
 
 
 def add_version(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -166,3 +166,34 @@ def warn_interrupted(bags: Iterable[str | os.PathLike[str]], prog: str) -> list[
             print(f"{prog}: warning: bag {b} is an interrupted recording, not a complete run: {note}",
                   file=sys.stderr)
     return hit
+
+
+# console-script entry points adding --version (nodes also a --help that does not start ROS)
+def furuta_record() -> int:
+    from furuta_model.cli import run_versioned
+
+    return run_versioned("furuta_record", "furuta_identifier.recorder", node=True)
+
+
+def furuta_identifier_node() -> int:
+    from furuta_model.cli import run_versioned
+
+    return run_versioned("furuta_identifier", "furuta_identifier.identifier_node", node=True)
+
+
+def furuta_graph() -> int:
+    from furuta_model.cli import run_versioned
+
+    return run_versioned("furuta-graph", "furuta_identifier.graph")
+
+
+def furuta_demo() -> int:
+    from furuta_model.cli import run_versioned
+
+    return run_versioned("furuta-demo", "furuta_identifier.demo")
+
+
+def furuta_study() -> int:
+    from furuta_model.cli import run_versioned
+
+    return run_versioned("furuta-study", "furuta_identifier.cli_study")

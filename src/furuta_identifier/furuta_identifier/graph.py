@@ -478,7 +478,13 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
         g.start()
         while ex.running() and not driver_done.is_set():
             if stop_event is not None and stop_event.is_set():
+                # Ctrl-C: no more voltages, the simulator ends the block it is in and keeps its
+                # publishers; the recorder, far behind by then (keep-all queues), takes every sample
+                # published and closes by itself below, so each bag holds whole samples (a second
+                # Ctrl-C stops everything at once: graph_guard.finish_interrupted)
                 status = "interrupted"
+                ex.signal(signal.SIGINT)
+                simc.signal(signal.SIGINT)
                 break
             for c in (rec, simc):
                 if not c.running():
@@ -486,23 +492,19 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
             if time.monotonic() - t_start > limit:
                 raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
             time.sleep(0.05)
-        if status == "ok":
-            if not driver_done.is_set():
-                raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
-            # the recorder closes each bag once full and stops after the last (or after RECORD_IDLE_S
-            # without a message, when something is missing: the count check then says what)
-            t_drain = time.monotonic()
-            cpu = {c.name: c.cpu_seconds() for c in (simc, ex)}
-            while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
-                if stop_event is not None and stop_event.is_set():
-                    status = "interrupted"
-                    break
-                cpu["record"] = rec.cpu_seconds() or cpu.get("record")
-                time.sleep(0.05)
-            t_recorded = time.monotonic()
-            if not rec.running():  # every bag closed: nothing more is needed from the others
-                ex.signal(signal.SIGINT)
-                simc.signal(signal.SIGINT)
+        if status == "ok" and not driver_done.is_set():
+            raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")
+        # the recorder closes each bag once full and stops after the last (or after RECORD_IDLE_S
+        # without a message, when something is missing: the count check then says what)
+        t_drain = time.monotonic()
+        cpu = {c.name: c.cpu_seconds() for c in (simc, ex)}
+        while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
+            cpu["record"] = rec.cpu_seconds() or cpu.get("record")
+            time.sleep(0.05)
+        t_recorded = time.monotonic()
+        if not rec.running():  # every bag closed: nothing more is needed from the others
+            ex.signal(signal.SIGINT)
+            simc.signal(signal.SIGINT)
     finally:
         rcs = g.stop()
     wall = time.monotonic() - t_start
@@ -516,6 +518,11 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
                 continue
             raise GraphError(f"{label}bag {o} was not closed (no metadata.yaml); see {rec.log}")
         counts = closed.get(str(o), {})
+        if status != "ok" and counts and not any(counts.values()):
+            import shutil
+
+            shutil.rmtree(o, ignore_errors=True)  # interrupted before this experiment began: no bag
+            continue
         if status == "ok":
             missing = {t: counts.get(t) for t in topics if counts.get(t) != n}
             if missing:
@@ -709,6 +716,8 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
                 errors.append(str(e))
                 stop.set()
                 return
+            if res["status"] != "ok":
+                return
             for i in idx:
                 results[i] = {"wall_s": res["wall_s"]}
             _say(f"{', '.join(runs[i]['name'] for i in idx)} done in {res['wall_s']:.1f} s (one graph; "
@@ -729,17 +738,27 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
         shares = [list(range(len(runs)))[j * len(runs) // jobs:(j + 1) * len(runs) // jobs] for j in range(jobs)]
     else:
         shares = [list(range(j, len(runs), jobs)) for j in range(jobs)]
-    threads = [threading.Thread(target=worker, args=(sh,)) for sh in shares]
+    # each worker says it is done through an event: Thread.join interrupted by Ctrl-C can mark a
+    # running thread as stopped (CPython 3.11), and the supervisor then exited before its graph was
+    # stopped (the children were left to the parent-death signal, their last log lines lost)
+    finished = [threading.Event() for _ in shares]
+
+    def run_share(j: int) -> None:
+        try:
+            worker(shares[j])
+        finally:
+            finished[j].set()
+
+    threads = [threading.Thread(target=run_share, args=(j,)) for j in range(len(shares))]
     for t in threads:
         t.start()
     try:
-        for t in threads:
-            while t.is_alive():
-                t.join(timeout=0.2)
+        while not all(f.is_set() for f in finished):
+            time.sleep(0.1)
     except KeyboardInterrupt:
         stop.set()
-        for t in threads:
-            t.join()
+        while not all(f.is_set() for f in finished):
+            time.sleep(0.1)
         return 130
     if errors:
         raise GraphError("; ".join(errors))

@@ -33,8 +33,8 @@ from typing import Any, Iterator, Mapping
 
 #: Where the per-domain lock files live (machine-wide, like DDS discovery on localhost).
 LOCK_DIR = Path(tempfile.gettempdir()) / "furuta-ros-domains"
-#: Domain ids a run may pick (ROS 2 allows 0-101 on Linux with the default port mapping).
-DOMAINS = range(0, 102)
+#: Domain ids a run may pick (ROS 2 domain ids are 0-232).
+DOMAINS = range(0, 233)
 
 _children: list[Any] = []
 

@@ -90,7 +90,7 @@ from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import PARAM_NAMES
 from furuta_model.streaming import DEFAULT_HORIZON, DEFAULT_WINDOW, MODES, make_predictor
-from furuta_sim_node import qos
+from furuta_sim_node import param_check, qos
 
 JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
@@ -202,7 +202,7 @@ class IdentifierNode(Node):
         decl("optimizer", "fogwo")
         decl("population", 25)
         decl("iterations", 60)
-        decl("memory", 50)
+        decl("memory", 50, dyn)  # samples, or "full" (as in default.yaml)
         decl("seed", 0)
         decl("polish", True)
         decl("out_dir", "furuta_identified")
@@ -294,7 +294,7 @@ class IdentifierNode(Node):
         return FurutaParams(**{n: float(self.get_parameter(n).value) for n in PARAM_NAMES})
 
     def _memory(self) -> int | None:
-        m = int(self.get_parameter("memory").value)
+        m = param_check.memory_value(self.get_parameter("memory").value)
         return None if m <= 0 else m
 
     def _controller_for(self, model: IdentifiedModel) -> Any:
@@ -408,7 +408,7 @@ class IdentifierNode(Node):
             if is_real_data_config(p):
                 return ("real", load_real_config(p), str(p))
         seed = int(self.get_parameter("seed").value)
-        mem = int(self.get_parameter("memory").value)
+        mem = param_check.memory_value(self.get_parameter("memory").value)
         kw = dict(optimizer=str(self.get_parameter("optimizer").value),
                   population=int(self.get_parameter("population").value),
                   iterations=int(self.get_parameter("iterations").value),
@@ -667,6 +667,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = IdentifierNode()
+            param_check.check_overrides(node, args)  # no parameter given is silently ignored
         except Exception as e:
             print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
             return 2

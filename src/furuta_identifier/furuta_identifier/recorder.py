@@ -59,7 +59,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from furuta_sim_node import qos
+from furuta_sim_node import param_check, qos
 
 DEFAULT_TOPICS = ("/joint_states", "/furuta/voltage", "/furuta/applied_voltage",
                   "/furuta/prediction", "/furuta/prediction_corrected")
@@ -357,6 +357,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = RecorderNode()
+            param_check.check_overrides(node, args)  # no parameter given is silently ignored
         except Exception as e:
             print(f"furuta_record: {e}", file=sys.stderr)
             return 2

@@ -1,9 +1,10 @@
 """Simulator + experiment driver + recorder (+ optional predictor), for a full ROS 2 install.
 
-    ros2 launch furuta_sim_node experiment.launch.py output:=/tmp/exp1 kind:=multisine amplitude:=0.5 \
+    ros2 launch furuta_identifier experiment.launch.py output:=/tmp/exp1 kind:=multisine amplitude:=0.5 \
         duration:=30.0 mode:=lockstep predictor:=false
 
 The same graph without ``launch`` (not installable in this project's venv): ``furuta-graph run``.
+It lives in ``furuta_identifier``, which depends on ``furuta_sim_node``: it starts executables of both.
 The simulator reads its parameters from ``config/sim.yaml`` (override with ``sim_params:=FILE``).
 Stop with Ctrl-C: the recorder closes the bag on SIGINT.
 """

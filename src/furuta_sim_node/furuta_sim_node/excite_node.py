@@ -67,7 +67,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from furuta_model import InvalidInputError
 from furuta_model.excitation import KINDS, EnergyPump, make_excitation, n_samples
 
-from . import qos
+from . import param_check, qos
 
 ALL_KINDS = tuple(KINDS) + ("swingup", "sequence")
 
@@ -427,6 +427,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = ExciteNode()
+            param_check.check_overrides(node, args)  # no parameter given is silently ignored
         except Exception as e:
             print(f"furuta_excite: invalid parameters: {e}", file=sys.stderr)
             return 2

@@ -59,7 +59,7 @@ from std_srvs.srv import Trigger
 from furuta_model import InvalidInputError
 from furuta_model.io.bags import _JointStateTemplate, float64_cdr
 
-from . import qos
+from . import param_check, qos
 from .engine import SimConfig, SimEngine, StepOutput
 
 _READ_ONLY = {"mode", "rate_hz"}
@@ -278,6 +278,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = SimNode()
+            param_check.check_overrides(node, args)  # no parameter given is silently ignored
         except Exception as e:  # invalid parameters (our checks or rclpy's type checks): say why, exit 2
             print(f"furuta_sim: invalid parameters: {e}", file=sys.stderr)
             return 2
