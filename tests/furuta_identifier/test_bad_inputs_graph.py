@@ -133,3 +133,35 @@ def test_identifier_node_params_honoured_key_by_key_and_memory_full_does_not_kil
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=60)
     assert "InvalidParameterTypeException" not in err and "invalid parameters" not in err
+
+
+def test_lockstep_bag_is_logged_in_simulation_time_with_offered_qos_and_type_hashes(tmp_path) -> None:
+    import numpy as np
+    import yaml
+    from rosbags.rosbag2 import Reader
+
+    from furuta_model.io import bag_repair
+    from furuta_model.io.bags import read_experiment
+
+    out = tmp_path / "b"
+    g = _graph("run", "--out", str(out), "--duration", "1")
+    _, err = g.communicate(timeout=240)
+    assert g.returncode == 0, err
+    with Reader(out) as r:
+        logs: dict[str, list[int]] = {}
+        for conn, t, _ in r.messages():
+            logs.setdefault(conn.topic, []).append(t)
+    e = read_experiment(out)
+    stamps = e.source["t0_ns"] + np.rint(np.arange(e.n) * e.ts * 1e9)
+    # JointStates at their stamps (simulation time from 0, not 1970 against wall-clock receive times)
+    np.testing.assert_array_equal(np.asarray(logs["/joint_states"]), stamps)
+    # every other message 1 ns after the sample it followed, on the same timeline
+    for t in ("/furuta/voltage", "/furuta/applied_voltage"):
+        lt = np.asarray(logs[t])
+        assert lt.min() >= 0 and lt.max() <= stamps[-1] + 1 and (np.diff(lt) >= 0).all(), t
+    info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["ros_distro"] == "jazzy"
+    for t in info["topics_with_message_count"]:
+        assert t["topic_metadata"]["offered_qos_profiles"][0]["history"] == "keep_all"
+    scan = bag_repair._scan_mcap(out / "b.mcap")
+    assert all(c["metadata"]["topic_type_hash"].startswith("RIHS01_") for c in scan.channels.values())

@@ -316,7 +316,9 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     # The recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S while every
     # publisher is still alive, so messages not yet taken are delivered (stopping the simulator or
     # letting the driver exit after a fixed drain lost the tail of the bag under load).
-    rec = g.add("record", RECORD, {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S})
+    # lockstep: simulation time as log time (wall time says nothing about the samples); real time: receive time
+    rec = g.add("record", RECORD, {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S,
+                                   "log_time": "stamp" if lockstep else "receive"})
     # every reader of /joint_states must be matched before sample 0: the recorder, the driver when it
     # reads the state (lockstep, swing-up) and the predictor (order pairing needs JointState 0)
     js_readers = 1 + int(lockstep or excite.get("kind") == "swingup") + int(predictor is not None)
@@ -460,7 +462,8 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
             driver_done.set()
 
     rec = g.add("record", RECORD, {"outputs": [str(o) for o in outs], "samples_per_bag": lengths,
-                                   "topics": topics, "storage": storage, "idle_timeout": RECORD_IDLE_S})
+                                   "topics": topics, "storage": storage, "idle_timeout": RECORD_IDLE_S,
+                                   "log_time": "stamp"})  # lockstep: simulation time as log time
     # blocks: the driver paces on /clock, so the recorder is the one /joint_states reader
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": "lockstep", "wait_for_subscribers": 1,
                               "wait_for_joint_state_subscribers": 1 + int(block == 1), "linger": LINGER_S},

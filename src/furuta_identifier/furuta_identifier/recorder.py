@@ -16,6 +16,11 @@ idle_timeout : float
     Stop by itself (exit 0) after this many seconds without a message, once one has arrived (0: never).
 duration : float
     Stop by itself after this many seconds of recording (0: never).
+log_time : str
+    The bag's log time: ``receive`` (default, wall-clock receive time, as ``ros2 bag record``: real
+    time) or ``stamp`` (simulation time: a JointState at its header stamp, every other message 1 ns
+    after the latest stamp seen; ``furuta-graph`` uses it in lockstep, so a lockstep bag's timeline is
+    its samples' and matches the offline generator's, which logs each sample at its stamp).
 outputs, samples_per_bag : string array, integer array
     A new bag per experiment (instead of ``output``): bag ``outputs[j]`` takes the next
     ``samples_per_bag[j]`` messages of every recorded topic, in arrival order per topic (one graph
@@ -50,6 +55,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import struct
 import sys
 import time
 from pathlib import Path
@@ -76,6 +82,11 @@ KNOWN_TYPES: dict[str, str] = {
 }
 
 STORAGES = ("mcap", "sqlite3")
+#: ``log_time``: ``receive`` (wall-clock receive time, as ros2 bag record; real time) or ``stamp``
+#: (simulation time: lockstep, where wall time says nothing about the samples; see _log_ns)
+LOG_TIMES = ("receive", "stamp")
+#: Types whose serialised message starts with a builtin_interfaces/Time (header.stamp or clock).
+STAMPED_TYPES = {"sensor_msgs/msg/JointState", "rosgraph_msgs/msg/Clock"}
 #: s between flushes to disk: a recorder killed by SIGKILL loses at most this much (``furuta-bag repair``)
 FLUSH_PERIOD_S = 0.25
 
@@ -268,6 +279,11 @@ class RecorderNode(Node):
         self.duration = float(self.declare_parameter("duration", 0.0).value)
         outputs = [o for o in self.declare_parameter("outputs", [""]).value if o]
         per_bag = list(self.declare_parameter("samples_per_bag", [0]).value)
+        log_time = str(self.declare_parameter("log_time", "receive").value)
+        if log_time not in LOG_TIMES:
+            raise RecorderError(f"log_time must be one of {LOG_TIMES}, got {log_time!r}")
+        self._stamp_log = log_time == "stamp"
+        self._sim_ns: int | None = None  # latest simulation time seen (log_time stamp)
         if not output and not outputs:
             raise RecorderError("parameter 'output' (bag directory to create) is required")
         if not topics or any(not t.startswith("/") for t in topics):
@@ -307,11 +323,27 @@ class RecorderNode(Node):
         self.sink.add_topic(topic, type_name)
         clock = self.get_clock()
 
+        stamped = type_name in STAMPED_TYPES
+
         def cb(data: bytes, topic: str = topic) -> None:
-            self.sink.write(topic, clock.now().nanoseconds, data)
+            if self._stamp_log:
+                self.sink.write(topic, self._log_ns(data, stamped), data)
+            else:
+                self.sink.write(topic, clock.now().nanoseconds, data)
             self._t_last = time.monotonic()
 
         self._subs[topic] = self.create_subscription(cls, topic, cb, RECORD_QOS, raw=True)
+
+    def _log_ns(self, data: bytes, stamped: bool) -> int:
+        """Simulation-time log time: a stamped message's own stamp; any other message 1 ns after the
+        latest stamp seen (it followed that sample: a command for k+1 is logged after JointState k and
+        before k+1, so the reader's log-time pairing stays right), 0 before the first."""
+        if stamped and len(data) >= 12:
+            sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
+            t = sec * 1_000_000_000 + nsec
+            self._sim_ns = t if self._sim_ns is None else max(self._sim_ns, t)
+            return max(t, 0)
+        return 0 if self._sim_ns is None else self._sim_ns + 1
 
     def _discover(self) -> None:
         missing = [t for t in self.topics if t not in self._subs]
