@@ -37,7 +37,9 @@ def generate_launch_description() -> LaunchDescription:
     ]
     lockstep = PythonExpression(["'", arg("mode"), "' == 'lockstep'"])
     record = Node(package="furuta_identifier", executable="furuta_record", name="furuta_record",
-                  parameters=[{"output": arg("output"), "storage": arg("storage")}])
+                  parameters=[{"output": arg("output"), "storage": arg("storage"),
+                               # lockstep: simulation time as the bag's log time; real time: receive time
+                               "log_time": PythonExpression(["'stamp' if ", lockstep, " else 'receive'"])}])
     # every reader of /joint_states is matched before sample 0 (as furuta-graph does): the recorder,
     # the driver when it reads the state (lockstep, swing-up) and the predictor
     js_readers = PythonExpression(["1 + int('", arg("mode"), "' == 'lockstep' or '", arg("kind"),
