@@ -4,7 +4,8 @@
         [--model results/qube-twin/result.json --bag bags/qube/<run>]
 
 The identifier node runs in its own process (``python -m furuta_identifier.identifier_node``, as
-``furuta-graph`` starts it). This process replays a run at 500 Hz in real time: for each sample the
+``furuta-graph`` starts it). This process replays a run at 500 Hz in real time through
+:func:`furuta_identifier.replay.replay_stream` (what ``furuta-graph replay`` does): for each sample the
 loop inputs (references, feed-forward), the applied voltage, then the JointState; it records when it
 published each JointState and when the middleware delivered the prediction with that stamp
 (``received_timestamp`` of the message info). Without ``--bag``, a noise-free multisine run of the
@@ -22,6 +23,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -62,83 +64,27 @@ def core_cost(exp, model, mode: str, horizon: int, n: int = 3000) -> dict[str, f
             "p99_ms": round(1e3 * float(np.percentile(a, 99)), 4)}
 
 
-def replay(exp, node_args: list[str], seconds: float, domain_id: int, refs: bool) -> dict[str, object]:
+def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: bool) -> dict[str, object]:
+    """The run cut to ``seconds`` replayed in real time into the node (furuta_identifier.replay)."""
+    import dataclasses
+    import tempfile
+
+    from furuta_identifier.replay import replay_stream
+
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64
-
-    from furuta_identifier.identifier_node import REFERENCE_TOPICS
-    from furuta_sim_node.qos import STREAM
-
-    proc = subprocess.Popen([sys.executable, "-m", "furuta_identifier.identifier_node", "--ros-args", *node_args],
-                            env=dict(os.environ), stderr=subprocess.PIPE, text=True)
-    rclpy.init()
-    node = rclpy.create_node("bench_predictor")
-    pub_u = node.create_publisher(Float64, "/furuta/applied_voltage", STREAM)
-    pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
-    pub_j = node.create_publisher(JointState, "/joint_states", STREAM)
-    sent: dict[int, int] = {}
-    got: dict[int, int] = {}
-
-    def on_pred(msg: JointState, info) -> None:
-        k = int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / 0.002))
-        try:
-            got[k] = int(info["received_timestamp"])
-        except (TypeError, KeyError):
-            got[k] = time.time_ns()
-
-    node.create_subscription(JointState, "/furuta/prediction", on_pred, STREAM)
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    x = exp.extras
-    n = min(exp.n, int(seconds / 0.002))
-    try:
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not (pub_j.get_subscription_count() and pub_u.get_subscription_count()
-                                              and node.count_publishers("/furuta/prediction")
-                                              and all(p.get_subscription_count() for p in pub_r)):
-            ex.spin_once(timeout_sec=0.05)
-        t_end = time.monotonic() + 1.0  # discovery settles
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.05)
-        load0 = os.getloadavg()[0]
-        t0 = time.monotonic()
-        for k in range(n):
-            for p, name in zip(pub_r, ("target_theta", "target_alpha", "feedforward")):
-                p.publish(Float64(data=float(x[name][k])))
-            pub_u.publish(Float64(data=float(exp.u[k])))
-            m = JointState(name=["arm_joint", "pendulum_joint"], position=[float(exp.theta[k]), float(exp.beta[k])])
-            st = k * 0.002
-            m.header.stamp.sec, m.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
-            pub_j.publish(m)
-            sent[k] = time.time_ns()
-            while True:  # serve the prediction subscription until the next sample is due
-                left = t0 + (k + 1) * 0.002 - time.monotonic()
-                if left <= 0:
-                    break
-                ex.spin_once(timeout_sec=left)
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end and len(got) < n:
-            ex.spin_once(timeout_sec=0.05)
-        load1 = os.getloadavg()[0]
-    finally:
-        proc.send_signal(2)
-        try:
-            _, err = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    lat = np.array([got[k] - sent[k] for k in sent if k in got]) * 1e-6
-    exit_line = [ln for ln in (err or "").splitlines() if "predictions for" in ln]
-    return {"joint_states_sent": n, "predictions_received": len(got), "wall_s": round(time.monotonic() - t0, 2),
+    n = min(exp.n, int(seconds / exp.ts))
+    cut = dataclasses.replace(exp, u=exp.u[:n], theta=exp.theta[:n], beta=exp.beta[:n], omega=None, beta_dot=None,
+                              extras={k: v[:n] for k, v in exp.extras.items()})
+    log = Path(tempfile.mkdtemp(prefix="bench_predictor_")) / "identifier.log"
+    r = replay_stream(cut, node_params, pace="realtime", refs=refs, log=log)
+    got = r["recv_ns"] > 0
+    lat = (r["recv_ns"][got] - r["sent_ns"][got]) * 1e-6
+    exit_line = [ln for ln in log.read_text().splitlines() if "predictions for" in ln]
+    return {"joint_states_sent": n, "predictions_received": int(got.sum()), "wall_s": round(r["wall_s"], 2),
             "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
             "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
             "max_ms": round(float(lat.max()), 3) if lat.size else None,
-            "node": exit_line[-1] if exit_line else None, "load_avg_1min_before": load0, "load_avg_1min_after": load1}
+            "node": exit_line[-1] if exit_line else None, "load_avg_1min": r["load"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,16 +104,15 @@ def main(argv: list[str] | None = None) -> int:
 
     model = load_model(a.model) if a.model else IdentifiedModel.paper(PAPER_PARAMS)
     exp = experiment(a.bag, a.seconds)
-    node_args = ["-p", f"mode:={a.mode}", "-p", f"horizon:={a.horizon}", "-p", "pairing:=order",
-                 "-p", f"on_lag:={a.on_lag}"]
+    refs = model.structure == "physical" and a.mode != "open_loop"
+    node_params = {"mode": a.mode, "horizon": a.horizon, "pairing": "order", "on_lag": a.on_lag}
     if a.model:
-        node_args += ["-p", f"model:={a.model}"]
-    if a.bag and a.mode != "open_loop":
-        node_args += ["-p", f"controller_file:={os.path.join(a.bag, 'controller.toml')}"]
+        node_params["model"] = a.model
+    if a.bag and refs:
+        node_params["controller_file"] = os.path.join(a.bag, "controller.toml")
     out = {"mode": a.mode, "horizon": a.horizon, "model": model.describe(), "run": exp.name,
            "core": core_cost(exp, model, a.mode, a.horizon),
-           "end_to_end": replay(exp, node_args, a.seconds, a.domain_id,
-                                refs=model.structure == "physical" and a.mode != "open_loop")}
+           "end_to_end": end_to_end(exp, node_params, a.seconds, a.domain_id, refs)}
     print(json.dumps(out, indent=2))
     return 0
 

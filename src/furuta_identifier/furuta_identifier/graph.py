@@ -815,12 +815,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "(1: one a message on /furuta/voltage, paced on every JointState)")
     p.add_argument("--encoder-counts", type=int, default=2048,
                    help="simulator encoder quantisation, counts/rev (0: none; default 2048 as the generator)")
+    from .replay import add_replay_parser  # a recorded run into the identifier node (furuta_identifier.replay)
+
+    add_replay_parser(sub)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry ``furuta-graph``."""
     args = build_parser().parse_args(argv)
+    if args.command == "replay":
+        from .replay import main_replay
+
+        return main_replay(args)
     stop = threading.Event()
     # Ctrl-C must stop the graph even when SIGINT came in ignored: a shell without job control starts
     # background commands with SIGINT ignored, and Python then keeps it ignored

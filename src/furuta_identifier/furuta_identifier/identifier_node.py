@@ -570,7 +570,7 @@ class IdentifierNode(Node):
                 self.get_logger().warning(f"{lag * 1e3:.1f} ms behind the measurements (lag_budget "
                                           f"{self._lag_budget * 1e3:.0f} ms): "
                                           + ("dropping to catch up" if self._on_lag == "catch_up" else
-                                             "holding the order (on_lag: hold_order)"))
+                                             "holding the order (on_lag: hold_order)"), throttle_duration_sec=1.0)
             if self._on_lag == "catch_up":
                 self.n_dropped += 1
                 self._dropped_run += 1
@@ -580,7 +580,8 @@ class IdentifierNode(Node):
             if self._dropped_run:
                 self.predictor.reset(f"caught up: {self._dropped_run} measurement(s) dropped")
                 self.get_logger().warning(f"caught up after dropping {self._dropped_run} measurement(s) "
-                                          f"({self.n_dropped} in all); re-initialising from the latest")
+                                          f"({self.n_dropped} in all); re-initialising from the latest",
+                                          throttle_duration_sec=1.0)
                 self._dropped_run = 0
             else:
                 self.get_logger().info("back within the lag budget")
@@ -605,7 +606,7 @@ class IdentifierNode(Node):
             self.get_logger().warning(f"skipped a JointState: {e}", throttle_duration_sec=1.0)
             return
         if pr.reset_reason is not None and pr.reset_reason != "start":
-            self.get_logger().warning(f"predictor re-initialised: {pr.reset_reason}")
+            self.get_logger().warning(f"predictor re-initialised: {pr.reset_reason}", throttle_duration_sec=1.0)
         mp, me = self._msg_pred, self._msg_err
         mp.header.stamp = me.header.stamp = msg.header.stamp
         mp.position = [pr.theta, pr.beta]

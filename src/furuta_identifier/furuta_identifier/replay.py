@@ -1,0 +1,300 @@
+"""``furuta-graph replay``: play a recorded run into the identifier node and record its predictions.
+
+::
+
+    furuta-graph replay --bag B --model result.json [--mode horizon --horizon 50] --out DIR
+                        [--pace realtime|lockstep] [--controller controller.toml] [--domain-id N]
+
+For users with a bag and no robot. The identifier node runs as a child process (``mode``,
+``horizon``, ``model``, the bag's controller); this process publishes the run sample by sample as the
+machine would (the loop's references and feed-forward where the bag has them, the applied voltage,
+then the JointState with the recorded stamp), in real time at the bag's rate (``realtime``, the node
+catching up if it falls behind) or in ``lockstep`` (the next sample only once the node has answered the
+last, every measurement predicted, as fast as the node goes). It records each prediction and its
+error beside the measurement:
+
+* ``DIR/replay.csv``: ``t, theta, beta, theta_hat, beta_hat, theta_err, beta_err, latency_ms``
+  (NaN where a measurement got no prediction);
+* ``DIR/summary.json``: fits of the prediction (and of the naive ``y(t - H)`` held, horizon mode),
+  predictions per measurement, end-to-end latency (JointState published -> prediction delivered) and
+  the load;
+* ``DIR/replay.png``: measured against predicted angles and the residual.
+
+:func:`replay_stream` is the loop itself (``scripts/bench_predictor.py`` measures with it).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = ["add_replay_parser", "main_replay", "replay_stream"]
+
+LOOP_EXTRAS = ("target_theta", "target_alpha", "feedforward")
+
+
+def add_replay_parser(sub: Any) -> None:
+    """The ``replay`` subcommand of ``furuta-graph``."""
+    r = sub.add_parser("replay", help="play a recorded run into the identifier node, record its predictions")
+    r.add_argument("--bag", required=True, help="the run (a rosbag2 directory, e.g. from furuta-import-csv)")
+    r.add_argument("--model", required=True, help="an identified model: result.json (paper or physical)")
+    r.add_argument("--mode", default="horizon", choices=("open_loop", "horizon", "closed_loop"))
+    r.add_argument("--horizon", type=int, default=50, help="samples (horizon mode)")
+    r.add_argument("--pace", default="realtime", choices=("realtime", "lockstep"))
+    r.add_argument("--controller", default=None, help="controller.toml (default: the bag's own)")
+    r.add_argument("--out", required=True, help="output directory (must not exist)")
+    r.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: a free one)")
+    r.add_argument("--no-figure", action="store_true")
+
+
+def _node_process(params: dict[str, Any], log: Path) -> subprocess.Popen[str]:
+    args = [sys.executable, "-m", "furuta_identifier.identifier_node", "--ros-args"]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    fh = log.open("w")
+    return subprocess.Popen(args, env=dict(os.environ), stdout=fh, stderr=subprocess.STDOUT, text=True)
+
+
+def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtime", refs: bool = True,
+                  log: Path | None = None, timeout: float = 30.0) -> dict[str, Any]:
+    """Publish ``exp`` into an identifier node started with ``node_params``; collect what it predicts.
+
+    Returns ``sent_ns`` (when each JointState was published, ns), ``recv_ns`` (when its prediction was
+    delivered, by the middleware's receive time), ``pred`` and ``err`` (``(n, 2)`` theta/beta, NaN where
+    none came), ``load`` (1-minute load before and after), ``node_log``. ROS_DOMAIN_ID must be set.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
+    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM
+
+    log = log or Path(os.devnull)
+    proc = _node_process(node_params, log)
+    n = exp.n
+    pred = np.full((n, 2), np.nan)
+    err = np.full((n, 2), np.nan)
+    sent = np.zeros(n, dtype=np.int64)
+    recv = np.zeros(n, dtype=np.int64)
+    ts = float(exp.ts)
+    rclpy.init()
+    node = rclpy.create_node("furuta_replay")
+
+    def index(msg: JointState) -> int:
+        return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / ts))
+
+    def on_pred(msg: JointState, info: Any) -> None:
+        k = index(msg)
+        if 0 <= k < n:
+            pred[k] = msg.position[:2]
+            try:
+                recv[k] = int(info["received_timestamp"])
+            except (TypeError, KeyError):
+                recv[k] = time.time_ns()
+
+    def on_err(msg: JointState) -> None:
+        k = index(msg)
+        if 0 <= k < n:
+            err[k] = msg.position[:2]
+
+    pub_u = node.create_publisher(Float64, APPLIED_VOLTAGE, STREAM)
+    pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
+    pub_j = node.create_publisher(JointState, JOINT_STATES, STREAM)
+    node.create_subscription(JointState, PREDICTION, on_pred, STREAM)
+    node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    x = exp.extras
+    loads = [os.getloadavg()[0]]
+    try:
+        end = time.monotonic() + timeout
+        while not (pub_j.get_subscription_count() and pub_u.get_subscription_count()
+                   and node.count_publishers(PREDICTION) and node.count_publishers(PREDICTION_ERROR)
+                   and all(p.get_subscription_count() for p in pub_r)):
+            if time.monotonic() > end or proc.poll() is not None:
+                raise RuntimeError(f"the identifier node did not come up (exit {proc.poll()}); see {log}")
+            ex.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 1.0
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.05)
+        loads.append(os.getloadavg()[0])
+        t0 = time.monotonic()
+        js = JointState(name=["arm_joint", "pendulum_joint"])
+        for k in range(n):
+            for p, name in zip(pub_r, LOOP_EXTRAS):
+                p.publish(Float64(data=float(x[name][k]) if name in x else 0.0))
+            pub_u.publish(Float64(data=float(exp.u[k])))
+            js.position = [float(exp.theta[k]), float(exp.beta[k])]
+            st = k * ts
+            js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
+            pub_j.publish(js)
+            sent[k] = time.time_ns()
+            if pace == "lockstep":
+                deadline = time.monotonic() + timeout
+                while recv[k] == 0 and time.monotonic() < deadline:
+                    ex.spin_once(timeout_sec=0.01)
+                if recv[k] == 0:
+                    raise RuntimeError(f"no prediction for sample {k} within {timeout:g} s; see {log}")
+                continue
+            while True:  # serve the subscriptions until the next sample is due
+                left = t0 + (k + 1) * ts - time.monotonic()
+                if left <= 0:
+                    break
+                ex.spin_once(timeout_sec=left)
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and np.count_nonzero(recv) < n:
+            ex.spin_once(timeout_sec=0.05)
+        linger = time.monotonic() + 0.3
+        while time.monotonic() < linger:
+            ex.spin_once(timeout_sec=0.05)
+        loads.append(os.getloadavg()[0])
+        wall = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return {"sent_ns": sent, "recv_ns": recv, "pred": pred, "err": err, "load": loads, "wall_s": wall,
+            "node_log": str(log)}
+
+
+def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: float = 0.5) -> dict[str, Any]:
+    """Fits, counts and latency of a replay (fits from ``start`` s, + H in horizon mode)."""
+    from furuta_model.metrics import fit_percent
+
+    pred = out["pred"]
+    got = np.isfinite(pred[:, 1])
+    k0 = int(round(start / exp.ts)) + (horizon if mode == "horizon" else 0)
+    s = slice(k0, exp.n)
+    ok = got[s]
+    res: dict[str, Any] = {"mode": mode, "horizon": horizon if mode == "horizon" else None, "run": exp.name,
+                           "measurements": int(exp.n), "predictions": int(got.sum()),
+                           "scored_from_sample": k0, "scored_samples": int(ok.sum())}
+    for i, sig in enumerate(("theta", "beta")):
+        y = getattr(exp, sig)[s][ok]
+        res[f"{sig}_fit"] = fit_percent(y, pred[s, i][ok], transient=0) if ok.any() else None
+        if mode == "horizon" and ok.any():
+            naive = getattr(exp, sig)[k0 - horizon: exp.n - horizon][ok]
+            res[f"naive_{sig}_fit"] = fit_percent(y, naive, transient=0)
+        res[f"max_abs_{sig}_err_deg"] = float(np.max(np.abs(y - pred[s, i][ok]))) * 180 / math.pi if ok.any() else None
+    lat = (out["recv_ns"][got] - out["sent_ns"][got]) * 1e-6
+    res.update({"latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                               "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                               "max": float(lat.max()) if lat.size else None},
+                "load_avg_1min": out["load"], "wall_s": out["wall_s"]})
+    return res
+
+
+def _figure(exp: Any, out: dict[str, Any], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(exp.n) * exp.ts
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    deg = 180 / math.pi
+    for i, sig in enumerate(("theta", "beta")):
+        ax[i].plot(t, getattr(exp, sig) * deg, lw=0.8, label="measured")
+        ax[i].plot(t, out["pred"][:, i] * deg, lw=0.8, label="predicted")
+        ax[i].set_ylabel(f"{sig} (deg)")
+        ax[i].legend(loc="upper right")
+    ax[2].plot(t, out["err"][:, 0] * deg, lw=0.6, label="theta")
+    ax[2].plot(t, out["err"][:, 1] * deg, lw=0.6, label="beta")
+    ax[2].set_ylabel("measured - predicted (deg)")
+    ax[2].set_xlabel("t (s)")
+    ax[2].legend(loc="upper right")
+    ax[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main_replay(args: argparse.Namespace) -> int:
+    """``furuta-graph replay``: exit 0, 1 on bad data or a node that fails, 2 on bad usage."""
+    from furuta_model.errors import FurutaError
+    from furuta_model.io.bags import read_experiment
+    from furuta_model.io.results import load_model
+
+    from furuta_identifier import graph_guard
+
+    out_dir = Path(args.out)
+    if out_dir.exists():
+        print(f"furuta-graph replay: --out {out_dir} exists; choose a new directory", file=sys.stderr)
+        return 2
+    fd = None
+    try:
+        model = load_model(args.model)
+        exp = read_experiment(args.bag)
+        ctrl = args.controller or (str(Path(args.bag) / "controller.toml")
+                                   if (Path(args.bag) / "controller.toml").is_file() else "")
+        loop = model.structure == "physical" and args.mode != "open_loop" and bool(ctrl or model.controller)
+        params: dict[str, Any] = {"mode": args.mode, "horizon": int(args.horizon), "model": str(args.model),
+                                  "pairing": "order", "wait_for_subscribers": 1,
+                                  "on_lag": "hold_order" if args.pace == "lockstep" else "catch_up",
+                                  "ts": float(exp.ts)}
+        if ctrl and loop:
+            params["controller_file"] = ctrl
+        domain, fd = graph_guard.hold_domain(args.domain_id, say=lambda m: print(m, file=sys.stderr))
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+        out_dir.mkdir(parents=True)
+        print(f"replaying {exp.name} ({exp.n} samples, {exp.n * exp.ts:.1f} s, {args.pace}) into the identifier "
+              f"node: {model.describe()}, mode {args.mode}", file=sys.stderr, flush=True)
+        res = replay_stream(exp, params, pace=args.pace, refs=loop, log=out_dir / "identifier.log")
+    except (FurutaError, OSError, RuntimeError) as e:
+        print(f"furuta-graph replay: error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        graph_guard.release_domain(fd)
+    summary = summarise(exp, res, mode=args.mode, horizon=int(args.horizon))
+    summary.update({"bag": str(args.bag), "model": str(args.model), "pace": args.pace, "node_parameters": params})
+    lat_ms = (res["recv_ns"] - res["sent_ns"]) * 1e-6
+    lat_ms[res["recv_ns"] == 0] = np.nan
+    table = np.column_stack([np.arange(exp.n) * exp.ts, exp.theta, exp.beta, res["pred"], res["err"], lat_ms])
+    np.savetxt(out_dir / "replay.csv", table, delimiter=",", fmt="%.9g",
+               header="t,theta,beta,theta_hat,beta_hat,theta_err,beta_err,latency_ms", comments="")
+    from furuta_model.io.results import _clean
+
+    (out_dir / "summary.json").write_text(json.dumps(_clean(summary), indent=1) + "\n")
+    if not args.no_figure:
+        _figure(exp, res, out_dir / "replay.png", f"{exp.name}: {args.mode}"
+                + (f", H = {args.horizon}" if args.mode == "horizon" else ""))
+    _print_summary(summary, out_dir)
+    return 0
+
+
+def _print_summary(s: dict[str, Any], out_dir: Path) -> None:
+    def f(v: Any) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    print(f"{s['predictions']} predictions for {s['measurements']} measurements; fit theta {f(s['theta_fit'])} %, "
+          f"beta {f(s['beta_fit'])} %" + (f" (naive y(t-H): {f(s.get('naive_theta_fit'))} / "
+                                          f"{f(s.get('naive_beta_fit'))} %)" if s["mode"] == "horizon" else ""))
+    lat = s["latency_ms"]
+    print(f"latency published -> prediction received: p50 {f(lat['p50'])} ms, p99 {f(lat['p99'])} ms "
+          f"(load {s['load_avg_1min'][0]:.2f} .. {s['load_avg_1min'][-1]:.2f})")
+    for name in ("replay.csv", "summary.json", "replay.png"):
+        if (out_dir / name).exists():
+            print(f"wrote {out_dir / name}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:  # pragma: no cover - furuta-graph replay is the entry
+    ap = argparse.ArgumentParser(prog="furuta-graph")
+    add_replay_parser(ap.add_subparsers(dest="command", required=True))
+    return main_replay(ap.parse_args(argv))
