@@ -152,3 +152,34 @@ def test_real_data_config_routes_to_the_physical_protocols(bags, tmp_path, monke
     d = json.loads((tmp_path / "r" / "real_data.json").read_text())
     assert d["kind"] == "real-data" and d["bags"]["train"] == [bags[0]]
     assert "Held-out" in (tmp_path / "r" / "report.md").read_text()
+
+
+def test_zero_input_bag_is_refused_with_what_is_missing(tmp_path, capsys) -> None:
+    """Before: 'theta 100 %, beta 100 %', gl = 76 for a true 24.8, exit 0."""
+    n = 2500
+    u = np.zeros(n)
+    tr = simulate(PAPER_PARAMS, u, ts=TS)
+    e = Experiment("idle", TS, u, tr.theta, tr.beta, tr.omega, tr.beta_dot)
+    p = tmp_path / "idle"
+    write_experiment_bag(p, e)
+    rc = main(["--train", str(p), "--out", str(tmp_path / "out"), "--population", "6", "--iterations", "2"])
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert "zero input" in err and "Record at least one run" in err
+    assert not (tmp_path / "out" / "result.json").exists()
+
+
+def test_result_json_has_uncertainty_and_the_estimated_states(bags, tmp_path) -> None:
+    out = tmp_path / "out"
+    rc = main(["--train", bags[0], bags[1], "--test", bags[2], "--out", str(out), "--population", "10",
+               "--iterations", "8", "--seed", "3", "--quiet", "--no-figures"])
+    assert rc == 0
+    d = json.loads((out / "result.json").read_text())
+    u = d["uncertainty"]
+    assert u["method"] == "jacobian" and set(u["std"]) == {"alpha", "a", "b", "gl", "d", "k"}
+    assert all(v is not None and v > 0 for v in u["std"].values())
+    C = np.array(u["corr"])
+    assert np.allclose(C, C.T) and np.allclose(np.diag(C), 1.0)
+    # these bags are driven from their first samples (no 0 V lead-in): their first samples were estimated
+    assert d["estimated_x0"] == ["theta", "omega", "beta", "beta_dot"]
+    assert "± std" in (out / "report.md").read_text()

@@ -148,3 +148,27 @@ def test_analysis_is_json_friendly():
     a = analyse_residuals(r.base, ex[:1], ex[1:])
     a.pop("_plot")
     json.dumps(a)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["input", "moving"])
+def test_clean_data_of_any_start_names_nothing(start):
+    """Nothing is missing, whatever state the records start in: the initial-state error is estimated,
+    not soaked up by candidate terms (before: arm_acceleration_coupling and centrifugal_term named)."""
+    seed = 12
+    base = _params(np.random.default_rng(seed))
+    ex = planted_experiments(base, {}, n_experiments=N_EXP, duration=DUR, seed=seed, start=start)
+    r = discover(ex[:-2], ex[-2:], seed=seed)
+    assert r.named_effects == ()
+
+
+@pytest.mark.slow
+def test_planted_effect_named_on_records_that_start_mid_motion():
+    seed = 21
+    v = draw_magnitude("arm_coulomb_friction", np.random.default_rng(seed))
+    base = _params(np.random.default_rng(seed))
+    ex = planted_experiments(base, {"arm_coulomb_friction": v}, n_experiments=N_EXP, duration=DUR, seed=seed,
+                             start="mixed")
+    r = discover(ex[:-2], ex[-2:], seed=seed)
+    assert r.named_effects == ("arm_coulomb_friction",)
+    _gap_shrinks(r)

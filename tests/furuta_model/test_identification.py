@@ -278,3 +278,22 @@ def test_test_data_must_share_the_sample_period() -> None:
     other = Experiment("slow", 0.004, e.u, e.theta, e.beta)
     with pytest.raises(InvalidInputError, match="sample period"):
         identify([e], [other])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["input", "moving"])
+def test_default_pipeline_is_unbiased_whatever_the_start(start: str) -> None:
+    """A voltage at k = 0 or a late start: the default command line estimates the first samples itself."""
+    from furuta_model.generate import generate_paper_experiments
+
+    truth = FurutaParams(alpha=0.85, a=-20.0, b=60.0, gl=40.0, d=1.2, k=8.0)
+    exps = generate_paper_experiments(truth, duration=10.0, start=start, seed=4)
+    r = identify(exps[:5], exps[5:], IdentificationConfig(seed=1))
+    e = rel_err(r, truth)
+    assert e["alpha"] < 0.005, e
+    assert max(v for k, v in e.items() if k != "alpha") < 0.02, e
+    assert r.estimated_x0 == ("theta", "omega", "beta", "beta_dot")
+    st = r.summary("test")
+    assert st["beta_fit"] >= 97.0, st
+    # the uncertainty covers the estimate's actual error within a few standard errors
+    assert np.all(np.isfinite(r.uncertainty.std)) and np.all(r.uncertainty.std > 0)

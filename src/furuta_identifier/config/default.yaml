@@ -19,7 +19,7 @@
     horizon: 500              # multiple-shooting segment, samples
     estimate_x0: auto         # first-sample states as nuisances: auto (records not starting at rest), true, false
     # x0_free: [theta, omega, beta, beta_dot]   # which states (default: all four with auto, beta, beta_dot with true)
-    # x0_span: {theta: 0.5, omega: 10.0, beta: 0.3, beta_dot: 5.0}   # half-widths of their boxes (auto's defaults)
+    # x0_span: {theta: 3.0, omega: 40.0, beta: 1.0, beta_dot: 20.0}   # half-widths of their boxes (auto's defaults)
     checks: true              # refuse training data that cannot determine the parameters
     uncertainty: jacobian     # jacobian | bootstrap | none: standard errors and correlations in result.json
     bootstrap_samples: 20     # re-fits of the bootstrap

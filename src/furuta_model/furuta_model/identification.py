@@ -70,8 +70,9 @@ UNCERTAINTY_METHODS: tuple[str, ...] = ("jacobian", "bootstrap", "none")
 _DEFAULT_X0_SPAN = {"theta": 0.005, "omega": 0.5, "beta": 0.005, "beta_dot": 0.5}
 #: Boxes of the automatic first-sample estimate: wide enough for a record that starts mid-motion,
 #: whose unknown servo history (the GL memory before sample 0) shifts the equivalent first sample by
-#: up to 0.2 rad and 4.4 rad/s (measured on energy-pumping records cut 0.7-2 s after their start).
-_AUTO_X0_SPAN = {"theta": 0.5, "omega": 10.0, "beta": 0.3, "beta_dot": 5.0}
+#: up to 0.5 rad and 10 rad/s (measured on energy-pumping records cut 0.7-2 s after their start, with a
+#: slow servo); the boxes only bound the estimate, which starts at the measured first sample.
+_AUTO_X0_SPAN = {"theta": 3.0, "omega": 40.0, "beta": 1.0, "beta_dot": 20.0}
 _NAN_PENALTY = 10.0  # rad: residual that replaces a diverged/invalid prediction sample in the polish
 
 ProgressFn = Callable[[str, int, int, float], None]
