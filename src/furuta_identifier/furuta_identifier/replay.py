@@ -267,7 +267,7 @@ def main_replay(args: argparse.Namespace) -> int:
     lat_ms = (res["recv_ns"] - res["sent_ns"]) * 1e-6
     lat_ms[res["recv_ns"] == 0] = np.nan
     table = np.column_stack([np.arange(exp.n) * exp.ts, exp.theta, exp.beta, res["pred"], res["err"], lat_ms])
-    np.savetxt(out_dir / "replay.csv", table, delimiter=",", fmt="%.9g",
+    np.savetxt(out_dir / "replay.csv", table, delimiter=",", fmt="%.17g",
                header="t,theta,beta,theta_hat,beta_hat,theta_err,beta_err,latency_ms", comments="")
     from furuta_model.io.results import _clean
 
