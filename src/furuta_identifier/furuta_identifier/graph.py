@@ -451,8 +451,13 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
     t_start = time.monotonic()
     names = [o.name for o in outs]
 
+    first: dict[str, Any] = {}  # CPU s of each child at the driver's first progress line (for profiles)
+
     def on_excite(child: Child, line: str) -> None:
         text = line.split("]: ", 1)[-1]
+        if text.startswith("progress ") and not first:
+            first.update({c.name: c.cpu_seconds() for c in g.children},
+                         steps=int(text.split("(", 1)[1].split("/")[0]))
         if "ERROR" in line:
             _say(f"{label}{text}")
         elif text.startswith("experiment "):
@@ -534,7 +539,8 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
         results.append({"bag": str(o), "counts": counts, "samples": n})
     return {"bags": results, "wall_s": wall, "status": status, "exit_codes": rcs,
             "published": _published_count(simc.log), "log_dir": str(log_dir),
-            "recorded_s": (t_recorded or time.monotonic()) - t_start, "cpu_s": cpu}
+            "recorded_s": (t_recorded or time.monotonic()) - t_start, "cpu_s": cpu,
+            "cpu_at_first_progress": first}
 
 
 def _published_count(log: Path) -> int | None:

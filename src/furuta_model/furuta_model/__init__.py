@@ -16,51 +16,57 @@ Quick use::
     from furuta_model import simulate, PAPER_PARAMS
     tr = simulate(PAPER_PARAMS, u, ts=0.002, memory=50)
 """
-from .bias import CausalBiasCorrector, correct_offline
 from .errors import ConfigError, DataError, FurutaError, InvalidInputError
-from .fractional import gl_derivative, gl_weights
-from .hybrid import BatchTrajectory, Stepper, Trajectory, simulate, simulate_batch, simulate_reference
-from .metrics import Scores, fit_percent, mae, rmse, scores
 from .params import BOUNDS, PAPER_PARAMS, PARAM_NAMES, UNITS, FurutaParams
+
+__version__ = "0.1.0"
+
+#: Everything else loads on first use (PEP 562), so ``import furuta_model.io.bags`` or a node that
+#: needs the Stepper does not pay for scipy.signal/stats, the identification and discovery stack
+#: (measured: 8-10 s of wall time per ROS node process on the loaded 2-core machine, 2.5 s of CPU).
+#: Add a new export here as ``name: submodule``.
+_LAZY: dict[str, str] = {
+    "CausalBiasCorrector": "bias", "correct_offline": "bias",
+    "gl_derivative": "fractional", "gl_weights": "fractional",
+    "BatchTrajectory": "hybrid", "Stepper": "hybrid", "Trajectory": "hybrid", "simulate": "hybrid",
+    "simulate_batch": "hybrid", "simulate_reference": "hybrid", "batch_cost": "hybrid",
+    "Scores": "metrics", "fit_percent": "metrics", "mae": "metrics", "rmse": "metrics", "scores": "metrics",
+    "Experiment": "experiment",
+    "EnergyPump": "excitation", "make_excitation": "excitation",
+    "generate_paper_experiments": "generate", "write_paper_bags": "generate",
+    "read_experiment": "io.bags", "read_experiments": "io.bags", "write_experiment_bag": "io.bags",
+    "FOGWO": "optimize", "GWO": "optimize", "OptimizeResult": "optimize", "iterations_to_converge": "optimize",
+    "PDController": "controller",
+    "DiscoveryResult": "discrepancy", "discover": "discrepancy", "planted_experiments": "discrepancy",
+    "ShootingDiscoveryResult": "discrepancy", "discover_shooting": "discrepancy",
+    "EFFECTS": "effects", "Effect": "effects", "EffectStructure": "effects", "simulate_with_effects": "effects",
+    "IdentificationConfig": "identification", "IdentificationResult": "identification",
+    "identify": "identification", "load_config": "identification",
+    "ModelStructure": "structure", "MultipleShooting": "structure", "PaperStructure": "structure",
+    "PreparedData": "structure",
+    "Prediction": "streaming", "StreamingPredictor": "streaming",
+}
+_SUBMODULES = ("protocols",)
 
 __all__ = [
     "BOUNDS", "PAPER_PARAMS", "PARAM_NAMES", "UNITS", "FurutaParams",
-    "Trajectory", "BatchTrajectory", "Stepper", "simulate", "simulate_batch", "simulate_reference",
-    "gl_weights", "gl_derivative",
-    "Scores", "fit_percent", "rmse", "mae", "scores",
-    "CausalBiasCorrector", "correct_offline",
     "FurutaError", "InvalidInputError", "DataError", "ConfigError",
+    *_LAZY, *_SUBMODULES,
 ]
-__version__ = "0.1.0"
-from .experiment import Experiment  # noqa: E402
-from .hybrid import batch_cost  # noqa: E402
 
-__all__ += ["Experiment", "batch_cost"]
-from .excitation import EnergyPump, make_excitation  # noqa: E402
-from .generate import generate_paper_experiments, write_paper_bags  # noqa: E402
-from .io.bags import read_experiment, read_experiments, write_experiment_bag  # noqa: E402
-from .optimize import FOGWO, GWO, OptimizeResult, iterations_to_converge  # noqa: E402
 
-__all__ += [
-    "EnergyPump", "make_excitation", "generate_paper_experiments", "write_paper_bags",
-    "read_experiment", "read_experiments", "write_experiment_bag",
-    "GWO", "FOGWO", "OptimizeResult", "iterations_to_converge",
-]
-from . import protocols  # noqa: E402
-from .controller import PDController  # noqa: E402
-from .discrepancy import DiscoveryResult, discover, planted_experiments  # noqa: E402
-from .effects import EFFECTS, Effect, EffectStructure, simulate_with_effects  # noqa: E402
+def __getattr__(name: str):
+    import importlib
 
-__all__ += ["protocols", "PDController", "DiscoveryResult", "discover", "planted_experiments",
-            "EFFECTS", "Effect", "EffectStructure", "simulate_with_effects"]
-from .identification import IdentificationConfig, IdentificationResult, identify, load_config  # noqa: E402
-from .structure import ModelStructure, MultipleShooting, PaperStructure, PreparedData  # noqa: E402
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
-__all__ += ["IdentificationConfig", "IdentificationResult", "identify", "load_config",
-            "ModelStructure", "MultipleShooting", "PaperStructure", "PreparedData"]
-from .streaming import Prediction, StreamingPredictor  # noqa: E402
 
-__all__ += ["Prediction", "StreamingPredictor"]
-from .discrepancy import ShootingDiscoveryResult, discover_shooting  # noqa: E402
-
-__all__ += ["ShootingDiscoveryResult", "discover_shooting"]
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

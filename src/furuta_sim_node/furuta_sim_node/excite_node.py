@@ -65,11 +65,19 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from furuta_model import InvalidInputError
-from furuta_model.excitation import KINDS, EnergyPump, make_excitation, n_samples
 
 from . import param_check, qos
 
-ALL_KINDS = tuple(KINDS) + ("swingup", "sequence")
+#: kinds of the driver's own (besides furuta_model.excitation.KINDS)
+OWN_KINDS = ("swingup", "sequence")
+
+
+def _excitation() -> Any:
+    """``furuta_model.excitation``, imported on first use: it imports scipy.signal (seconds of start-up
+    on a loaded machine), which a driver replaying sequences never needs."""
+    from furuta_model import excitation
+
+    return excitation
 
 
 @dataclass(frozen=True)
@@ -112,8 +120,9 @@ class ExciteConfig:
         return 1.0 / self.rate_hz
 
     def validated(self) -> "ExciteConfig":
-        if self.kind not in ALL_KINDS:
-            raise InvalidInputError(f"kind must be one of {ALL_KINDS}, got {self.kind!r}")
+        if self.kind not in OWN_KINDS and self.kind not in _excitation().KINDS:
+            raise InvalidInputError(f"kind must be one of {tuple(_excitation().KINDS) + OWN_KINDS}, "
+                                    f"got {self.kind!r}")
         for name in ("amplitude", "duration", "rate_hz", "wait_timeout", "step_timeout", "settle", "linger"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -164,7 +173,7 @@ class ExciteConfig:
         """The open-loop voltage sequence (V), or None for the closed-loop swing-up."""
         if self.kind == "sequence":
             return self._load_sequence(self.signal_file)
-        n = n_samples(self.duration, self.ts)
+        n = _excitation().n_samples(self.duration, self.ts)
         if self.kind == "swingup":
             return None
         opts: dict[str, Any] = {
@@ -173,10 +182,10 @@ class ExciteConfig:
             "prbs": {"hold": self.hold, "offset": self.offset},
             "step": {"t_step": self.t_step},
         }[self.kind]
-        return make_excitation(self.kind, n, self.ts, self.amplitude, rng=int(self.seed), **opts)
+        return _excitation().make_excitation(self.kind, n, self.ts, self.amplitude, rng=int(self.seed), **opts)
 
-    def pump(self) -> EnergyPump:
-        return EnergyPump(self.amplitude, target_angle=self.target_angle, gl=self.model_gl, gain=self.gain,
+    def pump(self) -> Any:
+        return _excitation().EnergyPump(self.amplitude, target_angle=self.target_angle, gl=self.model_gl, gain=self.gain,
                           theta_gain=self.theta_gain)
 
 
@@ -201,7 +210,7 @@ class ExciteNode(Node):
         c = self.config
         #: one voltage sequence per experiment (None: the closed-loop swing-up)
         self.signals = c.signals()
-        self.lengths = [n_samples(c.duration, c.ts) if u is None else int(u.size) for u in self.signals]
+        self.lengths = [_excitation().n_samples(c.duration, c.ts) if u is None else int(u.size) for u in self.signals]
         self._pump = c.pump() if self.signals[0] is None else None
         # closed loop: voltage k+1 needs JointState k, so no window and no blocks
         self._block = int(c.block) if self._pump is None and c.lockstep else 1
