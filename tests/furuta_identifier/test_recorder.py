@@ -71,7 +71,7 @@ def test_records_static_and_discovered_topics(tmp_path, storage) -> None:
             m.position = [0.01 * k, -0.02 * k]
             m.velocity = [1.0, -2.0]
             pj.publish(m)
-            pu.publish(Float64(data=0.1 * k))
+            pu.publish(Float64(data=0.01 * k))  # within the 10 V the reader accepts
             if k % 30 == 0:
                 pc.publish(String(data=f"hello {k}"))
             if k % 20 == 0:
@@ -83,7 +83,7 @@ def test_records_static_and_discovered_topics(tmp_path, storage) -> None:
     e = read_experiment(bag)
     np.testing.assert_allclose(e.theta, 0.01 * np.arange(n))
     np.testing.assert_allclose(e.beta, -0.02 * np.arange(n))
-    np.testing.assert_allclose(e.u, 0.1 * np.arange(n))
+    np.testing.assert_allclose(e.u, 0.01 * np.arange(n))
     msgs = _read_all(bag)
     assert msgs["/chatter"][0].data == "hello 0" and len(msgs["/chatter"]) == 10
 
