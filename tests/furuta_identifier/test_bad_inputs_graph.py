@@ -104,6 +104,11 @@ def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path)
     for pid in alive:  # never leave a stray simulator behind a failed test
         os.kill(pid, signal.SIGKILL)
     assert not alive
+    # the bag holds part of the experiment: it says so, and readers report it
+    from furuta_model.io.bags import interrupted_note
+
+    if (out / "metadata.yaml").is_file():
+        assert interrupted_note(out) and "interrupted" in interrupted_note(out)
 
 
 CONFIG = Path(__file__).resolve().parents[2] / "src" / "furuta_identifier" / "config"

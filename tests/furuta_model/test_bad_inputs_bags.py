@@ -125,3 +125,14 @@ def test_bag_reader_refuses_non_physical_values_naming_the_message(tmp_path, fie
     bag = write_experiment_bag(tmp_path / "b", e)
     with pytest.raises(DataError, match=f"message 40: .*{what}"):
         read_experiment(bag)
+
+
+def test_a_bag_marked_interrupted_stays_readable_and_is_reported(tmp_path) -> None:
+    from furuta_model.io.bags import mark_interrupted
+
+    e = Experiment("x", TS, np.zeros(50), np.zeros(50), np.zeros(50))
+    bag = write_experiment_bag(tmp_path / "b", e, custom_data={"k": "v"})
+    mark_interrupted(bag, "cut at 0.1 s by Ctrl-C")
+    r = read_experiment(bag)
+    assert r.n == 50 and r.source["interrupted"] == "cut at 0.1 s by Ctrl-C" and r.source["custom_data"]["k"] == "v"
+    assert bag_repair.main(["verify", str(bag)]) == 3

@@ -221,6 +221,20 @@ def finish_interrupted(bags: list[Path] | None = None) -> str:
                     bags += [Path(x) for x in v if x]
     closed = [b for b in bags if (b / "metadata.yaml").is_file()]
     unclosed = [b for b in bags if b.is_dir() and not (b / "metadata.yaml").is_file()]
+    # a single-bag run cut short holds only part of its experiment: say so in the bag itself, so no
+    # reader takes it for a whole run (a multi-bag recorder's finished bags are whole: left alone)
+    single = {Path(c.params["output"]) for c in _children if isinstance(getattr(c, "params", {}).get("output"), str)
+              and c.params.get("output")}
+    for b in closed:
+        if b in single:
+            try:
+                from furuta_model.io.bags import mark_interrupted
+
+                mark_interrupted(b, f"the run was interrupted (Ctrl-C/SIGTERM to furuta-graph) at "
+                                    f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}: the bag holds the "
+                                    "samples recorded until then, not the whole experiment")
+            except Exception:  # noqa: BLE001 - an unreadable metadata.yaml is reported by the readers
+                pass
     parts = []
     if left:
         parts.append("children still alive: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in left))

@@ -56,7 +56,7 @@ __all__ = [
     "JOINT_STATE", "FLOAT64", "DEFAULT_JOINT_TOPIC", "DEFAULT_VOLTAGE_TOPIC", "DEFAULT_APPLIED_TOPIC",
     "read_experiment", "read_experiments", "write_experiment_bag", "BagWriter", "bag_writer",
     "joint_state_cdr", "float64_cdr", "typestore", "interrupted_note", "physical_range_problem",
-    "RECORDING_MARK", "INTERRUPTED_KEY", "VOLTAGE_LIMIT", "MAX_ANGLE", "stream_qos",
+    "RECORDING_MARK", "INTERRUPTED_KEY", "VOLTAGE_LIMIT", "MAX_ANGLE", "stream_qos", "mark_interrupted",
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -644,6 +644,21 @@ def read_experiment(
                           x0=x0, source=source, extras=extras)
     except InvalidInputError as exc:
         raise bag.error(str(exc)) from None
+
+
+def mark_interrupted(path: str | Path, note: str) -> None:
+    """Mark a closed bag as an interrupted recording: ``custom_data[INTERRUPTED_KEY] = note`` in its
+    ``metadata.yaml`` (rewritten atomically; the storage file is not touched). For a run cut short
+    by its supervisor (Ctrl-C): the bag is valid, but not the whole experiment."""
+    meta = Path(path).expanduser() / "metadata.yaml"
+    d = yaml.safe_load(meta.read_text())
+    info = d["rosbag2_bagfile_information"]
+    custom = dict(info.get("custom_data") or {})
+    custom.setdefault(INTERRUPTED_KEY, str(note))
+    info["custom_data"] = custom
+    tmp = meta.with_suffix(".yaml.tmp")
+    tmp.write_text(yaml.safe_dump(d, sort_keys=True, default_flow_style=False))
+    tmp.replace(meta)
 
 
 def interrupted_note(path: str | Path) -> str | None:
