@@ -32,6 +32,7 @@ offset theta for the whole run, and effects would be named for fixing that offse
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -45,6 +46,8 @@ from . import _kernels_ext as _kx
 from .effects import EFFECTS, Effect, EffectStructure, full_vector, get_effect, simulate_full
 from .errors import InvalidInputError
 from .experiment import Experiment
+from .identifiability import check_excitation
+from .initial_state import needs_estimate, pre_sample_state
 from .metrics import DEFAULT_TRANSIENT, fit_percent, transient_samples
 from .params import ParamsLike, as_params
 
@@ -361,7 +364,7 @@ def equation_errors(p: ArrayLike, exp: Experiment, *, memory: int | None = 50) -
     alpha, a, b, gl, d, k = p[:6]
     M = exp.n if memory is None else min(int(memory), exp.n)
     g = _kx.gl_weights_nb(alpha, M)
-    w0 = float(exp.x0[1])
+    w0 = pre_sample_state(alpha, a, b, exp.x0, float(exp.u[0]), ts)[1]  # the Caputo reference before sample 0
     dal = ts ** (-alpha) * signal.lfilter(g, [1.0], om - w0)
     cb, sb = np.cos(bm), np.sin(bm)
     react = p[_kx.I_R_REACT] * (bdd * cb - bd * bd * sb)
@@ -696,6 +699,24 @@ def _identify_base(train: Sequence[Experiment], config: Any, seed: int, memory: 
     return np.asarray(res.x, dtype=np.float64)[:6]
 
 
+def _estimate_first_samples(train: Sequence[Experiment], test: Sequence[Experiment], config: Any, seed: int,
+                            memory: int | None, transient: float, w_theta: float, w_beta: float
+                            ) -> tuple[list[Experiment], list[Experiment], NDArray[np.float64]]:
+    """The experiments with their first-sample states estimated under the base model, and its parameters."""
+    from .identification import IdentificationConfig, identify
+
+    base = {} if config is None else (dict(config) if isinstance(config, Mapping) else config.as_dict())
+    base.update(seed=seed, memory=memory, polish=True, restarts=0, estimate_x0="auto", uncertainty="none",
+                transient=transient, w_theta=w_theta, w_beta=w_beta)
+    res = identify(list(train), list(test), IdentificationConfig.from_mapping(base))
+
+    def with_x0(e: Experiment) -> Experiment:
+        x0 = res.x0.get(e.name, e.x0)
+        return dataclasses.replace(e, x0=tuple(float(v) for v in x0),
+                                   source={**dict(e.source), "x0_estimated": True, "x0_measured": list(e.x0)})
+    return [with_x0(e) for e in train], [with_x0(e) for e in test], np.asarray(res.x, dtype=np.float64)[:6]
+
+
 def _refit(cur: Fit, e: Effect, train: _Data, test: _Data, replace: bool, max_nfev: int) -> Fit:
     base_struct = cur.structure
     s = EffectStructure(list(cur.effects) + [e.identifier], replace_coupling=replace or cur.replace_coupling)
@@ -808,10 +829,20 @@ def discover(
     cands = list(candidates) if candidates is not None else list(EFFECTS)
     for c in cands:
         get_effect(c)
+    check_excitation(tr_e)  # refuses data that cannot determine even the base model
+    est_x = None
+    if needs_estimate(tr_e + te_e):
+        # a record that does not start at rest: its first-sample state is estimated once, with the
+        # base model, and every structure compared afterwards starts from the same estimate (else
+        # the candidate terms soak up the initial-state error and get named)
+        say("estimating the first-sample states (records that do not start at rest)")
+        tr_e, te_e, est_x = _estimate_first_samples(tr_e, te_e, config, seed, memory, transient, w_theta, w_beta)
     tr = _Data(tr_e, memory, transient, w_theta, w_beta)
     te = _Data(te_e, memory, transient, w_theta, w_beta)
     s0 = EffectStructure([])
-    if base_x is None:
+    if base_x is None and est_x is not None:
+        bx = est_x
+    elif base_x is None:
         say("identifying the base model (paper's six parameters)")
         bx = _identify_base(tr_e, config, seed, memory, progress)
     else:
@@ -914,11 +945,12 @@ def draw_magnitude(identifier: str, rng: np.random.Generator, amplitude: float =
     return v
 
 
-def excitation(n: int, ts: float, amplitude: float, rng: np.random.Generator) -> NDArray[np.float64]:
-    """Gated random-phase multisine (0.1-2 Hz), zero for the first 0.5 s, peak ``amplitude`` V.
+def excitation(n: int, ts: float, amplitude: float, rng: np.random.Generator,
+               lead_in: float = 0.5) -> NDArray[np.float64]:
+    """Gated random-phase multisine (0.1-2 Hz), zero for the first ``lead_in`` s, peak ``amplitude`` V.
 
     Pauses of 0.5-1.5 s between 2-5 s bursts let the arm stop and the pendulum swing freely (friction
-    and dead zones show there).
+    and dead zones show there). ``lead_in=0``: the first burst starts at sample 0, at full height.
     """
     t = np.arange(n) * ts
     f = np.exp(rng.uniform(math.log(0.1), math.log(2.0), 8))
@@ -926,7 +958,7 @@ def excitation(n: int, ts: float, amplitude: float, rng: np.random.Generator) ->
     u = np.sum(np.sin(2 * math.pi * f[:, None] * t[None, :] + ph[:, None]), axis=0)
     u /= np.max(np.abs(u)) or 1.0
     gate = np.zeros(n)
-    k = int(0.5 / ts)
+    k = int(lead_in / ts)
     on = True
     while k < n:
         L = int(rng.uniform(2.0, 5.0) / ts) if on else int(rng.uniform(0.5, 1.5) / ts)
@@ -934,8 +966,9 @@ def excitation(n: int, ts: float, amplitude: float, rng: np.random.Generator) ->
         k += L
         on = not on
     r = max(int(0.15 / ts), 1)
-    gate = np.convolve(gate, np.ones(r) / r, mode="same")
-    gate[: int(0.5 / ts)] = 0.0
+    first = gate[0]
+    gate = np.convolve(np.concatenate([np.full(r, first), gate]), np.ones(r) / r, mode="same")[r:]
+    gate[: int(lead_in / ts)] = 0.0
     return amplitude * u * gate
 
 
@@ -944,7 +977,7 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
                         memory: int | None = 50, seed: int = 0, encoder_counts: int = 2048,
                         noise_std: float = 0.0, amplitude: tuple[float, float] = (0.35, 0.6),
                         replace_coupling: bool = False, prefix: str = "exp",
-                        max_swing: float = 0.6) -> list[Experiment]:
+                        max_swing: float = 0.6, start: str = "rest") -> list[Experiment]:
     """Generate experiments from the *augmented* model with planted effects (known truth).
 
     Parameters
@@ -967,21 +1000,30 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
         Largest pendulum swing from its start, rad.
     replace_coupling : bool
         True model without the paper's ``k omega cos(beta)``.
+    start : {"rest", "input", "moving", "mixed"}
+        How each record begins, as in :mod:`furuta_model.generate`: at rest after a 0.5 s lead-in of
+        0 V, with the excitation from sample 0, or cut 0.7-2 s into a run (``mixed`` cycles).
 
     Returns
     -------
     list of Experiment
-        Starting at rest; ``x0`` from the measured first sample with zero rates; the true parameters
-        are in ``source``.
+        ``x0`` the measured first sample (rates: the true ones, which the records then carry as
+        velocity fields; zero at rest); the true parameters are in ``source``.
     """
+    from .generate import PRE_ROLL, STARTS
+
+    if start not in STARTS + ("mixed",):
+        raise InvalidInputError(f"start must be one of {list(STARTS) + ['mixed']}, got {start!r}")
     rng = np.random.default_rng(seed)
     p = full_vector(as_params(base_params), effects, replace_coupling=replace_coupling)
     n = int(round(duration / ts))
     q = 2 * math.pi / encoder_counts if encoder_counts else 0.0
     out = []
     for i in range(int(n_experiments)):
+        st = STARTS[i % len(STARTS)] if start == "mixed" else start
         A = float(rng.uniform(*amplitude))
-        u1 = excitation(n, ts, 1.0, rng)
+        n_pre = int(round(rng.uniform(*PRE_ROLL) / ts)) if st == "moving" else 0
+        u1 = excitation(n + n_pre, ts, 1.0, rng, lead_in=0.5 if st == "rest" else 0.0)
         x0 = (0.0, 0.0, float(p[_kx.I_BETA_OFF]), 0.0)
         for _ in range(8):  # keep the swing gentle (free-run output error needs it), whatever the parameters
             u = A * u1
@@ -990,7 +1032,9 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
             if sw <= max_swing:
                 break
             A *= 0.8 * max_swing / sw if math.isfinite(sw) else 0.3
-        th, be = tr.theta.copy(), tr.beta.copy()
+        u = u[n_pre:].copy()
+        th, be = tr.theta[n_pre:].copy(), tr.beta[n_pre:].copy()
+        om, bd = tr.omega[n_pre:].copy(), tr.beta_dot[n_pre:].copy()
         if noise_std > 0:
             th += rng.normal(0, noise_std, n)
             be += rng.normal(0, noise_std, n)
@@ -1000,8 +1044,12 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
         src = {"generator": "furuta_model.discrepancy.planted_experiments", "seed": int(seed),
                "true_params": dict(zip(("alpha", "a", "b", "gl", "d", "k"), map(float, p[:6]))),
                "true_effects": {k: float(v) for k, v in (effects or {}).items()}, "diverged": bool(tr.diverged),
-               "amplitude": A}
-        out.append(Experiment(f"{prefix}{i}", ts, u, th, be, x0=(float(th[0]), 0.0, float(be[0]), 0.0), source=src))
+               "amplitude": A, "start": st, "pre_roll_s": n_pre * ts}
+        if st == "rest":
+            out.append(Experiment(f"{prefix}{i}", ts, u, th, be, x0=(float(th[0]), 0.0, float(be[0]), 0.0), source=src))
+        else:
+            out.append(Experiment(f"{prefix}{i}", ts, u, th, be, om, bd,
+                                  x0=Experiment.initial_state(th, be, ts, om, bd), source=src))
     return out
 
 
@@ -1022,8 +1070,11 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
 # * servo, base = the paper's servo at alpha = 1 (integer order: the Caputo memory cannot be restarted
 #   from a measured state at every window): theta_dd = a omega + b u; candidates add -b c_arm sg(omega),
 #   r_react (cos(beta) beta_dd - sin(beta) beta_dot^2) (measured pendulum), u(t - delay), u + u_off,
-#   the dead zone sign(u) max(|u| - dz, 0), in the effect library's input-chain order, and the
-#   position-dependent torque -b k_th theta (arm_spring, from the physical structure).
+#   the dead zone sign(u) max(|u| - dz, 0), in the effect library's input-chain order, the
+#   position-dependent torque -b k_th theta (arm_spring, from the physical structure) and the arm's
+#   low-speed friction of the physical structure (issue 14): the build-up speed v_arm of the dry
+#   friction, -b c_arm tanh(omega / v_arm) (arm_friction_transition), and the breakaway excess
+#   -b c_s exp(-(omega / 0.1)^2) tanh(omega / v_arm) (arm_stiction).
 #
 # sg(v) = tanh(v / 0.05) as in furuta_model._kernels_real. Each subsystem is a separate Gaussian
 # regression with its own noise variance, so the joint BIC is the sum of the per-subsystem BICs and a
