@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--window", type=int, default=50, help="state-estimation window, samples")
     ap.add_argument("--start", type=float, default=0.5, help="s: scoring (and the closed loop) start here")
     ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--open-loop", action="store_true",
+                    help="horizon mode without the controller in the window: driven by the applied voltage")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
 
@@ -62,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from furuta_model.io.bags import read_experiment
     from furuta_model.io.csv_import import controller_of
     from furuta_model.io.results import load_model, read_result
-    from furuta_model.metrics import fit_percent
+    from furuta_model.metrics import fit_percent, rmse
     from furuta_model.streaming import FreeRunPredictor, HorizonPredictor
 
     try:
@@ -76,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             exp = read_experiment(Path(a.bags) / stem)
             ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
             k0 = int(round(a.start / exp.ts))
-            hp = HorizonPredictor(model, horizon=H, controller=ctrl, window=a.window)
+            hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, window=a.window)
             th, be, n_pred, p99 = stream(hp, exp)
             s = slice(k0 + H, exp.n)
             sb = slice(k0, exp.n - H)
@@ -86,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                    "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),
                    "naive.beta_fit": fit_percent(exp.beta[s], exp.beta[sb], transient=0),
                    "horizon.max_abs_beta_err_deg": float(np.max(np.abs(exp.beta[s] - be[s]))) * 180 / math.pi,
+                   "horizon.theta_rmse_deg": rmse(exp.theta[s], th[s], transient=0) * 180 / math.pi,
+                   "horizon.beta_rmse_deg": rmse(exp.beta[s], be[s], transient=0) * 180 / math.pi,
                    "horizon.core_p99_ms": 1e3 * p99}
             if not a.no_closed_loop and ctrl is not None:
                 fp = FreeRunPredictor(model, controller=ctrl, window=a.window)
@@ -104,7 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
     load = os.getloadavg()[0]
-    print(f"horizon H = {H} samples, window {a.window}; model {model.describe()}; load (1 min) {load:.2f}")
+    print(f"horizon H = {H} samples, window {a.window}, "
+          f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}; "
+          f"model {model.describe()}; load (1 min) {load:.2f}")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "horizon": H, "window": a.window,
@@ -125,6 +131,7 @@ def _line(r: dict) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
 
     return (f"{r['run']:<36} horizon theta {g('horizon.theta_fit')} beta {g('horizon.beta_fit')} "
+            f"(RMSE {g('horizon.theta_rmse_deg', 3)} / {g('horizon.beta_rmse_deg', 3)} deg) "
             f"(naive {g('naive.theta_fit')} / {g('naive.beta_fit')}), predictions {g('n_predictions', 0)}/"
             f"{g('n_measurements', 0)}, fallbacks {g('fallbacks', 0)} | closed loop theta {g('closed_loop.theta_fit')} "
             f"beta {g('closed_loop.beta_fit')} max |beta err| {g('closed_loop.max_abs_beta_err_deg')} deg")
