@@ -64,6 +64,7 @@ from typing import Any
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from furuta_sim_node import param_check, qos
 
@@ -92,6 +93,41 @@ FLUSH_PERIOD_S = 0.25
 
 #: Reliable keep-all: the writer keeps what the recorder has not acknowledged (no overwrite, no loss).
 RECORD_QOS = qos.STREAM
+
+
+#: What furuta's publishers offer on the topics they own (written as offered_qos_profiles when a
+#: topic's publishers are not discovered yet; furuta_sim_node.qos is the contract).
+OFFERED_QOS: dict[str, Any] = {
+    "/clock": qos.CLOCK_QOS,
+    "/furuta/identified_params": QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                            reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL),
+}
+
+
+def _rosbags_qos(p: Any) -> Any:
+    """An rclpy QoSProfile as a rosbags ``Qos`` (metadata.yaml's offered_qos_profiles)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    def dur(d: Any) -> Any:
+        ns = int(getattr(d, "nanoseconds", 0))
+        if ns <= 0 or ns >= 2**63 - 1:  # rmw's default/infinite: what Jazzy's rosbag2 writes
+            return QosTime(9223372036, 854775807)
+        return QosTime(*divmod(ns, 1_000_000_000))
+
+    def enum(cls: Any, v: Any, default: str) -> Any:
+        name = getattr(v, "name", default)
+        if name == "SYSTEM_DEFAULT":  # a contract profile, not a discovered one: what the RMW resolves it to
+            name = default
+        try:
+            return cls[name]
+        except KeyError:
+            return cls[default]
+
+    return Qos(enum(QosHistory, p.history, "KEEP_ALL"), int(p.depth),
+               enum(QosReliability, p.reliability, "RELIABLE"), enum(QosDurability, p.durability, "VOLATILE"),
+               dur(p.deadline), dur(p.lifespan), enum(QosLiveliness, p.liveliness, "AUTOMATIC"),
+               dur(p.liveliness_lease_duration), bool(p.avoid_ros_namespace_conventions))
 
 
 class RecorderError(RuntimeError):
@@ -141,12 +177,13 @@ class BagSink:
         """Messages written per topic."""
         return self._writer.counts
 
-    def add_topic(self, topic: str, msgtype: str) -> None:
-        """Register ``topic`` with its type and flush anything buffered for it."""
+    def add_topic(self, topic: str, msgtype: str, offered_qos: Any = None) -> None:
+        """Register ``topic`` with its type (and its publishers' QoS, rosbags ``Qos`` tuples; None: the
+        furuta default, keep-all reliable) and flush anything buffered for it."""
         if topic in self._types:
             return
         try:
-            self._writer.add_topic(topic, msgtype)
+            self._writer.add_topic(topic, msgtype, offered_qos_profiles=offered_qos)
         except Exception as e:  # type not in the Jazzy typestore
             raise RecorderError(f"cannot record {topic} of type {msgtype}: {e}") from None
         self._types[topic] = msgtype
@@ -224,13 +261,13 @@ class SplitSink:
                 out[t] = out.get(t, 0) + n
         return out
 
-    def add_topic(self, topic: str, msgtype: str) -> None:
+    def add_topic(self, topic: str, msgtype: str, offered_qos: Any = None) -> None:
         if topic not in self._bag:
             self._bag[topic] = 0
             self._topics.append(topic)
         for b in self.sinks:
             if not b.closed:
-                b.add_topic(topic, msgtype)
+                b.add_topic(topic, msgtype, offered_qos)
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         j = self._bag.get(topic, 0)
@@ -320,7 +357,7 @@ class RecorderNode(Node):
 
     def _subscribe(self, topic: str, type_name: str) -> None:
         cls = _msg_class(type_name)
-        self.sink.add_topic(topic, type_name)
+        self.sink.add_topic(topic, type_name, self._offered_qos(topic))
         clock = self.get_clock()
 
         stamped = type_name in STAMPED_TYPES
@@ -333,6 +370,18 @@ class RecorderNode(Node):
             self._t_last = time.monotonic()
 
         self._subs[topic] = self.create_subscription(cls, topic, cb, RECORD_QOS, raw=True)
+
+    def _offered_qos(self, topic: str) -> list[Any]:
+        """The topic's publishers' QoS (a discovered topic), else the furuta contract's profile for it."""
+        profiles = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)]
+        if not profiles:
+            profiles = [OFFERED_QOS.get(topic, qos.STREAM)]
+        out = []
+        for p in profiles:
+            key = (p.history, p.depth, p.reliability, p.durability)
+            if key not in [(q.history, q.depth, q.reliability, q.durability) for q in out]:
+                out.append(p)
+        return [_rosbags_qos(p) for p in out]
 
     def _log_ns(self, data: bytes, stamped: bool) -> int:
         """Simulation-time log time: a stamped message's own stamp; any other message 1 ns after the
