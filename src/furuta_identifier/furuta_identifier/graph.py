@@ -420,10 +420,10 @@ def _closed_bags(log: Path) -> dict[str, dict[str, int]]:
     return out
 
 
-def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Mapping[str, Any] | None = None,
+def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, Any] | None = None,
                   storage: str = "mcap", block: int = 500, window: int = 2000, domain_id: int | None = None,
                   label: str = "", stop_event: threading.Event | None = None,
-                  timeout: float | None = None) -> dict[str, Any]:
+                  timeout: float | None = None, lengths: Sequence[int] | None = None) -> dict[str, Any]:
     """Record several open-loop experiments through one graph, started once: bag ``outs[i]`` holds the
     voltages of ``signal_files[i]`` (a .npy) replayed in lockstep. Raises :class:`GraphError`.
 
@@ -433,6 +433,10 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
     stepped the last one's every voltage; the recorder starts a new bag per experiment (by count:
     ``samples_per_bag``) and stops by itself after the last. Each bag then holds one JointState and
     one applied voltage per sample, from simulation time 0, as a graph started for it alone would.
+
+    ``signal_files`` may be a function returning the files (None: stop) with ``lengths`` given: the
+    recorder and the simulator then start while it runs (the design of the experiments overlaps
+    their start-up), and the driver once it has returned.
     """
     import numpy as np
 
@@ -442,7 +446,10 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
     for o in outs:
         if o.exists():
             raise GraphError(f"output bag {str(o)!r} already exists: refusing to overwrite it")
-    lengths = [int(np.load(f, mmap_mode="r").size) for f in signal_files]
+    later = callable(signal_files)
+    if lengths is None:
+        lengths = [int(np.load(f, mmap_mode="r").size) for f in signal_files]
+    lengths = [int(n) for n in lengths]
     log_dir = outs[0].parent / (f"{outs[0].name}.logs" if len(outs) == 1 else f"{outs[0].name}-{outs[-1].name}.logs")
     g = Graph(log_dir, domain_id)
     block = max(1, int(block))
@@ -473,10 +480,11 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": "lockstep", "wait_for_subscribers": 1,
                               "wait_for_joint_state_subscribers": 1 + int(block == 1), "linger": LINGER_S},
                  lingers=True)
-    ex = g.add("excite", EXCITE, {"kind": "sequence", "signal_files": [str(f) for f in signal_files],
-                                  "lockstep": True, "block": block, "window": max(1, int(window)),
-                                  "wait_for_recorder": True, "min_subscribers": 1 if block > 1 else 2,
-                                  "step_timeout": 30.0, "linger": LINGER_S}, on_line=on_excite)
+    excite = {"kind": "sequence", "lockstep": True, "block": block, "window": max(1, int(window)),
+              "wait_for_recorder": True, "min_subscribers": 1 if block > 1 else 2, "step_timeout": 30.0,
+              "linger": LINGER_S}
+    if not later:
+        ex = g.add("excite", EXCITE, {"signal_files": [str(f) for f in signal_files], **excite}, on_line=on_excite)
     status = "ok"
     total_s = sum(lengths) / float((sim or {}).get("rate_hz", 500.0))
     limit = timeout if timeout is not None else 90.0 + 3.0 * total_s
@@ -484,6 +492,15 @@ def run_sequences(outs: Sequence[Path], signal_files: Sequence[Path], *, sim: Ma
     t_recorded = None
     try:
         g.start()
+        if later:  # the recorder and the simulator are starting; the driver needs the signals
+            files = signal_files()
+            if files is None:
+                raise GraphError(f"{label}stopped before the driver started")
+            got = [int(np.load(f, mmap_mode="r").size) for f in files]
+            if got != lengths:
+                raise GraphError(f"{label}signals of {got} samples, the recorder expects {lengths}")
+            ex = g.add("excite", EXCITE, {"signal_files": [str(f) for f in files], **excite}, on_line=on_excite)
+            ex.start(g.env)
         while ex.running() and not driver_done.is_set():
             if stop_event is not None and stop_event.is_set():
                 # Ctrl-C: no more voltages, the simulator ends the block it is in and keeps its
@@ -669,7 +686,18 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     sim = _model(args)
     sim.setdefault("encoder_counts", args.encoder_counts)
     t0 = time.monotonic()
-    runs = _paper_runs(args, sim, out / "signals")
+    # generate: the graphs start while the experiments are designed (names, roles and lengths are
+    # known before); the drivers start once the signals are written
+    overlap = args.design == "generate"
+    designed = threading.Event()
+    if overlap:
+        # not even furuta_model.generate is imported before the graphs start (scipy.signal: seconds);
+        # names and lengths as the plan and furuta_model.excitation.n_samples give them, which the
+        # design is checked against
+        runs = [{"name": f"exp{i + 1}"} for i in range(8)]
+        n_each = max(1, int(round(args.duration * float(sim.get("rate_hz", 500.0)))))
+    else:
+        runs = _paper_runs(args, sim, out / "signals")
     t_design = time.monotonic() - t0
     # default: a base derived from the pid, so two supervisors on one machine do not share domains
     base_domain = args.domain_id if args.domain_id is not None else os.getpid() % 97
@@ -697,11 +725,18 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
         """Open-loop runs idx through one graph started once (blocks, ~/reset, a bag per experiment)."""
         dom = (base_domain + idx[0] + 50 * attempt) % 100 + 1
         names = "+".join(runs[i]["name"] for i in idx)
+
+        def files() -> list[Path] | None:
+            while not designed.wait(0.1):
+                if stop.is_set():
+                    return None
+            if stop.is_set() or any("excite" not in runs[i] for i in idx):
+                return None
+            return [Path(runs[i]["excite"]["signal_file"]) for i in idx]
         try:
-            return run_sequences([out / runs[i]["name"] for i in idx],
-                                 [Path(runs[i]["excite"]["signal_file"]) for i in idx], sim=sim,
-                                 storage=args.storage, block=args.block, window=args.window, domain_id=dom,
-                                 label=f"{names}: ", stop_event=stop)
+            return run_sequences([out / runs[i]["name"] for i in idx], files, lengths=[n_each] * len(idx),
+                                 sim=sim, storage=args.storage, block=args.block, window=args.window,
+                                 domain_id=dom, label=f"{names}: ", stop_event=stop)
         except GraphError as e:
             if stop.is_set() or attempt:
                 raise
@@ -762,6 +797,18 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     for t in threads:
         t.start()
     try:
+        if overlap:
+            try:
+                for r, d in zip(runs, _paper_runs(args, sim, out / "signals"), strict=True):
+                    if d["name"] != r["name"]:
+                        raise GraphError(f"the plan's experiment {d['name']} where {r['name']} was started")
+                    r.update(d)
+                t_design = time.monotonic() - t0
+            except BaseException:
+                stop.set()  # the graphs stop without a driver
+                raise
+            finally:
+                designed.set()
         while not all(f.is_set() for f in finished):
             time.sleep(0.1)
     except KeyboardInterrupt:
