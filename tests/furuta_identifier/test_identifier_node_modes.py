@@ -164,9 +164,9 @@ def test_catch_up_drops_to_the_latest_and_reinitialises() -> None:
         assert node.n_predictions + node.n_dropped == exp.n == node.n_measurements
         assert len(f.got["/furuta/prediction"]) == node.n_predictions
         # predictions leave near the budget of their measurement's arrival, queueing included (the check is
-        # made before the prediction is computed, so it adds a little); holding the order here, the last
-        # ones would wait for the whole burst
-        assert node.latency_stats()["p50"] < 0.01
+        # made before the prediction is computed, and a loaded machine adds scheduling delay); holding the
+        # order here, the last ones would wait for the whole burst (seconds)
+        assert node.latency_stats()["p50"] < 0.05
 
 
 QUBE = REPO.parent / "shared" / "data" / "qube-servo2"

@@ -54,3 +54,18 @@ def test_lockstep_replay_records_one_prediction_per_measurement_as_the_core_pred
     np.testing.assert_allclose(tab[:, 6], e.beta - tab[:, 4], atol=1e-12)
     assert (out / "replay.png").is_file()
     assert graph_main(["replay", "--bag", str(bag), "--model", str(res), "--out", str(out)]) == 2  # never overwrites
+
+
+def test_closed_loop_replay_forecasts_with_the_bags_references(tmp_path) -> None:
+    exp = CORE.closed_loop_run(n=400)
+    (tmp_path / "bags").mkdir()
+    bag = write_bag(tmp_path / "bags", exp, controller_text=CORE.CTRL.to_toml())
+    out = tmp_path / "replay"
+    rc = graph_main(["replay", "--bag", str(bag), "--model", str(_physical_result(tmp_path)), "--mode", "closed_loop",
+                     "--horizon", "30", "--pace", "lockstep", "--out", str(out), "--domain-id", str(free_domain_id(52))])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["predictions"] == 400 and s["node_parameters"]["references"] == str(bag)
+    # anchored after the 50-sample window, then one forecast per measurement while t + 30 is in the run
+    assert s["forecasts"] == 400 - 50 - 30
+    assert s["forecast_max_abs_beta_err_deg"] < 1e-6 and s["max_abs_beta_err_deg"] < 1e-6  # exact model

@@ -165,3 +165,20 @@ def test_model_from_dict_paper_and_bad() -> None:
 def test_load_model_of_a_missing_file(tmp_path) -> None:
     with pytest.raises(Exception, match="cannot read"):
         load_model(tmp_path / "nope.json")
+
+
+def test_forecast_runs_the_loop_ahead_over_known_references() -> None:
+    exp = closed_loop_run(n=800)
+    fp = FreeRunPredictor(physical_model(), controller=CTRL, window=40)
+    assert fp.forecast([0.0], [0.0], [0.0]) is None  # not anchored yet
+    x = exp.extras
+    t, H = 500, 60
+    stream(fp, type(exp)(exp.name, TS, exp.u[: t + 1], exp.theta[: t + 1], exp.beta[: t + 1], source=exp.source,
+                         extras={k: v[: t + 1] for k, v in x.items()}))
+    th, be = fp.forecast(x["target_theta"][t + 1: t + 1 + H], x["target_alpha"][t + 1: t + 1 + H],
+                         x["feedforward"][t + 1: t + 1 + H])
+    # the model is the data's: the forecast is the run's own next H samples
+    np.testing.assert_allclose(be, exp.beta[t + 1: t + 1 + H], atol=1e-9)
+    np.testing.assert_allclose(th, exp.theta[t + 1: t + 1 + H], atol=1e-9)
+    with pytest.raises(InvalidInputError):
+        fp.forecast([0.0, 1.0], [0.0], [0.0])

@@ -36,6 +36,7 @@
     bias_cutoff: 0.1          # Hz
     input_topic: /furuta/applied_voltage
     controller_file: ""
+    references: ""            # a bag of the run: closed_loop mode then forecasts on /furuta/forecast
     lag_budget: 0.05          # s
     on_lag: catch_up          # catch_up | hold_order
     wait_for_subscribers: 0

@@ -45,7 +45,10 @@ causal bias correction of Eq. 24-25). Inputs: ``input_topic`` (default ``/furuta
 the voltage the plant got, as identification uses) and, with a controller in the loop,
 ``/furuta/target_theta``, ``/furuta/target_alpha``, ``/furuta/feedforward`` (std_msgs/Float64; a
 topic nobody publishes counts as 0). ``controller_file`` (a ``controller.toml`` as the importer
-takes) names the controller; else the model's configuration's.
+takes) names the controller; else the model's configuration's. In ``closed_loop`` mode with the
+references known in advance (``references``: a bag of the run, as a replay has), each measurement
+also gives ``/furuta/forecast`` (JointState, both joints: the loop's angles ``horizon`` samples ahead;
+stamp = the time forecast).
 
 ``pairing``: ``order`` (default: the k-th message of each input with the k-th JointState; std_msgs/
 Float64 carries no stamp, and every publisher here sends one input per JointState in order, so this
@@ -96,6 +99,7 @@ JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
 PREDICTION_CORRECTED = "/furuta/prediction_corrected"
 PREDICTION_ERROR = "/furuta/prediction_error"
+FORECAST = "/furuta/forecast"
 #: The loop's other inputs (std_msgs/Float64, one a sample), as furuta-import-csv writes them.
 REFERENCE_TOPICS = ("/furuta/target_theta", "/furuta/target_alpha", "/furuta/feedforward")
 _CHANNELS = ("u", "tt", "ta", "ff")
@@ -221,6 +225,7 @@ class IdentifierNode(Node):
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
         input_topic = decl("input_topic", qos.APPLIED_VOLTAGE).value
         controller_file = str(decl("controller_file", "").value)
+        self._future = self._load_references(str(decl("references", "").value))
         self._lag_budget = float(decl("lag_budget", 0.05, dyn).value)
         self._on_lag = str(decl("on_lag", "catch_up").value)
         wait_subs = int(decl("wait_for_subscribers", 0).value)
@@ -271,6 +276,8 @@ class IdentifierNode(Node):
             self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
             self._msg_corr = JointState(name=["pendulum_joint"])
             self._outlets = (self._out_pred, self._out_err, self._out_corr)
+            self._pub_forecast = self.create_publisher(JointState, FORECAST, STREAM)
+            self._msg_fc = JointState(name=["arm_joint", "pendulum_joint"])
             if wait_subs > 0:
                 self._release_timer = self.create_timer(0.05, self._release)
         self.get_logger().info(f"model: {self.model.describe()}; predictor "
@@ -283,6 +290,36 @@ class IdentifierNode(Node):
         from furuta_model.controller import PDController
 
         return PDController.from_toml(Path(path).expanduser())
+
+    def _load_references(self, path: str) -> Any:
+        """The run's references known in advance (a bag with /furuta/target_theta, target_alpha,
+        feedforward), for the closed-loop forecast; None without one."""
+        if not path:
+            return None
+        from furuta_model.io.bags import read_experiment
+
+        e = read_experiment(Path(path).expanduser())
+        missing = [n for n in ("target_theta", "target_alpha", "feedforward") if n not in e.extras]
+        if missing:
+            raise FurutaError(f"references bag {path!r} lacks {missing} (import the run with furuta-import-csv)")
+        return {n: np.asarray(e.extras[n], dtype=np.float64) for n in ("target_theta", "target_alpha", "feedforward")}
+
+    def _forecast(self, stamp: Any) -> None:
+        """closed_loop with the references known ahead: the loop's state ``horizon`` samples on, on
+        /furuta/forecast (stamp = the time forecast)."""
+        k = int(round((stamp.sec + 1e-9 * stamp.nanosec) / self._ts))
+        H = self._horizon
+        f = self._future
+        if k + H >= f["feedforward"].size:
+            return
+        out = self.predictor.forecast(*(f[n][k + 1: k + 1 + H] for n in ("target_theta", "target_alpha", "feedforward")))
+        if out is None:
+            return
+        m = self._msg_fc
+        t = (k + H) * self._ts
+        m.header.stamp.sec, m.header.stamp.nanosec = int(t), int(round((t - int(t)) * 1e9))
+        m.position = [float(out[0][-1]), float(out[1][-1])]
+        self._pub_forecast.publish(m)
 
     def _initial_model(self) -> IdentifiedModel:
         path = str(self.get_parameter("model").value)
@@ -615,6 +652,8 @@ class IdentifierNode(Node):
         self.n_predictions += 1
         self._out_pred.publish(mp)
         self._out_err.publish(me)
+        if self._future is not None and self._mode == "closed_loop":
+            self._forecast(msg.header.stamp)
         if self._mode == "open_loop" and self.model.structure == "paper":
             mc = self._msg_corr
             mc.header.stamp = msg.header.stamp

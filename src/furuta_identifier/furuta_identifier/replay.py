@@ -14,7 +14,9 @@ last, every measurement predicted, as fast as the node goes). It records each pr
 error beside the measurement:
 
 * ``DIR/replay.csv``: ``t, theta, beta, theta_hat, beta_hat, theta_err, beta_err, latency_ms``
-  (NaN where a measurement got no prediction);
+  (NaN where a measurement got no prediction); in ``closed_loop`` mode the node also gets the bag as
+  its ``references`` (the run's future references are known), and the forecasts it publishes on
+  ``/furuta/forecast`` are scored in the summary;
 * ``DIR/summary.json``: fits of the prediction (and of the naive ``y(t - H)`` held, horizon mode),
   predictions per measurement, end-to-end latency (JointState published -> prediction delivered) and
   the load;
@@ -77,7 +79,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
-    from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
+    from furuta_identifier.identifier_node import FORECAST, PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
     from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM
 
     log = log or Path(os.devnull)
@@ -85,6 +87,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     n = exp.n
     pred = np.full((n, 2), np.nan)
     err = np.full((n, 2), np.nan)
+    fc = np.full((n, 2), np.nan)  # the closed loop's forecast for each sample (closed_loop with references)
     sent = np.zeros(n, dtype=np.int64)
     recv = np.zeros(n, dtype=np.int64)
     ts = float(exp.ts)
@@ -108,11 +111,17 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
         if 0 <= k < n:
             err[k] = msg.position[:2]
 
+    def on_forecast(msg: JointState) -> None:
+        k = index(msg)
+        if 0 <= k < n:
+            fc[k] = msg.position[:2]
+
     pub_u = node.create_publisher(Float64, APPLIED_VOLTAGE, STREAM)
     pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
     pub_j = node.create_publisher(JointState, JOINT_STATES, STREAM)
     node.create_subscription(JointState, PREDICTION, on_pred, STREAM)
     node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM)
+    node.create_subscription(JointState, FORECAST, on_forecast, STREAM)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     x = exp.extras
@@ -170,7 +179,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
             proc.wait()
         node.destroy_node()
         rclpy.try_shutdown()
-    return {"sent_ns": sent, "recv_ns": recv, "pred": pred, "err": err, "load": loads, "wall_s": wall,
+    return {"sent_ns": sent, "recv_ns": recv, "pred": pred, "err": err, "forecast": fc, "load": loads, "wall_s": wall,
             "node_log": str(log)}
 
 
@@ -193,6 +202,12 @@ def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: 
             naive = getattr(exp, sig)[k0 - horizon: exp.n - horizon][ok]
             res[f"naive_{sig}_fit"] = fit_percent(y, naive, transient=0)
         res[f"max_abs_{sig}_err_deg"] = float(np.max(np.abs(y - pred[s, i][ok]))) * 180 / math.pi if ok.any() else None
+    fc = out.get("forecast")
+    if fc is not None and np.isfinite(fc[:, 1]).any():  # the loop's forecast H samples ahead, against y
+        f_ok = np.isfinite(fc[:, 1])
+        res["forecasts"] = int(f_ok.sum())
+        res["forecast_beta_fit"] = fit_percent(exp.beta[f_ok], fc[f_ok, 1], transient=0)
+        res["forecast_max_abs_beta_err_deg"] = float(np.max(np.abs(exp.beta[f_ok] - fc[f_ok, 1]))) * 180 / math.pi
     lat = (out["recv_ns"][got] - out["sent_ns"][got]) * 1e-6
     res.update({"latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                "p99": float(np.percentile(lat, 99)) if lat.size else None,
@@ -251,6 +266,8 @@ def main_replay(args: argparse.Namespace) -> int:
                                   "ts": float(exp.ts)}
         if ctrl and loop:
             params["controller_file"] = ctrl
+        if args.mode == "closed_loop" and all(n in exp.extras for n in LOOP_EXTRAS):
+            params["references"] = str(args.bag)  # a replay knows the references ahead: /furuta/forecast
         domain, fd = graph_guard.hold_domain(args.domain_id, say=lambda m: print(m, file=sys.stderr))
         os.environ["ROS_DOMAIN_ID"] = str(domain)
         out_dir.mkdir(parents=True)

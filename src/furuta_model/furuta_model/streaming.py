@@ -344,7 +344,6 @@ class _PhysicalPlant:
         u = np.ascontiguousarray(h.window(u_channel, i0, i1))
         n = i1 - i0
         th, be, ub = np.empty(n), np.empty(n), np.empty(n)
-        G = self._gains
         if self.controlled:
             ff = np.ascontiguousarray(h.window("ff", i0, i1))
             tt = np.ascontiguousarray(h.window("tt", i0, i1))
@@ -355,12 +354,20 @@ class _PhysicalPlant:
         else:
             ff, tt, ta = u, u, u  # zero gains: the controller's output is the feed-forward, the applied voltage
             filt = (0.0, 0.0, 0.0, 0.0)
-        ok = self._kr.closed_loop_sim(self.p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]), float(x0[3]), D,
-                                      G[0], G[1], G[2], G[3], G[4], G[5], float(filt[0]), float(filt[1]),
-                                      float(filt[2]), float(filt[3]), G[6], self.ts, th, be, ub, 0.0)
+        ok = self.call(u, ff, tt, ta, x0, filt, th, be, ub)
         if u_out is not None:
             u_out[:] = ub[D:]
-        return th[D:], be[D:], bool(ok)
+        return th[D:], be[D:], ok
+
+    def call(self, u: NDArray[np.float64], ff: NDArray[np.float64], tt: NDArray[np.float64],
+             ta: NDArray[np.float64], x0: Any, filt: Any, th: NDArray[np.float64], be: NDArray[np.float64],
+             ub: NDArray[np.float64]) -> bool:
+        """The kernel over arrays starting ``delay_samples`` before the start sample (the delay line)."""
+        G = self._gains
+        return bool(self._kr.closed_loop_sim(self.p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]),
+                                             float(x0[3]), self.delay_samples, G[0], G[1], G[2], G[3], G[4], G[5],
+                                             float(filt[0]), float(filt[1]), float(filt[2]), float(filt[3]), G[6],
+                                             self.ts, th, be, ub, 0.0))
 
 
 def make_plant(model: Any, *, ts: float | None = None, controller: Any = None, memory: int | None = DEFAULT_MEMORY) -> Any:
@@ -697,6 +704,33 @@ class FreeRunPredictor(_Stream):
             self._filt = (_pd_filter(g, c, y_th, e_th, et), et, _pd_filter(g, c, y_al, e_al, ea), ea)
         self._x = np.array([th[1], (th[1] - th[0]) / self.ts, be[1], (be[1] - be[0]) / self.ts])
         return float(th[1]), float(self._x[1]), float(be[1]), float(self._x[3]), None
+
+    def forecast(self, target_theta: Any, target_alpha: Any, feedforward: Any
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The loop run ahead from the newest simulated sample t over references known in advance.
+
+        ``target_theta``, ``target_alpha``, ``feedforward``: the references of samples t + 1 .. t + H
+        (rad, rad, V; a replayed run knows them). Returns the predicted theta, beta at t + 1 .. t + H,
+        or None before the free run is anchored or without a controller. The free run itself is
+        unchanged.
+        """
+        if self._x is None or not self.plant.controlled:
+            return None
+        fut = [np.asarray(v, dtype=np.float64).ravel() for v in (target_theta, target_alpha, feedforward)]
+        H = fut[0].size
+        if H < 1 or any(f.size != H for f in fut) or not all(np.all(np.isfinite(f)) for f in fut):
+            raise InvalidInputError("forecast: the three reference arrays must be finite and of one length >= 1")
+        h = self.h
+        t = h.n - 1
+        D = self.plant.delay_samples
+        past = {c: h.window(c, t - D, t + 1) for c in ("u_sim", "tt", "ta", "ff")}
+        u = np.ascontiguousarray(np.concatenate([past["u_sim"], np.zeros(H)]))
+        tt, ta, ff = (np.ascontiguousarray(np.concatenate([past[c], f])) for c, f in zip(("tt", "ta", "ff"), fut))
+        n = u.size
+        th, be, ub = np.empty(n), np.empty(n), np.empty(n)
+        if not self.plant.call(u, ff, tt, ta, self._x, self._filt, th, be, ub):
+            return None
+        return th[D + 1:], be[D + 1:]
 
 
 def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAULT_HORIZON, controller: Any = None,
