@@ -154,7 +154,7 @@ def test_an_unread_topic_does_not_hold_the_others_back() -> None:
 def test_catch_up_drops_to_the_latest_and_reinitialises() -> None:
     exp = CORE.closed_loop_run(n=1500)
     with RosHarness(free_domain_id(44)) as h:
-        node = _node(h, lag_budget=0.002)  # 2 ms: a burst of 1500 samples runs far behind it
+        node = _node(h, lag_budget=0.002, on_lag="catch_up")  # 2 ms: a burst of 1500 samples runs far behind it
         f = Feeder(h, exp, outputs=("/furuta/prediction",))
         f.ready(node)
         f.send(0, exp.n, every=10**9)  # all at once, then spin

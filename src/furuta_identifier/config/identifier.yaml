@@ -38,6 +38,6 @@
     controller_file: ""
     references: ""            # a bag of the run: closed_loop mode then forecasts on /furuta/forecast
     lag_budget: 0.05          # s
-    on_lag: catch_up          # catch_up | hold_order
+    on_lag: hold_order        # hold_order | catch_up (drop to the latest when lag_budget is exceeded)
     wait_for_subscribers: 0
     wait_timeout: 20.0        # s

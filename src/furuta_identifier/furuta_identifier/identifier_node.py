@@ -58,9 +58,10 @@ force when the JointState is processed, for inputs at another rate).
 Timing: the latency of a prediction is measured from the measurement's arrival at the node (the
 middleware's receive time, so queueing in the node is included) to its prediction published;
 ``latency_stats()``. When a measurement is processed more than ``lag_budget`` s (0.05) after it
-arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up`` (default), drops
+arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up``, drops
 measurements until it is within budget, then re-initialises from the latest one (counted in
-``n_dropped``, logged); ``on_lag: hold_order`` predicts every measurement in order however late.
+``n_dropped``, logged); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
+prediction) predicts every measurement in order however late.
 ``wait_for_subscribers`` (default 0): hold each prediction topic's messages back, in order, until that
 topic has that many matched subscribers (plus 0.2 s for discovery to settle), then publish them and
 carry on; the graph uses 1. Each topic opens on its own, so an unread topic never holds the others
@@ -227,7 +228,7 @@ class IdentifierNode(Node):
         controller_file = str(decl("controller_file", "").value)
         self._future = self._load_references(str(decl("references", "").value))
         self._lag_budget = float(decl("lag_budget", 0.05, dyn).value)
-        self._on_lag = str(decl("on_lag", "catch_up").value)
+        self._on_lag = str(decl("on_lag", "hold_order").value)
         wait_subs = int(decl("wait_for_subscribers", 0).value)
         wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
         if self._pairing not in ("latest", "order"):
