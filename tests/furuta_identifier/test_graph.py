@@ -81,7 +81,12 @@ def test_graph_with_predictor_then_identifier_node_on_the_bag(tmp_path) -> None:
     # after its last voltage, a reader lagging under load lost the voltages it had not taken yet
     # (measured at the recorder: the last 187 of 1500), and the predictor has no input for those samples.
     assert len(pred) == e.n and len(corr) == e.n, f"predictions for {len(pred)} and {len(corr)} of {e.n} samples"
-    ref = simulate(PAPER_PARAMS, e.u, ts=0.002, memory=50, x0=(e.theta[0], e.omega[0], e.beta[0], e.beta_dot[0]))
+    # started from the first measured sample, i.e. the model's pre-sample state (furuta_model.initial_state)
+    from furuta_model.initial_state import pre_sample_state
+
+    P = PAPER_PARAMS
+    ref = simulate(P, e.u, ts=0.002, memory=50, x0=pre_sample_state(
+        P.alpha, P.a, P.b, (e.theta[0], e.omega[0], e.beta[0], e.beta_dot[0]), e.u[0], 0.002))
     ks = np.array(sorted(pred))
     ph = np.array([pred[k] for k in ks])
     np.testing.assert_allclose(ph[:, 0], ref.theta[ks], atol=1e-9)

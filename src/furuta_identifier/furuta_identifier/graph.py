@@ -264,6 +264,11 @@ class Graph:
         if graph_guard.failed_child(self.children):  # a failed start: stop the rest at once
             graph_guard.kill_all(grace=3.0, children=self.children)
         ranked = sorted(self.children, key=lambda c: order.index(c.name) if c.name in order else -1)
+        if not any(c.running() for c in self.children if c.name == "record"):
+            # the recorder is done (or was never there): nothing waits for anyone, so every child is
+            # told at once and they shut down side by side (one after the other took 5-11 s at load 10)
+            for c in ranked:
+                c.signal(signal.SIGINT)
         later: list[Child] = []
         for c in ranked:
             if c.name == "record" and len(ranked) > 1 and c.running():
@@ -317,19 +322,36 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     # publisher is still alive, so messages not yet taken are delivered (stopping the simulator or
     # letting the driver exit after a fixed drain lost the tail of the bag under load).
     # lockstep: simulation time as log time (wall time says nothing about the samples); real time: receive time
-    rec = g.add("record", RECORD, {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S,
-                                   "log_time": "stamp" if lockstep else "receive"})
+    # lockstep, open loop, no predictor: voltages in blocks (/furuta/voltage_block, paced on /clock)
+    blocks = (lockstep and predictor is None and excite.get("kind") != "swingup"
+              and int(excite.get("block", 1)) > 1)
+    rec_params: dict[str, Any] = {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S,
+                                  "log_time": "stamp" if lockstep else "receive"}
+    if lockstep:  # the count is known: the recorder closes the bag as soon as it holds every sample
+        want = _expected_samples(excite)
+        topics = ["/joint_states", "/furuta/applied_voltage"] + ([] if blocks else ["/furuta/voltage"])
+        if predictor is not None:
+            topics += ["/furuta/prediction", "/furuta/prediction_corrected"]
+        del rec_params["output"]
+        rec_params.update(outputs=[str(out)], samples_per_bag=[want], topics=topics)
+    rec = g.add("record", RECORD, rec_params)
     # every reader of /joint_states must be matched before sample 0: the recorder, the driver when it
-    # reads the state (lockstep, swing-up) and the predictor (order pairing needs JointState 0)
-    js_readers = 1 + int(lockstep or excite.get("kind") == "swingup") + int(predictor is not None)
+    # reads the state (lockstep one voltage a message, swing-up) and the predictor (order pairing
+    # needs JointState 0)
+    js_readers = (1 + int((lockstep and not blocks) or excite.get("kind") == "swingup")
+                  + int(predictor is not None))
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": mode, "wait_for_subscribers": 1,
                               "wait_for_joint_state_subscribers": js_readers, "linger": LINGER_S},
                  lingers=True)
     if predictor is not None:
+        # lockstep: a prediction for every sample, however late (the bag is checked for all of them)
         g.add("identifier", IDENT, {"pairing": "order" if lockstep else "latest", "wait_for_subscribers": 1,
-                                    **dict(predictor)})
+                                    **({"on_lag": "hold_order"} if lockstep else {}), **dict(predictor)})
     ex = g.add("excite", EXCITE, {**dict(excite), "lockstep": lockstep, "wait_for_recorder": True,
-                                  "min_subscribers": 3 if predictor is not None else 2, "linger": LINGER_S},
+                                  # the predictor reads /furuta/applied_voltage unless told otherwise
+                                  "min_subscribers": 1 if blocks else 2 + int(
+                                      predictor is not None and predictor.get("input_topic") == "/furuta/voltage"),
+                                  "linger": LINGER_S, **({"block": 1} if lockstep and not blocks else {})},
                on_line=on_excite)
     status = "ok"
     try:
@@ -371,9 +393,7 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     if status == "ok":
         want = _expected_samples(excite)
         if lockstep:
-            expected = {t: want for t in ("/joint_states", "/furuta/applied_voltage", "/furuta/voltage")}
-            if predictor is not None:
-                expected.update({"/furuta/prediction": want, "/furuta/prediction_corrected": want})
+            expected = {t: want for t in topics}
         else:
             # real time: the simulator's own count, and every voltage (with the final 0 V)
             expected = {"/joint_states": published, "/furuta/applied_voltage": published,
@@ -578,9 +598,14 @@ def _expected_samples(excite: Mapping[str, Any]) -> int:
 
         f = str(excite["signal_file"])
         return int(np.load(f).size if f.endswith(".npy") else np.loadtxt(f, ndmin=1).size)
-    from furuta_model.excitation import n_samples
+    return _n_samples(float(excite.get("duration", 30.0)), float(excite.get("rate_hz", 500.0)))
 
-    return n_samples(float(excite.get("duration", 30.0)), 1.0 / float(excite.get("rate_hz", 500.0)))
+
+def _n_samples(duration: float, rate_hz: float) -> int:
+    """Samples in ``duration`` s, as ``furuta_model.excitation.n_samples`` counts them, without
+    importing it (scipy.signal: seconds before the first node starts on a loaded machine). The
+    recorder is given this count and the bag is checked against what the driver sent."""
+    return max(1, int(round(duration * rate_hz)))
 
 
 def _install_sigterm(stop: threading.Event) -> None:
@@ -640,6 +665,9 @@ def cmd_run(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.predictor:
         predictor = dict(_model(args)) if args.params else {}
         predictor = {k: v for k, v in predictor.items() if k in ("alpha", "a", "b", "gl", "d", "k")}
+    if args.mode == "lockstep" and args.kind != "swingup" and not args.predictor:
+        excite.setdefault("block", args.block)
+        excite.setdefault("window", args.window)
     res = run_experiment(Path(args.out), excite=excite, sim=_model(args), mode=args.mode, storage=args.storage,
                          predictor=predictor, domain_id=args.domain_id, stop_event=stop)
     _say(f"bag {res['bag']} closed after {res['wall_s']:.1f} s wall ({res['status']})")
@@ -695,7 +723,7 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
         # names and lengths as the plan and furuta_model.excitation.n_samples give them, which the
         # design is checked against
         runs = [{"name": f"exp{i + 1}"} for i in range(8)]
-        n_each = max(1, int(round(args.duration * float(sim.get("rate_hz", 500.0)))))
+        n_each = _n_samples(args.duration, float(sim.get("rate_hz", 500.0)))
     else:
         runs = _paper_runs(args, sim, out / "signals")
     t_design = time.monotonic() - t0
@@ -851,6 +879,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--kind", default="multisine", choices=("multisine", "chirp", "prbs", "step", "swingup"))
     r.add_argument("--amplitude", type=float, default=0.5, help="V")
     r.add_argument("--predictor", action="store_true", help="also run the identifier node's predictor")
+    r.add_argument("--block", type=int, default=500,
+                   help="lockstep, open loop, no predictor: voltages a message on /furuta/voltage_block "
+                        "(1: one a message on /furuta/voltage, k+1 after JointState k)")
+    r.add_argument("--window", type=int, default=2000, help="with --block > 1: voltages in flight ahead "
+                   "of the simulator")
     r.add_argument("--sim", nargs="*", help="extra simulator parameters name=value")
     r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
     p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")
