@@ -108,7 +108,7 @@ def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path)
     from furuta_model.io.bags import interrupted_note
 
     if (out / "metadata.yaml").is_file():
-        assert interrupted_note(out) and "interrupted" in interrupted_note(out)
+        assert interrupted_note(out) and "interrupted" in interrupted_note(out), err
 
 
 CONFIG = Path(__file__).resolve().parents[2] / "src" / "furuta_identifier" / "config"
@@ -161,7 +161,7 @@ def test_lockstep_bag_is_logged_in_simulation_time_with_offered_qos_and_type_has
     # JointStates at their stamps (simulation time from 0, not 1970 against wall-clock receive times)
     np.testing.assert_array_equal(np.asarray(logs["/joint_states"]), stamps)
     # every other message 1 ns after the sample it followed, on the same timeline
-    for t in ("/furuta/voltage", "/furuta/applied_voltage"):
+    for t in [t for t in logs if t != "/joint_states"]:  # the commands may travel in blocks
         lt = np.asarray(logs[t])
         assert lt.min() >= 0 and lt.max() <= stamps[-1] + 1 and (np.diff(lt) >= 0).all(), t
     info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]

@@ -223,8 +223,13 @@ def finish_interrupted(bags: list[Path] | None = None) -> str:
     unclosed = [b for b in bags if b.is_dir() and not (b / "metadata.yaml").is_file()]
     # a single-bag run cut short holds only part of its experiment: say so in the bag itself, so no
     # reader takes it for a whole run (a multi-bag recorder's finished bags are whole: left alone)
-    single = {Path(c.params["output"]) for c in _children if isinstance(getattr(c, "params", {}).get("output"), str)
-              and c.params.get("output")}
+    single: set[Path] = set()
+    for c in _children:
+        params = getattr(c, "params", {}) or {}
+        outs = params.get("outputs") if params.get("outputs") else [params.get("output")]
+        if isinstance(outs, (list, tuple)) and len(outs) == 1 and outs[0]:
+            single.add(Path(outs[0]))
+    unmarked: list[str] = []
     for b in closed:
         if b in single:
             try:
@@ -233,8 +238,8 @@ def finish_interrupted(bags: list[Path] | None = None) -> str:
                 mark_interrupted(b, f"the run was interrupted (Ctrl-C/SIGTERM to furuta-graph) at "
                                     f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}: the bag holds the "
                                     "samples recorded until then, not the whole experiment")
-            except Exception:  # noqa: BLE001 - an unreadable metadata.yaml is reported by the readers
-                pass
+            except Exception as exc:  # noqa: BLE001 - an unreadable metadata.yaml is reported by the readers
+                unmarked.append(f"{b} ({type(exc).__name__}: {exc})")
     parts = []
     if left:
         parts.append("children still alive: " + ", ".join(f"{c.name} (pid {c.proc.pid})" for c in left))
@@ -242,6 +247,8 @@ def finish_interrupted(bags: list[Path] | None = None) -> str:
         parts.append("every child stopped")
     if closed:
         parts.append("bags closed: " + ", ".join(map(str, closed)))
+    if unmarked:
+        parts.append("could not mark as interrupted: " + ", ".join(unmarked))
     if unclosed:
         parts.append("bags NOT closed (repair with 'furuta-bag repair DIR'): " + ", ".join(map(str, unclosed)))
     return "interrupted: " + "; ".join(parts)

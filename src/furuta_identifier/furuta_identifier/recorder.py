@@ -373,9 +373,18 @@ class RecorderNode(Node):
 
     def _offered_qos(self, topic: str) -> list[Any]:
         """The topic's publishers' QoS (a discovered topic), else the furuta contract's profile for it."""
-        profiles = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)]
+        contract = OFFERED_QOS.get(topic, qos.STREAM)
+        profiles = []
+        for i in self.get_publishers_info_by_topic(topic):
+            p = i.qos_profile
+            if p.history not in (HistoryPolicy.KEEP_LAST, HistoryPolicy.KEEP_ALL):
+                # discovery does not carry history/depth (the RMW reports "unknown"): the contract's
+                p = QoSProfile(history=contract.history, depth=contract.depth, reliability=p.reliability,
+                               durability=p.durability, deadline=p.deadline, lifespan=p.lifespan,
+                               liveliness=p.liveliness, liveliness_lease_duration=p.liveliness_lease_duration)
+            profiles.append(p)
         if not profiles:
-            profiles = [OFFERED_QOS.get(topic, qos.STREAM)]
+            profiles = [contract]
         out = []
         for p in profiles:
             key = (p.history, p.depth, p.reliability, p.durability)
