@@ -84,7 +84,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
             "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
             "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
             "max_ms": round(float(lat.max()), 3) if lat.size else None,
-            "node": exit_line[-1] if exit_line else None, "load_avg_1min": r["load"]}
+            "node": exit_line[-1] if exit_line else None, "node_cpu_s": r["node_cpu_s"], "load_avg_1min": r["load"]}
 
 
 def main(argv: list[str] | None = None) -> int:

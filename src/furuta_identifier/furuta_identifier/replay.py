@@ -170,6 +170,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
         loads.append(os.getloadavg()[0])
         wall = time.monotonic() - t0
     finally:
+        node_cpu = _cpu_seconds(proc.pid)
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
         try:
@@ -180,7 +181,16 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
         node.destroy_node()
         rclpy.try_shutdown()
     return {"sent_ns": sent, "recv_ns": recv, "pred": pred, "err": err, "forecast": fc, "load": loads, "wall_s": wall,
-            "node_log": str(log)}
+            "node_log": str(log), "node_cpu_s": node_cpu}
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far (Linux /proc), None elsewhere."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: float = 0.5) -> dict[str, Any]:
@@ -212,7 +222,7 @@ def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: 
     res.update({"latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
                                "p99": float(np.percentile(lat, 99)) if lat.size else None,
                                "max": float(lat.max()) if lat.size else None},
-                "load_avg_1min": out["load"], "wall_s": out["wall_s"]})
+                "load_avg_1min": out["load"], "wall_s": out["wall_s"], "node_cpu_s": out.get("node_cpu_s")})
     return res
 
 
