@@ -604,12 +604,16 @@ class PolishResult:
     message: str
     success: bool
     active_bounds: tuple[str, ...]
+    #: With first-sample states estimated: the cost after polishing the parameters alone from the
+    #: measured first samples (NaN otherwise). Far above ``fun``, the measured samples misled the fit.
+    fun_measured_x0: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         return {"x": self.x.tolist(), "fun": float(self.fun), "x_start": self.x_start.tolist(),
                 "fun_start": float(self.fun_start), "nfev": self.nfev, "njev": self.njev,
                 "evaluations": self.evaluations, "status": self.status, "message": self.message,
-                "success": self.success, "active_bounds": list(self.active_bounds)}
+                "success": self.success, "active_bounds": list(self.active_bounds),
+                "fun_measured_x0": float(self.fun_measured_x0)}
 
 
 @dataclass(frozen=True)
@@ -1013,16 +1017,41 @@ def _run_start(objective: Objective, config: IdentificationConfig, seed: int, wo
         if polish_objective is None:
             pol = polish(objective, opt.x, max_nfev=config.polish_max_nfev)
         else:
-            p_opt, x0_opt = objective.split(opt.x)
-            polish_objective.nsets = 0
-            # nuisances start from the search's initial states (measured, or a previous estimate)
-            x0_start = objective.data.X0 if x0_opt is None else x0_opt[0]
-            pol = polish(polish_objective, polish_objective.join(p_opt[0], x0_start), max_nfev=config.polish_max_nfev)
-            objective.nsets += polish_objective.nsets
+            pol = _staged_polish(objective, polish_objective, opt.x, config.polish_max_nfev)
         if progress is not None:
             progress("polish", 1, 1, float(pol.fun))
     t2 = time.perf_counter()
     return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1)
+
+
+def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.float64], max_nfev: int) -> PolishResult:
+    """Polish the parameters, then the first-sample states alone, then both together.
+
+    One joint polish of parameters and 4 states per experiment from the swarm's best walks the
+    (alpha, a, b) ridge and the wide state boxes together and ran out of its budget 13x above the
+    floor on data whose measured first samples were exact; in stages each problem is well posed (the
+    states alone are one small independent fit per experiment) and the joint one starts near its
+    optimum. ``x_start``/``fun_start`` are the first stage's, so a large fall from ``fun_start`` to
+    ``fun`` means the measured first samples had misled the search.
+    """
+    p_opt, x0_opt = objective.split(v_search)
+    x0_start = objective.data.X0 if x0_opt is None else x0_opt[0]  # measured, or a previous estimate
+    if x0_opt is None:
+        pol1: PolishResult | None = polish(objective, v_search, max_nfev=max_nfev)
+        p1 = objective.split(pol1.x)[0][0]  # type: ignore[union-attr]
+    else:
+        pol1, p1 = None, p_opt[0]
+    names = tuple(STATE_NAMES[i] for i in pobj.x0_idx)
+    span = {n: float(w) for n, w in zip(names, pobj.x0_span)}
+    nobj = Objective(pobj.structure, pobj.data, x0_free=names, x0_span=span, drift_order=pobj.drift_order, p_fixed=p1)
+    pol2 = polish(nobj, nobj.join(None, x0_start), max_nfev=max_nfev, horizons=())
+    pol3 = polish(pobj, pobj.join(p1, nobj.split(pol2.x)[1][0]), max_nfev=max_nfev, horizons=())
+    first = pol1 if pol1 is not None else pol2
+    return dataclasses.replace(pol3, x_start=pobj.join(p_opt[0], x0_start), fun_start=first.fun_start,
+                               fun_measured_x0=first.fun,
+                               nfev=pol3.nfev + pol2.nfev + (pol1.nfev if pol1 is not None else 0),
+                               evaluations=pol3.evaluations + pol2.evaluations
+                               + (pol1.evaluations if pol1 is not None else 0))
 
 
 def _start_job(args: tuple[Objective, IdentificationConfig, int, Any, Optional[Objective]]) -> _StartOut:
@@ -1291,10 +1320,10 @@ def identify(
     # A record that starts mid-motion misleads a search run on its measured first samples (their
     # unknown history shifts the equivalent initial state far outside the noise). Search once more
     # from the states the first polish estimated, then polish again; keep the better. Only when the
-    # polish had to move far (its cost fell more than 3-fold), i.e. the search was misled.
+    # estimated states cut the cost more than 3-fold below the measured ones', i.e. the search was misled.
     if pobj is not None:
         b1 = min(outs, key=final_fun)
-        misled = b1.pol is not None and np.isfinite(final_fun(b1)) and b1.pol.fun_start > 3.0 * b1.pol.fun
+        misled = b1.pol is not None and np.isfinite(final_fun(b1)) and b1.pol.fun_measured_x0 > 3.0 * b1.pol.fun
         if misled:
             _, X0e = pobj.split(b1.pol.x)
             obj2 = Objective(struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **kw)  # type: ignore[arg-type]
