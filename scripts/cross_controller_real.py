@@ -13,8 +13,9 @@ carries (``controller_of``; every run is simulated in the loop with its own). Th
 each on training runs only: on the first controller's training runs, on the second's, on both. Each
 is scored on the held-out runs of each controller (closed loop; multiple shooting of the servo and
 the pendulum beside the constant-velocity baseline on the same windows) and, for a fit on one
-controller, also on every run of the other (none of which it saw). ``--rows 1 both`` runs a subset.
-Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
+controller, also on every run of the other (none of which it saw). ``--rows 1 both`` runs a subset;
+``--shared`` fits every parameter shared by all training runs (the config's ``closed_loop.per_run``
+off). Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
 """
 from __future__ import annotations
 
@@ -101,6 +102,8 @@ def main(argv=None) -> int:
     ap.set_defaults(config=str(Path(__file__).resolve().parents[1] / "src/furuta_identifier/config/qube-servo2-both.yaml"))
     ap.add_argument("--rows", nargs="+", choices=ROW_KEYS, default=list(ROW_KEYS),
                     help="which identifications to run: on controller 1's training runs, 2's, both")
+    ap.add_argument("--shared", action="store_true",
+                    help="every parameter shared by all training runs (ignore the config's closed_loop.per_run)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -110,6 +113,10 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, "cross_controller_real")
     if cfg is None:
         return 2
+    if args.shared:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, per_run=())
     t0 = time.perf_counter()
     try:
         train = load_runs(cfg, list(cfg.train), args.bags, args.data)

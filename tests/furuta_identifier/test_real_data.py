@@ -127,3 +127,15 @@ def test_leave_one_out_holds_every_run_out_once(tmp_path) -> None:
         assert sorted(row["fitted_on"]) == sorted(set(stems) - {row["run"]})
         assert row["closed_loop.theta_fit"] > 80 and row["pendulum.beta_fit"] > 90
     assert r["mean"]["servo.theta_fit"] == pytest.approx(np.mean([row["servo.theta_fit"] for row in r["rows"]]))
+
+
+def test_cross_controller_script_needs_runs_of_two_controllers(tmp_path, capsys) -> None:
+    import yaml
+
+    doc = yaml.safe_load((REPO / "src/furuta_identifier/config/qube-servo2-both.yaml").read_text())
+    doc["real_data"]["split"] = {"train": [CSVS[0].stem], "test": [CSVS[1].stem]}  # controller 1 only
+    doc["real_data"]["data"] = str(QUBE)
+    cfg = tmp_path / "one.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    assert _script("cross_controller_real").main(["--config", str(cfg)]) == 2
+    assert "exactly two controllers, found 1" in capsys.readouterr().err

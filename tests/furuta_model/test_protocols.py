@@ -31,10 +31,12 @@ def _truth(seed: int) -> dict[str, float]:
     return {k: v * rng.uniform(0.95, 1.05) for k, v in base.items()}
 
 
-def _planted(seed: int, n: int = 4000) -> tuple[Experiment, dict[str, float]]:
-    """A closed-loop run of the physical model with the QUBE controller and known parameters."""
+def _planted(seed: int, n: int = 4000, truth: dict[str, float] | None = None,
+             effects: list[str] | None = None) -> tuple[Experiment, dict[str, float]]:
+    """A closed-loop run of the physical model with the QUBE controller and known parameters
+    (default :func:`_truth` with every effect; else ``truth`` with only ``effects`` on)."""
     rng = np.random.default_rng(seed)
-    truth = _truth(seed)
+    truth = _truth(seed) if truth is None else truth
     # like the logged runs: slow target ramps (0.25 rad/s) and a smoothed random feedforward
     slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
     tt = np.cumsum(slopes) * TS
@@ -42,7 +44,7 @@ def _planted(seed: int, n: int = 4000) -> tuple[Experiment, dict[str, float]]:
     extras = {"target_theta": tt, "target_alpha": np.zeros(n), "feedforward": ff}
     src = {"controller": CTRL.as_dict()}
     dummy = Experiment("dummy", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
-    sim = P.ClosedLoop(start_time=0.0)
+    sim = P.ClosedLoop(start_time=0.0, effects=effects)
     x = sim.x_init(truth)
     th, be, ub, ok = sim.simulate(x, dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
     assert ok
@@ -251,20 +253,8 @@ def test_per_run_nuisance_values_are_recovered() -> None:
     truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0}
     eff = ["arm_acceleration_coupling", "gravity_offset", "input_offset"]
     offs = [(-0.01, 0.05), (0.004, -0.03), (0.012, 0.0)]
-    exps = []
-    for seed, (g, u) in zip((61, 62, 63), offs):
-        rng = np.random.default_rng(seed)
-        n = 3000
-        slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
-        ff = signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.6, 0.6, n // 10 + 1), 10)[:n])
-        extras = {"target_theta": np.cumsum(slopes) * TS, "target_alpha": np.zeros(n), "feedforward": ff}
-        src = {"controller": CTRL.as_dict()}
-        dummy = Experiment("d", TS, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
-        sim = P.ClosedLoop(start_time=0.0, effects=eff)
-        th, be, ub, ok = sim.simulate(sim.x_init({**truth, "grav_off": g, "u_off": u}), dummy,
-                                      x0=(0.0, 0.0, math.pi + 0.02, 0.0))
-        assert ok
-        exps.append(Experiment(f"run{seed}", TS, ub, th, be, source=src, extras=extras))
+    exps = [_planted(seed, 3000, {**truth, "grav_off": g, "u_off": u}, eff)[0]
+            for seed, (g, u) in zip((61, 62, 63), offs)]
     cl = P.ClosedLoop(effects=eff, start_time=0.2)
     f = P.fit_per_run(cl.with_horizon(500), exps, ["grav_off", "u_off"], cl.x_init({**truth, "gl": 110, "b": 20}),
                       max_nfev=40)
@@ -275,6 +265,18 @@ def test_per_run_nuisance_values_are_recovered() -> None:
         assert f.per_run[e.name]["u_off"] == pytest.approx(u, abs=5e-3)
     assert f.params["gl"] == pytest.approx(120.0, rel=0.01) and f.params["b"] == pytest.approx(22.0, rel=0.02)
     assert f.params["grav_off"] == pytest.approx(np.mean([g for g, _ in offs]), abs=2e-4)
+    # through the pipeline: the curriculum carries the per-run values, the result records them
+    cfg = P.RealDataConfig(effects=tuple(eff), start_time=0.2, curriculum=(500, None), max_nfev=20,
+                           per_run=("grav_off", "u_off"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res = P.identify_real(exps[:2], exps[2:], cfg)
+    d = res.as_dict()
+    assert set(d["fits"]["closed_loop"]["per_run"]) == {"planted61", "planted62"} and d["config"]["per_run"] == list(cfg.per_run)
+    assert res.fits["closed_loop"].params["grav_off"] == pytest.approx(np.mean([g for g, _ in offs[:2]]), abs=1e-3)
+    import json
+
+    json.dumps(d, default=float)
     with pytest.raises(ConfigError, match="per_run"):
         P.fit_per_run(cl, exps, ["k_th"])
     with pytest.raises(ConfigError, match="per_run"):

@@ -40,6 +40,7 @@ real_data:
     max_nfev: 40
     w_theta: 1.0
     w_beta: 10.0
+    per_run: [u_off, grav_off]   # one value per training run, as in qube-servo2-both.yaml
   bounds:                        # this machine: gl ~ 114 from physics, above the paper's bound of 80
     a: [-30.0, -0.01]
     b: [1.0, 100.0]
