@@ -609,9 +609,10 @@ def read_experiment(
                      f"{m} uniform samples at {ts:g} s (linear interpolation)")
 
     if velocity_src == "field" and u[0] != 0.0:
-        notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it, while the reference "
-                     "discretisation's omega0 is the rest level before sample 0 (0 for a run started "
-                     "at rest); x0 takes omega[0] as measured")
+        notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it; x0 is the measured first sample "
+                     "and the model's state before it follows for each parameter set "
+                     "(furuta_model.initial_state), the identification estimating it when the record does "
+                     "not start at rest")
     source: dict[str, Any] = {
         "bag": str(p),
         "storage": meta["storage"],
