@@ -15,6 +15,7 @@ import json
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,6 +24,16 @@ MARKER = ".furuta-demo"
 
 def _say(msg: str) -> None:
     print(f"[furuta-demo] {msg}", flush=True)
+
+
+def _preload() -> None:
+    try:
+        import matplotlib.pyplot  # noqa: F401  (the report's figures)
+
+        from furuta_identifier import cli_identify  # noqa: F401
+        from furuta_model import identification  # noqa: F401
+    except Exception:  # noqa: BLE001 - step 2 imports them again and reports any error itself
+        pass
 
 
 def _fresh_dir(path: Path) -> None:
@@ -60,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         _say("[1/2] simulating the paper's 8 experiments through the ROS 2 graph (sim + driver + recorder, lockstep)")
         cmd = [sys.executable, "-m", "furuta_identifier.graph", "paper", "--out", str(bags),
                "--seed", str(args.seed), "--jobs", str(args.jobs)]
+        # while the graph runs (another process), import what step 2 needs (scipy, numba, matplotlib:
+        # seconds on a loaded machine), so the identification starts at once
+        threading.Thread(target=_preload, daemon=True).start()
         rc = subprocess.call(cmd)
         if rc != 0:
             _say(f"the ROS graph failed (exit {rc}); see the messages above. `furuta-demo --offline` runs without ROS.")
