@@ -26,7 +26,7 @@ from pathlib import Path
 
 
 def recorder_pid(bag: Path) -> int | None:
-    needle = f"output:={bag}".encode()
+    needle = str(bag).encode()  # in output:=BAG or outputs:=["BAG"]
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
@@ -60,9 +60,10 @@ def main() -> int:
         frac = rng.uniform(0.1, 0.95)
         g = subprocess.Popen(["furuta-graph", "run", "--out", str(bag), "--duration", str(args.duration),
                               "--seed", str(i)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        # the kill point: a random fraction of the run, judged by the bag's size on disk (about 280 bytes
-        # a sample: JointState, applied and commanded voltage), so it does not depend on the load
-        target = frac * args.duration * 500 * 280
+        # the kill point: a random fraction of the run, judged by the bag's size on disk (about 120 bytes
+        # a sample: JointState and applied voltage; the commands travel in blocks, not recorded), so it
+        # does not depend on the load
+        target = frac * args.duration * 500 * 120
         f = bag / f"{bag.name}.mcap"
         t0 = time.monotonic()
         while g.poll() is None and time.monotonic() - t0 < 300:
