@@ -54,3 +54,26 @@ def test_split_close_early_keeps_what_arrived_and_refuses_bad_arguments(tmp_path
     assert not (tmp_path / "c").exists(), "a clash is found before any bag is made"
     with pytest.raises(RecorderError, match="one length"):
         SplitSink([tmp_path / "d"], [1, 2])
+
+
+def test_simulation_log_time_restarts_with_each_bag(tmp_path) -> None:
+    """log_time stamp with a bag per experiment: a message without a stamp is logged 1 ns after the
+    latest JointState of its own bag (the simulator is reset between bags, stamps start again at 0);
+    it was logged after the previous bag's last sample, so bags 2..8 had every applied voltage at 30 s."""
+    from rclpy.parameter import Parameter
+
+    from furuta_identifier.recorder import RecorderNode
+    from furuta_model.io.bags import joint_state_cdr
+    from furuta_sim_node.testing import RosHarness, free_domain_id
+
+    with RosHarness(free_domain_id(57)) as h:
+        rec = h.add(RecorderNode(context=h.context, parameter_overrides=[
+            Parameter("outputs", value=[str(tmp_path / "a"), str(tmp_path / "b")]),
+            Parameter("samples_per_bag", value=[2, 2]), Parameter("log_time", value="stamp"),
+            Parameter("topics", value=["/joint_states", A])]))
+        js = [joint_state_cdr(k * 2_000_000, ["arm_joint", "pendulum_joint"], [0.0, 0.0]) for k in (0, 1)]
+        assert rec._log_ns(js[0], True, 0) == 0 and rec._log_ns(js[1], True, 0) == 2_000_000
+        assert rec._log_ns(float64_cdr(1.0), False, 0) == 2_000_001
+        assert rec._log_ns(float64_cdr(1.0), False, 1) == 0, "bag 2 starts before its first sample"
+        assert rec._log_ns(js[0], True, 1) == 0 and rec._log_ns(float64_cdr(1.0), False, 1) == 1
+        rec.sink.close()

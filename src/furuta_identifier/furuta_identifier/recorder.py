@@ -212,6 +212,10 @@ class BagSink:
             self._writer.close()
 
 
+def _no_bag(topic: str) -> int:
+    return 0
+
+
 class SplitSink:
     """Several bags in turn, one per experiment, split by message count (no ROS).
 
@@ -269,6 +273,10 @@ class SplitSink:
             if not b.closed:
                 b.add_topic(topic, msgtype, offered_qos)
 
+    def bag_of(self, topic: str) -> int:
+        """Index of the bag the next message of ``topic`` goes to."""
+        return self._bag.get(topic, 0)
+
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         j = self._bag.get(topic, 0)
         self.sinks[j].write(topic, timestamp_ns, data)
@@ -320,7 +328,7 @@ class RecorderNode(Node):
         if log_time not in LOG_TIMES:
             raise RecorderError(f"log_time must be one of {LOG_TIMES}, got {log_time!r}")
         self._stamp_log = log_time == "stamp"
-        self._sim_ns: int | None = None  # latest simulation time seen (log_time stamp)
+        self._sim_ns: dict[int, int] = {}  # latest simulation time seen, per bag (log_time stamp)
         if not output and not outputs:
             raise RecorderError("parameter 'output' (bag directory to create) is required")
         if not topics or any(not t.startswith("/") for t in topics):
@@ -364,7 +372,8 @@ class RecorderNode(Node):
 
         def cb(data: bytes, topic: str = topic) -> None:
             if self._stamp_log:
-                self.sink.write(topic, self._log_ns(data, stamped), data)
+                self.sink.write(topic, self._log_ns(data, stamped, getattr(self.sink, "bag_of", _no_bag)(topic)),
+                                data)
             else:
                 self.sink.write(topic, clock.now().nanoseconds, data)
             self._t_last = time.monotonic()
@@ -392,16 +401,18 @@ class RecorderNode(Node):
                 out.append(p)
         return [_rosbags_qos(p) for p in out]
 
-    def _log_ns(self, data: bytes, stamped: bool) -> int:
+    def _log_ns(self, data: bytes, stamped: bool, bag: int = 0) -> int:
         """Simulation-time log time: a stamped message's own stamp; any other message 1 ns after the
         latest stamp seen (it followed that sample: a command for k+1 is logged after JointState k and
-        before k+1, so the reader's log-time pairing stays right), 0 before the first."""
+        before k+1, so the reader's log-time pairing stays right), 0 before the first. Kept per bag:
+        with a bag per experiment the simulator is reset between them and stamps start again at 0."""
+        last = self._sim_ns.get(bag)
         if stamped and len(data) >= 12:
             sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
             t = sec * 1_000_000_000 + nsec
-            self._sim_ns = t if self._sim_ns is None else max(self._sim_ns, t)
+            self._sim_ns[bag] = t if last is None else max(last, t)
             return max(t, 0)
-        return 0 if self._sim_ns is None else self._sim_ns + 1
+        return 0 if last is None else last + 1
 
     def _discover(self) -> None:
         missing = [t for t in self.topics if t not in self._subs]
