@@ -232,3 +232,22 @@ def _load(name: str, path: pathlib.Path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_without_message_info_the_arrival_comes_from_the_stamps() -> None:
+    """The EventsExecutor cannot pass the message info: arrival = stamp + the smallest delay seen. A
+    source that starts again from stamp 0 starts a new offset (else every later sample looks late)."""
+    exp = CORE.closed_loop_run(n=300)
+    with RosHarness(free_domain_id(46)) as h:
+        node = h.add(IdentifierNode(message_info=False, context=h.context,
+                                    parameter_overrides=[Parameter("on_lag", value="hold_order")]))
+        f = Feeder(h, exp, outputs=("/furuta/prediction",))
+        f.ready(node)
+        f.send(0, exp.n, every=1)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction"]) >= exp.n, 20.0)
+        h.spin_for(1.0)
+        f.send(0, 50, every=1)  # the stream restarts: stamps from 0 again, 1 s later
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction"]) >= exp.n + 50, 20.0)
+        lat = np.asarray(node.latencies)
+        assert lat.size == exp.n + 50 and np.all(np.isfinite(lat)) and np.all(lat >= 0)
+        assert lat[exp.n] < 0.5  # measured from the new stream's own start, not 1 s + 0.6 s late

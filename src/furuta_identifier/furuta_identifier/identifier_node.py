@@ -55,9 +55,11 @@ Float64 carries no stamp, and every publisher here sends one input per JointStat
 is pairing by sample and a lagging node never pairs the wrong voltage) or ``latest`` (the input in
 force when the JointState is processed, for inputs at another rate).
 
-Timing: the latency of a prediction is measured from the measurement's arrival at the node (the
-middleware's receive time, so queueing in the node is included) to its prediction published;
-``latency_stats()``. When a measurement is processed more than ``lag_budget`` s (0.05) after it
+Timing: the latency of a prediction is measured from the measurement's arrival at the node to its
+prediction published, queueing in the node included; ``latency_stats()``. The arrival is the
+middleware's receive time where the executor passes the message info (in-process, a
+SingleThreadedExecutor), else, in ``main`` (the EventsExecutor), the measurement's stamp plus the
+smallest delay seen since the stream started. When a measurement is processed more than ``lag_budget`` s (0.05) after it
 arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up``, drops
 measurements until it is within budget, then re-initialises from the latest one (counted in
 ``n_dropped``, logged); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
@@ -82,7 +84,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -198,8 +200,15 @@ def _received_ns(info: Any) -> int:
 class IdentifierNode(Node):
     """Identification behind a service plus the streaming predictor (a thin adapter over the core)."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, *, message_info: bool = True, **kwargs: Any) -> None:
+        """``message_info``: take each JointState with its message info (the middleware's receive time:
+        exact arrival, SingleThreadedExecutor); False for the EventsExecutor, which cannot pass it: the
+        arrival is then the measurement's stamp plus the smallest delay seen since the stream started
+        (a realtime source's stamps advance with the wall clock, so time spent queued still counts)."""
         super().__init__("furuta_identifier", **kwargs)
+        self._message_info = bool(message_info)
+        self._offset_ns: int | None = None  # smallest (receive time - stamp) seen, message_info=False
+        self._last_js_stamp = -math.inf
         dyn = ParameterDescriptor(dynamic_typing=True)
         decl = self.declare_parameter
         decl("train_bags", [""])
@@ -272,7 +281,8 @@ class IdentifierNode(Node):
             self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", m), STREAM)
             self._ref_subs: list[Any] = []
             self._ensure_ref_subscriptions()
-            self.create_subscription(JointState, JOINT_STATES, self._on_js, STREAM)
+            self.create_subscription(JointState, JOINT_STATES, self._on_js if self._message_info else self._on_js_only,
+                                     STREAM)
             self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
             self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
             self._msg_corr = JointState(name=["pendulum_joint"])
@@ -567,6 +577,16 @@ class IdentifierNode(Node):
         else:
             self._latest[channel] = v
 
+    def _on_js_only(self, msg: JointState) -> None:
+        """JointState without message info: arrival estimated from the stream's stamps (see __init__)."""
+        now = time.time_ns()
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp_ns < self._last_js_stamp or self._offset_ns is None:  # a new stream: a new offset
+            self._offset_ns = now - stamp_ns
+        self._last_js_stamp = stamp_ns
+        self._offset_ns = min(self._offset_ns, now - stamp_ns)
+        self._on_js(msg, {"received_timestamp": stamp_ns + self._offset_ns})
+
     def _on_js(self, msg: JointState, info: Any) -> None:
         self.n_measurements += 1
         arrived = _received_ns(info)
@@ -707,15 +727,15 @@ def main(args: list[str] | None = None) -> int:
     stop = qos.StopFlag()
     try:
         try:
-            node = IdentifierNode()
+            node = IdentifierNode(message_info=False)
             param_check.check_overrides(node, args)  # no parameter given is silently ignored
         except Exception as e:
             print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
             return 2
-        # SingleThreadedExecutor, not qos.make_executor()'s EventsExecutor: the JointState callback takes the
-        # message info (its receive time, for honest latency), which the EventsExecutor of this rclpy
-        # fails on ("SystemError: null argument to internal routine", measured)
-        executor = SingleThreadedExecutor()
+        # the EventsExecutor (qos.make_executor): 12 us of CPU a message here against 342 us for the
+        # SingleThreadedExecutor (measured), which cannot keep five messages a sample at 500 Hz; it fails on
+        # callbacks that take the message info, so the node estimates arrival from the stamps
+        executor = qos.make_executor()
         executor.add_node(node)
         try:
             while rclpy.ok() and not stop:
