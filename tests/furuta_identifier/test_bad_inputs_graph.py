@@ -52,6 +52,17 @@ def test_graph_bad_sim_value_gives_the_reason_and_removes_what_it_made(tmp_path)
     assert not _alive_with(str(out))
 
 
+def test_graph_child_failing_at_start_gives_its_reason_and_removes_what_it_made(tmp_path) -> None:
+    out = tmp_path / "b"
+    # not a simulator setting the supervisor checks: the simulator node itself refuses it at start
+    g = _graph("run", "--out", str(out), "--duration", "2", "--sim", "memroy=3")
+    _, err = g.communicate(timeout=180)
+    assert g.returncode == 1
+    assert "sim exited with status 2" in err and "memroy" in err, err  # the child's reason, on stderr
+    assert not out.exists() and not (tmp_path / "b.logs").exists()
+    assert not _alive_with(str(out))
+
+
 def test_graph_out_is_claimed_atomically(tmp_path) -> None:
     out = tmp_path / "b"
     with graph_guard.claim_out(out):  # as a first run that has just claimed it

@@ -141,6 +141,22 @@ def check_args(args: Any) -> None:
         k, _, v = str(item).partition("=")
         sim[k] = v if v.strip() else None
     check_run_args({"duration": args.duration, "amplitude": getattr(args, "amplitude", 0.5)}, sim)
+    # the simulator's own checks, here and at once (the node would report them only after its start-up)
+    import yaml
+    from dataclasses import fields
+
+    from furuta_sim_node.engine import SimConfig
+
+    vals: dict[str, Any] = {k: yaml.safe_load(v) for k, v in sim.items() if v is not None}
+    if getattr(args, "memory", None) is not None:
+        vals["memory"] = args.memory
+    if getattr(args, "noise", None):
+        vals["noise_std"] = args.noise
+    known = {f.name for f in fields(SimConfig)}
+    try:
+        SimConfig.from_mapping({k: v for k, v in vals.items() if k in known})
+    except Exception as exc:  # noqa: BLE001 - InvalidInputError, or a value of the wrong type
+        raise GuardError(f"--sim/--memory/--noise: {exc}") from None
 
 
 def check_run_args(excite: Mapping[str, Any], sim: Mapping[str, Any]) -> None:
