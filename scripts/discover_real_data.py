@@ -3,7 +3,7 @@
 ::
 
     ./run python scripts/discover_real_data.py [--config src/furuta_identifier/config/qube-servo2.yaml]
-           [--bags bags/qube] [--out results/qube-discover] [--max-effects 10]
+           [--bags bags/qube [bags/qube2 ...]] [--out results/qube-discover] [--max-effects 10]
 
 Uses the config's fixed split (10 training runs, 6 held out) and its ``real_data:`` settings
 (multiple-shooting horizons, smoothing, bounds). Without ``--bags`` the CSVs of the config's ``data:``
@@ -75,7 +75,9 @@ def planted_check(n_sets: int, max_effects: int = 4, min_fit_gain: float | None 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(REPO / "src/furuta_identifier/config/qube-servo2.yaml"))
-    ap.add_argument("--bags", default=None, help="directory of imported bags (DIR/<stem>/); default: import the CSVs")
+    ap.add_argument("--bags", nargs="+", default=None,
+                    help="directories of imported bags (DIR/<stem>/; each run looked up in them in turn); "
+                         "default: import the CSVs")
     ap.add_argument("--out", default="results/qube-discover")
     ap.add_argument("--max-effects", type=int, default=10)
     ap.add_argument("--no-figures", action="store_true")
@@ -95,16 +97,23 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.train or not cfg.test:
         print(f"{a.config}: the real_data: section needs a split (train/test stems)", file=sys.stderr)
         return 2
+    sys.path.insert(0, str(REPO / "scripts"))
+    from study_real_data import data_dirs
+
     with tempfile.TemporaryDirectory(prefix="qube-bags-") as tmp:
-        bags = Path(a.bags) if a.bags else Path(tmp)
-        if a.bags is None:
-            data = Path(cfg.data or "../shared/data/qube-servo2")
-            data = data if data.is_absolute() else (REPO / data).resolve()
-            csvs = [str(data / f"{s}.csv") for s in (*cfg.train, *cfg.test)]
-            if import_main(["--format", "qube", *csvs, "--out", str(bags)]) != 0:
+        dirs = [Path(b) for b in a.bags] if a.bags else [Path(tmp)]
+        if a.bags is None:  # import the config's runs (its data: one directory or several)
+            dd = data_dirs(cfg)
+            csvs = [str(next((d / f"{s}.csv" for d in dd if (d / f"{s}.csv").is_file()), dd[0] / f"{s}.csv"))
+                    for s in (*cfg.train, *cfg.test)]
+            if import_main(["--format", "qube", *csvs, "--out", tmp]) != 0:
                 return 1
-        args = ["--config", a.config, "--train", *(str(bags / s) for s in cfg.train),
-                "--test", *(str(bags / s) for s in cfg.test), "--out", a.out, "--max-effects", str(a.max_effects)]
+
+        def bag(stem: str) -> str:
+            return str(next((d / stem for d in dirs if (d / stem).exists()), dirs[0] / stem))
+
+        args = ["--config", a.config, "--train", *(bag(s) for s in cfg.train),
+                "--test", *(bag(s) for s in cfg.test), "--out", a.out, "--max-effects", str(a.max_effects)]
         if a.no_figures:
             args.append("--no-figures")
         if a.min_fit_gain is not None:
