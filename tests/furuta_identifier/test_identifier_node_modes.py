@@ -152,20 +152,24 @@ def test_an_unread_topic_does_not_hold_the_others_back() -> None:
 
 
 def test_catch_up_drops_to_the_latest_and_reinitialises() -> None:
-    exp = CORE.closed_loop_run(n=1500)
+    exp = CORE.closed_loop_run(n=1700)
     with RosHarness(free_domain_id(44)) as h:
         node = _node(h, lag_budget=0.002, on_lag="catch_up")  # 2 ms: a burst of 1500 samples runs far behind it
         f = Feeder(h, exp, outputs=("/furuta/prediction",))
         f.ready(node)
-        f.send(0, exp.n, every=10**9)  # all at once, then spin
+        f.send(0, 1500, every=10**9)  # all at once, then spin
+        assert h.spin_until(lambda: node.n_measurements >= 1500, 20.0)
+        h.spin_for(0.3)
+        f.send(1500, exp.n, every=1)  # then at the node's pace again
         assert h.spin_until(lambda: node.n_measurements >= exp.n, 20.0)
         h.spin_for(0.3)
-        assert node.n_dropped > 0
+        assert node.n_dropped > 0 and node.n_predictions > 0
         assert node.n_predictions + node.n_dropped == exp.n == node.n_measurements
         assert len(f.got["/furuta/prediction"]) == node.n_predictions
-        # predictions leave near the budget of their measurement's arrival, queueing included (the check is
-        # made before the prediction is computed, and a loaded machine adds scheduling delay); holding the
-        # order here, the last ones would wait for the whole burst (seconds)
+        assert node.predictor.n_resets >= 1  # re-initialised from the latest after dropping
+        # what it predicted left close to its measurement's arrival (the check is made before the
+        # prediction is computed, and a loaded machine adds scheduling delay); holding the order
+        # here, the last ones would have waited for the whole burst (seconds)
         assert node.latency_stats()["p50"] < 0.05
 
 
