@@ -87,12 +87,17 @@ def test_round_trip_exact(tmp_path, storage):
     assert s["extras"]["ff"]["pairing"] == "order"
 
 
-def test_round_trip_without_velocity_uses_finite_difference(tmp_path):
+def test_round_trip_without_velocity_fits_the_first_rates(tmp_path):
+    """No velocity fields: x0's rates are the slope at t = 0 of a quadratic over the first angles
+    (a one-sample difference of a 2048-count encoder is uncertain by 1.5 rad/s)."""
+    from furuta_model.initial_state import first_rates
+
     e = make_exp(vel=False)
     r = read_experiment(write_experiment_bag(tmp_path / "b", e))
     assert r.omega is None and r.beta_dot is None and r.source["velocity"] == "none"
-    assert r.x0[1] == pytest.approx((e.theta[1] - e.theta[0]) / TS)
-    assert r.x0[3] == pytest.approx((e.beta[1] - e.beta[0]) / TS)
+    w, bd = first_rates(e.theta, e.beta, TS)
+    assert r.x0[1] == pytest.approx(w) and r.x0[3] == pytest.approx(bd)
+    assert r.x0 == Experiment.initial_state(e.theta, e.beta, TS)
 
 
 def test_write_never_overwrites(tmp_path):
