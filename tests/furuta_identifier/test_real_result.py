@@ -75,3 +75,14 @@ def test_load_model_reads_the_physical_result(identified) -> None:
     assert v.shape == (22,) and np.all(np.isfinite(v))
     with pytest.raises(Exception, match="not the paper"):
         m.paper_params()
+
+
+def test_real_result_reports_the_parameter_uncertainty(identified) -> None:
+    """The real-data pipeline reports the same uncertainty block as the paper's path (issue 11)."""
+    out, _ = identified
+    d = json.loads((out / "result.json").read_text())
+    u = d["uncertainty"]
+    assert u["method"] == "jacobian" and set(u["names"]) >= set(d["params"])
+    assert all(u["std"][n] is not None and u["std"][n] > 0 for n in d["params"])
+    C = np.array(u["corr"])
+    assert C.shape == (len(u["names"]),) * 2 and np.allclose(C, C.T) and np.allclose(np.diag(C), 1.0)

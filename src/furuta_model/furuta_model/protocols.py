@@ -785,11 +785,26 @@ class ProtocolFit:
     warnings: tuple[str, ...] = ()
     structure: dict[str, Any] = field(default_factory=dict)
     per_run: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: Standard errors and correlations from the final Jacobian (``Uncertainty.as_dict()``; empty if none).
+    uncertainty: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {"params": self.params, "fun": self.fun, "nfev": self.nfev, "success": self.success,
                 "message": self.message, "warnings": list(self.warnings), "structure": self.structure,
-                "per_run": self.per_run}
+                "per_run": self.per_run, "uncertainty": self.uncertainty}
+
+
+def _fit_uncertainty(sol: Any, names: Sequence[str], d: int) -> dict[str, Any]:
+    """Jacobian standard errors of a ``least_squares`` solution (one pooled residual variance: the
+    protocols' residuals are already weighted per channel). The first ``d`` columns are reported."""
+    from .uncertainty import from_jacobian
+
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac, dtype=np.float64)
+    r = np.asarray(sol.fun, dtype=np.float64)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))) or J.shape[0] <= J.shape[1]:
+        return {}
+    u = from_jacobian(J, r, np.zeros(r.size, dtype=np.int64), tuple(names), np.asarray(sol.x[:d]), d)
+    return u.as_dict()
 
 
 def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: float = 1e-3) -> tuple[str, ...]:
@@ -836,7 +851,8 @@ def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max
     for w in warns:
         warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
     return ProtocolFit(sol.x, structure.to_dict(sol.x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
-                       str(sol.message), warns, structure.describe())
+                       str(sol.message), warns, structure.describe(),
+                       uncertainty=_fit_uncertainty(sol, structure.param_names, len(structure.param_names)))
 
 
 def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Sequence[str],
@@ -905,7 +921,8 @@ def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Seque
     desc["per_run"] = {"names": list(per_run), "unseen_runs": "mean over the training runs"}
     return ProtocolFit(x, structure.to_dict(x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
                        str(sol.message), warns, desc,
-                       {exp.name: {p: float(Pr[e, i]) for i, p in enumerate(per_run)} for e, exp in enumerate(exps)})
+                       {exp.name: {p: float(Pr[e, i]) for i, p in enumerate(per_run)} for e, exp in enumerate(exps)},
+                       uncertainty=_fit_uncertainty(sol, [names[j] for j in sh], len(sh)))
 
 
 @dataclass(frozen=True)

@@ -318,6 +318,20 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "warnings": warns,
         "provenance": [{"bag": bag_of(e), "role": r} for r, g in (("train", train), ("test", test)) for e in g],
     }
+    # the main protocol's parameter uncertainty, as furuta-identify reports it on every path
+    unc = [result.fits[k].uncertainty for k in (("closed_loop",) if main == "closed_loop" else ("servo", "pendulum"))
+           if k in result.fits and getattr(result.fits[k], "uncertainty", None)]
+    if len(unc) == 1:
+        d["uncertainty"] = unc[0]
+    elif len(unc) == 2:  # two subsystem fits: their parameters are disjoint, estimated independently
+        names = unc[0]["names"] + unc[1]["names"]
+        C = np.zeros((len(names), len(names)))
+        n0 = len(unc[0]["names"])
+        C[:n0, :n0] = unc[0]["corr"]
+        C[n0:, n0:] = unc[1]["corr"]
+        d["uncertainty"] = {"method": "jacobian", "names": names, "std": {**unc[0]["std"], **unc[1]["std"]},
+                            "corr": C.tolist(), "undetermined": unc[0]["undetermined"] + unc[1]["undetermined"],
+                            "note": "servo and pendulum fitted separately: no correlation between them is estimated"}
     return _clean(d)  # type: ignore[no-any-return]
 
 
