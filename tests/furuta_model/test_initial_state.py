@@ -115,3 +115,21 @@ def test_mixed_and_bad_start() -> None:
     assert [e.source["start"] for e in exps[:3]] == ["rest", "input", "moving"]
     with pytest.raises(Exception, match="start"):
         generate_paper_experiments(duration=1.0, start="sideways")
+
+
+def test_a_noisy_record_at_rest_takes_the_lead_in_mean() -> None:
+    from furuta_model.initial_state import rest_anchored
+
+    exps = generate_paper_experiments(duration=2.0, seed=6, noise_std=0.002, encoder_counts=0)
+    clean = generate_paper_experiments(duration=2.0, seed=6)
+    moved = 0
+    for e, c in zip(exps, clean):
+        r = rest_anchored(e)
+        assert r.x0[1] == 0.0 and r.x0[3] == 0.0
+        # the lead-in mean (50 samples) is about 7x closer to the true rest angle (0) than one sample
+        assert abs(r.x0[2]) < 0.0025
+        moved += r.x0 != e.x0
+        assert rest_anchored(c) is c  # quantised, noise-free: every lead-in sample is equal, nothing changes
+    assert moved == len(exps)
+    late = generate_paper_experiments(duration=2.0, seed=6, start="moving")
+    assert all(rest_anchored(e) is e for e in late)

@@ -47,7 +47,7 @@ from .effects import EFFECTS, Effect, EffectStructure, full_vector, get_effect, 
 from .errors import InvalidInputError
 from .experiment import Experiment
 from .identifiability import check_excitation
-from .initial_state import needs_estimate, pre_sample_state
+from .initial_state import needs_estimate, pre_sample_state, rest_anchored
 from .metrics import DEFAULT_TRANSIENT, fit_percent, transient_samples
 from .params import ParamsLike, as_params
 
@@ -829,6 +829,8 @@ def discover(
     cands = list(candidates) if candidates is not None else list(EFFECTS)
     for c in cands:
         get_effect(c)
+    tr_e = [rest_anchored(e) for e in tr_e]  # type: ignore[misc]  # at rest: the lead-in's mean state
+    te_e = [rest_anchored(e) for e in te_e]  # type: ignore[misc]
     check_excitation(tr_e)  # refuses data that cannot determine even the base model
     est_x = None
     if needs_estimate(tr_e + te_e):

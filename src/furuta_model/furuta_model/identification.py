@@ -49,7 +49,7 @@ from .experiment import Experiment
 from .hybrid import Trajectory
 from . import uncertainty as _unc
 from .identifiability import check_excitation
-from .initial_state import needs_estimate
+from .initial_state import needs_estimate, rest_anchored
 from .uncertainty import Uncertainty
 from .metrics import Scores, scores
 from .optimize import OptimizeResult, iterations_to_converge
@@ -1205,6 +1205,9 @@ def identify(
     test_e, t_read_b = _as_experiments(list(test), "test")
     if not train_e:
         raise InvalidInputError("train is empty: need at least one training experiment")
+    # a record at rest: its first-sample state is the mean over its 0 V lead-in, not one noisy sample
+    train_e = [rest_anchored(e) for e in train_e]  # type: ignore[misc]
+    test_e = [rest_anchored(e) for e in test_e]  # type: ignore[misc]
     names = [e.name for e in train_e + test_e]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})

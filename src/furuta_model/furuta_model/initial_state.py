@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["pre_sample_state", "pre_sample_states", "first_sample_omega", "starts_at_rest", "needs_estimate",
-           "first_rates"]
+           "first_rates", "rest_anchored"]
 
 #: Samples at the start of a record that must be still (0 V, no motion) for it to count as at rest.
 REST_SAMPLES = 10
@@ -125,3 +125,28 @@ def needs_estimate(experiments: Sequence[object]) -> bool:
         if not starts_at_rest(e.u, e.theta, e.beta, e.omega, e.beta_dot):  # type: ignore[attr-defined]
             return True
     return False
+
+
+def rest_anchored(exp: object, max_samples: int = 250) -> object:
+    """A record that starts at rest, with its first-sample state the mean over its 0 V lead-in.
+
+    At rest the state is known to be still (rates 0) and its angles are the same on every lead-in
+    sample, so their mean is a better first-sample state than one noisy sample: with 2 mrad of white
+    noise a single first sample biased the parameters by 10-100 standard errors, the mean over a
+    50-sample lead-in by about 1/7 of that. Quantised noise-free records are unchanged (every lead-in
+    sample is equal). Records that do not start at rest are returned as they are.
+    """
+    import dataclasses
+
+    u = np.asarray(exp.u)  # type: ignore[attr-defined]
+    if not starts_at_rest(u, exp.theta, exp.beta, exp.omega, exp.beta_dot):  # type: ignore[attr-defined]
+        return exp
+    nz = np.flatnonzero(u[:max_samples] != 0.0)
+    n = int(nz[0]) if nz.size else int(min(max_samples, u.size))
+    th, be = exp.theta[:n], exp.beta[:n]  # type: ignore[attr-defined]
+    if np.ptp(th) > 0.02 or np.ptp(be) > 0.02:  # moved during the lead-in: only its still start counts
+        n = REST_SAMPLES
+    x0 = (float(np.mean(exp.theta[:n])), 0.0, float(np.mean(exp.beta[:n])), 0.0)  # type: ignore[attr-defined]
+    if x0 == tuple(exp.x0):  # type: ignore[attr-defined]
+        return exp
+    return dataclasses.replace(exp, x0=x0)  # type: ignore[type-var]
