@@ -16,7 +16,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 from furuta_model.errors import ConfigError
 
@@ -169,6 +169,34 @@ def warn_interrupted(bags: Iterable[str | os.PathLike[str]], prog: str) -> list[
 
 
 # console-script entry points adding --version (nodes also a --help that does not start ROS)
+def run_in_output_dir(args: argparse.Namespace, prog: str, run: Callable[[], int],
+                      checks: Iterable[Callable[[], object]] = ()) -> int:
+    """Refuse a bad ``--out`` (and whatever ``checks`` refuse) before any work, then ``run()`` there.
+
+    Exit 2 with the reason for a refusal; warns about interrupted input bags; on failure the output
+    folder is left as :class:`OutputDir` leaves it (nothing half-written claimed as a result).
+    """
+    import sys
+
+    from furuta_model.errors import FurutaError
+
+    try:
+        outdir = OutputDir(args.out, prog, args.overwrite)
+        for check in checks:
+            check()
+    except FurutaError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    warn_interrupted(list(args.train) + list(args.test), prog)
+    outdir.prepare()
+    rc = 1
+    try:
+        rc = run()
+    finally:
+        outdir.finish(rc == 0)
+    return rc
+
+
 def furuta_record() -> int:
     from furuta_model.cli import run_versioned
 

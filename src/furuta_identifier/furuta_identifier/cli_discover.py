@@ -401,25 +401,13 @@ def _jsonable(o: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from furuta_model.errors import FurutaError
+    from furuta_identifier.cli_common import joint_names, run_in_output_dir
 
-    from furuta_identifier.cli_common import OutputDir, joint_names, warn_interrupted
+    def read_kw() -> None:
+        args.read_kw = joint_names(args.joints)
 
     # refused before any work: --out a file or a folder of earlier results (without --overwrite)
-    try:
-        outdir = OutputDir(args.out, "furuta-discover", args.overwrite)
-        args.read_kw = joint_names(args.joints)
-    except FurutaError as exc:
-        print(f"furuta-discover: error: {exc}", file=sys.stderr)
-        return 2
-    warn_interrupted(args.train + args.test, "furuta-discover")
-    outdir.prepare()
-    rc = 1
-    try:
-        rc = _run(args, argv)
-    finally:
-        outdir.finish(rc == 0)
-    return rc
+    return run_in_output_dir(args, "furuta-discover", lambda: _run(args, argv), (read_kw,))
 
 
 def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Sequence, TextIO
 
-from furuta_identifier.cli_common import OutputDir, add_version, check_population, joint_names, warn_interrupted
+from furuta_identifier.cli_common import add_version, check_population, joint_names, run_in_output_dir
 
 __all__ = ["main", "build_parser", "ProgressBar"]
 
@@ -113,24 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from furuta_model.errors import FurutaError
-
     # refused before any work: --out a file or someone else's results, an absurd population
-    try:
-        outdir = OutputDir(args.out, "furuta-identify", args.overwrite)
-        check_population(args.population)
-        joint_names(args.joints)
-    except FurutaError as exc:
-        print(f"furuta-identify: error: {exc}", file=sys.stderr)
-        return 2
-    warn_interrupted(args.train + args.test, "furuta-identify")
-    outdir.prepare()
-    rc = 1
-    try:
-        rc = _run(args, argv)
-    finally:
-        outdir.finish(rc == 0)
-    return rc
+    return run_in_output_dir(args, "furuta-identify", lambda: _run(args, argv),
+                             (lambda: check_population(args.population), lambda: joint_names(args.joints)))
 
 
 def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
