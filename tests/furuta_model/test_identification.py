@@ -297,3 +297,19 @@ def test_default_pipeline_is_unbiased_whatever_the_start(start: str) -> None:
     assert st["beta_fit"] >= 97.0, st
     # the uncertainty covers the estimate's actual error within a few standard errors
     assert np.all(np.isfinite(r.uncertainty.std)) and np.all(r.uncertainty.std > 0)
+
+
+def test_which_first_sample_states_are_estimated() -> None:
+    """auto: none for still, exact lead-ins; the angles for noisy ones; all four for records not at rest."""
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.identification import _auto_states
+
+    cfg = IdentificationConfig()
+    rest = generate_paper_experiments(duration=1.0, seed=1)
+    noisy = generate_paper_experiments(duration=1.0, seed=1, noise_std=0.002)
+    late = generate_paper_experiments(duration=1.0, seed=1, start="input")
+    assert _auto_states(cfg, rest, True) == ()
+    assert _auto_states(cfg, noisy, True) == ("theta", "beta")
+    assert _auto_states(cfg, late, True) == ("theta", "omega", "beta", "beta_dot")
+    assert _auto_states(cfg.replace(estimate_x0=False), late, False) == ()
+    assert _auto_states(cfg.replace(estimate_x0=True), rest, False) == ("beta", "beta_dot")

@@ -49,7 +49,7 @@ from .experiment import Experiment
 from .hybrid import Trajectory
 from . import uncertainty as _unc
 from .identifiability import check_excitation
-from .initial_state import needs_estimate, rest_anchored
+from .initial_state import REST_SAMPLES, needs_estimate, rest_anchored
 from .uncertainty import Uncertainty
 from .metrics import Scores, scores
 from .optimize import OptimizeResult, iterations_to_converge
@@ -1235,8 +1235,8 @@ def identify(
     # (auto estimates in the polish: without one, as in the paper's protocol, the first samples stand)
     est = config.estimate_x0
     auto = est == "auto" and config.polish
-    x0_free = config.free_states if (est is True or (auto and needs_estimate(train_e))) else ()
-    x0_free_test = config.free_states if (est is True or (auto and needs_estimate(test_e))) else ()
+    x0_free = _auto_states(config, train_e, auto)
+    x0_free_test = _auto_states(config, test_e, auto)
     search_free = x0_free if est is True else ()
     kw = dict(x0_free=search_free, x0_span=config.state_spans, drift_order=config.drift_order, bounds=bounds)
     obj = Objective(struct, data, **kw)  # type: ignore[arg-type]
@@ -1460,6 +1460,18 @@ def identify(
         warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=data.ts,
         structure=struct, train=tuple(train_e), test=tuple(test_e), uncertainty=unc,
         estimated_x0=tuple(x0_free))
+
+
+def _auto_states(config: IdentificationConfig, exps: Sequence[Experiment], auto: bool) -> tuple[str, ...]:
+    """The first-sample states to estimate: all (``estimate_x0: true``, or auto with a record that
+    does not start at rest), the angles alone (auto, every record at rest but a noisy lead-in: its mean
+    angles are known to ``sigma / sqrt(n)``, and a fixed one biased the estimates by several standard
+    errors), or none (auto on still, noise-free lead-ins: their angles are exact)."""
+    if config.estimate_x0 is True or (auto and needs_estimate(exps)):
+        return config.free_states
+    if auto and any(np.ptp(e.theta[:REST_SAMPLES]) > 0 or np.ptp(e.beta[:REST_SAMPLES]) > 0 for e in exps):
+        return tuple(s for s in ("theta", "beta") if s in config.free_states)
+    return ()
 
 
 def _uncertainty(fobj: Objective, v_fin: NDArray[np.float64], struct: ModelStructure, data: PreparedData,
