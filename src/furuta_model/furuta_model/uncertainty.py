@@ -100,7 +100,7 @@ def from_jacobian(J: NDArray[np.float64], r: NDArray[np.float64], channel: NDArr
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
     with threadpool_limits(limits=1, user_api="blas"):  # see identification._lsq
-        U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+        _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
         B = Js.T @ (Js * var[:, None])
     tol = sv[0] * max(m, p) * np.finfo(float).eps if sv.size else 0.0
     inv = np.where(sv > tol, 1.0 / np.where(sv > tol, sv, 1.0), 0.0)
@@ -129,14 +129,12 @@ def from_samples(samples: NDArray[np.float64], names: Sequence[str], values: NDA
     else:
         cov = np.cov(S, rowvar=False)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    sv = jacobian.details.get("_sv") if jacobian is not None else None
     und = tuple(n for n, v, s in zip(names, values, std) if not np.isfinite(s) or s > 0.5 * max(abs(float(v)), 1e-12))
     details: dict[str, Any] = {"samples": int(S.shape[0]),
                                "note": "bootstrap over training experiments (resampled with replacement, re-fitted)"}
     if jacobian is not None:
         details["jacobian_std"] = {n: float(s) for n, s in zip(jacobian.names, jacobian.std)}
         und = tuple(dict.fromkeys(und + jacobian.undetermined))
-    _ = sv
     return Uncertainty("bootstrap", tuple(names), std, _corr(cov), und, details)
 
 
