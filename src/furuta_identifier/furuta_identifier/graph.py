@@ -287,6 +287,15 @@ class Graph:
         return {c.name: rc.get(c.name) for c in ranked}
 
 
+def _check_progress(label: str, others: Sequence[Child], driver: Child, t_start: float, limit: float) -> None:
+    """While the driver runs: every other child must still be alive and the run within its time limit."""
+    for c in others:
+        if not c.running():
+            raise GraphError(f"{label}{c.name} exited early with status {c.proc.returncode}; see {c.log}")
+    if time.monotonic() - t_start > limit:
+        raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {driver.log}")
+
+
 def _say(msg: str) -> None:
     print(f"[furuta-graph] {msg}", file=sys.stderr, flush=True)
 
@@ -362,11 +371,7 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
             if stop_event is not None and stop_event.is_set():
                 status = "interrupted"
                 break
-            for c in (rec, simc):
-                if not c.running():
-                    raise GraphError(f"{label}{c.name} exited early with status {c.proc.returncode}; see {c.log}")
-            if time.monotonic() - t_start > limit:
-                raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
+            _check_progress(label, (rec, simc), ex, t_start, limit)
             time.sleep(0.05)
         if status == "ok":
             if not driver_done.is_set() and ex.proc.returncode != 0:
@@ -531,11 +536,7 @@ def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, 
                 ex.signal(signal.SIGINT)
                 simc.signal(signal.SIGINT)
                 break
-            for c in (rec, simc):
-                if not c.running():
-                    raise GraphError(f"{label}{c.name} exited early with status {c.proc.returncode}; see {c.log}")
-            if time.monotonic() - t_start > limit:
-                raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {ex.log}")
+            _check_progress(label, (rec, simc), ex, t_start, limit)
             time.sleep(0.05)
         if status == "ok" and not driver_done.is_set():
             raise GraphError(f"{label}driver failed with status {ex.proc.returncode}; see {ex.log}")

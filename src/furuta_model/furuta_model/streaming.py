@@ -292,6 +292,16 @@ class _History:
         return np.concatenate([np.full(-i0, pad), arr[0:i1]])
 
 
+def _checked_sample(stamp: float, u: float, theta: float, beta: float, omega: float | None,
+                    beta_dot: float | None, target_theta: float, target_alpha: float, feedforward: float
+                    ) -> tuple[float, list[float], float | None, float | None]:
+    """One measured sample checked finite: stamp, [u, theta, beta, references...], omega, beta_dot."""
+    vals = [_finite(n, v) for n, v in (("u", u), ("theta", theta), ("beta", beta), ("target_theta", target_theta),
+                                        ("target_alpha", target_alpha), ("feedforward", feedforward))]
+    return (_finite("stamp", stamp), vals, None if omega is None else _finite("omega", omega),
+            None if beta_dot is None else _finite("beta_dot", beta_dot))
+
+
 class _PaperPlant:
     """The paper's six-parameter model over a window (:func:`furuta_model.hybrid.simulate`)."""
 
@@ -569,11 +579,8 @@ class HorizonPredictor(_Stream):
         delay), so ``u`` may be the voltage the controller computes from this very sample; the paper's
         model uses ``u[t]`` (its servo is backward Euler), as the simulator publishes it.
         """
-        stamp = _finite("stamp", stamp)
-        vals = [_finite(n, v) for n, v in (("u", u), ("theta", theta), ("beta", beta), ("target_theta", target_theta),
-                                            ("target_alpha", target_alpha), ("feedforward", feedforward))]
-        w = None if omega is None else _finite("omega", omega)
-        bd = None if beta_dot is None else _finite("beta_dot", beta_dot)
+        stamp, vals, w, bd = _checked_sample(stamp, u, theta, beta, omega, beta_dot, target_theta, target_alpha,
+                                             feedforward)
         reason = self._ingest(stamp, vals[0], vals[1], vals[2], (vals[3], vals[4], vals[5]))
         h = self.h
         t = h.n - 1
@@ -638,11 +645,8 @@ class FreeRunPredictor(_Stream):
                beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
                feedforward: float = 0.0) -> Prediction:
         """Consume one measured sample; return the free-run prediction at it."""
-        stamp = _finite("stamp", stamp)
-        vals = [_finite(n, v) for n, v in (("u", u), ("theta", theta), ("beta", beta), ("target_theta", target_theta),
-                                            ("target_alpha", target_alpha), ("feedforward", feedforward))]
-        w = None if omega is None else _finite("omega", omega)
-        bd = None if beta_dot is None else _finite("beta_dot", beta_dot)
+        stamp, vals, w, bd = _checked_sample(stamp, u, theta, beta, omega, beta_dot, target_theta, target_alpha,
+                                             feedforward)
         reason = self._ingest(stamp, vals[0], vals[1], vals[2], (vals[3], vals[4], vals[5]))
         h = self.h
         t = h.n - 1
