@@ -1002,8 +1002,10 @@ class _StartOut:
 
 def _run_start(objective: Objective, config: IdentificationConfig, seed: int, workers: Any = 1,
                progress: ProgressFn | None = None, stage: str = "optimise",
-               x_init: ArrayLike | None = None, polish_objective: Objective | None = None) -> _StartOut:
-    """Search with ``objective``, then polish (with ``polish_objective``'s nuisances where given)."""
+               x_init: ArrayLike | None = None, polish_objective: Objective | None = None,
+               states_first: bool = False) -> _StartOut:
+    """Search with ``objective``, then polish (with ``polish_objective``'s nuisances where given;
+    ``states_first``: the staged polish in both orders, the better kept, see :func:`_staged_polish`)."""
     objective.nsets = 0
     t0 = time.perf_counter()
     opt = _search(objective, config, seed, workers=workers, progress=progress, stage=stage, x_init=x_init)
@@ -1018,13 +1020,19 @@ def _run_start(objective: Objective, config: IdentificationConfig, seed: int, wo
             pol = polish(objective, opt.x, max_nfev=config.polish_max_nfev)
         else:
             pol = _staged_polish(objective, polish_objective, opt.x, config.polish_max_nfev)
+            if states_first:  # the other order too; keep the better (see _staged_polish)
+                pol_b = _staged_polish(objective, polish_objective, opt.x, config.polish_max_nfev, True)
+                n_ab = dict(nfev=pol.nfev + pol_b.nfev, evaluations=pol.evaluations + pol_b.evaluations)
+                best_ab = pol_b if pol_b.fun < pol.fun else pol
+                pol = dataclasses.replace(best_ab, fun_measured_x0=pol.fun_measured_x0, **n_ab)
         if progress is not None:
             progress("polish", 1, 1, float(pol.fun))
     t2 = time.perf_counter()
     return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1)
 
 
-def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.float64], max_nfev: int) -> PolishResult:
+def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.float64], max_nfev: int,
+                   states_first: bool = False) -> PolishResult:
     """Polish the parameters, then the first-sample states alone, then both together.
 
     One joint polish of parameters and 4 states per experiment from the swarm's best walks the
@@ -1033,10 +1041,16 @@ def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.f
     states alone are one small independent fit per experiment) and the joint one starts near its
     optimum. ``x_start``/``fun_start`` are the first stage's, so a large fall from ``fun_start`` to
     ``fun`` means the measured first samples had misled the search.
+
+    ``states_first`` skips the first stage. On records that start mid-motion the measured first
+    samples are not the model's state (the history before them is unknown), and parameters polished
+    against them slide along the (alpha, a, b) ridge into a memoryless alpha = 1 minimum that the
+    joint polish does not leave (random truths cut 0.7-2 s into the run: 10 of 20 landed there, up
+    to 27 % off in a and b); the states fitted at the search's parameters first lead to the truth.
     """
     p_opt, x0_opt = objective.split(v_search)
     x0_start = objective.data.X0 if x0_opt is None else x0_opt[0]  # measured, or a previous estimate
-    if x0_opt is None:
+    if x0_opt is None and not states_first:
         pol1: PolishResult | None = polish(objective, v_search, max_nfev=max_nfev)
         p1 = objective.split(pol1.x)[0][0]  # type: ignore[union-attr]
     else:
@@ -1048,15 +1062,15 @@ def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.f
     pol3 = polish(pobj, pobj.join(p1, nobj.split(pol2.x)[1][0]), max_nfev=max_nfev, horizons=())
     first = pol1 if pol1 is not None else pol2
     return dataclasses.replace(pol3, x_start=pobj.join(p_opt[0], x0_start), fun_start=first.fun_start,
-                               fun_measured_x0=first.fun,
+                               fun_measured_x0=float("nan") if states_first and x0_opt is None else first.fun,
                                nfev=pol3.nfev + pol2.nfev + (pol1.nfev if pol1 is not None else 0),
                                evaluations=pol3.evaluations + pol2.evaluations
                                + (pol1.evaluations if pol1 is not None else 0))
 
 
-def _start_job(args: tuple[Objective, IdentificationConfig, int, Any, Optional[Objective]]) -> _StartOut:
-    objective, config, seed, x_init, pobj = args
-    return _run_start(objective, config, seed, 1, None, "optimise", x_init, pobj)
+def _start_job(args: tuple[Objective, IdentificationConfig, int, Any, Optional[Objective], bool]) -> _StartOut:
+    objective, config, seed, x_init, pobj, states_first = args
+    return _run_start(objective, config, seed, 1, None, "optimise", x_init, pobj, states_first)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1242,6 +1256,8 @@ def identify(
     obj = Objective(struct, data, **kw)  # type: ignore[arg-type]
     pobj = Objective(struct, data, **{**kw, "x0_free": x0_free}) if x0_free != search_free else None  # type: ignore[arg-type]
     fobj = pobj if pobj is not None else obj  # the objective of the final (polished) vector
+    # all four first-sample states estimated (a record that may start mid-motion): polish both ways
+    moving = pobj is not None and "omega" in x0_free
 
     # JIT warm-up, outside the timed optimisation
     t0 = time.perf_counter()
@@ -1285,10 +1301,10 @@ def identify(
     executor, close = _executor(config) if use_pool else (None, lambda: None)
     try:
         if config.starts == 1:
-            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj)
+            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj, moving)
             outs = [st]
         elif executor is not None:
-            jobs = [(obj, config, s, x_init, pobj) for s in seeds]
+            jobs = [(obj, config, s, x_init, pobj, moving) for s in seeds]
             t_s = time.perf_counter()
             outs = []
             for i, o in enumerate(executor.map(_start_job, jobs)):
@@ -1303,7 +1319,7 @@ def identify(
             t_opt += wall * frac
             t_pol += wall * (1 - frac)
         else:
-            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj)
+            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj, moving)
                     for i, s in enumerate(seeds)]
     finally:
         close()
@@ -1319,7 +1335,7 @@ def identify(
            _weighted_fit(min(final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
         n_restarts += 1
         rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])
-        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj))
+        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj, moving))
     # A record that starts mid-motion misleads a search run on its measured first samples (their
     # unknown history shifts the equivalent initial state far outside the noise). Search once more
     # from the states the first polish estimated, then polish again; keep the better. Only when the
