@@ -5,7 +5,7 @@ Prints, after JIT warm-up:
 * one batched evaluation of 25 parameter sets x 5 experiments x 15,000 samples (the swarm's unit of work);
 * the identification without polish (the paper's protocol) and with the default polish, wall time of
   optimise and polish from the result's own timing (median over ``--repeat`` runs);
-* the targets (<= 1 s without polish, <= 2 s with) and whether they are met.
+* the targets (<= 0.4 s without polish, issue 12; <= 2 s with) and whether they are met.
 
 Timings are wall-clock and noisy on a shared machine: run it on a quiet one.
 
@@ -85,11 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {os.cpu_count()} CPUs, load average {load:.2f} (timings are noisy when loaded)")
     print(f"first cost call (JIT compile or cache load): {jit:.3f} s")
     print(f"batched evaluation 25 x 5 x 15000 samples, M=50: {ev_ms:.1f} ms (median of 20)")
-    target = {"without polish (paper protocol)": 1.0, "with polish (default)": 2.0}
+    target = {"without polish (paper protocol)": 0.4, "with polish (default)": 2.0}
     for label, v in rows.items():
         ok = "meets" if v["elapsed_s"] <= target[label] else "MISSES"
         print(f"{label}: optimise {v['optimise_s']:.3f} s + polish {v['polish_s']:.3f} s = {v['elapsed_s']:.3f} s "
-              f"(median of {args.repeat}; target <= {target[label]:.0f} s: {ok}); "
+              f"(median of {args.repeat}; target <= {target[label]:g} s: {ok}); "
               f"test fit theta {np.mean(v['test_theta_fit']):.2f} %, beta {np.mean(v['test_beta_fit']):.2f} %; "
               f"evaluations {v['evaluations']}")
     print("the paper: about 15 minutes for the same budget")

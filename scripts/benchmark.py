@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Speed of the core model (issue: the workspace and the core model). Prints the figures the README quotes.
 
-* one batched evaluation of 25 parameter sets x 5 experiments x 15,000 samples (M = 50), cost included;
+* one batched evaluation of 25 parameter sets x 5 experiments x 15,000 samples (M = 50), cost included,
+  beside the serial layout it replaced (one chain per (set, experiment) pair) in the same process;
 * a single 15,000-sample simulation;
 * JIT: compile time in a fresh process with an empty cache, then in a second process (on-disk cache).
 
@@ -50,9 +51,25 @@ def main() -> int:
     def batched() -> None:
         _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, out)
 
+    out_serial = np.empty_like(out)
+
+    def serial() -> None:
+        _kernels.batch_cost_serial(P, U, lengths, X0, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, out_serial)
+
     batched()
-    med, p10 = _timeit(batched, 40)
-    print(f"batched cost, {n_set} sets x {n_exp} experiments x {n} samples, M=50: median {med:.1f} ms (p10 {p10:.1f} ms)  [target <= 15 ms]")
+    serial()
+    load0 = os.getloadavg()[0]
+    # interleaved, so that both see the same load
+    t_new, t_old = [], []
+    for _ in range(40):
+        t_new.append(_timeit(batched, 1)[0])
+        t_old.append(_timeit(serial, 1)[0])
+    med, p10 = float(np.median(t_new)), float(np.percentile(t_new, 10))
+    print(f"batched cost, {n_set} sets x {n_exp} experiments x {n} samples, M=50: median {med:.1f} ms (p10 {p10:.1f} ms)  "
+          f"[target <= 6 ms]  load {load0:.2f}")
+    print(f"  the serial layout (one chain per pair, batch_cost_serial) in the same run: median {np.median(t_old):.1f} ms "
+          f"(p10 {np.percentile(t_old, 10):.1f} ms), {np.median(t_old) / med:.1f}x slower; same costs to "
+          f"{np.max(np.abs(out / out_serial - 1)):.0e} relative")
     med_w, _ = _timeit(lambda: batch_cost(P, us, [tr.theta for tr in truth], [tr.beta for tr in truth]), 10)
     print(f"  same through the public batch_cost() with argument checks and packing: median {med_w:.1f} ms")
     u = us[0]

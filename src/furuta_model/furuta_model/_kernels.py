@@ -6,6 +6,13 @@ The maths is exactly that of :func:`furuta_model.hybrid.simulate_reference`; two
 * sin and cos of beta are advanced by rotation, ``beta[k+1] = beta[k] + delta`` with a short Taylor
   series of ``sin(delta)``, ``cos(delta)``, and re-synchronised with libm every 32 steps, which keeps
   them within about 1e-15 of ``math.sin(beta)`` while calling libm 32 times less often.
+
+:func:`batch_cost` (the optimizer's hot call) lays the batch out across parameter sets instead: one
+unit of work is one experiment and up to :data:`LANES` sets ("lanes"), the set index innermost, so LLVM
+vectorises the pendulum across sets. Per block of :data:`BLOCK` samples it first runs the servo of each
+lane (linear, independent of the pendulum: ``T_SERVO`` samples per pass over the memory taps, a chain
+of FMAs in the order of the one-sample update), then the pendulum and the cost of all lanes sample by
+sample. The serial chain of one (set, experiment) pair is latency-bound; 16 lanes side by side are not.
 """
 from __future__ import annotations
 
@@ -203,15 +210,208 @@ def batch_simulate(P, U, lengths, X0, ts, memory, theta, omega, beta, betad):
                           theta[p, e], omega[p, e], beta[p, e], betad[p, e])
 
 
+#: parameter sets per unit of work of :func:`batch_cost` (rounded to a multiple of 4: AVX2 lanes)
+LANES = 16
+#: samples per block: the servo of every lane runs a block ahead of the pendulum
+BLOCK = 64
+#: servo samples per pass over the memory taps (the taps are loaded once for T_SERVO samples)
+T_SERVO = 4
+
+# rows of the lane-state array S[field, lane] of _batch_unit
+_F_TH, _F_BT, _F_DL, _F_SB, _F_CB, _F_ACC, _F_W0, _F_CD, _F_CG, _F_CK, _F_OK = range(11)
+_NF = 11
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _servo_block(Z, Q, nz, cu, c0, u, k0, k1, E, l):
+    """Servo of lane l over samples [k0, k1): ``E[k - k0, l] = e[k]``; ``Z[l]`` holds the pending sums.
+
+    Four samples per pass over the taps: ``z_i <- z_{i+4} + q_{i+3} e0 + q_{i+2} e1 + q_{i+1} e2 + q_i e3``,
+    summed in this order, which is the order of four one-sample updates ``z_i <- z_{i+1} + q_i e``
+    (rows of ``Z`` and ``Q`` are zero past ``nz``, so ``z_{nz}`` stays 0). e1..e3 first: a small
+    triangular solve on the leading taps.
+    """
+    k = k0
+    while k + T_SERVO <= k1:
+        u0, u1, u2, u3 = u[k], u[k + 1], u[k + 2], u[k + 3]
+        q0, q1, q2 = Q[l, 0], Q[l, 1], Q[l, 2]
+        e0 = c0 + cu * u0 - Z[l, 0]
+        e1 = c0 + cu * u1 - (Z[l, 1] + q0 * e0)
+        e2 = c0 + cu * u2 - ((Z[l, 2] + q1 * e0) + q0 * e1)
+        e3 = c0 + cu * u3 - (((Z[l, 3] + q2 * e0) + q1 * e1) + q0 * e2)
+        for i in range(nz):
+            Z[l, i] = (((Z[l, i + 4] + Q[l, i + 3] * e0) + Q[l, i + 2] * e1) + Q[l, i + 1] * e2) + Q[l, i] * e3
+        j = k - k0
+        E[j, l] = e0
+        E[j + 1, l] = e1
+        E[j + 2, l] = e2
+        E[j + 3, l] = e3
+        k += T_SERVO
+    while k < k1:
+        ek = c0 + cu * u[k] - Z[l, 0]
+        for i in range(nz):
+            Z[l, i] = Z[l, i + 1] + Q[l, i] * ek
+        E[k - k0, l] = ek
+        k += 1
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _pendulum_lane(S, E, j, l, k, ts):
+    # the pendulum half of _step for lane l at sample k (its e[k] in E[j, l]); returns theta, beta, dl
+    w = S[_F_W0, l] + E[j, l]
+    th = S[_F_TH, l]
+    if k > 0:
+        th = th + ts * w
+    S[_F_TH, l] = th
+    bk = S[_F_BT, l]
+    sb = S[_F_SB, l]
+    cb = S[_F_CB, l]
+    dl = S[_F_CD, l] * S[_F_DL, l] + (S[_F_CK, l] * w) * cb - S[_F_CG, l] * sb
+    S[_F_BT, l] = bk + dl
+    S[_F_DL, l] = dl
+    sd, cd = _sincos_small(dl)
+    S[_F_SB, l] = sb * cd + cb * sd
+    S[_F_CB, l] = cb * cd - sb * sd
+    return th, bk, dl
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _pendulum_block(S, E, L, kb, k0, k1, ts, yth, ybe, start, w_theta, w_beta):
+    """Pendulum and cost of all L lanes over samples [k0, k1) (``E`` rows relative to ``kb``).
+
+    Stops after the first sample that needs a look at the lanes (the resync sample, or a lane with
+    ``|Ts beta_dot| >= _SMALL``) and returns the next sample; k1 if none. The lane loops have no
+    branch on the lane (the cost term is its own loop, not a conditional store: AVX2 would mask it).
+    """
+    for k in range(k0, k1):
+        j = k - kb
+        yt = yth[k]
+        yb = ybe[k]
+        nbig = 0
+        if k >= start:
+            for l in range(L):
+                th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
+                S[_F_ACC, l] += w_theta * (yt - th) ** 2 + w_beta * (yb - bk) ** 2
+                nbig += 0 if abs(dl) < _SMALL else 1
+        else:
+            for l in range(L):
+                th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
+                nbig += 0 if abs(dl) < _SMALL else 1
+        if nbig > 0 or (k & (_RESYNC - 1)) == _RESYNC - 1:
+            return k + 1
+    return k1
+
+
+@nb.njit(cache=True)
+def _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S):
+    """Taps, servo constants and initial states of sets p0.. p0+n_real-1 on experiment e.
+
+    Invalid sets and padding lanes get neutral values (zero input gain, taps and state): they
+    compute harmless zeros, and ``S[_F_OK]`` = 0 reports them as inf.
+    """
+    for l in range(L):
+        for f in range(_NF):
+            S[f, l] = 0.0
+        S[_F_CB, l] = 1.0
+        S[_F_CD, l] = 1.0
+        if l < n_real and _valid(P, p0 + l):
+            ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, p0 + l, X0, e, m, ts)
+            for i in range(m - 1):
+                Q[l, i] = q[i]
+            CU[l] = cu
+            C0[l] = c0
+            S[_F_W0, l] = w0
+            S[_F_CD, l] = 1.0 - ts * d
+            S[_F_CG, l] = ts * ts * gl
+            S[_F_CK, l] = ts * ts * kc
+            S[_F_TH, l] = th
+            S[_F_BT, l] = bt
+            S[_F_DL, l] = ts * bd
+            S[_F_SB, l] = math.sin(bt)
+            S[_F_CB, l] = math.cos(bt)
+            S[_F_OK, l] = 1.0
+
+
+@nb.njit(cache=True)
+def _check_lanes(S, E, L, k, sync):
+    """After sample k: stop diverged lanes (neutral state, reported inf), resync sin/cos of the others
+    (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one does."""
+    for l in range(L):
+        dl = S[_F_DL, l]
+        if S[_F_OK, l] != 0.0 and (sync or not abs(dl) < _SMALL):
+            if _healthy(S[_F_TH, l], dl, S[_F_ACC, l]):
+                S[_F_SB, l] = math.sin(S[_F_BT, l])
+                S[_F_CB, l] = math.cos(S[_F_BT, l])
+            else:
+                for f in range(_NF):
+                    S[f, l] = 0.0
+                S[_F_CB, l] = 1.0
+                S[_F_CD, l] = 1.0
+                for j in range(E.shape[0]):
+                    E[j, l] = 0.0
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _batch_unit(P, p0, n_real, X0, e, u, n, yth, ybe, start, ts, m, w_theta, w_beta, L, res):
+    """Eq. 13 cost of sets p0 .. p0+n_real-1 on experiment e into ``res``; the arithmetic of
+    :func:`_cost_one` lane by lane (sums in the same order up to FMA contraction), inf where invalid
+    or diverged."""
+    nz = m - 1
+    Z = np.zeros((L, nz + T_SERVO + 1))
+    Q = np.zeros((L, nz + T_SERVO + 1))
+    CU = np.zeros(L)
+    C0 = np.zeros(L)
+    S = np.empty((_NF, L))
+    E = np.zeros((BLOCK, L))
+    _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S)
+    for k0 in range(0, n, BLOCK):
+        k1 = min(k0 + BLOCK, n)
+        for l in range(L):
+            if S[_F_OK, l] != 0.0:
+                _servo_block(Z, Q, nz, CU[l], C0[l], u, k0, k1, E, l)
+        k = k0
+        while k < k1:
+            k = _pendulum_block(S, E, L, k0, k, k1, ts, yth, ybe, start, w_theta, w_beta)
+            _check_lanes(S, E, L, k - 1, ((k - 1) & (_RESYNC - 1)) == _RESYNC - 1)
+    for l in range(n_real):
+        if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
+            res[l] = S[_F_ACC, l]
+        else:
+            res[l] = np.inf
+
+
 @nb.njit(cache=True, parallel=True)
 def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
     """Fused simulation + Eq. 13 cost per (parameter set, experiment); inf where invalid or diverged.
 
     ``start[e]`` is the first sample that counts (transient exclusion). ``out``: (np, ne).
-    One serial simulation per (set, experiment) unit, units in parallel: the recursion is
-    latency-bound, so two threads on the two cores overlap best this way (measured: interleaving
-    four sets per unit was slower).
+    Units of work are (experiment, up to :data:`LANES` sets), vectorised across the sets
+    (:func:`_batch_unit`), in parallel; the sets are split evenly over the units of an experiment.
+    Each entry equals :func:`_cost_one` of its pair to rounding (FMA contraction may differ).
     """
+    n_p = P.shape[0]
+    n_e = U.shape[0]
+    n_c = (n_p + LANES - 1) // LANES
+    per = (n_p + n_c - 1) // n_c
+    L = (per + 3) // 4 * 4
+    for idx in nb.prange(n_e * n_c):
+        e = idx // n_c
+        p0 = (idx % n_c) * per
+        nr = min(per, n_p - p0)
+        n = lengths[e]
+        m = min(memory, n) if memory > 0 else n
+        if m < 1:
+            m = 1
+        res = np.empty(nr)
+        _batch_unit(P, p0, nr, X0, e, U[e], n, Yth[e], Ybe[e], start[e], ts, m, w_theta, w_beta, L, res)
+        for l in range(nr):
+            out[p0 + l, e] = res[l]
+
+
+@nb.njit(cache=True, parallel=True)
+def batch_cost_serial(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
+    """The reference for :func:`batch_cost`: one serial :func:`_cost_one` per (set, experiment) pair,
+    pairs in parallel (the layout before the lanes; kept for tests and the benchmark)."""
     n_p = P.shape[0]
     n_e = U.shape[0]
     for idx in nb.prange(n_p * n_e):

@@ -1,0 +1,74 @@
+"""The lane layout of _kernels.batch_cost (sets side by side, vectorised) against the serial reference
+(one chain per (set, experiment) pair, _kernels.batch_cost_serial)."""
+import numpy as np
+import pytest
+
+from furuta_model import BOUNDS, PAPER_PARAMS, PARAM_NAMES, simulate
+from furuta_model import _kernels
+from furuta_model.hybrid import _pack_inputs
+
+TS = 0.002
+
+
+def _problem(n_sets, lengths, seed):
+    rng = np.random.default_rng(seed)
+    t = np.arange(max(lengths)) * TS
+    us = [(0.5 * np.sin(2 * np.pi * rng.uniform(0.3, 3) * t + rng.uniform(0, 6)) + 0.3)[:n] for n in lengths]
+    truth = [simulate(PAPER_PARAMS, u) for u in us]
+    U, lens = _pack_inputs(us)
+    Yth = np.zeros_like(U)
+    Ybe = np.zeros_like(U)
+    for i, tr in enumerate(truth):
+        Yth[i, : tr.theta.size] = tr.theta + 1e-3 * rng.standard_normal(tr.theta.size)
+        Ybe[i, : tr.beta.size] = tr.beta + 1e-3 * rng.standard_normal(tr.beta.size)
+    lo = np.array([BOUNDS[n][0] for n in PARAM_NAMES])
+    hi = np.array([BOUNDS[n][1] for n in PARAM_NAMES])
+    P = lo + (hi - lo) * rng.random((n_sets, 6))
+    X0 = np.zeros((n_sets, len(lengths), 4))
+    X0[:, :, 1:] = 0.3 * rng.standard_normal((n_sets, len(lengths), 3))
+    return P, U, lens, X0, Yth, Ybe
+
+
+def _both(P, U, lens, X0, Yth, Ybe, start, memory, w=(1.0, 3.0)):
+    a = np.empty((P.shape[0], U.shape[0]))
+    b = np.empty_like(a)
+    _kernels.batch_cost_serial(P, U, lens, X0, Yth, Ybe, start, TS, memory, w[0], w[1], a)
+    _kernels.batch_cost(P, U, lens, X0, Yth, Ybe, start, TS, memory, w[0], w[1], b)
+    return a, b
+
+
+@pytest.mark.parametrize("n_sets", [1, 3, 4, 5, 17, 25, 33, 40])
+def test_lanes_equal_the_serial_chains_for_any_number_of_sets(n_sets):
+    P, U, lens, X0, Yth, Ybe = _problem(n_sets, [700, 1301, 64, 3], seed=n_sets)
+    a, b = _both(P, U, lens, X0, Yth, Ybe, np.array([0, 100, 5, 0]), 50)
+    assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("memory", [0, 1, 2, 3, 4, 5, 9, 50, 2000])
+def test_lanes_equal_the_serial_chains_for_any_memory(memory):
+    P, U, lens, X0, Yth, Ybe = _problem(9, [1000, 777], seed=memory)
+    a, b = _both(P, U, lens, X0, Yth, Ybe, np.array([250, 0]), memory, w=(2.0, 0.5))
+    np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
+
+
+def test_invalid_and_diverging_lanes_are_inf_and_leave_the_others_alone():
+    P, U, lens, X0, Yth, Ybe = _problem(12, [2000, 1500], seed=3)
+    P[2, 1] = 4.0          # a > 0: invalid
+    P[5, 0] = 2.5          # alpha > 2: invalid
+    P[7, 5] = np.nan       # k not finite: invalid
+    P[8, 2] = 1e13         # huge gain: theta runs away (diverges)
+    P[10] = [0.95, -5.0, 100.0, 1500.0, 0.05, 400.0]  # stiff and driven hard: the libm path
+    a, b = _both(P, U, lens, X0, Yth, Ybe, np.array([0, 10]), 50)
+    for row in (2, 5, 7, 8):
+        assert np.all(np.isinf(a[row])) and np.all(np.isinf(b[row])), row
+    fin = np.isfinite(a)
+    assert np.array_equal(fin, np.isfinite(b))
+    assert fin.sum() == 16
+    np.testing.assert_allclose(b[fin], a[fin], rtol=1e-12, atol=0)
+    # the same sets alone give the same costs: a lane never leaks into its neighbours
+    keep = [0, 1, 3, 4, 6, 9, 10, 11]
+    c = np.empty((len(keep), 2))
+    _kernels.batch_cost(np.ascontiguousarray(P[keep]), U, lens, np.ascontiguousarray(X0[keep]), Yth, Ybe,
+                        np.array([0, 10]), TS, 50, 1.0, 3.0, c)
+    np.testing.assert_array_equal(c, b[keep])
