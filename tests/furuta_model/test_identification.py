@@ -313,3 +313,26 @@ def test_which_first_sample_states_are_estimated() -> None:
     assert _auto_states(cfg, late, True) == ("theta", "omega", "beta", "beta_dot")
     assert _auto_states(cfg.replace(estimate_x0=False), late, False) == ()
     assert _auto_states(cfg.replace(estimate_x0=True), rest, False) == ("beta", "beta_dot")
+
+
+def test_mid_motion_states_first_polish_avoids_the_memoryless_minimum() -> None:
+    """A swing-up cut 0.7-2 s into its run (random truth 19 of the study, alpha 1.047): parameters
+    polished against its measured first samples slide to alpha = 1 (a, b 12-14 % off) and the joint
+    polish stays there; the states fitted first, at the same start, lead to the truth. The pipeline
+    runs both orders on records that may start mid-motion and keeps the better."""
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.identification import _staged_polish
+    from furuta_model.studies import _draw_truth
+
+    truth = _draw_truth(np.random.default_rng([11, 19]))
+    exp = generate_paper_experiments(truth, seed=11 * 1000 + 19, duration=10.0, start="moving")[3]
+    data = PreparedData.from_experiments([exp], memory=50, transient=0.5, w_theta=1.0, w_beta=3.0)
+    cfg = IdentificationConfig()
+    obj = Objective(PaperStructure(), data)
+    pobj = Objective(PaperStructure(), data, x0_free=("theta", "omega", "beta", "beta_dot"), x0_span=cfg.state_spans)
+    p = truth.to_array()
+    params_first = _staged_polish(obj, pobj, p, 100)
+    states_first = _staged_polish(obj, pobj, p, 100, states_first=True)
+    err = states_first.x[:6] / p - 1
+    assert abs(states_first.x[0] - p[0]) < 0.005 and np.max(np.abs(err[1:])) < 0.02, err
+    assert states_first.fun < 0.5 * params_first.fun  # the other order ends in the alpha = 1 minimum
