@@ -4,12 +4,15 @@
 
     ./run python scripts/bench_discover.py [--experiments 6] [--duration 15] [--clean-seeds 10]
                                            [--seed 0] [--skip-speed] [--only ID,ID]
+                                           [--start rest|input|moving|mixed] [--clean-only]
 
 Prints, for every effect of the library planted alone at a random magnitude (seeded) on random true
 base parameters, which effects the workflow named, the held-out fit of the base model, of the final
 model and of the true model; then the same for clean data over several seeds (false names); then
 two-effect cases; then the speed targets: augmented vs base identification cost and one full run on
-8 experiments of 30 s. Numbers depend on the machine's load.
+8 experiments of 30 s. Numbers depend on the machine's load. ``--start`` chooses how every record
+begins (``discrepancy.planted_experiments``: at rest after a 0 V lead-in, a voltage at k = 0,
+cut mid-motion, or a mix); the workflow is not told which.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from furuta_model.effects import EffectStructure
 
 SPREAD = 0.15
 NOISE = 0.0
+START = "rest"
 
 
 def random_params(rng: np.random.Generator) -> FurutaParams:
@@ -43,7 +47,8 @@ def true_fit(base: FurutaParams, effects: dict[str, float], test, memory: int = 
 
 
 def one(base: FurutaParams, effects: dict[str, float], n: int, dur: float, seed: int, n_test: int = 2):
-    ex = planted_experiments(base, effects, n_experiments=n, duration=dur, seed=seed, noise_std=NOISE)
+    ex = planted_experiments(base, effects, n_experiments=n, duration=dur, seed=seed, noise_std=NOISE,
+                             start=START)
     tr, te = ex[:-n_test], ex[-n_test:]
     t = time.perf_counter()
     r = discover(tr, te, seed=seed)
@@ -81,18 +86,23 @@ def main(argv=None) -> int:
     ap.add_argument("--spread", type=float, default=0.15, help="relative spread of the true base parameters")
     ap.add_argument("--noise", type=float, default=0.0, help="extra white measurement noise, rad")
     ap.add_argument("--speed-only", action="store_true", help="only the speed targets")
+    ap.add_argument("--start", default="rest", choices=("rest", "input", "moving", "mixed"),
+                    help="how every record begins (default: at rest after a 0 V lead-in)")
+    ap.add_argument("--clean-only", action="store_true", help="only the clean-data seeds (false names)")
     a = ap.parse_args(argv)
-    global SPREAD, NOISE
-    SPREAD, NOISE = a.spread, a.noise
+    global SPREAD, NOISE, START
+    SPREAD, NOISE, START = a.spread, a.noise, a.start
     rng = np.random.default_rng(a.seed)
     n, dur = a.experiments, a.duration
     print(f"# planted single effects ({n - 2} train + 2 test experiments of {dur:g} s; magnitudes random "
-          f"within PLANT_RANGES; base parameters +-{100 * SPREAD:g} %; extra noise {NOISE:g} rad; seed {a.seed})",
+          f"within PLANT_RANGES; base parameters +-{100 * SPREAD:g} %; extra noise {NOISE:g} rad; seed {a.seed}; start {START})",
           flush=True)
     n_ok = n_all = n_small = 0
     only = a.only.split(",") if a.only else list(EFFECTS)
     if a.speed_only:
         only, a.clean_seeds = [], 0
+    if a.clean_only:
+        only, a.skip_speed = [], True
     for i, ident in enumerate(only):
         base = random_params(rng)
         v = draw_magnitude(ident, rng, amplitude=0.35)
@@ -119,7 +129,7 @@ def main(argv=None) -> int:
         ({"arm_coulomb_friction": 0.06, "input_delay": 0.01}, "friction + delay"),
         ({"pendulum_coulomb_friction": 0.3, "beta_sensor_offset": 0.01}, "pendulum friction + offset"),
     ]
-    for j, (eff, lab) in enumerate([] if a.speed_only else cases):
+    for j, (eff, lab) in enumerate([] if a.speed_only or a.clean_only else cases):
         base = random_params(rng)
         r, tf, el = one(base, eff, n, dur, a.seed + 2000 + j)
         print(row(lab, ",".join(eff), r, tf, el), flush=True)

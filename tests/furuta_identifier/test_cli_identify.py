@@ -123,6 +123,20 @@ def test_furuta_study_quick_writes_tables(tmp_path, capsys) -> None:
         study_main(["nope", "--out", str(tmp_path)])
 
 
+@pytest.mark.slow
+def test_furuta_study_random_truth_takes_the_start_conditions(tmp_path) -> None:
+    from furuta_identifier.cli_study import main as study_main
+
+    rc = study_main(["random-truth", "--out", str(tmp_path), "--quick", "--duration", "3", "--seeds", "1",
+                     "--starts", "moving", "--quiet"])
+    assert rc == 0
+    d = json.loads((tmp_path / "study_random-truth.json").read_text())
+    assert {r["start"] for r in d["data"]["runs"]} == {"moving"}
+    assert "| moving |" in (tmp_path / "study_random-truth.md").read_text()
+    with pytest.raises(SystemExit):
+        study_main(["random-truth", "--out", str(tmp_path), "--starts", "rest,sideways"])
+
+
 def test_real_data_config_routes_to_the_physical_protocols(bags, tmp_path, monkeypatch, capsys) -> None:
     """A config with a real_data: section goes to furuta_model.protocols.identify_real (stubbed here)."""
     import furuta_model.protocols as P

@@ -63,8 +63,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny budget for smoke tests (numbers mean nothing)")
     ap.add_argument("--workers", type=int, default=None, help="processes for the runs of a study")
     ap.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler address")
+    ap.add_argument("--starts", default=None, metavar="LIST",
+                    help="random-truth: comma-separated start conditions (rest,input,moving; default all three)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    starts = None
+    if args.starts is not None:
+        from furuta_model.generate import STARTS
+
+        starts = tuple(s.strip() for s in args.starts.split(",") if s.strip())
+        bad = [s for s in starts if s not in STARTS or s == "mixed"]
+        if bad or not starts:
+            ap.error(f"--starts: choose from rest, input, moving (got {args.starts!r})")
     from furuta_identifier.cli_identify import ProgressBar
     from furuta_model.errors import FurutaError
     from furuta_model.io.results import _clean
@@ -80,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for n in names:
                 t0 = time.perf_counter()
                 r = run_study(n, seeds=args.seeds, duration=args.duration, quick=args.quick, executor=ex,
-                              progress=bar)
+                              progress=bar, starts=starts)
                 if bar is not None:
                     bar.close()
                 note = f"\n*{n}: {time.perf_counter() - t0:.1f} s wall" + (" (--quick: a smoke-test budget, the numbers mean nothing)" if args.quick else "") + ".*\n"
