@@ -14,3 +14,41 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 REPO = pathlib.Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 QUBE_DATA = SHARED / "data" / "qube-servo2"
+
+
+# ------------------------------------------------------------------------------------------------
+# an identified physical model written from code (no committed result.json): near the QUBE-Servo 2's
+# identified structure, with a delay of a non-integer number of samples and 12 effects switched on
+PHYSICAL_VALUES = {"a": -0.77, "b": 17.2, "c_arm": 0.062, "r_react": 0.44, "u_off": -0.031, "delay": 0.00146,
+                   "gl": 121.0, "d": 0.05, "c_pend": 0.14, "k_acc": 1.033, "k_cf": 0.9, "grav_off": 0.0035,
+                   "k_th": 0.032, "v_arm": 0.166, "g_th": -0.0066, "c_s": 0.02}
+PHYSICAL_EFFECTS = ("arm_acceleration_coupling", "centrifugal_term", "pendulum_reaction_on_arm",
+                    "arm_coulomb_friction", "pendulum_coulomb_friction", "gravity_offset", "input_offset",
+                    "input_delay", "arm_spring", "arm_friction_transition", "base_tilt", "arm_stiction")
+
+
+def _physical_model(values=None, ts: float = 0.002):
+    from furuta_model import _kernels_real as kr
+    from furuta_model.io.results import IdentifiedModel
+
+    vals = {n: float(kr.NEUTRAL.get(n, 0.0)) for n in kr.PHYS_NAMES}
+    vals.update(PHYSICAL_VALUES if values is None else values)
+    return IdentifiedModel("physical", vals, PHYSICAL_EFFECTS, ts, None)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def physical_model():
+    """``physical_model(values=None, ts=0.002)``: an IdentifiedModel of the physical structure
+    (:data:`PHYSICAL_VALUES` by default, every other parameter neutral)."""
+    return _physical_model
+
+
+@pytest.fixture
+def physical_result(tmp_path) -> pathlib.Path:
+    """A ``result.json`` of the physical model, written from code into ``tmp_path/physical``."""
+    from furuta_model.io.results import model_to_dict, write_result
+
+    return write_result(model_to_dict(_physical_model()), tmp_path / "physical")

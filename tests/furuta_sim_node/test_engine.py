@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -86,11 +87,12 @@ def test_reset_and_live_model_change() -> None:
 
 
 @pytest.mark.parametrize("kw, match", [
-    ({"a": 1.0}, "a must be negative"), ({"b": -1.0}, "b must be positive"), ({"memory": 0}, "memory"),
+    ({"a": 1.0}, "a must be negative"), ({"b": -1.0}, "b must be positive"), ({"memory": -1}, "memory"),
     ({"memory": 2.5}, "memory"), ({"voltage_limit": 0.0}, "voltage_limit"), ({"command_timeout": -1.0}, "command_timeout"),
     ({"noise_std": -0.1}, "noise_std"), ({"encoder_counts": -5}, "encoder_counts"), ({"rate_hz": 0.0}, "rate_hz"),
     ({"mode": "fast"}, "mode"), ({"alpha": float("nan")}, "alpha must be finite"), ({"seed": -1}, "seed"),
-    ({"theta0": True}, "theta0 must be a number")])
+    ({"theta0": True}, "theta0 must be a number"), ({"memory": "long"}, "memory"), ({"model": 3}, "model"),
+    ({"model": "/nonexistent/result.json"}, "model: cannot read")])
 def test_invalid_config_names_the_parameter(kw, match) -> None:
     with pytest.raises(InvalidInputError, match=match):
         SimConfig.from_mapping(kw)
@@ -135,3 +137,72 @@ def test_step_block_is_the_compiled_simulation_bit_for_bit_and_keeps_the_command
     eng.reset()
     again, _ = eng.step_block(u[:50])
     assert [o.omega for o in again] == [o.omega for o in outs[:50]]
+
+
+def test_memory_spellings_are_one_canonical_value() -> None:
+    from furuta_model.params import DEFAULT_MEMORY
+
+    assert SimConfig().memory_samples == DEFAULT_MEMORY
+    for full in ("full", "FULL", 0, None):
+        assert SimConfig(memory=full).validated().memory_samples is None
+    assert SimConfig(memory="30").validated().memory_samples == 30
+
+
+def _stream(eng, u):
+    outs = []
+    for v in u:
+        eng.command(v)
+        outs.append(eng.step()[0])
+    return outs
+
+
+def test_physical_model_file_steps_the_offline_simulation_sample_by_sample(physical_result, physical_model) -> None:
+    """The engine given a physical result.json: every sample (one step at a time, and in blocks) is the
+    core's offline open-loop simulation of the applied voltages, from the configured state at sample 0."""
+    from furuta_model.plant import make_plant
+
+    rng = np.random.default_rng(5)
+    u = np.repeat(rng.uniform(-2.0, 2.0, 30), 50)
+    u[200] = 40.0  # clamped to the voltage limit, as for the paper's model
+    cfg = SimConfig(model=str(physical_result), beta0=0.1, voltage_limit=5.0)
+    eng = SimEngine(cfg)
+    assert eng.model.structure == "physical" and eng.model.effects == physical_model().effects
+    outs = _stream(eng, u)
+    applied = np.array([o.u for o in outs])
+    assert applied[200] == 5.0
+    tr = make_plant(physical_model()).simulate(applied, (0.0, 0.0, 0.1, 0.0))
+    assert not tr.diverged and np.max(np.abs(tr.beta - 0.1)) > 0.05
+    for o, k in zip(outs, range(u.size)):
+        assert (o.k, o.theta, o.omega, o.beta, o.beta_dot) == (k, tr.theta[k], tr.omega[k], tr.beta[k], tr.beta_dot[k])
+    blk = SimEngine(replace(cfg, mode="lockstep"))
+    got = []
+    for a, b in ((0, 3), (3, 700), (700, 1500)):
+        got += blk.step_block(u[a:b])[0]
+    np.testing.assert_array_equal([o.theta for o in got], tr.theta)
+    np.testing.assert_array_equal([o.beta_dot for o in got], tr.beta_dot)
+    # a single step after blocks continues the same run
+    blk.command(0.0)
+    nxt = blk.step()[0]
+    ref = make_plant(physical_model()).simulate(np.r_[applied, 0.0], (0.0, 0.0, 0.1, 0.0))
+    assert nxt.theta == ref.theta[-1] and nxt.beta == ref.beta[-1]
+
+
+def test_paper_model_file_brings_its_memory_and_ts(tmp_path) -> None:
+    from furuta_model import FurutaParams, simulate
+    from furuta_model.io.results import IdentifiedModel, model_to_dict, write_result
+
+    p = FurutaParams(alpha=0.85, a=-10.0, b=30.0, gl=20.0, d=0.5, k=4.0)
+    path = write_result(model_to_dict(IdentifiedModel.paper(p, ts=0.001, memory=20)), tmp_path)
+    with pytest.raises(InvalidInputError, match="rate_hz:=1000"):
+        SimConfig(model=str(path)).validated()
+    eng = SimEngine(SimConfig(model=str(path), rate_hz=1000.0, alpha=0.5))  # alpha..k, memory: not used
+    u = 0.5 * np.sin(np.arange(400) * 0.02)
+    outs = _stream(eng, u)
+    tr = simulate(p, u, ts=0.001, memory=20)
+    np.testing.assert_allclose([o.beta for o in outs], tr.beta, rtol=0, atol=1e-12)
+    assert outs[-1].t == pytest.approx(399 * 0.001)
+    with pytest.raises(InvalidInputError, match="not used"):
+        eng.reconfigure(replace(eng.config, gl=30.0))
+    with pytest.raises(InvalidInputError, match="read-only"):
+        eng.reconfigure(replace(eng.config, model=""))
+    eng.reconfigure(replace(eng.config, noise_std=0.001))  # sensors may still change live

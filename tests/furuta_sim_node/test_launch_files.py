@@ -42,7 +42,12 @@ def test_sim_config_yaml_is_ros_parameters_form_with_every_parameter() -> None:
     from furuta_sim_node.engine import SimConfig
     from dataclasses import fields
 
-    d = yaml.safe_load((ROOT / "furuta_sim_node" / "config" / "sim.yaml").read_text())
-    params = d["/**"]["ros__parameters"]
-    assert set(params) == {f.name for f in fields(SimConfig)}
-    SimConfig.from_mapping(params)
+    from furuta_model.params import DEFAULT_MEMORY
+
+    text = (ROOT / "furuta_sim_node" / "config" / "sim.yaml").read_text()
+    params = yaml.safe_load(text)["/**"]["ros__parameters"]
+    # every parameter, memory as a comment only: its default has one owner (furuta_model.params)
+    assert set(params) == {f.name for f in fields(SimConfig)} - {"memory"}
+    assert "# memory:" in text and "DEFAULT_MEMORY" in text
+    cfg = SimConfig.from_mapping(params)
+    assert cfg == SimConfig() and cfg.memory_samples == DEFAULT_MEMORY

@@ -150,7 +150,8 @@ def test_live_parameter_changes_refused_or_applied() -> None:
 
 
 @pytest.mark.parametrize("arg, msg", [("a:=2.0", "a must be negative"), ("mode:=fast", "mode must be one of"),
-                                      ("memory:=0", "memory")])
+                                      ("memory:=-1", "memory"),  # (0 and full: full memory)
+                                      ("model:=/nonexistent/result.json", "cannot read result file")])
 def test_invalid_start_parameters_exit_nonzero_with_reason(arg: str, msg: str) -> None:
     p = subprocess.run([sys.executable, "-m", "furuta_sim_node.sim_node", "--ros-args", "-p", arg],
                        capture_output=True, text=True, timeout=60)

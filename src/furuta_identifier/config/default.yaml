@@ -9,7 +9,8 @@
     optimizer: fogwo          # fogwo | fogwo-literal | gwo | de
     population: 25            # wolves (the paper: 25)
     iterations: 60            # iterations (the paper: 60)
-    memory: 50                # GL memory M, samples ("full" for full memory); M*Ts < 1 s gets a warning
+    # memory: 50              # GL memory M, samples, or full memory: full (or 0); M*Ts < 1 s gets a warning.
+                              # Unset: furuta_model.params.DEFAULT_MEMORY (50), the one default of every tool
     polish: true              # least-squares polish from the best wolf (false: the paper's protocol)
     polish_max_nfev: 100
     w_theta: 1.0              # Eq. 13 weights

@@ -11,7 +11,8 @@
     optimizer: fogwo
     population: 25
     iterations: 60
-    memory: 50                # GL memory, samples, or "full"
+    # memory: 50              # GL memory, samples, or full memory: full (or 0); unset:
+                              # furuta_model.params.DEFAULT_MEMORY (50)
     seed: 0                   # -1 draws one
     polish: true
     out_dir: furuta_identified

@@ -20,7 +20,8 @@ from typing import Callable, Iterable
 
 from furuta_model.errors import ConfigError
 
-__all__ = ["MANIFEST", "MAX_POPULATION", "OutputDir", "add_version", "check_population", "version_string"]
+__all__ = ["MANIFEST", "MAX_POPULATION", "OutputDir", "add_version", "check_population", "memory_arg",
+           "memory_help", "version_string"]
 
 #: The list of files a tool wrote into its result folder (read by the next ``--overwrite``).
 MANIFEST = ".furuta-output.json"
@@ -33,6 +34,25 @@ def version_string(prog: str) -> str:
     from furuta_model.cli import version_string as v
 
     return v(prog)
+
+
+def memory_arg(text: str, flag: str = "--memory") -> int | None:
+    """A ``--memory`` value in its canonical form (:func:`furuta_model.params.parse_memory`: M >= 1,
+    None for full memory), refused with the flag's name."""
+    from furuta_model.params import parse_memory
+
+    try:
+        return parse_memory(text)
+    except ValueError as exc:
+        raise ConfigError(f"{flag}: {exc}") from None
+
+
+def memory_help(default: str | None = None) -> str:
+    """The help text of a ``--memory`` option, its default from the one owner."""
+    from furuta_model.params import DEFAULT_MEMORY
+
+    return (f"GL memory M in samples, or full memory: 'full' (or 0) (default: "
+            f"{default or DEFAULT_MEMORY})")
 
 
 def add_version(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

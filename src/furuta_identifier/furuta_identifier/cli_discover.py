@@ -29,6 +29,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from furuta_identifier.cli_common import memory_arg, memory_help
+from furuta_model.params import DEFAULT_MEMORY
+
 __all__ = ["main", "build_parser", "render_report", "make_figures", "render_report_shooting", "make_figures_shooting"]
 
 
@@ -51,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-effects", type=int, default=3, help="name at most K effects (default 3)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="YAML identification configuration, as furuta-identify's (base identification)")
-    p.add_argument("--memory", default=None, help="GL memory M in samples, or 'full' (default: config's, 50)")
+    p.add_argument("--memory", default=None, help=memory_help(f"the config's, else {DEFAULT_MEMORY}"))
     p.add_argument("--candidates", default=None, help="comma-separated effect identifiers (default: all)")
     p.add_argument("--protocol", choices=("free-run", "multiple-shooting"), default=None,
                    help="free-run (paper, default) or multiple-shooting per subsystem (closed-loop data; default "
@@ -443,15 +446,9 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         if args.horizon is not None or args.servo_horizon is not None or args.min_fit_gain is not None:
             raise ConfigError("--horizon/--servo-horizon/--min-fit-gain need --protocol multiple-shooting")
         cfg = load_config(args.config) if args.config else None
-        memory: Any = 50 if cfg is None else cfg.memory
+        memory: Any = DEFAULT_MEMORY if cfg is None else cfg.memory
         if args.memory is not None:
-            if str(args.memory).lower() == "full":
-                memory = None
-            else:
-                try:
-                    memory = int(args.memory)
-                except ValueError:
-                    raise ConfigError(f"--memory must be an integer or 'full', got {args.memory!r}") from None
+            memory = memory_arg(args.memory)
         cands = [c.strip() for c in args.candidates.split(",") if c.strip()] if args.candidates else None
         t0 = time.perf_counter()
         progress(f"reading {len(args.train)} training and {len(args.test)} held-out bags")

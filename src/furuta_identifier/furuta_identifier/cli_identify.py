@@ -24,7 +24,9 @@ import time
 from pathlib import Path
 from typing import Sequence, TextIO
 
-from furuta_identifier.cli_common import add_version, check_population, joint_names, run_in_output_dir
+from furuta_identifier.cli_common import (add_version, check_population, joint_names, memory_arg, memory_help,
+                                          run_in_output_dir)
+from furuta_model.params import memory_label
 
 __all__ = ["main", "build_parser", "ProgressBar"]
 
@@ -77,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="global search (default fogwo)")
     p.add_argument("--population", type=int, default=None, help="wolves (default 25)")
     p.add_argument("--iterations", type=int, default=None, help="iterations (default 60)")
-    p.add_argument("--memory", default=None, help="GL memory M in samples, or 'full' (default 50)")
+    p.add_argument("--memory", default=None, help=memory_help())
     p.add_argument("--seed", type=int, default=None, help="random seed (default: drawn and recorded)")
     p.add_argument("--config", default=None, metavar="FILE", help="YAML configuration (see config/default.yaml)")
     p.add_argument("--no-polish", action="store_true", help="no least-squares polish: the paper's protocol")
@@ -133,9 +135,6 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         from furuta_model.io.results import write_result
         from furuta_model.report import make_figures, render_markdown
 
-        memory: object = None
-        if args.memory is not None:
-            memory = None if str(args.memory).lower() == "full" else _int_arg(args.memory, "--memory")
         overrides = dict(optimizer=args.optimizer, population=args.population, iterations=args.iterations,
                          seed=args.seed, workers=args.workers, scheduler=args.scheduler, protocol=args.protocol,
                          horizon=args.horizon, drift_order=args.drift_order, starts=args.starts,
@@ -143,8 +142,8 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
                          estimate_x0=True if args.estimate_x0 else (False if args.measured_x0 else None),
                          uncertainty=args.uncertainty, checks=False if args.no_checks else None,
                          curriculum=True if args.curriculum else None)
-        if args.memory is not None:
-            overrides["memory"] = memory if memory is not None else "full"
+        if args.memory is not None:  # as a word or a number: an override of None would mean "unchanged"
+            overrides["memory"] = memory_label(memory_arg(args.memory))
         cfg = load_config(args.config, **overrides)
         t0 = time.perf_counter()
         train = read_experiments(args.train, **joint_names(args.joints))
@@ -244,15 +243,6 @@ def _main_real(args: argparse.Namespace) -> int:
     print(f"wrote {jpath}")
     print(f"wrote {rep}")
     return 0
-
-
-def _int_arg(v: str, name: str) -> int:
-    from furuta_model.errors import ConfigError
-
-    try:
-        return int(v)
-    except ValueError:
-        raise ConfigError(f"{name} must be an integer or 'full', got {v!r}") from None
 
 
 if __name__ == "__main__":  # pragma: no cover

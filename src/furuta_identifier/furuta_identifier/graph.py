@@ -648,11 +648,37 @@ def parse_params(text: str) -> dict[str, float]:
     return d
 
 
+def _sim_file_params(args: argparse.Namespace) -> dict[str, Any]:
+    """The simulator's parameter file (``--sim-params``, default its ``config/sim.yaml``): the values
+    that differ from the simulator's defaults (so the node is given only what the file changes; the
+    run sets ``mode`` itself)."""
+    from dataclasses import fields
+
+    from furuta_model import InvalidInputError
+    from furuta_sim_node.engine import SimConfig, params_file, read_params_file
+
+    path = getattr(args, "sim_params", None) or params_file()
+    try:
+        d = read_params_file(path)
+    except InvalidInputError as e:
+        raise GraphError(f"--sim-params: {e}") from None
+    base = SimConfig()
+    return {f.name: d[f.name] for f in fields(SimConfig) if f.name in d and f.name != "mode"
+            and d[f.name] != getattr(base, f.name)}
+
+
 def _model(args: argparse.Namespace) -> dict[str, Any]:
+    """The simulator's parameters: its parameter file's, then --params, --memory, --noise, --sim."""
+    from furuta_model.params import memory_label, parse_memory
+
+    sim = _sim_file_params(args)
     text = args.params or getattr(args, "params_json", None)
-    sim: dict[str, Any] = parse_params(text) if text else {}
+    sim.update(parse_params(text) if text else {})
     if getattr(args, "memory", None) is not None:
-        sim["memory"] = int(args.memory)
+        try:
+            sim["memory"] = memory_label(parse_memory(args.memory))
+        except ValueError as e:
+            raise GraphError(f"--memory: {e}") from None
     if getattr(args, "noise", None):
         sim["noise_std"] = float(args.noise)
     sim.update(_kv(getattr(args, "sim", None), "--sim"))
@@ -681,10 +707,19 @@ def _paper_runs(args: argparse.Namespace, sim: Mapping[str, Any], sig_dir: Path)
     if args.design == "generate":
         from furuta_model import PAPER_PARAMS, FurutaParams
         from furuta_model.generate import PAPER_PLAN, generate_paper_experiments
-        from furuta_model.params import PARAM_NAMES
+        from furuta_model.params import DEFAULT_MEMORY, PARAM_NAMES, parse_memory
 
         p = FurutaParams(**{n: float(sim.get(n, getattr(PAPER_PARAMS, n))) for n in PARAM_NAMES})
-        mem = int(sim.get("memory", 50))
+        mem = parse_memory(sim.get("memory", DEFAULT_MEMORY))
+        if sim.get("model"):  # the simulator's model file: the plan is designed on it
+            from furuta_model.io.results import load_model
+
+            m = load_model(str(sim["model"]))
+            if m.structure != "paper":
+                raise GraphError(f"--design generate plans the paper's experiments on the paper's model; "
+                                 f"{sim['model']} is the {m.structure} structure: use furuta-graph run, or "
+                                 f"--design live")
+            p, mem = m.paper_params(), m.memory
         exps = generate_paper_experiments(p, duration=args.duration, memory=mem, encoder_counts=0,
                                           seed=args.seed)
         sig_dir.mkdir(parents=True, exist_ok=True)
@@ -869,7 +904,11 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--params", help="the model: a YAML/JSON file (flat, params:, ros__parameters or a "
                         "result.json), 6 comma-separated numbers alpha,a,b,gl,d,k, or name=value pairs")
     common.add_argument("--params-json", help="same as --params with a JSON file (as furuta-generate)")
-    common.add_argument("--memory", type=int, default=None, help="GL memory of the simulator (default 50)")
+    common.add_argument("--memory", default=None, help="GL memory of the simulator, samples, or 'full' (or 0) "
+                        "(default: its parameter file's, else furuta_model.params.DEFAULT_MEMORY, 50)")
+    common.add_argument("--sim-params", default=None, metavar="FILE",
+                        help="the simulator's parameter file (/**: ros__parameters:, default its "
+                             "config/sim.yaml); the options above and --sim override it")
     common.add_argument("--noise", type=float, default=0.0, help="simulator angle noise std, rad")
     common.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
     common.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID for the children")

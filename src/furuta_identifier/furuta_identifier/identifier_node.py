@@ -3,7 +3,7 @@
 Bag mode
 --------
 Parameters ``train_bags``, ``test_bags`` (bag directories), ``optimizer`` (fogwo), ``population`` (25),
-``iterations`` (60), ``memory`` (50), ``seed`` (0; -1 draws one), ``polish`` (true), ``out_dir``
+``iterations`` (60), ``memory`` (50, :data:`furuta_model.params.DEFAULT_MEMORY`; ``full`` or 0: full memory), ``seed`` (0; -1 draws one), ``polish`` (true), ``out_dir``
 (``furuta_identified``). ``~/identify`` (std_srvs/Trigger) checks the bags, then runs
 :func:`furuta_model.identification.identify` in a worker thread and answers at once
 (``success=True``, "started"); the node stays responsive. A call while one runs, with no training bag
@@ -94,7 +94,7 @@ from std_srvs.srv import Trigger
 
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
-from furuta_model.params import PARAM_NAMES
+from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
 from furuta_model.streaming import DEFAULT_HORIZON, DEFAULT_WINDOW, MODES, make_predictor
 from furuta_sim_node import param_check, qos
 
@@ -216,7 +216,7 @@ class IdentifierNode(Node):
         decl("optimizer", "fogwo")
         decl("population", 25)
         decl("iterations", 60)
-        decl("memory", 50, dyn)  # samples, or "full" (as in default.yaml)
+        decl("memory", DEFAULT_MEMORY, dyn)  # samples, or "full" / 0 (furuta_model.params.parse_memory)
         decl("seed", 0)
         decl("polish", True)
         decl("out_dir", "furuta_identified")
@@ -225,7 +225,7 @@ class IdentifierNode(Node):
         decl("min_train_fit", 0.0, dyn)
         for n in PARAM_NAMES:
             decl(n, float(getattr(PAPER_PARAMS, n)), dyn)
-        self._ts = float(decl("ts", 0.002, dyn).value)
+        self._ts = float(decl("ts", DEFAULT_TS, dyn).value)
         self._predict = bool(decl("predict", True).value)
         self._mode = str(decl("mode", "open_loop").value)
         self._horizon = int(decl("horizon", DEFAULT_HORIZON).value)
@@ -342,8 +342,7 @@ class IdentifierNode(Node):
         return FurutaParams(**{n: float(self.get_parameter(n).value) for n in PARAM_NAMES})
 
     def _memory(self) -> int | None:
-        m = param_check.memory_value(self.get_parameter("memory").value)
-        return None if m <= 0 else m
+        return parse_memory(self.get_parameter("memory").value)
 
     def _controller_for(self, model: IdentifiedModel) -> Any:
         if model.structure != "physical" or self._mode == "open_loop":
@@ -456,15 +455,15 @@ class IdentifierNode(Node):
             if is_real_data_config(p):
                 return ("real", load_real_config(p), str(p))
         seed = int(self.get_parameter("seed").value)
-        mem = param_check.memory_value(self.get_parameter("memory").value)
+        mem = parse_memory(self.get_parameter("memory").value)
         kw = dict(optimizer=str(self.get_parameter("optimizer").value),
                   population=int(self.get_parameter("population").value),
                   iterations=int(self.get_parameter("iterations").value),
-                  memory=None if mem <= 0 else mem, seed=None if seed < 0 else seed,
+                  memory=mem, seed=None if seed < 0 else seed,
                   polish=bool(self.get_parameter("polish").value))
         try:
             if path:
-                return load_config(path, **{**kw, "memory": kw["memory"] if kw["memory"] is not None else "full"})
+                return load_config(path, **{**kw, "memory": memory_label(kw["memory"])})
             return IdentificationConfig(**kw)
         except (FurutaError, ValueError, TypeError) as e:
             raise FurutaError(f"invalid optimizer settings: {e}") from None

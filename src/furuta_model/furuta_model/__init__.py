@@ -9,7 +9,9 @@ Conventions, written once:
 * The state order is the paper's: ``x = (theta, omega, beta, beta_dot)``.
 * Arrays are time-major: a signal is ``(n_samples,)``, several are ``(n_samples, n_channels)``;
   batches of simulations are ``(n_sets, n_experiments, n_samples)``.
-* Default sample period 0.002 s (500 Hz) and GL memory M = 50.
+* Default sample period 0.002 s (500 Hz) and GL memory M = 50: ``params.DEFAULT_TS`` and
+  ``params.DEFAULT_MEMORY``, the one owner of both; full memory is ``None`` (``params.parse_memory``
+  reads ``"full"`` and ``0``).
 
 Quick use::
 
@@ -17,7 +19,7 @@ Quick use::
     tr = simulate(PAPER_PARAMS, u, ts=0.002, memory=50)
 """
 from .errors import ConfigError, DataError, FurutaError, InvalidInputError
-from .params import BOUNDS, PAPER_PARAMS, PARAM_NAMES, UNITS, FurutaParams
+from .params import BOUNDS, DEFAULT_MEMORY, DEFAULT_TS, PAPER_PARAMS, PARAM_NAMES, UNITS, FurutaParams, parse_memory
 
 __version__ = "0.1.0"
 
@@ -45,11 +47,12 @@ _LAZY: dict[str, str] = {
     "ModelStructure": "structure", "MultipleShooting": "structure", "PaperStructure": "structure",
     "PreparedData": "structure",
     "Prediction": "streaming", "StreamingPredictor": "streaming",
+    "make_plant": "plant",
 }
 _SUBMODULES = ("protocols",)
 
 __all__ = [
-    "BOUNDS", "PAPER_PARAMS", "PARAM_NAMES", "UNITS", "FurutaParams",
+    "BOUNDS", "PAPER_PARAMS", "PARAM_NAMES", "UNITS", "FurutaParams", "DEFAULT_MEMORY", "DEFAULT_TS", "parse_memory",
     "FurutaError", "InvalidInputError", "DataError", "ConfigError",
     *_LAZY, *_SUBMODULES,
 ]

@@ -123,6 +123,66 @@ def _delayed(ubuf, k, m, f):
     return (1.0 - f) * u0 + f * u1
 
 
+@njit(cache=True, inline="always")
+def _plant_step(p, u, th, om, be, bd, ts):
+    """One step of the plant (the continuous model above, semi-implicit Euler) driven by the
+    (delayed) input ``u``: the state at k + 1 from the state at k. The one copy of the equations that
+    the closed loop and the open loop (:func:`closed_loop_sim`, :func:`open_loop_sim`) step."""
+    a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
+    gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
+    kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
+    cb = math.cos(be)
+    sb = math.sin(be)
+    A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
+    B = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+         + kcf * om * om * sb * cb + kw * om * cb)
+    den = 1.0 + mu * sb * sb - rc * kc * cb * cb
+    thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
+    bdd = B + kc * cb * thdd
+    om = om + ts * thdd
+    th = th + ts * om
+    bd = bd + ts * bdd
+    be = be + ts * bd
+    return th, om, be, bd
+
+
+@njit(cache=True, inline="always")
+def _bounded(th, om, be, bd):
+    return abs(th) < _BIG and abs(be) < _BIG and abs(om) < _BIG and abs(bd) < _BIG
+
+
+@njit(cache=True)
+def open_loop_sim(p, u, theta0, omega0, beta0, betad0, k0, ts, th_out, om_out, be_out, bd_out):
+    """The plant alone, driven by the input ``u`` (V, one a sample), from state ``x0`` at sample k0.
+
+    Fills ``*_out[k0:]`` with the state at each sample (``u[k]`` acts from sample k to k + 1, through
+    the delay; ``u`` before k0 is the delay line, 0 V before the record); returns False on divergence
+    (NaN from there on). The same step as :func:`closed_loop_sim` with its controller's gains at 0
+    and the input as its feed-forward, bit for bit, with the rates as outputs too.
+    """
+    dl = p[5] / ts
+    m = int(math.floor(dl))
+    f = dl - m
+    n = u.size
+    th, om, be, bd = theta0, omega0, beta0, betad0
+    for k in range(k0, n):
+        th_out[k] = th
+        om_out[k] = om
+        be_out[k] = be
+        bd_out[k] = bd
+        if k == n - 1:
+            break
+        th, om, be, bd = _plant_step(p, _delayed(u, k, m, f), th, om, be, bd, ts)
+        if not _bounded(th, om, be, bd):
+            for i in range(k + 1, n):
+                th_out[i] = np.nan
+                om_out[i] = np.nan
+                be_out[i] = np.nan
+                bd_out[i] = np.nan
+            return False
+    return True
+
+
 @njit(cache=True)
 def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
                     kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max, ts,
@@ -135,9 +195,6 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
     rounds the angles the controller sees to multiples of ``quant`` rad (the encoder resolution; the
     outputs stay unquantised), 0 feeds it the exact simulated angles.
     """
-    a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
-    gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
-    kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
     dl = p[5] / ts
     m = int(math.floor(dl))
     f = dl - m
@@ -167,20 +224,8 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
         ubuf[k] = uc
         if k == n - 1:
             break
-        u = _delayed(ubuf, k, m, f)
-        cb = math.cos(be)
-        sb = math.sin(be)
-        A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
-        B = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-             + kcf * om * om * sb * cb + kw * om * cb)
-        den = 1.0 + mu * sb * sb - rc * kc * cb * cb
-        thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
-        bdd = B + kc * cb * thdd
-        om = om + ts * thdd
-        th = th + ts * om
-        bd = bd + ts * bdd
-        be = be + ts * bd
-        if not (abs(th) < _BIG and abs(be) < _BIG and abs(om) < _BIG and abs(bd) < _BIG):
+        th, om, be, bd = _plant_step(p, _delayed(ubuf, k, m, f), th, om, be, bd, ts)
+        if not _bounded(th, om, be, bd):
             for i in range(k + 1, n):
                 th_out[i] = np.nan
                 be_out[i] = np.nan

@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
 from .errors import InvalidInputError
+from .params import DEFAULT_TS
 
 DEFAULT_CUTOFF = 0.1  # Hz
 DEFAULT_ORDER = 2
@@ -34,7 +35,7 @@ def correct_offline(
     beta_ref: ArrayLike,
     beta_hat: ArrayLike,
     *,
-    ts: float = 0.002,
+    ts: float = DEFAULT_TS,
     cutoff: float = DEFAULT_CUTOFF,
     mode: Literal["zero-phase", "causal"] = "zero-phase",
 ) -> NDArray[np.float64]:
@@ -73,7 +74,7 @@ class CausalBiasCorrector:
     0.1
     """
 
-    def __init__(self, ts: float = 0.002, cutoff: float = DEFAULT_CUTOFF) -> None:
+    def __init__(self, ts: float = DEFAULT_TS, cutoff: float = DEFAULT_CUTOFF) -> None:
         self.sos = design(ts, cutoff)
         self._zi0 = signal.sosfilt_zi(self.sos)
         self._z: NDArray[np.float64] | None = None

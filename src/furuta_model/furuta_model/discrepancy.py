@@ -49,7 +49,7 @@ from .experiment import Experiment
 from .identifiability import check_excitation
 from .initial_state import needs_estimate, pre_sample_state, rest_anchored
 from .metrics import DEFAULT_TRANSIENT, fit_percent, transient_samples
-from .params import ParamsLike, as_params
+from .params import DEFAULT_MEMORY, DEFAULT_TS, ParamsLike, as_params
 
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
@@ -340,7 +340,7 @@ def _sg(x: NDArray[np.float64], eps: float) -> NDArray[np.float64]:
     return x / np.sqrt(x * x + eps * eps)
 
 
-def equation_errors(p: ArrayLike, exp: Experiment, *, memory: int | None = 50) -> dict[str, NDArray[np.float64]]:
+def equation_errors(p: ArrayLike, exp: Experiment, *, memory: int | None = DEFAULT_MEMORY) -> dict[str, NDArray[np.float64]]:
     """Equation errors of the servo and the pendulum on measured data, for an extended vector ``p``.
 
     Rates and accelerations are Savitzky-Golay derivatives (31 samples, cubic) of the measured angles.
@@ -464,7 +464,7 @@ def _binned(x: NDArray[np.float64], y: NDArray[np.float64], bins: int = 12) -> d
 
 
 def analyse_residuals(fit: Fit, train: Sequence[Experiment], test: Sequence[Experiment], *,
-                      memory: int | None = 50, transient: float = DEFAULT_TRANSIENT,
+                      memory: int | None = DEFAULT_MEMORY, transient: float = DEFAULT_TRANSIENT,
                       segment: float = 2.0) -> dict[str, Any]:
     """Where model and data disagree (issue 5, step 2), as a JSON-friendly dict.
 
@@ -647,7 +647,7 @@ class DiscoveryResult:
     criterion: str = ""
     timing: dict[str, float] = field(default_factory=dict)
     seed: int = 0
-    memory: Optional[int] = 50
+    memory: Optional[int] = DEFAULT_MEMORY
 
     def as_dict(self) -> dict[str, Any]:
         def tf(f: Fit, role: str) -> dict[str, Any]:
@@ -779,7 +779,7 @@ def discover(
     *,
     max_effects: int = 3,
     seed: int = 0,
-    memory: int | None = 50,
+    memory: int | None = DEFAULT_MEMORY,
     transient: float = DEFAULT_TRANSIENT,
     w_theta: float = 1.0,
     w_beta: float = 3.0,
@@ -975,8 +975,8 @@ def excitation(n: int, ts: float, amplitude: float, rng: np.random.Generator,
 
 
 def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | None = None, *,
-                        n_experiments: int = 8, duration: float = 30.0, ts: float = 0.002,
-                        memory: int | None = 50, seed: int = 0, encoder_counts: int = 2048,
+                        n_experiments: int = 8, duration: float = 30.0, ts: float = DEFAULT_TS,
+                        memory: int | None = DEFAULT_MEMORY, seed: int = 0, encoder_counts: int = 2048,
                         noise_std: float = 0.0, amplitude: tuple[float, float] = (0.35, 0.6),
                         replace_coupling: bool = False, prefix: str = "exp",
                         max_swing: float = 0.6, start: str = "rest") -> list[Experiment]:

@@ -63,7 +63,8 @@ from .errors import DataError, FurutaError, InvalidInputError
 from .experiment import Experiment
 from .fractional import gl_weights
 from .hybrid import Trajectory, simulate, simulate_batch
-from .params import PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+from .params import (DEFAULT_MEMORY, DEFAULT_TS, PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params,
+                     check_physical, parse_memory)
 
 __all__ = ["ExperimentPlan", "PAPER_PLAN", "STARTS", "generate_experiment", "generate_paper_experiments",
            "write_paper_bags", "write_generated_bags", "quantize", "sensitivity", "main"]
@@ -320,9 +321,9 @@ def generate_experiment(
     plan: ExperimentPlan,
     params: ParamsLike = PAPER_PARAMS,
     *,
-    ts: float = 0.002,
+    ts: float = DEFAULT_TS,
     duration: float = 30.0,
-    memory: int | None = 50,
+    memory: int | None = DEFAULT_MEMORY,
     encoder_counts: int = 2048,
     noise_std: float = 0.0,
     drift: float = 0.0,
@@ -414,9 +415,9 @@ def generate_experiment(
 def generate_paper_experiments(
     params: ParamsLike = PAPER_PARAMS,
     *,
-    ts: float = 0.002,
+    ts: float = DEFAULT_TS,
     duration: float = 30.0,
-    memory: int | None = 50,
+    memory: int | None = DEFAULT_MEMORY,
     encoder_counts: int = 2048,
     noise_std: float = 0.0,
     drift: float = 0.0,
@@ -493,7 +494,7 @@ def generate_paper_experiments(
 
 
 def sensitivity(exp: Experiment, params: ParamsLike = PAPER_PARAMS, *, rel: float = 1e-3,
-                memory: int | None = 50) -> dict[str, float]:
+                memory: int | None = DEFAULT_MEMORY) -> dict[str, float]:
     """How hard an experiment is to fit by free-run output error: the worst beta error when any one
     parameter is off by ``+-rel`` (relative), replaying the recorded input.
 
@@ -610,8 +611,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--drift-kind", choices=("sine", "walk"), default="sine")
     ap.add_argument("--encoder-counts", type=int, default=2048, help="counts per revolution (0: none)")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per experiment (default 30)")
-    ap.add_argument("--ts", type=float, default=0.002, help="sample period, s (default 0.002)")
-    ap.add_argument("--memory", type=int, default=50, help="GL memory of the true model (0: full)")
+    ap.add_argument("--ts", type=float, default=DEFAULT_TS, help=f"sample period, s (default {DEFAULT_TS:g})")
+    ap.add_argument("--memory", type=_memory, default=DEFAULT_MEMORY,
+                    help=f"GL memory of the true model, samples, or 'full' (or 0) (default {DEFAULT_MEMORY})")
     ap.add_argument("--max-angle", type=float, default=150.0,
                     help="largest swing of the energy-pumping runs, deg (0: no limit)")
     ap.add_argument("--start", choices=STARTS + ("mixed",), default="rest",
@@ -629,12 +631,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
 
+def _memory(text: str) -> int | None:
+    """``--memory``: :func:`~furuta_model.params.parse_memory` (argparse reports a ValueError as invalid)."""
+    return parse_memory(text)
+
+
 def _run(args: argparse.Namespace) -> int:
     try:
         p = _parse_params(args)
         t0 = time.perf_counter()
         exps = generate_paper_experiments(
-            p, ts=args.ts, duration=args.duration, memory=None if args.memory == 0 else args.memory,
+            p, ts=args.ts, duration=args.duration, memory=args.memory,
             encoder_counts=args.encoder_counts, noise_std=args.noise, drift=args.drift,
             drift_kind=args.drift_kind, seed=args.seed, start=args.start,
             max_angle=None if args.max_angle == 0 else math.radians(args.max_angle))
@@ -656,7 +663,7 @@ def _run(args: argparse.Namespace) -> int:
         line = (f"{str(path):<{w}} {src['role']:<6} {src['kind']:<10} {np.max(np.abs(e.u)):8.2f} "
                 f"{src['max_beta_deg']:15.1f}")
         if args.sensitivity:
-            sv = sensitivity(e, p, rel=args.sensitivity, memory=None if args.memory == 0 else args.memory)
+            sv = sensitivity(e, p, rel=args.sensitivity, memory=args.memory)
             line += f" {sv['fit_truth']:10.2f} {sv['fit_beta']:14.2f} {sv['rmse_beta']:9.4f}"
         print(line)
     train = " ".join(str(x) for x, e in zip(paths, exps) if e.source["role"] == "train")

@@ -25,12 +25,9 @@ from numpy.typing import ArrayLike, NDArray
 from . import _kernels
 from .errors import InvalidInputError
 from .fractional import _check_memory, gl_weights
-from .params import PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+from .params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 
 State = tuple[float, float, float, float]
-
-DEFAULT_TS = 0.002
-DEFAULT_MEMORY = 50
 
 
 @dataclass(frozen=True)

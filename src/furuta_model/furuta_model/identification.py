@@ -54,7 +54,7 @@ from .uncertainty import Uncertainty
 from .metrics import Scores, scores
 from .optimize import OptimizeResult, iterations_to_converge
 from .optimize import minimize as _gwo_minimize
-from .params import FurutaParams
+from .params import DEFAULT_MEMORY, FurutaParams, parse_memory
 from .structure import ModelStructure, PaperStructure, PreparedData, batch_outputs, multiple_shooting
 
 __all__ = [
@@ -98,8 +98,9 @@ class IdentificationConfig:
     population, iterations : int
         Swarm size and iterations (the paper: 25 x 60).
     memory : int or None
-        GL memory length M in samples (None: full memory). Identified a, b, alpha only mean
-        something together with M and ts.
+        GL memory length M in samples (default :data:`~furuta_model.params.DEFAULT_MEMORY`; None:
+        full memory, also spelt ``"full"`` or 0, :func:`~furuta_model.params.parse_memory`).
+        Identified a, b, alpha only mean something together with M and ts.
     seed : int or None
         Random seed; None draws one (recorded in the result).
     polish : bool
@@ -154,7 +155,7 @@ class IdentificationConfig:
     optimizer: str = "fogwo"
     population: int = 25
     iterations: int = 60
-    memory: Optional[int] = 50
+    memory: Optional[int] = DEFAULT_MEMORY
     seed: Optional[int] = None
     polish: bool = True
     polish_max_nfev: int = 100
@@ -207,10 +208,10 @@ class IdentificationConfig:
             if not _is_int(v) or v < lo:
                 raise bad(key, f"an integer >= {lo}")
             object.__setattr__(self, key, int(v))
-        if self.memory is not None:
-            if not _is_int(self.memory) or self.memory < 1:
-                raise bad("memory", "an integer >= 1 or null (full memory)")
-            object.__setattr__(self, "memory", int(self.memory))
+        try:  # one canonical full memory (None), whichever spelling the file or caller used
+            object.__setattr__(self, "memory", parse_memory(self.memory))
+        except InvalidInputError:
+            raise bad("memory", "an integer >= 1, or full memory: 'full', 0 or null") from None
         if self.seed is not None:
             if not _is_int(self.seed) or self.seed < 0:
                 raise bad("seed", "a non-negative integer or null")
@@ -313,8 +314,6 @@ class IdentificationConfig:
         unknown = sorted(set(nested) - names)
         if unknown:
             raise ConfigError(f"unknown config key {unknown[0]!r} (known keys: {sorted(names)})")
-        if isinstance(nested.get("memory"), str) and nested["memory"].lower() in ("full", "none", "null"):
-            nested["memory"] = None
         if "x0_free" in nested and isinstance(nested["x0_free"], (list, tuple)):
             nested["x0_free"] = tuple(nested["x0_free"])
         try:

@@ -7,6 +7,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InvalidInputError
+from .params import DEFAULT_TS
 
 DEFAULT_TRANSIENT = 0.5  # s
 
@@ -41,7 +42,7 @@ def transient_samples(ts: float, transient: float = DEFAULT_TRANSIENT) -> int:
     return int(np.ceil(transient / ts - 1e-9))
 
 
-def fit_percent(y: ArrayLike, yhat: ArrayLike, *, ts: float = 0.002, transient: float = DEFAULT_TRANSIENT) -> float:
+def fit_percent(y: ArrayLike, yhat: ArrayLike, *, ts: float = DEFAULT_TS, transient: float = DEFAULT_TRANSIENT) -> float:
     """Normalised fit ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``, as MATLAB's ``compare``.
 
     Returns ``-inf`` if the prediction is not finite.
@@ -56,19 +57,19 @@ def fit_percent(y: ArrayLike, yhat: ArrayLike, *, ts: float = 0.002, transient: 
     return float(100.0 * (1.0 - num / den))
 
 
-def rmse(y: ArrayLike, yhat: ArrayLike, *, ts: float = 0.002, transient: float = DEFAULT_TRANSIENT) -> float:
+def rmse(y: ArrayLike, yhat: ArrayLike, *, ts: float = DEFAULT_TS, transient: float = DEFAULT_TRANSIENT) -> float:
     """Root-mean-square error after the transient exclusion."""
     a, b = _pair(y, yhat, ts, transient)
     return float(np.sqrt(np.mean((a - b) ** 2)))
 
 
-def mae(y: ArrayLike, yhat: ArrayLike, *, ts: float = 0.002, transient: float = DEFAULT_TRANSIENT) -> float:
+def mae(y: ArrayLike, yhat: ArrayLike, *, ts: float = DEFAULT_TS, transient: float = DEFAULT_TRANSIENT) -> float:
     """Mean absolute error after the transient exclusion."""
     a, b = _pair(y, yhat, ts, transient)
     return float(np.mean(np.abs(a - b)))
 
 
-def scores(y: ArrayLike, yhat: ArrayLike, *, ts: float = 0.002, transient: float = DEFAULT_TRANSIENT) -> Scores:
+def scores(y: ArrayLike, yhat: ArrayLike, *, ts: float = DEFAULT_TS, transient: float = DEFAULT_TRANSIENT) -> Scores:
     """All three measures at once."""
     return Scores(fit_percent(y, yhat, ts=ts, transient=transient), rmse(y, yhat, ts=ts, transient=transient),
                   mae(y, yhat, ts=ts, transient=transient))

@@ -18,6 +18,13 @@ for d and k; we use d in [0.01, 5] and k in [0.1, 20], which contain every value
 experiments and our simulations imply (d = 0.83 gives zeta = 0.08 at sqrt(gl) = 5 rad/s; k = 5.4).
 Real machines may need wider bounds (the QUBE-Servo 2 has gl close to 114): bounds are an option of
 every identification entry point.
+
+The discretisation's two numbers are owned here too: :data:`DEFAULT_TS` (0.002 s, 500 Hz) and
+:data:`DEFAULT_MEMORY` (GL memory M = 50 samples), the default of every function, CLI, node and
+configuration file that takes them (a and b only mean something together with M and Ts, so every
+result records both). Full memory (all past samples) has one canonical value, ``None``; the spellings a
+user may write (``"full"``, or ``0`` where only integers fit, as in ROS parameters and
+``furuta-generate --memory``) are read by :func:`parse_memory`.
 """
 from __future__ import annotations
 
@@ -31,6 +38,61 @@ from numpy.typing import NDArray
 from .errors import InvalidInputError
 
 PARAM_NAMES: tuple[str, ...] = ("alpha", "a", "b", "gl", "d", "k")
+
+#: Sample period in s (500 Hz): the default of every simulation, node and identification.
+DEFAULT_TS: float = 0.002
+#: GL memory M in samples: the default of every simulation, node and identification.
+DEFAULT_MEMORY: int = 50
+#: The spellings of full memory :func:`parse_memory` accepts besides ``None`` (strings, any case).
+FULL_MEMORY_WORDS: tuple[str, ...] = ("full", "none", "null")
+
+
+def parse_memory(value: object) -> int | None:
+    """A GL memory as a user writes it, in its canonical form: an integer M >= 1, or None (full).
+
+    Parameters
+    ----------
+    value : int, str, float or None
+        ``None``, ``"full"`` (also ``"none"``/``"null"``, any case) or ``0`` for full memory (0 where
+        only an integer fits: ROS parameters, ``furuta-generate --memory``); otherwise a whole number
+        of samples >= 1, as a number or a string (``50``, ``"50"``, ``50.0``).
+
+    Raises
+    ------
+    InvalidInputError
+        For anything else (negative numbers, fractions, booleans, other words), naming the spellings.
+
+    Examples
+    --------
+    >>> parse_memory(50), parse_memory("full"), parse_memory(0), parse_memory(None), parse_memory("20")
+    (50, None, None, None, 20)
+    """
+    bad = InvalidInputError(f"memory must be a whole number of samples >= 1, or full memory ('full', 0 or "
+                            f"null), got {value!r}")
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        raise bad
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in FULL_MEMORY_WORDS:
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            raise bad from None
+    try:
+        f = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise bad from None
+    if not math.isfinite(f) or f != int(f) or f < 0:
+        raise bad
+    return None if f == 0 else int(f)
+
+
+def memory_label(memory: int | None) -> str:
+    """How a canonical memory is written back (YAML, ROS parameters, reports): ``"full"`` or the number."""
+    return "full" if memory is None else str(int(memory))
 
 #: Search bounds (lower, upper) per parameter: Table I of the paper, plus our bounds on d and k.
 BOUNDS: dict[str, tuple[float, float]] = {

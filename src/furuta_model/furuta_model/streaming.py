@@ -32,6 +32,7 @@ from .errors import InvalidInputError
 from .initial_state import pre_sample_state
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
+from .plant import PhysicalPlant, make_plant
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW"]
@@ -230,13 +231,13 @@ class StreamingPredictor:
 
 # ================================================================================================
 # Prediction modes beside the open-loop run: k-step-ahead ("horizon") and model + controller
-# ("closed_loop"), over the paper's model or the physical structure of an identified result.
+# ("closed_loop"), over the paper's model or the physical structure of an identified result: the
+# windows run on the plant of furuta_model.plant (make_plant), the object the simulator node steps.
 MODES: tuple[str, ...] = ("open_loop", "horizon", "closed_loop")
 #: Default horizon H (samples) and state-estimation window W (samples) of the k-step-ahead predictor.
 DEFAULT_HORIZON = 50
 DEFAULT_WINDOW = 50
 _FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the state (rad, rad/s)
-_MAX_DELAY_PAD = 2  # samples of input history kept before a window beyond the model's delay
 
 
 def _interrupt_reason(last: float | None, stamp: float, ts: float, gap_periods: float,
@@ -300,105 +301,6 @@ def _checked_sample(stamp: float, u: float, theta: float, beta: float, omega: fl
                                         ("target_alpha", target_alpha), ("feedforward", feedforward))]
     return (_finite("stamp", stamp), vals, None if omega is None else _finite("omega", omega),
             None if beta_dot is None else _finite("beta_dot", beta_dot))
-
-
-class _PaperPlant:
-    """The paper's six-parameter model over a window (:func:`furuta_model.hybrid.simulate`)."""
-
-    delay_samples = 0
-    controlled = False
-
-    def __init__(self, params: FurutaParams, ts: float, memory: int | None) -> None:
-        self.params, self.ts, self.memory = params, ts, memory
-
-    def run(self, h: _History, a: int, x0: NDArray[np.float64], steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
-        """Angles at samples ``a .. a + steps`` from state ``x0`` at ``a``, driven by the held inputs."""
-        from .hybrid import simulate
-
-        tr = simulate(self.params, h.window("u", a, a + steps + 1), ts=self.ts, memory=self.memory,
-                      x0=tuple(map(float, x0)))
-        return tr.theta, tr.beta, not tr.diverged
-
-
-class _PhysicalPlant:
-    """The physical structure over a window: :func:`furuta_model._kernels_real.closed_loop_sim`, with the
-    run's controller in the loop (``controller``), or with a zero controller and the applied voltage as
-    feed-forward (open loop: the same kernel, so the same step equations)."""
-
-    def __init__(self, vector: NDArray[np.float64], ts: float, controller: Any = None) -> None:
-        from . import _kernels_real as kr
-
-        self._kr = kr
-        self.p = np.ascontiguousarray(vector, dtype=np.float64)
-        if not kr.valid(self.p, ts):
-            raise InvalidInputError("physical parameters are not simulable (a < 0, b > 0, gl > 0, delay within "
-                                    f"{kr.MAX_DELAY_SAMPLES} samples, 1 - r_react k_acc > 0.05 needed)")
-        self.ts = ts
-        self.controller = controller
-        self.controlled = controller is not None
-        self.delay_samples = int(math.floor(self.p[kr.I_DELAY] / ts)) + _MAX_DELAY_PAD
-        if self.controlled:
-            g, c = controller.filter_coefficients(ts)
-            self._gains = (controller.kp_theta, controller.kd_theta, controller.kp_alpha, controller.kd_alpha, g, c,
-                           controller.u_max)
-        else:
-            self._gains = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e300)
-
-    def run(self, h: _History, a: int, x0: NDArray[np.float64], steps: int,
-            filt: tuple[float, float, float, float] | None = None, u_channel: str = "u",
-            u_out: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
-        """Angles at samples ``a .. a + steps`` from ``x0`` at ``a``; inputs before ``a`` (the delay line)
-        from the held channel ``u_channel``; ``u_out`` receives the plant inputs of ``a .. a + steps``."""
-        D = self.delay_samples
-        i0, i1 = a - D, a + steps + 1
-        u = np.ascontiguousarray(h.window(u_channel, i0, i1))
-        n = i1 - i0
-        th, be, ub = np.empty(n), np.empty(n), np.empty(n)
-        if self.controlled:
-            ff = np.ascontiguousarray(h.window("ff", i0, i1))
-            tt = np.ascontiguousarray(h.window("tt", i0, i1))
-            ta = np.ascontiguousarray(h.window("ta", i0, i1))
-            if filt is None:  # the filter states after sample a - 1, from the measured record
-                j = max(a - 1, 0)
-                filt = (h.a["y_th"][j], h.a["e_th"][j], h.a["y_al"][j], h.a["e_al"][j]) if a > 0 else (0.0,) * 4
-        else:
-            ff, tt, ta = u, u, u  # zero gains: the controller's output is the feed-forward, the applied voltage
-            filt = (0.0, 0.0, 0.0, 0.0)
-        ok = self.call(u, ff, tt, ta, x0, filt, th, be, ub)
-        if u_out is not None:
-            u_out[:] = ub[D:]
-        return th[D:], be[D:], ok
-
-    def call(self, u: NDArray[np.float64], ff: NDArray[np.float64], tt: NDArray[np.float64],
-             ta: NDArray[np.float64], x0: Any, filt: Any, th: NDArray[np.float64], be: NDArray[np.float64],
-             ub: NDArray[np.float64]) -> bool:
-        """The kernel over arrays starting ``delay_samples`` before the start sample (the delay line)."""
-        G = self._gains
-        return bool(self._kr.closed_loop_sim(self.p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]),
-                                             float(x0[3]), self.delay_samples, G[0], G[1], G[2], G[3], G[4], G[5],
-                                             float(filt[0]), float(filt[1]), float(filt[2]), float(filt[3]), G[6],
-                                             self.ts, th, be, ub, 0.0))
-
-
-def make_plant(model: Any, *, ts: float | None = None, controller: Any = None, memory: int | None = DEFAULT_MEMORY) -> Any:
-    """The window simulator of an :class:`~furuta_model.io.results.IdentifiedModel`, a FurutaParams or
-    a mapping of the paper's six; ``controller`` (a :class:`~furuta_model.controller.PDController`)
-    closes the loop (physical structure only)."""
-    from .io.results import IdentifiedModel
-
-    if isinstance(model, IdentifiedModel):
-        tsv = float(ts if ts is not None else model.ts)
-        if model.structure == "physical":
-            return _PhysicalPlant(model.vector(), tsv, controller)
-        if controller is not None:
-            raise InvalidInputError("a controller in the loop needs the physical structure; the paper's model "
-                                    "is driven by the voltage")
-        return _PaperPlant(model.paper_params(), tsv, model.memory)
-    if controller is not None:
-        raise InvalidInputError("a controller in the loop needs the physical structure (a result.json of it)")
-    p = as_params(model)
-    check_physical(p.to_array())
-    return _PaperPlant(p, float(ts if ts is not None else DEFAULT_TS), memory)
 
 
 def _pd_filter(g: float, c: float, y: float, e_prev: float, e: float) -> float:
@@ -632,7 +534,7 @@ class FreeRunPredictor(_Stream):
     def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None, window: int = DEFAULT_WINDOW,
                  iterations: int = 3, gap_periods: float = DEFAULT_GAP_PERIODS) -> None:
         plant = make_plant(model, ts=ts, controller=controller)
-        if not isinstance(plant, _PhysicalPlant):
+        if not isinstance(plant, PhysicalPlant):
             raise InvalidInputError("the free-run predictor steps the physical structure; for the paper's model "
                                     "use StreamingPredictor (open loop)")
         super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations)

@@ -1,7 +1,11 @@
 """Node-free logic of the simulator node: configuration checks, input conditioning, stepping, sensors.
 
-:class:`SimEngine` wraps the core's :class:`furuta_model.Stepper` (the exact reference discretisation)
-with what a plant in a ROS graph needs: a zero-order hold on the latest command, clamping to
+The model: the paper's six parameters ``alpha .. k`` with ``memory`` (the defaults, Eq. 23), or any
+identified model, ``model`` = a ``result.json`` (:func:`furuta_model.io.results.load_model`): the
+paper's structure with its own parameters, M and Ts, or the physical real-data structure with its
+effects (open loop: the plant without the controller it was identified with, driven by the voltage).
+Either way :class:`SimEngine` steps the core's plant of that model (:func:`furuta_model.plant.make_plant`,
+the object the streaming predictor runs too), with what a plant in a ROS graph needs: a zero-order hold on the latest command, clamping to
 ``voltage_limit``, a ``command_timeout`` after which 0 V is applied, rejection of non-finite commands,
 and optional sensor noise and encoder quantisation. The node only moves messages in and out.
 
@@ -17,23 +21,33 @@ Command handling (documented contract):
 Sensors: ``noise_std`` (rad) adds Gaussian noise to the measured angles and ``encoder_counts`` (counts
 per revolution, 0 = none) quantises them; rates are the model's. Both leave the simulated state alone.
 
-Two ways to step, one model: :meth:`SimEngine.step` advances the core's :class:`~furuta_model.Stepper`
-one sample (closed loop, real time); :meth:`SimEngine.step_block` takes a block of commands known
-ahead (open loop) and computes its samples with the core's compiled :func:`~furuta_model.simulate` on
-every applied voltage since the reset, so a replayed open-loop experiment is bit for bit the offline
-generator's, velocities included (the Stepper's memory sum rounds differently, by about 1e-16). The
+Two ways to step, one model: :meth:`SimEngine.step` advances the plant's stepper one sample (closed
+loop, real time); :meth:`SimEngine.step_block` takes a block of commands known ahead (open loop) and
+computes its samples with the plant's compiled ``simulate`` on every applied voltage since the reset,
+so a replayed open-loop experiment is bit for bit the offline simulation, velocities included (the
+paper's Stepper's memory sum rounds differently, by about 1e-16; the physical stepper is exact). The
 per-block cost is one compiled run over the history (under 1 ms for 30 s at 500 Hz).
+
+The initial state ``theta0 .. beta_dot0`` is the model's own start: for the paper's model the state
+before sample 0 (:mod:`furuta_model.initial_state`), for the physical structure the state at sample 0
+(its input acts from one sample to the next; 0 V before the start). The default, all zero, is at
+rest hanging down for both.
 """
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError, Stepper, simulate
-from furuta_model.params import PARAM_NAMES, check_physical
+# light at import (numpy and the parameters): the compiled plant is imported by SimEngine, so a
+# supervisor checks a configuration (SimConfig without a model file) without loading numba
+from furuta_model import PAPER_PARAMS, FurutaParams, InvalidInputError
+from furuta_model.errors import FurutaError
+from furuta_model.params import DEFAULT_MEMORY, PARAM_NAMES, check_physical, parse_memory
 
 MODES = ("realtime", "lockstep")
 
@@ -48,7 +62,10 @@ class SimConfig:
     gl: float = PAPER_PARAMS.gl
     d: float = PAPER_PARAMS.d
     k: float = PAPER_PARAMS.k
-    memory: int = 50
+    #: GL memory M in samples, or "full" / 0 (furuta_model.params.parse_memory)
+    memory: int | str = DEFAULT_MEMORY
+    #: a result.json (or its directory) of any identified model; "" = the paper's model alpha .. memory
+    model: str = ""
     theta0: float = 0.0
     omega0: float = 0.0
     beta0: float = 0.0
@@ -69,6 +86,23 @@ class SimConfig:
     @property
     def params(self) -> FurutaParams:
         return FurutaParams(**{n: getattr(self, n) for n in PARAM_NAMES})
+
+    @property
+    def memory_samples(self) -> int | None:
+        """The GL memory as the core takes it (None: full memory)."""
+        return parse_memory(self.memory)
+
+    def identified_model(self) -> Any:
+        """The :class:`~furuta_model.io.results.IdentifiedModel` simulated: the ``model`` file's, or
+        the paper's with ``alpha .. k``, ``memory`` and Ts = 1 / ``rate_hz``."""
+        from furuta_model.io.results import IdentifiedModel, load_model
+
+        if not self.model:
+            return IdentifiedModel.paper(self.params, ts=self.ts, memory=self.memory_samples)
+        try:
+            return load_model(self.model)
+        except FurutaError as e:
+            raise InvalidInputError(f"model: {e}") from None
 
     @property
     def x0(self) -> tuple[float, float, float, float]:
@@ -94,6 +128,13 @@ class SimConfig:
                 if v not in MODES:
                     raise InvalidInputError(f"mode must be one of {MODES}, got {v!r}")
                 continue
+            if f.name == "model":
+                if not isinstance(v, str):
+                    raise InvalidInputError(f"model must be the path of a result.json ('' for none), got {v!r}")
+                continue
+            if f.name == "memory":
+                parse_memory(v)  # an integer >= 1, or full memory ("full", 0)
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
                 raise InvalidInputError(f"{f.name} must be a number, got {v!r}")
             if not math.isfinite(float(v)):
@@ -102,8 +143,6 @@ class SimConfig:
             check_physical(self.params.to_array())
         except InvalidInputError as e:
             raise InvalidInputError(str(e).replace("params.", "parameter ")) from None
-        if int(self.memory) != self.memory or self.memory < 1:
-            raise InvalidInputError(f"memory must be an integer >= 1 (GL samples), got {self.memory!r}")
         if not self.voltage_limit > 0:
             raise InvalidInputError(f"voltage_limit must be > 0 V, got {self.voltage_limit}")
         if not self.command_timeout > 0:
@@ -117,7 +156,50 @@ class SimConfig:
             raise InvalidInputError(f"seed must be an integer >= 0, got {self.seed!r}")
         if not 1.0 <= self.rate_hz <= 20000.0:
             raise InvalidInputError(f"rate_hz must lie in [1, 20000] Hz, got {self.rate_hz}")
+        if self.model:
+            m = self.identified_model()
+            if abs(m.ts * self.rate_hz - 1.0) > 1e-9:
+                raise InvalidInputError(f"model {self.model} was identified at Ts = {m.ts:g} s ({1.0 / m.ts:g} Hz): "
+                                        f"its parameters only hold at that rate; set rate_hz:={1.0 / m.ts:g} "
+                                        f"(got {self.rate_hz:g})")
+            from furuta_model.plant import make_plant
+
+            try:
+                make_plant(m)
+            except FurutaError as e:
+                raise InvalidInputError(f"model {self.model}: {e}") from None
         return self
+
+
+def params_file() -> Path:
+    """The simulator's parameter file ``config/sim.yaml`` (installed under ``share/furuta_sim_node``
+    of a prefix on ``AMENT_PREFIX_PATH``, else the source tree's)."""
+    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        p = Path(prefix) / "share" / "furuta_sim_node" / "config" / "sim.yaml"
+        if prefix and p.is_file():
+            return p
+    return Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+
+
+def read_params_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The simulator's parameters in a ``/**: ros__parameters:`` file (or ``furuta_sim:``), checked
+    by :meth:`SimConfig.from_mapping`."""
+    import yaml
+
+    p = Path(path)
+    try:
+        d = yaml.safe_load(p.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise InvalidInputError(f"simulator parameter file {str(p)!r}: cannot read it ({e})") from None
+    sections = [v for k, v in (d or {}).items() if k in ("/**", "**", "furuta_sim", "/furuta_sim")] if isinstance(d, dict) else []
+    if not sections or not isinstance(sections[0], dict) or not isinstance(sections[0].get("ros__parameters"), dict):
+        raise InvalidInputError(f"simulator parameter file {str(p)!r} is not in the '/**: ros__parameters:' form")
+    params = dict(sections[0]["ros__parameters"])
+    try:
+        SimConfig.from_mapping(params)
+    except InvalidInputError as e:
+        raise InvalidInputError(f"simulator parameter file {str(p)!r}: {e}") from None
+    return params
 
 
 class StepOutput(NamedTuple):
@@ -144,13 +226,20 @@ class SimEngine:
     def __init__(self, config: SimConfig) -> None:
         self.config = config.validated()
         self._ts = self.config.ts
-        self._stepper = Stepper(config.params, ts=config.ts, memory=int(config.memory), x0=config.x0)
+        self._set_model(self.config)
         self.reset()
+
+    def _set_model(self, config: SimConfig) -> None:
+        from furuta_model.plant import make_plant
+
+        #: the identified model simulated and its plant (the core object the predictor runs too)
+        self.model = config.identified_model()
+        self.plant = make_plant(self.model)
 
     def reset(self) -> None:
         """Back to the initial state, simulation time 0, no command (0 V), sensor rng re-seeded."""
         c = self.config
-        self._stepper = Stepper(c.params, ts=c.ts, memory=int(c.memory), x0=c.x0)
+        self._stepper = self.plant.stepper(c.x0)
         self._rng = np.random.default_rng(int(c.seed))
         self._cmd = 0.0
         self._cmd_t: float | None = None
@@ -172,16 +261,24 @@ class SimEngine:
     def reconfigure(self, config: SimConfig) -> None:
         """Apply a new configuration live.
 
-        Model parameters or memory: the model restarts its fractional history from the current state
-        (time and command continue). Initial-state values take effect at the next :meth:`reset`.
+        Model parameters or memory (the paper's model): the model restarts its fractional history
+        from the current state (time and command continue). Initial-state values take effect at the
+        next :meth:`reset`. With a ``model`` file the model is the file's: a change of ``model`` or of
+        ``alpha .. k``, ``memory`` is refused (:class:`InvalidInputError`).
         """
         config = config.validated()
         old = self.config
+        changed = [n for n in PARAM_NAMES if getattr(old, n) != getattr(config, n)]
+        changed += ["memory"] if old.memory_samples != config.memory_samples else []
+        if config.model != old.model:
+            raise InvalidInputError("model is read-only once the simulator runs (start it with the file)")
+        if old.model and changed:
+            raise InvalidInputError(f"{', '.join(changed)}: the model is {old.model}'s (model:=...); the paper's "
+                                    "parameters and memory are not used")
         self.config = config
         self._ts = config.ts
-        model_keys = PARAM_NAMES + ("memory",)
-        if any(getattr(old, n) != getattr(config, n) for n in model_keys):
-            self._sync_stepper(old)
+        if changed:
+            self._sync_stepper()  # the old model's state at the current sample
             self._compiled_ok = False
             k = self._stepper.k
             x = self._last_state
@@ -191,7 +288,10 @@ class SimEngine:
                 bdd = -old.gl * math.sin(be) - old.d * bd + old.k * w * math.cos(be)
                 bd = bd + old.ts * bdd
                 x = (th, w, be + old.ts * bd, bd)
-            self._stepper = Stepper(config.params, ts=config.ts, memory=int(config.memory), x0=x)
+            from furuta_model.hybrid import Stepper
+
+            self._set_model(config)
+            self._stepper = Stepper(config.params, ts=config.ts, memory=config.memory_samples, x0=x)
             self._stepper.k = k  # theta then integrates from theta[k-1] on the next step
         if old.seed != config.seed:
             self._rng = np.random.default_rng(int(config.seed))
@@ -246,12 +346,11 @@ class SimEngine:
             be = q * round(be / q)
         return th, be
 
-    def _sync_stepper(self, config: SimConfig | None = None) -> None:
-        """After blocks: replay their applied voltages into a fresh Stepper, so single steps continue."""
+    def _sync_stepper(self) -> None:
+        """After blocks: replay their applied voltages into a fresh stepper, so single steps continue."""
         if self._stepper_synced:
             return
-        c = config or self.config
-        self._stepper = Stepper(c.params, ts=c.ts, memory=int(c.memory), x0=self._x0)
+        self._stepper = self.plant.stepper(self._x0)
         for u in self._u_hist:
             self._stepper.step(u)
         self._stepper_synced = True
@@ -274,9 +373,9 @@ class SimEngine:
         """Take one command per sample and step them all; return the samples and the warnings.
 
         The same contract as :meth:`command` then :meth:`step` for each (clamping, NaN rejection,
-        timeout, sensors), with the states from the compiled :func:`~furuta_model.simulate` over every
-        applied voltage since the reset (see the module docstring). After a live model change the
-        block is stepped by the Stepper instead (the compiled run starts from the reset's state).
+        timeout, sensors), with the states from the plant's compiled ``simulate`` over every applied
+        voltage since the reset (see the module docstring). After a live model change the block is
+        stepped by the stepper instead (the compiled run starts from the reset's state).
         """
         warnings: list[str] = []
         if not self._compiled_ok:
@@ -297,13 +396,8 @@ class SimEngine:
             warnings += [w for w in (w1, w2) if w]
         self._u_hist += applied
         self._stepper_synced = False
-        c = self.config
         n = len(self._u_hist)
-        # padded to the memory length with (causally irrelevant) zeros, so the compiled run uses the
-        # memory M it uses on a whole experiment, whatever the block
-        u = np.zeros(max(n, int(c.memory)))
-        u[:n] = self._u_hist
-        tr = simulate(c.params, u, ts=c.ts, memory=int(c.memory), x0=self._x0)
+        tr = self.plant.simulate(np.asarray(self._u_hist, dtype=np.float64), self._x0)
         th, om, be, bd = (x[k0:n].tolist() for x in (tr.theta, tr.omega, tr.beta, tr.beta_dot))
         ts = self._ts
         outs = []

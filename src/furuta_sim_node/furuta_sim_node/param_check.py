@@ -15,7 +15,7 @@ from typing import Any, Iterable, Sequence
 
 import yaml
 
-__all__ = ["ParameterFileError", "override_names", "check_overrides", "memory_value"]
+__all__ = ["ParameterFileError", "override_names", "check_overrides"]
 
 
 class ParameterFileError(ValueError):
@@ -105,15 +105,3 @@ def check_overrides(node: Any, argv: Sequence[str] | None = None) -> None:
                 if node.get_name() == "furuta_identifier" and any(s.startswith("--params-file") for s in by_src) else "")
         raise ParameterFileError(f"node {node.get_name()} has no parameter(s) {what}{hint}; "
                                  f"its parameters: {', '.join(sorted(declared - {'start_type_description_service'}))}")
-
-
-def memory_value(v: Any) -> int:
-    """A GL-memory parameter: an integer number of samples, or ``full`` (returned as 0: full memory)."""
-    if isinstance(v, str):
-        if v.strip().lower() == "full":
-            return 0
-        try:
-            return int(v)
-        except ValueError:
-            raise ParameterFileError(f"memory must be an integer number of samples or 'full', got {v!r}") from None
-    return int(v)

@@ -1,4 +1,13 @@
-"""ROS 2 simulator node ``furuta_sim``: the hybrid model in place of the real pendulum.
+"""ROS 2 simulator node ``furuta_sim``: an identified model in place of the real pendulum.
+
+The model: the paper's hybrid model with the parameters ``alpha .. k`` and ``memory`` (default the
+paper's Eq. 23, M = 50), or ``model:=path/to/result.json`` (read-only): any identified model as
+:func:`furuta_model.io.results.load_model` reads it, the paper's structure with its own parameters, M
+and Ts, or the physical real-data structure with its effects, simulated open loop (the plant without
+its controller, driven by the voltage, from the initial state ``theta0 .. beta_dot0``: at rest
+hanging down by default). ``rate_hz`` must then be the model's 1/Ts; ``alpha .. k`` and ``memory`` are
+not used. The engine steps the core's plant of the model (:func:`furuta_model.plant.make_plant`),
+the object the identifier node's predictor runs for the same file.
 
 Subscribes ``/furuta/voltage`` (std_msgs/Float64, V, zero-order hold); publishes ``/joint_states``
 (sensor_msgs/JointState: ``arm_joint``, ``pendulum_joint``; position theta, beta from downward in rad;
@@ -62,13 +71,16 @@ from furuta_model.io.bags import _JointStateTemplate, float64_cdr
 from . import param_check, qos
 from .engine import SimConfig, SimEngine, StepOutput
 
-_READ_ONLY = {"mode", "rate_hz"}
+_READ_ONLY = {"mode", "rate_hz", "model"}
 #: Realtime: most steps one timer tick may take to catch up with wall time (25 = 50 ms at 500 Hz).
 MAX_CATCH_UP = 25
 _DESCRIPTIONS = {
     "alpha": "servo fractional order (-)", "a": "servo pole coefficient (s^-alpha, < 0)",
     "b": "servo gain (rad s^-(1+alpha) V^-1)", "gl": "g*l (s^-2)", "d": "pendulum damping (s^-1)",
-    "k": "coupling (s^-1)", "memory": "GL memory length (samples)", "theta0": "initial arm angle (rad)",
+    "k": "coupling (s^-1)", "memory": "GL memory length (samples; 'full' or 0: full memory)",
+    "model": "result.json of an identified model (paper or physical structure) simulated instead of "
+             "alpha..k, memory; read-only",
+    "theta0": "initial arm angle (rad)",
     "omega0": "initial arm rate (rad/s)", "beta0": "initial pendulum angle from downward (rad)",
     "beta_dot0": "initial pendulum rate (rad/s)", "voltage_limit": "command clamp (V)",
     "command_timeout": "no command for this long -> 0 V (s)", "noise_std": "angle noise std (rad)",
@@ -136,7 +148,7 @@ class SimNode(Node):
         # a JointState message and letting rclpy convert it cost 2.5x more than the model step
         self._js_cdr = _JointStateTemplate(qos.JOINT_NAMES)
         self.get_logger().info(
-            f"simulating {cfg.params} memory={cfg.memory} at {cfg.rate_hz:g} Hz, mode={cfg.mode}, "
+            f"simulating the {self.engine.model.describe()} at {cfg.rate_hz:g} Hz, mode={cfg.mode}, "
             f"voltage_limit={cfg.voltage_limit:g} V, command_timeout={cfg.command_timeout:g} s")
 
     # -- callbacks -------------------------------------------------------------------------------
@@ -256,11 +268,10 @@ class SimNode(Node):
         if not changes:
             return SetParametersResult(successful=True)
         try:
-            new = replace(self.engine.config, **changes).validated()
+            self.engine.reconfigure(replace(self.engine.config, **changes))
         except (InvalidInputError, TypeError) as e:
             self.get_logger().warning(f"refused parameter change {changes}: {e}")
             return SetParametersResult(successful=False, reason=str(e))
-        self.engine.reconfigure(new)
         self.get_logger().info(f"applied parameter change {changes}")
         return SetParametersResult(successful=True)
 

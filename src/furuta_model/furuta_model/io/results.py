@@ -38,10 +38,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import DataError
+from ..errors import DataError, InvalidInputError
+from ..params import DEFAULT_MEMORY, DEFAULT_TS, parse_memory
 
 __all__ = ["result_to_dict", "write_result", "read_result", "RESULT_FILE", "real_result_to_dict", "IdentifiedModel",
-           "load_model", "STRUCTURES"]
+           "load_model", "model_from_dict", "model_to_dict", "STRUCTURES"]
 
 RESULT_FILE = "result.json"
 SCHEMA = "furuta.identification/1"
@@ -388,8 +389,8 @@ class IdentifiedModel:
     structure: str
     params: Mapping[str, float]
     effects: tuple[str, ...] = ()
-    ts: float = 0.002
-    memory: int | None = 50
+    ts: float = DEFAULT_TS
+    memory: int | None = DEFAULT_MEMORY
     controller: Mapping[str, float] | None = None
     source: str = "parameters"
     summary: Mapping[str, Any] = field(default_factory=dict)
@@ -401,7 +402,7 @@ class IdentifiedModel:
             raise DataError(f"model ts must be a positive sample period in s, got {self.ts!r}")
 
     @classmethod
-    def paper(cls, params: Any, *, ts: float = 0.002, memory: int | None = 50,
+    def paper(cls, params: Any, *, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
               source: str = "parameters") -> "IdentifiedModel":
         """The paper's model with ``params`` (a FurutaParams or a mapping of the six)."""
         from ..params import as_params
@@ -439,7 +440,7 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     from .._kernels_real import PHYS_NAMES
 
     st = d.get("structure")
-    ts = float(d.get("ts") or 0.002)
+    ts = float(d.get("ts") or DEFAULT_TS)
     summary = (d.get("summary") or {}).get("test") or {}
     if isinstance(st, Mapping) and st.get("name") == "physical":
         vals = dict(st.get("values") or {})
@@ -456,12 +457,37 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     missing = [k for k in ("alpha", "a", "b", "gl", "d", "k") if k not in p]
     if missing:
         raise DataError(f"{source}: params lack {missing}: neither the paper's six nor a physical structure")
-    mem = d.get("memory", 50)
+    try:
+        mem = parse_memory(d.get("memory", DEFAULT_MEMORY))
+    except InvalidInputError as e:
+        raise DataError(f"{source}: {e}") from None
     try:
         return IdentifiedModel.paper({k: float(p[k]) for k in ("alpha", "a", "b", "gl", "d", "k")}, ts=ts,
-                                     memory=None if mem is None or int(mem) <= 0 else int(mem), source=source)
+                                     memory=mem, source=source)
     except Exception as e:  # FurutaError from the parameter checks
         raise DataError(f"{source}: {e}") from None
+
+
+def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
+    """The smallest ``result.json`` dict that :func:`model_from_dict` reads back as ``model`` (a model
+    written from code: a test fixture, a hand-made plant for the simulator); :func:`write_result`
+    writes it. Real results carry much more (:func:`result_to_dict`, :func:`real_result_to_dict`).
+
+    Examples
+    --------
+    >>> m = IdentifiedModel.paper({"alpha": 0.9, "a": -15, "b": 37, "gl": 24.8, "d": 0.83, "k": 5.4}, memory=None)
+    >>> model_from_dict(model_to_dict(m)).memory is None
+    True
+    """
+    d: dict[str, Any] = {"schema": SCHEMA, "params": dict(model.params), "cost": None, "experiments": [],
+                         "summary": {"test": dict(model.summary)}, "ts": model.ts, "memory": model.memory,
+                         "source": model.source}
+    if model.structure == "physical":
+        d["structure"] = {"name": "physical", "effects": list(model.effects), "values": dict(model.params)}
+        d["controller"] = None if model.controller is None else dict(model.controller)
+    else:
+        d["structure"] = "paper"
+    return _clean(d)  # type: ignore[no-any-return]
 
 
 def load_model(path: str | os.PathLike[str]) -> IdentifiedModel:
