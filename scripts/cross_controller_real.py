@@ -15,7 +15,9 @@ is scored on the held-out runs of each controller (closed loop; multiple shootin
 the pendulum beside the constant-velocity baseline on the same windows) and, for a fit on one
 controller, also on every run of the other (none of which it saw). ``--rows 1 both`` runs a subset;
 ``--shared`` fits every parameter shared by all training runs (the config's ``closed_loop.per_run``
-off). Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
+off); ``--set KEY=VALUE`` (repeatable, VALUE read as YAML) overrides a field of the configuration, so
+the config's choices can be compared with others on the same split (for instance
+``--set lead_in_estimate=[] --set "per_run=[u_off,grav_off]"``). Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
 """
 from __future__ import annotations
 
@@ -104,6 +106,8 @@ def main(argv=None) -> int:
                     help="which identifications to run: on controller 1's training runs, 2's, both")
     ap.add_argument("--shared", action="store_true",
                     help="every parameter shared by all training runs (ignore the config's closed_loop.per_run)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config field (VALUE as YAML), e.g. lead_in_estimate=[]")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -113,10 +117,26 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, "cross_controller_real")
     if cfg is None:
         return 2
-    if args.shared:
-        import dataclasses
+    import dataclasses
 
+    if args.shared:
         cfg = dataclasses.replace(cfg, per_run=())
+    if args.set:
+        import yaml
+
+        over = {}
+        for t in args.set:
+            k, _, v = t.partition("=")
+            if k not in {f.name for f in dataclasses.fields(cfg)} - {"train", "test", "smoothing", "controller"}:
+                print(f"cross_controller_real: --set: unknown config field {k!r}", file=sys.stderr)
+                return 2
+            v = yaml.safe_load(v)
+            over[k] = tuple(v) if isinstance(v, list) else v
+        try:
+            cfg = dataclasses.replace(cfg, **over)
+        except (FurutaError, TypeError) as e:
+            print(f"cross_controller_real: --set: {e}", file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     try:
         train = load_runs(cfg, list(cfg.train), args.bags, args.data)

@@ -21,6 +21,10 @@ space-separated list of effects added to it ("" = the base alone). A token ``KEY
 candidate overrides a field of the configuration instead (a fitting choice such as ``w_beta=30`` or
 ``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms.
 About 30-50 s per fit on this 2-core machine, so K x candidates fits in all.
+
+``--multiple-shooting`` fits and validates the multiple-shooting protocols only (servo and pendulum,
+a few seconds a fold), for choices that concern them (``pendulum_start_rate=integrator``). The
+closed-loop runs report the multiple-shooting validation figures too.
 """
 from __future__ import annotations
 
@@ -47,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument("--base-effects", nargs="*", default=None)
     ap.add_argument("--candidate", action="append", default=None,
                     help="extra effects, space separated (repeat; '' = the base alone)")
+    ap.add_argument("--multiple-shooting", action="store_true",
+                    help="fit and validate the multiple-shooting protocols only (no closed loop)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -82,7 +88,8 @@ def main(argv=None) -> int:
             return 2
         try:
             c_cfg = dataclasses.replace(cfg, effects=base + tuple(e for e in extra if e not in base),
-                                        protocol="closed-loop", **over)
+                                        protocol="multiple-shooting" if args.multiple_shooting else "closed-loop",
+                                        **over)
         except (FurutaError, TypeError) as e:
             print(f"cv_real_structure: candidate {c!r}: {e}", file=sys.stderr)
             return 2
@@ -98,6 +105,7 @@ def main(argv=None) -> int:
     ctrl_of = {r.name: g for g, rs in by_ctrl.items() for r in rs}
     rows = []
     t0 = time.perf_counter()
+    main = "servo" if args.multiple_shooting else "closed_loop"  # theta from it; beta from the pendulum's
     for extra, c in sets:
         th, be, th_tr, be_tr, names = [], [], [], [], []
         for g in range(args.folds):
@@ -105,11 +113,12 @@ def main(argv=None) -> int:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = identify_real(tr, groups[g], c)
-            th += [s.theta_fit for s in res.scores["closed_loop"]["test"]]
-            be += [s.beta_fit for s in res.scores["closed_loop"]["test"]]
-            names += [s.name for s in res.scores["closed_loop"]["test"]]
-            th_tr.append(res.summary("train")["closed_loop"]["theta_fit"])
-            be_tr.append(res.summary("train")["closed_loop"]["beta_fit"])
+            bkey = "pendulum" if args.multiple_shooting else "closed_loop"
+            th += [s.theta_fit for s in res.scores[main]["test"]]
+            be += [s.beta_fit for s in res.scores[bkey]["test"]]
+            names += [s.name for s in res.scores[main]["test"]]
+            th_tr.append(res.summary("train")[main]["theta_fit"])
+            be_tr.append(res.summary("train")[bkey]["beta_fit"])
             print(f"[{time.perf_counter() - t0:6.0f} s] +{' +'.join(extra) or ' (base)'} fold {g + 1}/{args.folds}: "
                   f"validation theta/beta {np.mean(th[-len(groups[g]):]):.2f} / {np.mean(be[-len(groups[g]):]):.2f} %",
                   flush=True)
@@ -118,8 +127,12 @@ def main(argv=None) -> int:
                      "train_theta": float(np.mean(th_tr)), "train_beta": float(np.mean(be_tr)),
                      "val_by_controller": {g: [float(np.mean([v for v, n in zip(x, names) if ctrl_of[n] == g]))
                                                for x in (th, be)] for g in by_ctrl}})
+    what = ("multiple shooting: theta = servo H = {}, beta = pendulum H = {}".format(cfg.servo_horizon, cfg.pendulum_horizon)
+            if args.multiple_shooting else "closed loop, one run")
+    start = max(cfg.start_time, cfg.lead_in[1]) if cfg.lead_in else cfg.start_time
     lines = [f"Cross-validation over the {len(runs)} training runs ({args.folds} folds, run i in fold i mod "
-             f"{args.folds}); closed loop, one run from {cfg.start_time} s; base effects: {', '.join(base)}.", "",
+             f"{args.folds}); {what}, from {start:g} s (the config's; a candidate may change it); base effects: "
+             f"{', '.join(base)}.", "",
              "| added to the base | validation theta fit % | validation beta fit % | fit-set theta / beta fit % |"
              + "".join(f" validation theta / beta, controller {g} |" for g in by_ctrl if len(by_ctrl) > 1),
              "|---|---|---|---|" + "---|" * (len(by_ctrl) if len(by_ctrl) > 1 else 0)]

@@ -16,13 +16,21 @@ Three parts, each on every run of both data sets (about 1 min):
    ``cross_controller.json``; default: fitted here on the config's controller-1 training runs);
    per run the mean beta error and the fit with that mean removed.
 3. **The protocols' own floor at each controller's signal level**: noise-free runs made by that
-   model in closed loop with each data set's controller and references (encoder-quantised), then
-   multiple shooting fitted on 3 and scored on 3 of them. The structure is exact there, so what is
-   missing to 100 % is the protocol's (smoothed start states and drive signals).
+   model in closed loop with each data set's controller and references, exact and encoder-quantised,
+   then multiple shooting of the pendulum scored at the true parameters and fitted on 3 and scored on
+   3 of them, with each window start rate (``central``, the smoothed derivative; ``integrator``, the
+   rate the semi-implicit Euler step carries), beside the servo's. The structure is exact there, so
+   what is missing to 100 % is the protocol's (start states, smoothed drive) and, quantised, the
+   encoder's: the last column is the fit of the exact model angle against its quantised copy, the
+   ceiling no prediction scored against encoder counts can pass.
+4. **Ringing**: per run, during the excitation (4-16 s), the 5-8 Hz power of the measured and of the
+   simulated beta and plant input (Welch), and where the closed-loop beta error's power lies (share
+   above 6 Hz). A run whose real loop rings where the model does not shows measured above simulated.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -55,21 +63,31 @@ def holding_voltage(groups):
     return out
 
 
-def beta_offsets(cl, x, groups):
+def beta_offsets(cl, x, groups, lead_in):
     from furuta_model.metrics import fit_percent
+    from furuta_model.protocols import lead_in_means
 
+    i_g, i_t = cl.param_names.index("grav_off"), cl.param_names.index("g_th")
     rows = []
     for g, runs in groups.items():
         for e in runs:
             th, be, _, ok = cl.simulate(x, e)
             k = int(round(cl.start_time / e.ts))
             err = be[k:] - e.beta[k:]
+            # the same run with its own zero from its lead-in (no fit), scored after the lead-in
+            mb, mt, _ = lead_in_means(e, lead_in)
+            x2 = np.array(x, dtype=float)
+            x2[i_g] = mb - x2[i_t] * mt
+            _, be2, _, _ = cl.simulate(x2, e)
             rows.append({"controller": g, "run": e.name, "beta_fit": float(fit_percent(e.beta, be, ts=e.ts,
                                                                                    transient=cl.start_time)),
                          "mean_beta_error_mrad": float(1e3 * np.mean(err)),
                          "beta_fit_without_mean": float(fit_percent(e.beta, be - np.mean(err), ts=e.ts,
                                                                     transient=cl.start_time)),
-                         "beta_std_mrad": float(1e3 * np.std(e.beta[k:]))})
+                         "beta_std_mrad": float(1e3 * np.std(e.beta[k:])),
+                         "lead_in_zero_mrad": float(1e3 * x2[i_g]),
+                         "beta_fit_after_lead_in": float(fit_percent(e.beta, be, ts=e.ts, transient=lead_in[1])),
+                         "beta_fit_own_zero": float(fit_percent(e.beta, be2, ts=e.ts, transient=lead_in[1]))})
     return rows
 
 
@@ -77,27 +95,69 @@ def protocol_floor(cfg, cl, x, groups):
     from furuta_model.experiment import Experiment
     from furuta_model.protocols import evaluate, fit
 
-    sv, pe, _ = cfg.structures()
+    from furuta_model.metrics import fit_percent
+    from furuta_model.protocols import START_RATES
+
+    sv, _, _ = cfg.structures()
+    pes = {sr: dataclasses.replace(cfg, pendulum_start_rate=sr).structures()[1] for sr in START_RATES}
     q = 2 * math.pi / 2048
     out = {}
     for g, runs in groups.items():
-        syn = []
-        for e in runs[:6]:
-            th, be, ub, ok = cl.simulate(x, e)
-            k = int(round(cl.start_time / e.ts))
-            th[:k], be[:k], ub[:k] = e.theta[:k], e.beta[:k], e.u[:k]
-            syn.append(Experiment(e.name, e.ts, ub, q * np.round(th / q), q * np.round(be / q), source=e.source,
-                                  extras=e.extras))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            fp, fs = fit(pe, syn[:3]), fit(sv, syn[:3])
-        vp, vs = evaluate(pe, fp.x, syn[3:]), evaluate(sv, fs.x, syn[3:])
-        out[g] = {"pendulum_ms": float(np.mean([s.beta_fit for s in vp])),
-                  "pendulum_baseline": float(np.mean([s.beta_fit_baseline for s in vp])),
-                  "servo_ms": float(np.mean([s.theta_fit for s in vs])),
-                  "servo_baseline": float(np.mean([s.theta_fit_baseline for s in vs])),
-                  "beta_std_mrad": float(1e3 * np.mean([np.std(s.beta[250:]) for s in syn]))}
+        for quant in (False, True):
+            syn, exact = [], []
+            for e in runs[:6]:
+                th, be, ub, ok = cl.simulate(x, e)
+                k = int(round(cl.start_time / e.ts))
+                th[:k], be[:k], ub[:k] = e.theta[:k], e.beta[:k], e.u[:k]
+                exact.append(be.copy())
+                if quant:
+                    th, be = q * np.round(th / q), q * np.round(be / q)
+                syn.append(Experiment(e.name, e.ts, ub, th, be, source=e.source, extras=e.extras))
+            row = {"beta_std_mrad": float(1e3 * np.mean([np.std(s.beta[int(round(sv.start_time / s.ts)):])
+                                                          for s in syn])),
+                   "ceiling": float(np.mean([fit_percent(s.beta, b, ts=s.ts, transient=sv.start_time)
+                                             for s, b in zip(syn, exact)]))}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                for sr, pe in pes.items():
+                    row[f"pendulum_truth_{sr}"] = float(np.mean([s.beta_fit for s in evaluate(pe, pe.x_init(
+                        dict(zip(cl.param_names, x))), syn)]))
+                    vp = evaluate(pe, fit(pe, syn[:3]).x, syn[3:])
+                    row[f"pendulum_ms_{sr}"] = float(np.mean([s.beta_fit for s in vp]))
+                    row["pendulum_baseline"] = float(np.mean([s.beta_fit_baseline for s in vp]))
+                vs = evaluate(sv, fit(sv, syn[:3]).x, syn[3:])
+            row["servo_ms"] = float(np.mean([s.theta_fit for s in vs]))
+            row["servo_baseline"] = float(np.mean([s.theta_fit_baseline for s in vs]))
+            out[f"{g}{' quantised' if quant else ' exact'}"] = row
     return out
+
+
+def ringing(cl, x, groups, band=(5.0, 8.0), window=(4.0, 16.0)):
+    from scipy import signal as sg
+
+    rows = []
+    for g, runs in groups.items():
+        for e in runs:
+            th, be, ub, ok = cl.simulate(x, e)
+            k = slice(int(round(window[0] / e.ts)), int(round(window[1] / e.ts)))
+            fs = 1.0 / e.ts
+
+            def power(y):
+                f, P = sg.welch(y - np.mean(y), fs=fs, nperseg=1024)
+                return f, P
+
+            f, Pm = power(e.beta[k])
+            _, Ps = power(be[k])
+            _, Um = power(e.u[k])
+            _, Us = power(ub[k])
+            _, Pe = power(be[k] - e.beta[k])
+            m = (f >= band[0]) & (f < band[1])
+            rows.append({"controller": g, "run": e.name, "beta_band_measured": float(np.sum(Pm[m])),
+                         "beta_band_simulated": float(np.sum(Ps[m])), "u_band_measured": float(np.sum(Um[m])),
+                         "u_band_simulated": float(np.sum(Us[m])),
+                         "error_share_above_6Hz": float(np.sum(Pe[f >= 6.0]) / np.sum(Pe)),
+                         "error_peak_Hz": float(f[np.argmax(Pe)])})
+    return rows
 
 
 def main(argv=None) -> int:
@@ -119,6 +179,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     runs = load_runs(cfg, list(cfg.train) + list(cfg.test), args.bags, args.data)
     groups, _ = controller_groups(runs)
+    # read the runs as one shared pendulum zero would (the config's lead-in estimates off, scored from
+    # start_time); the lead-in columns show what each run's own zero from its lead-in changes
+    lead_in = cfg.lead_in or (1.0, 4.0)
+    cfg = dataclasses.replace(cfg, lead_in=None, lead_in_estimate=())
     _, _, cl = cfg.structures()
     if args.fit:
         d = json.loads(Path(args.fit).read_text())
@@ -132,31 +196,49 @@ def main(argv=None) -> int:
         params, src = res.fits["closed_loop"].params, "fitted here on controller 1's training runs"
     x = cl.x_init(params)
     hv = holding_voltage(groups)
-    bo = beta_offsets(cl, x, groups)
+    bo = beta_offsets(cl, x, groups, lead_in)
     pf = protocol_floor(cfg, cl, x, groups)
+    rg = ringing(cl, x, {g: r for g, r in groups.items() if g != "1"})
     L = ["## 1. Holding voltage against arm angle (quiet phases, every run)", "",
          "| controller | phases | mean u = offset + slope theta: offset (V) | slope (V/rad) | scatter (V) |",
          "|---|---|---|---|---|"]
     for g, h in hv.items():
         L.append(f"| {g} | {h['phases']} | {h['offset_V']:+.3f} | {h['slope_V_per_rad']:.3f} | {h['residual_V']:.3f} |")
     L += ["", f"## 2. Closed-loop beta error per run (estimate: {src})", "",
-          "| controller | run | beta fit % | mean beta error (mrad) | beta fit % without that mean | beta std (mrad) |",
-          "|---|---|---|---|---|---|"]
+          "| controller | run | beta fit % | mean beta error (mrad) | beta fit % without that mean | beta std (mrad) | "
+          f"zero from the lead-in {lead_in[0]:g}-{lead_in[1]:g} s (mrad) | beta fit % from {lead_in[1]:g} s: shared zero "
+          "/ the run's lead-in zero |",
+          "|---|---|---|---|---|---|---|---|"]
     for r in bo:
         L.append(f"| {r['controller']} | `{r['run']}` | {r['beta_fit']:.1f} | {r['mean_beta_error_mrad']:+.2f} | "
-                 f"{r['beta_fit_without_mean']:.1f} | {r['beta_std_mrad']:.1f} |")
+                 f"{r['beta_fit_without_mean']:.1f} | {r['beta_std_mrad']:.1f} | {r['lead_in_zero_mrad']:+.2f} | "
+                 f"{r['beta_fit_after_lead_in']:.1f} / {r['beta_fit_own_zero']:.1f} |")
     for g in groups:
         rr = [r for r in bo if r["controller"] == g]
         L.append(f"| {g} | mean | {np.mean([r['beta_fit'] for r in rr]):.1f} | "
                  f"RMS {np.sqrt(np.mean([r['mean_beta_error_mrad'] ** 2 for r in rr])):.2f} | "
                  f"{np.mean([r['beta_fit_without_mean'] for r in rr]):.1f} | "
-                 f"{np.mean([r['beta_std_mrad'] for r in rr]):.1f} |")
-    L += ["", "## 3. The protocols' floor: noise-free runs of the model itself (quantised), fitted on 3, scored on 3",
-          "", "| controller | pendulum MS H=50 % (baseline) | servo MS H=100 % (baseline) | beta std (mrad) |",
-          "|---|---|---|---|"]
+                 f"{np.mean([r['beta_std_mrad'] for r in rr]):.1f} | "
+                 f"{min(r['lead_in_zero_mrad'] for r in rr):.1f} to {max(r['lead_in_zero_mrad'] for r in rr):.1f} | "
+                 f"{np.mean([r['beta_fit_after_lead_in'] for r in rr]):.1f} / "
+                 f"{np.mean([r['beta_fit_own_zero'] for r in rr]):.1f} |")
+    L += ["", "## 3. The protocols' floor: noise-free runs of the model itself (exact or quantised angles)", "",
+          "Pendulum MS H=50 % at the true parameters and fitted on 3 / scored on 3, per window start rate; "
+          "servo MS H=100 % fitted on 3 / scored on 3; ceiling = the exact angle scored against the data.", "",
+          "| controller, angles | pendulum at truth: central / integrator | pendulum fitted: central / integrator "
+          "(baseline) | servo fitted (baseline) | ceiling | beta std (mrad) |",
+          "|---|---|---|---|---|---|"]
     for g, f in pf.items():
-        L.append(f"| {g} | {f['pendulum_ms']:.2f} ({f['pendulum_baseline']:.1f}) | {f['servo_ms']:.2f} "
-                 f"({f['servo_baseline']:.1f}) | {f['beta_std_mrad']:.1f} |")
+        L.append(f"| {g} | {f['pendulum_truth_central']:.2f} / {f['pendulum_truth_integrator']:.2f} | "
+                 f"{f['pendulum_ms_central']:.2f} / {f['pendulum_ms_integrator']:.2f} ({f['pendulum_baseline']:.1f}) | "
+                 f"{f['servo_ms']:.2f} ({f['servo_baseline']:.1f}) | {f['ceiling']:.2f} | {f['beta_std_mrad']:.1f} |")
+    L += ["", "## 4. Ringing during the excitation (4-16 s): 5-8 Hz power, measured / simulated", "",
+          "| controller | run | beta (1e-6 rad^2) | plant input (V^2) | beta error: share above 6 Hz, peak (Hz) |",
+          "|---|---|---|---|---|"]
+    for r in rg:
+        L.append(f"| {r['controller']} | `{r['run']}` | {1e6 * r['beta_band_measured']:.0f} / "
+                 f"{1e6 * r['beta_band_simulated']:.0f} | {r['u_band_measured']:.2f} / {r['u_band_simulated']:.2f} | "
+                 f"{r['error_share_above_6Hz']:.2f}, {r['error_peak_Hz']:.1f} |")
     L.append("")
     L.append(f"{time.perf_counter() - t0:.0f} s")
     text = "\n".join(L)
@@ -166,7 +248,7 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "diagnosis.md").write_text(text + "\n")
         (out / "diagnosis.json").write_text(json.dumps({"holding_voltage": hv, "beta_offsets": bo,
-                                                        "protocol_floor": pf, "estimate": params}, indent=1))
+                                                        "protocol_floor": pf, "ringing": rg, "estimate": params}, indent=1))
         print(f"wrote {out / 'diagnosis.md'} and {out / 'diagnosis.json'}")
     return 0
 

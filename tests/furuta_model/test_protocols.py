@@ -245,6 +245,10 @@ def test_two_controller_configs_load() -> None:
     ship = P.load_real_config(REPO / "src/furuta_identifier/config/qube-servo2.yaml")
     assert set(ship.train) <= set(both.train) and set(ship.test) <= set(both.test)
     assert both.as_dict()["per_run"] == list(both.per_run)
+    # each run's pendulum zero from its own 1-4 s lead-in; every protocol starts after it
+    assert both.lead_in == (1.0, 4.0) and both.lead_in_estimate == ("grav_off",)
+    assert all(s.start_time == 4.0 for s in both.structures()) and both.structures()[1].start_rate == "integrator"
+    assert ship.lead_in is None and ship.pendulum_start_rate == "central"  # the shipped figures unchanged
 
 
 def test_per_run_nuisance_values_are_recovered() -> None:
@@ -281,6 +285,81 @@ def test_per_run_nuisance_values_are_recovered() -> None:
         P.fit_per_run(cl, exps, ["k_th"])
     with pytest.raises(ConfigError, match="per_run"):
         P.RealDataConfig.from_mapping({"effects": ["gravity_offset"], "closed_loop": {"per_run": ["u_off"]}})
+
+
+def _planted_quiet(seed: int, truth: dict[str, float], effects: list[str], n: int = 4000,
+                   quiet: int = 1500) -> Experiment:
+    """A planted closed-loop run that only balances for its first ``quiet`` samples (the lead-in)."""
+    e, _ = _planted(seed, n, truth, effects)
+    ex = {k: v.copy() for k, v in e.extras.items()}
+    for k in ("target_theta", "feedforward"):
+        ex[k][:quiet] = 0.0
+        if k == "target_theta":
+            ex[k][quiet:] -= ex[k][quiet]
+    dummy = Experiment("dummy", TS, e.u, e.theta, e.beta, source=e.source, extras=ex)
+    sim = P.ClosedLoop(start_time=0.0, effects=effects)
+    th, be, ub, ok = sim.simulate(sim.x_init(truth), dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    assert ok
+    return Experiment(f"quiet{seed}", TS, ub, th, be, source=e.source, extras=ex)
+
+
+def test_lead_in_estimates_each_runs_pendulum_zero() -> None:
+    """A pendulum zero planted differently in every run is taken from each run's own lead-in: the
+    same procedure for a run in the fit and a run not in it, which a per-run fit cannot predict."""
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "u_off": 0.02}
+    eff = ["arm_acceleration_coupling", "gravity_offset", "input_offset"]
+    zeros = (-0.012, 0.004, 0.015)
+    exps = [_planted_quiet(s, {**truth, "grav_off": g}, eff) for s, g in zip((71, 72, 73), zeros)]
+    lead = P.ClosedLoop(effects=eff, start_time=3.0, lead_in=(1.2, 3.0), lead_in_estimate=["grav_off"])
+    for e, g in zip(exps, zeros):  # the balanced pendulum sits at its own upright on average
+        assert lead.lead_in_values(e)[0] == pytest.approx(g, abs=3e-4)  # a tenth of an encoder count
+    # at the truth (the shared correction 0) every run is predicted; one shared zero cannot do that
+    shared = P.ClosedLoop(effects=eff, start_time=3.0)
+    xs = shared.x_init({**truth, "grav_off": float(np.mean(zeros))})
+    for e in exps:
+        assert P.evaluate(lead, lead.x_init({**truth, "grav_off": 0.0}), [e])[0].beta_fit > 99
+    assert min(s.beta_fit for s in P.evaluate(shared, xs, exps)) < 95
+    # through the pipeline: fitted on two runs, the third (not in the fit) carries its own zero
+    cfg = P.RealDataConfig.from_mapping({"effects": eff, "start_time": 0.5,
+                                         "closed_loop": {"curriculum": [500, None], "max_nfev": 30, "lead_in": [1.2, 3.0],
+                                                         "lead_in_estimate": ["grav_off"]}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res = P.identify_real(exps[:2], exps[2:], cfg)
+    assert res.fits["closed_loop"].params["grav_off"] == pytest.approx(0.0, abs=3e-4)
+    assert res.fits["closed_loop"].structure["start_time"] == 3.0  # the lead-in is never scored
+    assert "1.2-3 s" in res.fits["closed_loop"].structure["per_run_from_lead_in"]
+    assert res.summary("test")["closed_loop"]["beta_fit"] > 98
+    assert res.as_dict()["config"]["lead_in_estimate"] == ["grav_off"]
+    from furuta_model.io.results import real_result_to_dict
+
+    rj = real_result_to_dict(res, train=exps[:2], test=exps[2:])
+    assert rj["protocol"]["lead_in"] == [1.2, 3.0] and "grav_off" in rj["protocol"]["per_run_from_lead_in"]
+    with pytest.raises(ConfigError, match="lead_in"):
+        P.ClosedLoop(effects=eff, start_time=1.0, lead_in=(1.2, 3.0), lead_in_estimate=["grav_off"])
+    with pytest.raises(ConfigError, match="needs a lead_in"):
+        P.ClosedLoop(effects=eff, lead_in_estimate=["grav_off"])
+    with pytest.raises(ConfigError, match="unknown"):
+        P.ClosedLoop(effects=eff, start_time=3.0, lead_in=(1.2, 3.0), lead_in_estimate=["gl"])
+    with pytest.raises(ConfigError, match="gravity_offset"):
+        P.RealDataConfig.from_mapping({"effects": ["input_offset"],
+                                       "closed_loop": {"lead_in": [1, 2], "lead_in_estimate": ["grav_off"]}})
+
+
+def test_integrator_start_rate_fits_noise_free_model_data(planted) -> None:
+    """The semi-implicit Euler step carries the backward-difference rate; started from the central
+    derivative, multiple shooting of the pendulum misfits its own model's noise-free data."""
+    exp, truth = planted[0]
+    fits = {}
+    for sr in P.START_RATES:
+        s = P.ShootingPendulum(horizon=50, start_rate=sr)
+        fits[sr] = P.evaluate(s, s.x_init(truth), [exp])[0].beta_fit
+    assert fits["integrator"] > fits["central"] + 1.0 and fits["integrator"] > 98
+    cfg = P.RealDataConfig.from_mapping({"multiple_shooting": {"pendulum_start_rate": "integrator"}})
+    sv, pe, _ = cfg.structures()
+    assert pe.start_rate == "integrator" and sv.start_rate == "central"
+    with pytest.raises(ConfigError, match="pendulum_start_rate"):
+        P.RealDataConfig.from_mapping({"multiple_shooting": {"pendulum_start_rate": "forward"}})
 
 
 @pytest.mark.parametrize("m, msg", [

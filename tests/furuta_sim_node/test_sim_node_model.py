@@ -43,7 +43,8 @@ def test_graph_run_with_a_physical_result_records_its_simulation(tmp_path, physi
                         str(free_domain_id(71)), "--sim", f"model={physical_result}"],
                        env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
-    log = (tmp_path / "phys.logs" / "sim.log").read_text()
+    # the simulator's log line, whichever process ran it (sim.log per node, graph.log for one process)
+    log = "".join(p.read_text() for p in sorted((tmp_path / "phys.logs").glob("*.log")))
     assert "physical model (12 effects" in log, log[-2000:]
     _check_bag_is_the_core_simulation(bag, physical_result, 1000, exact=True)
 

@@ -14,6 +14,9 @@ identification pipeline can use them, and each also has ``residuals`` for a leas
   a zero-phase smoothed derivative, :class:`Smoothing`) and the controller's derivative-filter
   states obtained by running it over the measured record up to that sample; the delay line holds
   the logged plant inputs. Predicts theta and beta; parameters: all of :data:`PHYS_NAMES`.
+  With ``lead_in`` (a quiet window before ``start_time``), constants of each run (the pendulum
+  encoder's zero, the arm's holding offset: :data:`LEAD_IN_ESTIMATES`) are estimated from that run's
+  own lead-in, the same way for every run, like its initial state (:func:`lead_in_means`).
 * :class:`ShootingPendulum` -- *multiple shooting of the pendulum*: re-initialised from the measured
   ``(beta, beta_dot)`` every ``horizon`` samples (default 50) and driven by the measured arm
   velocity and acceleration (zero-phase low-pass ``accel_cutoff``, default 12 Hz). The initial
@@ -58,7 +61,7 @@ __all__ = [
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
-    "render_markdown", "paper_free_run", "is_real_data_config",
+    "render_markdown", "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_means", "START_RATES",
 ]
 
 PHYS_NAMES = _kr.PHYS_NAMES
@@ -219,7 +222,8 @@ class _Physical:
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
                  fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
-                 start_time: float) -> None:
+                 start_time: float, lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = ()
+                 ) -> None:
         effects = ALL_EFFECTS if effects is None else tuple(effects)
         unknown = [e for e in effects if e not in ALL_EFFECTS]
         if unknown:
@@ -251,6 +255,7 @@ class _Physical:
         if not (math.isfinite(start_time) and start_time >= 0):
             raise InvalidInputError(f"start_time must be >= 0 s, got {start_time}")
         self.start_time = float(start_time)
+        self.lead_in, self.lead_in_estimate = _check_lead_in(lead_in, lead_in_estimate, self.start_time)
         self._cache: dict[int, Any] = {}
 
     # -- parameters
@@ -300,7 +305,37 @@ class _Physical:
                 "effects": list(self.effects),
                 "fixed": {n: v for n, v in self._vals.items() if n not in self.param_names},
                 "bounds": {n: list(map(float, b)) for n, b in zip(self.param_names, self.bounds)},
-                "smoothing": vars(self.smoothing) | {}, "start_time": self.start_time}
+                "smoothing": vars(self.smoothing) | {}, "start_time": self.start_time,
+                "lead_in": None if self.lead_in is None else list(self.lead_in),
+                "lead_in_estimate": list(self.lead_in_estimate),
+                **({"per_run_from_lead_in": (
+                    f"each run's own means over {self.lead_in[0]:g}-{self.lead_in[1]:g} s, before the "  # type: ignore[index]
+                    f"scored window: " + "; ".join(_LEAD_IN_TERMS[n] for n in self.lead_in_estimate))}
+                   if self.lead_in_estimate else {})}
+
+    def lead_in_values(self, exp: Experiment) -> tuple[float, float, float]:
+        """The run's lead-in means (:func:`lead_in_means`), cached."""
+        key = ("lead", id(exp))
+        hit = self._cache.get(key)  # type: ignore[call-overload]
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        v = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
+        self._cache[key] = (exp, v)  # type: ignore[index]
+        return v
+
+    def run_params(self, P: NDArray[np.float64], exp: Experiment, names: tuple[str, ...] = PHYS_NAMES
+                   ) -> NDArray[np.float64]:
+        """Parameter vectors ``(n, len(names))`` for one run: ``P`` with the run's lead-in estimates
+        added (``lead_in_estimate``); ``P`` itself when there are none."""
+        if not self.lead_in_estimate:
+            return P
+        mb, mt, mu = self.lead_in_values(exp)
+        Q = np.array(P, dtype=np.float64, copy=True)
+        if "grav_off" in self.lead_in_estimate and "grav_off" in names:
+            Q[:, names.index("grav_off")] += mb - P[:, names.index("g_th")] * mt
+        if "u_off" in self.lead_in_estimate and "u_off" in names:
+            Q[:, names.index("u_off")] += P[:, names.index("k_th")] * mt - mu
+        return np.ascontiguousarray(Q)
 
     def _signals(self, exp: Experiment) -> RealSignals:
         key = id(exp)
@@ -328,6 +363,50 @@ class _Physical:
         return np.concatenate(parts)
 
 
+#: Per-run constants a closed-loop run can take from its own lead-in (:class:`ClosedLoop`).
+LEAD_IN_ESTIMATES: tuple[str, ...] = ("grav_off", "u_off")
+#: Window start rates of multiple shooting: the smoothed central derivative (rate at the sample) or
+#: the rate the semi-implicit Euler step carries (the backward difference, ``Ts/2`` earlier).
+START_RATES: tuple[str, ...] = ("central", "integrator")
+_LEAD_IN_TERMS = {"grav_off": "pendulum zero grav_off + mean(beta - pi) - g_th mean(theta)",
+                  "u_off": "arm offset u_off + k_th mean(theta) - mean(u)"}
+
+
+def lead_in_means(exp: Experiment, window: Sequence[float]) -> tuple[float, float, float]:
+    """Means of ``beta - pi``, ``theta`` (rad) and the applied voltage ``u`` (V) over ``[t_a, t_b)`` s.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from furuta_model.experiment import Experiment
+    >>> e = Experiment("run", 0.1, np.ones(10), np.zeros(10), np.full(10, np.pi + 0.01))
+    >>> [round(v, 6) for v in lead_in_means(e, (0.2, 0.6))]
+    [0.01, 0.0, 1.0]
+    """
+    a, b = (int(round(float(v) / exp.ts)) for v in window)
+    b = min(b, exp.n)
+    if b - a < 2:
+        raise InvalidInputError(f"experiment {exp.name!r}: the lead-in {list(window)} s holds fewer than 2 samples")
+    return (float(np.mean(exp.beta[a:b]) - math.pi), float(np.mean(exp.theta[a:b])), float(np.mean(exp.u[a:b])))
+
+
+def _check_lead_in(lead_in: Sequence[float] | None, estimate: Sequence[str], start_time: float
+                   ) -> tuple[tuple[float, float] | None, tuple[str, ...]]:
+    est = tuple(str(e) for e in (estimate or ()))
+    bad = [e for e in est if e not in LEAD_IN_ESTIMATES]
+    if bad:
+        raise ConfigError(f"lead_in_estimate: unknown {bad}; known {list(LEAD_IN_ESTIMATES)}")
+    if lead_in is None:
+        if est:
+            raise ConfigError(f"lead_in_estimate {list(est)} needs a lead_in window [t_a, t_b] (s)")
+        return None, est
+    w = tuple(float(v) for v in lead_in)
+    if len(w) != 2 or not (0 <= w[0] < w[1] <= start_time + 1e-12):
+        raise ConfigError(f"lead_in must be [t_a, t_b] with 0 <= t_a < t_b <= start_time ({start_time:g} s): the "
+                          f"window it is estimated on is never scored; got {list(lead_in)}")
+    return (w[0], w[1]), est
+
+
 class ClosedLoop(_Physical):
     """Closed-loop output error: plant and the logged controller simulated together.
 
@@ -349,6 +428,17 @@ class ClosedLoop(_Physical):
     smoothing : Smoothing or mapping
     w_theta, w_beta : float, optional
         Cost weights; default those of the data (``PreparedData.w_theta/w_beta``) else 1 and 10.
+    lead_in : (float, float), optional
+        A window ``[t_a, t_b]`` (s, ``t_b <= start_time``) in which every run only balances (no
+        excitation). Each run's own means over it (:func:`lead_in_means`) give the per-run constants
+        named in ``lead_in_estimate``; the window is before the simulation starts, so it is never scored.
+    lead_in_estimate : sequence of str
+        Of :data:`LEAD_IN_ESTIMATES`: ``grav_off`` -- the pendulum's zero, ``grav_off + mean(beta - pi)
+        - g_th mean(theta)``: the balanced pendulum sits at its upright on average, so the run's zero is
+        the mean measured angle there (the QUBE's encoder zeroes at power-up, so it differs per run);
+        ``u_off`` -- the arm's holding offset, ``u_off + k_th mean(theta) - mean(u)``: at rest on average
+        the applied voltage balances the arm's offset and spring. The fitted ``grav_off`` / ``u_off``
+        are then a shared correction to that estimate.
 
     Examples
     --------
@@ -363,8 +453,9 @@ class ClosedLoop(_Physical):
                  fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: float = 0.004,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
                  w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None,
-                 quantization: float = 0.0) -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
+                 quantization: float = 0.0, lead_in: Sequence[float] | None = None,
+                 lead_in_estimate: Sequence[str] = ()) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate)
         if not (math.isfinite(quantization) and quantization >= 0):
             raise InvalidInputError(f"quantization must be >= 0 rad (0: off), got {quantization}")
         self.quantization = float(quantization)
@@ -382,7 +473,8 @@ class ClosedLoop(_Physical):
         """The same structure with another restart horizon (None: one run from the start sample)."""
         c = ClosedLoop(None, effects=self.effects, controller=self.controller,
                        start_time=self.start_time, smoothing=self.smoothing, w_theta=self.w_theta,
-                       w_beta=self.w_beta, horizon=horizon, quantization=self.quantization)
+                       w_beta=self.w_beta, horizon=horizon, quantization=self.quantization,
+                       lead_in=self.lead_in, lead_in_estimate=self.lead_in_estimate)
         c._vals = dict(self._vals)
         c.param_names = self.param_names
         c.bounds = self.bounds.copy()
@@ -457,8 +549,8 @@ class ClosedLoop(_Physical):
 
         ``x0`` replaces the state ``(theta, omega, beta, beta_dot)`` at the start sample.
         """
-        p = self.full_vector(x)
         st = self._setup(exp)
+        p = self.run_params(self.full_vector(x)[None], exp)[0]
         k0 = st["k0"]
         x0v = st["x0"] if x0 is None else np.asarray(x0, dtype=np.float64).ravel()
         n = exp.n
@@ -508,7 +600,7 @@ class ClosedLoop(_Physical):
             k = _data_start(data, e, st["k0"])
             G, F = st["gains"], st["filt"]
             one = np.empty((P.shape[0], 1))
-            _kr.closed_loop_cost(P, st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
+            _kr.closed_loop_cost(self.run_params(P, exp), st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
                                  exp.theta[None], exp.beta[None], np.array([n], dtype=np.int64), st["x0"][None],
                                  F[None], np.array([k], dtype=np.int64), G[None], float(exp.ts), wt, wb,
                                  one, self.quantization)
@@ -544,9 +636,14 @@ class _Shooting(_Physical):
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
                  fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
-                 start_time: float, horizon: int, initial_angle: str = "measured") -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time)
+                 start_time: float, horizon: int, initial_angle: str = "measured",
+                 lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = (),
+                 start_rate: str = "central") -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate)
         self.horizon = _check_int(horizon, "horizon (samples)", 2)
+        if start_rate not in START_RATES:
+            raise InvalidInputError(f"start_rate must be one of {list(START_RATES)}, got {start_rate!r}")
+        self.start_rate = start_rate
         if initial_angle not in ("measured", "smoothed"):
             raise InvalidInputError(f"initial_angle must be 'measured' or 'smoothed', got {initial_angle!r}")
         self.initial_angle = initial_angle
@@ -558,7 +655,21 @@ class _Shooting(_Physical):
         d["subsystem"] = self.subsystem
         d["horizon"] = self.horizon
         d["initial_angle"] = self.initial_angle
+        d["start_rate"] = self.start_rate
         return d
+
+    def _rate0(self, exp: Experiment, rate: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Window start rates: the smoothed central derivative ``rate``, or (``start_rate="integrator"``)
+        the rate the semi-implicit Euler step carries, ``rate - Ts/2 d(rate)/dt``."""
+        if self.start_rate == "central":
+            return rate
+        key = ("rate0", id(exp), id(rate))
+        hit = self._cache.get(key)  # type: ignore[call-overload]
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        v = np.ascontiguousarray(rate - 0.5 * exp.ts * np.gradient(rate, exp.ts))
+        self._cache[key] = (exp, v)  # type: ignore[index]
+        return v
 
     def windows(self, exp: Experiment) -> list[tuple[int, int]]:
         """The shooting windows ``[s, e)`` of an experiment."""
@@ -607,7 +718,7 @@ class ShootingPendulum(_Shooting):
 
     Examples
     --------
-    >>> ShootingPendulum(horizon=50).param_names
+    >>> ShootingPendulum(horizon=50).param_names[:6]
     ('gl', 'd', 'c_pend', 'k_acc', 'k_cf', 'grav_off')
     """
 
@@ -617,8 +728,10 @@ class ShootingPendulum(_Shooting):
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 delay: float = 0.004, initial_angle: str = "smoothed") -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle)
+                 delay: float = 0.004, initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
+                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central") -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle, lead_in,
+                         lead_in_estimate, start_rate)
 
     def _beta0(self, exp: Experiment) -> NDArray[np.float64]:
         return self._signals(exp).beta_a if self.initial_angle == "smoothed" else exp.beta
@@ -639,10 +752,11 @@ class ShootingPendulum(_Shooting):
 
     def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
         """Predicted beta (measured before the start sample) and whether the run stayed finite."""
-        q = self._q(x)
+        q = self.run_params(self._q(x)[None], exp, PEND_NAMES)[0]
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] > 0 and q[6] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, s.theta_v, self._beta0(exp), s.beta_dot, self._k0(exp),
+        ok = q[0] > 0 and q[6] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, s.theta_v, self._beta0(exp),
+                                                            self._rate0(exp, s.beta_dot), self._k0(exp),
                                                 self.horizon, float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.beta[:k0]
@@ -650,7 +764,8 @@ class ShootingPendulum(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_pendulum_cost(Q, s.theta_dd[None], s.omega[None], s.theta_v[None], self._beta0(exp)[None], s.beta_dot[None],
+        _kr.ms_pendulum_cost(self.run_params(Q, exp, PEND_NAMES), s.theta_dd[None], s.omega[None], s.theta_v[None], self._beta0(exp)[None],
+                             self._rate0(exp, s.beta_dot)[None],
                              exp.beta[None], np.array([exp.n], dtype=np.int64), self._k0(exp), self.horizon, float(exp.ts), out)
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
@@ -672,7 +787,7 @@ class ShootingServo(_Shooting):
 
     Examples
     --------
-    >>> ShootingServo(horizon=100).param_names
+    >>> ShootingServo(horizon=100).param_names[:5]
     ('a', 'b', 'c_arm', 'r_react', 'u_off')
     """
 
@@ -682,8 +797,10 @@ class ShootingServo(_Shooting):
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None, delay: float = 0.004,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 initial_angle: str = "smoothed") -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle)
+                 initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
+                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central") -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle, lead_in,
+                         lead_in_estimate, start_rate)
 
     def _theta0(self, exp: Experiment) -> NDArray[np.float64]:
         return self._signals(exp).theta_v if self.initial_angle == "smoothed" else exp.theta
@@ -704,11 +821,11 @@ class ShootingServo(_Shooting):
 
     def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
         """Predicted theta (measured before the start sample) and whether the run stayed finite."""
-        q = self._q(x)
+        q = self.run_params(self._q(x)[None], exp, SERVO_NAMES)[0]
         s = self._signals(exp)
         out = np.empty(exp.n)
         ok = bool(_kr.servo_valid(q, float(exp.ts))) and bool(_kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
-                                                          self._theta0(exp), s.omega_v, self._k0(exp), self.horizon,
+                                                          self._theta0(exp), self._rate0(exp, s.omega_v), self._k0(exp), self.horizon,
                                                           float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.theta[:k0]
@@ -716,8 +833,8 @@ class ShootingServo(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_servo_cost(Q, exp.u[None], exp.beta[None], s.beta_dot[None], s.beta_dd[None],
-                          self._theta0(exp)[None], s.omega_v[None], exp.theta[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
+        _kr.ms_servo_cost(self.run_params(Q, exp, SERVO_NAMES), exp.u[None], exp.beta[None], s.beta_dot[None], s.beta_dd[None],
+                          self._theta0(exp)[None], self._rate0(exp, s.omega_v)[None], exp.theta[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
                           self.horizon, float(exp.ts), out)
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
@@ -1009,6 +1126,11 @@ class RealDataConfig:
     smoothing : Smoothing
     pendulum_horizon, servo_horizon : int
         Multiple-shooting horizons, samples.
+    pendulum_start_rate : str
+        The pendulum's multiple-shooting window start rate (:data:`START_RATES`): ``central``, the
+        smoothed central derivative; ``integrator``, that rate moved to the one the semi-implicit Euler
+        step carries (``rate - Ts/2 d(rate)/dt``; the integrator's rate state is the backward
+        difference). The servo's windows keep the central rate.
     curriculum : tuple of (int or None)
         Closed-loop restart horizons fitted in turn (None: one run from ``start_time``, the reported
         closed-loop protocol).
@@ -1017,6 +1139,13 @@ class RealDataConfig:
     per_run : tuple of str
         Closed-loop parameters fitted with one value per training run (:func:`fit_per_run`); a run
         not in the fit is predicted with their mean. Empty: every parameter shared.
+    lead_in : (float, float) or None
+        A quiet window ``[t_a, t_b]`` (s) in which every run only balances; with it, every protocol
+        starts (and is scored) from ``max(start_time, t_b)`` and the constants ``lead_in_estimate``
+        (of :data:`LEAD_IN_ESTIMATES`) are estimated per run from that run's own lead-in, train and
+        held-out runs alike (:class:`ClosedLoop`). The fitted ``grav_off``/``u_off`` are then a
+        shared correction to those estimates.
+    lead_in_estimate : tuple of str
     w_theta, w_beta : float
         Closed-loop cost weights.
     bounds : dict
@@ -1040,9 +1169,12 @@ class RealDataConfig:
     pendulum_horizon: int = 50
     servo_horizon: int = 100
     initial_angle: str = "smoothed"
+    pendulum_start_rate: str = "central"
     curriculum: tuple[int | None, ...] = (250, 1000, 3000, None)
     max_nfev: int = 40
     per_run: tuple[str, ...] = ()
+    lead_in: tuple[float, float] | None = None
+    lead_in_estimate: tuple[str, ...] = ()
     w_theta: float = 1.0
     w_beta: float = 10.0
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -1071,9 +1203,20 @@ class RealDataConfig:
         if self.initial_angle not in ("measured", "smoothed"):
             raise ConfigError(f"config key 'multiple_shooting.initial_angle' must be 'measured' or 'smoothed', "
                               f"got {self.initial_angle!r}")
+        if self.pendulum_start_rate not in START_RATES:
+            raise ConfigError(f"config key 'multiple_shooting.pendulum_start_rate' must be one of "
+                              f"{list(START_RATES)}, got {self.pendulum_start_rate!r}")
         if not self.curriculum or self.curriculum[-1] is not None:
             raise ConfigError("config key 'closed_loop.curriculum' must end with null (the full closed-loop run)")
         on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in self.effects}
+        try:
+            _check_lead_in(self.lead_in, self.lead_in_estimate, max(self.start_time, (self.lead_in or (0, 0))[1]))
+        except ConfigError as e:
+            raise ConfigError(f"config key 'closed_loop': {e}") from None
+        need = {"grav_off": "gravity_offset", "u_off": "input_offset"}
+        bad = [need[p] for p in self.lead_in_estimate if p not in on]
+        if bad:
+            raise ConfigError(f"config key 'closed_loop.lead_in_estimate' needs the effects {bad} switched on")
         bad = [p for p in self.per_run if p not in on or p in self.fixed]
         if bad:
             raise ConfigError(f"config key 'closed_loop.per_run': {bad} are not fitted parameters of the configured "
@@ -1107,19 +1250,26 @@ class RealDataConfig:
             raise ConfigError(f"{source}: smoothing: {e}") from None
         ms = dict(m.get("multiple_shooting") or {})
         for k in ms:
-            if k not in ("pendulum_horizon", "servo_horizon", "initial_angle"):
+            if k not in ("pendulum_horizon", "servo_horizon", "initial_angle", "pendulum_start_rate"):
                 raise ConfigError(f"{source}: unknown key 'multiple_shooting.{k}' (pendulum_horizon, servo_horizon, "
-                                  f"initial_angle)")
+                                  f"initial_angle, pendulum_start_rate)")
         kw.update(ms)
         cl = dict(m.get("closed_loop") or {})
         for k in cl:
-            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta", "per_run"):
+            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta", "per_run", "lead_in", "lead_in_estimate"):
                 raise ConfigError(f"{source}: unknown key 'closed_loop.{k}' (curriculum, max_nfev, w_theta, w_beta, "
-                                  f"per_run)")
+                                  f"per_run, lead_in, lead_in_estimate)")
         if "curriculum" in cl:
             cl["curriculum"] = tuple(cl["curriculum"])
         if "per_run" in cl:
             cl["per_run"] = tuple(str(v) for v in (cl["per_run"] or ()))
+        if cl.get("lead_in") is not None:
+            try:
+                cl["lead_in"] = tuple(float(v) for v in cl["lead_in"])
+            except (TypeError, ValueError):
+                raise ConfigError(f"{source}: 'closed_loop.lead_in' must be [t_a, t_b] in s") from None
+        if "lead_in_estimate" in cl:
+            cl["lead_in_estimate"] = tuple(str(v) for v in (cl["lead_in_estimate"] or ()))
         kw.update(cl)
         b = m.get("bounds") or {}
         try:
@@ -1137,12 +1287,15 @@ class RealDataConfig:
 
     def structures(self) -> tuple[ShootingServo, ShootingPendulum, ClosedLoop]:
         """The three physical structures this configuration describes."""
-        common = dict(effects=self.effects, fixed=self.fixed, start_time=self.start_time, smoothing=self.smoothing)
+        start = self.start_time if self.lead_in is None else max(self.start_time, self.lead_in[1])
+        common = dict(effects=self.effects, fixed=self.fixed, start_time=start, smoothing=self.smoothing,
+                      lead_in=self.lead_in, lead_in_estimate=self.lead_in_estimate)
         try:
             sv = ShootingServo(self.bounds, horizon=self.servo_horizon, delay=self.delay,
                                initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
             pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay,
-                                  initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
+                                  initial_angle=self.initial_angle, start_rate=self.pendulum_start_rate,
+                                  **common)  # type: ignore[arg-type]
             cl = ClosedLoop(self.bounds, controller=self.controller, delay=self.delay, w_theta=self.w_theta,
                             w_beta=self.w_beta, **common)  # type: ignore[arg-type]
         except InvalidInputError as e:
@@ -1151,8 +1304,10 @@ class RealDataConfig:
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
-                                          "servo_horizon", "initial_angle", "max_nfev", "w_theta", "w_beta", "data")}
+                                          "servo_horizon", "initial_angle", "pendulum_start_rate", "max_nfev", "w_theta", "w_beta", "data")}
         d["per_run"] = list(self.per_run)
+        d["lead_in"] = None if self.lead_in is None else list(self.lead_in)
+        d["lead_in_estimate"] = list(self.lead_in_estimate)
         d["effects"] = list(self.effects)
         d["controller"] = None if self.controller is None else self.controller.as_dict()
         d["smoothing"] = dict(vars(self.smoothing))
