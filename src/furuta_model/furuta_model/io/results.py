@@ -301,7 +301,12 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
                       "param_names": list(PHYS_NAMES), "integer_order": True},
         "protocol": {"name": main_proto, "key": main, "start_time": rc.start_time,
                      "pendulum_horizon": rc.pendulum_horizon, "servo_horizon": rc.servo_horizon,
-                     "curriculum": list(rc.curriculum)},
+                     "curriculum": list(rc.curriculum),
+                     # per-run constants from each run's own lead-in: the fitted grav_off / u_off are a
+                     # correction to that estimate, not the value a run is simulated with
+                     **({"lead_in": list(rc.lead_in), "lead_in_estimate": list(rc.lead_in_estimate),
+                         "per_run_from_lead_in": cl.describe().get("per_run_from_lead_in")}
+                        if rc.lead_in is not None else {})},
         "controller": None if rc.controller is None else rc.controller.as_dict(),
         "memory": None,
         "ts": float(train[0].ts) if len(train) else None,
@@ -342,7 +347,7 @@ def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
     from ..protocols import Smoothing
 
     kw = {k: cfg[k] for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon", "servo_horizon",
-                              "initial_angle", "max_nfev", "w_theta", "w_beta", "data") if k in cfg}
+                              "initial_angle", "pendulum_start_rate", "max_nfev", "w_theta", "w_beta", "data") if k in cfg}
     if "effects" in cfg:
         kw["effects"] = tuple(cfg["effects"])
     if cfg.get("controller"):
@@ -353,6 +358,9 @@ def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
         kw["curriculum"] = tuple(cfg["curriculum"])
     kw["bounds"] = {k: tuple(v) for k, v in (cfg.get("bounds") or {}).items()}
     kw["fixed"] = dict(cfg.get("fixed") or {})
+    if cfg.get("lead_in") is not None:  # per-run constants from each run's own lead-in (protocols.ClosedLoop)
+        kw["lead_in"] = tuple(cfg["lead_in"])
+        kw["lead_in_estimate"] = tuple(cfg.get("lead_in_estimate") or ())
     return kw
 
 
