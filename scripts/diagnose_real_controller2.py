@@ -26,6 +26,8 @@ Three parts, each on every run of both data sets (about 1 min):
 4. **Ringing**: per run, during the excitation (4-16 s), the 5-8 Hz power of the measured and of the
    simulated beta and plant input (Welch), and where the closed-loop beta error's power lies (share
    above 6 Hz). A run whose real loop rings where the model does not shows measured above simulated.
+   The last column simulates the same run with the input delay set to 2, 4 and 6 ms (the other
+   parameters as estimated): how much loop delay the measured ringing corresponds to.
 """
 from __future__ import annotations
 
@@ -132,9 +134,10 @@ def protocol_floor(cfg, cl, x, groups):
     return out
 
 
-def ringing(cl, x, groups, band=(5.0, 8.0), window=(4.0, 16.0)):
+def ringing(cl, x, groups, band=(5.0, 8.0), window=(4.0, 16.0), delays=(0.002, 0.004, 0.006)):
     from scipy import signal as sg
 
+    i_d = cl.param_names.index("delay")
     rows = []
     for g, runs in groups.items():
         for e in runs:
@@ -152,7 +155,13 @@ def ringing(cl, x, groups, band=(5.0, 8.0), window=(4.0, 16.0)):
             _, Us = power(ub[k])
             _, Pe = power(be[k] - e.beta[k])
             m = (f >= band[0]) & (f < band[1])
-            rows.append({"controller": g, "run": e.name, "beta_band_measured": float(np.sum(Pm[m])),
+            by_delay = []
+            for dl in delays:
+                xd = np.array(x, dtype=float)
+                xd[i_d] = dl
+                _, bd, _, _ = cl.simulate(xd, e)
+                by_delay.append(float(np.sum(power(bd[k])[1][m])))
+            rows.append({"beta_band_simulated_by_delay": dict(zip([f"{1e3 * v:g} ms" for v in delays], by_delay)),"controller": g, "run": e.name, "beta_band_measured": float(np.sum(Pm[m])),
                          "beta_band_simulated": float(np.sum(Ps[m])), "u_band_measured": float(np.sum(Um[m])),
                          "u_band_simulated": float(np.sum(Us[m])),
                          "error_share_above_6Hz": float(np.sum(Pe[f >= 6.0]) / np.sum(Pe)),
@@ -233,12 +242,14 @@ def main(argv=None) -> int:
                  f"{f['pendulum_ms_central']:.2f} / {f['pendulum_ms_integrator']:.2f} ({f['pendulum_baseline']:.1f}) | "
                  f"{f['servo_ms']:.2f} ({f['servo_baseline']:.1f}) | {f['ceiling']:.2f} | {f['beta_std_mrad']:.1f} |")
     L += ["", "## 4. Ringing during the excitation (4-16 s): 5-8 Hz power, measured / simulated", "",
-          "| controller | run | beta (1e-6 rad^2) | plant input (V^2) | beta error: share above 6 Hz, peak (Hz) |",
-          "|---|---|---|---|---|"]
+          "| controller | run | beta (1e-6 rad^2) | plant input (V^2) | beta error: share above 6 Hz, peak (Hz) | "
+          "simulated beta at delay 2 / 4 / 6 ms |",
+          "|---|---|---|---|---|---|"]
     for r in rg:
         L.append(f"| {r['controller']} | `{r['run']}` | {1e6 * r['beta_band_measured']:.0f} / "
                  f"{1e6 * r['beta_band_simulated']:.0f} | {r['u_band_measured']:.2f} / {r['u_band_simulated']:.2f} | "
-                 f"{r['error_share_above_6Hz']:.2f}, {r['error_peak_Hz']:.1f} |")
+                 f"{r['error_share_above_6Hz']:.2f}, {r['error_peak_Hz']:.1f} | "
+                 + " / ".join(f"{1e6 * v:.0f}" for v in r["beta_band_simulated_by_delay"].values()) + " |")
     L.append("")
     L.append(f"{time.perf_counter() - t0:.0f} s")
     text = "\n".join(L)
