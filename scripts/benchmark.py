@@ -60,16 +60,20 @@ def main() -> int:
     serial()
     load0 = os.getloadavg()[0]
     # interleaved, so that both see the same load
-    t_new, t_old = [], []
+    t_new, t_old, c_new, c_old = [], [], [], []
     for _ in range(40):
-        t_new.append(_timeit(batched, 1)[0])
-        t_old.append(_timeit(serial, 1)[0])
+        for fn, tw, tc in ((batched, t_new, c_new), (serial, t_old, c_old)):
+            c0 = time.process_time()
+            tw.append(_timeit(fn, 1)[0])
+            tc.append(1e3 * (time.process_time() - c0))
     med, p10 = float(np.median(t_new)), float(np.percentile(t_new, 10))
     print(f"batched cost, {n_set} sets x {n_exp} experiments x {n} samples, M=50: median {med:.1f} ms (p10 {p10:.1f} ms)  "
           f"[target <= 6 ms]  load {load0:.2f}")
+    print(f"  CPU time of one evaluation, all threads: median {np.median(c_new):.1f} ms (p10 {np.percentile(c_new, 10):.1f} ms); "
+          f"on {os.cpu_count()} idle cores the wall time would be about {np.percentile(c_new, 10) / (os.cpu_count() or 1):.1f} ms")
     print(f"  the serial layout (one chain per pair, batch_cost_serial) in the same run: median {np.median(t_old):.1f} ms "
-          f"(p10 {np.percentile(t_old, 10):.1f} ms), {np.median(t_old) / med:.1f}x slower; same costs to "
-          f"{np.max(np.abs(out / out_serial - 1)):.0e} relative")
+          f"(p10 {np.percentile(t_old, 10):.1f} ms, CPU {np.median(c_old):.1f} ms), {np.median(t_old) / med:.1f}x slower; "
+          f"same costs to {np.max(np.abs(out / out_serial - 1)):.0e} relative")
     med_w, _ = _timeit(lambda: batch_cost(P, us, [tr.theta for tr in truth], [tr.beta for tr in truth]), 10)
     print(f"  same through the public batch_cost() with argument checks and packing: median {med_w:.1f} ms")
     u = us[0]

@@ -222,37 +222,56 @@ _F_TH, _F_BT, _F_DL, _F_SB, _F_CB, _F_ACC, _F_W0, _F_CD, _F_CG, _F_CK, _F_OK = r
 _NF = 11
 
 
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _servo_lead(Z, Q, l, c0, cu, u0, u1, u2, u3):
+    # e[k..k+3] of lane l from its pending sums: a small triangular solve on the leading taps
+    q0, q1, q2 = Q[l, 0], Q[l, 1], Q[l, 2]
+    e0 = c0 + cu * u0 - Z[l, 0]
+    e1 = c0 + cu * u1 - (Z[l, 1] + q0 * e0)
+    e2 = c0 + cu * u2 - ((Z[l, 2] + q1 * e0) + q0 * e1)
+    e3 = c0 + cu * u3 - (((Z[l, 3] + q2 * e0) + q1 * e1) + q0 * e2)
+    return e0, e1, e2, e3
+
+
 @nb.njit(cache=True, fastmath=_FM)
-def _servo_block(Z, Q, nz, cu, c0, u, k0, k1, E, l):
-    """Servo of lane l over samples [k0, k1): ``E[k - k0, l] = e[k]``; ``Z[l]`` holds the pending sums.
+def _servo_block(Z, Q, nz, CU, C0, u, k0, k1, E, L):
+    """Servo of every lane over samples [k0, k1): ``E[k - k0, l] = e[k]``; ``Z[l]`` holds the pending
+    memory sums of lane l (the transposed direct form of :func:`simulate_into`).
 
     Four samples per pass over the taps: ``z_i <- z_{i+4} + q_{i+3} e0 + q_{i+2} e1 + q_{i+1} e2 + q_i e3``,
     summed in this order, which is the order of four one-sample updates ``z_i <- z_{i+1} + q_i e``
-    (rows of ``Z`` and ``Q`` are zero past ``nz``, so ``z_{nz}`` stays 0). e1..e3 first: a small
-    triangular solve on the leading taps.
+    (rows of ``Z`` and ``Q`` are zero past ``nz``, so ``z_{nz}`` stays 0). The tap loop is the
+    vectorised one; four lanes go through it together, so that their serial chains (e0 -> e1 -> e2
+    -> e3 -> the leading taps) overlap. Lanes that are not live have zero taps and gains: they give 0.
     """
-    k = k0
-    while k + T_SERVO <= k1:
-        u0, u1, u2, u3 = u[k], u[k + 1], u[k + 2], u[k + 3]
-        q0, q1, q2 = Q[l, 0], Q[l, 1], Q[l, 2]
-        e0 = c0 + cu * u0 - Z[l, 0]
-        e1 = c0 + cu * u1 - (Z[l, 1] + q0 * e0)
-        e2 = c0 + cu * u2 - ((Z[l, 2] + q1 * e0) + q0 * e1)
-        e3 = c0 + cu * u3 - (((Z[l, 3] + q2 * e0) + q1 * e1) + q0 * e2)
-        for i in range(nz):
-            Z[l, i] = (((Z[l, i + 4] + Q[l, i + 3] * e0) + Q[l, i + 2] * e1) + Q[l, i + 1] * e2) + Q[l, i] * e3
-        j = k - k0
-        E[j, l] = e0
-        E[j + 1, l] = e1
-        E[j + 2, l] = e2
-        E[j + 3, l] = e3
-        k += T_SERVO
-    while k < k1:
-        ek = c0 + cu * u[k] - Z[l, 0]
-        for i in range(nz):
-            Z[l, i] = Z[l, i + 1] + Q[l, i] * ek
-        E[k - k0, l] = ek
-        k += 1
+    for l in range(0, L, 4):
+        la, lb, lc, ld = l, l + 1, l + 2, l + 3
+        k = k0
+        while k + T_SERVO <= k1:
+            u0, u1, u2, u3 = u[k], u[k + 1], u[k + 2], u[k + 3]
+            a0, a1, a2, a3 = _servo_lead(Z, Q, la, C0[la], CU[la], u0, u1, u2, u3)
+            b0, b1, b2, b3 = _servo_lead(Z, Q, lb, C0[lb], CU[lb], u0, u1, u2, u3)
+            c0, c1, c2, c3 = _servo_lead(Z, Q, lc, C0[lc], CU[lc], u0, u1, u2, u3)
+            d0, d1, d2, d3 = _servo_lead(Z, Q, ld, C0[ld], CU[ld], u0, u1, u2, u3)
+            for i in range(nz):
+                Z[la, i] = (((Z[la, i + 4] + Q[la, i + 3] * a0) + Q[la, i + 2] * a1) + Q[la, i + 1] * a2) + Q[la, i] * a3
+                Z[lb, i] = (((Z[lb, i + 4] + Q[lb, i + 3] * b0) + Q[lb, i + 2] * b1) + Q[lb, i + 1] * b2) + Q[lb, i] * b3
+                Z[lc, i] = (((Z[lc, i + 4] + Q[lc, i + 3] * c0) + Q[lc, i + 2] * c1) + Q[lc, i + 1] * c2) + Q[lc, i] * c3
+                Z[ld, i] = (((Z[ld, i + 4] + Q[ld, i + 3] * d0) + Q[ld, i + 2] * d1) + Q[ld, i + 1] * d2) + Q[ld, i] * d3
+            j = k - k0
+            E[j, la], E[j + 1, la], E[j + 2, la], E[j + 3, la] = a0, a1, a2, a3
+            E[j, lb], E[j + 1, lb], E[j + 2, lb], E[j + 3, lb] = b0, b1, b2, b3
+            E[j, lc], E[j + 1, lc], E[j + 2, lc], E[j + 3, lc] = c0, c1, c2, c3
+            E[j, ld], E[j + 1, ld], E[j + 2, ld], E[j + 3, ld] = d0, d1, d2, d3
+            k += T_SERVO
+        for ll in range(l, l + 4):
+            cu = CU[ll]
+            c0 = C0[ll]
+            for kk in range(k, k1):
+                ek = c0 + cu * u[kk] - Z[ll, 0]
+                for i in range(nz):
+                    Z[ll, i] = Z[ll, i + 1] + Q[ll, i] * ek
+                E[kk - k0, ll] = ek
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
@@ -275,16 +294,41 @@ def _pendulum_lane(S, E, j, l, k, ts):
     return th, bk, dl
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def _pendulum_block(S, E, L, kb, k0, k1, ts, yth, ybe, start, w_theta, w_beta):
-    """Pendulum and cost of all L lanes over samples [k0, k1) (``E`` rows relative to ``kb``).
+@nb.njit(cache=True, inline="always")
+def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
+    """After a sample: stop diverged lanes (neutral state and servo, reported inf), resync sin/cos of the others
+    (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one does."""
+    for l in range(L):
+        dl = S[_F_DL, l]
+        if S[_F_OK, l] != 0.0 and (sync or not abs(dl) < _SMALL):
+            if _healthy(S[_F_TH, l], dl, S[_F_ACC, l]):
+                S[_F_SB, l] = math.sin(S[_F_BT, l])
+                S[_F_CB, l] = math.cos(S[_F_BT, l])
+            else:
+                for f in range(_NF):
+                    S[f, l] = 0.0
+                S[_F_CB, l] = 1.0
+                S[_F_CD, l] = 1.0
+                for j in range(E.shape[0]):
+                    E[j, l] = 0.0
+                for i in range(Z.shape[1]):
+                    Z[l, i] = 0.0
+                    Q[l, i] = 0.0
+                CU[l] = 0.0
+                C0[l] = 0.0
 
-    Stops after the first sample that needs a look at the lanes (the resync sample, or a lane with
-    ``|Ts beta_dot| >= _SMALL``) and returns the next sample; k1 if none. The lane loops have no
-    branch on the lane (the cost term is its own loop, not a conditional store: AVX2 would mask it).
+
+@nb.njit(cache=True, fastmath=_FM)
+def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, k1, ts, yth, ybe, start, w_theta, w_beta):
+    """Pendulum and cost of all L lanes over samples [k0, k1) (``E[k - k0, l]`` = e[k] of lane l).
+
+    After the resync sample, or a sample where a lane has ``|Ts beta_dot| >= _SMALL``, the lanes are
+    looked at (:func:`_check_lanes`), as :func:`_cost_one` does. The lane loops (the vectorised ones)
+    have no branch on the lane: the cost term is its own loop, not a conditional store (AVX2 would
+    mask it, slowly).
     """
     for k in range(k0, k1):
-        j = k - kb
+        j = k - k0
         yt = yth[k]
         yb = ybe[k]
         nbig = 0
@@ -297,9 +341,9 @@ def _pendulum_block(S, E, L, kb, k0, k1, ts, yth, ybe, start, w_theta, w_beta):
             for l in range(L):
                 th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
                 nbig += 0 if abs(dl) < _SMALL else 1
-        if nbig > 0 or (k & (_RESYNC - 1)) == _RESYNC - 1:
-            return k + 1
-    return k1
+        sync = (k & (_RESYNC - 1)) == _RESYNC - 1
+        if nbig > 0 or sync:
+            _check_lanes(S, E, Z, Q, CU, C0, L, sync)
 
 
 @nb.njit(cache=True)
@@ -332,25 +376,6 @@ def _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S):
             S[_F_OK, l] = 1.0
 
 
-@nb.njit(cache=True)
-def _check_lanes(S, E, L, k, sync):
-    """After sample k: stop diverged lanes (neutral state, reported inf), resync sin/cos of the others
-    (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one does."""
-    for l in range(L):
-        dl = S[_F_DL, l]
-        if S[_F_OK, l] != 0.0 and (sync or not abs(dl) < _SMALL):
-            if _healthy(S[_F_TH, l], dl, S[_F_ACC, l]):
-                S[_F_SB, l] = math.sin(S[_F_BT, l])
-                S[_F_CB, l] = math.cos(S[_F_BT, l])
-            else:
-                for f in range(_NF):
-                    S[f, l] = 0.0
-                S[_F_CB, l] = 1.0
-                S[_F_CD, l] = 1.0
-                for j in range(E.shape[0]):
-                    E[j, l] = 0.0
-
-
 @nb.njit(cache=True, fastmath=_FM)
 def _batch_unit(P, p0, n_real, X0, e, u, n, yth, ybe, start, ts, m, w_theta, w_beta, L, res):
     """Eq. 13 cost of sets p0 .. p0+n_real-1 on experiment e into ``res``; the arithmetic of
@@ -366,13 +391,8 @@ def _batch_unit(P, p0, n_real, X0, e, u, n, yth, ybe, start, ts, m, w_theta, w_b
     _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S)
     for k0 in range(0, n, BLOCK):
         k1 = min(k0 + BLOCK, n)
-        for l in range(L):
-            if S[_F_OK, l] != 0.0:
-                _servo_block(Z, Q, nz, CU[l], C0[l], u, k0, k1, E, l)
-        k = k0
-        while k < k1:
-            k = _pendulum_block(S, E, L, k0, k, k1, ts, yth, ybe, start, w_theta, w_beta)
-            _check_lanes(S, E, L, k - 1, ((k - 1) & (_RESYNC - 1)) == _RESYNC - 1)
+        _servo_block(Z, Q, nz, CU, C0, u, k0, k1, E, L)
+        _pendulum_block(S, E, Z, Q, CU, C0, L, k0, k1, ts, yth, ybe, start, w_theta, w_beta)
     for l in range(n_real):
         if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
             res[l] = S[_F_ACC, l]
