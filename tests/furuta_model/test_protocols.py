@@ -335,6 +335,7 @@ def test_lead_in_estimates_each_runs_pendulum_zero() -> None:
 
     rj = real_result_to_dict(res, train=exps[:2], test=exps[2:])
     assert rj["protocol"]["lead_in"] == [1.2, 3.0] and "grav_off" in rj["protocol"]["per_run_from_lead_in"]
+    assert rj["protocol"]["start_time"] == 3.0  # where the protocols start, after the lead-in
     with pytest.raises(ConfigError, match="lead_in"):
         P.ClosedLoop(effects=eff, start_time=1.0, lead_in=(1.2, 3.0), lead_in_estimate=["grav_off"])
     with pytest.raises(ConfigError, match="needs a lead_in"):

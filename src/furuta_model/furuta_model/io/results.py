@@ -299,7 +299,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
         "structure": {"name": "physical", "effects": list(rc.effects), "values": values,
                       "param_names": list(PHYS_NAMES), "integer_order": True},
-        "protocol": {"name": main_proto, "key": main, "start_time": rc.start_time,
+        "protocol": {"name": main_proto, "key": main, "start_time": cl.start_time,  # after the lead-in if there is one
                      "pendulum_horizon": rc.pendulum_horizon, "servo_horizon": rc.servo_horizon,
                      "curriculum": list(rc.curriculum),
                      # per-run constants from each run's own lead-in: the fitted grav_off / u_off are a
