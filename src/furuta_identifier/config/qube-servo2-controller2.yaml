@@ -5,7 +5,9 @@
 #   ./run python scripts/discover_real_data.py --config src/furuta_identifier/config/qube-servo2-controller2.yaml \
 #         --bags bags/qube2 --out results/qube2-discover
 #
-# Same structure and settings as qube-servo2-both.yaml; only the data and the split differ.
+# The structure and settings of qube-servo2-both.yaml before each run took its pendulum zero from
+# its own lead-in (here the offsets are still fitted per training run); kept as they were, so the
+# discovery figures of docs/discrepancy.md, measured with this file, still stand.
 real_data:
   protocol: closed-loop          # closed-loop | multiple-shooting | free-run (paper, for comparison)
   structure: physical            # physical (furuta_model._kernels_real) | paper
