@@ -15,7 +15,7 @@ on 5 train + 3 test; it prints the errors (alpha absolute, the others in %) and 
 
 Usage::
 
-    ./run python scripts/bench_identify.py [--repeat 3] [--seed 0] [--json out.json]
+    ./run python scripts/bench_identify.py [--repeat 3] [--seed 0] [--json out.json] [--serial-too]
     ./run python scripts/bench_identify.py --random-truth 6 --seed 5
 """
 from __future__ import annotations
@@ -35,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
+    ap.add_argument("--serial-too", action="store_true",
+                    help="also time the run without polish on the serial cost kernel (one chain per pair), "
+                         "interleaved with the default one, for a same-load comparison")
     ap.add_argument("--random-truth", type=int, default=0, metavar="N",
                     help="check recovery on N random true parameter sets instead of timing")
     args = ap.parse_args(argv)
@@ -92,6 +95,23 @@ def main(argv: list[str] | None = None) -> int:
               f"(median of {args.repeat}; target <= {target[label]:g} s: {ok}); "
               f"test fit theta {np.mean(v['test_theta_fit']):.2f} %, beta {np.mean(v['test_beta_fit']):.2f} %; "
               f"evaluations {v['evaluations']}")
+    if args.serial_too:
+        from furuta_model import _kernels
+
+        lanes, serial = _kernels.batch_cost, _kernels.batch_cost_serial
+        t = {"lanes": [], "serial": []}
+        try:
+            for rep in range(args.repeat):
+                for name, fn in (("lanes", lanes), ("serial", serial)):
+                    _kernels.batch_cost = fn
+                    r = identify(train, test, IdentificationConfig(seed=args.seed + rep, polish=False))
+                    t[name].append((r.timing["optimise"], r.evaluations, r.params.alpha))
+        finally:
+            _kernels.batch_cost = lanes
+        same = all(a[1:] == b[1:] for a, b in zip(t["lanes"], t["serial"]))
+        print(f"without polish, optimise s, interleaved at load {os.getloadavg()[0]:.2f}: "
+              f"lanes {[round(x[0], 3) for x in t['lanes']]}, serial {[round(x[0], 3) for x in t['serial']]}; "
+              f"same evaluations and alpha: {same}")
     print("the paper: about 15 minutes for the same budget")
     if args.json:
         with open(args.json, "w") as fh:

@@ -29,6 +29,44 @@ def _timeit(fn, repeat: int) -> tuple[float, float]:
     return float(np.median(ts)), float(np.percentile(ts, 10))
 
 
+def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
+    """What bounds the lane kernel: CPU time of one unit (one experiment, one thread) per set and
+    sample at M = 50 and M = 1 (servo memory off), at 16/32/64 lanes, and the clock an FMA chain sees."""
+    import numba as nb
+
+    @nb.njit(fastmath={"contract"})
+    def chain(n, a, b):  # n dependent FMAs: 4 cycles each on this core
+        x = 1.0
+        for _ in range(n):
+            x = x * a + b
+        return x
+
+    chain(10, 0.5, 0.25)
+    n = U.shape[1]
+    rng = np.random.default_rng(1)
+    Pb = P[:1] * (1 + 0.05 * rng.standard_normal((64, 6)))
+    X0 = np.zeros((64, 1, 4))
+    res = np.empty(64)
+
+    def cpu_min(fn, repeat):
+        best = np.inf
+        for _ in range(repeat):
+            c0 = time.process_time()
+            fn()
+            best = min(best, time.process_time() - c0)
+        return best
+
+    ghz = 4e7 / cpu_min(lambda: chain(10_000_000, 0.999999, 1e-7), 10) / 1e9
+    figs = []
+    for lanes, m in ((16, 50), (16, 1), (32, 50), (64, 50)):
+        def unit():
+            _kernels._batch_unit(Pb, 0, lanes, X0, 0, U[0], n, Yth[0], Ybe[0], 250, 0.002, m, 1.0, 3.0, lanes, res)
+        unit()
+        figs.append(f"{lanes} sets M={m} {cpu_min(unit, 15) * 1e9 / (lanes * n):.1f}")
+    print(f"  one unit (one thread), CPU ns per set and sample: {'; '.join(figs)}; "
+          f"clock from a dependent FMA chain {ghz:.2f} GHz")
+
+
 def main() -> int:
     from furuta_model import PAPER_PARAMS, batch_cost, simulate
     from furuta_model import _kernels
@@ -74,6 +112,7 @@ def main() -> int:
     print(f"  the serial layout (one chain per pair, batch_cost_serial) in the same run: median {np.median(t_old):.1f} ms "
           f"(p10 {np.percentile(t_old, 10):.1f} ms, CPU {np.median(c_old):.1f} ms), {np.median(t_old) / med:.1f}x slower; "
           f"same costs to {np.max(np.abs(out / out_serial - 1)):.0e} relative")
+    _per_lane_figures(_kernels, P, U, Yth, Ybe)
     med_w, _ = _timeit(lambda: batch_cost(P, us, [tr.theta for tr in truth], [tr.beta for tr in truth]), 10)
     print(f"  same through the public batch_cost() with argument checks and packing: median {med_w:.1f} ms")
     u = us[0]
