@@ -338,6 +338,8 @@ def test_lead_in_estimates_each_runs_pendulum_zero() -> None:
     assert rj["protocol"]["start_time"] == 3.0  # where the protocols start, after the lead-in
     with pytest.raises(ConfigError, match="lead_in"):
         P.ClosedLoop(effects=eff, start_time=1.0, lead_in=(1.2, 3.0), lead_in_estimate=["grav_off"])
+    with pytest.raises(InvalidInputError, match="varies within the lead-in"):  # excited from the start
+        lead.lead_in_values(_planted(74, 2000, truth, eff)[0])
     with pytest.raises(ConfigError, match="needs a lead_in"):
         P.ClosedLoop(effects=eff, lead_in_estimate=["grav_off"])
     with pytest.raises(ConfigError, match="unknown"):

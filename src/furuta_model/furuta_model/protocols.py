@@ -320,6 +320,14 @@ class _Physical:
         if hit is not None and hit[0] is exp:
             return hit[1]
         v = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
+        a, b = (int(round(t / exp.ts)) for t in self.lead_in)  # type: ignore[union-attr]
+        for nm in ("feedforward", "target_theta", "target_alpha"):  # the estimate assumes a run at rest there
+            x = exp.extras.get(nm)
+            if x is not None and np.ptp(np.asarray(x)[a:min(b, exp.n)]) > 1e-9:
+                raise InvalidInputError(
+                    f"experiment {exp.name!r}: {nm} varies within the lead-in {self.lead_in[0]:g}-{self.lead_in[1]:g} s "  # type: ignore[index]
+                    f"(by {np.ptp(np.asarray(x)[a:min(b, exp.n)]):.3g}): per-run constants are estimated where the run "
+                    f"only balances; give a quiet lead_in or switch lead_in_estimate off")
         self._cache[key] = (exp, v)  # type: ignore[index]
         return v
 
