@@ -72,3 +72,10 @@ def test_invalid_and_diverging_lanes_are_inf_and_leave_the_others_alone():
     _kernels.batch_cost(np.ascontiguousarray(P[keep]), U, lens, np.ascontiguousarray(X0[keep]), Yth, Ybe,
                         np.array([0, 10]), TS, 50, 1.0, 3.0, c)
     np.testing.assert_array_equal(c, b[keep])
+
+
+def test_no_parameter_sets_is_no_work():
+    _, U, lens, _, Yth, Ybe = _problem(1, [100], seed=0)
+    out = np.empty((0, 1))
+    _kernels.batch_cost(np.empty((0, 6)), U, lens, np.empty((0, 1, 4)), Yth, Ybe, np.array([0]), TS, 50, 1.0, 3.0, out)
+    assert out.shape == (0, 1)

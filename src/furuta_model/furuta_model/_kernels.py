@@ -411,6 +411,8 @@ def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, 
     """
     n_p = P.shape[0]
     n_e = U.shape[0]
+    if n_p == 0:
+        return
     n_c = (n_p + LANES - 1) // LANES
     per = (n_p + n_c - 1) // n_c
     L = (per + 3) // 4 * 4
