@@ -55,7 +55,8 @@ def test_graph_bad_sim_value_gives_the_reason_and_removes_what_it_made(tmp_path)
 def test_graph_child_failing_at_start_gives_its_reason_and_removes_what_it_made(tmp_path) -> None:
     out = tmp_path / "b"
     # not a simulator setting the supervisor checks: the simulator node itself refuses it at start
-    g = _graph("run", "--out", str(out), "--duration", "2", "--sim", "memroy=3")
+    # a process per node (the one-process graph: test_graph_host.py)
+    g = _graph("run", "--out", str(out), "--duration", "2", "--sim", "memroy=3", "--processes", "per-node")
     _, err = g.communicate(timeout=180)
     assert g.returncode == 1
     assert "sim exited with status 2" in err and "memroy" in err, err  # the child's reason, on stderr
@@ -94,10 +95,11 @@ def test_graph_picks_a_free_domain_and_says_which(tmp_path) -> None:
     assert g.returncode == 0, err
 
 
-def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path) -> None:
+@pytest.mark.parametrize("processes, log_name", [("per-node", "record.log"), ("one", "graph.log")])
+def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path, processes, log_name) -> None:
     out = tmp_path / "b"
-    g = _graph("run", "--out", str(out), "--duration", "30")
-    log = tmp_path / "b.logs" / "record.log"
+    g = _graph("run", "--out", str(out), "--duration", "30", "--processes", processes)
+    log = tmp_path / "b.logs" / log_name
     t0 = time.monotonic()
     while time.monotonic() - t0 < 120 and not (log.is_file() and "matched" in log.read_text()):
         time.sleep(0.1)

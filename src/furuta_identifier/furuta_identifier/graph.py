@@ -31,8 +31,16 @@ Commands::
 
     furuta-graph run --out BAG [--mode lockstep|realtime] [--kind multisine] [--amplitude 0.5]
                      [--duration 30] [--seed 0] [--storage mcap] [--predictor] [--params FILE]
-                     [--sim k=v ...] [--excite k=v ...]
+                     [--sim k=v ...] [--excite k=v ...] [--processes one|per-node] [--profile]
     furuta-graph paper --out DIR [--seed N] [--params FILE] [--duration 30] [--jobs 1]
+
+``run`` in lockstep, open loop, without predictor (voltages in blocks) starts the simulator, the
+driver and the recorder as three nodes of one process (:mod:`furuta_identifier.graph_host`,
+``--processes one``, the default): one interpreter's imports instead of three, no discovery across
+processes, every shared endpoint matched on both sides before the first block instead of fixed
+settle times, and an exit as soon as the bag is closed (a 30 s experiment: 14.7-17.2 s end to end
+with a process per node, 6.0-8.1 s in one, at load 9; ``--profile`` prints where the time goes). The
+bag is the same, byte for byte. ``--processes per-node`` (and every other run) keeps a process per node.
 
 ``paper`` produces the 8 experiments DIR/exp1..exp8 (exp1-5 train, exp6-8 test) through the graph in
 lockstep, each a bag that ``furuta_model.io.bags.read_experiment`` reads, plus
@@ -61,6 +69,22 @@ from typing import Any, Mapping, Sequence
 
 from furuta_identifier import graph_guard
 
+
+def _process_start() -> float:
+    """``time.monotonic()`` at this process's start (Linux ``/proc``, 10 ms resolution; else now):
+    the origin of ``--profile``'s timeline, so interpreter start and imports are in it."""
+    try:
+        start = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        up = float(Path("/proc/uptime").read_text().split()[0])
+        return time.monotonic() - (up - start / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return time.monotonic()
+
+
+#: monotonic time of the process start and of this module's import (``--profile``)
+T_PROCESS = _process_start()
+T_IMPORTED = time.monotonic()
+
 SIM = "furuta_sim_node.sim_node"
 EXCITE = "furuta_sim_node.excite_node"
 RECORD = "furuta_identifier.recorder"
@@ -68,6 +92,12 @@ RECORD_IDLE_S = 4.0  # the recorder closes after this long without a message
 #: s a driver or simulator keeps its publishers after its end (the supervisor stops it before that)
 LINGER_S = RECORD_IDLE_S + 60.0
 IDENT = "furuta_identifier.identifier_node"
+#: the simulator, driver and recorder of an open-loop lockstep run as nodes of one process
+HOST = "furuta_identifier.graph_host"
+#: samples that may wait in the one-process graph's recorder queues (window + block) without
+#: reaching Fast DDS's 5000 a keep-all reader: beyond, the run uses a process per node
+HOST_MAX_IN_FLIGHT = 4000
+PROCESSES = ("one", "per-node")
 
 #: ``furuta-graph paper --design live``: 8 experiments with the swing-ups closed through the graph (the
 #: driver's EnergyPump reads /joint_states): gentle open-loop inputs and two energy-pumping runs.
@@ -173,14 +203,22 @@ class Child:
     log: Path
     proc: subprocess.Popen | None = None
     on_line: Any = None
+    #: the arguments after ``-m module`` (None: ``ros_args(params)``); the one-process graph is given
+    #: a parameter file, and its ``params`` then only name its bags (for ``graph_guard``)
+    argv: list[str] | None = None
     #: the first SIGINT only stops its work (the publishers stay for the readers); a second ends it
     lingers: bool = False
     signalled: int = 0
+    #: monotonic times of the start, of each output line as it arrived, and of the end of the output
+    t_start: float | None = None
+    lines: list[tuple[float, str]] = field(default_factory=list, repr=False)
+    t_exit: float | None = None
     _thread: threading.Thread | None = field(default=None, repr=False)
 
     def start(self, env: Mapping[str, str]) -> None:
-        cmd = [sys.executable, "-m", self.module] + ros_args(self.params)
+        cmd = [sys.executable, "-m", self.module] + (ros_args(self.params) if self.argv is None else self.argv)
         self.log.parent.mkdir(parents=True, exist_ok=True)
+        self.t_start = time.monotonic()
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(env),
                                      start_new_session=True, text=True, bufsize=1, preexec_fn=_PREEXEC)
         self._thread = threading.Thread(target=self._pump, daemon=True)
@@ -191,10 +229,12 @@ class Child:
         assert self.proc is not None and self.proc.stdout is not None
         with open(self.log, "a") as f:
             for line in self.proc.stdout:
+                self.lines.append((time.monotonic(), line.rstrip("\n")))
                 f.write(line)
                 f.flush()
                 if self.on_line is not None:
                     self.on_line(self, line.rstrip("\n"))
+        self.t_exit = time.monotonic()  # its output closed: the process has exited
 
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -250,8 +290,9 @@ class Graph:
         self.verbose = verbose
 
     def add(self, name: str, module: str, params: dict[str, Any], on_line: Any = None,
-            lingers: bool = False) -> Child:
-        c = Child(name, module, params, self.log_dir / f"{name}.log", on_line=on_line, lingers=lingers)
+            lingers: bool = False, argv: list[str] | None = None) -> Child:
+        c = Child(name, module, params, self.log_dir / f"{name}.log", on_line=on_line, lingers=lingers,
+                  argv=argv)
         self.children.append(c)
         return c
 
@@ -296,6 +337,47 @@ def _check_progress(label: str, others: Sequence[Child], driver: Child, t_start:
         raise GraphError(f"{label}driver did not finish within {limit:.0f} s; see {driver.log}")
 
 
+#: the children's log lines a ``--profile`` timeline shows (the first of each; every other line too,
+#: except the driver's intermediate progress lines)
+_PROFILE_SKIP = ("progress 2", "progress 3", "progress 4", "progress 5", "progress 6", "progress 7",
+                 "progress 8", "progress 9")
+
+
+def timeline(children: Sequence[Child], marks: Mapping[str, float]) -> list[tuple[float, str, str]]:
+    """``(s since the supervisor process started, who, what)`` rows, in time order: the supervisor's
+    ``marks`` (name -> monotonic time) and each child's start, its log lines as they arrived (the
+    supervisor's clock, so the rows compare) and its exit."""
+    rows: list[tuple[float, str, str]] = [(0.0, "supervisor", "process start"),
+                                          (T_IMPORTED - T_PROCESS, "supervisor", "furuta_identifier.graph imported")]
+    rows += [(t - T_PROCESS, "supervisor", what) for what, t in marks.items()]
+    for c in children:
+        if c.t_start is not None:
+            rows.append((c.t_start - T_PROCESS, c.name, "process started"))
+        for i, (t, line) in enumerate(list(c.lines)):
+            text = line.split("]: ", 1)[-1]
+            if i and text.startswith(_PROFILE_SKIP):
+                continue
+            rows.append((t - T_PROCESS, c.name, text[:110]))
+        if c.t_exit is not None:
+            rows.append((c.t_exit - T_PROCESS, c.name, "exited"))
+    return sorted(rows, key=lambda r: r[0])
+
+
+def print_timeline(rows: Sequence[tuple[float, str, str]], file: Any = None) -> None:
+    """The ``--profile`` table: time since the supervisor started, the step since the row before, who, what."""
+    file = sys.stderr if file is None else file
+    print(f"{'t/s':>7} {'+s':>6}  {'who':<10} what", file=file)
+    last = 0.0
+    for t, who, what in rows:
+        print(f"{t:7.3f} {t - last:6.3f}  {who:<10} {what}", file=file)
+        last = t
+    try:
+        load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        load = "?"
+    print(f"load average (1/5/15 min) at the end: {load}", file=file, flush=True)
+
+
 def _say(msg: str) -> None:
     print(f"[furuta-graph] {msg}", file=sys.stderr, flush=True)
 
@@ -303,13 +385,19 @@ def _say(msg: str) -> None:
 def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, Any] | None = None,
                    mode: str = "lockstep", storage: str = "mcap", predictor: Mapping[str, Any] | None = None,
                    domain_id: int | None = None, label: str = "", timeout: float | None = None,
-                   stop_event: threading.Event | None = None) -> dict[str, Any]:
+                   stop_event: threading.Event | None = None, processes: str = "one") -> dict[str, Any]:
     """Run sim + excite + record (+ predictor) once; return a summary. Raises :class:`GraphError`.
 
     The driver waits for the simulator, the recorder and the predictor (see the module docstring);
     once it is done (real time: the simulator then stops stepping) the recorder closes the bag when
     idle, the others are stopped, and the recorded counts are checked.
+
+    ``processes``: ``one`` (default) runs an open-loop lockstep run without predictor whose voltages
+    go in blocks as the three nodes of one process (:mod:`furuta_identifier.graph_host`; the same
+    bag); ``per-node``, and every other run, a process per node.
     """
+    if processes not in PROCESSES:
+        raise GraphError(f"processes must be one of {PROCESSES}, got {processes!r}")
     out = Path(out)
     if out.exists():
         raise GraphError(f"output bag {str(out)!r} already exists: refusing to overwrite it")
@@ -318,6 +406,7 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     lockstep = mode == "lockstep"
     duration = float(excite.get("duration", 30.0))
     t_start = time.monotonic()
+    marks: dict[str, float] = {"run_experiment entered": t_start}
 
     driver_done = threading.Event()
 
@@ -342,7 +431,16 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if predictor is not None:
             topics += ["/furuta/prediction", "/furuta/prediction_corrected"]
         del rec_params["output"]
-        rec_params.update(outputs=[str(out)], samples_per_bag=[want], topics=topics)
+        # the idle timeout is then only the fallback for a run that lost samples; it counts from the
+        # first message, and voltage 0 reaches the recorder before the simulator's start gate opens
+        # (every /joint_states reader matched: an identifier node still importing under load kept it
+        # shut for more than 4 s, and the recorder closed an empty bag): as long as the driver waits
+        rec_params.update(outputs=[str(out)], samples_per_bag=[want], topics=topics,
+                          idle_timeout=RECORD_IDLE_S + 20.0)
+    if (processes == "one" and blocks
+            and int(excite.get("window", 1)) + int(excite.get("block", 1)) <= HOST_MAX_IN_FLIGHT):
+        return _run_one_process(g, out, rec_params, topics, excite=excite, sim=sim, label=label,
+                                t_start=t_start, marks=marks, timeout=timeout, stop_event=stop_event)
     rec = g.add("record", RECORD, rec_params)
     # every reader of /joint_states must be matched before sample 0: the recorder, the driver when it
     # reads the state (lockstep one voltage a message, swing-up) and the predictor (order pairing
@@ -364,7 +462,9 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
                on_line=on_excite)
     status = "ok"
     try:
+        marks["starting the children"] = time.monotonic()
         g.start()
+        marks["children started"] = time.monotonic()
         limit = timeout if timeout is not None else 60.0 + (duration * 3.0 if lockstep else duration * 1.5)
         # the driver stays alive after its end (its publisher kept for the readers): "done" is its log line
         while ex.running() and not driver_done.is_set():
@@ -380,14 +480,16 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
                 time.sleep(0.5)  # the final 0 V is applied for a few samples
                 simc.signal(signal.SIGINT)  # stop stepping; its publishers stay until the recorder is done
             # wait for the recorder to go idle and close the bag (bounded); the count check verifies
-            t_drain = time.monotonic()
+            t_drain = marks["driver done seen"] = time.monotonic()
             while rec.running() and time.monotonic() - t_drain < RECORD_IDLE_S + 60.0:
                 if stop_event is not None and stop_event.is_set():
                     status = "interrupted"
                     break
                 time.sleep(0.05)
+            marks["recorder exit seen"] = time.monotonic()
     finally:
         rcs = g.stop()
+        marks["children stopped"] = time.monotonic()
     wall = time.monotonic() - t_start
     if rcs.get("record") not in (0, None):
         raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
@@ -407,8 +509,76 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if missing:
             raise GraphError(f"{label}bag {out} is incomplete: " + ", ".join(
                 f"{t} {got} recorded, {n} expected" for t, (got, n) in missing.items()) + f"; see {rec.log}")
+    marks["counts checked"] = time.monotonic()
     return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts,
-            "published": published}
+            "published": published, "timeline": timeline(g.children, marks)}
+
+
+def _run_one_process(g: Graph, out: Path, rec_params: Mapping[str, Any], topics: Sequence[str], *,
+                     excite: Mapping[str, Any], sim: Mapping[str, Any] | None, label: str, t_start: float,
+                     marks: dict[str, float], timeout: float | None,
+                     stop_event: threading.Event | None) -> dict[str, Any]:
+    """:func:`run_experiment` with the three nodes in one process (:mod:`furuta_identifier.graph_host`)."""
+    import yaml
+
+    driver_done = threading.Event()
+
+    def on_line(child: Child, line: str) -> None:
+        text = line.split("]: ", 1)[-1]
+        if "[furuta_excite]" in line and ("progress" in line or "ERROR" in line):
+            _say(f"{label}{text}")
+        if "[furuta_excite]: done: " in line:
+            driver_done.set()
+
+    # the host checks every shared endpoint from both sides before the driver sends: no gate, no settle
+    params = {"furuta_record": dict(rec_params),
+              "furuta_sim": {**dict(sim or {}), "mode": "lockstep"},
+              "furuta_excite": {**dict(excite), "lockstep": True, "wait_for_recorder": True,
+                                "min_subscribers": 1, "settle": 0.0}}
+    g.log_dir.mkdir(parents=True, exist_ok=True)
+    pfile = g.log_dir / "params.yaml"
+    pfile.write_text(yaml.safe_dump({n: {"ros__parameters": p} for n, p in params.items()}, sort_keys=False))
+    host = g.add("graph", HOST, {"outputs": list(rec_params["outputs"])}, on_line=on_line,
+                 argv=["--ros-args", "--params-file", str(pfile)])
+    duration = float(excite.get("duration", 30.0))
+    limit = timeout if timeout is not None else 60.0 + duration * 3.0
+    status = "ok"
+    try:
+        marks["starting the children"] = time.monotonic()
+        g.start()
+        marks["children started"] = time.monotonic()
+        while host.running():
+            if stop_event is not None and stop_event.is_set():
+                status = "interrupted"
+                host.signal(signal.SIGINT)  # the driver stops, the recorder takes what was stepped
+                break
+            _check_progress(label, (), host, t_start, limit)
+            try:
+                host.proc.wait(timeout=0.05)  # returns as soon as it exits
+            except subprocess.TimeoutExpired:
+                pass
+        marks["graph exit seen"] = time.monotonic()
+    finally:
+        rcs = g.stop()
+        marks["children stopped"] = time.monotonic()
+    wall = time.monotonic() - t_start
+    rc = rcs.get("graph")
+    if status == "ok" and rc != 0:
+        raise GraphError(f"{label}graph exited with status {rc}; see {host.log}")
+    if not (out / "metadata.yaml").is_file():
+        raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {host.log}")
+    counts = _recorded_counts(host.log)
+    if status == "ok":
+        want = int(rec_params["samples_per_bag"][0])
+        missing = {t: counts.get(t) for t in topics if counts.get(t) != want}
+        if missing:
+            raise GraphError(f"{label}bag {out} is incomplete: " + ", ".join(
+                f"{t} {got} recorded, {want} expected" for t, got in missing.items()) + f"; see {host.log}")
+        if not driver_done.is_set():
+            raise GraphError(f"{label}the driver did not say it was done; see {host.log}")
+    marks["counts checked"] = time.monotonic()
+    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts,
+            "published": _published_count(host.log), "timeline": timeline(g.children, marks)}
 
 
 def _recorded_counts(log: Path) -> dict[str, int]:
@@ -696,8 +866,10 @@ def cmd_run(args: argparse.Namespace, stop: threading.Event) -> int:
         excite.setdefault("block", args.block)
         excite.setdefault("window", args.window)
     res = run_experiment(Path(args.out), excite=excite, sim=_model(args), mode=args.mode, storage=args.storage,
-                         predictor=predictor, domain_id=args.domain_id, stop_event=stop)
+                         predictor=predictor, domain_id=args.domain_id, stop_event=stop, processes=args.processes)
     _say(f"bag {res['bag']} closed after {res['wall_s']:.1f} s wall ({res['status']})")
+    if args.profile:
+        print_timeline(res["timeline"] + [(time.monotonic() - T_PROCESS, "supervisor", "cmd_run returns")])
     return 0 if res["status"] == "ok" else 130
 
 
@@ -924,6 +1096,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "(1: one a message on /furuta/voltage, k+1 after JointState k)")
     r.add_argument("--window", type=int, default=2000, help="with --block > 1: voltages in flight ahead "
                    "of the simulator")
+    r.add_argument("--processes", default="one", choices=PROCESSES,
+                   help="lockstep, open loop, no predictor, --block > 1: 'one' (default) runs simulator, driver "
+                        "and recorder as nodes of one process (furuta_identifier.graph_host: no discovery "
+                        "across processes, no fixed waits; the same bag), 'per-node' a process each (every "
+                        "other run is per node)")
+    r.add_argument("--profile", action="store_true",
+                   help="print a timeline of the run on stderr: the supervisor's steps and every child's "
+                        "start, log lines and exit, in s since the supervisor process started")
     r.add_argument("--sim", nargs="*", help="extra simulator parameters name=value")
     r.add_argument("--excite", nargs="*", help="extra driver parameters name=value")
     p = sub.add_parser("paper", parents=[common], help="the 8 experiments DIR/exp1..exp8 in lockstep")

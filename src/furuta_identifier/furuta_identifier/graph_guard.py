@@ -145,13 +145,14 @@ def check_args(args: Any) -> None:
     import yaml
     from dataclasses import fields
 
-    from furuta_sim_node.engine import SimConfig
-
     vals: dict[str, Any] = {k: yaml.safe_load(v) for k, v in sim.items() if v is not None}
     if getattr(args, "memory", None) is not None:
         vals["memory"] = args.memory
     if getattr(args, "noise", None):
         vals["noise_std"] = args.noise
+    if not vals:
+        return  # the simulator's defaults: nothing to check (its engine imports numba: 0.5 s before any child)
+    from furuta_sim_node.engine import SimConfig
     known = {f.name for f in fields(SimConfig)}
     try:
         SimConfig.from_mapping({k: v for k, v in vals.items() if k in known})
@@ -324,7 +325,9 @@ def failed_start_cleanup(out: Path, log_dir: Path | None = None) -> list[str]:
         if info["state"] in ("complete", "unclosed") and not any((counts or {}).values()):
             shutil.rmtree(out, ignore_errors=True)
             removed.append(str(out))
-    if log_dir is not None and Path(log_dir).is_dir() and removed:
+    # its logs too (their reason is on stderr), also when no bag was made at all (the one-process graph
+    # builds its recorder last, so a node refusing its parameters leaves no bag)
+    if log_dir is not None and Path(log_dir).is_dir() and (removed or not out.exists()):
         shutil.rmtree(log_dir, ignore_errors=True)
         removed.append(str(log_dir))
     return removed

@@ -37,8 +37,6 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
-
 __all__ = ["add_replay_parser", "main_replay", "replay_stream"]
 
 LOOP_EXTRAS = ("target_theta", "target_alpha", "feedforward")
@@ -74,6 +72,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     delivered, by the middleware's receive time), ``pred`` and ``err`` (``(n, 2)`` theta/beta, NaN where
     none came), ``load`` (1-minute load before and after), ``node_log``. ROS_DOMAIN_ID must be set.
     """
+    import numpy as np  # here, not at import: furuta-graph run/paper build this parser and need no numpy
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
@@ -195,6 +194,7 @@ def _cpu_seconds(pid: int) -> float | None:
 
 def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: float = 0.5) -> dict[str, Any]:
     """Fits, counts and latency of a replay (fits from ``start`` s, + H in horizon mode)."""
+    import numpy as np  # here, not at import: furuta-graph run/paper build this parser and need no numpy
     from furuta_model.metrics import fit_percent
 
     pred = out["pred"]
@@ -227,6 +227,7 @@ def summarise(exp: Any, out: dict[str, Any], *, mode: str, horizon: int, start: 
 
 
 def _figure(exp: Any, out: dict[str, Any], path: Path, title: str) -> None:
+    import numpy as np  # here, not at import: furuta-graph run/paper build this parser and need no numpy
     import matplotlib
 
     matplotlib.use("Agg")
@@ -253,6 +254,7 @@ def _figure(exp: Any, out: dict[str, Any], path: Path, title: str) -> None:
 
 def main_replay(args: argparse.Namespace) -> int:
     """``furuta-graph replay``: exit 0, 1 on bad data or a node that fails, 2 on bad usage."""
+    import numpy as np  # here, not at import: furuta-graph run/paper build this parser and need no numpy
     from furuta_model.errors import FurutaError
     from furuta_model.io.bags import read_experiment
     from furuta_model.io.results import load_model

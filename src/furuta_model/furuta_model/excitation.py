@@ -21,7 +21,6 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
 
 from .errors import InvalidInputError
 
@@ -147,6 +146,8 @@ def chirp(n: int, ts: float, amplitude: float, *, f0: float = 0.1, f1: float = 2
         raise InvalidInputError(f"a {method} chirp needs f0, f1 > 0, got f0={f0!r}, f1={f1!r}")
     if method not in ("logarithmic", "linear", "quadratic", "hyperbolic"):
         raise InvalidInputError(f"method must be logarithmic, linear, quadratic or hyperbolic, got {method!r}")
+    from scipy import signal  # here, not at import: scipy.signal takes 1.5 s to import, multisine needs none
+
     t = np.arange(n) * ts
     t1 = max(t[-1], ts)
     return amplitude * signal.chirp(t, f0=f0, t1=t1, f1=f1, method=method, phi=phase_deg)
@@ -185,6 +186,8 @@ def prbs(n: int, ts: float, amplitude: float, *, rng: Any = None, hold: float = 
     state = g.integers(0, 2, size=nbits)
     if not state.any():
         state[g.integers(0, nbits)] = 1
+    from scipy import signal  # on first use (see chirp)
+
     seq, _ = signal.max_len_seq(nbits, state=state, length=n_bits_needed)
     levels = offset + amplitude * (2.0 * seq.astype(np.float64) - 1.0)
     return np.repeat(levels, h)[:n]
