@@ -38,9 +38,9 @@ Commands::
 driver and the recorder as three nodes of one process (:mod:`furuta_identifier.graph_host`,
 ``--processes one``, the default): one interpreter's imports instead of three, no discovery across
 processes, every shared endpoint matched on both sides before the first block instead of fixed
-settle times, and an exit as soon as the bag is closed (a 30 s experiment: 14.7-17.2 s end to end
-with a process per node, 6.0-8.1 s in one, at load 9; ``--profile`` prints where the time goes). The
-bag is the same, byte for byte. ``--processes per-node`` (and every other run) keeps a process per node.
+settle times, and an exit as soon as the bag is closed (a 30 s experiment at load 9-10: 8.9-17.2 s
+end to end with a process per node, 4.7-8.1 s in one; ``--profile`` prints where the time goes).
+The bag is the same, byte for byte. ``--processes per-node`` (and every other run) keeps a process per node.
 
 ``paper`` produces the 8 experiments DIR/exp1..exp8 (exp1-5 train, exp6-8 test) through the graph in
 lockstep, each a bag that ``furuta_model.io.bags.read_experiment`` reads, plus
