@@ -437,8 +437,11 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         # shut for more than 4 s, and the recorder closed an empty bag): as long as the driver waits
         rec_params.update(outputs=[str(out)], samples_per_bag=[want], topics=topics,
                           idle_timeout=RECORD_IDLE_S + 20.0)
-    if (processes == "one" and blocks
-            and int(excite.get("window", 1)) + int(excite.get("block", 1)) <= HOST_MAX_IN_FLIGHT):
+    in_flight = int(excite.get("window", 1)) + int(excite.get("block", 1))
+    if processes == "one" and blocks and in_flight > HOST_MAX_IN_FLIGHT:
+        _say(f"{label}--window + --block = {in_flight} samples in flight: more than one process's recorder "
+             f"queues take ({HOST_MAX_IN_FLIGHT}), so a process per node")
+    elif processes == "one" and blocks:
         return _run_one_process(g, out, rec_params, topics, excite=excite, sim=sim, label=label,
                                 t_start=t_start, marks=marks, timeout=timeout, stop_event=stop_event)
     rec = g.add("record", RECORD, rec_params)
