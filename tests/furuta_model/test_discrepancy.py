@@ -172,3 +172,20 @@ def test_planted_effect_named_on_records_that_start_mid_motion():
     r = discover(ex[:-2], ex[-2:], seed=seed)
     assert r.named_effects == ("arm_coulomb_friction",)
     _gap_shrinks(r)
+
+
+@pytest.mark.slow
+def test_kept_effect_restates_mid_motion_records():
+    """Planted Coulomb friction (0.096) on records of mixed starts (bench_discover --start mixed, its first
+    case): with the first-sample states left as the base model estimated them, the arm-acceleration
+    coupling was named beside the friction to soak up their error; re-fitted under the model that has
+    the friction, nothing else is named and the final model reaches the true one's held-out fit."""
+    rng = np.random.default_rng(0)
+    p = PAPER_PARAMS.to_array() * rng.uniform(0.85, 1.15, 6)
+    p[0] = rng.uniform(0.85, 0.97)
+    v = draw_magnitude("arm_coulomb_friction", rng, amplitude=0.35)
+    ex = planted_experiments(FurutaParams.from_array(p), {"arm_coulomb_friction": v}, n_experiments=6,
+                             duration=15.0, seed=100, start="mixed")
+    r = discover(ex[:-2], ex[-2:], seed=100)
+    assert r.named_effects == ("arm_coulomb_friction",)
+    assert r.final.test["theta_fit"] > 99.0 and r.final.test["beta_fit"] > 98.5, r.final.test

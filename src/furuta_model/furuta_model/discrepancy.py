@@ -717,6 +717,30 @@ def _estimate_first_samples(train: Sequence[Experiment], test: Sequence[Experime
     return [with_x0(e) for e in train], [with_x0(e) for e in test], np.asarray(res.x, dtype=np.float64)[:6]
 
 
+#: Rounds of (first-sample states, parameters) re-fitting after an effect is kept, on records whose
+#: first samples are estimated; stops early once a round lowers the training cost by < 1 %.
+RESTATE_ROUNDS = 4
+
+
+def _restate(struct: EffectStructure, x: NDArray[np.float64], exps: Sequence[Experiment], memory: int | None,
+             transient: float, w_theta: float, w_beta: float) -> list[Experiment]:
+    """The experiments with their first-sample states re-estimated under ``struct`` at ``x`` (fixed).
+
+    States estimated under a model that lacks an effect carry part of that effect; once the effect is
+    in the model they are fitted again, else the next round's candidates soak up the stale states
+    (planted Coulomb friction on records cut mid-motion: the pendulum's reaction on the arm was named
+    beside it)."""
+    from .identification import STATE_NAMES, IdentificationConfig, Objective, polish
+    from .structure import PreparedData
+
+    data = PreparedData.from_experiments(list(exps), memory=memory, transient=transient, w_theta=w_theta,
+                                         w_beta=w_beta)
+    obj = Objective(struct, data, x0_free=STATE_NAMES, x0_span=IdentificationConfig().state_spans,
+                    p_fixed=np.asarray(x, dtype=np.float64))
+    X0 = obj.split(polish(obj, obj.join(None, data.X0), horizons=()).x)[1][0]
+    return [dataclasses.replace(e, x0=tuple(float(v) for v in X0[i])) for i, e in enumerate(exps)]
+
+
 def _refit(cur: Fit, e: Effect, train: _Data, test: _Data, replace: bool, max_nfev: int) -> Fit:
     base_struct = cur.structure
     s = EffectStructure(list(cur.effects) + [e.identifier], replace_coupling=replace or cur.replace_coupling)
@@ -901,6 +925,18 @@ def discover(
                 # polish the kept model to convergence before the next round compares against it
                 f2 = fit_structure(f.structure, tr, f.x, max_nfev=max_nfev * 4, test=te)
                 cur = f2 if f2.cost < f.cost else f
+                # first-sample states fitted again under the model that now has it, alternating with
+                # its parameters until the cost settles (each refit starts at cur.x on the new states:
+                # never worse there, and every figure on the same states)
+                for _ in range(RESTATE_ROUNDS if est_x is not None else 0):
+                    tr_e = _restate(cur.structure, cur.x, tr_e, memory, transient, w_theta, w_beta)
+                    te_e = _restate(cur.structure, cur.x, te_e, memory, transient, w_theta, w_beta)
+                    tr = _Data(tr_e, memory, transient, w_theta, w_beta)
+                    te = _Data(te_e, memory, transient, w_theta, w_beta)
+                    before = cur.cost
+                    cur = fit_structure(cur.structure, tr, cur.x, max_nfev=max_nfev * 2, test=te)
+                    if cur.cost > 0.99 * before:
+                        break
                 kept_any = True
                 break
             if dbic >= -BIC_MARGIN:
