@@ -1,7 +1,7 @@
 """End-to-end latency of the streaming predictor at 500 Hz: measurement published -> prediction received.
 
     ./run python scripts/bench_predictor.py [--seconds 20] [--mode horizon] [--horizon 50]
-        [--model results/qube-twin/result.json --bag bags/qube/<run>]
+        [--model results/qube-twin/result.json --bag bags/qube/<run>] [--window W]
 
 The identifier node runs in its own process (``python -m furuta_identifier.identifier_node``, as
 ``furuta-graph`` starts it). This process replays a run at 500 Hz in real time through
@@ -44,13 +44,13 @@ def experiment(bag: str | None, seconds: float):
                                                                          "feedforward": zeros})
 
 
-def core_cost(exp, model, mode: str, horizon: int, n: int = 3000) -> dict[str, float]:
+def core_cost(exp, model, mode: str, horizon: int, window: int | None = None, n: int = 3000) -> dict[str, float]:
     """Per-sample cost of the core predictor of this mode alone (no ROS)."""
     from furuta_model.io.csv_import import controller_of
     from furuta_model.streaming import make_predictor
 
     ctrl = controller_of(exp) if model.structure == "physical" and mode != "open_loop" else None
-    pr = make_predictor(model, mode, horizon=horizon, controller=ctrl)
+    pr = make_predictor(model, mode, horizon=horizon, controller=ctrl, window=window or None)
     x = exp.extras
     lat = []
     for k in range(min(n, exp.n)):
@@ -95,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bag", default=None, help="run to replay (default: a simulated multisine)")
     ap.add_argument("--on-lag", default="hold_order", choices=["catch_up", "hold_order"],
                     help="the node's on_lag (hold_order: every measurement predicted, so every latency counted)")
+    ap.add_argument("--window", type=int, default=0, help="the node's state-estimation window (0: the mode's default)")
     ap.add_argument("--domain-id", type=int, default=92)
     a = ap.parse_args(argv)
 
@@ -104,13 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(a.model) if a.model else IdentifiedModel.paper(PAPER_PARAMS)
     exp = experiment(a.bag, a.seconds)
     refs = model.structure == "physical" and a.mode != "open_loop"
-    node_params = {"mode": a.mode, "horizon": a.horizon, "pairing": "order", "on_lag": a.on_lag}
+    node_params = {"mode": a.mode, "horizon": a.horizon, "pairing": "order", "on_lag": a.on_lag, "window": a.window}
     if a.model:
         node_params["model"] = a.model
     if a.bag and refs:
         node_params["controller_file"] = os.path.join(a.bag, "controller.toml")
     out = {"mode": a.mode, "horizon": a.horizon, "model": model.describe(), "run": exp.name,
-           "core": core_cost(exp, model, a.mode, a.horizon),
+           "window": a.window or "default", "core": core_cost(exp, model, a.mode, a.horizon, a.window),
            "end_to_end": end_to_end(exp, node_params, a.seconds, a.domain_id, refs)}
     print(json.dumps(out, indent=2))
     return 0

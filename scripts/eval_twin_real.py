@@ -15,11 +15,19 @@ identifier node does, to
   started at ``--start`` s): the largest |beta error| over the whole run and the fits.
 
 Fits are MATLAB's ``compare`` fit from ``--start`` (default 0.5 s, as the real-data tables) plus H.
-Prints a table and the machine load; ``--out`` writes the figures as JSON.
+Prints a table (per run, the mean and the worst run: the targets hold on every run) and the machine
+load; ``--out`` writes the figures as JSON.
+
+Settings are chosen on the model's training runs, never on the held-out ones: ``--split train`` runs
+the same evaluation over ``config.train`` (docs/ros.md has the windows, iterations, disturbance models
+and lead-in zeros compared that way). ``--window`` / ``--iterations`` (horizon mode), ``--cl-window``
+(the free run), ``--disturbance NAME.. --disturbance-weight W`` (both), ``--lead-in-zero T_A T_B``
+(each run's pendulum zero from its own lead-in, :func:`furuta_model.protocols.lead_in_means`).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -50,13 +58,29 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="result.json of furuta-identify --config qube-servo2.yaml")
     ap.add_argument("--bags", default="bags/qube", help="directory of the imported runs (furuta-import-csv)")
-    ap.add_argument("--runs", nargs="*", default=None, help="run stems (default: the model's held-out runs)")
+    ap.add_argument("--runs", nargs="*", default=None, help="run stems (default: the runs of --split)")
+    ap.add_argument("--split", choices=("test", "train"), default="test",
+                    help="the model's held-out runs (default) or its training runs (to choose settings on)")
     ap.add_argument("--horizon", type=int, default=50, help="H, samples")
-    ap.add_argument("--window", type=int, default=50, help="state-estimation window, samples")
+    ap.add_argument("--window", type=int, default=None, help="horizon mode's state-estimation window, samples "
+                    "(default: the predictor's)")
+    ap.add_argument("--cl-window", type=int, default=None, help="closed_loop mode's window, samples (default: the "
+                    "predictor's)")
+    ap.add_argument("--iterations", type=int, default=None, help="Gauss-Newton steps per sample of horizon mode (default: the predictor's)")
+    ap.add_argument("--disturbance", nargs="*", default=[], help="disturbances estimated beside the state "
+                    "(furuta_model.streaming.DISTURBANCES: grav_off, u_off)")
+    ap.add_argument("--disturbance-weight", type=float, default=1.0, help="weight of the disturbance's random-walk prior")
     ap.add_argument("--start", type=float, default=0.5, help="s: scoring (and the closed loop) start here")
     ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--no-horizon", action="store_true")
     ap.add_argument("--open-loop", action="store_true",
                     help="horizon mode without the controller in the window: driven by the applied voltage")
+    ap.add_argument("--lead-in-zero", nargs=2, type=float, default=None, metavar=("T_A", "T_B"),
+                    help="each run's pendulum zero from its own lead-in [T_A, T_B) s, as the real protocols' "
+                         "closed_loop.lead_in (furuta_model.protocols.lead_in_means): grav_off moves by the run's "
+                         "lead-in zero less the training runs' mean (for a model fitted without a lead-in; one "
+                         "fitted with it takes the run's own); applied from the start of the run, so before T_B "
+                         "it is not causal")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
 
@@ -69,54 +93,110 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         model = load_model(a.model)
-        runs = a.runs if a.runs else [Path(b).name for b in read_result(a.model)["config"]["test"]]
+        runs = a.runs if a.runs else [Path(b).name for b in read_result(a.model)["config"][a.split]]
         if not runs:
-            raise FurutaError("no held-out runs: the model has no config.test; give --runs")
+            raise FurutaError(f"no runs: the model has no config.{a.split}; give --runs")
         H = a.horizon
         rows = []
+        zero = _lead_in_zero(model, read_result(a.model), a.bags, a.lead_in_zero) if a.lead_in_zero else None
+        base = model
         for stem in runs:
             exp = read_experiment(Path(a.bags) / stem)
+            if zero is not None:
+                model = zero(exp)
             ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
             k0 = int(round(a.start / exp.ts))
-            hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, window=a.window)
-            th, be, n_pred, p99 = stream(hp, exp)
-            s = slice(k0 + H, exp.n)
-            sb = slice(k0, exp.n - H)
-            row = {"run": stem, "n_measurements": exp.n, "n_predictions": n_pred, "fallbacks": hp.n_fallbacks,
-                   "horizon.theta_fit": fit_percent(exp.theta[s], th[s], transient=0),
-                   "horizon.beta_fit": fit_percent(exp.beta[s], be[s], transient=0),
-                   "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),
-                   "naive.beta_fit": fit_percent(exp.beta[s], exp.beta[sb], transient=0),
-                   "horizon.max_abs_beta_err_deg": float(np.max(np.abs(exp.beta[s] - be[s]))) * 180 / math.pi,
-                   "horizon.theta_rmse_deg": rmse(exp.theta[s], th[s], transient=0) * 180 / math.pi,
-                   "horizon.beta_rmse_deg": rmse(exp.beta[s], be[s], transient=0) * 180 / math.pi,
-                   "horizon.core_p99_ms": 1e3 * p99}
+            dist = {"disturbance": tuple(a.disturbance), "disturbance_weight": a.disturbance_weight}
+            row = {"run": stem, "n_measurements": exp.n}
+            if not a.no_horizon:
+                opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations)) if v is not None}
+                hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
+                row.update(_horizon_row(exp, hp, k0, H))
             if not a.no_closed_loop and ctrl is not None:
-                fp = FreeRunPredictor(model, controller=ctrl, window=a.window)
+                opt = {} if a.cl_window is None else {"window": a.cl_window}
+                fp = FreeRunPredictor(model, controller=ctrl, **opt, **dist)
                 cth, cbe, _, _ = stream(fp, exp, k0)
                 y_th, y_be = exp.theta[k0:], exp.beta[k0:]
                 row.update({"closed_loop.theta_fit": fit_percent(y_th, cth, transient=0),
                             "closed_loop.beta_fit": fit_percent(y_be, cbe, transient=0),
                             "closed_loop.max_abs_beta_err_deg": float(np.max(np.abs(y_be - cbe))) * 180 / math.pi,
-                            "closed_loop.resets": fp.n_resets})
+                            "closed_loop.max_abs_beta_err_at_s": (k0 + int(np.argmax(np.abs(y_be - cbe)))) * exp.ts,
+                            "closed_loop.resets": fp.n_resets, "closed_loop.window": fp.window})
+            if zero is not None:
+                row["grav_off_shift_deg"] = math.degrees(model.params["grav_off"] - base.params["grav_off"])
             rows.append(row)
             print(_line(row), flush=True)
+        model = base
     except (FurutaError, OSError, KeyError) as e:
         print(f"eval_twin_real: error: {e}", file=sys.stderr)
         return 1
     keys = [k for k in rows[0] if k != "run"]
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
+    # the targets hold on every run: the worst run of each figure (lowest fit, largest error)
+    worst = {k: float((np.max if ("err_deg" in k or "rmse" in k or k in ("fallbacks", "closed_loop.resets")) else np.min)(
+        [r[k] for r in rows if k in r])) for k in keys}
+    print(_line({"run": "worst run", **worst}))
     load = os.getloadavg()[0]
-    print(f"horizon H = {H} samples, window {a.window}, "
+    print(f"horizon H = {H} samples, window {rows[0].get('window', '-')}, iterations {rows[0].get('iterations', '-')}; "
+          f"closed loop window {rows[0].get('closed_loop.window', '-')}; disturbance "
+          f"{'+'.join(a.disturbance) or 'none'}{f' (weight {a.disturbance_weight:g})' if a.disturbance else ''}, "
           f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}; "
           f"model {model.describe()}; load (1 min) {load:.2f}")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "horizon": H, "window": a.window,
+        Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "worst": worst, "split": a.split, "horizon": H,
+                                           "window": rows[0].get("window"), "iterations": rows[0].get("iterations"),
+                                           "closed_loop_window": rows[0].get("closed_loop.window"),
+                                           "disturbance": a.disturbance, "disturbance_weight": a.disturbance_weight,
                                            "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 0
+
+
+def _horizon_row(exp, hp, k0: int, H: int) -> dict:
+    """Horizon mode's figures on one run: fits of y(t | t - H) from ``k0 + H`` beside the naive y(t - H)."""
+    from furuta_model.metrics import fit_percent, rmse
+
+    th, be, n_pred, p99 = stream(hp, exp)
+    s = slice(k0 + H, exp.n)
+    sb = slice(k0, exp.n - H)
+    return {"n_predictions": n_pred, "fallbacks": hp.n_fallbacks, "window": hp.window, "iterations": hp.iterations,
+            "horizon.theta_fit": fit_percent(exp.theta[s], th[s], transient=0),
+            "horizon.beta_fit": fit_percent(exp.beta[s], be[s], transient=0),
+            "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),
+            "naive.beta_fit": fit_percent(exp.beta[s], exp.beta[sb], transient=0),
+            "horizon.max_abs_beta_err_deg": float(np.max(np.abs(exp.beta[s] - be[s]))) * 180 / math.pi,
+            "horizon.theta_rmse_deg": rmse(exp.theta[s], th[s], transient=0) * 180 / math.pi,
+            "horizon.beta_rmse_deg": rmse(exp.beta[s], be[s], transient=0) * 180 / math.pi,
+            "horizon.core_p99_ms": 1e3 * p99}
+
+
+def _lead_in_zero(model, result: dict, bags: str, window):
+    """Per run, the model with its pendulum zero from the run's lead-in (``--lead-in-zero``)."""
+    from furuta_model.errors import FurutaError
+    from furuta_model.io.bags import read_experiment
+    from furuta_model.protocols import lead_in_means
+
+    if model.structure != "physical" or "grav_off" not in model.params:
+        raise FurutaError("--lead-in-zero needs a physical model with the gravity offset (grav_off)")
+    g_th = float(model.params.get("g_th", 0.0))
+
+    def z(exp) -> float:  # the balanced pendulum's zero over the lead-in, less the base tilt's share
+        mb, mt, _ = lead_in_means(exp, window)
+        return mb - g_th * mt
+
+    if result.get("protocol", {}).get("lead_in") is not None:
+        ref = 0.0  # fitted with per-run lead-in zeros: grav_off is already the correction to them
+    else:
+        ref = float(np.mean([z(read_experiment(Path(bags) / Path(b).name)) for b in result["config"]["train"]]))
+
+    def shifted(exp):
+        v = dict(model.params)
+        v["grav_off"] += z(exp) - ref
+        return dataclasses.replace(model, params=v)
+
+    return shifted
 
 
 def _ctrl(d):

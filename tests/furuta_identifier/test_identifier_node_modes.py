@@ -118,6 +118,16 @@ def test_horizon_mode_publishes_one_prediction_and_its_error_per_measurement(tmp
         assert err[exp.n].position[1] == 0.0
 
 
+def test_disturbance_parameters_reach_the_predictor(tmp_path) -> None:
+    res = _physical_result(tmp_path)
+    with RosHarness(free_domain_id(47)) as h:
+        node = _node(h, model=str(res), mode="horizon", disturbance="grav_off, u_off", disturbance_weight=0.25)
+        assert isinstance(node.predictor, HorizonPredictor)
+        assert node.predictor.disturbance == ("grav_off", "u_off") and node.predictor.disturbance_weight == 0.25
+        plain = _node(h, model=str(res), mode="horizon")
+        assert plain.predictor.disturbance == ()
+
+
 def test_six_parameter_changes_are_one_swap_and_a_bad_value_is_refused(tmp_path) -> None:
     with RosHarness(free_domain_id(42)) as h:
         node = _node(h, on_lag="hold_order")

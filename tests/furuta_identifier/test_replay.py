@@ -11,7 +11,7 @@ from furuta_identifier.graph import main as graph_main  # noqa: E402
 from furuta_model.io.bags import read_experiment  # noqa: E402
 from furuta_model.io.csv_import import write_bag  # noqa: E402
 from furuta_model.io.results import load_model  # noqa: E402
-from furuta_model.streaming import HorizonPredictor  # noqa: E402
+from furuta_model.streaming import DEFAULT_FREE_RUN_WINDOW, HorizonPredictor  # noqa: E402
 from furuta_sim_node.testing import free_domain_id  # noqa: E402
 
 
@@ -66,6 +66,6 @@ def test_closed_loop_replay_forecasts_with_the_bags_references(tmp_path) -> None
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["predictions"] == 400 and s["node_parameters"]["references"] == str(bag)
-    # anchored after the 50-sample window, then one forecast per measurement while t + 30 is in the run
-    assert s["forecasts"] == 400 - 50 - 30
+    # anchored after the free run's window, then one forecast per measurement while t + 30 is in the run
+    assert s["forecasts"] == 400 - DEFAULT_FREE_RUN_WINDOW - 30
     assert s["forecast_max_abs_beta_err_deg"] < 1e-6 and s["max_abs_beta_err_deg"] < 1e-6  # exact model

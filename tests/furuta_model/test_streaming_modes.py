@@ -1,5 +1,8 @@
 """Prediction modes of the streaming core (no ROS): k-step-ahead over the paper's model and the physical
-structure (open loop and with the controller in the loop), the closed-loop free run, the model loader."""
+structure (open loop and with the controller in the loop), the closed-loop free run, the model loader;
+the disturbance model of the moving-horizon estimate (DISTURBANCES): a model whose pendulum zero and arm
+input offset are off (as another power-up of the machine makes them) is corrected by estimating both
+beside the state, the random-walk prior holds the estimate, an interruption forgets it."""
 from __future__ import annotations
 
 import math
@@ -13,8 +16,10 @@ from furuta_model import protocols as P
 from furuta_model.controller import PDController
 from furuta_model.experiment import Experiment
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
-from furuta_model.streaming import (FreeRunPredictor, HorizonPredictor, StreamingPredictor, _pd_filter,
-                                    make_predictor)
+from furuta_model import _kernels_real as kr
+from furuta_model.plant import make_plant
+from furuta_model.streaming import (DEFAULT_FREE_RUN_WINDOW, DEFAULT_WINDOW, DISTURBANCES, FreeRunPredictor, HorizonPredictor, StreamingPredictor, _History,
+                                    _pd_filter, make_predictor)
 
 TS = 0.002
 CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
@@ -151,6 +156,13 @@ def test_make_predictor_modes_and_errors() -> None:
         make_predictor(paper, "sideways")
     with pytest.raises(InvalidInputError, match="horizon"):
         HorizonPredictor(paper, horizon=0)
+    # the window: each mode's own default, or the one given
+    phys = physical_model()
+    assert make_predictor(phys, "horizon", controller=CTRL).window == DEFAULT_WINDOW
+    assert make_predictor(phys, "closed_loop", controller=CTRL).window == DEFAULT_FREE_RUN_WINDOW
+    assert make_predictor(phys, "open_loop").window == DEFAULT_FREE_RUN_WINDOW
+    assert make_predictor(phys, "closed_loop", controller=CTRL, window=30).window == 30
+    assert make_predictor(phys, "horizon", window=30).window == 30
 
 
 def test_model_from_dict_paper_and_bad() -> None:
@@ -182,3 +194,101 @@ def test_forecast_runs_the_loop_ahead_over_known_references() -> None:
     np.testing.assert_allclose(th, exp.theta[t + 1: t + 1 + H], atol=1e-9)
     with pytest.raises(InvalidInputError):
         fp.forecast([0.0, 1.0], [0.0], [0.0])
+
+
+# ---- the disturbance model ------------------------------------------------------------------------
+OFFSET_BETA = math.radians(0.5)  # rad: the model's pendulum zero 0.5 deg off the data's
+OFFSET_U = 0.05  # V
+
+
+def shifted_model() -> IdentifiedModel:
+    m = physical_model()
+    v = dict(m.params)
+    v["grav_off"] += OFFSET_BETA
+    v["u_off"] += OFFSET_U
+    return IdentifiedModel("physical", v, m.effects, m.ts, None)
+
+
+@pytest.fixture(scope="module")
+def run():
+    return closed_loop_run(n=2500, seed=3)
+
+
+def test_horizon_estimates_the_planted_offsets(run) -> None:
+    wrong = shifted_model()
+    plain = HorizonPredictor(wrong, horizon=50, controller=CTRL)
+    e0 = np.array([[o.error_theta, o.error_beta] for o in stream(plain, run)[600:]])
+    assert np.sqrt(np.mean(e0[:, 1] ** 2)) > math.radians(0.1)  # the offsets do show without the estimate
+    hp = HorizonPredictor(wrong, horizon=50, controller=CTRL, disturbance=("grav_off", "u_off"),
+                          disturbance_weight=0.0)
+    out = stream(hp, run)
+    e = np.array([[o.error_theta, o.error_beta] for o in out[600:]])
+    assert np.max(np.abs(e)) < 1e-6 and hp.n_fallbacks == 0
+    d = hp.disturbance_estimate
+    assert d["grav_off"] == pytest.approx(-OFFSET_BETA, abs=1e-7)
+    assert d["u_off"] == pytest.approx(-OFFSET_U, abs=1e-6)
+
+
+def test_the_prior_holds_the_estimate_and_a_gap_forgets_it(run) -> None:
+    wrong = shifted_model()
+    n = 900
+    part = type(run)(run.name, TS, run.u[:n], run.theta[:n], run.beta[:n], source=run.source,
+                     extras={k: v[:n] for k, v in run.extras.items()})
+    got = []
+    for w in (100.0, 0.3, 0.03):
+        hp = HorizonPredictor(wrong, horizon=50, controller=CTRL, disturbance=("u_off",), disturbance_weight=w)
+        stream(hp, part)
+        got.append(hp.disturbance_estimate["u_off"])
+    # the weaker the random-walk prior, the further the estimate moves from 0 in 900 samples
+    assert abs(got[0]) < 1e-6 and 5 * abs(got[0]) < abs(got[1]) and 5 * abs(got[1]) < abs(got[2])
+    assert got[2] < -0.02  # towards the planted offset (-0.05 V; here it also stands in for the pendulum zero's)
+    x = part.extras
+    hp.update(n * TS + 1.0, part.u[-1], theta=part.theta[-1], beta=part.beta[-1],
+              target_theta=x["target_theta"][-1], feedforward=x["feedforward"][-1])
+    assert hp.disturbance_estimate == {"u_off": 0.0}  # the gap re-initialised the estimate with the state
+
+
+def test_closed_loop_free_run_carries_the_estimate(run) -> None:
+    wrong = shifted_model()
+    plain = FreeRunPredictor(wrong, controller=CTRL, window=100)
+    be0 = np.array([o.beta for o in stream(plain, run)])
+    fp = FreeRunPredictor(wrong, controller=CTRL, window=100, disturbance=("grav_off", "u_off"),
+                          disturbance_weight=0.0)
+    be = np.array([o.beta for o in stream(fp, run)])
+    err0 = np.max(np.abs(be0[100:] - run.beta[100:]))
+    err = np.max(np.abs(be[100:] - run.beta[100:]))
+    assert err0 > math.radians(0.2) and err < 1e-6
+    assert fp.disturbance_estimate["grav_off"] == pytest.approx(-OFFSET_BETA, abs=1e-6)
+
+
+def test_plant_parameter_override_is_the_shifted_models_plant(run) -> None:
+    base, wrong = make_plant(physical_model(), controller=CTRL), make_plant(shifted_model(), controller=CTRL)
+    h = _History(run.n + 8)
+    for k in range(run.n):
+        h.append(theta=run.theta[k], beta=run.beta[k], u=run.u[k], tt=run.extras["target_theta"][k],
+                 ta=0.0, ff=run.extras["feedforward"][k])
+    x0 = np.array([run.theta[300], 0.0, run.beta[300], 0.0])
+    p = base.p.copy()
+    p[kr.PHYS_NAMES.index("grav_off")] += OFFSET_BETA
+    p[kr.PHYS_NAMES.index("u_off")] += OFFSET_U
+    th1, be1, ok1 = base.run(h, 300, x0, 200, p=p)
+    th2, be2, ok2 = wrong.run(h, 300, x0, 200)
+    th0, be0, _ = base.run(h, 300, x0, 200)
+    assert ok1 and ok2
+    np.testing.assert_array_equal(be1, be2)
+    np.testing.assert_array_equal(th1, th2)
+    assert np.max(np.abs(be0 - be1)) > 1e-4  # and the override does change the run
+
+
+def test_bad_disturbances_are_refused() -> None:
+    with pytest.raises(InvalidInputError, match="unknown"):
+        HorizonPredictor(physical_model(), disturbance=("beta_zero",))
+    with pytest.raises(InvalidInputError, match="unknown or repeated"):
+        HorizonPredictor(physical_model(), disturbance=("u_off", "u_off"))
+    with pytest.raises(InvalidInputError, match=">= 0"):
+        HorizonPredictor(physical_model(), disturbance=("u_off",), disturbance_weight=-1.0)
+    with pytest.raises(InvalidInputError, match="physical"):
+        HorizonPredictor(PAPER_PARAMS, disturbance=("grav_off",))
+    with pytest.raises(InvalidInputError, match="physical"):
+        make_predictor(IdentifiedModel.paper(PAPER_PARAMS), "open_loop", disturbance=("u_off",))
+    assert set(DISTURBANCES) == {"grav_off", "u_off"}

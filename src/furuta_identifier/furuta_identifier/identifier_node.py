@@ -48,7 +48,12 @@ topic nobody publishes counts as 0). ``controller_file`` (a ``controller.toml`` 
 takes) names the controller; else the model's configuration's. In ``closed_loop`` mode with the
 references known in advance (``references``: a bag of the run, as a replay has), each measurement
 also gives ``/furuta/forecast`` (JointState, both joints: the loop's angles ``horizon`` samples ahead;
-stamp = the time forecast).
+stamp = the time forecast). ``window`` (samples; 0, the default: the mode's,
+:data:`furuta_model.streaming.DEFAULT_WINDOW` in ``horizon``, ``DEFAULT_FREE_RUN_WINDOW`` for a free
+run) is the moving-horizon state estimate's; with a physical
+model, ``disturbance`` (comma-separated, of ``grav_off``, ``u_off``: a pendulum-zero offset, an arm
+input offset) adds slowly varying disturbances to it (``disturbance_weight``: their random-walk prior),
+:data:`furuta_model.streaming.DISTURBANCES`; default none.
 
 ``pairing``: ``order`` (default: the k-th message of each input with the k-th JointState; std_msgs/
 Float64 carries no stamp, and every publisher here sends one input per JointState in order, so this
@@ -95,7 +100,7 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
-from furuta_model.streaming import DEFAULT_HORIZON, DEFAULT_WINDOW, MODES, make_predictor
+from furuta_model.streaming import DEFAULT_HORIZON, MODES, make_predictor
 from furuta_sim_node import param_check, qos
 
 JOINT_STATES = qos.JOINT_STATES
@@ -229,7 +234,10 @@ class IdentifierNode(Node):
         self._predict = bool(decl("predict", True).value)
         self._mode = str(decl("mode", "open_loop").value)
         self._horizon = int(decl("horizon", DEFAULT_HORIZON).value)
-        self._window = int(decl("window", DEFAULT_WINDOW).value)
+        self._window = int(decl("window", 0).value)  # 0: the mode's default (furuta_model.streaming)
+        # the moving-horizon estimate's disturbance model (furuta_model.streaming.DISTURBANCES), comma-separated
+        self._disturbance = tuple(n.strip() for n in str(decl("disturbance", "").value).split(",") if n.strip())
+        self._disturbance_weight = float(decl("disturbance_weight", 1.0, dyn).value)
         self._pairing = decl("pairing", "order").value
         self._gap = float(decl("gap_periods", 5.0, dyn).value)
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
@@ -359,9 +367,14 @@ class IdentifierNode(Node):
         return None
 
     def _make_predictor(self, model: IdentifiedModel) -> Any:
+        if self._disturbance and model.structure != "physical":
+            self.get_logger().warning(f"disturbance {list(self._disturbance)} ignored: the disturbance model shifts "
+                                      f"parameters of the physical structure, and the model is {model.describe()}")
         return make_predictor(model, self._mode, horizon=self._horizon, controller=self._controller_for(model),
                               ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
-                              gap_periods=self._gap, cutoff=self._cutoff, window=self._window)
+                              gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
+                              disturbance=self._disturbance if model.structure == "physical" else (),
+                              disturbance_weight=self._disturbance_weight)
 
     def _ensure_ref_subscriptions(self) -> None:
         """Subscribe the loop's references once a predictor needs them (three callbacks a sample saved else)."""

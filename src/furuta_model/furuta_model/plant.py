@@ -186,9 +186,12 @@ class PhysicalPlant:
 
     def run(self, h: Any, a: int, x0: NDArray[np.float64], steps: int,
             filt: tuple[float, float, float, float] | None = None, u_channel: str = "u",
-            u_out: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+            u_out: NDArray[np.float64] | None = None, p: NDArray[np.float64] | None = None
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
         """Angles at samples ``a .. a + steps`` from ``x0`` at ``a``; inputs before ``a`` (the delay line)
-        from the held channel ``u_channel``; ``u_out`` receives the plant inputs of ``a .. a + steps``."""
+        from the held channel ``u_channel``; ``u_out`` receives the plant inputs of ``a .. a + steps``;
+        ``p``: a parameter vector to run instead of the model's own (a disturbance estimate added to it,
+        :mod:`furuta_model.streaming`)."""
         D = self.delay_samples
         i0, i1 = a - D, a + steps + 1
         u = np.ascontiguousarray(h.window(u_channel, i0, i1))
@@ -204,17 +207,18 @@ class PhysicalPlant:
         else:
             ff, tt, ta = u, u, u  # zero gains: the controller's output is the feed-forward, the applied voltage
             filt = (0.0, 0.0, 0.0, 0.0)
-        ok = self.call(u, ff, tt, ta, x0, filt, th, be, ub)
+        ok = self.call(u, ff, tt, ta, x0, filt, th, be, ub, p)
         if u_out is not None:
             u_out[:] = ub[D:]
         return th[D:], be[D:], ok
 
     def call(self, u: NDArray[np.float64], ff: NDArray[np.float64], tt: NDArray[np.float64],
              ta: NDArray[np.float64], x0: Any, filt: Any, th: NDArray[np.float64], be: NDArray[np.float64],
-             ub: NDArray[np.float64]) -> bool:
-        """The kernel over arrays starting ``delay_samples`` before the start sample (the delay line)."""
+             ub: NDArray[np.float64], p: NDArray[np.float64] | None = None) -> bool:
+        """The kernel over arrays starting ``delay_samples`` before the start sample (the delay line),
+        with the model's parameters or ``p`` (same layout, :data:`~furuta_model._kernels_real.PHYS_NAMES`)."""
         G = self._gains
-        return bool(self._kr.closed_loop_sim(self.p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]),
+        return bool(self._kr.closed_loop_sim(self.p if p is None else p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]),
                                              float(x0[3]), self.delay_samples, G[0], G[1], G[2], G[3], G[4], G[5],
                                              float(filt[0]), float(filt[1]), float(filt[2]), float(filt[3]), G[6],
                                              self.ts, th, be, ub, 0.0))

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +35,8 @@ from .params import FurutaParams, ParamsLike, as_params, check_physical
 from .plant import PhysicalPlant, make_plant
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
-           "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW"]
+           "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
+           "DISTURBANCES"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
 DEFAULT_GAP_PERIODS = 5.0
@@ -234,10 +235,21 @@ class StreamingPredictor:
 # ("closed_loop"), over the paper's model or the physical structure of an identified result: the
 # windows run on the plant of furuta_model.plant (make_plant), the object the simulator node steps.
 MODES: tuple[str, ...] = ("open_loop", "horizon", "closed_loop")
-#: Default horizon H (samples) and state-estimation window W (samples) of the k-step-ahead predictor.
+#: Default horizon H (samples) and state-estimation window W (samples) of the k-step-ahead predictor,
+#: and the window the closed-loop free run's initial state is estimated over. Chosen on the training runs
+#: of the real QUBE-Servo 2 configuration only (``scripts/eval_twin_real.py --split train``, docs/ros.md):
+#: horizon-mode beta fit 92.97 / 94.02 / 94.41 / 93.87 % (mean of the 10) at W = 25 / 50 / 100 / 200; the
+#: free run's largest beta error over the whole run falls with a longer window (DEFAULT_FREE_RUN_WINDOW).
 DEFAULT_HORIZON = 50
-DEFAULT_WINDOW = 50
+DEFAULT_WINDOW = 100
+DEFAULT_FREE_RUN_WINDOW = 250
 _FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the state (rad, rad/s)
+#: Slowly varying disturbances the moving-horizon estimate can carry beside the state (the disturbance
+#: model of MPC/MHE), each a constant over a window added to a parameter of the physical structure:
+#: ``grav_off`` (rad), a pendulum-zero offset (the QUBE's encoder zero differs per power-up; in the
+#: loop it is also the controller's upright), ``u_off`` (V), an input (torque) disturbance on the arm.
+#: Value: (unit the prior weight is expressed in, finite-difference step).
+DISTURBANCES: dict[str, tuple[float, float]] = {"grav_off": (1e-3, 1e-4), "u_off": (1e-2, 1e-3)}
 
 
 def _interrupt_reason(last: float | None, stamp: float, ts: float, gap_periods: float,
@@ -314,7 +326,8 @@ class _Stream:
     rule, the held history (with the controller's filter states on the measured angles), the
     moving-horizon state estimate."""
 
-    def __init__(self, plant: Any, ts: float, window: int, keep: int, gap_periods: float, iterations: int) -> None:
+    def __init__(self, plant: Any, ts: float, window: int, keep: int, gap_periods: float, iterations: int,
+                 disturbance: Sequence[str] = (), disturbance_weight: float = 1.0) -> None:
         self.plant = plant
         self.ts = _finite("ts", ts)
         if self.ts <= 0:
@@ -336,6 +349,44 @@ class _Stream:
         self._J_age = 0
         c = getattr(plant, "controller", None)
         self._gc = None if c is None else c.filter_coefficients(self.ts)
+        self._init_disturbance(disturbance, disturbance_weight)
+
+    def _init_disturbance(self, names: Sequence[str], weight: float) -> None:
+        names = tuple(str(n) for n in (names or ()))
+        bad = [n for n in names if n not in DISTURBANCES]
+        if bad or len(set(names)) != len(names):
+            raise InvalidInputError(f"disturbance: unknown or repeated {list(names)}; known {list(DISTURBANCES)}")
+        if names and not isinstance(self.plant, PhysicalPlant):
+            raise InvalidInputError("a disturbance estimate shifts parameters of the physical structure; the paper's "
+                                    "model has none of them")
+        w = _finite("disturbance_weight", weight)
+        if w < 0:
+            raise InvalidInputError(f"disturbance_weight must be >= 0, got {weight}")
+        self.disturbance = names
+        self.disturbance_weight = w
+        if names:
+            from ._kernels_real import PHYS_NAMES
+            self._d_idx = np.array([PHYS_NAMES.index(n) for n in names])
+        unit = np.array([DISTURBANCES[n][0] for n in names])
+        self._d_fd = np.array([DISTURBANCES[n][1] for n in names])
+        # the prior (a random walk: the estimate moves from the previous sample's only as far as the
+        # window asks for more than this weight), on the state it is 0 (the warm start is no prior)
+        self._prior = np.concatenate([np.zeros(4), (w / unit) ** 2 if names else np.zeros(0)])
+        self._d = np.zeros(len(names))
+
+    @property
+    def disturbance_estimate(self) -> dict[str, float]:
+        """The current disturbance estimate (:data:`DISTURBANCES`, in rad or V), by name."""
+        return {n: float(v) for n, v in zip(self.disturbance, self._d)}
+
+    def _params(self, d: NDArray[np.float64] | None = None) -> NDArray[np.float64] | None:
+        """The plant's parameter vector with disturbance ``d`` (default the current estimate) added; None
+        without a disturbance model (the plant's own)."""
+        if not self.disturbance:
+            return None
+        p = self.plant.p.copy()
+        p[self._d_idx] += self._d if d is None else d
+        return p
 
     def reset(self, reason: str = "reset requested") -> None:
         """Forget the stream: the next sample starts afresh from its measured state."""
@@ -348,6 +399,7 @@ class _Stream:
             self.h.clear()
             self._guess = None
             self._J = None
+            self._d = np.zeros(len(self.disturbance))
             self._pending = None
             if reason != "start":
                 self.n_resets += 1
@@ -373,6 +425,11 @@ class _Stream:
         """Moving-horizon estimate of the state at sample ``a``: Gauss-Newton on the initial state so
         that the model over ``a .. s`` follows the measured angles (``iterations`` steps from ``x``).
 
+        With a ``disturbance`` model the same steps estimate the disturbance too (augmented state,
+        constant over the window), under a random-walk prior at the previous sample's estimate
+        (``disturbance_weight``: the cost adds ``(weight (d - d_prev) / unit)^2``, unit 1 mrad or 0.01 V,
+        :data:`DISTURBANCES`); the new estimate is kept in :attr:`disturbance_estimate`.
+
         The sensitivity (Jacobian, by forward differences) is refreshed every ``jacobian_every``
         samples and reused in between (the window moves by one sample, the sensitivity hardly): the
         steps stay Gauss-Newton-like, warm-started from the previous sample's estimate."""
@@ -381,42 +438,64 @@ class _Stream:
         yth = self.h.a["theta"][a: s + 1]
         ybe = self.h.a["beta"][a: s + 1]
         steps = s - a
+        nd = len(self.disturbance)
+        d_prev = self._d
+        z = np.concatenate([x, d_prev])
+        nz = z.size
         for _ in range(self.iterations):
-            th, be, ok = self.plant.run(self.h, a, x, steps)
+            p = self._params(z[4:])
+            th, be, ok = self.plant.run(self.h, a, z[:4], steps, p=p) if nd else self.plant.run(self.h, a, z, steps)
             if not ok:
-                return x
+                break
             r = np.concatenate([yth - th, ybe - be])
             if self._J is None or self._J[0].shape[0] != r.size or self._J_age >= self.jacobian_every:
-                J = self._jacobian(a, x, steps, th, be)
+                J = self._jacobian(a, z, steps, th, be)
                 if J is None:
-                    return x
+                    break
                 A = J.T @ J
-                A[np.diag_indices(4)] *= 1.0 + 1e-6  # Levenberg damping: a flat direction stays put
+                A[np.diag_indices(nz)] *= 1.0 + 1e-6  # Levenberg damping: a flat direction stays put
+                A[np.diag_indices(nz)] += self._prior
                 try:
-                    self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(4)))
+                    self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(nz)))
                 except np.linalg.LinAlgError:
-                    return x
+                    break
                 self._J_age = 0
             J, Ainv = self._J
-            dx = Ainv @ (J.T @ r)
-            if not np.all(np.isfinite(dx)):
-                return x
-            x = x + dx
+            g = J.T @ r
+            if nd:
+                g[4:] -= self._prior[4:] * (z[4:] - d_prev)
+            dz = Ainv @ g
+            if not np.all(np.isfinite(dz)):
+                break
+            z = z + dz
         self._J_age += 1
-        return x
+        if nd:
+            self._d = z[4:].copy()
+        return z[:4]
 
-    def _jacobian(self, a: int, x: NDArray[np.float64], steps: int, th: NDArray[np.float64],
+    def _jacobian(self, a: int, z: NDArray[np.float64], steps: int, th: NDArray[np.float64],
                   be: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        J = np.empty((2 * (steps + 1), 4))
-        for j in range(4):
-            xj = x.copy()
-            xj[j] += _FD_STEP[j]
-            th2, be2, ok2 = self.plant.run(self.h, a, xj, steps)
+        nd = len(self.disturbance)
+        J = np.empty((2 * (steps + 1), 4 + nd))
+        for j in range(4 + nd):
+            zj = z.copy()
+            step = _FD_STEP[j] if j < 4 else self._d_fd[j - 4]
+            zj[j] += step
+            if nd:
+                th2, be2, ok2 = self.plant.run(self.h, a, zj[:4], steps, p=self._params(zj[4:]))
+            else:
+                th2, be2, ok2 = self.plant.run(self.h, a, zj, steps)
             if not ok2:
                 return None
-            J[: steps + 1, j] = (th2 - th) / _FD_STEP[j]
-            J[steps + 1:, j] = (be2 - be) / _FD_STEP[j]
+            J[: steps + 1, j] = (th2 - th) / step
+            J[steps + 1:, j] = (be2 - be) / step
         return J
+
+    def _run(self, a: int, x: NDArray[np.float64], steps: int, **kw: Any
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """The plant over held samples from ``a`` with the current disturbance estimate."""
+        p = self._params()
+        return self.plant.run(self.h, a, x, steps, p=p, **kw) if p is not None else self.plant.run(self.h, a, x, steps, **kw)
 
 
 def _check_samples(v: Any, name: str, lo: int) -> int:
@@ -451,7 +530,13 @@ class HorizonPredictor(_Stream):
     window : int
         Samples of measurement the state estimate at each window start is fitted to.
     iterations : int
-        Gauss-Newton steps of that estimate per sample (warm-started from the previous sample's).
+        Gauss-Newton steps of that estimate per sample (warm-started from the previous sample's; on the
+        real training runs 1 to 4 steps give the same fits to 0.01 %, on exact data 2 converge faster).
+    disturbance : sequence of str
+        Disturbances (:data:`DISTURBANCES`, physical structure) estimated beside the state over each
+        window and held over the horizon (the disturbance model of MPC/MHE); default none.
+    disturbance_weight : float
+        Weight of the disturbance's random-walk prior (:meth:`estimate`); 0: each window alone.
 
     Examples
     --------
@@ -467,10 +552,12 @@ class HorizonPredictor(_Stream):
 
     def __init__(self, model: Any, *, horizon: int = DEFAULT_HORIZON, ts: float | None = None,
                  memory: int | None = DEFAULT_MEMORY, controller: Any = None, window: int = DEFAULT_WINDOW,
-                 iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS) -> None:
+                 iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
+                 disturbance_weight: float = 1.0) -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
-        super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations)
+        super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
+                         disturbance_weight)
 
     def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
                beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
@@ -492,7 +579,7 @@ class HorizonPredictor(_Stream):
         if self._guess is None or reason is not None:
             self._guess = self._first_guess(a, w, bd)
         x = self.estimate(a, s, self._guess)
-        th, be, ok = self.plant.run(h, a, x, t - a)
+        th, be, ok = self._run(a, x, t - a)
         if ok and math.isfinite(th[-1]) and math.isfinite(be[-1]):
             # warm start of the next sample's window (one sample later): the state there, by the scheme's
             # own differences (theta[k+1] = theta[k] + Ts omega[k+1], the same for beta)
@@ -529,15 +616,18 @@ class FreeRunPredictor(_Stream):
         A physical structure (``result.json`` of a real-data configuration).
     controller : PDController or None
         The controller of the run (``furuta_model.io.csv_import.controller_of``, a controller file).
+    disturbance, disturbance_weight
+        As :class:`HorizonPredictor`: estimated over the first ``window`` samples, then held.
     """
 
-    def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None, window: int = DEFAULT_WINDOW,
-                 iterations: int = 3, gap_periods: float = DEFAULT_GAP_PERIODS) -> None:
+    def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None,
+                 window: int = DEFAULT_FREE_RUN_WINDOW, iterations: int = 3, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
+                 disturbance_weight: float = 1.0) -> None:
         plant = make_plant(model, ts=ts, controller=controller)
         if not isinstance(plant, PhysicalPlant):
             raise InvalidInputError("the free-run predictor steps the physical structure; for the paper's model "
                                     "use StreamingPredictor (open loop)")
-        super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations)
+        super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations, disturbance, disturbance_weight)
         self.jacobian_every = 1
         self._x: NDArray[np.float64] | None = None  # simulated state at the newest sample
         self._filt: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # after the sample before it
@@ -574,7 +664,7 @@ class FreeRunPredictor(_Stream):
         a = max(self._a0 - (h.total - h.n), 0)  # its index among the held samples
         x = self.estimate(a, t, self._guess)
         self._guess = x
-        th, be, ok = self.plant.run(h, a, x, t - a)
+        th, be, ok = self._run(a, x, t - a)
         if not ok:
             return float(h.a["theta"][t]), 0.0, float(h.a["beta"][t]), 0.0, reason
         pw = (th[-1] - th[-2]) / self.ts if t > a else x[1]
@@ -594,7 +684,7 @@ class FreeRunPredictor(_Stream):
         h = self.h
         x = self._x
         uo = np.empty(2)
-        th, be, ok = self.plant.run(h, t - 1, x, 1, filt=self._filt, u_channel="u_sim", u_out=uo)
+        th, be, ok = self._run(t - 1, x, 1, filt=self._filt, u_channel="u_sim", u_out=uo)
         if not ok or not (math.isfinite(th[-1]) and math.isfinite(be[-1])):
             self._x = None
             self._a0 = h.total - 1
@@ -634,7 +724,7 @@ class FreeRunPredictor(_Stream):
         tt, ta, ff = (np.ascontiguousarray(np.concatenate([past[c], f])) for c, f in zip(("tt", "ta", "ff"), fut))
         n = u.size
         th, be, ub = np.empty(n), np.empty(n), np.empty(n)
-        if not self.plant.call(u, ff, tt, ta, self._x, self._filt, th, be, ub):
+        if not self.plant.call(u, ff, tt, ta, self._x, self._filt, th, be, ub, self._params()):
             return None
         return th[D + 1:], be[D + 1:]
 
@@ -642,7 +732,7 @@ class FreeRunPredictor(_Stream):
 def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAULT_HORIZON, controller: Any = None,
                    ts: float | None = None, memory: int | None = DEFAULT_MEMORY,
                    gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
-                   window: int = DEFAULT_WINDOW) -> Any:
+                   window: int | None = None, disturbance: Sequence[str] = (), disturbance_weight: float = 1.0) -> Any:
     """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
 
     * ``open_loop``: the model from the first measured state, driven by the voltage
@@ -650,6 +740,11 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
       controller for the physical structure);
     * ``horizon``: :class:`HorizonPredictor` (``controller`` in the loop inside each window, if given);
     * ``closed_loop``: :class:`FreeRunPredictor` with ``controller`` (required; physical structure).
+
+    ``window``: the state-estimation window, samples (None: the mode's default, :data:`DEFAULT_WINDOW`
+    in ``horizon``, :data:`DEFAULT_FREE_RUN_WINDOW` for a free run). ``disturbance`` (and its
+    ``disturbance_weight``): estimated beside the state in the modes that estimate one (``horizon``,
+    ``closed_loop``, ``open_loop`` of a physical structure).
     """
     from .io.results import IdentifiedModel
 
@@ -657,15 +752,22 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
         raise InvalidInputError(f"mode must be one of {list(MODES)}, got {mode!r}")
     physical = isinstance(model, IdentifiedModel) and model.structure == "physical"
     if mode == "horizon":
-        return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller, window=window,
-                                gap_periods=gap_periods)
+        return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller,
+                                window=DEFAULT_WINDOW if window is None else window,
+                                gap_periods=gap_periods, disturbance=disturbance, disturbance_weight=disturbance_weight)
     if mode == "closed_loop":
         if controller is None:
             raise InvalidInputError("closed_loop mode needs the run's controller (a controller file, as "
                                     "furuta-import-csv takes)")
-        return FreeRunPredictor(model, controller=controller, ts=ts, window=window, gap_periods=gap_periods)
+        return FreeRunPredictor(model, controller=controller, ts=ts,
+                                window=DEFAULT_FREE_RUN_WINDOW if window is None else window, gap_periods=gap_periods,
+                                disturbance=disturbance, disturbance_weight=disturbance_weight)
     if physical:
-        return FreeRunPredictor(model, ts=ts, window=window, gap_periods=gap_periods)
+        return FreeRunPredictor(model, ts=ts, window=DEFAULT_FREE_RUN_WINDOW if window is None else window,
+                                gap_periods=gap_periods, disturbance=disturbance,
+                                disturbance_weight=disturbance_weight)
+    if disturbance:
+        raise InvalidInputError("a disturbance estimate needs the physical structure (a result.json of it)")
     params = model.paper_params() if isinstance(model, IdentifiedModel) else model
     mem = model.memory if isinstance(model, IdentifiedModel) else memory
     tsv = ts if ts is not None else (model.ts if isinstance(model, IdentifiedModel) else DEFAULT_TS)
