@@ -66,10 +66,12 @@ def main(argv: list[str] | None = None) -> int:
                     "(default: the predictor's)")
     ap.add_argument("--cl-window", type=int, default=None, help="closed_loop mode's window, samples (default: the "
                     "predictor's)")
-    ap.add_argument("--iterations", type=int, default=None, help="Gauss-Newton steps per sample of horizon mode (default: the predictor's)")
+    ap.add_argument("--iterations", type=int, default=None,
+                    help="Gauss-Newton steps per sample of horizon mode (default: the predictor's)")
     ap.add_argument("--disturbance", nargs="*", default=[], help="disturbances estimated beside the state "
                     "(furuta_model.streaming.DISTURBANCES: grav_off, u_off)")
-    ap.add_argument("--disturbance-weight", type=float, default=1.0, help="weight of the disturbance's random-walk prior")
+    ap.add_argument("--disturbance-weight", type=float, default=None,
+                    help="weight of the disturbance's random-walk prior (default: the predictor's)")
     ap.add_argument("--start", type=float, default=0.5, help="s: scoring (and the closed loop) start here")
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--no-horizon", action="store_true")
@@ -89,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     from furuta_model.io.csv_import import controller_of
     from furuta_model.io.results import load_model, read_result
     from furuta_model.metrics import fit_percent, rmse
-    from furuta_model.streaming import FreeRunPredictor, HorizonPredictor
+    from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, FreeRunPredictor, HorizonPredictor
 
     try:
         model = load_model(a.model)
@@ -106,7 +108,9 @@ def main(argv: list[str] | None = None) -> int:
                 model = zero(exp)
             ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
             k0 = int(round(a.start / exp.ts))
-            dist = {"disturbance": tuple(a.disturbance), "disturbance_weight": a.disturbance_weight}
+            dist = {"disturbance": tuple(a.disturbance)}
+            if a.disturbance_weight is not None:
+                dist["disturbance_weight"] = a.disturbance_weight
             row = {"run": stem, "n_measurements": exp.n}
             if not a.no_horizon:
                 opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations)) if v is not None}
@@ -134,13 +138,15 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
     # the targets hold on every run: the worst run of each figure (lowest fit, largest error)
-    worst = {k: float((np.max if ("err_deg" in k or "rmse" in k or k in ("fallbacks", "closed_loop.resets")) else np.min)(
+    larger_is_worse = ("fallbacks", "closed_loop.resets")
+    worst = {k: float((np.max if ("err_deg" in k or "rmse" in k or k in larger_is_worse) else np.min)(
         [r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": "worst run", **worst}))
     load = os.getloadavg()[0]
+    weight = DEFAULT_DISTURBANCE_WEIGHT if a.disturbance_weight is None else a.disturbance_weight
     print(f"horizon H = {H} samples, window {rows[0].get('window', '-')}, iterations {rows[0].get('iterations', '-')}; "
           f"closed loop window {rows[0].get('closed_loop.window', '-')}; disturbance "
-          f"{'+'.join(a.disturbance) or 'none'}{f' (weight {a.disturbance_weight:g})' if a.disturbance else ''}, "
+          f"{'+'.join(a.disturbance) or 'none'}{f' (weight {weight:g})' if a.disturbance else ''}, "
           f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}; "
           f"model {model.describe()}; load (1 min) {load:.2f}")
     if a.out:
@@ -148,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "worst": worst, "split": a.split, "horizon": H,
                                            "window": rows[0].get("window"), "iterations": rows[0].get("iterations"),
                                            "closed_loop_window": rows[0].get("closed_loop.window"),
-                                           "disturbance": a.disturbance, "disturbance_weight": a.disturbance_weight,
+                                           "disturbance": a.disturbance, "disturbance_weight": weight,
                                            "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 0

@@ -18,8 +18,8 @@ from furuta_model.experiment import Experiment
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model import _kernels_real as kr
 from furuta_model.plant import make_plant
-from furuta_model.streaming import (DEFAULT_FREE_RUN_WINDOW, DEFAULT_WINDOW, DISTURBANCES, FreeRunPredictor, HorizonPredictor, StreamingPredictor, _History,
-                                    _pd_filter, make_predictor)
+from furuta_model.streaming import (DEFAULT_FREE_RUN_WINDOW, DEFAULT_WINDOW, DISTURBANCES, FreeRunPredictor,
+                                    HorizonPredictor, StreamingPredictor, _History, _pd_filter, make_predictor)
 
 TS = 0.002
 CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)

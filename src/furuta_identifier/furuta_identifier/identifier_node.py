@@ -100,7 +100,7 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
-from furuta_model.streaming import DEFAULT_HORIZON, MODES, make_predictor
+from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, MODES, make_predictor
 from furuta_sim_node import param_check, qos
 
 JOINT_STATES = qos.JOINT_STATES
@@ -237,7 +237,7 @@ class IdentifierNode(Node):
         self._window = int(decl("window", 0).value)  # 0: the mode's default (furuta_model.streaming)
         # the moving-horizon estimate's disturbance model (furuta_model.streaming.DISTURBANCES), comma-separated
         self._disturbance = tuple(n.strip() for n in str(decl("disturbance", "").value).split(",") if n.strip())
-        self._disturbance_weight = float(decl("disturbance_weight", 1.0, dyn).value)
+        self._disturbance_weight = float(decl("disturbance_weight", DEFAULT_DISTURBANCE_WEIGHT, dyn).value)
         self._pairing = decl("pairing", "order").value
         self._gap = float(decl("gap_periods", 5.0, dyn).value)
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)

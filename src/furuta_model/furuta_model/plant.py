@@ -218,7 +218,8 @@ class PhysicalPlant:
         """The kernel over arrays starting ``delay_samples`` before the start sample (the delay line),
         with the model's parameters or ``p`` (same layout, :data:`~furuta_model._kernels_real.PHYS_NAMES`)."""
         G = self._gains
-        return bool(self._kr.closed_loop_sim(self.p if p is None else p, ff, tt, ta, u, float(x0[0]), float(x0[1]), float(x0[2]),
+        return bool(self._kr.closed_loop_sim(self.p if p is None else p, ff, tt, ta, u, float(x0[0]), float(x0[1]),
+                                             float(x0[2]),
                                              float(x0[3]), self.delay_samples, G[0], G[1], G[2], G[3], G[4], G[5],
                                              float(filt[0]), float(filt[1]), float(filt[2]), float(filt[3]), G[6],
                                              self.ts, th, be, ub, 0.0))

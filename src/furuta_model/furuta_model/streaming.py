@@ -36,7 +36,7 @@ from .plant import PhysicalPlant, make_plant
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
-           "DISTURBANCES"]
+           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
 DEFAULT_GAP_PERIODS = 5.0
@@ -250,6 +250,11 @@ _FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the 
 #: loop it is also the controller's upright), ``u_off`` (V), an input (torque) disturbance on the arm.
 #: Value: (unit the prior weight is expressed in, finite-difference step).
 DISTURBANCES: dict[str, tuple[float, float]] = {"grav_off": (1e-3, 1e-4), "u_off": (1e-2, 1e-3)}
+#: Default weight of the disturbance's random-walk prior: on the real training runs (docs/ros.md) u_off at
+#: 0.03 left the fits as they were (beta 94.37 against 94.41 %), grav_off + u_off at 0.01 followed the
+#: noise (training run T150709, window 50: 92.11 against 93.04 %), 1 all but freezes the estimate; on
+#: exact data with planted offsets (the tests) 0.03 moves the u_off estimate by 0.056 V in 1.8 s, 1 by 0.0001 V.
+DEFAULT_DISTURBANCE_WEIGHT = 0.03
 
 
 def _interrupt_reason(last: float | None, stamp: float, ts: float, gap_periods: float,
@@ -327,7 +332,7 @@ class _Stream:
     moving-horizon state estimate."""
 
     def __init__(self, plant: Any, ts: float, window: int, keep: int, gap_periods: float, iterations: int,
-                 disturbance: Sequence[str] = (), disturbance_weight: float = 1.0) -> None:
+                 disturbance: Sequence[str] = (), disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
         self.plant = plant
         self.ts = _finite("ts", ts)
         if self.ts <= 0:
@@ -495,7 +500,9 @@ class _Stream:
              ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
         """The plant over held samples from ``a`` with the current disturbance estimate."""
         p = self._params()
-        return self.plant.run(self.h, a, x, steps, p=p, **kw) if p is not None else self.plant.run(self.h, a, x, steps, **kw)
+        if p is None:
+            return self.plant.run(self.h, a, x, steps, **kw)
+        return self.plant.run(self.h, a, x, steps, p=p, **kw)
 
 
 def _check_samples(v: Any, name: str, lo: int) -> int:
@@ -553,7 +560,7 @@ class HorizonPredictor(_Stream):
     def __init__(self, model: Any, *, horizon: int = DEFAULT_HORIZON, ts: float | None = None,
                  memory: int | None = DEFAULT_MEMORY, controller: Any = None, window: int = DEFAULT_WINDOW,
                  iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
-                 disturbance_weight: float = 1.0) -> None:
+                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
         super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
@@ -621,8 +628,9 @@ class FreeRunPredictor(_Stream):
     """
 
     def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None,
-                 window: int = DEFAULT_FREE_RUN_WINDOW, iterations: int = 3, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
-                 disturbance_weight: float = 1.0) -> None:
+                 window: int = DEFAULT_FREE_RUN_WINDOW, iterations: int = 3,
+                 gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
+                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
         plant = make_plant(model, ts=ts, controller=controller)
         if not isinstance(plant, PhysicalPlant):
             raise InvalidInputError("the free-run predictor steps the physical structure; for the paper's model "
@@ -732,7 +740,8 @@ class FreeRunPredictor(_Stream):
 def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAULT_HORIZON, controller: Any = None,
                    ts: float | None = None, memory: int | None = DEFAULT_MEMORY,
                    gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
-                   window: int | None = None, disturbance: Sequence[str] = (), disturbance_weight: float = 1.0) -> Any:
+                   window: int | None = None, disturbance: Sequence[str] = (),
+                   disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> Any:
     """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
 
     * ``open_loop``: the model from the first measured state, driven by the voltage
