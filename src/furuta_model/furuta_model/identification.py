@@ -1347,6 +1347,10 @@ def identify(
             obj2 = Objective(struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **kw)  # type: ignore[arg-type]
             rs = int(np.random.SeedSequence([seed, 7907]).generate_state(1)[0])
             outs.append(_run_start(obj2, config, rs, 1, progress, "optimise (estimated x0)", None, pobj))
+    if moving and config.polish and data.n_experiments > 1:
+        g_out = _gentle_first(struct, data, train_e, config, seed, kw, x0_free, obj, pobj, progress)
+        if g_out is not None:
+            outs.append(g_out)
     for o in outs:
         total_sets += o.nsets
         t_opt += o.t_opt
@@ -1475,6 +1479,33 @@ def identify(
         warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=data.ts,
         structure=struct, train=tuple(train_e), test=tuple(test_e), uncertainty=unc,
         estimated_x0=tuple(x0_free))
+
+
+def _gentle_first(struct: ModelStructure, data: PreparedData, train_e: Sequence[Experiment],
+                  config: IdentificationConfig, seed: int, kw: Mapping[str, Any], x0_free: Sequence[str],
+                  obj: Objective, pobj: Objective, progress: ProgressFn | None) -> _StartOut | None:
+    """One more start for records that may begin mid-motion: the gentlest half alone, then all from there.
+
+    A swing-up cut mid-motion misleads the search most (its pendulum's path hangs on the unknown
+    history); the gentle records, identified alone with their states estimated, give parameters near
+    the truth, and a states-first polish of every record from them keeps them there. Random truths cut
+    0.7-2 s into the run: the three of 20 the main start missed (costs 3-80000x the floor) were all
+    within the targets this way. ``opt`` of the returned start is the gentle subset's search.
+    """
+    maxb = np.array([float(np.max(np.abs(e.beta))) for e in train_e])
+    gentle = [int(i) for i in np.argsort(maxb, kind="stable")[:int(math.ceil(data.n_experiments / 2))]]
+    sub = data.subset(gentle)
+    gobj = Objective(struct, sub, **kw)  # type: ignore[arg-type]
+    gpobj = Objective(struct, sub, **{**kw, "x0_free": tuple(x0_free)})  # type: ignore[arg-type]
+    rs = int(np.random.SeedSequence([seed, 7901]).generate_state(1)[0])
+    st = _run_start(gobj, config, rs, 1, progress, "gentle records first", None, gpobj, True)
+    if st.pol is None or not np.isfinite(st.pol.fun):
+        return None
+    p_g = gpobj.split(st.pol.x)[0][0]
+    t0 = time.perf_counter()
+    obj.nsets = pobj.nsets = 0
+    pol = _staged_polish(obj, pobj, obj.join(p_g), config.polish_max_nfev, states_first=True)
+    return _StartOut(rs, st.opt, pol, st.nsets + pol.evaluations, st.t_opt, st.t_pol + time.perf_counter() - t0)
 
 
 def _auto_states(config: IdentificationConfig, exps: Sequence[Experiment], auto: bool) -> tuple[str, ...]:
