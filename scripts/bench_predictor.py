@@ -11,7 +11,8 @@ published each JointState and when the middleware delivered the prediction with 
 (``received_timestamp`` of the message info). Without ``--bag``, a noise-free multisine run of the
 paper's model is replayed (``--model`` then defaults to the paper's parameters).
 
-Prints (JSON): the core's per-sample cost for the mode alone, the end-to-end latency p50/p99/max,
+Prints (JSON): the core's per-sample cost for the mode alone, the end-to-end latency p50/p99/max, how
+late the replay published against its own schedule (p99/max: a held-up replay sends a burst),
 predictions received per JointState sent, the node's own counts (from its exit line) and the 1-minute
 load average before and after. Target (issue 13): p99 <= 5 ms at load <= 2.
 """
@@ -78,11 +79,17 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     r = replay_stream(cut, node_params, pace="realtime", refs=refs, log=log)
     got = r["recv_ns"] > 0
     lat = (r["recv_ns"][got] - r["sent_ns"][got]) * 1e-6
+    # how late the replay itself published each JointState against its 500 Hz schedule: a replay that was
+    # held up sends the late samples back to back, and the node's queue behind such a burst is latency too
+    sent = r["sent_ns"].astype(np.float64)
+    late = (sent - sent[0] - np.arange(n) * exp.ts * 1e9) * 1e-6
     exit_line = [ln for ln in log.read_text().splitlines() if "predictions for" in ln]
     return {"joint_states_sent": n, "predictions_received": int(got.sum()), "wall_s": round(r["wall_s"], 2),
             "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
             "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
             "max_ms": round(float(lat.max()), 3) if lat.size else None,
+            "publish_late_p99_ms": round(float(np.percentile(late, 99)), 3),
+            "publish_late_max_ms": round(float(late.max()), 3),
             "node": exit_line[-1] if exit_line else None, "node_cpu_s": r["node_cpu_s"], "load_avg_1min": r["load"]}
 
 
