@@ -649,6 +649,8 @@ class StartRecord:
     fun: float
     polished_fun: Optional[float]
     nfev: int
+    #: what the start was: "optimise", "start i/n", "restart i", "optimise (estimated x0)", "gentle records first"
+    stage: str = "optimise"
 
 
 @dataclass(frozen=True)
@@ -997,6 +999,7 @@ class _StartOut:
     nsets: int
     t_opt: float
     t_pol: float
+    stage: str = "optimise"
 
 
 def _run_start(objective: Objective, config: IdentificationConfig, seed: int, workers: Any = 1,
@@ -1027,7 +1030,7 @@ def _run_start(objective: Objective, config: IdentificationConfig, seed: int, wo
         if progress is not None:
             progress("polish", 1, 1, float(pol.fun))
     t2 = time.perf_counter()
-    return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1)
+    return _StartOut(seed, opt, pol, n_opt + (pol.evaluations if pol is not None else 0), t1 - t0, t2 - t1, stage)
 
 
 def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.float64], max_nfev: int,
@@ -1464,8 +1467,8 @@ def identify(
                   "source": dict(e.source)} for r, es in (("train", train_e), ("test", test_e)) for e in es)
     timing = {"read": t_read_a + t_read_b, "jit": t_jit, "optimise": t_opt, "polish": t_pol,
               "uncertainty": timing_unc, "report": 0.0}
-    starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets))
-                   for o in outs)
+    starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets),
+                               o.stage) for o in outs)
     return IdentificationResult(
         params=struct.base_params(p_fin), named_params=struct.to_dict(p_fin), x=np.asarray(p_fin),
         cost=cost_fin, cost_per_sample=cost_fin / max(n_counted, 1), n_cost_samples=n_counted,
@@ -1505,7 +1508,8 @@ def _gentle_first(struct: ModelStructure, data: PreparedData, train_e: Sequence[
     t0 = time.perf_counter()
     obj.nsets = pobj.nsets = 0
     pol = _staged_polish(obj, pobj, obj.join(p_g), config.polish_max_nfev, states_first=True)
-    return _StartOut(rs, st.opt, pol, st.nsets + pol.evaluations, st.t_opt, st.t_pol + time.perf_counter() - t0)
+    return _StartOut(rs, st.opt, pol, st.nsets + pol.evaluations, st.t_opt, st.t_pol + time.perf_counter() - t0,
+                     "gentle records first")
 
 
 def _auto_states(config: IdentificationConfig, exps: Sequence[Experiment], auto: bool) -> tuple[str, ...]:

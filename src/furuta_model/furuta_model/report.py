@@ -198,6 +198,17 @@ def _exp_table(ms: Sequence[Any]) -> list[str]:
     return rows
 
 
+def _starts_lines(r: Any) -> list[str]:
+    """The starts actually run, when the pipeline added any (restarts, a second search, the gentle records)."""
+    st = list(getattr(r, "starts", ()) or ())
+    if len(st) <= max(int(r.config.starts), 1):
+        return []
+    best = min(range(len(st)), key=lambda i: st[i].polished_fun if st[i].polished_fun is not None else st[i].fun)
+    parts = [f"{s.stage}: cost {s.polished_fun if s.polished_fun is not None else s.fun:.4g}"
+             + (" (kept)" if i == best else "") for i, s in enumerate(st)]
+    return [f"- Starts run ({len(st)}; the best kept): " + "; ".join(parts) + "."]
+
+
 def _x0_line(r: Any) -> str:
     est = tuple(getattr(r, "estimated_x0", ()))
     if est:
@@ -241,6 +252,7 @@ def render_markdown(result: Any, *, command: str | None = None, figures: Sequenc
           + (f" ({r.memory * r.ts:g} s)" if r.memory is not None else "") + ".",
           f"- Optimizer: {c.optimizer}, {c.population} x {c.iterations} (seed {r.seed}, {c.starts} start(s)); "
           f"polish: {'least squares from the best wolf' if c.polish else 'off (the paper protocol)'}.",
+          *_starts_lines(r),
           f"- Cost: Eq. 13, w_theta = {c.w_theta:g}, w_beta = {c.w_beta:g}, first {c.transient:g} s excluded.",
           f"- Initial states: {_x0_line(r)}; "
           f"drift term: {'order ' + str(c.drift_order) if c.drift_order >= 0 else 'off'}; "

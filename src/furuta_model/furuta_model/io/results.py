@@ -127,8 +127,8 @@ def result_to_dict(result: Any) -> dict[str, Any]:
             "history_mean": np.asarray(opt.history_mean).tolist(), "options": dict(opt.options),
         },
         "polish": None if r.polish is None else r.polish.as_dict(),
-        "starts": [{"seed": s.seed, "fun": s.fun, "polished_fun": s.polished_fun, "evaluations": s.nfev}
-                   for s in r.starts],
+        "starts": [{"seed": s.seed, "fun": s.fun, "polished_fun": s.polished_fun, "evaluations": s.nfev,
+                    "stage": s.stage} for s in r.starts],
         "curriculum": r.curriculum,
         "x0": {k: list(v) for k, v in r.x0.items()},
         "drift": {k: list(v) for k, v in r.drift.items()},
