@@ -23,8 +23,9 @@ import time
 import numpy as np
 
 from furuta_model import PAPER_PARAMS, FurutaParams
-from furuta_model.discrepancy import (EFFECTS, PLANT_RANGES, _Data, _fits, discover, draw_magnitude,
-                                      planted_experiments)
+from furuta_model.discrepancy import (EFFECTS, PLANT_RANGES, _Data, _fits, _restate, discover,
+                                      draw_magnitude, planted_experiments)
+from furuta_model.initial_state import needs_estimate
 from furuta_model.effects import EffectStructure
 
 
@@ -43,20 +44,10 @@ def random_params(rng: np.random.Generator) -> FurutaParams:
 def true_fit(base: FurutaParams, effects: dict[str, float], test, memory: int = 50) -> dict[str, float]:
     """Held-out fit of the true model; records that do not start at rest get their first-sample states
     estimated under it (as the workflow does under its own models), else the gap would be the states'."""
-    import dataclasses
-
-    from furuta_model.identification import IdentificationConfig, Objective, polish
-    from furuta_model.initial_state import needs_estimate
-    from furuta_model.structure import PreparedData
-
     s = EffectStructure(list(effects))
     x = s.initial_guess(base.to_array(), effects)
     if needs_estimate(test):
-        names = ("theta", "omega", "beta", "beta_dot")
-        data = PreparedData.from_experiments(test, memory=memory, transient=0.5, w_theta=1.0, w_beta=3.0)
-        ob = Objective(s, data, x0_free=names, x0_span=IdentificationConfig().state_spans, p_fixed=x)
-        X0 = ob.split(polish(ob, ob.join(None, data.X0), horizons=()).x)[1][0]
-        test = [dataclasses.replace(e, x0=tuple(float(v) for v in X0[i])) for i, e in enumerate(test)]
+        test = _restate(s, x, test, memory, 0.5, 1.0, 3.0)
     return _fits(s, x, _Data(test, memory, 0.5, 1.0, 3.0))
 
 

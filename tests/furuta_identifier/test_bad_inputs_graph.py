@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from furuta_identifier import graph_guard
+from furuta_sim_node.testing import pids_with
 
 pytestmark = pytest.mark.ros
 
@@ -18,18 +19,6 @@ pytestmark = pytest.mark.ros
 def _graph(*args: str, env: dict | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "furuta_identifier.graph", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
-
-
-def _alive_with(needle: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                if needle.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 def test_graph_duration_zero_fails_fast_and_leaves_nothing(tmp_path) -> None:
@@ -49,7 +38,7 @@ def test_graph_bad_sim_value_gives_the_reason_and_removes_what_it_made(tmp_path)
     assert g.returncode == 1
     assert "voltage_limit must be > 0" in err, err  # the child's reason, on the supervisor's stderr
     assert not out.exists() and not (tmp_path / "b.logs").exists(), "the corrected rerun would fail"
-    assert not _alive_with(str(out))
+    assert not pids_with(str(out))
 
 
 def test_graph_child_failing_at_start_gives_its_reason_and_removes_what_it_made(tmp_path) -> None:
@@ -61,7 +50,7 @@ def test_graph_child_failing_at_start_gives_its_reason_and_removes_what_it_made(
     assert g.returncode == 1
     assert "sim exited with status 2" in err and "memroy" in err, err  # the child's reason, on stderr
     assert not out.exists() and not (tmp_path / "b.logs").exists()
-    assert not _alive_with(str(out))
+    assert not pids_with(str(out))
 
 
 def test_graph_out_is_claimed_atomically(tmp_path) -> None:
@@ -109,7 +98,7 @@ def test_triple_ctrl_c_does_not_claim_children_stopped_while_they_live(tmp_path,
         time.sleep(0.3)
     _, err = g.communicate(timeout=120)
     assert g.returncode == 130, err
-    alive = _alive_with(str(out))
+    alive = pids_with(str(out))
     if "every child stopped" in err:
         assert not alive, f"said every child stopped while {alive} live: {err}"
     else:

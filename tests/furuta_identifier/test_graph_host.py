@@ -20,7 +20,7 @@ from furuta_identifier.graph_host import unmatched  # noqa: E402
 from furuta_model import PAPER_PARAMS, simulate  # noqa: E402
 from furuta_model.io.bags import read_experiment  # noqa: E402
 from furuta_sim_node import qos  # noqa: E402
-from furuta_sim_node.testing import RosHarness, free_domain_id  # noqa: E402
+from furuta_sim_node.testing import RosHarness, free_domain_id, pids_with  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -33,18 +33,6 @@ def _messages(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
         for conn, t, data in r.messages():
             out.setdefault(conn.topic, []).append((t, bytes(data)))
     return out
-
-
-def _alive_with(needle: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                if needle.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 def test_unmatched_names_each_side_until_both_have_matched() -> None:
@@ -113,7 +101,7 @@ def test_one_process_run_stops_cleanly_on_sigint_with_whole_samples(tmp_path) ->
     finally:
         if p.poll() is None:
             p.kill()
-    left = _alive_with(str(bag))
+    left = pids_with(str(bag))
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert p.returncode == 130, err
@@ -138,4 +126,4 @@ def test_one_process_failed_start_names_the_node_and_leaves_nothing(tmp_path) ->
     assert g.returncode == 1
     assert "graph exited with status 2" in g.stderr and "furuta_sim" in g.stderr and "memroy" in g.stderr, g.stderr
     assert not out.exists() and not (tmp_path / "b.logs").exists()
-    assert not _alive_with(str(out))
+    assert not pids_with(str(out))

@@ -142,7 +142,7 @@ def main(args: list[str] | None = None) -> int:
         except Exception as e:  # noqa: BLE001
             _say(f"furuta_excite: invalid parameters: {e}")
             return 2
-        from furuta_identifier.recorder import RecorderNode
+        from furuta_identifier.recorder import RecorderNode, spin_until_quiet
 
         try:
             rec = RecorderNode()
@@ -196,13 +196,7 @@ def main(args: list[str] | None = None) -> int:
                 # takes what it has not taken yet, then the bags are closed
                 ex.done = True
                 sim.stop_stepping = True
-                end = quiet = time.monotonic()
-                end += DRAIN_MAX_S
-                while rclpy.ok() and time.monotonic() < end and time.monotonic() - quiet < DRAIN_QUIET_S:
-                    last = rec._t_last
-                    executor.spin_once(timeout_sec=0.02)
-                    if rec._t_last != last:
-                        quiet = time.monotonic()
+                spin_until_quiet(executor, rec, DRAIN_MAX_S, DRAIN_QUIET_S, 0.02)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:

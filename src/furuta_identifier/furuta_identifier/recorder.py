@@ -449,6 +449,18 @@ class RecorderNode(Node):
         print(f"furuta_record: closed {self.summary(sink)}", file=sys.stderr, flush=True)
 
 
+def spin_until_quiet(executor: Any, node: Any, max_s: float, quiet_s: float, poll_s: float) -> None:
+    """Spin ``executor`` until ``node`` has written nothing for ``quiet_s`` (at most ``max_s``): what
+    already arrived after a stop is written, bounded while a publisher may still be streaming."""
+    end = quiet = time.monotonic()
+    end += max_s
+    while rclpy.ok() and time.monotonic() < end and time.monotonic() - quiet < quiet_s:
+        last = node._t_last
+        executor.spin_once(timeout_sec=poll_s)
+        if node._t_last != last:
+            quiet = time.monotonic()
+
+
 def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_record``: 0 after a clean stop (signal or self-stop), 2 on bad parameters."""
     # SIGINT/SIGTERM only set a flag: a callback is never cut half-way, the bag is closed below
@@ -468,14 +480,7 @@ def main(args: list[str] | None = None) -> int:
             while rclpy.ok() and node.stop_reason is None and not stop:
                 executor.spin_once(timeout_sec=0.1)
             if stop:
-                # write what already arrived (bounded: a publisher may still be streaming)
-                end = quiet = time.monotonic()
-                end += 2.0
-                while rclpy.ok() and time.monotonic() < end and time.monotonic() - quiet < 0.2:
-                    last = node._t_last
-                    executor.spin_once(timeout_sec=0.05)
-                    if node._t_last != last:
-                        quiet = time.monotonic()
+                spin_until_quiet(executor, node, 2.0, 0.2, 0.05)  # write what already arrived
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:

@@ -1259,7 +1259,7 @@ def identify(
     pobj = Objective(struct, data, **{**kw, "x0_free": x0_free}) if x0_free != search_free else None  # type: ignore[arg-type]
     fobj = pobj if pobj is not None else obj  # the objective of the final (polished) vector
     # all four first-sample states estimated (a record that may start mid-motion): polish both ways
-    moving = pobj is not None and "omega" in x0_free
+    history_unknown = pobj is not None and "omega" in x0_free
 
     # JIT warm-up, outside the timed optimisation
     t0 = time.perf_counter()
@@ -1276,11 +1276,7 @@ def identify(
     t_opt = t_pol = 0.0
     x_init = None
     if config.curriculum and data.n_experiments > 1:
-        maxb = np.array([float(np.max(np.abs(e.beta))) for e in train_e])
-        order = np.argsort(maxb, kind="stable")
-        n_g = config.curriculum_gentle or int(math.ceil(data.n_experiments / 2))
-        n_g = min(max(n_g, 1), data.n_experiments)
-        gentle = [int(i) for i in order[:n_g]]
+        gentle, maxb = _gentlest(train_e, config.curriculum_gentle)
         gobj = Objective(struct, data.subset(gentle), **kw)  # type: ignore[arg-type]
         st1 = _run_start(gobj, config, seeds[0], 1, progress, "curriculum (gentle)")
         total_sets += st1.nsets
@@ -1303,10 +1299,10 @@ def identify(
     executor, close = _executor(config) if use_pool else (None, lambda: None)
     try:
         if config.starts == 1:
-            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj, moving)
+            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj, history_unknown)
             outs = [st]
         elif executor is not None:
-            jobs = [(obj, config, s, x_init, pobj, moving) for s in seeds]
+            jobs = [(obj, config, s, x_init, pobj, history_unknown) for s in seeds]
             t_s = time.perf_counter()
             outs = []
             for i, o in enumerate(executor.map(_start_job, jobs)):
@@ -1321,7 +1317,8 @@ def identify(
             t_opt += wall * frac
             t_pol += wall * (1 - frac)
         else:
-            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj, moving)
+            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj,
+                               history_unknown)
                     for i, s in enumerate(seeds)]
     finally:
         close()
@@ -1337,7 +1334,7 @@ def identify(
            _weighted_fit(min(final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
         n_restarts += 1
         rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])
-        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj, moving))
+        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj, history_unknown))
     # A record that starts mid-motion misleads a search run on its measured first samples (their
     # unknown history shifts the equivalent initial state far outside the noise). Search once more
     # from the states the first polish estimated, then polish again; keep the better. Only when the
@@ -1350,7 +1347,7 @@ def identify(
             obj2 = Objective(struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **kw)  # type: ignore[arg-type]
             rs = int(np.random.SeedSequence([seed, 7907]).generate_state(1)[0])
             outs.append(_run_start(obj2, config, rs, 1, progress, "optimise (estimated x0)", None, pobj))
-    if moving and config.polish and data.n_experiments > 1:
+    if history_unknown and config.polish and data.n_experiments > 1:
         g_out = _gentle_first(struct, data, train_e, config, seed, kw, x0_free, obj, pobj, progress)
         if g_out is not None:
             outs.append(g_out)
@@ -1484,6 +1481,14 @@ def identify(
         estimated_x0=tuple(x0_free))
 
 
+def _gentlest(exps: Sequence[Experiment], n: int | None = None) -> tuple[list[int], NDArray[np.float64]]:
+    """Indices of the ``n`` records with the smallest largest |beta| (default: half, rounded up), and
+    every record's largest |beta|."""
+    maxb = np.array([float(np.max(np.abs(e.beta))) for e in exps])
+    n_g = min(max(n or int(math.ceil(len(exps) / 2)), 1), len(exps))
+    return [int(i) for i in np.argsort(maxb, kind="stable")[:n_g]], maxb
+
+
 def _gentle_first(struct: ModelStructure, data: PreparedData, train_e: Sequence[Experiment],
                   config: IdentificationConfig, seed: int, kw: Mapping[str, Any], x0_free: Sequence[str],
                   obj: Objective, pobj: Objective, progress: ProgressFn | None) -> _StartOut | None:
@@ -1495,8 +1500,7 @@ def _gentle_first(struct: ModelStructure, data: PreparedData, train_e: Sequence[
     0.7-2 s into the run: the three of 20 the main start missed (costs 3-80000x the floor) were all
     within the targets this way. ``opt`` of the returned start is the gentle subset's search.
     """
-    maxb = np.array([float(np.max(np.abs(e.beta))) for e in train_e])
-    gentle = [int(i) for i in np.argsort(maxb, kind="stable")[:int(math.ceil(data.n_experiments / 2))]]
+    gentle, _ = _gentlest(train_e)
     sub = data.subset(gentle)
     gobj = Objective(struct, sub, **kw)  # type: ignore[arg-type]
     gpobj = Objective(struct, sub, **{**kw, "x0_free": tuple(x0_free)})  # type: ignore[arg-type]

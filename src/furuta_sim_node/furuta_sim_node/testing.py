@@ -15,6 +15,21 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 
+def pids_with(needle: str) -> list[int]:
+    """Pids of the other live processes whose command line contains ``needle`` (a test's leftovers)."""
+    from pathlib import Path
+
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                if needle.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
 def free_domain_id(offset: int = 0) -> int:
     """A domain id derived from the process id (0..101 are valid with LOCALHOST discovery; use 1..100)."""
     return 1 + (os.getpid() * 7 + offset) % 100
