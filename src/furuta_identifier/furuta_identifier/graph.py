@@ -1147,6 +1147,9 @@ def main(argv: list[str] | None = None) -> int:
         with graph_guard.claim_out(Path(args.out), exist_ok=args.command == "paper"):
             return cmd_run(args, stop) if args.command == "run" else cmd_paper(args, stop)
     except KeyboardInterrupt:
+        # the children are stopped by now; a further Ctrl-C while this reports would kill the
+        # supervisor by the signal (exit -2) instead of 130, as a triple Ctrl-C did 1 run in 3
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         stop.set()
         _say(graph_guard.finish_interrupted())  # says which children or bags are not done, if any
         return 130
