@@ -353,15 +353,154 @@ def read_experiment(
         duplicated stamps, gaps, non-uniform rate (unless ``resample``), truncated or corrupt storage.
         The message names the bag, the topic and the time from the first sample.
     """
-    from rosbags.rosbag2 import Reader
-
     p = Path(path).expanduser()
     bag = _Bag(p)
     meta = _read_metadata(bag)
     vtopic = voltage_topic if voltage_topic is not None else DEFAULT_VOLTAGE_TOPIC
+    raw = _read_raw(bag, joint_topic, applied_topic, vtopic, extra_topics)
+    js = _decode_joint_states(bag, raw, joint_topic, arm_joint, pendulum_joint)
+    notes: list[str] = []
+    velocity_src = _velocity_source(bag, js, joint_topic, arm_joint, pendulum_joint, notes)
+    med, jitter, uniform = _check_stamps(bag, js.stamps, joint_topic, resample)
+    custom = {str(k): str(v) for k, v in dict(meta["info"].get("custom_data") or {}).items()}
+    interrupted = custom.get(INTERRUPTED_KEY)
+    u, n_before = _read_input(bag, raw, js, joint_topic, interrupted, notes)
+    extras, extras_src = _read_extras(bag, raw, js)
+
+    theta, beta = js.pos[:, 0].copy(), js.pos[:, 1].copy()
+    omega = js.vel[:, 0].copy() if velocity_src == "field" else None
+    beta_dot = js.vel[:, 1].copy() if velocity_src == "field" else None
+    _refuse_non_physical(bag, raw.in_topic, joint_topic, js.stamps, float(med) * 1e-9, theta, beta, u, omega,
+                         beta_dot, voltage_limit, custom)
+
+    resample_info: dict[str, Any] | None = None
+    if uniform:
+        ts = (int(js.stamps[-1]) - int(js.stamps[0])) / (js.n - 1) * 1e-9
+    else:
+        (theta, beta, u, omega, beta_dot), extras, ts, resample_info = _resample_uniform(
+            js.stamps, med, jitter, (theta, beta, u, omega, beta_dot), extras, notes)
+
+    if velocity_src == "field" and u[0] != 0.0:
+        notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it; x0 is the measured first sample "
+                     "and the model's state before it follows for each parameter set "
+                     "(furuta_model.initial_state), the identification estimating it when the record does "
+                     "not start at rest")
+    source = _source(p, meta, joint_topic, (arm_joint, pendulum_joint), velocity_src, raw, js, n_before,
+                     extras_src, uniform, resample_info, jitter, custom, interrupted, notes)
+    x0 = Experiment.initial_state(theta, beta, ts, omega, beta_dot)
+    try:
+        return Experiment(name=p.name, ts=ts, u=u, theta=theta, beta=beta, omega=omega, beta_dot=beta_dot,
+                          x0=x0, source=source, extras=extras)
+    except InvalidInputError as exc:
+        raise bag.error(str(exc)) from None
+
+
+def _source(p: Path, meta: dict[str, Any], joint_topic: str, joints: tuple[str, str], velocity_src: str, raw: _Raw,
+            js: _Joints, n_before: int, extras_src: dict[str, dict[str, Any]], uniform: bool,
+            resample_info: dict[str, Any] | None, jitter: float, custom: dict[str, str], interrupted: str | None,
+            notes: list[str]) -> dict[str, Any]:
+    """The provenance of an experiment read from a bag (``Experiment.source``)."""
+    return {
+        "bag": str(p),
+        "storage": meta["storage"],
+        "rosbag2_version": meta["info"].get("version"),
+        "ros_distro": meta["info"].get("ros_distro"),
+        "joint_topic": joint_topic,
+        "joints": {"theta": joints[0], "beta": joints[1]},
+        "velocity": velocity_src,
+        "input_topic": raw.in_topic,
+        "input_pairing": raw.pairing,
+        "samples_before_first_input": n_before,
+        "extras": extras_src,
+        "ignored_topics": raw.ignored,
+        "t0_ns": int(js.stamps[0]),
+        "t1_ns": int(js.stamps[-1]),
+        "log_t0_ns": int(js.js_log[0]),
+        "log_t1_ns": int(js.js_log[-1]),
+        "message_counts": raw.counts,
+        "sha256": _sha256_16(meta["files"]),
+        "resampled": not uniform,
+        "resample": resample_info,
+        "period_std_rel": jitter,
+        "custom_data": custom,
+        "interrupted": interrupted,
+        "notes": notes,
+    }
+
+
+class _Raw:
+    """The wanted topics of one bag as read: raw CDR payloads and log times per topic, plus the choice
+    of input topic (and its pairing), the extras map and the ignored topics."""
+
+    def __init__(self, counts: dict[str, int], in_topic: str, pairing: str, extras_map: dict[str, str],
+                 ignored: list[str], raws: dict[str, list[bytes]], logs: dict[str, list[int]]) -> None:
+        self.counts, self.in_topic, self.pairing = counts, in_topic, pairing
+        self.extras_map, self.ignored, self.raws, self.logs = extras_map, ignored, raws, logs
+
+
+_Topics = dict[str, tuple[str, int, Any]]  # topic -> (msgtype, message count, connections)
+
+
+def _need(bag: _Bag, topics: _Topics, topic: str, msgtype: str, role: str) -> None:
+    """Refuse a missing topic or one of the wrong type."""
+    if topic not in topics:
+        raise bag.error(f"{role} topic is missing; the bag has {sorted(topics)}", topic)
+    if topics[topic][0] != msgtype:
+        raise bag.error(f"{role} topic has type {topics[topic][0]}, expected {msgtype}", topic)
+
+
+def _choose_input(bag: _Bag, topics: _Topics, applied_topic: str | None, vtopic: str) -> tuple[str, str]:
+    """The input topic and its pairing: the applied voltage by order when present, else the commanded
+    voltage on log time."""
+    if applied_topic is not None and applied_topic in topics:
+        in_topic, pairing = applied_topic, "order"
+    elif vtopic in topics:
+        in_topic, pairing = vtopic, "log_time"
+    else:
+        tried = [t for t in (applied_topic, vtopic) if t is not None]
+        raise bag.error(f"no input topic: none of {tried} is in the bag (it has {sorted(topics)})", tried[-1])
+    _need(bag, topics, in_topic, FLOAT64, "input")
+    return in_topic, pairing
+
+
+def _extras_map(bag: _Bag, topics: _Topics, extra_topics: Sequence[str] | Mapping[str, str] | None,
+                vtopic: str, applied_topic: str | None) -> tuple[dict[str, str], list[str]]:
+    """Extra name -> topic (every other Float64 topic under /furuta/ when ``extra_topics`` is None),
+    and the /furuta/ topics ignored for not being Float64."""
+    voltage_like = {vtopic, DEFAULT_VOLTAGE_TOPIC, DEFAULT_APPLIED_TOPIC} | ({applied_topic} - {None})
+    ignored: list[str] = []
+    extras_map: dict[str, str] = {}
+    if extra_topics is None:
+        found = []
+        for t, (mt, _, _) in sorted(topics.items()):
+            if not t.startswith("/furuta/") or t in voltage_like or t.startswith(PREDICTION_PREFIX):
+                continue
+            if mt != FLOAT64:
+                ignored.append(t)
+                continue
+            found.append(t)
+        last = [t.rsplit("/", 1)[-1] for t in found]
+        for t, nm in zip(found, last):
+            # two topics with one last name (/furuta/a/x, /furuta/b/x): name both by their path
+            extras_map[nm if last.count(nm) == 1 else t[len("/furuta/"):].replace("/", "_")] = t
+    else:
+        items = extra_topics.items() if isinstance(extra_topics, Mapping) else \
+            ((t.rsplit("/", 1)[-1], t) for t in extra_topics)
+        for name, t in items:
+            _need(bag, topics, t, FLOAT64, f"extra {name!r}")
+            if name in extras_map:
+                raise InvalidInputError(f"extra_topics: two topics map to the extra name {name!r}")
+            extras_map[name] = t
+    return extras_map, ignored
+
+
+def _read_raw(bag: _Bag, joint_topic: str, applied_topic: str | None, vtopic: str,
+              extra_topics: Sequence[str] | Mapping[str, str] | None) -> _Raw:
+    """Open the bag, choose its topics and read their messages (all of them, or a DataError)."""
+    from rosbags.rosbag2 import Reader
 
     try:
-        reader = Reader(p)
+        reader = Reader(bag.path)
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a corrupt bag
         raise bag.error(f"cannot open the bag, it is corrupt or truncated ({type(exc).__name__}: {exc}); "
@@ -369,62 +508,11 @@ def read_experiment(
     try:
         topics = {t: (info.msgtype, int(info.msgcount), info.connections) for t, info in reader.topics.items()}
         counts = {t: c for t, (_, c, _) in topics.items()}
-
-        def need(topic: str, msgtype: str, role: str) -> None:
-            if topic not in topics:
-                raise bag.error(f"{role} topic is missing; the bag has {sorted(topics)}", topic)
-            if topics[topic][0] != msgtype:
-                raise bag.error(f"{role} topic has type {topics[topic][0]}, expected {msgtype}", topic)
-
-        need(joint_topic, JOINT_STATE, "joint-state")
-        if applied_topic is not None and applied_topic in topics:
-            in_topic, pairing = applied_topic, "order"
-        elif vtopic in topics:
-            in_topic, pairing = vtopic, "log_time"
-        else:
-            tried = [t for t in (applied_topic, vtopic) if t is not None]
-            raise bag.error(f"no input topic: none of {tried} is in the bag (it has {sorted(topics)})", tried[-1])
-        need(in_topic, FLOAT64, "input")
-
-        voltage_like = {vtopic, DEFAULT_VOLTAGE_TOPIC, DEFAULT_APPLIED_TOPIC} | ({applied_topic} - {None})
-        ignored: list[str] = []
-        extras_map: dict[str, str] = {}
-        if extra_topics is None:
-            found = []
-            for t, (mt, _, _) in sorted(topics.items()):
-                if not t.startswith("/furuta/") or t in voltage_like or t.startswith(PREDICTION_PREFIX):
-                    continue
-                if mt != FLOAT64:
-                    ignored.append(t)
-                    continue
-                found.append(t)
-            last = [t.rsplit("/", 1)[-1] for t in found]
-            for t, nm in zip(found, last):
-                # two topics with one last name (/furuta/a/x, /furuta/b/x): name both by their path
-                extras_map[nm if last.count(nm) == 1 else t[len("/furuta/"):].replace("/", "_")] = t
-        else:
-            items = extra_topics.items() if isinstance(extra_topics, Mapping) else \
-                ((t.rsplit("/", 1)[-1], t) for t in extra_topics)
-            for name, t in items:
-                need(t, FLOAT64, f"extra {name!r}")
-                if name in extras_map:
-                    raise InvalidInputError(f"extra_topics: two topics map to the extra name {name!r}")
-                extras_map[name] = t
-
+        _need(bag, topics, joint_topic, JOINT_STATE, "joint-state")
+        in_topic, pairing = _choose_input(bag, topics, applied_topic, vtopic)
+        extras_map, ignored = _extras_map(bag, topics, extra_topics, vtopic, applied_topic)
         wanted = [joint_topic, in_topic, *extras_map.values()]
-        conns = [c for t in wanted for c in topics[t][2]]
-        raws: dict[str, list[bytes]] = {t: [] for t in wanted}
-        logs: dict[str, list[int]] = {t: [] for t in wanted}
-        last = (None, None)
-        try:
-            for conn, logt, data in reader.messages(connections=conns):
-                raws[conn.topic].append(bytes(data))
-                logs[conn.topic].append(int(logt))
-                last = (conn.topic, int(logt))
-        except Exception as exc:  # noqa: BLE001 - corrupt or truncated storage
-            where = f" after the message on {last[0]} logged at {last[1]} ns" if last[0] else ""
-            raise bag.error(f"the bag's storage is corrupt or truncated{where} "
-                            f"({type(exc).__name__}: {exc})") from None
+        raws, logs = _read_messages(bag, reader, [c for t in wanted for c in topics[t][2]], wanted)
     finally:
         try:
             reader.close()
@@ -435,19 +523,57 @@ def read_experiment(
         if len(raws[t]) != counts[t]:
             raise bag.error(f"truncated or corrupt bag: metadata.yaml lists {counts[t]} messages, "
                             f"the storage holds {len(raws[t])}", t)
+    return _Raw(counts, in_topic, pairing, extras_map, ignored, raws, logs)
 
-    # ---- joint states
-    n = len(raws[joint_topic])
+
+def _read_messages(bag: _Bag, reader: Any, conns: list[Any],
+                   wanted: list[str]) -> tuple[dict[str, list[bytes]], dict[str, list[int]]]:
+    """Raw payloads and log times of the given connections, per topic."""
+    raws: dict[str, list[bytes]] = {t: [] for t in wanted}
+    logs: dict[str, list[int]] = {t: [] for t in wanted}
+    last = (None, None)
+    try:
+        for conn, logt, data in reader.messages(connections=conns):
+            raws[conn.topic].append(bytes(data))
+            logs[conn.topic].append(int(logt))
+            last = (conn.topic, int(logt))
+    except Exception as exc:  # noqa: BLE001 - corrupt or truncated storage
+        where = f" after the message on {last[0]} logged at {last[1]} ns" if last[0] else ""
+        raise bag.error(f"the bag's storage is corrupt or truncated{where} "
+                        f"({type(exc).__name__}: {exc})") from None
+    return raws, logs
+
+
+class _Joints:
+    """Decoded JointStates: stamps and log times (ns), positions and velocities (n, 2) of theta and beta,
+    and which messages had velocities."""
+
+    def __init__(self, stamps: NDArray[np.int64], js_log: NDArray[np.int64], pos: NDArray[np.float64],
+                 vel: NDArray[np.float64], has_vel: NDArray[np.bool_]) -> None:
+        self.stamps, self.js_log, self.pos, self.vel, self.has_vel = stamps, js_log, pos, vel, has_vel
+
+    @property
+    def n(self) -> int:
+        return len(self.stamps)
+
+    def truncate(self, m: int) -> None:
+        """Keep the first ``m`` samples."""
+        self.stamps, self.pos, self.vel, self.js_log = self.stamps[:m], self.pos[:m], self.vel[:m], self.js_log[:m]
+
+
+def _decode_joint_states(bag: _Bag, raw: _Raw, joint_topic: str, arm_joint: str, pendulum_joint: str) -> _Joints:
+    """Decode every JointState, picking theta and beta by joint name (sets ``bag.t0``)."""
+    n = len(raw.raws[joint_topic])
     if n < 2:
         raise bag.error(f"need at least 2 JointState messages, found {n}", joint_topic)
-    js_log = np.asarray(logs[joint_topic], dtype=np.int64)
+    js_log = np.asarray(raw.logs[joint_topic], dtype=np.int64)
     stamps = np.empty(n, dtype=np.int64)
     pos = np.empty((n, 2))
     vel = np.full((n, 2), np.nan)
     has_vel = np.zeros(n, dtype=bool)
     decoder = _JointStateDecoder()
     index_cache: dict[tuple[str, ...], tuple[int, int]] = {}
-    for i, r in enumerate(raws[joint_topic]):
+    for i, r in enumerate(raw.raws[joint_topic]):
         try:
             m = decoder(r)
         except Exception as exc:  # noqa: BLE001
@@ -475,23 +601,32 @@ def read_experiment(
         elif len(m.velocity):
             raise bag.error(f"message {i} has {len(m.velocity)} velocities for {len(names)} joints",
                             joint_topic, int(stamps[i]))
+    return _Joints(stamps, js_log, pos, vel, has_vel)
 
-    _check_finite(pos[:, 0], f"position of {arm_joint!r}", joint_topic, bag, stamps)
-    _check_finite(pos[:, 1], f"position of {pendulum_joint!r}", joint_topic, bag, stamps)
-    # A velocity field that is absent (or all NaN, ROS's "unknown") means no rates; partly NaN is bad.
-    notes: list[str] = []
-    velocity_src = "none"
+
+def _velocity_source(bag: _Bag, js: _Joints, joint_topic: str, arm_joint: str, pendulum_joint: str,
+                     notes: list[str]) -> str:
+    """Refuse non-finite positions and partial velocities; ``"field"`` when the rates are usable, else
+    ``"none"``. A velocity field that is absent (or all NaN, ROS's "unknown") means no rates."""
+    stamps, vel, has_vel = js.stamps, js.vel, js.has_vel
+    _check_finite(js.pos[:, 0], f"position of {arm_joint!r}", joint_topic, bag, stamps)
+    _check_finite(js.pos[:, 1], f"position of {pendulum_joint!r}", joint_topic, bag, stamps)
     if has_vel.all() and not np.isnan(vel).all():
         _check_finite(vel[:, 0], f"velocity of {arm_joint!r}", joint_topic, bag, stamps)
         _check_finite(vel[:, 1], f"velocity of {pendulum_joint!r}", joint_topic, bag, stamps)
-        velocity_src = "field"
-    elif has_vel.any() and not np.isnan(vel[has_vel]).all():
+        return "field"
+    if has_vel.any() and not np.isnan(vel[has_vel]).all():
         i = int(np.flatnonzero(~has_vel)[0])
         raise bag.error(f"message {i} has no velocity while others have", joint_topic, int(stamps[i]))
-    elif has_vel.any():
+    if has_vel.any():
         notes.append("velocity fields are all NaN: rates not used")
+    return "none"
 
-    # ---- stamps: strictly increasing, no gaps, uniform (or resampled)
+
+def _check_stamps(bag: _Bag, stamps: NDArray[np.int64], joint_topic: str,
+                  resample: bool) -> tuple[float, float, bool]:
+    """Stamps strictly increasing, no gaps, uniform (or ``resample``): (median period ns, relative
+    period std, uniform)."""
     d = np.diff(stamps)
     if (d <= 0).any():
         i = int(np.flatnonzero(d <= 0)[0]) + 1
@@ -511,16 +646,19 @@ def read_experiment(
         raise bag.error(f"non-uniform sample rate: period std is {100 * jitter:.2f} % of the median "
                         f"{med * 1e-9:.6f} s (tolerance {100 * JITTER_TOLERANCE:g} %); pass resample=True "
                         "to resample onto a uniform grid by linear interpolation", joint_topic, int(stamps[0]))
+    return med, jitter, uniform
 
-    # ---- input
-    in_log = np.asarray(logs[in_topic], dtype=np.int64)
-    uvals = _float64_values(raws[in_topic], in_topic, bag, in_log)
-    n_before = 0
-    custom = {str(k): str(v) for k, v in dict(meta["info"].get("custom_data") or {}).items()}
-    interrupted = custom.get(INTERRUPTED_KEY)
+
+def _read_input(bag: _Bag, raw: _Raw, js: _Joints, joint_topic: str, interrupted: str | None,
+                notes: list[str]) -> tuple[NDArray[np.float64], int]:
+    """The input u per sample and the number of samples before the first logged voltage. On an
+    interrupted recording paired by order, both streams are cut to their common prefix (``js`` too)."""
+    in_topic, n = raw.in_topic, js.n
+    in_log = np.asarray(raw.logs[in_topic], dtype=np.int64)
+    uvals = _float64_values(raw.raws[in_topic], in_topic, bag, in_log)
     if interrupted is not None:
         notes.append(f"interrupted recording (custom_data {INTERRUPTED_KEY}): {interrupted}")
-        if pairing == "order" and uvals.size != n and min(uvals.size, n) >= 2:
+        if raw.pairing == "order" and uvals.size != n and min(uvals.size, n) >= 2:
             # the writer died with messages of one topic still queued: both streams are prefixes from
             # sample 0, so the common prefix pairs; the rest of the longer one has no partner
             m = min(uvals.size, n)
@@ -528,34 +666,39 @@ def read_experiment(
                          f"{m} of each are paired, the rest dropped")
             n = m
             uvals, in_log = uvals[:m], in_log[:m]
-            stamps, pos, vel, js_log = stamps[:m], pos[:m], vel[:m], js_log[:m]
-    if pairing == "order":
+            js.truncate(m)
+    if raw.pairing == "order":
         if uvals.size != n:
             raise bag.error(f"has {uvals.size} messages but {joint_topic} has {n}: the applied voltage must be "
                             "one message per JointState (pass applied_topic=None to align the commanded "
                             "voltage on log time instead)", in_topic)
-        _check_finite(uvals, "voltage", in_topic, bag, stamps)
-        u = uvals
-    else:
-        if uvals.size == 0:
-            raise bag.error("has no messages", in_topic)
-        bad = ~np.isfinite(uvals)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            k = int(np.searchsorted(js_log, in_log[i], side="left"))
-            raise bag.error(f"voltage is {uvals[i]} (non-finite) in message {i}, logged "
-                            f"{(in_log[i] - js_log[0]) * 1e-9:.6f} s after the first JointState",
-                            in_topic, int(stamps[min(k, n - 1)]))
-        u, n_before = _zoh(in_log, uvals, js_log)
-        if n_before:
-            notes.append(f"u = 0 V for the first {n_before} samples: no voltage was logged at or before them")
+        _check_finite(uvals, "voltage", in_topic, bag, js.stamps)
+        return uvals, 0
+    if uvals.size == 0:
+        raise bag.error("has no messages", in_topic)
+    bad = ~np.isfinite(uvals)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        k = int(np.searchsorted(js.js_log, in_log[i], side="left"))
+        raise bag.error(f"voltage is {uvals[i]} (non-finite) in message {i}, logged "
+                        f"{(in_log[i] - js.js_log[0]) * 1e-9:.6f} s after the first JointState",
+                        in_topic, int(js.stamps[min(k, n - 1)]))
+    u, n_before = _zoh(in_log, uvals, js.js_log)
+    if n_before:
+        notes.append(f"u = 0 V for the first {n_before} samples: no voltage was logged at or before them")
+    return u, n_before
 
-    # ---- extras
+
+def _read_extras(bag: _Bag, raw: _Raw,
+                 js: _Joints) -> tuple[dict[str, NDArray[np.float64]], dict[str, dict[str, Any]]]:
+    """Each extra signal per sample (paired by order when it has one message per JointState, else
+    zero-order held on log time) and its provenance."""
+    n, stamps, js_log = js.n, js.stamps, js.js_log
     extras: dict[str, NDArray[np.float64]] = {}
     extras_src: dict[str, dict[str, Any]] = {}
-    for name, t in extras_map.items():
-        lg = np.asarray(logs[t], dtype=np.int64)
-        vals = _float64_values(raws[t], t, bag, lg)
+    for name, t in raw.extras_map.items():
+        lg = np.asarray(raw.logs[t], dtype=np.int64)
+        vals = _float64_values(raw.raws[t], t, bag, lg)
         if vals.size == 0:
             raise bag.error("extra topic has no messages", t)
         if vals.size == n:
@@ -570,81 +713,49 @@ def read_experiment(
             extras[name], nb = _zoh(lg, vals, js_log)
             how = "log_time"
         extras_src[name] = {"topic": t, "pairing": how, "samples_before_first": nb}
+    return extras, extras_src
 
-    theta, beta = pos[:, 0].copy(), pos[:, 1].copy()
-    omega = vel[:, 0].copy() if velocity_src == "field" else None
-    beta_dot = vel[:, 1].copy() if velocity_src == "field" else None
-    # non-physical values are refused here, at the boundary, naming the message
+
+def _refuse_non_physical(bag: _Bag, in_topic: str, joint_topic: str, stamps: NDArray[np.int64], ts: float,
+                         theta: NDArray[np.float64], beta: NDArray[np.float64], u: NDArray[np.float64],
+                         omega: NDArray[np.float64] | None, beta_dot: NDArray[np.float64] | None,
+                         voltage_limit: float | None, custom: Mapping[str, str]) -> None:
+    """Refuse non-physical values here, at the boundary, naming the message; the voltage limit defaults
+    to the bag's ``custom_data["furuta.voltage_limit"]``, else :data:`VOLTAGE_LIMIT`."""
     if voltage_limit is None:
         try:
             voltage_limit = float(custom.get("furuta.voltage_limit", VOLTAGE_LIMIT))
         except ValueError:
             voltage_limit = VOLTAGE_LIMIT
-    bad_range = physical_range_problem(float(med) * 1e-9, theta, beta, u, omega, beta_dot, voltage_limit)
+    bad_range = physical_range_problem(ts, theta, beta, u, omega, beta_dot, voltage_limit)
     if bad_range is not None:
         i, what = bad_range
         topic = in_topic if what.startswith("voltage") else joint_topic
         raise bag.error(f"non-physical value in message {i}: {what}", topic, int(stamps[i]))
 
-    resample_info: dict[str, Any] | None = None
-    if uniform:
-        ts = (int(stamps[-1]) - int(stamps[0])) / (n - 1) * 1e-9
-    else:
-        period = int(round(med))
-        m = (int(stamps[-1]) - int(stamps[0])) // period + 1
-        grid = stamps[0] + np.arange(m, dtype=np.int64) * period
-        tg, tsrc = (grid - stamps[0]).astype(np.float64), (stamps - stamps[0]).astype(np.float64)
 
-        def interp(x: NDArray[np.float64]) -> NDArray[np.float64]:
-            return np.interp(tg, tsrc, x)
+def _resample_uniform(stamps: NDArray[np.int64], med: float, jitter: float,
+                      channels: tuple[NDArray[np.float64] | None, ...], extras: dict[str, NDArray[np.float64]],
+                      notes: list[str]) -> tuple[tuple[Any, ...], dict[str, NDArray[np.float64]], float,
+                                                 dict[str, Any]]:
+    """Every channel (None stays None) and extra linearly interpolated onto the uniform grid of the
+    median period: (channels, extras, ts s, resample provenance)."""
+    n = len(stamps)
+    period = int(round(med))
+    m = (int(stamps[-1]) - int(stamps[0])) // period + 1
+    grid = stamps[0] + np.arange(m, dtype=np.int64) * period
+    tg, tsrc = (grid - stamps[0]).astype(np.float64), (stamps - stamps[0]).astype(np.float64)
 
-        theta, beta, u = interp(theta), interp(beta), interp(u)
-        omega = None if omega is None else interp(omega)
-        beta_dot = None if beta_dot is None else interp(beta_dot)
-        extras = {k: interp(v) for k, v in extras.items()}
-        ts = period * 1e-9
-        resample_info = {"method": "linear", "period_ns": period, "n_original": n, "n": int(m),
-                         "period_std_rel": jitter}
-        notes.append(f"resampled {n} samples with period std {100 * jitter:.2f} % of the median onto "
-                     f"{m} uniform samples at {ts:g} s (linear interpolation)")
+    def interp(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.interp(tg, tsrc, x)
 
-    if velocity_src == "field" and u[0] != 0.0:
-        notes.append(f"u[0] = {u[0]:g} V: omega[0] already responds to it; x0 is the measured first sample "
-                     "and the model's state before it follows for each parameter set "
-                     "(furuta_model.initial_state), the identification estimating it when the record does "
-                     "not start at rest")
-    source: dict[str, Any] = {
-        "bag": str(p),
-        "storage": meta["storage"],
-        "rosbag2_version": meta["info"].get("version"),
-        "ros_distro": meta["info"].get("ros_distro"),
-        "joint_topic": joint_topic,
-        "joints": {"theta": arm_joint, "beta": pendulum_joint},
-        "velocity": velocity_src,
-        "input_topic": in_topic,
-        "input_pairing": pairing,
-        "samples_before_first_input": n_before,
-        "extras": extras_src,
-        "ignored_topics": ignored,
-        "t0_ns": int(stamps[0]),
-        "t1_ns": int(stamps[-1]),
-        "log_t0_ns": int(js_log[0]),
-        "log_t1_ns": int(js_log[-1]),
-        "message_counts": counts,
-        "sha256": _sha256_16(meta["files"]),
-        "resampled": not uniform,
-        "resample": resample_info,
-        "period_std_rel": jitter,
-        "custom_data": custom,
-        "interrupted": interrupted,
-        "notes": notes,
-    }
-    x0 = Experiment.initial_state(theta, beta, ts, omega, beta_dot)
-    try:
-        return Experiment(name=p.name, ts=ts, u=u, theta=theta, beta=beta, omega=omega, beta_dot=beta_dot,
-                          x0=x0, source=source, extras=extras)
-    except InvalidInputError as exc:
-        raise bag.error(str(exc)) from None
+    out = tuple(None if x is None else interp(x) for x in channels)
+    extras = {k: interp(v) for k, v in extras.items()}
+    ts = period * 1e-9
+    info = {"method": "linear", "period_ns": period, "n_original": n, "n": int(m), "period_std_rel": jitter}
+    notes.append(f"resampled {n} samples with period std {100 * jitter:.2f} % of the median onto "
+                 f"{m} uniform samples at {ts:g} s (linear interpolation)")
+    return out, extras, ts, info
 
 
 def mark_interrupted(path: str | Path, note: str) -> None:
@@ -982,15 +1093,7 @@ def write_experiment_bag(
         raise InvalidInputError(f"ts={exp.ts} s is below 1 ns resolution: stamps would repeat")
     names = (arm_joint, pendulum_joint)
     with_vel = exp.omega is not None and exp.beta_dot is not None
-    extra_items: list[tuple[str, NDArray[np.float64]]] = []
-    if extras:
-        for k, v in exp.extras.items():
-            if not k or not all(c.isalnum() or c == "_" for c in k) or k[0].isdigit():
-                raise InvalidInputError(f"extra name {k!r} is not a valid ROS topic name part")
-            topic = f"/furuta/{k}"
-            if topic in (voltage_topic, applied_topic, joint_topic) or topic.startswith(PREDICTION_PREFIX):
-                raise InvalidInputError(f"extra {k!r} would be written on reserved topic {topic}")
-            extra_items.append((topic, np.asarray(v, dtype=np.float64)))
+    extra_items = _extra_items(exp, (voltage_topic, applied_topic, joint_topic)) if extras else []
     w = BagWriter(p, storage, custom_data=custom_data)
     w.open()
     try:
@@ -1001,34 +1104,7 @@ def write_experiment_bag(
             w.add_topic(voltage_topic, FLOAT64)
         for topic, _ in extra_items:
             w.add_topic(topic, FLOAT64)
-        js_tmpl = _JointStateTemplate(names)
-        th, be = exp.theta.tolist(), exp.beta.tolist()
-        om = exp.omega.tolist() if with_vel else None  # type: ignore[union-attr]
-        bd = exp.beta_dot.tolist() if with_vel else None  # type: ignore[union-attr]
-
-        def f64_rows(x: NDArray[np.float64]) -> list[bytes]:
-            buf = np.empty((n, 12), dtype=np.uint8)
-            buf[:, :4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
-            buf[:, 4:] = np.ascontiguousarray(x, dtype="<f8").view(np.uint8).reshape(n, 8)
-            return [r.tobytes() for r in buf]
-
-        # One pass per sample, in the order a recorder sees them; connections resolved once.
-        streams: list[tuple[Any, list[bytes]]] = []
-        if voltage_topic is not None:
-            streams.append((w._connection(voltage_topic, FLOAT64), f64_rows(exp.u)))
-        if applied_topic is not None:
-            streams.append((w._connection(applied_topic, FLOAT64), f64_rows(exp.u)))
-        for topic, v in extra_items:
-            streams.append((w._connection(topic, FLOAT64), f64_rows(v)))
-        js_conn = w._connection(joint_topic, JOINT_STATE)
-        raw_write = w._writer.write
-        st_list = stamps.tolist()
-        for k in range(n):
-            t = st_list[k]
-            for conn, rows in streams:
-                raw_write(conn, t, rows[k])
-            raw_write(js_conn, t, js_tmpl(t, th[k], be[k], om[k] if om is not None else None,
-                                          bd[k] if bd is not None else None))
+        _write_samples(w, exp, stamps, names, with_vel, joint_topic, voltage_topic, applied_topic, extra_items)
         for topic in w._counts:
             w._counts[topic] += n
         w.close()
@@ -1036,6 +1112,57 @@ def write_experiment_bag(
         w.abort()
         raise
     return p
+
+
+def _extra_items(exp: Experiment, reserved: Sequence[str | None]) -> list[tuple[str, NDArray[np.float64]]]:
+    """(topic, values) of each extra signal, refusing names that are no ROS name part or land on a
+    reserved topic (the joint-state and voltage topics, the identifier's predictions)."""
+    items: list[tuple[str, NDArray[np.float64]]] = []
+    for k, v in exp.extras.items():
+        if not k or not all(c.isalnum() or c == "_" for c in k) or k[0].isdigit():
+            raise InvalidInputError(f"extra name {k!r} is not a valid ROS topic name part")
+        topic = f"/furuta/{k}"
+        if topic in reserved or topic.startswith(PREDICTION_PREFIX):
+            raise InvalidInputError(f"extra {k!r} would be written on reserved topic {topic}")
+        items.append((topic, np.asarray(v, dtype=np.float64)))
+    return items
+
+
+def _f64_rows(x: NDArray[np.float64]) -> list[bytes]:
+    """Float64 CDR payloads (little-endian) of every value of ``x``, encoded in one numpy pass."""
+    n = len(x)
+    buf = np.empty((n, 12), dtype=np.uint8)
+    buf[:, :4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+    buf[:, 4:] = np.ascontiguousarray(x, dtype="<f8").view(np.uint8).reshape(n, 8)
+    return [r.tobytes() for r in buf]
+
+
+def _write_samples(w: BagWriter, exp: Experiment, stamps: NDArray[np.int64], names: tuple[str, str],
+                   with_vel: bool, joint_topic: str, voltage_topic: str | None, applied_topic: str | None,
+                   extra_items: list[tuple[str, NDArray[np.float64]]]) -> None:
+    """Write every sample's messages, one pass per sample in the order a recorder sees them
+    (connections resolved once; the writer's counts are left to the caller)."""
+    n = exp.n
+    js_tmpl = _JointStateTemplate(names)
+    th, be = exp.theta.tolist(), exp.beta.tolist()
+    om = exp.omega.tolist() if with_vel else None  # type: ignore[union-attr]
+    bd = exp.beta_dot.tolist() if with_vel else None  # type: ignore[union-attr]
+    streams: list[tuple[Any, list[bytes]]] = []
+    if voltage_topic is not None:
+        streams.append((w._connection(voltage_topic, FLOAT64), _f64_rows(exp.u)))
+    if applied_topic is not None:
+        streams.append((w._connection(applied_topic, FLOAT64), _f64_rows(exp.u)))
+    for topic, v in extra_items:
+        streams.append((w._connection(topic, FLOAT64), _f64_rows(v)))
+    js_conn = w._connection(joint_topic, JOINT_STATE)
+    raw_write = w._writer.write
+    st_list = stamps.tolist()
+    for k in range(n):
+        t = st_list[k]
+        for conn, rows in streams:
+            raw_write(conn, t, rows[k])
+        raw_write(js_conn, t, js_tmpl(t, th[k], be[k], om[k] if om is not None else None,
+                                      bd[k] if bd is not None else None))
 
 
 class _JointStateTemplate:
