@@ -5,6 +5,7 @@ input offset are off (as another power-up of the machine makes them) is correcte
 beside the state, the random-walk prior holds the estimate, an interruption forgets it."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ from furuta_model.controller import PDController
 from furuta_model.experiment import Experiment
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model import _kernels_real as kr
-from furuta_model.plant import make_plant
+from furuta_model.plant import PaperPlant, make_plant
 from furuta_model.streaming import (DEFAULT_FREE_RUN_WINDOW, DEFAULT_WINDOW, DISTURBANCES, FreeRunPredictor,
                                     HorizonPredictor, StreamingPredictor, _History, _pd_filter, make_predictor)
 
@@ -74,6 +75,30 @@ def test_paper_horizon_is_the_model_started_h_samples_earlier() -> None:
     assert np.max(np.abs([o.beta - b for o, b in zip(out2[60:], tr.beta[60:])])) > 1e-4
     errs = np.array([o.error_beta for o in out[60:]])
     assert np.max(np.abs(errs)) < 1e-6 and hp.n_fallbacks == 0
+
+
+def test_paper_plant_window_run_is_simulate_bit_for_bit() -> None:
+    """PaperPlant.run calls the compiled kernel directly (the predictors' hot path): the same samples
+    as hybrid.simulate over the same held inputs, with memory M and full memory, inside the history
+    and reaching before it (0 V padded); bad parameters and a non-finite start still raise."""
+    rng = np.random.default_rng(3)
+    h = _History(300)
+    for k in range(200):
+        h.append(theta=0.0, beta=0.0, u=float(rng.uniform(-1, 1)))
+    x0 = np.array([0.1, -0.3, 0.2, 0.5])
+    for memory in (50, None):
+        plant = make_plant(PAPER_PARAMS, ts=TS, memory=memory)
+        for a, steps in ((120, 60), (0, 199), (-5, 30)):
+            th, be, ok = plant.run(h, a, x0, steps)
+            tr = simulate(PAPER_PARAMS, h.window("u", a, a + steps + 1), ts=TS, memory=memory, x0=tuple(x0))
+            assert ok and th.size == steps + 1
+            assert np.array_equal(th, tr.theta) and np.array_equal(be, tr.beta)
+    with pytest.raises(InvalidInputError, match="x0"):
+        plant.run(h, 10, np.array([0.0, math.nan, 0.0, 0.0]), 20)
+    bad = PaperPlant(dataclasses.replace(PAPER_PARAMS, a=1.0), TS, 50)  # make_plant would refuse it
+    for _ in range(2):  # every call, not only the first
+        with pytest.raises(InvalidInputError, match="params.a"):
+            bad.run(h, 10, x0, 20)
 
 
 @pytest.mark.parametrize("loop", ["open", "controller"])

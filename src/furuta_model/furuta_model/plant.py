@@ -34,7 +34,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InvalidInputError
-from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, State, Stepper, Trajectory, _check_ts, _check_u, _check_x0
+from . import _kernels
+from .hybrid import (DEFAULT_MEMORY, DEFAULT_TS, State, Stepper, Trajectory, _check_ts, _check_u, _check_x0,
+                     _memory_int)
 from .params import FurutaParams, as_params, check_physical
 
 __all__ = ["Plant", "PaperPlant", "PhysicalPlant", "PhysicalStepper", "make_plant"]
@@ -63,6 +65,8 @@ class PaperPlant:
 
     def __init__(self, params: FurutaParams, ts: float, memory: int | None) -> None:
         self.params, self.ts, self.memory = params, _check_ts(ts), memory
+        self._m = _memory_int(memory)  # as the kernel takes it (0: full memory)
+        self._kernel_args: tuple[float, ...] | None = None  # the six, once checked (run)
 
     def simulate(self, u: ArrayLike, x0: Sequence[float] = _REST) -> Trajectory:
         """The compiled :func:`~furuta_model.hybrid.simulate` of ``u`` from the pre-sample state ``x0``.
@@ -88,12 +92,25 @@ class PaperPlant:
         return Stepper(self.params, ts=self.ts, memory=self.memory, x0=x0)
 
     def run(self, h: Any, a: int, x0: NDArray[np.float64], steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
-        """Angles at samples ``a .. a + steps`` from state ``x0`` at ``a``, driven by the held inputs."""
-        from .hybrid import simulate
+        """Angles at samples ``a .. a + steps`` from state ``x0`` at ``a``, driven by the held inputs.
 
-        tr = simulate(self.params, h.window("u", a, a + steps + 1), ts=self.ts, memory=self.memory,
-                      x0=tuple(map(float, x0)))
-        return tr.theta, tr.beta, not tr.diverged
+        The compiled kernel of :func:`~furuta_model.hybrid.simulate` called directly, bit for bit its
+        samples: the parameters are checked once (on the first run, raising as ``simulate`` would), the
+        held inputs were checked finite as they arrived, and a predictor calls this three times a sample
+        (``simulate``'s own checks and its Trajectory cost 0.1 ms a call beside the kernel's 0.01 ms)."""
+        args = self._kernel_args
+        if args is None:
+            p = self.params
+            check_physical(p.to_array())
+            args = self._kernel_args = (p.alpha, p.a, p.b, p.gl, p.d, p.k)
+        th0, w0, b0, bd0 = (float(v) for v in x0)
+        if not (math.isfinite(th0) and math.isfinite(w0) and math.isfinite(b0) and math.isfinite(bd0)):
+            raise InvalidInputError(f"x0 must be 4 finite numbers (theta0, omega0, beta0, beta_dot0), got {x0!r}")
+        u = h.window("u", a, a + steps + 1)
+        n = u.size
+        theta, omega, beta, betad = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        ok = _kernels.simulate_into(*args, u, n, self.ts, self._m, th0, w0, b0, bd0, theta, omega, beta, betad)
+        return theta, beta, bool(ok)
 
     def describe(self) -> str:
         return f"paper model {self.params} (M = {self.memory if self.memory is not None else 'full'}, Ts = {self.ts:g} s)"
