@@ -1217,6 +1217,96 @@ def identify(
     Paper Eq. 13 (cost), Algorithm 2 (FOGWO identification), Eq. 24-25 (bias correction).
     """
     config = config or IdentificationConfig()
+    s = _setup(train, test, config, structure)
+    t_jit = _warm_up(s)
+    seeds = [s.seed] if config.starts == 1 else [
+        int(q.generate_state(1)[0]) for q in np.random.SeedSequence(s.seed).spawn(config.starts)]
+    total_sets = 0
+    t_opt = t_pol = 0.0
+    x_init, curriculum_info, st1 = _curriculum_start(s, seeds[0], progress)
+    if st1 is not None:
+        total_sets += st1.nsets
+        t_opt += st1.t_opt
+        t_pol += st1.t_pol
+    outs, w_opt, w_pol = _main_starts(s, seeds, x_init, progress)
+    t_opt += w_opt
+    t_pol += w_pol
+    _further_starts(s, outs, progress)
+    for o in outs:
+        total_sets += o.nsets
+        t_opt += o.t_opt
+        t_pol += o.t_pol
+
+    best = min(outs, key=_final_fun)
+    fin = _evaluate_best(s, best)
+    total_sets += 2 + (1 if config.drift_order >= 0 else 0)  # the final and the swarm's cost, the drift fit
+    x0_map, x0_map_un, n_test_sets = _x0_maps(s, fin)
+    total_sets += n_test_sets
+    exp_fin = _all_metrics(s, fin.p_fin, x0_map, fin.drift)
+    exp_un = _all_metrics(s, fin.p_un, x0_map_un, None) if best.pol is not None else exp_fin
+    unc: Optional[Uncertainty] = None
+    if config.uncertainty != "none" and np.isfinite(fin.cost_fin):
+        t_u = time.perf_counter()
+        unc = _uncertainty(fin.fobj, fin.v_fin, s.struct, s.data, config, s.seed, fin.x0_fin, fin.p_fin, s.kw,
+                           s.x0_free)
+        total_sets += fin.fobj.nsets
+        timing_unc = time.perf_counter() - t_u
+    else:
+        timing_unc = 0.0
+    warnings_ = _result_warnings(s, best, fin.p_fin, exp_fin, unc)
+
+    struct, train_e, test_e, drift, p_fin, p_un = s.struct, s.train_e, s.test_e, fin.drift, fin.p_fin, fin.p_un
+    prov = tuple({"name": e.name, "role": r, "bag": _bag_of(e), "n_samples": e.n, "ts": e.ts,
+                  "source": dict(e.source)} for r, es in (("train", train_e), ("test", test_e)) for e in es)
+    timing = {"read": s.t_read, "jit": t_jit, "optimise": t_opt, "polish": t_pol,
+              "uncertainty": timing_unc, "report": 0.0}
+    starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets),
+                               o.stage) for o in outs)
+    n_counted = int(s.data.n_counted.sum())
+    return IdentificationResult(
+        params=struct.base_params(p_fin), named_params=struct.to_dict(p_fin), x=np.asarray(p_fin),
+        cost=fin.cost_fin, cost_per_sample=fin.cost_fin / max(n_counted, 1), n_cost_samples=n_counted,
+        optimizer=best.opt, polish=best.pol, evaluations=int(total_sets), iterations=int(best.opt.nit),
+        iterations_to_converge=int(best.opt.iterations_to_converge), experiments=exp_fin,
+        experiments_unpolished=exp_un, unpolished_params=struct.base_params(p_un),
+        unpolished_named=struct.to_dict(p_un), unpolished_cost=fin.cost_un,
+        timing=timing, elapsed_s=t_opt + t_pol, seed=int(s.seed), config=config, provenance=prov,
+        structure_name=struct.name, protocol=s.protocol, bounds=s.bounds, param_names=tuple(struct.param_names),
+        x0=x0_map, drift={train_e[i].name: tuple(float(c) for c in drift[i]) for i in range(drift.shape[0])
+                          } if drift.size else {},
+        warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=s.data.ts,
+        structure=struct, train=tuple(train_e), test=tuple(test_e), uncertainty=unc,
+        estimated_x0=tuple(s.x0_free))
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What :func:`identify` fixes before the search: the experiments (``t_read`` s to read them), the
+    seed, the structure with its bounds and protocol, the prepared training data, the first-sample
+    states estimated on the training and test records, and the objectives (``obj``: the search's;
+    ``pobj``: the polish's when it estimates more states, else None; ``kw``: their shared options)."""
+
+    config: IdentificationConfig
+    train_e: list[Experiment]
+    test_e: list[Experiment]
+    t_read: float
+    seed: int
+    base: ModelStructure
+    struct: ModelStructure
+    bounds: NDArray[np.float64]
+    protocol: str
+    data: PreparedData
+    x0_free: tuple[str, ...]
+    x0_free_test: tuple[str, ...]
+    kw: dict[str, Any]
+    obj: Objective
+    pobj: Optional[Objective]
+    history_unknown: bool
+
+
+def _read_inputs(train: Sequence[Any], test: Sequence[Any]) -> tuple[list[Experiment], list[Experiment], float]:
+    """The training and test experiments (bags read), anchored at rest, with unique names and the
+    training data's sample period; and the seconds spent reading."""
     train_e, t_read_a = _as_experiments(list(train), "train")
     test_e, t_read_b = _as_experiments(list(test), "test")
     if not train_e:
@@ -1232,7 +1322,13 @@ def identify(
         if abs(e.ts - train_e[0].ts) > 1e-9 * train_e[0].ts:
             raise InvalidInputError(f"test experiment {e.name!r} has ts={e.ts} s but the training data {train_e[0].ts} s: "
                                     "identified parameters belong to one sample period (resample it)")
-    seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % (2**32))
+    return train_e, test_e, t_read_a + t_read_b
+
+
+def _structure_for(structure: ModelStructure | None,
+                   config: IdentificationConfig) -> tuple[ModelStructure, ModelStructure, NDArray[np.float64], str]:
+    """(base structure with the config's bounds, the structure under the config's protocol, bounds,
+    protocol label)."""
     base = structure if structure is not None else PaperStructure()
     bounds = _resolve_bounds(base, config.bounds)
     if not np.array_equal(bounds, np.asarray(base.bounds)):
@@ -1243,6 +1339,15 @@ def identify(
     struct = multiple_shooting(base, config.horizon) if config.protocol == "multiple-shooting" else base
     protocol = getattr(struct, "protocol", "free-run" if config.protocol == "free-run" else
                        f"multiple-shooting (H={config.horizon} samples)")
+    return base, struct, bounds, protocol
+
+
+def _setup(train: Sequence[Any], test: Sequence[Any], config: IdentificationConfig,
+           structure: ModelStructure | None) -> _Setup:
+    """Read and check the inputs, choose the structure, prepare the data and build the objectives."""
+    train_e, test_e, t_read = _read_inputs(train, test)
+    seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % (2**32))
+    base, struct, bounds, protocol = _structure_for(structure, config)
     data = PreparedData.from_experiments(train_e, memory=config.memory, transient=config.transient,
                                          w_theta=config.w_theta, w_beta=config.w_beta)
     if config.checks:
@@ -1257,52 +1362,60 @@ def identify(
     kw = dict(x0_free=search_free, x0_span=config.state_spans, drift_order=config.drift_order, bounds=bounds)
     obj = Objective(struct, data, **kw)  # type: ignore[arg-type]
     pobj = Objective(struct, data, **{**kw, "x0_free": x0_free}) if x0_free != search_free else None  # type: ignore[arg-type]
-    fobj = pobj if pobj is not None else obj  # the objective of the final (polished) vector
     # all four first-sample states estimated (a record that may start mid-motion): polish both ways
     history_unknown = pobj is not None and "omega" in x0_free
+    return _Setup(config, train_e, test_e, t_read, seed, base, struct, bounds, protocol, data, x0_free,
+                  x0_free_test, kw, obj, pobj, history_unknown)
 
-    # JIT warm-up, outside the timed optimisation
+
+def _warm_up(s: _Setup) -> float:
+    """Compile the kernels (JIT) outside the timed optimisation; the seconds it took."""
     t0 = time.perf_counter()
-    mid = bounds.mean(axis=1)
-    warm = data.subset([0])
-    struct.cost(mid[None, :], warm)
-    batch_outputs(struct, mid[None, :], warm)
-    t_jit = time.perf_counter() - t0
+    mid = s.bounds.mean(axis=1)
+    warm = s.data.subset([0])
+    s.struct.cost(mid[None, :], warm)
+    batch_outputs(s.struct, mid[None, :], warm)
+    return time.perf_counter() - t0
 
-    seeds = [seed] if config.starts == 1 else [
-        int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(config.starts)]
-    curriculum_info: dict[str, Any] | None = None
-    total_sets = 0
+
+def _curriculum_start(s: _Setup, seed: int, progress: ProgressFn | None
+                      ) -> tuple[Optional[NDArray[np.float64]], Optional[dict[str, Any]], Optional[_StartOut]]:
+    """With ``config.curriculum``: identify the gentlest records first; the full search starts from
+    there. Returns (the start vector, the curriculum record, the stage's start), all None without."""
+    config, data, train_e = s.config, s.data, s.train_e
+    if not (config.curriculum and data.n_experiments > 1):
+        return None, None, None
+    gentle, maxb = _gentlest(train_e, config.curriculum_gentle)
+    gobj = Objective(s.struct, data.subset(gentle), **s.kw)  # type: ignore[arg-type]
+    st1 = _run_start(gobj, config, seed, 1, progress, "curriculum (gentle)")
+    v1 = st1.pol.x if st1.pol is not None else st1.opt.x
+    p1, x01 = gobj.split(v1)
+    X0full = data.X0.copy()
+    if x01 is not None:
+        X0full[gentle] = x01[0]
+    x_init = s.obj.join(p1[0], X0full)
+    info = {"gentle": [train_e[i].name for i in gentle], "max_abs_beta": maxb.tolist(),
+            "stage1_params": s.base.to_dict(p1[0]), "stage1_cost": float(
+                st1.pol.fun if st1.pol is not None else st1.opt.fun)}
+    return x_init, info, st1
+
+
+def _main_starts(s: _Setup, seeds: Sequence[int], x_init: Optional[NDArray[np.float64]],
+                 progress: ProgressFn | None) -> tuple[list[_StartOut], float, float]:
+    """Run one start per seed: (the starts, search and polish seconds not in the starts' own times).
+
+    Processes (or a dask cluster) run independent starts. A single run is not split across
+    processes: its batched evaluation is already parallel in the compiled kernels, and shipping the
+    data to other processes every generation costs more than it saves."""
+    config, obj, pobj, hu = s.config, s.obj, s.pobj, s.history_unknown
     t_opt = t_pol = 0.0
-    x_init = None
-    if config.curriculum and data.n_experiments > 1:
-        gentle, maxb = _gentlest(train_e, config.curriculum_gentle)
-        gobj = Objective(struct, data.subset(gentle), **kw)  # type: ignore[arg-type]
-        st1 = _run_start(gobj, config, seeds[0], 1, progress, "curriculum (gentle)")
-        total_sets += st1.nsets
-        t_opt += st1.t_opt
-        t_pol += st1.t_pol
-        v1 = st1.pol.x if st1.pol is not None else st1.opt.x
-        p1, x01 = gobj.split(v1)
-        X0full = data.X0.copy()
-        if x01 is not None:
-            X0full[gentle] = x01[0]
-        x_init = obj.join(p1[0], X0full)
-        curriculum_info = {"gentle": [train_e[i].name for i in gentle], "max_abs_beta": maxb.tolist(),
-                           "stage1_params": base.to_dict(p1[0]), "stage1_cost": float(
-                               st1.pol.fun if st1.pol is not None else st1.opt.fun)}
-
-    # Processes (or a dask cluster) run independent starts. A single run is not split across
-    # processes: its batched evaluation is already parallel in the compiled kernels, and shipping the
-    # data to other processes every generation costs more than it saves.
     use_pool = config.starts > 1 and (config.workers > 1 or bool(config.scheduler))
     executor, close = _executor(config) if use_pool else (None, lambda: None)
     try:
         if config.starts == 1:
-            st = _run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj, history_unknown)
-            outs = [st]
+            outs = [_run_start(obj, config, seeds[0], 1, progress, "optimise", x_init, pobj, hu)]
         elif executor is not None:
-            jobs = [(obj, config, s, x_init, pobj, history_unknown) for s in seeds]
+            jobs = [(obj, config, q, x_init, pobj, hu) for q in seeds]
             t_s = time.perf_counter()
             outs = []
             for i, o in enumerate(executor.map(_start_job, jobs)):
@@ -1317,114 +1430,139 @@ def identify(
             t_opt += wall * frac
             t_pol += wall * (1 - frac)
         else:
-            outs = [_run_start(obj, config, s, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj,
-                               history_unknown)
-                    for i, s in enumerate(seeds)]
+            outs = [_run_start(obj, config, q, 1, progress, f"start {i + 1}/{len(seeds)}", x_init, pobj, hu)
+                    for i, q in enumerate(seeds)]
     finally:
         close()
+    return outs, t_opt, t_pol
 
-    def final_fun(o: _StartOut) -> float:
-        return float(o.pol.fun) if o.pol is not None else float(o.opt.fun)
 
+def _final_fun(o: _StartOut) -> float:
+    """A start's final cost: the polish's when it ran, else the search's."""
+    return float(o.pol.fun) if o.pol is not None else float(o.opt.fun)
+
+
+def _further_starts(s: _Setup, outs: list[_StartOut], progress: ProgressFn | None) -> None:
+    """Append the safety-net starts to ``outs``: restarts after a poor fit, a search from estimated
+    states when the measured ones misled it, the gentle records first on records that may start
+    mid-motion."""
+    config, seed, obj, pobj, data = s.config, s.seed, s.obj, s.pobj, s.data
     # Safety net: a start whose weighted training fit is poor (the swarm missed the basin) is
     # followed by fresh starts, up to config.restarts of them.
     j_ref = _reference_cost(data)
     n_restarts = 0
     while (config.restarts > n_restarts and
-           _weighted_fit(min(final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
+           _weighted_fit(min(_final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
         n_restarts += 1
         rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])
-        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj, history_unknown))
+        outs.append(_run_start(obj, config, rs, 1, progress, f"restart {n_restarts}", None, pobj,
+                               s.history_unknown))
     # A record that starts mid-motion misleads a search run on its measured first samples (their
     # unknown history shifts the equivalent initial state far outside the noise). Search once more
     # from the states the first polish estimated, then polish again; keep the better. Only when the
     # estimated states cut the cost more than 3-fold below the measured ones', i.e. the search was misled.
     if pobj is not None:
-        b1 = min(outs, key=final_fun)
-        misled = b1.pol is not None and np.isfinite(final_fun(b1)) and b1.pol.fun_measured_x0 > 3.0 * b1.pol.fun
+        b1 = min(outs, key=_final_fun)
+        misled = b1.pol is not None and np.isfinite(_final_fun(b1)) and b1.pol.fun_measured_x0 > 3.0 * b1.pol.fun
         if misled:
-            _, X0e = pobj.split(b1.pol.x)
-            obj2 = Objective(struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **kw)  # type: ignore[arg-type]
+            _, X0e = pobj.split(b1.pol.x)  # type: ignore[union-attr]
+            obj2 = Objective(s.struct, dataclasses.replace(data, X0=np.ascontiguousarray(X0e[0])), **s.kw)  # type: ignore[arg-type]
             rs = int(np.random.SeedSequence([seed, 7907]).generate_state(1)[0])
             outs.append(_run_start(obj2, config, rs, 1, progress, "optimise (estimated x0)", None, pobj))
-    if history_unknown and config.polish and data.n_experiments > 1:
-        g_out = _gentle_first(struct, data, train_e, config, seed, kw, x0_free, obj, pobj, progress)
+    if s.history_unknown and config.polish and data.n_experiments > 1:
+        g_out = _gentle_first(s.struct, data, s.train_e, config, seed, s.kw, s.x0_free, obj, pobj,  # type: ignore[arg-type]
+                              progress)
         if g_out is not None:
             outs.append(g_out)
-    for o in outs:
-        total_sets += o.nsets
-        t_opt += o.t_opt
-        t_pol += o.t_pol
 
-    best = min(outs, key=final_fun)
+
+@dataclass(frozen=True)
+class _Final:
+    """The best start evaluated: final (polished) and unpolished parameters and first-sample states,
+    their costs, the drift fit and the objective of the final vector."""
+
+    fobj: Objective
+    v_fin: NDArray[np.float64]
+    p_fin: NDArray[np.float64]
+    x0_fin: Optional[NDArray[np.float64]]
+    p_un: NDArray[np.float64]
+    x0_un: Optional[NDArray[np.float64]]
+    cost_fin: float
+    cost_un: float
+    drift: NDArray[np.float64]
+
+
+def _evaluate_best(s: _Setup, best: _StartOut) -> _Final:
+    """Split the best start's vectors and evaluate their costs and the drift."""
+    obj = s.obj
     v_un = np.asarray(best.opt.x, dtype=np.float64)
     if best.pol is not None:
+        fobj = s.pobj if s.pobj is not None else obj  # the objective of the final (polished) vector
         v_fin = best.pol.x
     else:
         fobj = obj
         v_fin = v_un
-    if not np.isfinite(final_fun(best)):
-        warnings_ = ["no finite cost was found: every parameter set the search tried diverged or was unphysical"]
-    else:
-        warnings_ = []
-
     p_un, x0_un = obj.split(v_un)
     p_fin, x0_fin = fobj.split(v_fin)
-    p_fin, p_un = p_fin[0], p_un[0]
-    t_ev0 = time.perf_counter()
     cost_fin = float(fobj(v_fin[None, :])[0])
     cost_un = float(obj(v_un[None, :])[0])
-    drift = fobj.drift(v_fin) if config.drift_order >= 0 else np.zeros((data.n_experiments, 0))
-    total_sets += 2 + (1 if config.drift_order >= 0 else 0)  # the final and the swarm's cost, the drift fit
-    n_counted = int(data.n_counted.sum())
+    drift = fobj.drift(v_fin) if s.config.drift_order >= 0 else np.zeros((s.data.n_experiments, 0))
+    return _Final(fobj, v_fin, p_fin[0], x0_fin, p_un[0], x0_un, cost_fin, cost_un, drift)
 
-    # test initial states, estimated with the parameters fixed, when asked
+
+def _x0_maps(s: _Setup, fin: _Final) -> tuple[dict[str, Any], dict[str, Any], int]:
+    """First-sample state per experiment name, for the final and the unpolished parameters: the
+    training records' as fitted (or measured), the test records' estimated with the parameters fixed
+    when asked (else measured). Also the parameter sets the test estimation evaluated."""
+    config, data, train_e, test_e = s.config, s.data, s.train_e, s.test_e
     x0_map: dict[str, tuple[float, float, float, float]] = {}
     for i, e in enumerate(train_e):
-        x0_map[e.name] = tuple(float(v) for v in (x0_fin[0, i] if x0_fin is not None else data.X0[i]))  # type: ignore[misc]
+        x0_map[e.name] = tuple(float(v) for v in (fin.x0_fin[0, i] if fin.x0_fin is not None else data.X0[i]))  # type: ignore[assignment]
     x0_map_un: dict[str, tuple[float, float, float, float]] = {}
     for i, e in enumerate(train_e):
-        x0_map_un[e.name] = tuple(float(v) for v in (x0_un[0, i] if x0_un is not None else data.X0[i]))  # type: ignore[misc]
+        x0_map_un[e.name] = tuple(float(v) for v in (fin.x0_un[0, i] if fin.x0_un is not None else data.X0[i]))  # type: ignore[assignment]
+    n_sets = 0
     test_data = None
     if test_e:
         test_data = PreparedData.from_experiments(test_e, memory=config.memory, transient=config.transient,
                                                   w_theta=config.w_theta, w_beta=config.w_beta)
-    for label, pv, xm in (("final", p_fin, x0_map), ("unpolished", p_un, x0_map_un)):
-        if test_data is not None and x0_free_test:
-            tobj = Objective(struct, test_data, x0_free=x0_free_test, x0_span=config.state_spans, p_fixed=pv)
-            vt = tobj.join(None)
-            pr = polish(tobj, vt, max_nfev=config.polish_max_nfev)
-            total_sets += tobj.nsets
+    for pv, xm in ((fin.p_fin, x0_map), (fin.p_un, x0_map_un)):
+        if test_data is not None and s.x0_free_test:
+            tobj = Objective(s.struct, test_data, x0_free=s.x0_free_test, x0_span=config.state_spans, p_fixed=pv)
+            pr = polish(tobj, tobj.join(None), max_nfev=config.polish_max_nfev)
+            n_sets += tobj.nsets
             _, X0t = tobj.split(pr.x)
             for i, e in enumerate(test_e):
                 xm[e.name] = tuple(float(v) for v in X0t[0, i])  # type: ignore[assignment]
         elif test_data is not None:
             for i, e in enumerate(test_e):
                 xm[e.name] = tuple(float(v) for v in test_data.X0[i])  # type: ignore[assignment]
-        _ = label
+    return x0_map, x0_map_un, n_sets
 
-    def metrics_for(pv: NDArray[np.float64], xm: Mapping[str, Any], with_drift: bool) -> tuple[ExperimentMetrics, ...]:
-        ms = []
-        for i, e in enumerate(train_e):
-            dr = drift[i] if (with_drift and drift.size) else ()
-            ms.append(_exp_metrics(struct, pv, e, "train", config, protocol, xm[e.name], bool(x0_free), dr))
-        for e in test_e:
-            ms.append(_exp_metrics(struct, pv, e, "test", config, protocol, xm[e.name], bool(x0_free_test)))
-        return tuple(ms)
 
-    exp_fin = metrics_for(p_fin, x0_map, True)
-    exp_un = metrics_for(p_un, x0_map_un, False) if best.pol is not None else exp_fin
-    _ = t_ev0
-    unc: Optional[Uncertainty] = None
-    if config.uncertainty != "none" and np.isfinite(cost_fin):
-        t_u = time.perf_counter()
-        unc = _uncertainty(fobj, v_fin, struct, data, config, seed, x0_fin, p_fin, kw, x0_free)
-        total_sets += fobj.nsets
-        timing_unc = time.perf_counter() - t_u
-    else:
-        timing_unc = 0.0
+def _all_metrics(s: _Setup, pv: NDArray[np.float64], xm: Mapping[str, Any],
+                 drift: Optional[NDArray[np.float64]]) -> tuple[ExperimentMetrics, ...]:
+    """Metrics of every training then test experiment under parameters ``pv`` (the training records
+    with their drift terms when ``drift`` is given)."""
+    config, struct, protocol = s.config, s.struct, s.protocol
+    ms = []
+    for i, e in enumerate(s.train_e):
+        dr = drift[i] if (drift is not None and drift.size) else ()
+        ms.append(_exp_metrics(struct, pv, e, "train", config, protocol, xm[e.name], bool(s.x0_free), dr))
+    for e in s.test_e:
+        ms.append(_exp_metrics(struct, pv, e, "test", config, protocol, xm[e.name], bool(s.x0_free_test)))
+    return tuple(ms)
 
-    # warnings
+
+def _result_warnings(s: _Setup, best: _StartOut, p_fin: NDArray[np.float64],
+                     exp_fin: Sequence[ExperimentMetrics], unc: Optional[Uncertainty]) -> list[str]:
+    """What the user should know about the result: no finite cost, estimates on a bound, short memory,
+    diverged predictions, unused workers, an unconverged polish, undetermined parameters, poor
+    excitation, free run near the upright."""
+    config, struct, bounds, data, train_e = s.config, s.struct, s.bounds, s.data, s.train_e
+    warnings_: list[str] = []
+    if not np.isfinite(_final_fun(best)):
+        warnings_.append("no finite cost was found: every parameter set the search tried diverged or was unphysical")
     b_lo, b_hi = bounds[:, 0], bounds[:, 1]
     tol = 1e-6 * (b_hi - b_lo)
     for j, nm in enumerate(struct.param_names):
@@ -1453,32 +1591,12 @@ def identify(
                          f"value or a near-null direction of the Jacobian): add experiments that excite them")
     if config.checks:
         warnings_.extend(check_excitation(train_e))
-    if config.protocol == "free-run" and not x0_free:
+    if config.protocol == "free-run" and not s.x0_free:
         hot = [e.name for e in train_e if float(np.max(np.abs(e.beta))) > 2.6]
         if hot:
             warnings_.append(f"training experiments {hot} pass near the upright (|beta| > 2.6 rad): free-run output "
                              f"error is extremely sensitive there; consider estimate_x0, curriculum or multiple-shooting")
-
-    it2c = int(best.opt.iterations_to_converge)
-    prov = tuple({"name": e.name, "role": r, "bag": _bag_of(e), "n_samples": e.n, "ts": e.ts,
-                  "source": dict(e.source)} for r, es in (("train", train_e), ("test", test_e)) for e in es)
-    timing = {"read": t_read_a + t_read_b, "jit": t_jit, "optimise": t_opt, "polish": t_pol,
-              "uncertainty": timing_unc, "report": 0.0}
-    starts = tuple(StartRecord(o.seed, float(o.opt.fun), None if o.pol is None else float(o.pol.fun), int(o.nsets),
-                               o.stage) for o in outs)
-    return IdentificationResult(
-        params=struct.base_params(p_fin), named_params=struct.to_dict(p_fin), x=np.asarray(p_fin),
-        cost=cost_fin, cost_per_sample=cost_fin / max(n_counted, 1), n_cost_samples=n_counted,
-        optimizer=best.opt, polish=best.pol, evaluations=int(total_sets), iterations=int(best.opt.nit),
-        iterations_to_converge=it2c, experiments=exp_fin, experiments_unpolished=exp_un,
-        unpolished_params=struct.base_params(p_un), unpolished_named=struct.to_dict(p_un), unpolished_cost=cost_un,
-        timing=timing, elapsed_s=t_opt + t_pol, seed=int(seed), config=config, provenance=prov,
-        structure_name=struct.name, protocol=protocol, bounds=bounds, param_names=tuple(struct.param_names),
-        x0=x0_map, drift={train_e[i].name: tuple(float(c) for c in drift[i]) for i in range(drift.shape[0])
-                          } if drift.size else {},
-        warnings=tuple(warnings_), starts=starts, curriculum=curriculum_info, memory=config.memory, ts=data.ts,
-        structure=struct, train=tuple(train_e), test=tuple(test_e), uncertainty=unc,
-        estimated_x0=tuple(x0_free))
+    return warnings_
 
 
 def _gentlest(exps: Sequence[Experiment], n: int | None = None) -> tuple[list[int], NDArray[np.float64]]:
