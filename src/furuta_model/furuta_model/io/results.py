@@ -238,7 +238,6 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
     timing : mapping, optional
         Extra wall times in s (``read``, ``report``); ``optimise`` is the pipeline's own.
     """
-    from ..io.csv_import import controller_of
     from ..protocols import PHYS_NAMES, RealDataConfig
 
     cfg = dict(result.config)
@@ -248,45 +247,17 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         raise DataError(f"real-data result has no fit of its main protocol {main_proto!r}")
     rc = RealDataConfig(**{k: v for k, v in _config_kwargs(cfg).items()})
     sv, pe, cl = rc.structures()
-    if main == "closed_loop":
-        fit_main = result.fits["closed_loop"]
-        x = np.asarray(fit_main.x, dtype=np.float64)
-        names = tuple(cl.param_names)
-        full = cl.full_vector(x)
-        cost = float(fit_main.fun)
-    else:  # multiple shooting: the servo's and the pendulum's fits together
-        merged = {**result.fits["servo"].params, **result.fits["pendulum"].params}
-        names = tuple(n for n in cl.param_names if n in merged)
-        full = cl.full_vector(cl.x_init(merged))
-        cost = float(result.fits["servo"].fun + result.fits["pendulum"].fun)
+    names, full, cost = _real_main_fit(result, main, cl)
     values = dict(zip(PHYS_NAMES, map(float, full)))
     params = {n: values[n] for n in names}
     stages = [result.fits[k] for k in ("servo", "pendulum") if k in result.fits]
     stages += list(result.fits.get("closed_loop_stages", []))
     evaluations = int(sum(f.nfev for f in stages))
-
-    def bag_of(e: Any) -> str:
-        return str((e.source or {}).get("bag", e.name))
-
-    exps: list[dict[str, Any]] = []
-    for role, group in (("train", list(train)), ("test", list(test))):
-        for i, e in enumerate(group):
-            c = controller_of(e)
-            row: dict[str, Any] = {"name": e.name, "bag": bag_of(e), "role": role, "n_samples": e.n, "ts": e.ts,
-                                   "controller": None if c is None else c.as_dict()}
-            for key in _PROTOCOL_KEYS:
-                sc = result.scores.get(key, {}).get(role, [])
-                if i < len(sc):
-                    row[key] = _score(sc[i])
-            head = row.get(main) or {}
-            row["theta"] = head.get("theta")
-            row["beta"] = head.get("beta")
-            row["beta_corrected"] = None  # the slow-drift correction is a free-run (paper) figure
-            exps.append(row)
+    exps = _real_experiments(result, train, test, main)
     tm = {"read": 0.0, "optimise": float(result.elapsed), "report": 0.0, **dict(timing or {})}
     split = {"train": list(cfg.get("train", [])), "test": list(cfg.get("test", []))}
     config = {**cfg, "file": None if config_file is None else os.fspath(config_file), "split": split,
-              "train": [bag_of(e) for e in train], "test": [bag_of(e) for e in test]}
+              "train": [_bag_name(e) for e in train], "test": [_bag_name(e) for e in test]}
     warns = [w for k in ("servo", "pendulum", "closed_loop") if k in result.fits for w in result.fits[k].warnings]
     fits: dict[str, Any] = {}
     for k, v in result.fits.items():
@@ -299,14 +270,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
         "structure": {"name": "physical", "effects": list(rc.effects), "values": values,
                       "param_names": list(PHYS_NAMES), "integer_order": True},
-        "protocol": {"name": main_proto, "key": main, "start_time": cl.start_time,  # after the lead-in if there is one
-                     "pendulum_horizon": rc.pendulum_horizon, "servo_horizon": rc.servo_horizon,
-                     "curriculum": list(rc.curriculum),
-                     # per-run constants from each run's own lead-in: the fitted grav_off / u_off are a
-                     # correction to that estimate, not the value a run is simulated with
-                     **({"lead_in": list(rc.lead_in), "lead_in_estimate": list(rc.lead_in_estimate),
-                         "per_run_from_lead_in": cl.describe().get("per_run_from_lead_in")}
-                        if rc.lead_in is not None else {})},
+        "protocol": _real_protocol(main_proto, main, rc, cl),
         "controller": None if rc.controller is None else rc.controller.as_dict(),
         "memory": None,
         "ts": float(train[0].ts) if len(train) else None,
@@ -322,23 +286,84 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "summary": {"test": _real_summary(exps, "test", main), "train": _real_summary(exps, "train", main)},
         "fits": fits,
         "warnings": warns,
-        "provenance": [{"bag": bag_of(e), "role": r} for r, g in (("train", train), ("test", test)) for e in g],
+        "provenance": [{"bag": _bag_name(e), "role": r} for r, g in (("train", train), ("test", test)) for e in g],
     }
-    # the main protocol's parameter uncertainty, as furuta-identify reports it on every path
+    unc = _real_uncertainty(result, main)
+    if unc is not None:
+        d["uncertainty"] = unc
+    return _clean(d)  # type: ignore[no-any-return]
+
+
+def _bag_name(e: Any) -> str:
+    """The bag an experiment was read from (its name when it came from no bag)."""
+    return str((e.source or {}).get("bag", e.name))
+
+
+def _real_main_fit(result: Any, main: str, cl: Any) -> tuple[tuple[str, ...], NDArray[np.float64], float]:
+    """The main protocol's fitted parameter names, the full physical vector and the cost (the closed
+    loop's fit, or the servo's and the pendulum's multiple-shooting fits together)."""
+    if main == "closed_loop":
+        fit_main = result.fits["closed_loop"]
+        x = np.asarray(fit_main.x, dtype=np.float64)
+        return tuple(cl.param_names), cl.full_vector(x), float(fit_main.fun)
+    merged = {**result.fits["servo"].params, **result.fits["pendulum"].params}
+    names = tuple(n for n in cl.param_names if n in merged)
+    full = cl.full_vector(cl.x_init(merged))
+    return names, full, float(result.fits["servo"].fun + result.fits["pendulum"].fun)
+
+
+def _real_experiments(result: Any, train: Sequence[Any], test: Sequence[Any], main: str) -> list[dict[str, Any]]:
+    """One row per experiment: its bag, role, controller and every protocol's scores, the main
+    protocol's as the headline ``theta``/``beta``."""
+    from ..io.csv_import import controller_of
+
+    exps: list[dict[str, Any]] = []
+    for role, group in (("train", list(train)), ("test", list(test))):
+        for i, e in enumerate(group):
+            c = controller_of(e)
+            row: dict[str, Any] = {"name": e.name, "bag": _bag_name(e), "role": role, "n_samples": e.n, "ts": e.ts,
+                                   "controller": None if c is None else c.as_dict()}
+            for key in _PROTOCOL_KEYS:
+                sc = result.scores.get(key, {}).get(role, [])
+                if i < len(sc):
+                    row[key] = _score(sc[i])
+            head = row.get(main) or {}
+            row["theta"] = head.get("theta")
+            row["beta"] = head.get("beta")
+            row["beta_corrected"] = None  # the slow-drift correction is a free-run (paper) figure
+            exps.append(row)
+    return exps
+
+
+def _real_protocol(main_proto: str, main: str, rc: Any, cl: Any) -> dict[str, Any]:
+    """``result.json``'s ``protocol`` of a real-data result."""
+    return {"name": main_proto, "key": main, "start_time": cl.start_time,  # after the lead-in if there is one
+            "pendulum_horizon": rc.pendulum_horizon, "servo_horizon": rc.servo_horizon,
+            "curriculum": list(rc.curriculum),
+            # per-run constants from each run's own lead-in: the fitted grav_off / u_off are a
+            # correction to that estimate, not the value a run is simulated with
+            **({"lead_in": list(rc.lead_in), "lead_in_estimate": list(rc.lead_in_estimate),
+                "per_run_from_lead_in": cl.describe().get("per_run_from_lead_in")}
+               if rc.lead_in is not None else {})}
+
+
+def _real_uncertainty(result: Any, main: str) -> dict[str, Any] | None:
+    """The main protocol's parameter uncertainty, as furuta-identify reports it on every path (None
+    when the fits have none)."""
     unc = [result.fits[k].uncertainty for k in (("closed_loop",) if main == "closed_loop" else ("servo", "pendulum"))
            if k in result.fits and getattr(result.fits[k], "uncertainty", None)]
     if len(unc) == 1:
-        d["uncertainty"] = unc[0]
-    elif len(unc) == 2:  # two subsystem fits: their parameters are disjoint, estimated independently
+        return unc[0]  # type: ignore[no-any-return]
+    if len(unc) == 2:  # two subsystem fits: their parameters are disjoint, estimated independently
         names = unc[0]["names"] + unc[1]["names"]
         C = np.zeros((len(names), len(names)))
         n0 = len(unc[0]["names"])
         C[:n0, :n0] = unc[0]["corr"]
         C[n0:, n0:] = unc[1]["corr"]
-        d["uncertainty"] = {"method": "jacobian", "names": names, "std": {**unc[0]["std"], **unc[1]["std"]},
-                            "corr": C.tolist(), "undetermined": unc[0]["undetermined"] + unc[1]["undetermined"],
-                            "note": "servo and pendulum fitted separately: no correlation between them is estimated"}
-    return _clean(d)  # type: ignore[no-any-return]
+        return {"method": "jacobian", "names": names, "std": {**unc[0]["std"], **unc[1]["std"]},
+                "corr": C.tolist(), "undetermined": unc[0]["undetermined"] + unc[1]["undetermined"],
+                "note": "servo and pendulum fitted separately: no correlation between them is estimated"}
+    return None
 
 
 def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
