@@ -593,11 +593,11 @@ def _views() -> dict[str, Any]:
         "NEUTRAL_PHYS": list(P.NEUTRAL.items()),
         "SHOOTING_EFFECTS": [(s, list(m.items())) for s, m in D.SHOOTING_EFFECTS.items()],
         "SHOOTING_BOUNDS": list(D.shooting_bounds().items()),
-        "SHOOT_START": list(D._SHOOT_START.items()),
+        # start values are looked up by name (the order of the old table never mattered)
+        "SHOOT_START": [(n, D._shoot_start(n)) for n, _ in TODAY_SHOOT_START],
         "PLANT_RANGES": list(D.PLANT_RANGES.items()),
         "SIGNATURE": list(D.SIGNATURE.items()),
-        "SHOOTING_LIBRARY": list({k: (E.EFFECTS[k].as_dict() if k in E.EFFECTS else dict(D.SHOOTING_ONLY_EFFECTS[k]))
-                                  for s in D.SHOOTING_EFFECTS.values() for k in s}.items()),
+        "SHOOTING_LIBRARY": list(D.shooting_library().items()),
         "FREE_LIBRARY": list({k: e.as_dict() for k, e in E.EFFECTS.items()}.items()),
     }
 
@@ -616,3 +616,135 @@ def test_shooting_only_effects_keep_todays_entries() -> None:
     assert set(SHOOTING_ONLY_EFFECTS) == set(TODAY_SHOOTING_ONLY_EFFECTS)
     for k, v in TODAY_SHOOTING_ONLY_EFFECTS.items():
         assert _same(dict(SHOOTING_ONLY_EFFECTS[k]), v), k
+
+
+# ------------------------------------------------------------------------------------------------
+# registration at runtime: listed by every view of its hosts, refused where no kernel computes it
+# ------------------------------------------------------------------------------------------------
+import pytest  # noqa: E402
+
+from furuta_model import registry as R  # noqa: E402
+from furuta_model.errors import InvalidInputError  # noqa: E402
+from furuta_model.experiment import Experiment  # noqa: E402
+
+TOY = R.EffectSpec("toy_arm_drag", "a toy drag on the arm", "servo", "c_toy", "V", 0.0, (0.0, 1.0),
+                   "servo input - c_toy*omega", free_run=R.FreeRun(0.01, "omega", (0.01, 0.02, False)),
+                   shooting=R.Shooting("servo"))
+
+
+@pytest.fixture
+def toy():
+    R.register(TOY)
+    try:
+        yield TOY
+    finally:
+        R.unregister(TOY.identifier)
+
+
+def _exps(n: int = 3000) -> list[Experiment]:
+    rng = np.random.default_rng(3)
+    t = np.arange(n) * 0.002
+    out = []
+    for i in range(2):
+        u = 0.5 * np.sin(2 * np.pi * (0.7 + 0.2 * i) * t) + 0.05 * rng.standard_normal(n)
+        th = 0.3 * np.sin(2 * np.pi * 0.5 * t + i)
+        be = np.pi + 0.05 * np.sin(2 * np.pi * 1.1 * t)
+        out.append(Experiment(f"toy{i}", 0.002, u, th, be))
+    return out
+
+
+def test_toy_effect_is_listed_by_every_view_of_its_hosts(toy) -> None:
+    from furuta_model import discrepancy as D
+    from furuta_model import effects as E
+    from furuta_model import protocols as P
+
+    e = E.EFFECTS["toy_arm_drag"]
+    assert e.index is None and e.param == "c_toy" and e.term == TOY.term and e.probe == 0.01
+    assert E.get_effect("c_toy") is e and D.EFFECTS is E.EFFECTS
+    assert R.candidates("free-run")[-1] == "toy_arm_drag"          # furuta-discover's default list
+    assert "toy_arm_drag" in R.candidates("multiple-shooting")     # the shooting loop's default list
+    assert D.SHOOTING_EFFECTS["servo"]["toy_arm_drag"] == "c_toy"
+    assert D.shooting_library()["toy_arm_drag"] == TOY.as_dict()
+    assert D.shooting_bounds()["c_toy"] == (0.0, 1.0)
+    assert D.PLANT_RANGES["toy_arm_drag"] == (0.01, 0.02, False) and D.SIGNATURE["toy_arm_drag"] == "omega"
+    assert "toy_arm_drag" not in P.EFFECT_PARAMS  # not declared for the physical structure
+
+
+def test_toy_effect_is_refused_where_no_kernel_has_its_term(toy) -> None:
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.discrepancy import discover, discover_shooting, fit_shooting
+    from furuta_model.effects import EffectStructure, full_vector, simulate_with_effects
+
+    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
+        EffectStructure(["toy_arm_drag"])
+    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
+        full_vector(PAPER_PARAMS, {"c_toy": 0.1})
+    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
+        simulate_with_effects(PAPER_PARAMS, {"toy_arm_drag": 0.1}, np.zeros(10))
+    exps = _exps()
+    for cands in (None, ["toy_arm_drag"]):  # offered by default, so refused by default too
+        with pytest.raises(InvalidInputError, match="no term"):
+            discover(exps[:1], exps[1:], candidates=cands, base_x=PAPER_PARAMS.to_array())
+        with pytest.raises(InvalidInputError, match="_ShootData.predict"):
+            discover_shooting(exps[:1], exps[1:], candidates=cands)
+    with pytest.raises(InvalidInputError, match="_ShootData.predict"):
+        fit_shooting("servo", ["toy_arm_drag"], None, None, {}, {})  # type: ignore[arg-type]
+
+
+def test_unregister_restores_every_view() -> None:
+    R.register(TOY)
+    R.unregister(TOY.identifier)
+    test_derived_views_keep_todays_values()
+    with pytest.raises(InvalidInputError, match="runtime"):
+        R.unregister("input_delay")
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(identifier="input_delay"), "registered already"),
+    (dict(param="delay"), "taken"),
+    (dict(param="gl"), "taken"),
+    (dict(subsystem="motor"), "subsystem"),
+    (dict(bounds=(1.0, 0.0)), "bounds"),
+    (dict(neutral=2.0), "outside"),
+    (dict(free_run=None, shooting=None), "no structure"),
+    (dict(shooting=R.Shooting("arm")), "shooting subsystem"),
+    (dict(physical=R.Physical(0.1)), "_kernels_real.PHYS_NAMES"),
+])
+def test_bad_registrations_are_refused(bad, match) -> None:
+    import dataclasses
+
+    with pytest.raises(InvalidInputError, match=match):
+        R.register(dataclasses.replace(TOY, **bad))
+    assert "toy_arm_drag" not in R.EFFECTS and R.candidates("free-run")[-1] == "input_offset"
+
+
+def test_every_kernel_term_has_one_registration() -> None:
+    from furuta_model import _kernels_ext as kx
+    from furuta_model import _kernels_real as kr
+    from furuta_model.discrepancy import SHOOTING_TERMS
+
+    assert {e.param: e.index for e in R.EFFECTS.values()} == kx.PARAM_INDEX
+    assert set(R.EFFECT_PARAMS.values()) == set(kr.PHYS_NAMES) - {"a", "b", "gl", "d"}
+    for sub, m in R.SHOOTING_EFFECTS.items():
+        assert set(m.values()) == SHOOTING_TERMS[sub]
+    for s in R.specs():
+        if s.physical is not None:
+            assert s.neutral == kr.NEUTRAL.get(s.param, 0.0), s.identifier
+
+
+@pytest.mark.parametrize("sub", ["servo", "pendulum"])
+def test_every_listed_shooting_term_changes_the_prediction(sub) -> None:
+    """SHOOTING_TERMS is what refuses a registered effect: each parameter it lists must act."""
+    from furuta_model.discrepancy import SHOOTING_TERMS, _ShootData
+
+    d = _ShootData(_exps(), sub, 50, None, 0.1)
+    base = {"a": -15.0, "b": 37.1, "c_arm": 0.1} if sub == "servo" else {"gl": 24.83, "d": 0.8, "k": 5.4}
+    y0 = d.predict(base)
+    for name in sorted(SHOOTING_TERMS[sub]):
+        sp = R.spec(name)
+        v = sp.neutral + 0.1 * (sp.bounds[1] - sp.neutral if sp.bounds[1] > sp.neutral else sp.bounds[0] - sp.neutral)
+        if name == "c_arm":
+            p = {**base, "c_arm": 0.0}
+        else:
+            p = {**base, name: v}
+        assert np.nanmax(np.abs(d.predict(p) - y0)) > 1e-9, name

@@ -58,14 +58,17 @@ I_BETA_OFF = 14
 I_GRAV_OFF = 15
 I_U_OFF = 16
 N_FULL = 17
+#: The parameters this kernel has a term for -> their index in ``p`` (the registry's free-run view,
+#: :data:`furuta_model.registry.EFFECTS`, takes each effect's index from here; an effect registered
+#: with a parameter not listed has no term in this kernel and is refused where the kernel would run).
+PARAM_INDEX: dict[str, int] = {"c_arm": I_C_ARM, "c_pend": I_C_PEND, "dead_zone": I_DEAD_ZONE, "delay": I_DELAY,
+                               "u_sat": I_U_SAT, "k_acc": I_K_ACC, "k_cf": I_K_CF, "r_react": I_R_REACT,
+                               "beta_off": I_BETA_OFF, "grav_off": I_GRAV_OFF, "u_off": I_U_OFF}
 
 #: Smoothing of sign(omega) in the arm friction, rad/s (fixed: not identified).
 EPS_ARM = 0.05
 #: Smoothing of sign(beta_dot) in the pendulum friction, rad/s (fixed: not identified).
 EPS_PEND = 0.05
-
-NEUTRAL = np.zeros(N_FULL)
-NEUTRAL[I_U_SAT] = np.inf
 
 # the series, resync period and GL weights are the core kernel's own, so both stay in step
 from ._kernels import _FM, _RESYNC, _SMALL, _sincos_small, _z_update, gl_weights_nb  # noqa: E402

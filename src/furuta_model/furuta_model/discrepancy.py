@@ -43,19 +43,22 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
 from . import _kernels_ext as _kx
-from .effects import EFFECTS, Effect, EffectStructure, full_vector, get_effect, simulate_full
+from . import registry as _registry
+from .effects import EFFECTS, Effect, EffectStructure, full_vector, get_effect, kernel_effect, simulate_full
 from .errors import InvalidInputError
 from .experiment import Experiment
 from .identifiability import check_excitation
 from .initial_state import needs_estimate, pre_sample_state, rest_anchored
 from .metrics import DEFAULT_TRANSIENT, fit_percent, transient_samples
 from .params import DEFAULT_MEMORY, DEFAULT_TS, ParamsLike, as_params
+from .registry import PLANT_RANGES, SHOOTING_EFFECTS, SHOOTING_ONLY_EFFECTS, SIGNATURE
 
 __all__ = [
     "BIC_MARGIN", "HELDOUT_MIN_DROP", "SLOW_RATIO", "Fit", "Step", "DiscoveryResult", "discover",
     "fit_structure", "analyse_residuals", "score_candidates", "unexplained_structure", "planted_experiments",
     "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "SHOOTING_MIN_FIT_GAIN", "ShootingFit",
     "ShootingStep", "ShootingDiscoveryResult", "discover_shooting", "fit_shooting", "shooting_bounds",
+    "SHOOTING_TERMS", "shooting_library", "SIGNATURE",
 ]
 
 #: BIC must improve by more than this (training data).
@@ -555,7 +558,7 @@ def score_candidates(train: _Data, fit: Fit, candidates: Sequence[str]) -> dict[
     J = _jacobian(train, s, fit.x, r0)
     sig2 = float(r0 @ r0) / r0.size
     full = s.expand(fit.x)
-    cands = [get_effect(c) for c in candidates]
+    cands = [kernel_effect(c) for c in candidates]
     P = np.repeat(full[None, :], len(cands), axis=0)
     steps = np.empty(len(cands))
     for i, e in enumerate(cands):
@@ -565,7 +568,8 @@ def score_candidates(train: _Data, fit: Fit, candidates: Sequence[str]) -> dict[
         else:
             P[i, e.index] = e.neutral + e.probe
             steps[i] = e.probe
-    full_struct = EffectStructure([e.identifier for e in EFFECTS.values()], replace_coupling=False)
+    full_struct = EffectStructure([e.identifier for e in EFFECTS.values() if e.index is not None],
+                                  replace_coupling=False)
     Xf = np.array([full_struct.reduce(q) for q in P])
     if s.replace_coupling:
         Xf[:, 5] = 0.0
@@ -669,7 +673,7 @@ class DiscoveryResult:
                       "cost": self.final.cost, "test_cost": self.final.test_cost, "bic": self.final.bic},
             "criterion": self.criterion,
             "analysis": {"base": clean(self.analysis_base), "final": clean(self.analysis_final)},
-            "effect_library": {k: e.as_dict() for k, e in EFFECTS.items()},
+            "effect_library": {k: e.as_dict() for k, e in EFFECTS.items()},  # the registry's free-run view
             "memory": self.memory, "seed": self.seed, "timing": self.timing,
         }
 
@@ -700,21 +704,24 @@ def _identify_base(train: Sequence[Experiment], config: Any, seed: int, memory: 
 
 
 def _estimate_first_samples(train: Sequence[Experiment], test: Sequence[Experiment], config: Any, seed: int,
-                            memory: int | None, transient: float, w_theta: float, w_beta: float
+                            memory: int | None, transient: float, w_theta: float, w_beta: float,
+                            structure: EffectStructure | None = None
                             ) -> tuple[list[Experiment], list[Experiment], NDArray[np.float64]]:
-    """The experiments with their first-sample states estimated under the base model, and its parameters."""
+    """The experiments with their first-sample states estimated under the base model (or ``structure``),
+    found by the identification pipeline (global search, states estimated), and its parameters."""
     from .identification import IdentificationConfig, identify
 
     base = {} if config is None else (dict(config) if isinstance(config, Mapping) else config.as_dict())
     base.update(seed=seed, memory=memory, polish=True, restarts=0, estimate_x0="auto", uncertainty="none",
                 transient=transient, w_theta=w_theta, w_beta=w_beta)
-    res = identify(list(train), list(test), IdentificationConfig.from_mapping(base))
+    res = identify(list(train), list(test), IdentificationConfig.from_mapping(base), structure=structure)
 
     def with_x0(e: Experiment) -> Experiment:
         x0 = res.x0.get(e.name, e.x0)
         return dataclasses.replace(e, x0=tuple(float(v) for v in x0),
                                    source={**dict(e.source), "x0_estimated": True, "x0_measured": list(e.x0)})
-    return [with_x0(e) for e in train], [with_x0(e) for e in test], np.asarray(res.x, dtype=np.float64)[:6]
+    x = np.asarray(res.x, dtype=np.float64)
+    return [with_x0(e) for e in train], [with_x0(e) for e in test], (x if structure is not None else x[:6])
 
 
 #: Rounds of (first-sample states, parameters) re-fitting after an effect is kept, on records whose
@@ -739,6 +746,33 @@ def _restate(struct: EffectStructure, x: NDArray[np.float64], exps: Sequence[Exp
                     p_fixed=np.asarray(x, dtype=np.float64))
     X0 = obj.split(polish(obj, obj.join(None, data.X0), horizons=()).x)[1][0]
     return [dataclasses.replace(e, x0=tuple(float(v) for v in X0[i])) for i, e in enumerate(exps)]
+
+
+def _reidentify(cur: Fit, tr_e: list[Experiment], te_e: list[Experiment], tr: _Data, te: _Data,
+                raw: tuple[list[Experiment], list[Experiment]], config: Any, seed: int, memory: int | None,
+                transient: float, w_theta: float, w_beta: float, max_nfev: int
+                ) -> tuple[Fit, list[Experiment], list[Experiment], _Data, _Data]:
+    """The kept model identified afresh with its first-sample states, where that fits the training records
+    better than ``cur``; else ``cur`` and its data unchanged.
+
+    On records that do not start at rest the base model, lacking the effect, can settle in the
+    memoryless alpha = 1 minimum of the (alpha, a, b) ridge; the kept model's local refit and the
+    alternation of states and parameters (:data:`RESTATE_ROUNDS`) start there and stay near it (planted
+    reaction of the pendulum on the arm, records cut mid-motion: alpha 1.000 for a true 0.923, training
+    cost 2.9x the true model's, and the next round named ``centrifugal_term`` to make up the rest). The
+    identification pipeline's own search and staged polish over the kept structure reach the true
+    model's cost there. Both candidates are compared by the training cost, each on its own states.
+    """
+    g_tr, g_te, gx = _estimate_first_samples(raw[0], raw[1], config, seed, memory, transient, w_theta, w_beta,
+                                             structure=cur.structure)
+    if gx.shape != cur.x.shape:  # pragma: no cover - the pipeline returns the structure's own vector
+        return cur, tr_e, te_e, tr, te
+    g_trd = _Data(g_tr, memory, transient, w_theta, w_beta)
+    g_ted = _Data(g_te, memory, transient, w_theta, w_beta)
+    g = fit_structure(cur.structure, g_trd, gx, max_nfev=max_nfev, test=g_ted)
+    if g.cost < cur.cost:
+        return g, g_tr, g_te, g_trd, g_ted
+    return cur, tr_e, te_e, tr, te
 
 
 def _refit(cur: Fit, e: Effect, train: _Data, test: _Data, replace: bool, max_nfev: int) -> Fit:
@@ -772,15 +806,6 @@ def _evidence(e: Effect, score: float, analysis: Mapping[str, Any]) -> dict[str,
             "signature_state": state, "binned_structure": binned.get("structure"),
             "theta_fit_before": subs.get("servo (theta)", {}).get("fit"),
             "beta_fit_before": subs.get("pendulum (beta)", {}).get("fit")}
-
-
-#: State against which each effect's equation error shows most clearly (for figures and evidence).
-SIGNATURE: dict[str, str] = {
-    "arm_coulomb_friction": "omega", "pendulum_coulomb_friction": "beta_dot", "input_dead_zone": "u",
-    "input_delay": "u", "voltage_saturation": "u", "arm_acceleration_coupling": "theta_ddot",
-    "centrifugal_term": "omega", "pendulum_reaction_on_arm": "beta", "beta_sensor_offset": "beta",
-    "gravity_offset": "beta", "input_offset": "u",
-}
 
 
 def _exps(items: Sequence[Any], role: str) -> list[Experiment]:
@@ -850,9 +875,9 @@ def discover(
     t0 = time.perf_counter()
     say = progress or (lambda m: None)
     tr_e, te_e = _exps(train, "train"), _exps(test, "test")
-    cands = list(candidates) if candidates is not None else list(EFFECTS)
+    cands = list(candidates) if candidates is not None else _registry.candidates("free-run")
     for c in cands:
-        get_effect(c)
+        kernel_effect(c)  # unknown, or registered without a term in the compiled kernel: refused here
     tr_e = [rest_anchored(e) for e in tr_e]  # type: ignore[misc]  # at rest: the lead-in's mean state
     te_e = [rest_anchored(e) for e in te_e]  # type: ignore[misc]
     check_excitation(tr_e)  # refuses data that cannot determine even the base model
@@ -862,6 +887,7 @@ def discover(
         # base model, and every structure compared afterwards starts from the same estimate (else
         # the candidate terms soak up the initial-state error and get named)
         say("estimating the first-sample states (records that do not start at rest)")
+        raw = (tr_e, te_e)
         tr_e, te_e, est_x = _estimate_first_samples(tr_e, te_e, config, seed, memory, transient, w_theta, w_beta)
     tr = _Data(tr_e, memory, transient, w_theta, w_beta)
     te = _Data(te_e, memory, transient, w_theta, w_beta)
@@ -937,6 +963,10 @@ def discover(
                     cur = fit_structure(cur.structure, tr, cur.x, max_nfev=max_nfev * 2, test=te)
                     if cur.cost > 0.99 * before:
                         break
+                if est_x is not None:
+                    say(f"  identifying the model with {e.identifier} afresh (first-sample states estimated)")
+                    cur, tr_e, te_e, tr, te = _reidentify(cur, tr_e, te_e, tr, te, raw, config, seed, memory,
+                                                          transient, w_theta, w_beta, max_nfev)
                 kept_any = True
                 break
             if dbic >= -BIC_MARGIN:
@@ -956,20 +986,9 @@ def discover(
 # planted-truth data
 # ------------------------------------------------------------------------------------------------
 
-#: Realistic magnitude ranges (lo, hi, two_sided) for planting effects in generated data.
-PLANT_RANGES: dict[str, tuple[float, float, bool]] = {
-    "arm_coulomb_friction": (0.03, 0.12, False),
-    "pendulum_coulomb_friction": (0.15, 0.5, False),
-    "input_dead_zone": (0.03, 0.12, False),
-    "input_delay": (0.006, 0.02, False),
-    "voltage_saturation": (0.55, 0.8, False),  # fraction of the largest input
-    "arm_acceleration_coupling": (0.05, 0.2, True),
-    "centrifugal_term": (0.5, 1.0, True),
-    "pendulum_reaction_on_arm": (0.3, 0.8, True),
-    "beta_sensor_offset": (0.005, 0.02, True),
-    "gravity_offset": (0.01, 0.03, True),
-    "input_offset": (0.01, 0.04, True),
-}
+#: Realistic magnitude ranges (lo, hi, two_sided) for planting effects in generated data
+#: (``voltage_saturation``: a fraction of the largest input): the registry's
+#: (:attr:`furuta_model.registry.FreeRun.plant_range`), imported above.
 
 
 def draw_magnitude(identifier: str, rng: np.random.Generator, amplitude: float = 0.5) -> float:
@@ -1118,31 +1137,13 @@ def planted_experiments(base_params: ParamsLike, effects: Mapping[str, float] | 
 # regression with its own noise variance, so the joint BIC is the sum of the per-subsystem BICs and a
 # candidate's Delta BIC is that of its subsystem: candidates of both subsystems are ranked together.
 
-#: Effects of the library each multiple-shooting subsystem can host -> the parameter they add.
-SHOOTING_EFFECTS: dict[str, dict[str, str]] = {
-    "pendulum": {"arm_acceleration_coupling": "k_acc", "centrifugal_term": "k_cf",
-                 "pendulum_coulomb_friction": "c_pend", "gravity_offset": "grav_off", "base_tilt": "g_th"},
-    "servo": {"arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
-              "input_delay": "delay", "input_dead_zone": "dead_zone", "arm_spring": "k_th",
-              # small forces on the arm at low speed (issue 14: the second controller's weak arm loop)
-              "arm_friction_transition": "v_arm", "arm_stiction": "c_s"},
-}
-#: Candidates of the shooting loop that the free-run library (:data:`furuta_model.effects.EFFECTS`)
-#: does not hold: they come from the physical structure (:mod:`furuta_model._kernels_real`).
-SHOOTING_ONLY_EFFECTS: dict[str, dict[str, Any]] = {
-    "arm_spring": {"identifier": "arm_spring", "name": "position-dependent torque on the arm (a cable, a tilted base)",
-                   "subsystem": "servo", "param": "k_th", "unit": "V/rad", "neutral": 0.0,
-                   "bounds": [-2.0, 2.0], "term": "servo input - k_th*theta"},
-    "base_tilt": {"identifier": "base_tilt", "name": "tilted base: the pendulum's upright moves with the arm angle",
-                  "subsystem": "pendulum", "param": "g_th", "unit": "rad/rad", "neutral": 0.0,
-                  "bounds": [-0.2, 0.2], "term": "-gl*sin(beta - grav_off - g_th*theta)"},
-    "arm_friction_transition": {"identifier": "arm_friction_transition",
-                                "name": "speed over which the arm's dry friction builds up", "subsystem": "servo",
-                                "param": "v_arm", "unit": "rad/s", "neutral": 0.05, "bounds": [0.01, 3.0],
-                                "term": "servo input - (c_arm + ...)*tanh(omega/v_arm) instead of tanh(omega/0.05)"},
-    "arm_stiction": {"identifier": "arm_stiction", "name": "breakaway (static) friction of the arm above its dry "
-                     "friction", "subsystem": "servo", "param": "c_s", "unit": "V", "neutral": 0.0,
-                     "bounds": [0.0, 1.0], "term": "servo input - c_s*exp(-(omega/0.1)^2)*tanh(omega/v_arm)"},
+# SHOOTING_EFFECTS ({subsystem: {effect: parameter}}) and SHOOTING_ONLY_EFFECTS (candidates the free-run
+# library does not hold) are the registry's multiple-shooting views (furuta_model.registry), imported above.
+#: Parameters :meth:`_ShootData.predict` has a term for, per subsystem (a registered effect whose
+#: parameter is not here is refused by the shooting loop: its term must be written in ``predict``).
+SHOOTING_TERMS: dict[str, frozenset[str]] = {
+    "pendulum": frozenset({"k_acc", "k_cf", "c_pend", "grav_off", "g_th"}),
+    "servo": frozenset({"c_arm", "r_react", "u_off", "delay", "dead_zone", "k_th", "v_arm", "c_s"}),
 }
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
@@ -1156,13 +1157,18 @@ _SHOOT_BAD = 10.0  # rad: residual of a diverged window
 def shooting_bounds(overrides: Mapping[str, Sequence[float]] | None = None) -> dict[str, tuple[float, float]]:
     """Search bounds of the multiple-shooting loop: the real-data bounds of
     :data:`furuta_model.protocols.DEFAULT_BOUNDS` (gl up to 300: the paper's 80 excludes real machines),
-    the paper's bound for ``k`` (``params.BOUNDS``), the library's for ``dead_zone``; then ``overrides``."""
+    the paper's bound for ``k`` (``params.BOUNDS``), a candidate's own bounds where the physical structure
+    lacks it (:mod:`furuta_model.registry`); then ``overrides``."""
     from .params import BOUNDS
     from .protocols import DEFAULT_BOUNDS
 
     b = {k: (float(v[0]), float(v[1])) for k, v in DEFAULT_BOUNDS.items()}
     b["k"] = (float(BOUNDS["k"][0]), float(BOUNDS["k"][1]))
-    b["dead_zone"] = (0.0, 1.0)
+    for m in SHOOTING_EFFECTS.values():  # a shooting candidate the physical structure lacks: its own bounds
+        for pname in m.values():
+            if pname not in b:
+                sp = _registry.spec(pname)
+                b[pname] = (float(sp.bounds[0]), float(sp.bounds[1]))
     for k, v in (overrides or {}).items():
         if k not in b:
             continue  # parameters of other structures (alpha, ...)
@@ -1173,10 +1179,27 @@ def shooting_bounds(overrides: Mapping[str, Sequence[float]] | None = None) -> d
     return b
 
 
-_SHOOT_START: dict[str, float] = {"gl": 24.83, "d": 0.832, "k": 5.42, "a": -15.0, "b": 37.1, "k_acc": 0.0,
-                                  "k_cf": 0.0, "c_pend": 0.0, "grav_off": 0.0, "c_arm": 0.0, "r_react": 0.0,
-                                  "u_off": 0.0, "delay": 0.0, "dead_zone": 0.0, "k_th": 0.0, "g_th": 0.0,
-                                  "v_arm": _SHOOT_SGN_EPS, "c_s": 0.0}
+#: Start values of the subsystems' base parameters (the paper's); an effect starts at its neutral value.
+_SHOOT_BASE_START: dict[str, float] = {"gl": 24.83, "d": 0.832, "k": 5.42, "a": -15.0, "b": 37.1}
+
+
+def _shoot_start(name: str) -> float:
+    """Start value of a shooting parameter when none is given: the paper's, else its effect's neutral."""
+    if name in _SHOOT_BASE_START:
+        return _SHOOT_BASE_START[name]
+    return float(_registry.spec(name).neutral)
+
+
+def _check_shooting_term(effect: str) -> None:
+    """Refuse a shooting candidate whose parameter :meth:`_ShootData.predict` has no term for."""
+    sp = _registry.spec(effect)
+    sub = sp.shooting.subsystem if sp.shooting is not None else None
+    if sub is None or sp.param not in SHOOTING_TERMS[sub]:
+        raise InvalidInputError(
+            f"effect {sp.identifier!r} is registered for {sub} multiple shooting but the shooting loop has no term "
+            f"for its parameter {sp.param!r}: add the term to _ShootData.predict in furuta_model/discrepancy.py "
+            f"and the parameter to SHOOTING_TERMS there (docs/architecture.md, 'How to add an effect')")
+
 
 
 class _ShootData:
@@ -1373,6 +1396,8 @@ class ShootingFit:
 
 def _shoot_names(subsystem: str, effects: Sequence[str], replace: bool) -> tuple[str, ...]:
     base = tuple(n for n in SHOOTING_BASE[subsystem] if not (replace and n == "k"))
+    for e in effects:
+        _check_shooting_term(e)
     return base + tuple(SHOOTING_EFFECTS[subsystem][e] for e in effects)
 
 
@@ -1389,7 +1414,7 @@ def fit_shooting(subsystem: str, effects: Sequence[str], train: _ShootData, test
     B = np.array([bounds[n] for n in names], dtype=np.float64)
     lo, hi = B[:, 0], B[:, 1]
     span = hi - lo
-    x0 = np.array([start.get(n, _SHOOT_START[n]) for n in names], dtype=np.float64)
+    x0 = np.array([start.get(n, _shoot_start(n)) for n in names], dtype=np.float64)
     x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
     fixed = {"k": 0.0} if replace_coupling else {}
 
@@ -1526,11 +1551,17 @@ class ShootingDiscoveryResult:
                       "replace_coupling": self.final["pendulum"].replace_coupling,
                       "subsystems": {k: sub(v) for k, v in self.final.items()}},
             "criterion": self.criterion,
-            "effect_library": {k: (EFFECTS[k].as_dict() if k in EFFECTS else dict(SHOOTING_ONLY_EFFECTS[k]))
-                               for s in SHOOTING_EFFECTS.values() for k in s},
+            "effect_library": shooting_library(),
             "seed": self.seed, "timing": self.timing,
             "closed_loop": self.closed_loop,
         }
+
+
+def shooting_library() -> dict[str, dict[str, Any]]:
+    """``discovery.json``'s ``effect_library`` under multiple shooting: every candidate's registration,
+    in candidate order (the free-run library's entry where it holds the effect)."""
+    return {k: (EFFECTS[k].as_dict() if k in EFFECTS else dict(SHOOTING_ONLY_EFFECTS[k]))
+            for m in SHOOTING_EFFECTS.values() for k in m}
 
 
 def closed_loop_heldout(params: Mapping[str, float], experiments: Sequence[Experiment], *,
@@ -1641,10 +1672,12 @@ def discover_shooting(
     say = progress or (lambda m: None)
     tr_e, te_e = _exps(train, "train"), _exps(test, "test")
     known = {e: s for s, m in SHOOTING_EFFECTS.items() for e in m}
-    cands = list(known) if candidates is None else list(candidates)
+    cands = _registry.candidates("multiple-shooting") if candidates is None else list(candidates)
     for c in cands:
         if c not in SHOOTING_ONLY_EFFECTS:
             get_effect(c)
+        if c in known:
+            _check_shooting_term(c)  # registered without a term in the shooting simulation: refused here
     hosted = [c for c in cands if c in known]
     skipped = [c for c in cands if c not in known]
     bnd = shooting_bounds(bounds)

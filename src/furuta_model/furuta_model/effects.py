@@ -4,140 +4,85 @@ Every effect adds exactly one parameter to the paper's six and has a *neutral* v
 switched off; with every effect neutral the augmented model is exactly the paper's model (the
 reference discretisation of :mod:`furuta_model.hybrid`). One compiled kernel
 (:mod:`furuta_model._kernels_ext`) simulates the base model plus any subset of effects from one
-extended parameter vector of fixed layout (length :data:`N_FULL`):
+extended parameter vector of fixed layout (length :data:`N_FULL`): indices 0-5 are
+``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`), then one entry per effect the
+kernel has a term for (``_kernels_ext.PARAM_INDEX``; its module docstring tables index, unit, term
+and neutral value).
 
-==  ==========================  ============  ==================  =========  ===========================
-ix  identifier                  parameter     unit                neutral    term (added to the model)
-==  ==========================  ============  ==================  =========  ===========================
-6   arm_coulomb_friction        c_arm         V                   0          servo input ``- c_arm sg(omega)``
-7   pendulum_coulomb_friction   c_pend        rad/s^2             0          ``beta_ddot -= c_pend sg(beta_dot)``
-8   input_dead_zone             dead_zone     V                   0          ``u -> sign(u) max(|u| - dz, 0)``
-9   input_delay                 delay         s                   0          ``u(t - tau)``, linear interpolation
-10  voltage_saturation          u_sat         V                   +inf       ``u -> clip(u, -u_sat, u_sat)``
-11  arm_acceleration_coupling   k_acc         -                   0          ``beta_ddot += k_acc theta_ddot cos(beta)``
-12  centrifugal_term            k_cf          -                   0          ``beta_ddot += k_cf omega^2 sin(beta) cos(beta)``
-13  pendulum_reaction_on_arm    r_react       s^(1-alpha)         0          ``D^alpha omega += r (beta_ddot cos(beta) - beta_dot^2 sin(beta))``
-14  beta_sensor_offset          beta_off      rad                 0          ``beta_measured = beta + beta_off``
-15  gravity_offset              grav_off      rad                 0          ``-gl sin(beta - grav_off)`` (asymmetric pendulum)
-16  input_offset                u_off         V                   0          ``u -> u + u_off`` (amplifier bias)
-==  ==========================  ============  ==================  =========  ===========================
+The effects themselves (name, parameter, unit, bounds, neutral value, term) are registered once, in
+:mod:`furuta_model.registry`; :data:`EFFECTS` is that registry's free-run view (layout order). An
+effect registered at runtime is listed here but, having no term in the compiled kernel, refused by
+:func:`full_vector` and :class:`EffectStructure` with a clear error.
 
-Indices 0-5 are ``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`). The smoothed
-sign is ``sg(x) = x / sqrt(x^2 + eps^2)`` with fixed (not identified) ``eps = EPS_ARM = EPS_PEND =
-0.05 rad/s``. The input chain runs delay,
-offset, saturation, dead zone, in that order. ``arm_acceleration_coupling`` sits beside the paper's
-``k omega cos(beta)`` by default; ``EffectStructure(..., replace_coupling=True)`` removes ``k`` (fixed
-at 0), the Lagrangian form. Initial states are in measured units (``beta0`` includes ``beta_off``).
+The smoothed sign is ``sg(x) = x / sqrt(x^2 + eps^2)`` with fixed (not identified) ``eps = EPS_ARM =
+EPS_PEND = 0.05 rad/s``. The input chain runs delay, offset, saturation, dead zone, in that order.
+``arm_acceleration_coupling`` sits beside the paper's ``k omega cos(beta)`` by default;
+``EffectStructure(..., replace_coupling=True)`` removes ``k`` (fixed at 0), the Lagrangian form.
+Initial states are in measured units (``beta0`` includes ``beta_off``).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _kernels_ext as _kx
+from . import registry as _registry
 from .errors import InvalidInputError
 from .initial_state import pre_sample_state, pre_sample_states
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int
 from .params import BOUNDS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+from .registry import Effect
 
 N_FULL: int = _kx.N_FULL
 EPS_ARM: float = _kx.EPS_ARM
 EPS_PEND: float = _kx.EPS_PEND
 
 
-@dataclass(frozen=True)
-class Effect:
-    """One candidate model term.
-
-    Attributes
-    ----------
-    identifier : str
-        Stable name used in every output (``discovery.json``, reports).
-    name : str
-        Physical name for people.
-    subsystem : str
-        ``"servo"``, ``"pendulum"``, ``"input"`` or ``"sensor"``: where the term acts.
-    param : str
-        Name of the one parameter it adds.
-    unit : str
-        Unit of that parameter.
-    index : int
-        Position of the parameter in the extended vector.
-    neutral : float
-        Value that switches the effect off exactly.
-    bounds : tuple of float
-        Search bounds (lower, upper).
-    term : str
-        The term, as added to the model.
-    probe : float
-        A small, physically meaningful value used for first-order (score) screening.
-    """
-
-    identifier: str
-    name: str
-    subsystem: str
-    param: str
-    unit: str
-    index: int
-    neutral: float
-    bounds: tuple[float, float]
-    term: str
-    probe: float
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"identifier": self.identifier, "name": self.name, "subsystem": self.subsystem,
-                "param": self.param, "unit": self.unit, "neutral": self.neutral,
-                "bounds": list(self.bounds), "term": self.term}
-
-
-_LIB = [
-    Effect("arm_coulomb_friction", "Coulomb (dry) friction of the arm", "servo", "c_arm", "V",
-           _kx.I_C_ARM, 0.0, (0.0, 1.0), "servo input - c_arm*omega/sqrt(omega^2 + 0.05^2)", 0.02),
-    Effect("pendulum_coulomb_friction", "Coulomb (dry) friction of the pendulum bearing", "pendulum",
-           "c_pend", "rad/s^2", _kx.I_C_PEND, 0.0, (0.0, 5.0), "beta_ddot - c_pend*beta_dot/sqrt(beta_dot^2 + 0.05^2)", 0.05),
-    Effect("input_dead_zone", "Dead zone of the motor input (stiction / amplifier)", "input", "dead_zone", "V",
-           _kx.I_DEAD_ZONE, 0.0, (0.0, 1.0), "u -> sign(u)*max(|u| - dead_zone, 0)", 0.02),
-    Effect("input_delay", "Input (transport) delay", "input", "delay", "s", _kx.I_DELAY, 0.0, (0.0, 0.05),
-           "u(t - delay), linear interpolation between samples", 0.002),
-    Effect("voltage_saturation", "Saturation of the drive voltage", "input", "u_sat", "V", _kx.I_U_SAT,
-           math.inf, (0.05, 15.0), "u -> clip(u, -u_sat, u_sat)", math.nan),
-    Effect("arm_acceleration_coupling", "Pendulum driven by arm acceleration (Lagrangian coupling)",
-           "pendulum", "k_acc", "-", _kx.I_K_ACC, 0.0, (-5.0, 5.0), "beta_ddot + k_acc*theta_ddot*cos(beta)", 0.02),
-    Effect("centrifugal_term", "Centrifugal force of the arm rotation on the pendulum", "pendulum", "k_cf", "-",
-           _kx.I_K_CF, 0.0, (-5.0, 5.0), "beta_ddot + k_cf*omega^2*sin(beta)*cos(beta)", 0.05),
-    Effect("pendulum_reaction_on_arm", "Reaction torque of the pendulum on the arm", "servo", "r_react",
-           "s^(1-alpha)", _kx.I_R_REACT, 0.0, (-2.0, 2.0),
-           "D^alpha omega + r_react*(beta_ddot*cos(beta) - beta_dot^2*sin(beta))", 0.02),
-    Effect("beta_sensor_offset", "Offset of the pendulum encoder zero", "sensor", "beta_off", "rad",
-           _kx.I_BETA_OFF, 0.0, (-0.2, 0.2), "beta_measured = beta + beta_off", 0.002),
-    Effect("gravity_offset", "Pendulum equilibrium offset (asymmetric mass)", "pendulum", "grav_off", "rad",
-           _kx.I_GRAV_OFF, 0.0, (-0.2, 0.2), "-gl*sin(beta - grav_off)", 0.002),
-    Effect("input_offset", "Voltage offset of the amplifier", "input", "u_off", "V", _kx.I_U_OFF, 0.0,
-           (-0.5, 0.5), "u -> u + u_off", 0.005),
-]
-
-#: The effect library by identifier (in layout order).
-EFFECTS: dict[str, Effect] = {e.identifier: e for e in _LIB}
-
-#: Neutral extended vector's effect part (index 6..N_FULL-1); base part is filled by the caller.
-NEUTRAL: NDArray[np.float64] = _kx.NEUTRAL.copy()
+#: The effect library by identifier (in layout order): the free-run view of :mod:`furuta_model.registry`
+#: (the same dict object, updated in place by :func:`furuta_model.registry.register`).
+EFFECTS: dict[str, Effect] = _registry.EFFECTS
 
 #: Names of all extended-vector entries, in layout order.
-FULL_NAMES: tuple[str, ...] = tuple(PARAM_NAMES) + tuple(e.param for e in _LIB)
+FULL_NAMES: tuple[str, ...] = tuple(PARAM_NAMES) + tuple(sorted(_kx.PARAM_INDEX, key=_kx.PARAM_INDEX.__getitem__))
+
+#: Neutral extended vector's effect part (index 6..N_FULL-1); base part is filled by the caller.
+NEUTRAL: NDArray[np.float64] = np.zeros(N_FULL)
+for _e in EFFECTS.values():
+    if _e.index is not None:
+        NEUTRAL[_e.index] = _e.neutral
+del _e
 
 
 def get_effect(identifier: str) -> Effect:
     """Look up an effect by identifier (or by its parameter name); clear error if unknown."""
     if identifier in EFFECTS:
         return EFFECTS[identifier]
-    for e in _LIB:
+    for e in EFFECTS.values():
         if e.param == identifier:
             return e
     raise InvalidInputError(f"unknown effect {identifier!r}; known: {sorted(EFFECTS)}")
+
+
+def kernel_effect(identifier: str) -> Effect:
+    """:func:`get_effect`, refusing an effect the compiled free-run kernel has no term for.
+
+    Raises
+    ------
+    InvalidInputError
+        Unknown effect, or one registered at runtime without a term in ``_kernels_ext`` (the message
+        says where the term goes).
+    """
+    e = get_effect(identifier)
+    if e.index is None:
+        raise InvalidInputError(
+            f"effect {e.identifier!r} is registered for the free run but the compiled kernel has no term for "
+            f"its parameter {e.param!r}: in furuta_model/_kernels_ext.py give it an index (N_FULL, PARAM_INDEX), read "
+            f"its coefficient in _prepare and add its term to step_ext (docs/architecture.md, 'How to add an "
+            f"effect')")
+    return e
 
 
 def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str, float] | None = None,
@@ -168,7 +113,7 @@ def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str,
     if replace_coupling:
         p[5] = 0.0
     for key, v in (effect_params or {}).items():
-        e = get_effect(key)
+        e = kernel_effect(key)
         v = float(v)
         if math.isnan(v):
             raise InvalidInputError(f"effect parameter {key!r} is NaN")
@@ -179,7 +124,9 @@ def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str,
 def check_effect_params(p: NDArray[np.float64]) -> None:
     """Raise :class:`InvalidInputError` naming the first entry of an extended vector out of range."""
     check_physical(p[:6])
-    for e in _LIB:
+    for e in EFFECTS.values():
+        if e.index is None:
+            continue
         v = p[e.index]
         if e.identifier == "voltage_saturation":
             if not v > 0:
@@ -280,7 +227,7 @@ class EffectStructure:
 
     def __init__(self, effects: Sequence[str] = (), replace_coupling: bool = False,
                  bounds: Mapping[str, tuple[float, float]] | None = None) -> None:
-        effs = [get_effect(e) for e in effects]
+        effs = [kernel_effect(e) for e in effects]
         ids = [e.identifier for e in effs]
         if len(set(ids)) != len(ids):
             raise InvalidInputError(f"effects listed twice: {ids}")

@@ -49,6 +49,7 @@ from scipy import signal
 from scipy.optimize import least_squares
 
 from . import _kernels_real as _kr
+from . import registry as _registry
 from .controller import PDController
 from .errors import ConfigError, InvalidInputError
 from .experiment import Experiment
@@ -74,36 +75,26 @@ BASE_NAMES: tuple[str, ...] = ("a", "b", "gl", "d")
 #: k_cf = 0.75 (Quanser's textbook model; the exact slender rod, whose own inertia also turns with the
 #: arm, gives 1); the arm's DC gain is of order 20 rad/s/V with a slow pole.
 #: The extensions (``k_th`` on) start from their neutral value or a small one; mu = J_p / J_arm is
-#: about 0.3 for the same geometry.
-NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "c_arm": 0.05, "r_react": 0.3, "u_off": 0.0, "delay": 0.004,
-                             "gl": 114.0, "d": 0.1, "c_pend": 0.1, "k_acc": 1.0, "k_cf": 0.75, "grav_off": 0.0,
-                             "k_th": 0.0, "v_arm": 0.1, "dead_zone": 0.02, "c_s": 0.02, "mu": 0.3, "c_q": 0.01,
-                             "v_pend": 0.1, "d_q": 0.01, "g_th": 0.0, "k_w": 0.0}
-#: Values at which a parameter is switched off (0 unless listed).
-NEUTRAL: dict[str, float] = dict(_kr.NEUTRAL)
-
-#: Search bounds for real machines (gl well above the paper's 80).
+#: about 0.3 for the same geometry. Each effect's value is its registration's
+#: (:class:`furuta_model.registry.Physical`); the base parameters' are here.
+BASE_NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "gl": 114.0, "d": 0.1}
+#: Search bounds of the base parameters on real machines (gl well above the paper's 80).
+BASE_BOUNDS: dict[str, tuple[float, float]] = {"a": (-30.0, -0.01), "b": (1.0, 100.0), "gl": (20.0, 300.0),
+                                               "d": (0.0, 5.0)}
+_PHYS_SPECS = {s.param: s for s in _registry.specs() if s.physical is not None}
+#: Start values of every parameter, in :data:`PHYS_NAMES` order (derived from the registry).
+NOMINAL: dict[str, float] = {n: (BASE_NOMINAL[n] if n in BASE_NOMINAL
+                                 else _PHYS_SPECS[n].physical.nominal)  # type: ignore[union-attr]
+                             for n in PHYS_NAMES}
+#: Values at which a parameter is switched off (0 unless listed; the registry's neutral values).
+NEUTRAL: dict[str, float] = {n: s.neutral for n, s in _PHYS_SPECS.items() if s.neutral != 0.0}
+#: Search bounds for real machines, in :data:`PHYS_NAMES` order: the base's, then each effect's
+#: physical bounds (its registration's override where real machines need one, e.g. ``delay``).
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "a": (-30.0, -0.01), "b": (1.0, 100.0), "c_arm": (0.0, 1.0), "r_react": (-2.0, 2.0), "u_off": (-0.5, 0.5),
-    "delay": (0.0, 0.02),
-    "gl": (20.0, 300.0), "d": (0.0, 5.0), "c_pend": (0.0, 5.0), "k_acc": (-5.0, 5.0), "k_cf": (-5.0, 5.0),
-    "grav_off": (-0.2, 0.2),
-    "k_th": (-2.0, 2.0), "v_arm": (0.01, 3.0), "dead_zone": (0.0, 1.0), "c_s": (0.0, 1.0), "mu": (0.0, 2.0),
-    "c_q": (0.0, 5.0), "v_pend": (0.01, 3.0), "d_q": (0.0, 5.0), "g_th": (-0.2, 0.2), "k_w": (-5.0, 5.0),
-}
-
-#: Effect identifiers of :mod:`furuta_model.effects` -> the parameter they add here.
-EFFECT_PARAMS: dict[str, str] = {
-    "arm_coulomb_friction": "c_arm", "pendulum_reaction_on_arm": "r_react", "input_offset": "u_off",
-    "pendulum_coulomb_friction": "c_pend", "arm_acceleration_coupling": "k_acc",
-    "centrifugal_term": "k_cf", "gravity_offset": "grav_off", "input_delay": "delay",
-    # found on the QUBE-Servo 2 runs by the equation-error analysis of docs/real-data.md
-    "arm_spring": "k_th", "arm_friction_transition": "v_arm",
-    # further candidates (same names as furuta_model.effects where the term is the same)
-    "input_dead_zone": "dead_zone", "arm_stiction": "c_s", "arm_inertia_variation": "mu",
-    "arm_quadratic_drag": "c_q", "pendulum_friction_transition": "v_pend", "pendulum_quadratic_drag": "d_q", "base_tilt": "g_th", "arm_velocity_coupling": "k_w",
-}
-#: Every effect the physical structure knows.
+    n: (BASE_BOUNDS[n] if n in BASE_BOUNDS else _PHYS_SPECS[n].physical_bounds) for n in PHYS_NAMES}
+#: Effect identifiers -> the parameter they add here (the registry's physical view, same dict object).
+EFFECT_PARAMS: dict[str, str] = _registry.EFFECT_PARAMS
+#: Every effect the physical structure knows (fixed: its compiled parameter vector is).
 ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS)
 _BAD_RESIDUAL = 10.0  # rad, per sample, for diverged or invalid parameter sets in least squares
 
