@@ -11,7 +11,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "numba", "rosbags", "pyyaml", "matplotlib"],
+    install_requires=["setuptools", "numpy", "scipy", "numba", "rosbags", "pyyaml"],
     zip_safe=True,
     # colcon test runs pytest for packages that declare it (setup.cfg [tool:pytest] points it at tests/)
     extras_require={"test": ["pytest"]},

@@ -88,7 +88,7 @@ def test_progress_bar_plain_text() -> None:
 
 
 def test_cli_module_does_not_import_rclpy() -> None:
-    code = ("import sys, furuta_identifier.cli_identify, furuta_model.identification, furuta_model.report; "
+    code = ("import sys, furuta_identifier.cli_identify, furuta_model.identification, furuta_identifier.report; "
             "print('rclpy' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

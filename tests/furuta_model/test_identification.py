@@ -295,7 +295,7 @@ def test_default_pipeline_is_unbiased_whatever_the_start(start: str) -> None:
     assert r.estimated_x0 == ("theta", "omega", "beta", "beta_dot")
     # the extra start from the gentlest records is recorded, and the report lists what was run
     assert r.starts[0].stage == "optimise" and "gentle records first" in {s.stage for s in r.starts}
-    from furuta_model.report import _starts_lines
+    from furuta_identifier.report import _starts_lines
     assert "gentle records first" in _starts_lines(r)[0] and "(kept)" in _starts_lines(r)[0]
     st = r.summary("test")
     assert st["beta_fit"] >= 97.0, st

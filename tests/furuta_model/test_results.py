@@ -1,4 +1,5 @@
-"""result.json contract (keys checked from outside) and the markdown/figure report."""
+"""result.json contract (keys checked from outside); the markdown/figure report is
+tests/furuta_identifier/test_report.py."""
 from __future__ import annotations
 
 import json
@@ -11,7 +12,6 @@ from furuta_model import PAPER_PARAMS, Experiment, simulate
 from furuta_model.errors import DataError
 from furuta_model.identification import IdentificationConfig, identify
 from furuta_model.io.results import read_result, result_to_dict, write_result
-from furuta_model.report import FIGURES, render_markdown, write_report
 
 TS = 0.002
 Q = 2 * np.pi / 2048
@@ -76,22 +76,3 @@ def test_non_finite_numbers_become_null(result) -> None:
     d = result_to_dict(r)
     assert d["experiments"][0]["beta"]["fit"] is None
     json.dumps(d, allow_nan=False)
-
-
-def test_report_markdown_and_figures(result, tmp_path) -> None:
-    p = write_report(result, tmp_path, command="furuta-identify --train a --test b --out x")
-    text = p.read_text()
-    for f in FIGURES:
-        assert (tmp_path / f).stat().st_size > 5000
-        assert f"]({f})" in text
-    assert "free-run" in text and "Without polish" in text and "furuta-identify --train" in text
-    assert "| alpha |" in text and "s^-alpha" in text
-    assert "M*Ts" in text  # the short-memory warning
-
-
-def test_report_warns_on_bounds(tmp_path) -> None:
-    cfg = IdentificationConfig(seed=0, population=8, iterations=4, polish_max_nfev=5, restarts=0,
-                               bounds={"gl": (5.0, 20.0)})
-    r = identify([_exp("tr1", 0.4, 0.7)], [], cfg)
-    text = render_markdown(r, figures=())
-    assert "gl" in text and "upper bound" in text

@@ -65,7 +65,7 @@ def test_result_json_carries_the_uncertainty_block(result) -> None:
 
 
 def test_report_shows_the_errors_and_the_trade_off(result) -> None:
-    from furuta_model.report import render_markdown
+    from furuta_identifier.report import render_markdown
 
     md = render_markdown(result, figures=())
     assert "± std" in md and "Correlation of the estimates" in md and "Trade-offs: a and b" in md

@@ -133,7 +133,7 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         from furuta_model.identification import identify, load_config
         from furuta_model.io.bags import read_experiments
         from furuta_model.io.results import write_result
-        from furuta_model.report import make_figures, render_markdown
+        from furuta_identifier.report import make_figures, render_markdown
 
         overrides = dict(optimizer=args.optimizer, population=args.population, iterations=args.iterations,
                          seed=args.seed, workers=args.workers, scheduler=args.scheduler, protocol=args.protocol,

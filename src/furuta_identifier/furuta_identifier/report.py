@@ -1,5 +1,8 @@
 """Human report of an identification: ``report.md`` and PNG figures (matplotlib, Agg backend).
 
+Rendering lives here, beside the CLIs (``furuta-identify``, ``furuta-demo``), not in the pure core:
+:mod:`furuta_model` returns numbers and never imports matplotlib.
+
 Figures (analogues of the paper's):
 
 * ``fig3_servo.png`` (Fig. 3): input u, arm angle theta data vs model, arm rate omega, per test experiment;
@@ -17,10 +20,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import bias as _bias
-from .errors import DataError
-from .experiment import Experiment
-from .params import UNITS
+from furuta_model import bias as _bias
+from furuta_model.errors import DataError
+from furuta_model.experiment import Experiment
+from furuta_model.params import UNITS
 
 __all__ = ["write_report", "make_figures", "render_markdown", "FIGURES"]
 
@@ -65,10 +68,27 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
     plt = _plt()
     out = Path(out_dir)
     shown = _shown(result)
-    paths: list[Path] = []
-    proto = result.protocol
-    trans = result.config.transient
-    polished = result.polish is not None
+    preds = _predictions(result, shown)
+    s = slice(None, None, max(int(stride), 1))
+    draw = (lambda: _fig_servo(plt, result, shown, preds, s), lambda: _fig_pendulum(plt, result, shown, preds, s),
+            lambda: _fig_bias(plt, result, shown, preds, s), lambda: _fig_convergence(plt, result))
+    return [_save(plt, fig(), out / name) for fig, name in zip(draw, FIGURES)]  # one figure open at a time
+
+
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    """Lay out, write (90 dpi) and close one figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+_Preds = list[tuple[Any, Any]]
+
+
+def _predictions(result: Any, shown: Sequence[tuple[Experiment, str]]) -> _Preds:
+    """(final, unpolished) prediction per shown experiment; None where it fails or diverges (a
+    diverging or invalid prediction still gets a figure) or without a polish."""
     preds = []
     for e, _ in shown:
         try:
@@ -76,15 +96,18 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
         except Exception:  # a diverging or invalid prediction still gets a figure
             fin = None
         un = None
-        if polished:
+        if result.polish is not None:
             try:
                 un = result.predict(e, polished=False)
             except Exception:
                 un = None
         preds.append((fin, un))
-    s = slice(None, None, max(int(stride), 1))
+    return preds
 
-    # Fig. 3: servo
+
+def _fig_servo(plt: Any, result: Any, shown: Sequence[tuple[Experiment, str]], preds: _Preds, s: slice) -> Any:
+    """Fig. 3 analogue: input u, theta data vs model, omega, one column per experiment."""
+    trans = result.config.transient
     fig, axes = plt.subplots(3, len(shown), figsize=(5.2 * len(shown), 7.5), squeeze=False, sharex="col")
     for j, ((e, role), (fin, _)) in enumerate(zip(shown, preds)):
         t = e.t[s]
@@ -105,14 +128,14 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
         axes[2, j].legend(loc="best", fontsize=8)
         for a in axes[:, j]:
             a.axvspan(0, trans, color="0.9", lw=0)
-    fig.suptitle(f"Servo subsystem (Fig. 3 analogue), protocol: {proto}", fontsize=10)
-    fig.tight_layout()
-    p = out / FIGURES[0]
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    paths.append(p)
+    fig.suptitle(f"Servo subsystem (Fig. 3 analogue), protocol: {result.protocol}", fontsize=10)
+    return fig
 
-    # Fig. 4: pendulum
+
+def _fig_pendulum(plt: Any, result: Any, shown: Sequence[tuple[Experiment, str]], preds: _Preds, s: slice) -> Any:
+    """Fig. 4 analogue: beta data vs model, with and without the polish, one row per experiment."""
+    trans = result.config.transient
+    polished = result.polish is not None
     fig, axes = plt.subplots(len(shown), 1, figsize=(10, 2.8 * len(shown)), squeeze=False)
     for i, ((e, role), (fin, un)) in enumerate(zip(shown, preds)):
         a = axes[i, 0]
@@ -127,14 +150,12 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
         a.set_title(f"{e.name} ({role})", fontsize=9)
         a.legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle(f"Pendulum subsystem (Fig. 4 analogue), protocol: {proto}", fontsize=10)
-    fig.tight_layout()
-    p = out / FIGURES[1]
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    paths.append(p)
+    fig.suptitle(f"Pendulum subsystem (Fig. 4 analogue), protocol: {result.protocol}", fontsize=10)
+    return fig
 
-    # Fig. 5: bias correction
+
+def _fig_bias(plt: Any, result: Any, shown: Sequence[tuple[Experiment, str]], preds: _Preds, s: slice) -> Any:
+    """Fig. 5 analogue: total beta error and its slow bias (Eq. 24), and the corrected beta."""
     fig, axes = plt.subplots(2, len(shown), figsize=(5.2 * len(shown), 5.5), squeeze=False, sharex="col")
     mode, cut = result.config.bias_mode, result.config.bias_cutoff
     for j, ((e, role), (fin, _)) in enumerate(zip(shown, preds)):
@@ -154,14 +175,12 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
         axes[1, j].set_ylabel("beta [rad]")
         axes[1, j].set_xlabel("t [s]")
         axes[1, j].legend(loc="best", fontsize=7)
-    fig.suptitle(f"Bias correction (Fig. 5 analogue; uses the measurement), protocol: {proto}", fontsize=10)
-    fig.tight_layout()
-    p = out / FIGURES[2]
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    paths.append(p)
+    fig.suptitle(f"Bias correction (Fig. 5 analogue; uses the measurement), protocol: {result.protocol}", fontsize=10)
+    return fig
 
-    # convergence
+
+def _fig_convergence(plt: Any, result: Any) -> Any:
+    """Best and mean cost per iteration of the global search, and the polished cost."""
     opt = result.optimizer
     fig, ax = plt.subplots(figsize=(7, 4))
     hf = np.asarray(opt.history_fun, dtype=float)
@@ -176,14 +195,9 @@ def make_figures(result: Any, out_dir: str | os.PathLike[str], *, stride: int = 
         ax.axhline(result.polish.fun, color="C1", lw=1.2, label=f"after polish (J = {result.polish.fun:.4g})")
     ax.set_xlabel("iteration")
     ax.set_ylabel("J (Eq. 13) [rad^2]")
-    ax.set_title(f"Convergence, protocol: {proto}", fontsize=10)
+    ax.set_title(f"Convergence, protocol: {result.protocol}", fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    p = out / FIGURES[3]
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    paths.append(p)
-    return paths
+    return fig
 
 
 def _exp_table(ms: Sequence[Any]) -> list[str]:
@@ -220,7 +234,7 @@ def _x0_line(r: Any) -> str:
 
 
 def _uncertainty_lines(unc: Any) -> list[str]:
-    from .uncertainty import tradeoffs
+    from furuta_model.uncertainty import tradeoffs
 
     how = ("the Jacobian at the estimate, scaled by each channel's residual variance (linearised; coloured "
            "residuals make it optimistic)" if unc.method == "jacobian" else
