@@ -4,23 +4,28 @@
         [--model results/qube-twin/result.json --bag bags/qube/<run>] [--window W]
 
 The identifier node runs in its own process (``python -m furuta_identifier.identifier_node``, as
-``furuta-graph`` starts it). This process replays a run at 500 Hz in real time through
-:func:`furuta_identifier.replay.replay_stream` (what ``furuta-graph replay`` does): for each sample the
-loop inputs (references, feed-forward), the applied voltage, then the JointState; it records when it
-published each JointState and when the middleware delivered the prediction with that stamp
-(``received_timestamp`` of the message info). Without ``--bag``, a noise-free multisine run of the
-paper's model is replayed (``--model`` then defaults to the paper's parameters).
+``furuta-graph`` starts it). This process plays a run into it at 500 Hz in real time, as ``furuta-graph
+replay`` does (for each sample the loop inputs where the model has a controller in the loop, the
+applied voltage, then the JointState stamped k Ts), on the EventsExecutor so that the bench's own CPU
+(about half the node's) leaves the node room on two cores, and records when it published each
+JointState and when the prediction with that stamp reached its callback. Without ``--bag``, a
+noise-free multisine run of the paper's model is replayed (``--model`` then defaults to the paper's
+parameters).
 
-Prints (JSON): the core's per-sample cost for the mode alone, the end-to-end latency p50/p99/max, how
-late the replay published against its own schedule (p99/max: a held-up replay sends a burst),
-predictions received per JointState sent, the node's own counts (from its exit line) and the 1-minute
-load average before and after. Target (issue 13): p99 <= 5 ms at load <= 2.
+Prints (JSON): the core's per-sample cost for the mode alone (CPU mean, p50/p99 wall); end to end the
+latency p50/p99/max, whether every JointState got exactly one prediction and one error, how late this
+process published against its own schedule (p99/max: a held-up replay sends a burst), the node's and
+the bench's CPU per sample over the stream (start-up excluded), the node's own exit line, and the
+1-minute load average before the node started, when the stream started and when it ended. Target
+(issue 13): p99 <= 5 ms at load <= 2.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -54,43 +59,159 @@ def core_cost(exp, model, mode: str, horizon: int, window: int | None = None, n:
     pr = make_predictor(model, mode, horizon=horizon, controller=ctrl, window=window or None)
     x = exp.extras
     lat = []
+    cpu = []
     for k in range(min(n, exp.n)):
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         pr.update(k * 0.002, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=x["target_theta"][k],
                   target_alpha=x["target_alpha"][k], feedforward=x["feedforward"][k])
         lat.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
     a = np.array(lat[200:])
-    return {"n": int(a.size), "p50_ms": round(1e3 * float(np.percentile(a, 50)), 4),
-            "p99_ms": round(1e3 * float(np.percentile(a, 99)), 4)}
+    return {"n": int(a.size), "cpu_ms_per_sample": round(1e3 * float(np.mean(cpu[200:])), 4),
+            "p50_ms": round(1e3 * float(np.percentile(a, 50)), 4), "p99_ms": round(1e3 * float(np.percentile(a, 99)), 4)}
 
 
 def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: bool) -> dict[str, object]:
-    """The run cut to ``seconds`` replayed in real time into the node (furuta_identifier.replay)."""
-    import dataclasses
+    """The run cut to ``seconds`` played in real time into the node: for each sample the loop inputs
+    (``refs``), the applied voltage, then the JointState (stamp k Ts), as ``furuta-graph replay`` plays
+    it; the latency of sample k is from its JointState published to its prediction received here.
+
+    This process spins the EventsExecutor (``furuta_sim_node.qos.make_executor``, as the node does): about
+    0.5 ms of CPU a sample here for two messages out and two in, where the SingleThreadedExecutor of
+    :func:`furuta_identifier.replay.replay_stream` takes more than the node itself, and on two cores the
+    bench's load is the node's contention. The EventsExecutor cannot pass the message info, so
+    "received" is the wall clock when the prediction's callback runs: the middleware's delivery plus
+    this process's own dispatch, an upper bound on the delivery time.
+    """
+    import gc
     import tempfile
 
-    from furuta_identifier.replay import replay_stream
+    import rclpy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
+    from furuta_identifier.replay import LOOP_EXTRAS, _cpu_seconds, _node_process
+    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor
 
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
-    n = min(exp.n, int(seconds / exp.ts))
-    cut = dataclasses.replace(exp, u=exp.u[:n], theta=exp.theta[:n], beta=exp.beta[:n], omega=None, beta_dot=None,
-                              extras={k: v[:n] for k, v in exp.extras.items()})
+    n = min(exp.n, int(round(seconds / exp.ts)))
+    ts = float(exp.ts)
+    u = np.asarray(exp.u[:n], dtype=np.float64).tolist()
+    th = np.asarray(exp.theta[:n], dtype=np.float64).tolist()
+    be = np.asarray(exp.beta[:n], dtype=np.float64).tolist()
+    x = exp.extras
+    loop_in = [np.asarray(x[c][:n], dtype=np.float64).tolist() if c in x else [0.0] * n for c in LOOP_EXTRAS]
+    sent = np.zeros(n, dtype=np.int64)
+    recv = np.zeros(n, dtype=np.int64)
+    n_pred = np.zeros(n, dtype=np.int32)  # predictions received per JointState (exactly one expected)
+    n_err = np.zeros(n, dtype=np.int32)
     log = Path(tempfile.mkdtemp(prefix="bench_predictor_")) / "identifier.log"
-    r = replay_stream(cut, node_params, pace="realtime", refs=refs, log=log)
-    got = r["recv_ns"] > 0
-    lat = (r["recv_ns"][got] - r["sent_ns"][got]) * 1e-6
-    # how late the replay itself published each JointState against its 500 Hz schedule: a replay that was
-    # held up sends the late samples back to back, and the node's queue behind such a burst is latency too
-    sent = r["sent_ns"].astype(np.float64)
-    late = (sent - sent[0] - np.arange(n) * exp.ts * 1e9) * 1e-6
+    loads = {"before_start": os.getloadavg()[0]}
+    proc = _node_process(node_params, log)
+    rclpy.init()
+    node = rclpy.create_node("bench_predictor")
+
+    def index(msg: JointState) -> int:
+        return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / ts))
+
+    def on_pred(msg: JointState) -> None:
+        now = time.time_ns()
+        k = index(msg)
+        if 0 <= k < n:
+            if not n_pred[k]:
+                recv[k] = now
+            n_pred[k] += 1
+
+    def on_err(msg: JointState) -> None:
+        k = index(msg)
+        if 0 <= k < n:
+            n_err[k] += 1
+
+    pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
+    pub_u = node.create_publisher(Float64, APPLIED_VOLTAGE, STREAM)
+    pub_j = node.create_publisher(JointState, JOINT_STATES, STREAM)
+    node.create_subscription(JointState, PREDICTION, on_pred, STREAM)
+    node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM)
+    ex = make_executor()
+    ex.add_node(node)
+    node_cpu = bench_cpu = None
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (pub_j.get_subscription_count() and pub_u.get_subscription_count()
+                   and node.count_publishers(PREDICTION) and node.count_publishers(PREDICTION_ERROR)
+                   and all(p.get_subscription_count() for p in pub_r)):
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError(f"the identifier node did not come up (exit {proc.poll()}); see {log}")
+            ex.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 1.0
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.05)
+        gc.collect()
+        gc.freeze()  # no full collection of this process's start-up objects inside the timed loop
+        loads["stream_start"] = os.getloadavg()[0]
+        cpu0 = (_cpu_seconds(proc.pid), time.process_time())
+        js = JointState(name=["arm_joint", "pendulum_joint"])
+        fm = [Float64() for _ in pub_r]
+        fu = Float64()
+        t0 = time.monotonic()
+        for k in range(n):
+            for p, m, v in zip(pub_r, fm, loop_in):
+                m.data = v[k]
+                p.publish(m)
+            fu.data = u[k]
+            pub_u.publish(fu)
+            js.position = [th[k], be[k]]
+            st = k * ts
+            js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
+            pub_j.publish(js)
+            sent[k] = time.time_ns()
+            while True:  # serve the subscriptions until the next sample is due
+                left = t0 + (k + 1) * ts - time.monotonic()
+                if left <= 0:
+                    break
+                ex.spin_once(timeout_sec=left)
+        wall = time.monotonic() - t0
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and (np.count_nonzero(n_pred) < n or np.count_nonzero(n_err) < n):
+            ex.spin_once(timeout_sec=0.05)
+        linger = time.monotonic() + 0.3  # a late duplicate would show here
+        while time.monotonic() < linger:
+            ex.spin_once(timeout_sec=0.05)
+        c1 = _cpu_seconds(proc.pid)
+        node_cpu = None if cpu0[0] is None or c1 is None else c1 - cpu0[0]
+        bench_cpu = time.process_time() - cpu0[1]
+        loads["stream_end"] = os.getloadavg()[0]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    got = recv > 0
+    lat = (recv[got] - sent[got]) * 1e-6
+    # how late this process published each JointState against its 500 Hz schedule: a held-up replay
+    # sends the late samples back to back, and the node's queue behind such a burst is latency too
+    late = (sent.astype(np.float64) - sent[0] - np.arange(n) * ts * 1e9) * 1e-6
     exit_line = [ln for ln in log.read_text().splitlines() if "predictions for" in ln]
-    return {"joint_states_sent": n, "predictions_received": int(got.sum()), "wall_s": round(r["wall_s"], 2),
-            "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
-            "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
-            "max_ms": round(float(lat.max()), 3) if lat.size else None,
+
+    def ms(q: float) -> float | None:
+        return round(float(np.percentile(lat, q)), 3) if lat.size else None
+
+    return {"joint_states_sent": n, "predictions_received": int(got.sum()),
+            "exactly_one_prediction_and_error_each": bool(np.all(n_pred == 1) and np.all(n_err == 1)),
+            "wall_s": round(wall, 2), "p50_ms": ms(50), "p99_ms": ms(99), "max_ms": round(float(lat.max()), 3) if lat.size else None,
             "publish_late_p99_ms": round(float(np.percentile(late, 99)), 3),
             "publish_late_max_ms": round(float(late.max()), 3),
-            "node": exit_line[-1] if exit_line else None, "node_cpu_s": r["node_cpu_s"], "load_avg_1min": r["load"]}
+            "node_cpu_ms_per_sample": None if node_cpu is None else round(1e3 * node_cpu / n, 3),
+            "bench_cpu_ms_per_sample": None if bench_cpu is None else round(1e3 * bench_cpu / n, 3),
+            "node": exit_line[-1] if exit_line else None, "node_log": str(log), "load_avg_1min": loads}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -126,6 +126,9 @@ def test_disturbance_parameters_reach_the_predictor(tmp_path) -> None:
         assert node.predictor.disturbance == ("grav_off", "u_off") and node.predictor.disturbance_weight == 0.25
         plain = _node(h, model=str(res), mode="horizon")
         assert plain.predictor.disturbance == ()
+        # the kernels were loaded at start-up, not by the first measurement (the model's controller in the loop)
+        assert ("physical", True) in plain._warmed
+        assert _node(h, model=str(res), mode="horizon", predict=False)._warmed == set()
 
 
 def test_six_parameter_changes_are_one_swap_and_a_bad_value_is_refused(tmp_path) -> None:

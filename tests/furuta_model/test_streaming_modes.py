@@ -20,7 +20,8 @@ from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model import _kernels_real as kr
 from furuta_model.plant import PaperPlant, make_plant
 from furuta_model.streaming import (DEFAULT_FREE_RUN_WINDOW, DEFAULT_WINDOW, DISTURBANCES, FreeRunPredictor,
-                                    HorizonPredictor, StreamingPredictor, _History, _pd_filter, make_predictor)
+                                    HorizonPredictor, StreamingPredictor, _History, _pd_filter, make_predictor,
+                                    warm_up)
 
 TS = 0.002
 CTRL = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
@@ -99,6 +100,33 @@ def test_paper_plant_window_run_is_simulate_bit_for_bit() -> None:
     for _ in range(2):  # every call, not only the first
         with pytest.raises(InvalidInputError, match="params.a"):
             bad.run(h, 10, x0, 20)
+
+
+@pytest.mark.parametrize("mode", ["horizon", "closed_loop", "open_loop"])
+def test_warm_up_runs_every_path_of_a_throwaway_predictor(mode: str) -> None:
+    """warm_up fills the horizon and the window (a free run anchors and steps, a closed loop forecasts)
+    on a predictor of its own: one built afterwards predicts exactly as one built without it."""
+    exp = closed_loop_run(n=400)
+    m = physical_model()
+    ctrl = CTRL if mode != "open_loop" else None
+    ref = stream(make_predictor(m, mode, horizon=20, window=30, controller=ctrl), exp)
+    built, calls = [], []
+
+    def make():
+        pr = make_predictor(m, mode, horizon=20, window=30, controller=ctrl)
+        if hasattr(pr, "forecast"):
+            orig = pr.forecast
+            pr.forecast = lambda *a: (calls.append(a), orig(*a))[1]
+        built.append(pr)
+        return pr
+
+    n = warm_up(make)
+    assert len(built) == 1 and n == 30 + (20 if mode == "horizon" else 0) + 5 and built[0].h.total == n
+    if mode == "closed_loop":
+        assert len(calls) == 1 and built[0]._x is not None  # anchored, then forecast
+    after = stream(make_predictor(m, mode, horizon=20, window=30, controller=ctrl), exp)
+    assert [(o.theta, o.beta) for o in after] == [(o.theta, o.beta) for o in ref]
+    assert warm_up(lambda: make_predictor(PAPER_PARAMS, "horizon", horizon=5, window=5), samples=3) == 3
 
 
 @pytest.mark.parametrize("loop", ["open", "controller"])

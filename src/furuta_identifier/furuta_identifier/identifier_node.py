@@ -76,6 +76,7 @@ back; after ``wait_timeout`` s (20) of holding a topic opens anyway, with a warn
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import queue
@@ -100,7 +101,7 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
-from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, MODES, make_predictor
+from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, MODES, make_predictor, warm_up
 from furuta_sim_node import param_check, qos
 
 JOINT_STATES = qos.JOINT_STATES
@@ -257,6 +258,8 @@ class IdentifierNode(Node):
         self._controller = self._load_controller(controller_file)
         self.model: IdentifiedModel = self._initial_model()
         self.predictor = self._make_predictor(self.model)
+        self._warmed: set[tuple[str, bool]] = set()  # (structure, controller in the loop) warmed up
+        self._warm(self.model)
         self._pending: tuple[IdentifiedModel, str] | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -370,11 +373,39 @@ class IdentifierNode(Node):
         if self._disturbance and model.structure != "physical":
             self.get_logger().warning(f"disturbance {list(self._disturbance)} ignored: the disturbance model shifts "
                                       f"parameters of the physical structure, and the model is {model.describe()}")
-        return make_predictor(model, self._mode, horizon=self._horizon, controller=self._controller_for(model),
-                              ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
-                              gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
-                              disturbance=self._disturbance if model.structure == "physical" else (),
-                              disturbance_weight=self._disturbance_weight)
+        return self._predictor_factory(model)()
+
+    def _predictor_factory(self, model: IdentifiedModel) -> Any:
+        controller = self._controller_for(model)
+
+        def make() -> Any:
+            return make_predictor(model, self._mode, horizon=self._horizon, controller=controller,
+                                  ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
+                                  gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
+                                  disturbance=self._disturbance if model.structure == "physical" else (),
+                                  disturbance_weight=self._disturbance_weight)
+        return make
+
+    def _warm(self, model: IdentifiedModel) -> None:
+        """Run a throwaway predictor of ``model`` over a short stream at rest
+        (:func:`furuta_model.streaming.warm_up`) unless a model of that kind already ran here: the
+        compiled kernels load now (0.2-0.4 s) and not in the first measurement's callback, where they
+        left a queue of 100-200 samples at 500 Hz. Called where a model is accepted (start, ``model``,
+        the six parameters, an identification), never in a measurement's callback; a failed warm-up
+        is logged and refuses nothing."""
+        if not self._predict:
+            return
+        try:
+            kind = (model.structure, self._controller_for(model) is not None)
+            if kind in self._warmed:
+                return
+            t0 = time.perf_counter()
+            n = warm_up(self._predictor_factory(model))
+        except (FurutaError, ValueError, ArithmeticError) as e:
+            self.get_logger().warning(f"predictor warm-up failed ({e}); the first measurement loads the kernels")
+            return
+        self._warmed.add(kind)
+        self.get_logger().info(f"predictor warmed up ({n} samples at rest, {time.perf_counter() - t0:.2f} s)")
 
     def _ensure_ref_subscriptions(self) -> None:
         """Subscribe the loop's references once a predictor needs them (three callbacks a sample saved else)."""
@@ -399,6 +430,7 @@ class IdentifierNode(Node):
                 m = (load_model(Path(path).expanduser()) if path else
                      IdentifiedModel.paper(self._paper_params(), ts=self._ts, memory=self._memory()))
                 self._make_predictor(m)  # refuse what cannot run before accepting it
+                self._warm(m)
                 self._pending = (m, f"model parameter set to {path or 'the paper parameters'}")
                 return SetParametersResult(successful=True)
             model_changes = {k: v for k, v in changed.items() if k in PARAM_NAMES}
@@ -414,6 +446,7 @@ class IdentifierNode(Node):
             return SetParametersResult(successful=False, reason=str(e))
         # applied at the next measurement: changes made one by one become one swap
         self._pending = (m, f"parameters {', '.join(sorted(model_changes))} changed")
+        self._warm(m)
         return SetParametersResult(successful=True)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -552,6 +585,7 @@ class IdentifierNode(Node):
             model = model_from_dict(d, source=str(path))
             if self._predict:
                 self._pending = None
+                self._warm(model)
                 self._swap(model, f"identified, {path}")
             else:
                 self.model = model
@@ -749,6 +783,11 @@ def main(args: list[str] | None = None) -> int:
         # callbacks that take the message info, so the node estimates arrival from the stamps
         executor = qos.make_executor()
         executor.add_node(node)
+        # everything start-up made (modules, the node, the warmed kernels: 150 000 objects) leaves the
+        # collector's view: a full collection over them took 70-110 ms in a measurement's callback
+        # (measured), a queue of 35-55 samples at 500 Hz; collections now see only what the stream makes
+        gc.collect()
+        gc.freeze()
         try:
             while rclpy.ok() and not stop:
                 executor.spin_once(timeout_sec=0.1)

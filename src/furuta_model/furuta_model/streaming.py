@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +36,7 @@ from .plant import PhysicalPlant, make_plant
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
-           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT"]
+           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT", "warm_up"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
 DEFAULT_GAP_PERIODS = 5.0
@@ -781,3 +781,47 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     mem = model.memory if isinstance(model, IdentifiedModel) else memory
     tsv = ts if ts is not None else (model.ts if isinstance(model, IdentifiedModel) else DEFAULT_TS)
     return StreamingPredictor(params, ts=tsv, memory=mem, gap_periods=gap_periods, cutoff=cutoff)
+
+
+def warm_up(make: Callable[[], Any], samples: int | None = None, ts: float | None = None) -> int:
+    """Run a throwaway predictor, ``make()``, over a short stream at rest so that every compiled kernel
+    it calls is loaded before the first real measurement.
+
+    Numba loads each kernel from its cache on the first call (0.2-0.4 s of CPU for the paper's horizon
+    predictor); in a node that first call is a measurement's, and at 500 Hz it leaves a queue of 100-200
+    samples behind it. The predictor ``make`` returns is discarded (kernels are shared, state is not): build
+    the one to use with the same factory afterwards.
+
+    Parameters
+    ----------
+    make : callable
+        Builds the predictor (as :func:`make_predictor` would for the stream).
+    samples : int, optional
+        Samples to run; default: enough for every path of the predictor (the horizon and the estimation
+        window filled, a free run anchored and stepped, a forecast of a closed loop), ``window + horizon + 5``.
+    ts : float, optional
+        Sample period of the stamps (default the predictor's own).
+
+    Returns
+    -------
+    int
+        The samples run.
+
+    Examples
+    --------
+    >>> from furuta_model import PAPER_PARAMS
+    >>> warm_up(lambda: make_predictor(PAPER_PARAMS, "horizon", horizon=5, window=5))
+    15
+    """
+    pr = make()
+    plant = getattr(pr, "plant", None)
+    controlled = bool(getattr(plant, "controlled", False))
+    if samples is None:
+        samples = int(getattr(pr, "window", 0)) + int(getattr(pr, "horizon", 0)) + 5
+    step = float(ts if ts is not None else getattr(pr, "ts", DEFAULT_TS))
+    beta = math.pi if controlled else 0.0  # at rest: hanging, or balanced upright by the loop
+    for k in range(int(samples)):
+        pr.update(k * step, 0.0, theta=0.0, beta=beta)
+    if controlled and hasattr(pr, "forecast"):
+        pr.forecast(np.zeros(2), np.zeros(2), np.zeros(2))
+    return int(samples)
