@@ -5,8 +5,8 @@
     furuta-study ablation --out results/studies [--seeds 10] [--workers N | --scheduler ADDRESS]
     furuta-study ts | alpha-sensitivity | alpha-per-dataset | bias | all --out DIR [--quick]
 
-Each study writes ``DIR/study_NAME.md`` and ``DIR/study_NAME.json``; ``DIR/report.md`` indexes every
-study present in DIR. ``--quick`` uses a tiny budget (for smoke tests; its numbers mean nothing).
+Each study writes ``DIR/study_NAME.md`` (rendered by :mod:`furuta_identifier.study_report` from the
+numbers the core returns) and ``DIR/study_NAME.json``; ``DIR/report.md`` indexes every study present in DIR. ``--quick`` uses a tiny budget (for smoke tests; its numbers mean nothing).
 This module never imports rclpy.
 """
 from __future__ import annotations
@@ -80,6 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from furuta_model.io.results import _clean
     from furuta_model.studies import run_study
 
+    from furuta_identifier.study_report import render_study
+
     names = sorted(STUDIES) if args.name == "all" else [args.name]
     out = Path(args.out)
     bar = None if args.quiet else ProgressBar()
@@ -94,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if bar is not None:
                     bar.close()
                 note = f"\n*{n}: {time.perf_counter() - t0:.1f} s wall" + (" (--quick: a smoke-test budget, the numbers mean nothing)" if args.quick else "") + ".*\n"
-                (out / f"study_{n}.md").write_text(r.markdown + note)
+                (out / f"study_{n}.md").write_text(render_study(r) + note)
                 (out / f"study_{n}.json").write_text(json.dumps(_clean({"name": n, "quick": args.quick, "data": r.data,
                                                                         "elapsed_s": r.elapsed_s}), indent=1))
                 print(f"wrote {out / f'study_{n}.md'}")

@@ -1,8 +1,9 @@
 """The paper's studies, reproduced on generated data with known truth (Tables II, IV, V and Sec. IV-B).
 
-Each study returns a :class:`StudyResult` (a markdown section with its table, and the raw numbers);
-``furuta-study NAME --out DIR`` writes ``DIR/study_NAME.md``, ``DIR/study_NAME.json`` and an index
-``DIR/report.md`` of every study in DIR.
+Each study returns a :class:`StudyResult`: the numbers and the settings they were measured with (no
+text: :mod:`furuta_identifier.study_report` renders each as a Markdown section); ``furuta-study NAME
+--out DIR`` writes ``DIR/study_NAME.md``, ``DIR/study_NAME.json`` and an index ``DIR/report.md`` of
+every study in DIR.
 
 * ``ablation`` (Table II): GWO, FOGWO as printed, FOGWO (default reading) and scipy's
   differential evolution, each with and without the least-squares polish, over >= 10 seeds.
@@ -46,12 +47,14 @@ PAPER = {
 
 @dataclass(frozen=True)
 class StudyResult:
-    """One study: its markdown section and the numbers behind it."""
+    """One study's numbers: ``data`` (what ``study_NAME.json`` holds), the wall time, and ``settings``
+    (the options and facts the numbers were measured with, e.g. ``duration`` s, ``seeds``: what a
+    rendering of the table states beside them)."""
 
     name: str
-    markdown: str
     data: dict[str, Any] = field(default_factory=dict)
     elapsed_s: float = 0.0
+    settings: dict[str, Any] = field(default_factory=dict)
 
 
 def _gen(params: FurutaParams = PAPER_PARAMS, **kw: Any) -> list[Experiment]:
@@ -95,25 +98,6 @@ def _map(fn: Callable[[Any], Any], jobs: list[Any], executor: Any, progress: Cal
     return out
 
 
-def _ms(vals: Sequence[float], nd: int = 2) -> str:
-    v = np.array([x for x in vals if x is not None], dtype=float)
-    if v.size == 0 or not np.all(np.isfinite(v)):
-        bad = int(np.sum(~np.isfinite(v))) if v.size else len(vals)
-        fin = v[np.isfinite(v)] if v.size else v
-        if fin.size == 0:
-            return "diverged"
-        return f"{fin.mean():.{nd}f} ± {fin.std():.{nd}f} [{fin.min():.{nd}f}, {fin.max():.{nd}f}] ({bad} diverged)"
-    return f"{v.mean():.{nd}f} ± {v.std():.{nd}f} [{v.min():.{nd}f}, {v.max():.{nd}f}]"
-
-
-def _mg(vals: Sequence[float]) -> str:
-    v = np.array(vals, dtype=float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return "n/a"
-    return f"{np.median(v):.4g} (median) [{v.min():.3g}, {v.max():.3g}]"
-
-
 def _within(err: Mapping[str, float]) -> bool:
     return abs(err["alpha"]) <= 0.005 and all(abs(v) <= 0.02 for k, v in err.items() if k != "alpha")
 
@@ -135,14 +119,6 @@ def ablation(*, seeds: int = 10, data_seed: int = 0, duration: float = 30.0, qui
             for m in methods for s in range(seeds)]
     res = _map(_job, jobs, executor, progress, "ablation")
     by: dict[str, list[dict[str, Any]]] = {m: res[i * seeds:(i + 1) * seeds] for i, m in enumerate(methods)}
-    L = ["## Ablation: GWO vs FOGWO (literal, default) vs differential evolution (Table II)", "",
-         f"Paper parameters, {len(train)} train + {len(test)} test experiments of {duration:g} s (generated, "
-         f"2048-count quantisation), budget {jobs[0][2].population} x {jobs[0][2].iterations}, {seeds} seeds "
-         "each. Fits on the test experiments, mean ± std [min, max]. 'within targets': |alpha error| <= 0.005 "
-         "and the others within 2 %. Iterations to converge: the first iteration within 1 % of the run's "
-         "final best (the swarm; the polish does not change it).", "",
-         "| method | polish | test theta fit % | test beta fit % | train J | iterations to converge | "
-         "within targets |", "|---|---|---|---|---|---|---:|"]
     rows = {}
     for m in methods:
         rs = by[m]
@@ -156,30 +132,10 @@ def ablation(*, seeds: int = 10, data_seed: int = 0, duration: float = 30.0, qui
             ok = sum(_within(r[err]) for r in rs)
             rows[f"{m}/{'polish' if pol else 'no-polish'}"] = {"theta_fit": th, "beta_fit": be, "cost": J,
                                                                 "iterations_to_converge": it, "within": ok}
-            L.append(f"| {m} | {'yes' if pol else 'no'} | {_ms(th)} | {_ms(be)} | {_mg(J)} | {_ms(it, 1)} | "
-                     f"{ok}/{len(rs)} |")
-    g, f = PAPER["table2"]["gwo"], PAPER["table2"]["fogwo"]
-    med = {m: float(np.median(rows[f"{m}/no-polish"]["cost"])) for m in methods}
-    order = sorted(methods, key=lambda m: med[m])
-    it_g = float(np.mean(rows["gwo/no-polish"]["iterations_to_converge"]))
-    it_f = float(np.mean(rows["fogwo/no-polish"]["iterations_to_converge"]))
-    L += ["", "Measured here: median training J of the swarm alone, best first: "
-          + ", ".join(f"{m} {med[m]:.4g}" for m in order)
-          + f"; mean iterations to converge GWO {it_g:.1f}, FOGWO {it_f:.1f} "
-          + (f"({100 * (1 - it_f / it_g):.0f} % fewer)" if it_f < it_g else "(not fewer)")
-          + f"; with the polish {sum(rows[f'{m}/polish']['within'] for m in methods)}/{len(methods) * seeds} "
-          "runs reach the targets.", ""]
-    L += ["", f"The paper (Table II, one run each, 'iterations to converge' undefined): GWO {g[0]} % / {g[1]} % / "
-          f"{g[2]} iterations, FOGWO {f[0]} % / {f[1]} % / {f[2]} iterations (26 % fewer; 30 % elsewhere in the "
-          "paper).", "",
-          "Why ours differ: at this budget neither swarm converges (the best cost still falls near the last "
-          "iteration; the servo parameters lie on a ridge, corr(a, b) ~ -0.9997), so the swarm-only figures "
-          "depend on the seed and 'iterations to converge' sits near the end of the run; literal FOGWO "
-          "(Eq. 18-19 as printed) contracts every wolf toward the coordinate origin and stalls; the "
-          "least-squares polish from the best wolf reaches the noise floor from any of them whose best wolf "
-          "lies in the right basin. The paper's fits are not reproducible as a property of the optimizer alone.", ""]
-    return StudyResult("ablation", "\n".join(L), {"rows": rows, "runs": by, "paper": PAPER["table2"]},
-                       time.perf_counter() - t0)
+    settings = {"methods": list(methods), "seeds": seeds, "duration": duration, "n_train": len(train),
+                "n_test": len(test), "population": jobs[0][2].population, "iterations": jobs[0][2].iterations}
+    return StudyResult("ablation", {"rows": rows, "runs": by, "paper": PAPER["table2"]}, time.perf_counter() - t0,
+                       settings)
 
 
 def _decimate(e: Experiment, r: int, name: str | None = None) -> Experiment:
@@ -187,23 +143,6 @@ def _decimate(e: Experiment, r: int, name: str | None = None) -> Experiment:
     return Experiment(name or e.name, e.ts * r, e.u[sl], e.theta[sl], e.beta[sl],
                       None if e.omega is None else e.omega[sl], None if e.beta_dot is None else e.beta_dot[sl],
                       e.x0, dict(e.source, decimated_by=r), {k: np.asarray(v)[sl] for k, v in e.extras.items()})
-
-
-def _ts_reading(rows: list[dict[str, Any]]) -> str:
-    def rng_of(src: str, f: Callable[[dict[str, Any]], float]) -> tuple[float, float]:
-        v = [f(r) for r in rows if r["data"].startswith(src)]
-        return min(v), max(v)
-
-    da = rng_of("discrete", lambda r: r["params"]["alpha"])
-    pa = rng_of("fractional", lambda r: r["params"]["alpha"])
-    pg = rng_of("fractional", lambda r: r["params"]["b"] / -r["params"]["a"])
-    return (f"Measured here: from the discrete model itself alpha comes back as {da[0]:.4f}-{da[1]:.4f} across Ts "
-            f"(true {PAPER_PARAMS.alpha}), which says nothing about Ts; from the fractional plant alpha moves over "
-            f"{pa[0]:.4f}-{pa[1]:.4f} (the bounds are 0.70-1.05) and the DC gain b/(-a) over {pg[0]:.3f}-{pg[1]:.3f}: "
-            "with M fixed in samples the memory in seconds changes with Ts, and alpha, a, b describe the "
-            "truncated model, not the plant. The "
-            "paper's near-constant alpha (0.9109-0.9118) is not what a fractional plant gives at fixed M; a "
-            "physical reading of alpha needs M of about 1 s / Ts.")
 
 
 def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, executor: Any = None,
@@ -223,13 +162,6 @@ def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, exe
                              PAPER_PARAMS))
                 keys.append((src, ts))
     res = _map(_job, jobs, executor, progress, "ts")
-    L = ["## Sensitivity to the sample period Ts at fixed M = 50 (Table IV)", "",
-         f"Default pipeline (FOGWO + polish), {seeds} seed(s) per row, test RMSE in rad. Two data sources: the "
-         "discrete model itself at each Ts (its truth is the paper's parameters with M = 50 samples, i.e. a "
-         "different memory in seconds at each Ts), and a fractional plant simulated at 0.5 ms with 1 s of "
-         "memory and sampled at Ts.", "",
-         "| data | Ts (s) | M·Ts (s) | alpha | a | b | b/(-a) | gl | d | k | test theta RMSE | test beta RMSE | "
-         "test theta fit % | test beta fit % |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     rows = []
     for key in dict.fromkeys(keys):
         rs = [r for r, k in zip(res, keys) if k == key]
@@ -240,14 +172,8 @@ def ts_study(*, seeds: int = 2, duration: float = 30.0, quick: bool = False, exe
         be_f = float(np.mean([r["test"]["beta_fit"] for r in rs]))
         rows.append({"data": key[0], "ts": key[1], "params": P, "theta_rmse": th_r, "beta_rmse": be_r,
                      "theta_fit": th_f, "beta_fit": be_f, "alpha_all": [r["params"]["alpha"] for r in rs]})
-        L.append(f"| {key[0]} | {key[1]:g} | {50 * key[1]:g} | {P['alpha']:.4f} | {P['a']:.3f} | {P['b']:.3f} | "
-                 f"{P['b'] / -P['a']:.4f} | {P['gl']:.3f} | {P['d']:.4f} | {P['k']:.4f} | {th_r:.5f} | {be_r:.5f} | "
-                 f"{th_f:.2f} | {be_f:.2f} |")
-    L += ["", "The paper (Table IV): " + "; ".join(f"Ts {k:g} s: servo RMSE {v[0]}, pendulum RMSE {v[1]}, alpha {v[2]}"
-                                                 for k, v in PAPER["table4"].items()) + ".", "",
-          _ts_reading(rows), ""]
-    return StudyResult("ts", "\n".join(L), {"rows": rows, "paper": {str(k): v for k, v in PAPER["table4"].items()}},
-                       time.perf_counter() - t0)
+    return StudyResult("ts", {"rows": rows, "paper": {str(k): v for k, v in PAPER["table4"].items()}},
+                       time.perf_counter() - t0, {"seeds": seeds})
 
 
 def alpha_sensitivity(*, duration: float = 30.0, quick: bool = False, executor: Any = None,
@@ -260,12 +186,6 @@ def alpha_sensitivity(*, duration: float = 30.0, quick: bool = False, executor: 
     x = r.x.copy()
     struct = PaperStructure()
     data = PreparedData.from_experiments(train)
-    L = ["## Sensitivity to ±5 % in alpha", "",
-         f"From the identified parameters (alpha = {x[0]:.4f}), alpha scaled by 1 - {rel:g}, 1, 1 + {rel:g}: "
-         "test fits with the other five parameters fixed, and with them re-fitted by least squares on the "
-         "training data (alpha pinned).", "",
-         "| alpha | others | test theta fit % | test omega fit % | test beta fit % | servo (theta) fit drop, points |",
-         "|---:|---|---:|---:|---:|---:|"]
     rows = []
     base_th = None
     for fac in (1.0, 1 - rel, 1 + rel):
@@ -289,19 +209,8 @@ def alpha_sensitivity(*, duration: float = 30.0, quick: bool = False, executor: 
                 base_th = tf
             rows.append({"alpha": float(y[0]), "factor": fac, "others": mode, "params": y.tolist(),
                          "theta_fit": tf, "omega_fit": of, "beta_fit": bf, "theta_drop": base_th - tf})
-            L.append(f"| {y[0]:.4f} | {mode} | {tf:.2f} | {of:.2f} | {bf:.2f} | {base_th - tf:.2f} |")
-    fx = [r_["theta_drop"] for r_ in rows if r_["others"] == "fixed" and r_["factor"] != 1.0]
-    rf = [r_["theta_drop"] for r_ in rows if r_["others"] == "re-fitted"]
-    L += ["", f"The paper: ±5 % in alpha degrades the servo fit by about {PAPER['alpha_5pct_servo_drop']} %. Measured "
-          f"here: {min(fx):.2f}-{max(fx):.2f} points with the other parameters fixed, "
-          f"{min(rf):.2f}-{max(rf):.2f} points once they are re-fitted.", "",
-          "Reading: the fixed-parameter drop depends on the excitation and on M (under truncated memory the "
-          "servo's DC gain moves with alpha), so it agrees with the paper only for similar data; re-fitting "
-          "recovers almost all of it along the (alpha, a, b) ridge, so the drop is not a measure of alpha's "
-          "physical significance: alpha is well determined by the data (see alpha-per-dataset), not by this "
-          "sensitivity.", ""]
-    return StudyResult("alpha-sensitivity", "\n".join(L), {"rows": rows, "identified": r.params.as_dict()},
-                       time.perf_counter() - t0)
+    return StudyResult("alpha-sensitivity", {"rows": rows, "identified": r.params.as_dict()},
+                       time.perf_counter() - t0, {"rel": rel, "identified_alpha": float(x[0])})
 
 
 def alpha_per_dataset(*, duration: float = 30.0, quick: bool = False, executor: Any = None,
@@ -312,25 +221,11 @@ def alpha_per_dataset(*, duration: float = 30.0, quick: bool = False, executor: 
     train, test = exps[:5], exps[5:]
     jobs = [([e], test, IdentificationConfig(seed=seed, restarts=0, **_budget(quick)), PAPER_PARAMS) for e in train]
     res = _map(_job, jobs, executor, progress, "alpha-per-dataset")
-    L = ["## alpha identified per training dataset", "",
-         "Default pipeline on each training experiment alone; test fits on the 3 test experiments.", "",
-         "| dataset | excitation | alpha | a | b | gl | d | k | test theta fit % | test beta fit % |",
-         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    al = []
-    for e, r in zip(train, res):
-        P = r["params"]
-        al.append(P["alpha"])
-        kind = e.source.get("excitation", e.source.get("kind", ""))
-        L.append(f"| {e.name} | {kind} | {P['alpha']:.4f} | {P['a']:.3f} | {P['b']:.3f} | {P['gl']:.3f} | "
-                 f"{P['d']:.4f} | {P['k']:.4f} | {r['test']['theta_fit']:.2f} | {r['test']['beta_fit']:.2f} |")
+    al = [r["params"]["alpha"] for r in res]
     std = float(np.std(al, ddof=1)) if len(al) > 1 else float("nan")
-    L += ["", f"alpha mean {np.mean(al):.4f}, standard deviation {std:.4f} (true {PAPER_PARAMS.alpha}); the paper: "
-          f"σ_alpha = {PAPER['alpha_std']}.", "",
-          "Why ours may differ: one 30 s experiment determines alpha only as well as its excitation spans the "
-          "servo's bandwidth; gentle runs leave the (alpha, a, b) ridge flat, swings pin it. The spread is a "
-          "property of the experiments, reported here per dataset rather than as one number.", ""]
-    return StudyResult("alpha-per-dataset", "\n".join(L), {"alpha": al, "std": std, "runs": res},
-                       time.perf_counter() - t0)
+    datasets = [{"name": e.name, "excitation": e.source.get("excitation", e.source.get("kind", ""))} for e in train]
+    return StudyResult("alpha-per-dataset", {"alpha": al, "std": std, "runs": res}, time.perf_counter() - t0,
+                       {"datasets": datasets})
 
 
 def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = None, progress: Any = None,
@@ -338,14 +233,6 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
     """Table V: base vs corrected beta (zero-phase and causal), drift in the data or not, drift term or not."""
     t0 = time.perf_counter()
     rows = []
-    L = ["## Bias correction (Table V)", "",
-         f"Default pipeline; data with no drift and with a slow {drift:g} rad drift on the measured beta (train "
-         "and test; the generator's drift is a sine of 20-60 s period); identification without and with a "
-         "per-experiment polynomial drift term (order 1 and 3). Test beta fit % and "
-         "RMSE (rad): the model's own prediction, then corrected by Eq. 24-25 (0.1 Hz Butterworth) zero-phase "
-         "and causal. The corrected figures use the measurement.", "",
-         "| drift in data (rad) | drift term | alpha error | base fit % | base RMSE | zero-phase fit % | "
-         "zero-phase RMSE | causal fit % | causal RMSE |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for dr in (0.0, drift):
         exps = _gen(PAPER_PARAMS, duration=duration, seed=0, drift=dr)
         train, test = exps[:5], exps[5:]
@@ -366,29 +253,8 @@ def bias_study(*, duration: float = 30.0, quick: bool = False, executor: Any = N
             m = np.mean(stats, axis=0)
             rows.append({"drift": dr, "drift_order": order, "alpha_error": m[0], "base_fit": m[1], "base_rmse": m[2],
                          "zero_phase_fit": m[3], "zero_phase_rmse": m[4], "causal_fit": m[5], "causal_rmse": m[6]})
-            L.append(f"| {dr:g} | {f'order {order}' if order >= 0 else 'off'} | {m[0]:+.4f} | {m[1]:.2f} | {m[2]:.5f} | "
-                     f"{m[3]:.2f} | {m[4]:.5f} | {m[5]:.2f} | {m[6]:.5f} |")
-    pb, pc = PAPER["table5"]["base"], PAPER["table5"]["corrected"]
-
-    def row(dr: float, order: int) -> dict[str, Any]:
-        return next(r_ for r_ in rows if r_["drift"] == dr and r_["drift_order"] == order)
-
-    r0, r1 = row(0.0, -1), row(drift, -1)
-    best_order = min((1, 3), key=lambda o: abs(row(drift, o)["alpha_error"]))
-    rb = row(drift, best_order)
-    L += ["", f"The paper (Table V): base {pb[0]} % / {pb[1]} rad, corrected {pc[0]} % / {pc[1]} rad (+0.2 points).", "",
-          f"Measured here: without drift the correction changes the fit by {r0['zero_phase_fit'] - r0['base_fit']:+.2f} "
-          f"points (zero-phase) and {r0['causal_fit'] - r0['base_fit']:+.2f} (causal): quantisation only leaves no slow "
-          f"bias to remove. With {drift:g} rad of drift it gains {r1['zero_phase_fit'] - r1['base_fit']:+.2f} points "
-          f"zero-phase and {r1['causal_fit'] - r1['base_fit']:+.2f} causal (the causal filter lags). The drift biases "
-          f"alpha by {r1['alpha_error'] - r0['alpha_error']:+.4f} against the drift-free data; the drift term of order "
-          f"{best_order} leaves {rb['alpha_error'] - r0['alpha_error']:+.4f} (a polynomial only captures the slow part "
-          f"of a sine drift over {duration:g} s, and the test experiments' drift is never estimated, so their base fit "
-          "does not improve).", "",
-          "Why ours differ from the paper: its 0.0289 rad RMSE at 98.3 % implies std(beta) of about 1.7 rad "
-          "(swing-up data), not the data of its Table III, and its +0.2 points come from a slow error of "
-          "unknown origin; here the gain is a function of the drift planted in the data.", ""]
-    return StudyResult("bias", "\n".join(L), {"rows": rows, "paper": PAPER["table5"]}, time.perf_counter() - t0)
+    return StudyResult("bias", {"rows": rows, "paper": PAPER["table5"]}, time.perf_counter() - t0,
+                       {"drift": drift, "duration": duration, "seeds": seeds})
 
 
 def _draw_truth(rng: np.random.Generator) -> FurutaParams:
@@ -421,16 +287,6 @@ def random_truth(*, seeds: int = 20, duration: float = 30.0, quick: bool = False
     t0 = time.perf_counter()
     jobs = [(i, st, duration, 0.0, data_seed, quick) for st in starts for i in range(seeds)]
     res = _map(_truth_job, jobs, executor, progress, "random truth")
-    L = ["## Random truths, every start condition", "",
-         f"{seeds} true parameter sets drawn uniformly inside the bounds (Table I, and ours on d and k); for each, "
-         f"the paper's 8 experiments of {duration:g} s generated with 2048-count quantisation (no other noise) "
-         "and every recording starting the same way: at rest after a 0 V lead-in (`rest`), at rest with the "
-         "excitation from sample 0 (`input`, u[0] != 0), or cut 0.7-2 s into the run (`moving`: the history "
-         "before the first sample unknown). The default pipeline on exp1-5, scored on exp6-8; it estimates the "
-         "first-sample states of records that do not start at rest on its own. Targets: |alpha error| <= "
-         "0.005, the other five within 2 %, held-out fit theta >= 99 %, beta >= 97 %.", "",
-         "| start | draws | within parameter targets | held-out theta fit % | held-out beta fit % | worst alpha error "
-         "| worst other error % | x0 estimated | identify s |", "|---|---:|---:|---|---|---:|---:|---:|---|"]
     rows: dict[str, Any] = {}
     for st in starts:
         rs = [r for r in res if r["start"] == st and "skipped" not in r]
@@ -442,13 +298,8 @@ def random_truth(*, seeds: int = 20, duration: float = 30.0, quick: bool = False
         est = sum(bool(r["estimated_x0"]) for r in rs)
         rows[st] = {"n": len(rs), "skipped": sk, "within": ok, "fits_ok": fits_ok, "worst_alpha": wa,
                     "worst_other_pct": wo, "x0_estimated": est}
-        L.append(f"| {st} | {len(rs)}{f' (+{sk} skipped)' if sk else ''} | {ok}/{len(rs)} | "
-                 f"{_ms([r['test']['theta_fit'] for r in rs])} | {_ms([r['test']['beta_fit'] for r in rs])} | "
-                 f"{wa:.5f} | {wo:.3f} | {est}/{len(rs)} | {_ms([r['elapsed_s'] for r in rs], 1)} |")
-    L += ["", "Held-out fits on both targets: " + ", ".join(f"{st} {rows[st]['fits_ok']}/{rows[st]['n']}" for st in starts)
-          + ". Before the initial-state convention (issue 11), a record with u[0] != 0 gave alpha 0.987 for a "
-          "true 0.908 and a 28 % off: the first sample's measured velocity was taken as the history's.", ""]
-    return StudyResult("random-truth", "\n".join(L), {"rows": rows, "runs": res}, time.perf_counter() - t0)
+    return StudyResult("random-truth", {"rows": rows, "runs": res}, time.perf_counter() - t0,
+                       {"seeds": seeds, "duration": duration, "starts": list(starts)})
 
 
 def _coverage_job(args: tuple[int, float, float, int, bool]) -> dict[str, Any]:
@@ -476,13 +327,6 @@ def coverage(*, seeds: int = 50, duration: float = 10.0, quick: bool = False, ex
             err = r["params"][n] - r["truth"][n]
             sd = (r["std"] or {}).get(n, float("nan"))
             z[n].append(err / sd if sd and np.isfinite(sd) and sd > 0 else float("nan"))
-    L = ["## Do the standard errors cover the truth?", "",
-         f"{len(res)} true parameter sets drawn uniformly inside the bounds; the paper's 8 experiments of {duration:g} s "
-         f"with white measurement noise of {noise:g} rad on theta and beta (no quantisation), identified by the default "
-         "command line (FOGWO + polish, Jacobian standard errors). For each parameter: how often the 95 % interval "
-         "estimate +- 1.96 std holds the truth (ideal 95 %), and the spread of (estimate - truth) / std (ideal 1).", "",
-         "| parameter | 95 % interval covers the truth | std of (error / standard error) | median standard error |",
-         "|---|---:|---:|---:|"]
     rows = {}
     for n in names:
         zz = np.array(z[n], dtype=float)
@@ -491,12 +335,8 @@ def coverage(*, seeds: int = 50, duration: float = 10.0, quick: bool = False, ex
         sds = [r["std"][n] for r in res if r["std"]]
         rows[n] = {"coverage": cov, "z_std": float(np.std(zz)) if zz.size else float("nan"),
                    "median_std": float(np.median(sds)) if sds else float("nan"), "n": int(zz.size)}
-        L.append(f"| {n} | {100 * cov:.0f} % ({int(np.sum(np.abs(zz) <= 1.96))}/{zz.size}) | {rows[n]['z_std']:.2f} | "
-                 f"{rows[n]['median_std']:.3g} |")
-    L += ["", "With white noise the residuals are white and the linearised covariance is the right one; on a real "
-          "machine the residuals are coloured (unmodelled dynamics, drift) and the same figure is optimistic: use "
-          "`--uncertainty bootstrap` (re-fits over training experiments resampled with replacement) there.", ""]
-    return StudyResult("coverage", "\n".join(L), {"rows": rows, "runs": res}, time.perf_counter() - t0)
+    return StudyResult("coverage", {"rows": rows, "runs": res}, time.perf_counter() - t0,
+                       {"duration": duration, "noise": noise})
 
 
 STUDIES: dict[str, Callable[..., StudyResult]] = {
