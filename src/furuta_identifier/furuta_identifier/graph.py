@@ -416,15 +416,46 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         if "]: done: " in line:
             driver_done.set()
 
-    # The recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S while every
-    # publisher is still alive, so messages not yet taken are delivered (stopping the simulator or
-    # letting the driver exit after a fixed drain lost the tail of the bag under load).
-    # lockstep: simulation time as log time (wall time says nothing about the samples); real time: receive time
     # lockstep, open loop, no predictor: voltages in blocks (/furuta/voltage_block, paced on /clock)
     blocks = (lockstep and predictor is None and excite.get("kind") != "swingup"
               and int(excite.get("block", 1)) > 1)
+    rec_params, topics = _recorder_params(out, storage, excite, lockstep, blocks, predictor)
+    in_flight = int(excite.get("window", 1)) + int(excite.get("block", 1))
+    if processes == "one" and blocks and in_flight > HOST_MAX_IN_FLIGHT:
+        _say(f"{label}--window + --block = {in_flight} samples in flight: more than one process's recorder "
+             f"queues take ({HOST_MAX_IN_FLIGHT}), so a process per node")
+    elif processes == "one" and blocks:
+        return _run_one_process(g, out, rec_params, topics, excite=excite, sim=sim, label=label,
+                                t_start=t_start, marks=marks, timeout=timeout, stop_event=stop_event)
+    rec, simc, ex = _add_nodes(g, rec_params, excite, sim, mode, blocks, predictor, on_excite)
+    limit = timeout if timeout is not None else 60.0 + (duration * 3.0 if lockstep else duration * 1.5)
+    status, rcs = _drive(g, rec, simc, ex, driver_done, lockstep=lockstep, label=label, t_start=t_start,
+                         limit=limit, marks=marks, stop_event=stop_event)
+    wall = time.monotonic() - t_start
+    if rcs.get("record") not in (0, None):
+        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
+    if not (out / "metadata.yaml").is_file():
+        raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {rec.log}")
+    counts = _recorded_counts(rec.log)
+    published = _published_count(simc.log)
+    if status == "ok":
+        _check_counts(out, rec, excite, lockstep, topics, counts, published, label)
+    marks["counts checked"] = time.monotonic()
+    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts,
+            "published": published, "timeline": timeline(g.children, marks)}
+
+
+def _recorder_params(out: Path, storage: str, excite: Mapping[str, Any], lockstep: bool, blocks: bool,
+                     predictor: Mapping[str, Any] | None) -> tuple[dict[str, Any], list[str]]:
+    """The recorder's parameters, and in lockstep the topics it expects every sample on (else ``[]``).
+
+    The recorder closes the bag itself once nothing has arrived for RECORD_IDLE_S while every
+    publisher is still alive, so messages not yet taken are delivered (stopping the simulator or
+    letting the driver exit after a fixed drain lost the tail of the bag under load). Lockstep:
+    simulation time as log time (wall time says nothing about the samples); real time: receive time."""
     rec_params: dict[str, Any] = {"output": str(out), "storage": storage, "idle_timeout": RECORD_IDLE_S,
                                   "log_time": "stamp" if lockstep else "receive"}
+    topics: list[str] = []
     if lockstep:  # the count is known: the recorder closes the bag as soon as it holds every sample
         want = _expected_samples(excite)
         topics = ["/joint_states", "/furuta/applied_voltage"] + ([] if blocks else ["/furuta/voltage"])
@@ -437,13 +468,14 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
         # shut for more than 4 s, and the recorder closed an empty bag): as long as the driver waits
         rec_params.update(outputs=[str(out)], samples_per_bag=[want], topics=topics,
                           idle_timeout=RECORD_IDLE_S + 20.0)
-    in_flight = int(excite.get("window", 1)) + int(excite.get("block", 1))
-    if processes == "one" and blocks and in_flight > HOST_MAX_IN_FLIGHT:
-        _say(f"{label}--window + --block = {in_flight} samples in flight: more than one process's recorder "
-             f"queues take ({HOST_MAX_IN_FLIGHT}), so a process per node")
-    elif processes == "one" and blocks:
-        return _run_one_process(g, out, rec_params, topics, excite=excite, sim=sim, label=label,
-                                t_start=t_start, marks=marks, timeout=timeout, stop_event=stop_event)
+    return rec_params, topics
+
+
+def _add_nodes(g: Graph, rec_params: Mapping[str, Any], excite: Mapping[str, Any], sim: Mapping[str, Any] | None,
+               mode: str, blocks: bool, predictor: Mapping[str, Any] | None,
+               on_excite: Any) -> tuple[Child, Child, Child]:
+    """Add the recorder, the simulator, the predictor (when asked) and the driver, each a process."""
+    lockstep = mode == "lockstep"
     rec = g.add("record", RECORD, rec_params)
     # every reader of /joint_states must be matched before sample 0: the recorder, the driver when it
     # reads the state (lockstep one voltage a message, swing-up) and the predictor (order pairing
@@ -463,12 +495,19 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
                                       predictor is not None and predictor.get("input_topic") == "/furuta/voltage"),
                                   "linger": LINGER_S, **({"block": 1} if lockstep and not blocks else {})},
                on_line=on_excite)
+    return rec, simc, ex
+
+
+def _drive(g: Graph, rec: Child, simc: Child, ex: Child, driver_done: threading.Event, *, lockstep: bool,
+           label: str, t_start: float, limit: float, marks: dict[str, float],
+           stop_event: threading.Event | None) -> tuple[str, dict[str, Any]]:
+    """Start the children, wait for the driver's end and the recorder's close, stop them all:
+    (``"ok"`` or ``"interrupted"``, exit codes)."""
     status = "ok"
     try:
         marks["starting the children"] = time.monotonic()
         g.start()
         marks["children started"] = time.monotonic()
-        limit = timeout if timeout is not None else 60.0 + (duration * 3.0 if lockstep else duration * 1.5)
         # the driver stays alive after its end (its publisher kept for the readers): "done" is its log line
         while ex.running() and not driver_done.is_set():
             if stop_event is not None and stop_event.is_set():
@@ -493,28 +532,23 @@ def run_experiment(out: Path, *, excite: Mapping[str, Any], sim: Mapping[str, An
     finally:
         rcs = g.stop()
         marks["children stopped"] = time.monotonic()
-    wall = time.monotonic() - t_start
-    if rcs.get("record") not in (0, None):
-        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
-    if not (out / "metadata.yaml").is_file():
-        raise GraphError(f"{label}bag {out} was not closed (no metadata.yaml); see {rec.log}")
-    counts = _recorded_counts(rec.log)
-    published = _published_count(simc.log)
-    if status == "ok":
-        want = _expected_samples(excite)
-        if lockstep:
-            expected = {t: want for t in topics}
-        else:
-            # real time: the simulator's own count, and every voltage (with the final 0 V)
-            expected = {"/joint_states": published, "/furuta/applied_voltage": published,
-                        "/furuta/voltage": want + int(bool(excite.get("final_zero", True)))}
-        missing = {t: (counts.get(t), n) for t, n in expected.items() if counts.get(t) != n}
-        if missing:
-            raise GraphError(f"{label}bag {out} is incomplete: " + ", ".join(
-                f"{t} {got} recorded, {n} expected" for t, (got, n) in missing.items()) + f"; see {rec.log}")
-    marks["counts checked"] = time.monotonic()
-    return {"bag": str(out), "wall_s": wall, "status": status, "exit_codes": rcs, "counts": counts,
-            "published": published, "timeline": timeline(g.children, marks)}
+    return status, rcs
+
+
+def _check_counts(out: Path, rec: Child, excite: Mapping[str, Any], lockstep: bool, topics: Sequence[str],
+                  counts: Mapping[str, int], published: int | None, label: str) -> None:
+    """Refuse an incomplete bag: lockstep, every sample on every topic; real time, the simulator's own
+    count and every voltage (with the final 0 V)."""
+    want = _expected_samples(excite)
+    if lockstep:
+        expected = {t: want for t in topics}
+    else:
+        expected = {"/joint_states": published, "/furuta/applied_voltage": published,
+                    "/furuta/voltage": want + int(bool(excite.get("final_zero", True)))}
+    missing = {t: (counts.get(t), n) for t, n in expected.items() if counts.get(t) != n}
+    if missing:
+        raise GraphError(f"{label}bag {out} is incomplete: " + ", ".join(
+            f"{t} {got} recorded, {n} expected" for t, (got, n) in missing.items()) + f"; see {rec.log}")
 
 
 def _run_one_process(g: Graph, out: Path, rec_params: Mapping[str, Any], topics: Sequence[str], *,
@@ -671,8 +705,32 @@ def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, 
         if "]: done: " in line:
             driver_done.set()
 
-    rec = g.add("record", RECORD, {"outputs": [str(o) for o in outs], "samples_per_bag": lengths,
-                                   "topics": topics, "storage": storage, "idle_timeout": RECORD_IDLE_S,
+    rec, simc, excite = _sequence_nodes(g, outs, lengths, topics, storage, sim, block, window)
+    ex = None
+    if not later:
+        ex = g.add("excite", EXCITE, {"signal_files": [str(f) for f in signal_files], **excite}, on_line=on_excite)
+    total_s = sum(lengths) / float((sim or {}).get("rate_hz", 500.0))
+    limit = timeout if timeout is not None else 90.0 + 3.0 * total_s
+    status, rcs, cpu, t_recorded = _stream_sequences(
+        g, rec, simc, ex, excite, signal_files if later else None, lengths, on_excite, driver_done,
+        label=label, t_start=t_start, limit=limit, stop_event=stop_event)
+    wall = time.monotonic() - t_start
+    if rcs.get("record") not in (0, None):
+        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
+    results = _sequence_bags(outs, lengths, topics, _closed_bags(rec.log), status, rec, label)
+    return {"bags": results, "wall_s": wall, "status": status, "exit_codes": rcs,
+            "published": _published_count(simc.log), "log_dir": str(log_dir),
+            "recorded_s": (t_recorded or time.monotonic()) - t_start, "cpu_s": cpu,
+            "cpu_at_first_progress": first}
+
+
+def _sequence_nodes(g: Graph, outs: Sequence[Path], lengths: Sequence[int], topics: Sequence[str], storage: str,
+                    sim: Mapping[str, Any] | None, block: int,
+                    window: int) -> tuple[Child, Child, dict[str, Any]]:
+    """Add the recorder (a bag per experiment, by count) and the lockstep simulator; return them and
+    the driver's parameters (without its signal files)."""
+    rec = g.add("record", RECORD, {"outputs": [str(o) for o in outs], "samples_per_bag": list(lengths),
+                                   "topics": list(topics), "storage": storage, "idle_timeout": RECORD_IDLE_S,
                                    "log_time": "stamp"})  # lockstep: simulation time as log time
     # blocks: the driver paces on /clock, so the recorder is the one /joint_states reader
     simc = g.add("sim", SIM, {**dict(sim or {}), "mode": "lockstep", "wait_for_subscribers": 1,
@@ -681,24 +739,33 @@ def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, 
     excite = {"kind": "sequence", "lockstep": True, "block": block, "window": max(1, int(window)),
               "wait_for_recorder": True, "min_subscribers": 1 if block > 1 else 2, "step_timeout": 30.0,
               "linger": LINGER_S}
-    if not later:
-        ex = g.add("excite", EXCITE, {"signal_files": [str(f) for f in signal_files], **excite}, on_line=on_excite)
+    return rec, simc, excite
+
+
+def _stream_sequences(g: Graph, rec: Child, simc: Child, ex: Child | None, excite: Mapping[str, Any],
+                      signal_files: Any, lengths: Sequence[int], on_excite: Any, driver_done: threading.Event, *,
+                      label: str, t_start: float, limit: float, stop_event: threading.Event | None
+                      ) -> tuple[str, dict[str, Any], dict[str, float | None], float | None]:
+    """Start the graph (the driver once ``signal_files()`` returns, when it is a function), stream
+    until the driver is done and the recorder has closed every bag, stop the children: (status, exit
+    codes, CPU s of each child at the end of the stream, when the recording ended)."""
+    import numpy as np
+
     status = "ok"
-    total_s = sum(lengths) / float((sim or {}).get("rate_hz", 500.0))
-    limit = timeout if timeout is not None else 90.0 + 3.0 * total_s
     cpu: dict[str, float | None] = {}  # CPU s of each child at the end of the stream (Linux)
     t_recorded = None
     try:
         g.start()
-        if later:  # the recorder and the simulator are starting; the driver needs the signals
+        if signal_files is not None:  # the recorder and the simulator are starting; the driver needs the signals
             files = signal_files()
             if files is None:
                 raise GraphError(f"{label}stopped before the driver started")
             got = [int(np.load(f, mmap_mode="r").size) for f in files]
-            if got != lengths:
-                raise GraphError(f"{label}signals of {got} samples, the recorder expects {lengths}")
+            if got != list(lengths):
+                raise GraphError(f"{label}signals of {got} samples, the recorder expects {list(lengths)}")
             ex = g.add("excite", EXCITE, {"signal_files": [str(f) for f in files], **excite}, on_line=on_excite)
             ex.start(g.env)
+        assert ex is not None
         while ex.running() and not driver_done.is_set():
             if stop_event is not None and stop_event.is_set():
                 # Ctrl-C: no more voltages, the simulator ends the block it is in and keeps its
@@ -726,10 +793,14 @@ def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, 
             simc.signal(signal.SIGINT)
     finally:
         rcs = g.stop()
-    wall = time.monotonic() - t_start
-    if rcs.get("record") not in (0, None):
-        raise GraphError(f"{label}recorder exited with status {rcs['record']}; see {rec.log}")
-    closed = _closed_bags(rec.log)
+    return status, rcs, cpu, t_recorded
+
+
+def _sequence_bags(outs: Sequence[Path], lengths: Sequence[int], topics: Sequence[str],
+                   closed: Mapping[str, Mapping[str, int]], status: str, rec: Child,
+                   label: str) -> list[dict[str, Any]]:
+    """Each recorded bag with its counts, checked complete; after an interruption the bags never begun
+    are removed and the unclosed ones skipped."""
     results = []
     for o, n in zip(outs, lengths):
         if not (o / "metadata.yaml").is_file():
@@ -748,10 +819,7 @@ def run_sequences(outs: Sequence[Path], signal_files: Any, *, sim: Mapping[str, 
                 raise GraphError(f"{label}bag {o} is incomplete: " + ", ".join(
                     f"{t} {got} recorded, {n} expected" for t, got in missing.items()) + f"; see {rec.log}")
         results.append({"bag": str(o), "counts": counts, "samples": n})
-    return {"bags": results, "wall_s": wall, "status": status, "exit_codes": rcs,
-            "published": _published_count(simc.log), "log_dir": str(log_dir),
-            "recorded_s": (t_recorded or time.monotonic()) - t_start, "cpu_s": cpu,
-            "cpu_at_first_progress": first}
+    return results
 
 
 def _published_count(log: Path) -> int | None:
@@ -928,7 +996,7 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     # generate: the graphs start while the experiments are designed (names, roles and lengths are
     # known before); the drivers start once the signals are written
     overlap = args.design == "generate"
-    designed = threading.Event()
+    n_each = 0
     if overlap:
         # not even furuta_model.generate is imported before the graphs start (scipy.signal: seconds);
         # names and lengths as the plan and furuta_model.excitation.n_samples give them, which the
@@ -940,101 +1008,8 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     t_design = time.monotonic() - t0
     # default: a base derived from the pid, so two supervisors on one machine do not share domains
     base_domain = args.domain_id if args.domain_id is not None else os.getpid() % 97
-    jobs = max(1, int(args.jobs))
-
-    def one(i: int) -> dict[str, Any]:
-        dom = (base_domain + i) % 100 + 1  # a fresh domain per run: no stale graph state from the last
-        r = runs[i]
-        try:
-            return run_experiment(out / r["name"], excite=r["excite"], sim=sim, mode="lockstep",
-                                  storage=args.storage, domain_id=dom, label=f"{r['name']}: ", stop_event=stop)
-        except GraphError as e:
-            if stop.is_set():
-                raise
-            # one retry on a fresh domain (a foreign node on the domain, a discovery hiccup)
-            _say(f"{e}; retrying once")
-            import shutil
-
-            shutil.rmtree(out / r["name"], ignore_errors=True)
-            return run_experiment(out / r["name"], excite=r["excite"], sim=sim, mode="lockstep",
-                                  storage=args.storage, domain_id=(dom + 50) % 100 + 1, label=f"{r['name']}: ",
-                                  stop_event=stop)
-
-    def shared(idx: Sequence[int], attempt: int = 0) -> dict[str, Any]:
-        """Open-loop runs idx through one graph started once (blocks, ~/reset, a bag per experiment)."""
-        dom = (base_domain + idx[0] + 50 * attempt) % 100 + 1
-        names = "+".join(runs[i]["name"] for i in idx)
-
-        def files() -> list[Path] | None:
-            while not designed.wait(0.1):
-                if stop.is_set():
-                    return None
-            if stop.is_set() or any("excite" not in runs[i] for i in idx):
-                return None
-            return [Path(runs[i]["excite"]["signal_file"]) for i in idx]
-        try:
-            return run_sequences([out / runs[i]["name"] for i in idx], files, lengths=[n_each] * len(idx),
-                                 sim=sim, storage=args.storage, block=args.block, window=args.window,
-                                 domain_id=dom, label=f"{names}: ", stop_event=stop)
-        except GraphError as e:
-            if stop.is_set() or attempt:
-                raise
-            _say(f"{e}; retrying once")
-            import shutil
-
-            for i in idx:
-                shutil.rmtree(out / runs[i]["name"], ignore_errors=True)
-            return shared(idx, attempt + 1)
-
-    results: list[dict[str, Any] | None] = [None] * len(runs)
-    errors: list[str] = []
-
-    def worker(idx: Sequence[int]) -> None:
-        if args.design == "generate":  # open loop: one graph for this share of the runs
-            if not idx or stop.is_set():
-                return
-            try:
-                res = shared(idx)
-            except GraphError as e:
-                errors.append(str(e))
-                stop.set()
-                return
-            if res["status"] != "ok":
-                return
-            for i in idx:
-                results[i] = {"wall_s": res["wall_s"]}
-            _say(f"{', '.join(runs[i]['name'] for i in idx)} done in {res['wall_s']:.1f} s (one graph; "
-                 f"logs in {res['log_dir']})")
-            return
-        for i in idx:
-            if stop.is_set():
-                return
-            try:
-                results[i] = one(i)
-                _say(f"{runs[i]['name']}/{len(runs)} ({runs[i]['role']}, {runs[i]['kind']}) done in "
-                     f"{results[i]['wall_s']:.1f} s")
-            except GraphError as e:
-                errors.append(str(e))
-                stop.set()
-
-    if args.design == "generate":  # contiguous shares: exp1-4 and exp5-8 with two jobs
-        shares = [list(range(len(runs)))[j * len(runs) // jobs:(j + 1) * len(runs) // jobs] for j in range(jobs)]
-    else:
-        shares = [list(range(j, len(runs), jobs)) for j in range(jobs)]
-    # each worker says it is done through an event: Thread.join interrupted by Ctrl-C can mark a
-    # running thread as stopped (CPython 3.11), and the supervisor then exited before its graph was
-    # stopped (the children were left to the parent-death signal, their last log lines lost)
-    finished = [threading.Event() for _ in shares]
-
-    def run_share(j: int) -> None:
-        try:
-            worker(shares[j])
-        finally:
-            finished[j].set()
-
-    threads = [threading.Thread(target=run_share, args=(j,)) for j in range(len(shares))]
-    for t in threads:
-        t.start()
+    jobs = _PaperJobs(args, out, sim, runs, n_each, base_domain, stop)
+    threads, finished = jobs.start(max(1, int(args.jobs)))
     try:
         if overlap:
             try:
@@ -1047,7 +1022,7 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
                 stop.set()  # the graphs stop without a driver
                 raise
             finally:
-                designed.set()
+                jobs.designed.set()
         while not all(f.is_set() for f in finished):
             time.sleep(0.1)
     except KeyboardInterrupt:
@@ -1055,8 +1030,8 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
         while not all(f.is_set() for f in finished):
             time.sleep(0.1)
         return 130
-    if errors:
-        raise GraphError("; ".join(errors))
+    if jobs.errors:
+        raise GraphError("; ".join(jobs.errors))
     if stop.is_set():
         return 130
     manifest = {"design": args.design, "runs": [{k: v for k, v in r.items()} for r in runs], "sim": sim,
@@ -1068,6 +1043,119 @@ def cmd_paper(args: argparse.Namespace, stop: threading.Event) -> int:
     _say(f"{len(runs)} experiments in {out} after {manifest['wall_s']:.1f} s wall "
          f"(train: exp1-exp5, test: exp6-exp8)")
     return 0
+
+
+class _PaperJobs:
+    """The runs of ``furuta-graph paper`` shared among ``--jobs`` threads: ``generate`` streams each
+    thread's contiguous share through one graph once ``designed`` is set; ``live`` runs one graph per
+    experiment. Each run is retried once on a fresh domain; the first error stops the others."""
+
+    def __init__(self, args: argparse.Namespace, out: Path, sim: dict[str, Any], runs: list[dict[str, Any]],
+                 n_each: int, base_domain: int, stop: threading.Event) -> None:
+        self.args, self.out, self.sim, self.runs, self.n_each = args, out, sim, runs, n_each
+        self.base_domain, self.stop = base_domain, stop
+        self.designed = threading.Event()
+        self.results: list[dict[str, Any] | None] = [None] * len(runs)
+        self.errors: list[str] = []
+
+    def one(self, i: int) -> dict[str, Any]:
+        """Run ``i`` through a graph of its own."""
+        args, out, r, stop = self.args, self.out, self.runs[i], self.stop
+        dom = (self.base_domain + i) % 100 + 1  # a fresh domain per run: no stale graph state from the last
+        try:
+            return run_experiment(out / r["name"], excite=r["excite"], sim=self.sim, mode="lockstep",
+                                  storage=args.storage, domain_id=dom, label=f"{r['name']}: ", stop_event=stop)
+        except GraphError as e:
+            if stop.is_set():
+                raise
+            # one retry on a fresh domain (a foreign node on the domain, a discovery hiccup)
+            _say(f"{e}; retrying once")
+            import shutil
+
+            shutil.rmtree(out / r["name"], ignore_errors=True)
+            return run_experiment(out / r["name"], excite=r["excite"], sim=self.sim, mode="lockstep",
+                                  storage=args.storage, domain_id=(dom + 50) % 100 + 1, label=f"{r['name']}: ",
+                                  stop_event=stop)
+
+    def shared(self, idx: Sequence[int], attempt: int = 0) -> dict[str, Any]:
+        """Open-loop runs idx through one graph started once (blocks, ~/reset, a bag per experiment)."""
+        args, out, runs, stop = self.args, self.out, self.runs, self.stop
+        dom = (self.base_domain + idx[0] + 50 * attempt) % 100 + 1
+        names = "+".join(runs[i]["name"] for i in idx)
+
+        def files() -> list[Path] | None:
+            while not self.designed.wait(0.1):
+                if stop.is_set():
+                    return None
+            if stop.is_set() or any("excite" not in runs[i] for i in idx):
+                return None
+            return [Path(runs[i]["excite"]["signal_file"]) for i in idx]
+        try:
+            return run_sequences([out / runs[i]["name"] for i in idx], files, lengths=[self.n_each] * len(idx),
+                                 sim=self.sim, storage=args.storage, block=args.block, window=args.window,
+                                 domain_id=dom, label=f"{names}: ", stop_event=stop)
+        except GraphError as e:
+            if stop.is_set() or attempt:
+                raise
+            _say(f"{e}; retrying once")
+            import shutil
+
+            for i in idx:
+                shutil.rmtree(out / runs[i]["name"], ignore_errors=True)
+            return self.shared(idx, attempt + 1)
+
+    def worker(self, idx: Sequence[int]) -> None:
+        """Run one thread's share, recording results and the first error."""
+        runs, stop = self.runs, self.stop
+        if self.args.design == "generate":  # open loop: one graph for this share of the runs
+            if not idx or stop.is_set():
+                return
+            try:
+                res = self.shared(idx)
+            except GraphError as e:
+                self.errors.append(str(e))
+                stop.set()
+                return
+            if res["status"] != "ok":
+                return
+            for i in idx:
+                self.results[i] = {"wall_s": res["wall_s"]}
+            _say(f"{', '.join(runs[i]['name'] for i in idx)} done in {res['wall_s']:.1f} s (one graph; "
+                 f"logs in {res['log_dir']})")
+            return
+        for i in idx:
+            if stop.is_set():
+                return
+            try:
+                self.results[i] = self.one(i)
+                _say(f"{runs[i]['name']}/{len(runs)} ({runs[i]['role']}, {runs[i]['kind']}) done in "
+                     f"{self.results[i]['wall_s']:.1f} s")  # type: ignore[index]
+            except GraphError as e:
+                self.errors.append(str(e))
+                stop.set()
+
+    def start(self, jobs: int) -> tuple[list[threading.Thread], list[threading.Event]]:
+        """Start a thread per share; each sets its event when done."""
+        n = len(self.runs)
+        if self.args.design == "generate":  # contiguous shares: exp1-4 and exp5-8 with two jobs
+            shares = [list(range(n))[j * n // jobs:(j + 1) * n // jobs] for j in range(jobs)]
+        else:
+            shares = [list(range(j, n, jobs)) for j in range(jobs)]
+        # each worker says it is done through an event: Thread.join interrupted by Ctrl-C can mark a
+        # running thread as stopped (CPython 3.11), and the supervisor then exited before its graph was
+        # stopped (the children were left to the parent-death signal, their last log lines lost)
+        finished = [threading.Event() for _ in shares]
+
+        def run_share(j: int) -> None:
+            try:
+                self.worker(shares[j])
+            finally:
+                finished[j].set()
+
+        threads = [threading.Thread(target=run_share, args=(j,)) for j in range(len(shares))]
+        for t in threads:
+            t.start()
+        return threads, finished
 
 
 def build_parser() -> argparse.ArgumentParser:

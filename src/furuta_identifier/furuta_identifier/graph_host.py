@@ -123,89 +123,21 @@ def main(args: list[str] | None = None) -> int:
     nodes: list[Any] = []
     executor = None
     try:
-        # the recorder last: a node refusing its parameters leaves no bag behind
-        from furuta_sim_node.sim_node import SimNode
-
-        try:
-            sim = SimNode()
-            nodes.append(sim)
-            param_check.check_overrides(sim, argv)
-        except Exception as e:  # noqa: BLE001 - invalid parameters: say why, exit 2
-            _say(f"furuta_sim: invalid parameters: {e}")
-            return 2
-        from furuta_sim_node.excite_node import ExciteNode
-
-        try:
-            ex = ExciteNode()
-            nodes.append(ex)
-            param_check.check_overrides(ex, argv)
-        except Exception as e:  # noqa: BLE001
-            _say(f"furuta_excite: invalid parameters: {e}")
-            return 2
-        from furuta_identifier.recorder import RecorderNode, spin_until_quiet
-
-        try:
-            rec = RecorderNode()
-            nodes.append(rec)
-            param_check.check_overrides(rec, argv)
-        except Exception as e:  # noqa: BLE001
-            if len(nodes) == 3:
-                nodes[-1].sink.close()  # its bags were created: closed empty, the supervisor removes them
-            _say(f"furuta_record: {e}")
-            return 2
+        built = _make_nodes(argv, nodes)
+        if isinstance(built, int):
+            return built
+        sim, ex, rec = built
         _warm_up(sim)
-        # discovery runs in the middleware's threads: the counts are polled, nothing is spun yet
-        t0 = time.monotonic()
-        while (missing := unmatched(nodes)) and not stop:
-            if time.monotonic() - t0 > MATCH_TIMEOUT_S:
-                _say(f"furuta_graph_host: not matched after {MATCH_TIMEOUT_S:g} s: {'; '.join(missing)}")
-                rec.sink.close()
-                return 1
-            time.sleep(0.005)
-        if stop:  # before the first voltage: an empty bag, closed
-            rec.sink.close()
-            _say(f"furuta_record: closed {rec.summary()} (signal {stop.signum} before the start)")
-            return 130
-        _say(f"furuta_graph_host: every shared endpoint matched on both sides after {time.monotonic() - t0:.3f} s")
-        # a 10 ms timer says when the run is over
-        finished = Future()
-        t_complete: list[float] = []
-
-        def check() -> None:
-            if finished.done():
-                return
-            if stop or ex.error is not None or (rec.sink.complete and ex.done):
-                finished.set_result(True)
-            elif rec.sink.complete:  # the driver's last /clock is queued: it is done next
-                t_complete.append(time.monotonic())
-                if t_complete[-1] - t_complete[0] > DRAIN_MAX_S:
-                    _say(f"furuta_graph_host: the driver was not done {DRAIN_MAX_S:g} s after the last bag")
-                    finished.set_result(False)
-
-        ex.create_timer(0.01, check)
+        rc = _wait_matched(nodes, rec, stop)
+        if rc is not None:
+            return rc
+        finished = _end_timer(ex, rec, stop)
         # every node joins before the first spin (the driver sends from its first tick on); spin_once,
         # not spin_until_future_complete, which hung now and then (1 run in 3) with no callback running
         executor = qos.make_executor()
         for n in nodes:
             executor.add_node(n)
-        try:
-            while not finished.done():
-                executor.spin_once(timeout_sec=0.1)
-            if stop or ex.error is not None:
-                # no more blocks; the simulator ended the block it was in (one callback); the recorder
-                # takes what it has not taken yet, then the bags are closed
-                ex.done = True
-                sim.stop_stepping = True
-                spin_until_quiet(executor, rec, DRAIN_MAX_S, DRAIN_QUIET_S, 0.02)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            why = (f"signal {stop.signum}" if stop else f"driver failed: {ex.error}" if ex.error is not None
-                   else "every bag complete" if rec.sink.complete else "stopped")
-            rec.sink.close()
-            _say(f"furuta_record: closed {rec.summary()} ({why})")
-            _say(f"furuta_sim: {sim.n_published} samples published ({sim.n_waited} waited "
-                 f"{sim.t_waited:.2f} s for a full writer history)")
+        _spin(executor, finished, sim, ex, rec, stop)
         if ex.error is not None:
             return 1
         return 130 if stop else 0
@@ -215,6 +147,107 @@ def main(args: list[str] | None = None) -> int:
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown()
+
+
+def _make_nodes(argv: Sequence[str], nodes: list[Any]) -> tuple[Any, Any, Any] | int:
+    """The simulator, the driver and the recorder (appended to ``nodes`` as they are made), or exit
+    status 2 with the failing node's reason on stderr. The recorder last: a node refusing its
+    parameters leaves no bag behind."""
+    from furuta_sim_node.sim_node import SimNode
+
+    try:
+        sim = SimNode()
+        nodes.append(sim)
+        param_check.check_overrides(sim, argv)
+    except Exception as e:  # noqa: BLE001 - invalid parameters: say why, exit 2
+        _say(f"furuta_sim: invalid parameters: {e}")
+        return 2
+    from furuta_sim_node.excite_node import ExciteNode
+
+    try:
+        ex = ExciteNode()
+        nodes.append(ex)
+        param_check.check_overrides(ex, argv)
+    except Exception as e:  # noqa: BLE001
+        _say(f"furuta_excite: invalid parameters: {e}")
+        return 2
+    from furuta_identifier.recorder import RecorderNode
+
+    try:
+        rec = RecorderNode()
+        nodes.append(rec)
+        param_check.check_overrides(rec, argv)
+    except Exception as e:  # noqa: BLE001
+        if len(nodes) == 3:
+            nodes[-1].sink.close()  # its bags were created: closed empty, the supervisor removes them
+        _say(f"furuta_record: {e}")
+        return 2
+    return sim, ex, rec
+
+
+def _wait_matched(nodes: Sequence[Any], rec: Any, stop: Any) -> int | None:
+    """Poll until every shared endpoint is matched on both sides (discovery runs in the middleware's
+    threads: nothing is spun yet); None to go on, else the exit status (the bags closed empty)."""
+    t0 = time.monotonic()
+    while (missing := unmatched(nodes)) and not stop:
+        if time.monotonic() - t0 > MATCH_TIMEOUT_S:
+            _say(f"furuta_graph_host: not matched after {MATCH_TIMEOUT_S:g} s: {'; '.join(missing)}")
+            rec.sink.close()
+            return 1
+        time.sleep(0.005)
+    if stop:  # before the first voltage: an empty bag, closed
+        rec.sink.close()
+        _say(f"furuta_record: closed {rec.summary()} (signal {stop.signum} before the start)")
+        return 130
+    _say(f"furuta_graph_host: every shared endpoint matched on both sides after {time.monotonic() - t0:.3f} s")
+    return None
+
+
+def _end_timer(ex: Any, rec: Any, stop: Any) -> Future:
+    """A 10 ms timer on the driver that completes the returned future when the run is over (a stop
+    signal, the driver's failure, or every bag complete and the driver done; False when the driver is
+    not done ``DRAIN_MAX_S`` after the last bag)."""
+    finished = Future()
+    t_complete: list[float] = []
+
+    def check() -> None:
+        if finished.done():
+            return
+        if stop or ex.error is not None or (rec.sink.complete and ex.done):
+            finished.set_result(True)
+        elif rec.sink.complete:  # the driver's last /clock is queued: it is done next
+            t_complete.append(time.monotonic())
+            if t_complete[-1] - t_complete[0] > DRAIN_MAX_S:
+                _say(f"furuta_graph_host: the driver was not done {DRAIN_MAX_S:g} s after the last bag")
+                finished.set_result(False)
+
+    ex.create_timer(0.01, check)
+    return finished
+
+
+def _spin(executor: Any, finished: Future, sim: Any, ex: Any, rec: Any, stop: Any) -> None:
+    """Spin until the run is over; after a stop or a failure let the recorder take what is queued;
+    close the bags and print the closing lines the supervisor reads."""
+    from furuta_identifier.recorder import spin_until_quiet
+
+    try:
+        while not finished.done():
+            executor.spin_once(timeout_sec=0.1)
+        if stop or ex.error is not None:
+            # no more blocks; the simulator ended the block it was in (one callback); the recorder
+            # takes what it has not taken yet, then the bags are closed
+            ex.done = True
+            sim.stop_stepping = True
+            spin_until_quiet(executor, rec, DRAIN_MAX_S, DRAIN_QUIET_S, 0.02)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        why = (f"signal {stop.signum}" if stop else f"driver failed: {ex.error}" if ex.error is not None
+               else "every bag complete" if rec.sink.complete else "stopped")
+        rec.sink.close()
+        _say(f"furuta_record: closed {rec.summary()} ({why})")
+        _say(f"furuta_sim: {sim.n_published} samples published ({sim.n_waited} waited "
+             f"{sim.t_waited:.2f} s for a full writer history)")
 
 
 if __name__ == "__main__":

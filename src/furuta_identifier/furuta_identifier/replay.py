@@ -84,46 +84,18 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     log = log or Path(os.devnull)
     proc = _node_process(node_params, log)
     n = exp.n
-    pred = np.full((n, 2), np.nan)
-    err = np.full((n, 2), np.nan)
-    fc = np.full((n, 2), np.nan)  # the closed loop's forecast for each sample (closed_loop with references)
+    got = _Received(n, float(exp.ts))
     sent = np.zeros(n, dtype=np.int64)
-    recv = np.zeros(n, dtype=np.int64)
-    ts = float(exp.ts)
     rclpy.init()
     node = rclpy.create_node("furuta_replay")
-
-    def index(msg: JointState) -> int:
-        return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / ts))
-
-    def on_pred(msg: JointState, info: Any) -> None:
-        k = index(msg)
-        if 0 <= k < n:
-            pred[k] = msg.position[:2]
-            try:
-                recv[k] = int(info["received_timestamp"])
-            except (TypeError, KeyError):
-                recv[k] = time.time_ns()
-
-    def on_err(msg: JointState) -> None:
-        k = index(msg)
-        if 0 <= k < n:
-            err[k] = msg.position[:2]
-
-    def on_forecast(msg: JointState) -> None:
-        k = index(msg)
-        if 0 <= k < n:
-            fc[k] = msg.position[:2]
-
     pub_u = node.create_publisher(Float64, APPLIED_VOLTAGE, STREAM)
     pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
     pub_j = node.create_publisher(JointState, JOINT_STATES, STREAM)
-    node.create_subscription(JointState, PREDICTION, on_pred, STREAM)
-    node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM)
-    node.create_subscription(JointState, FORECAST, on_forecast, STREAM)
+    node.create_subscription(JointState, PREDICTION, got.on_pred, STREAM)
+    node.create_subscription(JointState, PREDICTION_ERROR, got.on_err, STREAM)
+    node.create_subscription(JointState, FORECAST, got.on_forecast, STREAM)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    x = exp.extras
     loads = [os.getloadavg()[0]]
     try:
         end = time.monotonic() + timeout
@@ -133,39 +105,14 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
             if time.monotonic() > end or proc.poll() is not None:
                 raise RuntimeError(f"the identifier node did not come up (exit {proc.poll()}); see {log}")
             ex.spin_once(timeout_sec=0.05)
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            ex.spin_once(timeout_sec=0.05)
+        _spin_for(ex, 1.0)
         loads.append(os.getloadavg()[0])
         t0 = time.monotonic()
-        js = JointState(name=["arm_joint", "pendulum_joint"])
-        for k in range(n):
-            for p, name in zip(pub_r, LOOP_EXTRAS):
-                p.publish(Float64(data=float(x[name][k]) if name in x else 0.0))
-            pub_u.publish(Float64(data=float(exp.u[k])))
-            js.position = [float(exp.theta[k]), float(exp.beta[k])]
-            st = k * ts
-            js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
-            pub_j.publish(js)
-            sent[k] = time.time_ns()
-            if pace == "lockstep":
-                deadline = time.monotonic() + timeout
-                while recv[k] == 0 and time.monotonic() < deadline:
-                    ex.spin_once(timeout_sec=0.01)
-                if recv[k] == 0:
-                    raise RuntimeError(f"no prediction for sample {k} within {timeout:g} s; see {log}")
-                continue
-            while True:  # serve the subscriptions until the next sample is due
-                left = t0 + (k + 1) * ts - time.monotonic()
-                if left <= 0:
-                    break
-                ex.spin_once(timeout_sec=left)
+        _publish_run(exp, ex, pub_u, pub_r, pub_j, sent, got.recv, pace=pace, timeout=timeout, log=log, t0=t0)
         end = time.monotonic() + 3.0
-        while time.monotonic() < end and np.count_nonzero(recv) < n:
+        while time.monotonic() < end and np.count_nonzero(got.recv) < n:
             ex.spin_once(timeout_sec=0.05)
-        linger = time.monotonic() + 0.3
-        while time.monotonic() < linger:
-            ex.spin_once(timeout_sec=0.05)
+        _spin_for(ex, 0.3)
         loads.append(os.getloadavg()[0])
         wall = time.monotonic() - t0
     finally:
@@ -179,8 +126,85 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
             proc.wait()
         node.destroy_node()
         rclpy.try_shutdown()
-    return {"sent_ns": sent, "recv_ns": recv, "pred": pred, "err": err, "forecast": fc, "load": loads, "wall_s": wall,
-            "node_log": str(log), "node_cpu_s": node_cpu}
+    return {"sent_ns": sent, "recv_ns": got.recv, "pred": got.pred, "err": got.err, "forecast": got.fc,
+            "load": loads, "wall_s": wall, "node_log": str(log), "node_cpu_s": node_cpu}
+
+
+class _Received:
+    """What the identifier node published, by sample index (from the JointState stamp): prediction,
+    its error and the closed loop's forecast (``(n, 2)`` theta/beta, NaN where none came), and when each
+    prediction was delivered (ns, the middleware's receive time; 0: none)."""
+
+    def __init__(self, n: int, ts: float) -> None:
+        import numpy as np
+
+        self.n, self.ts = n, ts
+        self.pred = np.full((n, 2), np.nan)
+        self.err = np.full((n, 2), np.nan)
+        self.fc = np.full((n, 2), np.nan)  # the closed loop's forecast for each sample (closed_loop with references)
+        self.recv = np.zeros(n, dtype=np.int64)
+
+    def index(self, msg: Any) -> int:
+        return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / self.ts))
+
+    def on_pred(self, msg: Any, info: Any) -> None:
+        k = self.index(msg)
+        if 0 <= k < self.n:
+            self.pred[k] = msg.position[:2]
+            try:
+                self.recv[k] = int(info["received_timestamp"])
+            except (TypeError, KeyError):
+                self.recv[k] = time.time_ns()
+
+    def on_err(self, msg: Any) -> None:
+        k = self.index(msg)
+        if 0 <= k < self.n:
+            self.err[k] = msg.position[:2]
+
+    def on_forecast(self, msg: Any) -> None:
+        k = self.index(msg)
+        if 0 <= k < self.n:
+            self.fc[k] = msg.position[:2]
+
+
+def _spin_for(ex: Any, seconds: float) -> None:
+    """Serve the subscriptions for ``seconds``."""
+    until = time.monotonic() + seconds
+    while time.monotonic() < until:
+        ex.spin_once(timeout_sec=0.05)
+
+
+def _publish_run(exp: Any, ex: Any, pub_u: Any, pub_r: Sequence[Any], pub_j: Any, sent: Any, recv: Any, *,
+                 pace: str, timeout: float, log: Path, t0: float) -> None:
+    """Publish every sample as the machine would (references, applied voltage, then the JointState
+    with the recorded stamp): at the bag's rate from ``t0`` (realtime) or each once the last was
+    predicted (lockstep), recording when each JointState went out in ``sent``."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    ts, x = float(exp.ts), exp.extras
+    js = JointState(name=["arm_joint", "pendulum_joint"])
+    for k in range(exp.n):
+        for p, name in zip(pub_r, LOOP_EXTRAS):
+            p.publish(Float64(data=float(x[name][k]) if name in x else 0.0))
+        pub_u.publish(Float64(data=float(exp.u[k])))
+        js.position = [float(exp.theta[k]), float(exp.beta[k])]
+        st = k * ts
+        js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
+        pub_j.publish(js)
+        sent[k] = time.time_ns()
+        if pace == "lockstep":
+            deadline = time.monotonic() + timeout
+            while recv[k] == 0 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.01)
+            if recv[k] == 0:
+                raise RuntimeError(f"no prediction for sample {k} within {timeout:g} s; see {log}")
+            continue
+        while True:  # serve the subscriptions until the next sample is due
+            left = t0 + (k + 1) * ts - time.monotonic()
+            if left <= 0:
+                break
+            ex.spin_once(timeout_sec=left)
 
 
 def _cpu_seconds(pid: int) -> float | None:
