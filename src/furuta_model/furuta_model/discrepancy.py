@@ -874,35 +874,19 @@ def discover(
         raise InvalidInputError(f"max_effects must be an integer >= 0, got {max_effects!r}")
     t0 = time.perf_counter()
     say = progress or (lambda m: None)
-    tr_e, te_e = _exps(train, "train"), _exps(test, "test")
-    cands = list(candidates) if candidates is not None else _registry.candidates("free-run")
-    for c in cands:
-        kernel_effect(c)  # unknown, or registered without a term in the compiled kernel: refused here
-    tr_e = [rest_anchored(e) for e in tr_e]  # type: ignore[misc]  # at rest: the lead-in's mean state
-    te_e = [rest_anchored(e) for e in te_e]  # type: ignore[misc]
-    check_excitation(tr_e)  # refuses data that cannot determine even the base model
-    est_x = None
-    if needs_estimate(tr_e + te_e):
-        # a record that does not start at rest: its first-sample state is estimated once, with the
-        # base model, and every structure compared afterwards starts from the same estimate (else
-        # the candidate terms soak up the initial-state error and get named)
-        say("estimating the first-sample states (records that do not start at rest)")
-        raw = (tr_e, te_e)
-        tr_e, te_e, est_x = _estimate_first_samples(tr_e, te_e, config, seed, memory, transient, w_theta, w_beta)
-    tr = _Data(tr_e, memory, transient, w_theta, w_beta)
-    te = _Data(te_e, memory, transient, w_theta, w_beta)
-    s0 = EffectStructure([])
-    if base_x is None and est_x is not None:
-        bx = est_x
+    lp, cands = _FreeRunLoop.start(train, test, candidates, config, seed, memory, transient, w_theta, w_beta,
+                                   max_nfev, say)
+    if base_x is None and lp.est_x is not None:
+        bx = lp.est_x
     elif base_x is None:
         say("identifying the base model (paper's six parameters)")
-        bx = _identify_base(tr_e, config, seed, memory, progress)
+        bx = _identify_base(lp.tr_e, config, seed, memory, progress)
     else:
         bx = np.asarray(base_x, dtype=np.float64).ravel()[:6]
     t_base = time.perf_counter() - t0
-    base = fit_structure(s0, tr, bx, max_nfev=max_nfev * 3, test=te)
+    base = fit_structure(EffectStructure([]), lp.tr, bx, max_nfev=max_nfev * 3, test=lp.te)
     say(f"base model: held-out theta fit {base.test['theta_fit']:.2f} %, beta fit {base.test['beta_fit']:.2f} %")
-    analysis = analyse_residuals(base, tr_e, te_e, memory=memory, transient=transient)
+    analysis = analyse_residuals(base, lp.tr_e, lp.te_e, memory=memory, transient=transient)
     analysis_base = analysis
     cur = base
     steps: list[Step] = []
@@ -910,6 +894,67 @@ def discover(
         remaining = [c for c in cands if c not in cur.effects]
         if not remaining:
             break
+        cur, scores, fits = lp.refit_round(rnd, cur, remaining, n_refit)
+        kept = lp.decide(cur, fits, scores, analysis, steps)
+        if kept is None:
+            break
+        cur = kept
+        analysis = analyse_residuals(cur, lp.tr_e, lp.te_e, memory=memory, transient=transient)
+    final_analysis = analysis  # computed on ``cur`` (recomputed after every kept effect)
+    unexplained = unexplained_structure(cur, final_analysis)
+    named = tuple(s.effect for s in steps if s.kept)
+    return DiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), analysis_base, final_analysis,
+                           CRITERION, {"base_identification_s": t_base, "total_s": time.perf_counter() - t0},
+                           int(seed), memory)
+
+
+class _FreeRunLoop:
+    """The data and settings of one :func:`discover` run, and its two steps per round.
+
+    Holds the training and held-out experiments (their first-sample states re-estimated after a kept
+    effect when they were estimated at all, ``est_x`` not None) and their packed :class:`_Data`.
+    """
+
+    def __init__(self, tr_e: list[Experiment], te_e: list[Experiment], est_x: Optional[NDArray[np.float64]],
+                 raw: Optional[tuple[list[Experiment], list[Experiment]]], config: Any, seed: int,
+                 memory: int | None, transient: float, w_theta: float, w_beta: float, max_nfev: int,
+                 say: ProgressFn) -> None:
+        self.memory, self.transient, self.w_theta, self.w_beta = memory, transient, w_theta, w_beta
+        self.max_nfev, self.say, self.est_x = max_nfev, say, est_x
+        self.raw, self.config, self.seed = raw, config, seed  # the records before their states were estimated
+        self._set(tr_e, te_e)
+
+    def _set(self, tr_e: list[Experiment], te_e: list[Experiment]) -> None:
+        self.tr_e, self.te_e = tr_e, te_e
+        self.tr = _Data(tr_e, self.memory, self.transient, self.w_theta, self.w_beta)
+        self.te = _Data(te_e, self.memory, self.transient, self.w_theta, self.w_beta)
+
+    @classmethod
+    def start(cls, train: Sequence[Any], test: Sequence[Any], candidates: Sequence[str] | None, config: Any,
+              seed: int, memory: int | None, transient: float, w_theta: float, w_beta: float, max_nfev: int,
+              say: ProgressFn) -> tuple["_FreeRunLoop", list[str]]:
+        """Read and check the experiments and the candidates; estimate first samples where needed."""
+        tr_e, te_e = _exps(train, "train"), _exps(test, "test")
+        cands = list(candidates) if candidates is not None else _registry.candidates("free-run")
+        for c in cands:
+            kernel_effect(c)  # unknown, or registered without a term in the compiled kernel: refused here
+        tr_e = [rest_anchored(e) for e in tr_e]  # type: ignore[misc]  # at rest: the lead-in's mean state
+        te_e = [rest_anchored(e) for e in te_e]  # type: ignore[misc]
+        check_excitation(tr_e)  # refuses data that cannot determine even the base model
+        est_x = raw = None
+        if needs_estimate(tr_e + te_e):
+            # a record that does not start at rest: its first-sample state is estimated once, with the
+            # base model, and every structure compared afterwards starts from the same estimate (else
+            # the candidate terms soak up the initial-state error and get named)
+            say("estimating the first-sample states (records that do not start at rest)")
+            raw = (tr_e, te_e)
+            tr_e, te_e, est_x = _estimate_first_samples(tr_e, te_e, config, seed, memory, transient, w_theta, w_beta)
+        return cls(tr_e, te_e, est_x, raw, config, seed, memory, transient, w_theta, w_beta, max_nfev, say), cands
+
+    def refit_round(self, rnd: int, cur: Fit, remaining: Sequence[str], n_refit: int
+                    ) -> tuple[Fit, dict[str, float], list[tuple[Fit, Effect, str]]]:
+        """Score every remaining candidate, refit the ``n_refit`` best; fits sorted by BIC (best first)."""
+        tr, te, max_nfev, say = self.tr, self.te, self.max_nfev, self.say
         # null refit: the current structure alone gets the same extra iterations a candidate gets, so
         # progress of the local fit along the servo's alpha-a-b ridge is never credited to an effect
         null = fit_structure(cur.structure, tr, cur.x, max_nfev=max_nfev * 2, test=te)
@@ -931,7 +976,12 @@ def discover(
             say(f"  refit +{c}{' (' + variant + ')' if variant else ''}: dBIC {f.bic - cur.bic:.1f}, "
                 f"held-out cost {cur.test_cost:.4g} -> {f.test_cost:.4g}")
         fits.sort(key=lambda t: t[0].bic)
-        kept_any = False
+        return cur, scores, fits
+
+    def decide(self, cur: Fit, fits: Sequence[tuple[Fit, Effect, str]], scores: Mapping[str, float],
+               analysis: Mapping[str, Any], steps: list[Step]) -> Optional[Fit]:
+        """Apply the keep rule to the two BIC-best refits (appending a :class:`Step` for each one looked
+        at); the polished model with the kept effect, or None if none is kept."""
         for f, e, variant in fits[:2]:
             dbic = f.bic - cur.bic
             drop = _rel_drop(cur.test_cost, f.test_cost)
@@ -945,41 +995,36 @@ def discover(
             steps.append(Step(e.identifier, variant, ev, float(-dbic), added,
                               {"theta_fit": cur.test["theta_fit"], "beta_fit": cur.test["beta_fit"]},
                               {"theta_fit": f.test["theta_fit"], "beta_fit": f.test["beta_fit"]}, kept, f))
-            say(f"  {'KEPT' if kept else 'rejected'} {e.identifier}: dBIC {dbic:.1f}, held-out cost drop "
-                f"{100 * drop:.2f} %")
+            self.say(f"  {'KEPT' if kept else 'rejected'} {e.identifier}: dBIC {dbic:.1f}, held-out cost drop "
+                     f"{100 * drop:.2f} %")
             if kept:
-                # polish the kept model to convergence before the next round compares against it
-                f2 = fit_structure(f.structure, tr, f.x, max_nfev=max_nfev * 4, test=te)
-                cur = f2 if f2.cost < f.cost else f
-                # first-sample states fitted again under the model that now has it, alternating with
-                # its parameters until the cost settles (each refit starts at cur.x on the new states:
-                # never worse there, and every figure on the same states)
-                for _ in range(RESTATE_ROUNDS if est_x is not None else 0):
-                    tr_e = _restate(cur.structure, cur.x, tr_e, memory, transient, w_theta, w_beta)
-                    te_e = _restate(cur.structure, cur.x, te_e, memory, transient, w_theta, w_beta)
-                    tr = _Data(tr_e, memory, transient, w_theta, w_beta)
-                    te = _Data(te_e, memory, transient, w_theta, w_beta)
-                    before = cur.cost
-                    cur = fit_structure(cur.structure, tr, cur.x, max_nfev=max_nfev * 2, test=te)
-                    if cur.cost > 0.99 * before:
-                        break
-                if est_x is not None:
-                    say(f"  identifying the model with {e.identifier} afresh (first-sample states estimated)")
-                    cur, tr_e, te_e, tr, te = _reidentify(cur, tr_e, te_e, tr, te, raw, config, seed, memory,
-                                                          transient, w_theta, w_beta, max_nfev)
-                kept_any = True
-                break
+                return self.polish_kept(f, e)
             if dbic >= -BIC_MARGIN:
                 break
-        if not kept_any:
-            break
-        analysis = analyse_residuals(cur, tr_e, te_e, memory=memory, transient=transient)
-    final_analysis = analysis  # computed on ``cur`` (recomputed after every kept effect)
-    unexplained = unexplained_structure(cur, final_analysis)
-    named = tuple(s.effect for s in steps if s.kept)
-    return DiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), analysis_base, final_analysis,
-                           CRITERION, {"base_identification_s": t_base, "total_s": time.perf_counter() - t0},
-                           int(seed), memory)
+        return None
+
+    def polish_kept(self, f: Fit, e: Effect) -> Fit:
+        """The kept model polished to convergence before the next round compares against it."""
+        f2 = fit_structure(f.structure, self.tr, f.x, max_nfev=self.max_nfev * 4, test=self.te)
+        cur = f2 if f2.cost < f.cost else f
+        # first-sample states fitted again under the model that now has it, alternating with
+        # its parameters until the cost settles (each refit starts at cur.x on the new states:
+        # never worse there, and every figure on the same states)
+        for _ in range(RESTATE_ROUNDS if self.est_x is not None else 0):
+            args = (self.memory, self.transient, self.w_theta, self.w_beta)
+            self._set(_restate(cur.structure, cur.x, self.tr_e, *args),
+                      _restate(cur.structure, cur.x, self.te_e, *args))
+            before = cur.cost
+            cur = fit_structure(cur.structure, self.tr, cur.x, max_nfev=self.max_nfev * 2, test=self.te)
+            if cur.cost > 0.99 * before:
+                break
+        if self.est_x is not None:
+            assert self.raw is not None
+            self.say(f"  identifying the model with {e.identifier} afresh (first-sample states estimated)")
+            cur, self.tr_e, self.te_e, self.tr, self.te = _reidentify(
+                cur, self.tr_e, self.te_e, self.tr, self.te, self.raw, self.config, self.seed, self.memory,
+                self.transient, self.w_theta, self.w_beta, self.max_nfev)
+        return cur
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1671,77 +1716,138 @@ def discover_shooting(
     t0 = time.perf_counter()
     say = progress or (lambda m: None)
     tr_e, te_e = _exps(train, "train"), _exps(test, "test")
-    known = {e: s for s, m in SHOOTING_EFFECTS.items() for e in m}
+    hosted, skipped = _shooting_candidates(candidates)
+    bnd = shooting_bounds(bounds)
+    lp = _ShootLoop(tr_e, te_e, {"pendulum": horizon, "servo": servo_horizon}, smoothing, start_time, bnd,
+                    max_nfev, min_fit_gain, say)
+    base = {s: _shoot_base(s, lp.trd[s], lp.ted[s], bnd, max_nfev) for s in lp.trd}
+    say(f"base (paper's structure, multiple shooting): held-out theta {base['servo'].test['fit']:.2f} % "
+        f"(baseline {base['servo'].test['baseline_fit']:.2f} %), beta {base['pendulum'].test['fit']:.2f} % "
+        f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
+    cur = dict(base)
+    steps: list[ShootingStep] = []
+    cl_base = lp.cl_fig(cur)
+    lp.closed_loop = cl_base is not None
+    if cl_base is not None:
+        say(f"base, closed loop on the held-out runs (each with its own controller): theta {_pct(cl_base['theta_fit'])}, "
+            f"beta {_pct(cl_base['beta_fit'])}")
+    for rnd in range(int(max_effects)):
+        fits = lp.refit_round(rnd, cur, hosted)
+        if not fits:
+            break
+        after = lp.decide(cur, fits, steps)
+        if after is None:
+            break
+        cur = after
+    unexplained = _shooting_unexplained(lp.ted, cur, start_time)
+    named = tuple(st.effect for st in steps if st.kept)
+    crit = SHOOTING_CRITERION + (f" AND its subsystem's held-out fit rises by more than {min_fit_gain:g} points"
+                                 if min_fit_gain > 0 else "")
+    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
+             "servo_horizon": int(servo_horizon), "start_time": float(start_time),
+             "smoothing": dict(vars(lp.trd["pendulum"].smoothing)), "servo_alpha": 1.0,
+             "bounds": {k: list(v) for k, v in bnd.items()}, "candidates": hosted,
+             "not_hostable_under_multiple_shooting": skipped, **_SHOOT_PROTOCOL_TEXT}
+    return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, crit,
+                                   {"total_s": time.perf_counter() - t0}, int(seed),
+                                   _shooting_closed_loop(cl_base, steps, start_time))
+
+
+_SHOOT_PROTOCOL_TEXT = {
+    "baseline": "constant velocity from the same window start state: x[s] + (k - s) Ts xdot[s]",
+    "initial_state": "every window from the smoothed measurement (as protocols.ShootingPendulum/Servo)"}
+
+
+def _shooting_closed_loop(cl_base: Optional[dict[str, Any]], steps: Sequence[ShootingStep],
+                          start_time: float) -> Optional[dict[str, Any]]:
+    """``discovery.json``'s ``closed_loop``: the base's and the final model's held-out closed-loop figures."""
+    if cl_base is None:
+        return None
+    kept_steps = [st for st in steps if st.kept]
+    return {"base": cl_base, "final": kept_steps[-1].closed_loop_after if kept_steps else cl_base,
+            "protocol": "closed loop: the final servo and pendulum parameters together in "
+                        "protocols.ClosedLoop, each held-out run simulated with its own controller from "
+                        f"{start_time:g} s (chosen by nothing: reported only)"}
+
+
+def _shooting_candidates(candidates: Sequence[str] | None) -> tuple[list[str], list[str]]:
+    """The candidates the shooting loop hosts and those it skips; unknown ones (and registered ones the
+    shooting simulation has no term for) refused."""
+    known = {e for m in SHOOTING_EFFECTS.values() for e in m}
     cands = _registry.candidates("multiple-shooting") if candidates is None else list(candidates)
     for c in cands:
         if c not in SHOOTING_ONLY_EFFECTS:
             get_effect(c)
         if c in known:
             _check_shooting_term(c)  # registered without a term in the shooting simulation: refused here
-    hosted = [c for c in cands if c in known]
-    skipped = [c for c in cands if c not in known]
-    bnd = shooting_bounds(bounds)
-    H = {"pendulum": horizon, "servo": servo_horizon}
-    trd = {s: _ShootData(tr_e, s, H[s], smoothing, start_time) for s in H}
-    ted = {s: _ShootData(te_e, s, H[s], smoothing, start_time) for s in H}
-    base = {s: _shoot_base(s, trd[s], ted[s], bnd, max_nfev) for s in H}
-    say(f"base (paper's structure, multiple shooting): held-out theta {base['servo'].test['fit']:.2f} % "
-        f"(baseline {base['servo'].test['baseline_fit']:.2f} %), beta {base['pendulum'].test['fit']:.2f} % "
-        f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
-    cur = dict(base)
-    steps: list[ShootingStep] = []
-    sm = trd["pendulum"].smoothing
+    return [c for c in cands if c in known], [c for c in cands if c not in known]
 
-    def cl_fig(f: Mapping[str, ShootingFit]) -> Optional[dict[str, Any]]:
-        return closed_loop_heldout({**f["servo"].params, **f["pendulum"].params}, te_e, start_time=start_time,
-                                   smoothing=sm)
 
-    cl_base = cl_fig(cur)
-    if cl_base is not None:
-        say(f"base, closed loop on the held-out runs (each with its own controller): theta {_pct(cl_base['theta_fit'])}, "
-            f"beta {_pct(cl_base['beta_fit'])}")
-    # a refit depends only on its subsystem's current fit and the candidate: refits of the subsystem that
-    # did not change in the last round are reused (the loop is deterministic, the figures are the same)
-    memo: dict[tuple[str, str, bool], tuple[ShootingFit, ShootingFit]] = {}
+class _ShootLoop:
+    """The windows, bounds and settings of one :func:`discover_shooting` run, and its steps per round."""
 
-    def refit(s: str, c: str, replace: bool) -> ShootingFit:
-        hit = memo.get((s, c, replace))
-        if hit is not None and hit[0] is cur[s]:
-            return hit[1]
-        f = _shoot_refit(cur[s], c, trd[s], ted[s], bnd, replace, max_nfev)
-        memo[(s, c, replace)] = (cur[s], f)
-        return f
+    def __init__(self, tr_e: Sequence[Experiment], te_e: Sequence[Experiment], horizons: Mapping[str, int],
+                 smoothing: Any, start_time: float, bounds: Mapping[str, tuple[float, float]], max_nfev: int,
+                 min_fit_gain: float, say: ProgressFn) -> None:
+        self.trd = {s: _ShootData(tr_e, s, h, smoothing, start_time) for s, h in horizons.items()}
+        self.ted = {s: _ShootData(te_e, s, h, smoothing, start_time) for s, h in horizons.items()}
+        self.known = {e: s for s, m in SHOOTING_EFFECTS.items() for e in m}
+        self.te_e, self.start_time, self.bnd = te_e, start_time, bounds
+        self.max_nfev, self.min_fit_gain, self.say = max_nfev, min_fit_gain, say
+        self.closed_loop = False  # closed-loop figures after each step (when the base had them)
+        # a refit depends only on its subsystem's current fit and the candidate: refits of the subsystem that
+        # did not change in the last round are reused (the loop is deterministic, the figures are the same)
+        self._memo: dict[tuple[str, str, bool], tuple[ShootingFit, ShootingFit]] = {}
 
+    def cl_fig(self, f: Mapping[str, ShootingFit]) -> Optional[dict[str, Any]]:
+        return closed_loop_heldout({**f["servo"].params, **f["pendulum"].params}, self.te_e,
+                                   start_time=self.start_time, smoothing=self.trd["pendulum"].smoothing)
+
+    @staticmethod
     def fig(f: Mapping[str, ShootingFit]) -> dict[str, float]:
         return {"theta_fit": f["servo"].test["fit"], "beta_fit": f["pendulum"].test["fit"],
                 "theta_baseline": f["servo"].test["baseline_fit"], "beta_baseline": f["pendulum"].test["baseline_fit"]}
 
-    for rnd in range(int(max_effects)):
+    def refit(self, cur: Mapping[str, ShootingFit], s: str, c: str, replace: bool) -> ShootingFit:
+        hit = self._memo.get((s, c, replace))
+        if hit is not None and hit[0] is cur[s]:
+            return hit[1]
+        f = _shoot_refit(cur[s], c, self.trd[s], self.ted[s], self.bnd, replace, self.max_nfev)
+        self._memo[(s, c, replace)] = (cur[s], f)
+        return f
+
+    def refit_round(self, rnd: int, cur: Mapping[str, ShootingFit], hosted: Sequence[str]
+                    ) -> list[tuple[ShootingFit, str, str]]:
+        """Refit every candidate not yet in its subsystem; sorted by its subsystem's Delta BIC."""
         fits: list[tuple[ShootingFit, str, str]] = []
         for c in hosted:
-            s = known[c]
+            s = self.known[c]
             if c in cur[s].effects:
                 continue
-            f = refit(s, c, False)
+            f = self.refit(cur, s, c, False)
             variant = ""
             if c == "arm_acceleration_coupling" and not cur[s].replace_coupling:
                 variant = "beside k*omega*cos(beta)"
-                fr = refit(s, c, True)
+                fr = self.refit(cur, s, c, True)
                 if fr.bic < f.bic:
                     f, variant = fr, "replacing k*omega*cos(beta)"
             fits.append((f, c, variant))
-            say(f"round {rnd + 1}: refit +{c}{' (' + variant + ')' if variant else ''}: "
-                f"dBIC {f.bic - cur[s].bic:.1f}, held-out cost {cur[s].test_cost:.4g} -> {f.test_cost:.4g}")
-        if not fits:
-            break
+            self.say(f"round {rnd + 1}: refit +{c}{' (' + variant + ')' if variant else ''}: "
+                     f"dBIC {f.bic - cur[s].bic:.1f}, held-out cost {cur[s].test_cost:.4g} -> {f.test_cost:.4g}")
         fits.sort(key=lambda t: t[0].bic - cur[t[0].subsystem].bic)
-        kept_any = False
+        return fits
+
+    def decide(self, cur: Mapping[str, ShootingFit], fits: Sequence[tuple[ShootingFit, str, str]],
+               steps: list[ShootingStep]) -> Optional[dict[str, ShootingFit]]:
+        """Apply the keep rule to the two best refits (a :class:`ShootingStep` each one looked at); the
+        subsystems' fits with the kept effect, or None if none is kept."""
         for f, c, variant in fits[:2]:
             s = f.subsystem
             dbic = f.bic - cur[s].bic
             drop = _rel_drop(cur[s].test_cost, f.test_cost)
             gain = float(f.test["fit"] - cur[s].test["fit"])
-            kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP and (min_fit_gain == 0 or gain > min_fit_gain))
+            kept = bool(dbic < -BIC_MARGIN and drop > HELDOUT_MIN_DROP
+                        and (self.min_fit_gain == 0 or gain > self.min_fit_gain))
             pname = SHOOTING_EFFECTS[s][c]
             added = {pname: f.params[pname]}
             if variant.startswith("replacing"):
@@ -1752,21 +1858,26 @@ def discover_shooting(
                   "train_cost_before": cur[s].cost,
                   "train_cost_after": f.cost, "test_cost_before": cur[s].test_cost, "test_cost_after": f.test_cost,
                   "train_fit_before": cur[s].train["fit"], "train_fit_after": f.train["fit"],
-                  "n_train_residuals": trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
+                  "n_train_residuals": self.trd[s].n_res, "params_after": f.params, "bound_warnings": list(f.warnings),
                   "ranking": [{"effect": cc, "subsystem": ff.subsystem, "variant": vv,
                                "delta_bic": ff.bic - cur[ff.subsystem].bic} for ff, cc, vv in fits]}
-            cla = cl_fig(after) if cl_base is not None else None
-            steps.append(ShootingStep(c, s, variant, ev, float(-dbic), added, fig(cur), fig(after), kept, cla))
-            say(f"  {'KEPT' if kept else 'rejected'} {c} ({s}): dBIC {dbic:.1f}, held-out cost drop {100 * drop:.2f} %"
-                + (f"; closed loop theta {_pct(cla['theta_fit'])}, beta {_pct(cla['beta_fit'])}" if cla else ""))
+            cla = self.cl_fig(after) if self.closed_loop else None
+            steps.append(ShootingStep(c, s, variant, ev, float(-dbic), added, self.fig(cur), self.fig(after), kept,
+                                      cla))
+            self.say(f"  {'KEPT' if kept else 'rejected'} {c} ({s}): dBIC {dbic:.1f}, held-out cost drop "
+                     f"{100 * drop:.2f} %"
+                     + (f"; closed loop theta {_pct(cla['theta_fit'])}, beta {_pct(cla['beta_fit'])}" if cla else ""))
             if kept:
-                cur = after
-                kept_any = True
-                break
+                return after
             if dbic >= -BIC_MARGIN:
                 break
-        if not kept_any:
-            break
+        return None
+
+
+def _shooting_unexplained(ted: Mapping[str, _ShootData], cur: Mapping[str, ShootingFit],
+                          start_time: float) -> list[dict[str, Any]]:
+    """Channels whose held-out multiple-shooting residual stays above three quantisation standard
+    deviations after the last kept effect."""
     unexplained = []
     for s, ch in (("servo", "servo (theta)"), ("pendulum", "pendulum (beta)")):
         d = ted[s]
@@ -1780,25 +1891,7 @@ def discover_shooting(
                                 "evidence": (f"held-out multiple-shooting residual RMS {rms:.3g} rad is above three "
                                              f"quantisation standard deviations ({floor:.3g} rad, encoder step "
                                              f"{q:.3g} rad) after the last kept effect")})
-    named = tuple(st.effect for st in steps if st.kept)
-    crit = SHOOTING_CRITERION + (f" AND its subsystem's held-out fit rises by more than {min_fit_gain:g} points"
-                                 if min_fit_gain > 0 else "")
-    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
-             "servo_horizon": int(servo_horizon),
-             "start_time": float(start_time), "smoothing": dict(vars(trd["pendulum"].smoothing)),
-             "servo_alpha": 1.0, "bounds": {k: list(v) for k, v in bnd.items()},
-             "candidates": hosted, "not_hostable_under_multiple_shooting": skipped,
-             "baseline": "constant velocity from the same window start state: x[s] + (k - s) Ts xdot[s]",
-             "initial_state": "every window from the smoothed measurement (as protocols.ShootingPendulum/Servo)"}
-    cl = None
-    if cl_base is not None:
-        kept_steps = [st for st in steps if st.kept]
-        cl = {"base": cl_base, "final": kept_steps[-1].closed_loop_after if kept_steps else cl_base,
-              "protocol": "closed loop: the final servo and pendulum parameters together in "
-                          "protocols.ClosedLoop, each held-out run simulated with its own controller from "
-                          f"{start_time:g} s (chosen by nothing: reported only)"}
-    return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, crit,
-                                   {"total_s": time.perf_counter() - t0}, int(seed), cl)
+    return unexplained
 
 
 def _pct(v: Optional[float]) -> str:
