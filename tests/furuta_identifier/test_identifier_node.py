@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import math
+import struct
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from furuta_identifier.identifier_node import LATCHED, STREAM, IdentifierNode  # noqa: E402
+from furuta_identifier.identifier_node import LATCHED, STREAM, IdentifierNode, float64_value  # noqa: E402
 from furuta_model import PAPER_PARAMS, FurutaParams, correct_offline, simulate  # noqa: E402
 from furuta_model.experiment import Experiment  # noqa: E402
 from furuta_model.initial_state import pre_sample_state  # noqa: E402
@@ -166,3 +168,18 @@ def test_prediction_matches_offline_and_gap_reinitialises() -> None:
         fut = cli.call_async(SetParameters.Request(parameters=[Parameter("a", value=3.0).to_parameter_msg()]))
         assert h.spin_until(fut.done, 5.0)
         assert not fut.result().results[0].successful and "a must be negative" in fut.result().results[0].reason
+
+
+def test_raw_float64_inputs_decode_as_rclpy_does() -> None:
+    """The inputs are taken raw (serialized): the value read from the CDR bytes is rclpy's, for either
+    byte order; an encapsulation the fast path does not know goes through rclpy's deserialisation."""
+    from rclpy.serialization import serialize_message
+
+    rng = np.random.default_rng(5)
+    for v in [0.0, -0.0, 1.5, -25.8, 1e300, -1e-300, math.inf, *rng.normal(0, 10, 20)]:
+        data = serialize_message(Float64(data=float(v)))
+        assert float64_value(data) == v and math.copysign(1, float64_value(data)) == math.copysign(1, v)
+        assert float64_value(b"\x00\x00\x00\x00" + struct.pack(">d", v)) == v  # big-endian CDR
+    assert math.isnan(float64_value(serialize_message(Float64(data=math.nan))))
+    with pytest.raises(Exception):  # not a Float64 at all: rclpy's own error, not a silent number
+        float64_value(b"\x00\x03\x00")

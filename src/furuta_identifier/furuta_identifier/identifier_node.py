@@ -80,6 +80,7 @@ import gc
 import json
 import math
 import queue
+import struct
 import sys
 import threading
 import time
@@ -188,6 +189,25 @@ class _Outlet:
         return True
 
 
+_F64 = {0: struct.Struct(">d"), 1: struct.Struct("<d")}
+
+
+def float64_value(data: bytes) -> float:
+    """The value of a serialized std_msgs/Float64 (what a raw subscription delivers).
+
+    The inputs arrive one a sample each, up to four of them; rclpy's conversion to a message object costs
+    20-35 us of CPU a message here (measured, a raw subscription against a plain one), on a budget of
+    2 ms a sample. The payload is the 4-byte encapsulation header and the double at offset 4 in plain
+    CDR and in final XCDR2, big- or little-endian by the header; any other encapsulation goes through
+    :func:`rclpy.serialization.deserialize_message`.
+    """
+    if len(data) >= 12 and data[0] == 0 and data[1] in (0, 1, 6, 7):
+        return _F64[data[1] & 1].unpack_from(data, 4)[0]
+    from rclpy.serialization import deserialize_message
+
+    return float(deserialize_message(data, Float64).data)
+
+
 def _stamp_s(msg: JointState) -> float:
     return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
 
@@ -289,7 +309,8 @@ class IdentifierNode(Node):
             self._out_pred = _Outlet(self, PREDICTION, wait_subs, wait_timeout)
             self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
             self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
-            self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", m), STREAM)
+            self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", float64_value(m)), STREAM,
+                                     raw=True)
             self._ref_subs: list[Any] = []
             self._ensure_ref_subscriptions()
             self.create_subscription(JointState, JOINT_STATES, self._on_js if self._message_info else self._on_js_only,
@@ -410,7 +431,8 @@ class IdentifierNode(Node):
     def _ensure_ref_subscriptions(self) -> None:
         """Subscribe the loop's references once a predictor needs them (three callbacks a sample saved else)."""
         if self._needs_refs() and not self._ref_subs:
-            self._ref_subs = [self.create_subscription(Float64, topic, lambda m, c=c: self._on_input(c, m), STREAM)
+            self._ref_subs = [self.create_subscription(Float64, topic, lambda m, c=c: self._on_input(c, float64_value(m)),
+                                                       STREAM, raw=True)
                               for c, topic in zip(_CHANNELS[1:], REFERENCE_TOPICS)]
 
     def _swap(self, model: IdentifiedModel, why: str) -> None:
@@ -610,8 +632,7 @@ class IdentifierNode(Node):
         self._progress({"stage": "error", "message": message})
 
     # -- streaming prediction --------------------------------------------------------------------
-    def _on_input(self, channel: str, msg: Float64) -> None:
-        v = float(msg.data)
+    def _on_input(self, channel: str, v: float) -> None:
         if not math.isfinite(v):
             self.get_logger().warning(f"ignored non-finite {channel} input {v}", throttle_duration_sec=1.0)
             return
