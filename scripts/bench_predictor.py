@@ -87,7 +87,10 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     import gc
     import tempfile
 
+    import struct
+
     import rclpy
+    from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
@@ -113,27 +116,34 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     rclpy.init()
     node = rclpy.create_node("bench_predictor")
 
-    def index(msg: JointState) -> int:
-        return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / ts))
+    def index(data: bytes) -> int:
+        """Sample index of a serialized JointState, from its stamp (raw subscriptions: only the stamp is
+        read, so the bench spends as little as it can beside the node)."""
+        if len(data) >= 12 and data[0] == 0 and data[1] in (0, 1, 6, 7):  # CDR / final XCDR2: stamp first
+            sec, nsec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+        else:
+            st = deserialize_message(data, JointState).header.stamp
+            sec, nsec = st.sec, st.nanosec
+        return int(round((sec + 1e-9 * nsec) / ts))
 
-    def on_pred(msg: JointState) -> None:
+    def on_pred(data: bytes) -> None:
         now = time.time_ns()
-        k = index(msg)
+        k = index(data)
         if 0 <= k < n:
             if not n_pred[k]:
                 recv[k] = now
             n_pred[k] += 1
 
-    def on_err(msg: JointState) -> None:
-        k = index(msg)
+    def on_err(data: bytes) -> None:
+        k = index(data)
         if 0 <= k < n:
             n_err[k] += 1
 
     pub_r = [node.create_publisher(Float64, t, STREAM) for t in REFERENCE_TOPICS] if refs else []
     pub_u = node.create_publisher(Float64, APPLIED_VOLTAGE, STREAM)
     pub_j = node.create_publisher(JointState, JOINT_STATES, STREAM)
-    node.create_subscription(JointState, PREDICTION, on_pred, STREAM)
-    node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM)
+    node.create_subscription(JointState, PREDICTION, on_pred, STREAM, raw=True)
+    node.create_subscription(JointState, PREDICTION_ERROR, on_err, STREAM, raw=True)
     ex = make_executor()
     ex.add_node(node)
     node_cpu = bench_cpu = None
