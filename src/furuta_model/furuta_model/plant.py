@@ -103,7 +103,7 @@ class PaperPlant:
             p = self.params
             check_physical(p.to_array())
             args = self._kernel_args = (p.alpha, p.a, p.b, p.gl, p.d, p.k)
-        th0, w0, b0, bd0 = (float(v) for v in x0)
+        th0, w0, b0, bd0 = x0.tolist() if isinstance(x0, np.ndarray) else (float(v) for v in x0)
         if not (math.isfinite(th0) and math.isfinite(w0) and math.isfinite(b0) and math.isfinite(bd0)):
             raise InvalidInputError(f"x0 must be 4 finite numbers (theta0, omega0, beta0, beta_dot0), got {x0!r}")
         u = h.window("u", a, a + steps + 1)
