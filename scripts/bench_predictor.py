@@ -13,9 +13,10 @@ noise-free multisine run of the paper's model is replayed (``--model`` then defa
 parameters).
 
 Prints (JSON): the core's per-sample cost for the mode alone (CPU mean, p50/p99 wall); end to end the
-latency p50/p99/max, whether every JointState got exactly one prediction and one error, how late this
-process published against its own schedule (p99/max: a held-up replay sends a burst), the node's and
-the bench's CPU per sample over the stream (start-up excluded), the node's own exit line, and the
+latency p50/p99/max and the max of each second of the stream (a start-up burst, a stall or a spread
+tail), whether every JointState got exactly one prediction and one error, how late this process
+published against its own schedule (p99/max: a held-up replay sends a burst), the node's and the
+bench's CPU per sample over the stream (start-up excluded), the node's exit and warm-up lines, and the
 1-minute load average before the node started, when the stream started and when it ended. Target
 (issue 13): p99 <= 5 ms at load <= 2.
 """
@@ -209,7 +210,11 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     # how late this process published each JointState against its 500 Hz schedule: a held-up replay
     # sends the late samples back to back, and the node's queue behind such a burst is latency too
     late = (sent.astype(np.float64) - sent[0] - np.arange(n) * ts * 1e9) * 1e-6
+    per_s = int(round(1.0 / ts))  # where in the stream the tail is: a start-up burst, a stall, or spread
+    by_second = " ".join(f"{((recv[i:i + per_s] - sent[i:i + per_s])[got[i:i + per_s]] * 1e-6).max():.1f}"
+                         if got[i:i + per_s].any() else "-" for i in range(0, n, per_s))
     exit_line = [ln for ln in log.read_text().splitlines() if "predictions for" in ln]
+    warm = [ln.split("]: ", 1)[-1] for ln in log.read_text().splitlines() if "warmed up" in ln]
 
     def ms(q: float) -> float | None:
         return round(float(np.percentile(lat, q)), 3) if lat.size else None
@@ -217,11 +222,13 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     return {"joint_states_sent": n, "predictions_received": int(got.sum()),
             "exactly_one_prediction_and_error_each": bool(np.all(n_pred == 1) and np.all(n_err == 1)),
             "wall_s": round(wall, 2), "p50_ms": ms(50), "p99_ms": ms(99), "max_ms": round(float(lat.max()), 3) if lat.size else None,
+            "max_ms_by_second": by_second,
             "publish_late_p99_ms": round(float(np.percentile(late, 99)), 3),
             "publish_late_max_ms": round(float(late.max()), 3),
             "node_cpu_ms_per_sample": None if node_cpu is None else round(1e3 * node_cpu / n, 3),
             "bench_cpu_ms_per_sample": None if bench_cpu is None else round(1e3 * bench_cpu / n, 3),
-            "node": exit_line[-1] if exit_line else None, "node_log": str(log), "load_avg_1min": loads}
+            "node": exit_line[-1] if exit_line else None, "node_warm_up": warm[-1] if warm else None,
+            "node_log": str(log), "load_avg_1min": loads}
 
 
 def main(argv: list[str] | None = None) -> int:
