@@ -187,7 +187,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from furuta_model.errors import FurutaError
-    from furuta_model.protocols import identify_real, load_real_config, paper_free_run, render_markdown
+    from furuta_model.protocols import identify_real, load_real_config, paper_free_run
+
+    from furuta_identifier.report_real import render_markdown
 
     try:
         cfg = load_real_config(args.config)

@@ -153,7 +153,8 @@ def test_real_data_config_routes_to_the_physical_protocols(bags, tmp_path, monke
         return Res()
 
     monkeypatch.setattr(P, "identify_real", fake_identify_real)
-    monkeypatch.setattr(P, "render_markdown", lambda res, paper=None: "## Held-out figures\n")
+    monkeypatch.setattr("furuta_identifier.report_real.render_markdown",
+                        lambda res, paper=None: "## Held-out figures\n")
     import furuta_model.io.results as R  # result.json of the stub: only its routing is checked here
 
     monkeypatch.setattr(R, "real_result_to_dict", lambda res, **kw: {

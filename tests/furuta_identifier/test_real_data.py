@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from furuta_identifier.cli_import import main as import_main
+from furuta_identifier.report_real import render_markdown
 from furuta_model import protocols as P
 from furuta_model.io.bags import read_experiment
 
@@ -61,7 +62,7 @@ def test_fast_fits_beat_the_baseline_on_a_held_out_run(bags) -> None:
         res = P.identify_real(train, test, dataclasses.replace(cfg, curriculum=(250, None), max_nfev=15))
         (c,) = res.scores["closed_loop"]["test"]
     assert c.theta_fit > 85 and c.beta_fit > 80
-    assert "Held-out figures" in P.render_markdown(res)
+    assert "Held-out figures" in render_markdown(res)
 
 
 @pytest.mark.slow

@@ -204,7 +204,9 @@ def _main_real(args: argparse.Namespace) -> int:
     from furuta_model.errors import FurutaError
     from furuta_model.io.bags import read_experiments
     from furuta_model.io.results import _clean, real_result_to_dict, write_result
-    from furuta_model.protocols import identify_real, load_real_config, render_markdown
+    from furuta_model.protocols import identify_real, load_real_config
+
+    from furuta_identifier.report_real import render_markdown
 
     t0 = time.perf_counter()
     try:

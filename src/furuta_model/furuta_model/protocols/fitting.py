@@ -1,0 +1,253 @@
+"""Least-squares fit of a protocol structure (:func:`fit`, :func:`fit_per_run`), bound warnings, and
+the per-run scores of a fitted structure (:func:`evaluate`).
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from ..errors import ConfigError, InvalidInputError
+from ..experiment import Experiment
+from ..metrics import fit_percent, rmse
+from .closed_loop import ClosedLoop
+from .physical import _Physical
+from .shooting import ShootingPendulum, ShootingServo
+from .signals import _experiments
+
+
+@dataclass(frozen=True)
+class ProtocolFit:
+    """Least-squares fit of a protocol structure.
+
+    Attributes
+    ----------
+    x : ndarray
+        Free parameters in ``param_names`` order.
+    params : dict
+        The same, named.
+    fun : float
+        Final cost ``sum(residuals^2)``.
+    nfev : int
+        Residual evaluations.
+    success : bool
+    message : str
+    warnings : tuple of str
+        One per estimate that ended on (within 0.1 % of the range) a bound.
+    structure : dict
+        ``structure.describe()``.
+    """
+
+    x: NDArray[np.float64]
+    params: dict[str, float]
+    fun: float
+    nfev: int
+    success: bool
+    message: str
+    warnings: tuple[str, ...] = ()
+    structure: dict[str, Any] = field(default_factory=dict)
+    per_run: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: Standard errors and correlations from the final Jacobian (``Uncertainty.as_dict()``; empty if none).
+    uncertainty: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"params": self.params, "fun": self.fun, "nfev": self.nfev, "success": self.success,
+                "message": self.message, "warnings": list(self.warnings), "structure": self.structure,
+                "per_run": self.per_run, "uncertainty": self.uncertainty}
+
+
+
+def _fit_uncertainty(sol: Any, names: Sequence[str], d: int) -> dict[str, Any]:
+    """Jacobian standard errors of a ``least_squares`` solution (one pooled residual variance: the
+    protocols' residuals are already weighted per channel). The first ``d`` columns are reported."""
+    from ..uncertainty import from_jacobian
+
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac, dtype=np.float64)
+    r = np.asarray(sol.fun, dtype=np.float64)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))) or J.shape[0] <= J.shape[1]:
+        return {}
+    u = from_jacobian(J, r, np.zeros(r.size, dtype=np.int64), tuple(names), np.asarray(sol.x[:d]), d)
+    return u.as_dict()
+
+
+
+def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: float = 1e-3) -> tuple[str, ...]:
+    """Messages for estimates within ``rel`` of the range from a bound (a bound that may be wrong)."""
+    x = np.asarray(x, dtype=np.float64)
+    b = np.asarray(bounds, dtype=np.float64)
+    out = []
+    for n, v, (lo, hi) in zip(names, x, b):
+        tol = rel * (hi - lo)
+        if v <= lo + tol:
+            out.append(f"{n} = {v:.6g} ended on its lower bound {lo:g}: widen the bound or switch the effect off")
+        elif v >= hi - tol:
+            out.append(f"{n} = {v:.6g} ended on its upper bound {hi:g}: widen the bound or switch the effect off")
+    return tuple(out)
+
+
+
+def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max_nfev: int = 200,
+        ftol: float = 1e-10) -> ProtocolFit:
+    """Fit a protocol structure by bounded least squares (scipy ``least_squares``, trust region).
+
+    Parameters
+    ----------
+    structure : ClosedLoop, ShootingPendulum or ShootingServo
+    data : sequence of Experiment or PreparedData
+        Training experiments.
+    x_init : array_like, optional
+        Start (default ``structure.x_init()``: physics-based nominal values).
+    max_nfev : int
+        Residual evaluation budget.
+
+    Returns
+    -------
+    ProtocolFit
+        With a warning per estimate that ended on a bound (also issued as a ``UserWarning``).
+    """
+    x0 = structure.x_init() if x_init is None else np.asarray(x_init, dtype=np.float64).ravel()
+    lo, hi = structure.bounds[:, 0], structure.bounds[:, 1]
+    # least_squares needs a strictly interior start
+    span = hi - lo
+    x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
+    sol = least_squares(structure.residuals, x0, args=(data,), bounds=(lo, hi), x_scale="jac",
+                        max_nfev=max_nfev, ftol=ftol, xtol=1e-10)
+    warns = bound_warnings(structure.param_names, sol.x, structure.bounds)
+    for w in warns:
+        warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
+    return ProtocolFit(sol.x, structure.to_dict(sol.x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
+                       str(sol.message), warns, structure.describe(),
+                       uncertainty=_fit_uncertainty(sol, structure.param_names, len(structure.param_names)))
+
+
+
+def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Sequence[str],
+                x_init: ArrayLike | None = None, start: Mapping[str, Sequence[float]] | None = None, *,
+                max_nfev: int = 200, ftol: float = 1e-10) -> ProtocolFit:
+    """:func:`fit` with some parameters free per training run (nuisance values, one per run).
+
+    Parameters ``per_run`` (of ``structure.param_names``) take one value per experiment in the fit;
+    the others are shared. The returned ``x``/``params`` hold the shared values and, for the
+    per-run ones, their mean over the training runs: the value a run not seen in the fit is
+    predicted with. ``per_run`` of the result maps each run to its own values. Used where a
+    quantity differs from run to run (the pendulum encoder's zero, the arm's offset) and would
+    otherwise pull the shared parameters towards whatever absorbs it.
+
+    ``start`` gives per-run start values ``{name: [value per run]}`` (default: ``x_init``'s).
+    """
+    exps = _experiments(data)
+    names = structure.param_names
+    unknown = [p for p in per_run if p not in names]
+    if unknown:
+        raise ConfigError(f"per_run: {unknown} are not free parameters of {structure.name} ({list(names)})")
+    pr = [names.index(p) for p in per_run]
+    sh = [j for j in range(len(names)) if j not in pr]
+    E, m = len(exps), len(pr)
+    x0 = structure.x_init() if x_init is None else np.asarray(x_init, dtype=np.float64).ravel()
+    P0 = np.tile(x0[pr], (E, 1))
+    for i, p in enumerate(per_run):
+        if start and p in start and len(start[p]) == E:
+            P0[:, i] = np.asarray(start[p], dtype=np.float64)
+    lo = np.r_[structure.bounds[sh, 0], np.tile(structure.bounds[pr, 0], E)]
+    hi = np.r_[structure.bounds[sh, 1], np.tile(structure.bounds[pr, 1], E)]
+    z0 = np.r_[x0[sh], P0.ravel()]
+    span = hi - lo
+    z0 = np.clip(z0, lo + 1e-6 * span, hi - 1e-6 * span)
+
+    def x_of(z: NDArray[np.float64], e: int) -> NDArray[np.float64]:
+        x = np.empty(len(names))
+        x[sh] = z[:len(sh)]
+        x[pr] = z[len(sh) + e * m:len(sh) + (e + 1) * m]
+        return x
+
+    def res(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.concatenate([structure._residual_one(x_of(z, e), exp, e, data) for e, exp in enumerate(exps)])
+
+    # experiment e's residuals depend on the shared values and its own: a sparse Jacobian, so finite
+    # differences perturb every run's nuisance values at once
+    sizes = [structure._residual_one(x_of(z0, e), exp, e, data).size for e, exp in enumerate(exps)]
+    from scipy.sparse import lil_matrix
+
+    J = lil_matrix((sum(sizes), z0.size), dtype=int)
+    r0 = 0
+    for e, n in enumerate(sizes):
+        J[r0:r0 + n, :len(sh)] = 1
+        J[r0:r0 + n, len(sh) + e * m:len(sh) + (e + 1) * m] = 1
+        r0 += n
+    sol = least_squares(res, z0, bounds=(lo, hi), x_scale="jac", jac_sparsity=J, max_nfev=max_nfev, ftol=ftol,
+                        xtol=1e-10)
+    Pr = sol.x[len(sh):].reshape(E, m)
+    x = np.empty(len(names))
+    x[sh] = sol.x[:len(sh)]
+    x[pr] = Pr.mean(axis=0)
+    warns = bound_warnings([names[j] for j in sh], sol.x[:len(sh)], structure.bounds[sh])
+    for w in warns:
+        warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
+    desc = structure.describe()
+    desc["per_run"] = {"names": list(per_run), "unseen_runs": "mean over the training runs"}
+    return ProtocolFit(x, structure.to_dict(x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
+                       str(sol.message), warns, desc,
+                       {exp.name: {p: float(Pr[e, i]) for i, p in enumerate(per_run)} for e, exp in enumerate(exps)},
+                       uncertainty=_fit_uncertainty(sol, [names[j] for j in sh], len(sh)))
+
+
+
+@dataclass(frozen=True)
+class ExperimentScore:
+    """Held-out (or training) scores of one experiment under one protocol.
+
+    ``theta_fit``/``beta_fit`` in %, ``theta_rmse``/``beta_rmse`` in rad, NaN where the protocol does
+    not predict that signal; ``*_baseline`` the constant-velocity baseline (multiple shooting only).
+    """
+
+    name: str
+    protocol: str
+    theta_fit: float
+    theta_rmse: float
+    beta_fit: float
+    beta_rmse: float
+    theta_fit_baseline: float = math.nan
+    beta_fit_baseline: float = math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+
+def evaluate(structure: _Physical, x: ArrayLike, experiments: Sequence[Experiment], *,
+             transient: float | None = None) -> list[ExperimentScore]:
+    """Fit % and RMSE per experiment (samples from ``transient``, default the structure's start time)."""
+    tr = structure.start_time if transient is None else transient
+    out = []
+    nan = math.nan
+    for exp in _experiments(experiments):
+        ts = exp.ts
+        if isinstance(structure, ClosedLoop):
+            th, be, _, ok = structure.simulate(x, exp)
+            out.append(ExperimentScore(exp.name, structure.protocol,
+                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf,
+                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf))
+        elif isinstance(structure, ShootingPendulum):
+            be, ok = structure.predict_signal(x, exp)
+            base = structure.baseline(exp)
+            out.append(ExperimentScore(exp.name, structure.protocol, nan, nan,
+                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf,
+                                       beta_fit_baseline=fit_percent(exp.beta, base, ts=ts, transient=tr)))
+        elif isinstance(structure, ShootingServo):
+            th, ok = structure.predict_signal(x, exp)
+            base = structure.baseline(exp)
+            out.append(ExperimentScore(exp.name, structure.protocol,
+                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf, nan, nan,
+                                       theta_fit_baseline=fit_percent(exp.theta, base, ts=ts, transient=tr)))
+        else:
+            raise InvalidInputError(f"evaluate: unsupported structure {type(structure).__name__}")
+    return out

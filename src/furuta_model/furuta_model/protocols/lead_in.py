@@ -1,0 +1,55 @@
+"""Per-run constants a closed-loop run takes from its own lead-in, a quiet window before the
+first scored sample (:data:`LEAD_IN_ESTIMATES`, :func:`lead_in_means`).
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, InvalidInputError
+from ..experiment import Experiment
+
+
+#: Per-run constants a closed-loop run can take from its own lead-in (:class:`ClosedLoop`).
+LEAD_IN_ESTIMATES: tuple[str, ...] = ("grav_off", "u_off")
+_LEAD_IN_TERMS = {"grav_off": "pendulum zero grav_off + mean(beta - pi) - g_th mean(theta)",
+                  "u_off": "arm offset u_off + k_th mean(theta) - mean(u)"}
+
+
+
+def lead_in_means(exp: Experiment, window: Sequence[float]) -> tuple[float, float, float]:
+    """Means of ``beta - pi``, ``theta`` (rad) and the applied voltage ``u`` (V) over ``[t_a, t_b)`` s.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from furuta_model.experiment import Experiment
+    >>> e = Experiment("run", 0.1, np.ones(10), np.zeros(10), np.full(10, np.pi + 0.01))
+    >>> [round(v, 6) for v in lead_in_means(e, (0.2, 0.6))]
+    [0.01, 0.0, 1.0]
+    """
+    a, b = (int(round(float(v) / exp.ts)) for v in window)
+    b = min(b, exp.n)
+    if b - a < 2:
+        raise InvalidInputError(f"experiment {exp.name!r}: the lead-in {list(window)} s holds fewer than 2 samples")
+    return (float(np.mean(exp.beta[a:b]) - math.pi), float(np.mean(exp.theta[a:b])), float(np.mean(exp.u[a:b])))
+
+
+
+def _check_lead_in(lead_in: Sequence[float] | None, estimate: Sequence[str], start_time: float
+                   ) -> tuple[tuple[float, float] | None, tuple[str, ...]]:
+    est = tuple(str(e) for e in (estimate or ()))
+    bad = [e for e in est if e not in LEAD_IN_ESTIMATES]
+    if bad:
+        raise ConfigError(f"lead_in_estimate: unknown {bad}; known {list(LEAD_IN_ESTIMATES)}")
+    if lead_in is None:
+        if est:
+            raise ConfigError(f"lead_in_estimate {list(est)} needs a lead_in window [t_a, t_b] (s)")
+        return None, est
+    w = tuple(float(v) for v in lead_in)
+    if len(w) != 2 or not (0 <= w[0] < w[1] <= start_time + 1e-12):
+        raise ConfigError(f"lead_in must be [t_a, t_b] with 0 <= t_a < t_b <= start_time ({start_time:g} s): the "
+                          f"window it is estimated on is never scored; got {list(lead_in)}")
+    return (w[0], w[1]), est

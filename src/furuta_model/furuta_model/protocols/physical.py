@@ -1,0 +1,176 @@
+"""Parameter handling every protocol of the physical structure shares (``_Physical``): the full
+:data:`PHYS_NAMES` vector, the free names the switched-on effects choose, bounds, fixed values, delay,
+smoothing, start time and lead-in.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import ConfigError, InvalidInputError
+from ..experiment import Experiment
+from ..metrics import transient_samples
+from ..params import FurutaParams
+from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_means
+from .parameters import ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PHYS_NAMES
+from .signals import RealSignals, Smoothing, _experiments, real_signals
+
+
+class _Physical:
+    """Shared parameter handling: a full vector over ``_full`` names, free names chosen by effects."""
+
+    _full: tuple[str, ...] = PHYS_NAMES
+    protocol: str = ""
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
+                 fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
+                 start_time: float, lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = ()
+                 ) -> None:
+        effects = ALL_EFFECTS if effects is None else tuple(effects)
+        unknown = [e for e in effects if e not in ALL_EFFECTS]
+        if unknown:
+            raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(ALL_EFFECTS)}")
+        self.effects = effects
+        on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in effects if e in EFFECT_PARAMS}
+        self._vals = {n: (NOMINAL[n] if n in on else NEUTRAL.get(n, 0.0)) for n in PHYS_NAMES}
+        for k, v in (fixed or {}).items():
+            if k not in PHYS_NAMES:
+                raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+            self._vals[k] = float(v)
+        self.param_names: tuple[str, ...] = tuple(n for n in self._full if n in on)
+        b = {k: tuple(map(float, v)) for k, v in DEFAULT_BOUNDS.items()}
+        for k, v in (bounds or {}).items():
+            if k not in PHYS_NAMES:
+                if k in ("alpha", "k"):
+                    continue  # paper-only parameters: not part of this structure
+                raise ConfigError(f"bounds: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+            v = tuple(float(t) for t in v)
+            if len(v) != 2 or not v[0] < v[1]:
+                raise ConfigError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
+            b[k] = v  # type: ignore[assignment]
+        self.bounds = np.array([b[n] for n in self.param_names], dtype=np.float64)
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not 0 <= delay <= 0.1:
+            raise InvalidInputError(f"delay must be a start value in s within [0, 0.1], got {delay!r}")
+        if "input_delay" in effects and "delay" not in (fixed or {}):
+            self._vals["delay"] = float(delay)
+        self.smoothing = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
+        if not (math.isfinite(start_time) and start_time >= 0):
+            raise InvalidInputError(f"start_time must be >= 0 s, got {start_time}")
+        self.start_time = float(start_time)
+        self.lead_in, self.lead_in_estimate = _check_lead_in(lead_in, lead_in_estimate, self.start_time)
+        self._cache: dict[int, Any] = {}
+
+    # -- parameters
+    def full_vector(self, x: ArrayLike) -> NDArray[np.float64]:
+        """The whole :data:`PHYS_NAMES` vector for a free-parameter vector ``x``."""
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.size != len(self.param_names):
+            raise InvalidInputError(f"x must have {len(self.param_names)} entries {self.param_names}, got {x.size}")
+        v = dict(self._vals)
+        v.update(zip(self.param_names, map(float, x)))
+        return np.array([v[n] for n in PHYS_NAMES])
+
+    def _expand(self, X: ArrayLike, names: tuple[str, ...]) -> NDArray[np.float64]:
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        if X.ndim != 2 or X.shape[1] != len(self.param_names):
+            raise InvalidInputError(f"X must have shape (n, {len(self.param_names)}) in order {self.param_names}, "
+                                    f"got {X.shape}")
+        base = np.array([self._vals[n] for n in names])
+        P = np.tile(base, (X.shape[0], 1))
+        for j, n in enumerate(self.param_names):
+            P[:, names.index(n)] = X[:, j]
+        return np.ascontiguousarray(P)
+
+    def x_init(self, values: Mapping[str, float] | None = None) -> NDArray[np.float64]:
+        """A start vector: ``values`` where given, else the nominal values, clipped into the bounds."""
+        v = dict(self._vals)
+        v.update(values or {})
+        x = np.array([v[n] for n in self.param_names])
+        return np.clip(x, self.bounds[:, 0], self.bounds[:, 1])
+
+    def to_dict(self, x: NDArray[np.float64]) -> dict[str, float]:
+        """Named free-parameter values."""
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.size != len(self.param_names):
+            raise InvalidInputError(f"x must have {len(self.param_names)} entries {self.param_names}, got {x.size}")
+        return {n: float(v) for n, v in zip(self.param_names, x)}
+
+    def base_params(self, x: NDArray[np.float64]) -> FurutaParams:
+        """The paper's six: alpha = 1 (integer order), a, b, gl, d, and k = 0 (the coupling is k_acc)."""
+        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
+        return FurutaParams(alpha=1.0, a=min(f["a"], -1e-9), b=max(f["b"], 1e-9), gl=max(f["gl"], 1e-9),
+                            d=max(f["d"], 0.0), k=0.0)
+
+    def describe(self) -> dict[str, Any]:
+        """What a result records about the structure and protocol."""
+        return {"name": self.name, "protocol": self.protocol, "param_names": list(self.param_names),
+                "effects": list(self.effects),
+                "fixed": {n: v for n, v in self._vals.items() if n not in self.param_names},
+                "bounds": {n: list(map(float, b)) for n, b in zip(self.param_names, self.bounds)},
+                "smoothing": vars(self.smoothing) | {}, "start_time": self.start_time,
+                "lead_in": None if self.lead_in is None else list(self.lead_in),
+                "lead_in_estimate": list(self.lead_in_estimate),
+                **({"per_run_from_lead_in": (
+                    f"each run's own means over {self.lead_in[0]:g}-{self.lead_in[1]:g} s, before the "  # type: ignore[index]
+                    f"scored window: " + "; ".join(_LEAD_IN_TERMS[n] for n in self.lead_in_estimate))}
+                   if self.lead_in_estimate else {})}
+
+    def lead_in_values(self, exp: Experiment) -> tuple[float, float, float]:
+        """The run's lead-in means (:func:`lead_in_means`), cached."""
+        key = ("lead", id(exp))
+        hit = self._cache.get(key)  # type: ignore[call-overload]
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        v = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
+        a, b = (int(round(t / exp.ts)) for t in self.lead_in)  # type: ignore[union-attr]
+        for nm in ("feedforward", "target_theta", "target_alpha"):  # the estimate assumes a run at rest there
+            x = exp.extras.get(nm)
+            if x is not None and np.ptp(np.asarray(x)[a:min(b, exp.n)]) > 1e-9:
+                raise InvalidInputError(
+                    f"experiment {exp.name!r}: {nm} varies within the lead-in {self.lead_in[0]:g}-{self.lead_in[1]:g} s "  # type: ignore[index]
+                    f"(by {np.ptp(np.asarray(x)[a:min(b, exp.n)]):.3g}): per-run constants are estimated where the run "
+                    f"only balances; give a quiet lead_in or switch lead_in_estimate off")
+        self._cache[key] = (exp, v)  # type: ignore[index]
+        return v
+
+    def run_params(self, P: NDArray[np.float64], exp: Experiment, names: tuple[str, ...] = PHYS_NAMES
+                   ) -> NDArray[np.float64]:
+        """Parameter vectors ``(n, len(names))`` for one run: ``P`` with the run's lead-in estimates
+        added (``lead_in_estimate``); ``P`` itself when there are none."""
+        if not self.lead_in_estimate:
+            return P
+        mb, mt, mu = self.lead_in_values(exp)
+        Q = np.array(P, dtype=np.float64, copy=True)
+        if "grav_off" in self.lead_in_estimate and "grav_off" in names:
+            Q[:, names.index("grav_off")] += mb - P[:, names.index("g_th")] * mt
+        if "u_off" in self.lead_in_estimate and "u_off" in names:
+            Q[:, names.index("u_off")] += P[:, names.index("k_th")] * mt - mu
+        return np.ascontiguousarray(Q)
+
+    def _signals(self, exp: Experiment) -> RealSignals:
+        key = id(exp)
+        hit = self._cache.get(key)
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        s = real_signals(exp, self.smoothing)
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = (exp, s)
+        return s
+
+    def _k0(self, exp: Experiment) -> int:
+        k0 = transient_samples(exp.ts, self.start_time)
+        if k0 >= exp.n - 2:
+            raise InvalidInputError(f"experiment {exp.name!r} ({exp.n} samples) is shorter than start_time "
+                                    f"{self.start_time} s")
+        return k0
+
+    def residuals(self, x: ArrayLike, data: Any) -> NDArray[np.float64]:
+        """Weighted prediction errors over the counted samples of every experiment (for least squares)."""
+        parts = []
+        for e, exp in enumerate(_experiments(data)):
+            parts.append(self._residual_one(np.asarray(x, dtype=np.float64), exp, e, data))
+        return np.concatenate(parts)

@@ -1,0 +1,147 @@
+"""The real-data pipeline (config -> fits -> held-out scores): :func:`identify_real` and its
+:class:`RealDataResult`, and the paper's free run on the same runs for comparison (:func:`paper_free_run`).
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import ConfigError
+from ..experiment import Experiment
+from .config import RealDataConfig
+from .fitting import ExperimentScore, evaluate, fit, fit_per_run
+from .physical import _Physical
+from .signals import _experiments
+
+
+@dataclass(frozen=True)
+class RealDataResult:
+    """Fits of every protocol on the training runs and their scores on every run.
+
+    Attributes
+    ----------
+    fits : dict
+        ``{"servo": ProtocolFit, "pendulum": ProtocolFit, "closed_loop": ProtocolFit,
+        "closed_loop_stages": [ProtocolFit, ...]}`` (those that ran).
+    scores : dict
+        ``{protocol key: {"train": [ExperimentScore], "test": [ExperimentScore]}}``.
+    config : dict
+    train, test : tuple of str
+    elapsed : float
+        Wall time, s.
+    """
+
+    fits: dict[str, Any]
+    scores: dict[str, dict[str, list[ExperimentScore]]]
+    config: dict[str, Any]
+    train: tuple[str, ...]
+    test: tuple[str, ...]
+    elapsed: float
+
+    def summary(self, role: str = "test") -> dict[str, dict[str, float]]:
+        """Mean figures per protocol over the ``role`` runs."""
+        out: dict[str, dict[str, float]] = {}
+        for key, sc in self.scores.items():
+            rows = sc.get(role, [])
+            if not rows:
+                continue
+            m: dict[str, float] = {}
+            for f in ("theta_fit", "theta_rmse", "beta_fit", "beta_rmse", "theta_fit_baseline", "beta_fit_baseline"):
+                v = np.array([getattr(r, f) for r in rows], dtype=float)
+                if not np.all(np.isnan(v)):
+                    m[f] = float(np.mean(v))
+            out[key] = m
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        fits: dict[str, Any] = {}
+        for k, v in self.fits.items():
+            fits[k] = [f.as_dict() for f in v] if isinstance(v, list) else v.as_dict()
+        return {"config": self.config, "train": list(self.train), "test": list(self.test),
+                "elapsed_s": self.elapsed, "fits": fits,
+                "scores": {k: {r: [s.as_dict() for s in v] for r, v in sc.items()} for k, sc in self.scores.items()},
+                "summary_test": self.summary("test"), "summary_train": self.summary("train")}
+
+
+
+def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], config: RealDataConfig | None = None,
+                  *, progress: Any = None) -> RealDataResult:
+    """Identify the physical structure on closed-loop real runs and score every protocol.
+
+    Steps (all on ``train`` only): (1) multiple shooting of the servo (horizon ``servo_horizon``)
+    and (2) of the pendulum (``pendulum_horizon``), each by bounded least squares from the
+    physics-based :data:`NOMINAL` values; (3) unless ``protocol`` is ``multiple-shooting``, the
+    closed-loop output error from (1)+(2) through the restart ``curriculum``, ending with one
+    closed-loop run per experiment from ``start_time``. Then every fitted protocol is scored on
+    ``train`` and ``test`` (multiple shooting beside its constant-velocity baseline).
+
+    ``progress(stage: str, info: str)`` is called between stages (the CLI prints it).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    cfg = config or RealDataConfig()
+    if cfg.structure != "physical":
+        raise ConfigError("identify_real fits the physical structure; the paper's structure and free run go "
+                          "through furuta_model.identification.identify")
+    tr = _experiments(train)
+    te = tuple(test)
+    say = progress or (lambda stage, info: None)
+    sv, pe, cl = cfg.structures()
+    fits: dict[str, Any] = {}
+    scores: dict[str, dict[str, list[ExperimentScore]]] = {}
+
+    def score(key: str, s: _Physical, x: NDArray[np.float64]) -> None:
+        scores[key] = {"train": evaluate(s, x, tr), "test": evaluate(s, x, te) if te else []}
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # bound warnings are kept in the fits
+        say("servo", f"multiple shooting of the arm, H = {sv.horizon}")
+        fits["servo"] = fit(sv, tr)
+        score("servo", sv, fits["servo"].x)
+        say("pendulum", f"multiple shooting of the pendulum, H = {pe.horizon}")
+        fits["pendulum"] = fit(pe, tr)
+        score("pendulum", pe, fits["pendulum"].x)
+        if cfg.protocol == "closed-loop":
+            x = cl.x_init({**fits["servo"].params, **fits["pendulum"].params})
+            stages = []
+            start: dict[str, list[float]] | None = None
+            for h in cfg.curriculum:
+                s = cl.with_horizon(h)
+                say("closed-loop", f"closed-loop output error, {'one run' if h is None else f'restarts every {h}'}"
+                    + (f", {', '.join(cfg.per_run)} per training run" if cfg.per_run else ""))
+                if cfg.per_run:
+                    f = fit_per_run(s, tr, cfg.per_run, x, start, max_nfev=cfg.max_nfev)
+                    start = {p: [f.per_run[e.name][p] for e in tr] for p in cfg.per_run}
+                else:
+                    f = fit(s, tr, x, max_nfev=cfg.max_nfev)
+                stages.append(f)
+                x = f.x
+            fits["closed_loop_stages"] = stages
+            fits["closed_loop"] = stages[-1]
+            score("closed_loop", cl, x)
+    all_warn = [w for k in ("servo", "pendulum", "closed_loop") if k in fits for w in fits[k].warnings]
+    for w in all_warn:
+        warnings.warn(w, UserWarning, stacklevel=2)
+    return RealDataResult(fits, scores, cfg.as_dict(), tuple(e.name for e in tr), tuple(e.name for e in te),
+                          time.perf_counter() - t0)
+
+
+
+def paper_free_run(train: Sequence[Experiment], test: Sequence[Experiment], seed: int = 0) -> dict[str, Any]:
+    """The paper's structure and protocol (FOGWO 25 x 60 + polish, gl bound widened to 300) for comparison."""
+    from ..identification import IdentificationConfig, identify
+
+    cfg = IdentificationConfig(seed=seed, bounds={"gl": (5.0, 300.0)}, transient=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = identify(train, test, cfg)
+    rows = {"train": [], "test": []}
+    for m in res.experiments:
+        rows[m.role].append({"name": m.name, "theta_fit": m.theta.fit, "beta_fit": m.beta.fit,
+                             "theta_rmse": m.theta.rmse, "beta_rmse": m.beta.rmse})
+    return {"params": res.params.as_dict(), "scores": rows, "warnings": list(res.warnings)}
