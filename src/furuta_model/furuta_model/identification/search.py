@@ -1,0 +1,98 @@
+"""The global search of one start: FOGWO/GWO (:mod:`furuta_model.optimize`) or scipy's
+differential evolution, over an :class:`Objective`.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..optimize import OptimizeResult, iterations_to_converge, minimize as _gwo_minimize
+from .config import IdentificationConfig, ProgressFn
+from .objective import Objective
+
+
+def _de_minimize(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]], bounds: NDArray[np.float64], *,
+                 population: int, iterations: int, seed: int, callback: Any = None,
+                 x0: ArrayLike | None = None) -> OptimizeResult:
+    """scipy ``differential_evolution`` with the swarm's budget, reported as an :class:`OptimizeResult`."""
+    from scipy.optimize import differential_evolution
+    from scipy.stats import qmc
+
+    rng = np.random.default_rng(seed)
+    d = bounds.shape[0]
+    init = qmc.scale(qmc.LatinHypercube(d=d, seed=rng).random(population), bounds[:, 0], bounds[:, 1])
+    if x0 is not None:
+        xs = np.atleast_2d(np.asarray(x0, dtype=np.float64))
+        init[: xs.shape[0]] = np.clip(xs, bounds[:, 0], bounds[:, 1])
+    hist_f: list[float] = []
+    hist_x: list[NDArray[np.float64]] = []
+    hist_m: list[float] = []
+    nfev = [0]
+    best: list[Any] = [np.inf, init[0].copy()]
+    stopped = [False]
+
+    def f(XT: NDArray[np.float64]) -> NDArray[np.float64]:
+        X = np.atleast_2d(XT.T)
+        c = np.asarray(fun(X), dtype=np.float64)
+        c = np.where(np.isfinite(c), c, np.inf)
+        nfev[0] += X.shape[0]
+        i = int(np.argmin(c))
+        if c[i] < best[0]:
+            best[0], best[1] = float(c[i]), X[i].copy()
+        fin = c[np.isfinite(c)]
+        if not hist_f:  # the initial population: history index 0
+            hist_f.append(best[0])
+            hist_x.append(best[1].copy())
+            hist_m.append(float(fin.mean()) if fin.size else float("nan"))
+        else:
+            hist_m[-1] = float(fin.mean()) if fin.size else float("nan")
+        return np.where(np.isfinite(c), c, 1e300)
+
+    def cb(intermediate_result: Any = None) -> bool:
+        hist_f.append(best[0])
+        hist_x.append(best[1].copy())
+        hist_m.append(hist_m[-1] if hist_m else float("nan"))
+        if callback is not None and callback(None):
+            stopped[0] = True
+            return True
+        return False
+
+    res = differential_evolution(f, bounds, maxiter=max(iterations, 1), init=init, rng=rng, polish=False,
+                                 vectorized=True, updating="deferred", tol=0.0, atol=0.0, callback=cb)
+    hf = np.array(hist_f, dtype=np.float64)
+    return OptimizeResult(
+        x=np.asarray(best[1], dtype=np.float64), fun=float(best[0]), nit=int(res.nit), nfev=int(nfev[0]),
+        success=bool(np.isfinite(best[0]) and not stopped[0]), message=str(res.message),
+        history_fun=hf, history_x=np.array(hist_x), history_mean=np.array(hist_m, dtype=np.float64),
+        iterations_to_converge=iterations_to_converge(hf), method="de", seed=int(seed),
+        options={"population": population, "iterations": iterations, "strategy": "best1bin",
+                 "init": "latinhypercube", "updating": "deferred", "polish": False})
+
+
+
+def _search(objective: Objective, config: IdentificationConfig, seed: int, *, workers: Any = 1,
+            progress: ProgressFn | None = None, stage: str = "optimise",
+            x_init: ArrayLike | None = None) -> OptimizeResult:
+    total = config.iterations
+    if config.optimizer == "de":
+        it = [0]
+
+        def cb_de(_: Any) -> bool:
+            it[0] += 1
+            if progress is not None:
+                progress(stage, it[0], total, float("nan"))
+            return False
+        return _de_minimize(objective, objective.bounds, population=config.population,
+                            iterations=config.iterations, seed=seed, callback=cb_de, x0=x_init)
+
+    def cb(r: OptimizeResult) -> bool:
+        if progress is not None:
+            progress(stage, int(r.nit), total, float(r.fun))
+        return False
+
+    opts = dict(config.optimizer_options)
+    return _gwo_minimize(objective, objective.bounds, method=config.optimizer, population=config.population,
+                         iterations=config.iterations, rng=seed, workers=workers, callback=cb, x0=x_init,
+                         **opts)
