@@ -52,3 +52,35 @@ def physical_result(tmp_path) -> pathlib.Path:
     from furuta_model.io.results import model_to_dict, write_result
 
     return write_result(model_to_dict(_physical_model()), tmp_path / "physical")
+
+
+# ------------------------------------------------------------------------------------------------
+# a tiny identification (three short quantised records of the paper's model, a 10 x 6 search): what
+# the result.json and report tests read
+def _tiny_experiment(name: str, amp: float, f: float, n: int = 2000):
+    import numpy as np
+
+    from furuta_model import PAPER_PARAMS, Experiment, simulate
+
+    ts, q = 0.002, 2 * np.pi / 2048
+    t = np.arange(n) * ts
+    u = amp * np.sin(2 * np.pi * f * t) + 0.2 * np.sin(2 * np.pi * 1.7 * t)
+    tr = simulate(PAPER_PARAMS, u, ts=ts)
+    return Experiment(name, ts, u, np.round(tr.theta / q) * q, np.round(tr.beta / q) * q, tr.omega, None,
+                      (0.0, 0.0, 0.0, 0.0), {"bag": f"/bags/{name}"})
+
+
+@pytest.fixture(scope="session")
+def tiny_experiment():
+    """``tiny_experiment(name, amp, f, n=2000)``: a quantised multisine record of the paper's model."""
+    return _tiny_experiment
+
+
+@pytest.fixture(scope="session")
+def tiny_result():
+    """An IdentificationResult of 2 training and 1 held-out tiny record (seed 0, 10 x 6, short polish)."""
+    from furuta_model.identification import IdentificationConfig, identify
+
+    cfg = IdentificationConfig(seed=0, population=10, iterations=6, polish_max_nfev=10, restarts=0)
+    return identify([_tiny_experiment("tr1", 0.4, 0.7), _tiny_experiment("tr2", 0.3, 1.1)],
+                    [_tiny_experiment("te1", 0.35, 0.5)], cfg)

@@ -5,29 +5,16 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from furuta_identifier.report import FIGURES, make_figures, render_markdown, write_report
-from furuta_model import PAPER_PARAMS, Experiment, simulate
 from furuta_model.identification import IdentificationConfig, identify
-
-TS = 0.002
-Q = 2 * np.pi / 2048
-
-
-def _exp(name: str, amp: float, f: float, n: int = 2000) -> Experiment:
-    t = np.arange(n) * TS
-    u = amp * np.sin(2 * np.pi * f * t) + 0.2 * np.sin(2 * np.pi * 1.7 * t)
-    tr = simulate(PAPER_PARAMS, u, ts=TS)
-    return Experiment(name, TS, u, np.round(tr.theta / Q) * Q, np.round(tr.beta / Q) * Q, tr.omega, None,
-                      (0.0, 0.0, 0.0, 0.0), {"bag": f"/bags/{name}"})
 
 
 @pytest.fixture(scope="module")
-def result():
-    cfg = IdentificationConfig(seed=0, population=10, iterations=6, polish_max_nfev=10, restarts=0)
-    return identify([_exp("tr1", 0.4, 0.7), _exp("tr2", 0.3, 1.1)], [_exp("te1", 0.35, 0.5)], cfg)
+def result(tiny_result):
+    """The tiny identification of tests/conftest.py."""
+    return tiny_result
 
 
 def test_report_markdown_and_figures(result, tmp_path) -> None:
@@ -41,19 +28,19 @@ def test_report_markdown_and_figures(result, tmp_path) -> None:
     assert "M*Ts" in text  # the short-memory warning
 
 
-def test_report_warns_on_bounds(tmp_path) -> None:
+def test_report_warns_on_bounds(tiny_experiment, tmp_path) -> None:
     cfg = IdentificationConfig(seed=0, population=8, iterations=4, polish_max_nfev=5, restarts=0,
                                bounds={"gl": (5.0, 20.0)})
-    r = identify([_exp("tr1", 0.4, 0.7)], [], cfg)
+    r = identify([tiny_experiment("tr1", 0.4, 0.7)], [], cfg)
     text = render_markdown(r, figures=())
     assert "gl" in text and "upper bound" in text
 
 
-def test_figures_without_polish_or_test_data(tmp_path) -> None:
+def test_figures_without_polish_or_test_data(tiny_experiment, tmp_path) -> None:
     """The swarm-only protocol on training data alone: every figure drawn, in FIGURES order, and the
     report says which experiments it shows."""
     cfg = IdentificationConfig(seed=1, population=8, iterations=3, polish=False, restarts=0)
-    r = identify([_exp("tr1", 0.4, 0.7)], [], cfg)
+    r = identify([tiny_experiment("tr1", 0.4, 0.7)], [], cfg)
     paths = make_figures(r, tmp_path)
     assert [p.name for p in paths] == list(FIGURES)
     assert all(p.stat().st_size > 5000 for p in paths)

@@ -5,30 +5,16 @@ from __future__ import annotations
 import json
 import math
 
-import numpy as np
 import pytest
 
-from furuta_model import PAPER_PARAMS, Experiment, simulate
 from furuta_model.errors import DataError
-from furuta_model.identification import IdentificationConfig, identify
 from furuta_model.io.results import read_result, result_to_dict, write_result
-
-TS = 0.002
-Q = 2 * np.pi / 2048
-
-
-def _exp(name: str, amp: float, f: float, n: int = 2000) -> Experiment:
-    t = np.arange(n) * TS
-    u = amp * np.sin(2 * np.pi * f * t) + 0.2 * np.sin(2 * np.pi * 1.7 * t)
-    tr = simulate(PAPER_PARAMS, u, ts=TS)
-    return Experiment(name, TS, u, np.round(tr.theta / Q) * Q, np.round(tr.beta / Q) * Q, tr.omega, None,
-                      (0.0, 0.0, 0.0, 0.0), {"bag": f"/bags/{name}"})
 
 
 @pytest.fixture(scope="module")
-def result():
-    cfg = IdentificationConfig(seed=0, population=10, iterations=6, polish_max_nfev=10, restarts=0)
-    return identify([_exp("tr1", 0.4, 0.7), _exp("tr2", 0.3, 1.1)], [_exp("te1", 0.35, 0.5)], cfg)
+def result(tiny_result):
+    """The tiny identification of tests/conftest.py."""
+    return tiny_result
 
 
 def test_result_dict_has_the_contract_keys(result) -> None:
