@@ -254,12 +254,15 @@ def _prepare(p, u, n, ts, memory, omega0):
             ue)
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _loop(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
          mode, theta, omega, beta, betad):
-    """Core loop. mode 0: cost only (returned); 1: also store theta/beta(measured); 2: all four states.
+    """The one loop over :func:`step_ext`. mode 0: cost only (returned; the output arrays are not
+    touched); 1: also store theta/beta(measured); 2: all four states.
 
-    Returns the Eq. 13 cost from ``start`` (0 when ``yth`` is not used) or inf if diverged.
+    Returns the Eq. 13 cost from ``start`` (0 when ``yth`` is not used) or inf if diverged. Inlined
+    into :func:`_run` and :func:`_cost_run`: in the latter ``mode`` is the constant 0, so the compiler
+    drops the stores from the loop (the cost-only variant is derived, not copied).
     """
     (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
      ue) = _prepare(p, u, n, ts, memory, omega0)
@@ -305,36 +308,18 @@ def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_
 
 
 @nb.njit(cache=True, fastmath=_FM)
+def _run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+         mode, theta, omega, beta, betad):
+    """:func:`_loop` with stores (mode 1 or 2; mode 0 works too, but :func:`_cost_run` is faster)."""
+    return _loop(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+                 mode, theta, omega, beta, betad)
+
+
+@nb.njit(cache=True, fastmath=_FM)
 def _cost_run(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta):
-    """Cost-only copy of :func:`_run` (no stores in the loop, which measured faster)."""
-    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
-     ue) = _prepare(p, u, n, ts, memory, omega0)
-    th = theta0
-    bt = beta0 - boff
-    bd = betad0
-    sb = math.sin(bt)
-    cb = math.cos(bt)
-    w = omega0
-    w_prev = omega0
-    e_prev = 0.0
-    bdd_prev = 0.0
-    dlp = ts * bd
-    acc = 0.0
-    for k in range(n):
-        th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
-            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
-            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
-        w_prev = w
-        if k >= start:
-            acc += w_theta * (yth[k] - th) ** 2 + w_beta * (ybe[k] - (bk + boff)) ** 2
-        if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
-            if not _healthy(th, bd, w, acc):
-                return np.inf
-            sb = math.sin(bt)
-            cb = math.cos(bt)
-    if not _healthy(th, bd, w, acc):
-        return np.inf
-    return acc
+    """:func:`_loop` with mode 0: the cost only, no stores in the loop (which measured faster)."""
+    return _loop(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w_theta, w_beta,
+                 0, u, u, u, u)
 
 
 @nb.njit(cache=True)

@@ -100,6 +100,22 @@ def _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om):
     return a * om + b * (_dead_zone(u + uo, dz) - kth * th - fr) - cq * om * abs(om)
 
 
+@njit(cache=True, inline="always")
+def _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd):
+    """``A`` of the continuous model: the arm's acceleration less the pendulum's reaction (which
+    :func:`_plant_step` solves jointly and :func:`ms_servo` takes from the measured pendulum)."""
+    return _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
+
+
+@njit(cache=True, inline="always")
+def _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, acc_coupling):
+    """``B`` of the continuous model plus ``acc_coupling`` (the ``k_acc cos(beta) theta_dd`` term, added
+    before ``k_w``'s): 0 in :func:`_plant_step`, which solves that term jointly, the measured arm
+    acceleration's term in :func:`ms_pendulum`. The one copy of the pendulum's equation in this module."""
+    return (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+            + kcf * om * om * sb * cb + acc_coupling + kw * om * cb)
+
+
 @njit(cache=True)
 def valid(p, ts):
     """Whether a full parameter vector is simulable (stable arm pole, positive gravity and build-up
@@ -133,9 +149,8 @@ def _plant_step(p, u, th, om, be, bd, ts):
     kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
     cb = math.cos(be)
     sb = math.sin(be)
-    A = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
-    B = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-         + kcf * om * om * sb * cb + kw * om * cb)
+    A = _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd)
+    B = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, 0.0)
     den = 1.0 + mu * sb * sb - rc * kc * cb * cb
     thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
     bdd = B + kc * cb * thdd
@@ -292,8 +307,8 @@ def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
                 break
             cb = math.cos(be)
             sb = math.sin(be)
-            bdd = (-gl * math.sin(be - boff - gth * theta[k]) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-                   + kcf * om[k] * om[k] * sb * cb + kc * cb * thdd[k] + kw * om[k] * cb)
+            bdd = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, theta[k], om[k], be, bd, sb, cb,
+                            kc * cb * thdd[k])
             bd = bd + ts * bdd
             be = be + ts * bd
             if not (abs(be) < _BIG and abs(bd) < _BIG):
@@ -329,7 +344,7 @@ def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
             uk = _delayed(u, k, m, f)
             cb = math.cos(beta[k])
             sb = math.sin(beta[k])
-            thdd = ((_arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, uk, th, w) - 2.0 * mu * sb * cb * w * betad[k]
+            thdd = ((_arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, uk, th, w, sb, cb, betad[k])
                      + rc * (cb * betadd[k] - sb * betad[k] * betad[k])) / (1.0 + mu * sb * sb))
             w = w + ts * thdd
             th = th + ts * w
