@@ -68,7 +68,11 @@ smallest delay seen since the stream started. When a measurement is processed mo
 arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up``, drops
 measurements until it is within budget, then re-initialises from the latest one (counted in
 ``n_dropped``, logged); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
-prediction) predicts every measurement in order however late.
+prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
+model of a new kind is warmed up where it is accepted (a throwaway predictor over a short stream at rest
+loads the compiled kernels, :func:`furuta_model.streaming.warm_up`), ``main`` freezes start-up's objects
+out of the garbage collector, and the Float64 inputs are read raw from their CDR bytes
+(:func:`float64_value`).
 ``wait_for_subscribers`` (default 0): hold each prediction topic's messages back, in order, until that
 topic has that many matched subscribers (plus 0.2 s for discovery to settle), then publish them and
 carry on; the graph uses 1. Each topic opens on its own, so an unread topic never holds the others
