@@ -284,6 +284,31 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAI
             out[i, e] = s if math.isfinite(s) else np.inf
 
 
+@njit(cache=True, inline="always")
+def _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, th, om, thdd, be, bd, ts):
+    """One step of the pendulum alone, driven by the measured arm angle, rate and acceleration: the
+    state at k + 1 (semi-implicit Euler). The one step :func:`ms_pendulum` and
+    :func:`ms_pendulum_windows` take."""
+    cb = math.cos(be)
+    sb = math.sin(be)
+    bdd = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, kc * cb * thdd)
+    bd = bd + ts * bdd
+    return be + ts * bd, bd
+
+
+@njit(cache=True, inline="always")
+def _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, uk, th, w, be, bd, bdd, ts):
+    """One step of the arm alone, driven by the (delayed) voltage ``uk`` and the measured pendulum
+    ``be, bd, bdd`` (its reaction): the state at k + 1. The one step :func:`ms_servo` and
+    :func:`ms_servo_windows` take."""
+    cb = math.cos(be)
+    sb = math.sin(be)
+    thdd = ((_arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, uk, th, w, sb, cb, bd)
+             + rc * (cb * bdd - sb * bd * bd)) / (1.0 + mu * sb * sb))
+    w = w + ts * thdd
+    return th + ts * w, w
+
+
 @njit(cache=True)
 def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
     """Multiple shooting of the pendulum alone, re-initialised every H samples from ``beta``, ``betad``.
@@ -305,12 +330,7 @@ def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
             out[k] = be
             if k == e - 1:
                 break
-            cb = math.cos(be)
-            sb = math.sin(be)
-            bdd = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, theta[k], om[k], be, bd, sb, cb,
-                            kc * cb * thdd[k])
-            bd = bd + ts * bdd
-            be = be + ts * bd
+            be, bd = _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, theta[k], om[k], thdd[k], be, bd, ts)
             if not (abs(be) < _BIG and abs(bd) < _BIG):
                 return False
         s = e
@@ -341,13 +361,8 @@ def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
             out[k] = th
             if k == e - 1:
                 break
-            uk = _delayed(u, k, m, f)
-            cb = math.cos(beta[k])
-            sb = math.sin(beta[k])
-            thdd = ((_arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, uk, th, w, sb, cb, betad[k])
-                     + rc * (cb * betadd[k] - sb * betad[k] * betad[k])) / (1.0 + mu * sb * sb))
-            w = w + ts * thdd
-            th = th + ts * w
+            th, w = _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, _delayed(u, k, m, f), th, w,
+                                      beta[k], betad[k], betadd[k], ts)
             if not (abs(th) < _BIG and abs(w) < _BIG):
                 return False
         s = e
@@ -399,3 +414,50 @@ def ms_servo_cost(Q, U, BETA, BETAD, BETADD, THETA0, OM, THETA, lengths, start, 
                 r = pred[k] - THETA[e, k]
                 s += r * r
             out[i, e] = s if math.isfinite(s) else np.inf
+
+
+@njit(cache=True)
+def delayed_input(u, delay, ts, out):
+    """``out[k] = u(t_k - delay)`` as the kernels read it (linear interpolation, 0 V before the record)."""
+    dl = delay / ts
+    m = int(math.floor(dl))
+    f = dl - m
+    for k in range(u.size):
+        out[k] = _delayed(u, k, m, f)
+
+
+@njit(cache=True)
+def ms_pendulum_windows(q, X0, XD0, THDD, OM, TH, ts, out):
+    """:func:`ms_pendulum`'s step over packed windows: row w starts from ``X0[w], XD0[w]`` and is
+    driven by the rows of ``THDD, OM, TH`` (``(W, H)``, gathered per window); ``out (W, H)`` gets the
+    predicted angle. A diverged window runs on (inf/NaN), for the caller to mask."""
+    gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw = q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8], q[9]
+    W, H = out.shape
+    for r in range(W):
+        be = X0[r]
+        bd = XD0[r]
+        for j in range(H):
+            out[r, j] = be
+            if j == H - 1:
+                break
+            be, bd = _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, TH[r, j], OM[r, j], THDD[r, j],
+                                      be, bd, ts)
+
+
+@njit(cache=True)
+def ms_servo_windows(q, X0, XD0, U, BE, BD, BDD, ts, out):
+    """:func:`ms_servo`'s step over packed windows: ``U (W, H)`` is the delayed voltage (the delay
+    is applied by the caller, :func:`delayed_input`; ``q[5]`` is not read), ``BE, BD, BDD`` the measured
+    pendulum; ``out (W, H)`` gets the predicted arm angle. A diverged window runs on (inf/NaN)."""
+    a, b, ca, rc, uo = q[0], q[1], q[2], q[3], q[4]
+    kth, va, dz, cs, mu, cq = q[6], q[7], q[8], q[9], q[10], q[11]
+    W, H = out.shape
+    for r in range(W):
+        th = X0[r]
+        w = XD0[r]
+        for j in range(H):
+            out[r, j] = th
+            if j == H - 1:
+                break
+            th, w = _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, U[r, j], th, w,
+                                      BE[r, j], BD[r, j], BDD[r, j], ts)

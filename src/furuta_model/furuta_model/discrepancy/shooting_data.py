@@ -4,12 +4,12 @@ search bounds and start values.
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _kernels_real as _kr
 from .. import registry as _registry
 from ..errors import InvalidInputError
 from ..experiment import Experiment
@@ -50,8 +50,6 @@ SHOOTING_TERMS: dict[str, frozenset[str]] = {
 }
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
-_SHOOT_SGN_EPS = 0.05
-_SHOOT_V_STRIBECK = 0.1  # rad/s, furuta_model._kernels_real.V_STRIBECK
 _SHOOT_BAD = 10.0  # rad: residual of a diverged window
 
 
@@ -176,79 +174,43 @@ class _ShootData:
             self._g[key] = self._gather(key)
         return self._g[key]
 
-    def _servo_input(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        delay = p.get("delay", 0.0)
+    def _delayed_input(self, delay: float) -> NDArray[np.float64]:
+        """The measured voltage delayed by ``delay`` s, gathered per window (``u_off`` and the dead zone
+        are the kernel's, :func:`furuta_model._kernels_real.ms_servo_windows`)."""
         if delay == 0.0:
-            U = self.g("u").copy()
-        else:
-            dl = delay / self.ts
-            m = int(math.floor(dl))
-            f = dl - m
-            U = np.empty(self.idx.shape)
-            for i, d in enumerate(self.sig):
-                u = d["u"]
-                k = np.arange(u.size)
-                u0 = np.where(k - m >= 0, u[np.clip(k - m, 0, None)], 0.0)
-                u1 = np.where(k - m - 1 >= 0, u[np.clip(k - m - 1, 0, None)], 0.0)
-                ud = (1.0 - f) * u0 + f * u1
-                r = self.rows == i
-                U[r] = ud[self.idx[r]]
-        U = U + p.get("u_off", 0.0)
-        dz = p.get("dead_zone", 0.0)
-        if dz > 0.0:
-            U = np.sign(U) * np.maximum(np.abs(U) - dz, 0.0)
+            return self.g("u")
+        U = np.empty(self.idx.shape)
+        for i, d in enumerate(self.sig):
+            u = np.ascontiguousarray(d["u"], dtype=np.float64)
+            ud = np.empty(u.size)
+            _kr.delayed_input(u, float(delay), self.ts, ud)
+            r = self.rows == i
+            U[r] = ud[self.idx[r]]
         return U
 
-    def predict(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        """Predicted angle in every window ``(W, H)`` (NaN where a window diverged)."""
-        W, H = self.idx.shape
-        ts = self.ts
-        x = self.y0.copy()
-        v = self.yd0.copy()
-        out = np.empty((W, H))
-        eps = _SHOOT_SGN_EPS
+    def _vector(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """The subsystem's kernel vector (:data:`~furuta_model._kernels_real.PEND_NAMES` or
+        ``SERVO_NAMES``) from ``p``: a parameter not given at its neutral value (the paper's ``k`` is
+        the kernel's ``k_w``)."""
+        names = _kr.PEND_NAMES if self.subsystem == "pendulum" else _kr.SERVO_NAMES
+        q = {n: _kr.NEUTRAL.get(n, 0.0) for n in names}
+        for n in names:
+            if n in p:
+                q[n] = p[n]
         if self.subsystem == "pendulum":
-            TDD, OM = self.g("thdd"), self.g("om")
-            gl, d, k = p["gl"], p["d"], p.get("k", 0.0)
-            kacc, kcf, cp, go = p.get("k_acc", 0.0), p.get("k_cf", 0.0), p.get("c_pend", 0.0), p.get("grav_off", 0.0)
-            gth = p.get("g_th", 0.0)
-            TH = self.g("th") if gth else None
-            for j in range(H):
-                out[:, j] = x
-                if j == H - 1:
-                    break
-                cb = np.cos(x)
-                acc = -gl * np.sin(x - go - gth * TH[:, j] if gth else x - go) - d * v + k * OM[:, j] * cb
-                if kacc:
-                    acc += kacc * cb * TDD[:, j]
-                if kcf:
-                    acc += kcf * OM[:, j] ** 2 * np.sin(x) * cb
-                if cp:
-                    acc -= cp * np.tanh(v / eps)
-                v = v + ts * acc
-                x = x + ts * v
+            q["k_w"] = p.get("k", 0.0)
+        return np.array([float(q[n]) for n in names])
+
+    def predict(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """Predicted angle in every window ``(W, H)`` (NaN where a window diverged): the compiled
+        shooting step of the physical structure (:mod:`furuta_model._kernels_real`), over the windows."""
+        out = np.empty(self.idx.shape)
+        q = self._vector(p)
+        if self.subsystem == "pendulum":
+            _kr.ms_pendulum_windows(q, self.y0, self.yd0, self.g("thdd"), self.g("om"), self.g("th"), self.ts, out)
         else:
-            U = self._servo_input(p)
-            a, b = p["a"], p["b"]
-            ca, rc, kth = p.get("c_arm", 0.0), p.get("r_react", 0.0), p.get("k_th", 0.0)
-            va, cs = p.get("v_arm", eps), p.get("c_s", 0.0)  # as furuta_model._kernels_real._arm_drive
-            if rc:
-                BE, BD, BDD = self.g("be"), self.g("bd"), self.g("bdd")
-                REACT = rc * (np.cos(BE) * BDD - np.sin(BE) * BD ** 2)
-            for j in range(H):
-                out[:, j] = x
-                if j == H - 1:
-                    break
-                acc = a * v + b * U[:, j]
-                if ca or cs:
-                    fr = ca + cs * np.exp(-(v / _SHOOT_V_STRIBECK) ** 2) if cs else ca
-                    acc -= b * fr * np.tanh(v / va)
-                if kth:
-                    acc -= b * kth * x
-                if rc:
-                    acc += REACT[:, j]
-                v = v + ts * acc
-                x = x + ts * v
+            _kr.ms_servo_windows(q, self.y0, self.yd0, self._delayed_input(p.get("delay", 0.0)), self.g("be"),
+                                 self.g("bd"), self.g("bdd"), self.ts, out)
         out[~np.isfinite(out) | (np.abs(out) > 1e6)] = np.nan
         return out
 
