@@ -56,13 +56,14 @@ def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
     xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02, "k_th": 0.2, "v_arm": 0.3,
                     "c_s": 0.05})
     ds = _ShootData(exps, "servo", 100, None, 0.5)
+    # the shooting loop steps the protocols' compiled shooting step (_kernels_real), not a copy: bit for bit
     for i, e in enumerate(exps):
         ref, _ = pe.predict_signal(xp, e)
         got = dp.series({**pe.to_dict(xp), "k": 0.0})[i]
-        assert np.max(np.abs(got[250:] - ref[250:])) < 1e-12
+        np.testing.assert_array_equal(got[250:], ref[250:])
         ref, _ = sv.predict_signal(xs, e)
         got = ds.series(sv.to_dict(xs))[i]
-        assert np.max(np.abs(got[250:] - ref[250:])) < 1e-12
+        np.testing.assert_array_equal(got[250:], ref[250:])
 
 
 def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> None:

@@ -42,8 +42,10 @@ from ..registry import SHOOTING_EFFECTS
 
 # SHOOTING_EFFECTS ({subsystem: {effect: parameter}}) and SHOOTING_ONLY_EFFECTS (candidates the free-run
 # library does not hold) are the registry's multiple-shooting views (furuta_model.registry).
-#: Parameters :meth:`_ShootData.predict` has a term for, per subsystem (a registered effect whose
-#: parameter is not here is refused by the shooting loop: its term must be written in ``predict``).
+#: Parameters the shooting loop accepts, per subsystem (a registered effect whose parameter is not here
+#: is refused). :meth:`_ShootData.predict` steps the physical structure's compiled shooting kernels
+#: (``_kernels_real.ms_pendulum_windows`` / ``ms_servo_windows``), so a term must first be in that
+#: kernel's vector (``PEND_NAMES`` / ``SERVO_NAMES``).
 SHOOTING_TERMS: dict[str, frozenset[str]] = {
     "pendulum": frozenset({"k_acc", "k_cf", "c_pend", "grav_off", "g_th"}),
     "servo": frozenset({"c_arm", "r_react", "u_off", "delay", "dead_zone", "k_th", "v_arm", "c_s"}),
@@ -99,9 +101,11 @@ def _check_shooting_term(effect: str) -> None:
     sub = sp.shooting.subsystem if sp.shooting is not None else None
     if sub is None or sp.param not in SHOOTING_TERMS[sub]:
         raise InvalidInputError(
-            f"effect {sp.identifier!r} is registered for {sub} multiple shooting but the shooting loop has no term "
-            f"for its parameter {sp.param!r}: add the term to _ShootData.predict in "
-            f"furuta_model/discrepancy/shooting_data.py and the parameter to SHOOTING_TERMS there (docs/architecture.md, 'How to add an effect')")
+            f"effect {sp.identifier!r} is registered for {sub} multiple shooting but the shooting loop "
+            f"(_ShootData.predict) has no term for its parameter {sp.param!r}: add the term to the physical kernel "
+            f"furuta_model/_kernels_real.py (_pend_acc or _arm_acc, its name in PEND_NAMES or SERVO_NAMES) and the "
+            f"parameter to SHOOTING_TERMS in furuta_model/discrepancy/shooting_data.py (docs/architecture.md, "
+            f"'How to add an effect')")
 
 
 
