@@ -99,7 +99,7 @@ def from_jacobian(J: NDArray[np.float64], r: NDArray[np.float64], channel: NDArr
     scale = np.sqrt(np.sum(J ** 2, axis=0))
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
-    with threadpool_limits(limits=1, user_api="blas"):  # see identification._lsq
+    with threadpool_limits(limits=1, user_api="blas"):  # see identification.polish._lsq
         _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
         B = Js.T @ (Js * var[:, None])
     tol = sv[0] * max(m, p) * np.finfo(float).eps if sv.size else 0.0
