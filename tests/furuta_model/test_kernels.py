@@ -79,3 +79,34 @@ def test_no_parameter_sets_is_no_work():
     out = np.empty((0, 1))
     _kernels.batch_cost(np.empty((0, 6)), U, lens, np.empty((0, 1, 4)), Yth, Ybe, np.array([0]), TS, 50, 1.0, 3.0, out)
     assert out.shape == (0, 1)
+
+
+def test_multiple_shooting_steps_the_free_run_kernel():
+    """structure._simulate_ms_into is the free run's step with the pendulum re-set every H samples, not
+    a copy: without a horizon it is _kernels.simulate_into bit for bit, and with one the pendulum starts
+    each window at the reference it is given, the servo and theta untouched."""
+    from furuta_model.structure import _simulate_ms_into
+
+    rng = np.random.default_rng(5)
+    n, ts = 1500, 0.002
+    u = rng.uniform(-1.0, 1.0, n)
+    p = PAPER_PARAMS
+    x0 = np.array([0.01, 0.2, 0.3, -0.5])
+    bref = 0.2 * np.sin(np.arange(n) * ts * 3.0)
+    bdref = 0.6 * np.cos(np.arange(n) * ts * 3.0)
+    for memory in (50, 0):
+        free = [np.empty(n) for _ in range(4)]
+        assert _kernels.simulate_into(p.alpha, p.a, p.b, p.gl, p.d, p.k, u, n, ts, memory, *x0, *free)
+        ms0 = [np.empty(n) for _ in range(4)]
+        assert _simulate_ms_into(p.alpha, p.a, p.b, p.gl, p.d, p.k, u, n, ts, memory, x0, bref, bdref, 0, *ms0)
+        for a, b in zip(free, ms0):
+            np.testing.assert_array_equal(a, b)
+        ms = [np.empty(n) for _ in range(4)]
+        assert _simulate_ms_into(p.alpha, p.a, p.b, p.gl, p.d, p.k, u, n, ts, memory, x0, bref, bdref, 100, *ms)
+        np.testing.assert_array_equal(ms[0], free[0])  # theta and omega run free
+        np.testing.assert_array_equal(ms[1], free[1])
+        k = np.arange(100, n, 100)
+        np.testing.assert_array_equal(ms[2][k], bref[k])
+        np.testing.assert_array_equal(ms[3][k], bdref[k])
+        np.testing.assert_array_equal(ms[2][:100], free[2][:100])
+        assert not np.array_equal(ms[2][100:], free[2][100:])

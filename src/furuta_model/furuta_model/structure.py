@@ -458,57 +458,63 @@ def _physical_rows(X: NDArray[np.float64]) -> NDArray[np.bool_]:
             & (a[:, 3] > 0) & (a[:, 4] >= 0))
 
 
-@nb.njit(cache=True, fastmath={"reassoc", "contract"})
+@nb.njit(cache=True, fastmath=_kernels._FM)
 def _simulate_ms_into(alpha, a, b, gl, d, kc, u, n, ts, memory, x0, bref, bdref, horizon,
                       theta, omega, beta, betad):
-    """Reference discretisation, with (beta, beta_dot) re-set to ``bref, bdref`` at k = H, 2H, ...
+    """The free run's compiled step (``_kernels._step``, set up, re-synchronised and checked as
+    ``_kernels.simulate_into`` does), with (beta, beta_dot) re-set to ``bref, bdref`` at k = H, 2H, ...
 
     The servo and theta run free (they do not depend on the pendulum in the paper's model), so only
-    the pendulum is re-initialised. horizon <= 0: plain free run. Returns False if the run diverged.
+    the pendulum is re-initialised. horizon <= 0: plain free run (``simulate_into`` bit for bit).
+    Returns False if the run diverged (NaN from there on).
     """
     m = min(memory, n) if memory > 0 else n
     if m < 1:
         m = 1
+    # the taps and gains of _kernels._lane_setup (the callers have checked the parameters)
     g = _kernels.gl_weights_nb(alpha, m)
     h = ts ** (-alpha)
     den = 1.0 / (h - a)
-    nz = m - 1
-    q = np.empty(nz + 1)
+    q = np.zeros(m)
     for j in range(1, m):
         q[j - 1] = h * g[j] * den
-    q[nz] = 0.0
-    z = np.zeros(nz + 1)
     cu = b * den
-    omega0 = x0[1]
-    c0 = a * omega0 * den
-    th = x0[0]
-    bt = x0[2]
-    bd = x0[3]
+    w0 = x0[1]
+    c0 = a * w0 * den
+    th, bt, bd = x0[0], x0[2], x0[3]
+    z = np.zeros(m)
+    nz = m - 1
+    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    inv_ts = 1.0 / ts
+    dl = ts * bd
+    sb = math.sin(bt)
+    cb = math.cos(bt)
     for k in range(n):
-        ek = c0 + cu * u[k] - z[0]
-        for i in range(nz):
-            z[i] = z[i + 1] + q[i] * ek
-        w = omega0 + ek
-        if k > 0:
-            th = th + ts * w
-            if horizon > 0 and k % horizon == 0:
-                bt = bref[k]
-                bd = bdref[k]
+        if k > 0 and horizon > 0 and k % horizon == 0:
+            bt = bref[k]
+            bd_k = bdref[k]
+            dl = ts * bd_k
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+        else:
+            bd_k = dl * inv_ts if k > 0 else bd
+        th, w, bk, bt, dl, sb, cb = _kernels._step(k, u[k], z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl,
+                                                   sb, cb)
         theta[k] = th
         omega[k] = w
-        beta[k] = bt
-        betad[k] = bd
-        bdd = -gl * math.sin(bt) - d * bd + kc * w * math.cos(bt)
-        bd = bd + ts * bdd
-        bt = bt + ts * bd
-        if not (abs(bd) < 1e8 and abs(w) < 1e12):
-            for j in range(k + 1, n):
-                theta[j] = np.nan
-                omega[j] = np.nan
-                beta[j] = np.nan
-                betad[j] = np.nan
-            return False
-    return True
+        beta[k] = bk
+        betad[k] = bd_k
+        if (k & (_kernels._RESYNC - 1)) == _kernels._RESYNC - 1 or not abs(dl) < _kernels._SMALL:
+            if not (abs(dl) < 1e4 and abs(th) < 1e12 and abs(w) < 1e12):
+                for j in range(k + 1, n):
+                    theta[j] = np.nan
+                    omega[j] = np.nan
+                    beta[j] = np.nan
+                    betad[j] = np.nan
+                return False
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+    return abs(dl) < 1e4 and abs(th) < 1e12
 
 
 @nb.njit(cache=True, parallel=True)
