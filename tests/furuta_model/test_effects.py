@@ -156,3 +156,28 @@ def test_effect_structure_plugs_into_identification():
     res = identify(ex[:2], ex[2:], cfg.replace(bounds=bounds), structure=s)
     assert res.named_params["c_pend"] == pytest.approx(0.3, rel=0.05)
     assert res.summary("test")["beta_fit"] > 98
+
+
+def test_cost_only_loop_is_the_trajectory_loop():
+    """_kernels_ext._cost_run is the trajectory loop _run with its stores compiled out (one inlined
+    _loop), not a copy: the same cost bit for bit, every effect term on, M = 50 and full memory, and
+    inf for a diverging run."""
+    from furuta_model import _kernels_ext as kx
+
+    x = full_vector(PAPER_PARAMS.to_array(), {"arm_coulomb_friction": 0.05, "pendulum_coulomb_friction": 0.02,
+                                              "arm_acceleration_coupling": 0.01, "centrifugal_term": 0.01,
+                                              "pendulum_reaction_on_arm": 0.01, "input_delay": 0.003,
+                                              "input_offset": 0.02, "gravity_offset": 0.01})
+    u = _u(3000, 4)
+    n = u.size
+    yth = np.sin(np.arange(n) * 0.01)
+    ybe = np.cos(np.arange(n) * 0.013)
+    bad = x.copy()
+    bad[1] = 50.0  # an unstable arm pole: diverges (params_valid is not asked here)
+    for p in (x, bad):
+        for mem in (50, 0):
+            outs = [np.empty(n) for _ in range(4)]
+            full = kx._run(p, u, n, 0.002, mem, 0.0, 0.1, 0.2, 0.0, yth, ybe, 250, 1.0, 3.0, 2, *outs)
+            cost = kx._cost_run(p, u, n, 0.002, mem, 0.0, 0.1, 0.2, 0.0, yth, ybe, 250, 1.0, 3.0)
+            assert cost == full
+            assert math.isfinite(cost) == (p is x)

@@ -142,8 +142,9 @@ def _delayed(ubuf, k, m, f):
 @njit(cache=True, inline="always")
 def _plant_step(p, u, th, om, be, bd, ts):
     """One step of the plant (the continuous model above, semi-implicit Euler) driven by the
-    (delayed) input ``u``: the state at k + 1 from the state at k. The one copy of the equations that
-    the closed loop and the open loop (:func:`closed_loop_sim`, :func:`open_loop_sim`) step."""
+    (delayed) input ``u``: the state at k + 1 from the state at k, the one step the closed loop and the
+    open loop (:func:`closed_loop_sim`, :func:`open_loop_sim`) take. Its accelerations are
+    :func:`_arm_acc` and :func:`_pend_acc`, which the multiple-shooting steps share."""
     a, b, ca, rc, uo = p[0], p[1], p[2], p[3], p[4]
     gl, d, fcp, kc, kcf, boff = p[6], p[7], p[8], p[9], p[10], p[11]
     kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
