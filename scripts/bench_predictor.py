@@ -97,7 +97,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
 
     from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
     from furuta_identifier.replay import LOOP_EXTRAS, _cpu_seconds, _node_process
-    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor
+    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor, use_stream_profile
 
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     n = min(exp.n, int(round(seconds / exp.ts)))
@@ -113,6 +113,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     n_err = np.zeros(n, dtype=np.int32)
     log = Path(tempfile.mkdtemp(prefix="bench_predictor_")) / "identifier.log"
     loads = {"before_start": os.getloadavg()[0]}
+    profile = use_stream_profile()  # this process and the node it starts, as the graph's nodes do
     proc = _node_process(node_params, log)
     rclpy.init()
     node = rclpy.create_node("bench_predictor")
@@ -228,7 +229,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
             "node_cpu_ms_per_sample": None if node_cpu is None else round(1e3 * node_cpu / n, 3),
             "bench_cpu_ms_per_sample": None if bench_cpu is None else round(1e3 * bench_cpu / n, 3),
             "node": exit_line[-1] if exit_line else None, "node_warm_up": warm[-1] if warm else None,
-            "node_log": str(log), "load_avg_1min": loads}
+            "node_log": str(log), "fastdds_profile": profile, "load_avg_1min": loads}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,6 +9,8 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
+    # the Fast DDS profile the nodes point FASTRTPS_DEFAULT_PROFILES_FILE at (furuta_sim_node.qos)
+    package_data={package_name: ["fastdds_stream.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -79,8 +79,9 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     from std_msgs.msg import Float64
 
     from furuta_identifier.identifier_node import FORECAST, PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
-    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM
+    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, use_stream_profile
 
+    use_stream_profile()  # this process and the node it starts
     log = log or Path(os.devnull)
     proc = _node_process(node_params, log)
     n = exp.n

@@ -1,6 +1,8 @@
 """Topic names and QoS profiles shared by the simulator, the driver and their tests (the graph's contract)."""
 from __future__ import annotations
 
+import os
+
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 VOLTAGE = "/furuta/voltage"
@@ -86,9 +88,27 @@ class StopFlag:
         return self.signum is not None
 
 
+#: Fast DDS profile of the graph's processes (writers' heartbeat every 0.1 s instead of 3 s; the file says why).
+STREAM_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fastdds_stream.xml")
+PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def use_stream_profile() -> str:
+    """Point Fast DDS at :data:`STREAM_PROFILE` unless the user's environment names a profile file already;
+    call before ``rclpy.init``. Returns the profile file in use.
+
+    The stream topics are reliable keep-all, acknowledged on each writer's heartbeat, which Fast DDS
+    sends every 3 s by default: every 3 s each process released 1,500 samples a topic at once and
+    stalled 20-45 ms (the predictor's latency tail on a real run, five topics in). Other RMWs ignore
+    the variable.
+    """
+    return os.environ.setdefault(PROFILE_ENV, STREAM_PROFILE)
+
+
 def init_without_signal_handlers(args=None) -> None:
-    """``rclpy.init`` leaving SIGINT/SIGTERM to :class:`StopFlag`."""
+    """``rclpy.init`` leaving SIGINT/SIGTERM to :class:`StopFlag` (with :func:`use_stream_profile`)."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
+    use_stream_profile()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

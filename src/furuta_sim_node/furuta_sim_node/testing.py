@@ -14,6 +14,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
+from furuta_sim_node import qos
+
 
 def pids_with(needle: str) -> list[int]:
     """Pids of the other live processes whose command line contains ``needle`` (a test's leftovers)."""
@@ -47,6 +49,7 @@ class RosHarness:
     def __init__(self, domain_id: int | None = None) -> None:
         self.domain_id = free_domain_id() if domain_id is None else domain_id
         self.context = Context()
+        qos.use_stream_profile()
         rclpy.init(context=self.context, domain_id=self.domain_id)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.nodes: list[Node] = []
