@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -96,7 +94,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     from std_msgs.msg import Float64
 
     from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
-    from furuta_identifier.replay import LOOP_EXTRAS, _cpu_seconds, _node_process
+    from furuta_identifier.replay import LOOP_EXTRAS, _cpu_seconds, _node_process, _stop_node
     from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor, use_stream_profile
 
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
@@ -196,13 +194,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
         bench_cpu = time.process_time() - cpu0[1]
         loads["stream_end"] = os.getloadavg()[0]
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        _stop_node(proc)
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

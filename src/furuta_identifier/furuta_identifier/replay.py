@@ -118,13 +118,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
         wall = time.monotonic() - t0
     finally:
         node_cpu = _cpu_seconds(proc.pid)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        _stop_node(proc)
         node.destroy_node()
         rclpy.try_shutdown()
     return {"sent_ns": sent, "recv_ns": got.recv, "pred": got.pred, "err": got.err, "forecast": got.fc,
@@ -206,6 +200,17 @@ def _publish_run(exp: Any, ex: Any, pub_u: Any, pub_r: Sequence[Any], pub_j: Any
             if left <= 0:
                 break
             ex.spin_once(timeout_sec=left)
+
+
+def _stop_node(proc: subprocess.Popen[str]) -> None:
+    """Stop the node process of :func:`_node_process` as Ctrl-C would (SIGINT), killed after 20 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def _cpu_seconds(pid: int) -> float | None:
