@@ -77,9 +77,8 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     it; the latency of sample k is from its JointState published to its prediction received here.
 
     This process spins the EventsExecutor (``furuta_sim_node.qos.make_executor``, as the node does): about
-    0.5 ms of CPU a sample here for two messages out and two in, where the SingleThreadedExecutor of
-    :func:`furuta_identifier.replay.replay_stream` takes more than the node itself, and on two cores the
-    bench's load is the node's contention. The EventsExecutor cannot pass the message info, so
+    0.5 ms of CPU a sample here for two messages out and two in (the SingleThreadedExecutor took more
+    than the node itself), and on two cores the bench's load is the node's contention. The EventsExecutor cannot pass the message info, so
     "received" is the wall clock when the prediction's callback runs: the middleware's delivery plus
     this process's own dispatch, an upper bound on the delivery time.
     """

@@ -68,18 +68,18 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
                   log: Path | None = None, timeout: float = 30.0) -> dict[str, Any]:
     """Publish ``exp`` into an identifier node started with ``node_params``; collect what it predicts.
 
-    Returns ``sent_ns`` (when each JointState was published, ns), ``recv_ns`` (when its prediction was
-    delivered, by the middleware's receive time), ``pred`` and ``err`` (``(n, 2)`` theta/beta, NaN where
+    Returns ``sent_ns`` (when each JointState was published, ns), ``recv_ns`` (when its prediction's
+    callback ran here: the middleware's delivery plus this process's dispatch, an upper bound on the
+    delivery time; the EventsExecutor passes no message info), ``pred`` and ``err`` (``(n, 2)`` theta/beta, NaN where
     none came), ``load`` (1-minute load before and after), ``node_log``. ROS_DOMAIN_ID must be set.
     """
     import numpy as np  # here, not at import: furuta-graph run/paper build this parser and need no numpy
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
     from furuta_identifier.identifier_node import FORECAST, PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
-    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, use_stream_profile
+    from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor, use_stream_profile
 
     use_stream_profile()  # this process and the node it starts
     log = log or Path(os.devnull)
@@ -95,7 +95,9 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     node.create_subscription(JointState, PREDICTION, got.on_pred, STREAM)
     node.create_subscription(JointState, PREDICTION_ERROR, got.on_err, STREAM)
     node.create_subscription(JointState, FORECAST, got.on_forecast, STREAM)
-    ex = SingleThreadedExecutor()
+    # the EventsExecutor where rclpy has it (as the nodes): the SingleThreadedExecutor cost this process
+    # more CPU a sample than the node itself, and on two cores the replay's load is the node's contention
+    ex = make_executor()
     ex.add_node(node)
     loads = [os.getloadavg()[0]]
     try:
@@ -119,6 +121,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
     finally:
         node_cpu = _cpu_seconds(proc.pid)
         _stop_node(proc)
+        ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
     return {"sent_ns": sent, "recv_ns": got.recv, "pred": got.pred, "err": got.err, "forecast": got.fc,
@@ -128,7 +131,7 @@ def replay_stream(exp: Any, node_params: dict[str, Any], *, pace: str = "realtim
 class _Received:
     """What the identifier node published, by sample index (from the JointState stamp): prediction,
     its error and the closed loop's forecast (``(n, 2)`` theta/beta, NaN where none came), and when each
-    prediction was delivered (ns, the middleware's receive time; 0: none)."""
+    prediction's callback ran (ns, wall clock; 0: none)."""
 
     def __init__(self, n: int, ts: float) -> None:
         import numpy as np
@@ -142,14 +145,12 @@ class _Received:
     def index(self, msg: Any) -> int:
         return int(round((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec) / self.ts))
 
-    def on_pred(self, msg: Any, info: Any) -> None:
+    def on_pred(self, msg: Any) -> None:
+        now = time.time_ns()
         k = self.index(msg)
         if 0 <= k < self.n:
             self.pred[k] = msg.position[:2]
-            try:
-                self.recv[k] = int(info["received_timestamp"])
-            except (TypeError, KeyError):
-                self.recv[k] = time.time_ns()
+            self.recv[k] = now
 
     def on_err(self, msg: Any) -> None:
         k = self.index(msg)
@@ -179,11 +180,16 @@ def _publish_run(exp: Any, ex: Any, pub_u: Any, pub_r: Sequence[Any], pub_j: Any
 
     ts, x = float(exp.ts), exp.extras
     js = JointState(name=["arm_joint", "pendulum_joint"])
+    fu, fr = Float64(), [Float64() for _ in pub_r]  # reused: one message object per topic
+    u, th, be = (list(map(float, v)) for v in (exp.u, exp.theta, exp.beta))
+    refs = [list(map(float, x[name])) if name in x else [0.0] * exp.n for name in LOOP_EXTRAS[:len(pub_r)]]
     for k in range(exp.n):
-        for p, name in zip(pub_r, LOOP_EXTRAS):
-            p.publish(Float64(data=float(x[name][k]) if name in x else 0.0))
-        pub_u.publish(Float64(data=float(exp.u[k])))
-        js.position = [float(exp.theta[k]), float(exp.beta[k])]
+        for p, m, v in zip(pub_r, fr, refs):
+            m.data = v[k]
+            p.publish(m)
+        fu.data = u[k]
+        pub_u.publish(fu)
+        js.position = [th[k], be[k]]
         st = k * ts
         js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
         pub_j.publish(js)
