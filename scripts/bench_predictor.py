@@ -82,6 +82,7 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     "received" is the wall clock when the prediction's callback runs: the middleware's delivery plus
     this process's own dispatch, an upper bound on the delivery time.
     """
+    import dataclasses
     import gc
     import tempfile
 
@@ -93,17 +94,14 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
     from std_msgs.msg import Float64
 
     from furuta_identifier.identifier_node import PREDICTION, PREDICTION_ERROR, REFERENCE_TOPICS
-    from furuta_identifier.replay import LOOP_EXTRAS, _cpu_seconds, _node_process, _stop_node
+    from furuta_identifier.replay import _cpu_seconds, _node_process, _publish_run, _stop_node
     from furuta_sim_node.qos import APPLIED_VOLTAGE, JOINT_STATES, STREAM, make_executor, use_stream_profile
 
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     n = min(exp.n, int(round(seconds / exp.ts)))
     ts = float(exp.ts)
-    u = np.asarray(exp.u[:n], dtype=np.float64).tolist()
-    th = np.asarray(exp.theta[:n], dtype=np.float64).tolist()
-    be = np.asarray(exp.beta[:n], dtype=np.float64).tolist()
-    x = exp.extras
-    loop_in = [np.asarray(x[c][:n], dtype=np.float64).tolist() if c in x else [0.0] * n for c in LOOP_EXTRAS]
+    cut = {f: getattr(exp, f)[:n] for f in ("u", "theta", "beta", "omega", "beta_dot") if getattr(exp, f) is not None}
+    run = dataclasses.replace(exp, **cut, extras={c: v[:n] for c, v in exp.extras.items()})  # played as the replay plays it
     sent = np.zeros(n, dtype=np.int64)
     recv = np.zeros(n, dtype=np.int64)
     n_pred = np.zeros(n, dtype=np.int32)  # predictions received per JointState (exactly one expected)
@@ -161,26 +159,8 @@ def end_to_end(exp, node_params: dict, seconds: float, domain_id: int, refs: boo
         gc.freeze()  # no full collection of this process's start-up objects inside the timed loop
         loads["stream_start"] = os.getloadavg()[0]
         cpu0 = (_cpu_seconds(proc.pid), time.process_time())
-        js = JointState(name=["arm_joint", "pendulum_joint"])
-        fm = [Float64() for _ in pub_r]
-        fu = Float64()
         t0 = time.monotonic()
-        for k in range(n):
-            for p, m, v in zip(pub_r, fm, loop_in):
-                m.data = v[k]
-                p.publish(m)
-            fu.data = u[k]
-            pub_u.publish(fu)
-            js.position = [th[k], be[k]]
-            st = k * ts
-            js.header.stamp.sec, js.header.stamp.nanosec = int(st), int(round((st - int(st)) * 1e9))
-            pub_j.publish(js)
-            sent[k] = time.time_ns()
-            while True:  # serve the subscriptions until the next sample is due
-                left = t0 + (k + 1) * ts - time.monotonic()
-                if left <= 0:
-                    break
-                ex.spin_once(timeout_sec=left)
+        _publish_run(run, ex, pub_u, pub_r, pub_j, sent, recv, pace="realtime", timeout=30.0, log=log, t0=t0)
         wall = time.monotonic() - t0
         end = time.monotonic() + 5.0
         while time.monotonic() < end and (np.count_nonzero(n_pred) < n or np.count_nonzero(n_err) < n):
