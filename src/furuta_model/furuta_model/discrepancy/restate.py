@@ -62,7 +62,6 @@ def _restate(struct: EffectStructure, x: NDArray[np.float64], exps: Sequence[Exp
     return [dataclasses.replace(e, x0=tuple(float(v) for v in X0[i])) for i, e in enumerate(exps)]
 
 
-
 def _reidentify(cur: Fit, tr_e: list[Experiment], te_e: list[Experiment], tr: _Data, te: _Data,
                 raw: tuple[list[Experiment], list[Experiment]], config: Any, seed: int, memory: int | None,
                 transient: float, w_theta: float, w_beta: float, max_nfev: int
@@ -80,8 +79,6 @@ def _reidentify(cur: Fit, tr_e: list[Experiment], te_e: list[Experiment], tr: _D
     """
     g_tr, g_te, gx = _estimate_first_samples(raw[0], raw[1], config, seed, memory, transient, w_theta, w_beta,
                                              structure=cur.structure)
-    if gx.shape != cur.x.shape:  # pragma: no cover - the pipeline returns the structure's own vector
-        return cur, tr_e, te_e, tr, te
     g_trd = _Data(g_tr, memory, transient, w_theta, w_beta)
     g_ted = _Data(g_te, memory, transient, w_theta, w_beta)
     g = fit_structure(cur.structure, g_trd, gx, max_nfev=max_nfev, test=g_ted)
