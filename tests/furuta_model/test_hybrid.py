@@ -106,6 +106,31 @@ def test_fast_paths_equal_reference(x, seed, memory, x0):
     np.testing.assert_allclose(st_states, ref.state(), rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("memory", [50, 3, None])
+def test_stepper_is_simulate_to_rounding_across_resets_and_growing_memory(memory):
+    """The Stepper steps simulate's compiled step: the same states to rounding (the direct GL sum it
+    replaced was 2e-14 off at M = 50), also after a reset to a moving state and, with full memory,
+    across the doublings of its taps (1024 -> 2048 -> 4096 samples)."""
+    u = gentle_input(4500, 11, amp=0.4)
+    x0 = (0.2, 0.5, 0.3, -0.4)
+    stp = Stepper(PAPER_PARAMS, memory=memory)
+    stp.step(1.0)
+    stp.reset(x0)
+    got = np.array([stp.step(v) for v in u])
+    ref = simulate(PAPER_PARAMS, u, memory=memory, x0=x0)
+    assert stp.k == u.size and np.max(np.abs(ref.beta)) > 0.2
+    np.testing.assert_allclose(got, ref.state(), rtol=0, atol=2e-14)
+    assert got[0, 3] == x0[3]  # beta_dot[0] is the initial rate itself, as simulate returns it
+
+
+def test_stepper_sample_index_set_from_outside_integrates_theta():
+    # the simulator node restarts a Stepper mid-run with new parameters and sets k: theta integrates
+    stp = Stepper(PAPER_PARAMS, x0=(1.0, 0.0, 0.0, 0.25))
+    stp.k = 7
+    th, w, _, bd = stp.step(0.5)
+    assert th == pytest.approx(1.0 + 0.002 * w, abs=1e-15) and w > 0 and bd == 0.25 and stp.k == 8
+
+
 def test_batch_cost_matches_trajectories_and_lengths_differ():
     rng = np.random.default_rng(3)
     us = [gentle_input(n, s) for n, s in ((900, 1), (1300, 2), (700, 3))]

@@ -15,10 +15,10 @@ The reference discretisation (every part of the project keeps to it):
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba as nb
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -281,18 +281,45 @@ def simulate_batch(
     return BatchTrajectory(theta, omega, beta, betad, lengths, ts, memory)
 
 
+@nb.njit(cache=True, fastmath=_kernels._FM)
+def _stepper_advance(s, z, q, uk, k):  # pragma: no cover - compiled
+    """One sample of :class:`Stepper`: :func:`_kernels._step` with ``simulate_into``'s bookkeeping.
+
+    ``s`` holds the carried state ``[theta, beta, Ts*beta_dot, sin beta, cos beta, beta_dot0, cu, c0,
+    omega0, c_d, c_g, c_k, ts, samples since the reset]`` (updated in place), ``z``/``q`` the servo's
+    transposed-direct-form state and taps. Returns theta, omega, beta, beta_dot of sample ``k``.
+    """
+    th, bt, dl, sb, cb = s[0], s[1], s[2], s[3], s[4]
+    ts = s[12]
+    bd_k = dl * (1.0 / ts) if s[13] > 0.0 else s[5]
+    th, w, bk, bt, dl, sb, cb = _kernels._step(k, uk, z, q, z.size - 1, s[6], s[7], s[8], s[9], s[10], s[11],
+                                               ts, th, bt, dl, sb, cb)
+    if (k & (_kernels._RESYNC - 1)) == _kernels._RESYNC - 1 or not abs(dl) < _kernels._SMALL:
+        sb = math.sin(bt)
+        cb = math.cos(bt)
+    s[0], s[1], s[2], s[3], s[4] = th, bt, dl, sb, cb
+    s[13] += 1.0
+    return th, w, bk, bd_k
+
+
 class Stepper:
     """Advance the reference discretisation one sample at a time (for nodes and streaming predictors).
 
     ``step(u_k)`` consumes the input of sample k and returns the state at sample k,
-    ``(theta[k], omega[k], beta[k], beta_dot[k])``, exactly as :func:`simulate` computes it.
+    ``(theta[k], omega[k], beta[k], beta_dot[k])``, as :func:`simulate` computes it: both step the
+    one compiled step of the discretisation (``_kernels._step``, with the same taps, set-up and
+    re-synchronisation of sin and cos). Not bit for bit: the compiler rounds the servo's sums in
+    ``simulate``'s loop in another order than in one call a sample (within 1e-15 rad over 15,000
+    samples at M = 50 with the paper's parameters). A run that :func:`simulate` stops as diverged
+    (NaN from there) keeps going here; its values grow without bound or become inf/NaN.
 
     Parameters
     ----------
     params : FurutaParams or mapping
     ts : float
     memory : int or None
-        GL memory; None keeps the whole history (memory then grows with time).
+        GL memory; None keeps the whole history (memory then grows with time: the servo's taps double
+        when the samples since the reset reach them, and the run since the reset is replayed).
     x0 : initial state ``(theta0, omega0, beta0, beta_dot0)``.
 
     Examples
@@ -302,6 +329,9 @@ class Stepper:
     >>> s.step(1.0)[1] > 0
     True
     """
+
+    #: taps a full-memory stepper starts with (doubled as the history grows)
+    _FULL_TAPS = 1024
 
     def __init__(self, params: ParamsLike, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
                  x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> None:
@@ -313,41 +343,42 @@ class Stepper:
 
     def reset(self, x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> None:
         """Restart from rest history at state ``x0`` (sample index back to 0)."""
-        self._th, self._w0, self._bt, self._bd = _check_x0(x0)
+        self._x0 = _check_x0(x0)
         self.k = 0
-        self._hist: deque[float] = deque(maxlen=None if self.memory is None else max(self.memory - 1, 1))
-        self._g = gl_weights(self.params.alpha, (self.memory or 1024))
-        self._h = self.ts ** (-self.params.alpha)
-        self._den = 1.0 / (self._h - self.params.a)
+        self._u: list[float] | None = None if self.memory is not None else []
+        self._setup(max(self.memory, 1) if self.memory is not None else self._FULL_TAPS)
 
-    def _weights(self, n: int) -> NDArray[np.float64]:
-        if self._g.size < n + 1:
-            self._g = gl_weights(self.params.alpha, 2 * (n + 1))
-        return self._g
+    def _setup(self, m: int) -> None:
+        # the taps and carried state exactly as _kernels.simulate_into sets them up
+        p = self.params
+        th0, w0, b0, bd0 = self._x0
+        ok, q, cu, c0, w0_, gl, d, kc, th, bt, bd = _kernels._lane_setup(
+            np.array([[p.alpha, p.a, p.b, p.gl, p.d, p.k]]), 0, np.array([[[th0, w0, b0, bd0]]]), 0, m, self.ts)
+        assert ok  # check_physical admitted the parameters
+        ts = self.ts
+        self._q = q
+        self._z = np.zeros(m)
+        self._s = np.array([th, bt, ts * bd, math.sin(bt), math.cos(bt), bd, cu, c0, w0_, 1.0 - ts * d,
+                            ts * ts * gl, ts * ts * kc, ts, 0.0])
+
+    def _grow(self) -> None:
+        """Full memory: double the taps and replay the run since the reset into them."""
+        assert self._u is not None
+        k, u = self.k, self._u
+        self._setup(2 * self._z.size)
+        for i, ui in enumerate(u):
+            _stepper_advance(self._s, self._z, self._q, ui, k - len(u) + i)
 
     def step(self, u: float) -> State:
         """Consume ``u[k]`` (V); return the state at sample k."""
         u = float(u)
         if not math.isfinite(u):
             raise InvalidInputError(f"u must be finite, got {u}")
-        p = self.params
-        hist = self._hist
-        kk = len(hist) if self.memory is None else min(len(hist), self.memory - 1)
-        acc = 0.0
-        if kk:
-            g = self._weights(kk)
-            # hist[-1] is e[k-1]
-            past = np.fromiter(hist, dtype=np.float64, count=len(hist))[::-1][:kk]
-            acc = float(np.dot(g[1 : kk + 1], past))
-        e = (p.a * self._w0 + p.b * u - self._h * acc) * self._den
-        hist.append(e)
-        w = self._w0 + e
-        if self.k > 0:
-            self._th += self.ts * w
-        out = (self._th, w, self._bt, self._bd)
-        bdd = -p.gl * math.sin(self._bt) - p.d * self._bd + p.k * w * math.cos(self._bt)
-        self._bd += self.ts * bdd
-        self._bt += self.ts * self._bd
+        if self._u is not None:
+            if len(self._u) >= self._z.size:
+                self._grow()
+            self._u.append(u)
+        out = _stepper_advance(self._s, self._z, self._q, u, self.k)
         self.k += 1
         return out
 
