@@ -95,7 +95,6 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -107,7 +106,8 @@ from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
 from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, MODES, make_predictor, warm_up
-from furuta_sim_node import param_check, qos
+from furuta_sim_node import qos
+from furuta_sim_node.spin import run_node
 
 JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
@@ -793,45 +793,33 @@ def physical_params_message(model: IdentifiedModel) -> Float64MultiArray:
 
 
 def main(args: list[str] | None = None) -> int:
-    """Console entry ``furuta_identifier``: 0 on a clean stop, 2 on invalid start parameters."""
-    qos.init_without_signal_handlers(args)
-    stop = qos.StopFlag()
-    try:
-        try:
-            node = IdentifierNode(message_info=False)
-            param_check.check_overrides(node, args)  # no parameter given is silently ignored
-        except Exception as e:
-            print(f"furuta_identifier: invalid parameters: {e}", file=sys.stderr)
-            return 2
-        # the EventsExecutor (qos.make_executor): 12 us of CPU a message here against 342 us for the
-        # SingleThreadedExecutor (measured), which cannot keep five messages a sample at 500 Hz; it fails on
-        # callbacks that take the message info, so the node estimates arrival from the stamps
-        executor = qos.make_executor()
-        executor.add_node(node)
+    """Console entry ``furuta_identifier``: 0 on a clean stop, 2 on invalid start parameters.
+
+    Life cycle: :func:`furuta_sim_node.spin.run_node`, whose executor (``qos.make_executor``) is the
+    EventsExecutor: 12 us of CPU a message here against 342 us for the SingleThreadedExecutor
+    (measured), which cannot keep five messages a sample at 500 Hz; it fails on callbacks that take
+    the message info, so the node estimates arrival from the stamps (``message_info=False``).
+    """
+
+    def spin(executor: Any, node: IdentifierNode, stop: qos.StopFlag) -> int:
         # everything start-up made (modules, the node, the warmed kernels: 150 000 objects) leaves the
         # collector's view: a full collection over them took 70-110 ms in a measurement's callback
         # (measured), a queue of 35-55 samples at 500 Hz; collections now see only what the stream makes
         gc.collect()
         gc.freeze()
-        try:
-            while rclpy.ok() and not stop:
-                executor.spin_once(timeout_sec=0.1)
-            end = time.monotonic() + 0.3  # let the last predictions leave
-            while time.monotonic() < end and rclpy.ok():
-                executor.spin_once(timeout_sec=0.05)
-            s = node.latency_stats()
-            if s["n"]:
-                print(f"furuta_identifier: {node.n_predictions} predictions for {node.n_measurements} measurements "
-                      f"({node.n_dropped} dropped to catch up), latency from arrival p50 {1e3 * s['p50']:.3f} ms, "
-                      f"p99 {1e3 * s['p99']:.3f} ms", file=sys.stderr, flush=True)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            executor.shutdown()
-            node.destroy_node()
+        while rclpy.ok() and not stop:
+            executor.spin_once(timeout_sec=0.1)
+        end = time.monotonic() + 0.3  # let the last predictions leave
+        while time.monotonic() < end and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+        s = node.latency_stats()
+        if s["n"]:
+            print(f"furuta_identifier: {node.n_predictions} predictions for {node.n_measurements} measurements "
+                  f"({node.n_dropped} dropped to catch up), latency from arrival p50 {1e3 * s['p50']:.3f} ms, "
+                  f"p99 {1e3 * s['p99']:.3f} ms", file=sys.stderr, flush=True)
         return 0
-    finally:
-        rclpy.try_shutdown()
+
+    return run_node("furuta_identifier", lambda: IdentifierNode(message_info=False), args, spin)
 
 
 if __name__ == "__main__":

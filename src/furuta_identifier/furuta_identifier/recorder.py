@@ -62,11 +62,11 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from furuta_sim_node import param_check, qos
+from furuta_sim_node import qos
+from furuta_sim_node.spin import run_node
 
 DEFAULT_TOPICS = ("/joint_states", "/furuta/voltage", "/furuta/applied_voltage",
                   "/furuta/prediction", "/furuta/prediction_corrected")
@@ -463,35 +463,22 @@ def spin_until_quiet(executor: Any, node: Any, max_s: float, quiet_s: float, pol
 
 def main(args: list[str] | None = None) -> int:
     """Console entry ``furuta_record``: 0 after a clean stop (signal or self-stop), 2 on bad parameters."""
-    # SIGINT/SIGTERM only set a flag: a callback is never cut half-way, the bag is closed below
-    qos.init_without_signal_handlers(args)
-    stop = qos.StopFlag()
-    node = None
-    try:
-        try:
-            node = RecorderNode()
-            param_check.check_overrides(node, args)  # no parameter given is silently ignored
-        except Exception as e:
-            print(f"furuta_record: {e}", file=sys.stderr)
-            return 2
-        executor = qos.make_executor()
-        executor.add_node(node)
-        try:
-            while rclpy.ok() and node.stop_reason is None and not stop:
-                executor.spin_once(timeout_sec=0.1)
-            if stop:
-                spin_until_quiet(executor, node, 2.0, 0.2, 0.05)  # write what already arrived
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            node.sink.close()
-            msg = f"closed {node.summary()}" + (f" ({node.stop_reason})" if node.stop_reason else "")
-            print(f"furuta_record: {msg}", file=sys.stderr, flush=True)
-            executor.shutdown()
-            node.destroy_node()
+    # SIGINT/SIGTERM only set a flag (furuta_sim_node.spin.run_node): a callback is never cut half-way,
+    # the bag is closed in finish
+
+    def spin(executor: Any, node: RecorderNode, stop: qos.StopFlag) -> int:
+        while rclpy.ok() and node.stop_reason is None and not stop:
+            executor.spin_once(timeout_sec=0.1)
+        if stop:
+            spin_until_quiet(executor, node, 2.0, 0.2, 0.05)  # write what already arrived
         return 0
-    finally:
-        rclpy.try_shutdown()
+
+    def finish(node: RecorderNode) -> None:
+        node.sink.close()
+        msg = f"closed {node.summary()}" + (f" ({node.stop_reason})" if node.stop_reason else "")
+        print(f"furuta_record: {msg}", file=sys.stderr, flush=True)
+
+    return run_node("furuta_record", RecorderNode, args, spin, finish=finish, invalid="")
 
 
 if __name__ == "__main__":

@@ -57,7 +57,6 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -66,7 +65,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from furuta_model import InvalidInputError
 
-from . import param_check, qos
+from . import qos
+from .spin import run_node
 
 #: kinds of the driver's own (besides furuta_model.excitation.KINDS)
 OWN_KINDS = ("swingup", "sequence")
@@ -430,41 +430,27 @@ class ExciteNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Console entry ``furuta_excite``: 0 at the end of the excitation, 1 on a graph failure, 2 on bad params."""
-    qos.init_without_signal_handlers(args)
-    stop = qos.StopFlag()
-    try:
-        try:
-            node = ExciteNode()
-            param_check.check_overrides(node, args)  # no parameter given is silently ignored
-        except Exception as e:
-            print(f"furuta_excite: invalid parameters: {e}", file=sys.stderr)
-            return 2
-        executor = qos.make_executor()
-        executor.add_node(node)
-        try:
-            while not node.done and rclpy.ok() and not stop:
-                executor.spin_once(timeout_sec=0.1)
-            if stop:
-                return 130
-            if node.error is None:
-                # every matched reader has the voltages (acknowledged; blocks: the simulator, their only
-                # reader, stepped them all) ...
-                if node._block == 1 and not node._pub.wait_for_all_acked(Duration(seconds=5.0)):
-                    node.get_logger().warning("not every subscriber acknowledged the last voltages within 5 s")
-                # ... and the publisher stays until they have taken them (a reader loses what it has
-                # not taken when the publisher goes away); a signal ends the wait, the run is complete
-                end = time.monotonic() + node.config.linger
-                while time.monotonic() < end and rclpy.ok() and not stop:
-                    executor.spin_once(timeout_sec=0.05)
-        except (KeyboardInterrupt, ExternalShutdownException):
+    """Console entry ``furuta_excite``: 0 at the end of the excitation, 1 on a graph failure, 2 on bad
+    params, 130 when stopped by a signal (life cycle: :func:`furuta_sim_node.spin.run_node`)."""
+
+    def spin(executor: Any, node: ExciteNode, stop: qos.StopFlag) -> int:
+        while not node.done and rclpy.ok() and not stop:
+            executor.spin_once(timeout_sec=0.1)
+        if stop:
             return 130
-        finally:
-            executor.shutdown()
-            node.destroy_node()
+        if node.error is None:
+            # every matched reader has the voltages (acknowledged; blocks: the simulator, their only
+            # reader, stepped them all) ...
+            if node._block == 1 and not node._pub.wait_for_all_acked(Duration(seconds=5.0)):
+                node.get_logger().warning("not every subscriber acknowledged the last voltages within 5 s")
+            # ... and the publisher stays until they have taken them (a reader loses what it has
+            # not taken when the publisher goes away); a signal ends the wait, the run is complete
+            end = time.monotonic() + node.config.linger
+            while time.monotonic() < end and rclpy.ok() and not stop:
+                executor.spin_once(timeout_sec=0.05)
         return 1 if node.error else 0
-    finally:
-        rclpy.try_shutdown()
+
+    return run_node("furuta_excite", ExciteNode, args, spin, interrupted=130)
 
 
 if __name__ == "__main__":

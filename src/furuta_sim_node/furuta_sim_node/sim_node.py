@@ -58,7 +58,6 @@ from typing import Any
 import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -68,7 +67,8 @@ from std_srvs.srv import Trigger
 from furuta_model import InvalidInputError
 from furuta_model.io.bags import _JointStateTemplate, float64_cdr
 
-from . import param_check, qos
+from . import qos
+from .spin import run_node
 from .engine import SimConfig, SimEngine, StepOutput
 
 _READ_ONLY = {"mode", "rate_hz", "model"}
@@ -281,39 +281,24 @@ def main(args: list[str] | None = None) -> int:
 
     SIGINT/SIGTERM stop the spin between callbacks (:class:`~furuta_sim_node.qos.StopFlag`), so the
     last step's applied voltage and JointState are both published; then ``linger`` (see the module
-    docstring).
+    docstring). The process's life cycle is :func:`furuta_sim_node.spin.run_node`'s.
     """
     parent = os.getppid()
-    qos.init_without_signal_handlers(args)
-    stop = qos.StopFlag()
-    try:
-        try:
-            node = SimNode()
-            param_check.check_overrides(node, args)  # no parameter given is silently ignored
-        except Exception as e:  # invalid parameters (our checks or rclpy's type checks): say why, exit 2
-            print(f"furuta_sim: invalid parameters: {e}", file=sys.stderr)
-            return 2
-        executor = qos.make_executor()
-        executor.add_node(node)
-        try:
-            while not stop and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
-            # keep the publishers alive so readers take the last samples; a second signal ends it, and
-            # so does the death of the process that started us (nobody is left to send that signal)
-            node.stop_stepping = True
-            end = time.monotonic() + node._linger
-            while time.monotonic() < end and rclpy.ok() and stop.count < 2 and os.getppid() == parent:
-                executor.spin_once(timeout_sec=0.05)
-            print(f"furuta_sim: {node.n_published} samples published ({node.n_waited} waited "
-                  f"{node.t_waited:.2f} s for a full writer history)", file=sys.stderr, flush=True)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            executor.shutdown()
-            node.destroy_node()
+
+    def spin(executor: Any, node: SimNode, stop: qos.StopFlag) -> int:
+        while not stop and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        # keep the publishers alive so readers take the last samples; a second signal ends it, and
+        # so does the death of the process that started us (nobody is left to send that signal)
+        node.stop_stepping = True
+        end = time.monotonic() + node._linger
+        while time.monotonic() < end and rclpy.ok() and stop.count < 2 and os.getppid() == parent:
+            executor.spin_once(timeout_sec=0.05)
+        print(f"furuta_sim: {node.n_published} samples published ({node.n_waited} waited "
+              f"{node.t_waited:.2f} s for a full writer history)", file=sys.stderr, flush=True)
         return 0
-    finally:
-        rclpy.try_shutdown()
+
+    return run_node("furuta_sim", SimNode, args, spin)
 
 
 if __name__ == "__main__":
