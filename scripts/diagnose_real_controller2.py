@@ -19,7 +19,9 @@ Three parts, each on every run of both data sets (about 1 min):
    model in closed loop with each data set's controller and references, exact and encoder-quantised,
    then multiple shooting of the pendulum scored at the true parameters and fitted on 3 and scored on
    3 of them, with each window start rate (``central``, the smoothed derivative; ``integrator``, the
-   rate the semi-implicit Euler step carries), beside the servo's. The structure is exact there, so
+   rate the semi-implicit Euler step carries) and, with the integrator's rate, each fast-arm term
+   (``pendulum_fast_arm``: the arm's motion above the drive's cut-off, from the encoder or from the
+   voltage), beside the servo's. The structure is exact there, so
    what is missing to 100 % is the protocol's (start states, smoothed drive) and, quantised, the
    encoder's: the last column is the fit of the exact model angle against its quantised copy, the
    ceiling no prediction scored against encoder counts can pass.
@@ -98,10 +100,15 @@ def protocol_floor(cfg, cl, x, groups):
     from furuta_model.protocols import evaluate, fit
 
     from furuta_model.metrics import fit_percent
-    from furuta_model.protocols import START_RATES
+    from furuta_model.protocols import FAST_ARM, START_RATES
 
     sv, _, _ = cfg.structures()
-    pes = {sr: dataclasses.replace(cfg, pendulum_start_rate=sr).structures()[1] for sr in START_RATES}
+    # every start rate without the fast-arm term, then the integrator's with each fast-arm term
+    pes = {sr: dataclasses.replace(cfg, pendulum_start_rate=sr, pendulum_fast_arm="none").structures()[1]
+           for sr in START_RATES}
+    for fa in FAST_ARM[1:]:
+        pes[f"integrator_{fa}"] = dataclasses.replace(cfg, pendulum_start_rate="integrator",
+                                                      pendulum_fast_arm=fa).structures()[1]
     q = 2 * math.pi / 2048
     out = {}
     for g, runs in groups.items():
@@ -121,13 +128,18 @@ def protocol_floor(cfg, cl, x, groups):
                                              for s, b in zip(syn, exact)]))}
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
+                fs = fit(sv, syn[:3])
+                vs = evaluate(sv, fs.x, syn[3:])
+                truth = dict(zip(cl.param_names, x))
                 for sr, pe in pes.items():
-                    row[f"pendulum_truth_{sr}"] = float(np.mean([s.beta_fit for s in evaluate(pe, pe.x_init(
-                        dict(zip(cl.param_names, x))), syn)]))
-                    vp = evaluate(pe, fit(pe, syn[:3]).x, syn[3:])
+                    # the voltage term reads the servo's gain: the truth's, and the servo fit's (as identify_real)
+                    pt = pe.with_servo(truth)
+                    row[f"pendulum_truth_{sr}"] = float(np.mean([s.beta_fit for s in evaluate(pt, pt.x_init(truth),
+                                                                                                syn)]))
+                    pf_ = pe.with_servo(fs.params)
+                    vp = evaluate(pf_, fit(pf_, syn[:3]).x, syn[3:])
                     row[f"pendulum_ms_{sr}"] = float(np.mean([s.beta_fit for s in vp]))
                     row["pendulum_baseline"] = float(np.mean([s.beta_fit_baseline for s in vp]))
-                vs = evaluate(sv, fit(sv, syn[:3]).x, syn[3:])
             row["servo_ms"] = float(np.mean([s.theta_fit for s in vs]))
             row["servo_baseline"] = float(np.mean([s.theta_fit_baseline for s in vs]))
             out[f"{g}{' quantised' if quant else ' exact'}"] = row
@@ -232,14 +244,18 @@ def main(argv=None) -> int:
                  f"{np.mean([r['beta_fit_after_lead_in'] for r in rr]):.1f} / "
                  f"{np.mean([r['beta_fit_own_zero'] for r in rr]):.1f} |")
     L += ["", "## 3. The protocols' floor: noise-free runs of the model itself (exact or quantised angles)", "",
-          "Pendulum MS H=50 % at the true parameters and fitted on 3 / scored on 3, per window start rate; "
+          "Pendulum MS H=50 % at the true parameters and fitted on 3 / scored on 3, per window start rate "
+          "(no fast-arm term), then the integrator's with the fast-arm term from the encoder and from the voltage; "
           "servo MS H=100 % fitted on 3 / scored on 3; ceiling = the exact angle scored against the data.", "",
-          "| controller, angles | pendulum at truth: central / integrator | pendulum fitted: central / integrator "
-          "(baseline) | servo fitted (baseline) | ceiling | beta std (mrad) |",
+          "| controller, angles | pendulum at truth: central / integrator / + fast arm measured / voltage | "
+          "pendulum fitted: central / integrator / + fast arm measured / voltage (baseline) | servo fitted (baseline) "
+          "| ceiling | beta std (mrad) |",
           "|---|---|---|---|---|---|"]
+    cols = ("central", "integrator", "integrator_measured", "integrator_voltage")
     for g, f in pf.items():
-        L.append(f"| {g} | {f['pendulum_truth_central']:.2f} / {f['pendulum_truth_integrator']:.2f} | "
-                 f"{f['pendulum_ms_central']:.2f} / {f['pendulum_ms_integrator']:.2f} ({f['pendulum_baseline']:.1f}) | "
+        truth_s = " / ".join("%.2f" % f["pendulum_truth_" + c] for c in cols)
+        fitted_s = " / ".join("%.2f" % f["pendulum_ms_" + c] for c in cols)
+        L.append(f"| {g} | {truth_s} | {fitted_s} ({f['pendulum_baseline']:.1f}) | "
                  f"{f['servo_ms']:.2f} ({f['servo_baseline']:.1f}) | {f['ceiling']:.2f} | {f['beta_std_mrad']:.1f} |")
     L += ["", "## 4. Ringing during the excitation (4-16 s): 5-8 Hz power, measured / simulated", "",
           "| controller | run | beta (1e-6 rad^2) | plant input (V^2) | beta error: share above 6 Hz, peak (Hz) | "

@@ -100,6 +100,8 @@ def plot(result, cfg, test, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     sv, pe, cl = cfg.structures()
+    if pe.fast_arm == "voltage":  # as identify_real: the pendulum's fast arm motion through the servo's gain
+        pe = pe.with_servo(result.fits["servo"].params)
     e = test[0]
     t = e.t
     th, be, _, _ = cl.simulate(result.fits["closed_loop"].x, e)

@@ -249,6 +249,7 @@ def test_two_controller_configs_load() -> None:
     assert both.lead_in == (1.0, 4.0) and both.lead_in_estimate == ("grav_off",)
     assert all(s.start_time == 4.0 for s in both.structures()) and both.structures()[1].start_rate == "integrator"
     assert ship.lead_in is None and ship.pendulum_start_rate == "central"  # the shipped figures unchanged
+    assert both.structures()[1].fast_arm == "voltage" and ship.pendulum_fast_arm == "none"
 
 
 def test_per_run_nuisance_values_are_recovered() -> None:
@@ -397,3 +398,57 @@ def test_bad_inputs(planted) -> None:
     assert np.isfinite(P.ClosedLoop(controller=CTRL).cost(P.ClosedLoop().x_init(planted[0][1])[None], [noctl])).all()
     with pytest.raises(InvalidInputError, match="X must have shape"):
         P.ShootingServo().cost(np.zeros((1, 3)), [exp])
+
+
+def test_fast_arm_term_completes_the_smoothed_pendulum_prediction(planted) -> None:
+    """Driven and started from 12 Hz smoothed signals, multiple shooting of the pendulum predicts
+    the smoothed beta; ``fast_arm`` adds k_acc cos(beta) times the arm's motion above the cut-off,
+    from the encoder or from the voltage through the servo's gain (noise-free model data at the truth)."""
+    for exp, truth in planted:
+        fits, costs = {}, {}
+        for fa in P.FAST_ARM:
+            s = P.ShootingPendulum(horizon=50, start_rate="integrator", fast_arm=fa).with_servo(truth)
+            x = s.x_init(truth)
+            fits[fa] = P.evaluate(s, x, [exp])[0].beta_fit
+            costs[fa] = float(s.cost(x[None], [exp])[0, 0])
+            # the cost is the sum of the squared residuals the least squares sees
+            assert costs[fa] == pytest.approx(float(np.sum(s._residual_one(x, exp, 0, [exp]) ** 2)), rel=1e-12)
+        for fa in ("measured", "voltage"):
+            assert fits[fa] > fits["none"] + 0.5 and fits[fa] > 99.0, (fa, fits)
+            assert costs[fa] < 0.3 * costs["none"], (fa, costs)
+        # the voltage term reads the servo values the structure holds: a wrong gain spoils it
+        wrong = P.ShootingPendulum(horizon=50, start_rate="integrator", fast_arm="voltage").with_servo(
+            {**truth, "b": 2.0 * truth["b"]})
+        assert P.evaluate(wrong, wrong.x_init(truth), [exp])[0].beta_fit < fits["voltage"] - 0.5
+        # k_acc switched off: no coupling, so no fast term
+        off = [e for e in P.ALL_EFFECTS if e != "arm_acceleration_coupling"]
+        s0, s1 = (P.ShootingPendulum(horizon=50, effects=off, fast_arm=fa) for fa in ("none", "voltage"))
+        assert np.array_equal(s0.predict_signal(s0.x_init(truth), exp)[0], s1.predict_signal(s1.x_init(truth), exp)[0])
+    cfg = P.RealDataConfig.from_mapping({"multiple_shooting": {"pendulum_fast_arm": "voltage"}})
+    sv, pe, _ = cfg.structures()
+    assert pe.fast_arm == "voltage" and sv.fast_arm == "none"
+    assert pe.describe()["fast_arm"] == "voltage" and set(pe.describe()["fast_arm_servo"]) == {"b", "delay", "r_react"}
+    with pytest.raises(ConfigError, match="pendulum_fast_arm"):
+        P.RealDataConfig.from_mapping({"multiple_shooting": {"pendulum_fast_arm": True}})
+    with pytest.raises(InvalidInputError, match="fast_arm"):
+        P.ShootingPendulum(fast_arm="encoder")
+
+
+def test_fast_double_integral_is_the_high_passed_euler_double_integral() -> None:
+    """The voltage fast-arm term's integral: the semi-implicit Euler double integral of a signal,
+    less its zero-phase low-pass (what the encoder term takes of a measured angle), away from the
+    record's ends; with a cut-off at or above Nyquist nothing is above it."""
+    from furuta_model.protocols.shooting import _fast_double_integral
+    from furuta_model.protocols.signals import _lowpass
+
+    rng = np.random.default_rng(3)
+    acc = signal.lfilter([1.0], [1.0, -0.5], rng.normal(size=6000)) * 50.0
+    om = np.cumsum(acc) * TS
+    th = np.concatenate([[0.0], np.cumsum(om[:-1]) * TS])  # x[k+1] - 2 x[k] + x[k-1] = TS^2 acc[k]
+    for fc, order in ((12.0, 4), (30.0, 2)):
+        ref = th - _lowpass(th, fc, TS, order)
+        got = _fast_double_integral(acc, TS, fc, order)
+        k = slice(500, acc.size - 500)
+        assert np.std(got[k] - ref[k]) < 1e-6 * np.std(ref[k])
+        assert np.std(np.roll(got, 1)[k] - ref[k]) > 0.05 * np.std(ref[k])  # a sample off shows
+    assert not np.any(_fast_double_integral(acc, TS, 0.5 / TS, 4))

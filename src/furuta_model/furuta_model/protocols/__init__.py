@@ -63,7 +63,7 @@ from .parameters import (ALL_EFFECTS, BASE_BOUNDS, BASE_NAMES, BASE_NOMINAL, DEF
                          NOMINAL, PEND_NAMES, PHYS_NAMES, SERVO_NAMES)
 from .physical import _Physical  # the base class every protocol shares (type annotations outside)
 from .pipeline import RealDataResult, identify_real, paper_free_run
-from .shooting import START_RATES, ShootingPendulum, ShootingServo, constant_velocity_baseline
+from .shooting import FAST_ARM, START_RATES, ShootingPendulum, ShootingServo, constant_velocity_baseline
 from .signals import RealSignals, Smoothing, real_signals
 
 __all__ = [
@@ -71,5 +71,5 @@ __all__ = [
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
-    "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_means", "START_RATES",
+    "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_means", "START_RATES", "FAST_ARM",
 ]

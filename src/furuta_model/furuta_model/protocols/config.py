@@ -12,7 +12,7 @@ from ..metrics import DEFAULT_TRANSIENT
 from .closed_loop import ClosedLoop
 from .lead_in import _check_lead_in
 from .parameters import ALL_EFFECTS, BASE_NAMES, EFFECT_PARAMS
-from .shooting import START_RATES, ShootingPendulum, ShootingServo
+from .shooting import FAST_ARM, START_RATES, ShootingPendulum, ShootingServo
 from .signals import Smoothing
 
 
@@ -49,6 +49,12 @@ class RealDataConfig:
         smoothed central derivative; ``integrator``, that rate moved to the one the semi-implicit Euler
         step carries (``rate - Ts/2 d(rate)/dt``; the integrator's rate state is the backward
         difference). The servo's windows keep the central rate.
+    pendulum_fast_arm : str
+        :data:`FAST_ARM`: add to the pendulum's multiple-shooting prediction its response to the arm's
+        motion above the drive's cut-off, ``k_acc cos(beta)`` times that motion, taken from the encoder
+        (``measured``) or from the logged voltage through the servo fit's input gain (``voltage``;
+        :func:`identify_real` hands the servo estimate to the pendulum); ``none``: the prediction of the
+        smoothed drive alone.
     curriculum : tuple of (int or None)
         Closed-loop restart horizons fitted in turn (None: one run from ``start_time``, the reported
         closed-loop protocol).
@@ -88,6 +94,7 @@ class RealDataConfig:
     servo_horizon: int = 100
     initial_angle: str = "smoothed"
     pendulum_start_rate: str = "central"
+    pendulum_fast_arm: str = "none"
     curriculum: tuple[int | None, ...] = (250, 1000, 3000, None)
     max_nfev: int = 40
     per_run: tuple[str, ...] = ()
@@ -124,6 +131,9 @@ class RealDataConfig:
         if self.pendulum_start_rate not in START_RATES:
             raise ConfigError(f"config key 'multiple_shooting.pendulum_start_rate' must be one of "
                               f"{list(START_RATES)}, got {self.pendulum_start_rate!r}")
+        if self.pendulum_fast_arm not in FAST_ARM:
+            raise ConfigError(f"config key 'multiple_shooting.pendulum_fast_arm' must be one of {list(FAST_ARM)}, "
+                              f"got {self.pendulum_fast_arm!r}")
         if not self.curriculum or self.curriculum[-1] is not None:
             raise ConfigError("config key 'closed_loop.curriculum' must end with null (the full closed-loop run)")
         on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in self.effects}
@@ -168,9 +178,10 @@ class RealDataConfig:
             raise ConfigError(f"{source}: smoothing: {e}") from None
         ms = dict(m.get("multiple_shooting") or {})
         for k in ms:
-            if k not in ("pendulum_horizon", "servo_horizon", "initial_angle", "pendulum_start_rate"):
+            if k not in ("pendulum_horizon", "servo_horizon", "initial_angle", "pendulum_start_rate",
+                         "pendulum_fast_arm"):
                 raise ConfigError(f"{source}: unknown key 'multiple_shooting.{k}' (pendulum_horizon, servo_horizon, "
-                                  f"initial_angle, pendulum_start_rate)")
+                                  f"initial_angle, pendulum_start_rate, pendulum_fast_arm)")
         kw.update(ms)
         cl = dict(m.get("closed_loop") or {})
         for k in cl:
@@ -213,6 +224,7 @@ class RealDataConfig:
                                initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
             pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay,
                                   initial_angle=self.initial_angle, start_rate=self.pendulum_start_rate,
+                                  fast_arm=self.pendulum_fast_arm,
                                   **common)  # type: ignore[arg-type]
             cl = ClosedLoop(self.bounds, controller=self.controller, delay=self.delay, w_theta=self.w_theta,
                             w_beta=self.w_beta, **common)  # type: ignore[arg-type]
@@ -222,7 +234,7 @@ class RealDataConfig:
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
-                                          "servo_horizon", "initial_angle", "pendulum_start_rate", "max_nfev", "w_theta", "w_beta", "data")}
+                                          "servo_horizon", "initial_angle", "pendulum_start_rate", "pendulum_fast_arm", "max_nfev", "w_theta", "w_beta", "data")}
         d["per_run"] = list(self.per_run)
         d["lead_in"] = None if self.lead_in is None else list(self.lead_in)
         d["lead_in_estimate"] = list(self.lead_in_estimate)

@@ -73,7 +73,8 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
     """Identify the physical structure on closed-loop real runs and score every protocol.
 
     Steps (all on ``train`` only): (1) multiple shooting of the servo (horizon ``servo_horizon``)
-    and (2) of the pendulum (``pendulum_horizon``), each by bounded least squares from the
+    and (2) of the pendulum (``pendulum_horizon``; with ``pendulum_fast_arm: voltage`` it reads the
+    servo's ``b``, ``delay`` and ``r_react`` from (1)), each by bounded least squares from the
     physics-based :data:`NOMINAL` values; (3) unless ``protocol`` is ``multiple-shooting``, the
     closed-loop output error from (1)+(2) through the restart ``curriculum``, ending with one
     closed-loop run per experiment from ``start_time``. Then every fitted protocol is scored on
@@ -103,6 +104,8 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
         say("servo", f"multiple shooting of the arm, H = {sv.horizon}")
         fits["servo"] = fit(sv, tr)
         score("servo", sv, fits["servo"].x)
+        if pe.fast_arm == "voltage":  # the pendulum's fast arm motion comes through the servo's input gain
+            pe = pe.with_servo(fits["servo"].params)
         say("pendulum", f"multiple shooting of the pendulum, H = {pe.horizon}")
         fits["pendulum"] = fit(pe, tr)
         score("pendulum", pe, fits["pendulum"].x)

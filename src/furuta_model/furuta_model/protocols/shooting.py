@@ -15,17 +15,25 @@ from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
 from .parameters import PEND_NAMES, PHYS_NAMES, SERVO_NAMES, _BAD_RESIDUAL
 from .physical import _Physical
-from .signals import Smoothing, _check_int, _data_start, _experiments
+from .signals import Smoothing, _check_int, _data_start, _experiments, _lowpass
 
 
 #: Window start rates of multiple shooting: the smoothed central derivative (rate at the sample) or
 #: the rate the semi-implicit Euler step carries (the backward difference, ``Ts/2`` earlier).
 START_RATES: tuple[str, ...] = ("central", "integrator")
 
+#: The arm's motion above the pendulum drive's cut-off, added to the pendulum's multiple-shooting
+#: prediction as ``k_acc cos(beta)`` times it (:class:`ShootingPendulum`'s ``fast_arm``): ``none``;
+#: ``measured``, the encoder angle less its smoothed copy; ``voltage``, the arm's fast motion from
+#: the logged applied voltage through the servo's input gain (``b``, ``delay``, ``r_react`` as the
+#: structure holds them, :meth:`ShootingPendulum.with_servo`).
+FAST_ARM: tuple[str, ...] = ("none", "measured", "voltage")
+
 
 
 class _Shooting(_Physical):
     subsystem = ""
+    fast_arm = "none"
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
                  fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
@@ -93,7 +101,7 @@ class _Shooting(_Physical):
             k = _data_start(data, e, self._k0(exp))
             one = np.empty((Q.shape[0], 1))
             self._kernel_cost(Q, exp, one)
-            if k != self._k0(exp):
+            if k != self._k0(exp) or self.fast_arm != "none":
                 for i in range(Q.shape[0]):
                     if np.isfinite(one[i, 0]):
                         pred, _ = self.predict_signal(np.asarray(X)[i], exp)
@@ -123,9 +131,51 @@ class ShootingPendulum(_Shooting):
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
                  delay: float = 0.004, initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
-                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central") -> None:
+                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central", fast_arm: str = "none") -> None:
         super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle, lead_in,
                          lead_in_estimate, start_rate)
+        if fast_arm not in FAST_ARM:
+            raise InvalidInputError(f"fast_arm must be one of {list(FAST_ARM)}, got {fast_arm!r}")
+        self.fast_arm = fast_arm
+
+    def with_servo(self, values: Mapping[str, float]) -> "ShootingPendulum":
+        """A copy whose servo values (``b``, ``delay``, ``r_react``, read by ``fast_arm="voltage"``) are
+        ``values``' (a servo fit's ``params``); the pendulum's own parameters are unchanged."""
+        import copy
+
+        new = copy.copy(self)
+        new._vals = dict(self._vals)
+        for k in ("b", "delay", "r_react"):
+            if k in values:
+                new._vals[k] = float(values[k])
+        new._cache = {}
+        return new
+
+    def _hp(self, x: NDArray[np.float64], ts: float) -> NDArray[np.float64]:
+        return x - _lowpass(x, self.smoothing.accel_cutoff, ts, self.smoothing.order)
+
+    def _fast(self, exp: Experiment) -> NDArray[np.float64]:
+        """The arm's motion above the drive's cut-off, without the ``k_acc`` factor (see :data:`FAST_ARM`).
+
+        ``measured``: ``theta - lowpass(theta)``. ``voltage``: the part above the cut-off of the double
+        integral of ``b u(t - delay)`` (:func:`_fast_double_integral`); :meth:`predict_signal` divides
+        it by ``1 - r_react k_acc``. Above the cut-off the arm's damping, spring and friction act on the
+        slow motion only, so its fast acceleration is the input's, shared with the pendulum's reaction
+        (the joint solve's ``1 - r_react k_acc cos^2 beta``, cos^2 beta ~ 1 near the upright).
+        """
+        key = ("fast", id(exp))
+        hit = self._cache.get(key)  # type: ignore[call-overload]
+        if hit is not None and hit[0] is exp:
+            return hit[1]
+        ts = float(exp.ts)
+        if self.fast_arm == "measured":
+            v = self._hp(exp.theta, ts)
+        else:
+            ud = np.empty(exp.n)
+            _kr.delayed_input(np.ascontiguousarray(exp.u, dtype=np.float64), float(self._vals["delay"]), ts, ud)
+            v = self._vals["b"] * _fast_double_integral(ud, ts, self.smoothing.accel_cutoff, self.smoothing.order)
+        self._cache[key] = (exp, v)  # type: ignore[index]
+        return v
 
     def _beta0(self, exp: Experiment) -> NDArray[np.float64]:
         return self._signals(exp).beta_a if self.initial_angle == "smoothed" else exp.beta
@@ -135,6 +185,16 @@ class ShootingPendulum(_Shooting):
         d["initial_state"] = (f"every window from the measurement: beta as measured, beta_dot from a zero-phase "
                               f"{self.smoothing.accel_cutoff:g} Hz smoothed derivative; driven by measured arm "
                               f"velocity and acceleration ({self.smoothing.accel_cutoff:g} Hz)")
+        d["fast_arm"] = self.fast_arm
+        if self.fast_arm == "measured":
+            d["fast_arm_term"] = (f"k_acc cos(beta) (theta - lowpass(theta, {self.smoothing.accel_cutoff:g} Hz)) added "
+                                  f"to the predicted beta: the pendulum's response to the arm motion above the "
+                                  f"drive's cut-off")
+        elif self.fast_arm == "voltage":
+            d["fast_arm_term"] = (f"k_acc cos(beta) / (1 - r_react k_acc) times the double integral of b u(t - delay) "
+                                  f"above {self.smoothing.accel_cutoff:g} Hz added to the predicted beta: the "
+                                  f"pendulum's response to the arm's fast motion, from the logged voltage")
+            d["fast_arm_servo"] = {k: float(self._vals[k]) for k in ("b", "delay", "r_react")}
         return d
 
     def _measured(self, exp: Experiment) -> NDArray[np.float64]:
@@ -154,6 +214,15 @@ class ShootingPendulum(_Shooting):
                                                 self.horizon, float(exp.ts), out))
         k0 = self._k0(exp)
         out[:k0] = exp.beta[:k0]
+        if self.fast_arm != "none" and ok:
+            # Above the drive's cut-off (12 Hz = 75 rad/s, against sqrt(gl) ~ 11 rad/s) gravity and
+            # friction hardly act within a cycle: beta_dd = k_acc cos(beta) theta_dd there, so beta
+            # follows k_acc cos(beta) times the arm's fast motion, which the smoothed drive left out.
+            g = q[3]
+            if self.fast_arm == "voltage":
+                den = 1.0 - self._vals["r_react"] * q[3]
+                g = q[3] / den if den > 0.05 else 0.0
+            out[k0:] += g * np.cos(out[k0:]) * self._fast(exp)[k0:]
         return out, ok
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
@@ -243,6 +312,28 @@ class ShootingServo(_Shooting):
     def baseline(self, exp: Experiment) -> NDArray[np.float64]:
         """The constant-velocity baseline on the same windows."""
         return constant_velocity_baseline(self._theta0(exp), self._signals(exp).omega_v, self.windows(exp), exp.ts)
+
+
+
+def _fast_double_integral(acc: NDArray[np.float64], ts: float, cutoff: float, order: int) -> NDArray[np.float64]:
+    """The part above ``cutoff`` of the double integral of ``acc`` as the semi-implicit Euler step
+    integrates it (``x[k+1] - 2 x[k] + x[k-1] = ts^2 acc[k]``), high-passed exactly as ``x -
+    lowpass(x)`` (:func:`_lowpass`: the zero-phase Butterworth, ``|H|^2`` of the digital filter). In
+    the frequency domain, over the record mirrored at both ends (no jump at its edges), so the double
+    integral's drift, which lies below the cut-off, never forms.
+    """
+    n = acc.size
+    if cutoff * ts >= 0.5:  # _lowpass passes everything: nothing lies above the cut-off
+        return np.zeros(n)
+    x = np.concatenate([acc[::-1], acc, acc[::-1]])
+    x = x - x.mean()
+    w = 2.0 * np.pi * np.fft.rfftfreq(x.size)[1:]      # rad / sample; the mean (w = 0) is dropped
+    wc = 2.0 * np.pi * cutoff * ts
+    # 1 - |H_lowpass|^2 of the forward-backward Butterworth (bilinear: tan(w/2) / tan(wc/2))
+    hp = 1.0 / (1.0 + (np.tan(wc / 2.0) / np.tan(np.minimum(w, np.pi - 1e-9) / 2.0)) ** (2 * order))
+    g = np.zeros(w.size + 1)
+    g[1:] = -ts * ts * hp / (4.0 * np.sin(w / 2.0) ** 2)
+    return np.fft.irfft(np.fft.rfft(x) * g, x.size)[n:2 * n].copy()
 
 
 
