@@ -2,12 +2,17 @@
 that vectorises across parameter sets (issue 12, "faster").
 
 The kernel may reorder sums, so the costs are compared at rtol 1e-9, not bit for bit; invalid and
-diverging sets must stay exactly ``inf``. The demo's identification (``furuta-demo --offline``: seed 1,
-FOGWO + polish on exp1-5, scored on exp6-8) must keep the figures the README quotes.
+diverging sets must stay exactly ``inf``. The kernels' inputs (five records of ``furuta-generate``'s
+mixed starts, seed 7, 4 s, two cut short) are frozen beside the values, in ``golden/kernels_inputs.npz``,
+so a change of the generator does not move them: the pump's voltages moved by up to 5e-10 V when the
+generator's pump loop came to step the compiled step (issue 12), which the outside and stiff sets
+amplify beyond rtol 1e-9. The demo's identification (``furuta-demo --offline``: seed 1, FOGWO + polish
+on exp1-5, scored on exp6-8) must keep the figures the README quotes; it does run the generator.
 
 Regenerate (only on purpose, and say why in the commit)::
 
-    ./run python tests/furuta_model/test_golden.py
+    ./run python tests/furuta_model/test_golden.py            # kernels.json from the frozen inputs
+    ./run python tests/furuta_model/test_golden.py --inputs   # also re-draw the inputs from the generator
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ from furuta_model import BOUNDS, PAPER_PARAMS, PARAM_NAMES, batch_cost, simulate
 from furuta_model.generate import generate_paper_experiments
 
 GOLDEN = Path(__file__).with_name("golden") / "kernels.json"
+INPUTS = GOLDEN.with_name("kernels_inputs.npz")
 RTOL = 1e-9
 STRIDE = 97  # trajectory samples kept in the file (every 97th), to keep it small
 
@@ -45,24 +51,33 @@ def _param_sets() -> np.ndarray:
     return np.vstack([inside[:10], near, outside[:2], inside[10:], outside[2:], invalid, diverging])
 
 
-def _experiments():
+def _generated_inputs() -> dict[str, np.ndarray]:
+    """The inputs as drawn from the generator (what ``kernels_inputs.npz`` froze)."""
     # 4 s each; "mixed" starts: exp1 at rest, exp2 with the voltage on at k = 0 (u[0] != 0), exp3
     # mid-motion (nonzero initial state), and so on
     exps = generate_paper_experiments(PAPER_PARAMS, seed=7, duration=4.0, start="mixed")[:5]
-    us = [e.u for e in exps]
-    ths = [e.theta for e in exps]
-    bes = [e.beta for e in exps]
-    # lengths differ: cut two of them
-    for i, n in ((1, 1500), (4, 1777)):
-        us[i], ths[i], bes[i] = us[i][:n], ths[i][:n], bes[i][:n]
-    x0 = np.array([e.x0 for e in exps])
-    return us, ths, bes, x0, exps
+    out = {"x0": np.array([e.x0 for e in exps])}
+    for i, e in enumerate(exps):
+        # lengths differ: cut two of them
+        n = {1: 1500, 4: 1777}.get(i, e.n)
+        out[f"u{i}"], out[f"theta{i}"], out[f"beta{i}"] = e.u[:n], e.theta[:n], e.beta[:n]
+    return out
+
+
+def _experiments():
+    with np.load(INPUTS) as f:
+        d = {k: f[k] for k in f.files}
+    n_e = d["x0"].shape[0]
+    us = [d[f"u{i}"] for i in range(n_e)]
+    ths = [d[f"theta{i}"] for i in range(n_e)]
+    bes = [d[f"beta{i}"] for i in range(n_e)]
+    return us, ths, bes, d["x0"]
 
 
 def compute() -> dict:
     P = _param_sets()
-    us, ths, bes, x0, exps = _experiments()
-    assert exps[1].u[0] != 0.0 and np.any(exps[2].x0 != 0.0)
+    us, ths, bes, x0 = _experiments()
+    assert us[1][0] != 0.0 and np.any(x0[2] != 0.0)
     out: dict = {"params": P.tolist(), "lengths": [len(u) for u in us], "x0": x0.tolist()}
     costs = {}
     for label, kw in (("M50", dict(memory=50, start=250)),
@@ -105,7 +120,14 @@ def current() -> dict:
 
 
 def test_golden_file_is_small() -> None:
-    assert GOLDEN.stat().st_size < 100_000
+    assert GOLDEN.stat().st_size < 100_000 and INPUTS.stat().st_size < 100_000
+
+
+def test_frozen_inputs_cover_the_starts() -> None:
+    us, _, _, x0 = _experiments()
+    assert [u.size for u in us] == json.loads(GOLDEN.read_text())["lengths"]
+    assert np.array_equal(x0, np.array(json.loads(GOLDEN.read_text())["x0"]))
+    assert us[1][0] != 0.0 and np.any(x0[2] != 0.0) and np.all(x0[0] == 0.0)  # input, moving, rest
 
 
 def test_cases_cover_invalid_diverging_and_finite(golden: dict) -> None:
@@ -161,6 +183,11 @@ def test_demo_identification_matches_golden() -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
     GOLDEN.parent.mkdir(exist_ok=True)
+    if "--inputs" in sys.argv[1:] or not INPUTS.exists():
+        np.savez_compressed(INPUTS, **_generated_inputs())
+        print(f"wrote {INPUTS} ({INPUTS.stat().st_size} bytes)")
     GOLDEN.write_text(json.dumps(compute(), separators=(",", ":")) + "\n")
     print(f"wrote {GOLDEN} ({GOLDEN.stat().st_size} bytes)")
