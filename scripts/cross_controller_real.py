@@ -17,7 +17,8 @@ controller, also on every run of the other (none of which it saw). ``--rows 1 bo
 ``--shared`` fits every parameter shared by all training runs (the config's ``closed_loop.per_run``
 off); ``--set KEY=VALUE`` (repeatable, VALUE read as YAML) overrides a field of the configuration, so
 the config's choices can be compared with others on the same split (for instance
-``--set lead_in_estimate=[] --set "per_run=[u_off,grav_off]"``). Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
+``--set lead_in_estimate=[] --set "per_run=[u_off,grav_off]"``); ``accel_cutoff``, ``velocity_cutoff``,
+``order`` and ``pendulum_cutoff`` set a field of its ``smoothing``. Writes ``OUT/cross_controller.md`` and ``.json`` and prints the table. Nothing is chosen here.
 """
 from __future__ import annotations
 
@@ -124,15 +125,19 @@ def main(argv=None) -> int:
     if args.set:
         import yaml
 
-        over = {}
+        over, smooth = {}, {}
+        smooth_fields = {f.name for f in dataclasses.fields(cfg.smoothing)}  # a field of the config's smoothing
         for t in args.set:
             k, _, v = t.partition("=")
-            if k not in {f.name for f in dataclasses.fields(cfg)} - {"train", "test", "smoothing", "controller"}:
+            if k not in ({f.name for f in dataclasses.fields(cfg)} - {"train", "test", "smoothing", "controller"}
+                         | smooth_fields):
                 print(f"cross_controller_real: --set: unknown config field {k!r}", file=sys.stderr)
                 return 2
             v = yaml.safe_load(v)
-            over[k] = tuple(v) if isinstance(v, list) else v
+            (smooth if k in smooth_fields else over)[k] = tuple(v) if isinstance(v, list) else v
         try:
+            if smooth:
+                over["smoothing"] = dataclasses.replace(cfg.smoothing, **smooth)
             cfg = dataclasses.replace(cfg, **over)
         except (FurutaError, TypeError) as e:
             print(f"cross_controller_real: --set: {e}", file=sys.stderr)

@@ -19,7 +19,8 @@ Usage (from the repository root)::
 ``--base-effects`` replaces the config's effect list (default: keep it); each ``--candidate`` is a
 space-separated list of effects added to it ("" = the base alone). A token ``KEY=VALUE`` in a
 candidate overrides a field of the configuration instead (a fitting choice such as ``w_beta=30`` or
-``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms.
+``max_nfev=120``; VALUE is read as YAML), so fitting choices are chosen by the same rule as terms;
+``accel_cutoff=``, ``velocity_cutoff=`` and ``order=`` set a field of the config's ``smoothing``.
 About 30-50 s per fit on this 2-core machine, so K x candidates fits in all.
 
 ``--multiple-shooting`` fits and validates the multiple-shooting protocols only (servo and pendulum,
@@ -69,19 +70,24 @@ def main(argv=None) -> int:
     # scalar and mapping fields only (smoothing and controller are typed objects, not YAML values)
     fields = {f.name for f in dataclasses.fields(cfg)} - {"effects", "train", "test", "data", "protocol",
                                                            "smoothing", "controller", "structure"}
+    smooth_fields = {f.name for f in dataclasses.fields(cfg.smoothing)}  # accel_cutoff, velocity_cutoff, order
     sets = []
     for c in cands:
         toks = c.split()
         extra = tuple(t for t in toks if "=" not in t)
         over = {}
+        smooth = {}
         for t in toks:
             if "=" in t:
                 k, v = t.split("=", 1)
-                if k not in fields:
-                    print(f"cv_real_structure: unknown config field {k!r}; known {sorted(fields)}", file=sys.stderr)
+                if k not in fields | smooth_fields:
+                    print(f"cv_real_structure: unknown config field {k!r}; known {sorted(fields | smooth_fields)}",
+                          file=sys.stderr)
                     return 2
                 v = yaml.safe_load(v)
-                over[k] = tuple(v) if isinstance(v, list) else v
+                (smooth if k in smooth_fields else over)[k] = tuple(v) if isinstance(v, list) else v
+        if smooth:
+            over["smoothing"] = dataclasses.replace(cfg.smoothing, **smooth)
         bad = [e for e in base + extra if e not in ALL_EFFECTS]
         if bad:
             print(f"cv_real_structure: unknown effects {bad}; known {list(ALL_EFFECTS)}", file=sys.stderr)

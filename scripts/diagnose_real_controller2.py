@@ -103,12 +103,15 @@ def protocol_floor(cfg, cl, x, groups):
     from furuta_model.protocols import FAST_ARM, START_RATES
 
     sv, _, _ = cfg.structures()
-    # every start rate without the fast-arm term, then the integrator's with each fast-arm term
-    pes = {sr: dataclasses.replace(cfg, pendulum_start_rate=sr, pendulum_fast_arm="none").structures()[1]
+    # every start rate without the fast-arm term, then the integrator's with each fast-arm term, all at
+    # the drive's cut-off (accel_cutoff); last, the config's own pendulum protocol (its pendulum_cutoff)
+    c12 = dataclasses.replace(cfg, smoothing=dataclasses.replace(cfg.smoothing, pendulum_cutoff=None))
+    pes = {sr: dataclasses.replace(c12, pendulum_start_rate=sr, pendulum_fast_arm="none").structures()[1]
            for sr in START_RATES}
     for fa in FAST_ARM[1:]:
-        pes[f"integrator_{fa}"] = dataclasses.replace(cfg, pendulum_start_rate="integrator",
+        pes[f"integrator_{fa}"] = dataclasses.replace(c12, pendulum_start_rate="integrator",
                                                       pendulum_fast_arm=fa).structures()[1]
+    pes["config"] = cfg.structures()[1]
     q = 2 * math.pi / 2048
     out = {}
     for g, runs in groups.items():
@@ -139,7 +142,8 @@ def protocol_floor(cfg, cl, x, groups):
                     pf_ = pe.with_servo(fs.params)
                     vp = evaluate(pf_, fit(pf_, syn[:3]).x, syn[3:])
                     row[f"pendulum_ms_{sr}"] = float(np.mean([s.beta_fit for s in vp]))
-                    row["pendulum_baseline"] = float(np.mean([s.beta_fit_baseline for s in vp]))
+                    if sr == "integrator":  # the baseline from the accel_cutoff start states
+                        row["pendulum_baseline"] = float(np.mean([s.beta_fit_baseline for s in vp]))
             row["servo_ms"] = float(np.mean([s.theta_fit for s in vs]))
             row["servo_baseline"] = float(np.mean([s.theta_fit_baseline for s in vs]))
             out[f"{g}{' quantised' if quant else ' exact'}"] = row
@@ -245,13 +249,13 @@ def main(argv=None) -> int:
                  f"{np.mean([r['beta_fit_own_zero'] for r in rr]):.1f} |")
     L += ["", "## 3. The protocols' floor: noise-free runs of the model itself (exact or quantised angles)", "",
           "Pendulum MS H=50 % at the true parameters and fitted on 3 / scored on 3, per window start rate "
-          "(no fast-arm term), then the integrator's with the fast-arm term from the encoder and from the voltage; "
+          "(no fast-arm term), then the integrator's with the fast-arm term from the encoder and from the voltage, and the config's own; "
           "servo MS H=100 % fitted on 3 / scored on 3; ceiling = the exact angle scored against the data.", "",
-          "| controller, angles | pendulum at truth: central / integrator / + fast arm measured / voltage | "
-          "pendulum fitted: central / integrator / + fast arm measured / voltage (baseline) | servo fitted (baseline) "
-          "| ceiling | beta std (mrad) |",
+          f"| controller, angles | pendulum at truth: central / integrator / + fast arm measured / voltage "
+          f"({cfg.smoothing.accel_cutoff:g} Hz) / the config's ({cfg.smoothing.for_pendulum().accel_cutoff:g} Hz) | "
+          "pendulum fitted: the same five (baseline) | servo fitted (baseline) | ceiling | beta std (mrad) |",
           "|---|---|---|---|---|---|"]
-    cols = ("central", "integrator", "integrator_measured", "integrator_voltage")
+    cols = ("central", "integrator", "integrator_measured", "integrator_voltage", "config")
     for g, f in pf.items():
         truth_s = " / ".join("%.2f" % f["pendulum_truth_" + c] for c in cols)
         fitted_s = " / ".join("%.2f" % f["pendulum_ms_" + c] for c in cols)

@@ -250,6 +250,8 @@ def test_two_controller_configs_load() -> None:
     assert all(s.start_time == 4.0 for s in both.structures()) and both.structures()[1].start_rate == "integrator"
     assert ship.lead_in is None and ship.pendulum_start_rate == "central"  # the shipped figures unchanged
     assert both.structures()[1].fast_arm == "voltage" and ship.pendulum_fast_arm == "none"
+    assert both.structures()[1].smoothing.accel_cutoff == 8.0 and both.structures()[0].smoothing.accel_cutoff == 12.0
+    assert ship.smoothing.pendulum_cutoff is None
 
 
 def test_per_run_nuisance_values_are_recovered() -> None:
@@ -452,3 +454,27 @@ def test_fast_double_integral_is_the_high_passed_euler_double_integral() -> None
         assert np.std(got[k] - ref[k]) < 1e-6 * np.std(ref[k])
         assert np.std(np.roll(got, 1)[k] - ref[k]) > 0.05 * np.std(ref[k])  # a sample off shows
     assert not np.any(_fast_double_integral(acc, TS, 0.5 / TS, 4))
+
+
+def test_pendulum_cutoff_applies_to_the_pendulum_only(planted) -> None:
+    """``smoothing.pendulum_cutoff`` is the pendulum's multiple-shooting cut-off (drive, start states,
+    the fast-arm split); the servo and the closed loop keep ``accel_cutoff``."""
+    exp, truth = planted[0]
+    sm = P.Smoothing(accel_cutoff=12.0, pendulum_cutoff=8.0)
+    assert sm.for_pendulum() == P.Smoothing(accel_cutoff=8.0) and P.Smoothing().for_pendulum() == P.Smoothing()
+    cfg = P.RealDataConfig.from_mapping({"smoothing": {"pendulum_cutoff": 8.0},
+                                         "multiple_shooting": {"pendulum_fast_arm": "voltage"}})
+    sv, pe, cl = cfg.structures()
+    assert pe.smoothing.accel_cutoff == 8.0 and sv.smoothing.accel_cutoff == 12.0 and cl.smoothing.accel_cutoff == 12.0
+    assert cfg.as_dict()["smoothing"]["pendulum_cutoff"] == 8.0
+    same = P.ShootingPendulum(smoothing=P.Smoothing(accel_cutoff=8.0), fast_arm="voltage").with_servo(truth)
+    pe = pe.with_servo(truth)
+    x = pe.x_init(truth)
+    assert np.array_equal(pe.predict_signal(x, exp)[0], same.predict_signal(x, exp)[0])
+    assert not np.array_equal(pe.predict_signal(x, exp)[0], P.ShootingPendulum(fast_arm="voltage").with_servo(
+        truth).predict_signal(x, exp)[0])
+    for bad in (0.0, -1.0, True, float("nan")):
+        with pytest.raises(InvalidInputError, match="pendulum_cutoff"):
+            P.Smoothing(pendulum_cutoff=bad)
+    with pytest.raises(ConfigError, match="unknown keys"):
+        P.Smoothing.from_mapping({"pendulum_cut": 8.0})

@@ -137,6 +137,7 @@ class ShootingPendulum(_Shooting):
         if fast_arm not in FAST_ARM:
             raise InvalidInputError(f"fast_arm must be one of {list(FAST_ARM)}, got {fast_arm!r}")
         self.fast_arm = fast_arm
+        self.smoothing = self.smoothing.for_pendulum()  # its own cut-off (smoothing.pendulum_cutoff), if set
 
     def with_servo(self, values: Mapping[str, float]) -> "ShootingPendulum":
         """A copy whose servo values (``b``, ``delay``, ``r_react``, read by ``fast_arm="voltage"``) are

@@ -3,6 +3,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -28,26 +29,41 @@ class Smoothing:
         Cut-off (Hz) for the arm rate used as initial state (servo windows, closed-loop start).
     order : int
         Filter order (applied forward and backward).
+    pendulum_cutoff : float or None
+        The pendulum's multiple shooting only: its own ``accel_cutoff`` (drive, start states and the
+        fast-arm term's split, :class:`ShootingPendulum`); None: ``accel_cutoff``. The servo's
+        reaction signals keep ``accel_cutoff``.
     """
 
     accel_cutoff: float = 12.0
     velocity_cutoff: float = 30.0
     order: int = 4
+    pendulum_cutoff: float | None = None
 
     def __post_init__(self) -> None:
-        for nm in ("accel_cutoff", "velocity_cutoff"):
+        for nm in ("accel_cutoff", "velocity_cutoff", "pendulum_cutoff"):
             v = getattr(self, nm)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if nm == "pendulum_cutoff" and v is None:
+                continue
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InvalidInputError(f"smoothing.{nm} must be a positive frequency in Hz, got {v!r}")
         if not (isinstance(self.order, int) and 1 <= self.order <= 8):
             raise InvalidInputError(f"smoothing.order must be an integer 1..8, got {self.order!r}")
 
+    def for_pendulum(self) -> "Smoothing":
+        """The smoothing the pendulum's multiple shooting uses: ``accel_cutoff`` replaced by
+        ``pendulum_cutoff`` when that is set, else this one."""
+        if self.pendulum_cutoff is None:
+            return self
+        return dataclasses.replace(self, accel_cutoff=float(self.pendulum_cutoff), pendulum_cutoff=None)
+
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any] | None) -> "Smoothing":
         m = dict(m or {})
-        unknown = set(m) - {"accel_cutoff", "velocity_cutoff", "order"}
+        unknown = set(m) - {"accel_cutoff", "velocity_cutoff", "order", "pendulum_cutoff"}
         if unknown:
-            raise ConfigError(f"smoothing: unknown keys {sorted(unknown)} (accel_cutoff, velocity_cutoff, order)")
+            raise ConfigError(f"smoothing: unknown keys {sorted(unknown)} (accel_cutoff, velocity_cutoff, order, "
+                              f"pendulum_cutoff)")
         return cls(**m)
 
 
