@@ -5,7 +5,7 @@ Usage (from the repository root, bags from ``furuta-import-csv --format qube``):
 
     ./run python scripts/diagnose_real_controller2.py --bags bags/qube bags/qube2 [--out results/c2-diagnosis]
 
-Three parts, each on every run of both data sets (about 1 min):
+Five parts, on the runs of both data sets (about 1 min):
 
 1. **Holding voltage against arm angle** in the quiet phases (1-4 s and 16.5-20 s, no excitation): the
    mean applied voltage and the mean arm angle of each phase, regressed across phases per data set.
@@ -30,6 +30,9 @@ Three parts, each on every run of both data sets (about 1 min):
    above 6 Hz). A run whose real loop rings where the model does not shows measured above simulated.
    The last column simulates the same run with the input delay set to 2, 4 and 6 ms (the other
    parameters as estimated): how much loop delay the measured ringing corresponds to.
+5. **Loop delay from the data alone**: per run of both controllers, the delay from the applied voltage
+   to the arm angle, from the phase of their cross-spectrum at 5-40 Hz (where the arm is a double
+   integrator), over the lead-in (1-4 s) and over the excitation (4-16 s), with the mean coherence.
 """
 from __future__ import annotations
 
@@ -150,6 +153,35 @@ def protocol_floor(cfg, cl, x, groups):
     return out
 
 
+def loop_delay(groups, windows=((1.0, 4.0), (4.0, 16.0)), band=(5.0, 40.0), nperseg=256):
+    """Per run, the delay from the applied voltage to the arm angle, read off the phase of their
+    cross-spectrum: above a few Hz the arm is a double integrator (its pole a ~ -1 s^-1), so
+    theta / u = b e^(-s delay) / s^2 has the phase -pi - w delay. A coherence-weighted least-squares
+    slope over ``band``, per window (the lead-in and the excitation), with the mean coherence there.
+    No model, no fit: the data's own measure of the loop's actuation delay."""
+    from scipy import signal
+
+    rows = []
+    for g, runs in groups.items():
+        for e in runs:
+            fs = 1.0 / e.ts
+            row = {"controller": g, "run": e.name}
+            for a, b in windows:
+                k = slice(int(round(a * fs)), min(int(round(b * fs)), e.n))
+                u, th = signal.detrend(e.u[k]), signal.detrend(e.theta[k])
+                f, pxy = signal.csd(u, th, fs=fs, nperseg=nperseg)
+                _, pxx = signal.welch(u, fs=fs, nperseg=nperseg)
+                _, pyy = signal.welch(th, fs=fs, nperseg=nperseg)
+                m = (f >= band[0]) & (f <= band[1])
+                coh = np.abs(pxy[m]) ** 2 / (pxx[m] * pyy[m])
+                w = 2.0 * np.pi * f[m]
+                lag = np.mod(-(np.angle(pxy[m]) + np.pi) + np.pi, 2.0 * np.pi) - np.pi  # w delay, wrapped
+                row[f"{a:g}-{b:g} s"] = {"delay_ms": float(1e3 * np.sum(coh * lag * w) / np.sum(coh * w * w)),
+                                         "coherence": float(np.mean(coh))}
+            rows.append(row)
+    return rows
+
+
 def ringing(cl, x, groups, band=(5.0, 8.0), window=(4.0, 16.0), delays=(0.002, 0.004, 0.006)):
     from scipy import signal as sg
 
@@ -224,6 +256,7 @@ def main(argv=None) -> int:
     bo = beta_offsets(cl, x, groups, lead_in)
     pf = protocol_floor(cfg, cl, x, groups)
     rg = ringing(cl, x, {g: r for g, r in groups.items() if g != "1"})
+    ld = loop_delay(groups)
     L = ["## 1. Holding voltage against arm angle (quiet phases, every run)", "",
          "| controller | phases | mean u = offset + slope theta: offset (V) | slope (V/rad) | scatter (V) |",
          "|---|---|---|---|---|"]
@@ -270,6 +303,13 @@ def main(argv=None) -> int:
                  f"{1e6 * r['beta_band_simulated']:.0f} | {r['u_band_measured']:.2f} / {r['u_band_simulated']:.2f} | "
                  f"{r['error_share_above_6Hz']:.2f}, {r['error_peak_Hz']:.1f} | "
                  + " / ".join(f"{1e6 * v:.0f}" for v in r["beta_band_simulated_by_delay"].values()) + " |")
+    wins = [k for k in ld[0] if k not in ("controller", "run")]
+    L += ["", "## 5. Loop delay from the voltage -> arm cross-spectrum (5-40 Hz, theta / u = b e^(-s delay) / s^2)", "",
+          "| controller | run | " + " | ".join(f"delay over {w} (ms), coherence" for w in wins) + " |",
+          "|---|---|" + "---|" * len(wins)]
+    for r in ld:
+        L.append(f"| {r['controller']} | `{r['run']}` | "
+                 + " | ".join(f"{r[w]['delay_ms']:.2f}, {r[w]['coherence']:.2f}" for w in wins) + " |")
     L.append("")
     L.append(f"{time.perf_counter() - t0:.0f} s")
     text = "\n".join(L)
@@ -279,7 +319,8 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "diagnosis.md").write_text(text + "\n")
         (out / "diagnosis.json").write_text(json.dumps({"holding_voltage": hv, "beta_offsets": bo,
-                                                        "protocol_floor": pf, "ringing": rg, "estimate": params}, indent=1))
+                                                        "protocol_floor": pf, "ringing": rg, "loop_delay": ld,
+                                                        "estimate": params}, indent=1))
         print(f"wrote {out / 'diagnosis.md'} and {out / 'diagnosis.json'}")
     return 0
 
