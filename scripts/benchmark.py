@@ -30,8 +30,9 @@ def _timeit(fn, repeat: int) -> tuple[float, float]:
 
 
 def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
-    """What bounds the lane kernel: CPU time of one unit (one experiment, one thread) per set and
-    sample at M = 50 and M = 1 (servo memory off), at 16/32/64 lanes, and the clock an FMA chain sees."""
+    """What bounds the lane kernel: CPU time of one unit of work (32 lanes, the batch's unit; here all
+    of one experiment; one thread) per set and sample at M = 50 and M = 1 (servo memory off), at 16
+    and 64 lanes too, and the clock an FMA chain sees."""
     import numba as nb
 
     @nb.njit(fastmath={"contract"})
@@ -47,6 +48,8 @@ def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
     Pb = P[:1] * (1 + 0.05 * rng.standard_normal((64, 6)))
     X0 = np.zeros((64, 1, 4))
     res = np.empty(64)
+    lengths = np.array([n])
+    start = np.array([250])
 
     def cpu_min(fn, repeat):
         best = np.inf
@@ -58,9 +61,10 @@ def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
 
     ghz = 4e7 / cpu_min(lambda: chain(10_000_000, 0.999999, 1e-7), 10) / 1e9
     figs = []
-    for lanes, m in ((16, 50), (16, 1), (32, 50), (64, 50)):
+    for lanes, m in ((32, 50), (32, 1), (16, 50), (64, 50)):
         def unit():
-            _kernels._batch_unit(Pb, 0, lanes, X0, 0, U[0], n, Yth[0], Ybe[0], 250, 0.002, m, 1.0, 3.0, lanes, res)
+            _kernels._batch_unit(Pb, X0, U[:1], lengths, Yth[:1], Ybe[:1], start, 0.002, m, 1.0, 3.0, 0, lanes, lanes,
+                                 lanes, res)
         unit()
         figs.append(f"{lanes} sets M={m} {cpu_min(unit, 15) * 1e9 / (lanes * n):.1f}")
     print(f"  one unit (one thread), CPU ns per set and sample: {'; '.join(figs)}; "

@@ -110,3 +110,33 @@ def test_multiple_shooting_steps_the_free_run_kernel():
         np.testing.assert_array_equal(ms[3][k], bdref[k])
         np.testing.assert_array_equal(ms[2][:100], free[2][:100])
         assert not np.array_equal(ms[2][100:], free[2][100:])
+
+
+def test_a_unit_mixes_experiments_without_mixing_their_results():
+    """Pairs are packed experiment-major into units of up to LANES lanes, so one unit holds lanes of
+    several experiments (own input, length, start, memory): each pair's cost is the one it has with its
+    experiment alone, bit for bit, and the serial chain's to rounding."""
+    P, U, lens, X0, Yth, Ybe = _problem(25, [1500, 640, 1501, 97, 1200], seed=11)
+    start = np.array([250, 0, 31, 5, 1199])
+    for memory in (50, 700):
+        a, b = _both(P, U, lens, X0, Yth, Ybe, start, memory)
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
+        for e in range(U.shape[0]):
+            n = lens[e]
+            c = np.empty((P.shape[0], 1))
+            one = [np.ascontiguousarray(a) for a in (U[e:e + 1, :n], X0[:, e:e + 1], Yth[e:e + 1, :n], Ybe[e:e + 1, :n])]
+            _kernels.batch_cost(P, one[0], lens[e:e + 1], one[1], one[2], one[3], start[e:e + 1], TS, memory, 1.0, 3.0, c)
+            np.testing.assert_array_equal(c[:, 0], b[:, e])
+
+
+def test_a_nan_in_the_excluded_transient_does_not_reach_the_cost():
+    # samples before start[e] do not count: a NaN there (a dropout in the transient) leaves the cost
+    # finite and equal to the serial chain's, which never reads them
+    P, U, lens, X0, Yth, Ybe = _problem(7, [900, 650], seed=4)
+    start = np.array([250, 40])
+    Yth[0, 100] = np.nan
+    Ybe[1, :40] = np.nan
+    a, b = _both(P, U, lens, X0, Yth, Ybe, start, 50)
+    assert np.all(np.isfinite(a)) and np.all(np.isfinite(b))
+    np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)

@@ -7,19 +7,27 @@ The maths is exactly that of :func:`furuta_model.hybrid.simulate_reference`; two
   series of ``sin(delta)``, ``cos(delta)``, and re-synchronised with libm every 32 steps, which keeps
   them within about 1e-15 of ``math.sin(beta)`` while calling libm 32 times less often.
 
-:func:`batch_cost` (the optimizer's hot call) lays the batch out across parameter sets instead: one
-unit of work is one experiment and up to :data:`LANES` sets ("lanes"), the set index innermost, so LLVM
-vectorises the pendulum across sets. Per block of :data:`BLOCK` samples it first runs the servo of each
-lane (linear, independent of the pendulum: ``T_SERVO`` samples per pass over the memory taps, a chain
-of FMAs in the order of the one-sample update), then the pendulum and the cost of all lanes sample by
-sample. The serial chain of one (set, experiment) pair is latency-bound; 16 lanes side by side are not.
+:func:`batch_cost` (the optimizer's hot call) lays the batch out across (parameter set, experiment)
+pairs instead: one unit of work is up to :data:`LANES` pairs ("lanes", experiment-major, so 25 sets x 5
+experiments fill 4 units of 32 lanes, 3 of 128 idle), with one column per lane in every array (the lane
+index innermost), so the lane loops vectorise. Per block of :data:`BLOCK` samples it gathers each lane's
+input and measurements (:func:`_fill_block`), runs the servo of every lane (linear, independent of the
+pendulum: :func:`_make_servo_pass`, an LLVM-IR loop that moves four samples per pass over the memory
+taps with the taps' window in registers, two loads per four FMAs), then the pendulum and the cost of all
+lanes sample by sample. The serial chain of one (set, experiment) pair is latency-bound; 32 lanes side
+by side are not. Each cost equals :func:`_cost_one` of its pair to rounding (same operations in the same
+order; LLVM may contract them differently).
 """
 from __future__ import annotations
 
 import math
 
+import llvmlite.ir as ir
 import numba as nb
 import numpy as np
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 _RESYNC = 32
 _SMALL = 0.05  # |delta| above this: call libm instead of the series (never in practice at 500 Hz)
@@ -210,10 +218,12 @@ def batch_simulate(P, U, lengths, X0, ts, memory, theta, omega, beta, betad):
                           theta[p, e], omega[p, e], beta[p, e], betad[p, e])
 
 
-#: parameter sets per unit of work of :func:`batch_cost` (rounded to a multiple of 4: AVX2 lanes)
-LANES = 16
+#: (parameter set, experiment) pairs per unit of work of :func:`batch_cost`. A multiple of 8 (two AVX2
+#: vectors of four lanes go through the memory taps together) and above 20: LLVM guards the vectorised
+#: pendulum loop with runtime alias checks and runs it scalar below about 20 lanes (2x slower at 16)
+LANES = 32
 #: samples per block: the servo of every lane runs a block ahead of the pendulum
-BLOCK = 64
+BLOCK = 32
 #: servo samples per pass over the memory taps (the taps are loaded once for T_SERVO samples)
 T_SERVO = 4
 
@@ -221,57 +231,175 @@ T_SERVO = 4
 _F_TH, _F_BT, _F_DL, _F_SB, _F_CB, _F_ACC, _F_W0, _F_CD, _F_CG, _F_CK, _F_OK = range(11)
 _NF = 11
 
+_V4 = ir.VectorType(ir.DoubleType(), 4)
+
+
+def _make_servo_pass(nv):
+    """Four servo samples of the ``4 * nv`` lanes ``l .. l+4nv-1``, as an LLVM intrinsic.
+
+    First e[k..k+3] from the pending sums (a small triangular solve on the leading taps, as in
+    :func:`_step`: ``e0 = c0 + cu u0 - z0``, ``e1 = c0 + cu u1 - (z1 + q0 e0)``, ...), stored in
+    ``E[j .. j+3, lanes]``; then every tap moves four samples on:
+    ``Z[i] <- (((Z[i+4] + Q[i+3] e0) + Q[i+2] e1) + Q[i+1] e2) + Q[i] e3`` for ``i < nz``, which is
+    four one-sample updates ``z_i <- z_{i+1} + q_i e`` in their order, each a fused multiply-add.
+    Inputs ``UB[j .. j+3, lanes]``; ``Z``, ``Q``, ``E``, ``UB`` are C-contiguous with one column per lane.
+
+    Written in IR because LLVM, given the scalar loops, vectorises the tap loop along the taps (with
+    runtime alias checks and shifted unaligned loads of Q: 1.25 loads per FMA) and guards the lane
+    loops with runtime checks that cost more than the loop at 16-32 lanes. Here each vector of four
+    lanes keeps the window Q[i..i+2] in registers, so a tap costs two loads (Z[i+4], Q[i+3]) for four
+    FMAs, and ``nv`` = 2 vectors give two independent FMA chains.
+    """
+
+    @intrinsic
+    def servo_pass(typingctx, Z, Q, nz, l, E, j, UB, CU, C0):
+        sig = types.void(Z, Q, nz, l, E, j, UB, CU, C0)
+
+        def codegen(context, builder, signature, args):
+            za, qa, nz_, l_, ea, j_, ua, cua, c0a = args
+            arr = [context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 1, 4, 6, 7, 8)]
+            Zs, Qs, Es, Us, CUs, C0s = arr
+            i64 = ir.IntType(64)
+            vp = _V4.as_pointer()
+            L = builder.extract_value(Zs.shape, 1)
+            LE = builder.extract_value(Es.shape, 1)
+            LU = builder.extract_value(Us.shape, 1)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
+
+            def c(v):
+                return ir.Constant(i64, v)
+
+            def at(r, stride, v):
+                return builder.add(builder.mul(r, stride), builder.add(l_, c(4 * v)))
+
+            def ptr(base, idx):
+                return builder.bitcast(builder.gep(base, [idx]), vp)
+
+            def vload(base, idx):
+                return builder.load(ptr(base, idx), align=8)
+
+            def f(a, b, acc):
+                return builder.call(fma, [a, b, acc])
+
+            e, w0 = [], []
+            for v in range(nv):
+                lv = builder.add(l_, c(4 * v))
+                cu = builder.load(ptr(CUs.data, lv), align=8)
+                c0 = builder.load(ptr(C0s.data, lv), align=8)
+                q = [vload(Qs.data, at(c(t), L, v)) for t in range(3)]
+                z = [vload(Zs.data, at(c(t), L, v)) for t in range(4)]
+                u = [vload(Us.data, at(builder.add(j_, c(s)), LU, v)) for s in range(4)]
+                e0 = builder.fsub(f(cu, u[0], c0), z[0])
+                e1 = builder.fsub(f(cu, u[1], c0), f(q[0], e0, z[1]))
+                e2 = builder.fsub(f(cu, u[2], c0), f(q[0], e1, f(q[1], e0, z[2])))
+                e3 = builder.fsub(f(cu, u[3], c0), f(q[0], e2, f(q[1], e1, f(q[2], e0, z[3]))))
+                e.append((e0, e1, e2, e3))
+                for s in range(4):
+                    builder.store(e[v][s], ptr(Es.data, at(builder.add(j_, c(s)), LE, v)), align=8)
+                w0.append(q)
+            pre = builder.block
+            head = builder.append_basic_block("taps.head")
+            body = builder.append_basic_block("taps.body")
+            done = builder.append_basic_block("taps.done")
+            builder.branch(head)
+            builder.position_at_end(head)
+            i = builder.phi(i64)
+            i.add_incoming(c(0), pre)
+            W = []
+            for v in range(nv):
+                W.append([builder.phi(_V4) for _ in range(3)])
+                for t in range(3):
+                    W[v][t].add_incoming(w0[v][t], pre)
+            builder.cbranch(builder.icmp_signed("<", i, nz_), body, done)
+            builder.position_at_end(body)
+            for v in range(nv):
+                z = vload(Zs.data, at(builder.add(i, c(4)), L, v))
+                qn = vload(Qs.data, at(builder.add(i, c(3)), L, v))
+                win = W[v] + [qn]  # Q[i], Q[i+1], Q[i+2], Q[i+3]
+                r = f(win[3], e[v][0], z)
+                r = f(win[2], e[v][1], r)
+                r = f(win[1], e[v][2], r)
+                r = f(win[0], e[v][3], r)
+                builder.store(r, ptr(Zs.data, at(i, L, v)), align=8)
+                for t in range(3):
+                    W[v][t].add_incoming(win[t + 1], body)
+            i.add_incoming(builder.add(i, c(1)), body)
+            builder.branch(head)
+            builder.position_at_end(done)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return servo_pass
+
+
+_servo_pass4 = _make_servo_pass(1)
+_servo_pass8 = _make_servo_pass(2)
+
+
+@intrinsic
+def _splat4(typingctx, A, r, l, x):
+    """``A[r, l:l+4] = x`` as one vector store (A C-contiguous)."""
+    sig = types.void(A, r, l, x)
+
+    def codegen(context, builder, signature, args):
+        aa, r_, l_, x_ = args
+        As = context.make_array(signature.args[0])(context, builder, aa)
+        idx = builder.add(builder.mul(r_, builder.extract_value(As.shape, 1)), l_)
+        v = builder.insert_element(ir.Constant(_V4, None), x_, ir.Constant(ir.IntType(32), 0))
+        v = builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), 4), None))
+        builder.store(v, builder.bitcast(builder.gep(As.data, [idx]), _V4.as_pointer()), align=8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (llvm.fma): a fixed order that reassoc cannot move."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3),
+                                            "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def _servo_lead(Z, Q, l, c0, cu, u0, u1, u2, u3):
-    # e[k..k+3] of lane l from its pending sums: a small triangular solve on the leading taps
-    q0, q1, q2 = Q[l, 0], Q[l, 1], Q[l, 2]
-    e0 = c0 + cu * u0 - Z[l, 0]
-    e1 = c0 + cu * u1 - (Z[l, 1] + q0 * e0)
-    e2 = c0 + cu * u2 - ((Z[l, 2] + q1 * e0) + q0 * e1)
-    e3 = c0 + cu * u3 - (((Z[l, 3] + q2 * e0) + q1 * e1) + q0 * e2)
-    return e0, e1, e2, e3
+def _cost_term(acc, yt, th, yb, bk, w_theta, w_beta):
+    # acc + w_beta (yb - bk)^2 + w_theta (yt - th)^2 as two fused multiply-adds in a fixed order (the
+    # one LLVM gave the serial chain and the earlier lane kernel), which reassoc cannot move: the
+    # optimizer's path, frozen in test_golden and bench_identify's evaluation counts, hangs on the last bit
+    d1 = yt - th
+    d2 = yb - bk
+    return _fma(w_theta, d1 * d1, _fma(w_beta, d2 * d2, acc))
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _servo_block(Z, Q, nz, CU, C0, u, k0, k1, E, L):
-    """Servo of every lane over samples [k0, k1): ``E[k - k0, l] = e[k]``; ``Z[l]`` holds the pending
-    memory sums of lane l (the transposed direct form of :func:`simulate_into`).
-
-    Four samples per pass over the taps: ``z_i <- z_{i+4} + q_{i+3} e0 + q_{i+2} e1 + q_{i+1} e2 + q_i e3``,
-    summed in this order, which is the order of four one-sample updates ``z_i <- z_{i+1} + q_i e``
-    (rows of ``Z`` and ``Q`` are zero past ``nz``, so ``z_{nz}`` stays 0). The tap loop is the
-    vectorised one; four lanes go through it together, so that their serial chains (e0 -> e1 -> e2
-    -> e3 -> the leading taps) overlap. Lanes that are not live have zero taps and gains: they give 0.
+def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L):
+    """Servo of every lane over the ``nb_`` samples of a block: ``E[j, l] = e[k0 + j]`` from the inputs
+    ``UB[j, l]``; ``Z[:, l]`` holds the pending memory sums of lane l (the transposed direct form of
+    :func:`simulate_into`; rows of ``Z`` and ``Q`` past ``nz`` are zero, so ``z_{nz}`` stays 0).
+    Four samples per pass (:func:`_make_servo_pass`); lanes that are not live have zero taps and
+    gains: they give 0.
     """
-    for l in range(0, L, 4):
-        la, lb, lc, ld = l, l + 1, l + 2, l + 3
-        k = k0
-        while k + T_SERVO <= k1:
-            u0, u1, u2, u3 = u[k], u[k + 1], u[k + 2], u[k + 3]
-            a0, a1, a2, a3 = _servo_lead(Z, Q, la, C0[la], CU[la], u0, u1, u2, u3)
-            b0, b1, b2, b3 = _servo_lead(Z, Q, lb, C0[lb], CU[lb], u0, u1, u2, u3)
-            c0, c1, c2, c3 = _servo_lead(Z, Q, lc, C0[lc], CU[lc], u0, u1, u2, u3)
-            d0, d1, d2, d3 = _servo_lead(Z, Q, ld, C0[ld], CU[ld], u0, u1, u2, u3)
-            for i in range(nz):
-                Z[la, i] = (((Z[la, i + 4] + Q[la, i + 3] * a0) + Q[la, i + 2] * a1) + Q[la, i + 1] * a2) + Q[la, i] * a3
-                Z[lb, i] = (((Z[lb, i + 4] + Q[lb, i + 3] * b0) + Q[lb, i + 2] * b1) + Q[lb, i + 1] * b2) + Q[lb, i] * b3
-                Z[lc, i] = (((Z[lc, i + 4] + Q[lc, i + 3] * c0) + Q[lc, i + 2] * c1) + Q[lc, i + 1] * c2) + Q[lc, i] * c3
-                Z[ld, i] = (((Z[ld, i + 4] + Q[ld, i + 3] * d0) + Q[ld, i + 2] * d1) + Q[ld, i + 1] * d2) + Q[ld, i] * d3
-            j = k - k0
-            E[j, la], E[j + 1, la], E[j + 2, la], E[j + 3, la] = a0, a1, a2, a3
-            E[j, lb], E[j + 1, lb], E[j + 2, lb], E[j + 3, lb] = b0, b1, b2, b3
-            E[j, lc], E[j + 1, lc], E[j + 2, lc], E[j + 3, lc] = c0, c1, c2, c3
-            E[j, ld], E[j + 1, ld], E[j + 2, ld], E[j + 3, ld] = d0, d1, d2, d3
-            k += T_SERVO
-        for ll in range(l, l + 4):
-            cu = CU[ll]
-            c0 = C0[ll]
-            for kk in range(k, k1):
-                ek = c0 + cu * u[kk] - Z[ll, 0]
-                for i in range(nz):
-                    Z[ll, i] = Z[ll, i + 1] + Q[ll, i] * ek
-                E[kk - k0, ll] = ek
+    j = 0
+    while j + T_SERVO <= nb_:
+        l = 0
+        while l + 8 <= L:
+            _servo_pass8(Z, Q, nz, l, E, j, UB, CU, C0)
+            l += 8
+        if l < L:
+            _servo_pass4(Z, Q, nz, l, E, j, UB, CU, C0)
+        j += T_SERVO
+    for jj in range(j, nb_):
+        for l in range(L):
+            E[jj, l] = C0[l] + CU[l] * UB[jj, l] - Z[0, l]
+        for i in range(nz):
+            for l in range(L):
+                Z[i, l] = Z[i + 1, l] + Q[i, l] * E[jj, l]
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
@@ -295,8 +423,25 @@ def _pendulum_lane(S, E, j, l, k, ts):
 
 
 @nb.njit(cache=True, inline="always")
+def _neutral_lane(S, E, Z, Q, CU, C0, l):
+    # a lane that is over (diverged, or past its experiment's end): zero state, taps and gains, so it
+    # computes harmless zeros and is never looked at again (S[_F_OK] = 0)
+    for f in range(_NF):
+        S[f, l] = 0.0
+    S[_F_CB, l] = 1.0
+    S[_F_CD, l] = 1.0
+    for j in range(E.shape[0]):
+        E[j, l] = 0.0
+    for i in range(Z.shape[0]):
+        Z[i, l] = 0.0
+        Q[i, l] = 0.0
+    CU[l] = 0.0
+    C0[l] = 0.0
+
+
+@nb.njit(cache=True, inline="always")
 def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
-    """After a sample: stop diverged lanes (neutral state and servo, reported inf), resync sin/cos of the others
+    """After a sample: stop diverged lanes (neutral, reported inf), resync sin/cos of the others
     (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one does."""
     for l in range(L):
         dl = S[_F_DL, l]
@@ -305,63 +450,98 @@ def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
                 S[_F_SB, l] = math.sin(S[_F_BT, l])
                 S[_F_CB, l] = math.cos(S[_F_BT, l])
             else:
-                for f in range(_NF):
-                    S[f, l] = 0.0
-                S[_F_CB, l] = 1.0
-                S[_F_CD, l] = 1.0
-                for j in range(E.shape[0]):
-                    E[j, l] = 0.0
-                for i in range(Z.shape[1]):
-                    Z[l, i] = 0.0
-                    Q[l, i] = 0.0
-                CU[l] = 0.0
-                C0[l] = 0.0
+                _neutral_lane(S, E, Z, Q, CU, C0, l)
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, k1, ts, yth, ybe, start, w_theta, w_beta):
-    """Pendulum and cost of all L lanes over samples [k0, k1) (``E[k - k0, l]`` = e[k] of lane l).
+def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts):
+    """Pendulum and cost of all L lanes over samples [k0, k0 + nb_) (``E[j, l]`` = e[k0 + j] of lane l,
+    ``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]`` its theta and beta measurements, ``E[3 BLOCK, l]``,
+    ``E[3 BLOCK + 1, l]`` its weights: 0 in a block before the lane's first counted sample, which adds
+    an exact 0 to its sum). The measurements share E's buffer: with one more array LLVM would need more
+    runtime alias checks than it allows and leave the lane loop scalar (2x slower).
 
     After the resync sample, or a sample where a lane has ``|Ts beta_dot| >= _SMALL``, the lanes are
-    looked at (:func:`_check_lanes`), as :func:`_cost_one` does. The lane loops (the vectorised ones)
-    have no branch on the lane: the cost term is its own loop, not a conditional store (AVX2 would
-    mask it, slowly).
+    looked at (:func:`_check_lanes`), as :func:`_cost_one` does. The lane loop (the vectorised one) has
+    no branch on the lane: a conditional store would be masked (slowly), a select costs 0.5 ns a lane
+    and sample, and a second copy of the loop seconds of compile (LLVM optimises it again in
+    :func:`_batch_unit` and in the parfor). The weights sit in E, not in S: one more row of S costs
+    LLVM's runtime alias checks more than the loop gains, and it stays scalar. A term that is not
+    finite makes the sum NaN, which the next check reports as divergence, as the serial chain does:
+    it can only come from a theta or beta that fails the same check (excluded measurements are 0).
     """
-    for k in range(k0, k1):
-        j = k - k0
-        yt = yth[k]
-        yb = ybe[k]
+    jt, jb, jw = BLOCK, 2 * BLOCK, 3 * BLOCK
+    for j in range(nb_):
+        k = k0 + j
         nbig = 0
-        if k >= start:
-            for l in range(L):
-                th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
-                S[_F_ACC, l] += w_theta * (yt - th) ** 2 + w_beta * (yb - bk) ** 2
-                nbig += 0 if abs(dl) < _SMALL else 1
-        else:
-            for l in range(L):
-                th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
-                nbig += 0 if abs(dl) < _SMALL else 1
+        for l in range(L):
+            th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
+            S[_F_ACC, l] = _cost_term(S[_F_ACC, l], E[jt + j, l], th, E[jb + j, l], bk, E[jw, l], E[jw + 1, l])
+            nbig += 0 if abs(dl) < _SMALL else 1
         sync = (k & (_RESYNC - 1)) == _RESYNC - 1
         if nbig > 0 or sync:
             _check_lanes(S, E, Z, Q, CU, C0, L, sync)
 
 
 @nb.njit(cache=True)
-def _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S):
-    """Taps, servo constants and initial states of sets p0.. p0+n_real-1 on experiment e.
+def _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E):
+    """Inputs ``UB[j, l]`` and measurements (``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]``) of every lane for
+    samples [k0, k0 + nb_), lane-innermost; 0 past the end of a lane's experiment, and 0 for the
+    measurements of a block before its first counted sample (blocks never straddle it), so that a
+    NaN in an excluded transient cannot reach the sum. Lanes come in runs of one experiment (the
+    pairs are experiment-major): a vector of four lanes of one experiment is one broadcast store per
+    array and sample."""
+    jt, jb = BLOCK, 2 * BLOCK
+    for l4 in range(0, L, 4):
+        e = LE[l4]
+        if LE[l4 + 3] == e:
+            jn = min(nb_, max(lengths[e] - k0, 0))
+            counted = k0 >= start[e]
+            for j in range(jn):
+                _splat4(UB, j, l4, U[e, k0 + j])
+                _splat4(E, jt + j, l4, Yth[e, k0 + j] if counted else 0.0)
+                _splat4(E, jb + j, l4, Ybe[e, k0 + j] if counted else 0.0)
+            for j in range(jn, nb_):
+                _splat4(UB, j, l4, 0.0)
+                _splat4(E, jt + j, l4, 0.0)
+                _splat4(E, jb + j, l4, 0.0)
+        else:
+            for l in range(l4, l4 + 4):
+                e = LE[l]
+                n = lengths[e]
+                counted = k0 >= start[e]
+                for j in range(nb_):
+                    k = k0 + j
+                    live = k < n
+                    UB[j, l] = U[e, k] if live else 0.0
+                    E[jt + j, l] = Yth[e, k] if live and counted else 0.0
+                    E[jb + j, l] = Ybe[e, k] if live and counted else 0.0
 
-    Invalid sets and padding lanes get neutral values (zero input gain, taps and state): they
-    compute harmless zeros, and ``S[_F_OK]`` = 0 reports them as inf.
-    """
+
+@nb.njit(cache=True)
+def _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S):
+    """Taps, servo constants and initial states of pairs q0 .. q0+n_real-1 (pair q: set ``q % n_p`` on
+    experiment ``q // n_p``). Invalid sets and padding lanes get neutral values (zero input gain, taps
+    and state): they compute harmless zeros, and ``S[_F_OK]`` = 0 reports them as inf."""
     for l in range(L):
+        q = q0 + min(l, n_real - 1)
+        e = q // n_p
+        p = q % n_p
+        LE[l] = e
+        NL[l] = lengths[e] if l < n_real else 0
+        SL[l] = start[e]
         for f in range(_NF):
             S[f, l] = 0.0
         S[_F_CB, l] = 1.0
         S[_F_CD, l] = 1.0
-        if l < n_real and _valid(P, p0 + l):
-            ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, p0 + l, X0, e, m, ts)
+        if l < n_real and _valid(P, p):
+            n = lengths[e]
+            m = min(memory, n) if memory > 0 else n
+            if m < 1:
+                m = 1
+            ok, qs, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, p, X0, e, m, ts)
             for i in range(m - 1):
-                Q[l, i] = q[i]
+                Q[i, l] = qs[i]
             CU[l] = cu
             C0[l] = c0
             S[_F_W0, l] = w0
@@ -376,58 +556,92 @@ def _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S):
             S[_F_OK, l] = 1.0
 
 
+@nb.njit(cache=True)
+def _unit_memory(lengths, memory, q0, n_real, n_p):
+    # the longest memory among the unit's lanes, and the last sample any of them needs
+    nz, kmax = 0, 0
+    for q in range(q0, q0 + n_real):
+        n = lengths[q // n_p]
+        m = min(memory, n) if memory > 0 else n
+        nz = max(nz, m - 1)
+        kmax = max(kmax, n)
+    return nz, kmax
+
+
 @nb.njit(cache=True, fastmath=_FM)
-def _batch_unit(P, p0, n_real, X0, e, u, n, yth, ybe, start, ts, m, w_theta, w_beta, L, res):
-    """Eq. 13 cost of sets p0 .. p0+n_real-1 on experiment e into ``res``; the arithmetic of
-    :func:`_cost_one` lane by lane (sums in the same order up to FMA contraction), inf where invalid
-    or diverged."""
-    nz = m - 1
-    Z = np.zeros((L, nz + T_SERVO + 1))
-    Q = np.zeros((L, nz + T_SERVO + 1))
+def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, n_real, n_p, L, res):
+    """Eq. 13 cost of pairs q0 .. q0+n_real-1 (set ``q % n_p``, experiment ``q // n_p``) into ``res``; the
+    arithmetic of :func:`_cost_one` lane by lane (sums in the same order up to FMA contraction), inf
+    where invalid or diverged. Lanes may belong to different experiments (own input, measurements,
+    length, start and memory); a lane is finished at its experiment's last sample."""
+    nz, kmax = _unit_memory(lengths, memory, q0, n_real, n_p)
+    rows = nz + T_SERVO + 1
+    Z = np.zeros((rows, L))
+    Q = np.zeros((rows, L))
     CU = np.zeros(L)
     C0 = np.zeros(L)
     S = np.empty((_NF, L))
-    E = np.zeros((BLOCK, L))
-    _lanes_setup(P, p0, n_real, X0, e, m, ts, L, Z, Q, CU, C0, S)
-    for k0 in range(0, n, BLOCK):
-        k1 = min(k0 + BLOCK, n)
-        _servo_block(Z, Q, nz, CU, C0, u, k0, k1, E, L)
-        _pendulum_block(S, E, Z, Q, CU, C0, L, k0, k1, ts, yth, ybe, start, w_theta, w_beta)
-    for l in range(n_real):
-        if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
-            res[l] = S[_F_ACC, l]
-        else:
-            res[l] = np.inf
+    E = np.zeros((3 * BLOCK + 2, L))
+    UB = np.empty((BLOCK, L))
+    LE = np.empty(L, dtype=np.int64)
+    NL = np.empty(L, dtype=np.int64)
+    SL = np.empty(L, dtype=np.int64)
+    _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
+    for l in range(L):
+        res[l] = np.inf
+        if l < n_real and NL[l] <= 0 and S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
+            res[l] = 0.0  # an empty record: nothing to sum, as _cost_one
+    k0 = 0
+    jw = 3 * BLOCK
+    while k0 < kmax:
+        # blocks end at every lane's end and first counted sample: a lane counts all of a block or none
+        k1 = min(k0 + BLOCK, kmax)
+        for l in range(n_real):
+            if NL[l] > k0:
+                k1 = min(k1, NL[l])
+            if SL[l] > k0:
+                k1 = min(k1, SL[l])
+        for l in range(L):
+            E[jw, l] = w_theta if k0 >= SL[l] else 0.0
+            E[jw + 1, l] = w_beta if k0 >= SL[l] else 0.0
+        nb_ = k1 - k0
+        _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E)
+        _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L)
+        _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts)
+        for l in range(n_real):
+            if NL[l] == k1:
+                if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
+                    res[l] = S[_F_ACC, l]
+                _neutral_lane(S, E, Z, Q, CU, C0, l)
+        k0 = k1
 
 
 @nb.njit(cache=True, parallel=True)
 def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
     """Fused simulation + Eq. 13 cost per (parameter set, experiment); inf where invalid or diverged.
 
-    ``start[e]`` is the first sample that counts (transient exclusion). ``out``: (np, ne).
-    Units of work are (experiment, up to :data:`LANES` sets), vectorised across the sets
-    (:func:`_batch_unit`), in parallel; the sets are split evenly over the units of an experiment.
-    Each entry equals :func:`_cost_one` of its pair to rounding (FMA contraction may differ).
+    ``start[e]`` is the first sample that counts (transient exclusion). ``out``: (np, ne). ``U``,
+    ``Yth``, ``Ybe``: (ne, nmax), read only before each experiment's length. The (set, experiment)
+    pairs, experiment-major, are cut into units of at most :data:`LANES` lanes, as evenly as possible
+    (:func:`_batch_unit`: vectorised across the lanes), in parallel. Each entry equals
+    :func:`_cost_one` of its pair to rounding (FMA contraction may differ).
     """
     n_p = P.shape[0]
     n_e = U.shape[0]
-    if n_p == 0:
+    n_q = n_p * n_e
+    if n_q == 0:
         return
-    n_c = (n_p + LANES - 1) // LANES
-    per = (n_p + n_c - 1) // n_c
+    n_c = (n_q + LANES - 1) // LANES
+    per = (n_q + n_c - 1) // n_c
     L = (per + 3) // 4 * 4
-    for idx in nb.prange(n_e * n_c):
-        e = idx // n_c
-        p0 = (idx % n_c) * per
-        nr = min(per, n_p - p0)
-        n = lengths[e]
-        m = min(memory, n) if memory > 0 else n
-        if m < 1:
-            m = 1
-        res = np.empty(nr)
-        _batch_unit(P, p0, nr, X0, e, U[e], n, Yth[e], Ybe[e], start[e], ts, m, w_theta, w_beta, L, res)
+    for c in nb.prange(n_c):
+        q0 = c * per
+        nr = min(per, n_q - q0)
+        res = np.empty(L)
+        _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, nr, n_p, L, res)
         for l in range(nr):
-            out[p0 + l, e] = res[l]
+            q = q0 + l
+            out[q % n_p, q // n_p] = res[l]
 
 
 @nb.njit(cache=True, parallel=True)
