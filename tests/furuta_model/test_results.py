@@ -62,3 +62,67 @@ def test_non_finite_numbers_become_null(result) -> None:
     d = result_to_dict(r)
     assert d["experiments"][0]["beta"]["fit"] is None
     json.dumps(d, allow_nan=False)
+
+
+# ------------------------------------------------------------------------------------------------
+# real-data results: the configuration they record comes back whole
+REPO = __import__("pathlib").Path(__file__).resolve().parents[2]
+
+
+def _real_result(cfg):
+    """A RealDataResult of ``cfg`` as identify_real returns it, with made-up fits (no identification:
+    only what result.json records of the configuration is checked here)."""
+    import numpy as np
+
+    from furuta_model.experiment import Experiment
+    from furuta_model.protocols import ProtocolFit, RealDataResult
+
+    cl = cfg.structures()[2]
+    x = cl.x_init({})
+    fit = ProtocolFit(x=x, params=dict(zip(cl.param_names, map(float, x))), fun=1.0, nfev=3, success=True,
+                      message="made up")
+    z = np.zeros(50)
+    ctrl = {"kp_theta": 6.0, "kd_theta": 1.8, "kp_alpha": 30.0, "kd_alpha": 2.5, "tau": 50.0, "u_max": 10.0}
+    train = [Experiment(f"r{i}", 0.002, z, z, z + math.pi, source={"bag": f"bags/qube/{s}", "controller": ctrl})
+             for i, s in enumerate(cfg.train[:2])]
+    test = [Experiment("t0", 0.002, z, z, z + math.pi, source={"bag": f"bags/qube/{cfg.test[0]}", "controller": ctrl})]
+    res = RealDataResult(fits={"servo": fit, "pendulum": fit, "closed_loop": fit}, scores={}, config=cfg.as_dict(),
+                         train=tuple(e.name for e in train), test=tuple(e.name for e in test), elapsed=1.0)
+    return res, train, test
+
+
+def test_real_result_carries_every_setting_of_its_config(tmp_path) -> None:
+    """result.json of qube-servo2-both.yaml's settings (fast-arm term, pendulum cut-off, integrator
+    start rate, lead-in, two data sets) rebuilds that configuration exactly, through JSON; with a
+    per-run parameter and a controller too, so every field of RealDataConfig is off its default."""
+    import dataclasses
+
+    from furuta_model.controller import PDController
+    from furuta_model.io.results import real_config_from_result, real_result_to_dict
+    from furuta_model.protocols import RealDataConfig, load_real_config
+
+    both = load_real_config(REPO / "src/furuta_identifier/config/qube-servo2-both.yaml")
+    assert (both.pendulum_fast_arm, both.pendulum_start_rate, both.smoothing.pendulum_cutoff, both.lead_in) == (
+        "voltage", "integrator", 8.0, (1.0, 4.0))
+    every = dataclasses.replace(both, per_run=("u_off",), protocol="multiple-shooting", fixed={"k_cf": 0.5},
+                                delay=0.006, start_time=0.6, pendulum_horizon=40, servo_horizon=80,
+                                initial_angle="measured", curriculum=(500, None), max_nfev=20, w_theta=2.0, w_beta=5.0,
+                                controller=PDController.from_mapping({"kp_theta": 5.0, "kd_theta": 1.5, "kp_alpha": 28.0,
+                                                                      "kd_alpha": 2.0, "tau": 40.0, "u_max": 9.0}))
+    default = RealDataConfig()
+    off = [f.name for f in dataclasses.fields(RealDataConfig) if getattr(every, f.name) == getattr(default, f.name)
+           and f.name != "structure"]  # identify_real fits the physical structure only
+    assert off == [], f"fields left at their default, not checked by the round trip: {off}"
+    for cfg in (both, every):
+        res, train, test = _real_result(cfg)
+        write_result(real_result_to_dict(res, train=train, test=test, config_file="both.yaml"), tmp_path / cfg.protocol)
+        d = read_result(tmp_path / cfg.protocol)
+        assert d["config"]["train"] == [f"bags/qube/{s}" for s in cfg.train[:2]]  # the bags used, not the split
+        assert real_config_from_result(d) == cfg
+        assert real_config_from_result(d["config"]) == cfg
+    # a setting the reader does not know is refused, never dropped
+    d["config"]["pendulum_future_term"] = "on"
+    with pytest.raises(DataError, match="pendulum_future_term"):
+        real_config_from_result(d)
+    with pytest.raises(DataError, match="not a real-data"):
+        real_config_from_result({"kind": "paper", "config": {}})

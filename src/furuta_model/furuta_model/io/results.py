@@ -24,7 +24,8 @@ the main protocol's as ``theta``/``beta``, and ``summary.test`` has the main pro
 ``theta_fit``/``beta_fit`` plus ``summary.test.closed_loop``, ``.servo`` and ``.pendulum``.
 
 :func:`load_model` reads any ``result.json`` (paper or physical) into an :class:`IdentifiedModel`, which
-the streaming predictor, the identifier node and the simulator take.
+the streaming predictor, the identifier node and the simulator take; :func:`real_config_from_result`
+rebuilds the real-data configuration a result records (every setting, or it refuses).
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ from ..errors import DataError, InvalidInputError
 from ..params import DEFAULT_MEMORY, DEFAULT_TS, parse_memory
 
 __all__ = ["result_to_dict", "write_result", "read_result", "RESULT_FILE", "real_result_to_dict", "IdentifiedModel",
-           "load_model", "model_from_dict", "model_to_dict", "STRUCTURES"]
+           "load_model", "model_from_dict", "model_to_dict", "STRUCTURES", "real_config_from_result"]
 
 RESULT_FILE = "result.json"
 SCHEMA = "furuta.identification/1"
@@ -245,7 +246,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
     main = _MAIN_KEY.get(main_proto)
     if main is None or main not in result.fits:
         raise DataError(f"real-data result has no fit of its main protocol {main_proto!r}")
-    rc = RealDataConfig(**{k: v for k, v in _config_kwargs(cfg).items()})
+    rc = RealDataConfig(**_config_kwargs(cfg))
     sv, pe, cl = rc.structures()
     names, full, cost = _real_main_fit(result, main, cl)
     values = dict(zip(PHYS_NAMES, map(float, full)))
@@ -366,27 +367,86 @@ def _real_uncertainty(result: Any, main: str) -> dict[str, Any] | None:
     return None
 
 
-def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """RealDataConfig keyword arguments back from its ``as_dict()``."""
-    from ..controller import PDController
-    from ..protocols import Smoothing
+#: Keys of a real-data result's ``config`` that are records, not settings: the YAML it came from and the
+#: configuration's own split beside the bags actually used (:func:`real_result_to_dict`).
+_RECORD_KEYS = frozenset({"file", "split"})
 
+
+def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """RealDataConfig keyword arguments back from its ``as_dict()`` (or a result's ``config``).
+
+    Every field of :class:`~furuta_model.protocols.RealDataConfig` is carried; a key that is none of
+    them (a setting this reader does not know) raises :class:`DataError` rather than being dropped,
+    so a rebuilt configuration never silently differs from the one that ran.
+    """
+    import dataclasses
+
+    from ..controller import PDController
+    from ..protocols import RealDataConfig, Smoothing
+
+    fields = {f.name for f in dataclasses.fields(RealDataConfig)}
+    unknown = sorted(k for k in cfg if k not in fields and k not in _RECORD_KEYS)
+    if unknown:
+        raise DataError(f"real-data config records {unknown}, which are not settings of RealDataConfig "
+                        f"({sorted(fields)}): refusing to rebuild a configuration without them")
     kw = {k: cfg[k] for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon", "servo_horizon",
-                              "initial_angle", "pendulum_start_rate", "max_nfev", "w_theta", "w_beta", "data") if k in cfg}
+                              "initial_angle", "pendulum_start_rate", "pendulum_fast_arm", "max_nfev", "w_theta",
+                              "w_beta") if k in cfg}
+    if "data" in cfg:  # one directory, or several (a list once it went through JSON)
+        kw["data"] = tuple(str(v) for v in cfg["data"]) if isinstance(cfg["data"], (list, tuple)) else cfg["data"]
     if "effects" in cfg:
         kw["effects"] = tuple(cfg["effects"])
     if cfg.get("controller"):
         kw["controller"] = PDController.from_mapping(cfg["controller"])
-    if cfg.get("smoothing"):
+    if cfg.get("smoothing"):  # pendulum_cutoff included
         kw["smoothing"] = Smoothing.from_mapping(cfg["smoothing"])
     if "curriculum" in cfg:
         kw["curriculum"] = tuple(cfg["curriculum"])
+    kw["per_run"] = tuple(cfg.get("per_run") or ())
     kw["bounds"] = {k: tuple(v) for k, v in (cfg.get("bounds") or {}).items()}
     kw["fixed"] = dict(cfg.get("fixed") or {})
     if cfg.get("lead_in") is not None:  # per-run constants from each run's own lead-in (protocols.ClosedLoop)
         kw["lead_in"] = tuple(cfg["lead_in"])
-        kw["lead_in_estimate"] = tuple(cfg.get("lead_in_estimate") or ())
+    kw["lead_in_estimate"] = tuple(cfg.get("lead_in_estimate") or ())
+    # a result's config: train/test are the bags actually used, split the configuration's own
+    split = cfg["split"] if isinstance(cfg.get("split"), Mapping) else cfg
+    kw["train"] = tuple(str(v) for v in (split.get("train") or ()))
+    kw["test"] = tuple(str(v) for v in (split.get("test") or ()))
     return kw
+
+
+def real_config_from_result(d: Mapping[str, Any]) -> Any:
+    """The :class:`~furuta_model.protocols.RealDataConfig` a real-data ``result.json`` was identified with.
+
+    Parameters
+    ----------
+    d : mapping
+        A real-data result (:func:`read_result` of ``furuta-identify --config qube-servo2.yaml``'s
+        output), or its ``config``.
+
+    Returns
+    -------
+    RealDataConfig
+        Every setting the result records (the split is the configuration's own, ``config.split``).
+
+    Raises
+    ------
+    DataError
+        Not a real-data result, or it records a setting this reader cannot carry.
+    """
+    from ..errors import ConfigError
+
+    if d.get("kind") is not None and d.get("kind") != "real-data":
+        raise DataError(f"result of kind {d.get('kind')!r} is not a real-data identification")
+    cfg = d.get("config") if "config" in d else d
+    if not isinstance(cfg, Mapping):
+        raise DataError("real-data result has no config mapping")
+    from ..protocols import RealDataConfig
+
+    try:
+        return RealDataConfig(**_config_kwargs(cfg))
+    except ConfigError as e:
+        raise DataError(f"real-data result's config: {e}") from None
 
 
 # ------------------------------------------------------------------------------------------------
