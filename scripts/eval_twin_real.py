@@ -22,7 +22,9 @@ Settings are chosen on the model's training runs, never on the held-out ones: ``
 the same evaluation over ``config.train`` (docs/ros.md has the windows, iterations, disturbance models
 and lead-in zeros compared that way). ``--window`` / ``--iterations`` (horizon mode), ``--cl-window``
 (the free run), ``--disturbance NAME.. --disturbance-weight W`` (both), ``--lead-in-zero T_A T_B``
-(each run's pendulum zero from its own lead-in, :func:`furuta_model.protocols.lead_in_means`).
+(each run's pendulum zero from its own lead-in, :func:`furuta_model.protocols.lead_in_means`);
+``--stage N`` runs the model of the closed loop's N-th curriculum stage (a restart fit) instead of the
+result's final one.
 """
 from __future__ import annotations
 
@@ -83,18 +85,23 @@ def main(argv: list[str] | None = None) -> int:
                          "lead-in zero less the training runs' mean (for a model fitted without a lead-in; one "
                          "fitted with it takes the run's own); applied from the start of the run, so before T_B "
                          "it is not causal")
+    ap.add_argument("--stage", type=int, default=None, metavar="N",
+                    help="run the model of the closed loop's curriculum stage N (0-based: the restart fit at the N-th "
+                         "horizon of closed_loop.curriculum, result.json's fits.closed_loop_stages[N]) instead of the "
+                         "result's final model")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
 
     from furuta_model.errors import FurutaError
     from furuta_model.io.bags import read_experiment
     from furuta_model.io.csv_import import controller_of
-    from furuta_model.io.results import load_model, read_result
+    from furuta_model.io.results import load_model, model_from_dict, read_result
     from furuta_model.metrics import fit_percent, rmse
     from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, FreeRunPredictor, HorizonPredictor
 
     try:
-        model = load_model(a.model)
+        model = load_model(a.model) if a.stage is None else _stage_model(read_result(a.model), a.stage, a.model,
+                                                                           model_from_dict)
         runs = a.runs if a.runs else [Path(b).name for b in read_result(a.model)["config"][a.split]]
         if not runs:
             raise FurutaError(f"no runs: the model has no config.{a.split}; give --runs")
@@ -155,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                                            "window": rows[0].get("window"), "iterations": rows[0].get("iterations"),
                                            "closed_loop_window": rows[0].get("closed_loop.window"),
                                            "disturbance": a.disturbance, "disturbance_weight": weight,
+                                           "stage": a.stage, "lead_in_zero": a.lead_in_zero,
                                            "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 0
@@ -176,6 +184,19 @@ def _horizon_row(exp, hp, k0: int, H: int) -> dict:
             "horizon.theta_rmse_deg": rmse(exp.theta[s], th[s], transient=0) * 180 / math.pi,
             "horizon.beta_rmse_deg": rmse(exp.beta[s], be[s], transient=0) * 180 / math.pi,
             "horizon.core_p99_ms": 1e3 * p99}
+
+
+def _stage_model(result: dict, n: int, source: str, model_from_dict):
+    """The model of the closed loop's curriculum stage ``n`` (``--stage``): the result with the stage's
+    fitted parameters in place of the final ones (the parameters it does not fit are the same)."""
+    from furuta_model.errors import FurutaError
+
+    stages = (result.get("fits") or {}).get("closed_loop_stages") or []
+    if not 0 <= n < len(stages):
+        raise FurutaError(f"--stage {n}: the result has {len(stages)} closed-loop curriculum stages")
+    horizon = (stages[n].get("structure") or {}).get("horizon")
+    return model_from_dict({**result, "params": stages[n]["params"]},
+                           source=f"{source}, closed-loop stage {n} (restart horizon {horizon})")
 
 
 def _lead_in_zero(model, result: dict, bags: str, window):
