@@ -568,16 +568,12 @@ def _unit_memory(lengths, memory, q0, n_real, n_p):
     return nz, kmax
 
 
-@nb.njit(cache=True, inline="always", fastmath=_FM)
+@nb.njit(cache=True, fastmath=_FM)
 def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, n_real, n_p, L, res):
     """Eq. 13 cost of pairs q0 .. q0+n_real-1 (set ``q % n_p``, experiment ``q // n_p``) into ``res``; the
     arithmetic of :func:`_cost_one` lane by lane (sums in the same order up to FMA contraction), inf
     where invalid or diverged. Lanes may belong to different experiments (own input, measurements,
-    length, start and memory); a lane is finished at its experiment's last sample.
-
-    Inlined into the parfor of :func:`batch_cost` (numba IR), so LLVM optimises the block loops once
-    there instead of once here and again after linking (a sixth of the compile); it has no float
-    arithmetic of its own, so the parfor's flags do not change a result."""
+    length, start and memory); a lane is finished at its experiment's last sample."""
     nz, kmax = _unit_memory(lengths, memory, q0, n_real, n_p)
     rows = nz + T_SERVO + 1
     Z = np.zeros((rows, L))
