@@ -191,3 +191,39 @@ if __name__ == "__main__":
         print(f"wrote {INPUTS} ({INPUTS.stat().st_size} bytes)")
     GOLDEN.write_text(json.dumps(compute(), separators=(",", ":")) + "\n")
     print(f"wrote {GOLDEN} ({GOLDEN.stat().st_size} bytes)")
+
+
+_ORDER_SCRIPT = """
+import json, sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+import test_golden as tg
+from furuta_model import PAPER_PARAMS, batch_cost
+from furuta_model.hybrid import Stepper
+if {stepper_first}:
+    s = Stepper(PAPER_PARAMS)
+    for _ in range(10):
+        s.step(0.1)
+P = tg._param_sets()
+us, ths, bes, x0 = tg._experiments()
+J = batch_cost(P, us, ths, bes, x0=x0, memory=50, start=250)
+want = tg._as_array(json.loads(tg.GOLDEN.read_text())["costs"]["M50"])
+fin = np.isfinite(want)
+print(float(np.max(np.abs(J[fin] / want[fin] - 1))))
+"""
+
+
+@pytest.mark.parametrize("stepper_first", [True, False])
+def test_costs_do_not_depend_on_what_a_fresh_process_compiles_first(tmp_path, stepper_first: bool) -> None:
+    """On an empty numba cache, a process that builds a Stepper (the nodes' stepper, compiled from
+    Python) before its first cost gets the golden costs, as one that starts with the costs does: a
+    shared callee compiled under different flags once made them differ by 1.6e-6."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    code = _ORDER_SCRIPT.format(tests=str(Path(__file__).parent), stepper_first=stepper_first)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert float(out.stdout.strip().splitlines()[-1]) <= RTOL

@@ -74,7 +74,10 @@ def _valid(P, p):
             and math.isfinite(P[p, 2]) and math.isfinite(P[p, 3]) and math.isfinite(P[p, 4]))
 
 
-@nb.njit(cache=True)
+# fastmath as its callers have it: numba compiles a non-inline callee with the flags of the first context
+# that needs it and caches that one version, so without it the taps (and every cost) depend on whether a
+# process first built a Stepper (from Python) or a cost kernel (tests/furuta_model/test_golden.py)
+@nb.njit(cache=True, fastmath=_FM)
 def _lane_setup(P, p, X0, e, m, ts):
     """Servo filter taps and initial state of parameter set p on experiment e; ok=False if unphysical."""
     ok = _valid(P, p)
