@@ -86,6 +86,33 @@ def test_reset_and_live_model_change() -> None:
     assert eng.k == 0 and eng.step()[0].theta == 0.0
 
 
+@pytest.mark.parametrize("blocks", [False, True])
+def test_live_model_change_hands_over_the_old_models_next_pendulum_state_bit_for_bit(blocks) -> None:
+    """The first sample after a parameter change carries beta and beta_dot as the old model computed
+    them (its step of the previous sample), exactly: the stepper's own state, not a recomputation
+    (Eq. 10-11 written out again with libm's sin/cos differed in about half the samples)."""
+    mode = "lockstep" if blocks else "realtime"
+    u = 3.0 * np.sin(np.arange(400) / 17.0)
+    ref = SimEngine(SimConfig(mode=mode))
+    outs = [ref.step_block([v])[0][0] if blocks else (ref.command(v), ref.step()[0])[1] for v in u]
+    for k in range(300, 312):
+        eng = SimEngine(SimConfig(mode=mode))
+        if blocks:
+            eng.step_block(u[:k])
+        else:
+            for v in u[:k]:
+                eng.command(v)
+                eng.step()
+        eng.reconfigure(replace(eng.config, gl=30.0, d=0.5))
+        eng.command(u[k])
+        a, b = outs[k], eng.step()[0]
+        assert b.k == a.k == k
+        assert (b.beta, b.beta_dot) == (a.beta, a.beta_dot)
+        assert b.omega != a.omega  # the servo is the new model's (its history restarts)
+        eng.command(u[k + 1])
+        assert eng.step()[0].beta_dot != outs[k + 1].beta_dot  # the pendulum too from the next sample on
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"a": 1.0}, "a must be negative"), ({"b": -1.0}, "b must be positive"), ({"memory": -1}, "memory"),
     ({"memory": 2.5}, "memory"), ({"voltage_limit": 0.0}, "voltage_limit"), ({"command_timeout": -1.0}, "command_timeout"),

@@ -369,6 +369,17 @@ class Stepper:
         for i, ui in enumerate(u):
             _stepper_advance(self._s, self._z, self._q, ui, k - len(u) + i)
 
+    def pendulum_ahead(self) -> tuple[float, float]:
+        """The pendulum's state ``(beta[k], beta_dot[k])`` of the next sample k, which the step of
+        sample k-1 has already computed (Eq. 10-11); the start state before the first step.
+
+        Exactly what the next :meth:`step` returns for them (the simulator node hands it to a new model
+        on a live parameter change).
+        """
+        s = self._s
+        bd = s[2] * (1.0 / s[12]) if s[13] > 0.0 else s[5]
+        return float(s[1]), float(bd)
+
     def step(self, u: float) -> State:
         """Consume ``u[k]`` (V); return the state at sample k."""
         u = float(u)

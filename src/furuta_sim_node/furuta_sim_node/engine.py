@@ -281,13 +281,10 @@ class SimEngine:
             self._sync_stepper()  # the old model's state at the current sample
             self._compiled_ok = False
             k = self._stepper.k
-            x = self._last_state
-            if k > 0:
-                # The pendulum state of the next sample, by the reference update with the old parameters.
-                th, w, be, bd = x
-                bdd = -old.gl * math.sin(be) - old.d * bd + old.k * w * math.cos(be)
-                bd = bd + old.ts * bdd
-                x = (th, w, be + old.ts * bd, bd)
+            # theta, omega of the last sample; the pendulum of the next, which the old model's last
+            # step has computed (Eq. 10-11 with the old parameters)
+            th, w = self._last_state[0], self._last_state[1]
+            x = (th, w, *self._stepper.pendulum_ahead())
             from furuta_model.hybrid import Stepper
 
             self._set_model(config)
