@@ -103,25 +103,78 @@ def _z_update(z, q, nz, ek):
         z[i] = z[i + 1] + q[i] * ek
 
 
-@nb.njit(cache=True, inline="always", fastmath=_FM)
-def _step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb):
-    """One sample of the reference discretisation.
+#: Smoothing of sign(omega) in the arm's Coulomb friction, rad/s (fixed: not identified).
+EPS_ARM = 0.05
+#: Smoothing of sign(beta_dot) in the pendulum's Coulomb friction, rad/s (fixed: not identified).
+EPS_PEND = 0.05
 
-    Consumes u[k]; returns theta[k], omega[k], beta[k], then the pendulum state advanced to k+1:
-    beta, ``dl = Ts*beta_dot`` (carried scaled, so no division sits on the serial chain), sin, cos.
-    ``z`` is updated in place. Eq. 10-11 rearranged, with ``c_d = 1 - Ts d``, ``c_g = Ts^2 gl``,
-    ``c_k = Ts^2 k``: ``Ts*betad[k+1] = c_d Ts*betad[k] + c_k omega[k] cos(beta[k]) - c_g sin(beta[k])``.
+
+@nb.njit(cache=True, inline="always")
+def smooth_sign(x, eps):
+    """Smoothed sign ``x / sqrt(x^2 + eps^2)`` and its derivative (cheap, vectorisable)."""
+    r = 1.0 / math.sqrt(x * x + eps * eps)
+    s = x * r
+    return s, eps * eps * r * r * r
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
+            bd, bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
+    """One sample of the GL servo (backward Euler) and the pendulum, with every free-run effect term.
+
+    The one step of this integration scheme: :func:`_step` (the paper's model) is this step with every
+    effect coefficient the literal 0, so its terms fold away when it is compiled (inlined, the
+    branches on constants vanish); ``furuta_model._kernels_ext.step_ext`` passes the run's
+    coefficients. Consumes the effective input u[k]; returns theta[k], omega[k], beta[k], the pendulum
+    state advanced to k+1 (beta, ``dl = Ts*beta_dot``, sin, cos) and ``e[k]``; ``z`` is updated in place.
+
+    Eq. 8 and 10-11 rearranged, with ``c_d = 1 - Ts d``, ``c_g = Ts^2 gl``, ``c_k = Ts^2 k``:
+    ``Ts*betad[k+1] = c_d Ts*betad[k] + c_k omega[k] cos(beta[k]) - c_g sin(beta[k])``. The effect
+    terms (coefficients as ``furuta_model._kernels_ext`` documents them; ``bd = beta_dot[k]``,
+    ``bc = b c_arm``, ``hma = h - a``, ``den = 1/(h - a)``, ``cgo, sgo = cos, sin(grav_off)``; the arm
+    friction linearly implicit, its smoothed sign linearised at ``w_prev = omega[k-1]``, ``e_prev =
+    e[k-1]``; the reaction with ``bdd_prev = beta_ddot[k-1]``): a zero coefficient skips its term.
     """
     ek = c0 + cu * uk - z[0]
+    if r_re != 0.0:
+        ek = ek + r_re * (bdd_prev * cb - bd * bd * sb) * den
+    if bc != 0.0:
+        tq, sl = smooth_sign(w_prev, EPS_ARM)
+        ek = (ek * hma + bc * (sl * e_prev - tq)) / (hma + bc * sl)
     _z_update(z, q, nz, ek)
     w = w0 + ek
     if k > 0:
         th = th + ts * w
     bk = bt
-    dl = c_d * dl + (c_k * w) * cb - c_g * sb
+    if sgo != 0.0:
+        sgr = sb * cgo - cb * sgo
+    else:
+        sgr = sb
+    dl = c_d * dl + (c_k * w) * cb - c_g * sgr
+    t2 = ts * ts
+    if c_pend != 0.0:
+        dl = dl - t2 * c_pend * smooth_sign(bd, EPS_PEND)[0]
+    if k_acc != 0.0:
+        dl = dl + t2 * k_acc * ((w - w_prev) / ts) * cb
+    if k_cf != 0.0:
+        dl = dl + t2 * k_cf * w * w * sb * cb
     bt = bt + dl
     sd, cd = _sincos_small(dl)
     sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
+    return th, w, bk, bt, dl, sb, cb, ek
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb):
+    """One sample of the reference discretisation: :func:`gl_step` with every effect off.
+
+    Consumes u[k]; returns theta[k], omega[k], beta[k], then the pendulum state advanced to k+1:
+    beta, ``dl = Ts*beta_dot`` (carried scaled, so no division sits on the serial chain), sin, cos.
+    ``z`` is updated in place. The effect coefficients are literal zeros, so the compiled step is the
+    paper's arithmetic alone.
+    """
+    th, w, bk, bt, dl, sb, cb, _ = gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
+                                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     return th, w, bk, bt, dl, sb, cb
 
 

@@ -32,11 +32,11 @@ Time discretisation of the effect terms (explicit where the base model is explic
 * ``theta_ddot[k] = (omega[k] - omega[k-1]) / Ts`` with ``omega[-1] = omega0``;
 * the reaction on the arm at sample k uses ``beta_ddot[k-1]`` (0 at k = 0) and ``beta[k], beta_dot[k]``.
 
-The small ``inline="always"`` functions are the effect terms; another kernel (closed loop, multiple
-shooting) can call them sample by sample: :func:`step_ext` (one whole sample, the arithmetic of
-``furuta_model._kernels._step`` plus the terms), :func:`shape_input` / :func:`delayed_input` (input
-chain), :func:`smooth_sign`, and :func:`servo_step` / :func:`pendulum_accel` (the same terms in
-acceleration form, for kernels with another integration scheme).
+The effect terms in the equations are written once, in ``furuta_model._kernels.gl_step``, the one GL
+step, which the paper's ``_kernels._step`` compiles with every coefficient 0 (the terms fold away);
+:func:`step_ext` is that step plus the state the terms carry (beta_dot, beta_ddot). This module holds the
+extended vector's layout, the input chain (:func:`shape_input` / :func:`delayed_input`, before the
+step) and the trajectory and cost loops.
 """
 from __future__ import annotations
 
@@ -65,21 +65,10 @@ PARAM_INDEX: dict[str, int] = {"c_arm": I_C_ARM, "c_pend": I_C_PEND, "dead_zone"
                                "u_sat": I_U_SAT, "k_acc": I_K_ACC, "k_cf": I_K_CF, "r_react": I_R_REACT,
                                "beta_off": I_BETA_OFF, "grav_off": I_GRAV_OFF, "u_off": I_U_OFF}
 
-#: Smoothing of sign(omega) in the arm friction, rad/s (fixed: not identified).
-EPS_ARM = 0.05
-#: Smoothing of sign(beta_dot) in the pendulum friction, rad/s (fixed: not identified).
-EPS_PEND = 0.05
-
-# the series, resync period and GL weights are the core kernel's own, so both stay in step
-from ._kernels import _FM, _RESYNC, _SMALL, _sincos_small, _z_update, gl_weights_nb  # noqa: E402
-
-
-@nb.njit(cache=True, inline="always")
-def smooth_sign(x, eps):
-    """Smoothed sign ``x / sqrt(x^2 + eps^2)`` and its derivative (cheap, vectorisable)."""
-    r = 1.0 / math.sqrt(x * x + eps * eps)
-    s = x * r
-    return s, eps * eps * r * r * r
+# the one GL step (with every term), the smoothed sign, resync period and GL weights are the core
+# kernel's own, so both stay in step
+from ._kernels import (_FM, _RESYNC, _SMALL, EPS_ARM, EPS_PEND, gl_step, gl_weights_nb,  # noqa: E402,F401
+                       smooth_sign)
 
 
 @nb.njit(cache=True, inline="always")
@@ -112,34 +101,6 @@ def delayed_input(u, k, i_del, f_del):
     return (1.0 - f_del) * a0 + f_del * a1
 
 
-@nb.njit(cache=True, inline="always")
-def servo_step(rhs, den, h, a, b, c_arm, w_prev, e_prev):
-    """Solve the GL step for ``e[k]`` given ``rhs = a w0 + b u_eff + reaction - h acc``.
-
-    With arm Coulomb friction ``-b c_arm sg(w, EPS_ARM)`` the smoothed sign is linearised at ``w_prev``
-    (linearly implicit Euler). ``den = 1 / (h - a)``.
-    """
-    if c_arm == 0.0:
-        return rhs * den
-    tq, sl = smooth_sign(w_prev, EPS_ARM)
-    bc = b * c_arm
-    return (rhs - bc * tq + bc * sl * e_prev) / (h - a + bc * sl)
-
-
-@nb.njit(cache=True, inline="always")
-def pendulum_accel(sb, cb, bd, w, wdot, gl, d, kc, c_pend, k_acc, k_cf, cgo, sgo):
-    """beta_ddot of the augmented pendulum; ``cgo, sgo = cos, sin(grav_off)``."""
-    sg = sb * cgo - cb * sgo
-    bdd = -gl * sg - d * bd + kc * w * cb
-    if c_pend != 0.0:
-        bdd = bdd - c_pend * smooth_sign(bd, EPS_PEND)[0]
-    if k_acc != 0.0:
-        bdd = bdd + k_acc * wdot * cb
-    if k_cf != 0.0:
-        bdd = bdd + k_cf * w * w * sb * cb
-    return bdd
-
-
 @nb.njit(cache=True)
 def input_chain(p, u, ts, out):
     """The effective input ``out[k]`` (V) of the augmented model for commanded ``u`` (delay, offset,
@@ -170,7 +131,8 @@ def params_valid(p):
 @nb.njit(cache=True, inline="always", fastmath=_FM)
 def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
              bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
-    """One sample of the augmented model (the arithmetic of ``furuta_model._kernels._step`` plus terms).
+    """One sample of the augmented model: ``furuta_model._kernels.gl_step`` (the one GL step, whose
+    effect terms these coefficients switch on) plus the state the effect terms carry.
 
     ``uk`` is the effective input (after :func:`shape_input`), ``bc = b c_arm``, ``hma = h - a``,
     ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel). Returns
@@ -179,36 +141,13 @@ def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb
     friction and reaction terms. Every term whose coefficient is 0 is skipped, so the neutral vector
     computes exactly the base step.
     """
-    ek = c0 + cu * uk - z[0]
-    if r_re != 0.0:
-        ek = ek + r_re * (bdd_prev * cb - bd * bd * sb) * den
-    if bc != 0.0:
-        tq, sl = smooth_sign(w_prev, EPS_ARM)
-        ek = (ek * hma + bc * (sl * e_prev - tq)) / (hma + bc * sl)
-    _z_update(z, q, nz, ek)
-    w = w0 + ek
-    if k > 0:
-        th = th + ts * w
-    bk = bt
-    bdk = bd
     t2 = ts * ts
-    if sgo != 0.0:
-        sgr = sb * cgo - cb * sgo
-    else:
-        sgr = sb
-    # dlp = Ts*beta_dot[k] carried from the previous step, exactly as the core kernel does
-    delta = (1.0 - ts * d) * dlp + (t2 * kc * w) * cb - (t2 * gl) * sgr
-    if c_pend != 0.0:
-        delta = delta - t2 * c_pend * smooth_sign(bd, EPS_PEND)[0]
-    if k_acc != 0.0:
-        delta = delta + t2 * k_acc * ((w - w_prev) / ts) * cb
-    if k_cf != 0.0:
-        delta = delta + t2 * k_cf * w * w * sb * cb
+    th, w, bk, bt, delta, sb, cb, ek = gl_step(k, uk, z, q, nz, cu, c0, w0, 1.0 - ts * d, t2 * gl, t2 * kc, ts,
+                                               th, bt, dlp, sb, cb, bd, bc, hma, den, c_pend, k_acc, k_cf,
+                                               r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+    bdk = bd
     bd = delta / ts
     bdd = (bd - bdk) / ts if r_re != 0.0 else 0.0
-    bt = bt + delta
-    sd, cd = _sincos_small(delta)
-    sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
     return th, w, bk, bdk, bt, bd, delta, sb, cb, abs(delta), ek, bdd
 
 

@@ -80,8 +80,8 @@ def kernel_effect(identifier: str) -> Effect:
         raise InvalidInputError(
             f"effect {e.identifier!r} is registered for the free run but the compiled kernel has no term for "
             f"its parameter {e.param!r}: in furuta_model/_kernels_ext.py give it an index (N_FULL, PARAM_INDEX), read "
-            f"its coefficient in _prepare and add its term to step_ext (docs/architecture.md, 'How to add an "
-            f"effect')")
+            f"its coefficient in _prepare and pass it to step_ext, and add its term to furuta_model/_kernels.py's "
+            f"gl_step, the one GL step (docs/architecture.md, 'How to add an effect')")
     return e
 
 
