@@ -193,3 +193,56 @@ def test_measured_rates_smooth_quantised_angles() -> None:
     assert np.median(np.abs(bd[20:-20] - e.beta_dot[20:-20])) < 0.1
     om2, bd2 = measured_rates(e)
     assert om2 is e.omega and bd2 is e.beta_dot
+
+
+@pytest.mark.parametrize("memory", [50, None])
+def test_paper_structure_is_the_effect_family_with_every_effect_neutral(memory) -> None:
+    """One structure family: PaperStructure is EffectStructure([]) (every effect neutral, the paper's
+    k omega cos beta), run by the paper's kernels; those give the augmented kernel's neutral run bit for
+    bit (theta, omega, beta; beta_dot to rounding), so the fast path is a speed choice only. Noisy
+    measurements, a start away from rest, M = 50 and full memory; an unphysical set stays inf / NaN."""
+    from furuta_model import _kernels_ext as kx
+    from furuta_model.effects import EffectStructure, full_vector, simulate_full
+
+    rng = np.random.default_rng(7)
+    exps = []
+    for i, n in enumerate((2600, 1900)):
+        u = np.clip(np.cumsum(rng.standard_normal(n)) * 0.15, -4, 4)
+        x0 = (0.05 * i, 0.0, 0.4 - 0.3 * i, 0.5)
+        tr = simulate(PAPER_PARAMS, u, ts=TS, x0=x0)
+        exps.append(Experiment(f"r{i}", TS, u, tr.theta + 0.002 * rng.standard_normal(n),
+                               tr.beta + 0.002 * rng.standard_normal(n), None, None, x0))
+    d = PreparedData.from_experiments(exps, memory=memory)
+    X = PAPER_PARAMS.to_array() * (1 + 0.03 * rng.standard_normal((9, 6)))
+    X[4, 1] = 2.0  # unphysical: an unstable arm pole
+    paper, family = PaperStructure(), EffectStructure([])
+    assert isinstance(paper, EffectStructure) and paper.is_paper and family.is_paper and paper.effects == ()
+    assert not EffectStructure(["input_delay"]).is_paper and not EffectStructure([], replace_coupling=True).is_paper
+    assert family.name == paper.name == "paper" and family.param_names == paper.param_names
+    # the augmented kernels on the neutral extended vectors: what EffectStructure([]) ran before
+    P = np.ascontiguousarray(family.expand(X))
+    from furuta_model.initial_state import pre_sample_states
+
+    X0 = pre_sample_states(P, d.x0_batch(len(X)), d.U[:, 0], d.ts)
+    m = 0 if memory is None else memory
+    c_ext = np.empty((len(X), 2))
+    kx.batch_cost_ext(P, d.U, d.lengths, X0, d.Yth, d.Ybe, d.start, d.ts, m, 1.0, 3.0, c_ext)
+    th_ext, be_ext = (np.full((len(X), 2, d.U.shape[1]), np.nan) for _ in range(2))
+    kx.batch_outputs_ext(P, d.U, d.lengths, X0, d.ts, m, th_ext, be_ext)
+    for s in (paper, family):
+        c = s.cost(X, d)
+        np.testing.assert_array_equal(c, c_ext)
+        assert np.isinf(c[4]).all() and np.isfinite(np.delete(c, 4, axis=0)).all()
+        th, be = s.trajectories(X, d)
+        np.testing.assert_array_equal(th, th_ext)
+        np.testing.assert_array_equal(be, be_ext)
+        assert np.isnan(th[4]).all()
+        tr = s.predict(X[0], exps[0], memory=memory)
+        ref = simulate_full(full_vector(X[0]), exps[0].u, ts=TS, memory=memory,
+                            x0=pre_sample_states(X[:1], np.array([[exps[0].x0]]), exps[0].u[:1], TS)[0, 0])
+        for f in ("theta", "omega", "beta"):
+            np.testing.assert_array_equal(getattr(tr, f), getattr(ref, f))
+        np.testing.assert_allclose(tr.beta_dot, ref.beta_dot, rtol=1e-14, atol=1e-14)
+    # an effect switched on leaves the paper's kernels: the structure then differs from the paper's
+    on = EffectStructure(["pendulum_coulomb_friction"])
+    assert not np.array_equal(on.cost(np.c_[X, np.full(len(X), 0.2)], d)[0], c_ext[0])

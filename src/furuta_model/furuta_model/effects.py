@@ -2,9 +2,10 @@
 
 Every effect adds exactly one parameter to the paper's six and has a *neutral* value at which it is
 switched off; with every effect neutral the augmented model is exactly the paper's model (the
-reference discretisation of :mod:`furuta_model.hybrid`). One compiled kernel
-(:mod:`furuta_model._kernels_ext`) simulates the base model plus any subset of effects from one
-extended parameter vector of fixed layout (length :data:`N_FULL`): indices 0-5 are
+reference discretisation of :mod:`furuta_model.hybrid`; :class:`EffectStructure` with no effect on is
+the paper's structure and runs the paper's own kernels). One compiled kernel
+(:mod:`furuta_model._kernels_ext`, over the one GL step ``_kernels.gl_step``) simulates the base model
+plus any subset of effects from one extended parameter vector of fixed layout (length :data:`N_FULL`): indices 0-5 are
 ``alpha, a, b, gl, d, k`` (:data:`furuta_model.params.PARAM_NAMES`), then one entry per effect the
 kernel has a term for (``_kernels_ext.PARAM_INDEX``; its module docstring tables index, unit, term
 and neutral value).
@@ -28,11 +29,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _kernels
 from . import _kernels_ext as _kx
 from . import registry as _registry
 from .errors import InvalidInputError
 from .initial_state import pre_sample_state, pre_sample_states
-from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int
+from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int, simulate
 from .params import BOUNDS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 from .registry import Effect
 
@@ -199,7 +201,8 @@ def _data_field(data: Any, *names: str) -> Any:
 
 
 class EffectStructure:
-    """The paper's model plus a set of effects, as a model structure for identification.
+    """The paper's model plus a set of effects, as a model structure for identification: the one
+    free-run structure family.
 
     Implements the ``ModelStructure`` protocol of :mod:`furuta_model.structure`: ``name``,
     ``param_names``, ``bounds`` ``(d, 2)``, ``cost(X, data, x0=None) -> (n, E)`` (inf for invalid or
@@ -207,6 +210,14 @@ class EffectStructure:
 
     The reduced vector ``x`` is ``[alpha, a, b, gl, d, (k), <one parameter per effect, in the order
     given>]``; ``k`` is absent when ``replace_coupling`` is True.
+
+    With no effect switched on and the paper's coupling (:attr:`is_paper`) the structure is the paper's
+    model (:class:`furuta_model.structure.PaperStructure` is that member, with the paper's own
+    multiple shooting): its costs and trajectories then come from the paper's kernels
+    (``_kernels.batch_cost``, ``batch_simulate``, :func:`furuta_model.simulate`), which step the same
+    GL step with every effect term compiled away; otherwise from the augmented kernels
+    (``_kernels_ext``). Both step ``_kernels.gl_step``, and the neutral augmented run computes the
+    same arithmetic, so the choice only changes the speed.
 
     Parameters
     ----------
@@ -250,6 +261,8 @@ class EffectStructure:
         self._idx = np.array([PARAM_NAMES.index(n) for n in base_names] + [e.index for e in effs], dtype=np.int64)
         tag = "+".join(ids) if ids else "paper"
         self.name: str = ("paper" if not ids else "paper+" + tag) + ("[no k]" if self.replace_coupling else "")
+        #: every effect neutral and the paper's coupling: the paper's model, run by its own kernels
+        self.is_paper: bool = not effs and not self.replace_coupling
 
     def __repr__(self) -> str:
         return (f"EffectStructure({[e.identifier for e in self.effects]!r}, "
@@ -322,10 +335,13 @@ class EffectStructure:
         w_t, w_b = _weights(data)
         start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
         out = np.empty((P.shape[0], n_e))
-        _kx.batch_cost_ext(P, U, lengths, X0, np.ascontiguousarray(_data_field(data, "Yth")),
-                           np.ascontiguousarray(_data_field(data, "Ybe")), start,
-                           float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory")),
-                           w_t, w_b, out)
+        Yth = np.ascontiguousarray(_data_field(data, "Yth"), dtype=np.float64)
+        Ybe = np.ascontiguousarray(_data_field(data, "Ybe"), dtype=np.float64)
+        ts, m = float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory"))
+        if self.is_paper:
+            _kernels.batch_cost(np.ascontiguousarray(P[:, :6]), U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
+        else:
+            _kx.batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         return out
 
     def simulate_batch(self, X: ArrayLike, U: NDArray[np.float64], lengths: NDArray[np.int64],
@@ -336,9 +352,9 @@ class EffectStructure:
         X0a = _pack_x0_any(X0, P.shape[0], n_e)
         shape = (P.shape[0], n_e, U.shape[1])
         out = [np.full(shape, np.nan) for _ in range(4)]
-        _kx.batch_simulate_ext(P, np.ascontiguousarray(U, dtype=np.float64),
-                               np.ascontiguousarray(lengths, dtype=np.int64), X0a, float(ts),
-                               _memory_int(memory), *out)
+        run = _kernels.batch_simulate if self.is_paper else _kx.batch_simulate_ext
+        run(np.ascontiguousarray(P[:, :6]) if self.is_paper else P, np.ascontiguousarray(U, dtype=np.float64),
+            np.ascontiguousarray(lengths, dtype=np.int64), X0a, float(ts), _memory_int(memory), *out)
         return tuple(out)
 
     def trajectories(self, X: ArrayLike, data: Any,
@@ -354,10 +370,15 @@ class EffectStructure:
         X0a = pre_sample_states(P, _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e),
                                 U[:, 0], float(_data_field(data, "ts")))
         shape = (P.shape[0], n_e, U.shape[1])
+        ts, m = float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory"))
+        if self.is_paper:
+            def run(Xo: NDArray[np.float64], X0o: NDArray[np.float64], *out: NDArray[np.float64]) -> None:
+                _kernels.batch_simulate(Xo, U, lengths, X0o, ts, m, *out)
+
+            return paper_outputs(np.ascontiguousarray(P[:, :6]), X0a, shape, run)
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
-        _kx.batch_outputs_ext(P, U, lengths, X0a, float(_data_field(data, "ts")),
-                                 _memory_int(_data_field(data, "memory")), th, be)
+        _kx.batch_outputs_ext(P, U, lengths, X0a, ts, m, th, be)
         return th, be
 
     def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None, *,
@@ -369,7 +390,37 @@ class EffectStructure:
         p = self.expand(np.asarray(x, dtype=np.float64).ravel())
         x0m = pre_sample_state(p[0], p[1], p[2], exp.x0 if x0 is None else x0,
                                float(exp.u[0]) if len(exp.u) else 0.0, exp.ts)
+        if self.is_paper:
+            return simulate(FurutaParams.from_array(p[:6]), exp.u, ts=exp.ts, memory=memory, x0=x0m)
         return simulate_full(p, exp.u, ts=exp.ts, memory=memory, x0=x0m)
+
+
+def _physical_rows(X: NDArray[np.float64]) -> NDArray[np.bool_]:
+    a = X[:, :6]
+    return (np.all(np.isfinite(a), axis=1) & (a[:, 0] > 0) & (a[:, 0] <= 2) & (a[:, 1] < 0) & (a[:, 2] > 0)
+            & (a[:, 3] > 0) & (a[:, 4] >= 0))
+
+
+def paper_outputs(X: NDArray[np.float64], X0: NDArray[np.float64], shape: tuple[int, int, int],
+                  run: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Predicted theta and beta ``shape`` of the paper's model, NaN rows for unphysical sets.
+
+    ``run(X, X0, theta, omega, beta, beta_dot)`` fills the four ``(n, E, Nmax)`` arrays of the physical
+    rows (the free run's ``_kernels.batch_simulate`` or the paper's multiple shooting); only those rows
+    are passed to it.
+    """
+    ok = _physical_rows(X)
+    if ok.all():
+        out = tuple(np.full(shape, np.nan) for _ in range(4))
+        run(X, X0, *out)
+        return out[0], out[2]
+    th = np.full(shape, np.nan)
+    be = np.full(shape, np.nan)
+    if ok.any():
+        sub = tuple(np.full((int(ok.sum()),) + shape[1:], np.nan) for _ in range(4))
+        run(np.ascontiguousarray(X[ok]), np.ascontiguousarray(X0[ok]), *sub)
+        th[ok], be[ok] = sub[0], sub[2]
+    return th, be
 
 
 def _weights(data: Any) -> tuple[float, float]:

@@ -27,11 +27,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
 from . import _kernels
+from .effects import EffectStructure, paper_outputs
 from .errors import InvalidInputError
 from .experiment import Experiment
 from .fractional import _check_memory
 from .initial_state import pre_sample_state, pre_sample_states
-from .hybrid import DEFAULT_MEMORY, Trajectory, simulate
+from .hybrid import DEFAULT_MEMORY, Trajectory
 from .metrics import DEFAULT_TRANSIENT, transient_samples
 from .params import PARAM_NAMES, FurutaParams, bounds_array, check_physical
 
@@ -315,8 +316,14 @@ def batch_outputs(structure: ModelStructure, X: ArrayLike, data: PreparedData,
     return th, be
 
 
-class PaperStructure:
-    """The paper's six-parameter hybrid model ``[alpha, a, b, gl, d, k]`` (Eq. 5, 9, 12).
+class PaperStructure(EffectStructure):
+    """The paper's six-parameter hybrid model ``[alpha, a, b, gl, d, k]`` (Eq. 5, 9, 12): the member of
+    the effect family :class:`~furuta_model.effects.EffectStructure` with every effect neutral
+    (``EffectStructure([])``), plus the paper's own multiple shooting.
+
+    Free run: the family's costs and trajectories, from the paper's kernels (``_kernels.batch_cost``,
+    ``batch_simulate``, :func:`~furuta_model.simulate`). With a horizon: the paper's multiple shooting
+    (the same compiled step, the pendulum re-set from the measurement).
 
     Parameters
     ----------
@@ -335,12 +342,15 @@ class PaperStructure:
     ('alpha', 'a', 'b', 'gl', 'd', 'k')
     >>> s.bounds.shape
     (6, 2)
+    >>> s.is_paper, s.effects
+    (True, ())
     """
 
     param_names: tuple[str, ...] = PARAM_NAMES
 
     def __init__(self, bounds: Mapping[str, tuple[float, float]] | ArrayLike | None = None, *,
                  horizon: int | None = None) -> None:
+        super().__init__(())
         if bounds is None or isinstance(bounds, Mapping):
             self.bounds = bounds_array(bounds)  # type: ignore[arg-type]
         else:
@@ -371,48 +381,32 @@ class PaperStructure:
             raise InvalidInputError(f"X must have shape (n, 6) in order {PARAM_NAMES}, got {X.shape}")
         return X
 
-    def cost(self, X: NDArray[np.float64], data: PreparedData,
+    def cost(self, X: NDArray[np.float64], data: PreparedData,  # type: ignore[override]
              x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Eq. 13 per (set, experiment), fused with the simulation (see :meth:`ModelStructure.cost`)."""
         X = self._check_X(X)
+        if self.horizon is None:
+            return super().cost(X, data, x0)
         out = np.empty((X.shape[0], data.n_experiments))
         X0 = pre_sample_states(X, data.x0_batch(X.shape[0], x0), data.U[:, 0], data.ts)
-        if self.horizon is None:
-            _kernels.batch_cost(X, data.U, data.lengths, X0, data.Yth, data.Ybe, data.start, data.ts,
-                                _memory_int(data.memory), data.w_theta, data.w_beta, out)
-        else:
-            _, BD = data.rates
-            _ms_cost(X, data.U, data.lengths, X0, data.Yth, data.Ybe, data.Ybe, BD, data.start, self.horizon,
-                     data.ts, _memory_int(data.memory), data.w_theta, data.w_beta, out)
+        _, BD = data.rates
+        _ms_cost(X, data.U, data.lengths, X0, data.Yth, data.Ybe, data.Ybe, BD, data.start, self.horizon,
+                 data.ts, _memory_int(data.memory), data.w_theta, data.w_beta, out)
         return out
 
-    def trajectories(self, X: NDArray[np.float64], data: PreparedData,
+    def trajectories(self, X: NDArray[np.float64], data: PreparedData,  # type: ignore[override]
                      x0: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Predicted theta and beta ``(n, E, Nmax)``, NaN-padded; NaN rows for unphysical sets."""
         X = self._check_X(X)
-        shape = (X.shape[0], data.n_experiments, data.U.shape[1])
-        ok = _physical_rows(X)
+        if self.horizon is None:
+            return super().trajectories(X, data, x0)
         X0 = pre_sample_states(X, data.x0_batch(X.shape[0], x0), data.U[:, 0], data.ts)
-        m = _memory_int(data.memory)
-        if ok.all():
-            out = tuple(np.full(shape, np.nan) for _ in range(4))
-            if self.horizon is None:
-                _kernels.batch_simulate(X, data.U, data.lengths, X0, data.ts, m, *out)
-            else:
-                _ms_simulate(X, data.U, data.lengths, X0, data.Ybe, data.rates[1], self.horizon, data.ts, m, *out)
-            return out[0], out[2]
-        th = np.full(shape, np.nan)
-        be = np.full(shape, np.nan)
-        if ok.any():
-            Xo = np.ascontiguousarray(X[ok])
-            sub = tuple(np.full((Xo.shape[0],) + shape[1:], np.nan) for _ in range(4))
-            X0 = np.ascontiguousarray(X0[ok])
-            if self.horizon is None:
-                _kernels.batch_simulate(Xo, data.U, data.lengths, X0, data.ts, m, *sub)
-            else:
-                _ms_simulate(Xo, data.U, data.lengths, X0, data.Ybe, data.rates[1], self.horizon, data.ts, m, *sub)
-            th[ok], be[ok] = sub[0], sub[2]
-        return th, be
+        m, H = _memory_int(data.memory), self.horizon
+
+        def run(Xo: NDArray[np.float64], X0o: NDArray[np.float64], *out: NDArray[np.float64]) -> None:
+            _ms_simulate(Xo, data.U, data.lengths, X0o, data.Ybe, data.rates[1], H, data.ts, m, *out)
+
+        return paper_outputs(X, X0, (X.shape[0], data.n_experiments, data.U.shape[1]), run)
 
     def predict(self, x: NDArray[np.float64], exp: Experiment, x0: Sequence[float] | None = None, *,
                 memory: int | None = DEFAULT_MEMORY) -> Trajectory:
@@ -423,9 +417,9 @@ class PaperStructure:
         """
         p = self.base_params(x)
         x0t = exp.x0 if x0 is None else tuple(np.asarray(x0, dtype=float).ravel())
-        x0t = pre_sample_state(p.alpha, p.a, p.b, x0t, float(exp.u[0]) if exp.n else 0.0, exp.ts)
         if self.horizon is None:
-            return simulate(p, exp.u, ts=exp.ts, memory=memory, x0=x0t)
+            return super().predict(p.to_array(), exp, x0t, memory=memory)
+        x0t = pre_sample_state(p.alpha, p.a, p.b, x0t, float(exp.u[0]) if exp.n else 0.0, exp.ts)
         check_physical(p.to_array())
         n = exp.n
         th, om, be, bd = (np.empty(n) for _ in range(4))
@@ -434,13 +428,13 @@ class PaperStructure:
                                self.horizon, th, om, be, bd)
         return Trajectory(exp.t, exp.u.copy(), th, om, be, bd, float(exp.ts), memory, not ok)
 
-    def to_dict(self, x: NDArray[np.float64]) -> dict[str, float]:
+    def to_dict(self, x: NDArray[np.float64]) -> dict[str, float]:  # type: ignore[override]
         x = np.asarray(x, dtype=np.float64).ravel()
         if x.size != 6:
             raise InvalidInputError(f"x must have 6 entries {PARAM_NAMES}, got {x.size}")
         return {n: float(v) for n, v in zip(PARAM_NAMES, x)}
 
-    def base_params(self, x: NDArray[np.float64]) -> FurutaParams:
+    def base_params(self, x: NDArray[np.float64]) -> FurutaParams:  # type: ignore[override]
         return FurutaParams.from_array(np.asarray(x, dtype=np.float64).ravel()[:6])
 
 
@@ -450,12 +444,6 @@ def multiple_shooting(structure: ModelStructure, horizon: int, skip: int = 0) ->
     if hasattr(structure, "with_horizon"):
         return structure.with_horizon(horizon)  # type: ignore[no-any-return]
     return MultipleShooting(structure, horizon, skip)
-
-
-def _physical_rows(X: NDArray[np.float64]) -> NDArray[np.bool_]:
-    a = X[:, :6]
-    return (np.all(np.isfinite(a), axis=1) & (a[:, 0] > 0) & (a[:, 0] <= 2) & (a[:, 1] < 0) & (a[:, 2] > 0)
-            & (a[:, 3] > 0) & (a[:, 4] >= 0))
 
 
 @nb.njit(cache=True, fastmath=_kernels._FM)
