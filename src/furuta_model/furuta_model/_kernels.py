@@ -7,6 +7,10 @@ The maths is exactly that of :func:`furuta_model.hybrid.simulate_reference`; two
   series of ``sin(delta)``, ``cos(delta)``, and re-synchronised with libm every 32 steps, which keeps
   them within about 1e-15 of ``math.sin(beta)`` while calling libm 32 times less often.
 
+The step itself is written once, :func:`gl_step`, with every free-run effect term of
+:mod:`furuta_model._kernels_ext`; :func:`_step`, which every kernel here but :func:`batch_cost` steps, is
+it with every effect coefficient the literal 0, so the terms compile away.
+
 :func:`batch_cost` (the optimizer's hot call) lays the batch out across (parameter set, experiment)
 pairs instead: one unit of work is up to :data:`LANES` pairs ("lanes", experiment-major, so 25 sets x 5
 experiments fill 4 units of 32 lanes, 3 of 128 idle), with one column per lane in every array (the lane
