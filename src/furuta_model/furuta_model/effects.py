@@ -319,6 +319,17 @@ class EffectStructure:
         """The six base parameters of a reduced vector (k = 0 when the coupling is replaced)."""
         return FurutaParams.from_array(self.expand(x)[:6])
 
+    def _kernel_sets(self, X: ArrayLike) -> NDArray[np.float64]:
+        """The parameter sets as the kernels take them: ``(n, 6)`` for the paper's kernels (:attr:`is_paper`,
+        where the reduced vector is the base vector), else the extended ``(n, N_FULL)``; C-contiguous."""
+        if not self.is_paper:
+            return np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        Xa = np.ascontiguousarray(np.atleast_2d(np.asarray(X, dtype=np.float64)))
+        if Xa.ndim != 2 or Xa.shape[1] != 6:
+            raise InvalidInputError(f"{self.name}: parameter vectors must have 6 entries {self.param_names}, "
+                                    f"got shape {Xa.shape}")
+        return Xa
+
     def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None) -> NDArray[np.float64]:
         """Eq. 13 cost per (parameter set, experiment) on prepared data; inf for invalid/diverged.
 
@@ -326,20 +337,22 @@ class EffectStructure:
         start, ts, memory`` and the weights); ``x0`` overrides its initial states: ``(E, 4)`` or
         ``(n, E, 4)``.
         """
-        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        P = self._kernel_sets(X)
         U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
         lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
         n_e = U.shape[0]
         X0 = pre_sample_states(P, _pack_x0_any(_data_field(data, "X0") if x0 is None else x0, P.shape[0], n_e),
                                U[:, 0], float(_data_field(data, "ts")))
         w_t, w_b = _weights(data)
-        start = np.broadcast_to(np.asarray(_data_field(data, "start"), dtype=np.int64), (n_e,)).copy()
+        start = np.asarray(_data_field(data, "start"), dtype=np.int64)
+        if start.shape != (n_e,) or not start.flags.c_contiguous:
+            start = np.broadcast_to(start, (n_e,)).copy()
         out = np.empty((P.shape[0], n_e))
         Yth = np.ascontiguousarray(_data_field(data, "Yth"), dtype=np.float64)
         Ybe = np.ascontiguousarray(_data_field(data, "Ybe"), dtype=np.float64)
         ts, m = float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory"))
         if self.is_paper:
-            _kernels.batch_cost(np.ascontiguousarray(P[:, :6]), U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
+            _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         else:
             _kx.batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         return out
@@ -347,13 +360,13 @@ class EffectStructure:
     def simulate_batch(self, X: ArrayLike, U: NDArray[np.float64], lengths: NDArray[np.int64],
                        X0: ArrayLike | None, ts: float, memory: int | None) -> tuple[NDArray[np.float64], ...]:
         """Trajectories ``(theta, omega, beta, beta_dot)`` each ``(n, E, Nmax)``, NaN where invalid."""
-        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        P = self._kernel_sets(X)
         n_e = U.shape[0]
         X0a = _pack_x0_any(X0, P.shape[0], n_e)
         shape = (P.shape[0], n_e, U.shape[1])
         out = [np.full(shape, np.nan) for _ in range(4)]
         run = _kernels.batch_simulate if self.is_paper else _kx.batch_simulate_ext
-        run(np.ascontiguousarray(P[:, :6]) if self.is_paper else P, np.ascontiguousarray(U, dtype=np.float64),
+        run(P, np.ascontiguousarray(U, dtype=np.float64),
             np.ascontiguousarray(lengths, dtype=np.int64), X0a, float(ts), _memory_int(memory), *out)
         return tuple(out)
 
@@ -363,7 +376,7 @@ class EffectStructure:
 
         The fast path of :class:`furuta_model.structure.SupportsTrajectories`.
         """
-        P = np.ascontiguousarray(self.expand(np.atleast_2d(X)))
+        P = self._kernel_sets(X)
         U = np.ascontiguousarray(_data_field(data, "U"), dtype=np.float64)
         lengths = np.ascontiguousarray(_data_field(data, "lengths"), dtype=np.int64)
         n_e = U.shape[0]
@@ -375,7 +388,7 @@ class EffectStructure:
             def run(Xo: NDArray[np.float64], X0o: NDArray[np.float64], *out: NDArray[np.float64]) -> None:
                 _kernels.batch_simulate(Xo, U, lengths, X0o, ts, m, *out)
 
-            return paper_outputs(np.ascontiguousarray(P[:, :6]), X0a, shape, run)
+            return paper_outputs(P, X0a, shape, run)
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
         _kx.batch_outputs_ext(P, U, lengths, X0a, ts, m, th, be)
