@@ -140,3 +140,23 @@ def test_a_nan_in_the_excluded_transient_does_not_reach_the_cost():
     a, b = _both(P, U, lens, X0, Yth, Ybe, start, 50)
     assert np.all(np.isfinite(a)) and np.all(np.isfinite(b))
     np.testing.assert_allclose(b, a, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("n_sets", range(1, 41))
+def test_vector_passes_equal_the_serial_chains_bit_for_bit(n_sets):
+    """The pendulum's vector passes (_make_pendulum_pass: 4 and 8 lanes, the same fused operations as the
+    scalar code) and the run-wise input fill, on every lane count 1-40 (units of one or several
+    experiments, vectors that straddle two, a padded last vector), with an invalid set, a diverging one
+    and one on the libm path: every cost equals the serial chain's exactly, not to rounding."""
+    P, U, lens, X0, Yth, Ybe = _problem(n_sets, [900, 1301, 64, 3, 777], seed=100 + n_sets)
+    if n_sets >= 4:
+        P[1, 0] = 2.5                                       # alpha > 2: invalid
+        P[2, 2] = 1e13                                      # theta runs away: diverges
+        P[3] = [0.95, -5.0, 100.0, 1500.0, 0.05, 400.0]     # |Ts beta_dot| >= _SMALL: resyncs off the grid
+    start = np.array([0, 100, 5, 0, 250])
+    for memory in (50, 1):
+        a, b = _both(P, U, lens, X0, Yth, Ybe, start, memory)
+        np.testing.assert_array_equal(b, a)
+        if n_sets >= 4:
+            assert np.all(np.isinf(a[1])) and np.all(np.isinf(a[2, :2]))
+        assert np.isfinite(a).sum() >= 3 * (n_sets - 3)

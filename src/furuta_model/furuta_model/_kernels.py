@@ -14,9 +14,10 @@ index innermost), so the lane loops vectorise. Per block of :data:`BLOCK` sample
 input and measurements (:func:`_fill_block`), runs the servo of every lane (linear, independent of the
 pendulum: :func:`_make_servo_pass`, an LLVM-IR loop that moves four samples per pass over the memory
 taps with the taps' window in registers, two loads per four FMAs), then the pendulum and the cost of all
-lanes sample by sample. The serial chain of one (set, experiment) pair is latency-bound; 32 lanes side
-by side are not. Each cost equals :func:`_cost_one` of its pair to rounding (same operations in the same
-order; LLVM may contract them differently).
+lanes sample by sample (:func:`_make_pendulum_pass`, an LLVM-IR pass over eight lanes on vectors of
+four). The serial chain of one (set, experiment) pair is latency-bound; 32 lanes side by side are not.
+Each cost equals :func:`_cost_one` of its pair bit for bit: the IR passes issue the operations and
+fused multiply-adds LLVM gives the scalar chain, in its order.
 """
 from __future__ import annotations
 
@@ -222,8 +223,8 @@ def batch_simulate(P, U, lengths, X0, ts, memory, theta, omega, beta, betad):
 
 
 #: (parameter set, experiment) pairs per unit of work of :func:`batch_cost`. A multiple of 8 (two AVX2
-#: vectors of four lanes go through the memory taps together) and above 20: LLVM guards the vectorised
-#: pendulum loop with runtime alias checks and runs it scalar below about 20 lanes (2x slower at 16)
+#: vectors of four lanes go through the memory taps and the pendulum together); 25 sets x 5 experiments
+#: make 4 units, two per core
 LANES = 32
 #: samples per block: the servo of every lane runs a block ahead of the pendulum
 BLOCK = 32
@@ -357,29 +358,6 @@ def _splat4(typingctx, A, r, l, x):
     return sig, codegen
 
 
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (llvm.fma): a fixed order that reassoc cannot move."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3),
-                                            "llvm.fma.f64")
-        return builder.call(fn, args)
-
-    return sig, codegen
-
-
-@nb.njit(cache=True, inline="always", fastmath=_FM)
-def _cost_term(acc, yt, th, yb, bk, w_theta, w_beta):
-    # acc + w_beta (yb - bk)^2 + w_theta (yt - th)^2 as two fused multiply-adds in a fixed order (the
-    # one LLVM gave the serial chain and the earlier lane kernel), which reassoc cannot move: the
-    # optimizer's path, frozen in test_golden and bench_identify's evaluation counts, hangs on the last bit
-    d1 = yt - th
-    d2 = yb - bk
-    return _fma(w_theta, d1 * d1, _fma(w_beta, d2 * d2, acc))
-
-
 @nb.njit(cache=True, fastmath=_FM)
 def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L):
     """Servo of every lane over the ``nb_`` samples of a block: ``E[j, l] = e[k0 + j]`` from the inputs
@@ -405,24 +383,128 @@ def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L):
                 Z[i, l] = Z[i + 1, l] + Q[i, l] * E[jj, l]
 
 
-@nb.njit(cache=True, inline="always", fastmath=_FM)
-def _pendulum_lane(S, E, j, l, k, ts):
-    # the pendulum half of _step for lane l at sample k (its e[k] in E[j, l]); returns theta, beta, dl
-    w = S[_F_W0, l] + E[j, l]
-    th = S[_F_TH, l]
-    if k > 0:
-        th = th + ts * w
-    S[_F_TH, l] = th
-    bk = S[_F_BT, l]
-    sb = S[_F_SB, l]
-    cb = S[_F_CB, l]
-    dl = S[_F_CD, l] * S[_F_DL, l] + (S[_F_CK, l] * w) * cb - S[_F_CG, l] * sb
-    S[_F_BT, l] = bk + dl
-    S[_F_DL, l] = dl
-    sd, cd = _sincos_small(dl)
-    S[_F_SB, l] = sb * cd + cb * sd
-    S[_F_CB, l] = cb * cd - sb * sd
-    return th, bk, dl
+def _make_pendulum_pass(nv):
+    """One sample of the pendulum and the cost of the ``4 * nv`` lanes ``l .. l+4nv-1``, as an LLVM
+    intrinsic: the pendulum half of :func:`_step` and the cost term of :func:`_cost_one` on vectors of
+    four lanes, with the same operations in the same order and the same fused multiply-adds as LLVM
+    gives that scalar code under :data:`_FM`, so each lane's cost equals its serial chain's bit for bit
+    (tests/furuta_model/test_kernels.py). The fusions are explicit ``llvm.fma`` calls; the plain
+    multiplies and adds carry no fast-math flags, so the backend cannot contract them otherwise.
+    Negations are exact, so ``fma(-a, b, c)`` is ``c - a b`` rounded once. Fixed by hand where LLVM
+    had a choice: ``Ts*beta_dot = fma(-sb, c_g, fma(c_d, dl, cb (c_k w)))``, the sin/cos series as
+    nested ``1 - (x2 I) t`` fusions, ``sb' = fma(cb, sd, sb cd)``, ``cb' = fma(cb, cd, -(sb sd))``,
+    the cost ``fma(w_theta, d1 d1, fma(w_beta, d2 d2, acc))``.
+
+    State in ``S[field, lane]``; ``E[j, lane]`` holds e[k], ``E[BLOCK + j]``, ``E[2 BLOCK + j]`` the
+    measurements, ``E[3 BLOCK]``, ``E[3 BLOCK + 1]`` the weights. ``kpos`` is ``k > 0`` (theta
+    integrates from the second sample on). Each operation is issued for every vector before the next
+    one, so the ``nv`` chains interleave. Returns a bit mask of the lanes with
+    ``|Ts beta_dot| >= _SMALL`` (NaN included), which want a look.
+
+    Written in IR because LLVM, given the scalar lane loop, vectorised it behind runtime alias checks,
+    re-materialised every constant of the series in every pass (an absolute address and a broadcast
+    each) and reloaded row pointers: about 75 instructions for four lanes.
+    """
+
+    @intrinsic
+    def pendulum_pass(typingctx, S, E, l, j, kpos, ts):
+        sig = types.int64(S, E, l, j, kpos, ts)
+
+        def codegen(context, builder, signature, args):
+            sa, ea, l_, j_, kpos_, ts_ = args
+            Ss = context.make_array(signature.args[0])(context, builder, sa)
+            Es = context.make_array(signature.args[1])(context, builder, ea)
+            i64 = ir.IntType(64)
+            vp = _V4.as_pointer()
+            LS = builder.extract_value(Ss.shape, 1)
+            LE = builder.extract_value(Es.shape, 1)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
+            fabs = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4]), "llvm.fabs.v4f64")
+
+            def c(v):
+                return ir.Constant(i64, v)
+
+            def cv(x):
+                return ir.Constant(_V4, [float(x)] * 4)
+
+            def splat(x):
+                v = builder.insert_element(ir.Constant(_V4, None), x, ir.Constant(ir.IntType(32), 0))
+                return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), 4), None))
+
+            def ptr(A, stride, r, v):
+                idx = builder.add(builder.mul(r, stride), builder.add(l_, c(4 * v)))
+                return builder.bitcast(builder.gep(A.data, [idx]), vp)
+
+            def ld(A, stride, r, v):
+                return builder.load(ptr(A, stride, r, v), align=8)
+
+            def st(x, A, stride, r, v):
+                builder.store(x, ptr(A, stride, r, v), align=8)
+
+            def f(a, b, acc):
+                return builder.call(fma, [a, b, acc])
+
+            mul, add, sub, neg = builder.fmul, builder.fadd, builder.fsub, builder.fneg
+            tsv = splat(ts_)
+            one = cv(1.0)
+            jt = builder.add(j_, c(BLOCK))
+            jb = builder.add(j_, c(2 * BLOCK))
+            V = range(nv)
+
+            # each operation for every vector before the next one, so that the nv independent chains are
+            # interleaved in the instruction stream (the out-of-order window then holds all of them)
+            def each(fn, *xs):
+                return [fn(*(x[v] if isinstance(x, list) else x for x in xs)) for v in V]
+
+            def srow(fld):
+                return [ld(Ss, LS, c(fld), v) for v in V]
+
+            def sput(xs, fld):
+                for v in V:
+                    st(xs[v], Ss, LS, c(fld), v)
+
+            w = each(add, srow(_F_W0), [ld(Es, LE, j_, v) for v in V])
+            th0 = srow(_F_TH)
+            th = each(lambda a, b: builder.select(kpos_, a, b), each(f, tsv, w, th0), th0)
+            sput(th, _F_TH)
+            bk, sb, cb = srow(_F_BT), srow(_F_SB), srow(_F_CB)
+            dl = each(mul, w, srow(_F_CK))
+            dl = each(mul, cb, dl)
+            dl = each(f, srow(_F_CD), srow(_F_DL), dl)
+            dl = each(f, each(neg, sb), srow(_F_CG), dl)
+            sput(each(add, bk, dl), _F_BT)
+            sput(dl, _F_DL)
+            x2 = each(mul, dl, dl)
+
+            def series(last, consts):
+                t = each(f, x2, cv(-last), one)
+                for k in consts:
+                    t = each(f, each(neg, each(mul, x2, cv(k))), t, one)
+                return t
+
+            sd = each(mul, series(_I7, (_I5, _I3)), dl)
+            cd = series(_I8, (_I6, _I4, _I2))
+            sput(each(f, cb, sd, each(mul, sb, cd)), _F_SB)
+            sput(each(f, cb, cd, each(neg, each(mul, sb, sd))), _F_CB)
+            d1 = each(sub, [ld(Es, LE, jt, v) for v in V], th)
+            d2 = each(sub, [ld(Es, LE, jb, v) for v in V], bk)
+            acc = each(f, [ld(Es, LE, c(3 * BLOCK + 1), v) for v in V], each(mul, d2, d2), srow(_F_ACC))
+            acc = each(f, [ld(Es, LE, c(3 * BLOCK), v) for v in V], each(mul, d1, d1), acc)
+            sput(acc, _F_ACC)
+            mask = c(0)
+            for v in V:
+                big = builder.fcmp_unordered(">=", builder.call(fabs, [dl[v]]), cv(_SMALL))
+                bits = builder.zext(builder.bitcast(big, ir.IntType(4)), i64)
+                mask = builder.or_(mask, builder.shl(bits, c(4 * v)))
+            return mask
+
+        return sig, codegen
+
+    return pendulum_pass
+
+
+_pendulum_pass4 = _make_pendulum_pass(1)
+_pendulum_pass8 = _make_pendulum_pass(2)
 
 
 @nb.njit(cache=True, inline="always")
@@ -458,29 +540,25 @@ def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
 
 @nb.njit(cache=True, fastmath=_FM)
 def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts):
-    """Pendulum and cost of all L lanes over samples [k0, k0 + nb_) (``E[j, l]`` = e[k0 + j] of lane l,
-    ``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]`` its theta and beta measurements, ``E[3 BLOCK, l]``,
-    ``E[3 BLOCK + 1, l]`` its weights: 0 in a block before the lane's first counted sample, which adds
-    an exact 0 to its sum). The measurements share E's buffer: with one more array LLVM would need more
-    runtime alias checks than it allows and leave the lane loop scalar (2x slower).
+    """Pendulum and cost of all L lanes (a multiple of 4) over samples [k0, k0 + nb_) (``E[j, l]`` =
+    e[k0 + j] of lane l, ``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]`` its theta and beta measurements,
+    ``E[3 BLOCK, l]``, ``E[3 BLOCK + 1, l]`` its weights: 0 in a block before the lane's first counted
+    sample, which adds an exact 0 to its sum), eight lanes per pass (:func:`_make_pendulum_pass`).
 
     After the resync sample, or a sample where a lane has ``|Ts beta_dot| >= _SMALL``, the lanes are
-    looked at (:func:`_check_lanes`), as :func:`_cost_one` does. The lane loop (the vectorised one) has
-    no branch on the lane: a conditional store would be masked (slowly), a select costs 0.5 ns a lane
-    and sample, and a second copy of the loop seconds of compile (LLVM optimises it again in
-    :func:`_batch_unit` and in the parfor). The weights sit in E, not in S: one more row of S costs
-    LLVM's runtime alias checks more than the loop gains, and it stays scalar. A term that is not
-    finite makes the sum NaN, which the next check reports as divergence, as the serial chain does:
-    it can only come from a theta or beta that fails the same check (excluded measurements are 0).
+    looked at (:func:`_check_lanes`), as :func:`_cost_one` does. A term that is not finite makes the
+    sum NaN, which the next check reports as divergence, as the serial chain does: it can only come
+    from a theta or beta that fails the same check (excluded measurements are 0).
     """
-    jt, jb, jw = BLOCK, 2 * BLOCK, 3 * BLOCK
     for j in range(nb_):
         k = k0 + j
         nbig = 0
-        for l in range(L):
-            th, bk, dl = _pendulum_lane(S, E, j, l, k, ts)
-            S[_F_ACC, l] = _cost_term(S[_F_ACC, l], E[jt + j, l], th, E[jb + j, l], bk, E[jw, l], E[jw + 1, l])
-            nbig += 0 if abs(dl) < _SMALL else 1
+        l = 0
+        while l + 8 <= L:
+            nbig |= _pendulum_pass8(S, E, l, j, k > 0, ts)
+            l += 8
+        if l < L:
+            nbig |= _pendulum_pass4(S, E, l, j, k > 0, ts)
         sync = (k & (_RESYNC - 1)) == _RESYNC - 1
         if nbig > 0 or sync:
             _check_lanes(S, E, Z, Q, CU, C0, L, sync)
@@ -492,22 +570,45 @@ def _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E):
     samples [k0, k0 + nb_), lane-innermost; 0 past the end of a lane's experiment, and 0 for the
     measurements of a block before its first counted sample (blocks never straddle it), so that a
     NaN in an excluded transient cannot reach the sum. Lanes come in runs of one experiment (the
-    pairs are experiment-major): a vector of four lanes of one experiment is one broadcast store per
-    array and sample."""
+    pairs are experiment-major): for a run of whole vectors of one experiment each array is read once
+    per sample and broadcast into every vector of the run; a vector that straddles two experiments is
+    filled lane by lane."""
     jt, jb = BLOCK, 2 * BLOCK
-    for l4 in range(0, L, 4):
+    l4 = 0
+    while l4 < L:
         e = LE[l4]
-        if LE[l4 + 3] == e:
+        g1 = l4  # lanes l4 .. g1-1: whole vectors of experiment e
+        while g1 < L and LE[g1] == e and LE[g1 + 3] == e:
+            g1 += 4
+        if g1 > l4:
+            # one load per array and sample for the run of vectors, a broadcast store per vector
             jn = min(nb_, max(lengths[e] - k0, 0))
+            ue = U[e, k0:k0 + jn]
             counted = k0 >= start[e]
             for j in range(jn):
-                _splat4(UB, j, l4, U[e, k0 + j])
-                _splat4(E, jt + j, l4, Yth[e, k0 + j] if counted else 0.0)
-                _splat4(E, jb + j, l4, Ybe[e, k0 + j] if counted else 0.0)
+                u = ue[j]
+                for g in range(l4, g1, 4):
+                    _splat4(UB, j, g, u)
+            if counted:
+                yt = Yth[e, k0:k0 + jn]
+                yb = Ybe[e, k0:k0 + jn]
+                for j in range(jn):
+                    a = yt[j]
+                    b = yb[j]
+                    for g in range(l4, g1, 4):
+                        _splat4(E, jt + j, g, a)
+                        _splat4(E, jb + j, g, b)
+            else:
+                for j in range(jn):
+                    for g in range(l4, g1, 4):
+                        _splat4(E, jt + j, g, 0.0)
+                        _splat4(E, jb + j, g, 0.0)
             for j in range(jn, nb_):
-                _splat4(UB, j, l4, 0.0)
-                _splat4(E, jt + j, l4, 0.0)
-                _splat4(E, jb + j, l4, 0.0)
+                for g in range(l4, g1, 4):
+                    _splat4(UB, j, g, 0.0)
+                    _splat4(E, jt + j, g, 0.0)
+                    _splat4(E, jb + j, g, 0.0)
+            l4 = g1
         else:
             for l in range(l4, l4 + 4):
                 e = LE[l]
@@ -519,6 +620,7 @@ def _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E):
                     UB[j, l] = U[e, k] if live else 0.0
                     E[jt + j, l] = Yth[e, k] if live and counted else 0.0
                     E[jb + j, l] = Ybe[e, k] if live and counted else 0.0
+            l4 += 4
 
 
 @nb.njit(cache=True)
