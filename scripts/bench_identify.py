@@ -16,6 +16,10 @@ on 5 train + 3 test; it prints the errors (alpha absolute, the others in %) and 
 Usage::
 
     ./run python scripts/bench_identify.py [--repeat 3] [--seed 0] [--json out.json] [--serial-too]
+    ./run python scripts/bench_identify.py --against /tmp/old/src/furuta_model/furuta_model/_kernels.py --repeat 6
+
+``--against`` runs the identification without polish on that kernel file's ``batch_cost`` (another tree's)
+and on the tree's, alternating in one process, so that both see the same load.
     ./run python scripts/bench_identify.py --random-truth 6 --seed 5
 """
 from __future__ import annotations
@@ -38,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--serial-too", action="store_true",
                     help="also time the run without polish on the serial cost kernel (one chain per pair), "
                          "interleaved with the default one, for a same-load comparison")
+    ap.add_argument("--against", metavar="KERNELS_PY", default=None,
+                    help="also time the run without polish on this _kernels.py's batch_cost (another tree's), "
+                         "alternating with the tree's, --repeat pairs")
     ap.add_argument("--random-truth", type=int, default=0, metavar="N",
                     help="check recovery on N random true parameter sets instead of timing")
     args = ap.parse_args(argv)
@@ -95,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(median of {args.repeat}; target <= {target[label]:g} s: {ok}); "
               f"test fit theta {np.mean(v['test_theta_fit']):.2f} %, beta {np.mean(v['test_beta_fit']):.2f} %; "
               f"evaluations {v['evaluations']}")
+    if args.against:
+        _against(args.against, args.repeat, args.seed, train, test)
     if args.serial_too:
         from furuta_model import _kernels
 
@@ -117,6 +126,37 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             json.dump({"batched_eval_ms": ev_ms, "jit_s": jit, "load": load, "runs": rows}, fh, indent=2)
     return 0
+
+
+def _against(path: str, pairs: int, seed: int, train, test) -> None:
+    """FOGWO without polish on another tree's batch_cost and on the tree's, alternating (same load)."""
+    from benchmark import load_kernels  # scripts/benchmark.py, beside this script
+
+    from furuta_model import _kernels
+    from furuta_model.identification import IdentificationConfig, identify
+
+    old = load_kernels(path)
+    fns = {"old": old.batch_cost, "new": _kernels.batch_cost}
+    t = {"old": [], "new": []}
+    load0 = os.getloadavg()[0]
+    try:
+        for k in ("old", "new"):  # compile or load the cache outside the timing
+            _kernels.batch_cost = fns[k]
+            identify(train, test, IdentificationConfig(seed=seed, polish=False))
+        for rep in range(pairs):
+            for k in (("old", "new") if rep % 2 == 0 else ("new", "old")):
+                _kernels.batch_cost = fns[k]
+                r = identify(train, test, IdentificationConfig(seed=seed + rep % 3, polish=False))
+                t[k].append((r.timing["optimise"], r.evaluations, r.params.alpha))
+    finally:
+        _kernels.batch_cost = fns["new"]
+    a = np.array([x[0] for x in t["old"]])
+    b = np.array([x[0] for x in t["new"]])
+    same = all(x[1:] == y[1:] for x, y in zip(t["old"], t["new"]))
+    print(f"without polish, optimise s, {path} (old) against the tree (new), {pairs} pairs alternating, load "
+          f"{load0:.2f} -> {os.getloadavg()[0]:.2f}: old median {np.median(a):.3f} (min {a.min():.3f}), new median "
+          f"{np.median(b):.3f} (min {b.min():.3f}); new/old, median of the pairs' ratios {np.median(b / a):.3f}; "
+          f"same evaluations and alpha: {same}")
 
 
 def random_truth(n: int, seed: int) -> int:

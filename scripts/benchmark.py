@@ -6,7 +6,13 @@
 * a single 15,000-sample simulation;
 * JIT: compile time in a fresh process with an empty cache, then in a second process (on-disk cache).
 
-Run: ./run bench
+With ``--against OLD/_kernels.py`` it instead compares that kernel file (e.g. of a worktree of an older
+commit) with the tree's, interleaved in one process so that both see the same load: the batched call
+(wall), one unit on one thread at M = 50 and M = 1 (CPU per lane and sample), three units that mix
+experiments as the batch's do; medians, 10th percentiles, the median of the new/old ratios, and
+whether the costs are equal. The VM's speed drifts within the hour: this is the figure to compare.
+
+Run: ./run bench [--against /tmp/old/src/furuta_model/furuta_model/_kernels.py [--rounds 30]]
 """
 from __future__ import annotations
 
@@ -71,7 +77,99 @@ def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
           f"clock from a dependent FMA chain {ghz:.2f} GHz")
 
 
-def main() -> int:
+def load_kernels(path: str):
+    """Another tree's kernel module (its ``_kernels.py``), loaded beside the tree's.
+
+    Loaded from a copy named after its content hash, as a module of that name: numba's on-disk cache
+    keys entries by file path and pickles the module name, so the copy's entries never meet the
+    entries of the original file (compiled as ``furuta_model._kernels`` by its own tree)."""
+    import hashlib
+    import importlib.util
+    import shutil
+
+    with open(path, "rb") as fh:
+        name = "furuta_against_" + hashlib.sha256(fh.read()).hexdigest()[:12]
+    copy = os.path.join(tempfile.gettempdir(), name, "_kernels.py")
+    if not os.path.exists(copy):
+        os.makedirs(os.path.dirname(copy), exist_ok=True)
+        shutil.copy2(path, copy)
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, copy)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+def against(path: str, rounds: int) -> int:
+    """Old kernel file against the tree's, interleaved in one process (see the module docstring)."""
+    from furuta_model import PAPER_PARAMS, simulate
+    from furuta_model import _kernels as new
+    from furuta_model.hybrid import _pack_inputs, _pack_x0
+
+    old = load_kernels(path)
+    rng = np.random.default_rng(0)
+    n, n_exp, n_set = 15_000, 5, 25
+    t = np.arange(n) * 0.002
+    us = [0.4 * np.sin(2 * np.pi * rng.uniform(0.3, 2) * t) + 0.2 * np.sin(2 * np.pi * rng.uniform(2, 5) * t) for _ in range(n_exp)]
+    truth = [simulate(PAPER_PARAMS, u) for u in us]
+    P = PAPER_PARAMS.to_array() * (1 + 0.05 * rng.standard_normal((n_set, 6)))
+    U, lengths = _pack_inputs(us)
+    Yth = np.stack([tr.theta for tr in truth])
+    Ybe = np.stack([tr.beta for tr in truth])
+    X0 = _pack_x0(None, n_set, n_exp)
+    start = np.full(n_exp, 250, dtype=np.int64)
+    Pb = P[:1] * (1 + 0.05 * rng.standard_normal((32, 6)))
+    X0b = np.zeros((32, 1, 4))
+    res = np.empty(32)
+    outs = {}
+
+    def batched(K):
+        out = np.empty((n_set, n_exp))
+        K.batch_cost(P, U, lengths, X0, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, out)
+        outs[K is new] = out
+
+    def unit(K, m):  # 32 sets on experiment 0
+        K._batch_unit(Pb, X0b, U[:1], lengths[:1], Yth[:1], Ybe[:1], start[:1], 0.002, m, 1.0, 3.0, 0, 32, 32, 32, res)
+
+    def mixed(K):  # the batch's first three units, each over two experiments
+        for c in range(3):
+            K._batch_unit(P, X0, U, lengths, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, 32 * c, 32, n_set, 32, res)
+
+    cases = (("batched call, wall ms", lambda K: batched(K), time.perf_counter, 1e3),
+             ("one unit M=50, CPU ns a lane and sample", lambda K: unit(K, 50), time.process_time, 1e9 / (32 * n)),
+             ("one unit M=1, CPU ns a lane and sample", lambda K: unit(K, 1), time.process_time, 1e9 / (32 * n)),
+             ("mixed units M=50, CPU ns a lane and sample", mixed, time.process_time, 1e9 / (3 * 32 * n)))
+    for K in (old, new):
+        for _, fn, _, _ in cases:
+            fn(K)
+    rec = {(c[0], K is new): [] for c in cases for K in (old, new)}
+    load0 = os.getloadavg()[0]
+    for r in range(rounds):
+        for K in ((old, new) if r % 2 == 0 else (new, old)):
+            for label, fn, clock, scale in cases:
+                t0 = clock()
+                fn(K)
+                rec[(label, K is new)].append(scale * (clock() - t0))
+    print(f"{path} (old) against the tree's kernels (new), {rounds} rounds interleaved, load {load0:.2f} -> "
+          f"{os.getloadavg()[0]:.2f}; same batched costs: {np.array_equal(outs[True], outs[False])}")
+    for label, *_ in cases:
+        a, b = np.array(rec[(label, False)]), np.array(rec[(label, True)])
+        print(f"  {label}: old median {np.median(a):.2f} (p10 {np.percentile(a, 10):.2f}), new median {np.median(b):.2f} "
+              f"(p10 {np.percentile(b, 10):.2f}); new/old, median of the rounds' ratios {np.median(b / a):.3f}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--against", metavar="KERNELS_PY", default=None,
+                    help="compare this _kernels.py (another tree's) with the tree's, interleaved in one process")
+    ap.add_argument("--rounds", type=int, default=30, help="interleaved rounds of --against")
+    args = ap.parse_args(argv)
+    if args.against:
+        return against(args.against, args.rounds)
     from furuta_model import PAPER_PARAMS, batch_cost, simulate
     from furuta_model import _kernels
     from furuta_model.hybrid import _pack_inputs, _pack_x0
