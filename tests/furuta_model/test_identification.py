@@ -340,3 +340,38 @@ def test_mid_motion_states_first_polish_avoids_the_memoryless_minimum() -> None:
     err = states_first.x[:6] / p - 1
     assert abs(states_first.x[0] - p[0]) < 0.005 and np.max(np.abs(err[1:])) < 0.02, err
     assert states_first.fun < 0.5 * params_first.fun  # the other order ends in the alpha = 1 minimum
+
+
+def _swing_record_cut_mid_motion() -> tuple[FurutaParams, Experiment]:
+    """Random truth 0 of the study (gl = 7.15, a slow pendulum) and its training swing-up to 2.2 rad,
+    recorded from 0.7-2 s into its run."""
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.studies import _draw_truth
+
+    truth = _draw_truth(np.random.default_rng([11, 0]))
+    return truth, generate_paper_experiments(truth, seed=11 * 1000, duration=30.0, start="moving")[3]
+
+
+@pytest.mark.parametrize("horizons", ["leading windows", "whole record"])
+def test_mid_motion_states_alone_fit_the_leading_seconds_first(horizons: str, monkeypatch) -> None:
+    """At the true parameters, the first-sample states of a swing cut mid-motion, fitted from its
+    measured first samples on the whole 30 s at once, stop in a wrong phase of the swing (cost 1e6
+    against 0.05); fitted on the leading seconds first they reach the floor, and the joint polish
+    from there stays at the truth. This stage failing was what sent random truth 0 of the study into
+    the memoryless alpha = 1 minimum once its pump voltages changed by rounding."""
+    from furuta_model.identification import _staged_polish
+    import furuta_model.identification.starts as starts
+
+    if horizons == "whole record":
+        monkeypatch.setattr(starts, "STATE_HORIZONS", ())
+    truth, exp = _swing_record_cut_mid_motion()
+    assert np.max(np.abs(exp.beta)) > 2.0 and abs(exp.beta_dot[0]) > 0.1  # a swing, and not at rest
+    data = PreparedData.from_experiments([exp], memory=50, transient=0.5, w_theta=1.0, w_beta=3.0)
+    cfg = IdentificationConfig()
+    obj = Objective(PaperStructure(), data)
+    pobj = Objective(PaperStructure(), data, x0_free=("theta", "omega", "beta", "beta_dot"), x0_span=cfg.state_spans)
+    p = truth.to_array()
+    pol = _staged_polish(obj, pobj, p, 100, states_first=True)
+    err = pol.x[:6] / p - 1
+    ok = pol.fun < 1.0 and abs(pol.x[0] - p[0]) < 0.005 and np.max(np.abs(err[1:])) < 0.02
+    assert ok == (horizons == "leading windows"), (pol.fun, err)

@@ -18,6 +18,10 @@ from .polish import polish
 from .results import PolishResult
 from .search import _search
 
+#: Leading windows (s) the first-sample states alone are fitted on before the whole records, when the
+#: rates are among them (a record that may start mid-motion); see :func:`_staged_polish`.
+STATE_HORIZONS: tuple[float, ...] = (0.5, 1.5, 5.0)
+
 
 @dataclass(frozen=True)
 class _StartOut:
@@ -79,6 +83,14 @@ def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.f
     against them slide along the (alpha, a, b) ridge into a memoryless alpha = 1 minimum that the
     joint polish does not leave (random truths cut 0.7-2 s into the run: 10 of 20 landed there, up
     to 27 % off in a and b); the states fitted at the search's parameters first lead to the truth.
+
+    When the rates are among the states (the history may be unknown), the states alone are fitted
+    on the leading :data:`STATE_HORIZONS` seconds first, then on the whole records (as :func:`polish`
+    does for the parameters): a swing's rate at the first sample sets its phase for the whole record,
+    and fitted on 30 s at once from the measured first samples it stopped in a wrong phase (one record
+    at 6.6e6 against 0.05 at the true parameters), so the search's parameters were polished against
+    states that no parameters near the truth explain and the polish left for the memoryless alpha = 1
+    minimum.
     """
     p_opt, x0_opt = objective.split(v_search)
     x0_start = objective.data.X0 if x0_opt is None else x0_opt[0]  # measured, or a previous estimate
@@ -90,7 +102,8 @@ def _staged_polish(objective: Objective, pobj: Objective, v_search: NDArray[np.f
     names = tuple(STATE_NAMES[i] for i in pobj.x0_idx)
     span = {n: float(w) for n, w in zip(names, pobj.x0_span)}
     nobj = Objective(pobj.structure, pobj.data, x0_free=names, x0_span=span, drift_order=pobj.drift_order, p_fixed=p1)
-    pol2 = polish(nobj, nobj.join(None, x0_start), max_nfev=max_nfev, horizons=())
+    rates = bool({"omega", "beta_dot"} & set(names))
+    pol2 = polish(nobj, nobj.join(None, x0_start), max_nfev=max_nfev, horizons=STATE_HORIZONS if rates else ())
     pol3 = polish(pobj, pobj.join(p1, nobj.split(pol2.x)[1][0]), max_nfev=max_nfev, horizons=())
     first = pol1 if pol1 is not None else pol2
     return dataclasses.replace(pol3, x_start=pobj.join(p_opt[0], x0_start), fun_start=first.fun_start,
