@@ -196,7 +196,6 @@ def test_guard_on_lightly_damped_or_fast_pendulums(x):
 def test_compiled_pump_loop_follows_energy_pump_run():
     from furuta_model import Stepper
     from furuta_model.excitation import EnergyPump
-    from furuta_model.fractional import gl_weights
     from furuta_model.generate import _pump_loop
 
     p = PAPER_PARAMS
@@ -204,7 +203,34 @@ def test_compiled_pump_loop_follows_energy_pump_run():
     pump = EnergyPump(2.0, target_angle=2.0, gl=p.gl)
     u1 = pump.run(Stepper(p), n)
     u2 = np.zeros(n)
-    _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, 0.002, 50, gl_weights(p.alpha, 50), np.ones(n, bool),
-               np.zeros(n, bool), 2.0, pump.target_energy, pump.target_energy, pump.gl, pump.gain, pump.kick, u2)
+    _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, 0.002, 50, np.ones(n, bool), np.zeros(n, bool), 2.0,
+               pump.target_energy, pump.target_energy, pump.gl, pump.gain, pump.kick, u2)
     # same law, same one-sample delay; only summation rounding differs (a bang-bang law amplifies it later)
     np.testing.assert_allclose(u1, u2, atol=1e-9)
+
+
+@pytest.mark.parametrize("memory", [50, 7, None])
+def test_pump_loop_sees_exactly_the_states_simulate_computes(memory):
+    """The pump steps the compiled step of simulate: its law applied to simulate's states of the
+    recorded voltages (previous sample, rest before 0) gives back every voltage bit for bit, through
+    pumping, braking and the free decay between (the old loop's own recursion missed by a few ulp)."""
+    from furuta_model.excitation import EnergyPump, burst_mask
+    from furuta_model.generate import _pump_loop
+
+    p = FurutaParams(alpha=0.85, a=-9.0, b=30.0, gl=40.0, d=0.3, k=7.0)  # not the paper's
+    ts, n = 0.002, 6000
+    on = burst_mask(n, ts, [(0.05, 4.0), (8.0, 9.0)])
+    brake = burst_mask(n, ts, [(4.0, 6.0)]) & ~on
+    pump = EnergyPump(2.5, target_angle=2.2, gl=p.gl)
+    stop = EnergyPump(2.5, target_angle=0.1, gl=p.gl)
+    u = np.zeros(n)
+    _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, ts, 0 if memory is None else memory, on, brake, 2.5,
+               pump.target_energy, stop.target_energy, pump.gl, pump.gain, pump.kick, u)
+    tr = simulate(p, u, ts=ts, memory=memory)
+    assert np.max(np.abs(tr.beta)) > 1.5 and np.any((u != 0) & (np.abs(u) < 2.5))  # swings, not only bang-bang
+    want = np.zeros(n)
+    for i in range(n):
+        law = pump if on[i] else stop if brake[i] else None
+        x = (0.0, 0.0, 0.0, 0.0) if i == 0 else (0.0, 0.0, tr.beta[i - 1], tr.beta_dot[i - 1])
+        want[i] = law(x) if law is not None else 0.0
+    np.testing.assert_array_equal(u, want)

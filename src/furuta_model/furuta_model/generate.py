@@ -1,10 +1,10 @@
 """The paper's 8 experiments (5 train + 3 test, 30 s at 500 Hz each), generated from known parameters.
 
 Each experiment is simulated with the reference discretisation (:func:`furuta_model.simulate`; the
-closed-loop runs choose their voltages in a compiled loop of the same recursion with
-:class:`~furuta_model.excitation.EnergyPump`'s law and are then re-simulated from their recorded input
-with :func:`simulate`, so every experiment is exactly ``simulate(params, exp.u, ts, memory)`` before
-measurement effects). The mix (see :data:`PAPER_PLAN`):
+closed-loop runs choose their voltages in a loop of simulate's compiled step with
+:class:`~furuta_model.excitation.EnergyPump`'s law, whose controller therefore sees exactly the states
+``simulate`` computes, and are then re-simulated from their recorded input with :func:`simulate`, so
+every experiment is exactly ``simulate(params, exp.u, ts, memory)`` before measurement effects). The mix (see :data:`PAPER_PLAN`):
 
 * large swings: closed-loop energy pumping (:class:`~furuta_model.excitation.EnergyPump`) toward
   100-140 deg in short bursts (2.5-3 s), each followed by 2 s of braking toward 5 deg and a free
@@ -58,10 +58,10 @@ import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _kernels
 from . import excitation as ex
 from .errors import DataError, FurutaError, InvalidInputError
 from .experiment import Experiment
-from .fractional import gl_weights
 from .hybrid import Trajectory, simulate, simulate_batch
 from .params import (DEFAULT_MEMORY, DEFAULT_TS, PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params,
                      check_physical, parse_memory)
@@ -194,55 +194,64 @@ def _open_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts: f
 
 
 @nb.njit(cache=True)
-def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, ts: float, m: int,
-               g: NDArray[np.float64], on: NDArray[np.bool_], brake: NDArray[np.bool_], amp: float,
-               e_on: float, e_brake: float, gl_ctrl: float, gain: float, kick: float,
-               u: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
-    """Closed-loop run of the reference discretisation from rest with EnergyPump's law (no theta term).
+def _pump_law(beta: float, beta_dot: float, target: float, amp: float, gl_ctrl: float, gain: float,
+              kick: float) -> float:  # pragma: no cover - compiled
+    """:class:`~furuta_model.excitation.EnergyPump`'s law without its theta term (compiled apart from
+    the plant, so the plant's reordering of sums does not touch it)."""
+    err = target - (0.5 * beta_dot * beta_dot + gl_ctrl * (1.0 - math.cos(beta)))
+    sgn = beta_dot * math.cos(beta)
+    if sgn == 0.0:
+        ui = kick if err > 0 else 0.0
+    else:
+        ui = gain * err * (1.0 if sgn > 0 else -1.0)
+    return min(amp, max(-amp, ui))
+
+
+@nb.njit(cache=True, fastmath=_kernels._FM)
+def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, ts: float, memory: int,
+               on: NDArray[np.bool_], brake: NDArray[np.bool_], amp: float, e_on: float, e_brake: float,
+               gl_ctrl: float, gain: float, kick: float, u: NDArray[np.float64]) -> None:  # pragma: no cover
+    """Closed-loop run from rest with EnergyPump's law (no theta term), stepped by the compiled step.
 
     u[i] is computed from the state of sample i-1 (sample 0 from rest), as :meth:`EnergyPump.run`
-    does; the recorded run is re-simulated with :func:`simulate` afterwards, so this loop only has to
-    choose the voltages.
+    does. The plant is :func:`furuta_model._kernels._step` set up and re-synchronised exactly as
+    :func:`furuta_model._kernels.simulate_into` does (``memory`` as the kernels take it, 0: full), so
+    the controller sees bit for bit the states :func:`simulate` computes from the recorded ``u``; a
+    diverging run gets 0 V from there on (the generator then refuses it).
     """
     n = u.size
-    h = ts ** (-alpha)
-    den = 1.0 / (h - a)
-    e = np.zeros(n)
-    th = 0.0
-    w = 0.0
-    bt = 0.0
-    bd = 0.0
-    xb = 0.0  # beta, beta_dot of the previous sample: what the controller has seen
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    P = np.array([[alpha, a, b, gl, d, k]])
+    X0 = np.zeros((1, 1, 4))
+    ok, q, cu, c0, w0, gl_, d_, kc, th, bt, bd = _kernels._lane_setup(P, 0, X0, 0, m, ts)
+    z = np.zeros(m)
+    nz = m - 1
+    c_d, c_g, c_k = 1.0 - ts * d_, ts * ts * gl_, ts * ts * kc
+    inv_ts = 1.0 / ts
+    dl = ts * bd
+    sb = math.sin(bt)
+    cb = math.cos(bt)
+    xb = 0.0  # beta, beta_dot of the previous sample: what the controller has seen (rest before 0)
     xbd = 0.0
     for i in range(n):
         ui = 0.0
         if on[i] or brake[i]:
-            target = e_on if on[i] else e_brake
-            err = target - (0.5 * xbd * xbd + gl_ctrl * (1.0 - math.cos(xb)))
-            sgn = xbd * math.cos(xb)
-            if sgn == 0.0:
-                ui = kick if err > 0 else 0.0
-            else:
-                ui = gain * err * (1.0 if sgn > 0 else -1.0)
-            ui = min(amp, max(-amp, ui))
+            ui = _pump_law(xb, xbd, e_on if on[i] else e_brake, amp, gl_ctrl, gain, kick)
         u[i] = ui
-        acc = 0.0
-        jmax = min(i, m - 1)
-        for j in range(1, jmax + 1):
-            acc += g[j] * e[i - j]
-        e[i] = (b * ui - h * acc) * den
-        w = e[i]
-        if i > 0:
-            th += ts * w
-        xb = bt
-        xbd = bd
-        bdd = -gl * math.sin(bt) - d * bd + k * w * math.cos(bt)
-        bd += ts * bdd
-        bt += ts * bd
-        if not math.isfinite(bt):
-            for r in range(i + 1, n):
-                u[r] = 0.0
-            return
+        bd_i = dl * inv_ts if i > 0 else bd
+        th, w, bk, bt, dl, sb, cb = _kernels._step(i, ui, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl,
+                                                   sb, cb)
+        xb = bk
+        xbd = bd_i
+        if (i & (_kernels._RESYNC - 1)) == _kernels._RESYNC - 1 or not abs(dl) < _kernels._SMALL:
+            if not (abs(dl) < 1e4 and abs(th) < 1e12 and abs(w) < 1e12):
+                for r in range(i + 1, n):
+                    u[r] = 0.0
+                return
+            sb = math.sin(bt)
+            cb = math.cos(bt)
 
 
 def _worst_fit(p: FurutaParams, u: NDArray[np.float64], beta: NDArray[np.float64], ts: float,
@@ -269,8 +278,6 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
     target = min(float(plan.target_angle), 0.95 * limit) if max_angle is not None else float(plan.target_angle)
     amp = float(plan.amplitude)
     scale = 1.0
-    m = n if memory is None else int(memory)
-    g = gl_weights(p.alpha, max(m, 1))
     shortest = min(b - a for a, b in plan.bursts)
     min_burst = min(shortest, max(0.5, 2 * math.pi / math.sqrt(p.gl)))
     best: tuple[float, NDArray[np.float64], Trajectory, dict[str, Any]] | None = None
@@ -283,8 +290,8 @@ def _closed_loop(plan: ExperimentPlan, p: FurutaParams, n: int, n_lead: int, ts:
         pump = ex.EnergyPump(amp, target_angle=target, gl=p.gl)
         stop = ex.EnergyPump(amp, target_angle=plan.brake_angle, gl=p.gl)
         u = np.zeros(n)
-        _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, ts, m, g, on, brake, amp, float(pump.target_energy),
-                   float(stop.target_energy), pump.gl, pump.gain, float(pump.kick), u)
+        _pump_loop(p.alpha, p.a, p.b, p.gl, p.d, p.k, ts, 0 if memory is None else int(memory), on, brake, amp,
+                   float(pump.target_energy), float(stop.target_energy), pump.gl, pump.gain, float(pump.kick), u)
         tr = simulate(p, u, ts=ts, memory=memory)
         pk = _peak(tr)
         if max_angle is not None and pk > limit:
