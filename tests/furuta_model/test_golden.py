@@ -157,14 +157,17 @@ def test_trajectories_match_golden(golden: dict, current: dict) -> None:
 
 
 # The demo's identification: ./run furuta-demo --offline (seed 1) reproduces these; the README quotes
-# alpha 0.91137, held-out fits theta 99.60 %, beta 99.45 %.
+# alpha 0.91135, held-out fits theta 99.60 %, beta 99.45 %. Re-frozen on purpose when the generator's
+# pump loop came to step the compiled step (issue 12): a rounding difference the bang-bang law turns
+# into a 4 V change at one sample of exp1 moved alpha 0.9113692 -> 0.9113512 (0.16 of its standard
+# error, 1.1e-4), the same 1807 evaluations and 60 iterations, fits 99.59676 -> 99.59674, 99.44670.
 DEMO = {
-    "params": {"alpha": 0.9113691617271613, "a": -15.015519960408454, "b": 37.13260554999364,
-               "gl": 24.82997825366915, "d": 0.8320295711752062, "k": 5.419910061279876},
+    "params": {"alpha": 0.9113511890671316, "a": -15.01451620108061, "b": 37.13060255090742,
+               "gl": 24.82998936325948, "d": 0.8320203189085492, "k": 5.4198805288314595},
     "evaluations": 1807,
     "iterations": 60,
-    "theta_fit": 99.59676096813791,
-    "beta_fit": 99.4466972920189,
+    "theta_fit": 99.59673503484551,
+    "beta_fit": 99.4466970918025,
 }
 
 
