@@ -375,3 +375,18 @@ def test_mid_motion_states_alone_fit_the_leading_seconds_first(horizons: str, mo
     err = pol.x[:6] / p - 1
     ok = pol.fun < 1.0 and abs(pol.x[0] - p[0]) < 0.005 and np.max(np.abs(err[1:])) < 0.02
     assert ok == (horizons == "leading windows"), (pol.fun, err)
+
+
+@pytest.mark.slow
+def test_random_truth_cut_mid_motion_identified_end_to_end() -> None:
+    """Random truth 0 of the study, every record cut mid-motion, the default pipeline (the study's job):
+    within the targets. Before the states' leading-window fit it ended at alpha = 1 with b on its
+    bound (alpha error 0.255) once the generator's voltages changed by rounding."""
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.studies import _draw_truth
+
+    truth = _draw_truth(np.random.default_rng([11, 0]))
+    exps = generate_paper_experiments(truth, seed=11 * 1000, duration=30.0, start="moving")
+    r = identify(exps[:5], exps[5:], IdentificationConfig(seed=0))
+    e = rel_err(r, truth)
+    assert e["alpha"] < 0.005 and max(v for k, v in e.items() if k != "alpha") < 0.02, e
