@@ -23,7 +23,11 @@ the same evaluation over ``config.train`` (docs/ros.md has the windows, iteratio
 and lead-in zeros compared that way). ``--window`` / ``--iterations`` (horizon mode), ``--cl-window``
 (the free run), ``--disturbance NAME.. --disturbance-weight W`` (both), ``--lead-in-zero T_A T_B``
 (each run's pendulum zero from its own lead-in, :func:`furuta_model.protocols.lead_in_means`);
-``--stage N`` runs the model of the closed loop's N-th curriculum stage (a restart fit) instead of the
+``--predictor-lead-in``: the predictors' own lead-in (a model identified with ``closed_loop.lead_in``,
+as the identifier node runs it): each run is fed from its first sample, the zero is estimated causally
+over the lead-in and swapped in at its end (in closed loop the free run re-anchors there); without it the
+predictors run the fitted constants throughout (``lead_in_zero=False``). ``--stage N`` runs the model
+of the closed loop's N-th curriculum stage (a restart fit) instead of the
 result's final one.
 """
 from __future__ import annotations
@@ -59,7 +63,9 @@ def stream(pred, exp, k0: int = 0) -> tuple[np.ndarray, np.ndarray, int, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="result.json of furuta-identify --config qube-servo2.yaml")
-    ap.add_argument("--bags", default="bags/qube", help="directory of the imported runs (furuta-import-csv)")
+    ap.add_argument("--bags", nargs="+", default=["bags/qube"],
+                    help="directories of the imported runs (furuta-import-csv); each run is read from the first "
+                         "that holds it (e.g. bags/qube bags/qube2 for both controllers)")
     ap.add_argument("--runs", nargs="*", default=None, help="run stems (default: the runs of --split)")
     ap.add_argument("--split", choices=("test", "train"), default="test",
                     help="the model's held-out runs (default) or its training runs (to choose settings on)")
@@ -85,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
                          "lead-in zero less the training runs' mean (for a model fitted without a lead-in; one "
                          "fitted with it takes the run's own); applied from the start of the run, so before T_B "
                          "it is not causal")
+    ap.add_argument("--predictor-lead-in", action="store_true",
+                    help="the predictors take each run's zero from its lead-in themselves, causally, as the identifier "
+                         "node does (a model with a lead-in rule; the closed loop is fed from the run's first sample)")
     ap.add_argument("--stage", type=int, default=None, metavar="N",
                     help="run the model of the closed loop's curriculum stage N (0-based: the restart fit at the N-th "
                          "horizon of closed_loop.curriculum, result.json's fits.closed_loop_stages[N]) instead of the "
@@ -106,19 +115,23 @@ def main(argv: list[str] | None = None) -> int:
         if not runs:
             raise FurutaError(f"no runs: the model has no config.{a.split}; give --runs")
         H = a.horizon
+        if a.predictor_lead_in and (a.lead_in_zero or model.lead_in is None):
+            raise FurutaError("--predictor-lead-in needs a model identified with a lead-in rule (closed_loop.lead_in) "
+                              "and no --lead-in-zero")
         rows = []
         zero = _lead_in_zero(model, read_result(a.model), a.bags, a.lead_in_zero) if a.lead_in_zero else None
         base = model
         for stem in runs:
-            exp = read_experiment(Path(a.bags) / stem)
+            exp = read_experiment(_bag(a.bags, stem))
             if zero is not None:
                 model = zero(exp)
             ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
             k0 = int(round(a.start / exp.ts))
-            dist = {"disturbance": tuple(a.disturbance)}
+            dist = {"disturbance": tuple(a.disturbance), "lead_in_zero": a.predictor_lead_in}
             if a.disturbance_weight is not None:
                 dist["disturbance_weight"] = a.disturbance_weight
             row = {"run": stem, "n_measurements": exp.n}
+            hp = fp = None
             if not a.no_horizon:
                 opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations)) if v is not None}
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
@@ -126,13 +139,20 @@ def main(argv: list[str] | None = None) -> int:
             if not a.no_closed_loop and ctrl is not None:
                 opt = {} if a.cl_window is None else {"window": a.cl_window}
                 fp = FreeRunPredictor(model, controller=ctrl, **opt, **dist)
-                cth, cbe, _, _ = stream(fp, exp, k0)
+                k_feed = 0 if a.predictor_lead_in else k0  # the predictor's lead-in needs the run from its start
+                cth, cbe, _, _ = stream(fp, exp, k_feed)
+                cth, cbe = cth[k0 - k_feed:], cbe[k0 - k_feed:]
                 y_th, y_be = exp.theta[k0:], exp.beta[k0:]
                 row.update({"closed_loop.theta_fit": fit_percent(y_th, cth, transient=0),
                             "closed_loop.beta_fit": fit_percent(y_be, cbe, transient=0),
                             "closed_loop.max_abs_beta_err_deg": float(np.max(np.abs(y_be - cbe))) * 180 / math.pi,
                             "closed_loop.max_abs_beta_err_at_s": (k0 + int(np.argmax(np.abs(y_be - cbe)))) * exp.ts,
                             "closed_loop.resets": fp.n_resets, "closed_loop.window": fp.window})
+            if a.predictor_lead_in:
+                used = [pr for pr in (hp, fp) if pr is not None]
+                row["grav_off_shift_deg"] = math.degrees(used[0].lead_in_values.get("grav_off", base.params["grav_off"])
+                                                         - base.params["grav_off"])
+                row["lead_in_swaps"] = sum(pr.n_lead_in_swaps for pr in used)
             if zero is not None:
                 row["grav_off_shift_deg"] = math.degrees(model.params["grav_off"] - base.params["grav_off"])
             rows.append(row)
@@ -163,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                                            "closed_loop_window": rows[0].get("closed_loop.window"),
                                            "disturbance": a.disturbance, "disturbance_weight": weight,
                                            "stage": a.stage, "lead_in_zero": a.lead_in_zero,
+                                           "predictor_lead_in": a.predictor_lead_in, "start": a.start,
                                            "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 0
@@ -216,7 +237,7 @@ def _lead_in_zero(model, result: dict, bags: str, window):
     if result.get("protocol", {}).get("lead_in") is not None:
         ref = 0.0  # fitted with per-run lead-in zeros: grav_off is already the correction to them
     else:
-        ref = float(np.mean([z(read_experiment(Path(bags) / Path(b).name)) for b in result["config"]["train"]]))
+        ref = float(np.mean([z(read_experiment(_bag(bags, Path(b).name))) for b in result["config"]["train"]]))
 
     def shifted(exp):
         v = dict(model.params)
@@ -224,6 +245,14 @@ def _lead_in_zero(model, result: dict, bags: str, window):
         return dataclasses.replace(model, params=v)
 
     return shifted
+
+
+def _bag(dirs, stem: str) -> Path:
+    """The run ``stem`` in the first of the bag directories ``dirs`` that holds it (else in the first)."""
+    for d in dirs:
+        if (Path(d) / stem).exists():
+            return Path(d) / stem
+    return Path(dirs[0]) / stem
 
 
 def _ctrl(d):

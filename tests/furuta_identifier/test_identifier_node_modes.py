@@ -15,7 +15,7 @@ from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from furuta_identifier.identifier_node import REFERENCE_TOPICS, STREAM, IdentifierNode  # noqa: E402
-from furuta_model.io.results import load_model, write_result  # noqa: E402
+from furuta_model.io.results import load_model, model_to_dict, write_result  # noqa: E402
 from furuta_model.streaming import HorizonPredictor  # noqa: E402
 from furuta_sim_node.testing import RosHarness, free_domain_id  # noqa: E402
 
@@ -116,6 +116,41 @@ def test_horizon_mode_publishes_one_prediction_and_its_error_per_measurement(tmp
         f.send(exp.n - 5, exp.n, every=1)  # a stamp jump back too, but the reset comes first
         assert h.spin_until(lambda: len(err) >= exp.n + 5, 10.0)
         assert err[exp.n].position[1] == 0.0
+
+
+def _lead_in_core():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("lead_in", REPO / "tests/furuta_model/test_streaming_lead_in.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_lead_in_model_takes_each_runs_zero_and_reset_restarts_it(tmp_path) -> None:
+    LI = _lead_in_core()
+    m = LI.model()
+    res = write_result({**model_to_dict(m), "controller": CORE.CTRL.as_dict()}, tmp_path / "lead")
+    exp = LI.lead_in_run(n=LI.T_B + 100)
+    with RosHarness(free_domain_id(48)) as h:
+        node = _node(h, model=str(res), mode="horizon", horizon=20, window=20, on_lag="hold_order")
+        assert node.model.lead_in == (1.0, 4.0) and node.predictor.lead_in == (1.0, 4.0)
+        f = Feeder(h, exp)
+        f.ready(node)
+        f.send(0, exp.n)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction"]) >= exp.n, 60.0)
+        pred = f.got["/furuta/prediction"]
+        assert node.predictor.n_lead_in_swaps == 1 and node.predictor.notes == []  # swapped once, logged
+        assert node.predictor.lead_in_values["grav_off"] == pytest.approx(LI.ZERO, abs=3e-4)
+        ref = LI.stream(LI.HorizonPredictor(load_model(res), horizon=20, window=20, controller=CORE.CTRL), exp)
+        np.testing.assert_allclose([p.position[1] for p in pred], [r.beta for r in ref], rtol=0, atol=1e-12)
+        # ~/reset: a new run, whose lead-in starts again (the fitted zero until its t_b)
+        assert _call(h, f.c, "/furuta_identifier/reset").success
+        f.send(0, 10, every=1)
+        assert h.spin_until(lambda: len(pred) >= exp.n + 10, 10.0)
+        assert node.predictor.lead_in_values == {} and node.predictor.plant is node.predictor._fitted_plant
+    with RosHarness(free_domain_id(49)) as h:  # lead_in_zero false: the fitted zero for every run
+        assert _node(h, model=str(res), mode="horizon", lead_in_zero=False).predictor.lead_in is None
 
 
 def test_disturbance_parameters_reach_the_predictor(tmp_path) -> None:

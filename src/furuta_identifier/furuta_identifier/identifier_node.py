@@ -55,6 +55,15 @@ model, ``disturbance`` (comma-separated, of ``grav_off``, ``u_off``: a pendulum-
 input offset) adds slowly varying disturbances to it (``disturbance_weight``: their random-walk prior),
 :data:`furuta_model.streaming.DISTURBANCES`; default none.
 
+``lead_in_zero`` (default true): a physical model identified with a lead-in rule (``closed_loop.lead_in``
+with ``lead_in_estimate``, recorded in its ``result.json``) runs as identified: every run (the stream's
+first measurement, or the first after ``~/reset`` or a stamp going back, is its start t0) takes its
+pendulum zero from its own measurements t0 + t_a .. t0 + t_b (the identification's
+:func:`furuta_model.protocols.lead_in_means`), the fitted value before, and from t0 + t_b on predicts with
+it (one model swap, logged with the zero; in ``closed_loop`` the free run re-anchors there). A run whose
+references move inside the lead-in keeps the fitted value, with a warning. False: the fitted value for
+every run. A model without a rule is unaffected.
+
 ``pairing``: ``order`` (default: the k-th message of each input with the k-th JointState; std_msgs/
 Float64 carries no stamp, and every publisher here sends one input per JointState in order, so this
 is pairing by sample and a lagging node never pairs the wrong voltage) or ``latest`` (the input in
@@ -263,6 +272,8 @@ class IdentifierNode(Node):
         # the moving-horizon estimate's disturbance model (furuta_model.streaming.DISTURBANCES), comma-separated
         self._disturbance = tuple(n.strip() for n in str(decl("disturbance", "").value).split(",") if n.strip())
         self._disturbance_weight = float(decl("disturbance_weight", DEFAULT_DISTURBANCE_WEIGHT, dyn).value)
+        # a model identified with a lead-in rule takes each run's zero from its own lead-in (streaming._Stream)
+        self._lead_in_zero = bool(decl("lead_in_zero", True).value)
         self._pairing = decl("pairing", "order").value
         self._gap = float(decl("gap_periods", 5.0, dyn).value)
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
@@ -395,6 +406,12 @@ class IdentifierNode(Node):
         return None
 
     def _make_predictor(self, model: IdentifiedModel) -> Any:
+        if model.lead_in is not None:
+            self.get_logger().info(
+                f"model identified with a lead-in rule ({'+'.join(model.lead_in_estimate)} from each run's "
+                f"{model.lead_in[0]:g}-{model.lead_in[1]:g} s): "
+                + ("the predictor takes each run's own from its lead-in" if self._lead_in_zero and model.structure ==
+                   "physical" else "lead_in_zero false: the fitted values for every run"))
         if self._disturbance and model.structure != "physical":
             self.get_logger().warning(f"disturbance {list(self._disturbance)} ignored: the disturbance model shifts "
                                       f"parameters of the physical structure, and the model is {model.describe()}")
@@ -408,7 +425,7 @@ class IdentifierNode(Node):
                                   ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
                                   gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
                                   disturbance=self._disturbance if model.structure == "physical" else (),
-                                  disturbance_weight=self._disturbance_weight)
+                                  disturbance_weight=self._disturbance_weight, lead_in_zero=self._lead_in_zero)
         return make
 
     def _warm(self, model: IdentifiedModel) -> None:
@@ -707,7 +724,7 @@ class IdentifierNode(Node):
         elif self._lagging:
             self._lagging = False
             if self._dropped_run:
-                self.predictor.reset(f"caught up: {self._dropped_run} measurement(s) dropped")
+                self.predictor.reset(f"caught up: {self._dropped_run} measurement(s) dropped", new_run=False)
                 self.get_logger().warning(f"caught up after dropping {self._dropped_run} measurement(s) "
                                           f"({self.n_dropped} in all); re-initialising from the latest",
                                           throttle_duration_sec=1.0)
@@ -736,6 +753,10 @@ class IdentifierNode(Node):
             return
         if pr.reset_reason is not None and pr.reset_reason != "start":
             self.get_logger().warning(f"predictor re-initialised: {pr.reset_reason}", throttle_duration_sec=1.0)
+        notes = getattr(self.predictor, "notes", None)
+        if notes:  # the lead-in's swap and the zero it estimated (or why it kept the fitted one)
+            for level, text in self.predictor.pop_notes():
+                (self.get_logger().warning if level == "warning" else self.get_logger().info)(text)
         mp, me = self._msg_pred, self._msg_err
         mp.header.stamp = me.header.stamp = msg.header.stamp
         mp.position = [pr.theta, pr.beta]

@@ -15,6 +15,12 @@ stream is interrupted: a stamp that does not advance (jump back: the source was 
 or a gap longer than ``gap_periods`` sample periods (lost messages, a paused source), or a prediction
 that diverged. Each such event is reported in :attr:`Prediction.reset_reason` so the caller can log it.
 
+A physical model identified with a lead-in rule (``IdentifiedModel.lead_in``, ``closed_loop.lead_in`` of
+its configuration) runs as identified in :class:`HorizonPredictor` and :class:`FreeRunPredictor`: each
+run's constants (its pendulum zero) come from its own lead-in, ``t_a .. t_b`` s after the run's first
+measurement, by the identification's functions (:func:`furuta_model.protocols.lead_in_means`), and are
+swapped in once at ``t_b`` (``lead_in_zero=False``: the fitted values throughout).
+
 Rates: a measured state may lack velocities; they are then estimated from the previous measured sample
 (a backward difference), and taken as 0 on the very first sample.
 """
@@ -28,11 +34,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .bias import DEFAULT_CUTOFF, CausalBiasCorrector
-from .errors import InvalidInputError
+from .errors import FurutaError, InvalidInputError
+from .experiment import Experiment
 from .initial_state import pre_sample_state
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 from .plant import PhysicalPlant, make_plant
+from .protocols.lead_in import lead_in_means, lead_in_shift, lead_in_unquiet
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
@@ -143,8 +151,9 @@ class StreamingPredictor:
         """True once a sample has initialised the model."""
         return self._last_stamp is not None
 
-    def reset(self, reason: str = "reset requested") -> None:
-        """Forget the stream: the next sample re-initialises from its measured state."""
+    def reset(self, reason: str = "reset requested", new_run: bool = True) -> None:
+        """Forget the stream: the next sample re-initialises from its measured state (``new_run``: as
+        the other predictors take it; the paper's model has no lead-in constants)."""
         self._last_stamp = None
         self._last_meas = None
         self._pending_reason = reason
@@ -326,13 +335,38 @@ def _pd_filter(g: float, c: float, y: float, e_prev: float, e: float) -> float:
     return c * (y + g * (e - e_prev))
 
 
+class _LeadIn:
+    """A run's lead-in as it streams in: samples from the run's start ``t0`` until ``t0 + t_b``, then
+    the :class:`~furuta_model.experiment.Experiment` they make (sample k = the k-th since ``t0``), which
+    the identification's own functions read (:func:`~furuta_model.protocols.lead_in_means`)."""
+
+    def __init__(self, t0: float, ts: float, window: tuple[float, float]) -> None:
+        self.t0, self.ts = t0, ts
+        self.b = int(round(float(window[1]) / ts))
+        self.rows: list[tuple[float, ...]] = []
+
+    def add(self, stamp: float, vals: dict[str, float]) -> bool:
+        """Take the sample at ``stamp``; True once the lead-in is complete (this sample is past it)."""
+        if int(round((stamp - self.t0) / self.ts)) >= self.b:
+            return True
+        self.rows.append((vals["u"], vals["theta"], vals["beta"], vals["tt"], vals["ta"], vals["ff"]))
+        return False
+
+    def experiment(self) -> Experiment:
+        r = np.array(self.rows, dtype=np.float64).reshape(-1, 6)
+        return Experiment("stream lead-in", self.ts, r[:, 0].copy(), r[:, 1].copy(), r[:, 2].copy(),
+                          extras={"target_theta": r[:, 3].copy(), "target_alpha": r[:, 4].copy(),
+                                  "feedforward": r[:, 5].copy()})
+
+
 class _Stream:
     """What the k-step-ahead and the closed-loop predictors share: the input checks, the interruption
     rule, the held history (with the controller's filter states on the measured angles), the
     moving-horizon state estimate."""
 
     def __init__(self, plant: Any, ts: float, window: int, keep: int, gap_periods: float, iterations: int,
-                 disturbance: Sequence[str] = (), disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
+                 disturbance: Sequence[str] = (), disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT,
+                 model: Any = None, lead_in_zero: bool = True) -> None:
         self.plant = plant
         self.ts = _finite("ts", ts)
         if self.ts <= 0:
@@ -355,6 +389,74 @@ class _Stream:
         c = getattr(plant, "controller", None)
         self._gc = None if c is None else c.filter_coefficients(self.ts)
         self._init_disturbance(disturbance, disturbance_weight)
+        self._init_lead_in(model, lead_in_zero)
+
+    def _init_lead_in(self, model: Any, enabled: bool) -> None:
+        """The model's lead-in rule (:attr:`IdentifiedModel.lead_in`), applied when ``enabled``."""
+        rule = getattr(model, "lead_in", None) if isinstance(self.plant, PhysicalPlant) else None
+        #: The lead-in rule in use, ``(t_a, t_b)`` s after the stream's start, and what it estimates; None: the
+        #: fitted constants hold for the whole stream (a model without a rule, or ``lead_in_zero=False``).
+        self.lead_in: tuple[float, float] | None = None if (rule is None or not enabled) else tuple(rule)
+        est = tuple(getattr(model, "lead_in_estimate", ()) or ())
+        self.lead_in_estimate: tuple[str, ...] = est if self.lead_in else ()
+        self._fitted_plant = self.plant
+        self._li: _LeadIn | None = None
+        self.n_lead_in_swaps = 0
+        #: The constants in use from this run's lead-in, by name (the value the model runs with, e.g. the
+        #: run's ``grav_off`` in rad); empty before ``t_b`` or when the lead-in was refused.
+        self.lead_in_values: dict[str, float] = {}
+        self.notes: list[tuple[str, str]] = []
+        self._li_new_run = False
+
+    def pop_notes(self) -> list[tuple[str, str]]:
+        """Events since the last call, ``(level, message)`` with level ``"info"`` or ``"warning"`` (the
+        lead-in's model swap and the zero it estimated, or why it kept the fitted one), for the caller to log."""
+        out, self.notes = self.notes, []
+        return out
+
+    def _lead_in_restart(self, stamp: float) -> None:
+        """A new run: the fitted constants again, the lead-in collected afresh from ``stamp``."""
+        self.plant = self._fitted_plant  # the stream re-initialises from this sample anyway
+        self._J = None
+        self.lead_in_values = {}
+        self._li = _LeadIn(stamp, self.ts, self.lead_in) if self.lead_in is not None else None  # type: ignore[arg-type]
+
+    def _lead_in_sample(self, stamp: float, vals: dict[str, float]) -> None:
+        """Collect one sample of the lead-in; at ``t0 + t_b`` estimate the run's constants and swap once."""
+        li = self._li
+        if li is None or not li.add(stamp, vals):
+            return
+        self._li = None
+        exp = li.experiment()
+        why = lead_in_unquiet(exp, self.lead_in)  # type: ignore[arg-type]
+        if why is not None:
+            self.notes.append(("warning", f"lead-in zero not applied, the fitted constants kept: {why}"))
+            return
+        try:
+            means = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
+            p = self._fitted_plant.p
+            from ._kernels_real import PHYS_NAMES
+            shift = lead_in_shift(self.lead_in_estimate, means, p[PHYS_NAMES.index("g_th")],
+                                  p[PHYS_NAMES.index("k_th")])
+            q = p.copy()
+            for n, dv in shift.items():
+                q[PHYS_NAMES.index(n)] += dv
+            new = PhysicalPlant(q, self._fitted_plant.ts, self._fitted_plant.controller)
+        except FurutaError as e:
+            self.notes.append(("warning", f"lead-in zero not applied, the fitted constants kept: {e}"))
+            return
+        self.plant = new  # the one swap: every window from here on runs the run's own constants
+        self._J = None
+        self.n_lead_in_swaps += 1
+        self.lead_in_values = {n: float(q[PHYS_NAMES.index(n)]) for n in shift}
+        self._on_model_swap()
+        told = ", ".join(f"{n} {v:+.6f}" + (f" rad ({math.degrees(v):+.4f} deg)" if n == "grav_off" else " V")
+                         + f", fitted {float(p[PHYS_NAMES.index(n)]):+.6f}" for n, v in self.lead_in_values.items())
+        ta, tb = self.lead_in  # type: ignore[misc]
+        self.notes.append(("info", f"lead-in {ta:g}-{tb:g} s: the run's {told}; predicting with it from {stamp:.3f} s"))
+
+    def _on_model_swap(self) -> None:
+        """What a predictor does when the lead-in swaps its model mid-stream (nothing here)."""
 
     def _init_disturbance(self, names: Sequence[str], weight: float) -> None:
         names = tuple(str(n) for n in (names or ()))
@@ -393,14 +495,25 @@ class _Stream:
         p[self._d_idx] += self._d if d is None else d
         return p
 
-    def reset(self, reason: str = "reset requested") -> None:
-        """Forget the stream: the next sample starts afresh from its measured state."""
+    def reset(self, reason: str = "reset requested", new_run: bool = True) -> None:
+        """Forget the stream: the next sample starts afresh from its measured state.
+
+        ``new_run``: the next sample starts a new run, so a lead-in rule (:attr:`lead_in`) takes its
+        constants afresh from it; False (e.g. a node catching up after dropped measurements): the run's
+        constants stay."""
         self._last_stamp = None
         self._pending = reason
+        if new_run:
+            self._li_new_run = True
 
     def _ingest(self, stamp: float, u: float, th: float, be: float, refs: tuple[float, float, float]) -> str | None:
         reason = _interrupt_reason(self._last_stamp, stamp, self.ts, self.gap_periods, self._pending)
         if reason is not None:
+            # a new run (the start, a reset, a stamp going back) takes its lead-in afresh; a gap does not
+            if self.lead_in is not None and (reason == "start" or self._li_new_run
+                                             or reason.startswith("stamp jumped back")):
+                self._lead_in_restart(stamp)
+            self._li_new_run = False
             self.h.clear()
             self._guess = None
             self._J = None
@@ -420,6 +533,8 @@ class _Stream:
                         e_al=e_al)
         self.h.append(**vals)
         self._last_stamp = stamp
+        if self._li is not None:
+            self._lead_in_sample(stamp, vals)
         return reason
 
     def _first_guess(self, i: int, omega: float | None, beta_dot: float | None) -> NDArray[np.float64]:
@@ -560,11 +675,11 @@ class HorizonPredictor(_Stream):
     def __init__(self, model: Any, *, horizon: int = DEFAULT_HORIZON, ts: float | None = None,
                  memory: int | None = DEFAULT_MEMORY, controller: Any = None, window: int = DEFAULT_WINDOW,
                  iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
-                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
+                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True) -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
         super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
-                         disturbance_weight)
+                         disturbance_weight, model=model, lead_in_zero=lead_in_zero)
 
     def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
                beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
@@ -630,12 +745,13 @@ class FreeRunPredictor(_Stream):
     def __init__(self, model: Any, *, controller: Any = None, ts: float | None = None,
                  window: int = DEFAULT_FREE_RUN_WINDOW, iterations: int = 3,
                  gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
-                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> None:
+                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True) -> None:
         plant = make_plant(model, ts=ts, controller=controller)
         if not isinstance(plant, PhysicalPlant):
             raise InvalidInputError("the free-run predictor steps the physical structure; for the paper's model "
                                     "use StreamingPredictor (open loop)")
-        super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations, disturbance, disturbance_weight)
+        super().__init__(plant, plant.ts, window, window + 4, gap_periods, iterations, disturbance, disturbance_weight,
+                         model=model, lead_in_zero=lead_in_zero)
         self.jacobian_every = 1
         self._x: NDArray[np.float64] | None = None  # simulated state at the newest sample
         self._filt: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # after the sample before it
@@ -665,6 +781,15 @@ class FreeRunPredictor(_Stream):
         return Prediction(k=h.total - 1, stamp=stamp, theta=pt, omega=pw, beta=pb, beta_dot=pbd, beta_corrected=pb,
                           bias=0.0, reset_reason=reason, horizon=h.total - 1 if self._x is not None else 0,
                           error_theta=vals[1] - pt, error_beta=vals[2] - pb)
+
+    def _on_model_swap(self) -> None:
+        """The lead-in's swap re-anchors the free run: its state is estimated afresh over the next ``window``
+        samples (the model from that estimate meanwhile), as the identification starts the loop at the
+        lead-in's end; the history and the controller's filter states stay."""
+        h = self.h
+        self._x = None
+        self._a0 = h.total - 1
+        self._guess = self._first_guess(h.n - 1, None, None)
 
     def _warm(self, t: int, reason: str | None) -> tuple[float, float, float, float, str | None]:
         """Estimate the initial state from the first ``window`` samples (the model from the estimate)."""
@@ -741,7 +866,7 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
                    ts: float | None = None, memory: int | None = DEFAULT_MEMORY,
                    gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
                    window: int | None = None, disturbance: Sequence[str] = (),
-                   disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT) -> Any:
+                   disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True) -> Any:
     """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
 
     * ``open_loop``: the model from the first measured state, driven by the voltage
@@ -753,7 +878,11 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     ``window``: the state-estimation window, samples (None: the mode's default, :data:`DEFAULT_WINDOW`
     in ``horizon``, :data:`DEFAULT_FREE_RUN_WINDOW` for a free run). ``disturbance`` (and its
     ``disturbance_weight``): estimated beside the state in the modes that estimate one (``horizon``,
-    ``closed_loop``, ``open_loop`` of a physical structure).
+    ``closed_loop``, ``open_loop`` of a physical structure). ``lead_in_zero``: a physical model identified
+    with a lead-in rule (:attr:`~furuta_model.io.results.IdentifiedModel.lead_in`) takes the run's own
+    constants from its lead-in, ``t_a .. t_b`` s after the stream's start or a reset, and predicts with them
+    from ``t_b`` on (one model swap; the fitted values before); False: the fitted values throughout. A model
+    without a rule is unaffected.
     """
     from .io.results import IdentifiedModel
 
@@ -763,18 +892,20 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     if mode == "horizon":
         return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller,
                                 window=DEFAULT_WINDOW if window is None else window,
-                                gap_periods=gap_periods, disturbance=disturbance, disturbance_weight=disturbance_weight)
+                                gap_periods=gap_periods, disturbance=disturbance, disturbance_weight=disturbance_weight,
+                                lead_in_zero=lead_in_zero)
     if mode == "closed_loop":
         if controller is None:
             raise InvalidInputError("closed_loop mode needs the run's controller (a controller file, as "
                                     "furuta-import-csv takes)")
         return FreeRunPredictor(model, controller=controller, ts=ts,
                                 window=DEFAULT_FREE_RUN_WINDOW if window is None else window, gap_periods=gap_periods,
-                                disturbance=disturbance, disturbance_weight=disturbance_weight)
+                                disturbance=disturbance, disturbance_weight=disturbance_weight,
+                                lead_in_zero=lead_in_zero)
     if physical:
         return FreeRunPredictor(model, ts=ts, window=DEFAULT_FREE_RUN_WINDOW if window is None else window,
                                 gap_periods=gap_periods, disturbance=disturbance,
-                                disturbance_weight=disturbance_weight)
+                                disturbance_weight=disturbance_weight, lead_in_zero=lead_in_zero)
     if disturbance:
         raise InvalidInputError("a disturbance estimate needs the physical structure (a result.json of it)")
     params = model.paper_params() if isinstance(model, IdentifiedModel) else model

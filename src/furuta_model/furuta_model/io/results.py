@@ -477,6 +477,15 @@ class IdentifiedModel:
         The configuration's controller gains (for closed-loop prediction of runs that carry none).
     source : str
         Where it came from (a path, or ``"parameters"``).
+    summary : dict
+        The result's held-out summary, as recorded.
+    lead_in : (float, float) or None
+        The lead-in rule the model was identified with (physical structure, ``closed_loop.lead_in``):
+        every run takes the constants ``lead_in_estimate`` from its own samples ``[t_a, t_b)`` s after its
+        start (:func:`furuta_model.protocols.lead_in_means`), and the fitted ``grav_off`` / ``u_off`` are
+        the shared correction to them; None: the fitted values hold for every run.
+    lead_in_estimate : tuple of str
+        The constants taken from the lead-in (:data:`furuta_model.protocols.LEAD_IN_ESTIMATES`).
     """
 
     structure: str
@@ -487,6 +496,8 @@ class IdentifiedModel:
     controller: Mapping[str, float] | None = None
     source: str = "parameters"
     summary: Mapping[str, Any] = field(default_factory=dict)
+    lead_in: tuple[float, float] | None = None
+    lead_in_estimate: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.structure not in STRUCTURES:
@@ -524,7 +535,9 @@ class IdentifiedModel:
         if self.structure == "paper":
             return f"paper model {self.paper_params()} (M = {self.memory}, Ts = {self.ts:g} s) from {self.source}"
         on = ", ".join(self.effects) or "no effects"
-        return f"physical model ({len(self.effects)} effects: {on}; Ts = {self.ts:g} s) from {self.source}"
+        rule = "" if self.lead_in is None else (f"; {'+'.join(self.lead_in_estimate)} from each run's lead-in "
+                                                f"{self.lead_in[0]:g}-{self.lead_in[1]:g} s")
+        return f"physical model ({len(self.effects)} effects: {on}; Ts = {self.ts:g} s{rule}) from {self.source}"
 
 
 
@@ -544,8 +557,13 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
         bad = [k for k, v in vals.items() if v is None or not math.isfinite(float(v))]
         if bad:
             raise DataError(f"{source}: parameters {bad} are not finite numbers")
+        # the lead-in rule it was identified with (protocols.ClosedLoop): per-run constants from each run's lead-in
+        proto: Mapping[str, Any] = d["protocol"] if isinstance(d.get("protocol"), Mapping) else {}
+        rule = proto.get("lead_in")
+        est = tuple(str(v) for v in (proto.get("lead_in_estimate") or ())) if rule is not None else ()
+        window = (float(rule[0]), float(rule[1])) if rule is not None and est else None
         return IdentifiedModel("physical", {k: float(v) for k, v in vals.items()}, tuple(st.get("effects") or ()),
-                               ts, None, d.get("controller"), source, summary)
+                               ts, None, d.get("controller"), source, summary, window, est)
     p = d.get("params") or {}
     missing = [k for k in ("alpha", "a", "b", "gl", "d", "k") if k not in p]
     if missing:
@@ -578,6 +596,8 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
     if model.structure == "physical":
         d["structure"] = {"name": "physical", "effects": list(model.effects), "values": dict(model.params)}
         d["controller"] = None if model.controller is None else dict(model.controller)
+        if model.lead_in is not None:
+            d["protocol"] = {"lead_in": list(model.lead_in), "lead_in_estimate": list(model.lead_in_estimate)}
     else:
         d["structure"] = "paper"
     return _clean(d)  # type: ignore[no-any-return]

@@ -4,7 +4,7 @@ first scored sample (:data:`LEAD_IN_ESTIMATES`, :func:`lead_in_means`).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -36,6 +36,53 @@ def lead_in_means(exp: Experiment, window: Sequence[float]) -> tuple[float, floa
         raise InvalidInputError(f"experiment {exp.name!r}: the lead-in {list(window)} s holds fewer than 2 samples")
     return (float(np.mean(exp.beta[a:b]) - math.pi), float(np.mean(exp.theta[a:b])), float(np.mean(exp.u[a:b])))
 
+
+
+def lead_in_unquiet(exp: Experiment, window: Sequence[float]) -> str | None:
+    """Why the lead-in ``[t_a, t_b)`` s of ``exp`` is no place to estimate per-run constants: a reference
+    (``feedforward``, ``target_theta``, ``target_alpha`` in ``exp.extras``) that moves there; None when
+    the run only balances there (the check identification makes before :func:`lead_in_means`).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from furuta_model.experiment import Experiment
+    >>> tt = np.r_[np.zeros(5), np.full(5, 0.2)]
+    >>> e = Experiment("run", 0.1, np.ones(10), np.zeros(10), np.full(10, np.pi), extras={"target_theta": tt})
+    >>> lead_in_unquiet(e, (0.0, 0.4)) is None, lead_in_unquiet(e, (0.2, 0.8))[:35]
+    (True, "experiment 'run': target_theta vari")
+    """
+    a, b = (int(round(float(t) / exp.ts)) for t in window)
+    for nm in ("feedforward", "target_theta", "target_alpha"):  # the estimate assumes a run at rest there
+        x = exp.extras.get(nm)
+        if x is not None and np.ptp(np.asarray(x)[a:min(b, exp.n)]) > 1e-9:
+            return (f"experiment {exp.name!r}: {nm} varies within the lead-in {window[0]:g}-{window[1]:g} s "
+                    f"(by {np.ptp(np.asarray(x)[a:min(b, exp.n)]):.3g}): per-run constants are estimated where the run "
+                    f"only balances; give a quiet lead_in or switch lead_in_estimate off")
+    return None
+
+
+def lead_in_shift(estimate: Sequence[str], means: tuple[float, float, float], g_th: Any, k_th: Any
+                  ) -> dict[str, Any]:
+    """What a run's lead-in adds to the fitted constants ``estimate`` (:data:`LEAD_IN_ESTIMATES`).
+
+    ``means``: the run's :func:`lead_in_means` (``beta - pi``, ``theta``, ``u``); ``g_th``, ``k_th``: the
+    base tilt and the arm spring (floats, or arrays of candidate parameter sets). ``grav_off`` moves by
+    ``mean(beta - pi) - g_th mean(theta)`` (the balanced pendulum's zero less the tilt's share), ``u_off``
+    by ``k_th mean(theta) - mean(u)``.
+
+    Examples
+    --------
+    >>> {k: round(v, 9) for k, v in lead_in_shift(("grav_off",), (0.01, 0.1, 0.0), 0.05, 0.0).items()}
+    {'grav_off': 0.005}
+    """
+    mb, mt, mu = means
+    out: dict[str, Any] = {}
+    if "grav_off" in estimate:
+        out["grav_off"] = mb - g_th * mt
+    if "u_off" in estimate:
+        out["u_off"] = k_th * mt - mu
+    return out
 
 
 def _check_lead_in(lead_in: Sequence[float] | None, estimate: Sequence[str], start_time: float

@@ -14,7 +14,7 @@ from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import transient_samples
 from ..params import FurutaParams
-from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_means
+from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_means, lead_in_shift, lead_in_unquiet
 from .parameters import ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PHYS_NAMES
 from .signals import RealSignals, Smoothing, _experiments, real_signals
 
@@ -124,15 +124,10 @@ class _Physical:
         hit = self._cache.get(key)  # type: ignore[call-overload]
         if hit is not None and hit[0] is exp:
             return hit[1]
+        bad = lead_in_unquiet(exp, self.lead_in)  # type: ignore[arg-type]
+        if bad is not None:
+            raise InvalidInputError(bad)
         v = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
-        a, b = (int(round(t / exp.ts)) for t in self.lead_in)  # type: ignore[union-attr]
-        for nm in ("feedforward", "target_theta", "target_alpha"):  # the estimate assumes a run at rest there
-            x = exp.extras.get(nm)
-            if x is not None and np.ptp(np.asarray(x)[a:min(b, exp.n)]) > 1e-9:
-                raise InvalidInputError(
-                    f"experiment {exp.name!r}: {nm} varies within the lead-in {self.lead_in[0]:g}-{self.lead_in[1]:g} s "  # type: ignore[index]
-                    f"(by {np.ptp(np.asarray(x)[a:min(b, exp.n)]):.3g}): per-run constants are estimated where the run "
-                    f"only balances; give a quiet lead_in or switch lead_in_estimate off")
         self._cache[key] = (exp, v)  # type: ignore[index]
         return v
 
@@ -142,12 +137,12 @@ class _Physical:
         added (``lead_in_estimate``); ``P`` itself when there are none."""
         if not self.lead_in_estimate:
             return P
-        mb, mt, mu = self.lead_in_values(exp)
         Q = np.array(P, dtype=np.float64, copy=True)
-        if "grav_off" in self.lead_in_estimate and "grav_off" in names:
-            Q[:, names.index("grav_off")] += mb - P[:, names.index("g_th")] * mt
-        if "u_off" in self.lead_in_estimate and "u_off" in names:
-            Q[:, names.index("u_off")] += P[:, names.index("k_th")] * mt - mu
+        est = tuple(n for n in self.lead_in_estimate if n in names)
+        shift = lead_in_shift(est, self.lead_in_values(exp), P[:, names.index("g_th")] if "grav_off" in est else 0.0,
+                              P[:, names.index("k_th")] if "u_off" in est else 0.0)
+        for n, dv in shift.items():
+            Q[:, names.index(n)] += dv
         return np.ascontiguousarray(Q)
 
     def _signals(self, exp: Experiment) -> RealSignals:
