@@ -101,13 +101,15 @@ def load_kernels(path: str):
     return sys.modules[name]
 
 
-def against(path: str, rounds: int) -> int:
-    """Old kernel file against the tree's, interleaved in one process (see the module docstring)."""
+def bench_inputs():
+    """The benchmark's batch: 25 parameter sets 5 % around the paper's on 5 two-tone 30 s records.
+
+    Returns the generator (for later draws), n, n_exp, n_set, the inputs, the sets and the packed
+    arrays the kernel takes (U, lengths, Yth, Ybe, X0, start).
+    """
     from furuta_model import PAPER_PARAMS, simulate
-    from furuta_model import _kernels as new
     from furuta_model.hybrid import _pack_inputs, _pack_x0
 
-    old = load_kernels(path)
     rng = np.random.default_rng(0)
     n, n_exp, n_set = 15_000, 5, 25
     t = np.arange(n) * 0.002
@@ -119,6 +121,15 @@ def against(path: str, rounds: int) -> int:
     Ybe = np.stack([tr.beta for tr in truth])
     X0 = _pack_x0(None, n_set, n_exp)
     start = np.full(n_exp, 250, dtype=np.int64)
+    return rng, n, n_exp, n_set, us, P, U, lengths, Yth, Ybe, X0, start
+
+
+def against(path: str, rounds: int) -> int:
+    """Old kernel file against the tree's, interleaved in one process (see the module docstring)."""
+    from furuta_model import _kernels as new
+
+    old = load_kernels(path)
+    rng, n, n_exp, n_set, us, P, U, lengths, Yth, Ybe, X0, start = bench_inputs()
     Pb = P[:1] * (1 + 0.05 * rng.standard_normal((32, 6)))
     X0b = np.zeros((32, 1, 4))
     res = np.empty(32)
@@ -172,20 +183,9 @@ def main(argv: list[str] | None = None) -> int:
         return against(args.against, args.rounds)
     from furuta_model import PAPER_PARAMS, batch_cost, simulate
     from furuta_model import _kernels
-    from furuta_model.hybrid import _pack_inputs, _pack_x0
 
-    rng = np.random.default_rng(0)
-    n, n_exp, n_set = 15_000, 5, 25
-    t = np.arange(n) * 0.002
-    us = [0.4 * np.sin(2 * np.pi * rng.uniform(0.3, 2) * t) + 0.2 * np.sin(2 * np.pi * rng.uniform(2, 5) * t) for _ in range(n_exp)]
-    truth = [simulate(PAPER_PARAMS, u) for u in us]
-    P = PAPER_PARAMS.to_array() * (1 + 0.05 * rng.standard_normal((n_set, 6)))
     # the optimizer's hot call: pre-packed arrays straight into the fused kernel
-    U, lengths = _pack_inputs(us)
-    Yth = np.stack([tr.theta for tr in truth])
-    Ybe = np.stack([tr.beta for tr in truth])
-    X0 = _pack_x0(None, n_set, n_exp)
-    start = np.full(n_exp, 250, dtype=np.int64)
+    rng, n, n_exp, n_set, us, P, U, lengths, Yth, Ybe, X0, start = bench_inputs()
     out = np.empty((n_set, n_exp))
 
     def batched() -> None:
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(p10 {np.percentile(t_old, 10):.1f} ms, CPU {np.median(c_old):.1f} ms), {np.median(t_old) / med:.1f}x slower; "
           f"same costs to {np.max(np.abs(out / out_serial - 1)):.0e} relative")
     _per_lane_figures(_kernels, P, U, Yth, Ybe)
-    med_w, _ = _timeit(lambda: batch_cost(P, us, [tr.theta for tr in truth], [tr.beta for tr in truth]), 10)
+    med_w, _ = _timeit(lambda: batch_cost(P, us, list(Yth), list(Ybe)), 10)
     print(f"  same through the public batch_cost() with argument checks and packing: median {med_w:.1f} ms")
     u = us[0]
     simulate(PAPER_PARAMS, u)
