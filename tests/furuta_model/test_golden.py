@@ -203,10 +203,13 @@ sys.path.insert(0, {tests!r})
 import test_golden as tg
 from furuta_model import PAPER_PARAMS, batch_cost
 from furuta_model.hybrid import Stepper
-if {stepper_first}:
+if {first!r} == "stepper":
     s = Stepper(PAPER_PARAMS)
     for _ in range(10):
         s.step(0.1)
+elif {first!r} == "gl_weights":  # called from Python, as structure.py and discrepancy/residuals.py do
+    from furuta_model import _kernels
+    _kernels.gl_weights_nb(0.9, 50)
 P = tg._param_sets()
 us, ths, bes, x0 = tg._experiments()
 J = batch_cost(P, us, ths, bes, x0=x0, memory=50, start=250)
@@ -216,17 +219,18 @@ print(float(np.max(np.abs(J[fin] / want[fin] - 1))))
 """
 
 
-@pytest.mark.parametrize("stepper_first", [True, False])
-def test_costs_do_not_depend_on_what_a_fresh_process_compiles_first(tmp_path, stepper_first: bool) -> None:
+@pytest.mark.parametrize("first", ["stepper", "gl_weights", "costs"])
+def test_costs_do_not_depend_on_what_a_fresh_process_compiles_first(tmp_path, first: str) -> None:
     """On an empty numba cache, a process that builds a Stepper (the nodes' stepper, compiled from
-    Python) before its first cost gets the golden costs, as one that starts with the costs does: a
-    shared callee compiled under different flags once made them differ by 1.6e-6."""
+    Python) or computes GL weights from Python before its first cost gets the golden costs, as one
+    that starts with the costs does: a shared callee compiled under different flags once made them
+    differ by 1.6e-6."""
     import os
     import subprocess
     import sys
 
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
-    code = _ORDER_SCRIPT.format(tests=str(Path(__file__).parent), stepper_first=stepper_first)
+    code = _ORDER_SCRIPT.format(tests=str(Path(__file__).parent), first=first)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
     assert float(out.stdout.strip().splitlines()[-1]) <= RTOL

@@ -60,16 +60,20 @@ def _sincos_small(x):
     return s, c
 
 
-@nb.njit(cache=True)
+_FM = {"reassoc", "contract"}  # reorder sums only; keep inf/NaN semantics for divergence checks
+
+
+# Explicit flags: called from Python (structure.py, discrepancy/residuals.py) and from fastmath kernels
+# (_lane_setup, _kernels_ext._prepare); without its own flags numba compiles it under those of the first
+# caller and caches that version (the hazard test_golden's compile-order test guards, see _lane_setup).
+@nb.njit(cache=True, fastmath=_FM)
 def gl_weights_nb(alpha, n):
+    """Grünwald-Letnikov weights g[0..n-1] of order ``alpha`` (g[j] = g[j-1] (1 - (1 + alpha)/j))."""
     g = np.empty(n)
     g[0] = 1.0
     for j in range(n - 1):
         g[j + 1] = (1.0 - (1.0 + alpha) / (j + 1)) * g[j]
     return g
-
-
-_FM = {"reassoc", "contract"}  # reorder sums only; keep inf/NaN semantics for divergence checks
 
 
 @nb.njit(cache=True, inline="always")
