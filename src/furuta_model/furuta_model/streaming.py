@@ -40,7 +40,7 @@ from .initial_state import pre_sample_state
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 from .plant import PhysicalPlant, make_plant
-from .protocols.lead_in import lead_in_means, lead_in_shift, lead_in_unquiet
+from .protocols.lead_in import lead_in_applied, lead_in_means, lead_in_unquiet
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
@@ -436,11 +436,7 @@ class _Stream:
             means = lead_in_means(exp, self.lead_in)  # type: ignore[arg-type]
             p = self._fitted_plant.p
             from ._kernels_real import PHYS_NAMES
-            shift = lead_in_shift(self.lead_in_estimate, means, p[PHYS_NAMES.index("g_th")],
-                                  p[PHYS_NAMES.index("k_th")])
-            q = p.copy()
-            for n, dv in shift.items():
-                q[PHYS_NAMES.index(n)] += dv
+            q, shifted = lead_in_applied(p, PHYS_NAMES, self.lead_in_estimate, means)
             new = PhysicalPlant(q, self._fitted_plant.ts, self._fitted_plant.controller)
         except FurutaError as e:
             self.notes.append(("warning", f"lead-in zero not applied, the fitted constants kept: {e}"))
@@ -448,7 +444,7 @@ class _Stream:
         self.plant = new  # the one swap: every window from here on runs the run's own constants
         self._J = None
         self.n_lead_in_swaps += 1
-        self.lead_in_values = {n: float(q[PHYS_NAMES.index(n)]) for n in shift}
+        self.lead_in_values = {n: float(q[PHYS_NAMES.index(n)]) for n in shifted}
         self._on_model_swap()
         told = ", ".join(f"{n} {v:+.6f}" + (f" rad ({math.degrees(v):+.4f} deg)" if n == "grav_off" else " V")
                          + f", fitted {float(p[PHYS_NAMES.index(n)]):+.6f}" for n, v in self.lead_in_values.items())

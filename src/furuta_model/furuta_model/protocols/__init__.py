@@ -58,7 +58,7 @@ from __future__ import annotations
 from .closed_loop import ClosedLoop
 from .config import PROTOCOL_NAMES, RealDataConfig, is_real_data_config, load_real_config
 from .fitting import ExperimentScore, ProtocolFit, bound_warnings, evaluate, fit, fit_per_run
-from .lead_in import LEAD_IN_ESTIMATES, lead_in_means, lead_in_shift, lead_in_unquiet
+from .lead_in import LEAD_IN_ESTIMATES, lead_in_applied, lead_in_means, lead_in_shift, lead_in_unquiet
 from .parameters import (ALL_EFFECTS, BASE_BOUNDS, BASE_NAMES, BASE_NOMINAL, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL,
                          NOMINAL, PEND_NAMES, PHYS_NAMES, SERVO_NAMES)
 from .physical import _Physical  # the base class every protocol shares (type annotations outside)
@@ -71,6 +71,6 @@ __all__ = [
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
-    "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_means", "lead_in_shift",
+    "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_applied", "lead_in_means", "lead_in_shift",
     "lead_in_unquiet", "START_RATES", "FAST_ARM",
 ]

@@ -85,6 +85,31 @@ def lead_in_shift(estimate: Sequence[str], means: tuple[float, float, float], g_
     return out
 
 
+def lead_in_applied(P: Any, names: Sequence[str], estimate: Sequence[str],
+                    means: tuple[float, float, float]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Parameter vectors ``P`` (``(len(names),)`` or ``(n, len(names))``) with a run's lead-in shift
+    (:func:`lead_in_shift` of its :func:`lead_in_means`) added to the constants of ``estimate`` that
+    ``names`` has; a new array, and the names it shifted. The identification's per-run vectors and the
+    streaming predictor's swapped model both come from here.
+
+    Examples
+    --------
+    >>> Q, moved = lead_in_applied(np.array([0.05, 0.0, 0.0]), ("g_th", "k_th", "grav_off"), ("grav_off",),
+    ...                            (0.01, 0.1, 0.0))
+    >>> moved, round(float(Q[2]), 9)
+    (('grav_off',), 0.005)
+    """
+    names = tuple(names)
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.array(P, dtype=np.float64, copy=True)
+    est = tuple(n for n in estimate if n in names)
+    shift = lead_in_shift(est, means, P[..., names.index("g_th")] if "grav_off" in est else 0.0,
+                          P[..., names.index("k_th")] if "u_off" in est else 0.0)
+    for n, dv in shift.items():
+        Q[..., names.index(n)] += dv
+    return Q, tuple(shift)
+
+
 def _check_lead_in(lead_in: Sequence[float] | None, estimate: Sequence[str], start_time: float
                    ) -> tuple[tuple[float, float] | None, tuple[str, ...]]:
     est = tuple(str(e) for e in (estimate or ()))

@@ -14,7 +14,7 @@ from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import transient_samples
 from ..params import FurutaParams
-from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_means, lead_in_shift, lead_in_unquiet
+from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_applied, lead_in_means, lead_in_unquiet
 from .parameters import ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PHYS_NAMES
 from .signals import RealSignals, Smoothing, _experiments, real_signals
 
@@ -137,12 +137,7 @@ class _Physical:
         added (``lead_in_estimate``); ``P`` itself when there are none."""
         if not self.lead_in_estimate:
             return P
-        Q = np.array(P, dtype=np.float64, copy=True)
-        est = tuple(n for n in self.lead_in_estimate if n in names)
-        shift = lead_in_shift(est, self.lead_in_values(exp), P[:, names.index("g_th")] if "grav_off" in est else 0.0,
-                              P[:, names.index("k_th")] if "u_off" in est else 0.0)
-        for n, dv in shift.items():
-            Q[:, names.index(n)] += dv
+        Q, _ = lead_in_applied(P, names, self.lead_in_estimate, self.lead_in_values(exp))
         return np.ascontiguousarray(Q)
 
     def _signals(self, exp: Experiment) -> RealSignals:
