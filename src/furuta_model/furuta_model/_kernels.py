@@ -77,6 +77,25 @@ def gl_weights_nb(alpha, n):
 
 
 @nb.njit(cache=True, inline="always")
+def _memory_len(memory, n):
+    """Samples of GL memory a run of ``n`` samples uses (``memory`` <= 0: full), at least 1."""
+    m = min(memory, n) if memory > 0 else n
+    if m < 1:
+        m = 1
+    return m
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _chain_start(m, ts, gl, d, kc, bt, bd):
+    """The serial chain's state before sample 0, as :func:`_step` takes it: the memory ``z`` (rest
+    history) and its last index, the pendulum gains ``c_d, c_g, c_k``, ``dl = Ts*beta_dot`` and sin, cos
+    of beta. Every loop over :func:`_step` starts from here."""
+    z = np.zeros(m)
+    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    return z, m - 1, c_d, c_g, c_k, ts * bd, math.sin(bt), math.cos(bt)
+
+
+@nb.njit(cache=True, inline="always")
 def _valid(P, p):
     return (P[p, 0] > 0.0 and P[p, 0] <= 2.0 and P[p, 1] < 0.0 and P[p, 2] > 0.0 and P[p, 3] > 0.0
             and P[p, 4] >= 0.0 and math.isfinite(P[p, 5]) and math.isfinite(P[p, 1])
@@ -203,19 +222,12 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
     the pending memory sums, so each step is one vectorisable update instead of a serial dot product.
     Zero initial state is the rest history (e[j] = 0 for j < 0).
     """
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
+    m = _memory_len(memory, n)
     P = np.array([[alpha, a, b, gl, d, kc]])
     X0 = np.array([[[theta0, omega0, beta0, betad0]]])
     ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, 0, X0, 0, m, ts)
-    z = np.zeros(m)
-    nz = m - 1
-    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    z, nz, c_d, c_g, c_k, dl, sb, cb = _chain_start(m, ts, gl, d, kc, bt, bd)
     inv_ts = 1.0 / ts
-    dl = ts * bd
-    sb = math.sin(bt)
-    cb = math.cos(bt)
     for k in range(n):
         bd_k = dl * inv_ts if k > 0 else bd
         th, w, bk, bt, dl, sb, cb = _step(k, u[k], z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb)
@@ -242,18 +254,11 @@ def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta
 @nb.njit(cache=True, fastmath=_FM)
 def _cost_one(P, p, X0, e, u, n, yth, ybe, start, ts, memory, w_theta, w_beta):
     """Eq. 13 cost of parameter set p on experiment e without storing the trajectory; inf if invalid."""
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
+    m = _memory_len(memory, n)
     ok, q, cu, c0, w0, gl, d, kc, th, bt, bd = _lane_setup(P, p, X0, e, m, ts)
     if not ok:
         return np.inf
-    z = np.zeros(m)
-    nz = m - 1
-    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
-    dl = ts * bd
-    sb = math.sin(bt)
-    cb = math.cos(bt)
+    z, nz, c_d, c_g, c_k, dl, sb, cb = _chain_start(m, ts, gl, d, kc, bt, bd)
     acc = 0.0
     for k in range(n):
         th, w, bk, bt, dl, sb, cb = _step(k, u[k], z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb)

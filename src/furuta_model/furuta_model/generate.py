@@ -220,19 +220,12 @@ def _pump_loop(alpha: float, a: float, b: float, gl: float, d: float, k: float, 
     diverging run gets 0 V from there on (the generator then refuses it).
     """
     n = u.size
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
+    m = _kernels._memory_len(memory, n)
     P = np.array([[alpha, a, b, gl, d, k]])
     X0 = np.zeros((1, 1, 4))
     ok, q, cu, c0, w0, gl_, d_, kc, th, bt, bd = _kernels._lane_setup(P, 0, X0, 0, m, ts)
-    z = np.zeros(m)
-    nz = m - 1
-    c_d, c_g, c_k = 1.0 - ts * d_, ts * ts * gl_, ts * ts * kc
+    z, nz, c_d, c_g, c_k, dl, sb, cb = _kernels._chain_start(m, ts, gl_, d_, kc, bt, bd)
     inv_ts = 1.0 / ts
-    dl = ts * bd
-    sb = math.sin(bt)
-    cb = math.cos(bt)
     xb = 0.0  # beta, beta_dot of the previous sample: what the controller has seen (rest before 0)
     xbd = 0.0
     for i in range(n):

@@ -456,9 +456,7 @@ def _simulate_ms_into(alpha, a, b, gl, d, kc, u, n, ts, memory, x0, bref, bdref,
     the pendulum is re-initialised. horizon <= 0: plain free run (``simulate_into`` bit for bit).
     Returns False if the run diverged (NaN from there on).
     """
-    m = min(memory, n) if memory > 0 else n
-    if m < 1:
-        m = 1
+    m = _kernels._memory_len(memory, n)
     # the taps and gains of _kernels._lane_setup (the callers have checked the parameters)
     g = _kernels.gl_weights_nb(alpha, m)
     h = ts ** (-alpha)
@@ -470,13 +468,8 @@ def _simulate_ms_into(alpha, a, b, gl, d, kc, u, n, ts, memory, x0, bref, bdref,
     w0 = x0[1]
     c0 = a * w0 * den
     th, bt, bd = x0[0], x0[2], x0[3]
-    z = np.zeros(m)
-    nz = m - 1
-    c_d, c_g, c_k = 1.0 - ts * d, ts * ts * gl, ts * ts * kc
+    z, nz, c_d, c_g, c_k, dl, sb, cb = _kernels._chain_start(m, ts, gl, d, kc, bt, bd)
     inv_ts = 1.0 / ts
-    dl = ts * bd
-    sb = math.sin(bt)
-    cb = math.cos(bt)
     for k in range(n):
         if k > 0 and horizon > 0 and k % horizon == 0:
             bt = bref[k]
