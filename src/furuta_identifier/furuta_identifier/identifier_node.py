@@ -248,42 +248,8 @@ class IdentifierNode(Node):
         self._message_info = bool(message_info)
         self._offset_ns: int | None = None  # smallest (receive time - stamp) seen, message_info=False
         self._last_js_stamp = -math.inf
-        dyn = ParameterDescriptor(dynamic_typing=True)
-        decl = self.declare_parameter
-        decl("train_bags", [""])
-        decl("test_bags", [""])
-        decl("optimizer", "fogwo")
-        decl("population", 25)
-        decl("iterations", 60)
-        decl("memory", DEFAULT_MEMORY, dyn)  # samples, or "full" / 0 (furuta_model.params.parse_memory)
-        decl("seed", 0)
-        decl("polish", True)
-        decl("out_dir", "furuta_identified")
-        decl("config", "")
-        decl("model", "")
-        decl("min_train_fit", 0.0, dyn)
-        for n in PARAM_NAMES:
-            decl(n, float(getattr(PAPER_PARAMS, n)), dyn)
-        self._ts = float(decl("ts", DEFAULT_TS, dyn).value)
-        self._predict = bool(decl("predict", True).value)
-        self._mode = str(decl("mode", "open_loop").value)
-        self._horizon = int(decl("horizon", DEFAULT_HORIZON).value)
-        self._window = int(decl("window", 0).value)  # 0: the mode's default (furuta_model.streaming)
-        # the moving-horizon estimate's disturbance model (furuta_model.streaming.DISTURBANCES), comma-separated
-        self._disturbance = tuple(n.strip() for n in str(decl("disturbance", "").value).split(",") if n.strip())
-        self._disturbance_weight = float(decl("disturbance_weight", DEFAULT_DISTURBANCE_WEIGHT, dyn).value)
-        # a model identified with a lead-in rule takes each run's zero from its own lead-in (streaming._Stream)
-        self._lead_in_zero = bool(decl("lead_in_zero", True).value)
-        self._pairing = decl("pairing", "order").value
-        self._gap = float(decl("gap_periods", 5.0, dyn).value)
-        self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
-        input_topic = decl("input_topic", qos.APPLIED_VOLTAGE).value
-        controller_file = str(decl("controller_file", "").value)
-        self._future = self._load_references(str(decl("references", "").value))
-        self._lag_budget = float(decl("lag_budget", 0.05, dyn).value)
-        self._on_lag = str(decl("on_lag", "hold_order").value)
-        wait_subs = int(decl("wait_for_subscribers", 0).value)
-        wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
+        self._declare_identification_parameters()
+        input_topic, controller_file, wait_subs, wait_timeout = self._declare_stream_parameters()
         if self._pairing not in ("latest", "order"):
             raise FurutaError(f"pairing must be 'latest' or 'order', got {self._pairing!r}")
         if self._mode not in MODES:
@@ -321,25 +287,75 @@ class IdentifierNode(Node):
         self._lagging = False
         self._dropped_run = 0
         if self._predict:
-            self._out_pred = _Outlet(self, PREDICTION, wait_subs, wait_timeout)
-            self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
-            self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
-            self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", float64_value(m)), STREAM,
-                                     raw=True)
-            self._ref_subs: list[Any] = []
-            self._ensure_ref_subscriptions()
-            self.create_subscription(JointState, JOINT_STATES, self._on_js if self._message_info else self._on_js_only,
-                                     STREAM)
-            self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
-            self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
-            self._msg_corr = JointState(name=["pendulum_joint"])
-            self._outlets = (self._out_pred, self._out_err, self._out_corr)
-            self._pub_forecast = self.create_publisher(JointState, FORECAST, STREAM)
-            self._msg_fc = JointState(name=["arm_joint", "pendulum_joint"])
-            if wait_subs > 0:
-                self._release_timer = self.create_timer(0.05, self._release)
+            self._start_stream(input_topic, wait_subs, wait_timeout)
         self.get_logger().info(f"model: {self.model.describe()}; predictor "
                                f"{'off' if not self._predict else self._mode + ' (' + self._pairing + ')'}")
+
+    def _declare_identification_parameters(self) -> None:
+        """The identification's parameters (``~/identify``) and the model's (``model``, ``config``, the six)."""
+        dyn = ParameterDescriptor(dynamic_typing=True)
+        decl = self.declare_parameter
+        decl("train_bags", [""])
+        decl("test_bags", [""])
+        decl("optimizer", "fogwo")
+        decl("population", 25)
+        decl("iterations", 60)
+        decl("memory", DEFAULT_MEMORY, dyn)  # samples, or "full" / 0 (furuta_model.params.parse_memory)
+        decl("seed", 0)
+        decl("polish", True)
+        decl("out_dir", "furuta_identified")
+        decl("config", "")
+        decl("model", "")
+        decl("min_train_fit", 0.0, dyn)
+        for n in PARAM_NAMES:
+            decl(n, float(getattr(PAPER_PARAMS, n)), dyn)
+
+    def _declare_stream_parameters(self) -> tuple[str, str, int, float]:
+        """The predictor's parameters; returns those only the start needs (input topic, controller file,
+        ``wait_for_subscribers``, ``wait_timeout``)."""
+        dyn = ParameterDescriptor(dynamic_typing=True)
+        decl = self.declare_parameter
+        self._ts = float(decl("ts", DEFAULT_TS, dyn).value)
+        self._predict = bool(decl("predict", True).value)
+        self._mode = str(decl("mode", "open_loop").value)
+        self._horizon = int(decl("horizon", DEFAULT_HORIZON).value)
+        self._window = int(decl("window", 0).value)  # 0: the mode's default (furuta_model.streaming)
+        # the moving-horizon estimate's disturbance model (furuta_model.streaming.DISTURBANCES), comma-separated
+        self._disturbance = tuple(n.strip() for n in str(decl("disturbance", "").value).split(",") if n.strip())
+        self._disturbance_weight = float(decl("disturbance_weight", DEFAULT_DISTURBANCE_WEIGHT, dyn).value)
+        # a model identified with a lead-in rule takes each run's zero from its own lead-in (streaming._Stream)
+        self._lead_in_zero = bool(decl("lead_in_zero", True).value)
+        self._pairing = decl("pairing", "order").value
+        self._gap = float(decl("gap_periods", 5.0, dyn).value)
+        self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
+        input_topic = decl("input_topic", qos.APPLIED_VOLTAGE).value
+        controller_file = str(decl("controller_file", "").value)
+        self._future = self._load_references(str(decl("references", "").value))
+        self._lag_budget = float(decl("lag_budget", 0.05, dyn).value)
+        self._on_lag = str(decl("on_lag", "hold_order").value)
+        wait_subs = int(decl("wait_for_subscribers", 0).value)
+        wait_timeout = float(decl("wait_timeout", 20.0, dyn).value)
+        return str(input_topic), controller_file, wait_subs, wait_timeout
+
+    def _start_stream(self, input_topic: str, wait_subs: int, wait_timeout: float) -> None:
+        """The predictor's outlets and subscriptions (``predict`` true)."""
+        self._out_pred = _Outlet(self, PREDICTION, wait_subs, wait_timeout)
+        self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
+        self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
+        self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", float64_value(m)), STREAM,
+                                 raw=True)
+        self._ref_subs: list[Any] = []
+        self._ensure_ref_subscriptions()
+        self.create_subscription(JointState, JOINT_STATES, self._on_js if self._message_info else self._on_js_only,
+                                 STREAM)
+        self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
+        self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
+        self._msg_corr = JointState(name=["pendulum_joint"])
+        self._outlets = (self._out_pred, self._out_err, self._out_corr)
+        self._pub_forecast = self.create_publisher(JointState, FORECAST, STREAM)
+        self._msg_fc = JointState(name=["arm_joint", "pendulum_joint"])
+        if wait_subs > 0:
+            self._release_timer = self.create_timer(0.05, self._release)
 
     # -- models ----------------------------------------------------------------------------------
     def _load_controller(self, path: str) -> Any:
