@@ -33,9 +33,10 @@ from . import _kernels
 from . import _kernels_ext as _kx
 from . import registry as _registry
 from .errors import InvalidInputError
+from .family import Structure
 from .initial_state import pre_sample_state, pre_sample_states
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Trajectory, _check_ts, _check_u, _check_x0, _memory_int, simulate
-from .params import BOUNDS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
+from .params import BOUNDS, PAPER_PARAMS, PARAM_NAMES, FurutaParams, ParamsLike, as_params, check_physical
 from .registry import Effect
 
 N_FULL: int = _kx.N_FULL
@@ -200,9 +201,9 @@ def _data_field(data: Any, *names: str) -> Any:
     raise InvalidInputError(f"prepared data lacks field {names[0]!r} (got {type(data).__name__})")
 
 
-class EffectStructure:
-    """The paper's model plus a set of effects, as a model structure for identification: the one
-    free-run structure family.
+class EffectStructure(Structure):
+    """The paper's model plus a set of effects, as a model structure for identification: the member
+    of the structure family (:class:`furuta_model.family.Structure`) stepped by the GL scheme.
 
     Implements the ``ModelStructure`` protocol of :mod:`furuta_model.structure`: ``name``,
     ``param_names``, ``bounds`` ``(d, 2)``, ``cost(X, data, x0=None) -> (n, E)`` (inf for invalid or
@@ -235,6 +236,8 @@ class EffectStructure:
     >>> s.param_names
     ('alpha', 'a', 'b', 'gl', 'd', 'k', 'c_arm')
     """
+
+    scheme = "gl"
 
     def __init__(self, effects: Sequence[str] = (), replace_coupling: bool = False,
                  bounds: Mapping[str, tuple[float, float]] | None = None) -> None:
@@ -304,6 +307,11 @@ class EffectStructure:
                 v = hi
             p[e.index] = min(max(v, lo), hi)
         return self.reduce(p)
+
+    def start_values(self) -> dict[str, float]:
+        """The paper's identified parameters (:data:`~furuta_model.params.PAPER_PARAMS`), every effect
+        at its neutral value (a limit off at infinity: its upper bound): :meth:`initial_guess` of them."""
+        return self.to_dict(self.initial_guess(PAPER_PARAMS.to_array()))
 
     def to_dict(self, x: ArrayLike) -> dict[str, float]:
         """``{parameter name: value}`` of a reduced vector (JSON friendly)."""

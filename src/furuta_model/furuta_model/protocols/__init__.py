@@ -61,13 +61,13 @@ from .fitting import ExperimentScore, ProtocolFit, bound_warnings, evaluate, fit
 from .lead_in import LEAD_IN_ESTIMATES, lead_in_applied, lead_in_means, lead_in_shift, lead_in_unquiet
 from .parameters import (ALL_EFFECTS, BASE_BOUNDS, BASE_NAMES, BASE_NOMINAL, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL,
                          NOMINAL, PEND_NAMES, PHYS_NAMES, SERVO_NAMES)
-from .physical import _Physical  # the base class every protocol shares (type annotations outside)
+from .physical import DEFAULT_DELAY, PhysicalStructure, _Physical  # _Physical: the base every protocol shares
 from .pipeline import RealDataResult, identify_real, paper_free_run
 from .shooting import FAST_ARM, START_RATES, ShootingPendulum, ShootingServo, constant_velocity_baseline
 from .signals import RealSignals, Smoothing, real_signals
 
 __all__ = [
-    "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
+    "PhysicalStructure", "DEFAULT_DELAY", "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",

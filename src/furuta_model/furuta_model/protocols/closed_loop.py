@@ -16,7 +16,7 @@ from ..experiment import Experiment
 from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
 from .parameters import PHYS_NAMES, _BAD_RESIDUAL
-from .physical import _Physical
+from .physical import PhysicalStructure, _Physical
 from .signals import Smoothing, _check_int, _data_start, _experiments
 
 
@@ -31,11 +31,14 @@ class ClosedLoop(_Physical):
         Effects of :data:`ALL_EFFECTS` switched on (default all); the others are fixed at 0.
     fixed : mapping, optional
         Values for parameters that are not searched.
+    structure : PhysicalStructure, optional
+        The structure to simulate, instead of ``bounds``, ``effects``, ``fixed`` and ``delay`` (which
+        build one: ``PhysicalStructure(bounds, effects=..., fixed=..., delay=...)``).
     controller : PDController, optional
         Used for experiments that do not carry their own (``controller_of``); experiments recorded
         under different controllers are each simulated with their own.
-    delay : float
-        Start value of the input delay in s (the ``input_delay`` effect; fitted like the others).
+    delay : float, optional
+        Start value of the input delay in s (default 0.004; the ``input_delay`` effect; fitted like the others).
     start_time : float
         Time (s) the simulation starts from the measured state (default 0.5 s).
     smoothing : Smoothing or mapping
@@ -63,12 +66,13 @@ class ClosedLoop(_Physical):
     protocol = "closed-loop"
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
-                 fixed: Mapping[str, float] | None = None, controller: PDController | None = None, delay: float = 0.004,
-                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 w_theta: float | None = None, w_beta: float | None = None, horizon: int | None = None,
-                 quantization: float = 0.0, lead_in: Sequence[float] | None = None,
-                 lead_in_estimate: Sequence[str] = ()) -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate)
+                 fixed: Mapping[str, float] | None = None, controller: PDController | None = None,
+                 delay: float | None = None, start_time: float = DEFAULT_TRANSIENT,
+                 smoothing: Smoothing | Mapping[str, Any] | None = None, w_theta: float | None = None,
+                 w_beta: float | None = None, horizon: int | None = None, quantization: float = 0.0,
+                 lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = (),
+                 structure: PhysicalStructure | None = None) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate, structure)
         if not (math.isfinite(quantization) and quantization >= 0):
             raise InvalidInputError(f"quantization must be >= 0 rad (0: off), got {quantization}")
         self.quantization = float(quantization)
@@ -84,11 +88,9 @@ class ClosedLoop(_Physical):
 
     def with_horizon(self, horizon: int | None) -> "ClosedLoop":
         """The same structure with another restart horizon (None: one run from the start sample)."""
-        c = ClosedLoop(None, effects=self.effects, controller=self.controller,
-                       start_time=self.start_time, smoothing=self.smoothing, w_theta=self.w_theta,
-                       w_beta=self.w_beta, horizon=horizon, quantization=self.quantization,
-                       lead_in=self.lead_in, lead_in_estimate=self.lead_in_estimate)
-        c._vals = dict(self._vals)
+        c = ClosedLoop(controller=self.controller, start_time=self.start_time, smoothing=self.smoothing,
+                       w_theta=self.w_theta, w_beta=self.w_beta, horizon=horizon, quantization=self.quantization,
+                       lead_in=self.lead_in, lead_in_estimate=self.lead_in_estimate, structure=self.structure)
         c.param_names = self.param_names
         c.bounds = self.bounds.copy()
         c._cache = self._cache

@@ -12,6 +12,7 @@ from ..metrics import DEFAULT_TRANSIENT
 from .closed_loop import ClosedLoop
 from .lead_in import _check_lead_in
 from .parameters import ALL_EFFECTS, BASE_NAMES, EFFECT_PARAMS
+from .physical import PhysicalStructure
 from .shooting import FAST_ARM, START_RATES, ShootingPendulum, ShootingServo
 from .signals import Smoothing
 
@@ -214,20 +215,26 @@ class RealDataConfig:
         except TypeError as e:
             raise ConfigError(f"{source}: {e}") from None
 
+    def physical_structure(self) -> PhysicalStructure:
+        """The physical structure this configuration describes (effects, bounds, fixed values, delay)."""
+        try:
+            return PhysicalStructure(self.bounds, effects=self.effects, fixed=self.fixed, delay=self.delay)
+        except InvalidInputError as e:
+            raise ConfigError(str(e)) from None
+
     def structures(self) -> tuple[ShootingServo, ShootingPendulum, ClosedLoop]:
-        """The three physical structures this configuration describes."""
+        """The three protocols this configuration describes, over its one :meth:`physical_structure`."""
         start = self.start_time if self.lead_in is None else max(self.start_time, self.lead_in[1])
-        common = dict(effects=self.effects, fixed=self.fixed, start_time=start, smoothing=self.smoothing,
+        common = dict(structure=self.physical_structure(), start_time=start, smoothing=self.smoothing,
                       lead_in=self.lead_in, lead_in_estimate=self.lead_in_estimate)
         try:
-            sv = ShootingServo(self.bounds, horizon=self.servo_horizon, delay=self.delay,
-                               initial_angle=self.initial_angle, **common)  # type: ignore[arg-type]
-            pe = ShootingPendulum(self.bounds, horizon=self.pendulum_horizon, delay=self.delay,
-                                  initial_angle=self.initial_angle, start_rate=self.pendulum_start_rate,
-                                  fast_arm=self.pendulum_fast_arm,
+            sv = ShootingServo(horizon=self.servo_horizon, initial_angle=self.initial_angle,
+                               **common)  # type: ignore[arg-type]
+            pe = ShootingPendulum(horizon=self.pendulum_horizon, initial_angle=self.initial_angle,
+                                  start_rate=self.pendulum_start_rate, fast_arm=self.pendulum_fast_arm,
                                   **common)  # type: ignore[arg-type]
-            cl = ClosedLoop(self.bounds, controller=self.controller, delay=self.delay, w_theta=self.w_theta,
-                            w_beta=self.w_beta, **common)  # type: ignore[arg-type]
+            cl = ClosedLoop(controller=self.controller, w_theta=self.w_theta, w_beta=self.w_beta,
+                            **common)  # type: ignore[arg-type]
         except InvalidInputError as e:
             raise ConfigError(str(e)) from None
         return sv, pe, cl

@@ -1,6 +1,7 @@
-"""Parameter handling every protocol of the physical structure shares (``_Physical``): the full
-:data:`PHYS_NAMES` vector, the free names the switched-on effects choose, bounds, fixed values, delay,
-smoothing, start time and lead-in.
+"""The physical real-data structure (:class:`PhysicalStructure`, a member of the structure family
+:class:`furuta_model.family.Structure`, stepped by the explicit scheme of :mod:`furuta_model._kernels_real`)
+and what every protocol over it shares (``_Physical``): the free names of the protocol's subsystem,
+bounds, smoothing, start time and lead-in.
 """
 from __future__ import annotations
 
@@ -12,35 +13,61 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
+from ..family import Structure
 from ..metrics import transient_samples
 from ..params import FurutaParams
 from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_applied, lead_in_means, lead_in_unquiet
 from .parameters import ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PHYS_NAMES
 from .signals import RealSignals, Smoothing, _experiments, real_signals
 
+#: Start value of the input delay, s (two samples at 500 Hz), when the ``input_delay`` effect is on.
+DEFAULT_DELAY: float = 0.004
 
-class _Physical:
-    """Shared parameter handling: a full vector over ``_full`` names, free names chosen by effects."""
 
-    _full: tuple[str, ...] = PHYS_NAMES
-    protocol: str = ""
+class PhysicalStructure(Structure):
+    """The physical structure: the vector :data:`PHYS_NAMES` with the effects ``effects`` switched on.
 
-    def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
-                 fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
-                 start_time: float, lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = ()
-                 ) -> None:
+    Its free parameters are the base ``a, b, gl, d`` and the parameter of every switched-on effect
+    (in :data:`PHYS_NAMES` order); every other entry stays at its value (the effect's neutral value,
+    or ``fixed``). Start values: :data:`NOMINAL` (physics, not a fit), ``fixed`` where given, the
+    input delay at ``delay``. Stepped by the explicit scheme (``scheme = "explicit"``).
+
+    Parameters
+    ----------
+    bounds : mapping name -> (lo, hi), optional
+        Overrides of :data:`DEFAULT_BOUNDS` (``alpha`` and ``k``, the paper's, are ignored).
+    effects : sequence of str, optional
+        Effects of :data:`ALL_EFFECTS` switched on (default all), in the order results list them.
+    fixed : mapping, optional
+        Values of parameters: the start value of a free one, the held value of one switched off.
+    delay : float, optional
+        Start value of the input delay in s (default :data:`DEFAULT_DELAY`; the ``input_delay`` effect).
+
+    Examples
+    --------
+    >>> s = PhysicalStructure(effects=["input_delay"])
+    >>> s.param_names, s.scheme
+    (('a', 'b', 'delay', 'gl', 'd'), 'explicit')
+    """
+
+    scheme = "explicit"
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
+                 fixed: Mapping[str, float] | None = None, delay: float | None = None) -> None:
+        delay = DEFAULT_DELAY if delay is None else delay
         effects = ALL_EFFECTS if effects is None else tuple(effects)
         unknown = [e for e in effects if e not in ALL_EFFECTS]
         if unknown:
             raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(ALL_EFFECTS)}")
-        self.effects = effects
+        self._effects: tuple[str, ...] = effects
         on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in effects if e in EFFECT_PARAMS}
-        self._vals = {n: (NOMINAL[n] if n in on else NEUTRAL.get(n, 0.0)) for n in PHYS_NAMES}
+        self._on = frozenset(on)
+        vals = {n: (NOMINAL[n] if n in on else NEUTRAL.get(n, 0.0)) for n in PHYS_NAMES}
         for k, v in (fixed or {}).items():
             if k not in PHYS_NAMES:
                 raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
-            self._vals[k] = float(v)
-        self.param_names: tuple[str, ...] = tuple(n for n in self._full if n in on)
+            vals[k] = float(v)
+        self.param_names: tuple[str, ...] = tuple(n for n in PHYS_NAMES if n in on)
         b = {k: tuple(map(float, v)) for k, v in DEFAULT_BOUNDS.items()}
         for k, v in (bounds or {}).items():
             if k not in PHYS_NAMES:
@@ -51,11 +78,88 @@ class _Physical:
             if len(v) != 2 or not v[0] < v[1]:
                 raise ConfigError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
             b[k] = v  # type: ignore[assignment]
-        self.bounds = np.array([b[n] for n in self.param_names], dtype=np.float64)
+        self._bounds_of: dict[str, tuple[float, float]] = b  # type: ignore[assignment]
+        self.bounds: NDArray[np.float64] = self.bounds_for(self.param_names)
         if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not 0 <= delay <= 0.1:
             raise InvalidInputError(f"delay must be a start value in s within [0, 0.1], got {delay!r}")
         if "input_delay" in effects and "delay" not in (fixed or {}):
-            self._vals["delay"] = float(delay)
+            vals["delay"] = float(delay)
+        #: Every entry of :data:`PHYS_NAMES` (in that order): start values of the free ones, the held
+        #: values of the others.
+        self.values: dict[str, float] = vals
+        self.name: str = "physical"
+
+    def __repr__(self) -> str:
+        return f"PhysicalStructure(effects={list(self._effects)!r})"
+
+    @property
+    def identifiers(self) -> tuple[str, ...]:
+        return self._effects
+
+    def is_free(self, name: str) -> bool:
+        """Whether parameter ``name`` is searched (a base parameter or a switched-on effect's)."""
+        return name in self._on
+
+    def bounds_for(self, names: Sequence[str]) -> NDArray[np.float64]:
+        """Search bounds ``(len(names), 2)`` of parameters ``names`` (any of :data:`PHYS_NAMES`)."""
+        return np.array([self._bounds_of[n] for n in names], dtype=np.float64)
+
+    def start_values(self) -> dict[str, float]:
+        return dict(self.values)
+
+    def with_values(self, values: Mapping[str, float]) -> "PhysicalStructure":
+        """A copy whose entries ``values`` (of :data:`PHYS_NAMES`) are replaced (free or held)."""
+        import copy
+
+        bad = [k for k in values if k not in PHYS_NAMES]
+        if bad:
+            raise InvalidInputError(f"with_values: unknown parameters {bad}; known {list(PHYS_NAMES)}")
+        new = copy.copy(self)
+        new.values = dict(self.values)
+        for k, v in values.items():
+            new.values[k] = float(v)
+        return new
+
+    def full_vector(self, x: ArrayLike, names: Sequence[str] | None = None) -> NDArray[np.float64]:
+        """The whole :data:`PHYS_NAMES` vector for the values ``x`` of parameters ``names`` (default
+        :attr:`param_names`)."""
+        names = self.param_names if names is None else tuple(names)
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.size != len(names):
+            raise InvalidInputError(f"x must have {len(names)} entries {names}, got {x.size}")
+        v = dict(self.values)
+        v.update(zip(names, map(float, x)))
+        return np.array([v[n] for n in PHYS_NAMES])
+
+    def base_params(self, x: ArrayLike, names: Sequence[str] | None = None) -> FurutaParams:
+        """The paper's six: alpha = 1 (integer order), a, b, gl, d, and k = 0 (the coupling is k_acc)."""
+        f = dict(zip(PHYS_NAMES, self.full_vector(x, names)))
+        return FurutaParams(alpha=1.0, a=min(f["a"], -1e-9), b=max(f["b"], 1e-9), gl=max(f["gl"], 1e-9),
+                            d=max(f["d"], 0.0), k=0.0)
+
+
+class _Physical:
+    """What every protocol over a :class:`PhysicalStructure` shares: the free names of its subsystem
+    (``_full``: the structure's parameters in that vector, in its order), bounds, smoothing, start
+    time and lead-in. ``structure`` holds the parameters; the protocol reads them from it."""
+
+    _full: tuple[str, ...] = PHYS_NAMES
+    protocol: str = ""
+
+    def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
+                 fixed: Mapping[str, float] | None, delay: float | None, smoothing: Smoothing | Mapping[str, Any] | None,
+                 start_time: float, lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = (),
+                 structure: PhysicalStructure | None = None) -> None:
+        if structure is None:
+            structure = PhysicalStructure(bounds, effects=effects, fixed=fixed, delay=delay)
+        elif not isinstance(structure, PhysicalStructure):
+            raise InvalidInputError(
+                f"{type(self).__name__} steps the explicit scheme of the physical structure; got "
+                f"{type(structure).__name__} (scheme {getattr(structure, 'scheme', '?')!r}): give a PhysicalStructure")
+        elif bounds is not None or effects is not None or fixed is not None or delay is not None:
+            raise InvalidInputError(f"{type(self).__name__}: give either structure or bounds/effects/fixed/delay "
+                                    f"(the structure holds them)")
+        self._use(structure)
         self.smoothing = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
         if not (math.isfinite(start_time) and start_time >= 0):
             raise InvalidInputError(f"start_time must be >= 0 s, got {start_time}")
@@ -63,15 +167,22 @@ class _Physical:
         self.lead_in, self.lead_in_estimate = _check_lead_in(lead_in, lead_in_estimate, self.start_time)
         self._cache: dict[int, Any] = {}
 
+    def _use(self, structure: PhysicalStructure) -> None:
+        """Work on ``structure``: its effects, and its free parameters that lie in ``_full``."""
+        self.structure = structure
+        self.effects = structure.identifiers
+        self.param_names: tuple[str, ...] = tuple(n for n in self._full if structure.is_free(n))
+        self.bounds = structure.bounds_for(self.param_names)
+
+    @property
+    def _vals(self) -> dict[str, float]:
+        """Every entry of :data:`PHYS_NAMES`: the structure's values (read only: change the structure)."""
+        return self.structure.values
+
     # -- parameters
     def full_vector(self, x: ArrayLike) -> NDArray[np.float64]:
         """The whole :data:`PHYS_NAMES` vector for a free-parameter vector ``x``."""
-        x = np.asarray(x, dtype=np.float64).ravel()
-        if x.size != len(self.param_names):
-            raise InvalidInputError(f"x must have {len(self.param_names)} entries {self.param_names}, got {x.size}")
-        v = dict(self._vals)
-        v.update(zip(self.param_names, map(float, x)))
-        return np.array([v[n] for n in PHYS_NAMES])
+        return self.structure.full_vector(x, self.param_names)
 
     def _expand(self, X: ArrayLike, names: tuple[str, ...]) -> NDArray[np.float64]:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
@@ -100,9 +211,7 @@ class _Physical:
 
     def base_params(self, x: NDArray[np.float64]) -> FurutaParams:
         """The paper's six: alpha = 1 (integer order), a, b, gl, d, and k = 0 (the coupling is k_acc)."""
-        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
-        return FurutaParams(alpha=1.0, a=min(f["a"], -1e-9), b=max(f["b"], 1e-9), gl=max(f["gl"], 1e-9),
-                            d=max(f["d"], 0.0), k=0.0)
+        return self.structure.base_params(x, self.param_names)
 
     def describe(self) -> dict[str, Any]:
         """What a result records about the structure and protocol."""

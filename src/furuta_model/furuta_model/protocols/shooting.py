@@ -14,7 +14,7 @@ from ..experiment import Experiment
 from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
 from .parameters import PEND_NAMES, PHYS_NAMES, SERVO_NAMES, _BAD_RESIDUAL
-from .physical import _Physical
+from .physical import PhysicalStructure, _Physical
 from .signals import Smoothing, _check_int, _data_start, _experiments, _lowpass
 
 
@@ -36,11 +36,12 @@ class _Shooting(_Physical):
     fast_arm = "none"
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
-                 fixed: Mapping[str, float] | None, delay: float, smoothing: Smoothing | Mapping[str, Any] | None,
-                 start_time: float, horizon: int, initial_angle: str = "measured",
-                 lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = (),
-                 start_rate: str = "central") -> None:
-        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate)
+                 fixed: Mapping[str, float] | None, delay: float | None,
+                 smoothing: Smoothing | Mapping[str, Any] | None, start_time: float, horizon: int,
+                 initial_angle: str = "measured", lead_in: Sequence[float] | None = None,
+                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central",
+                 structure: PhysicalStructure | None = None) -> None:
+        super().__init__(bounds, effects, fixed, delay, smoothing, start_time, lead_in, lead_in_estimate, structure)
         self.horizon = _check_int(horizon, "horizon (samples)", 2)
         if start_rate not in START_RATES:
             raise InvalidInputError(f"start_rate must be one of {list(START_RATES)}, got {start_rate!r}")
@@ -130,10 +131,11 @@ class ShootingPendulum(_Shooting):
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
                  start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 delay: float = 0.004, initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
-                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central", fast_arm: str = "none") -> None:
+                 delay: float | None = None, initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
+                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central", fast_arm: str = "none",
+                 structure: PhysicalStructure | None = None) -> None:
         super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle, lead_in,
-                         lead_in_estimate, start_rate)
+                         lead_in_estimate, start_rate, structure)
         if fast_arm not in FAST_ARM:
             raise InvalidInputError(f"fast_arm must be one of {list(FAST_ARM)}, got {fast_arm!r}")
         self.fast_arm = fast_arm
@@ -145,10 +147,8 @@ class ShootingPendulum(_Shooting):
         import copy
 
         new = copy.copy(self)
-        new._vals = dict(self._vals)
-        for k in ("b", "delay", "r_react"):
-            if k in values:
-                new._vals[k] = float(values[k])
+        new._use(self.structure.with_values({k: values[k] for k in ("b", "delay", "r_react") if k in values}))
+        new.param_names, new.bounds = self.param_names, self.bounds
         new._cache = {}
         return new
 
@@ -260,12 +260,13 @@ class ShootingServo(_Shooting):
     _full = SERVO_NAMES
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
-                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None, delay: float = 0.004,
-                 start_time: float = DEFAULT_TRANSIENT, smoothing: Smoothing | Mapping[str, Any] | None = None,
-                 initial_angle: str = "smoothed", lead_in: Sequence[float] | None = None,
-                 lead_in_estimate: Sequence[str] = (), start_rate: str = "central") -> None:
+                 effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
+                 delay: float | None = None, start_time: float = DEFAULT_TRANSIENT,
+                 smoothing: Smoothing | Mapping[str, Any] | None = None, initial_angle: str = "smoothed",
+                 lead_in: Sequence[float] | None = None, lead_in_estimate: Sequence[str] = (),
+                 start_rate: str = "central", structure: PhysicalStructure | None = None) -> None:
         super().__init__(bounds, effects, fixed, delay, smoothing, start_time, horizon, initial_angle, lead_in,
-                         lead_in_estimate, start_rate)
+                         lead_in_estimate, start_rate, structure)
 
     def _theta0(self, exp: Experiment) -> NDArray[np.float64]:
         return self._signals(exp).theta_v if self.initial_angle == "smoothed" else exp.theta
