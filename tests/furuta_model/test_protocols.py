@@ -478,3 +478,110 @@ def test_pendulum_cutoff_applies_to_the_pendulum_only(planted) -> None:
             P.Smoothing(pendulum_cutoff=bad)
     with pytest.raises(ConfigError, match="unknown keys"):
         P.Smoothing.from_mapping({"pendulum_cut": 8.0})
+
+
+# -- protocols as objects over any structure of the family (issue 12, item 2)
+
+def _gen(n: int = 2):
+    from furuta_model.generate import generate_paper_experiments
+
+    return generate_paper_experiments(seed=3)[:n]
+
+
+def test_free_run_of_a_gl_structure_is_its_own_cost_and_least_squares_fits_it() -> None:
+    from furuta_model.params import PAPER_PARAMS
+    from furuta_model.structure import PaperStructure, PreparedData
+
+    gen = _gen()
+    data = PreparedData.from_experiments(gen)
+    ps = PaperStructure()
+    fr = P.FreeRun(ps)
+    X = np.vstack([PAPER_PARAMS.to_array(), ps.bounds.mean(axis=1)])
+    assert isinstance(fr, ModelStructure) and fr.structure is ps and fr.name == "paper"
+    assert np.array_equal(fr.cost(X, data), ps.cost(X, data))
+    r = fr.residuals(X[1], data)
+    assert r @ r == pytest.approx(float(ps.cost(X[1:], data).sum()), rel=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f = P.fit(fr, gen, X[0] * 1.05, max_nfev=30)  # the generator's truth is the paper's values
+    for k, v in PAPER_PARAMS.as_dict().items():
+        assert f.params[k] == pytest.approx(v, rel=2e-3), k
+    assert f.structure["structure"]["scheme"] == "gl"
+    (sc,) = P.evaluate(fr, f.x, gen[:1])
+    assert sc.theta_fit > 99 and sc.beta_fit > 99
+
+
+def _physical_free_run_data(s: "P.PhysicalStructure", truth: np.ndarray, rates: bool = False):
+    fr = P.FreeRun(s)
+    out = []
+    for g in _gen():
+        tr = fr.predict(truth, g)
+        assert not tr.diverged
+        out.append(Experiment(g.name, g.ts, g.u, tr.theta, tr.beta, tr.omega if rates else None,
+                              tr.beta_dot if rates else None, x0=g.x0))
+    return out
+
+
+@pytest.mark.parametrize("optimizer", ["fogwo", "de"])
+def test_global_search_identifies_the_physical_free_run(optimizer) -> None:
+    from furuta_model.identification import IdentificationConfig, identify
+
+    s = P.PhysicalStructure(effects=["arm_acceleration_coupling"])
+    truth = s.x_init()
+    exps = _physical_free_run_data(s, truth)
+    cfg = IdentificationConfig(seed=1, population=12, iterations=10, optimizer=optimizer, uncertainty="none",
+                               estimate_x0=False, checks=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify(exps, [], cfg, structure=P.FreeRun(s))
+    assert r.structure_name == "physical+free-run" and r.protocol == "free-run"
+    for k, v in s.to_dict(truth).items():
+        assert r.named_params[k] == pytest.approx(v, rel=1e-3, abs=1e-4), k
+
+
+def test_multiple_shooting_wraps_the_physical_free_run() -> None:
+    from furuta_model.structure import MultipleShooting
+
+    s = P.PhysicalStructure(effects=["arm_acceleration_coupling"])
+    truth = s.x_init()
+    exps = _physical_free_run_data(s, truth, rates=True)
+    ms = MultipleShooting(P.FreeRun(s), 200)
+    assert ms.structure is s and ms.describe()["base"]["protocol"] == "free-run"
+    # the model's own states, rates included: every restart continues the record, at the truth only
+    c_true = float(ms.cost(truth[None], P.FreeRun(s).prepared(exps)).sum())
+    c_off = float(ms.cost((truth * [1.0, 1.0, 1.1, 1.0, 1.0])[None], P.FreeRun(s).prepared(exps)).sum())
+    assert c_true < 1e-9 * c_off
+    r = ms.residuals(truth, exps)
+    assert r @ r == pytest.approx(c_true, rel=1e-9)
+
+
+@pytest.mark.parametrize("optimizer", ["fogwo", "de"])
+def test_global_search_then_least_squares_over_the_closed_loop(planted, optimizer) -> None:
+    exp, truth = planted[0]
+    s = P.PhysicalStructure(effects=["arm_acceleration_coupling", "input_delay"],
+                            fixed={k: v for k, v in truth.items() if k not in ("a", "b", "gl", "d", "k_acc", "delay")},
+                            bounds={"gl": (100.0, 160.0), "b": (15.0, 35.0), "a": (-10.0, -0.5), "d": (0.0, 1.0)})
+    cl = P.ClosedLoop(structure=s, start_time=0.5)
+    x_true = np.array([truth[n] for n in s.param_names])
+    th, be, _, ok = cl.simulate(x_true, exp)
+    assert ok
+    data = [Experiment(exp.name, exp.ts, exp.u, th, be, source=exp.source, extras=exp.extras)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = P.search(cl, data, optimizer=optimizer, population=12, iterations=8, seed=2)
+        r2 = P.search(cl, data, optimizer=optimizer, population=12, iterations=8, seed=2)
+        f = P.fit(cl, data, r.x, max_nfev=40)
+    assert np.array_equal(r.x, r2.x) and r.fun < float(cl.cost(cl.x_init()[None], data).sum())
+    # the start state at 0.5 s comes from smoothed rates, so the optimum sits near (not at) the truth
+    assert f.fun <= float(cl.cost(x_true[None], data).sum())
+    for k, v in zip(s.param_names, x_true):
+        assert f.params[k] == pytest.approx(v, rel=2e-2, abs=2e-4), k
+
+
+def test_closed_loop_refuses_a_gl_structure() -> None:
+    from furuta_model.structure import PaperStructure
+
+    with pytest.raises(InvalidInputError, match="explicit scheme"):
+        P.ClosedLoop(structure=PaperStructure())  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="takes a structure"):
+        P.FreeRun(P.ClosedLoop())  # type: ignore[arg-type]

@@ -38,7 +38,7 @@ from .params import PARAM_NAMES, FurutaParams, bounds_array, check_physical
 
 __all__ = [
     "PreparedData", "ModelStructure", "SupportsTrajectories", "PaperStructure", "MultipleShooting",
-    "batch_outputs", "measured_rates", "multiple_shooting",
+    "batch_outputs", "output_residuals", "measured_rates", "multiple_shooting",
 ]
 
 
@@ -314,6 +314,29 @@ def batch_outputs(structure: ModelStructure, X: ArrayLike, data: PreparedData,
                 th[p, e, : exp.n] = tr.theta
                 be[p, e, : exp.n] = tr.beta
     return th, be
+
+
+#: rad: the residual of a sample where a prediction diverged or its parameters are invalid
+BAD_RESIDUAL: float = 10.0
+
+
+def output_residuals(structure: ModelStructure, x: ArrayLike, data: PreparedData) -> NDArray[np.float64]:
+    """The weighted residual vector of Eq. 13 for one parameter vector, any structure or protocol.
+
+    ``sqrt(w_theta) (theta_hat - theta)`` over every experiment's counted samples (``k >=
+    data.start[e]``), then ``sqrt(w_beta) (beta_hat - beta)`` likewise; a sample whose prediction is
+    not finite counts :data:`BAD_RESIDUAL`. Its sum of squares is the structure's cost summed over the
+    experiments. For least squares (:func:`furuta_model.protocols.fit`).
+    """
+    th, be = batch_outputs(structure, np.asarray(x, dtype=np.float64).ravel()[None, :], data)
+    rt, rb = [], []
+    for e in range(data.n_experiments):
+        k, n = int(data.start[e]), int(data.lengths[e])
+        rt.append(th[0, e, k:n] - data.Yth[e, k:n])
+        rb.append(be[0, e, k:n] - data.Ybe[e, k:n])
+    r = np.concatenate([math.sqrt(data.w_theta) * np.concatenate(rt), math.sqrt(data.w_beta) * np.concatenate(rb)])
+    r[~np.isfinite(r)] = BAD_RESIDUAL
+    return r
 
 
 class PaperStructure(EffectStructure):
@@ -695,3 +718,31 @@ class MultipleShooting:
 
     def base_params(self, x: NDArray[np.float64]) -> FurutaParams:
         return self.base.base_params(x)
+
+    @property
+    def protocol(self) -> str:
+        """The protocol label recorded in results."""
+        return f"multiple-shooting (H={self.horizon} samples)"
+
+    @property
+    def structure(self) -> Any:
+        """The family member the wrapped protocol works on (:func:`furuta_model.family.structure_of`)."""
+        from .family import structure_of
+
+        return structure_of(self.base)
+
+    def x_init(self, values: Mapping[str, float] | None = None) -> NDArray[np.float64]:
+        """The wrapped structure's start vector (its ``x_init``), within these bounds."""
+        return np.clip(self.base.x_init(values), self.bounds[:, 0], self.bounds[:, 1])  # type: ignore[attr-defined]
+
+    def describe(self) -> dict[str, Any]:
+        """What a result records about the protocol and the structure it wraps."""
+        inner = self.base.describe() if hasattr(self.base, "describe") else {"name": self.base.name}
+        return {"name": self.name, "protocol": self.protocol, "horizon": self.horizon, "skip": self.skip,
+                "base": inner}
+
+    def residuals(self, x: ArrayLike, data: PreparedData) -> NDArray[np.float64]:
+        """Weighted prediction errors over the counted samples (:func:`output_residuals`)."""
+        if not isinstance(data, PreparedData):
+            data = self.base.prepared(data) if hasattr(self.base, "prepared") else PreparedData.from_experiments(data)
+        return output_residuals(self, x, data)

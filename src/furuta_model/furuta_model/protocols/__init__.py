@@ -57,7 +57,8 @@ from __future__ import annotations
 
 from .closed_loop import ClosedLoop
 from .config import PROTOCOL_NAMES, RealDataConfig, is_real_data_config, load_real_config
-from .fitting import ExperimentScore, ProtocolFit, bound_warnings, evaluate, fit, fit_per_run
+from .free_run import FreeRun
+from .fitting import ExperimentScore, ProtocolFit, bound_warnings, evaluate, fit, fit_per_run, search
 from .lead_in import LEAD_IN_ESTIMATES, lead_in_applied, lead_in_means, lead_in_shift, lead_in_unquiet
 from .parameters import (ALL_EFFECTS, BASE_BOUNDS, BASE_NAMES, BASE_NOMINAL, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL,
                          NOMINAL, PEND_NAMES, PHYS_NAMES, SERVO_NAMES)
@@ -67,7 +68,7 @@ from .shooting import FAST_ARM, START_RATES, ShootingPendulum, ShootingServo, co
 from .signals import RealSignals, Smoothing, real_signals
 
 __all__ = [
-    "PhysicalStructure", "DEFAULT_DELAY", "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
+    "PhysicalStructure", "DEFAULT_DELAY", "FreeRun", "search", "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
     "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",

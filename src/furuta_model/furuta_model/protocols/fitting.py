@@ -1,5 +1,6 @@
-"""Least-squares fit of a protocol structure (:func:`fit`, :func:`fit_per_run`), bound warnings, and
-the per-run scores of a fitted structure (:func:`evaluate`).
+"""Fitting any protocol object: the global search (:func:`search`: FOGWO, GWO, DE), bounded least
+squares (:func:`fit`, :func:`fit_per_run`), bound warnings, and the per-run scores of a fitted
+protocol (:func:`evaluate`).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from scipy.optimize import least_squares
 
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
-from ..metrics import fit_percent, rmse
+from ..metrics import DEFAULT_TRANSIENT, fit_percent, rmse
 from .closed_loop import ClosedLoop
 from .physical import _Physical
 from .shooting import ShootingPendulum, ShootingServo
@@ -91,17 +92,21 @@ def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: f
 
 
 
-def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max_nfev: int = 200,
+def fit(structure: Any, data: Any, x_init: ArrayLike | None = None, *, max_nfev: int = 200,
         ftol: float = 1e-10) -> ProtocolFit:
-    """Fit a protocol structure by bounded least squares (scipy ``least_squares``, trust region).
+    """Fit a protocol object by bounded least squares (scipy ``least_squares``, trust region).
 
     Parameters
     ----------
-    structure : ClosedLoop, ShootingPendulum or ShootingServo
+    structure : protocol object
+        Any protocol over a structure of the family that gives ``residuals(x, data)``, ``x_init()``
+        and ``describe()``: :class:`ClosedLoop`, :class:`ShootingPendulum`, :class:`ShootingServo`,
+        :class:`FreeRun` (either scheme), :class:`~furuta_model.structure.MultipleShooting` over one.
     data : sequence of Experiment or PreparedData
         Training experiments.
     x_init : array_like, optional
-        Start (default ``structure.x_init()``: physics-based nominal values).
+        Start (default ``structure.x_init()``: the structure's start values, physics-based for the
+        physical structure, the paper's for the GL family).
     max_nfev : int
         Residual evaluation budget.
 
@@ -124,6 +129,57 @@ def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max
                        str(sol.message), warns, structure.describe(),
                        uncertainty=_fit_uncertainty(sol, structure.param_names, len(structure.param_names)))
 
+
+
+class _SummedCost:
+    """``protocol.cost(X, data)`` summed over the experiments, inf where not finite (top-level, so a
+    process pool can evaluate it)."""
+
+    def __init__(self, protocol: Any, data: Any) -> None:
+        self.protocol, self.data = protocol, data
+
+    def __call__(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        c = np.asarray(self.protocol.cost(np.atleast_2d(X), self.data), dtype=np.float64).sum(axis=1)
+        return np.where(np.isfinite(c), c, np.inf)
+
+
+def search(structure: Any, data: Any, *, optimizer: str = "fogwo", population: int = 25, iterations: int = 60,
+           seed: int = 0, x_init: ArrayLike | None = None, workers: Any = 1, **options: Any) -> Any:
+    """Global search of any protocol object's cost within its bounds: FOGWO, GWO or scipy's DE.
+
+    The swarm of :func:`furuta_model.identification.identify` (its ``optimizer`` choices and budget)
+    on ``structure.cost(X, data)`` summed over the experiments, for every protocol (closed loop,
+    multiple shooting, free run, over either scheme); :func:`fit` polishes its result
+    (``fit(structure, data, result.x)``).
+
+    Parameters
+    ----------
+    structure : protocol object
+        Anything with ``cost(X, data) -> (n, E)`` and ``bounds``.
+    data : sequence of Experiment or PreparedData
+    optimizer : {"fogwo", "fogwo-literal", "gwo", "de"}
+    population, iterations : int
+    seed : int
+        The same seed gives the same result.
+    x_init : array_like, optional
+        Wolves (rows) placed in the initial population.
+    workers : int or executor
+        As in :func:`furuta_model.optimize.minimize` (FOGWO/GWO).
+
+    Returns
+    -------
+    furuta_model.optimize.OptimizeResult
+    """
+    fun = _SummedCost(structure, data)
+    bounds = np.asarray(structure.bounds, dtype=np.float64)
+    if optimizer == "de":
+        from ..identification.search import _de_minimize
+
+        return _de_minimize(fun, bounds, population=population, iterations=iterations, seed=seed, x0=x_init)
+    from ..optimize import minimize
+
+    return minimize(fun, bounds, method=optimizer, population=population, iterations=iterations, rng=seed,
+                    workers=workers, x0=x_init, **options)
 
 
 def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Sequence[str],
@@ -219,10 +275,10 @@ class ExperimentScore:
 
 
 
-def evaluate(structure: _Physical, x: ArrayLike, experiments: Sequence[Experiment], *,
+def evaluate(structure: Any, x: ArrayLike, experiments: Sequence[Experiment], *,
              transient: float | None = None) -> list[ExperimentScore]:
-    """Fit % and RMSE per experiment (samples from ``transient``, default the structure's start time)."""
-    tr = structure.start_time if transient is None else transient
+    """Fit % and RMSE per experiment (samples from ``transient``, default the protocol's start time)."""
+    tr = getattr(structure, "start_time", DEFAULT_TRANSIENT) if transient is None else transient
     out = []
     nan = math.nan
     for exp in _experiments(experiments):
@@ -248,6 +304,14 @@ def evaluate(structure: _Physical, x: ArrayLike, experiments: Sequence[Experimen
                                        fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
                                        rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf, nan, nan,
                                        theta_fit_baseline=fit_percent(exp.theta, base, ts=ts, transient=tr)))
+        elif hasattr(structure, "predict"):  # any other protocol object: both angles predicted
+            tj = structure.predict(np.asarray(x, dtype=np.float64), exp)
+            ok = not tj.diverged
+            out.append(ExperimentScore(exp.name, getattr(structure, "protocol", structure.name),
+                                       fit_percent(exp.theta, tj.theta, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.theta, tj.theta, ts=ts, transient=tr) if ok else math.inf,
+                                       fit_percent(exp.beta, tj.beta, ts=ts, transient=tr) if ok else -math.inf,
+                                       rmse(exp.beta, tj.beta, ts=ts, transient=tr) if ok else math.inf))
         else:
             raise InvalidInputError(f"evaluate: unsupported structure {type(structure).__name__}")
     return out
