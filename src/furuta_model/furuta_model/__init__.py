@@ -48,6 +48,7 @@ _LAZY: dict[str, str] = {
     "PreparedData": "structure",
     "Prediction": "streaming", "StreamingPredictor": "streaming",
     "make_plant": "plant",
+    "Structure": "family",
 }
 _SUBMODULES = ("protocols",)
 

@@ -1,11 +1,21 @@
-"""Identification protocols for real, closed-loop data, with the physical Furuta structure.
+"""The physical real-data structure and the protocols as objects over a structure.
+
+:class:`PhysicalStructure` is the structure family's (:class:`furuta_model.family.Structure`)
+member stepped by the explicit scheme of :mod:`furuta_model._kernels_real`: the vector
+:data:`PHYS_NAMES` with the effects of its registrations switched on. A protocol turns a structure
+into predictions of data and takes the structure it works on (``structure=``):
+
+* :class:`FreeRun` -- the paper's protocol over any structure of the family (a GL structure's own
+  kernels; the physical structure's plant alone); :class:`furuta_model.structure.MultipleShooting`
+  wraps it (or any protocol) for restarts every H samples.
 
 The paper's free-run output error cannot fit a pendulum balanced at its unstable upright by a
 controller: replaying the logged voltage open loop diverges for any model error. Three protocols
-make such data identifiable; each is a :class:`~furuta_model.structure.ModelStructure` (``name``,
-``param_names``, ``bounds``, ``cost``, ``predict``, ``to_dict``, ``base_params``), so the
-identification pipeline can use them, and each also has ``residuals`` for a least-squares fit
-(:func:`fit`):
+of the physical structure make such data identifiable; each is a
+:class:`~furuta_model.structure.ModelStructure` (``name``, ``param_names``, ``bounds``, ``cost``,
+``predict``, ``to_dict``, ``base_params``), and each, like :class:`FreeRun`, also has ``residuals``,
+``x_init`` and ``describe``, so the global search (:func:`search`: FOGWO, GWO, DE) and the least
+squares (:func:`fit`) take any of them:
 
 * :class:`ClosedLoop` -- *closed-loop output error*: the controller that ran (read from the
   experiment, see :func:`furuta_model.io.csv_import.controller_of`, or given) is simulated in the
@@ -28,7 +38,8 @@ identification pipeline can use them, and each also has ``residuals`` for a leas
   ``(theta, omega)`` every ``horizon`` samples (default 100), driven by the logged applied voltage
   (delayed) and the pendulum's measured reaction. Parameters: :data:`SERVO_NAMES`.
 
-The free run (the paper's protocol) is :class:`furuta_model.structure.PaperStructure`.
+The paper's structure with its free run is :class:`furuta_model.structure.PaperStructure`
+(``FreeRun(PaperStructure())`` is the same cost, as a protocol object).
 
 Multiple-shooting figures are always to be read beside :func:`constant_velocity_baseline` (the
 same windows predicted by ``x[s] + (k - s) Ts xdot[s]``): at short horizons that looks good too.
@@ -43,10 +54,11 @@ Modules, one idea each (this package re-exports their public names):
 * :mod:`.signals` -- the measured signals and their zero-phase smoothing (:class:`Smoothing`,
   :func:`real_signals`), the experiments a protocol is given;
 * :mod:`.lead_in` -- per-run constants estimated from a run's own lead-in (:func:`lead_in_means`);
-* :mod:`.physical` -- parameter handling shared by every protocol (``_Physical``);
+* :mod:`.physical` -- :class:`PhysicalStructure`, and what every protocol over it shares (``_Physical``);
+* :mod:`.free_run` -- :class:`FreeRun`, the free run over any structure;
 * :mod:`.closed_loop` -- :class:`ClosedLoop`, the controller in the loop;
 * :mod:`.shooting` -- :class:`ShootingPendulum`, :class:`ShootingServo`, :func:`constant_velocity_baseline`;
-* :mod:`.fitting` -- :func:`fit`, :func:`fit_per_run`, :func:`evaluate` and their results;
+* :mod:`.fitting` -- :func:`search`, :func:`fit`, :func:`fit_per_run`, :func:`evaluate` and their results;
 * :mod:`.config` -- :class:`RealDataConfig`, :func:`load_real_config`, :func:`is_real_data_config`;
 * :mod:`.pipeline` -- :func:`identify_real`, :class:`RealDataResult`, :func:`paper_free_run`.
 

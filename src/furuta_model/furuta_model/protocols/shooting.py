@@ -117,7 +117,9 @@ class _Shooting(_Physical):
 
 class ShootingPendulum(_Shooting):
     """Multiple shooting of the pendulum: re-initialised every ``horizon`` samples, driven by the
-    measured arm motion (see the module docstring). Parameters :data:`PEND_NAMES` (those switched on).
+    measured arm motion (see the module docstring). Parameters: the pendulum's (:data:`PEND_NAMES`) of
+    its ``structure`` (a :class:`PhysicalStructure`, or one built from ``bounds``, ``effects``, ``fixed``
+    and ``delay``) that are switched on.
 
     Examples
     --------
@@ -248,7 +250,8 @@ class ShootingPendulum(_Shooting):
 
 class ShootingServo(_Shooting):
     """Multiple shooting of the arm: re-initialised every ``horizon`` samples, driven by the logged
-    applied voltage (delayed by ``delay``) and the measured pendulum's reaction.
+    applied voltage (delayed by ``delay``) and the measured pendulum's reaction. Parameters: the arm's
+    (:data:`SERVO_NAMES`) of its ``structure`` (as :class:`ShootingPendulum`'s) that are switched on.
 
     Examples
     --------
