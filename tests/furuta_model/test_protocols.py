@@ -578,8 +578,13 @@ def test_global_search_then_least_squares_over_the_closed_loop(planted, optimize
         assert f.params[k] == pytest.approx(v, rel=2e-2, abs=2e-4), k
 
 
-def test_closed_loop_refuses_a_gl_structure() -> None:
+def test_closed_loop_refuses_a_gl_structure_and_identify_refuses_the_closed_loop(planted) -> None:
+    from furuta_model.identification import identify
     from furuta_model.structure import PaperStructure
+
+    for proto in (P.ClosedLoop(), P.ShootingPendulum()):
+        with pytest.raises(ConfigError, match="protocols.search and protocols.fit"):
+            identify([planted[0][0]], [], structure=proto)
 
     with pytest.raises(InvalidInputError, match="explicit scheme"):
         P.ClosedLoop(structure=PaperStructure())  # type: ignore[arg-type]

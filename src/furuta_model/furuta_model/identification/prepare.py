@@ -135,6 +135,10 @@ def _structure_for(structure: ModelStructure | None,
     """(base structure with the config's bounds, the structure under the config's protocol, bounds,
     protocol label)."""
     base = structure if structure is not None else PaperStructure()
+    if not getattr(base, "first_sample_state", True):
+        raise ConfigError(f"identify: {base.name!r} starts its predictions from measured states of its own, not from "
+                          f"a record's first-sample state, which identify estimates and scores with; search and fit "
+                          f"it with furuta_model.protocols.search and protocols.fit (or identify_real)")
     bounds = _resolve_bounds(base, config.bounds)
     if not np.array_equal(bounds, np.asarray(base.bounds)):
         if isinstance(base, PaperStructure):

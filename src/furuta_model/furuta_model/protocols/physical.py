@@ -145,6 +145,10 @@ class _Physical:
 
     _full: tuple[str, ...] = PHYS_NAMES
     protocol: str = ""
+    #: ``x0`` of :meth:`cost` / ``predict`` is not a record's first-sample state (the convention of
+    #: :func:`furuta_model.identification.identify`): these protocols start from the measured state
+    #: at their start sample (closed loop) or at every window (multiple shooting).
+    first_sample_state: bool = False
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
                  fixed: Mapping[str, float] | None, delay: float | None, smoothing: Smoothing | Mapping[str, Any] | None,
