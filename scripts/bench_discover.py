@@ -48,7 +48,7 @@ def true_fit(base: FurutaParams, effects: dict[str, float], test, memory: int = 
     x = s.initial_guess(base.to_array(), effects)
     if needs_estimate(test):
         test = _restate(s, x, test, memory, 0.5, 1.0, 3.0)
-    return _fits(s, x, _Data(test, memory, 0.5, 1.0, 3.0))
+    return _fits(s, x, _Data.pack(test, memory, 0.5, 1.0, 3.0))
 
 
 def one(base: FurutaParams, effects: dict[str, float], n: int, dur: float, seed: int, n_test: int = 2):

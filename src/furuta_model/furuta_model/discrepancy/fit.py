@@ -1,11 +1,12 @@
 """Free-run data and fitting of the discrepancy loop: experiments packed for the compiled kernels
 (:class:`_Data`, theta0 estimated in closed form), the fitted and scored structure (:class:`Fit`) and its
-Levenberg-Marquardt least-squares fit (:func:`fit_structure`).
+least-squares fit (:func:`fit_structure`: the one fitter's Levenberg-Marquardt).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Sequence
 
 import numpy as np
@@ -15,54 +16,65 @@ from ..effects import EffectStructure
 from ..errors import InvalidInputError
 from ..experiment import Experiment
 from ..metrics import fit_percent, transient_samples
+from ..optimize.lsq import least_squares_fit
+from ..structure import PreparedData
 from .keep_rule import _bic
 
 
-class _Data:
-    """Experiments packed for the kernels (the fields of structure.PreparedData)."""
+@dataclass(frozen=True, eq=False)
+class _Data(PreparedData):
+    """Experiments packed for the kernels: the identification's :class:`~furuta_model.structure.PreparedData`
+    with the free-run discovery's residual layout (counted-sample mask, measured samples flattened,
+    per-experiment segments for the closed-form theta0) and its residuals and costs.
 
-    def __init__(self, exps: Sequence[Experiment], memory: int | None, transient: float,
-                 w_theta: float, w_beta: float) -> None:
+    Build it with :meth:`pack`. What stays different from ``PreparedData``: the residuals here estimate
+    theta0 per experiment in closed form (variable projection), which the identification's
+    :class:`~furuta_model.identification.Objective` does as a nuisance parameter instead, and a record
+    needs 10 counted samples beyond the transient.
+    """
+
+    @classmethod
+    def pack(cls, exps: Sequence[Experiment], memory: int | None, transient: float, w_theta: float,
+             w_beta: float) -> "_Data":
+        """Pack ``exps`` (:meth:`PreparedData.from_experiments`, plus the 10-sample rule)."""
         if not exps:
             raise InvalidInputError("need at least one experiment")
-        self.experiments = tuple(exps)
-        self.ts = float(exps[0].ts)
-        for e in exps:
-            if abs(e.ts - self.ts) > 1e-9 * self.ts:
-                raise InvalidInputError(f"experiment {e.name!r} has ts={e.ts}, others {self.ts}: resample")
-        k0 = transient_samples(self.ts, transient)
-        self.lengths = np.array([e.n for e in exps], dtype=np.int64)
+        k0 = transient_samples(float(exps[0].ts), transient)
         for e in exps:
             if e.n <= k0 + 10:
                 raise InvalidInputError(f"experiment {e.name!r} is too short ({e.n} samples) for the "
                                         f"transient exclusion of {transient} s")
-        nmax = int(self.lengths.max())
-        E = len(exps)
-        self.U = np.zeros((E, nmax))
-        self.Yth = np.zeros((E, nmax))
-        self.Ybe = np.zeros((E, nmax))
-        for i, e in enumerate(exps):
-            self.U[i, :e.n] = e.u
-            self.Yth[i, :e.n] = e.theta
-            self.Ybe[i, :e.n] = e.beta
-        self.X0 = np.ascontiguousarray([np.asarray(e.x0, float) for e in exps])
-        self.start = np.full(E, k0, dtype=np.int64)
-        self.memory = memory
-        self.w_theta = float(w_theta)
-        self.w_beta = float(w_beta)
-        self.transient = float(transient)
-        idx = np.arange(nmax)[None, :]
-        self.mask = (idx >= self.start[:, None]) & (idx < self.lengths[:, None])
-        self.n_res = int(2 * self.mask.sum())
-        self.yth = self.Yth[self.mask]
-        self.ybe = self.Ybe[self.mask]
-        self.sw = np.array([math.sqrt(self.w_theta), math.sqrt(self.w_beta)])
-        self.counts = self.mask.sum(axis=1).astype(np.int64)
-        self.seg_start = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
+        return cls.from_experiments(exps, memory=memory, transient=transient, w_theta=w_theta, w_beta=w_beta)
 
-    @property
-    def n_experiments(self) -> int:
-        return len(self.experiments)
+    @cached_property
+    def mask(self) -> NDArray[np.bool_]:
+        """``(E, Nmax)``: the samples that count (past the transient, inside the record)."""
+        idx = np.arange(self.U.shape[1])[None, :]
+        return (idx >= self.start[:, None]) & (idx < self.lengths[:, None])
+
+    @cached_property
+    def n_res(self) -> int:
+        return int(2 * self.mask.sum())
+
+    @cached_property
+    def yth(self) -> NDArray[np.float64]:
+        return self.Yth[self.mask]
+
+    @cached_property
+    def ybe(self) -> NDArray[np.float64]:
+        return self.Ybe[self.mask]
+
+    @cached_property
+    def sw(self) -> NDArray[np.float64]:
+        return np.array([math.sqrt(self.w_theta), math.sqrt(self.w_beta)])
+
+    @cached_property
+    def counts(self) -> NDArray[np.int64]:
+        return self.mask.sum(axis=1).astype(np.int64)
+
+    @cached_property
+    def seg_start(self) -> NDArray[np.int64]:
+        return np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
 
     def residuals(self, struct: EffectStructure, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Weighted residual vectors ``(n, n_res)`` (theta block then beta block); 10 rad where NaN.
@@ -172,67 +184,31 @@ def _jacobian(data: _Data, struct: EffectStructure, x: NDArray[np.float64],
 
 
 def fit_structure(struct: EffectStructure, train: _Data, x_start: ArrayLike, *, max_nfev: int = 40,
-                  test: _Data | None = None) -> Fit:
+                  test: _Data | None = None, method: str = "lm") -> Fit:
     """Joint least-squares fit of every parameter of ``struct`` from ``x_start`` (bounds respected).
 
-    Levenberg-Marquardt in normalised ``[0, 1]`` coordinates on the normal equations (``d x d``), with
-    an active set for parameters on a bound; a forward-difference Jacobian and three trial damping
-    values per iteration, each batch simulated in one compiled call. ``max_nfev`` bounds the
-    iterations.
+    The one fitter (:func:`furuta_model.optimize.lsq.least_squares_fit`) in normalised ``[0, 1]``
+    coordinates. ``method="lm"`` (the default): Levenberg-Marquardt on the normal equations
+    (``d x d``) with an active set for parameters on a bound, a forward-difference Jacobian and three
+    trial damping values per iteration, each batch simulated in one compiled call; ``max_nfev``
+    bounds the iterations. ``method="trf"``: scipy's trust-region reflective with the same batched
+    Jacobian, ``max_nfev`` residual evaluations (the alternative; docs/discrepancy.md compares the two).
     """
-    lo, hi = struct.bounds[:, 0], struct.bounds[:, 1]
-    span = hi - lo
-    d = struct.dim
-    z = np.clip((np.asarray(x_start, dtype=np.float64).ravel() - lo) / span, 0.0, 1.0)
-    r = train.residuals(struct, (lo + z * span)[None, :])[0]
-    f = float(r @ r)
-    lam = 1e-4
-    nfev = 1
-    hz = 1e-6
-    for _ in range(int(max_nfev)):
-        steps = np.where(z + hz <= 1.0, hz, -hz)
-        Z = np.repeat(z[None, :], d, axis=0)
-        Z[np.arange(d), np.arange(d)] += steps
-        R = train.residuals(struct, lo + Z * span)
-        J = ((R - r[None, :]) / steps[:, None]).T
-        nfev += d
-        H = J.T @ J
-        g = J.T @ r
-        dg = np.maximum(np.diag(H), 1e-12 * max(float(np.max(np.diag(H))), 1e-300))
-        lams = lam * np.array([0.1, 1.0, 10.0])
-        trials = []
-        for lm in lams:
-            free = np.ones(d, dtype=bool)
-            for _k in range(3):
-                dz = np.zeros(d)
-                A = H[np.ix_(free, free)] + lm * np.diag(dg[free])
-                try:
-                    dz[free] = np.linalg.solve(A, -g[free])
-                except np.linalg.LinAlgError:
-                    dz[free] = -g[free] / (dg[free] * (1 + lm))
-                out = ((z <= 0.0) & (dz < 0)) | ((z >= 1.0) & (dz > 0))
-                if not (out & free).any():
-                    break
-                free &= ~out
-            trials.append(np.clip(z + dz, 0.0, 1.0))
-        Zt = np.array(trials)
-        Rt = train.residuals(struct, lo + Zt * span)
-        nfev += len(trials)
-        ft = np.einsum("ij,ij->i", Rt, Rt)
-        i = int(np.argmin(ft))
-        if ft[i] < f:
-            rel = (f - ft[i]) / f
-            z, r, f = Zt[i], Rt[i], float(ft[i])
-            lam = max(lams[i] / 3.0, 1e-9)
-            if rel < 1e-9:
-                break
-        else:
-            lam *= 100.0
-            if lam > 1e6:
-                break
-    x = lo + z * span
+    def batch(X: NDArray[np.float64]) -> NDArray[np.float64]:
+        return train.residuals(struct, X)
+
+    if method == "lm":
+        sol = least_squares_fit(None, x_start, struct.bounds, batch=batch, method="lm", fd_step=1e-6,
+                                max_nfev=max_nfev, ftol=1e-9)
+    elif method == "trf":
+        sol = least_squares_fit(None, x_start, struct.bounds, batch=batch, normalise=True, jac="batched",
+                                fd_step=1e-6, x_scale="jac", max_nfev=max_nfev, ftol=1e-9, xtol=1e-9,
+                                gtol=1e-9, interior=1e-12, never_worse=True, single_thread=True)
+    else:
+        raise InvalidInputError(f"fit_structure: method must be 'lm' or 'trf', got {method!r}")
+    x = sol.x
     cost = float(train.cost(struct, x)[0])
-    return _score_fit(struct, x, cost, train, test, nfev)
+    return _score_fit(struct, x, cost, train, test, sol.nfev)
 
 
 

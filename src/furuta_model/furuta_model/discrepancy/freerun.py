@@ -221,8 +221,8 @@ class _FreeRunLoop:
 
     def _set(self, tr_e: list[Experiment], te_e: list[Experiment]) -> None:
         self.tr_e, self.te_e = tr_e, te_e
-        self.tr = _Data(tr_e, self.memory, self.transient, self.w_theta, self.w_beta)
-        self.te = _Data(te_e, self.memory, self.transient, self.w_theta, self.w_beta)
+        self.tr = _Data.pack(tr_e, self.memory, self.transient, self.w_theta, self.w_beta)
+        self.te = _Data.pack(te_e, self.memory, self.transient, self.w_theta, self.w_beta)
 
     @classmethod
     def start(cls, train: Sequence[Any], test: Sequence[Any], candidates: Sequence[str] | None, config: Any,

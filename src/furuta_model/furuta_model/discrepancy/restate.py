@@ -79,8 +79,8 @@ def _reidentify(cur: Fit, tr_e: list[Experiment], te_e: list[Experiment], tr: _D
     """
     g_tr, g_te, gx = _estimate_first_samples(raw[0], raw[1], config, seed, memory, transient, w_theta, w_beta,
                                              structure=cur.structure)
-    g_trd = _Data(g_tr, memory, transient, w_theta, w_beta)
-    g_ted = _Data(g_te, memory, transient, w_theta, w_beta)
+    g_trd = _Data.pack(g_tr, memory, transient, w_theta, w_beta)
+    g_ted = _Data.pack(g_te, memory, transient, w_theta, w_beta)
     g = fit_structure(cur.structure, g_trd, gx, max_nfev=max_nfev, test=g_ted)
     if g.cost < cur.cost:
         return g, g_tr, g_te, g_trd, g_ted

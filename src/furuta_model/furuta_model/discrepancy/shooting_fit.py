@@ -10,6 +10,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from ..optimize.lsq import least_squares_fit
 from ..registry import SHOOTING_EFFECTS
 from .keep_rule import _bic
 from .shooting_data import SHOOTING_BASE, _ShootData, _check_shooting_term, _shoot_start
@@ -51,28 +52,22 @@ def _shoot_names(subsystem: str, effects: Sequence[str], replace: bool) -> tuple
 def fit_shooting(subsystem: str, effects: Sequence[str], train: _ShootData, test: _ShootData | None,
                  start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]], *,
                  replace_coupling: bool = False, max_nfev: int = 100) -> ShootingFit:
-    """Bounded least-squares fit (scipy ``least_squares``) of a subsystem structure under multiple
-    shooting, from ``start`` (missing names: the paper's values / the effect's neutral value)."""
-    from scipy.optimize import least_squares
-
+    """Bounded least-squares fit (the one fitter, ``least_squares_fit``: trf) of a subsystem structure
+    under multiple shooting, from ``start`` (missing names: the paper's values / the effect's neutral value)."""
     from ..protocols import bound_warnings
 
     names = _shoot_names(subsystem, effects, replace_coupling)
     B = np.array([bounds[n] for n in names], dtype=np.float64)
-    lo, hi = B[:, 0], B[:, 1]
-    span = hi - lo
     x0 = np.array([start.get(n, _shoot_start(n)) for n in names], dtype=np.float64)
-    x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
     fixed = {"k": 0.0} if replace_coupling else {}
 
     def P(x: NDArray[np.float64]) -> dict[str, float]:
         return {**fixed, **dict(zip(names, map(float, x)))}
 
-    sol = least_squares(lambda x: train.residuals(P(x)), x0, bounds=(lo, hi), x_scale="jac",
-                        max_nfev=max_nfev, ftol=1e-10, xtol=1e-10)
+    sol = least_squares_fit(lambda x: train.residuals(P(x)), x0, B, x_scale="jac", max_nfev=max_nfev,
+                            ftol=1e-10, xtol=1e-10, gtol=1e-8, interior=1e-6)
     p = P(sol.x)
-    r = train.residuals(p)
-    cost = float(r @ r)
+    cost = sol.cost
     tc = math.nan
     tf: dict[str, Any] = {}
     if test is not None:

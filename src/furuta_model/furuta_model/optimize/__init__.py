@@ -76,16 +76,19 @@ slows convergence); ``GWO(leader_rule="reference-code")`` reproduces 1.4e-27. Th
 (best-so-far archive) is the default; the test suite checks both.
 
 "Iterations to converge" is defined once, in :func:`iterations_to_converge`.
+
+Every local (least-squares) fit of the project is :func:`lsq.least_squares_fit` (see :mod:`.lsq`).
 """
 from __future__ import annotations
 
-from . import benchmarks
+from . import benchmarks, lsq
 from ._gwo import (
     FOGWO, GWO, METHODS, REPAIRS, VARIANTS, OptimizeResult, as_bounds, iterations_to_converge,
     make_optimizer, minimize,
 )
+from .lsq import LsqResult, least_squares_fit
 
 __all__ = [
     "GWO", "FOGWO", "OptimizeResult", "minimize", "make_optimizer", "iterations_to_converge",
-    "as_bounds", "METHODS", "REPAIRS", "VARIANTS", "benchmarks",
+    "as_bounds", "METHODS", "REPAIRS", "VARIANTS", "benchmarks", "lsq", "least_squares_fit", "LsqResult",
 ]

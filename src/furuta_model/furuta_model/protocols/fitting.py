@@ -10,11 +10,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
-
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import fit_percent, rmse
+from ..optimize.lsq import LsqResult, least_squares_fit
 from .closed_loop import ClosedLoop
 from .physical import _Physical
 from .shooting import ShootingPendulum, ShootingServo
@@ -62,8 +61,8 @@ class ProtocolFit:
 
 
 
-def _fit_uncertainty(sol: Any, names: Sequence[str], d: int) -> dict[str, Any]:
-    """Jacobian standard errors of a ``least_squares`` solution (one pooled residual variance: the
+def _fit_uncertainty(sol: LsqResult, names: Sequence[str], d: int) -> dict[str, Any]:
+    """Jacobian standard errors of a least-squares solution (one pooled residual variance: the
     protocols' residuals are already weighted per channel). The first ``d`` columns are reported."""
     from ..uncertainty import from_jacobian
 
@@ -93,7 +92,7 @@ def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: f
 
 def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max_nfev: int = 200,
         ftol: float = 1e-10) -> ProtocolFit:
-    """Fit a protocol structure by bounded least squares (scipy ``least_squares``, trust region).
+    """Fit a protocol structure by bounded least squares (the one fitter, ``least_squares_fit``: trf).
 
     Parameters
     ----------
@@ -111,17 +110,14 @@ def fit(structure: _Physical, data: Any, x_init: ArrayLike | None = None, *, max
         With a warning per estimate that ended on a bound (also issued as a ``UserWarning``).
     """
     x0 = structure.x_init() if x_init is None else np.asarray(x_init, dtype=np.float64).ravel()
-    lo, hi = structure.bounds[:, 0], structure.bounds[:, 1]
-    # least_squares needs a strictly interior start
-    span = hi - lo
-    x0 = np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span)
-    sol = least_squares(structure.residuals, x0, args=(data,), bounds=(lo, hi), x_scale="jac",
-                        max_nfev=max_nfev, ftol=ftol, xtol=1e-10)
+    # trf needs a strictly interior start: interior=1e-6 of the range
+    sol = least_squares_fit(lambda x: structure.residuals(x, data), x0, structure.bounds, x_scale="jac",
+                            max_nfev=max_nfev, ftol=ftol, xtol=1e-10, gtol=1e-8, interior=1e-6)
     warns = bound_warnings(structure.param_names, sol.x, structure.bounds)
     for w in warns:
         warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
-    return ProtocolFit(sol.x, structure.to_dict(sol.x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
-                       str(sol.message), warns, structure.describe(),
+    return ProtocolFit(sol.x, structure.to_dict(sol.x), sol.cost, sol.nfev, sol.success,
+                       sol.message, warns, structure.describe(),
                        uncertainty=_fit_uncertainty(sol, structure.param_names, len(structure.param_names)))
 
 
@@ -155,9 +151,8 @@ def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Seque
             P0[:, i] = np.asarray(start[p], dtype=np.float64)
     lo = np.r_[structure.bounds[sh, 0], np.tile(structure.bounds[pr, 0], E)]
     hi = np.r_[structure.bounds[sh, 1], np.tile(structure.bounds[pr, 1], E)]
-    z0 = np.r_[x0[sh], P0.ravel()]
     span = hi - lo
-    z0 = np.clip(z0, lo + 1e-6 * span, hi - 1e-6 * span)
+    z0 = np.clip(np.r_[x0[sh], P0.ravel()], lo + 1e-6 * span, hi - 1e-6 * span)
 
     def x_of(z: NDArray[np.float64], e: int) -> NDArray[np.float64]:
         x = np.empty(len(names))
@@ -179,8 +174,8 @@ def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Seque
         J[r0:r0 + n, :len(sh)] = 1
         J[r0:r0 + n, len(sh) + e * m:len(sh) + (e + 1) * m] = 1
         r0 += n
-    sol = least_squares(res, z0, bounds=(lo, hi), x_scale="jac", jac_sparsity=J, max_nfev=max_nfev, ftol=ftol,
-                        xtol=1e-10)
+    sol = least_squares_fit(res, z0, np.c_[lo, hi], x_scale="jac", jac_sparsity=J, max_nfev=max_nfev, ftol=ftol,
+                            xtol=1e-10, gtol=1e-8, interior=1e-6)
     Pr = sol.x[len(sh):].reshape(E, m)
     x = np.empty(len(names))
     x[sh] = sol.x[:len(sh)]
@@ -190,8 +185,8 @@ def fit_per_run(structure: _Physical, data: Sequence[Experiment], per_run: Seque
         warnings.warn(f"{structure.name}: {w}", UserWarning, stacklevel=2)
     desc = structure.describe()
     desc["per_run"] = {"names": list(per_run), "unseen_runs": "mean over the training runs"}
-    return ProtocolFit(x, structure.to_dict(x), float(2 * sol.cost), int(sol.nfev), bool(sol.success),
-                       str(sol.message), warns, desc,
+    return ProtocolFit(x, structure.to_dict(x), sol.cost, sol.nfev, sol.success,
+                       sol.message, warns, desc,
                        {exp.name: {p: float(Pr[e, i]) for i, p in enumerate(per_run)} for e, exp in enumerate(exps)},
                        uncertainty=_fit_uncertainty(sol, [names[j] for j in sh], len(sh)))
 
