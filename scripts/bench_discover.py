@@ -5,6 +5,7 @@
     ./run python scripts/bench_discover.py [--experiments 6] [--duration 15] [--clean-seeds 10]
                                            [--seed 0] [--skip-speed] [--only ID,ID]
                                            [--start rest|input|moving|mixed] [--clean-only]
+                                           [--fit-method lm|trf]
 
 Prints, for every effect of the library planted alone at a random magnitude (seeded) on random true
 base parameters, which effects the workflow named, the held-out fit of the base model, of the final
@@ -12,7 +13,9 @@ model and of the true model; then the same for clean data over several seeds (fa
 two-effect cases; then the speed targets: augmented vs base identification cost and one full run on
 8 experiments of 30 s. Numbers depend on the machine's load. ``--start`` chooses how every record
 begins (``discrepancy.planted_experiments``: at rest after a 0 V lead-in, a voltage at k = 0,
-cut mid-motion, or a mix); the workflow is not told which.
+cut mid-motion, or a mix); the workflow is not told which. ``--fit-method trf`` runs the workflow's
+free-run fit (``discrepancy.fit_structure``) with the one fitter's trf instead of its default
+Levenberg-Marquardt (the comparison in docs/discrepancy.md); the run's user CPU time is printed last.
 """
 from __future__ import annotations
 
@@ -80,6 +83,20 @@ def _timed(f) -> float:
     return time.perf_counter() - t
 
 
+def _use_fit_method(method: str) -> None:
+    """Every ``fit_structure`` call of the discovery loop with ``method`` (a benchmark switch: the
+    workflow itself always uses the default)."""
+    from furuta_model.discrepancy import candidates, fit, freerun, restate
+
+    plain = fit.fit_structure
+
+    def with_method(*args, **kw):
+        return plain(*args, **{"method": method, **kw})
+
+    for mod in (freerun, candidates, restate):
+        mod.fit_structure = with_method
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--experiments", type=int, default=6)
@@ -94,7 +111,11 @@ def main(argv=None) -> int:
     ap.add_argument("--start", default="rest", choices=("rest", "input", "moving", "mixed"),
                     help="how every record begins (default: at rest after a 0 V lead-in)")
     ap.add_argument("--clean-only", action="store_true", help="only the clean-data seeds (false names)")
+    ap.add_argument("--fit-method", default="lm", choices=("lm", "trf"),
+                    help="the free-run fit's method (fit_structure's; default lm, the workflow's own)")
     a = ap.parse_args(argv)
+    if a.fit_method != "lm":
+        _use_fit_method(a.fit_method)
     global SPREAD, NOISE, START
     SPREAD, NOISE, START = a.spread, a.noise, a.start
     rng = np.random.default_rng(a.seed)
@@ -168,6 +189,10 @@ def main(argv=None) -> int:
         r = discover(ex[:6], ex[6:], seed=1)
         print(f"full discovery run on 8 experiments of 30 s (6 train + 2 test): {time.perf_counter() - t:.1f} s, "
               f"named {list(r.named_effects)}", flush=True)
+    import resource
+
+    print(f"\n# fit method {a.fit_method}: {resource.getrusage(resource.RUSAGE_SELF).ru_utime:.1f} s user CPU, "
+          f"load {open('/proc/loadavg').read().split()[:3]}", flush=True)
     return 0
 
 

@@ -146,3 +146,23 @@ def test_bound_hits_and_argument_errors() -> None:
         least_squares_fit(lambda x: x, [0.5], [[0.0, 1.0]], method="lm")
     with pytest.raises(ValueError, match="lo < hi"):
         least_squares_fit(lambda x: x, [0.5], [[1.0, 1.0]])
+
+
+def test_trf_is_scipys_least_squares_bit_for_bit() -> None:
+    """The callers' numbers stayed the same when they moved here: raw coordinates are scipy's own call."""
+    from scipy.optimize import least_squares
+
+    t = np.linspace(0.0, 3.0, 50)
+    y = 1.5 * np.exp(-0.8 * t) + 0.2 * np.sin(3.0 * t)
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return p[0] * np.exp(-p[1] * t) + p[2] * np.sin(3.0 * t) - y
+
+    B = np.array([[0.0, 5.0], [0.0, 3.0], [-1.0, 1.0]])
+    x0 = np.array([1.0, 0.3, 0.0])
+    want = least_squares(fun, x0, bounds=(B[:, 0], B[:, 1]), x_scale="jac", max_nfev=50, ftol=1e-10, xtol=1e-10)
+    got = least_squares_fit(fun, x0, B, x_scale="jac", max_nfev=50, ftol=1e-10, xtol=1e-10, gtol=1e-8,
+                            interior=1e-6)
+    assert np.array_equal(got.x, want.x)
+    assert got.cost == 2 * want.cost
+    assert got.nfev == want.nfev and got.status == want.status

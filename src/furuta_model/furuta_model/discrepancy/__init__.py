@@ -34,7 +34,8 @@ Modules, one idea each (this package re-exports their public names):
 
 * :mod:`.keep_rule` -- BIC and the held-out drop, the keep rule both loops share;
 * :mod:`.inputs` -- experiments or bag paths a loop is given;
-* :mod:`.fit` -- free-run data (``_Data``), :class:`Fit`, :func:`fit_structure` (Levenberg-Marquardt);
+* :mod:`.fit` -- free-run data (``_Data``, a ``PreparedData``), :class:`Fit`, :func:`fit_structure`
+  (the Levenberg-Marquardt of the one fitter, ``optimize.lsq``);
 * :mod:`.residuals` -- :func:`analyse_residuals`, :func:`equation_errors`, :func:`unexplained_structure`;
 * :mod:`.candidates` -- :func:`score_candidates`, a candidate's start scan and local refit;
 * :mod:`.restate` -- first-sample states of records that do not start at rest;

@@ -7,8 +7,9 @@ scores the fit on every experiment. It only talks to the model through the
 prediction protocols plug in unchanged.
 
 The default pipeline is FOGWO (25 wolves x 60 iterations, the paper's budget) followed by a
-least-squares polish from the best wolf (``scipy.optimize.least_squares`` on the weighted residual
-vector of Eq. 13, bounds respected). At the paper's budget neither GWO nor FOGWO converges on this
+least-squares polish from the best wolf (scipy's trf through the one fitter,
+:func:`furuta_model.optimize.lsq.least_squares_fit`, on the weighted residual vector of Eq. 13,
+bounds respected). At the paper's budget neither GWO nor FOGWO converges on this
 problem (the servo parameters lie on a ridge, corr(a, b) ~ -0.9997) while the problem is locally very
 well posed, so the polish reaches the truth where the swarm alone does not. ``polish=False`` is the
 paper's protocol; every result carries both figures ("without polish" is the swarm's best).

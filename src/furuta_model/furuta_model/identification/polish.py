@@ -61,7 +61,7 @@ def _jacobian_groups(objective: Objective) -> list[tuple[list[int], list[Any]]]:
 
 def polish(objective: Objective, v0: ArrayLike, *, max_nfev: int = 100,
            horizons: Sequence[float] = (1.5, 5.0)) -> PolishResult:
-    """Least-squares polish of ``objective`` from ``v0`` (``scipy.optimize.least_squares``, trf, bounds).
+    """Least-squares polish of ``objective`` from ``v0`` (``least_squares_fit``: scipy's trf, bounds).
 
     Works in normalised ``[0, 1]`` coordinates with a batched forward-difference Jacobian (all
     ``dim`` perturbed sets in one structure call). Output error over long records is very

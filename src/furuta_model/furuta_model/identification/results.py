@@ -21,7 +21,7 @@ from .config import IdentificationConfig
 
 @dataclass(frozen=True)
 class PolishResult:
-    """Outcome of the least-squares polish (``scipy.optimize.least_squares``, trf, bounds)."""
+    """Outcome of the least-squares polish (the one fitter, ``optimize.lsq.least_squares_fit``: trf, bounds)."""
 
     x: NDArray[np.float64]
     fun: float
