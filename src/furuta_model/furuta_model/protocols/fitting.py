@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import fit_percent, rmse
-from ..optimize.lsq import LsqResult, least_squares_fit
+from ..optimize.lsq import LsqResult, bound_hits, least_squares_fit
 from .closed_loop import ClosedLoop
 from .physical import _Physical
 from .shooting import ShootingPendulum, ShootingServo
@@ -77,15 +77,14 @@ def _fit_uncertainty(sol: LsqResult, names: Sequence[str], d: int) -> dict[str, 
 
 def bound_warnings(names: Sequence[str], x: ArrayLike, bounds: ArrayLike, rel: float = 1e-3) -> tuple[str, ...]:
     """Messages for estimates within ``rel`` of the range from a bound (a bound that may be wrong)."""
-    x = np.asarray(x, dtype=np.float64)
-    b = np.asarray(bounds, dtype=np.float64)
+    k = len(names)
+    x = np.asarray(x, dtype=np.float64)[:k]
+    b = np.asarray(bounds, dtype=np.float64)[:k]
     out = []
-    for n, v, (lo, hi) in zip(names, x, b):
-        tol = rel * (hi - lo)
-        if v <= lo + tol:
-            out.append(f"{n} = {v:.6g} ended on its lower bound {lo:g}: widen the bound or switch the effect off")
-        elif v >= hi - tol:
-            out.append(f"{n} = {v:.6g} ended on its upper bound {hi:g}: widen the bound or switch the effect off")
+    for i in bound_hits(x, b, rel):  # the fitter's rule: within rel of the range from a bound
+        n, v, (lo, hi) = names[i], x[i], b[i]
+        side, at = ("lower", lo) if v <= lo + rel * (hi - lo) else ("upper", hi)
+        out.append(f"{n} = {v:.6g} ended on its {side} bound {at:g}: widen the bound or switch the effect off")
     return tuple(out)
 
 
