@@ -189,3 +189,27 @@ def test_kept_effect_restates_mid_motion_records():
     r = discover(ex[:-2], ex[-2:], seed=100)
     assert r.named_effects == ("arm_coulomb_friction",)
     assert r.final.test["theta_fit"] > 99.0 and r.final.test["beta_fit"] > 98.5, r.final.test
+
+
+def test_free_run_data_is_the_identifications_prepared_data() -> None:
+    """discover's data container is a PreparedData: the same packed arrays, plus its residual layout."""
+    from furuta_model.discrepancy import _Data
+    from furuta_model.experiment import Experiment
+    from furuta_model.structure import PreparedData
+
+    ex = planted_experiments(PAPER_PARAMS, {}, n_experiments=2, duration=2.0, seed=0)
+    d = _Data.pack(ex, 50, 0.5, 1.0, 3.0)
+    p = PreparedData.from_experiments(ex, memory=50, transient=0.5, w_theta=1.0, w_beta=3.0)
+    assert isinstance(d, PreparedData)
+    for f in ("U", "Yth", "Ybe", "X0", "lengths", "start"):
+        assert np.array_equal(getattr(d, f), getattr(p, f)), f
+    assert (d.ts, d.memory, d.w_theta, d.w_beta, d.transient) == (p.ts, p.memory, p.w_theta, p.w_beta, p.transient)
+    assert d.n_res == 2 * int(p.n_counted.sum())
+    k0 = int(d.start[0])
+    assert np.array_equal(d.yth, np.concatenate([e.theta[k0:] for e in ex]))
+    assert np.array_equal(d.seg_start, [0, ex[0].n - k0])
+    e = ex[0]
+    n = k0 + 10
+    short = Experiment(e.name, e.ts, e.u[:n], e.theta[:n], e.beta[:n], x0=e.x0)
+    with pytest.raises(InvalidInputError, match="too short"):
+        _Data.pack([short], 50, 0.5, 1.0, 3.0)
