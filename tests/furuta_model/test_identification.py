@@ -1,6 +1,7 @@
 """Identification pipeline: planted-truth recovery, protocols, nuisances, config and errors."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 
@@ -122,6 +123,23 @@ def test_other_optimizers_run(method: str) -> None:
     assert r.optimizer.history_fun.shape[0] == r.optimizer.nit + 1
     assert np.all(np.diff(r.optimizer.history_fun) <= 0)
     assert np.isfinite(r.cost) and r.summary("test") == {}
+
+
+def test_no_search_fits_by_least_squares_from_the_start_values() -> None:
+    """optimizer: none: the least-squares polish from x_init (default the structure's start values),
+    the same polish the search's best would get; its cost evaluated once."""
+    exps = make_exps(PAPER_PARAMS, 3000, [0.4, 0.5], seed=3)
+    near = PAPER_PARAMS.to_array() * np.array([1.0, 1.02, 0.98, 1.01, 0.99, 1.02])
+    cfg = IdentificationConfig(seed=1, optimizer="none", restarts=2, uncertainty="none", estimate_x0=False)
+    r = identify(exps, [], cfg, x_init=near)
+    assert r.optimizer.method == "none" and r.optimizer.nit == 0 and np.array_equal(r.optimizer.x, near)
+    obj = Objective(PaperStructure(), PreparedData.from_experiments(exps))
+    pr = polish(obj, near, max_nfev=cfg.polish_max_nfev)
+    assert np.array_equal(r.x, pr.x) and len(r.starts) == 1  # no restarts: they would repeat the start
+    assert r.optimizer.fun == pytest.approx(float(obj(near[None, :])[0]), rel=1e-12)
+    assert abs(r.params.alpha - PAPER_PARAMS.alpha) < 0.005 and r.cost < 0.1 * r.unpolished_cost
+    r0 = identify(exps[:1], [], dataclasses.replace(cfg, polish=False))
+    assert np.array_equal(r0.x, PaperStructure().x_init())
 
 
 def test_polish_respects_bounds_and_finds_truth_from_near() -> None:

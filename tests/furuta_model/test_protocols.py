@@ -578,14 +578,93 @@ def test_global_search_then_least_squares_over_the_closed_loop(planted, optimize
         assert f.params[k] == pytest.approx(v, rel=2e-2, abs=2e-4), k
 
 
-def test_closed_loop_refuses_a_gl_structure_and_identify_refuses_the_closed_loop(planted) -> None:
+def _cl_planted_data(planted):
+    """The search test's closed loop (five free parameters) and its data simulated at the truth."""
+    exp, truth = planted[0]
+    s = P.PhysicalStructure(effects=["arm_acceleration_coupling", "input_delay"],
+                            fixed={k: v for k, v in truth.items() if k not in ("a", "b", "gl", "d", "k_acc", "delay")},
+                            bounds={"gl": (100.0, 160.0), "b": (15.0, 35.0), "a": (-10.0, -0.5), "d": (0.0, 1.0)})
+    cl = P.ClosedLoop(structure=s, start_time=0.5)
+    x_true = np.array([truth[n] for n in s.param_names])
+    data = []
+    for i, (e, _) in enumerate(planted):
+        th, be, _, ok = cl.simulate(x_true, e)
+        assert ok
+        data.append(Experiment(f"cl{i}", e.ts, e.u, th, be, source=e.source, extras=e.extras))
+    return cl, x_true, data
+
+
+def test_identify_runs_the_closed_loop_with_the_least_squares_fit(planted) -> None:
+    """identify() takes the closed loop: no first-sample nuisances (the protocol starts from the
+    measured state at its start sample), the fit is protocols.fit's bit for bit, scored from
+    start_time, and result.json has the common schema."""
+    from furuta_model.identification import IdentificationConfig, identify
+    from furuta_model.io.results import result_to_dict
+
+    cl, x_true, data = _cl_planted_data(planted)
+    start = cl.x_init({n: v * f for n, v, f in zip(cl.param_names, x_true, (1.08, 0.93, 1.05, 0.9, 1.04))})
+    cfg = IdentificationConfig(optimizer="none", polish_max_nfev=40, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify(data[:1], data[1:], cfg, structure=cl, x_init=start)
+        f = P.fit(cl, data[:1], start, max_nfev=40)
+    assert np.array_equal(r.x, f.x) and r.fit.fun == f.fun and r.cost == f.fun
+    for k, v in zip(cl.param_names, x_true):
+        assert r.named_params[k] == pytest.approx(v, rel=2e-2, abs=2e-4), k
+    assert r.protocol == "closed-loop" and r.structure_name == cl.name == "physical+closed-loop" and r.x0 == {}
+    assert r.evaluations == 1 + f.nfev and r.optimizer.method == "none" and r.unpolished_cost > 10 * r.cost
+    sc = P.evaluate(cl, r.x, data[1:])
+    assert r.protocol_scores["test"][0].theta_fit == sc[0].theta_fit
+    test = [m for m in r.experiments if m.role == "test"]
+    assert test[0].theta.fit == sc[0].theta_fit and test[0].beta.fit == sc[0].beta_fit > 95.0
+    d = result_to_dict(r)
+    assert d["summary"]["test"]["theta_fit"] == pytest.approx(sc[0].theta_fit)
+    assert d["summary"]["test"]["beta_fit"] == pytest.approx(sc[0].beta_fit)
+    assert {"params", "cost", "iterations", "evaluations", "seed", "elapsed_s", "timing", "config",
+            "experiments", "fit", "protocol_scores"} <= set(d)
+    assert d["fit"]["params"] == f.params and d["protocol"] == "closed-loop"
+
+
+@pytest.mark.parametrize("optimizer", ["fogwo", "de"])
+def test_identify_searches_any_protocol(planted, optimizer) -> None:
+    """identify's search over the closed loop is protocols.search, then protocols.fit from its best."""
+    from furuta_model.identification import IdentificationConfig, identify
+
+    cl, x_true, data = _cl_planted_data(planted)
+    data = data[:1]
+    cfg = IdentificationConfig(optimizer=optimizer, population=12, iterations=8, seed=2, polish_max_nfev=40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify(data, [], cfg, structure=cl)
+        s = P.search(cl, data, optimizer=optimizer, population=12, iterations=8, seed=2)
+        f = P.fit(cl, data, s.x, max_nfev=40)
+    assert np.array_equal(r.optimizer.x, s.x) and np.array_equal(r.x, f.x)
+    assert r.evaluations == s.nfev + f.nfev and r.iterations == s.nit
+
+
+def test_identify_scores_a_shooting_protocol_on_the_output_it_predicts(planted) -> None:
+    from furuta_model.identification import IdentificationConfig, identify
+
+    exps = [e for e, _ in planted]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify(exps[:1], exps[1:], IdentificationConfig(optimizer="none", polish_max_nfev=30, seed=0),
+                     structure=P.ShootingPendulum())
+    m = r.experiments[-1]
+    assert m.role == "test" and math.isnan(m.theta.fit) and m.beta.fit > 90.0
+    assert r.protocol_scores["test"][0].beta_fit == m.beta.fit
+    with pytest.raises(ConfigError, match="multiple-shooting"):
+        identify(exps[:1], [], IdentificationConfig(protocol="multiple-shooting"), structure=P.ShootingPendulum())
+    with pytest.raises(ConfigError, match="curriculum"):  # a first-sample option is refused, not dropped
+        identify(exps[:1], [], IdentificationConfig(curriculum=True), structure=P.ClosedLoop())
+
+
+def test_closed_loop_refuses_a_gl_structure_and_identify_per_run_needs_a_measured_start(planted) -> None:
     from furuta_model.identification import identify
     from furuta_model.structure import PaperStructure
 
-    for proto in (P.ClosedLoop(), P.ShootingPendulum()):
-        with pytest.raises(ConfigError, match="protocols.search and protocols.fit"):
-            identify([planted[0][0]], [], structure=proto)
-
+    with pytest.raises(ConfigError, match="per_run"):
+        identify([planted[0][0]], [], structure=PaperStructure(), per_run=("a",))
     with pytest.raises(InvalidInputError, match="explicit scheme"):
         P.ClosedLoop(structure=PaperStructure())  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="takes a structure"):

@@ -75,8 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train", nargs="+", required=True, metavar="BAG", help="training bags (the paper: 5)")
     p.add_argument("--test", nargs="+", default=[], metavar="BAG", help="held-out bags (the paper: 3)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--optimizer", choices=["fogwo", "fogwo-literal", "gwo", "de"], default=None,
-                   help="global search (default fogwo)")
+    p.add_argument("--optimizer", choices=["fogwo", "fogwo-literal", "gwo", "de", "none"], default=None,
+                   help="global search (default fogwo; none: the least-squares polish from the start values)")
     p.add_argument("--population", type=int, default=None, help="wolves (default 25)")
     p.add_argument("--iterations", type=int, default=None, help="iterations (default 60)")
     p.add_argument("--memory", default=None, help=memory_help())

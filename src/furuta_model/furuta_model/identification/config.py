@@ -16,7 +16,7 @@ from ..errors import ConfigError, InvalidInputError
 from ..params import DEFAULT_MEMORY, parse_memory
 
 
-OPTIMIZERS: tuple[str, ...] = ("fogwo", "fogwo-literal", "gwo", "de")
+OPTIMIZERS: tuple[str, ...] = ("fogwo", "fogwo-literal", "gwo", "de", "none")
 PROTOCOLS: tuple[str, ...] = ("free-run", "multiple-shooting")
 STATE_NAMES: tuple[str, ...] = ("theta", "omega", "beta", "beta_dot")
 BIAS_MODES: tuple[str, ...] = ("zero-phase", "causal")
@@ -42,9 +42,10 @@ class IdentificationConfig:
 
     Attributes
     ----------
-    optimizer : {"fogwo", "fogwo-literal", "gwo", "de"}
+    optimizer : {"fogwo", "fogwo-literal", "gwo", "de", "none"}
         Global search: FOGWO (translation-invariant reading, default), FOGWO as printed, classical
-        GWO, or scipy's ``differential_evolution`` (same population and iterations).
+        GWO, scipy's ``differential_evolution`` (same population and iterations), or none (the
+        least-squares fit from the structure's start values, or ``identify``'s ``x_init``).
     population, iterations : int
         Swarm size and iterations (the paper: 25 x 60).
     memory : int or None

@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from ..errors import ConfigError
 from ..experiment import Experiment
 from ..structure import ModelStructure
 from ..uncertainty import Uncertainty
 from .config import IdentificationConfig, ProgressFn
+from .measured import identify_measured_start, starts_from_first_sample
 from .finish import _all_metrics, _evaluate_best, _result_warnings, _uncertainty, _x0_maps
 from .prepare import _setup
 from .results import IdentificationResult, StartRecord
@@ -27,6 +30,9 @@ def identify(
     *,
     structure: ModelStructure | None = None,
     progress: ProgressFn | None = None,
+    x_init: ArrayLike | None = None,
+    per_run: Sequence[str] = (),
+    per_run_start: Mapping[str, Sequence[float]] | None = None,
 ) -> IdentificationResult:
     """Identify a model structure from training experiments and score it on all experiments.
 
@@ -39,9 +45,22 @@ def identify(
     config : IdentificationConfig, optional
         Defaults: FOGWO 25 x 60, M = 50, polish on.
     structure : ModelStructure, optional
-        Default :class:`PaperStructure` with ``config.bounds``.
+        Any protocol object (default :class:`PaperStructure`), with ``config.bounds``. How its start
+        state is obtained and scored is the protocol's own (``first_sample_state``): the free run and
+        multiple shooting of either scheme start from a record's first-sample state, which is
+        measured or estimated (``estimate_x0``) and scored from ``config.transient``; the closed
+        loop and the per-subsystem shooting (``ClosedLoop``, ``ShootingPendulum``, ``ShootingServo``)
+        start from the measured state at their start sample and are scored from their
+        ``start_time``, searched on their summed cost and fitted by bounded least squares
+        (:mod:`.measured`; the result's ``fit`` and ``protocol_scores``).
     progress : callable, optional
         ``progress(stage, done, total, best_cost)`` during the search and polish.
+    x_init : array_like, optional
+        Start parameter vector: a wolf of the search, or with ``optimizer: none`` the start of the
+        least-squares fit (default the structure's ``x_init()``).
+    per_run, per_run_start : optional
+        Measured-start protocols only: parameters fitted once per training run, and their start
+        values per run (:func:`furuta_model.protocols.fit_per_run`).
 
     Returns
     -------
@@ -52,18 +71,26 @@ def identify(
     Paper Eq. 13 (cost), Algorithm 2 (FOGWO identification), Eq. 24-25 (bias correction).
     """
     config = config or IdentificationConfig()
+    if structure is not None and not starts_from_first_sample(structure):
+        return identify_measured_start(train, test, config, structure, x_init=x_init, per_run=per_run,
+                                       per_run_start=per_run_start, progress=progress)
+    if per_run:
+        raise ConfigError("per_run: parameters per training run are a measured-start protocol's option (closed "
+                          "loop, per-subsystem shooting); this protocol estimates first-sample states instead")
     s = _setup(train, test, config, structure)
     t_jit = _warm_up(s)
     seeds = [s.seed] if config.starts == 1 else [
         int(q.generate_state(1)[0]) for q in np.random.SeedSequence(s.seed).spawn(config.starts)]
     total_sets = 0
     t_opt = t_pol = 0.0
-    x_init, curriculum_info, st1 = _curriculum_start(s, seeds[0], progress)
+    x_start, curriculum_info, st1 = _curriculum_start(s, seeds[0], progress)
+    if x_init is not None and x_start is None:  # the parameters given, the first-sample states measured
+        x_start = s.obj.join(np.asarray(x_init, dtype=np.float64).ravel())
     if st1 is not None:
         total_sets += st1.nsets
         t_opt += st1.t_opt
         t_pol += st1.t_pol
-    outs, w_opt, w_pol = _main_starts(s, seeds, x_init, progress)
+    outs, w_opt, w_pol = _main_starts(s, seeds, x_start, progress)
     t_opt += w_opt
     t_pol += w_pol
     _further_starts(s, outs, progress)

@@ -108,16 +108,18 @@ class _Setup:
 
 
 
-def _read_inputs(train: Sequence[Any], test: Sequence[Any]) -> tuple[list[Experiment], list[Experiment], float]:
-    """The training and test experiments (bags read), anchored at rest, with unique names and the
-    training data's sample period; and the seconds spent reading."""
+def _read_inputs(train: Sequence[Any], test: Sequence[Any], anchor: bool = True
+                 ) -> tuple[list[Experiment], list[Experiment], float]:
+    """The training and test experiments (bags read), anchored at rest (``anchor``: for a protocol
+    that starts from a record's first-sample state), with unique names and the training data's
+    sample period; and the seconds spent reading."""
     train_e, t_read_a = _as_experiments(list(train), "train")
     test_e, t_read_b = _as_experiments(list(test), "test")
     if not train_e:
         raise InvalidInputError("train is empty: need at least one training experiment")
-    # a record at rest: its first-sample state is the mean over its 0 V lead-in, not one noisy sample
-    train_e = [rest_anchored(e) for e in train_e]  # type: ignore[misc]
-    test_e = [rest_anchored(e) for e in test_e]  # type: ignore[misc]
+    if anchor:  # a record at rest: its first-sample state is the mean over its 0 V lead-in, not one noisy sample
+        train_e = [rest_anchored(e) for e in train_e]  # type: ignore[misc]
+        test_e = [rest_anchored(e) for e in test_e]  # type: ignore[misc]
     names = [e.name for e in train_e + test_e]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
@@ -135,10 +137,6 @@ def _structure_for(structure: ModelStructure | None,
     """(base structure with the config's bounds, the structure under the config's protocol, bounds,
     protocol label)."""
     base = structure if structure is not None else PaperStructure()
-    if not getattr(base, "first_sample_state", True):
-        raise ConfigError(f"identify: {base.name!r} starts its predictions from measured states of its own, not from "
-                          f"a record's first-sample state, which identify estimates and scores with; search and fit "
-                          f"it with furuta_model.protocols.search and protocols.fit (or identify_real)")
     bounds = _resolve_bounds(base, config.bounds)
     if not np.array_equal(bounds, np.asarray(base.bounds)):
         if isinstance(base, PaperStructure):

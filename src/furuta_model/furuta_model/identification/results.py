@@ -143,6 +143,8 @@ class IdentificationResult:
         Standard errors and correlations of the estimates (``config.uncertainty``; None when off).
     estimated_x0 : tuple of str
         The first-sample states estimated per experiment (empty: the measured first samples).
+    fit, protocol_scores
+        A measured-start protocol's least-squares fit and per-run scores (see the fields).
     """
 
     params: FurutaParams
@@ -182,6 +184,11 @@ class IdentificationResult:
     test: tuple[Experiment, ...] = field(default=(), repr=False, compare=False)
     uncertainty: Optional[Uncertainty] = None
     estimated_x0: tuple[str, ...] = ()
+    #: A protocol that starts from measured states of its own (closed loop, per-subsystem shooting):
+    #: its least-squares fit (:class:`~furuta_model.protocols.ProtocolFit`, None without one) and its
+    #: per-run scores ``{"train": [ExperimentScore], "test": [...]}`` (empty on the first-sample path).
+    fit: Any = field(default=None, repr=False, compare=False)
+    protocol_scores: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def summary(self, role: str = "test", polished: bool = True) -> dict[str, float]:
         """Mean fits over the experiments of ``role`` (``theta_fit``, ``beta_fit``, ``beta_corrected_fit``)."""

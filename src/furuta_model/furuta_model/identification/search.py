@@ -72,10 +72,27 @@ def _de_minimize(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]], boun
 
 
 
+def _no_search(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]], x: ArrayLike, seed: int) -> OptimizeResult:
+    """``optimizer: none``: no global search, the start vector ``x`` and its cost (one evaluation),
+    reported as an :class:`OptimizeResult` so the least-squares fit starts there."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    f = float(np.asarray(fun(x[None, :]), dtype=np.float64).ravel()[0])
+    f = f if np.isfinite(f) else float("inf")
+    return OptimizeResult(x=x.copy(), fun=f, nit=0, nfev=1, success=bool(np.isfinite(f)),
+                          message="no global search (optimizer: none): the start values", history_fun=np.array([f]),
+                          history_x=x[None, :].copy(), history_mean=np.array([f]), iterations_to_converge=0,
+                          method="none", seed=int(seed), options={})
+
+
+
 def _search(objective: Objective, config: IdentificationConfig, seed: int, *, workers: Any = 1,
             progress: ProgressFn | None = None, stage: str = "optimise",
             x_init: ArrayLike | None = None) -> OptimizeResult:
     total = config.iterations
+    if config.optimizer == "none":  # the structure's start values (or x_init), its first-sample states measured
+        x = np.atleast_2d(np.asarray(x_init, dtype=np.float64))[0] if x_init is not None else \
+            objective.join(objective.structure.x_init())
+        return _no_search(objective, x, seed)
     if config.optimizer == "de":
         it = [0]
 

@@ -114,7 +114,7 @@ def _further_starts(s: _Setup, outs: list[_StartOut], progress: ProgressFn | Non
     # followed by fresh starts, up to config.restarts of them.
     j_ref = _reference_cost(data)
     n_restarts = 0
-    while (config.restarts > n_restarts and
+    while (config.optimizer != "none" and config.restarts > n_restarts and  # no search: a restart repeats it
            _weighted_fit(min(_final_fun(o) for o in outs), j_ref) < config.restart_below_fit):
         n_restarts += 1
         rs = int(np.random.SeedSequence([seed, 7919, n_restarts]).generate_state(1)[0])

@@ -140,6 +140,13 @@ def result_to_dict(result: Any) -> dict[str, Any]:
     unc = getattr(r, "uncertainty", None)
     if unc is not None:
         d["uncertainty"] = unc.as_dict()
+    fit = getattr(r, "fit", None)  # a measured-start protocol (closed loop, per-subsystem shooting)
+    if fit is not None:
+        d["fit"] = fit.as_dict()
+        if fit.uncertainty and "uncertainty" not in d:
+            d["uncertainty"] = dict(fit.uncertainty)
+    if getattr(r, "protocol_scores", None):
+        d["protocol_scores"] = {k: [sc.as_dict() for sc in v] for k, v in r.protocol_scores.items()}
     return _clean(d)  # type: ignore[no-any-return]
 
 

@@ -145,10 +145,15 @@ class _Physical:
 
     _full: tuple[str, ...] = PHYS_NAMES
     protocol: str = ""
-    #: ``x0`` of :meth:`cost` / ``predict`` is not a record's first-sample state (the convention of
-    #: :func:`furuta_model.identification.identify`): these protocols start from the measured state
-    #: at their start sample (closed loop) or at every window (multiple shooting).
+    #: How the protocol's start state is obtained: not a record's first-sample state (``x0`` of
+    #: :meth:`cost` / ``predict``, which :func:`furuta_model.identification.identify` estimates for the
+    #: free run and multiple shooting), but the measured state at its start sample (closed loop) or at
+    #: every window (multiple shooting); ``identify`` then fits it without nuisance states and scores
+    #: it from :attr:`start_time` (:mod:`furuta_model.identification.measured`).
     first_sample_state: bool = False
+    #: The outputs its predictions are scored on (the per-subsystem shooting predicts one, driven by
+    #: the measured other).
+    predicts: tuple[str, ...] = ("theta", "beta")
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None, effects: Sequence[str] | None,
                  fixed: Mapping[str, float] | None, delay: float | None, smoothing: Smoothing | Mapping[str, Any] | None,

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from ..errors import ConfigError
 from ..experiment import Experiment
 from .config import RealDataConfig
-from .fitting import ExperimentScore, evaluate, fit, fit_per_run
+from .fitting import ExperimentScore, evaluate
 from .physical import _Physical
 from .signals import _experiments
 
@@ -68,12 +68,23 @@ class RealDataResult:
 
 
 
+def _stage_config(max_nfev: int) -> Any:
+    """:func:`identify`'s configuration of one stage: no global search, the bounded least-squares fit
+    with ``max_nfev`` residual evaluations, no excitation checks or Jacobian uncertainty of its own
+    (the fit's ``uncertainty`` is kept)."""
+    from ..identification import IdentificationConfig
+
+    return IdentificationConfig(optimizer="none", polish=True, polish_max_nfev=max_nfev, seed=0, checks=False,
+                                uncertainty="none")
+
+
 def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], config: RealDataConfig | None = None,
                   *, progress: Any = None) -> RealDataResult:
     """Identify the physical structure on closed-loop real runs and score every protocol.
 
-    Steps (all on ``train`` only): (1) multiple shooting of the servo (horizon ``servo_horizon``)
-    and (2) of the pendulum (``pendulum_horizon``; with ``pendulum_fast_arm: voltage`` it reads the
+    Every stage is :func:`furuta_model.identification.identify` of its protocol object (``optimizer:
+    none``, then the least-squares fit). Steps (all on ``train`` only): (1) multiple shooting of the
+    servo (horizon ``servo_horizon``) and (2) of the pendulum (``pendulum_horizon``; with ``pendulum_fast_arm: voltage`` it reads the
     servo's ``b``, ``delay`` and ``r_react`` from (1)), each by bounded least squares from the
     physics-based :data:`NOMINAL` values; (3) unless ``protocol`` is ``multiple-shooting``, the
     closed-loop output error from (1)+(2) through the restart ``curriculum``, ending with one
@@ -83,6 +94,8 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
     ``progress(stage: str, info: str)`` is called between stages (the CLI prints it).
     """
     import time
+
+    from ..identification import identify
 
     t0 = time.perf_counter()
     cfg = config or RealDataConfig()
@@ -96,19 +109,21 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
     fits: dict[str, Any] = {}
     scores: dict[str, dict[str, list[ExperimentScore]]] = {}
 
-    def score(key: str, s: _Physical, x: NDArray[np.float64]) -> None:
-        scores[key] = {"train": evaluate(s, x, tr), "test": evaluate(s, x, te) if te else []}
+    def stage(key: str, s: _Physical, max_nfev: int = 200, scored: bool = True, **kw: Any) -> Any:
+        """One stage: ``identify`` of protocol ``s`` (no global search, its least-squares fit)."""
+        r = identify(tr, te if scored else (), _stage_config(max_nfev), structure=s, **kw)
+        if scored:
+            scores[key] = {"train": r.protocol_scores["train"], "test": r.protocol_scores["test"]}
+        return r.fit
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # bound warnings are kept in the fits
         say("servo", f"multiple shooting of the arm, H = {sv.horizon}")
-        fits["servo"] = fit(sv, tr)
-        score("servo", sv, fits["servo"].x)
+        fits["servo"] = stage("servo", sv)
         if pe.fast_arm == "voltage":  # the pendulum's fast arm motion comes through the servo's input gain
             pe = pe.with_servo(fits["servo"].params)
         say("pendulum", f"multiple shooting of the pendulum, H = {pe.horizon}")
-        fits["pendulum"] = fit(pe, tr)
-        score("pendulum", pe, fits["pendulum"].x)
+        fits["pendulum"] = stage("pendulum", pe)
         if cfg.protocol == "closed-loop":
             x = cl.x_init({**fits["servo"].params, **fits["pendulum"].params})
             stages = []
@@ -117,16 +132,16 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
                 s = cl.with_horizon(h)
                 say("closed-loop", f"closed-loop output error, {'one run' if h is None else f'restarts every {h}'}"
                     + (f", {', '.join(cfg.per_run)} per training run" if cfg.per_run else ""))
+                f = stage("closed_loop", s, cfg.max_nfev, False, x_init=x, per_run=tuple(cfg.per_run),
+                          per_run_start=start)
                 if cfg.per_run:
-                    f = fit_per_run(s, tr, cfg.per_run, x, start, max_nfev=cfg.max_nfev)
                     start = {p: [f.per_run[e.name][p] for e in tr] for p in cfg.per_run}
-                else:
-                    f = fit(s, tr, x, max_nfev=cfg.max_nfev)
                 stages.append(f)
                 x = f.x
             fits["closed_loop_stages"] = stages
             fits["closed_loop"] = stages[-1]
-            score("closed_loop", cl, x)
+            # scored as one closed-loop run per experiment from start_time, whatever the last restart horizon
+            scores["closed_loop"] = {"train": evaluate(cl, x, tr), "test": evaluate(cl, x, te) if te else []}
     all_warn = [w for k in ("servo", "pendulum", "closed_loop") if k in fits for w in fits[k].warnings]
     for w in all_warn:
         warnings.warn(w, UserWarning, stacklevel=2)

@@ -129,6 +129,7 @@ class ShootingPendulum(_Shooting):
 
     subsystem = "pendulum"
     _full = PEND_NAMES
+    predicts = ("beta",)  # theta is the measurement that drives it
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
@@ -261,6 +262,7 @@ class ShootingServo(_Shooting):
 
     subsystem = "servo"
     _full = SERVO_NAMES
+    predicts = ("theta",)  # beta is the measurement that drives it
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
                  effects: Sequence[str] | None = None, fixed: Mapping[str, float] | None = None,
