@@ -4,7 +4,9 @@
 :class:`~furuta_model.structure.PaperStructure`) to training experiments by minimising Eq. 13, then
 scores the fit on every experiment. It only talks to the model through the
 :class:`~furuta_model.structure.ModelStructure` protocol, so structures with extra effects or other
-prediction protocols plug in unchanged.
+prediction protocols plug in unchanged: every protocol object, the closed loop and the per-subsystem
+multiple shooting of :mod:`furuta_model.protocols` included (each says by its ``first_sample_state``
+whether it starts from a record's first-sample state or from measured states of its own).
 
 The default pipeline is FOGWO (25 wolves x 60 iterations, the paper's budget) followed by a
 least-squares polish from the best wolf (``scipy.optimize.least_squares`` on the weighted residual
@@ -41,7 +43,10 @@ Modules, one idea each (this package re-exports their public names):
   data, states, objectives);
 * :mod:`.stages` -- the starts :func:`identify` runs (JIT warm-up, curriculum, main and further starts);
 * :mod:`.finish` -- the final evaluation, initial states, metrics, warnings and uncertainty;
-* :mod:`.pipeline` -- :func:`identify`, the stages in order.
+* :mod:`.pipeline` -- :func:`identify`, the stages in order;
+* :mod:`.measured` -- :func:`identify` of a protocol that starts from measured states of its own
+  (``first_sample_state`` False: the closed loop, the per-subsystem multiple shooting of
+  :mod:`furuta_model.protocols`): its search and least-squares fit, scored from its ``start_time``.
 """
 from __future__ import annotations
 

@@ -60,7 +60,9 @@ Modules, one idea each (this package re-exports their public names):
 * :mod:`.shooting` -- :class:`ShootingPendulum`, :class:`ShootingServo`, :func:`constant_velocity_baseline`;
 * :mod:`.fitting` -- :func:`search`, :func:`fit`, :func:`fit_per_run`, :func:`evaluate` and their results;
 * :mod:`.config` -- :class:`RealDataConfig`, :func:`load_real_config`, :func:`is_real_data_config`;
-* :mod:`.pipeline` -- :func:`identify_real`, :class:`RealDataResult`, :func:`paper_free_run`.
+* :mod:`.pipeline` -- :func:`identify_real` (the real-data config's recipe: every stage one
+  :func:`furuta_model.identification.identify` of its protocol), :class:`RealDataResult`,
+  :func:`paper_free_run`.
 
 The Markdown report of a :class:`RealDataResult` is rendered beside the CLIs
 (``furuta_identifier.report_real.render_markdown``), not here.
