@@ -657,6 +657,8 @@ def test_identify_scores_a_shooting_protocol_on_the_output_it_predicts(planted) 
         identify(exps[:1], [], IdentificationConfig(protocol="multiple-shooting"), structure=P.ShootingPendulum())
     with pytest.raises(ConfigError, match="curriculum"):  # a first-sample option is refused, not dropped
         identify(exps[:1], [], IdentificationConfig(curriculum=True), structure=P.ClosedLoop())
+    with pytest.raises(InvalidInputError, match="x_init must have"):
+        identify(exps[:1], [], structure=P.ClosedLoop(), x_init=[1.0, 2.0])
 
 
 def test_closed_loop_refuses_a_gl_structure_and_identify_per_run_needs_a_measured_start(planted) -> None:

@@ -14,7 +14,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import ConfigError
+from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import Scores, scores, transient_samples
 from .config import IdentificationConfig, ProgressFn
@@ -104,6 +104,9 @@ def identify_measured_start(train: Sequence[Any], test: Sequence[Any], config: I
     train_e, test_e, t_read = _read_inputs(train, test, anchor=False)  # no first-sample state to anchor
     seed = config.seed if config.seed is not None else int(np.random.SeedSequence().entropy % (2**32))
     struct, bounds = _protocol_for(structure, config)
+    if x_init is not None and np.asarray(x_init).size != len(struct.param_names):
+        raise InvalidInputError(f"x_init must have {len(struct.param_names)} entries {tuple(struct.param_names)}, "
+                                f"got {np.asarray(x_init).size}")
     t0 = time.perf_counter()
     if progress is not None:
         progress("optimise", 0, config.iterations, float("nan"))
