@@ -54,6 +54,28 @@ def physical_result(tmp_path) -> pathlib.Path:
     return write_result(model_to_dict(_physical_model()), tmp_path / "physical")
 
 
+# an identified free-run model with effects (EffectStructure), written from code as identify writes one
+EFFECT_VALUES = {"arm_coulomb_friction": 0.05, "pendulum_coulomb_friction": 0.2, "input_delay": 0.0043,
+                 "centrifugal_term": 0.5}
+
+
+@pytest.fixture
+def effect_model():
+    """An IdentifiedModel of the free-run structure with :data:`EFFECT_VALUES` (the paper's six, M = 50)."""
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.io.results import IdentifiedModel
+
+    return IdentifiedModel.with_effects(PAPER_PARAMS, EFFECT_VALUES, memory=50)
+
+
+@pytest.fixture
+def effect_result(tmp_path, effect_model) -> pathlib.Path:
+    """A ``result.json`` of the effect model (structure 'paper+<effects>', named_params), in ``tmp_path/effects``."""
+    from furuta_model.io.results import model_to_dict, write_result
+
+    return write_result(model_to_dict(effect_model), tmp_path / "effects")
+
+
 # ------------------------------------------------------------------------------------------------
 # a tiny identification (three short quantised records of the paper's model, a 10 x 6 search): what
 # the result.json and report tests read

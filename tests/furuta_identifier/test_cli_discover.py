@@ -40,6 +40,20 @@ def test_discover_cli_names_the_planted_effect(bags, tmp_path, capsys):
     assert (out / "model_vs_data.png").stat().st_size > 1000
     assert (out / "residual_arm_coulomb_friction.png").stat().st_size > 1000
     assert "named effects: arm_coulomb_friction" in cap.out
+    # the final model runs anywhere (load_model: the simulator node, the predictors): its effects, M, Ts
+    import numpy as np
+
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.io.results import load_model
+    from furuta_model.plant import make_plant
+
+    m = load_model(out)
+    assert (m.structure, m.effects, m.ts, m.memory) == ("effects", tuple(d["final"]["effects"]), 0.002, d["memory"])
+    fp = d["final_params"]
+    u = np.sin(np.arange(800) * 0.01)
+    base = {k: fp.get(k, 0.0) for k in ("alpha", "a", "b", "gl", "d", "k")}
+    ref = simulate_with_effects(base, {"c_arm": fp["c_arm"]}, u, memory=d["memory"])
+    np.testing.assert_array_equal(make_plant(m).simulate(u).state(), ref.state())
 
 
 def test_discover_cli_missing_bag_fails_with_reason(tmp_path, capsys):

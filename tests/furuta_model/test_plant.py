@@ -106,3 +106,120 @@ def test_invalid_physical_parameters_are_refused(physical_model) -> None:
         PhysicalPlant(np.full(len(kr.PHYS_NAMES), math.nan), TS)
     with pytest.raises(InvalidInputError, match="finite"):
         make_plant(physical_model()).stepper().step(math.inf)
+
+
+# -- the free-run structure with effects (EffectStructure): a result.json of identify over it, or a
+# free-run discovery.json, runs as the EffectPlant --------------------------------------------------
+EFFECT_SETS = {
+    "friction+delay": {"arm_coulomb_friction": 0.08, "input_delay": 0.005, "pendulum_coulomb_friction": 0.2},
+    "eight": {"input_dead_zone": 0.1, "centrifugal_term": 0.5, "pendulum_reaction_on_arm": 0.3,
+              "beta_sensor_offset": 0.01, "gravity_offset": 0.02, "input_offset": 0.02,
+              "arm_acceleration_coupling": 0.1, "voltage_saturation": 2.0},
+}
+
+
+@pytest.mark.parametrize("memory", [50, None])
+@pytest.mark.parametrize("effects", list(EFFECT_SETS))
+def test_effect_plant_is_simulate_with_effects_and_its_stepper(effects, memory) -> None:
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.plant import EffectPlant
+
+    eff = EFFECT_SETS[effects]
+    plant = make_plant(IdentifiedModel.with_effects(PAPER_PARAMS, eff, memory=memory))
+    assert isinstance(plant, EffectPlant) and plant.memory == memory and plant.effects == tuple(eff)
+    u = excitation(3000)
+    x0 = (0.0, 0.0, 0.1, 0.0)
+    tr = plant.simulate(u, x0)
+    ref = simulate_with_effects(PAPER_PARAMS, eff, u, memory=memory, x0=x0)
+    assert not ref.diverged and np.max(np.abs(ref.beta)) > 0.3  # it swings
+    np.testing.assert_array_equal(tr.state(), ref.state())
+    s = plant.stepper(x0)
+    got = np.array([s.step(v) for v in u])
+    np.testing.assert_allclose(got, ref.state(), rtol=0, atol=1e-12)
+    assert s.k == u.size
+    s.reset(x0)  # the same run again from the start
+    np.testing.assert_array_equal(np.array([s.step(v) for v in u[:100]]), got[:100])
+    # a short run (shorter than M) is the prefix of the long one, bit for bit
+    np.testing.assert_array_equal(plant.simulate(u[:10], x0).state(), ref.state()[:10])
+    # the effects act: the paper's model alone runs elsewhere
+    assert np.max(np.abs(simulate(PAPER_PARAMS, u, ts=TS, memory=memory, x0=x0).beta - ref.beta)) > 1e-3
+
+
+def _tiny_effect_result(tiny_experiment, effects, replace_coupling=False, protocol="free-run"):
+    from furuta_model.effects import EffectStructure
+    from furuta_model.identification import IdentificationConfig, identify
+
+    cfg = IdentificationConfig(seed=0, population=8, iterations=3, polish=False, restarts=0, protocol=protocol,
+                               memory=30)
+    return identify([tiny_experiment("tr1", 0.4, 0.7, 600)], [tiny_experiment("te1", 0.35, 0.5, 600)], cfg,
+                    structure=EffectStructure(effects, replace_coupling=replace_coupling))
+
+
+@pytest.mark.parametrize("case", ["effects", "no k", "multiple shooting"])
+def test_identified_effect_result_json_is_its_effect_plant(tmp_path, tiny_experiment, case) -> None:
+    """identify over an EffectStructure writes result.json (structure 'paper+<effects>', the effects'
+    parameters in named_params); load_model gives the effects, their values, M and Ts, and the plant is
+    simulate_with_effects of them bit for bit."""
+    from furuta_model.effects import simulate_with_effects
+
+    effects = ["arm_coulomb_friction", "input_delay"]
+    r = _tiny_effect_result(tiny_experiment, effects, replace_coupling=case == "no k",
+                            protocol="multiple-shooting" if case == "multiple shooting" else "free-run")
+    path = write_result(r, tmp_path)
+    m = load_model(tmp_path)
+    assert (m.structure, m.effects, m.ts, m.memory) == ("effects", tuple(effects), TS, 30)
+    named = dict(r.named_params)
+    assert {k: m.params[k] for k in named} == named and m.params["k"] == r.params.k
+    if case == "no k":
+        assert "k" not in named and m.params["k"] == 0.0
+    eff = {"arm_coulomb_friction": named["c_arm"], "input_delay": named["delay"]}
+    u = excitation(1200)
+    ref = simulate_with_effects(r.params, eff, u, ts=TS, memory=30)
+    np.testing.assert_array_equal(make_plant(load_model(path)).simulate(u).state(), ref.state())
+    assert "2 effects" in m.describe() and "M = 30" in m.describe()
+
+
+def _discovery(ts=TS):
+    """The keys of a free-run discovery.json that load_model reads (DiscoveryResult.as_dict, plus the
+    CLI's ts; the whole file of a real run: tests/furuta_identifier/test_cli_discover.py)."""
+    d = {"final": {"effects": ["pendulum_coulomb_friction"], "replace_coupling": True, "test": {"theta_fit": 90.0}},
+         "final_params": {"alpha": 0.9, "a": -15.0, "b": 37.0, "gl": 24.8, "d": 0.83, "c_pend": 0.4},
+         "named_effects": ["pendulum_coulomb_friction"], "memory": None, "effect_library": {}}
+    if ts is not None:
+        d["ts"] = ts
+    return d
+
+
+def test_discovery_json_final_model_is_its_effect_plant(tmp_path) -> None:
+    import json
+
+    from furuta_model.effects import simulate_with_effects
+
+    (tmp_path / "discovery.json").write_text(json.dumps(_discovery(0.001)))
+    m = load_model(tmp_path)  # the directory: discovery.json where there is no result.json
+    assert (m.structure, m.effects, m.ts, m.memory, m.params["k"]) == \
+        ("effects", ("pendulum_coulomb_friction",), 0.001, None, 0.0)
+    u = excitation(900)
+    base = {"alpha": 0.9, "a": -15.0, "b": 37.0, "gl": 24.8, "d": 0.83, "k": 0.0}
+    ref = simulate_with_effects(base, {"c_pend": 0.4}, u, ts=0.001, memory=None)
+    np.testing.assert_array_equal(make_plant(m).simulate(u).state(), ref.state())
+
+
+def test_effect_models_that_cannot_run_are_refused(tmp_path) -> None:
+    from furuta_model.errors import DataError
+    from furuta_model.io.results import model_from_dict
+
+    six = dict(PAPER_PARAMS.as_dict())
+    with pytest.raises(DataError, match="not_an_effect"):
+        model_from_dict({"params": six, "named_params": {**six, "not_an_effect": 1.0}, "ts": TS})
+    with pytest.raises(DataError, match="c_arm"):  # out of its range (>= 0)
+        model_from_dict({"params": six, "named_params": {**six, "c_arm": -0.1}, "ts": TS})
+    with pytest.raises(DataError, match="finite"):
+        model_from_dict({"params": six, "named_params": {**six, "c_arm": None}, "ts": TS})
+    with pytest.raises(DataError, match="'ts'"):
+        model_from_dict(_discovery(ts=None))
+    shooting = {"final": {"servo": {}, "pendulum": {}}, "final_params": {}, "protocol": {"horizon": 50}}
+    with pytest.raises(DataError, match="multiple-shooting"):
+        model_from_dict(shooting)
+    with pytest.raises(InvalidInputError, match="controller"):
+        make_plant(IdentifiedModel.with_effects(PAPER_PARAMS, {"input_delay": 0.004}), controller=object())

@@ -122,3 +122,31 @@ def test_streaming_never_imports_rclpy() -> None:
 
     code = "import sys, furuta_model.streaming; assert 'rclpy' not in sys.modules, 'rclpy imported'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+@pytest.mark.parametrize("memory", [10, None])
+def test_effect_model_streams_as_its_offline_simulation(tmp_path, memory: int | None) -> None:
+    """An identified free-run model with effects (a result.json of identify over an EffectStructure):
+    the predictor runs its effects, M and Ts, sample for sample the offline simulate_with_effects from
+    the measured first sample's pre-sample state; a gap re-initialises from the measurement."""
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, write_result
+
+    eff = {"arm_coulomb_friction": 0.06, "input_delay": 0.004, "pendulum_coulomb_friction": 0.3}
+    model = load_model(write_result(model_to_dict(IdentifiedModel.with_effects(PAPER_PARAMS, eff, memory=memory)),
+                                    tmp_path))
+    rng = np.random.default_rng(5)
+    n = 600
+    u, th, be, w, bd = _measured(FurutaParams(0.9, -12.0, 30.0, 30.0, 0.5, 4.0), n, rng, (0.1, 0.0, 0.3, 0.0))
+    sp = StreamingPredictor(model, ts=TS)
+    assert sp.memory == memory
+    out = _stream(sp, np.arange(n) * TS, u, th, be, w, bd)
+    p = PAPER_PARAMS
+    x0m = pre_sample_state(p.alpha, p.a, p.b, (th[0], w[0], be[0], bd[0]), u[0], TS)
+    ref = simulate_with_effects(p, eff, u, ts=TS, memory=memory, x0=x0m)
+    np.testing.assert_allclose([o.theta for o in out], ref.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([o.beta for o in out], ref.beta, rtol=0, atol=1e-12)
+    assert np.max(np.abs(ref.beta - simulate(p, u, ts=TS, memory=memory, x0=x0m).beta)) > 1e-3  # effects act
+    assert all(o.reset_reason is None for o in out[1:]) and sp.n_resets == 0
+    with pytest.raises(InvalidInputError, match="Ts"):
+        StreamingPredictor(model, ts=0.001)

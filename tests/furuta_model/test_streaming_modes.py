@@ -345,3 +345,63 @@ def test_bad_disturbances_are_refused() -> None:
     with pytest.raises(InvalidInputError, match="physical"):
         make_predictor(IdentifiedModel.paper(PAPER_PARAMS), "open_loop", disturbance=("u_off",))
     assert set(DISTURBANCES) == {"grav_off", "u_off"}
+
+
+def test_effect_plant_window_run_is_its_simulation_over_the_held_inputs() -> None:
+    """EffectPlant.run (the horizon predictor's window): simulate_full over the held inputs of the
+    window, the input delay reading the held ones before it (bit for bit the whole run's samples from
+    the state the whole run has there is beyond a window's reach, so the check is the input chain: the
+    window run equals simulate_full of the window with the delayed, shaped inputs computed from the
+    longer history)."""
+    from furuta_model import _kernels_ext as kx
+    from furuta_model.effects import full_vector, simulate_full
+    from furuta_model.plant import EffectPlant
+
+    rng = np.random.default_rng(4)
+    h = _History(300)
+    for k in range(200):
+        h.append(theta=0.0, beta=0.0, u=float(rng.uniform(-1, 1)))
+    x0 = np.array([0.1, -0.3, 0.2, 0.5])
+    eff = {"input_delay": 0.0051, "input_dead_zone": 0.05, "arm_coulomb_friction": 0.05}
+    p = full_vector(PAPER_PARAMS, eff)
+    for memory in (50, None):
+        plant = make_plant(IdentifiedModel.with_effects(PAPER_PARAMS, eff, memory=memory))
+        assert isinstance(plant, EffectPlant) and plant.delay_samples == 4
+        for a, steps in ((120, 60), (2, 150), (-5, 30)):
+            th, be, ok = plant.run(h, a, x0, steps)
+            i0 = a - 4 if a >= 4 else min(a, 0)
+            ue = np.empty(a + steps + 1 - i0)
+            kx.input_chain(p, np.ascontiguousarray(h.window("u", i0, a + steps + 1)), TS, ue)
+            q = p.copy()
+            q[[kx.I_DELAY, kx.I_DEAD_ZONE]] = 0.0
+            tr = simulate_full(q, ue[a - i0:], ts=TS, memory=memory, x0=tuple(x0))
+            assert ok and th.size == steps + 1
+            assert np.array_equal(th, tr.theta) and np.array_equal(be, tr.beta)
+        # without a delay the window is the plain run of the held inputs
+        plain = make_plant(IdentifiedModel.with_effects(PAPER_PARAMS, {"arm_coulomb_friction": 0.05}, memory=memory))
+        th, be, ok = plain.run(h, 120, x0, 60)
+        tr = simulate_full(full_vector(PAPER_PARAMS, {"arm_coulomb_friction": 0.05}), h.window("u", 120, 181),
+                           ts=TS, memory=memory, x0=tuple(x0))
+        assert np.array_equal(th, tr.theta) and np.array_equal(be, tr.beta)
+
+
+def test_effect_model_horizon_is_the_model_started_h_samples_earlier() -> None:
+    """Memory 1 and smooth effects that carry no state beyond the four numbers (the arm friction's
+    linearisation and the reaction carry the previous sample's; a Coulomb friction's steep smoothed sign
+    leaves the two Gauss-Newton steps ~1e-8 short): an exact effect model's
+    y(t | t - H) is the measurement; make_predictor routes an effect model's open loop to
+    StreamingPredictor."""
+    from furuta_model.effects import simulate_with_effects
+
+    eff = {"centrifugal_term": 0.8, "gravity_offset": 0.05, "arm_acceleration_coupling": 0.5}
+    model = IdentifiedModel.with_effects(PAPER_PARAMS, eff, memory=1)
+    rng = np.random.default_rng(0)
+    n, H = 400, 30
+    u = 0.3 * np.sin(2 * np.pi * 0.8 * np.arange(n) * TS) + 0.05 * rng.standard_normal(n)
+    tr = simulate_with_effects(PAPER_PARAMS, eff, u, memory=1, x0=(0.1, 0.0, 0.2, 0.0))
+    hp = make_predictor(model, "horizon", horizon=H, window=20)
+    out = [hp.update(k * TS, u[k], theta=tr.theta[k], beta=tr.beta[k]) for k in range(n)]
+    np.testing.assert_allclose([o.beta for o in out[60:]], tr.beta[60:], rtol=0, atol=1e-8)
+    np.testing.assert_allclose([o.theta for o in out[60:]], tr.theta[60:], rtol=0, atol=1e-8)
+    assert hp.n_fallbacks == 0
+    assert isinstance(make_predictor(model, "open_loop"), StreamingPredictor)

@@ -233,3 +233,38 @@ def test_paper_model_file_brings_its_memory_and_ts(tmp_path) -> None:
     with pytest.raises(InvalidInputError, match="read-only"):
         eng.reconfigure(replace(eng.config, model=""))
     eng.reconfigure(replace(eng.config, noise_std=0.001))  # sensors may still change live
+
+
+def test_effect_model_file_steps_the_offline_simulation(effect_result, effect_model) -> None:
+    """The engine given a result.json of the free-run structure with effects: one step at a time the
+    core's simulate_with_effects of the applied voltages to rounding (the stepper, within 1e-12 rad), in
+    blocks bit for bit; a single step after blocks continues the same run."""
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.io.results import load_model
+
+    rng = np.random.default_rng(5)
+    u = np.repeat(rng.uniform(-2.0, 2.0, 30), 50)
+    cfg = SimConfig(model=str(effect_result), beta0=0.1, voltage_limit=5.0)
+    eng = SimEngine(cfg)
+    assert eng.model == load_model(effect_result) and eng.model.structure == "effects"
+    outs = _stream(eng, u)
+    applied = np.array([o.u for o in outs])
+    eff = {e: effect_model.params[p] for e, p in (("arm_coulomb_friction", "c_arm"),
+                                                 ("pendulum_coulomb_friction", "c_pend"),
+                                                 ("input_delay", "delay"), ("centrifugal_term", "k_cf"))}
+    tr = simulate_with_effects(PAPER_PARAMS, eff, applied, memory=50, x0=(0.0, 0.0, 0.1, 0.0))
+    assert not tr.diverged and np.max(np.abs(tr.beta - 0.1)) > 0.05
+    np.testing.assert_allclose([o.theta for o in outs], tr.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([o.beta for o in outs], tr.beta, rtol=0, atol=1e-12)
+    blk = SimEngine(replace(cfg, mode="lockstep"))
+    got = []
+    for a, b in ((0, 3), (3, 700), (700, 1500)):
+        got += blk.step_block(u[a:b])[0]
+    np.testing.assert_array_equal([o.theta for o in got], tr.theta)
+    np.testing.assert_array_equal([o.beta_dot for o in got], tr.beta_dot)
+    blk.command(0.0)
+    nxt = blk.step()[0]
+    ref = simulate_with_effects(PAPER_PARAMS, eff, np.r_[applied, 0.0], memory=50, x0=(0.0, 0.0, 0.1, 0.0))
+    assert nxt.theta == pytest.approx(ref.theta[-1], abs=1e-12) and nxt.beta == pytest.approx(ref.beta[-1], abs=1e-12)
+    with pytest.raises(InvalidInputError, match="not used"):
+        eng.reconfigure(replace(eng.config, gl=30.0))

@@ -59,3 +59,16 @@ def test_graph_run_with_a_paper_result_records_its_simulation(tmp_path) -> None:
                          sim={"model": str(path)}, mode="lockstep", domain_id=free_domain_id(72))
     assert res["status"] == "ok"
     _check_bag_is_the_core_simulation(bag, path, 500, exact=False)
+
+
+def test_graph_run_with_an_effect_result_records_its_simulation(tmp_path, effect_result) -> None:
+    """A result.json of the free-run structure with effects (identify over an EffectStructure): the
+    simulator runs its effects, M and Ts; voltages in blocks (furuta-graph run's default), so the bag is
+    the core's simulation of the recorded voltages bit for bit."""
+    bag = tmp_path / "eff_bag"
+    res = run_experiment(bag, excite={"kind": "prbs", "amplitude": 1.0, "duration": 2.0, "seed": 4},
+                         sim={"model": str(effect_result)}, domain_id=free_domain_id(73))
+    assert res["status"] == "ok"
+    log = "".join(p.read_text() for p in sorted((tmp_path / "eff_bag.logs").glob("*.log")))
+    assert "free-run model with 4 effects" in log, log[-2000:]
+    _check_bag_is_the_core_simulation(bag, effect_result, 1000, exact=True)

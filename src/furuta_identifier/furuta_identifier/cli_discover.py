@@ -465,6 +465,7 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         d = _jsonable(raw)
         d["train"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in train]
         d["test_experiments"] = [{"name": e.name, "source": _jsonable(dict(e.source))} for e in test]
+        d["ts"] = float(train[0].ts)  # the final model's sample period (load_model runs it)
         figs = [] if args.no_figures else [p.name for p in make_figures(res, test, out)]
         cmd = "furuta-discover " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
         (out / "discovery.json").write_text(json.dumps(d, indent=1, allow_nan=False))

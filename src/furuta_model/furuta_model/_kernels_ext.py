@@ -314,3 +314,68 @@ def batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_be
                               X0[p, e, 3], Yth[e], Ybe[e], start[e], w_theta, w_beta)
 
 
+
+
+#: Layout of a stepper's carried state ``s`` (:func:`stepper_setup`, :func:`stepper_advance`).
+_S_TH, _S_BT, _S_BD, _S_DLP, _S_SB, _S_CB, _S_WPREV, _S_EPREV, _S_BDD, _S_K = range(10)
+_S_LEN = 10
+_C_LEN = 16  # the constants of stepper_setup
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def stepper_setup(p, ts, m, theta0, omega0, beta0, betad0, s, c):
+    """Taps ``q`` (``m`` of them), the constants ``c`` and the carried state ``s`` of a
+    one-sample-a-call run of :func:`_loop`, from its set-up (:func:`_prepare`; the pre-sample state
+    ``x0`` in measured units); returns ``q``."""
+    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+     ue) = _prepare(p, np.zeros(m), m, ts, m, omega0)
+    c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7] = cu, c0, gl, d, kc, bc, hma, den
+    c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15] = c_pend, k_acc, k_cf, r_re, boff, cgo, sgo, omega0
+    bt = beta0 - boff
+    s[_S_TH] = theta0
+    s[_S_BT] = bt
+    s[_S_BD] = betad0
+    s[_S_DLP] = ts * betad0
+    s[_S_SB] = math.sin(bt)
+    s[_S_CB] = math.cos(bt)
+    s[_S_WPREV] = omega0
+    s[_S_EPREV] = 0.0
+    s[_S_BDD] = 0.0
+    s[_S_K] = 0.0
+    return q
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def stepper_advance(p, ts, s, c, z, q, win):
+    """One sample of :func:`_loop` (mode 2, without its divergence stop) from the state ``s`` and
+    constants ``c`` of :func:`stepper_setup`: the effective input from the window ``win`` of the latest
+    commanded inputs (``win[-1]`` is u[k]; entries before the record hold u[0], the kernel's
+    convention), :func:`step_ext`, the re-synchronisation of sin and cos. Updates ``s`` and ``z`` in
+    place; returns theta[k], omega[k], beta[k] (measured), beta_dot[k]."""
+    k = int(s[_S_K])
+    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
+    if input_on:
+        sdel = p[I_DELAY] / ts
+        i_del = int(math.floor(sdel))
+        uk = shape_input(delayed_input(win, win.size - 1, i_del, sdel - i_del), p[I_U_OFF], p[I_U_SAT],
+                         p[I_DEAD_ZONE])
+    else:
+        uk = win[win.size - 1]
+    th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
+        k, uk, z, q, z.size - 1, c[0], c[1], c[15], c[2], c[3], c[4], ts, s[_S_TH], s[_S_BT], s[_S_BD],
+        s[_S_DLP], s[_S_SB], s[_S_CB], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[13], c[14],
+        s[_S_WPREV], s[_S_EPREV], s[_S_BDD])
+    if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+        sb = math.sin(bt)
+        cb = math.cos(bt)
+    s[_S_TH] = th
+    s[_S_BT] = bt
+    s[_S_BD] = bd
+    s[_S_DLP] = dlp
+    s[_S_SB] = sb
+    s[_S_CB] = cb
+    s[_S_WPREV] = w
+    s[_S_EPREV] = e_prev
+    s[_S_BDD] = bdd_prev
+    s[_S_K] = k + 1.0
+    return th, w, bk + c[12], bdk

@@ -8,6 +8,9 @@ of the paper's six into
 * :class:`PaperPlant`, the paper's fractional servo and pendulum (:mod:`furuta_model.hybrid`: the
   compiled :func:`~furuta_model.hybrid.simulate` and the :class:`~furuta_model.hybrid.Stepper`), with
   the model's GL memory M and sample period Ts;
+* :class:`EffectPlant`, the free-run structure with effects (:class:`furuta_model.effects.EffectStructure`,
+  the result of ``identify`` over it or of ``furuta-discover``: the augmented kernels of
+  :mod:`furuta_model._kernels_ext`, with its memory M and Ts);
 * :class:`PhysicalPlant`, the physical real-data structure (its effects, integer-order servo, input
   delay; :func:`furuta_model._kernels_real.open_loop_sim` and, with a controller in the loop,
   :func:`~furuta_model._kernels_real.closed_loop_sim`: one step function behind both).
@@ -39,7 +42,7 @@ from .hybrid import (DEFAULT_MEMORY, DEFAULT_TS, State, Stepper, Trajectory, _ch
                      _memory_int)
 from .params import FurutaParams, as_params, check_physical
 
-__all__ = ["Plant", "PaperPlant", "PhysicalPlant", "PhysicalStepper", "make_plant"]
+__all__ = ["Plant", "PaperPlant", "EffectPlant", "EffectStepper", "PhysicalPlant", "PhysicalStepper", "make_plant"]
 
 _MAX_DELAY_PAD = 2  # samples of input history kept before a window beyond the model's delay
 _REST: State = (0.0, 0.0, 0.0, 0.0)
@@ -114,6 +117,148 @@ class PaperPlant:
 
     def describe(self) -> str:
         return f"paper model {self.params} (M = {self.memory if self.memory is not None else 'full'}, Ts = {self.ts:g} s)"
+
+
+class EffectStepper:
+    """:class:`EffectPlant`'s run one sample at a time: ``step(u[k])`` consumes the commanded input of
+    sample k and returns the state at sample k, from :func:`furuta_model._kernels_ext.stepper_advance`
+    (the augmented free run's step, set up and re-synchronised as its whole-run loop does), so the
+    samples are :meth:`EffectPlant.simulate`'s to rounding (the compiler orders the servo's sums in
+    the loop otherwise than in one call a sample: within 1e-12 rad, ``tests/furuta_model/test_plant.py``).
+    The input delay reads the latest commanded inputs (u[0] before the record, as the whole run does).
+    Full memory (``memory`` None): the taps double when the samples since the reset reach them and the
+    run is replayed, as :class:`~furuta_model.hybrid.Stepper` does."""
+
+    _FULL_TAPS = 1024
+
+    def __init__(self, p: NDArray[np.float64], ts: float, memory: int | None,
+                 x0: Sequence[float] = _REST) -> None:
+        from . import _kernels_ext as kx
+
+        self._kx = kx
+        self.p, self.ts, self.memory = p, ts, memory
+        self._nwin = int(math.floor(p[kx.I_DELAY] / ts)) + 2  # u[k - i_del - 1 .. k]
+        self.reset(x0)
+
+    def reset(self, x0: Sequence[float] = _REST) -> None:
+        """Back to the pre-sample state ``x0`` (measured units), rest history, sample index 0."""
+        self._x0 = _check_x0(x0)
+        self.k = 0
+        self._u: list[float] | None = None if self.memory is not None else []
+        self._setup(max(self.memory, 1) if self.memory is not None else self._FULL_TAPS)
+
+    def _setup(self, m: int) -> None:
+        kx = self._kx
+        self._s = np.empty(kx._S_LEN)
+        self._c = np.empty(kx._C_LEN)
+        self._q = kx.stepper_setup(self.p, self.ts, m, *self._x0, self._s, self._c)
+        self._z = np.zeros(m)
+        self._win: NDArray[np.float64] | None = None
+
+    def _advance(self, u: float) -> State:
+        win = self._win
+        if win is None:  # the inputs before the record are u[0]
+            win = self._win = np.full(self._nwin, u)
+        else:
+            win[:-1] = win[1:]
+            win[-1] = u
+        return self._kx.stepper_advance(self.p, self.ts, self._s, self._c, self._z, self._q, win)  # type: ignore[no-any-return]
+
+    def step(self, u: float) -> State:
+        """Consume ``u[k]`` (V); return the state at sample k (beta in measured units)."""
+        u = float(u)
+        if not math.isfinite(u):
+            raise InvalidInputError(f"u must be finite, got {u}")
+        if self._u is not None:
+            if len(self._u) >= self._z.size:  # full memory: double the taps, replay the run since the reset
+                self._setup(2 * self._z.size)
+                for v in self._u:
+                    self._advance(v)
+            self._u.append(u)
+        out = self._advance(u)
+        self.k += 1
+        return out
+
+
+class EffectPlant:
+    """The free-run structure with effects (:class:`furuta_model.effects.EffectStructure`): the
+    paper's GL servo and pendulum plus effect terms, from one extended parameter vector
+    (:func:`furuta_model.effects.full_vector`), with the model's memory M and period Ts.
+
+    ``simulate`` is :func:`furuta_model.effects.simulate_full` (bit for bit
+    :func:`~furuta_model.effects.simulate_with_effects` of the same model); time conventions as the
+    paper's model (backward Euler: ``x0`` is the state before sample 0, its beta in measured units,
+    ``beta_sensor_offset`` included)."""
+
+    structure = "effects"
+    controlled = False
+
+    def __init__(self, p: NDArray[np.float64], ts: float, memory: int | None, effects: Sequence[str] = ()) -> None:
+        from . import _kernels_ext as kx
+        from .effects import N_FULL, check_effect_params
+
+        self._kx = kx
+        self.p = np.ascontiguousarray(p, dtype=np.float64)
+        if self.p.shape != (N_FULL,):
+            raise InvalidInputError(f"an effect model's extended vector has {N_FULL} entries, got {self.p.shape}")
+        check_effect_params(self.p)
+        self.ts, self.memory, self.effects = _check_ts(ts), memory, tuple(effects)
+        self._m = _memory_int(memory)
+        #: the input chain (delay, offset, saturation, dead zone) on: a window's input is shaped from the
+        #: held inputs before it (the delay's history), then run with the chain off
+        self._input_on = bool(self.p[kx.I_DELAY] != 0.0 or self.p[kx.I_DEAD_ZONE] != 0.0
+                              or self.p[kx.I_U_OFF] != 0.0 or self.p[kx.I_U_SAT] < np.inf)
+        self.delay_samples = int(math.floor(self.p[kx.I_DELAY] / self.ts)) + 2 if self.p[kx.I_DELAY] > 0 else 0
+        self._p_shaped = self.p.copy()
+        self._p_shaped[[kx.I_DELAY, kx.I_DEAD_ZONE, kx.I_U_OFF]] = 0.0
+        self._p_shaped[kx.I_U_SAT] = np.inf
+
+    def simulate(self, u: ArrayLike, x0: Sequence[float] = _REST) -> Trajectory:
+        """:func:`~furuta_model.effects.simulate_full` of ``u`` from the pre-sample state ``x0``; a run
+        shorter than M padded and cut back as :meth:`PaperPlant.simulate` does."""
+        from .effects import simulate_full
+
+        uu = _check_u(u)
+        n = uu.size
+        m = self.memory or 0
+        if n < m:
+            uu = np.concatenate([uu, np.zeros(m - n)])
+        tr = simulate_full(self.p, uu, ts=self.ts, memory=self.memory, x0=x0)
+        if n < m:
+            tr = Trajectory(tr.t[:n], tr.u[:n], tr.theta[:n], tr.omega[:n], tr.beta[:n], tr.beta_dot[:n], tr.ts,
+                            tr.memory, bool(tr.diverged and not np.all(np.isfinite(tr.theta[:n]))))
+        return tr
+
+    def stepper(self, x0: Sequence[float] = _REST) -> EffectStepper:
+        """:class:`EffectStepper` from the pre-sample state ``x0``."""
+        return EffectStepper(self.p, self.ts, self.memory, x0)
+
+    def run(self, h: Any, a: int, x0: NDArray[np.float64], steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
+        """Angles at samples ``a .. a + steps`` (beta measured) from state ``x0`` at ``a``, driven by the
+        held inputs (a delay reads the held ones before ``a``; before the first held one, u of the
+        first, the kernel's convention)."""
+        th0, w0, b0, bd0 = x0.tolist() if isinstance(x0, np.ndarray) else (float(v) for v in x0)
+        if not (math.isfinite(th0) and math.isfinite(w0) and math.isfinite(b0) and math.isfinite(bd0)):
+            raise InvalidInputError(f"x0 must be 4 finite numbers (theta0, omega0, beta0, beta_dot0), got {x0!r}")
+        p = self.p
+        if self._input_on:
+            # the delay's history: held inputs before a, from the first held one (the kernel's convention
+            # before a record); a window reaching before the history keeps the 0 V the paper's plant pads
+            i0 = a - self.delay_samples if a - self.delay_samples >= 0 else min(a, 0)
+            raw = np.ascontiguousarray(h.window("u", i0, a + steps + 1))
+            shaped = np.empty(raw.size)
+            self._kx.input_chain(p, raw, self.ts, shaped)
+            u, p = shaped[a - i0:], self._p_shaped
+        else:
+            u = np.ascontiguousarray(h.window("u", a, a + steps + 1))
+        n = u.size
+        theta, omega, beta, betad = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        ok = self._kx.simulate_ext_into(p, u, n, self.ts, self._m, th0, w0, b0, bd0, theta, omega, beta, betad)
+        return theta, beta, bool(ok)
+
+    def describe(self) -> str:
+        return (f"free-run model with {len(self.effects)} effects ({', '.join(self.effects) or 'none'}; "
+                f"M = {self.memory if self.memory is not None else 'full'}, Ts = {self.ts:g} s)")
 
 
 class PhysicalStepper:
@@ -246,7 +391,7 @@ class PhysicalPlant:
 
 
 def make_plant(model: Any, *, ts: float | None = None, controller: Any = None,
-               memory: int | None = DEFAULT_MEMORY) -> PaperPlant | PhysicalPlant:
+               memory: int | None = DEFAULT_MEMORY) -> PaperPlant | EffectPlant | PhysicalPlant:
     """The plant of an :class:`~furuta_model.io.results.IdentifiedModel`, a FurutaParams or a mapping
     of the paper's six.
 
@@ -276,8 +421,10 @@ def make_plant(model: Any, *, ts: float | None = None, controller: Any = None,
         if model.structure == "physical":
             return PhysicalPlant(model.vector(), tsv, controller)
         if controller is not None:
-            raise InvalidInputError("a controller in the loop needs the physical structure; the paper's model "
-                                    "is driven by the voltage")
+            raise InvalidInputError(f"a controller in the loop needs the physical structure; the {model.structure} "
+                                    "model is driven by the voltage")
+        if model.structure == "effects":
+            return EffectPlant(model.effect_vector(), tsv, model.memory, model.effects)
         return PaperPlant(model.paper_params(), tsv, model.memory)
     if controller is not None:
         raise InvalidInputError("a controller in the loop needs the physical structure (a result.json of it)")

@@ -105,12 +105,14 @@ class StreamingPredictor:
 
     Parameters
     ----------
-    params : FurutaParams or mapping
-        Model parameters (typically the identified ones).
+    params : FurutaParams, mapping or IdentifiedModel
+        Model parameters (typically the identified ones): the paper's six, or an identified model of
+        the free-run family (structure ``paper`` or ``effects``, :func:`furuta_model.io.results.load_model`;
+        its effects run by :class:`furuta_model.plant.EffectStepper`, its own M).
     ts : float
         Nominal sample period of the stream in s.
     memory : int or None
-        GL memory length (None: full memory, growing with time).
+        GL memory length (None: full memory, growing with time); an IdentifiedModel brings its own.
     gap_periods : float
         A stamp advance larger than ``gap_periods * ts`` is a gap: re-initialise (must be > 1).
     cutoff : float
@@ -128,8 +130,6 @@ class StreamingPredictor:
 
     def __init__(self, params: ParamsLike, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
                  gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF) -> None:
-        self.params: FurutaParams = as_params(params)
-        check_physical(self.params.to_array())
         self.ts = _finite("ts", ts)
         if self.ts <= 0:
             raise InvalidInputError(f"ts must be a positive sample period in s, got {ts}")
@@ -138,7 +138,7 @@ class StreamingPredictor:
         if gp <= 1.0:
             raise InvalidInputError(f"gap_periods must be > 1 sample period, got {gap_periods}")
         self.gap_periods = gp
-        self._stepper = Stepper(self.params, ts=self.ts, memory=memory)
+        self.params, self._stepper = self._model(params)
         self._bias = CausalBiasCorrector(ts=self.ts, cutoff=cutoff)
         self._last_stamp: float | None = None
         self._last_meas: tuple[float, float] | None = None
@@ -160,11 +160,30 @@ class StreamingPredictor:
 
     def set_params(self, params: ParamsLike, reason: str = "new parameters") -> None:
         """Swap the model (e.g. freshly identified parameters); re-initialises on the next sample."""
+        self.params, self._stepper = self._model(params)
+        self.reset(reason)
+
+    def _model(self, params: Any) -> tuple[FurutaParams, Any]:
+        """The base six (their alpha, a, b set the pre-sample state) and the stepper of ``params``."""
+        from .io.results import IdentifiedModel
+
+        if isinstance(params, IdentifiedModel):
+            if params.structure == "physical":
+                raise InvalidInputError("the physical structure runs in FreeRunPredictor / HorizonPredictor "
+                                        "(make_predictor), not in StreamingPredictor")
+            if params.structure == "effects":
+                if abs(params.ts - self.ts) > 1e-9 * params.ts:
+                    raise InvalidInputError(f"model {params.source} was identified at Ts = {params.ts:g} s; the "
+                                            f"stream's ts is {self.ts:g} s")
+                self.memory = params.memory
+                plant = make_plant(params)
+                six = {k: float(params.params[k]) for k in ("alpha", "a", "b", "gl", "d", "k")}
+                return FurutaParams(**six), plant.stepper()
+            self.memory = params.memory
+            params = params.paper_params()
         p = as_params(params)
         check_physical(p.to_array())
-        self.params = p
-        self._stepper = Stepper(p, ts=self.ts, memory=self.memory)
-        self.reset(reason)
+        return p, Stepper(p, ts=self.ts, memory=self.memory)
 
     def _interrupt(self, stamp: float) -> str | None:
         if self._last_stamp is None:
@@ -638,7 +657,8 @@ class HorizonPredictor(_Stream):
     Parameters
     ----------
     model : IdentifiedModel, FurutaParams or mapping
-        The paper's model (driven by the voltage) or a physical structure (a ``result.json``).
+        The paper's model or the free-run structure with effects (driven by the voltage), or a
+        physical structure (a ``result.json``).
     horizon : int
         H, samples (50 = 0.1 s at 500 Hz).
     controller : PDController, optional
@@ -904,7 +924,7 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
                                 disturbance_weight=disturbance_weight, lead_in_zero=lead_in_zero)
     if disturbance:
         raise InvalidInputError("a disturbance estimate needs the physical structure (a result.json of it)")
-    params = model.paper_params() if isinstance(model, IdentifiedModel) else model
+    params = model.paper_params() if isinstance(model, IdentifiedModel) and model.structure == "paper" else model
     mem = model.memory if isinstance(model, IdentifiedModel) else memory
     tsv = ts if ts is not None else (model.ts if isinstance(model, IdentifiedModel) else DEFAULT_TS)
     return StreamingPredictor(params, ts=tsv, memory=mem, gap_periods=gap_periods, cutoff=cutoff)

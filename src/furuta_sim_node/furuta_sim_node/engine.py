@@ -2,7 +2,8 @@
 
 The model: the paper's six parameters ``alpha .. k`` with ``memory`` (the defaults, Eq. 23), or any
 identified model, ``model`` = a ``result.json`` (:func:`furuta_model.io.results.load_model`): the
-paper's structure with its own parameters, M and Ts, or the physical real-data structure with its
+paper's structure with its own parameters, M and Ts, the free-run structure with effects (its effects,
+M and Ts), or the physical real-data structure with its
 effects (open loop: the plant without the controller it was identified with, driven by the voltage).
 Either way :class:`SimEngine` steps the core's plant of that model (:func:`furuta_model.plant.make_plant`,
 the object the streaming predictor runs too), with what a plant in a ROS graph needs: a zero-order hold on the latest command, clamping to

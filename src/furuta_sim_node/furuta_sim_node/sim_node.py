@@ -3,7 +3,7 @@
 The model: the paper's hybrid model with the parameters ``alpha .. k`` and ``memory`` (default the
 paper's Eq. 23, M = 50), or ``model:=path/to/result.json`` (read-only): any identified model as
 :func:`furuta_model.io.results.load_model` reads it, the paper's structure with its own parameters, M
-and Ts, or the physical real-data structure with its effects, simulated open loop (the plant without
+and Ts, the free-run structure with effects (its effects, M and Ts), or the physical real-data structure with its effects, simulated open loop (the plant without
 its controller, driven by the voltage, from the initial state ``theta0 .. beta_dot0``: at rest
 hanging down by default). ``rate_hz`` must then be the model's 1/Ts; ``alpha .. k`` and ``memory`` are
 not used. The engine steps the core's plant of the model (:func:`furuta_model.plant.make_plant`),

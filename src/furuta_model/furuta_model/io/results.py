@@ -33,19 +33,20 @@ import json
 import math
 import os
 from pathlib import Path
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import DataError, InvalidInputError
+from ..errors import DataError, FurutaError, InvalidInputError
 from ..params import DEFAULT_MEMORY, DEFAULT_TS, parse_memory
 
 __all__ = ["result_to_dict", "write_result", "read_result", "RESULT_FILE", "real_result_to_dict", "IdentifiedModel",
            "load_model", "model_from_dict", "model_to_dict", "STRUCTURES", "real_config_from_result"]
 
 RESULT_FILE = "result.json"
+DISCOVERY_FILE = "discovery.json"  # furuta-discover's; load_model reads its final model
 SCHEMA = "furuta.identification/1"
 
 
@@ -158,17 +159,25 @@ def write_result(result: Any, out_dir: str | os.PathLike[str]) -> Path:
     return path
 
 
+def _read_json(p: Path) -> Any:
+    try:
+        return json.loads(p.read_text())
+    except OSError as exc:
+        raise DataError(f"cannot read result file {str(p)!r}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"result file {str(p)!r} is not valid JSON: {exc}") from None
+
+
+def _is_discovery(d: Any) -> bool:
+    return isinstance(d, Mapping) and isinstance(d.get("final"), Mapping) and "final_params" in d
+
+
 def read_result(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a ``result.json`` (a file or the directory holding one)."""
     p = Path(path)
     if p.is_dir():
         p = p / RESULT_FILE
-    try:
-        d = json.loads(p.read_text())
-    except OSError as exc:
-        raise DataError(f"cannot read result file {str(p)!r}: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise DataError(f"result file {str(p)!r} is not valid JSON: {exc}") from None
+    d = _read_json(p)
     for k in ("params", "cost", "experiments", "summary"):
         if k not in d:
             raise DataError(f"result file {str(p)!r} lacks key {k!r}: not a furuta identification result")
@@ -452,7 +461,7 @@ def real_config_from_result(d: Mapping[str, Any]) -> Any:
 # ------------------------------------------------------------------------------------------------
 # any identified model, from its result.json
 #: Structures a result can hold.
-STRUCTURES: tuple[str, ...] = ("paper", "physical")
+STRUCTURES: tuple[str, ...] = ("paper", "effects", "physical")
 
 
 @dataclass(frozen=True)
@@ -461,14 +470,18 @@ class IdentifiedModel:
 
     Attributes
     ----------
-    structure : {"paper", "physical"}
+    structure : {"paper", "effects", "physical"}
         ``paper``: the six-parameter fractional model (:class:`~furuta_model.hybrid.Stepper`);
+        ``effects``: the same free-run family with effects switched on
+        (:class:`~furuta_model.effects.EffectStructure`, run by :mod:`furuta_model._kernels_ext`: a
+        ``result.json`` of ``identify`` over it, or a free-run ``discovery.json``);
         ``physical``: the real-data structure of :mod:`furuta_model._kernels_real` (integer order).
     params : dict
-        Every parameter the structure uses, by name (paper: ``alpha .. k``; physical: all of
+        Every parameter the structure uses, by name (paper: ``alpha .. k``; effects: those six, ``k`` 0
+        where the coupling was replaced, then each effect's parameter; physical: all of
         :data:`~furuta_model._kernels_real.PHYS_NAMES`, switched-off effects at their neutral value).
     effects : tuple of str
-        Effects switched on (physical), empty for the paper's model.
+        Effects switched on (effects, physical; registry identifiers), empty for the paper's model.
     ts : float
         Sample period the parameters belong to, s.
     memory : int or None
@@ -514,6 +527,43 @@ class IdentifiedModel:
         p = as_params(params)
         return cls("paper", p.as_dict(), (), float(ts), memory, None, source)
 
+    @classmethod
+    def with_effects(cls, base: Any, effect_values: Mapping[str, float], *, ts: float = DEFAULT_TS,
+                     memory: int | None = DEFAULT_MEMORY, source: str = "parameters") -> "IdentifiedModel":
+        """The free-run structure with effects: ``base`` (a FurutaParams or a mapping of the six) and
+        ``{effect identifier or parameter name: value}`` (:func:`furuta_model.effects.full_vector`).
+
+        Raises
+        ------
+        DataError
+            An effect the free-run kernels cannot run, or values they refuse (the message says which).
+        """
+        from ..effects import check_effect_params, full_vector, kernel_effect
+        from ..params import as_params
+
+        try:
+            p = as_params(base)
+            effs = [kernel_effect(k) for k in effect_values]
+            vals = {e.param: float(v) for e, v in zip(effs, effect_values.values())}
+            check_effect_params(full_vector(p, vals))
+        except FurutaError as e:
+            raise DataError(f"{source}: {e}") from None
+        if len({e.identifier for e in effs}) != len(effs):
+            raise DataError(f"{source}: an effect is listed twice in {list(effect_values)}")
+        if not effs:
+            return cls.paper(p, ts=ts, memory=memory, source=source)
+        return cls("effects", {**p.as_dict(), **vals}, tuple(e.identifier for e in effs), float(ts), memory, None,
+                   source)
+
+    def effect_vector(self) -> NDArray[np.float64]:
+        """The extended parameter vector of :mod:`furuta_model.effects` (structure ``effects`` or ``paper``)."""
+        from ..effects import full_vector, get_effect
+
+        if self.structure == "physical":
+            raise DataError(f"model from {self.source} is the physical structure, not the free-run family")
+        six = {k: float(self.params[k]) for k in ("alpha", "a", "b", "gl", "d", "k")}
+        return full_vector(six, {e: float(self.params[get_effect(e).param]) for e in self.effects})
+
     def paper_params(self) -> Any:
         """The six as :class:`~furuta_model.params.FurutaParams` (paper structure only)."""
         from ..params import FurutaParams
@@ -534,6 +584,12 @@ class IdentifiedModel:
         """One line for logs."""
         if self.structure == "paper":
             return f"paper model {self.paper_params()} (M = {self.memory}, Ts = {self.ts:g} s) from {self.source}"
+        if self.structure == "effects":
+            from ..effects import get_effect
+
+            vals = ", ".join(f"{e} {self.params[get_effect(e).param]:.6g}" for e in self.effects)
+            return (f"free-run model with {len(self.effects)} effects ({vals}; M = {self.memory}, Ts = {self.ts:g} s) "
+                    f"from {self.source}")
         on = ", ".join(self.effects) or "no effects"
         rule = "" if self.lead_in is None else (f"; {'+'.join(self.lead_in_estimate)} from each run's lead-in "
                                                 f"{self.lead_in[0]:g}-{self.lead_in[1]:g} s")
@@ -541,12 +597,81 @@ class IdentifiedModel:
 
 
 
+_SIX = ("alpha", "a", "b", "gl", "d", "k")
+
+
+def _memory_of(d: Mapping[str, Any], source: str) -> int | None:
+    try:
+        return parse_memory(d.get("memory", DEFAULT_MEMORY))
+    except InvalidInputError as e:
+        raise DataError(f"{source}: {e}") from None
+
+
+def _effects_model(six: Mapping[str, Any], values: Mapping[str, Any], ts: float, memory: int | None,
+                   source: str, summary: Mapping[str, Any]) -> IdentifiedModel:
+    """The free-run model of ``six`` and ``values`` ``{effect parameter: value}`` (the names a
+    ``result.json``'s ``named_params`` or a ``discovery.json``'s ``final_params`` use)."""
+    from ..effects import EFFECTS
+
+    by_param = {e.param: e for e in EFFECTS.values()}
+    unknown = sorted(set(values) - set(by_param))
+    if unknown:
+        raise DataError(f"{source}: parameters {unknown} are neither the paper's six nor a free-run effect's "
+                        f"(registered: {sorted(by_param)}); this model cannot run")
+    bad = [k for k, v in {**six, **values}.items() if not isinstance(v, (int, float)) or not math.isfinite(float(v))]
+    if bad:
+        raise DataError(f"{source}: parameters {bad} are not finite numbers")
+    m = IdentifiedModel.with_effects({k: float(six[k]) for k in _SIX},
+                                     {by_param[k].identifier: float(v) for k, v in values.items()},
+                                     ts=ts, memory=memory, source=source)
+    return replace(m, summary=dict(summary))
+
+
+def _discovery_model(d: Mapping[str, Any], source: str) -> IdentifiedModel:
+    """The final model of a free-run ``discovery.json`` (``final.effects``, ``final_params``, ``memory``,
+    ``ts``)."""
+    final = d["final"]
+    if "effects" not in final:  # multiple shooting: per-subsystem fits of the physical structure
+        raise DataError(f"{source}: a multiple-shooting discovery holds per-subsystem fits of the physical "
+                        f"structure, not a model to run; identify the physical structure with its named effects "
+                        f"(furuta-identify --config with a real_data: section) and load that result.json")
+    if d.get("ts") is None:
+        raise DataError(f"{source}: the discovery records no sample period 'ts' (written before the key "
+                        f"existed); its parameters only hold at the rate it was fitted at: rerun furuta-discover")
+    fp = dict(d.get("final_params") or {})
+    six = {k: fp.get(k, 0.0 if (k == "k" and final.get("replace_coupling")) else None) for k in _SIX}
+    missing = [k for k, v in six.items() if v is None]
+    if missing:
+        raise DataError(f"{source}: final_params lack {missing}")
+    values = {k: v for k, v in fp.items() if k not in _SIX}
+    summary = (final.get("test") or {})
+    return _effects_model(six, values, _ts_of(d, source), _memory_of(d, source), source, summary)
+
+
+def _ts_of(d: Mapping[str, Any], source: str) -> float:
+    ts = d.get("ts")
+    if ts is None:
+        return float(DEFAULT_TS)
+    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not (math.isfinite(ts) and ts > 0):
+        raise DataError(f"{source}: ts must be a positive sample period in s, got {ts!r}")
+    return float(ts)
+
+
 def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedModel:
-    """An :class:`IdentifiedModel` from a ``result.json`` dict (either structure)."""
+    """An :class:`IdentifiedModel` from a ``result.json`` dict (any structure) or a free-run
+    ``discovery.json`` dict (its final model).
+
+    A ``result.json`` of ``identify`` over an :class:`~furuta_model.effects.EffectStructure` names its
+    effects' parameters in ``named_params`` (beside the six of ``params``, ``k`` 0 where the coupling
+    was replaced): that is the ``effects`` structure. Anything that cannot run raises
+    :class:`~furuta_model.errors.DataError` naming it.
+    """
     from .._kernels_real import PHYS_NAMES
 
+    if _is_discovery(d):
+        return _discovery_model(d, source)
     st = d.get("structure")
-    ts = float(d.get("ts") or DEFAULT_TS)
+    ts = _ts_of(d, source)
     summary = (d.get("summary") or {}).get("test") or {}
     if isinstance(st, Mapping) and st.get("name") == "physical":
         vals = dict(st.get("values") or {})
@@ -568,10 +693,11 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     missing = [k for k in ("alpha", "a", "b", "gl", "d", "k") if k not in p]
     if missing:
         raise DataError(f"{source}: params lack {missing}: neither the paper's six nor a physical structure")
-    try:
-        mem = parse_memory(d.get("memory", DEFAULT_MEMORY))
-    except InvalidInputError as e:
-        raise DataError(f"{source}: {e}") from None
+    mem = _memory_of(d, source)
+    named = d.get("named_params") or {}
+    extra = {k: v for k, v in named.items() if k not in _SIX}
+    if extra:  # the free-run structure with effects (identify over an EffectStructure)
+        return _effects_model(p, extra, ts, mem, source, summary)
     try:
         return IdentifiedModel.paper({k: float(p[k]) for k in ("alpha", "a", "b", "gl", "d", "k")}, ts=ts,
                                      memory=mem, source=source)
@@ -593,7 +719,11 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
     d: dict[str, Any] = {"schema": SCHEMA, "params": dict(model.params), "cost": None, "experiments": [],
                          "summary": {"test": dict(model.summary)}, "ts": model.ts, "memory": model.memory,
                          "source": model.source}
-    if model.structure == "physical":
+    if model.structure == "effects":  # as identify writes it: the six, every parameter by name, the name
+        d["params"] = {k: model.params[k] for k in _SIX}
+        d["named_params"] = dict(model.params)
+        d["structure"] = "paper+" + "+".join(model.effects)
+    elif model.structure == "physical":
         d["structure"] = {"name": "physical", "effects": list(model.effects), "values": dict(model.params)}
         d["controller"] = None if model.controller is None else dict(model.controller)
         if model.lead_in is not None:
@@ -604,7 +734,8 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
 
 
 def load_model(path: str | os.PathLike[str]) -> IdentifiedModel:
-    """Read any identified model (paper or physical) from a ``result.json`` or its directory.
+    """Read any identified model (paper, effects or physical) from a ``result.json``, a free-run
+    ``discovery.json`` (its final model) or their directory (``result.json`` first).
 
     Examples
     --------
@@ -616,5 +747,9 @@ def load_model(path: str | os.PathLike[str]) -> IdentifiedModel:
     'paper'
     """
     p = Path(path)
+    if p.is_dir() and not (p / RESULT_FILE).is_file() and (p / DISCOVERY_FILE).is_file():
+        p = p / DISCOVERY_FILE
+    if p.is_file() and _is_discovery(d := _read_json(p)):
+        return model_from_dict(d, source=str(p))
     d = read_result(p)
     return model_from_dict(d, source=str(p / RESULT_FILE if p.is_dir() else p))
