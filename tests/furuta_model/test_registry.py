@@ -619,7 +619,9 @@ def test_shooting_only_effects_keep_todays_entries() -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# registration at runtime: listed by every view of its hosts, refused where no kernel computes it
+# registration at runtime: listed by every view of its hosts; a free-run term given as an expression
+# (FreeRun.kernel) is simulated, identified, discovered and run by the simulator's stepper and the
+# predictor with no kernel file edited (furuta_model.runtime_kernels); refused where no kernel computes it
 # ------------------------------------------------------------------------------------------------
 import pytest  # noqa: E402
 
@@ -627,8 +629,9 @@ from furuta_model import registry as R  # noqa: E402
 from furuta_model.errors import InvalidInputError  # noqa: E402
 from furuta_model.experiment import Experiment  # noqa: E402
 
-TOY = R.EffectSpec("toy_arm_drag", "a toy drag on the arm", "servo", "c_toy", "V", 0.0, (0.0, 1.0),
-                   "servo input - c_toy*omega", free_run=R.FreeRun(0.01, "omega", (0.01, 0.02, False)),
+TOY = R.EffectSpec("toy_arm_drag", "a toy quadratic drag on the arm", "servo", "c_toy", "V s^2/rad^2", 0.0,
+                   (0.0, 1.0), "servo input - c_toy*omega*|omega|",
+                   free_run=R.FreeRun(0.01, "omega", (0.01, 0.02, False), kernel="-c_toy*omega*abs(omega)"),
                    shooting=R.Shooting("servo"))
 
 
@@ -654,12 +657,14 @@ def _exps(n: int = 3000) -> list[Experiment]:
 
 
 def test_toy_effect_is_listed_by_every_view_of_its_hosts(toy) -> None:
+    from furuta_model import _kernels_ext as kx
     from furuta_model import discrepancy as D
     from furuta_model import effects as E
     from furuta_model import protocols as P
 
     e = E.EFFECTS["toy_arm_drag"]
-    assert e.index is None and e.param == "c_toy" and e.term == TOY.term and e.probe == 0.01
+    assert e.index == kx.N_FULL and e.param == "c_toy" and e.term == TOY.term and e.probe == 0.01
+    assert R.runtime_terms() == (TOY,) and E.width() == kx.N_FULL + 1
     assert E.get_effect("c_toy") is e and D.EFFECTS is E.EFFECTS
     assert R.candidates("free-run")[-1] == "toy_arm_drag"          # furuta-discover's default list
     assert "toy_arm_drag" in R.candidates("multiple-shooting")     # the shooting loop's default list
@@ -670,25 +675,146 @@ def test_toy_effect_is_listed_by_every_view_of_its_hosts(toy) -> None:
     assert "toy_arm_drag" not in P.EFFECT_PARAMS  # not declared for the physical structure
 
 
+def _u(n: int = 4000, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.repeat(rng.uniform(-1.5, 1.5, n // 100 + 1), 100)[:n] + np.sin(np.arange(n) * 0.02)
+
+
+def test_a_term_registered_as_an_expression_is_the_kernels_own_term() -> None:
+    """Two terms the kernel already has, registered again as expressions (a pendulum acceleration, a
+    servo voltage), give the built-in effects' trajectories to rounding: the generated term acts where
+    the registration says, with the registered sign and units."""
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.effects import EffectStructure, simulate_with_effects
+
+    fr = R.register(R.EffectSpec("toy_pend_friction", "toy", "pendulum", "c_tp", "rad/s^2", 0.0, (0.0, 5.0),
+                                 "beta_ddot - c_tp*sg(beta_dot)",
+                                 free_run=R.FreeRun(0.05, "beta_dot", kernel="-c_tp*sg(beta_dot, 0.05)")))
+    off = R.register(R.EffectSpec("toy_offset", "toy", "servo", "c_to", "V", 0.0, (-0.5, 0.5), "u + c_to",
+                                  free_run=R.FreeRun(0.005, "u", kernel="c_to")))
+    try:
+        u = _u()
+        a = simulate_with_effects(PAPER_PARAMS, {"toy_pend_friction": 0.3, "toy_offset": 0.05}, u)
+        b = simulate_with_effects(PAPER_PARAMS, {"pendulum_coulomb_friction": 0.3, "input_offset": 0.05}, u)
+        off_only = simulate_with_effects(PAPER_PARAMS, {"input_offset": 0.05}, u)
+        np.testing.assert_allclose(a.state(), b.state(), rtol=0, atol=1e-12)
+        assert np.max(np.abs(a.beta - off_only.beta)) > 0.1  # the friction acts
+        # at their neutral values the registered terms are off: the paper's model, bit for bit
+        np.testing.assert_array_equal(simulate_with_effects(PAPER_PARAMS, {"toy_offset": 0.0}, u).state(),
+                                      simulate_with_effects(PAPER_PARAMS, {}, u).state())
+        s = EffectStructure(["toy_pend_friction", "input_offset"])
+        x = np.r_[PAPER_PARAMS.to_array(), 0.3, 0.05]
+        ref = EffectStructure(["pendulum_coulomb_friction", "input_offset"])
+        X, Y = s.simulate_batch(x, u[None], np.array([u.size]), None, 0.002, 50), \
+            ref.simulate_batch(x, u[None], np.array([u.size]), None, 0.002, 50)
+        np.testing.assert_allclose(X[2], Y[2], rtol=0, atol=1e-12)
+    finally:
+        R.unregister(off.identifier)
+        R.unregister(fr.identifier)
+
+
+def _planted_toy(c: float, n: int, seed: int) -> list[Experiment]:
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.discrepancy import planted_experiments
+
+    return planted_experiments(PAPER_PARAMS, {"toy_arm_drag": c} if c else {}, n_experiments=n, duration=8.0,
+                               seed=seed)
+
+
+def test_toy_effect_is_identified_with_its_planted_value(toy) -> None:
+    from furuta_model.effects import EffectStructure
+    from furuta_model.identification import IdentificationConfig, identify
+
+    ex = _planted_toy(0.015, 3, seed=2)
+    r = identify(ex[:2], ex[2:], IdentificationConfig(seed=0, population=20, iterations=40, restarts=0),
+                 structure=EffectStructure(["toy_arm_drag"]))
+    assert r.named_params["c_toy"] == pytest.approx(0.015, rel=0.05)
+    from furuta_model import PAPER_PARAMS
+
+    assert r.params.alpha == pytest.approx(PAPER_PARAMS.alpha, abs=0.01) and r.structure_name == "paper+toy_arm_drag"
+
+
+def test_toy_effect_is_screened_and_named_by_discover(toy) -> None:
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.discrepancy import discover
+
+    ex = _planted_toy(0.015, 4, seed=5)
+    r = discover(ex[:-2], ex[-2:], seed=5, max_effects=1, base_x=PAPER_PARAMS.to_array())
+    assert "toy_arm_drag" in [c for s in r.steps for c in [s.effect]]  # screened among the defaults
+    assert r.named_effects == ("toy_arm_drag",)
+    assert r.final.params["c_toy"] == pytest.approx(0.015, rel=0.2)
+
+
+def test_toy_effect_runs_in_the_simulator_and_the_predictor(toy, tmp_path) -> None:
+    """Through a result.json: the simulator node's engine steps it (the plant's stepper), the blocks are
+    its simulation bit for bit, StreamingPredictor runs it sample for sample."""
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.initial_state import pre_sample_state
+    from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, write_result
+    from furuta_model.plant import make_plant
+    from furuta_model.streaming import StreamingPredictor
+
+    path = write_result(model_to_dict(IdentifiedModel.with_effects(PAPER_PARAMS, {"toy_arm_drag": 0.02})), tmp_path)
+    m = load_model(path)
+    assert (m.structure, m.effects, m.params["c_toy"]) == ("effects", ("toy_arm_drag",), 0.02)
+    u = _u(2000)
+    ref = simulate_with_effects(PAPER_PARAMS, {"toy_arm_drag": 0.02}, u, x0=(0.0, 0.0, 0.1, 0.0))
+    assert np.max(np.abs(ref.theta - simulate_with_effects(PAPER_PARAMS, {}, u, x0=(0.0, 0.0, 0.1, 0.0)).theta)) > 0.1
+    plant = make_plant(m)
+    np.testing.assert_array_equal(plant.simulate(u, (0.0, 0.0, 0.1, 0.0)).state(), ref.state())
+    s = plant.stepper((0.0, 0.0, 0.1, 0.0))
+    np.testing.assert_allclose(np.array([s.step(v) for v in u]), ref.state(), rtol=0, atol=1e-12)
+    sp = StreamingPredictor(m, ts=0.002)
+    out = [sp.update(k * 0.002, u[k], theta=ref.theta[k], beta=ref.beta[k], omega=ref.omega[k],
+                     beta_dot=ref.beta_dot[k]) for k in range(u.size)]
+    x0 = pre_sample_state(PAPER_PARAMS.alpha, PAPER_PARAMS.a, PAPER_PARAMS.b,
+                          (ref.theta[0], ref.omega[0], ref.beta[0], ref.beta_dot[0]), u[0], 0.002)
+    ref2 = simulate_with_effects(PAPER_PARAMS, {"toy_arm_drag": 0.02}, u, x0=x0)
+    np.testing.assert_allclose([o.theta for o in out], ref2.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([o.beta for o in out], ref2.beta, rtol=0, atol=1e-12)
+    pytest.importorskip("furuta_sim_node")
+    from furuta_sim_node.engine import SimConfig, SimEngine
+
+    eng = SimEngine(SimConfig(model=str(path), beta0=0.1, voltage_limit=5.0, mode="lockstep"))
+    blk = eng.step_block(u[:700])[0] + eng.step_block(u[700:])[0]
+    np.testing.assert_array_equal([o.theta for o in blk], ref.theta)
+    eng2 = SimEngine(SimConfig(model=str(path), beta0=0.1, voltage_limit=5.0))
+    one = []
+    for v in u:
+        eng2.command(v)
+        one.append(eng2.step()[0].theta)
+    np.testing.assert_allclose(one, ref.theta, rtol=0, atol=1e-12)
+
+
 def test_toy_effect_is_refused_where_no_kernel_has_its_term(toy) -> None:
+    """The multiple-shooting loop steps the physical structure's kernel, whose terms are fixed; a
+    free-run registration without a kernel expression is listed, and refused where it would run."""
+    import dataclasses
+
     from furuta_model import PAPER_PARAMS
     from furuta_model.discrepancy import discover, discover_shooting, fit_shooting
-    from furuta_model.effects import EffectStructure, full_vector, simulate_with_effects
+    from furuta_model.effects import EffectStructure, full_vector
 
-    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
-        EffectStructure(["toy_arm_drag"])
-    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
-        full_vector(PAPER_PARAMS, {"c_toy": 0.1})
-    with pytest.raises(InvalidInputError, match="_kernels_ext.py"):
-        simulate_with_effects(PAPER_PARAMS, {"toy_arm_drag": 0.1}, np.zeros(10))
     exps = _exps()
     for cands in (None, ["toy_arm_drag"]):  # offered by default, so refused by default too
-        with pytest.raises(InvalidInputError, match="no term"):
-            discover(exps[:1], exps[1:], candidates=cands, base_x=PAPER_PARAMS.to_array())
         with pytest.raises(InvalidInputError, match="_ShootData.predict"):
             discover_shooting(exps[:1], exps[1:], candidates=cands)
     with pytest.raises(InvalidInputError, match="_ShootData.predict"):
         fit_shooting("servo", ["toy_arm_drag"], None, None, {}, {})  # type: ignore[arg-type]
+    bare = R.register(dataclasses.replace(TOY, identifier="toy_bare", param="c_bare",
+                                          free_run=R.FreeRun(0.01, "omega"), shooting=None))
+    try:
+        assert R.EFFECTS["toy_bare"].index is None
+        with pytest.raises(InvalidInputError, match="kernel="):
+            EffectStructure(["toy_bare"])
+        with pytest.raises(InvalidInputError, match="kernel="):
+            full_vector(PAPER_PARAMS, {"c_bare": 0.1})
+        for cands in (None, ["toy_bare"]):
+            with pytest.raises(InvalidInputError, match="kernel="):
+                discover(exps[:1], exps[1:], candidates=cands, base_x=PAPER_PARAMS.to_array())
+    finally:
+        R.unregister("toy_bare")
 
 
 def test_unregister_restores_every_view() -> None:
@@ -709,6 +835,13 @@ def test_unregister_restores_every_view() -> None:
     (dict(free_run=None, shooting=None), "no structure"),
     (dict(shooting=R.Shooting("arm")), "shooting subsystem"),
     (dict(physical=R.Physical(0.1)), "_kernels_real.PHYS_NAMES"),
+    (dict(free_run=R.FreeRun(0.01, kernel="-c_toy*omega +")), "not an expression"),
+    (dict(free_run=R.FreeRun(0.01, kernel="-c_toy*omega*speed")), "unknown name 'speed'"),
+    (dict(free_run=R.FreeRun(0.01, kernel="-c_toy*__import__('os')")), "functions"),
+    (dict(free_run=R.FreeRun(0.01, kernel="-omega*abs(omega)")), "does not use its parameter"),
+    (dict(free_run=R.FreeRun(0.01, kernel="1 - c_toy*omega")), "vanish"),
+    (dict(free_run=R.FreeRun(0.01, kernel="c_toy if omega else 0")), "not allowed"),
+    (dict(subsystem="input"), "subsystem 'servo' or 'pendulum'"),
 ])
 def test_bad_registrations_are_refused(bad, match) -> None:
     import dataclasses

@@ -146,8 +146,8 @@ def smooth_sign(x, eps):
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
-            bd, bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
+def gl_step(k, uk, z, q, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
+            bd, bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc):
     """One sample of the GL servo (backward Euler) and the pendulum, with every free-run effect term.
 
     The one step of this integration scheme: :func:`_step` (the paper's model) is this step with every
@@ -162,6 +162,10 @@ def gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
     ``bc = b c_arm``, ``hma = h - a``, ``den = 1/(h - a)``, ``cgo, sgo = cos, sin(grav_off)``; the arm
     friction linearly implicit, its smoothed sign linearised at ``w_prev = omega[k-1]``, ``e_prev =
     e[k-1]``; the reaction with ``bdd_prev = beta_ddot[k-1]``): a zero coefficient skips its term.
+    ``x_acc``: the pendulum acceleration (rad/s^2) of the terms registered with an expression
+    (``registry.FreeRun.kernel``; ``_kernels_ext.runtime_terms`` computes it, 0: none). The memory's
+    last index is ``z.size - 1`` (30 arguments at most: Python passes more through a tuple, which numba
+    cannot inline).
     """
     ek = c0 + cu * uk - z[0]
     if r_re != 0.0:
@@ -169,7 +173,7 @@ def gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
     if bc != 0.0:
         tq, sl = smooth_sign(w_prev, EPS_ARM)
         ek = (ek * hma + bc * (sl * e_prev - tq)) / (hma + bc * sl)
-    _z_update(z, q, nz, ek)
+    _z_update(z, q, z.size - 1, ek)
     w = w0 + ek
     if k > 0:
         th = th + ts * w
@@ -186,6 +190,8 @@ def gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
         dl = dl + t2 * k_acc * ((w - w_prev) / ts) * cb
     if k_cf != 0.0:
         dl = dl + t2 * k_cf * w * w * sb * cb
+    if x_acc != 0.0:
+        dl = dl + t2 * x_acc
     bt = bt + dl
     sd, cd = _sincos_small(dl)
     sb, cb = sb * cd + cb * sd, cb * cd - sb * sd
@@ -198,11 +204,11 @@ def _step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb):
 
     Consumes u[k]; returns theta[k], omega[k], beta[k], then the pendulum state advanced to k+1:
     beta, ``dl = Ts*beta_dot`` (carried scaled, so no division sits on the serial chain), sin, cos.
-    ``z`` is updated in place. The effect coefficients are literal zeros, so the compiled step is the
-    paper's arithmetic alone.
+    ``z`` is updated in place; ``nz`` is its last index, ``z.size - 1`` (which :func:`gl_step` reads from
+    ``z``). The effect coefficients are literal zeros, so the compiled step is the paper's arithmetic alone.
     """
-    th, w, bk, bt, dl, sb, cb, _ = gl_step(k, uk, z, q, nz, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
-                                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    th, w, bk, bt, dl, sb, cb, _ = gl_step(k, uk, z, q, cu, c0, w0, c_d, c_g, c_k, ts, th, bt, dl, sb, cb,
+                                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     return th, w, bk, bt, dl, sb, cb
 
 

@@ -34,6 +34,9 @@ Time discretisation of the effect terms (explicit where the base model is explic
 
 The effect terms in the equations are written once, in ``furuta_model._kernels.gl_step``, the one GL
 step, which the paper's ``_kernels._step`` compiles with every coefficient 0 (the terms fold away);
+the terms registered as expressions enter through the hook block below (``runtime_terms``: a servo
+voltage and a pendulum acceleration; :mod:`furuta_model.runtime_kernels` compiles this source again
+with the block generated, the parameters at ``p[N_FULL + i]``);
 :func:`step_ext` is that step plus the state the terms carry (beta_dot, beta_ddot). This module holds the
 extended vector's layout, the input chain (:func:`shape_input` / :func:`delayed_input`, before the
 step) and the trajectory and cost loops.
@@ -112,6 +115,28 @@ def input_chain(p, u, ts, out):
         out[k] = shape_input(delayed_input(u, k, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])
 
 
+# -- the terms registered with an expression (registry.FreeRun.kernel) ---------------------------------
+# furuta_model.kernel_terms compiles this module's source again with this block generated from the
+# registrations (each term's expression, its parameter at p[N_FULL + i]); here there are none, so the
+# loops below compile them away (N_RUNTIME is a compile-time constant).
+N_RUNTIME = 0
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def runtime_terms(p, theta, omega, beta, beta_dot, u):
+    """The registered terms at sample k: ``(servo voltage, pendulum acceleration)`` added to the
+    effective input u[k] (V) and to beta_ddot (rad/s^2), from theta[k-1], omega[k-1], beta[k],
+    beta_dot[k] (physical beta) and the effective input u[k]."""
+    return 0.0, 0.0
+
+
+@nb.njit(cache=True, inline="always")
+def runtime_valid(p):
+    """The registered terms' parameters are finite (and >= 0 where their bounds are)."""
+    return True
+# -- end of the registered terms ----------------------------------------------------------------------
+
+
 @nb.njit(cache=True)
 def params_valid(p):
     """Physical ranges of the extended vector (base as in the core; effects by sign)."""
@@ -125,26 +150,27 @@ def params_valid(p):
     for i in (I_C_ARM, I_C_PEND, I_DEAD_ZONE, I_K_ACC, I_K_CF, I_R_REACT, I_BETA_OFF, I_GRAV_OFF, I_U_OFF):
         if not math.isfinite(p[i]):
             return False
-    return True
+    return runtime_valid(p)
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
-             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
+def step_ext(k, uk, z, q, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
+             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc):
     """One sample of the augmented model: ``furuta_model._kernels.gl_step`` (the one GL step, whose
     effect terms these coefficients switch on) plus the state the effect terms carry.
 
     ``uk`` is the effective input (after :func:`shape_input`), ``bc = b c_arm``, ``hma = h - a``,
-    ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel). Returns
+    ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel), ``x_acc`` the
+    registered terms' pendulum acceleration (:func:`runtime_terms`). Returns
     ``theta[k], omega[k], beta[k], beta_dot[k]`` (physical beta), the pendulum state advanced to k+1
     (beta, beta_dot, Ts*beta_dot, sin, cos), ``|delta|``, and ``e[k]``, ``beta_ddot[k]`` for the next step's
     friction and reaction terms. Every term whose coefficient is 0 is skipped, so the neutral vector
     computes exactly the base step.
     """
     t2 = ts * ts
-    th, w, bk, bt, delta, sb, cb, ek = gl_step(k, uk, z, q, nz, cu, c0, w0, 1.0 - ts * d, t2 * gl, t2 * kc, ts,
+    th, w, bk, bt, delta, sb, cb, ek = gl_step(k, uk, z, q, cu, c0, w0, 1.0 - ts * d, t2 * gl, t2 * kc, ts,
                                                th, bt, dlp, sb, cb, bd, bc, hma, den, c_pend, k_acc, k_cf,
-                                               r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+                                               r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc)
     bdk = bd
     bd = delta / ts
     bdd = (bd - bdk) / ts if r_re != 0.0 else 0.0
@@ -217,9 +243,14 @@ def _loop(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w
     dlp = ts * bd
     acc = 0.0
     for k in range(n):
+        uk = ue[k]
+        x_acc = 0.0
+        if N_RUNTIME > 0:
+            x_u, x_acc = runtime_terms(p, th, w_prev, bt, bd, uk)
+            uk = uk + x_u
         th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
-            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
-            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+            k, uk, z, q, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
+            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc)
         w_prev = w
         if mode >= 1:
             theta[k] = th
@@ -361,10 +392,14 @@ def stepper_advance(p, ts, s, c, z, q, win):
                          p[I_DEAD_ZONE])
     else:
         uk = win[win.size - 1]
+    x_acc = 0.0
+    if N_RUNTIME > 0:
+        x_u, x_acc = runtime_terms(p, s[_S_TH], s[_S_WPREV], s[_S_BT], s[_S_BD], uk)
+        uk = uk + x_u
     th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
-        k, uk, z, q, z.size - 1, c[0], c[1], c[15], c[2], c[3], c[4], ts, s[_S_TH], s[_S_BT], s[_S_BD],
+        k, uk, z, q, c[0], c[1], c[15], c[2], c[3], c[4], ts, s[_S_TH], s[_S_BT], s[_S_BD],
         s[_S_DLP], s[_S_SB], s[_S_CB], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[13], c[14],
-        s[_S_WPREV], s[_S_EPREV], s[_S_BDD])
+        s[_S_WPREV], s[_S_EPREV], s[_S_BDD], x_acc)
     if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
         sb = math.sin(bt)
         cb = math.cos(bt)

@@ -12,7 +12,9 @@ and neutral value).
 
 The effects themselves (name, parameter, unit, bounds, neutral value, term) are registered once, in
 :mod:`furuta_model.registry`; :data:`EFFECTS` is that registry's free-run view (layout order). An
-effect registered at runtime is listed here but, having no term in the compiled kernel, refused by
+effect registered with a kernel expression (``FreeRun.kernel``) adds an entry after :data:`N_FULL`
+(:func:`width`, :func:`neutral_vector`) and runs in kernels compiled from the registrations
+(:mod:`furuta_model.runtime_kernels`); one registered without is listed here but refused by
 :func:`full_vector` and :class:`EffectStructure` with a clear error.
 
 The smoothed sign is ``sg(x) = x / sqrt(x^2 + eps^2)`` with fixed (not identified) ``eps = EPS_ARM =
@@ -58,6 +60,37 @@ for _e in EFFECTS.values():
 del _e
 
 
+def width() -> int:
+    """Length of the extended vector now: :data:`N_FULL` plus one entry per effect registered with a
+    kernel expression (:func:`furuta_model.registry.runtime_terms`)."""
+    return N_FULL + len(_registry.runtime_terms())
+
+
+def neutral_vector() -> NDArray[np.float64]:
+    """The neutral extended vector of :func:`width` entries (the base part 0, filled by the caller)."""
+    p = np.zeros(width())
+    p[:N_FULL] = NEUTRAL
+    for s, i in zip(_registry.runtime_terms(), range(N_FULL, p.size)):
+        p[i] = s.neutral
+    return p
+
+
+def _kernels_of(p: NDArray[np.float64]) -> Any:
+    """The augmented kernels that run the extended vector ``p``: ``_kernels_ext`` unless a term registered
+    with an expression is switched on in it (:mod:`furuta_model.runtime_kernels`)."""
+    if p.size == N_FULL:
+        return _kx
+    from . import runtime_kernels
+
+    if p.size != width():
+        raise InvalidInputError(f"extended parameter vector has {p.size} entries; the registry's layout now has "
+                                f"{width()} (built before a registration changed it?)")
+    terms = _registry.runtime_terms()
+    if all(p[N_FULL + i] == s.neutral for i, s in enumerate(terms)):
+        return _kx
+    return runtime_kernels.kernels(terms)
+
+
 def get_effect(identifier: str) -> Effect:
     """Look up an effect by identifier (or by its parameter name); clear error if unknown."""
     if identifier in EFFECTS:
@@ -80,10 +113,9 @@ def kernel_effect(identifier: str) -> Effect:
     e = get_effect(identifier)
     if e.index is None:
         raise InvalidInputError(
-            f"effect {e.identifier!r} is registered for the free run but the compiled kernel has no term for "
-            f"its parameter {e.param!r}: in furuta_model/_kernels_ext.py give it an index (N_FULL, PARAM_INDEX), read "
-            f"its coefficient in _prepare and pass it to step_ext, and add its term to furuta_model/_kernels.py's "
-            f"gl_step, the one GL step (docs/architecture.md, 'How to add an effect')")
+            f"effect {e.identifier!r} is registered for the free run but without a term the compiled kernel can "
+            f"compute for its parameter {e.param!r}: register it with FreeRun(..., kernel='<expression>') "
+            f"(furuta_model.runtime_kernels; docs/architecture.md, 'How to add an effect')")
     return e
 
 
@@ -102,7 +134,8 @@ def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str,
 
     Returns
     -------
-    ndarray, shape (N_FULL,)
+    ndarray, shape (width(),)
+        :data:`N_FULL` entries, plus one per effect registered with a kernel expression.
     """
     if isinstance(base_params, (FurutaParams, Mapping)):
         b = as_params(base_params).to_array()  # type: ignore[arg-type]
@@ -110,7 +143,7 @@ def full_vector(base_params: ParamsLike | ArrayLike, effect_params: Mapping[str,
         b = np.asarray(base_params, dtype=np.float64).ravel()
         if b.shape != (6,):
             raise InvalidInputError(f"base_params must have 6 entries {PARAM_NAMES}, got shape {b.shape}")
-    p = NEUTRAL.copy()
+    p = neutral_vector()
     p[:6] = b
     if replace_coupling:
         p[5] = 0.0
@@ -127,7 +160,7 @@ def check_effect_params(p: NDArray[np.float64]) -> None:
     """Raise :class:`InvalidInputError` naming the first entry of an extended vector out of range."""
     check_physical(p[:6])
     for e in EFFECTS.values():
-        if e.index is None:
+        if e.index is None or e.index >= p.size:
             continue
         v = p[e.index]
         if e.identifier == "voltage_saturation":
@@ -142,10 +175,12 @@ def check_effect_params(p: NDArray[np.float64]) -> None:
 
 def simulate_full(p: ArrayLike, u: ArrayLike, *, ts: float = DEFAULT_TS, memory: int | None = DEFAULT_MEMORY,
                   x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> Trajectory:
-    """Simulate the augmented model from an extended vector ``p`` (shape ``(N_FULL,)``)."""
+    """Simulate the augmented model from an extended vector ``p`` (shape ``(N_FULL,)`` or ``(width(),)``)."""
     pp = np.ascontiguousarray(p, dtype=np.float64)
-    if pp.shape != (N_FULL,):
-        raise InvalidInputError(f"extended parameter vector must have {N_FULL} entries {FULL_NAMES}, got {pp.shape}")
+    if pp.ndim != 1 or pp.size not in (N_FULL, width()):
+        raise InvalidInputError(f"extended parameter vector must have {N_FULL} entries {FULL_NAMES} (plus one per "
+                                f"effect registered with a kernel expression: {width()}), got {pp.shape}")
+    kx = _kernels_of(pp)
     check_effect_params(pp)
     uu = _check_u(u)
     ts = _check_ts(ts)
@@ -153,7 +188,7 @@ def simulate_full(p: ArrayLike, u: ArrayLike, *, ts: float = DEFAULT_TS, memory:
     th0, w0, b0, bd0 = _check_x0(x0)
     n = uu.size
     theta, omega, beta, betad = (np.empty(n) for _ in range(4))
-    ok = _kx.simulate_ext_into(pp, uu, n, ts, m, th0, w0, b0, bd0, theta, omega, beta, betad)
+    ok = kx.simulate_ext_into(pp, uu, n, ts, m, th0, w0, b0, bd0, theta, omega, beta, betad)
     return Trajectory(np.arange(n) * ts, uu, theta, omega, beta, betad, ts, memory, not ok)
 
 
@@ -258,11 +293,24 @@ class EffectStructure:
                     raise InvalidInputError(f"bounds[{key!r}]: lower {lo} must be below upper {hi}")
                 b[name] = (lo, hi)
         self.bounds: NDArray[np.float64] = np.array([b[n] for n in self.param_names], dtype=np.float64)
+        #: the layout and kernels it runs: the registry's now (effects registered with a kernel expression
+        #: add entries after N_FULL and run in kernels compiled from the registrations, runtime_kernels)
+        self._neutral = neutral_vector()
+        self._terms = any(e.index >= N_FULL for e in effs)  # type: ignore[operator]
         self._idx = np.array([PARAM_NAMES.index(n) for n in base_names] + [e.index for e in effs], dtype=np.int64)
         tag = "+".join(ids) if ids else "paper"
         self.name: str = ("paper" if not ids else "paper+" + tag) + ("[no k]" if self.replace_coupling else "")
         #: every effect neutral and the paper's coupling: the paper's model, run by its own kernels
         self.is_paper: bool = not effs and not self.replace_coupling
+
+    @property
+    def _kx(self) -> Any:
+        """The augmented kernels it runs (a property: a structure is pickled for process pools)."""
+        if not self._terms:
+            return _kx
+        from . import runtime_kernels
+
+        return runtime_kernels.kernels(_registry.runtime_terms())
 
     def __repr__(self) -> str:
         return (f"EffectStructure({[e.identifier for e in self.effects]!r}, "
@@ -277,15 +325,15 @@ class EffectStructure:
         return len(self.param_names)
 
     def expand(self, X: ArrayLike) -> NDArray[np.float64]:
-        """Map reduced vectors ``(n, d)`` (or ``(d,)``) to extended vectors ``(n, N_FULL)``."""
+        """Map reduced vectors ``(n, d)`` (or ``(d,)``) to extended vectors ``(n, width())``."""
         Xa = np.asarray(X, dtype=np.float64)
         one = Xa.ndim == 1
         Xa = np.atleast_2d(Xa)
         if Xa.shape[1] != self.dim:
             raise InvalidInputError(f"{self.name}: parameter vectors must have {self.dim} entries "
                                     f"{self.param_names}, got shape {Xa.shape}")
-        P = np.empty((Xa.shape[0], N_FULL))
-        P[:] = NEUTRAL
+        P = np.empty((Xa.shape[0], self._neutral.size))
+        P[:] = self._neutral
         P[:, :6] = 0.0
         P[:, self._idx] = Xa
         return P[0] if one else P
@@ -354,7 +402,7 @@ class EffectStructure:
         if self.is_paper:
             _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         else:
-            _kx.batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
+            self._kx.batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         return out
 
     def simulate_batch(self, X: ArrayLike, U: NDArray[np.float64], lengths: NDArray[np.int64],
@@ -365,7 +413,7 @@ class EffectStructure:
         X0a = _pack_x0_any(X0, P.shape[0], n_e)
         shape = (P.shape[0], n_e, U.shape[1])
         out = [np.full(shape, np.nan) for _ in range(4)]
-        run = _kernels.batch_simulate if self.is_paper else _kx.batch_simulate_ext
+        run = _kernels.batch_simulate if self.is_paper else self._kx.batch_simulate_ext
         run(P, np.ascontiguousarray(U, dtype=np.float64),
             np.ascontiguousarray(lengths, dtype=np.int64), X0a, float(ts), _memory_int(memory), *out)
         return tuple(out)
@@ -391,7 +439,7 @@ class EffectStructure:
             return paper_outputs(P, X0a, shape, run)
         th = np.full(shape, np.nan)
         be = np.full(shape, np.nan)
-        _kx.batch_outputs_ext(P, U, lengths, X0a, ts, m, th, be)
+        self._kx.batch_outputs_ext(P, U, lengths, X0a, ts, m, th, be)
         return th, be
 
     def predict(self, x: ArrayLike, exp: Any, x0: Sequence[float] | None = None, *,

@@ -132,10 +132,10 @@ class EffectStepper:
     _FULL_TAPS = 1024
 
     def __init__(self, p: NDArray[np.float64], ts: float, memory: int | None,
-                 x0: Sequence[float] = _REST) -> None:
-        from . import _kernels_ext as kx
+                 x0: Sequence[float] = _REST, kernels: Any = None) -> None:
+        from . import _kernels_ext
 
-        self._kx = kx
+        kx = self._kx = _kernels_ext if kernels is None else kernels  # runtime_kernels' for registered terms
         self.p, self.ts, self.memory = p, ts, memory
         self._nwin = int(math.floor(p[kx.I_DELAY] / ts)) + 2  # u[k - i_del - 1 .. k]
         self.reset(x0)
@@ -195,12 +195,12 @@ class EffectPlant:
 
     def __init__(self, p: NDArray[np.float64], ts: float, memory: int | None, effects: Sequence[str] = ()) -> None:
         from . import _kernels_ext as kx
-        from .effects import N_FULL, check_effect_params
+        from .effects import N_FULL, _kernels_of, check_effect_params, width
 
-        self._kx = kx
         self.p = np.ascontiguousarray(p, dtype=np.float64)
-        if self.p.shape != (N_FULL,):
-            raise InvalidInputError(f"an effect model's extended vector has {N_FULL} entries, got {self.p.shape}")
+        if self.p.shape not in ((N_FULL,), (width(),)):
+            raise InvalidInputError(f"an effect model's extended vector has {width()} entries, got {self.p.shape}")
+        self._kx = _kernels_of(self.p)  # _kernels_ext, or runtime_kernels' with the registered terms
         check_effect_params(self.p)
         self.ts, self.memory, self.effects = _check_ts(ts), memory, tuple(effects)
         self._m = _memory_int(memory)
@@ -231,7 +231,7 @@ class EffectPlant:
 
     def stepper(self, x0: Sequence[float] = _REST) -> EffectStepper:
         """:class:`EffectStepper` from the pre-sample state ``x0``."""
-        return EffectStepper(self.p, self.ts, self.memory, x0)
+        return EffectStepper(self.p, self.ts, self.memory, x0, self._kx)
 
     def run(self, h: Any, a: int, x0: NDArray[np.float64], steps: int) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:
         """Angles at samples ``a .. a + steps`` (beta measured) from state ``x0`` at ``a``, driven by the

@@ -21,13 +21,17 @@ of ``furuta_model.protocols``, :data:`SHOOTING_EFFECTS` / :data:`SHOOTING_ONLY_E
 in place by :func:`register` / :func:`unregister`, so a module that imported them sees a runtime
 registration.
 
-What a registration cannot do: the compiled kernels have fixed terms. An effect registered at
-runtime is listed by every view of its hosts, and refused with a clear error where a kernel would
-have to compute it (free run: a parameter without an index in ``_kernels_ext.PARAM_INDEX``;
-multiple shooting: a parameter ``discrepancy._ShootData.predict`` has no term for). The physical
-structure's parameter vector (``_kernels_real.PHYS_NAMES``) is fixed and every entry already has its
-effect, so :func:`register` refuses a new physical effect outright. ``docs/architecture.md`` lists
-the lines a new term needs.
+A free-run term comes with its registration: ``FreeRun(..., kernel="<expression>")`` (a pendulum
+acceleration or a servo voltage in the parameter and the state, :mod:`furuta_model.runtime_kernels`),
+which the free-run kernels compile from it (the parameter at ``N_FULL + i`` of the extended vector,
+:func:`runtime_terms`), so the effect is simulated, identified, discovered and run by the plants with
+no kernel edit; the built-in free-run effects keep the terms ``_kernels.gl_step`` writes
+(``_kernels_ext.PARAM_INDEX``). What a registration cannot do: a free-run registration with neither is
+listed and refused where a kernel would compute it; the multiple-shooting loop steps the physical
+kernel, so a parameter ``discrepancy._ShootData.predict`` has no term for is refused there; the
+physical structure's parameter vector (``_kernels_real.PHYS_NAMES``) is fixed and every entry already
+has its effect, so :func:`register` refuses a new physical effect outright. ``docs/architecture.md``
+says what each host needs.
 """
 from __future__ import annotations
 
@@ -42,7 +46,7 @@ from .params import PARAM_NAMES
 
 __all__ = [
     "FreeRun", "Physical", "Shooting", "EffectSpec", "Effect", "register", "unregister", "spec", "specs",
-    "candidates", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
+    "candidates", "runtime_terms", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
     "SIGNATURE", "SUBSYSTEMS",
 ]
 
@@ -65,11 +69,17 @@ class FreeRun:
         ``omega``, ``beta``, ``beta_dot``, ``theta_ddot`` or ``u``.
     plant_range : (lo, hi, two_sided) or None
         Magnitudes planted in generated data (``discrepancy.PLANT_RANGES``); None: never planted.
+    kernel : str or None
+        The term as an expression for the compiled free run (:mod:`furuta_model.runtime_kernels`: its
+        parameter, ``theta, omega, beta, beta_dot, u``, ``+ - * / **`` and a few functions; a pendulum
+        effect's is an acceleration in rad/s^2 added to beta_ddot, a servo effect's a voltage added to
+        the servo's input). None: the term is one of the kernel's own (``_kernels_ext.PARAM_INDEX``).
     """
 
     probe: float
     signature: str = "omega"
     plant_range: Optional[tuple[float, float, bool]] = None
+    kernel: Optional[str] = None
 
 
 @dataclass(frozen=True)
@@ -167,8 +177,9 @@ class Effect:
     identifier, name, subsystem, param, unit, neutral, bounds, term
         As in :class:`EffectSpec`.
     index : int or None
-        Position of the parameter in the extended vector of :mod:`furuta_model._kernels_ext`; None
-        when that compiled kernel has no term for it (registered at runtime: listed, not simulable).
+        Position of the parameter in the extended vector of :mod:`furuta_model._kernels_ext`: its own
+        terms' (``PARAM_INDEX``), then those registered with an expression (``N_FULL`` on, in registration
+        order, :func:`runtime_terms`); None for a registration with neither (listed, not simulable).
     probe : float
         A small, physically meaningful value used for first-order (score) screening.
     """
@@ -261,6 +272,7 @@ _BUILTIN: tuple[EffectSpec, ...] = (
 
 _SPECS: dict[str, EffectSpec] = {}
 _RUNTIME: set[str] = set()
+_TERMS: list[EffectSpec] = []  # free-run registrations with a kernel expression, in layout order
 
 #: Free-run library view: ``{identifier: Effect}`` in the kernel's layout order (then effects without a
 #: kernel term, in registration order).
@@ -298,6 +310,21 @@ def _check(s: EffectSpec) -> None:
     if s.shooting is not None and s.shooting.subsystem not in ("servo", "pendulum"):
         raise InvalidInputError(f"{where}: shooting subsystem must be 'servo' or 'pendulum', "
                                 f"got {s.shooting.subsystem!r}")
+    if s.free_run is not None and s.free_run.kernel is not None:
+        if s.param in _kx.PARAM_INDEX:
+            raise InvalidInputError(f"{where}: the free-run kernel has its own term for {s.param!r}; give no "
+                                    f"FreeRun.kernel expression for it")
+        if s.subsystem not in ("servo", "pendulum"):
+            raise InvalidInputError(f"{where}: a kernel expression is a servo voltage or a pendulum acceleration "
+                                    f"(subsystem 'servo' or 'pendulum'), got subsystem {s.subsystem!r}")
+        from .runtime_kernels import evaluate_term
+
+        for st in ((0.0, 0.0, 0.0, 0.0, 0.0), (0.3, -2.0, 1.1, 3.0, 1.5), (-1.0, 5.0, -2.5, -0.7, -4.0)):
+            v = evaluate_term(s.free_run.kernel, s.param, s.neutral, dict(zip(("theta", "omega", "beta", "beta_dot",
+                                                                                 "u"), st)))
+            if v != 0.0:
+                raise InvalidInputError(f"{where}: its kernel term {s.free_run.kernel!r} is {v} at the neutral "
+                                        f"value {s.neutral} (state {st}); it must vanish there (switched off)")
     if s.physical is not None:
         if s.param not in _kr.PHYS_NAMES:
             raise InvalidInputError(
@@ -317,11 +344,15 @@ def _refresh() -> None:
     order = list(_SPECS.values())
     fr = [s for s in order if s.free_run is not None]
     fr.sort(key=lambda s: _kx.PARAM_INDEX.get(s.param, _kx.N_FULL))  # stable: runtime ones keep their order
+    terms = [s for s in fr if s.free_run.kernel is not None]  # type: ignore[union-attr]
+    _TERMS[:] = terms
+    index = dict(_kx.PARAM_INDEX)
+    index.update({s.param: _kx.N_FULL + i for i, s in enumerate(terms)})
     EFFECTS.clear()
     for s in fr:
         assert s.free_run is not None
         EFFECTS[s.identifier] = Effect(s.identifier, s.name, s.subsystem, s.param, s.unit,
-                                       _kx.PARAM_INDEX.get(s.param), s.neutral, tuple(s.bounds),  # type: ignore[arg-type]
+                                       index.get(s.param), s.neutral, tuple(s.bounds),  # type: ignore[arg-type]
                                        s.term, s.free_run.probe)
     EFFECT_PARAMS.clear()
     EFFECT_PARAMS.update({s.identifier: s.param for s in order if s.physical is not None})
@@ -347,9 +378,11 @@ def register(s: EffectSpec) -> EffectSpec:
     ----------
     s : EffectSpec
         The registration. Its parameter must be new; a physical host is refused (the physical
-        structure's compiled parameter vector is fixed). A free-run or shooting host is accepted
-        and listed, and refused with a clear :class:`~furuta_model.errors.InvalidInputError` where a
-        compiled kernel (or the shooting loop's simulation) has no term for the parameter.
+        structure's compiled parameter vector is fixed). A free-run host with a ``kernel``
+        expression (checked here: the allowed language, its parameter used, 0 at the neutral value)
+        runs in every free-run kernel; one without is listed, and refused with a clear
+        :class:`~furuta_model.errors.InvalidInputError` where a kernel would compute it, as is a
+        shooting host whose parameter the shooting loop's simulation has no term for.
 
     Returns
     -------
@@ -378,6 +411,13 @@ def unregister(identifier: str) -> None:
     del _SPECS[identifier]
     _RUNTIME.discard(identifier)
     _refresh()
+
+
+def runtime_terms() -> tuple[EffectSpec, ...]:
+    """The free-run registrations whose term is an expression (``FreeRun.kernel``), in layout order:
+    the i-th has its parameter at ``N_FULL + i`` of the extended vector
+    (:mod:`furuta_model.runtime_kernels` compiles them into the augmented kernels)."""
+    return tuple(_TERMS)
 
 
 def spec(identifier: str) -> EffectSpec:
