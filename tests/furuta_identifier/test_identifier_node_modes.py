@@ -303,3 +303,33 @@ def test_without_message_info_the_arrival_comes_from_the_stamps() -> None:
         lat = np.asarray(node.latencies)
         assert lat.size == exp.n + 50 and np.all(np.isfinite(lat)) and np.all(lat >= 0)
         assert lat[exp.n] < 0.5  # measured from the new stream's own start, not 1 s + 0.6 s late
+
+
+def test_an_effect_model_predicts_as_the_cores_streaming_predictor(effect_result) -> None:
+    """model:= a result.json of the free-run structure with effects (identify over an EffectStructure):
+    the node's open-loop prediction is the core's StreamingPredictor of that file, sample for sample."""
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.effects import simulate_with_effects
+    from furuta_model.experiment import Experiment
+    from furuta_model.streaming import StreamingPredictor
+
+    n = 500
+    rng = np.random.default_rng(2)
+    u = np.repeat(rng.uniform(-1.5, 1.5, n // 50), 50)
+    tr = simulate_with_effects(PAPER_PARAMS, {"pendulum_coulomb_friction": 0.1}, u, x0=(0.0, 0.0, 0.2, 0.0))
+    z = np.zeros(n)
+    exp = Experiment("eff", 0.002, u, tr.theta, tr.beta,
+                     extras={"target_theta": z, "target_alpha": z, "feedforward": z})
+    with RosHarness(free_domain_id(74)) as h:
+        node = _node(h, model=str(effect_result), mode="open_loop", on_lag="hold_order")
+        assert node.model.structure == "effects" and not node._needs_refs()
+        f = Feeder(h, exp)
+        f.ready(node)
+        f.send(0, n)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction"]) >= n, 30.0)
+        pred = f.got["/furuta/prediction"]
+        sp = StreamingPredictor(load_model(effect_result), ts=0.002)
+        ref = [sp.update(k * 0.002, u[k], theta=tr.theta[k], beta=tr.beta[k]) for k in range(n)]
+        np.testing.assert_allclose([m.position[1] for m in pred], [r.beta for r in ref], rtol=0, atol=1e-12)
+        np.testing.assert_allclose([m.position[0] for m in pred], [r.theta for r in ref], rtol=0, atol=1e-12)
+        assert np.max(np.abs([r.beta for r in ref] - tr.beta)) > 1e-3  # another model than the data's
