@@ -881,3 +881,32 @@ def test_every_listed_shooting_term_changes_the_prediction(sub) -> None:
         else:
             p = {**base, name: v}
         assert np.nanmax(np.abs(d.predict(p) - y0)) > 1e-9, name
+
+
+def _cost_in_a_fresh_process(s, x, data):  # top level: run by a spawned worker (no registration there)
+    from furuta_model import registry
+
+    assert "toy_arm_drag" not in registry.EFFECTS
+    return s.cost(x[None], data)
+
+
+def test_a_structure_with_a_registered_term_runs_in_a_spawned_worker(toy) -> None:
+    """identify's process pools spawn their workers: the structure carries its registered expressions,
+    so a worker without the registration computes the same costs."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from furuta_model import PAPER_PARAMS
+    from furuta_model.effects import EffectStructure
+    from furuta_model.structure import PreparedData
+
+    ex = _planted_toy(0.015, 1, seed=3)
+    data = PreparedData.from_experiments(ex, memory=50)
+    s = EffectStructure(["toy_arm_drag", "input_offset"])
+    x = np.r_[PAPER_PARAMS.to_array(), 0.015, 0.0]
+    here = s.cost(x[None], data)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        there = pool.submit(_cost_in_a_fresh_process, s, x, data).result(timeout=300)
+    np.testing.assert_array_equal(there, here)
+    # the term acts: the planted value fits the record (its quantisation left) far better than none
+    assert here[0, 0] < 0.2 * s.cost(np.r_[PAPER_PARAMS.to_array(), 0.0, 0.0][None], data)[0, 0]

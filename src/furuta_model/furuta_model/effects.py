@@ -55,7 +55,7 @@ FULL_NAMES: tuple[str, ...] = tuple(PARAM_NAMES) + tuple(sorted(_kx.PARAM_INDEX,
 #: Neutral extended vector's effect part (index 6..N_FULL-1); base part is filled by the caller.
 NEUTRAL: NDArray[np.float64] = np.zeros(N_FULL)
 for _e in EFFECTS.values():
-    if _e.index is not None:
+    if _e.index is not None and _e.index < N_FULL:  # the registered expressions' follow (neutral_vector)
         NEUTRAL[_e.index] = _e.neutral
 del _e
 
@@ -296,7 +296,9 @@ class EffectStructure:
         #: the layout and kernels it runs: the registry's now (effects registered with a kernel expression
         #: add entries after N_FULL and run in kernels compiled from the registrations, runtime_kernels)
         self._neutral = neutral_vector()
-        self._terms = any(e.index >= N_FULL for e in effs)  # type: ignore[operator]
+        # the registered expressions it runs, kept with it: a process pool's spawned worker compiles the
+        # same kernels from them without the registration (runtime_kernels.kernels)
+        self._terms = _registry.runtime_terms() if any(e.index >= N_FULL for e in effs) else ()  # type: ignore[operator]
         self._idx = np.array([PARAM_NAMES.index(n) for n in base_names] + [e.index for e in effs], dtype=np.int64)
         tag = "+".join(ids) if ids else "paper"
         self.name: str = ("paper" if not ids else "paper+" + tag) + ("[no k]" if self.replace_coupling else "")
@@ -310,7 +312,7 @@ class EffectStructure:
             return _kx
         from . import runtime_kernels
 
-        return runtime_kernels.kernels(_registry.runtime_terms())
+        return runtime_kernels.kernels(self._terms)
 
     def __repr__(self) -> str:
         return (f"EffectStructure({[e.identifier for e in self.effects]!r}, "

@@ -21,7 +21,10 @@ the generated block into the kernel cache (``$NUMBA_CACHE_DIR/furuta_terms``, el
 directory) under a name hashed from that source, and imports it; numba caches its compiled functions
 like the package's own, so a second process with the same registrations compiles nothing. The loops,
 the stepper and every other function are ``_kernels_ext``'s own source, compiled once more: the step
-equations stay written once.
+equations stay written once. An :class:`~furuta_model.effects.EffectStructure` keeps the registrations
+it runs, so a spawned worker of a process pool (``identify`` with ``workers``) compiles the same
+kernels without the registration; a ``result.json`` naming a runtime registration loads only in a
+process that made it (the built-in registrations are everyone's).
 """
 from __future__ import annotations
 
