@@ -34,6 +34,9 @@ Time discretisation of the effect terms (explicit where the base model is explic
 
 The effect terms in the equations are written once, in ``furuta_model._kernels.gl_step``, the one GL
 step, which the paper's ``_kernels._step`` compiles with every coefficient 0 (the terms fold away);
+the terms registered as expressions enter through the hook block below (``runtime_terms``: a servo
+voltage and a pendulum acceleration; :mod:`furuta_model.runtime_kernels` compiles this source again
+with the block generated, the parameters at ``p[N_FULL + i]``);
 :func:`step_ext` is that step plus the state the terms carry (beta_dot, beta_ddot). This module holds the
 extended vector's layout, the input chain (:func:`shape_input` / :func:`delayed_input`, before the
 step) and the trajectory and cost loops.
@@ -112,6 +115,28 @@ def input_chain(p, u, ts, out):
         out[k] = shape_input(delayed_input(u, k, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])
 
 
+# -- the terms registered with an expression (registry.FreeRun.kernel) ---------------------------------
+# furuta_model.kernel_terms compiles this module's source again with this block generated from the
+# registrations (each term's expression, its parameter at p[N_FULL + i]); here there are none, so the
+# loops below compile them away (N_RUNTIME is a compile-time constant).
+N_RUNTIME = 0
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def runtime_terms(p, theta, omega, beta, beta_dot, u):
+    """The registered terms at sample k: ``(servo voltage, pendulum acceleration)`` added to the
+    effective input u[k] (V) and to beta_ddot (rad/s^2), from theta[k-1], omega[k-1], beta[k],
+    beta_dot[k] (physical beta) and the effective input u[k]."""
+    return 0.0, 0.0
+
+
+@nb.njit(cache=True, inline="always")
+def runtime_valid(p):
+    """The registered terms' parameters are finite (and >= 0 where their bounds are)."""
+    return True
+# -- end of the registered terms ----------------------------------------------------------------------
+
+
 @nb.njit(cache=True)
 def params_valid(p):
     """Physical ranges of the extended vector (base as in the core; effects by sign)."""
@@ -125,26 +150,27 @@ def params_valid(p):
     for i in (I_C_ARM, I_C_PEND, I_DEAD_ZONE, I_K_ACC, I_K_CF, I_R_REACT, I_BETA_OFF, I_GRAV_OFF, I_U_OFF):
         if not math.isfinite(p[i]):
             return False
-    return True
+    return runtime_valid(p)
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FM)
-def step_ext(k, uk, z, q, nz, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
-             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev):
+def step_ext(k, uk, z, q, cu, c0, w0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
+             bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc):
     """One sample of the augmented model: ``furuta_model._kernels.gl_step`` (the one GL step, whose
     effect terms these coefficients switch on) plus the state the effect terms carry.
 
     ``uk`` is the effective input (after :func:`shape_input`), ``bc = b c_arm``, ``hma = h - a``,
-    ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel). Returns
+    ``den = 1/(h - a)``, ``dlp = Ts*beta_dot[k]`` (carried, as in the core kernel), ``x_acc`` the
+    registered terms' pendulum acceleration (:func:`runtime_terms`). Returns
     ``theta[k], omega[k], beta[k], beta_dot[k]`` (physical beta), the pendulum state advanced to k+1
     (beta, beta_dot, Ts*beta_dot, sin, cos), ``|delta|``, and ``e[k]``, ``beta_ddot[k]`` for the next step's
     friction and reaction terms. Every term whose coefficient is 0 is skipped, so the neutral vector
     computes exactly the base step.
     """
     t2 = ts * ts
-    th, w, bk, bt, delta, sb, cb, ek = gl_step(k, uk, z, q, nz, cu, c0, w0, 1.0 - ts * d, t2 * gl, t2 * kc, ts,
+    th, w, bk, bt, delta, sb, cb, ek = gl_step(k, uk, z, q, cu, c0, w0, 1.0 - ts * d, t2 * gl, t2 * kc, ts,
                                                th, bt, dlp, sb, cb, bd, bc, hma, den, c_pend, k_acc, k_cf,
-                                               r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+                                               r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc)
     bdk = bd
     bd = delta / ts
     bdd = (bd - bdk) / ts if r_re != 0.0 else 0.0
@@ -217,9 +243,14 @@ def _loop(p, u, n, ts, memory, theta0, omega0, beta0, betad0, yth, ybe, start, w
     dlp = ts * bd
     acc = 0.0
     for k in range(n):
+        uk = ue[k]
+        x_acc = 0.0
+        if N_RUNTIME > 0:
+            x_u, x_acc = runtime_terms(p, th, w_prev, bt, bd, uk)
+            uk = uk + x_u
         th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
-            k, ue[k], z, q, nz, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
-            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev)
+            k, uk, z, q, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
+            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc)
         w_prev = w
         if mode >= 1:
             theta[k] = th
@@ -314,3 +345,72 @@ def batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_be
                               X0[p, e, 3], Yth[e], Ybe[e], start[e], w_theta, w_beta)
 
 
+
+
+#: Layout of a stepper's carried state ``s`` (:func:`stepper_setup`, :func:`stepper_advance`).
+_S_TH, _S_BT, _S_BD, _S_DLP, _S_SB, _S_CB, _S_WPREV, _S_EPREV, _S_BDD, _S_K = range(10)
+_S_LEN = 10
+_C_LEN = 16  # the constants of stepper_setup
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def stepper_setup(p, ts, m, theta0, omega0, beta0, betad0, s, c):
+    """Taps ``q`` (``m`` of them), the constants ``c`` and the carried state ``s`` of a
+    one-sample-a-call run of :func:`_loop`, from its set-up (:func:`_prepare`; the pre-sample state
+    ``x0`` in measured units); returns ``q``."""
+    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+     ue) = _prepare(p, np.zeros(m), m, ts, m, omega0)
+    c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7] = cu, c0, gl, d, kc, bc, hma, den
+    c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15] = c_pend, k_acc, k_cf, r_re, boff, cgo, sgo, omega0
+    bt = beta0 - boff
+    s[_S_TH] = theta0
+    s[_S_BT] = bt
+    s[_S_BD] = betad0
+    s[_S_DLP] = ts * betad0
+    s[_S_SB] = math.sin(bt)
+    s[_S_CB] = math.cos(bt)
+    s[_S_WPREV] = omega0
+    s[_S_EPREV] = 0.0
+    s[_S_BDD] = 0.0
+    s[_S_K] = 0.0
+    return q
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def stepper_advance(p, ts, s, c, z, q, win):
+    """One sample of :func:`_loop` (mode 2, without its divergence stop) from the state ``s`` and
+    constants ``c`` of :func:`stepper_setup`: the effective input from the window ``win`` of the latest
+    commanded inputs (``win[-1]`` is u[k]; entries before the record hold u[0], the kernel's
+    convention), :func:`step_ext`, the re-synchronisation of sin and cos. Updates ``s`` and ``z`` in
+    place; returns theta[k], omega[k], beta[k] (measured), beta_dot[k]."""
+    k = int(s[_S_K])
+    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
+    if input_on:
+        sdel = p[I_DELAY] / ts
+        i_del = int(math.floor(sdel))
+        uk = shape_input(delayed_input(win, win.size - 1, i_del, sdel - i_del), p[I_U_OFF], p[I_U_SAT],
+                         p[I_DEAD_ZONE])
+    else:
+        uk = win[win.size - 1]
+    x_acc = 0.0
+    if N_RUNTIME > 0:
+        x_u, x_acc = runtime_terms(p, s[_S_TH], s[_S_WPREV], s[_S_BT], s[_S_BD], uk)
+        uk = uk + x_u
+    th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
+        k, uk, z, q, c[0], c[1], c[15], c[2], c[3], c[4], ts, s[_S_TH], s[_S_BT], s[_S_BD],
+        s[_S_DLP], s[_S_SB], s[_S_CB], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[13], c[14],
+        s[_S_WPREV], s[_S_EPREV], s[_S_BDD], x_acc)
+    if (k & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+        sb = math.sin(bt)
+        cb = math.cos(bt)
+    s[_S_TH] = th
+    s[_S_BT] = bt
+    s[_S_BD] = bd
+    s[_S_DLP] = dlp
+    s[_S_SB] = sb
+    s[_S_CB] = cb
+    s[_S_WPREV] = w
+    s[_S_EPREV] = e_prev
+    s[_S_BDD] = bdd_prev
+    s[_S_K] = k + 1.0
+    return th, w, bk + c[12], bdk
