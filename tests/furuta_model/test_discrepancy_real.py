@@ -181,3 +181,14 @@ def test_cli_multiple_shooting_on_real_bags(tmp_path, capsys) -> None:
     assert discover_main(["--protocol", "free-run", "--config", str(CONFIG), "--train", "x", "--test", "y",
                           "--out", str(tmp_path / "disc3")]) == 1
     assert "real_data" in capsys.readouterr().err
+
+
+def test_no_function_of_the_shooting_loop_is_over_100_lines() -> None:
+    import ast
+
+    import furuta_model.discrepancy.shooting as mod
+
+    tree = ast.parse(pathlib.Path(mod.__file__).read_text())
+    long = {n.name: n.end_lineno - n.lineno + 1 for n in ast.walk(tree)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 100}
+    assert not long, long

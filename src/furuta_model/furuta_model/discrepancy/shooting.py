@@ -181,10 +181,7 @@ def discover_shooting(
         ``test`` fits are means over the held-out experiments (%), each beside the constant-velocity
         baseline on the same windows.
     """
-    if isinstance(max_effects, bool) or int(max_effects) != max_effects or max_effects < 0:
-        raise InvalidInputError(f"max_effects must be an integer >= 0, got {max_effects!r}")
-    if not (isinstance(min_fit_gain, (int, float)) and math.isfinite(min_fit_gain) and min_fit_gain >= 0):
-        raise InvalidInputError(f"min_fit_gain must be >= 0 fit points, got {min_fit_gain!r}")
+    _check_loop_args(max_effects, min_fit_gain)
     t0 = time.perf_counter()
     say = progress or (lambda m: None)
     tr_e, te_e = _exps(train, "train"), _exps(test, "test")
@@ -192,37 +189,36 @@ def discover_shooting(
     bnd = shooting_bounds(bounds)
     lp = _ShootLoop(tr_e, te_e, {"pendulum": horizon, "servo": servo_horizon}, smoothing, start_time, bnd,
                     max_nfev, min_fit_gain, say)
-    base = {s: _shoot_base(s, lp.trd[s], lp.ted[s], bnd, max_nfev) for s in lp.trd}
-    say(f"base (paper's structure, multiple shooting): held-out theta {base['servo'].test['fit']:.2f} % "
-        f"(baseline {base['servo'].test['baseline_fit']:.2f} %), beta {base['pendulum'].test['fit']:.2f} % "
-        f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
-    cur = dict(base)
-    steps: list[ShootingStep] = []
-    cl_base = lp.cl_fig(cur)
-    lp.closed_loop = cl_base is not None
-    if cl_base is not None:
-        say(f"base, closed loop on the held-out runs (each with its own controller): theta {_pct(cl_base['theta_fit'])}, "
-            f"beta {_pct(cl_base['beta_fit'])}")
-    for rnd in range(int(max_effects)):
-        fits = lp.refit_round(rnd, cur, hosted)
-        if not fits:
-            break
-        after = lp.decide(cur, fits, steps)
-        if after is None:
-            break
-        cur = after
+    base, cl_base = lp.base()
+    cur, steps = lp.run(base, hosted, int(max_effects))
     unexplained = _shooting_unexplained(lp.ted, cur, start_time)
     named = tuple(st.effect for st in steps if st.kept)
     crit = SHOOTING_CRITERION + (f" AND its subsystem's held-out fit rises by more than {min_fit_gain:g} points"
                                  if min_fit_gain > 0 else "")
-    proto = {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
-             "servo_horizon": int(servo_horizon), "start_time": float(start_time),
-             "smoothing": dict(vars(lp.trd["pendulum"].smoothing)), "servo_alpha": 1.0,
-             "bounds": {k: list(v) for k, v in bnd.items()}, "candidates": hosted,
-             "not_hostable_under_multiple_shooting": skipped, **_SHOOT_PROTOCOL_TEXT}
+    proto = _shooting_protocol(lp, min_fit_gain, horizon, servo_horizon, start_time, hosted, skipped)
     return ShootingDiscoveryResult(base, cur, tuple(steps), named, tuple(unexplained), proto, crit,
                                    {"total_s": time.perf_counter() - t0}, int(seed),
                                    _shooting_closed_loop(cl_base, steps, start_time))
+
+
+
+def _check_loop_args(max_effects: Any, min_fit_gain: Any) -> None:
+    """Refuse a ``max_effects`` that is not an integer >= 0 and a ``min_fit_gain`` below 0."""
+    if isinstance(max_effects, bool) or int(max_effects) != max_effects or max_effects < 0:
+        raise InvalidInputError(f"max_effects must be an integer >= 0, got {max_effects!r}")
+    if not (isinstance(min_fit_gain, (int, float)) and math.isfinite(min_fit_gain) and min_fit_gain >= 0):
+        raise InvalidInputError(f"min_fit_gain must be >= 0 fit points, got {min_fit_gain!r}")
+
+
+
+def _shooting_protocol(lp: "_ShootLoop", min_fit_gain: float, horizon: int, servo_horizon: int, start_time: float,
+                       hosted: Sequence[str], skipped: Sequence[str]) -> dict[str, Any]:
+    """``discovery.json``'s ``protocol``: the loop's settings, windows and candidates."""
+    return {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
+            "servo_horizon": int(servo_horizon), "start_time": float(start_time),
+            "smoothing": dict(vars(lp.trd["pendulum"].smoothing)), "servo_alpha": 1.0,
+            "bounds": {k: list(v) for k, v in lp.bnd.items()}, "candidates": hosted,
+            "not_hostable_under_multiple_shooting": skipped, **_SHOOT_PROTOCOL_TEXT}
 
 
 
@@ -274,6 +270,35 @@ class _ShootLoop:
         # a refit depends only on its subsystem's current fit and the candidate: refits of the subsystem that
         # did not change in the last round are reused (the loop is deterministic, the figures are the same)
         self._memo: dict[tuple[str, str, bool], tuple[ShootingFit, ShootingFit]] = {}
+
+    def base(self) -> tuple[dict[str, ShootingFit], Optional[dict[str, Any]]]:
+        """The paper's subsystems fitted (:func:`_shoot_base`) and their held-out closed-loop figures
+        (None when the held-out runs have no controller); reported through ``say``."""
+        base = {s: _shoot_base(s, self.trd[s], self.ted[s], self.bnd, self.max_nfev) for s in self.trd}
+        self.say(f"base (paper's structure, multiple shooting): held-out theta {base['servo'].test['fit']:.2f} % "
+                 f"(baseline {base['servo'].test['baseline_fit']:.2f} %), beta {base['pendulum'].test['fit']:.2f} % "
+                 f"(baseline {base['pendulum'].test['baseline_fit']:.2f} %)")
+        cl_base = self.cl_fig(base)
+        self.closed_loop = cl_base is not None
+        if cl_base is not None:
+            self.say(f"base, closed loop on the held-out runs (each with its own controller): theta "
+                     f"{_pct(cl_base['theta_fit'])}, beta {_pct(cl_base['beta_fit'])}")
+        return base, cl_base
+
+    def run(self, base: Mapping[str, ShootingFit], hosted: Sequence[str], max_effects: int
+            ) -> tuple[dict[str, ShootingFit], list[ShootingStep]]:
+        """Up to ``max_effects`` rounds from ``base``: the final fits and every step looked at."""
+        cur = dict(base)
+        steps: list[ShootingStep] = []
+        for rnd in range(max_effects):
+            fits = self.refit_round(rnd, cur, hosted)
+            if not fits:
+                break
+            after = self.decide(cur, fits, steps)
+            if after is None:
+                break
+            cur = after
+        return cur, steps
 
     def cl_fig(self, f: Mapping[str, ShootingFit]) -> Optional[dict[str, Any]]:
         return closed_loop_heldout({**f["servo"].params, **f["pendulum"].params}, self.te_e,
