@@ -103,6 +103,43 @@ def test_multiple_shooting_recovers_planted_pendulum_and_servo(planted) -> None:
     assert sv.theta_fit > 95 and sv.theta_fit > sv.theta_fit_baseline
 
 
+class _Wrapped:
+    """A protocol object of no known class: every attribute its inner protocol's (evaluate reads its
+    flags, not its type); ``predicts`` and the baseline can be overridden."""
+
+    def __init__(self, inner, predicts=None, baseline=True) -> None:
+        self._inner = inner
+        if predicts is not None:
+            self.predicts = predicts
+        if not baseline:
+            self.baseline = None
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+def test_evaluate_reads_the_protocols_flags_not_their_type(planted) -> None:
+    exp, truth = planted[0]
+    for s in (P.ClosedLoop(start_time=0.7), P.ShootingPendulum(horizon=50), P.ShootingServo(horizon=100)):
+        x = s.x_init(truth)
+        ref = P.evaluate(s, x, [exp])[0].as_dict()
+        assert P.evaluate(_Wrapped(s), x, [exp])[0].as_dict() == ref  # the same numbers, any class
+        # scored on what it predicts (NaN for the measured other angle), from its start_time
+        nan = [k for k in ("theta_fit", "beta_fit") if math.isnan(ref[k])]
+        assert nan == [f"{o}_fit" for o in ("theta", "beta") if o not in s.predicts]
+        later = P.evaluate(s, x, [exp], transient=1.5)[0]
+        assert later.as_dict() != ref
+    # its own flags: a protocol that says it predicts theta only is not scored on beta
+    cl = P.ClosedLoop(start_time=0.7)
+    only = P.evaluate(_Wrapped(cl, predicts=("theta",)), cl.x_init(truth), [exp])[0]
+    full = P.evaluate(cl, cl.x_init(truth), [exp])[0]
+    assert only.theta_fit == full.theta_fit and math.isnan(only.beta_fit) and math.isnan(only.beta_rmse)
+    # the baseline is scored where the protocol has one
+    sp = P.ShootingPendulum(horizon=50)
+    assert math.isnan(P.evaluate(_Wrapped(sp, baseline=False), sp.x_init(truth), [exp])[0].beta_fit_baseline)
+    assert math.isnan(full.theta_fit_baseline) and math.isnan(full.beta_fit_baseline)
+
+
 @pytest.mark.parametrize("make", [lambda: P.ClosedLoop(), lambda: P.ClosedLoop(horizon=700),
                                   lambda: P.ShootingPendulum(horizon=40), lambda: P.ShootingServo(horizon=90)])
 def test_cost_is_the_sum_of_squared_residuals(planted, make) -> None:

@@ -15,9 +15,7 @@ from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..metrics import DEFAULT_TRANSIENT, fit_percent, rmse
 from ..optimize.lsq import LsqResult, bound_hits, least_squares_fit
-from .closed_loop import ClosedLoop
 from .physical import _Physical
-from .shooting import ShootingPendulum, ShootingServo
 from .signals import _experiments
 
 
@@ -271,41 +269,37 @@ class ExperimentScore:
 
 def evaluate(structure: Any, x: ArrayLike, experiments: Sequence[Experiment], *,
              transient: float | None = None) -> list[ExperimentScore]:
-    """Fit % and RMSE per experiment (samples from ``transient``, default the protocol's start time)."""
+    """Fit % and RMSE per experiment of any protocol object, read from its own flags.
+
+    The protocol's ``predict(x, exp)`` (from the record's first-sample state where its
+    ``first_sample_state`` is True, from its own measured start states otherwise) is scored on the
+    outputs it predicts (``predicts``, default both angles; NaN for the others) from ``transient``
+    (default the protocol's ``start_time``, else :data:`~furuta_model.metrics.DEFAULT_TRANSIENT`); a
+    diverged prediction scores ``-inf`` % and ``inf`` rad. Where the protocol has a ``baseline(exp)``
+    (the per-subsystem multiple shooting's constant-velocity baseline) its fit is scored beside it.
+    """
     tr = getattr(structure, "start_time", DEFAULT_TRANSIENT) if transient is None else transient
+    if not hasattr(structure, "predict"):
+        raise InvalidInputError(f"evaluate: unsupported structure {type(structure).__name__} (no predict)")
+    predicts = tuple(getattr(structure, "predicts", ("theta", "beta")))
+    protocol = getattr(structure, "protocol", structure.name)
+    baseline = getattr(structure, "baseline", None)
+    x = np.asarray(x, dtype=np.float64)
     out = []
-    nan = math.nan
     for exp in _experiments(experiments):
-        ts = exp.ts
-        if isinstance(structure, ClosedLoop):
-            th, be, _, ok = structure.simulate(x, exp)
-            out.append(ExperimentScore(exp.name, structure.protocol,
-                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf,
-                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf))
-        elif isinstance(structure, ShootingPendulum):
-            be, ok = structure.predict_signal(x, exp)
-            base = structure.baseline(exp)
-            out.append(ExperimentScore(exp.name, structure.protocol, nan, nan,
-                                       fit_percent(exp.beta, be, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.beta, be, ts=ts, transient=tr) if ok else math.inf,
-                                       beta_fit_baseline=fit_percent(exp.beta, base, ts=ts, transient=tr)))
-        elif isinstance(structure, ShootingServo):
-            th, ok = structure.predict_signal(x, exp)
-            base = structure.baseline(exp)
-            out.append(ExperimentScore(exp.name, structure.protocol,
-                                       fit_percent(exp.theta, th, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.theta, th, ts=ts, transient=tr) if ok else math.inf, nan, nan,
-                                       theta_fit_baseline=fit_percent(exp.theta, base, ts=ts, transient=tr)))
-        elif hasattr(structure, "predict"):  # any other protocol object: both angles predicted
-            tj = structure.predict(np.asarray(x, dtype=np.float64), exp)
-            ok = not tj.diverged
-            out.append(ExperimentScore(exp.name, getattr(structure, "protocol", structure.name),
-                                       fit_percent(exp.theta, tj.theta, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.theta, tj.theta, ts=ts, transient=tr) if ok else math.inf,
-                                       fit_percent(exp.beta, tj.beta, ts=ts, transient=tr) if ok else -math.inf,
-                                       rmse(exp.beta, tj.beta, ts=ts, transient=tr) if ok else math.inf))
-        else:
-            raise InvalidInputError(f"evaluate: unsupported structure {type(structure).__name__}")
+        tj = structure.predict(x, exp)
+        ok = not tj.diverged
+        base = baseline(exp) if baseline is not None else None
+        f: dict[str, float] = {}
+        for sig in ("theta", "beta"):
+            y = getattr(exp, sig)
+            if sig not in predicts:
+                f[sig + "_fit"], f[sig + "_rmse"] = math.nan, math.nan
+                continue
+            yh = getattr(tj, sig)
+            f[sig + "_fit"] = fit_percent(y, yh, ts=exp.ts, transient=tr) if ok else -math.inf
+            f[sig + "_rmse"] = rmse(y, yh, ts=exp.ts, transient=tr) if ok else math.inf
+            if base is not None:
+                f[sig + "_fit_baseline"] = fit_percent(y, base, ts=exp.ts, transient=tr)
+        out.append(ExperimentScore(exp.name, protocol, **f))
     return out
