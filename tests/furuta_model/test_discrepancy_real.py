@@ -46,7 +46,9 @@ def coupled() -> tuple[list[Experiment], float]:
     return [_planted(s, truth, ["arm_acceleration_coupling"]) for s in (11, 12, 13)], k_acc
 
 
-def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
+def test_shooting_loop_runs_the_protocol_objects(coupled) -> None:
+    from furuta_model import _kernels_real as kr
+
     exps, _ = coupled
     pe = P.ShootingPendulum(horizon=50, effects=[*P.ALL_EFFECTS[:8], "base_tilt"])
     xp = pe.x_init({"k_cf": 0.7, "c_pend": 0.2, "grav_off": 0.01, "g_th": -0.01})
@@ -56,14 +58,34 @@ def test_shooting_predictions_equal_the_protocol_kernels(coupled) -> None:
     xs = sv.x_init({"delay": 0.0031, "c_arm": 0.08, "r_react": 0.4, "u_off": 0.02, "k_th": 0.2, "v_arm": 0.3,
                     "c_s": 0.05})
     ds = _ShootData(exps, "servo", 100, None, 0.5)
-    # the shooting loop steps the protocols' compiled shooting step (_kernels_real), not a copy: bit for bit
+    assert isinstance(dp.protocol, P.ShootingPendulum) and isinstance(ds.protocol, P.ShootingServo)
+    assert isinstance(dp.protocol.structure, P.PhysicalStructure)
+    pp, ps = {**pe.to_dict(xp), "k": 0.0}, sv.to_dict(xs)
+    # the loop's residuals are the protocol's (the same windows, start states and drive signals), bit for bit
+    np.testing.assert_array_equal(dp.residuals(pp), pe.residuals(xp, exps))
+    np.testing.assert_array_equal(ds.residuals(ps), sv.residuals(xs, exps))
     for i, e in enumerate(exps):
-        ref, _ = pe.predict_signal(xp, e)
-        got = dp.series({**pe.to_dict(xp), "k": 0.0})[i]
-        np.testing.assert_array_equal(got[250:], ref[250:])
-        ref, _ = sv.predict_signal(xs, e)
-        got = ds.series(sv.to_dict(xs))[i]
-        np.testing.assert_array_equal(got[250:], ref[250:])
+        np.testing.assert_array_equal(dp.series(pp)[i], pe.predict_signal(xp, e)[0])
+        np.testing.assert_array_equal(ds.series(ps)[i], sv.predict_signal(xs, e)[0])
+    assert dp.n_res == pe.residuals(xp, exps).size
+    # and the same numbers as the packed-window kernels the loop stepped before (e3251e2's route)
+    out = np.empty(dp.idx.shape)
+    kr.ms_pendulum_windows(dp.x(pp), dp.g("x0")[:, 0], dp.g("xd0")[:, 0], dp.g("thdd"),
+                           dp.g("om"), dp.g("th"), dp.ts, out)
+    np.testing.assert_array_equal(out[dp.mask], dp.predict(pp)[dp.mask])
+    U = np.empty(ds.idx.shape)
+    for i, e in enumerate(exps):
+        ud = np.empty(e.n)
+        kr.delayed_input(np.ascontiguousarray(e.u), ps["delay"], e.ts, ud)
+        U[ds.rows == i] = ud[ds.idx[ds.rows == i]]
+    out = np.empty(ds.idx.shape)
+    kr.ms_servo_windows(ds.x(ps), ds.g("x0")[:, 0], ds.g("xd0")[:, 0], U, ds.g("be"), ds.g("bd"), ds.g("bdd"),
+                        ds.ts, out)
+    np.testing.assert_array_equal(out[ds.mask], ds.predict(ps)[ds.mask])
+    # a diverged run: the protocol's rule, 10 rad on each of its counted samples, NaN in its series
+    bad = {**pp, "d": -400.0}
+    assert np.all(dp.residuals(bad) == 10.0) and np.isnan(dp.series(bad)[0][300:]).all()
+    assert dp.fits(bad)["fits"][0] == -math.inf
 
 
 def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> None:

@@ -13,7 +13,7 @@ from .. import _kernels_real as _kr
 from .. import registry as _registry
 from ..errors import InvalidInputError
 from ..experiment import Experiment
-from ..metrics import fit_percent, transient_samples
+from ..metrics import transient_samples
 from ..registry import SHOOTING_EFFECTS
 
 
@@ -43,16 +43,16 @@ from ..registry import SHOOTING_EFFECTS
 # SHOOTING_EFFECTS ({subsystem: {effect: parameter}}) and SHOOTING_ONLY_EFFECTS (candidates the free-run
 # library does not hold) are the registry's multiple-shooting views (furuta_model.registry).
 #: Parameters the shooting loop accepts, per subsystem (a registered effect whose parameter is not here
-#: is refused). :meth:`_ShootData.predict` steps the physical structure's compiled shooting kernels
-#: (``_kernels_real.ms_pendulum_windows`` / ``ms_servo_windows``), so a term must first be in that
-#: kernel's vector (``PEND_NAMES`` / ``SERVO_NAMES``).
+#: is refused). :class:`_ShootData` runs the protocols' multiple shooting
+#: (:class:`~furuta_model.protocols.ShootingPendulum` / ``ShootingServo``, the compiled
+#: ``_kernels_real.ms_pendulum`` / ``ms_servo``), so a term must first be in that kernel's vector
+#: (``PEND_NAMES`` / ``SERVO_NAMES``).
 SHOOTING_TERMS: dict[str, frozenset[str]] = {
     "pendulum": frozenset({"k_acc", "k_cf", "c_pend", "grav_off", "g_th"}),
     "servo": frozenset({"c_arm", "r_react", "u_off", "delay", "dead_zone", "k_th", "v_arm", "c_s"}),
 }
 #: Base parameters of each subsystem (the paper's; alpha = 1 under servo multiple shooting).
 SHOOTING_BASE: dict[str, tuple[str, ...]] = {"pendulum": ("gl", "d", "k"), "servo": ("a", "b")}
-_SHOOT_BAD = 10.0  # rad: residual of a diverged window
 
 
 
@@ -109,12 +109,45 @@ def _check_shooting_term(effect: str) -> None:
 
 
 
+def _loop_protocol(subsystem: str, horizon: int, smoothing: Any, start_time: float) -> Any:
+    """The protocol the shooting loop runs: :class:`~furuta_model.protocols.ShootingPendulum` or
+    ``ShootingServo`` (horizon ``horizon``, window start states from the smoothed measurement and the
+    smoothed central rate, the protocols' defaults) over a
+    :class:`~furuta_model.protocols.PhysicalStructure` with every effect switched on, so every entry
+    of the subsystem's kernel vector is a free parameter (:meth:`_ShootData.x` holds the ones a fit
+    does not use at their neutral values). ``smoothing`` is used as given for both subsystems: its
+    ``pendulum_cutoff`` is not applied to the pendulum (the loop's drive signals have always been
+    those of ``accel_cutoff``; ``discovery.json`` records the smoothing)."""
+    import dataclasses
+
+    from ..protocols import PhysicalStructure, ShootingPendulum, ShootingServo
+
+    cls = ShootingPendulum if subsystem == "pendulum" else ShootingServo
+    sm = dataclasses.replace(smoothing, pendulum_cutoff=None) if smoothing.pendulum_cutoff is not None else smoothing
+    proto = cls(horizon=horizon, smoothing=sm, start_time=start_time, structure=PhysicalStructure())
+    if proto.param_names != (_kr.PEND_NAMES if subsystem == "pendulum" else _kr.SERVO_NAMES):
+        raise AssertionError(f"the {subsystem} shooting protocol does not free its whole kernel vector: "
+                             f"{proto.param_names}")
+    return proto
+
+
+
 class _ShootData:
-    """Windows of one subsystem over a set of experiments, packed for vectorised simulation."""
+    """One subsystem's multiple shooting over a set of experiments, run by the protocol object
+    (:attr:`protocol`, :func:`_loop_protocol`): predictions, residuals and fits are its
+    ``predict_signal`` / ``residuals`` and :func:`furuta_model.protocols.evaluate`; this class maps
+    the loop's named parameters onto its vector (:meth:`x`) and lays predictions out per window
+    (:meth:`predict`, :meth:`g`, :attr:`mask`, :attr:`Y`: for the plots of ``furuta-discover``).
+
+    What the loop computes differently from fitting the protocol with
+    :func:`furuta_model.protocols.fit`: its own parameter names and order (``k`` for the protocol's
+    ``k_w``, the base before the effects in the order they were added; trf's steps depend on the
+    column order), bounds (:func:`shooting_bounds`) and budget (``max_nfev``).
+    """
 
     def __init__(self, exps: Sequence[Experiment], subsystem: str, horizon: int, smoothing: Any,
                  start_time: float) -> None:
-        from ..protocols import Smoothing, constant_velocity_baseline, real_signals
+        from ..protocols import Smoothing
 
         if subsystem not in SHOOTING_BASE:
             raise InvalidInputError(f"subsystem must be 'pendulum' or 'servo', got {subsystem!r}")
@@ -127,115 +160,87 @@ class _ShootData:
         self.start_time = float(start_time)
         sm = smoothing if isinstance(smoothing, Smoothing) else Smoothing.from_mapping(smoothing)
         self.smoothing = sm
-        idx, mask, rows, y0, yd0, meas = [], [], [], [], [], []
-        self.sig: list[dict[str, NDArray[np.float64]]] = []
-        self.windows: list[list[tuple[int, int]]] = []
-        self.baseline_fit: list[float] = []
-        for i, e in enumerate(exps):
+        self.protocol = pr = _loop_protocol(subsystem, H, sm, self.start_time)
+        for e in exps:
             if abs(e.ts - self.ts) > 1e-9 * self.ts:
                 raise InvalidInputError(f"experiment {e.name!r} has ts={e.ts}, others {self.ts}: resample")
-            k0 = transient_samples(e.ts, start_time)
-            if k0 >= e.n - H:
+            if transient_samples(e.ts, start_time) >= e.n - H:
                 raise InvalidInputError(f"experiment {e.name!r} ({e.n} samples) is too short for start_time "
                                         f"{start_time} s and horizon {H}")
-            s = real_signals(e, sm)
-            if subsystem == "pendulum":
-                d = {"thdd": s.theta_dd, "om": s.omega, "th": s.theta_v, "x0": s.beta_a, "xd0": s.beta_dot,
-                     "y": e.beta}
-            else:
-                d = {"u": e.u, "be": e.beta, "bd": s.beta_dot, "bdd": s.beta_dd, "x0": s.theta_v,
-                     "xd0": s.omega_v, "y": e.theta}
-            self.sig.append(d)
-            wins = [(st, min(st + H, e.n)) for st in range(k0, e.n, H)]
-            self.windows.append(wins)
-            base = constant_velocity_baseline(d["x0"], d["xd0"], wins, e.ts)
-            self.baseline_fit.append(float(fit_percent(d["y"], base, ts=e.ts, transient=start_time)))
+        self.sig = [self._signals(e) for e in exps]
+        self.windows = [pr.windows(e) for e in exps]
+        idx, mask, rows = [], [], []
+        for i, (e, wins) in enumerate(zip(exps, self.windows)):
             for st, en in wins:
                 j = st + np.arange(H)
                 mask.append(j < en)
                 idx.append(np.minimum(j, e.n - 1))
                 rows.append(i)
-                y0.append(d["x0"][st])
-                yd0.append(d["xd0"][st])
-        self.idx = np.array(idx)
-        self.mask = np.array(mask)
-        self.rows = np.array(rows)
-        self.y0 = np.array(y0)
-        self.yd0 = np.array(yd0)
-        self.Y = self._gather("y")
+        self.idx, self.mask, self.rows = np.array(idx), np.array(mask), np.array(rows)
+        self.Y = self._gather([d["y"] for d in self.sig])
         self.n_res = int(self.mask.sum())
         self._g: dict[str, NDArray[np.float64]] = {}
 
-    def _gather(self, key: str) -> NDArray[np.float64]:
+    def _signals(self, e: Experiment) -> dict[str, NDArray[np.float64]]:
+        """The protocol's drive signals and window start states of one experiment, by the loop's names."""
+        s = self.protocol._signals(e)
+        if self.subsystem == "pendulum":
+            return {"thdd": s.theta_dd, "om": s.omega, "th": s.theta_v, "x0": s.beta_a, "xd0": s.beta_dot,
+                    "y": e.beta}
+        return {"u": e.u, "be": e.beta, "bd": s.beta_dot, "bdd": s.beta_dd, "x0": s.theta_v, "xd0": s.omega_v,
+                "y": e.theta}
+
+    def _gather(self, series: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+        """Per-experiment signals laid out per window ``(W, H)``."""
         out = np.empty(self.idx.shape)
-        for i, d in enumerate(self.sig):
+        for i, y in enumerate(series):
             r = self.rows == i
-            out[r] = d[key][self.idx[r]]
+            out[r] = np.asarray(y)[self.idx[r]]
         return out
 
     def g(self, key: str) -> NDArray[np.float64]:
+        """Signal ``key`` of :meth:`_signals` per window ``(W, H)``."""
         if key not in self._g:
-            self._g[key] = self._gather(key)
+            self._g[key] = self._gather([d[key] for d in self.sig])
         return self._g[key]
 
-    def _delayed_input(self, delay: float) -> NDArray[np.float64]:
-        """The measured voltage delayed by ``delay`` s, gathered per window (``u_off`` and the dead zone
-        are the kernel's, :func:`furuta_model._kernels_real.ms_servo_windows`)."""
-        if delay == 0.0:
-            return self.g("u")
-        U = np.empty(self.idx.shape)
-        for i, d in enumerate(self.sig):
-            u = np.ascontiguousarray(d["u"], dtype=np.float64)
-            ud = np.empty(u.size)
-            _kr.delayed_input(u, float(delay), self.ts, ud)
-            r = self.rows == i
-            U[r] = ud[self.idx[r]]
-        return U
-
-    def _vector(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        """The subsystem's kernel vector (:data:`~furuta_model._kernels_real.PEND_NAMES` or
-        ``SERVO_NAMES``) from ``p``: a parameter not given at its neutral value (the paper's ``k`` is
-        the kernel's ``k_w``)."""
-        names = _kr.PEND_NAMES if self.subsystem == "pendulum" else _kr.SERVO_NAMES
-        q = {n: _kr.NEUTRAL.get(n, 0.0) for n in names}
-        for n in names:
-            if n in p:
-                q[n] = p[n]
+    def x(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """The protocol's parameter vector (the subsystem's kernel vector,
+        :data:`~furuta_model._kernels_real.PEND_NAMES` or ``SERVO_NAMES``) from ``p``: a parameter not
+        given at its neutral value; the paper's ``k`` is the kernel's ``k_w``."""
+        q = {n: float(p[n]) if n in p else _kr.NEUTRAL.get(n, 0.0) for n in self.protocol.param_names}
         if self.subsystem == "pendulum":
-            q["k_w"] = p.get("k", 0.0)
-        return np.array([float(q[n]) for n in names])
-
-    def predict(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        """Predicted angle in every window ``(W, H)`` (NaN where a window diverged): the compiled
-        shooting step of the physical structure (:mod:`furuta_model._kernels_real`), over the windows."""
-        out = np.empty(self.idx.shape)
-        q = self._vector(p)
-        if self.subsystem == "pendulum":
-            _kr.ms_pendulum_windows(q, self.y0, self.yd0, self.g("thdd"), self.g("om"), self.g("th"), self.ts, out)
-        else:
-            _kr.ms_servo_windows(q, self.y0, self.yd0, self._delayed_input(p.get("delay", 0.0)), self.g("be"),
-                                 self.g("bd"), self.g("bdd"), self.ts, out)
-        out[~np.isfinite(out) | (np.abs(out) > 1e6)] = np.nan
-        return out
-
-    def residuals(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        r = (self.predict(p) - self.Y)[self.mask]
-        r[~np.isfinite(r)] = _SHOOT_BAD
-        return r
+            q["k_w"] = float(p.get("k", 0.0))
+        return np.array([q[n] for n in self.protocol.param_names])
 
     def series(self, p: Mapping[str, float]) -> list[NDArray[np.float64]]:
-        """Per experiment the predicted signal on the whole record (measured outside the windows)."""
-        P = self.predict(p)
+        """Per experiment the protocol's prediction on the whole record (measured before the start
+        sample; NaN from it on where the run diverged)."""
+        x = self.x(p)
         out = []
-        for i, d in enumerate(self.sig):
-            y = np.array(d["y"], dtype=np.float64)
-            r = np.flatnonzero(self.rows == i)
-            y[self.idx[r][self.mask[r]]] = P[r][self.mask[r]]
+        for e in self.experiments:
+            y, ok = self.protocol.predict_signal(x, e)
+            if not ok:
+                y[self.protocol._k0(e):] = np.nan
             out.append(y)
         return out
 
+    def predict(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """:meth:`series` per window ``(W, H)`` (entries where :attr:`mask` is False are not predictions)."""
+        return self._gather(self.series(p))
+
+    def residuals(self, p: Mapping[str, float]) -> NDArray[np.float64]:
+        """The protocol's residuals over every counted sample (window order is time order); a diverged
+        run's are 10 rad each."""
+        return self.protocol.residuals(self.x(p), self.experiments)
+
     def fits(self, p: Mapping[str, float]) -> dict[str, Any]:
-        f = [float(fit_percent(d["y"], s, ts=self.ts, transient=self.start_time))
-             for d, s in zip(self.sig, self.series(p))]
-        return {"fit": float(np.mean(f)), "fits": f, "baseline_fit": float(np.mean(self.baseline_fit)),
-                "baseline_fits": list(self.baseline_fit)}
+        """Mean and per-experiment fit % of the predicted angle (:func:`furuta_model.protocols.evaluate`)
+        beside the constant-velocity baseline on the same windows."""
+        from ..protocols import evaluate
+
+        sig = "beta" if self.subsystem == "pendulum" else "theta"
+        sc = evaluate(self.protocol, self.x(p), self.experiments)
+        f = [float(getattr(s, sig + "_fit")) for s in sc]
+        b = [float(getattr(s, sig + "_fit_baseline")) for s in sc]
+        return {"fit": float(np.mean(f)), "fits": f, "baseline_fit": float(np.mean(b)), "baseline_fits": b}
