@@ -88,6 +88,28 @@ def test_shooting_loop_runs_the_protocol_objects(coupled) -> None:
     assert dp.fits(bad)["fits"][0] == -math.inf
 
 
+def test_fit_shooting_is_protocols_fit_of_the_loops_protocol(coupled) -> None:
+    import warnings
+
+    from furuta_model.discrepancy import fit_shooting
+
+    exps, k_acc = coupled
+    d = _ShootData(exps[:2], "pendulum", 50, None, 0.5)
+    b = shooting_bounds()
+    names = ("gl", "d", "k_acc")  # the coupling replaced: k held at 0
+    pr = d.fit_protocol(names, np.array([b[n] for n in names]), {"k": 0.0})
+    assert isinstance(pr, P.ShootingPendulum) and pr.param_names == names and pr.structure.values["k_w"] == 0.0
+    x = np.array([110.0, 0.4, 0.9])
+    np.testing.assert_array_equal(pr.residuals(x, d.experiments), d.residuals({"k": 0.0, **dict(zip(names, x))}))
+    f = fit_shooting("pendulum", ["arm_acceleration_coupling"], d, None, dict(zip(names, x)), b,
+                     replace_coupling=True, max_nfev=30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = P.fit(pr, d.experiments, x, max_nfev=30)
+    assert f.params == {"k": 0.0, **ref.params} and f.cost == ref.fun
+    assert abs(f.params["k_acc"] - k_acc) < 0.05 * k_acc and d.protocol.param_names == P.PEND_NAMES
+
+
 def test_planted_arm_acceleration_coupling_is_named_and_recovered(coupled) -> None:
     exps, k_acc = coupled
     res = discover_shooting(exps[:2], exps[2:], max_effects=1)

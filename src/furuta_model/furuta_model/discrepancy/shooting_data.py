@@ -139,10 +139,9 @@ class _ShootData:
     the loop's named parameters onto its vector (:meth:`x`) and lays predictions out per window
     (:meth:`predict`, :meth:`g`, :attr:`mask`, :attr:`Y`: for the plots of ``furuta-discover``).
 
-    What the loop computes differently from fitting the protocol with
-    :func:`furuta_model.protocols.fit`: its own parameter names and order (``k`` for the protocol's
-    ``k_w``, the base before the effects in the order they were added; trf's steps depend on the
-    column order), bounds (:func:`shooting_bounds`) and budget (``max_nfev``).
+    :func:`~furuta_model.discrepancy.fit_shooting` fits :meth:`fit_protocol` (the protocol with the
+    fit's parameters free, in the loop's order) by :func:`furuta_model.protocols.fit`. A diverged run
+    scores the protocol's way: 10 rad on each of its counted samples.
     """
 
     def __init__(self, exps: Sequence[Experiment], subsystem: str, horizon: int, smoothing: Any,
@@ -212,6 +211,22 @@ class _ShootData:
         if self.subsystem == "pendulum":
             q["k_w"] = float(p.get("k", 0.0))
         return np.array([q[n] for n in self.protocol.param_names])
+
+    def fit_protocol(self, names: Sequence[str], bounds: NDArray[np.float64], fixed: Mapping[str, float]) -> Any:
+        """A copy of :attr:`protocol` whose free parameters are ``names`` in this order (the loop's
+        names; ``k`` is the kernel's ``k_w``) within ``bounds``, every other entry of its vector held at
+        its neutral value or at ``fixed``: ``protocol.residuals(x)`` is :meth:`residuals` of the same
+        named values, bit for bit. The order is the loop's, not the structure's, because trf's steps
+        depend on the column order (the figures would move in their last digits)."""
+        import copy
+
+        held = {n: _kr.NEUTRAL.get(n, 0.0) for n in self.protocol.param_names}
+        held.update({("k_w" if n == "k" else n): float(v) for n, v in fixed.items()})
+        pr = copy.copy(self.protocol)  # shares its cache of signals (they do not depend on the values)
+        pr._use(pr.structure.with_values(held))
+        pr.param_names = tuple("k_w" if n == "k" else n for n in names)
+        pr.bounds = np.asarray(bounds, dtype=np.float64)
+        return pr
 
     def series(self, p: Mapping[str, float]) -> list[NDArray[np.float64]]:
         """Per experiment the protocol's prediction on the whole record (measured before the start

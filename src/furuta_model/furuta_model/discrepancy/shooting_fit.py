@@ -4,13 +4,13 @@ its base fit from a few starts, and the refit with one more effect.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..optimize.lsq import least_squares_fit
 from ..registry import SHOOTING_EFFECTS
 from .keep_rule import _bic
 from .shooting_data import SHOOTING_BASE, _ShootData, _check_shooting_term, _shoot_start
@@ -52,22 +52,21 @@ def _shoot_names(subsystem: str, effects: Sequence[str], replace: bool) -> tuple
 def fit_shooting(subsystem: str, effects: Sequence[str], train: _ShootData, test: _ShootData | None,
                  start: Mapping[str, float], bounds: Mapping[str, tuple[float, float]], *,
                  replace_coupling: bool = False, max_nfev: int = 100) -> ShootingFit:
-    """Bounded least-squares fit (the one fitter, ``least_squares_fit``: trf) of a subsystem structure
-    under multiple shooting, from ``start`` (missing names: the paper's values / the effect's neutral value)."""
-    from ..protocols import bound_warnings
+    """Bounded least-squares fit of a subsystem structure under multiple shooting, from ``start``
+    (missing names: the paper's values / the effect's neutral value): :func:`furuta_model.protocols.fit`
+    (the one fitter's trf) of the subsystem's shooting protocol with these parameters free
+    (:meth:`_ShootData.fit_protocol`); bound warnings by the loop's names."""
+    from ..protocols import bound_warnings, fit
 
     names = _shoot_names(subsystem, effects, replace_coupling)
     B = np.array([bounds[n] for n in names], dtype=np.float64)
     x0 = np.array([start.get(n, _shoot_start(n)) for n in names], dtype=np.float64)
     fixed = {"k": 0.0} if replace_coupling else {}
-
-    def P(x: NDArray[np.float64]) -> dict[str, float]:
-        return {**fixed, **dict(zip(names, map(float, x)))}
-
-    sol = least_squares_fit(lambda x: train.residuals(P(x)), x0, B, x_scale="jac", max_nfev=max_nfev,
-                            ftol=1e-10, xtol=1e-10, gtol=1e-8, interior=1e-6)
-    p = P(sol.x)
-    cost = sol.cost
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # its bound warnings: recorded below, by the loop's names
+        sol = fit(train.fit_protocol(names, B, fixed), train.experiments, x0, max_nfev=max_nfev)
+    p = {**fixed, **dict(zip(names, map(float, sol.x)))}
+    cost = sol.fun
     tc = math.nan
     tf: dict[str, Any] = {}
     if test is not None:
