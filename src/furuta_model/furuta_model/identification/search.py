@@ -93,6 +93,7 @@ def _search(objective: Objective, config: IdentificationConfig, seed: int, *, wo
         return False
 
     opts = dict(config.optimizer_options)
+    # without a progress report no callback: minimize would build the result (history copies) every generation
     return _gwo_minimize(objective, objective.bounds, method=config.optimizer, population=config.population,
-                         iterations=config.iterations, rng=seed, workers=workers, callback=cb, x0=x_init,
-                         **opts)
+                         iterations=config.iterations, rng=seed, workers=workers,
+                         callback=cb if progress is not None else None, x0=x_init, **opts)

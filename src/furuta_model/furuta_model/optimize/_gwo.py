@@ -445,9 +445,12 @@ class GWO:
         cf = np.concatenate([self._leader_f, f])
         order = np.argsort(cf, kind="stable")
         chosen: list[int] = []
-        for i in order:
-            if not any(np.array_equal(cz[i], cz[j]) for j in chosen):
+        rows: list[list[float]] = []  # the chosen points as Python floats: == is IEEE equality, as in
+        for i in order:               # np.array_equal (NaN never equal, -0.0 == 0.0), without its cost
+            zi = cz[i].tolist()
+            if zi not in rows:
                 chosen.append(int(i))
+                rows.append(zi)
                 if len(chosen) == 3:
                     break
         while len(chosen) < 3:  # fewer than three distinct points seen: repeat the best
@@ -479,7 +482,8 @@ class GWO:
         C = 2.0 * r[:, 1]
         L = self._leader_z[:, None, :]
         D = np.abs(C * L - self._X[None])
-        return np.mean(L - A * D, axis=0)
+        M = L - A * D
+        return (M[0] + M[1] + M[2]) / 3.0  # np.mean(M, axis=0): the same sum in the same order, same division
 
     def _propose(self) -> NDArray[np.float64]:
         return self._repair(self._gwo_step())
@@ -591,7 +595,7 @@ class FOGWO(GWO):
         return o
 
     def _after_tell(self, Z: NDArray[np.float64]) -> None:
-        self._mem = np.roll(self._mem, 1, axis=0)
+        self._mem[1:] = self._mem[:-1].copy()  # shift the history one place (np.roll's result, in place)
         self._mem[0] = Z
         self._n_mem = min(self._n_mem + 1, self.memory)
 
@@ -600,12 +604,15 @@ class FOGWO(GWO):
         k = self._n_mem
         H = self._mem[:k]
         cp = self._cp[:k]
-        xf = np.tensordot(cp, H, axes=1)
+        # np.tensordot(c, H, axes=1) is this one BLAS product of the (1, k) row and the (k, n d) history
+        # (its own reshapes, without its Python overhead): the same call, so the same numbers
+        shape = (self.n, self.d)
+        xf = np.dot(cp.reshape(1, k), H.reshape(k, -1)).reshape(shape)
         if self.variant == "default":
             xf = xf / cp.sum()
         kv = max(k - 1, 0)
         if kv:
-            vf = np.tensordot(self._cv[:kv], H[:kv] - H[1 : kv + 1], axes=1)
+            vf = np.dot(self._cv[:kv].reshape(1, kv), (H[:kv] - H[1 : kv + 1]).reshape(kv, -1)).reshape(shape)
         else:
             vf = np.zeros((self.n, self.d))
         return xf, vf
