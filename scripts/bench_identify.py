@@ -19,7 +19,12 @@ Usage::
     ./run python scripts/bench_identify.py --against /tmp/old/src/furuta_model/furuta_model/_kernels.py --repeat 6
 
 ``--against`` runs the identification without polish on that kernel file's ``batch_cost`` (another tree's)
-and on the tree's, alternating in one process, so that both see the same load.
+and on the tree's, alternating in one process, so that both see the same load. ``--against-tree`` compares
+the whole core instead (optimizer, objective and kernels: another work tree's ``src/furuta_model``, e.g.
+``git worktree add /tmp/old 0a7098c``): fresh processes of the two trees take turns, each timing
+``--repeat`` runs after its warm-up (the other tree runs on this venv, with its own numba cache).
+
+    ./run python scripts/bench_identify.py --against-tree /tmp/old --repeat 3 --pairs 6
     ./run python scripts/bench_identify.py --random-truth 6 --seed 5
 """
 from __future__ import annotations
@@ -45,11 +50,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--against", metavar="KERNELS_PY", default=None,
                     help="also time the run without polish on this _kernels.py's batch_cost (another tree's), "
                          "alternating with the tree's, --repeat pairs")
+    ap.add_argument("--against-tree", metavar="TREE", default=None,
+                    help="time the run without polish on another work tree's whole core against this tree's, "
+                         "in alternating fresh processes (--pairs turns of --repeat runs each), and stop")
+    ap.add_argument("--pairs", type=int, default=6, help="alternating turns of --against-tree")
     ap.add_argument("--random-truth", type=int, default=0, metavar="N",
                     help="check recovery on N random true parameter sets instead of timing")
     args = ap.parse_args(argv)
     if args.random_truth:
         return random_truth(args.random_truth, args.seed)
+    if args.against_tree:
+        return against_tree(args.against_tree, args.pairs, args.repeat, args.seed)
 
     from furuta_model import PAPER_PARAMS
     from furuta_model.generate import generate_paper_experiments
@@ -157,6 +168,52 @@ def _against(path: str, pairs: int, seed: int, train, test) -> None:
           f"{load0:.2f} -> {os.getloadavg()[0]:.2f}: old median {np.median(a):.3f} (min {a.min():.3f}), new median "
           f"{np.median(b):.3f} (min {b.min():.3f}); new/old, median of the pairs' ratios {np.median(b / a):.3f}; "
           f"same evaluations and alpha: {same}")
+
+
+# one turn of --against-tree: warm up, then time `repeat` runs without polish; prints JSON
+_TURN = """
+import json, sys
+import furuta_model
+from furuta_model import PAPER_PARAMS
+from furuta_model.generate import generate_paper_experiments
+from furuta_model.identification import IdentificationConfig, identify
+seed, repeat = int(sys.argv[1]), int(sys.argv[2])
+exps = generate_paper_experiments(PAPER_PARAMS, seed=seed)
+identify(exps[:5], exps[5:], IdentificationConfig(seed=seed, polish=False))
+runs = [identify(exps[:5], exps[5:], IdentificationConfig(seed=seed + r % 3, polish=False)) for r in range(repeat)]
+print(json.dumps({"file": furuta_model.__file__, "t": [r.timing["optimise"] for r in runs],
+                  "evaluations": [r.evaluations for r in runs], "alpha": [r.params.alpha for r in runs]}))
+"""
+
+
+def against_tree(tree: str, pairs: int, repeat: int, seed: int) -> int:
+    """FOGWO without polish: another work tree's core against this one's, in alternating fresh processes."""
+    import subprocess
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = {"old": os.path.abspath(tree), "new": here}
+    t: dict[str, list[float]] = {"old": [], "new": []}
+    same = True
+    ref: dict[str, object] = {}
+    load0 = os.getloadavg()[0]
+    for rep in range(pairs):
+        for k in (("old", "new") if rep % 2 == 0 else ("new", "old")):
+            root = trees[k]
+            env = dict(os.environ, PYTHONPATH=os.path.join(root, "src", "furuta_model"),
+                       NUMBA_CACHE_DIR=os.path.join(root, ".numba_cache"), OPENBLAS_NUM_THREADS="1")
+            r = json.loads(subprocess.run([sys.executable, "-c", _TURN, str(seed), str(repeat)], env=env, check=True,
+                                          capture_output=True, text=True).stdout.strip().splitlines()[-1])
+            if not r["file"].startswith(root):
+                raise SystemExit(f"{k} tree {root}: imported {r['file']} instead")
+            t[k] += r["t"]
+            key = (tuple(r["evaluations"]), tuple(r["alpha"]))
+            same = same and ref.setdefault("key", key) == key
+    a, b = np.array(t["old"]), np.array(t["new"])
+    print(f"without polish, optimise s, {trees['old']} (old) against {trees['new']} (new), {pairs} alternating "
+          f"processes of {repeat} runs, load {load0:.2f} -> {os.getloadavg()[0]:.2f}: old median {np.median(a):.3f} "
+          f"(min {a.min():.3f}), new median {np.median(b):.3f} (min {b.min():.3f}); new/old {np.median(b) / np.median(a):.3f}; "
+          f"same evaluations and alpha: {same}")
+    return 0
 
 
 def random_truth(n: int, seed: int) -> int:

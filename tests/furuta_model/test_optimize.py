@@ -287,6 +287,41 @@ def test_callback_stops_the_run(how):
     assert res.history_fun.shape == (5,)
 
 
+@pytest.mark.parametrize("method", ["fogwo", "fogwo-literal", "gwo"])
+def test_a_callback_that_only_reads_leaves_the_run_unchanged(method):
+    # the identification passes no callback when nobody reports progress: the run must be the same,
+    # bit for bit, with one that reads every intermediate result (and with equal costs, distinct
+    # leaders and the fractional memory past its length, through 30 generations)
+    def f(X):
+        c = np.round(sphere(X), 1)  # ties: the leaders' distinctness and stable order matter
+        c[X[:, 0] > 0.8] = np.inf
+        return c
+
+    runs = [minimize(f, [(-1.0, 1.0)] * 3, method=method, population=9, iterations=30, rng=5, callback=cb)
+            for cb in (None, lambda r: bool(r.history_x.size < 0))]
+    a, b = runs
+    assert a.nfev == b.nfev == 279 and a.fun == b.fun
+    for name in ("x", "history_fun", "history_x", "history_mean"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@pytest.mark.parametrize("method, fun, x, mean", [
+    ("fogwo", "-0x1.00856aa716d50p-7", ["0x1.1ae92e74576ccp-1", "0x1.1d1f4d130b744p-1", "0x1.1ff527fa277b0p-1"],
+     "-0x1.5f2771b326b4bp-8"),
+    ("fogwo-literal", "0x1.6fd2133155050p-5", ["0x1.f70de135a3258p-2", "0x1.ad4e6cadfd085p-2", "0x1.3335d8fab0c60p-1"],
+     "0x1.457dcb08bc602p-2"),
+    ("gwo", "-0x1.03e0ec93e5ec0p-7", ["0x1.1bfbfaa1b238fp-1", "0x1.1d9f9a5e07a7fp-1", "0x1.1b0182ae1b800p-1"],
+     "-0x1.df26d395bced9p-8"),
+])
+def test_the_search_is_frozen_bit_for_bit(method, fun, x, mean):
+    # frozen at 0a7098c (before the generation's Python overhead was cut): rewrites of the update must
+    # keep every operation, so the same seed gives the same run to the last bit (the identification's
+    # golden evaluations and alpha rest on it); numpy's BLAS sums the fractional memory (np.dot)
+    r = minimize(lambda X: sphere(X - 0.3) + 0.1 * np.sin(7 * X).sum(axis=1), [(-1.0, 1.0)] * 3, method=method,
+                 population=9, iterations=30, rng=5)
+    assert r.fun.hex() == fun and [v.hex() for v in r.x] == x and r.history_mean[-1].hex() == mean
+
+
 def test_non_finite_costs_are_rejected():
     def half_nan(X):
         f = sphere(X)
