@@ -160,3 +160,20 @@ def test_vector_passes_equal_the_serial_chains_bit_for_bit(n_sets):
         if n_sets >= 4:
             assert np.all(np.isinf(a[1])) and np.all(np.isinf(a[2, :2]))
         assert np.isfinite(a).sum() >= 3 * (n_sets - 3)
+
+
+@pytest.mark.parametrize("memory", [50, 1])
+def test_lanes_that_are_over_are_skipped_without_changing_the_others(memory):
+    """The passes run only the vectors between the first and the last lane still running
+    (_kernels._live_lanes): lanes of short records after those end, runs of diverged sets, whole units
+    that are over (the block loop stops). Uneven records and ten diverging sets move both ends of the
+    range in every unit; every cost equals the serial chain's bit for bit, the diverged ones inf."""
+    P, U, lens, X0, Yth, Ybe = _problem(20, [3000, 200, 1700], seed=7)
+    P[:10, 2] = 1e13                                        # sets 0-9 run away: diverge early
+    start = np.array([250, 0, 100])
+    a, b = _both(P, U, lens, X0, Yth, Ybe, start, memory)
+    np.testing.assert_array_equal(b, a)
+    assert np.all(np.isinf(b[:10])) and np.all(np.isfinite(b[10:]))
+    P[10:, 2] = 1e13                                        # every set diverges: units stop early
+    a, b = _both(P, U, lens, X0, Yth, Ybe, start, memory)
+    assert np.all(np.isinf(a)) and np.all(np.isinf(b))

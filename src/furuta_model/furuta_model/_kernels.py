@@ -14,7 +14,8 @@ it with every effect coefficient the literal 0, so the terms compile away.
 :func:`batch_cost` (the optimizer's hot call) lays the batch out across (parameter set, experiment)
 pairs instead: one unit of work is up to :data:`LANES` pairs ("lanes", experiment-major, so 25 sets x 5
 experiments fill 4 units of 32 lanes, 3 of 128 idle), with one column per lane in every array (the lane
-index innermost), so the lane loops vectorise. Per block of :data:`BLOCK` samples it gathers each lane's
+index innermost), so the lane loops vectorise. Per block of :data:`BLOCK` samples, over the vectors
+between the first and the last lane still running (:func:`_live_lanes`), it gathers each lane's
 input and measurements (:func:`_fill_block`), runs the servo of every lane (linear, independent of the
 pendulum: :func:`_make_servo_pass`, an LLVM-IR loop that moves four samples per pass over the memory
 taps with the taps' window in registers, two loads per four FMAs), then the pendulum and the cost of all
@@ -425,8 +426,9 @@ def _splat4(typingctx, A, r, l, x):
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L):
-    """Servo of every lane over the ``nb_`` samples of a block: ``E[j, l] = e[k0 + j]`` from the inputs
+def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, lb, le):
+    """Servo of lanes ``lb .. le-1`` (multiples of 4; the others are over, :func:`_live_lanes`) over the
+    ``nb_`` samples of a block: ``E[j, l] = e[k0 + j]`` from the inputs
     ``UB[j, l]``; ``Z[:, l]`` holds the pending memory sums of lane l (the transposed direct form of
     :func:`simulate_into`; rows of ``Z`` and ``Q`` past ``nz`` are zero, so ``z_{nz}`` stays 0).
     Four samples per pass (:func:`_make_servo_pass`); lanes that are not live have zero taps and
@@ -434,18 +436,18 @@ def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L):
     """
     j = 0
     while j + T_SERVO <= nb_:
-        l = 0
-        while l + 8 <= L:
+        l = lb
+        while l + 8 <= le:
             _servo_pass8(Z, Q, nz, l, E, j, UB, CU, C0)
             l += 8
-        if l < L:
+        if l < le:
             _servo_pass4(Z, Q, nz, l, E, j, UB, CU, C0)
         j += T_SERVO
     for jj in range(j, nb_):
-        for l in range(L):
+        for l in range(lb, le):
             E[jj, l] = C0[l] + CU[l] * UB[jj, l] - Z[0, l]
         for i in range(nz):
-            for l in range(L):
+            for l in range(lb, le):
                 Z[i, l] = Z[i + 1, l] + Q[i, l] * E[jj, l]
 
 
@@ -591,10 +593,11 @@ def _neutral_lane(S, E, Z, Q, CU, C0, l):
 
 
 @nb.njit(cache=True, inline="always")
-def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
-    """After a sample: stop diverged lanes (neutral, reported inf), resync sin/cos of the others
-    (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one does."""
-    for l in range(L):
+def _check_lanes(S, E, Z, Q, CU, C0, lb, le, sync):
+    """After a sample: stop diverged lanes of ``lb .. le-1`` (neutral, reported inf), resync sin/cos of the
+    others (every lane at the resync sample, else those with ``|Ts beta_dot| >= _SMALL``), as _cost_one
+    does."""
+    for l in range(lb, le):
         dl = S[_F_DL, l]
         if S[_F_OK, l] != 0.0 and (sync or not abs(dl) < _SMALL):
             if _healthy(S[_F_TH, l], dl, S[_F_ACC, l]):
@@ -605,8 +608,9 @@ def _check_lanes(S, E, Z, Q, CU, C0, L, sync):
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts):
-    """Pendulum and cost of all L lanes (a multiple of 4) over samples [k0, k0 + nb_) (``E[j, l]`` =
+def _pendulum_block(S, E, Z, Q, CU, C0, lb, le, k0, nb_, ts):
+    """Pendulum and cost of lanes ``lb .. le-1`` (multiples of 4; the others are over, :func:`_live_lanes`)
+    over samples [k0, k0 + nb_) (``E[j, l]`` =
     e[k0 + j] of lane l, ``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]`` its theta and beta measurements,
     ``E[3 BLOCK, l]``, ``E[3 BLOCK + 1, l]`` its weights: 0 in a block before the lane's first counted
     sample, which adds an exact 0 to its sum), eight lanes per pass (:func:`_make_pendulum_pass`).
@@ -619,20 +623,20 @@ def _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts):
     for j in range(nb_):
         k = k0 + j
         nbig = 0
-        l = 0
-        while l + 8 <= L:
+        l = lb
+        while l + 8 <= le:
             nbig |= _pendulum_pass8(S, E, l, j, k > 0, ts)
             l += 8
-        if l < L:
+        if l < le:
             nbig |= _pendulum_pass4(S, E, l, j, k > 0, ts)
         sync = (k & (_RESYNC - 1)) == _RESYNC - 1
         if nbig > 0 or sync:
-            _check_lanes(S, E, Z, Q, CU, C0, L, sync)
+            _check_lanes(S, E, Z, Q, CU, C0, lb, le, sync)
 
 
 @nb.njit(cache=True)
-def _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E):
-    """Inputs ``UB[j, l]`` and measurements (``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]``) of every lane for
+def _fill_block(U, Yth, Ybe, lengths, start, LE, lb, le, k0, nb_, UB, E):
+    """Inputs ``UB[j, l]`` and measurements (``E[BLOCK + j, l]``, ``E[2 BLOCK + j, l]``) of lanes ``lb .. le-1`` for
     samples [k0, k0 + nb_), lane-innermost; 0 past the end of a lane's experiment, and 0 for the
     measurements of a block before its first counted sample (blocks never straddle it), so that a
     NaN in an excluded transient cannot reach the sum. Lanes come in runs of one experiment (the
@@ -640,11 +644,11 @@ def _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E):
     per sample and broadcast into every vector of the run; a vector that straddles two experiments is
     filled lane by lane."""
     jt, jb = BLOCK, 2 * BLOCK
-    l4 = 0
-    while l4 < L:
+    l4 = lb
+    while l4 < le:
         e = LE[l4]
         g1 = l4  # lanes l4 .. g1-1: whole vectors of experiment e
-        while g1 < L and LE[g1] == e and LE[g1 + 3] == e:
+        while g1 < le and LE[g1] == e and LE[g1 + 3] == e:
             g1 += 4
         if g1 > l4:
             # one load per array and sample for the run of vectors, a broadcast store per vector
@@ -727,6 +731,21 @@ def _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, 
             S[_F_OK, l] = 1.0
 
 
+@nb.njit(cache=True, inline="always")
+def _live_lanes(S, L):
+    """The lanes still running, as a range of whole vectors ``lb .. le-1`` (empty: ``lb >= le``): a lane is
+    over once ``S[_F_OK]`` is 0 (invalid, diverged, past its record's end, padding; its cost is settled and
+    its state never read again), so the passes skip the vectors before the first live lane and after the
+    last one: the lanes of short records once those end (the pairs are experiment-major), whole units
+    of diverged sets. The live lanes compute exactly what they computed beside the others."""
+    lb, le = L, 0
+    for l in range(L):
+        if S[_F_OK, l] != 0.0:
+            lb = min(lb, l)
+            le = l + 1
+    return lb // 4 * 4, (le + 3) // 4 * 4
+
+
 @nb.njit(cache=True)
 def _unit_memory(lengths, memory, q0, n_real, n_p):
     # the longest memory among the unit's lanes, and the last sample any of them needs
@@ -765,6 +784,9 @@ def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta,
     k0 = 0
     jw = 3 * BLOCK
     while k0 < kmax:
+        lb, le = _live_lanes(S, L)
+        if lb >= le:
+            break  # every lane is over: every cost is settled
         # blocks end at every lane's end and first counted sample: a lane counts all of a block or none
         k1 = min(k0 + BLOCK, kmax)
         for l in range(n_real):
@@ -776,9 +798,9 @@ def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta,
             E[jw, l] = w_theta if k0 >= SL[l] else 0.0
             E[jw + 1, l] = w_beta if k0 >= SL[l] else 0.0
         nb_ = k1 - k0
-        _fill_block(U, Yth, Ybe, lengths, start, LE, L, k0, nb_, UB, E)
-        _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, L)
-        _pendulum_block(S, E, Z, Q, CU, C0, L, k0, nb_, ts)
+        _fill_block(U, Yth, Ybe, lengths, start, LE, lb, le, k0, nb_, UB, E)
+        _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, lb, le)
+        _pendulum_block(S, E, Z, Q, CU, C0, lb, le, k0, nb_, ts)
         for l in range(n_real):
             if NL[l] == k1:
                 if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
