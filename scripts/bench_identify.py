@@ -25,6 +25,12 @@ the whole core instead (optimizer, objective and kernels: another work tree's ``
 ``--repeat`` runs after its warm-up (the other tree runs on this venv, with its own numba cache).
 
     ./run python scripts/bench_identify.py --against-tree /tmp/old --repeat 3 --pairs 6
+
+``--profile`` splits a generation of the run without polish into its layers (wall time per generation,
+median over ``--repeat`` runs): the compiled evaluation, the structure's packing around it, the
+objective's, the optimizer's ask and tell, and the rest of the loop.
+
+    ./run python scripts/bench_identify.py --profile --repeat 5
     ./run python scripts/bench_identify.py --random-truth 6 --seed 5
 """
 from __future__ import annotations
@@ -54,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="time the run without polish on another work tree's whole core against this tree's, "
                          "in alternating fresh processes (--pairs turns of --repeat runs each), and stop")
     ap.add_argument("--pairs", type=int, default=6, help="alternating turns of --against-tree")
+    ap.add_argument("--profile", action="store_true", help="split a generation into its layers, and stop")
     ap.add_argument("--random-truth", type=int, default=0, metavar="N",
                     help="check recovery on N random true parameter sets instead of timing")
     args = ap.parse_args(argv)
@@ -61,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         return random_truth(args.random_truth, args.seed)
     if args.against_tree:
         return against_tree(args.against_tree, args.pairs, args.repeat, args.seed)
+    if args.profile:
+        return profile(args.repeat, args.seed)
 
     from furuta_model import PAPER_PARAMS
     from furuta_model.generate import generate_paper_experiments
@@ -168,6 +177,58 @@ def _against(path: str, pairs: int, seed: int, train, test) -> None:
           f"{load0:.2f} -> {os.getloadavg()[0]:.2f}: old median {np.median(a):.3f} (min {a.min():.3f}), new median "
           f"{np.median(b):.3f} (min {b.min():.3f}); new/old, median of the pairs' ratios {np.median(b / a):.3f}; "
           f"same evaluations and alpha: {same}")
+
+
+def profile(repeat: int, seed: int) -> int:
+    """Where a generation of FOGWO without polish goes: wrapped layers, wall time (see the docstring)."""
+    from furuta_model import PAPER_PARAMS, _kernels, effects
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.identification import IdentificationConfig, identify
+    from furuta_model.identification.objective import Objective
+    from furuta_model.optimize._gwo import GWO
+
+    exps = generate_paper_experiments(PAPER_PARAMS, seed=seed)
+    config = IdentificationConfig(seed=seed, polish=False)
+    gens = config.iterations + 1  # the initial population and every update: one evaluation each
+    acc: dict[str, float] = {}
+
+    def timed(owner, name, key, arg):
+        f = getattr(owner, name)
+
+        def g(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:  # only the swarm's calls (a whole population), not the warm-up's or the report's
+                if arg is None or np.shape(a[arg])[0] == config.population:
+                    acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
+        setattr(owner, name, g)
+        return f
+
+    keep = [(o, n, timed(o, n, k, i)) for o, n, k, i in ((_kernels, "batch_cost", "kernel", 0),
+                                                         (effects.EffectStructure, "cost", "structure", 1),
+                                                         (Objective, "__call__", "objective", 1),
+                                                         (GWO, "ask", "ask", None), (GWO, "tell", "tell", None))]
+    rows = []
+    try:
+        identify(exps[:5], exps[5:], config)
+        load0 = os.getloadavg()[0]
+        for rep in range(repeat):
+            acc.clear()
+            r = identify(exps[:5], exps[5:], IdentificationConfig(seed=seed + rep % 3, polish=False))
+            k, st, ob, at = (acc[x] / gens for x in ("kernel", "structure", "objective", "ask"))
+            at += acc["tell"] / gens
+            g = r.timing["optimise"] / gens
+            rows.append([1e3 * x for x in (g, k, st - k, ob - st, at, g - ob - at)])
+    finally:
+        for o, n, f in keep:
+            setattr(o, n, f)
+    m = np.median(np.array(rows), axis=0)
+    print(f"one generation of FOGWO without polish (25 wolves, the paper's 5 x 15000 samples; wall ms, median of "
+          f"{repeat} runs, load {load0:.2f} -> {os.getloadavg()[0]:.2f}): {m[0]:.2f} = the compiled evaluation "
+          f"{m[1]:.2f} + the structure's packing {m[2]:.3f} + the objective's {m[3]:.3f} + the optimizer's ask and "
+          f"tell {m[4]:.3f} + the rest {m[5]:.3f}")
+    return 0
 
 
 # one turn of --against-tree: warm up, then time `repeat` runs without polish; prints JSON

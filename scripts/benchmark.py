@@ -12,7 +12,12 @@ commit) with the tree's, interleaved in one process so that both see the same lo
 experiments as the batch's do; medians, 10th percentiles, the median of the new/old ratios, and
 whether the costs are equal. The VM's speed drifts within the hour: this is the figure to compare.
 
-Run: ./run bench [--against /tmp/old/src/furuta_model/furuta_model/_kernels.py [--rounds 30]]
+With ``--parts`` it instead splits one evaluation's CPU time (one thread, the batch's four units, min of
+15) into its parts, on the benchmark's records and on the identification's own (the paper's five
+generated experiments, a mid-run population): the input fill, the servo passes, the pendulum passes
+alone, the resync/divergence checks alone, and all of it.
+
+Run: ./run bench [--against /tmp/old/src/furuta_model/furuta_model/_kernels.py [--rounds 30]] [--parts]
 """
 from __future__ import annotations
 
@@ -171,6 +176,76 @@ def against(path: str, rounds: int) -> int:
     return 0
 
 
+def parts() -> int:
+    """CPU time of one evaluation's parts, one thread (see the module docstring)."""
+    import numba as nb
+
+    from furuta_model import PAPER_PARAMS
+    from furuta_model import _kernels as K
+    from furuta_model.generate import generate_paper_experiments
+    from furuta_model.initial_state import pre_sample_states
+    from furuta_model.structure import PaperStructure, PreparedData
+
+    @nb.njit(fastmath=K._FM)
+    def run(P, X0, U, lengths, Yth, Ybe, start, ts, memory, q0, n_real, n_p, L, what):
+        # _batch_unit's block loop with its parts switched on by the bits of `what`
+        nz, kmax = K._unit_memory(lengths, memory, q0, n_real, n_p)
+        Z, Q = np.zeros((nz + K.T_SERVO + 1, L)), np.zeros((nz + K.T_SERVO + 1, L))
+        CU, C0, S = np.zeros(L), np.zeros(L), np.empty((K._NF, L))
+        E, UB = np.zeros((3 * K.BLOCK + 2, L)), np.zeros((K.BLOCK, L))
+        LE, NL, SL = np.empty(L, dtype=np.int64), np.empty(L, dtype=np.int64), np.empty(L, dtype=np.int64)
+        K._lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
+        k0 = 0
+        while k0 < kmax:
+            nb_ = min(k0 + K.BLOCK, kmax) - k0
+            if what & 1:
+                K._fill_block(U, Yth, Ybe, lengths, start, LE, 0, L, k0, nb_, UB, E)
+            if what & 2:
+                K._servo_block(Z, Q, nz, CU, C0, UB, nb_, E, 0, L)
+            if what & 4:
+                K._pendulum_block(S, E, Z, Q, CU, C0, 0, L, k0, nb_, ts)
+            for j in range(nb_ if what & 24 else 0):
+                if what & 8:
+                    l = 0
+                    while l + 8 <= L:
+                        K._pendulum_pass8(S, E, l, j, k0 + j > 0, ts)
+                        l += 8
+                if what & 16 and ((k0 + j) & (K._RESYNC - 1)) == K._RESYNC - 1:
+                    K._check_lanes(S, E, Z, Q, CU, C0, 0, L, True)
+            k0 += nb_
+        return S[K._F_ACC, 0]
+
+    _, n, n_exp, n_set, _, P, U, lengths, Yth, Ybe, X0, start = bench_inputs()
+    exps = generate_paper_experiments(PAPER_PARAMS, seed=0)
+    d = PreparedData.from_experiments(exps[:5])
+    b = PaperStructure().bounds
+    Pi = PAPER_PARAMS.to_array() + 0.05 * (b[:, 1] - b[:, 0]) * np.random.default_rng(3).standard_normal((25, 6))
+    Pi = np.clip(Pi, b[:, 0], b[:, 1])
+    X0i = pre_sample_states(Pi, d.x0_batch(25), d.U[:, 0], d.ts)
+    records = {"benchmark's records": (P, X0, U, lengths, Yth, Ybe, start),
+               "the identification's records": (Pi, X0i, d.U, d.lengths, d.Yth, d.Ybe, d.start)}
+    load0 = os.getloadavg()[0]
+    for name, (Pr, X0r, Ur, lr, Ytr, Ybr, sr) in records.items():
+        n_q = Pr.shape[0] * Ur.shape[0]
+        figs = []
+        for what, label in ((1, "fill"), (3, "fill+servo"), (5, "fill+pendulum blocks"), (8, "pendulum passes alone"),
+                            (16, "checks alone"), (7, "all")):
+            def f():
+                for q0 in range(0, n_q, K.LANES):
+                    nr = min(K.LANES, n_q - q0)
+                    run(Pr, X0r, Ur, lr, Ytr, Ybr, sr, 0.002, 50, q0, nr, Pr.shape[0], (nr + 3) // 4 * 4, what)
+            f()
+            best = np.inf
+            for _ in range(15):
+                c0 = time.process_time()
+                f()
+                best = min(best, time.process_time() - c0)
+            figs.append(f"{label} {best * 1e3:.2f}")
+        print(f"{name}: CPU ms of one evaluation on one thread: {'; '.join(figs)}")
+    print(f"load {load0:.2f} -> {os.getloadavg()[0]:.2f}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -178,9 +253,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--against", metavar="KERNELS_PY", default=None,
                     help="compare this _kernels.py (another tree's) with the tree's, interleaved in one process")
     ap.add_argument("--rounds", type=int, default=30, help="interleaved rounds of --against")
+    ap.add_argument("--parts", action="store_true", help="split one evaluation's CPU time into its parts")
     args = ap.parse_args(argv)
     if args.against:
         return against(args.against, args.rounds)
+    if args.parts:
+        return parts()
     from furuta_model import PAPER_PARAMS, batch_cost, simulate
     from furuta_model import _kernels
 
