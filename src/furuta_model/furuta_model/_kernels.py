@@ -731,7 +731,9 @@ def _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, 
             S[_F_OK, l] = 1.0
 
 
-@nb.njit(cache=True, inline="always")
+# not inlined: inlined into _batch_unit it made the unit 2-6 % slower (CPU, interleaved against 0a7098c);
+# explicit flags (its caller's), so that no compile order picks them (see _lane_setup)
+@nb.njit(cache=True, fastmath=_FM)
 def _live_lanes(S, L):
     """The lanes still running, as a range of whole vectors ``lb .. le-1`` (empty: ``lb >= le``): a lane is
     over once ``S[_F_OK]`` is 0 (invalid, diverged, past its record's end, padding; its cost is settled and
