@@ -910,3 +910,135 @@ def test_a_structure_with_a_registered_term_runs_in_a_spawned_worker(toy) -> Non
     np.testing.assert_array_equal(there, here)
     # the term acts: the planted value fits the record (its quantisation left) far better than none
     assert here[0, 0] < 0.2 * s.cost(np.r_[PAPER_PARAMS.to_array(), 0.0, 0.0][None], data)[0, 0]
+
+
+# ------------------------------------------------------------------------------------------------
+# a physical term registered as an expression (Physical.kernel): compiled into _kernels_real's source
+# (runtime_kernels.physical_kernels), stepped by the closed loop and both shooting protocols, identified
+# ------------------------------------------------------------------------------------------------
+def _phys_toys() -> tuple[R.EffectSpec, R.EffectSpec]:
+    """An arm voltage and a pendulum acceleration the physical kernel already has (``k_th``'s spring,
+    ``k_w``'s coupling), registered again as expressions under new names."""
+    arm = R.EffectSpec("toy_arm_spring", "toy: the arm spring again", "servo", "k_tt", "V/rad", 0.0, (-2.0, 2.0),
+                       "servo input - k_tt*theta", physical=R.Physical(0.0, kernel="-k_tt*theta"))
+    pend = R.EffectSpec("toy_velocity_coupling", "toy: the velocity coupling again", "pendulum", "k_wt", "s^-1", 0.0,
+                        (-5.0, 5.0), "beta_ddot + k_wt*omega*cos(beta)",
+                        physical=R.Physical(0.0, kernel="k_wt*omega*cos(beta)"))
+    return arm, pend
+
+
+@pytest.fixture
+def phys_toys():
+    arm, pend = _phys_toys()
+    R.register(arm)
+    R.register(pend)
+    try:
+        yield arm, pend
+    finally:
+        R.unregister(pend.identifier)
+        R.unregister(arm.identifier)
+
+
+def _closed_loop_run(truth: dict[str, float], effects: list[str], seed: int, n: int = 3000) -> Experiment:
+    """A closed-loop run of the physical model with the QUBE controller (as test_protocols._planted)."""
+    from scipy import signal
+
+    from furuta_model import protocols as P
+    from furuta_model.controller import PDController
+
+    rng = np.random.default_rng(seed)
+    slopes = np.repeat(rng.choice([-0.25, 0.0, 0.25], n // 500 + 1), 500)[:n]
+    extras = {"target_theta": np.cumsum(slopes) * 0.002, "target_alpha": np.zeros(n),
+              "feedforward": signal.lfilter([0.1], [1, -0.9], np.repeat(rng.uniform(-0.5, 0.5, n // 10 + 1), 10)[:n])}
+    src = {"controller": PDController(6.0, 1.8, 30.0, 2.5, 50.0).as_dict()}
+    dummy = Experiment("dummy", 0.002, np.zeros(n), np.zeros(n), np.full(n, math.pi), source=src, extras=extras)
+    sim = P.ClosedLoop(start_time=0.0, effects=effects)
+    th, be, ub, ok = sim.simulate(sim.x_init(truth), dummy, x0=(0.0, 0.0, math.pi + 0.02, 0.0))
+    assert ok
+    return Experiment(f"cl{seed}", 0.002, ub, th, be, source=src, extras=extras)
+
+
+_PHYS_TRUTH = {"a": -3.0, "b": 24.0, "gl": 128.0, "d": 0.27, "c_arm": 0.035, "r_react": 0.24, "k_acc": 1.02,
+               "k_cf": 1.26}
+_PHYS_BASE = ["arm_coulomb_friction", "pendulum_reaction_on_arm", "arm_acceleration_coupling", "centrifugal_term"]
+
+
+def test_a_physical_term_registered_as_an_expression_runs_in_every_physical_kernel(phys_toys) -> None:
+    """The registered arm voltage and pendulum acceleration give the built-in k_th's and k_w's closed
+    loop, servo and pendulum shooting to rounding (they act where the registration says, with its
+    sign and units), with no kernel file edited; switched off they are the built-in structure."""
+    import pathlib
+
+    from furuta_model import _kernels_real as kr
+    from furuta_model import protocols as P
+
+    arm, pend = phys_toys
+    assert arm.identifier not in pathlib.Path(kr.__file__).read_text() and kr.N_RT_SERVO == kr.N_RT_PEND == 0
+    assert P.EFFECT_PARAMS[arm.identifier] == "k_tt" and P.DEFAULT_BOUNDS["k_wt"] == (-5.0, 5.0)
+    assert arm.identifier not in P.ALL_EFFECTS  # a runtime term is switched on by name, not by default
+    toy = P.PhysicalStructure(effects=_PHYS_BASE + [pend.identifier, arm.identifier])
+    ref = P.PhysicalStructure(effects=_PHYS_BASE + ["arm_spring", "arm_velocity_coupling"])
+    assert toy.names == P.PHYS_NAMES + ("k_tt", "k_wt") and toy.servo_names[-1] == "k_tt"
+    assert toy.pend_names[-1] == "k_wt" and toy.kernels is not kr and ref.kernels is kr
+    run = _closed_loop_run(_PHYS_TRUTH, _PHYS_BASE, seed=4)
+    v = dict(_PHYS_TRUTH)
+    cases = [(P.ClosedLoop, {"start_time": 0.5}), (P.ShootingServo, {}), (P.ShootingPendulum, {})]
+    for cls, kw in cases:
+        a, b = cls(structure=toy, **kw), cls(structure=ref, **kw)
+        xa = a.x_init(v | {"k_tt": 0.3, "k_wt": 0.6})
+        xb = b.x_init(v | {"k_th": 0.3, "k_w": 0.6})
+        assert len(xa) == len(xb)
+        pa, pb, p0 = a.predict(xa, run), b.predict(xb, run), b.predict(b.x_init(v), run)
+        got, want, off = (np.c_[t.theta, t.beta] for t in (pa, pb, p0))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=cls.__name__)
+        assert np.nanmax(np.abs(want - off)) > 1e-3, cls.__name__  # the terms act
+        np.testing.assert_allclose(a.cost(xa[None], [run]), b.cost(xb[None], [run]), rtol=1e-9)
+        # switched off (neutral), the toy structure is the built-in one
+        x0a = a.x_init(v | {"k_tt": 0.0, "k_wt": 0.0})
+        np.testing.assert_allclose(a.cost(x0a[None], [run]), b.cost(b.x_init(v)[None], [run]), rtol=1e-12)
+
+
+def test_a_physical_term_registered_as_an_expression_is_identified(phys_toys) -> None:
+    """identify(ClosedLoop) over a structure with the registered arm term recovers its planted value."""
+    import warnings
+
+    from furuta_model import protocols as P
+    from furuta_model.identification import IdentificationConfig, identify
+
+    arm, _ = phys_toys
+    truth = _PHYS_TRUTH | {"k_tt": 0.25}
+    eff = _PHYS_BASE + [arm.identifier]
+    data = [_closed_loop_run(truth, eff, seed=s) for s in (5, 6)]
+    s = P.PhysicalStructure(effects=["arm_acceleration_coupling", arm.identifier],
+                            fixed={k: truth[k] for k in ("c_arm", "r_react", "k_cf")},
+                            bounds={"gl": (100.0, 160.0), "b": (15.0, 35.0), "a": (-10.0, -0.5), "d": (0.0, 1.0)})
+    cl = P.ClosedLoop(structure=s, start_time=0.5)
+    assert cl.param_names == ("a", "b", "gl", "d", "k_acc", "k_tt")
+    start = cl.x_init({n: truth[n] * f for n, f in zip(cl.param_names, (1.08, 0.93, 1.05, 0.9, 1.04, 0.6))})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = identify(data[:1], data[1:], IdentificationConfig(optimizer="none", polish_max_nfev=60, seed=0),
+                     structure=cl, x_init=start)
+    for k in cl.param_names:
+        assert r.named_params[k] == pytest.approx(truth[k], rel=2e-2), k
+    assert r.protocol == "closed-loop"
+
+
+@pytest.mark.parametrize("phys, match", [
+    (R.Physical(0.0, kernel="-k_tt*theta +"), "not an expression"),
+    (R.Physical(0.0, kernel="1 - k_tt*theta"), "vanish"),
+    (R.Physical(0.0, kernel="-theta"), "does not use its parameter"),
+    (R.Physical(0.0, kernel="-k_tt*speed"), "unknown name 'speed'"),
+    (R.Physical(5.0, kernel="-k_tt*theta"), "nominal"),
+])
+def test_bad_physical_terms_are_refused(phys, match) -> None:
+    import dataclasses
+
+    arm, _ = _phys_toys()
+    with pytest.raises(InvalidInputError, match=match):
+        R.register(dataclasses.replace(arm, physical=phys))
+    with pytest.raises(InvalidInputError, match="unknown name 'u'"):  # the pendulum's shooting has no input
+        R.register(dataclasses.replace(_phys_toys()[1], physical=R.Physical(0.0, kernel="k_wt*u")))
+    with pytest.raises(InvalidInputError, match="taken"):
+        R.register(dataclasses.replace(arm, param="k_th"))
+    assert arm.identifier not in R.EFFECT_PARAMS

@@ -80,6 +80,37 @@ V_STRIBECK = 0.1  # rad/s: speed below which the stiction excess c_s acts
 NEUTRAL: dict[str, float] = {"v_arm": SGN_EPS, "v_pend": SGN_EPS}
 I_VARM, I_MU, I_VPEND = PHYS_NAMES.index("v_arm"), PHYS_NAMES.index("mu"), PHYS_NAMES.index("v_pend")
 _BIG = 1e6  # |state| above this counts as diverged
+N_PHYS = len(PHYS_NAMES)
+N_SERVO = len(SERVO_NAMES)
+N_PEND = len(PEND_NAMES)
+
+
+# -- the terms registered with an expression (furuta_model.registry.Physical.kernel; none in this file)
+# furuta_model.runtime_kernels compiles this module's source once more with this block generated from
+# the registrations: the servo terms' parameters follow the fixed vector (p[N_PHYS + i], q[N_SERVO + i] of a
+# SERVO_NAMES vector), then the pendulum terms' (p[N_PHYS + N_RT_SERVO + j], q[N_PEND + j]). With none
+# (this file) every use is behind ``if N_RT_* > 0``, which the compiler removes.
+N_RT_SERVO = 0
+N_RT_PEND = 0
+
+
+@njit(cache=True, inline="always")
+def runtime_arm(q, off, u, th, om, be, bd):
+    """The registered arm terms: a voltage added to the arm's drive (none here)."""
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def runtime_pend(q, off, th, om, be, bd):
+    """The registered pendulum terms: an acceleration added to ``B`` (none here)."""
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def runtime_valid(q, off_servo, off_pend):
+    """Whether the registered terms' parameters are simulable (none here)."""
+    return True
+# -- end of the registered terms
 
 
 @njit(cache=True, inline="always")
@@ -101,34 +132,48 @@ def _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om):
 
 
 @njit(cache=True, inline="always")
-def _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd):
+def _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd, q, off, be):
     """``A`` of the continuous model: the arm's acceleration less the pendulum's reaction (which
-    :func:`_plant_step` solves jointly and :func:`ms_servo` takes from the measured pendulum)."""
-    return _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
+    :func:`_plant_step` solves jointly and :func:`ms_servo` takes from the measured pendulum), plus
+    ``b`` times the registered arm terms' voltage (``q[off:]``, :func:`runtime_arm`)."""
+    acc = _arm_drive(a, b, ca, uo, kth, va, dz, cs, cq, u, th, om) - 2.0 * mu * sb * cb * om * bd
+    if N_RT_SERVO > 0:
+        acc = acc + b * runtime_arm(q, off, u, th, om, be, bd)
+    return acc
 
 
 @njit(cache=True, inline="always")
-def _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, acc_coupling):
+def _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, acc_coupling, q, off):
     """``B`` of the continuous model plus ``acc_coupling`` (the ``k_acc cos(beta) theta_dd`` term, added
     before ``k_w``'s): 0 in :func:`_plant_step`, which solves that term jointly, the measured arm
-    acceleration's term in :func:`ms_pendulum`. The one copy of the pendulum's equation in this module."""
-    return (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
-            + kcf * om * om * sb * cb + acc_coupling + kw * om * cb)
+    acceleration's term in :func:`ms_pendulum`; plus the registered pendulum terms (``q[off:]``,
+    :func:`runtime_pend`). The one copy of the pendulum's equation in this module."""
+    acc = (-gl * math.sin(be - boff - gth * th) - d * bd - fcp * math.tanh(bd / vp) - dq * bd * abs(bd)
+           + kcf * om * om * sb * cb + acc_coupling + kw * om * cb)
+    if N_RT_PEND > 0:
+        acc = acc + runtime_pend(q, off, th, om, be, bd)
+    return acc
 
 
 @njit(cache=True)
 def valid(p, ts):
     """Whether a full parameter vector is simulable (stable arm pole, positive gravity and build-up
     speeds, an invertible joint solve, a delay inside the buffer)."""
-    return (p[0] < 0.0 and p[1] > 0.0 and p[I_GL] > 0.0 and 1.0 - p[I_R] * p[I_KACC] > 0.05
-            and 0.0 <= p[I_DELAY] <= MAX_DELAY_SAMPLES * ts and p[I_VARM] > 0.0 and p[I_VPEND] > 0.0
-            and p[I_MU] >= 0.0)
+    ok = (p[0] < 0.0 and p[1] > 0.0 and p[I_GL] > 0.0 and 1.0 - p[I_R] * p[I_KACC] > 0.05
+          and 0.0 <= p[I_DELAY] <= MAX_DELAY_SAMPLES * ts and p[I_VARM] > 0.0 and p[I_VPEND] > 0.0
+          and p[I_MU] >= 0.0)
+    if N_RT_SERVO + N_RT_PEND > 0:
+        ok = ok and runtime_valid(p, N_PHYS, N_PHYS + N_RT_SERVO)
+    return ok
 
 
 @njit(cache=True)
 def servo_valid(q, ts):
     """:func:`valid` for a :data:`SERVO_NAMES` vector."""
-    return q[0] < 0.0 and q[1] > 0.0 and 0.0 <= q[5] <= MAX_DELAY_SAMPLES * ts and q[7] > 0.0 and q[10] >= 0.0
+    ok = q[0] < 0.0 and q[1] > 0.0 and 0.0 <= q[5] <= MAX_DELAY_SAMPLES * ts and q[7] > 0.0 and q[10] >= 0.0
+    if N_RT_SERVO > 0:
+        ok = ok and runtime_valid(q, N_SERVO, -1)
+    return ok
 
 
 @njit(cache=True, inline="always")
@@ -150,8 +195,8 @@ def _plant_step(p, u, th, om, be, bd, ts):
     kth, va, dz, cs, mu, cq, vp, dq, gth, kw = p[12], p[13], p[14], p[15], p[16], p[17], p[18], p[19], p[20], p[21]
     cb = math.cos(be)
     sb = math.sin(be)
-    A = _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd)
-    B = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, 0.0)
+    A = _arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, u, th, om, sb, cb, bd, p, N_PHYS, be)
+    B = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, 0.0, p, N_PHYS + N_RT_SERVO)
     den = 1.0 + mu * sb * sb - rc * kc * cb * cb
     thdd = (A - rc * bd * bd * sb + rc * cb * B) / den
     bdd = B + kc * cb * thdd
@@ -286,25 +331,25 @@ def closed_loop_cost(P, FF, TT, TA, ULOG, Y_TH, Y_BE, lengths, X0, FILT, K0, GAI
 
 
 @njit(cache=True, inline="always")
-def _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, th, om, thdd, be, bd, ts):
+def _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, th, om, thdd, be, bd, ts, q):
     """One step of the pendulum alone, driven by the measured arm angle, rate and acceleration: the
     state at k + 1 (semi-implicit Euler). The one step :func:`ms_pendulum` and
     :func:`ms_pendulum_windows` take."""
     cb = math.cos(be)
     sb = math.sin(be)
-    bdd = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, kc * cb * thdd)
+    bdd = _pend_acc(gl, d, fcp, kcf, boff, vp, dq, gth, kw, th, om, be, bd, sb, cb, kc * cb * thdd, q, N_PEND)
     bd = bd + ts * bdd
     return be + ts * bd, bd
 
 
 @njit(cache=True, inline="always")
-def _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, uk, th, w, be, bd, bdd, ts):
+def _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, uk, th, w, be, bd, bdd, ts, q):
     """One step of the arm alone, driven by the (delayed) voltage ``uk`` and the measured pendulum
     ``be, bd, bdd`` (its reaction): the state at k + 1. The one step :func:`ms_servo` and
     :func:`ms_servo_windows` take."""
     cb = math.cos(be)
     sb = math.sin(be)
-    thdd = ((_arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, uk, th, w, sb, cb, bd)
+    thdd = ((_arm_acc(a, b, ca, uo, kth, va, dz, cs, mu, cq, uk, th, w, sb, cb, bd, q, N_SERVO, be)
              + rc * (cb * bdd - sb * bd * bd)) / (1.0 + mu * sb * sb))
     w = w + ts * thdd
     return th + ts * w, w
@@ -331,7 +376,7 @@ def ms_pendulum(q, thdd, om, theta, beta, betad, start, H, ts, out):
             out[k] = be
             if k == e - 1:
                 break
-            be, bd = _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, theta[k], om[k], thdd[k], be, bd, ts)
+            be, bd = _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, theta[k], om[k], thdd[k], be, bd, ts, q)
             if not (abs(be) < _BIG and abs(bd) < _BIG):
                 return False
         s = e
@@ -363,7 +408,7 @@ def ms_servo(q, u, beta, betad, betadd, theta, om, start, H, ts, out):
             if k == e - 1:
                 break
             th, w = _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, _delayed(u, k, m, f), th, w,
-                                      beta[k], betad[k], betadd[k], ts)
+                                      beta[k], betad[k], betadd[k], ts, q)
             if not (abs(th) < _BIG and abs(w) < _BIG):
                 return False
         s = e
@@ -380,6 +425,9 @@ def ms_pendulum_cost(Q, THDD, OM, THETA, BETA0, BETAD, BETA, lengths, start, H, 
         pred = np.empty(N)
         for i in range(n):
             if Q[i, 0] <= 0.0 or Q[i, 6] <= 0.0:
+                out[i, e] = np.inf
+                continue
+            if N_RT_PEND > 0 and not runtime_valid(Q[i], -1, N_PEND):
                 out[i, e] = np.inf
                 continue
             ok = ms_pendulum(Q[i], THDD[e, :N], OM[e, :N], THETA[e, :N], BETA0[e, :N], BETAD[e, :N], start, H, ts, pred)
@@ -442,7 +490,7 @@ def ms_pendulum_windows(q, X0, XD0, THDD, OM, TH, ts, out):
             if j == H - 1:
                 break
             be, bd = _pend_shoot_step(gl, d, fcp, kc, kcf, boff, vp, dq, gth, kw, TH[r, j], OM[r, j], THDD[r, j],
-                                      be, bd, ts)
+                                      be, bd, ts, q)
 
 
 @njit(cache=True)
@@ -461,4 +509,4 @@ def ms_servo_windows(q, X0, XD0, U, BE, BD, BDD, ts, out):
             if j == H - 1:
                 break
             th, w = _servo_shoot_step(a, b, ca, rc, uo, kth, va, dz, cs, mu, cq, U[r, j], th, w,
-                                      BE[r, j], BD[r, j], BDD[r, j], ts)
+                                      BE[r, j], BD[r, j], BDD[r, j], ts, q)

@@ -46,7 +46,7 @@ from .params import PARAM_NAMES
 
 __all__ = [
     "FreeRun", "Physical", "Shooting", "EffectSpec", "Effect", "register", "unregister", "spec", "specs",
-    "candidates", "runtime_terms", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
+    "candidates", "runtime_terms", "physical_terms", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
     "SIGNATURE", "SUBSYSTEMS",
 ]
 
@@ -93,10 +93,19 @@ class Physical:
     bounds : (lo, hi) or None
         Search bounds on real machines where they differ from the effect's own (``input_delay``:
         at most 20 ms there, 50 ms in the free-run library); None: the effect's bounds.
+    kernel : str or None
+        The term as an expression for the physical kernels (:func:`furuta_model.runtime_kernels.physical_kernels`:
+        its parameter, ``theta, omega, beta, beta_dot`` of the current sample, for ``subsystem="servo"``
+        also ``u``, the delayed input voltage; the functions of ``runtime_kernels.FUNCTIONS``): for
+        ``"servo"`` a voltage added to the arm's drive (multiplied by ``b`` with the motor's input), for
+        ``"pendulum"`` an acceleration in rad/s^2 added to beta_ddot. Its parameter is appended to the
+        vector of a structure that switches it on. None: a term of ``_kernels_real`` itself
+        (:data:`~furuta_model._kernels_real.PHYS_NAMES`).
     """
 
     nominal: float
     bounds: Optional[tuple[float, float]] = None
+    kernel: Optional[str] = None
 
 
 @dataclass(frozen=True)
@@ -273,6 +282,7 @@ _BUILTIN: tuple[EffectSpec, ...] = (
 _SPECS: dict[str, EffectSpec] = {}
 _RUNTIME: set[str] = set()
 _TERMS: list[EffectSpec] = []  # free-run registrations with a kernel expression, in layout order
+_LISTENERS: list[Any] = []  # called after every change of the registrations (views kept elsewhere)
 
 #: Free-run library view: ``{identifier: Effect}`` in the kernel's layout order (then effects without a
 #: kernel term, in registration order).
@@ -325,11 +335,13 @@ def _check(s: EffectSpec) -> None:
             if v != 0.0:
                 raise InvalidInputError(f"{where}: its kernel term {s.free_run.kernel!r} is {v} at the neutral "
                                         f"value {s.neutral} (state {st}); it must vanish there (switched off)")
-    if s.physical is not None:
+    if s.physical is not None and s.physical.kernel is not None:
+        _check_physical_term(s, where)
+    elif s.physical is not None:
         if s.param not in _kr.PHYS_NAMES:
             raise InvalidInputError(
                 f"{where}: the physical structure has no parameter {s.param!r} (its compiled vector is "
-                f"furuta_model._kernels_real.PHYS_NAMES); a new physical term needs a kernel edit "
+                f"furuta_model._kernels_real.PHYS_NAMES); give its term as Physical(kernel=\"<expression>\") "
                 f"(docs/architecture.md, 'How to add an effect')")
         if float(_kr.NEUTRAL.get(s.param, 0.0)) != s.neutral:
             raise InvalidInputError(f"{where}: neutral {s.neutral} is not the physical kernel's switched-off "
@@ -337,6 +349,34 @@ def _check(s: EffectSpec) -> None:
         pb = s.physical_bounds
         if not float(pb[0]) < float(pb[1]):
             raise InvalidInputError(f"{where}: physical bounds must have lower < upper, got {pb}")
+
+
+def _check_physical_term(s: EffectSpec, where: str) -> None:
+    """A physical term given as an expression: a new parameter, servo or pendulum, the allowed language,
+    0 at its neutral value (finite) on a few states."""
+    assert s.physical is not None and s.physical.kernel is not None
+    if s.param in _kr.PHYS_NAMES:
+        raise InvalidInputError(f"{where}: the physical kernel has its own term for {s.param!r}; give no "
+                                f"Physical.kernel expression for it")
+    if s.subsystem not in ("servo", "pendulum"):
+        raise InvalidInputError(f"{where}: a physical kernel expression is an arm voltage or a pendulum "
+                                f"acceleration (subsystem 'servo' or 'pendulum'), got subsystem {s.subsystem!r}")
+    if not math.isfinite(s.neutral):
+        raise InvalidInputError(f"{where}: a physical kernel expression needs a finite neutral value, got {s.neutral}")
+    from .runtime_kernels import PHYSICAL_STATE_NAMES, evaluate_term
+
+    names = PHYSICAL_STATE_NAMES[s.subsystem]
+    for st in ((0.0, 0.0, 0.0, 0.0, 0.0), (0.3, -2.0, 1.1, 3.0, 1.5), (-1.0, 5.0, -2.5, -0.7, -4.0)):
+        v = evaluate_term(s.physical.kernel, s.param, s.neutral, dict(zip(("theta", "omega", "beta", "beta_dot", "u"),
+                                                                         st)), names)
+        if v != 0.0:
+            raise InvalidInputError(f"{where}: its physical kernel term {s.physical.kernel!r} is {v} at the neutral "
+                                    f"value {s.neutral} (state {st}); it must vanish there (switched off)")
+    lo, hi = (float(v) for v in s.physical_bounds)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise InvalidInputError(f"{where}: physical bounds must be finite with lower < upper, got {s.physical_bounds}")
+    if not lo <= float(s.physical.nominal) <= hi:
+        raise InvalidInputError(f"{where}: physical nominal {s.physical.nominal} lies outside its bounds {(lo, hi)}")
 
 
 def _refresh() -> None:
@@ -369,6 +409,8 @@ def _refresh() -> None:
                          if _SPECS[k].free_run.plant_range is not None})  # type: ignore[union-attr]
     SIGNATURE.clear()
     SIGNATURE.update({k: _SPECS[k].free_run.signature for k in EFFECTS})  # type: ignore[union-attr]
+    for f in _LISTENERS:
+        f()
 
 
 def register(s: EffectSpec) -> EffectSpec:
@@ -377,8 +419,9 @@ def register(s: EffectSpec) -> EffectSpec:
     Parameters
     ----------
     s : EffectSpec
-        The registration. Its parameter must be new; a physical host is refused (the physical
-        structure's compiled parameter vector is fixed). A free-run host with a ``kernel``
+        The registration. Its parameter must be new. A physical host needs its term as an expression
+        (``Physical(kernel=...)``, checked here like the free run's; its parameter is appended to the
+        physical vector of a structure that switches it on). A free-run host with a ``kernel``
         expression (checked here: the allowed language, its parameter used, 0 at the neutral value)
         runs in every free-run kernel; one without is listed, and refused with a clear
         :class:`~furuta_model.errors.InvalidInputError` where a kernel would compute it, as is a
@@ -418,6 +461,13 @@ def runtime_terms() -> tuple[EffectSpec, ...]:
     the i-th has its parameter at ``N_FULL + i`` of the extended vector
     (:mod:`furuta_model.runtime_kernels` compiles them into the augmented kernels)."""
     return tuple(_TERMS)
+
+
+def physical_terms() -> tuple[EffectSpec, ...]:
+    """The physical registrations whose term is an expression (``Physical.kernel``), in registration
+    order (a structure that switches some on appends their parameters to its vector, arm terms first:
+    :func:`furuta_model.runtime_kernels.physical_layout`)."""
+    return tuple(s for s in _SPECS.values() if s.physical is not None and s.physical.kernel is not None)
 
 
 def spec(identifier: str) -> EffectSpec:
@@ -460,6 +510,7 @@ _refresh()
 if set(_kx.PARAM_INDEX) != {e.param for e in EFFECTS.values()}:  # pragma: no cover - a kernel/registry mismatch
     raise ImportError(f"furuta_model.registry: the free-run kernel's terms {sorted(_kx.PARAM_INDEX)} and the "
                       f"registered free-run effects {sorted(e.param for e in EFFECTS.values())} differ")
-if set(_kr.PHYS_NAMES) - {"a", "b", "gl", "d"} != set(EFFECT_PARAMS.values()):  # pragma: no cover
+if set(_kr.PHYS_NAMES) - {"a", "b", "gl", "d"} != {EFFECT_PARAMS[s.identifier] for s in _BUILTIN
+                                                     if s.physical is not None}:  # pragma: no cover
     raise ImportError("furuta_model.registry: the physical kernel's parameters and the registered physical "
                       "effects differ")

@@ -43,10 +43,15 @@ import numba
 from . import _kernels_ext as _kx
 from .errors import InvalidInputError
 
-__all__ = ["FUNCTIONS", "STATE_NAMES", "check_term", "evaluate_term", "kernels"]
+__all__ = ["FUNCTIONS", "STATE_NAMES", "PHYSICAL_STATE_NAMES", "check_term", "evaluate_term", "kernels",
+           "physical_kernels"]
 
 #: State names a term may use (see the module docstring for the samples they belong to).
 STATE_NAMES: tuple[str, ...] = ("theta", "omega", "beta", "beta_dot", "u")
+#: State names a physical term may use, by where it acts: the state of the current sample, and for an
+#: arm term the (delayed) input voltage it is driven by (the pendulum's shooting has no input).
+PHYSICAL_STATE_NAMES: dict[str, tuple[str, ...]] = {"servo": ("theta", "omega", "beta", "beta_dot", "u"),
+                                                    "pendulum": ("theta", "omega", "beta", "beta_dot")}
 #: Functions a term may call -> their compiled spelling.
 FUNCTIONS: dict[str, str] = {"sin": "math.sin", "cos": "math.cos", "tan": "math.tan", "tanh": "math.tanh",
                              "exp": "math.exp", "log": "math.log", "sqrt": "math.sqrt", "abs": "abs",
@@ -62,8 +67,9 @@ def _sg(x: float, eps: float) -> float:
     return x / math.sqrt(x * x + eps * eps)
 
 
-def check_term(expr: str, param: str) -> ast.Expression:
-    """Parse a term's expression; refuse anything but the small language of the module docstring.
+def check_term(expr: str, param: str, state: Sequence[str] = STATE_NAMES) -> ast.Expression:
+    """Parse a term's expression; refuse anything but the small language of the module docstring
+    (``state``: the state names it may use, :data:`STATE_NAMES` for a free-run term).
 
     Raises
     ------
@@ -76,7 +82,7 @@ def check_term(expr: str, param: str) -> ast.Expression:
         tree = ast.parse(expr.strip(), mode="eval")
     except SyntaxError as e:
         raise InvalidInputError(f"the kernel term {expr!r} of {param!r} is not an expression: {e.msg}") from None
-    names = set(STATE_NAMES) | {param}
+    names = set(state) | {param}
     used = False
     for node in ast.walk(tree):
         if isinstance(node, ast.Name):
@@ -107,7 +113,7 @@ def check_term(expr: str, param: str) -> ast.Expression:
     for node in ast.walk(tree):
         if isinstance(node, ast.Name) and node.id not in names and not _is_callee(tree, node):
             raise InvalidInputError(f"kernel term {expr!r}: unknown name {node.id!r} (its parameter {param!r} and "
-                                    f"the state {list(STATE_NAMES)} only)")
+                                    f"the state {list(state)} only)")
     if not used:
         raise InvalidInputError(f"kernel term {expr!r} does not use its parameter {param!r}")
     return tree
@@ -117,24 +123,26 @@ def _is_callee(tree: ast.AST, name: ast.Name) -> bool:
     return any(isinstance(n, ast.Call) and n.func is name for n in ast.walk(tree))
 
 
-def evaluate_term(expr: str, param: str, value: float, state: Mapping[str, float]) -> float:
+def evaluate_term(expr: str, param: str, value: float, state: Mapping[str, float],
+                  names: Sequence[str] = STATE_NAMES) -> float:
     """The term's value in Python (a registration's neutrality check, tests).
 
-    ``state``: ``{theta, omega, beta, beta_dot, u}``.
+    ``state``: ``{theta, omega, beta, beta_dot, u}`` (``names``: those the term may use).
     """
-    tree = check_term(expr, param)
+    tree = check_term(expr, param, names)
     env: dict[str, Any] = {k: getattr(math, v[5:]) for k, v in FUNCTIONS.items() if v.startswith("math.")}
     env.update(abs=abs, sg=_sg, __builtins__={})
-    env.update({k: float(state[k]) for k in STATE_NAMES})
+    env.update({k: float(state[k]) for k in names})
     env[param] = float(value)
     return float(eval(compile(tree, "<kernel term>", "eval"), env))  # noqa: S307 - checked: arithmetic only
 
 
 class _Compiled(ast.NodeTransformer):
-    """A checked term in the kernel's spelling: its parameter -> ``p[index]``, functions -> FUNCTIONS."""
+    """A checked term in the kernel's spelling: its parameter -> ``p[index]`` (``index`` an int, or
+    source text such as ``"off + 1"``), functions -> FUNCTIONS."""
 
-    def __init__(self, param: str, index: int) -> None:
-        self.param, self.index = param, index
+    def __init__(self, param: str, index: int | str, vec: str = "p") -> None:
+        self.param, self.index, self.vec = param, index, vec
 
     def visit_Call(self, node: ast.Call) -> ast.AST:
         node.args = [self.visit(a) for a in node.args]
@@ -144,7 +152,8 @@ class _Compiled(ast.NodeTransformer):
 
     def visit_Name(self, node: ast.Name) -> ast.AST:
         if node.id == self.param:
-            return ast.Subscript(ast.Name("p", ast.Load()), ast.Constant(self.index), ast.Load())
+            idx = ast.Constant(self.index) if isinstance(self.index, int) else ast.parse(self.index, mode="eval").body
+            return ast.Subscript(ast.Name(self.vec, ast.Load()), idx, ast.Load())
         return node
 
 
@@ -186,11 +195,15 @@ def runtime_valid(p):
 
 
 def _source(terms: Sequence[Any]) -> str:
-    src = Path(_kx.__file__).read_text()
+    return _spliced(Path(_kx.__file__).read_text(), _block(terms)).replace("from ._kernels import",
+                                                                             "from furuta_model._kernels import")
+
+
+def _spliced(src: str, block: str) -> str:
+    """``src`` with its hook block (from the ``_BEGIN`` marker line to the ``_END`` one) replaced."""
     a, b = src.index(_BEGIN), src.index(_END)
     b = src.index("\n", b) + 1
-    src = src[:a] + _block(terms) + src[b:]
-    return src.replace("from ._kernels import", "from furuta_model._kernels import")
+    return src[:a] + block + src[b:]
 
 
 def _cache_dir() -> Path:
@@ -208,23 +221,103 @@ def kernels(terms: Sequence[Any]) -> ModuleType:
     key = tuple(terms)
     if key in _BY_TERMS:
         return _BY_TERMS[key]
-    src = _source(terms)
+    mod = _load(_source(terms), "_kx_terms")
+    _BY_TERMS[key] = mod
+    return mod
+
+
+def _load(src: str, stem: str) -> ModuleType:
+    """Import the module of source ``src`` from the kernel cache (written there under ``stem`` and the
+    hash of ``src``; loaded once a process)."""
     h = hashlib.sha256((src + numba.__version__).encode()).hexdigest()[:16]
     if h in _LOADED:
-        _BY_TERMS[key] = _LOADED[h]
         return _LOADED[h]
     d = _cache_dir()
     d.mkdir(parents=True, exist_ok=True)
-    path = d / f"_kx_terms_{h}.py"
+    path = d / f"{stem}_{h}.py"
     if not path.is_file() or path.read_text() != src:
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(src)
         tmp.replace(path)
-    name = f"furuta_model._kx_terms_{h}"
+    name = f"furuta_model.{stem}_{h}"
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
-    _LOADED[h] = _BY_TERMS[key] = mod
+    _LOADED[h] = mod
     return mod
+
+
+# -- the physical structure's terms (registry.Physical.kernel), compiled into _kernels_real's source
+_BY_PHYS: dict[tuple[Any, ...], ModuleType] = {}
+
+
+def physical_layout(terms: Sequence[Any]) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+    """``terms`` (registrations with a ``Physical.kernel``) split into the arm's and the pendulum's, each
+    in the given order: the order of their parameters after the fixed vectors (module docstring of
+    :mod:`furuta_model._kernels_real`)."""
+    servo = tuple(s for s in terms if s.subsystem == "servo")
+    return servo, tuple(s for s in terms if s.subsystem != "servo")
+
+
+def _physical_block(terms: Sequence[Any]) -> str:
+    """The hook block of ``_kernels_real`` for ``terms``."""
+    servo, pend = physical_layout(terms)
+
+    def body(group: Sequence[Any], off: str) -> str:
+        lines = ["    x = 0.0"]
+        for j, s in enumerate(group):
+            tree = check_term(s.physical.kernel, s.param, PHYSICAL_STATE_NAMES[s.subsystem])
+            lines.append(f"    # {s.identifier}\n    x = x + ({ast.unparse(_Compiled(s.param, f'{off} + {j}', 'q').visit(tree).body)})")
+        return "\n".join(lines + ["    return x"])
+
+    def checks(group: Sequence[Any], off: str) -> str:
+        out = [f"    if {off} >= 0:"]
+        for j, s in enumerate(group):
+            lo = float(s.physical_bounds[0])
+            cond = f"math.isfinite(q[{off} + {j}])" + (f" and q[{off} + {j}] >= 0.0" if lo >= 0 else "")
+            out.append(f"        if not ({cond}):\n            return False")
+        return "\n".join(out) if group else ""
+
+    return f'''{_BEGIN} (generated by furuta_model.runtime_kernels)
+N_RT_SERVO = {len(servo)}
+N_RT_PEND = {len(pend)}
+
+
+@njit(cache=True, inline="always")
+def _sg(x, eps):
+    return x / math.sqrt(x * x + eps * eps)
+
+
+@njit(cache=True, inline="always")
+def runtime_arm(q, off, u, theta, omega, beta, beta_dot):
+{body(servo, "off")}
+
+
+@njit(cache=True, inline="always")
+def runtime_pend(q, off, theta, omega, beta, beta_dot):
+{body(pend, "off")}
+
+
+@njit(cache=True, inline="always")
+def runtime_valid(q, off_servo, off_pend):
+{checks(servo, "off_servo")}
+{checks(pend, "off_pend")}
+    return True
+{_END}
+'''
+
+
+def physical_kernels(terms: Sequence[Any]) -> ModuleType:
+    """The physical structure's kernels with ``terms`` (registrations with a ``Physical.kernel``, in
+    the structure's order): :mod:`furuta_model._kernels_real` itself for none, else its source with the
+    generated hook block (cached on disk by the hash of that source, loaded once a process)."""
+    from . import _kernels_real as _kr
+
+    if not terms:
+        return _kr
+    key = tuple(terms)
+    if key not in _BY_PHYS:
+        _BY_PHYS[key] = _load(_spliced(Path(_kr.__file__).read_text(), _physical_block(terms)), "_kr_terms")
+    return _BY_PHYS[key]

@@ -9,13 +9,12 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .. import _kernels_real as _kr
 from ..controller import PDController
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
-from .parameters import PHYS_NAMES, _BAD_RESIDUAL
+from .parameters import _BAD_RESIDUAL
 from .physical import PhysicalStructure, _Physical
 from .signals import Smoothing, _check_int, _data_start, _experiments
 
@@ -175,13 +174,13 @@ class ClosedLoop(_Physical):
         th[:k0] = exp.theta[:k0]
         be[:k0] = exp.beta[:k0]
         ok = False
-        if _kr.valid(p, float(exp.ts)):
+        if self._kr.valid(p, float(exp.ts)):
             G = st["gains"]
             ok = True
             for s, e in self.windows(exp):
                 F = st["filt_all"][s]
                 xs = x0v if s == k0 else st["x0_all"][s]
-                ok &= bool(_kr.closed_loop_sim(p, st["ff"][:e], st["tt"][:e], st["ta"][:e], exp.u[:e], float(xs[0]),
+                ok &= bool(self._kr.closed_loop_sim(p, st["ff"][:e], st["tt"][:e], st["ta"][:e], exp.u[:e], float(xs[0]),
                                                float(xs[1]), float(xs[2]), float(xs[3]), s, G[0], G[1],
                                                G[2], G[3], G[4], G[5], F[0], F[1], F[2], F[3], G[6], float(exp.ts),
                                                th[:e], be[:e], ub[:e], self.quantization))
@@ -196,7 +195,7 @@ class ClosedLoop(_Physical):
     def cost(self, X: NDArray[np.float64], data: Any, x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Weighted squared errors of theta and beta from the start sample on, ``(n, E)``; inf if invalid."""
         exps = _experiments(data)
-        P = self._expand(X, PHYS_NAMES)
+        P = self._expand(X, self.structure.names)
         wt, wb = self._weights(data)
         out = np.empty((P.shape[0], len(exps)))
         if x0 is not None or self.horizon is not None:
@@ -215,7 +214,7 @@ class ClosedLoop(_Physical):
             k = _data_start(data, e, st["k0"])
             G, F = st["gains"], st["filt"]
             one = np.empty((P.shape[0], 1))
-            _kr.closed_loop_cost(self.run_params(P, exp), st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
+            self._kr.closed_loop_cost(self.run_params(P, exp), st["ff"][None], st["tt"][None], st["ta"][None], exp.u[None],
                                  exp.theta[None], exp.beta[None], np.array([n], dtype=np.int64), st["x0"][None],
                                  F[None], np.array([k], dtype=np.int64), G[None], float(exp.ts), wt, wb,
                                  one, self.quantization)

@@ -19,7 +19,6 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .. import _kernels_real as _kr
 from ..errors import InvalidInputError
 from ..experiment import Experiment
 from ..family import Structure
@@ -121,10 +120,11 @@ class FreeRun:
         p = self.structure.full_vector(x, self.param_names)
         n = u.size
         out = tuple(np.full(n, np.nan) for _ in range(4))
-        if not _kr.valid(p, ts):
+        kr = self.structure.kernels
+        if not kr.valid(p, ts):
             return out, False
-        ok = bool(_kr.open_loop_sim(p, np.ascontiguousarray(u, dtype=np.float64), float(x0[0]), float(x0[1]),
-                                    float(x0[2]), float(x0[3]), 0, ts, *out))
+        ok = bool(kr.open_loop_sim(p, np.ascontiguousarray(u, dtype=np.float64), float(x0[0]), float(x0[1]),
+                                   float(x0[2]), float(x0[3]), 0, ts, *out))
         return out, ok
 
     def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None) -> NDArray[np.float64]:

@@ -24,19 +24,35 @@ BASE_NOMINAL: dict[str, float] = {"a": -1.0, "b": 18.0, "gl": 114.0, "d": 0.1}
 #: Search bounds of the base parameters on real machines (gl well above the paper's 80).
 BASE_BOUNDS: dict[str, tuple[float, float]] = {"a": (-30.0, -0.01), "b": (1.0, 100.0), "gl": (20.0, 300.0),
                                                "d": (0.0, 5.0)}
-_PHYS_SPECS = {s.param: s for s in _registry.specs() if s.physical is not None}
-#: Start values of every parameter, in :data:`PHYS_NAMES` order (derived from the registry).
-NOMINAL: dict[str, float] = {n: (BASE_NOMINAL[n] if n in BASE_NOMINAL
-                                 else _PHYS_SPECS[n].physical.nominal)  # type: ignore[union-attr]
-                             for n in PHYS_NAMES}
+#: Start values of every parameter, in :data:`PHYS_NAMES` order, then those of the effects registered
+#: with a term expression (``registry.Physical.kernel``), in registration order (derived from the registry).
+NOMINAL: dict[str, float] = {}
 #: Values at which a parameter is switched off (0 unless listed; the registry's neutral values).
-NEUTRAL: dict[str, float] = {n: s.neutral for n, s in _PHYS_SPECS.items() if s.neutral != 0.0}
-#: Search bounds for real machines, in :data:`PHYS_NAMES` order: the base's, then each effect's
+NEUTRAL: dict[str, float] = {}
+#: Search bounds for real machines, in :data:`NOMINAL`'s order: the base's, then each effect's
 #: physical bounds (its registration's override where real machines need one, e.g. ``delay``).
-DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    n: (BASE_BOUNDS[n] if n in BASE_BOUNDS else _PHYS_SPECS[n].physical_bounds) for n in PHYS_NAMES}
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {}
 #: Effect identifiers -> the parameter they add here (the registry's physical view, same dict object).
 EFFECT_PARAMS: dict[str, str] = _registry.EFFECT_PARAMS
-#: Every effect the physical structure knows (fixed: its compiled parameter vector is).
-ALL_EFFECTS: tuple[str, ...] = tuple(EFFECT_PARAMS)
+
+
+def _refresh() -> None:
+    """Rebuild :data:`NOMINAL`, :data:`NEUTRAL`, :data:`DEFAULT_BOUNDS` in place from the registry."""
+    specs = {s.param: s for s in _registry.specs() if s.physical is not None}
+    names = PHYS_NAMES + tuple(s.param for s in _registry.physical_terms())
+    NOMINAL.clear()
+    NOMINAL.update({n: (BASE_NOMINAL[n] if n in BASE_NOMINAL else specs[n].physical.nominal)  # type: ignore[union-attr]
+                    for n in names})
+    NEUTRAL.clear()
+    NEUTRAL.update({n: s.neutral for n, s in specs.items() if s.neutral != 0.0})
+    DEFAULT_BOUNDS.clear()
+    DEFAULT_BOUNDS.update({n: (BASE_BOUNDS[n] if n in BASE_BOUNDS else specs[n].physical_bounds) for n in names})
+
+
+_refresh()
+_registry._LISTENERS.append(_refresh)
+#: The built-in effects of the physical structure (its default set; an effect registered at runtime
+#: with ``registry.Physical(kernel=...)`` is in :data:`EFFECT_PARAMS` and switched on by name).
+ALL_EFFECTS: tuple[str, ...] = tuple(e for e in EFFECT_PARAMS
+                                 if _registry.spec(e).physical.kernel is None)  # type: ignore[union-attr]
 _BAD_RESIDUAL = 10.0  # rad, per sample, for diverged or invalid parameter sets in least squares

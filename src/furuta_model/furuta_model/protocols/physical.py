@@ -11,13 +11,15 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import registry as _registry
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
 from ..family import Structure
 from ..metrics import transient_samples
 from ..params import FurutaParams
 from .lead_in import _LEAD_IN_TERMS, _check_lead_in, lead_in_applied, lead_in_means, lead_in_unquiet
-from .parameters import ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PHYS_NAMES
+from .parameters import (ALL_EFFECTS, BASE_NAMES, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL, NOMINAL, PEND_NAMES,
+                         PHYS_NAMES, SERVO_NAMES)
 from .signals import RealSignals, Smoothing, _experiments, real_signals
 
 #: Start value of the input delay, s (two samples at 500 Hz), when the ``input_delay`` effect is on.
@@ -37,7 +39,10 @@ class PhysicalStructure(Structure):
     bounds : mapping name -> (lo, hi), optional
         Overrides of :data:`DEFAULT_BOUNDS` (``alpha`` and ``k``, the paper's, are ignored).
     effects : sequence of str, optional
-        Effects of :data:`ALL_EFFECTS` switched on (default all), in the order results list them.
+        Effects of :data:`EFFECT_PARAMS` switched on (default :data:`ALL_EFFECTS`, the built-in ones),
+        in the order results list them. One registered with its term as an expression
+        (``registry.Physical(kernel=...)``) appends its parameter to the vector (:attr:`names`) and runs
+        in the kernels compiled with its term (:attr:`kernels`).
     fixed : mapping, optional
         Values of parameters: the start value of a free one, the held value of one switched off.
     delay : float, optional
@@ -56,24 +61,38 @@ class PhysicalStructure(Structure):
                  fixed: Mapping[str, float] | None = None, delay: float | None = None) -> None:
         delay = DEFAULT_DELAY if delay is None else delay
         effects = ALL_EFFECTS if effects is None else tuple(effects)
-        unknown = [e for e in effects if e not in ALL_EFFECTS]
+        unknown = [e for e in effects if e not in EFFECT_PARAMS]
         if unknown:
-            raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(ALL_EFFECTS)}")
+            raise ConfigError(f"unknown effects {unknown} for the physical structure; known {list(EFFECT_PARAMS)}")
         self._effects: tuple[str, ...] = effects
+        # registrations with a term expression that are switched on: kept (a spawned worker compiles the
+        # same kernels without the registration), arm terms first (runtime_kernels.physical_layout)
+        on_terms = [s for s in _registry.physical_terms() if s.identifier in effects]
+        self._terms: tuple[Any, ...] = tuple(s for s in on_terms if s.subsystem == "servo") + tuple(
+            s for s in on_terms if s.subsystem != "servo")
+        #: The kernels' whole vector: :data:`PHYS_NAMES`, then the switched-on expression terms' parameters.
+        self.names: tuple[str, ...] = PHYS_NAMES + tuple(s.param for s in self._terms)
+        #: The arm's and the pendulum's vectors of the per-subsystem shooting (the same appended terms).
+        self.servo_names: tuple[str, ...] = SERVO_NAMES + tuple(s.param for s in self._terms if s.subsystem == "servo")
+        self.pend_names: tuple[str, ...] = PEND_NAMES + tuple(s.param for s in self._terms if s.subsystem != "servo")
         on = set(BASE_NAMES) | {EFFECT_PARAMS[e] for e in effects if e in EFFECT_PARAMS}
         self._on = frozenset(on)
-        vals = {n: (NOMINAL[n] if n in on else NEUTRAL.get(n, 0.0)) for n in PHYS_NAMES}
+        names = self.names
+        nominal = dict(NOMINAL)
+        nominal.update({s.param: float(s.physical.nominal) for s in self._terms})
+        vals = {n: (nominal[n] if n in on else NEUTRAL.get(n, 0.0)) for n in names}
         for k, v in (fixed or {}).items():
-            if k not in PHYS_NAMES:
-                raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+            if k not in names:
+                raise ConfigError(f"fixed: unknown parameter {k!r}; known {list(names)}")
             vals[k] = float(v)
-        self.param_names: tuple[str, ...] = tuple(n for n in PHYS_NAMES if n in on)
-        b = {k: tuple(map(float, v)) for k, v in DEFAULT_BOUNDS.items()}
+        self.param_names: tuple[str, ...] = tuple(n for n in names if n in on)
+        b = {k: tuple(map(float, v)) for k, v in DEFAULT_BOUNDS.items() if k in PHYS_NAMES}
+        b.update({s.param: tuple(map(float, s.physical_bounds)) for s in self._terms})
         for k, v in (bounds or {}).items():
-            if k not in PHYS_NAMES:
+            if k not in names:
                 if k in ("alpha", "k"):
                     continue  # paper-only parameters: not part of this structure
-                raise ConfigError(f"bounds: unknown parameter {k!r}; known {list(PHYS_NAMES)}")
+                raise ConfigError(f"bounds: unknown parameter {k!r}; known {list(names)}")
             v = tuple(float(t) for t in v)
             if len(v) != 2 or not v[0] < v[1]:
                 raise ConfigError(f"bounds.{k} must be [lower, upper] with lower < upper, got {list(v)}")
@@ -96,6 +115,18 @@ class PhysicalStructure(Structure):
     def identifiers(self) -> tuple[str, ...]:
         return self._effects
 
+    @property
+    def kernels(self) -> Any:
+        """The compiled kernels of this structure: :mod:`furuta_model._kernels_real`, or its source
+        compiled with the switched-on expression terms (:func:`furuta_model.runtime_kernels.physical_kernels`)."""
+        if not self._terms:
+            from .. import _kernels_real
+
+            return _kernels_real
+        from .. import runtime_kernels
+
+        return runtime_kernels.physical_kernels(self._terms)
+
     def is_free(self, name: str) -> bool:
         """Whether parameter ``name`` is searched (a base parameter or a switched-on effect's)."""
         return name in self._on
@@ -111,9 +142,9 @@ class PhysicalStructure(Structure):
         """A copy whose entries ``values`` (of :data:`PHYS_NAMES`) are replaced (free or held)."""
         import copy
 
-        bad = [k for k in values if k not in PHYS_NAMES]
+        bad = [k for k in values if k not in self.names]
         if bad:
-            raise InvalidInputError(f"with_values: unknown parameters {bad}; known {list(PHYS_NAMES)}")
+            raise InvalidInputError(f"with_values: unknown parameters {bad}; known {list(self.names)}")
         new = copy.copy(self)
         new.values = dict(self.values)
         for k, v in values.items():
@@ -129,11 +160,11 @@ class PhysicalStructure(Structure):
             raise InvalidInputError(f"x must have {len(names)} entries {names}, got {x.size}")
         v = dict(self.values)
         v.update(zip(names, map(float, x)))
-        return np.array([v[n] for n in PHYS_NAMES])
+        return np.array([v[n] for n in self.names])
 
     def base_params(self, x: ArrayLike, names: Sequence[str] | None = None) -> FurutaParams:
         """The paper's six: alpha = 1 (integer order), a, b, gl, d, and k = 0 (the coupling is k_acc)."""
-        f = dict(zip(PHYS_NAMES, self.full_vector(x, names)))
+        f = dict(zip(self.names, self.full_vector(x, names)))
         return FurutaParams(alpha=1.0, a=min(f["a"], -1e-9), b=max(f["b"], 1e-9), gl=max(f["gl"], 1e-9),
                             d=max(f["d"], 0.0), k=0.0)
 
@@ -144,6 +175,9 @@ class _Physical:
     time and lead-in. ``structure`` holds the parameters; the protocol reads them from it."""
 
     _full: tuple[str, ...] = PHYS_NAMES
+    #: Which vector of the structure the protocol's kernels take: ``"names"`` (the whole),
+    #: ``"servo_names"`` or ``"pend_names"`` (the per-subsystem shooting).
+    _part: str = "names"
     protocol: str = ""
     #: How the protocol's start state is obtained: not a record's first-sample state (``x0`` of
     #: :meth:`cost` / ``predict``, which :func:`furuta_model.identification.identify` estimates for the
@@ -179,9 +213,15 @@ class _Physical:
     def _use(self, structure: PhysicalStructure) -> None:
         """Work on ``structure``: its effects, and its free parameters that lie in ``_full``."""
         self.structure = structure
+        self._full = getattr(structure, self._part)
         self.effects = structure.identifiers
         self.param_names: tuple[str, ...] = tuple(n for n in self._full if structure.is_free(n))
         self.bounds = structure.bounds_for(self.param_names)
+
+    @property
+    def _kr(self) -> Any:
+        """The structure's compiled kernels (:attr:`PhysicalStructure.kernels`)."""
+        return self.structure.kernels
 
     @property
     def _vals(self) -> dict[str, float]:
@@ -249,12 +289,14 @@ class _Physical:
         self._cache[key] = (exp, v)  # type: ignore[index]
         return v
 
-    def run_params(self, P: NDArray[np.float64], exp: Experiment, names: tuple[str, ...] = PHYS_NAMES
+    def run_params(self, P: NDArray[np.float64], exp: Experiment, names: tuple[str, ...] | None = None
                    ) -> NDArray[np.float64]:
-        """Parameter vectors ``(n, len(names))`` for one run: ``P`` with the run's lead-in estimates
-        added (``lead_in_estimate``); ``P`` itself when there are none."""
+        """Parameter vectors ``(n, len(names))`` for one run (``names``: default the structure's whole
+        vector): ``P`` with the run's lead-in estimates added (``lead_in_estimate``); ``P`` itself when
+        there are none."""
         if not self.lead_in_estimate:
             return P
+        names = self.structure.names if names is None else names
         Q, _ = lead_in_applied(P, names, self.lead_in_estimate, self.lead_in_values(exp))
         return np.ascontiguousarray(Q)
 

@@ -13,7 +13,7 @@ from ..errors import InvalidInputError
 from ..experiment import Experiment
 from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
-from .parameters import PEND_NAMES, PHYS_NAMES, SERVO_NAMES, _BAD_RESIDUAL
+from .parameters import PEND_NAMES, SERVO_NAMES, _BAD_RESIDUAL
 from .physical import PhysicalStructure, _Physical
 from .signals import Smoothing, _check_int, _data_start, _experiments, _lowpass
 
@@ -95,8 +95,7 @@ class _Shooting(_Physical):
         """Sum of squared multiple-shooting errors per (set, experiment); ``x0`` is not used (every
         window starts from the measurement)."""
         exps = _experiments(data)
-        names = PEND_NAMES if self.subsystem == "pendulum" else SERVO_NAMES
-        Q = self._expand(X, names)
+        Q = self._expand(X, self._full)
         out = np.empty((Q.shape[0], len(exps)))
         for e, exp in enumerate(exps):
             k = _data_start(data, e, self._k0(exp))
@@ -129,6 +128,7 @@ class ShootingPendulum(_Shooting):
 
     subsystem = "pendulum"
     _full = PEND_NAMES
+    _part = "pend_names"
     predicts = ("beta",)  # theta is the measurement that drives it
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 50,
@@ -205,15 +205,15 @@ class ShootingPendulum(_Shooting):
         return exp.beta
 
     def _q(self, x: ArrayLike) -> NDArray[np.float64]:
-        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
-        return np.array([f[n] for n in PEND_NAMES])
+        f = dict(zip(self.structure.names, self.full_vector(x)))
+        return np.array([f[n] for n in self._full])
 
     def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
         """Predicted beta (measured before the start sample) and whether the run stayed finite."""
-        q = self.run_params(self._q(x)[None], exp, PEND_NAMES)[0]
+        q = self.run_params(self._q(x)[None], exp, self._full)[0]
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = q[0] > 0 and q[6] > 0 and bool(_kr.ms_pendulum(q, s.theta_dd, s.omega, s.theta_v, self._beta0(exp),
+        ok = q[0] > 0 and q[6] > 0 and bool(self._kr.ms_pendulum(q, s.theta_dd, s.omega, s.theta_v, self._beta0(exp),
                                                             self._rate0(exp, s.beta_dot), self._k0(exp),
                                                 self.horizon, float(exp.ts), out))
         k0 = self._k0(exp)
@@ -231,7 +231,7 @@ class ShootingPendulum(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_pendulum_cost(self.run_params(Q, exp, PEND_NAMES), s.theta_dd[None], s.omega[None], s.theta_v[None], self._beta0(exp)[None],
+        self._kr.ms_pendulum_cost(self.run_params(Q, exp, self._full), s.theta_dd[None], s.omega[None], s.theta_v[None], self._beta0(exp)[None],
                              self._rate0(exp, s.beta_dot)[None],
                              exp.beta[None], np.array([exp.n], dtype=np.int64), self._k0(exp), self.horizon, float(exp.ts), out)
 
@@ -262,6 +262,7 @@ class ShootingServo(_Shooting):
 
     subsystem = "servo"
     _full = SERVO_NAMES
+    _part = "servo_names"
     predicts = ("theta",)  # beta is the measurement that drives it
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, horizon: int = 100,
@@ -287,15 +288,15 @@ class ShootingServo(_Shooting):
         return exp.theta
 
     def _q(self, x: ArrayLike) -> NDArray[np.float64]:
-        f = dict(zip(PHYS_NAMES, self.full_vector(x)))
-        return np.array([f[n] for n in SERVO_NAMES])
+        f = dict(zip(self.structure.names, self.full_vector(x)))
+        return np.array([f[n] for n in self._full])
 
     def predict_signal(self, x: ArrayLike, exp: Experiment) -> tuple[NDArray[np.float64], bool]:
         """Predicted theta (measured before the start sample) and whether the run stayed finite."""
-        q = self.run_params(self._q(x)[None], exp, SERVO_NAMES)[0]
+        q = self.run_params(self._q(x)[None], exp, self._full)[0]
         s = self._signals(exp)
         out = np.empty(exp.n)
-        ok = bool(_kr.servo_valid(q, float(exp.ts))) and bool(_kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
+        ok = bool(self._kr.servo_valid(q, float(exp.ts))) and bool(self._kr.ms_servo(q, exp.u, exp.beta, s.beta_dot, s.beta_dd,
                                                           self._theta0(exp), self._rate0(exp, s.omega_v), self._k0(exp), self.horizon,
                                                           float(exp.ts), out))
         k0 = self._k0(exp)
@@ -304,7 +305,7 @@ class ShootingServo(_Shooting):
 
     def _kernel_cost(self, Q: NDArray[np.float64], exp: Experiment, out: NDArray[np.float64]) -> None:
         s = self._signals(exp)
-        _kr.ms_servo_cost(self.run_params(Q, exp, SERVO_NAMES), exp.u[None], exp.beta[None], s.beta_dot[None], s.beta_dd[None],
+        self._kr.ms_servo_cost(self.run_params(Q, exp, self._full), exp.u[None], exp.beta[None], s.beta_dot[None], s.beta_dd[None],
                           self._theta0(exp)[None], self._rate0(exp, s.omega_v)[None], exp.theta[None], np.array([exp.n], dtype=np.int64), self._k0(exp),
                           self.horizon, float(exp.ts), out)
 
