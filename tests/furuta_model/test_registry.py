@@ -965,7 +965,7 @@ _PHYS_BASE = ["arm_coulomb_friction", "pendulum_reaction_on_arm", "arm_accelerat
 
 def test_a_physical_term_registered_as_an_expression_runs_in_every_physical_kernel(phys_toys) -> None:
     """The registered arm voltage and pendulum acceleration give the built-in k_th's and k_w's closed
-    loop, servo and pendulum shooting to rounding (they act where the registration says, with its
+    loop, servo and pendulum shooting and open loop to rounding (they act where the registration says, with its
     sign and units), with no kernel file edited; switched off they are the built-in structure."""
     import pathlib
 
@@ -996,6 +996,13 @@ def test_a_physical_term_registered_as_an_expression_runs_in_every_physical_kern
         # switched off (neutral), the toy structure is the built-in one
         x0a = a.x_init(v | {"k_tt": 0.0, "k_wt": 0.0})
         np.testing.assert_allclose(a.cost(x0a[None], [run]), b.cost(b.x_init(v)[None], [run]), rtol=1e-12)
+    # the open loop of the same kernels (protocols.FreeRun over the physical structure)
+    fa, fb = P.FreeRun(toy), P.FreeRun(ref)
+    va, vb = v | {"k_tt": 0.3, "k_wt": 0.6}, v | {"k_th": 0.3, "k_w": 0.6}
+    ta = fa.predict(np.array([va.get(n, toy.values[n]) for n in fa.param_names]), run, (0.0, 0.0, math.pi + 0.02, 0.0))
+    tb = fb.predict(np.array([vb.get(n, ref.values[n]) for n in fb.param_names]), run, (0.0, 0.0, math.pi + 0.02, 0.0))
+    assert np.all(np.isfinite(ta.theta))
+    np.testing.assert_allclose(np.c_[ta.theta, ta.beta], np.c_[tb.theta, tb.beta], rtol=0, atol=1e-9)
 
 
 def test_a_physical_term_registered_as_an_expression_is_identified(phys_toys) -> None:

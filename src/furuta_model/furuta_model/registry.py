@@ -8,8 +8,9 @@ acts, its parameter, unit, bounds, neutral value and its term (text), and which 
   :mod:`furuta_model.effects`, compiled in :mod:`furuta_model._kernels_ext`): its score-test probe,
   the state its equation error shows against, and the magnitudes planted in generated data;
 * :class:`Physical` -- the physical real-data structure (:mod:`furuta_model.protocols`, compiled in
-  :mod:`furuta_model._kernels_real`): its physics-based start value and, where real machines need
-  them, its own bounds (an explicit override, not a second table);
+  :mod:`furuta_model._kernels_real`): its physics-based start value, where real machines need them
+  its own bounds (an explicit override, not a second table), and for a parameter outside the kernel's
+  fixed vector its term as an expression;
 * :class:`Shooting` -- the multiple-shooting discrepancy loop
   (:func:`furuta_model.discrepancy.discover_shooting`): the subsystem it belongs to and its place
   among that subsystem's candidates.
@@ -21,17 +22,23 @@ of ``furuta_model.protocols``, :data:`SHOOTING_EFFECTS` / :data:`SHOOTING_ONLY_E
 in place by :func:`register` / :func:`unregister`, so a module that imported them sees a runtime
 registration.
 
-A free-run term comes with its registration: ``FreeRun(..., kernel="<expression>")`` (a pendulum
-acceleration or a servo voltage in the parameter and the state, :mod:`furuta_model.runtime_kernels`),
-which the free-run kernels compile from it (the parameter at ``N_FULL + i`` of the extended vector,
+A term comes with its registration. ``FreeRun(..., kernel="<expression>")`` (a pendulum acceleration
+or a servo voltage in the parameter and the state, :mod:`furuta_model.runtime_kernels`) is compiled
+into the free-run kernels (the parameter at ``N_FULL + i`` of the extended vector,
 :func:`runtime_terms`), so the effect is simulated, identified, discovered and run by the plants with
 no kernel edit; the built-in free-run effects keep the terms ``_kernels.gl_step`` writes
-(``_kernels_ext.PARAM_INDEX``). What a registration cannot do: a free-run registration with neither is
-listed and refused where a kernel would compute it; the multiple-shooting loop steps the physical
-kernel, so a parameter ``discrepancy._ShootData.predict`` has no term for is refused there; the
-physical structure's parameter vector (``_kernels_real.PHYS_NAMES``) is fixed and every entry already
-has its effect, so :func:`register` refuses a new physical effect outright. ``docs/architecture.md``
-says what each host needs.
+(``_kernels_ext.PARAM_INDEX``). ``Physical(..., kernel="<expression>")`` (an arm voltage or a pendulum
+acceleration, :func:`furuta_model.runtime_kernels.physical_kernels`) is compiled into the physical
+kernels; its parameter is appended to the vector of a ``protocols.PhysicalStructure`` that switches it
+on (:func:`physical_terms`), whose closed loop, per-subsystem shooting and free run step it, so
+``protocols.fit`` and ``identify`` fit it with no kernel edit; the built-in physical effects keep the
+terms ``_kernels_real`` writes (``PHYS_NAMES``). What a registration cannot do: a free-run registration
+with neither is listed and refused where a kernel would compute it; a physical registration whose
+parameter is not in ``PHYS_NAMES`` and has no expression is refused by :func:`register`;
+``furuta-discover``'s multiple-shooting loop steps ``_kernels_real`` itself, so a parameter
+``discrepancy._ShootData.predict`` has no term for (a runtime physical term included) is refused
+there; ``plant.PhysicalPlant`` (the simulator node, the predictors) takes the fixed vector only.
+``docs/architecture.md`` says what each host needs.
 """
 from __future__ import annotations
 
