@@ -1031,6 +1031,32 @@ def test_a_physical_term_registered_as_an_expression_is_identified(phys_toys) ->
     assert r.protocol == "closed-loop"
 
 
+def test_a_physical_structure_with_a_registered_term_runs_in_a_spawned_worker(phys_toys) -> None:
+    """A closed loop over a structure with registered physical terms, pickled into a spawned worker
+    that has no registration, computes the same costs (the structure keeps its registrations)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from furuta_model import protocols as P
+
+    arm, pend = phys_toys
+    cl = P.ClosedLoop(effects=_PHYS_BASE + [arm.identifier, pend.identifier], start_time=0.5)
+    run = _closed_loop_run(_PHYS_TRUTH, _PHYS_BASE, seed=7, n=1500)
+    x = cl.x_init(_PHYS_TRUTH | {"k_tt": 0.3, "k_wt": 0.6})
+    here = cl.cost(x[None], [run])
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        there = pool.submit(_physical_cost_in_a_fresh_process, cl, x, run).result(timeout=300)
+    np.testing.assert_array_equal(there, here)
+    assert np.isfinite(here).all() and not np.array_equal(here, cl.cost(cl.x_init(_PHYS_TRUTH)[None], [run]))
+
+
+def _physical_cost_in_a_fresh_process(cl: Any, x: np.ndarray, run: Experiment) -> np.ndarray:
+    from furuta_model import registry
+
+    assert "toy_arm_spring" not in registry.EFFECT_PARAMS  # a spawned worker: no runtime registration
+    return cl.cost(x[None], [run])
+
+
 @pytest.mark.parametrize("phys, match", [
     (R.Physical(0.0, kernel="-k_tt*theta +"), "not an expression"),
     (R.Physical(0.0, kernel="1 - k_tt*theta"), "vanish"),
