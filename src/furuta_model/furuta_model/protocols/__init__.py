@@ -2,7 +2,9 @@
 
 :class:`PhysicalStructure` is the structure family's (:class:`furuta_model.family.Structure`)
 member stepped by the explicit scheme of :mod:`furuta_model._kernels_real`: the vector
-:data:`PHYS_NAMES` with the effects of its registrations switched on. A protocol turns a structure
+:data:`PHYS_NAMES` with the effects of its registrations switched on (an effect registered with its
+term as an expression, ``registry.Physical(kernel=...)``, appends its parameter and runs in
+``_kernels_real``'s source compiled with that term, :attr:`PhysicalStructure.kernels`). A protocol turns a structure
 into predictions of data and takes the structure it works on (``structure=``):
 
 * :class:`FreeRun` -- the paper's protocol over any structure of the family (a GL structure's own
