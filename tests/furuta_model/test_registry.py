@@ -1057,6 +1057,61 @@ def _physical_cost_in_a_fresh_process(cl: Any, x: np.ndarray, run: Experiment) -
     return cl.cost(x[None], [run])
 
 
+def test_a_physical_term_registered_as_an_expression_runs_in_the_plant_and_the_predictor(phys_toys, tmp_path) -> None:
+    """A physical model naming the registered terms (a result.json) loads where the registration is made,
+    and its plant (the simulator's open loop, its stepper, the predictors' closed loop) steps the terms:
+    the protocols' kernels bit for bit, the built-in k_th / k_w model to rounding; without the
+    registration it does not load."""
+    from furuta_model import protocols as P
+    from furuta_model.errors import DataError
+    from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, write_result
+    from furuta_model.plant import PhysicalPlant, make_plant
+    arm, pend = phys_toys
+    s = P.PhysicalStructure(effects=_PHYS_BASE + [pend.identifier, arm.identifier])
+    ref = P.PhysicalStructure(effects=_PHYS_BASE + ["arm_spring", "arm_velocity_coupling"])
+    v = _PHYS_TRUTH | {"k_tt": 0.3, "k_wt": 0.6}
+    vr = _PHYS_TRUTH | {"k_th": 0.3, "k_w": 0.6}
+    full = s.full_vector([v[n] for n in s.param_names])
+    values = dict(zip(s.names, map(float, full)))
+    m = IdentifiedModel("physical", values, s.identifiers, 0.002, None, None, "toy")
+    path = write_result(model_to_dict(m), tmp_path)
+    back = load_model(path)
+    plant = make_plant(back)
+    assert isinstance(plant, PhysicalPlant) and plant.terms == (arm, pend)
+    np.testing.assert_array_equal(plant.p, full)
+    run = _closed_loop_run(_PHYS_TRUTH, _PHYS_BASE, seed=8, n=2000)
+    x0 = (0.0, 0.0, math.pi + 0.02, 0.0)
+    tr = plant.simulate(run.u, x0)
+    proto = P.FreeRun(s).predict(np.array([v[n] for n in s.param_names]), run, x0)
+    np.testing.assert_array_equal(np.c_[tr.theta, tr.beta], np.c_[proto.theta, proto.beta])
+    st = plant.stepper(x0)
+    np.testing.assert_array_equal(np.array([st.step(u) for u in run.u]), tr.state())
+    rp_model = IdentifiedModel("physical", dict(zip(ref.names, map(float, ref.full_vector(
+        [vr[n] for n in ref.param_names])))), ref.identifiers, 0.002, None, None, "ref")
+    rp = make_plant(rp_model)
+    np.testing.assert_allclose(tr.state(), rp.simulate(run.u, x0).state(), rtol=0, atol=1e-9)
+    # the predictors' closed loop (the plant with the run's controller): the built-in model's to rounding
+    from furuta_model.controller import PDController
+
+    ctrl = PDController(6.0, 1.8, 30.0, 2.5, 50.0)
+    outs = []
+    for mm in (back, rp_model):
+        pc = make_plant(mm, controller=ctrl)
+        n = 1500
+        th, be, ub = np.empty(n), np.empty(n), np.empty(n)
+        ex = {k: np.ascontiguousarray(run.extras[k][:n]) for k in ("feedforward", "target_theta", "target_alpha")}
+        assert pc.call(np.ascontiguousarray(run.u[:n]), ex["feedforward"], ex["target_theta"], ex["target_alpha"],
+                       x0, (0.0, 0.0, 0.0, 0.0), th, be, ub)
+        outs.append(np.c_[th, be][pc.delay_samples:])
+    np.testing.assert_allclose(outs[0], outs[1], rtol=0, atol=1e-9)
+    with pytest.raises(DataError, match="registered at runtime"):
+        R.unregister(pend.identifier)
+        try:
+            load_model(path)
+        finally:
+            R.register(pend)
+
+
 @pytest.mark.parametrize("phys, match", [
     (R.Physical(0.0, kernel="-k_tt*theta +"), "not an expression"),
     (R.Physical(0.0, kernel="1 - k_tt*theta"), "vanish"),

@@ -266,10 +266,10 @@ class PhysicalStepper:
     sample k and takes ``u[k]`` into the delay line, so the next call returns sample k + 1. The same
     compiled step as :meth:`PhysicalPlant.simulate`, over the delay line only: bit for bit its samples."""
 
-    def __init__(self, p: NDArray[np.float64], ts: float, x0: Sequence[float] = _REST) -> None:
+    def __init__(self, p: NDArray[np.float64], ts: float, x0: Sequence[float] = _REST, kernels: Any = None) -> None:
         from . import _kernels_real as kr
 
-        self._sim = kr.open_loop_sim
+        self._sim = (kr if kernels is None else kernels).open_loop_sim
         self.p, self.ts = p, ts
         dl = p[kr.I_DELAY] / ts
         self._m = int(math.floor(dl))
@@ -309,14 +309,22 @@ class PhysicalPlant:
 
     structure = "physical"
 
-    def __init__(self, vector: NDArray[np.float64], ts: float, controller: Any = None) -> None:
+    def __init__(self, vector: NDArray[np.float64], ts: float, controller: Any = None, terms: Sequence[Any] = ()
+                 ) -> None:
         from . import _kernels_real as kr
 
+        if terms:  # registrations with a Physical.kernel, their parameters after PHYS_NAMES (IdentifiedModel.vector)
+            from . import runtime_kernels
+
+            kr = runtime_kernels.physical_kernels(tuple(terms))
         self._kr = kr
+        #: The registrations whose terms it steps (their parameters after ``PHYS_NAMES`` in :attr:`p`).
+        self.terms: tuple[Any, ...] = tuple(terms)
         self.p = np.ascontiguousarray(vector, dtype=np.float64)
-        if self.p.shape != (len(kr.PHYS_NAMES),) or not np.all(np.isfinite(self.p)):
-            raise InvalidInputError(f"physical parameters must be {len(kr.PHYS_NAMES)} finite numbers "
-                                    f"({', '.join(kr.PHYS_NAMES)})")
+        names = kr.PHYS_NAMES + tuple(s.param for s in terms)
+        if self.p.shape != (len(names),) or not np.all(np.isfinite(self.p)):
+            raise InvalidInputError(f"physical parameters must be {len(names)} finite numbers "
+                                    f"({', '.join(names)})")
         ts = _check_ts(ts)
         if not kr.valid(self.p, ts):
             raise InvalidInputError("physical parameters are not simulable (a < 0, b > 0, gl > 0, delay within "
@@ -344,7 +352,7 @@ class PhysicalPlant:
 
     def stepper(self, x0: Sequence[float] = _REST) -> PhysicalStepper:
         """:class:`PhysicalStepper` from the state ``x0`` at sample 0."""
-        return PhysicalStepper(self.p, self.ts, x0)
+        return PhysicalStepper(self.p, self.ts, x0, self._kr)
 
     def run(self, h: Any, a: int, x0: NDArray[np.float64], steps: int,
             filt: tuple[float, float, float, float] | None = None, u_channel: str = "u",
@@ -419,7 +427,7 @@ def make_plant(model: Any, *, ts: float | None = None, controller: Any = None,
     if isinstance(model, IdentifiedModel):
         tsv = float(ts if ts is not None else model.ts)
         if model.structure == "physical":
-            return PhysicalPlant(model.vector(), tsv, controller)
+            return PhysicalPlant(model.vector(), tsv, controller, model.physical_terms())
         if controller is not None:
             raise InvalidInputError(f"a controller in the loop needs the physical structure; the {model.structure} "
                                     "model is driven by the voltage")

@@ -37,7 +37,9 @@ with neither is listed and refused where a kernel would compute it; a physical r
 parameter is not in ``PHYS_NAMES`` and has no expression is refused by :func:`register`;
 ``furuta-discover``'s multiple-shooting loop steps ``_kernels_real`` itself, so a parameter
 ``discrepancy._ShootData.predict`` has no term for (a runtime physical term included) is refused
-there; ``plant.PhysicalPlant`` (the simulator node, the predictors) takes the fixed vector only.
+there; a real-data configuration (``protocols.RealDataConfig``) accepts the built-in physical
+effects only. A physical model naming a runtime term loads (``io.results.load_model``) and runs in
+``plant.PhysicalPlant`` only where the same registration is made.
 ``docs/architecture.md`` says what each host needs.
 """
 from __future__ import annotations
@@ -53,7 +55,7 @@ from .params import PARAM_NAMES
 
 __all__ = [
     "FreeRun", "Physical", "Shooting", "EffectSpec", "Effect", "register", "unregister", "spec", "specs",
-    "candidates", "runtime_terms", "physical_terms", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
+    "candidates", "runtime_terms", "physical_terms", "physical_layout", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
     "SIGNATURE", "SUBSYSTEMS",
 ]
 
@@ -475,6 +477,15 @@ def physical_terms() -> tuple[EffectSpec, ...]:
     order (a structure that switches some on appends their parameters to its vector, arm terms first:
     :func:`furuta_model.runtime_kernels.physical_layout`)."""
     return tuple(s for s in _SPECS.values() if s.physical is not None and s.physical.kernel is not None)
+
+
+def physical_layout(effects: Any) -> tuple[EffectSpec, ...]:
+    """The registrations with a ``Physical.kernel`` among ``effects`` (identifiers), in the order their
+    parameters follow the physical kernel's fixed vector: the arm terms, then the pendulum terms, each
+    in registration order (:mod:`furuta_model._kernels_real`'s hook block)."""
+    on = set(effects)
+    terms = [s for s in physical_terms() if s.identifier in on]
+    return tuple(s for s in terms if s.subsystem == "servo") + tuple(s for s in terms if s.subsystem != "servo")
 
 
 def spec(identifier: str) -> EffectSpec:

@@ -456,7 +456,7 @@ class _Stream:
             p = self._fitted_plant.p
             from ._kernels_real import PHYS_NAMES
             q, shifted = lead_in_applied(p, PHYS_NAMES, self.lead_in_estimate, means)
-            new = PhysicalPlant(q, self._fitted_plant.ts, self._fitted_plant.controller)
+            new = PhysicalPlant(q, self._fitted_plant.ts, self._fitted_plant.controller, self._fitted_plant.terms)
         except FurutaError as e:
             self.notes.append(("warning", f"lead-in zero not applied, the fitted constants kept: {e}"))
             return

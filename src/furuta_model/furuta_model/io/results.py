@@ -579,13 +579,23 @@ class IdentifiedModel:
             raise DataError(f"model from {self.source} is the {self.structure} structure, not the paper's six")
         return FurutaParams(**{k: float(self.params[k]) for k in ("alpha", "a", "b", "gl", "d", "k")})
 
+    def physical_terms(self) -> tuple[Any, ...]:
+        """The registrations with a term expression (``registry.Physical.kernel``) among the effects, in
+        the order their parameters follow ``PHYS_NAMES`` in :meth:`vector` (``registry.physical_layout``)."""
+        from .. import registry
+
+        return registry.physical_layout(self.effects)
+
     def vector(self) -> NDArray[np.float64]:
-        """The physical structure's full parameter vector, in ``PHYS_NAMES`` order."""
+        """The physical structure's full parameter vector: ``PHYS_NAMES`` order, then the parameters of
+        its effects registered with a term expression (:meth:`physical_terms`)."""
         from .._kernels_real import NEUTRAL, PHYS_NAMES
 
         if self.structure != "physical":
             raise DataError(f"model from {self.source} is the paper's structure, not the physical one")
-        return np.array([float(self.params.get(n, NEUTRAL.get(n, 0.0))) for n in PHYS_NAMES])
+        terms = self.physical_terms()
+        return np.array([float(self.params.get(n, NEUTRAL.get(n, 0.0))) for n in PHYS_NAMES]
+                        + [float(self.params.get(s.param, s.neutral)) for s in terms])
 
     def describe(self) -> str:
         """One line for logs."""
@@ -683,9 +693,13 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     if isinstance(st, Mapping) and st.get("name") == "physical":
         vals = dict(st.get("values") or {})
         vals.update({k: float(v) for k, v in (d.get("params") or {}).items()})
-        unknown = sorted(set(vals) - set(PHYS_NAMES))
+        from .. import registry
+
+        known = PHYS_NAMES + tuple(s.param for s in registry.physical_layout(st.get("effects") or ()))
+        unknown = sorted(set(vals) - set(known))
         if unknown:
-            raise DataError(f"{source}: unknown physical parameters {unknown}; known {list(PHYS_NAMES)}")
+            raise DataError(f"{source}: unknown physical parameters {unknown}; known {list(known)} (an effect "
+                            f"registered at runtime loads only where the same registration was made)")
         bad = [k for k, v in vals.items() if v is None or not math.isfinite(float(v))]
         if bad:
             raise DataError(f"{source}: parameters {bad} are not finite numbers")

@@ -67,9 +67,7 @@ class PhysicalStructure(Structure):
         self._effects: tuple[str, ...] = effects
         # registrations with a term expression that are switched on: kept (a spawned worker compiles the
         # same kernels without the registration), arm terms first (runtime_kernels.physical_layout)
-        on_terms = [s for s in _registry.physical_terms() if s.identifier in effects]
-        self._terms: tuple[Any, ...] = tuple(s for s in on_terms if s.subsystem == "servo") + tuple(
-            s for s in on_terms if s.subsystem != "servo")
+        self._terms: tuple[Any, ...] = _registry.physical_layout(effects)
         #: The kernels' whole vector: :data:`PHYS_NAMES`, then the switched-on expression terms' parameters.
         self.names: tuple[str, ...] = PHYS_NAMES + tuple(s.param for s in self._terms)
         #: The arm's and the pendulum's vectors of the per-subsystem shooting (the same appended terms).
