@@ -592,14 +592,20 @@ def test_multiple_shooting_wraps_the_physical_free_run() -> None:
     assert r @ r == pytest.approx(c_true, rel=1e-9)
 
 
-@pytest.mark.parametrize("optimizer", ["fogwo", "de"])
-def test_global_search_then_least_squares_over_the_closed_loop(planted, optimizer) -> None:
-    exp, truth = planted[0]
+def _cl_truth(truth):
+    """A closed loop with five free parameters (a, b, gl, d and the two effects' k_acc, delay; the rest
+    fixed at the truth) over the planted structure, and the true vector."""
     s = P.PhysicalStructure(effects=["arm_acceleration_coupling", "input_delay"],
                             fixed={k: v for k, v in truth.items() if k not in ("a", "b", "gl", "d", "k_acc", "delay")},
                             bounds={"gl": (100.0, 160.0), "b": (15.0, 35.0), "a": (-10.0, -0.5), "d": (0.0, 1.0)})
     cl = P.ClosedLoop(structure=s, start_time=0.5)
-    x_true = np.array([truth[n] for n in s.param_names])
+    return cl, np.array([truth[n] for n in s.param_names])
+
+
+@pytest.mark.parametrize("optimizer", ["fogwo", "de"])
+def test_global_search_then_least_squares_over_the_closed_loop(planted, optimizer) -> None:
+    exp, truth = planted[0]
+    cl, x_true = _cl_truth(truth)
     th, be, _, ok = cl.simulate(x_true, exp)
     assert ok
     data = [Experiment(exp.name, exp.ts, exp.u, th, be, source=exp.source, extras=exp.extras)]
@@ -611,18 +617,14 @@ def test_global_search_then_least_squares_over_the_closed_loop(planted, optimize
     assert np.array_equal(r.x, r2.x) and r.fun < float(cl.cost(cl.x_init()[None], data).sum())
     # the start state at 0.5 s comes from smoothed rates, so the optimum sits near (not at) the truth
     assert f.fun <= float(cl.cost(x_true[None], data).sum())
-    for k, v in zip(s.param_names, x_true):
+    for k, v in zip(cl.param_names, x_true):
         assert f.params[k] == pytest.approx(v, rel=2e-2, abs=2e-4), k
 
 
 def _cl_planted_data(planted):
     """The search test's closed loop (five free parameters) and its data simulated at the truth."""
     exp, truth = planted[0]
-    s = P.PhysicalStructure(effects=["arm_acceleration_coupling", "input_delay"],
-                            fixed={k: v for k, v in truth.items() if k not in ("a", "b", "gl", "d", "k_acc", "delay")},
-                            bounds={"gl": (100.0, 160.0), "b": (15.0, 35.0), "a": (-10.0, -0.5), "d": (0.0, 1.0)})
-    cl = P.ClosedLoop(structure=s, start_time=0.5)
-    x_true = np.array([truth[n] for n in s.param_names])
+    cl, x_true = _cl_truth(truth)
     data = []
     for i, (e, _) in enumerate(planted):
         th, be, _, ok = cl.simulate(x_true, e)

@@ -183,6 +183,19 @@ def _stream(eng, u):
     return outs
 
 
+def _blocks_then_one_step(cfg, u, tr):
+    """A lockstep engine stepped in uneven blocks over ``u`` equals ``tr`` bit for bit; returns the
+    output of one single step (0 V) after the blocks, which must continue the same run."""
+    blk = SimEngine(replace(cfg, mode="lockstep"))
+    got = []
+    for a, b in ((0, 3), (3, 700), (700, 1500)):
+        got += blk.step_block(u[a:b])[0]
+    np.testing.assert_array_equal([o.theta for o in got], tr.theta)
+    np.testing.assert_array_equal([o.beta_dot for o in got], tr.beta_dot)
+    blk.command(0.0)
+    return blk.step()[0]
+
+
 def test_physical_model_file_steps_the_offline_simulation_sample_by_sample(physical_result, physical_model) -> None:
     """The engine given a physical result.json: every sample (one step at a time, and in blocks) is the
     core's offline open-loop simulation of the applied voltages, from the configured state at sample 0."""
@@ -201,15 +214,8 @@ def test_physical_model_file_steps_the_offline_simulation_sample_by_sample(physi
     assert not tr.diverged and np.max(np.abs(tr.beta - 0.1)) > 0.05
     for o, k in zip(outs, range(u.size)):
         assert (o.k, o.theta, o.omega, o.beta, o.beta_dot) == (k, tr.theta[k], tr.omega[k], tr.beta[k], tr.beta_dot[k])
-    blk = SimEngine(replace(cfg, mode="lockstep"))
-    got = []
-    for a, b in ((0, 3), (3, 700), (700, 1500)):
-        got += blk.step_block(u[a:b])[0]
-    np.testing.assert_array_equal([o.theta for o in got], tr.theta)
-    np.testing.assert_array_equal([o.beta_dot for o in got], tr.beta_dot)
     # a single step after blocks continues the same run
-    blk.command(0.0)
-    nxt = blk.step()[0]
+    nxt = _blocks_then_one_step(cfg, u, tr)
     ref = make_plant(physical_model()).simulate(np.r_[applied, 0.0], (0.0, 0.0, 0.1, 0.0))
     assert nxt.theta == ref.theta[-1] and nxt.beta == ref.beta[-1]
 
@@ -256,14 +262,7 @@ def test_effect_model_file_steps_the_offline_simulation(effect_result, effect_mo
     assert not tr.diverged and np.max(np.abs(tr.beta - 0.1)) > 0.05
     np.testing.assert_allclose([o.theta for o in outs], tr.theta, rtol=0, atol=1e-12)
     np.testing.assert_allclose([o.beta for o in outs], tr.beta, rtol=0, atol=1e-12)
-    blk = SimEngine(replace(cfg, mode="lockstep"))
-    got = []
-    for a, b in ((0, 3), (3, 700), (700, 1500)):
-        got += blk.step_block(u[a:b])[0]
-    np.testing.assert_array_equal([o.theta for o in got], tr.theta)
-    np.testing.assert_array_equal([o.beta_dot for o in got], tr.beta_dot)
-    blk.command(0.0)
-    nxt = blk.step()[0]
+    nxt = _blocks_then_one_step(cfg, u, tr)
     ref = simulate_with_effects(PAPER_PARAMS, eff, np.r_[applied, 0.0], memory=50, x0=(0.0, 0.0, 0.1, 0.0))
     assert nxt.theta == pytest.approx(ref.theta[-1], abs=1e-12) and nxt.beta == pytest.approx(ref.beta[-1], abs=1e-12)
     with pytest.raises(InvalidInputError, match="not used"):
