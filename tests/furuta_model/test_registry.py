@@ -1130,3 +1130,48 @@ def test_bad_physical_terms_are_refused(phys, match) -> None:
     with pytest.raises(InvalidInputError, match="taken"):
         R.register(dataclasses.replace(arm, param="k_th"))
     assert arm.identifier not in R.EFFECT_PARAMS
+
+
+def _phys_drag() -> R.EffectSpec:
+    """An arm drag no shooting registration has (the physical structure's c_q has none), registered as
+    a physical expression with a servo shooting host."""
+    return R.EffectSpec("toy_arm_sq_drag", "toy: quadratic arm drag", "servo", "c_qt", "V s^2/rad^2", 0.0,
+                        (0.0, 0.5), "servo input - c_qt*omega*|omega|",
+                        physical=R.Physical(0.0, kernel="-c_qt*omega*abs(omega)"), shooting=R.Shooting("servo"))
+
+
+@pytest.fixture
+def phys_drag():
+    s = R.register(_phys_drag())
+    try:
+        yield s
+    finally:
+        R.unregister(s.identifier)
+
+
+def test_a_physical_term_registered_as_an_expression_is_named_by_discover_shooting(phys_drag) -> None:
+    """furuta-discover's shooting loop offers the registered physical term (its parameter on the
+    loop protocol's structure), names it on closed-loop data where it is planted, recovers its value,
+    and does not name it where it is not."""
+    from furuta_model.discrepancy import _ShootData, discover_shooting
+
+    sp = phys_drag
+    assert sp.identifier in R.candidates("multiple-shooting")
+    base = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0}
+    value = float(np.random.default_rng(41).uniform(0.03, 0.08))
+    cands = ["arm_acceleration_coupling", "arm_coulomb_friction", sp.identifier]
+    for planted, seeds in ((True, (41, 42, 43)), (False, (44, 45, 46))):
+        truth = base | ({"c_qt": value} if planted else {})
+        eff = ["arm_acceleration_coupling"] + ([sp.identifier] if planted else [])
+        exps = [_closed_loop_run(truth, eff, seed=s, n=5000) for s in seeds]
+        d = _ShootData(exps[:1], "servo", 100, None, 0.5)
+        assert d.protocol.param_names[-1] == "c_qt"
+        res = discover_shooting(exps[:2], exps[2:], max_effects=3, candidates=cands)
+        if planted:
+            assert res.named_effects == ("arm_acceleration_coupling", sp.identifier)
+            assert abs(res.final["servo"].params["c_qt"] - value) < 0.2 * value
+            assert res.as_dict()["effect_library"][sp.identifier]["param"] == "c_qt"
+            assert res.closed_loop is not None and res.closed_loop["final"]["theta_fit"] > res.closed_loop["base"][
+                "theta_fit"]
+        else:
+            assert res.named_effects == ("arm_acceleration_coupling",)

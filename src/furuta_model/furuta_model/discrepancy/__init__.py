@@ -61,7 +61,8 @@ from .residuals import SLOW_RATIO, analyse_residuals, equation_errors, unexplain
 from .restate import RESTATE_ROUNDS, _restate
 from .shooting import (SHOOTING_CRITERION, SHOOTING_MIN_FIT_GAIN, ShootingDiscoveryResult, ShootingStep,
                        discover_shooting, shooting_library)
-from .shooting_data import SHOOTING_BASE, SHOOTING_TERMS, _shoot_start, _ShootData, shooting_bounds
+from .shooting_data import (SHOOTING_BASE, SHOOTING_TERMS, _shoot_start, _ShootData, shooting_bounds,
+                            shooting_physical_terms)
 from .shooting_fit import ShootingFit, fit_shooting
 
 # Private names re-exported for their users outside the package: _Data, _fits, _restate
@@ -73,5 +74,5 @@ __all__ = [
     "fit_structure", "analyse_residuals", "score_candidates", "unexplained_structure", "planted_experiments",
     "PLANT_RANGES", "equation_errors", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "SHOOTING_BASE", "SHOOTING_CRITERION", "SHOOTING_MIN_FIT_GAIN", "ShootingFit",
     "ShootingStep", "ShootingDiscoveryResult", "discover_shooting", "fit_shooting", "shooting_bounds",
-    "SHOOTING_TERMS", "shooting_library", "SIGNATURE",
+    "SHOOTING_TERMS", "shooting_physical_terms", "shooting_library", "SIGNATURE",
 ]

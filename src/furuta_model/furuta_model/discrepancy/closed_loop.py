@@ -17,13 +17,13 @@ def closed_loop_heldout(params: Mapping[str, float], experiments: Sequence[Exper
     controller or references.
 
     The two subsystems' parameters (names of :data:`SHOOTING_EFFECTS`; the paper's ``k omega cos(beta)``
-    is the physical structure's ``k_w``) are put together in :class:`furuta_model.protocols.ClosedLoop`
+    is the physical structure's ``k_w``; a registered physical expression's parameter switches it on) are put together in :class:`furuta_model.protocols.ClosedLoop`
     (every other term at its neutral value) and each run is simulated from ``start_time`` with its own
     controller in the loop, as in ``docs/real-data.md``. Returns ``theta_fit``/``beta_fit`` (mean %),
     ``theta_gap``/``beta_gap`` (100 - fit, None if a run diverged), per-run fits (None: diverged)
     and ``diverged`` (how many runs).
     """
-    from .. import _kernels_real as _kr
+    from .. import registry as _registry
     from ..errors import FurutaError
     from ..io.csv_import import controller_of
     from ..protocols import ALL_EFFECTS, ClosedLoop
@@ -34,8 +34,11 @@ def closed_loop_heldout(params: Mapping[str, float], experiments: Sequence[Exper
             return None
     except FurutaError:
         return None
-    cl = ClosedLoop(effects=ALL_EFFECTS, start_time=start_time, smoothing=smoothing)
-    vals = {n: float(_kr.NEUTRAL.get(n, 0.0)) for n in cl.param_names}
+    from .shooting_data import _neutral, shooting_physical_terms
+
+    extra = tuple(e for e in shooting_physical_terms() if _registry.spec(e).param in params)
+    cl = ClosedLoop(effects=ALL_EFFECTS + extra, start_time=start_time, smoothing=smoothing)
+    vals = {n: _neutral(n) for n in cl.param_names}
     vals.update({("k_w" if k == "k" else k): float(v) for k, v in params.items()})
     x = np.array([vals[n] for n in cl.param_names])
     th_f: list[Optional[float]] = []

@@ -42,11 +42,13 @@ from ..registry import SHOOTING_EFFECTS
 
 # SHOOTING_EFFECTS ({subsystem: {effect: parameter}}) and SHOOTING_ONLY_EFFECTS (candidates the free-run
 # library does not hold) are the registry's multiple-shooting views (furuta_model.registry).
-#: Parameters the shooting loop accepts, per subsystem (a registered effect whose parameter is not here
-#: is refused). :class:`_ShootData` runs the protocols' multiple shooting
-#: (:class:`~furuta_model.protocols.ShootingPendulum` / ``ShootingServo``, the compiled
-#: ``_kernels_real.ms_pendulum`` / ``ms_servo``), so a term must first be in that kernel's vector
-#: (``PEND_NAMES`` / ``SERVO_NAMES``).
+#: Built-in parameters the shooting loop accepts, per subsystem: the terms of the compiled
+#: ``_kernels_real.ms_pendulum`` / ``ms_servo`` (``PEND_NAMES`` / ``SERVO_NAMES``) that have a shooting
+#: registration. :class:`_ShootData` runs the protocols' multiple shooting
+#: (:class:`~furuta_model.protocols.ShootingPendulum` / ``ShootingServo``), so it also accepts a
+#: registered physical expression (``registry.Physical(kernel=...)`` with ``registry.Shooting`` of its
+#: subsystem, :func:`shooting_physical_terms`): its parameter is appended to the protocol's vector. Any
+#: other registered shooting effect is refused.
 SHOOTING_TERMS: dict[str, frozenset[str]] = {
     "pendulum": frozenset({"k_acc", "k_cf", "c_pend", "grav_off", "g_th"}),
     "servo": frozenset({"c_arm", "r_react", "u_off", "delay", "dead_zone", "k_th", "v_arm", "c_s"}),
@@ -95,16 +97,35 @@ def _shoot_start(name: str) -> float:
 
 
 
+def shooting_physical_terms(subsystem: str | None = None) -> tuple[str, ...]:
+    """Identifiers of the registered shooting candidates whose term is a physical expression
+    (``registry.Physical(kernel=...)`` with ``registry.Shooting`` of the effect's own subsystem), in
+    registration order; only those of ``subsystem`` if given. The shooting loop switches them on in its
+    protocols' structure (:func:`_loop_protocol`), so their parameters are entries of its vector."""
+    return tuple(s.identifier for s in _registry.physical_terms()
+                 if s.shooting is not None and s.shooting.subsystem == s.subsystem
+                 and (subsystem is None or s.subsystem == subsystem))
+
+
+
+def _neutral(name: str) -> float:
+    """Switched-off value of an entry of the loop's vector (a registered term's: its neutral value)."""
+    if name in _kr.NEUTRAL or name in _kr.PHYS_NAMES:
+        return float(_kr.NEUTRAL.get(name, 0.0))
+    return float(_registry.spec(name).neutral)
+
+
+
 def _check_shooting_term(effect: str) -> None:
-    """Refuse a shooting candidate whose parameter :meth:`_ShootData.predict` has no term for."""
+    """Refuse a shooting candidate whose parameter :meth:`_ShootData.predict` has no term for: neither
+    in :data:`SHOOTING_TERMS` nor a registered physical expression of its subsystem."""
     sp = _registry.spec(effect)
     sub = sp.shooting.subsystem if sp.shooting is not None else None
-    if sub is None or sp.param not in SHOOTING_TERMS[sub]:
+    if sub is None or (sp.param not in SHOOTING_TERMS[sub] and sp.identifier not in shooting_physical_terms(sub)):
         raise InvalidInputError(
             f"effect {sp.identifier!r} is registered for {sub} multiple shooting but the shooting loop "
-            f"(_ShootData.predict) has no term for its parameter {sp.param!r}: add the term to the physical kernel "
-            f"furuta_model/_kernels_real.py (_pend_acc or _arm_acc, its name in PEND_NAMES or SERVO_NAMES) and the "
-            f"parameter to SHOOTING_TERMS in furuta_model/discrepancy/shooting_data.py (docs/architecture.md, "
+            f"(_ShootData.predict) has no term for its parameter {sp.param!r}: give its term as "
+            f"registry.Physical(kernel=\"<expression>\") with subsystem {sub!r} (docs/architecture.md, "
             f"'How to add an effect')")
 
 
@@ -113,7 +134,8 @@ def _loop_protocol(subsystem: str, horizon: int, smoothing: Any, start_time: flo
     """The protocol the shooting loop runs: :class:`~furuta_model.protocols.ShootingPendulum` or
     ``ShootingServo`` (horizon ``horizon``, window start states from the smoothed measurement and the
     smoothed central rate, the protocols' defaults) over a
-    :class:`~furuta_model.protocols.PhysicalStructure` with every effect switched on, so every entry
+    :class:`~furuta_model.protocols.PhysicalStructure` with every effect switched on (the built-in ones
+    and the registered physical expressions of :func:`shooting_physical_terms`), so every entry
     of the subsystem's kernel vector is a free parameter (:meth:`_ShootData.x` holds the ones a fit
     does not use at their neutral values). ``smoothing`` is used as given for both subsystems: its
     ``pendulum_cutoff`` is not applied to the pendulum (the loop's drive signals have always been
@@ -124,8 +146,11 @@ def _loop_protocol(subsystem: str, horizon: int, smoothing: Any, start_time: flo
 
     cls = ShootingPendulum if subsystem == "pendulum" else ShootingServo
     sm = dataclasses.replace(smoothing, pendulum_cutoff=None) if smoothing.pendulum_cutoff is not None else smoothing
-    proto = cls(horizon=horizon, smoothing=sm, start_time=start_time, structure=PhysicalStructure())
-    if proto.param_names != (_kr.PEND_NAMES if subsystem == "pendulum" else _kr.SERVO_NAMES):
+    from ..protocols import ALL_EFFECTS
+
+    structure = PhysicalStructure(effects=ALL_EFFECTS + shooting_physical_terms(subsystem))
+    proto = cls(horizon=horizon, smoothing=sm, start_time=start_time, structure=structure)
+    if proto.param_names != (structure.pend_names if subsystem == "pendulum" else structure.servo_names):
         raise AssertionError(f"the {subsystem} shooting protocol does not free its whole kernel vector: "
                              f"{proto.param_names}")
     return proto
@@ -207,7 +232,7 @@ class _ShootData:
         """The protocol's parameter vector (the subsystem's kernel vector,
         :data:`~furuta_model._kernels_real.PEND_NAMES` or ``SERVO_NAMES``) from ``p``: a parameter not
         given at its neutral value; the paper's ``k`` is the kernel's ``k_w``."""
-        q = {n: float(p[n]) if n in p else _kr.NEUTRAL.get(n, 0.0) for n in self.protocol.param_names}
+        q = {n: float(p[n]) if n in p else _neutral(n) for n in self.protocol.param_names}
         if self.subsystem == "pendulum":
             q["k_w"] = float(p.get("k", 0.0))
         return np.array([q[n] for n in self.protocol.param_names])
@@ -220,7 +245,7 @@ class _ShootData:
         depend on the column order (the figures would move in their last digits)."""
         import copy
 
-        held = {n: _kr.NEUTRAL.get(n, 0.0) for n in self.protocol.param_names}
+        held = {n: _neutral(n) for n in self.protocol.param_names}
         held.update({("k_w" if n == "k" else n): float(v) for n, v in fixed.items()})
         pr = copy.copy(self.protocol)  # shares its cache of signals (they do not depend on the values)
         pr._use(pr.structure.with_values(held))
