@@ -1175,3 +1175,34 @@ def test_a_physical_term_registered_as_an_expression_is_named_by_discover_shooti
                 "theta_fit"]
         else:
             assert res.named_effects == ("arm_acceleration_coupling",)
+
+
+def test_a_physical_term_registered_as_an_expression_is_identified_on_real_data_configs(phys_drag, tmp_path) -> None:
+    """RealDataConfig.effects takes the registered physical term: identify_real fits its parameter,
+    real_result_to_dict records it after PHYS_NAMES (the structure's own names) and load_model reads
+    the result.json back with it."""
+    import json
+    import warnings
+
+    from furuta_model import protocols as P
+    from furuta_model.io.results import load_model, real_result_to_dict, write_result
+
+    sp = phys_drag
+    value = 0.05
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "c_qt": value}
+    eff = ("arm_acceleration_coupling", sp.identifier)
+    exps = [_closed_loop_run(truth, list(eff), seed=s, n=4000) for s in (51, 52, 53)]
+    cfg = P.RealDataConfig(effects=eff, start_time=0.5, curriculum=(500, None), max_nfev=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res = P.identify_real(exps[:2], exps[2:], cfg)
+    assert res.fits["closed_loop"].params["c_qt"] == pytest.approx(value, rel=0.1)
+    d = real_result_to_dict(res, train=exps[:2], test=exps[2:])
+    st = d["structure"]
+    assert st["param_names"] == list(P.PHYS_NAMES) + ["c_qt"] and st["effects"] == list(eff)
+    assert "c_qt" in d["params"] and d["params"]["c_qt"] == st["values"]["c_qt"] == res.fits["closed_loop"].params["c_qt"]
+    m = load_model(write_result(json.loads(json.dumps(d, default=float)), tmp_path))
+    assert m.physical_terms() == (sp,) and m.params["c_qt"] == d["params"]["c_qt"]
+    v = m.vector()
+    assert v.shape == (len(P.PHYS_NAMES) + 1,) and v[-1] == d["params"]["c_qt"]
+    np.testing.assert_array_equal(v[:-1], [st["values"][n] for n in P.PHYS_NAMES])

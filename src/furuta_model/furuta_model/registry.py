@@ -35,10 +35,10 @@ on (:func:`physical_terms`), whose closed loop, per-subsystem shooting and free 
 terms ``_kernels_real`` writes (``PHYS_NAMES``). What a registration cannot do: a free-run registration
 with neither is listed and refused where a kernel would compute it; a physical registration whose
 parameter is not in ``PHYS_NAMES`` and has no expression is refused by :func:`register`;
-``furuta-discover``'s multiple-shooting loop steps ``_kernels_real`` itself, so a parameter
-``discrepancy._ShootData.predict`` has no term for (a runtime physical term included) is refused
-there; a real-data configuration (``protocols.RealDataConfig``) accepts the built-in physical
-effects only. A physical model naming a runtime term loads (``io.results.load_model``) and runs in
+``furuta-discover``'s multiple-shooting loop runs the shooting protocols, so it takes a runtime
+physical term registered with ``Shooting`` of its own subsystem and refuses any other parameter
+``discrepancy._ShootData.predict`` has no term for; a real-data configuration
+(``protocols.RealDataConfig``) takes the runtime physical terms by identifier. A physical model naming a runtime term loads (``io.results.load_model``) and runs in
 ``plant.PhysicalPlant`` only where the same registration is made.
 ``docs/architecture.md`` says what each host needs.
 """

@@ -255,7 +255,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
     timing : mapping, optional
         Extra wall times in s (``read``, ``report``); ``optimise`` is the pipeline's own.
     """
-    from ..protocols import PHYS_NAMES, RealDataConfig
+    from ..protocols import RealDataConfig
 
     cfg = dict(result.config)
     main_proto = str(cfg.get("protocol", "closed-loop"))
@@ -265,7 +265,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
     rc = RealDataConfig(**_config_kwargs(cfg))
     sv, pe, cl = rc.structures()
     names, full, cost = _real_main_fit(result, main, cl)
-    values = dict(zip(PHYS_NAMES, map(float, full)))
+    values = dict(zip(cl.structure.names, map(float, full)))  # PHYS_NAMES, then registered terms' parameters
     params = {n: values[n] for n in names}
     stages = [result.fits[k] for k in ("servo", "pendulum") if k in result.fits]
     stages += list(result.fits.get("closed_loop_stages", []))
@@ -286,7 +286,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "param_names": list(names),
         "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
         "structure": {"name": "physical", "effects": list(rc.effects), "values": values,
-                      "param_names": list(PHYS_NAMES), "integer_order": True},
+                      "param_names": list(cl.structure.names), "integer_order": True},
         "protocol": _real_protocol(main_proto, main, rc, cl),
         "controller": None if rc.controller is None else rc.controller.as_dict(),
         "memory": None,

@@ -35,7 +35,8 @@ class RealDataConfig:
         paper's structure and protocol (reported for comparison, it fails on closed-loop data).
     structure : {"physical", "paper"}
     effects : tuple of str
-        Effects of :data:`ALL_EFFECTS` switched on.
+        Effects switched on: of :data:`ALL_EFFECTS`, or physical terms registered with
+        ``registry.Physical(kernel=...)`` (their parameters follow ``PHYS_NAMES`` in ``result.json``).
     delay : float
         Start value of the input delay, s (fitted with the ``input_delay`` effect).
     controller : PDController or None
@@ -114,9 +115,10 @@ class RealDataConfig:
             raise ConfigError(f"config key 'protocol' must be one of {list(PROTOCOL_NAMES)}, got {self.protocol!r}")
         if self.structure not in ("physical", "paper"):
             raise ConfigError(f"config key 'structure' must be 'physical' or 'paper', got {self.structure!r}")
-        bad = [e for e in self.effects if e not in ALL_EFFECTS]
+        bad = [e for e in self.effects if e not in EFFECT_PARAMS]  # built-in, or registered with Physical(kernel=)
         if bad:
-            raise ConfigError(f"config key 'effects': unknown {bad}; known {list(ALL_EFFECTS)}")
+            raise ConfigError(f"config key 'effects': unknown {bad}; known {list(ALL_EFFECTS)} and the physical terms "
+                              f"registered with registry.Physical(kernel=...)")
         if isinstance(self.delay, bool) or not isinstance(self.delay, (int, float)) or not 0 <= self.delay <= 0.1:
             raise ConfigError(f"config key 'delay' must be a start value in s within [0, 0.1], got {self.delay!r}")
         for k, lo in (("pendulum_horizon", 2), ("servo_horizon", 2), ("max_nfev", 1)):
