@@ -1200,7 +1200,8 @@ def test_a_physical_term_registered_as_an_expression_is_identified_on_real_data_
     d = real_result_to_dict(res, train=exps[:2], test=exps[2:])
     st = d["structure"]
     assert st["param_names"] == list(P.PHYS_NAMES) + ["c_qt"] and st["effects"] == list(eff)
-    assert "c_qt" in d["params"] and d["params"]["c_qt"] == st["values"]["c_qt"] == res.fits["closed_loop"].params["c_qt"]
+    fitted = res.fits["closed_loop"].params["c_qt"]
+    assert d["params"]["c_qt"] == st["values"]["c_qt"] == fitted
     m = load_model(write_result(json.loads(json.dumps(d, default=float)), tmp_path))
     assert m.physical_terms() == (sp,) and m.params["c_qt"] == d["params"]["c_qt"]
     v = m.vector()

@@ -38,8 +38,9 @@ parameter is not in ``PHYS_NAMES`` and has no expression is refused by :func:`re
 ``furuta-discover``'s multiple-shooting loop runs the shooting protocols, so it takes a runtime
 physical term registered with ``Shooting`` of its own subsystem and refuses any other parameter
 ``discrepancy._ShootData.predict`` has no term for; a real-data configuration
-(``protocols.RealDataConfig``) takes the runtime physical terms by identifier. A physical model naming a runtime term loads (``io.results.load_model``) and runs in
-``plant.PhysicalPlant`` only where the same registration is made.
+(``protocols.RealDataConfig``) takes the runtime physical terms by identifier. A physical model
+naming a runtime term loads (``io.results.load_model``) and runs in ``plant.PhysicalPlant`` only where
+the same registration is made.
 ``docs/architecture.md`` says what each host needs.
 """
 from __future__ import annotations

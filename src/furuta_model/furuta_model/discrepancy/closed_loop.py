@@ -17,7 +17,8 @@ def closed_loop_heldout(params: Mapping[str, float], experiments: Sequence[Exper
     controller or references.
 
     The two subsystems' parameters (names of :data:`SHOOTING_EFFECTS`; the paper's ``k omega cos(beta)``
-    is the physical structure's ``k_w``; a registered physical expression's parameter switches it on) are put together in :class:`furuta_model.protocols.ClosedLoop`
+    is the physical structure's ``k_w``; a registered physical expression's parameter switches it on)
+    are put together in :class:`furuta_model.protocols.ClosedLoop`
     (every other term at its neutral value) and each run is simulated from ``start_time`` with its own
     controller in the loop, as in ``docs/real-data.md``. Returns ``theta_fit``/``beta_fit`` (mean %),
     ``theta_gap``/``beta_gap`` (100 - fit, None if a run diverged), per-run fits (None: diverged)
