@@ -1130,3 +1130,80 @@ def test_bad_physical_terms_are_refused(phys, match) -> None:
     with pytest.raises(InvalidInputError, match="taken"):
         R.register(dataclasses.replace(arm, param="k_th"))
     assert arm.identifier not in R.EFFECT_PARAMS
+
+
+def _phys_drag() -> R.EffectSpec:
+    """An arm drag no shooting registration has (the physical structure's c_q has none), registered as
+    a physical expression with a servo shooting host."""
+    return R.EffectSpec("toy_arm_sq_drag", "toy: quadratic arm drag", "servo", "c_qt", "V s^2/rad^2", 0.0,
+                        (0.0, 0.5), "servo input - c_qt*omega*|omega|",
+                        physical=R.Physical(0.0, kernel="-c_qt*omega*abs(omega)"), shooting=R.Shooting("servo"))
+
+
+@pytest.fixture
+def phys_drag():
+    s = R.register(_phys_drag())
+    try:
+        yield s
+    finally:
+        R.unregister(s.identifier)
+
+
+def test_a_physical_term_registered_as_an_expression_is_named_by_discover_shooting(phys_drag) -> None:
+    """furuta-discover's shooting loop offers the registered physical term (its parameter on the
+    loop protocol's structure), names it on closed-loop data where it is planted, recovers its value,
+    and does not name it where it is not."""
+    from furuta_model.discrepancy import _ShootData, discover_shooting
+
+    sp = phys_drag
+    assert sp.identifier in R.candidates("multiple-shooting")
+    base = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0}
+    value = float(np.random.default_rng(41).uniform(0.03, 0.08))
+    cands = ["arm_acceleration_coupling", "arm_coulomb_friction", sp.identifier]
+    for planted, seeds in ((True, (41, 42, 43)), (False, (44, 45, 46))):
+        truth = base | ({"c_qt": value} if planted else {})
+        eff = ["arm_acceleration_coupling"] + ([sp.identifier] if planted else [])
+        exps = [_closed_loop_run(truth, eff, seed=s, n=5000) for s in seeds]
+        d = _ShootData(exps[:1], "servo", 100, None, 0.5)
+        assert d.protocol.param_names[-1] == "c_qt"
+        res = discover_shooting(exps[:2], exps[2:], max_effects=3, candidates=cands)
+        if planted:
+            assert res.named_effects == ("arm_acceleration_coupling", sp.identifier)
+            assert abs(res.final["servo"].params["c_qt"] - value) < 0.2 * value
+            assert res.as_dict()["effect_library"][sp.identifier]["param"] == "c_qt"
+            assert res.closed_loop is not None and res.closed_loop["final"]["theta_fit"] > res.closed_loop["base"][
+                "theta_fit"]
+        else:
+            assert res.named_effects == ("arm_acceleration_coupling",)
+
+
+def test_a_physical_term_registered_as_an_expression_is_identified_on_real_data_configs(phys_drag, tmp_path) -> None:
+    """RealDataConfig.effects takes the registered physical term: identify_real fits its parameter,
+    real_result_to_dict records it after PHYS_NAMES (the structure's own names) and load_model reads
+    the result.json back with it."""
+    import json
+    import warnings
+
+    from furuta_model import protocols as P
+    from furuta_model.io.results import load_model, real_result_to_dict, write_result
+
+    sp = phys_drag
+    value = 0.05
+    truth = {"a": -2.0, "b": 22.0, "gl": 120.0, "d": 0.3, "k_acc": 1.0, "c_qt": value}
+    eff = ("arm_acceleration_coupling", sp.identifier)
+    exps = [_closed_loop_run(truth, list(eff), seed=s, n=4000) for s in (51, 52, 53)]
+    cfg = P.RealDataConfig(effects=eff, start_time=0.5, curriculum=(500, None), max_nfev=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res = P.identify_real(exps[:2], exps[2:], cfg)
+    assert res.fits["closed_loop"].params["c_qt"] == pytest.approx(value, rel=0.1)
+    d = real_result_to_dict(res, train=exps[:2], test=exps[2:])
+    st = d["structure"]
+    assert st["param_names"] == list(P.PHYS_NAMES) + ["c_qt"] and st["effects"] == list(eff)
+    fitted = res.fits["closed_loop"].params["c_qt"]
+    assert d["params"]["c_qt"] == st["values"]["c_qt"] == fitted
+    m = load_model(write_result(json.loads(json.dumps(d, default=float)), tmp_path))
+    assert m.physical_terms() == (sp,) and m.params["c_qt"] == d["params"]["c_qt"]
+    v = m.vector()
+    assert v.shape == (len(P.PHYS_NAMES) + 1,) and v[-1] == d["params"]["c_qt"]
+    np.testing.assert_array_equal(v[:-1], [st["values"][n] for n in P.PHYS_NAMES])
