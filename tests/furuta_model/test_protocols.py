@@ -700,13 +700,15 @@ def test_identify_scores_a_shooting_protocol_on_the_output_it_predicts(planted) 
         identify(exps[:1], [], structure=P.ClosedLoop(), x_init=[1.0, 2.0])
 
 
-def test_closed_loop_refuses_a_gl_structure_and_identify_per_run_needs_a_measured_start(planted) -> None:
+def test_shooting_refuses_a_gl_structure_and_identify_per_run_needs_a_measured_start(planted) -> None:
     from furuta_model.identification import identify
     from furuta_model.structure import PaperStructure
 
     with pytest.raises(ConfigError, match="per_run"):
         identify([planted[0][0]], [], structure=PaperStructure(), per_run=("a",))
     with pytest.raises(InvalidInputError, match="explicit scheme"):
-        P.ClosedLoop(structure=PaperStructure())  # type: ignore[arg-type]
+        P.ShootingServo(structure=PaperStructure())  # type: ignore[arg-type]
+    # the closed loop runs over a GL structure (test_closed_loop_gl.py)
+    assert isinstance(P.ClosedLoop(structure=PaperStructure()), P.GLClosedLoop)
     with pytest.raises(InvalidInputError, match="takes a structure"):
         P.FreeRun(P.ClosedLoop())  # type: ignore[arg-type]

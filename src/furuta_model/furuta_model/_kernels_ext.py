@@ -414,3 +414,84 @@ def stepper_advance(p, ts, s, c, z, q, win):
     s[_S_BDD] = bdd_prev
     s[_S_K] = k + 1.0
     return th, w, bk + c[12], bdk
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def closed_loop_gl_sim(p, ff, tt, ta, ubuf, k0, memory, theta0, omega0, beta0, betad0,
+                       kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max, ts, quant,
+                       th_out, be_out):
+    """The GL step (:func:`step_ext`, every term of the extended vector ``p``) with the PD controller
+    in the loop, from sample ``k0 >= 1``; fills ``th_out``/``be_out``/``ubuf`` at ``k0:``, returns ok.
+
+    The loop is :func:`_loop` started at ``k0`` (its own sample 0 there: the state ``x0`` is the
+    model's pre-sample state, the GL memory empty, i.e. the servo's history before ``k0`` is rest
+    at ``omega0``), except for its input: the step that gives the angles at sample ``k`` consumes
+    the effective input of the commands ``ubuf[:k]`` (delay, offset, saturation, dead zone of
+    :func:`delayed_input` / :func:`shape_input` at ``k - 1``), and the controller then computes
+    ``ubuf[k]`` from the (measured-unit) angles at ``k`` -- the physical loop's order
+    (``_kernels_real.closed_loop_sim``): a command acts from the next sample on. ``ubuf[:k0]``
+    holds the logged commands before the start. The controller: errors against ``tt``/``ta``
+    (the pendulum from the upright, ``beta - pi``; rounded to multiples of ``quant`` rad when
+    ``quant > 0``), the derivative filters ``y = c (y + g (e - e_prev))`` from the states
+    ``(y_th, e_th, y_al, e_al)`` after sample ``k0 - 1``, plus ``ff``, clipped to ``+-u_max``.
+    """
+    n = ff.size
+    (q, z, nz, cu, c0, gl, d, kc, bc, hma, den, c_pend, k_acc, k_cf, r_re, boff, cgo, sgo,
+     ue) = _prepare(p, np.zeros(1), n - k0, ts, memory, omega0)
+    sdel = p[I_DELAY] / ts
+    i_del = int(math.floor(sdel))
+    f_del = sdel - i_del
+    input_on = p[I_DELAY] != 0.0 or p[I_DEAD_ZONE] != 0.0 or p[I_U_OFF] != 0.0 or p[I_U_SAT] < np.inf
+    th = theta0
+    bt = beta0 - boff
+    bd = betad0
+    sb = math.sin(bt)
+    cb = math.cos(bt)
+    w = omega0
+    w_prev = omega0
+    e_prev = 0.0
+    bdd_prev = 0.0
+    dlp = ts * bd
+    for k in range(k0, n):
+        j = k - k0
+        if input_on:
+            uk = shape_input(delayed_input(ubuf, k - 1, i_del, f_del), p[I_U_OFF], p[I_U_SAT], p[I_DEAD_ZONE])
+        else:
+            uk = ubuf[k - 1]
+        x_acc = 0.0
+        if N_RUNTIME > 0:
+            x_u, x_acc = runtime_terms(p, th, w_prev, bt, bd, uk)
+            uk = uk + x_u
+        th, w, bk, bdk, bt, bd, dlp, sb, cb, dl, e_prev, bdd_prev = step_ext(
+            j, uk, z, q, cu, c0, omega0, gl, d, kc, ts, th, bt, bd, dlp, sb, cb,
+            bc, hma, den, c_pend, k_acc, k_cf, r_re, cgo, sgo, w_prev, e_prev, bdd_prev, x_acc)
+        w_prev = w
+        bm = bk + boff
+        th_out[k] = th
+        be_out[k] = bm
+        if quant > 0.0:
+            et = quant * math.floor(th / quant + 0.5) - tt[k]
+            ea = quant * math.floor((bm - math.pi) / quant + 0.5) - ta[k]
+        else:
+            et = th - tt[k]
+            ea = (bm - math.pi) - ta[k]
+        y_th = c * (y_th + g * (et - e_th))
+        e_th = et
+        y_al = c * (y_al + g * (ea - e_al))
+        e_al = ea
+        uc = kp_th * et + kd_th * y_th + kp_al * ea + kd_al * y_al + ff[k]
+        if uc > u_max:
+            uc = u_max
+        elif uc < -u_max:
+            uc = -u_max
+        ubuf[k] = uc
+        if (j & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
+            if not (_healthy(th, bd, w, 0.0) and math.isfinite(uc)):
+                for i in range(k + 1, n):
+                    th_out[i] = np.nan
+                    be_out[i] = np.nan
+                    ubuf[i] = np.nan
+                return False
+            sb = math.sin(bt)
+            cb = math.cos(bt)
+    return _healthy(th, bd, w, 0.0)

@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..controller import PDController
 from ..errors import ConfigError, InvalidInputError
 from ..experiment import Experiment
+from ..family import Structure
 from ..hybrid import Trajectory
 from ..metrics import DEFAULT_TRANSIENT
 from .parameters import _BAD_RESIDUAL
@@ -30,9 +31,13 @@ class ClosedLoop(_Physical):
         Effects of :data:`ALL_EFFECTS` switched on (default all); the others are fixed at 0.
     fixed : mapping, optional
         Values for parameters that are not searched.
-    structure : PhysicalStructure, optional
+    structure : PhysicalStructure or a structure of the GL scheme, optional
         The structure to simulate, instead of ``bounds``, ``effects``, ``fixed`` and ``delay`` (which
-        build one: ``PhysicalStructure(bounds, effects=..., fixed=..., delay=...)``).
+        build one: ``PhysicalStructure(bounds, effects=..., fixed=..., delay=...)``). A GL-scheme
+        structure (:class:`~furuta_model.structure.PaperStructure`,
+        :class:`~furuta_model.effects.EffectStructure`) gives a
+        :class:`~furuta_model.protocols.closed_loop_gl.GLClosedLoop` instead (its GL step with the same
+        controller in the loop; options ``memory``, no ``bounds``/``effects``/``fixed``/``delay``/lead-in).
     controller : PDController, optional
         Used for experiments that do not carry their own (``controller_of``); experiments recorded
         under different controllers are each simulated with their own.
@@ -63,6 +68,14 @@ class ClosedLoop(_Physical):
     """
 
     protocol = "closed-loop"
+
+    def __new__(cls, *args: Any, structure: Structure | None = None, **kwargs: Any) -> Any:
+        """A structure of the GL scheme gets its own closed loop (:class:`~.closed_loop_gl.GLClosedLoop`)."""
+        if structure is not None and getattr(structure, "scheme", None) == "gl":
+            from .closed_loop_gl import GLClosedLoop
+
+            return GLClosedLoop(*args, structure=structure, **kwargs)
+        return super().__new__(cls)
 
     def __init__(self, bounds: Mapping[str, Sequence[float]] | None = None, *, effects: Sequence[str] | None = None,
                  fixed: Mapping[str, float] | None = None, controller: PDController | None = None,
