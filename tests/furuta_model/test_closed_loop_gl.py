@@ -170,3 +170,18 @@ def test_horizon_restarts_pickling_and_refused_options() -> None:
         P.ClosedLoop(structure=s, effects=["input_delay"])
     with pytest.raises(InvalidInputError, match="start_time"):
         P.ClosedLoop(structure=s, start_time=0.0)
+
+
+def test_the_global_search_takes_the_gl_closed_loop() -> None:
+    """protocols.search over the GL closed loop: seeded, and better than its start."""
+    truth, data = _planted_paper()
+    cl = P.ClosedLoop(structure=PaperStructure(), start_time=0.3)
+    start = cl.x_init(dict(zip(cl.param_names, truth * np.array([0.97, 1.06, 0.95, 1.04, 0.94, 1.05]))))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = P.search(cl, data[:1], optimizer="de", population=8, iterations=3, seed=1, x_init=start[None])
+        r2 = P.search(cl, data[:1], optimizer="de", population=8, iterations=3, seed=1, x_init=start[None])
+    assert np.array_equal(r.x, r2.x) and r.fun == float(cl.cost(r.x[None], data[:1]).sum())
+    # the start is among the wolves (it comes back through the search's unit coordinates: last bits)
+    assert r.fun <= float(cl.cost(start[None], data[:1]).sum()) * (1 + 1e-12)
+    assert r.fun < float(cl.cost(cl.x_init()[None], data[:1]).sum())
