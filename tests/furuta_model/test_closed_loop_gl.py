@@ -185,3 +185,25 @@ def test_the_global_search_takes_the_gl_closed_loop() -> None:
     # the start is among the wolves (it comes back through the search's unit coordinates: last bits)
     assert r.fun <= float(cl.cost(start[None], data[:1]).sum()) * (1 + 1e-12)
     assert r.fun < float(cl.cost(cl.x_init()[None], data[:1]).sum())
+
+
+def test_a_term_registered_as_an_expression_acts_in_the_gl_closed_loop() -> None:
+    """The loop steps the structure's own kernels (runtime_kernels, compiled with the registered
+    terms): the pendulum friction registered again as an expression gives the built-in one's loop."""
+    from furuta_model import registry as R
+
+    spec = R.register(R.EffectSpec("toy_cl_pend_friction", "toy", "pendulum", "c_tq", "rad/s^2", 0.0, (0.0, 5.0),
+                                   "beta_ddot - c_tq*sg(beta_dot)",
+                                   free_run=R.FreeRun(0.05, "beta_dot", kernel="-c_tq*sg(beta_dot, 0.05)")))
+    try:
+        exp = _record(7, CTRL)
+        x = np.r_[PAPER_PARAMS.to_array(), 0.4]
+        a = P.ClosedLoop(structure=EffectStructure(["toy_cl_pend_friction"]), start_time=0.4).simulate(x, exp)
+        b = P.ClosedLoop(structure=EffectStructure(["pendulum_coulomb_friction"]), start_time=0.4).simulate(x, exp)
+        c = P.ClosedLoop(structure=PaperStructure(), start_time=0.4).simulate(x[:6], exp)
+        assert a[3] and b[3] and c[3]
+        for i in range(3):
+            np.testing.assert_allclose(a[i], b[i], rtol=0, atol=1e-12)
+        assert np.max(np.abs(a[1] - c[1])) > 1e-3  # the friction acts
+    finally:
+        R.unregister(spec.identifier)
