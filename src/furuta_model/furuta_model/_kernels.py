@@ -219,6 +219,31 @@ def _healthy(th, dl, acc):
     return abs(dl) < 1e4 and abs(th) < 1e12 and math.isfinite(acc)
 
 
+@nb.njit(cache=True, inline="always")
+def pd_command(th, be, tt_k, ta_k, ff_k, quant, kp_th, kd_th, kp_al, kd_al, g, c, y_th, e_th, y_al, e_al, u_max):
+    """The PD controller of :class:`furuta_model.controller.PDController` for one sample, compiled: the
+    arm and pendulum errors (pendulum from the upright, ``be - pi``; ``quant`` > 0 rounds the angles it
+    sees to the encoder's steps), their filtered derivatives ``y = c (y + g (e - e_prev))``, the command
+    ``kp_th e_th + kd_th y_th + kp_al e_al + kd_al y_al + ff`` clipped to ``+-u_max``. Returns
+    ``(u, y_th, e_th, y_al, e_al)``. Written once for every compiled closed loop (the physical
+    structure's ``_kernels_real.closed_loop_sim``, the GL structure's ``_kernels_ext.closed_loop_gl_sim``);
+    inlined, so each compiles it under its own flags, as when the lines were written in each."""
+    if quant > 0.0:
+        et = quant * math.floor(th / quant + 0.5) - tt_k
+        ea = quant * math.floor((be - math.pi) / quant + 0.5) - ta_k
+    else:
+        et = th - tt_k
+        ea = (be - math.pi) - ta_k
+    y_th = c * (y_th + g * (et - e_th))
+    y_al = c * (y_al + g * (ea - e_al))
+    uc = kp_th * et + kd_th * y_th + kp_al * ea + kd_al * y_al + ff_k
+    if uc > u_max:
+        uc = u_max
+    elif uc < -u_max:
+        uc = -u_max
+    return uc, y_th, et, y_al, ea
+
+
 @nb.njit(cache=True, fastmath=_FM)
 def simulate_into(alpha, a, b, gl, d, kc, u, n, ts, memory, theta0, omega0, beta0, betad0,
                   theta, omega, beta, betad):

@@ -70,7 +70,7 @@ PARAM_INDEX: dict[str, int] = {"c_arm": I_C_ARM, "c_pend": I_C_PEND, "dead_zone"
 
 # the one GL step (with every term), the smoothed sign, resync period and GL weights are the core
 # kernel's own, so both stay in step
-from ._kernels import (_FM, _RESYNC, _SMALL, EPS_ARM, EPS_PEND, gl_step, gl_weights_nb,  # noqa: E402,F401
+from ._kernels import (_FM, pd_command, _RESYNC, _SMALL, EPS_ARM, EPS_PEND, gl_step, gl_weights_nb,  # noqa: E402,F401
                        smooth_sign)
 
 
@@ -469,21 +469,8 @@ def closed_loop_gl_sim(p, ff, tt, ta, ubuf, k0, memory, theta0, omega0, beta0, b
         bm = bk + boff
         th_out[k] = th
         be_out[k] = bm
-        if quant > 0.0:
-            et = quant * math.floor(th / quant + 0.5) - tt[k]
-            ea = quant * math.floor((bm - math.pi) / quant + 0.5) - ta[k]
-        else:
-            et = th - tt[k]
-            ea = (bm - math.pi) - ta[k]
-        y_th = c * (y_th + g * (et - e_th))
-        e_th = et
-        y_al = c * (y_al + g * (ea - e_al))
-        e_al = ea
-        uc = kp_th * et + kd_th * y_th + kp_al * ea + kd_al * y_al + ff[k]
-        if uc > u_max:
-            uc = u_max
-        elif uc < -u_max:
-            uc = -u_max
+        uc, y_th, e_th, y_al, e_al = pd_command(th, bm, tt[k], ta[k], ff[k], quant, kp_th, kd_th, kp_al, kd_al, g, c,
+                                                y_th, e_th, y_al, e_al, u_max)
         ubuf[k] = uc
         if (j & (_RESYNC - 1)) == _RESYNC - 1 or not dl < _SMALL:
             if not (_healthy(th, bd, w, 0.0) and math.isfinite(uc)):

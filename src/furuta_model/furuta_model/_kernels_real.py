@@ -67,6 +67,8 @@ import math
 import numpy as np
 from numba import njit
 
+from furuta_model._kernels import pd_command  # absolute: runtime_kernels loads this source as a module of its own
+
 SERVO_NAMES: tuple[str, ...] = ("a", "b", "c_arm", "r_react", "u_off", "delay",
                                 "k_th", "v_arm", "dead_zone", "c_s", "mu", "c_q")
 PEND_NAMES: tuple[str, ...] = ("gl", "d", "c_pend", "k_acc", "k_cf", "grav_off", "v_pend", "d_q", "g_th", "k_w")
@@ -267,21 +269,8 @@ def closed_loop_sim(p, ff, tt, ta, u_log, theta0, omega0, beta0, betad0, k0,
         th_out[k] = th
         be_out[k] = be
         # controller on the simulated measurement
-        if quant > 0.0:
-            et = quant * math.floor(th / quant + 0.5) - tt[k]
-            ea = quant * math.floor((be - math.pi) / quant + 0.5) - ta[k]
-        else:
-            et = th - tt[k]
-            ea = (be - math.pi) - ta[k]
-        y_th = c * (y_th + g * (et - e_th))
-        e_th = et
-        y_al = c * (y_al + g * (ea - e_al))
-        e_al = ea
-        uc = kp_th * et + kd_th * y_th + kp_al * ea + kd_al * y_al + ff[k]
-        if uc > u_max:
-            uc = u_max
-        elif uc < -u_max:
-            uc = -u_max
+        uc, y_th, e_th, y_al, e_al = pd_command(th, be, tt[k], ta[k], ff[k], quant, kp_th, kd_th, kp_al, kd_al, g, c,
+                                                y_th, e_th, y_al, e_al, u_max)
         ubuf[k] = uc
         if k == n - 1:
             break
