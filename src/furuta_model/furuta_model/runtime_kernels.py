@@ -207,9 +207,19 @@ def _spliced(src: str, block: str) -> str:
 
 
 def _cache_dir() -> Path:
+    """``$NUMBA_CACHE_DIR/furuta_terms``, else the user's cache directory, else (no HOME, as in some CI
+    containers) the temporary directory."""
     base = os.environ.get("NUMBA_CACHE_DIR")
-    root = Path(base) if base else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "furuta_model"
-    return root / "furuta_terms"
+    if base:
+        return Path(base) / "furuta_terms"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    try:
+        root = Path(xdg) if xdg else Path.home() / ".cache"
+    except RuntimeError:  # no home directory can be determined
+        import tempfile
+
+        root = Path(tempfile.gettempdir())
+    return root / "furuta_model" / "furuta_terms"
 
 
 def kernels(terms: Sequence[Any]) -> ModuleType:
