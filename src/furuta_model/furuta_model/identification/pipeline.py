@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -21,6 +21,43 @@ from .prepare import _setup
 from .results import IdentificationResult, StartRecord
 from .scoring import _bag_of
 from .stages import _curriculum_start, _final_fun, _further_starts, _main_starts, _warm_up
+
+
+def _run_starts(s: Any, config: IdentificationConfig, x_init: ArrayLike | None,
+                progress: ProgressFn | None) -> tuple[list[Any], Any, int, float, float]:
+    """The curriculum's first stage (if any), the main starts and the further ones: the starts' outcomes,
+    the curriculum record, parameter sets evaluated, search and polish seconds."""
+    seeds = [s.seed] if config.starts == 1 else [
+        int(q.generate_state(1)[0]) for q in np.random.SeedSequence(s.seed).spawn(config.starts)]
+    total_sets = 0
+    t_opt = t_pol = 0.0
+    x_start, curriculum_info, st1 = _curriculum_start(s, seeds[0], progress)
+    if x_init is not None and x_start is None:  # the parameters given, the first-sample states measured
+        x_start = s.obj.join(np.asarray(x_init, dtype=np.float64).ravel())
+    if st1 is not None:
+        total_sets += st1.nsets
+        t_opt += st1.t_opt
+        t_pol += st1.t_pol
+    outs, w_opt, w_pol = _main_starts(s, seeds, x_start, progress)
+    t_opt += w_opt
+    t_pol += w_pol
+    _further_starts(s, outs, progress)
+    for o in outs:
+        total_sets += o.nsets
+        t_opt += o.t_opt
+        t_pol += o.t_pol
+    return outs, curriculum_info, total_sets, t_opt, t_pol
+
+
+def _final_uncertainty(s: Any, fin: Any, config: IdentificationConfig) -> tuple[Optional[Uncertainty], int, float]:
+    """The final parameters' uncertainty (``config.uncertainty``), the parameter sets it evaluated and
+    its seconds; None, 0, 0.0 when off or the final cost is not finite."""
+    if config.uncertainty == "none" or not np.isfinite(fin.cost_fin):
+        return None, 0, 0.0
+    t_u = time.perf_counter()
+    unc = _uncertainty(fin.fobj, fin.v_fin, s.struct, s.data, config, s.seed, fin.x0_fin, fin.p_fin, s.kw,
+                       s.x0_free)
+    return unc, int(fin.fobj.nsets), time.perf_counter() - t_u
 
 
 def identify(
@@ -79,26 +116,7 @@ def identify(
                           "loop, per-subsystem shooting); this protocol estimates first-sample states instead")
     s = _setup(train, test, config, structure)
     t_jit = _warm_up(s)
-    seeds = [s.seed] if config.starts == 1 else [
-        int(q.generate_state(1)[0]) for q in np.random.SeedSequence(s.seed).spawn(config.starts)]
-    total_sets = 0
-    t_opt = t_pol = 0.0
-    x_start, curriculum_info, st1 = _curriculum_start(s, seeds[0], progress)
-    if x_init is not None and x_start is None:  # the parameters given, the first-sample states measured
-        x_start = s.obj.join(np.asarray(x_init, dtype=np.float64).ravel())
-    if st1 is not None:
-        total_sets += st1.nsets
-        t_opt += st1.t_opt
-        t_pol += st1.t_pol
-    outs, w_opt, w_pol = _main_starts(s, seeds, x_start, progress)
-    t_opt += w_opt
-    t_pol += w_pol
-    _further_starts(s, outs, progress)
-    for o in outs:
-        total_sets += o.nsets
-        t_opt += o.t_opt
-        t_pol += o.t_pol
-
+    outs, curriculum_info, total_sets, t_opt, t_pol = _run_starts(s, config, x_init, progress)
     best = min(outs, key=_final_fun)
     fin = _evaluate_best(s, best)
     total_sets += 2 + (1 if config.drift_order >= 0 else 0)  # the final and the swarm's cost, the drift fit
@@ -106,15 +124,8 @@ def identify(
     total_sets += n_test_sets
     exp_fin = _all_metrics(s, fin.p_fin, x0_map, fin.drift)
     exp_un = _all_metrics(s, fin.p_un, x0_map_un, None) if best.pol is not None else exp_fin
-    unc: Optional[Uncertainty] = None
-    if config.uncertainty != "none" and np.isfinite(fin.cost_fin):
-        t_u = time.perf_counter()
-        unc = _uncertainty(fin.fobj, fin.v_fin, s.struct, s.data, config, s.seed, fin.x0_fin, fin.p_fin, s.kw,
-                           s.x0_free)
-        total_sets += fin.fobj.nsets
-        timing_unc = time.perf_counter() - t_u
-    else:
-        timing_unc = 0.0
+    unc, unc_sets, timing_unc = _final_uncertainty(s, fin, config)
+    total_sets += unc_sets
     warnings_ = _result_warnings(s, best, fin.p_fin, exp_fin, unc)
 
     struct, train_e, test_e, drift, p_fin, p_un = s.struct, s.train_e, s.test_e, fin.drift, fin.p_fin, fin.p_un
