@@ -75,8 +75,10 @@ def test_protocols_take_a_structure() -> None:
     assert kw.describe() == cl.describe()
     with pytest.raises(InvalidInputError, match="either structure or"):
         P.ClosedLoop(structure=s, effects=["input_delay"])
+    # the closed loop runs over either scheme; the per-subsystem shooting needs the explicit one
+    assert isinstance(P.ClosedLoop(structure=PaperStructure()), P.GLClosedLoop)
     with pytest.raises(InvalidInputError, match="explicit scheme"):
-        P.ClosedLoop(structure=PaperStructure())  # type: ignore[arg-type]
+        P.ShootingServo(structure=PaperStructure())  # type: ignore[arg-type]
     assert structure_of(MultipleShooting(PaperStructure(), 100)).scheme == "gl"
 
 
