@@ -34,13 +34,14 @@ from ..family import Structure
 from ..hybrid import Trajectory, _memory_int
 from ..initial_state import pre_sample_state
 from ..metrics import DEFAULT_TRANSIENT
-from ..params import DEFAULT_MEMORY, FurutaParams
+from ..params import DEFAULT_MEMORY
 from .closed_loop import ClosedLoop
+from .free_run import _OverStructure
 from .physical import _Physical
 from .signals import Smoothing, _check_int, _data_start, _experiments
 
 
-class GLClosedLoop:
+class GLClosedLoop(_OverStructure):
     """Closed-loop output error of a GL-scheme structure (see the module docstring).
 
     Parameters
@@ -124,17 +125,7 @@ class GLClosedLoop:
         c._cache = self._cache
         return c
 
-    # -- the ModelStructure interface
-    def to_dict(self, x: ArrayLike) -> dict[str, float]:
-        return self.structure.to_dict(x)
-
-    def base_params(self, x: ArrayLike) -> FurutaParams:
-        return self.structure.base_params(x)  # type: ignore[attr-defined,no-any-return]
-
-    def x_init(self, values: Any = None) -> NDArray[np.float64]:
-        """The structure's start vector within these bounds."""
-        return np.clip(self.structure.x_init(values), self.bounds[:, 0], self.bounds[:, 1])
-
+    # -- the ModelStructure interface (to_dict, base_params, x_init: _OverStructure)
     def describe(self) -> dict[str, Any]:
         """What a result records about the structure and protocol."""
         return {"name": self.name, "protocol": self.protocol, "structure": self.structure.describe_structure(),

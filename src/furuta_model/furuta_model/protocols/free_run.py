@@ -29,7 +29,25 @@ from ..structure import PreparedData, output_residuals
 from .physical import PhysicalStructure
 
 
-class FreeRun:
+class _OverStructure:
+    """The part of the ModelStructure interface a protocol takes from its structure (``self.structure``)
+    within its own ``self.bounds``: shared by :class:`FreeRun` and the GL closed loop."""
+
+    structure: Any
+    bounds: NDArray[np.float64]
+
+    def to_dict(self, x: ArrayLike) -> dict[str, float]:
+        return self.structure.to_dict(x)  # type: ignore[no-any-return]
+
+    def base_params(self, x: ArrayLike) -> FurutaParams:
+        return self.structure.base_params(x)  # type: ignore[no-any-return]
+
+    def x_init(self, values: Any = None) -> NDArray[np.float64]:
+        """The structure's start vector (:meth:`~furuta_model.family.Structure.x_init`) within these bounds."""
+        return np.clip(self.structure.x_init(values), self.bounds[:, 0], self.bounds[:, 1])
+
+
+class FreeRun(_OverStructure):
     """Free-run output error (the paper's protocol) of ``structure``.
 
     Parameters
@@ -88,16 +106,6 @@ class FreeRun:
         return p
 
     # -- the ModelStructure interface
-    def to_dict(self, x: ArrayLike) -> dict[str, float]:
-        return self.structure.to_dict(x)
-
-    def base_params(self, x: ArrayLike) -> FurutaParams:
-        return self.structure.base_params(x)  # type: ignore[attr-defined,no-any-return]
-
-    def x_init(self, values: Any = None) -> NDArray[np.float64]:
-        """The structure's start vector (:meth:`~furuta_model.family.Structure.x_init`) within these bounds."""
-        return np.clip(self.structure.x_init(values), self.bounds[:, 0], self.bounds[:, 1])
-
     def describe(self) -> dict[str, Any]:
         """What a result records about the structure and protocol."""
         return {"name": self.name, "protocol": self.protocol, "structure": self.structure.describe_structure(),
