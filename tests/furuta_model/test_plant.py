@@ -12,7 +12,7 @@ import pytest
 
 from furuta_model import PAPER_PARAMS, InvalidInputError, simulate
 from furuta_model import _kernels_real as kr
-from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, write_result
+from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, read_result, write_result
 from furuta_model.plant import PaperPlant, PhysicalPlant, make_plant
 
 TS = 0.002
@@ -166,8 +166,13 @@ def test_identified_effect_result_json_is_its_effect_plant(tmp_path, tiny_experi
     r = _tiny_effect_result(tiny_experiment, effects, replace_coupling=case == "no k",
                             protocol="multiple-shooting" if case == "multiple shooting" else "free-run")
     path = write_result(r, tmp_path)
+    st = read_result(path)["structure"]  # one shape on every path: name, switched-on effects, scheme
+    assert st == {"name": r.structure_name, "effects": effects, "scheme": "gl"}
     m = load_model(tmp_path)
     assert (m.structure, m.effects, m.ts, m.memory) == ("effects", tuple(effects), TS, 30)
+    d = read_result(path)
+    d["structure"] = r.structure_name  # a file of an earlier version: structure as the bare name
+    assert load_model(write_result(d, tmp_path / "old")).params == m.params
     named = dict(r.named_params)
     assert {k: m.params[k] for k in named} == named and m.params["k"] == r.params.k
     if case == "no k":

@@ -37,6 +37,8 @@ def test_result_dict_has_the_contract_keys(result) -> None:
     assert st["theta_fit"] == pytest.approx(d["experiments"][2]["theta"]["fit"])
     assert isinstance(d["iterations"], int) and isinstance(d["evaluations"], int) and isinstance(d["seed"], int)
     assert "without_polish" in d and set(d["without_polish"]["params"]) == set(d["params"])
+    # the paper's model: the same shape of structure as every other path (name, effects, scheme)
+    assert d["structure"] == {"name": "paper", "effects": [], "scheme": "gl"}
 
 
 def test_write_and_read_round_trip(result, tmp_path) -> None:

@@ -6,7 +6,8 @@
      "evaluations", "seed", "elapsed_s", "config": {...}, "timing": {read, jit, optimise, polish, report},
      "experiments": [{"bag", "role": "train"|"test", "theta": {"fit", "rmse", "mae"}, "beta": {...},
                       "beta_corrected": {...}}],
-     "summary": {"test": {"theta_fit", "beta_fit", "beta_corrected_fit"}}}
+     "summary": {"test": {"theta_fit", "beta_fit", "beta_corrected_fit"}},
+     "structure": {"name", "effects": [switched-on effects], "scheme": "gl" | "explicit"}}
 
 Fits in %, RMSE/MAE in rad (omega in rad/s), parameters as plain numbers; ``summary.test`` is the mean
 over the test experiments; ``elapsed_s`` is the wall time of optimisation plus polish. Non-finite
@@ -16,8 +17,8 @@ warnings, provenance) follow; readers must ignore keys they do not know.
 
 A real-data configuration (``furuta-identify --config qube-servo2.yaml``) writes the same schema through
 :func:`real_result_to_dict`: ``params`` are the main protocol's fitted parameters (the physical
-structure's names), ``structure`` is ``{"name": "physical", "effects": [...], "values": {every
-parameter of the structure}}``, ``protocol`` names the main protocol and its horizons, ``config``
+structure's names), ``structure`` is ``{"name": "physical", "effects": [...], "scheme": "explicit",
+"values": {every parameter of the structure}}`` (the same shape plus its values), ``protocol`` names the main protocol and its horizons, ``config``
 records the bags actually used (``train``/``test``) beside the configuration's own split (``split``),
 each experiment carries its scores under every protocol (``closed_loop``, ``servo``, ``pendulum``) plus
 the main protocol's as ``theta``/``beta``, and ``summary.test`` has the main protocol's headline
@@ -89,6 +90,30 @@ def _summary(exps: list[dict[str, Any]], role: str) -> dict[str, Any]:
             "beta_corrected_rmse": mean("beta_corrected", "rmse"), "n": len(ms)}
 
 
+def structure_record(result: Any) -> dict[str, Any]:
+    """``result.json``'s ``structure`` of an identification: its name and switched-on effects (registry
+    identifiers) and its integration scheme, the same shape as a real-data config's (which adds its
+    ``values``). ``"paper"`` with no effects is the paper's model.
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace
+    >>> from furuta_model.effects import EffectStructure
+    >>> structure_record(SimpleNamespace(structure_name="paper+input_delay",
+    ...                                  structure=EffectStructure(["input_delay"])))
+    {'name': 'paper+input_delay', 'effects': ['input_delay'], 'scheme': 'gl'}
+    """
+    from ..errors import InvalidInputError
+    from ..family import structure_of
+
+    try:  # the family member under a protocol object (multiple shooting wraps its structure)
+        st: Any = structure_of(getattr(result, "structure", None))
+    except InvalidInputError:
+        st = None  # a result built without its structure object: the name alone
+    effects = [str(e) for e in (getattr(st, "identifiers", None) or ())]
+    return {"name": str(result.structure_name), "effects": effects, "scheme": str(getattr(st, "scheme", "gl"))}
+
+
 def result_to_dict(result: Any) -> dict[str, Any]:
     """Plain, JSON-ready dict of an :class:`~furuta_model.identification.IdentificationResult`."""
     r = result
@@ -101,7 +126,7 @@ def result_to_dict(result: Any) -> dict[str, Any]:
         "named_params": dict(r.named_params),
         "param_names": list(r.param_names),
         "bounds": {n: list(b) for n, b in zip(r.param_names, np.asarray(r.bounds).tolist())},
-        "structure": r.structure_name,
+        "structure": structure_record(r),
         "protocol": r.protocol,
         "memory": r.memory,
         "ts": r.ts,
@@ -285,7 +310,7 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "params": params,
         "param_names": list(names),
         "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
-        "structure": {"name": "physical", "effects": list(rc.effects), "values": values,
+        "structure": {"name": "physical", "effects": list(rc.effects), "scheme": "explicit", "values": values,
                       "param_names": list(cl.structure.names), "integer_order": True},
         "protocol": _real_protocol(main_proto, main, rc, cl),
         "controller": None if rc.controller is None else rc.controller.as_dict(),
@@ -743,14 +768,15 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
     if model.structure == "effects":  # as identify writes it: the six, every parameter by name, the name
         d["params"] = {k: model.params[k] for k in _SIX}
         d["named_params"] = dict(model.params)
-        d["structure"] = "paper+" + "+".join(model.effects)
+        d["structure"] = {"name": "paper+" + "+".join(model.effects), "effects": list(model.effects), "scheme": "gl"}
     elif model.structure == "physical":
-        d["structure"] = {"name": "physical", "effects": list(model.effects), "values": dict(model.params)}
+        d["structure"] = {"name": "physical", "effects": list(model.effects), "scheme": "explicit",
+                          "values": dict(model.params)}
         d["controller"] = None if model.controller is None else dict(model.controller)
         if model.lead_in is not None:
             d["protocol"] = {"lead_in": list(model.lead_in), "lead_in_estimate": list(model.lead_in_estimate)}
     else:
-        d["structure"] = "paper"
+        d["structure"] = {"name": "paper", "effects": [], "scheme": "gl"}
     return _clean(d)  # type: ignore[no-any-return]
 
 
