@@ -236,3 +236,19 @@ def test_no_function_of_the_shooting_loop_is_over_100_lines() -> None:
     long = {n.name: n.end_lineno - n.lineno + 1 for n in ast.walk(tree)
             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 100}
     assert not long, long
+
+
+def test_discovery_json_records_the_smoothing_the_loop_applied(coupled) -> None:
+    """A config's ``pendulum_cutoff`` (the pendulum protocol's own cut-off in identify_real) is not
+    applied by the shooting loop, so ``discovery.json`` must not record it as applied."""
+    from types import SimpleNamespace
+
+    from furuta_model.discrepancy.shooting import _shooting_protocol
+
+    exps, _ = coupled
+    sm = P.Smoothing(pendulum_cutoff=8.0)
+    d = _ShootData(exps, "pendulum", 50, sm, 0.5)
+    assert d.protocol.smoothing.pendulum_cutoff is None  # the loop's drive: accel_cutoff
+    lp = SimpleNamespace(trd={"pendulum": d}, bnd={})
+    rec = _shooting_protocol(lp, 1.0, 50, 100, 0.5, [], [])["smoothing"]
+    assert rec["pendulum_cutoff"] is None and rec["accel_cutoff"] == sm.accel_cutoff

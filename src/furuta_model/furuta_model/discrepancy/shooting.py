@@ -216,7 +216,8 @@ def _shooting_protocol(lp: "_ShootLoop", min_fit_gain: float, horizon: int, serv
     """``discovery.json``'s ``protocol``: the loop's settings, windows and candidates."""
     return {"name": "multiple-shooting", "min_fit_gain": float(min_fit_gain), "pendulum_horizon": int(horizon),
             "servo_horizon": int(servo_horizon), "start_time": float(start_time),
-            "smoothing": dict(vars(lp.trd["pendulum"].smoothing)), "servo_alpha": 1.0,
+            # the smoothing the loop applied (its protocols': a config's pendulum_cutoff is not used here)
+            "smoothing": dict(vars(lp.trd["pendulum"].protocol.smoothing)), "servo_alpha": 1.0,
             "bounds": {k: list(v) for k, v in lp.bnd.items()}, "candidates": hosted,
             "not_hostable_under_multiple_shooting": skipped, **_SHOOT_PROTOCOL_TEXT}
 
