@@ -743,6 +743,18 @@ def test_toy_effect_is_screened_and_named_by_discover(toy) -> None:
     assert "toy_arm_drag" in [c for s in r.steps for c in [s.effect]]  # screened among the defaults
     assert r.named_effects == ("toy_arm_drag",)
     assert r.final.params["c_toy"] == pytest.approx(0.015, rel=0.2)
+    # its discovery.json carries the registration: the final model loads where the toy is not registered
+    from furuta_model.io.results import model_from_dict
+
+    d = {**r.as_dict(), "ts": 0.002}
+    assert [g["identifier"] for g in d["registrations"]] == ["toy_arm_drag"]
+    R.unregister(TOY.identifier)
+    try:
+        m = model_from_dict(d)
+        assert m.effects == ("toy_arm_drag",) and R.spec("toy_arm_drag") == TOY
+    finally:
+        if TOY.identifier not in R.EFFECTS:  # pragma: no cover - the load failed before registering
+            R.register(TOY)
 
 
 def test_toy_effect_runs_in_the_simulator_and_the_predictor(toy, tmp_path) -> None:
@@ -785,6 +797,22 @@ def test_toy_effect_runs_in_the_simulator_and_the_predictor(toy, tmp_path) -> No
         eng2.command(v)
         one.append(eng2.step()[0].theta)
     np.testing.assert_allclose(one, ref.theta, rtol=0, atol=1e-12)
+    # a simulator in its own process (spawned: no registration) makes the registration the file carries
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        there = pool.submit(_simulate_toy_result_in_a_fresh_process, str(path), u).result(timeout=300)
+    np.testing.assert_array_equal(there, ref.state())
+
+
+def _simulate_toy_result_in_a_fresh_process(path: str, u: np.ndarray) -> np.ndarray:
+    from furuta_model import registry
+    from furuta_model.io.results import load_model
+    from furuta_model.plant import make_plant
+
+    assert TOY.identifier not in registry.EFFECTS  # a spawned worker: no runtime registration
+    return make_plant(load_model(path)).simulate(u, (0.0, 0.0, 0.1, 0.0)).state()
 
 
 def test_toy_effect_is_refused_where_no_kernel_has_its_term(toy) -> None:
@@ -1104,12 +1132,66 @@ def test_a_physical_term_registered_as_an_expression_runs_in_the_plant_and_the_p
                        x0, (0.0, 0.0, 0.0, 0.0), th, be, ub)
         outs.append(np.c_[th, be][pc.delay_samples:])
     np.testing.assert_allclose(outs[0], outs[1], rtol=0, atol=1e-9)
+    # the file carries the runtime registrations it uses: a process without them makes them from it
+    import json
+
+    d = json.loads(path.read_text())
+    assert [r["identifier"] for r in d["structure"]["registrations"]] == [pend.identifier, arm.identifier]
+    R.unregister(pend.identifier)
+    try:
+        again = make_plant(load_model(path))
+        assert R.spec(pend.identifier) == pend  # registered from the file, the same registration
+        np.testing.assert_array_equal(again.simulate(run.u, x0).state(), tr.state())
+    finally:
+        if pend.identifier in R.EFFECT_PARAMS and R.spec(pend.identifier) != pend:  # pragma: no cover
+            R.unregister(pend.identifier)
+        if pend.identifier not in R.EFFECT_PARAMS:  # pragma: no cover - the load failed before registering
+            R.register(pend)
+    # without the record it does not load; with another term under the same name neither
+    bare = {**d, "structure": {k: v for k, v in d["structure"].items() if k != "registrations"}}
     with pytest.raises(DataError, match="registered at runtime"):
         R.unregister(pend.identifier)
         try:
-            load_model(path)
+            load_model(write_result(bare, tmp_path / "bare"))
         finally:
             R.register(pend)
+    other = json.loads(json.dumps(d))
+    other["structure"]["registrations"][0]["physical"]["kernel"] = "2*k_wt*omega*cos(beta)"
+    with pytest.raises(DataError, match="registered here differently"):
+        load_model(write_result(other, tmp_path / "other"))
+
+
+def test_a_result_json_with_a_runtime_term_runs_in_a_process_without_its_registration(phys_toys, tmp_path) -> None:
+    """A simulator or predictor in its own process (a spawned one here, with no registration made)
+    loads a physical result.json naming a runtime-registered term and simulates what this process does."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from furuta_model import protocols as P
+    from furuta_model.io.results import IdentifiedModel, load_model, model_to_dict, write_result
+    from furuta_model.plant import make_plant
+
+    arm, pend = phys_toys
+    s = P.PhysicalStructure(effects=_PHYS_BASE + [arm.identifier, pend.identifier])
+    v = _PHYS_TRUTH | {"k_tt": 0.3, "k_wt": 0.6}
+    values = dict(zip(s.names, map(float, s.full_vector([v[n] for n in s.param_names]))))
+    path = write_result(model_to_dict(IdentifiedModel("physical", values, s.identifiers, 0.002, None, None, "toy")),
+                        tmp_path)
+    u = _closed_loop_run(_PHYS_TRUTH, _PHYS_BASE, seed=9, n=1200).u
+    x0 = (0.0, 0.0, math.pi + 0.02, 0.0)
+    here = make_plant(load_model(path)).simulate(u, x0).state()
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        there = pool.submit(_simulate_result_in_a_fresh_process, str(path), u, x0).result(timeout=300)
+    np.testing.assert_array_equal(there, here)
+
+
+def _simulate_result_in_a_fresh_process(path: str, u: np.ndarray, x0: tuple[float, ...]) -> np.ndarray:
+    from furuta_model import registry
+    from furuta_model.io.results import load_model
+    from furuta_model.plant import make_plant
+
+    assert "toy_arm_spring" not in registry.EFFECT_PARAMS  # a spawned worker: no runtime registration
+    return make_plant(load_model(path)).simulate(u, x0).state()
 
 
 @pytest.mark.parametrize("phys, match", [

@@ -38,9 +38,10 @@ parameter is not in ``PHYS_NAMES`` and has no expression is refused by :func:`re
 ``furuta-discover``'s multiple-shooting loop runs the shooting protocols, so it takes a runtime
 physical term registered with ``Shooting`` of its own subsystem and refuses any other parameter
 ``discrepancy._ShootData.predict`` has no term for; a real-data configuration
-(``protocols.RealDataConfig``) takes the runtime physical terms by identifier. A physical model
-naming a runtime term loads (``io.results.load_model``) and runs in ``plant.PhysicalPlant`` only where
-the same registration is made.
+(``protocols.RealDataConfig``) takes the runtime physical terms by identifier. A ``result.json`` whose
+model uses a runtime registration carries it (:func:`registration`, under ``structure.registrations``),
+and ``io.results.load_model`` makes it where it is missing (:func:`ensure_registered`), so the model
+runs in ``plant.PhysicalPlant`` / ``EffectPlant`` of any process.
 ``docs/architecture.md`` says what each host needs.
 """
 from __future__ import annotations
@@ -56,7 +57,8 @@ from .params import PARAM_NAMES
 
 __all__ = [
     "FreeRun", "Physical", "Shooting", "EffectSpec", "Effect", "register", "unregister", "spec", "specs",
-    "candidates", "runtime_terms", "physical_terms", "physical_layout", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
+    "candidates", "runtime_terms", "physical_terms", "physical_layout", "registration", "from_registration",
+    "runtime_registrations", "ensure_registered", "EFFECTS", "EFFECT_PARAMS", "SHOOTING_EFFECTS", "SHOOTING_ONLY_EFFECTS", "PLANT_RANGES",
     "SIGNATURE", "SUBSYSTEMS",
 ]
 
@@ -502,6 +504,94 @@ def spec(identifier: str) -> EffectSpec:
 def specs() -> tuple[EffectSpec, ...]:
     """Every registration, in registration order."""
     return tuple(_SPECS.values())
+
+
+def _num(x: float) -> float | str:
+    """A float as JSON holds it: a finite number, or its text (``"inf"``, ``"nan"``: float() reads it back)."""
+    return float(x) if math.isfinite(float(x)) else str(float(x))
+
+
+def registration(s: EffectSpec) -> dict[str, Any]:
+    """The whole registration as JSON: :meth:`EffectSpec.as_dict` plus its hosts (a term given as an
+    expression included), so another process can make the same registration (:func:`from_registration`).
+
+    ``result.json`` carries it for every runtime registration its model uses
+    (:func:`runtime_registrations`), and :func:`furuta_model.io.results.load_model` registers it where
+    it is missing: a model with a new effect runs in a simulator or predictor of its own process.
+    """
+    d: dict[str, Any] = {**s.as_dict(), "neutral": _num(s.neutral)}
+    fr, ph, sh = s.free_run, s.physical, s.shooting
+    d["free_run"] = None if fr is None else {
+        "probe": _num(fr.probe), "signature": fr.signature, "kernel": fr.kernel,
+        "plant_range": None if fr.plant_range is None else [float(fr.plant_range[0]), float(fr.plant_range[1]),
+                                                            bool(fr.plant_range[2])]}
+    d["physical"] = None if ph is None else {"nominal": float(ph.nominal), "kernel": ph.kernel,
+                                             "bounds": None if ph.bounds is None else [float(v) for v in ph.bounds]}
+    d["shooting"] = None if sh is None else {"subsystem": sh.subsystem, "rank": int(sh.rank)}
+    return d
+
+
+def from_registration(d: Any) -> EffectSpec:
+    """The :class:`EffectSpec` of a :func:`registration` dict (not registered: :func:`ensure_registered`).
+
+    Raises
+    ------
+    InvalidInputError
+        A missing or malformed field (the message names it).
+    """
+    try:
+        fr, ph, sh = d.get("free_run"), d.get("physical"), d.get("shooting")
+        pr = None if fr is None or fr.get("plant_range") is None else fr["plant_range"]
+        return EffectSpec(
+            str(d["identifier"]), str(d["name"]), str(d["subsystem"]), str(d["param"]), str(d["unit"]),
+            float(d["neutral"]), (float(d["bounds"][0]), float(d["bounds"][1])), str(d["term"]),
+            free_run=None if fr is None else FreeRun(
+                float(fr["probe"]), str(fr["signature"]),
+                None if pr is None else (float(pr[0]), float(pr[1]), bool(pr[2])),
+                None if fr.get("kernel") is None else str(fr["kernel"])),
+            physical=None if ph is None else Physical(
+                float(ph["nominal"]), None if ph.get("bounds") is None else (float(ph["bounds"][0]),
+                                                                             float(ph["bounds"][1])),
+                None if ph.get("kernel") is None else str(ph["kernel"])),
+            shooting=None if sh is None else Shooting(str(sh["subsystem"]), int(sh["rank"])))
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise InvalidInputError(f"malformed effect registration {d!r}: {type(exc).__name__} {exc}") from None
+
+
+def runtime_registrations(effects: Any) -> list[dict[str, Any]]:
+    """:func:`registration` of each of ``effects`` (identifiers) registered at runtime (the built-in
+    ones are in every process), in the order given."""
+    return [registration(_SPECS[e]) for e in effects if e in _RUNTIME]
+
+
+def ensure_registered(records: Any) -> tuple[str, ...]:
+    """Make the registrations of ``records`` (:func:`registration` dicts) where they are missing.
+
+    An effect registered already must be registered the same way (the same term, parameter, bounds,
+    hosts), or the model would run another effect under its name.
+
+    Returns
+    -------
+    tuple of str
+        The identifiers registered by this call.
+
+    Raises
+    ------
+    InvalidInputError
+        A malformed record (and the checks of :func:`register`), or one that differs from the
+        registration of the same identifier here.
+    """
+    made = []
+    for rec in records or ():
+        s = from_registration(rec)
+        if s.identifier in _SPECS:
+            if registration(_SPECS[s.identifier]) != registration(s):
+                raise InvalidInputError(f"effect {s.identifier!r} is registered here differently from the record "
+                                        f"(here: {registration(_SPECS[s.identifier])}; record: {registration(s)})")
+            continue
+        register(s)
+        made.append(s.identifier)
+    return tuple(made)
 
 
 def candidates(protocol: str) -> list[str]:

@@ -84,6 +84,8 @@ class DiscoveryResult:
             "criterion": self.criterion,
             "analysis": {"base": clean(self.analysis_base), "final": clean(self.analysis_final)},
             "effect_library": {k: e.as_dict() for k, e in EFFECTS.items()},  # the registry's free-run view
+            # the final model's effects registered at runtime, whole, so load_model can run it anywhere
+            **({"registrations": regs} if (regs := _registry.runtime_registrations(self.final.effects)) else {}),
             "memory": self.memory, "seed": self.seed, "timing": self.timing,
         }
 

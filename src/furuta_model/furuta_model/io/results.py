@@ -103,7 +103,6 @@ def structure_record(result: Any) -> dict[str, Any]:
     ...                                  structure=EffectStructure(["input_delay"])))
     {'name': 'paper+input_delay', 'effects': ['input_delay'], 'scheme': 'gl'}
     """
-    from ..errors import InvalidInputError
     from ..family import structure_of
 
     try:  # the family member under a protocol object (multiple shooting wraps its structure)
@@ -111,7 +110,30 @@ def structure_record(result: Any) -> dict[str, Any]:
     except InvalidInputError:
         st = None  # a result built without its structure object: the name alone
     effects = [str(e) for e in (getattr(st, "identifiers", None) or ())]
-    return {"name": str(result.structure_name), "effects": effects, "scheme": str(getattr(st, "scheme", "gl"))}
+    return _with_registrations({"name": str(result.structure_name), "effects": effects,
+                                "scheme": str(getattr(st, "scheme", "gl"))})
+
+
+def _with_registrations(st: dict[str, Any]) -> dict[str, Any]:
+    """``st`` with ``registrations``: the whole registration of each of its effects registered at runtime
+    (``registry.registration``), so a process without it can load the model (:func:`model_from_dict`);
+    no key when every effect is built in."""
+    from .. import registry
+
+    regs = registry.runtime_registrations(st["effects"])
+    return {**st, "registrations": regs} if regs else st
+
+
+def _register_recorded(st: Any, source: str) -> None:
+    """Make the runtime registrations a ``result.json``'s ``structure`` carries where they are missing."""
+    from .. import registry
+
+    if not isinstance(st, Mapping) or not st.get("registrations"):
+        return
+    try:
+        registry.ensure_registered(st["registrations"])
+    except InvalidInputError as e:
+        raise DataError(f"{source}: {e}") from None
 
 
 def result_to_dict(result: Any) -> dict[str, Any]:
@@ -310,8 +332,9 @@ def real_result_to_dict(result: Any, *, train: Sequence[Any], test: Sequence[Any
         "params": params,
         "param_names": list(names),
         "bounds": {n: list(map(float, b)) for n, b in zip(cl.param_names, cl.bounds) if n in names},
-        "structure": {"name": "physical", "effects": list(rc.effects), "scheme": "explicit", "values": values,
-                      "param_names": list(cl.structure.names), "integer_order": True},
+        "structure": _with_registrations({"name": "physical", "effects": list(rc.effects), "scheme": "explicit",
+                                          "values": values, "param_names": list(cl.structure.names),
+                                          "integer_order": True}),
         "protocol": _real_protocol(main_proto, main, rc, cl),
         "controller": None if rc.controller is None else rc.controller.as_dict(),
         "memory": None,
@@ -677,6 +700,7 @@ def _discovery_model(d: Mapping[str, Any], source: str) -> IdentifiedModel:
         raise DataError(f"{source}: a multiple-shooting discovery holds per-subsystem fits of the physical "
                         f"structure, not a model to run; identify the physical structure with its named effects "
                         f"(furuta-identify --config with a real_data: section) and load that result.json")
+    _register_recorded(d, source)  # its final model's effects registered at runtime, if any
     if d.get("ts") is None:
         raise DataError(f"{source}: the discovery records no sample period 'ts' (written before the key "
                         f"existed); its parameters only hold at the rate it was fitted at: rerun furuta-discover")
@@ -713,6 +737,7 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     if _is_discovery(d):
         return _discovery_model(d, source)
     st = d.get("structure")
+    _register_recorded(st, source)  # a model with an effect registered at runtime where it was made
     ts = _ts_of(d, source)
     summary = (d.get("summary") or {}).get("test") or {}
     if isinstance(st, Mapping) and st.get("name") == "physical":
@@ -724,7 +749,8 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
         unknown = sorted(set(vals) - set(known))
         if unknown:
             raise DataError(f"{source}: unknown physical parameters {unknown}; known {list(known)} (an effect "
-                            f"registered at runtime loads only where the same registration was made)")
+                            f"registered at runtime loads where the file carries its registration, "
+                            f"structure.registrations, or the same registration was made)")
         bad = [k for k, v in vals.items() if v is None or not math.isfinite(float(v))]
         if bad:
             raise DataError(f"{source}: parameters {bad} are not finite numbers")
@@ -768,10 +794,11 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
     if model.structure == "effects":  # as identify writes it: the six, every parameter by name, the name
         d["params"] = {k: model.params[k] for k in _SIX}
         d["named_params"] = dict(model.params)
-        d["structure"] = {"name": "paper+" + "+".join(model.effects), "effects": list(model.effects), "scheme": "gl"}
+        d["structure"] = _with_registrations({"name": "paper+" + "+".join(model.effects),
+                                              "effects": list(model.effects), "scheme": "gl"})
     elif model.structure == "physical":
-        d["structure"] = {"name": "physical", "effects": list(model.effects), "scheme": "explicit",
-                          "values": dict(model.params)}
+        d["structure"] = _with_registrations({"name": "physical", "effects": list(model.effects),
+                                              "scheme": "explicit", "values": dict(model.params)})
         d["controller"] = None if model.controller is None else dict(model.controller)
         if model.lead_in is not None:
             d["protocol"] = {"lead_in": list(model.lead_in), "lead_in_estimate": list(model.lead_in_estimate)}
