@@ -23,6 +23,10 @@ candidate overrides a field of the configuration instead (a fitting choice such 
 ``accel_cutoff=``, ``velocity_cutoff=`` and ``order=`` set a field of the config's ``smoothing``.
 About 30-50 s per fit on this 2-core machine, so K x candidates fits in all.
 
+``--register NAME`` registers a physical term of ``scripts/candidate_terms.py`` (one
+``registry.Physical(kernel=...)`` registration each, not in the library) before the candidates are
+read, so a candidate can switch it on by name.
+
 ``--multiple-shooting`` fits and validates the multiple-shooting protocols only (servo and pendulum,
 a few seconds a fold), for choices that concern them (``pendulum_start_rate=integrator``). The
 closed-loop runs report the multiple-shooting validation figures too.
@@ -54,11 +58,20 @@ def main(argv=None) -> int:
                     help="extra effects, space separated (repeat; '' = the base alone)")
     ap.add_argument("--multiple-shooting", action="store_true",
                     help="fit and validate the multiple-shooting protocols only (no closed loop)")
+    ap.add_argument("--register", action="append", default=[], metavar="NAME",
+                    help="register a physical term of scripts/candidate_terms.py first (repeat), so a "
+                         "candidate can name it")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    from candidate_terms import TERMS, register
+
+    unknown = register(args.register)
+    if unknown:
+        print(f"cv_real_structure: --register: unknown terms {unknown}; known {sorted(TERMS)}", file=sys.stderr)
+        return 2
 
     from furuta_model.errors import FurutaError
-    from furuta_model.protocols import ALL_EFFECTS, identify_real
+    from furuta_model.protocols import EFFECT_PARAMS, identify_real
 
     cfg = load_config(args.config, "cv_real_structure")
     if cfg is None:
@@ -88,9 +101,9 @@ def main(argv=None) -> int:
                 (smooth if k in smooth_fields else over)[k] = tuple(v) if isinstance(v, list) else v
         if smooth:
             over["smoothing"] = dataclasses.replace(cfg.smoothing, **smooth)
-        bad = [e for e in base + extra if e not in ALL_EFFECTS]
+        bad = [e for e in base + extra if e not in EFFECT_PARAMS]  # built in, or a registered term's
         if bad:
-            print(f"cv_real_structure: unknown effects {bad}; known {list(ALL_EFFECTS)}", file=sys.stderr)
+            print(f"cv_real_structure: unknown effects {bad}; known {list(EFFECT_PARAMS)}", file=sys.stderr)
             return 2
         try:
             c_cfg = dataclasses.replace(cfg, effects=base + tuple(e for e in extra if e not in base),

@@ -102,6 +102,40 @@ def test_cv_script_rejects_bad_candidates_before_reading_data(candidate, message
     assert message in capsys.readouterr().err
 
 
+def test_cv_script_rejects_an_unknown_term_to_register(tmp_path, capsys) -> None:
+    rc = _script("cv_real_structure").main(["--data", str(tmp_path / "none"), "--register", "arm_warp"])
+    assert rc == 2
+    assert "unknown terms ['arm_warp']" in capsys.readouterr().err
+
+
+def test_the_candidate_terms_are_valid_registrations_outside_the_library() -> None:
+    """scripts/candidate_terms.py's terms pass the registry's checks and become switchable by name;
+    without the registration the library does not know them (the rejected ones stay out of it)."""
+    from furuta_model import registry as R
+
+    mod = _script("candidate_terms")
+    for name, s in mod.TERMS.items():
+        assert name not in P.EFFECT_PARAMS and s.physical.kernel is not None
+        assert mod.register([name]) == []
+        try:
+            assert P.EFFECT_PARAMS[name] == s.param and name not in P.ALL_EFFECTS
+            st = P.PhysicalStructure(effects=["input_delay", name])
+            assert st.names[-1] == s.param
+        finally:
+            R.unregister(name)
+        assert name not in P.EFFECT_PARAMS
+
+
+def test_heldout_variation_reads_the_day_and_cuts_a_run(bags) -> None:
+    mod = _script("heldout_variation_real")
+    assert mod.day_of("qube_20230915T151946_676_881_536") == "20230915" and mod.day_of("run7") == "run7"
+    e = bags[0]
+    c = mod.truncated(e, 4.0)
+    assert c.n == int(round(4.0 / e.ts)) and c.name == e.name and c.source == e.source
+    np.testing.assert_array_equal(c.beta, e.beta[:c.n])
+    assert all(len(v) == c.n for v in c.extras.values()) and set(c.extras) == set(e.extras)
+
+
 def test_diagnosis_script_needs_a_split(tmp_path, capsys) -> None:
     cfg = tmp_path / "nosplit.yaml"
     cfg.write_text("real_data:\n  protocol: closed-loop\n  effects: [input_delay]\n")
