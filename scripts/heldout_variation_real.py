@@ -30,11 +30,12 @@ were known, not what a model fitted on other runs can do. A second table refits 
 parameter at a time on the held-out run (``delay``, ``k_th``, ``u_off``, ``grav_off``; oracles too):
 which one carries the gap. Last, whether a run tells its delay before it is scored, per run of both
 controllers: (a) the same cross-spectrum over the lead-in (1-4 s) beside the excitation's; (b) two
-model-based fits, the delay of least cost on a 0.5 ms grid with every other parameter as fitted, on
+model-based fits, the delay of least cost on a 0.5 ms grid (0-10 ms) with every other parameter as fitted, on
 the run cut at the window's end: the closed loop restarted from the measured state every 0.1 s (the
 pendulum zero from the run's lead-in) and the servo's multiple shooting driven by the logged
 voltage, each over the lead-in and, as the estimator's check, over the excitation (4-16 s), where
-(a) sees the late runs' longer delay; (c) the 5-8 Hz power of the pendulum angle and of the voltage
+(a) sees the late runs' longer delay, and the closed-loop fit per 2 s of the excitation (a delay that
+changes within the run?); (c) the 5-8 Hz power of the pendulum angle and of the voltage
 over the lead-in, where a longer loop delay rings (part 4 of the diagnosis). Writes
 ``OUT/heldout_variation.md`` and ``.json`` and ``OUT/fits.json``.
 """
@@ -55,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 VARIANTS = ("shipped", "own delay", "day's spring", "both", "oracle")
 LEAD_H = 50          # samples: restart horizon of the model-based delay fit (0.1 s)
 SINGLE = ("delay", "k_th", "u_off", "grav_off")
-DELAY_GRID = np.round(np.arange(0.0, 0.00801, 0.0005), 6)
+DELAY_GRID = np.round(np.arange(0.0, 0.01001, 0.0005), 6)
 
 
 def day_of(name: str) -> str:
@@ -262,12 +263,15 @@ def main(argv=None) -> int:
         exc = (cl.lead_in[1], 16.0)
         dl, dx = (lead_in_delay(cl, sv, xc, xs, run, w, "closed_loop")[0] for w in (cl.lead_in, exc))
         sl, sx = (lead_in_delay(cl, sv, xc, xs, run, w, "servo")[0] for w in (cl.lead_in, exc))
+        # the closed-loop fit per 2 s of the excitation: a delay that changes within the run?
+        dw = [1e3 * lead_in_delay(cl, sv, xc, xs, run, (t, t + 2.0), "closed_loop")[0]
+              for t in np.arange(exc[0], exc[1] - 1.0, 2.0)]
         k1, k2 = (int(round(t / run.ts)) for t in cl.lead_in)
         lead.append({"run": run.name, "controller": ctl[run.name], "role": "train" if run in train else "test",
                      "spectral_lead_in_ms": ld[run.name]["1-4 s"]["delay_ms"],
                      "spectral_excitation_ms": ld[run.name]["4-16 s"]["delay_ms"],
                      "model_lead_in_ms": 1e3 * dl, "model_excitation_ms": 1e3 * dx,
-                     "servo_lead_in_ms": 1e3 * sl, "servo_excitation_ms": 1e3 * sx,
+                     "servo_lead_in_ms": 1e3 * sl, "servo_excitation_ms": 1e3 * sx, "model_2s_windows_ms": dw,
                      "lead_in_beta_5_8Hz_urad2": 1e6 * band_power(run.beta[k1:k2], run.ts),
                      "lead_in_u_5_8Hz_mV2": 1e6 * band_power(run.u[k1:k2], run.ts)})
     text = render(rows, lead, kth, fits, cfg)
@@ -319,12 +323,14 @@ def render(rows, lead, kth, fits, cfg) -> str:
     L += ["", "Does a run tell its delay before it is scored? (ms; model-based: closed loop restarted every "
           f"{LEAD_H} samples, delay of least cost on a {1e3 * DELAY_GRID[1]:g} ms grid, other parameters as fitted)", "",
           "| controller | role | run | cross-spectrum lead-in / excitation | closed loop lead-in / excitation | "
-          "servo MS lead-in / excitation | lead-in 5-8 Hz power: beta (urad^2) / u (mV^2) |",
-          "|---|---|---|---|---|---|---|"]
+          "servo MS lead-in / excitation | closed loop per 2 s of the excitation | "
+          "lead-in 5-8 Hz power: beta (urad^2) / u (mV^2) |",
+          "|---|---|---|---|---|---|---|---|"]
     for r in lead:
         L.append(f"| {r['controller']} | {r['role']} | `{r['run']}` | {r['spectral_lead_in_ms']:.2f} / "
                  f"{r['spectral_excitation_ms']:.2f} | {r['model_lead_in_ms']:.1f} / {r['model_excitation_ms']:.1f} | "
                  f"{r['servo_lead_in_ms']:.1f} / {r['servo_excitation_ms']:.1f} | "
+                 + " ".join(f"{v:.1f}" for v in r["model_2s_windows_ms"]) + " | "
                  f"{r['lead_in_beta_5_8Hz_urad2']:.1f} / {r['lead_in_u_5_8Hz_mV2']:.1f} |")
     return "\n".join(L)
 
