@@ -7,18 +7,19 @@ Usage (from the repository root, bags from ``furuta-import-csv --format qube``):
           --bags bags/qube bags/qube2 --out results/heldout-variation      # about 80 s at a load of 2-3
 
 The config's model is identified on its training runs of both controllers (``identify_real``, as
-``scripts/cross_controller_real.py``'s last row; ``--fits FILE`` reuses the ``fits.json`` of an
-earlier run of this script). Then every held-out run is scored (closed loop theta / beta, servo
+``scripts/cross_controller_real.py``'s last row), or of one with ``--train-on 1`` / ``2``; ``--fits
+FILE`` reuses the ``fits.json`` of an earlier run of this script (with the same ``--train-on``). Then every held-out run is scored (closed loop theta / beta, servo
 multiple shooting H = servo_horizon, pendulum H = pendulum_horizon) under
 
-- **shipped**: the fitted model as it is;
+- **as fitted**: the fitted model as it is (the shipped model, fitted on both);
 - **(i) own delay**: the input delay replaced by the run's own loop delay, measured without a model
   from the phase of the voltage-to-arm cross-spectrum over its excitation (4-16 s, 5-40 Hz;
   ``diagnose_real_controller2.loop_delay``): in the servo, in the closed loop and in the pendulum's
   fast-arm term (which reads the servo's delay);
 - **(ii) day's spring**: the arm spring ``k_th`` refitted alone (everything else as fitted) on the
-  training runs of the run's recording day (the date in its name), per protocol (closed loop, servo;
-  the pendulum has no ``k_th``);
+  config's training runs of the run's recording day (the date in its name), per protocol (closed
+  loop, servo; the pendulum has no ``k_th``); with ``--train-on 1`` the second day's come from runs
+  the fit did not see (what knowing that day's spring would give);
 - **(iii) both**;
 - **(iv) oracle**: every parameter refitted on the held-out run itself, from the fitted model (servo
   multiple shooting; the pendulum's parameters, its fast-arm term reading the servo's values as
@@ -53,7 +54,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-VARIANTS = ("shipped", "own delay", "day's spring", "both", "oracle")
+VARIANTS = ("as fitted", "own delay", "day's spring", "both", "oracle")
 LEAD_H = 50          # samples: restart horizon of the model-based delay fit (0.1 s)
 SINGLE = ("delay", "k_th", "u_off", "grav_off")
 DELAY_GRID = np.round(np.arange(0.0, 0.01001, 0.0005), 6)
@@ -190,6 +191,8 @@ def main(argv=None) -> int:
     add_data_arguments(ap)
     ap.set_defaults(config=str(Path(__file__).resolve().parents[1] / "src/furuta_identifier/config/qube-servo2-both.yaml"))
     ap.add_argument("--fits", default=None, help="fits.json of an earlier run of this script (skip the identification)")
+    ap.add_argument("--train-on", choices=("both", "1", "2"), default="both",
+                    help="fit on the training runs of both controllers (the shipped model) or of one")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     from furuta_model.protocols import identify_real
@@ -202,21 +205,23 @@ def main(argv=None) -> int:
     test = load_runs(cfg, list(cfg.test), args.bags, args.data)
     groups, _ = controller_groups(train + test)
     ctl = {r.name: g for g, rs in groups.items() for r in rs}
+    fit_on = train if args.train_on == "both" else [r for r in train if ctl[r.name] == args.train_on]
     sv, pe, cl = cfg.structures()
     if args.fits:
         fits = json.loads(Path(args.fits).read_text())
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            res = identify_real(train, [], cfg)
+            res = identify_real(fit_on, [], cfg)
         fits = {k: res.fits[k].params for k in ("servo", "pendulum", "closed_loop")}
-    print(f"[{time.perf_counter() - t0:5.0f} s] model fitted on {len(train)} training runs", flush=True)
+    print(f"[{time.perf_counter() - t0:5.0f} s] model fitted on {len(fit_on)} training runs", flush=True)
     xs, xc = sv.x_init(fits["servo"]), cl.x_init(fits["closed_loop"])
     pe = pe.with_servo(fits["servo"])
     xp = pe.x_init(fits["pendulum"])
     # (i) each run's own delay, no model: the cross-spectrum phase over its excitation (and its lead-in)
     ld = {r["run"]: r for r in loop_delay({"all": train + test})}
-    # (ii) the arm spring of each recording day, refitted alone on that day's training runs
+    # (ii) the arm spring of each recording day, refitted alone on that day's training runs (the
+    # config's: for a fit on one controller, the other day's come from runs the fit did not see)
     days = sorted({day_of(r.name) for r in train + test})
     kth = {}
     with warnings.catch_warnings():
@@ -231,7 +236,7 @@ def main(argv=None) -> int:
     for run in test:
         d_run = ld[run.name]["4-16 s"]["delay_ms"] * 1e-3
         k = kth[day_of(run.name)]
-        sets = {"shipped": (xs, xp, xc),
+        sets = {"as fitted": (xs, xp, xc),
                 "own delay": (with_value(sv, xs, delay=d_run), xp, with_value(cl, xc, delay=d_run)),
                 "day's spring": (with_value(sv, xs, k_th=k["servo"]), xp, with_value(cl, xc, k_th=k["closed_loop"])),
                 "both": (with_value(sv, xs, delay=d_run, k_th=k["servo"]), xp,
@@ -267,21 +272,23 @@ def main(argv=None) -> int:
         dw = [1e3 * lead_in_delay(cl, sv, xc, xs, run, (t, t + 2.0), "closed_loop")[0]
               for t in np.arange(exc[0], exc[1] - 1.0, 2.0)]
         k1, k2 = (int(round(t / run.ts)) for t in cl.lead_in)
-        lead.append({"run": run.name, "controller": ctl[run.name], "role": "train" if run in train else "test",
+        lead.append({"run": run.name, "controller": ctl[run.name], "role": "train" if run in fit_on else (
+                     "train, not fitted" if run in train else "test"),
                      "spectral_lead_in_ms": ld[run.name]["1-4 s"]["delay_ms"],
                      "spectral_excitation_ms": ld[run.name]["4-16 s"]["delay_ms"],
                      "model_lead_in_ms": 1e3 * dl, "model_excitation_ms": 1e3 * dx,
                      "servo_lead_in_ms": 1e3 * sl, "servo_excitation_ms": 1e3 * sx, "model_2s_windows_ms": dw,
                      "lead_in_beta_5_8Hz_urad2": 1e6 * band_power(run.beta[k1:k2], run.ts),
                      "lead_in_u_5_8Hz_mV2": 1e6 * band_power(run.u[k1:k2], run.ts)})
-    text = render(rows, lead, kth, fits, cfg)
+    text = render(rows, lead, kth, fits, cfg, [r.name for r in fit_on])
     text += f"\n\n{time.perf_counter() - t0:.0f} s"
     print(text)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "heldout_variation.md").write_text(text + "\n")
-        (out / "heldout_variation.json").write_text(json.dumps({"rows": rows, "lead_in": lead, "k_th_by_day": kth,
+        (out / "heldout_variation.json").write_text(json.dumps({"trained_on": [r.name for r in fit_on],
+                                                                 "rows": rows, "lead_in": lead, "k_th_by_day": kth,
                                                                  "fits": fits}, indent=1, default=float))
         (out / "fits.json").write_text(json.dumps(fits, indent=1))
         print(f"wrote {out / 'heldout_variation.md'}, .json and fits.json")
@@ -292,8 +299,8 @@ def _cell(r):
     return f"{r['cl_theta']:.1f} / {r['cl_beta']:.1f} / {r['servo']:.1f} / {r['pendulum']:.2f}"
 
 
-def render(rows, lead, kth, fits, cfg) -> str:
-    L = [f"Fitted on the config's training runs: delay {1e3 * fits['closed_loop']['delay']:.2f} ms (closed loop), "
+def render(rows, lead, kth, fits, cfg, fit_names=()) -> str:
+    L = [f"Fitted on {len(fit_names)} of the config's training runs: delay {1e3 * fits['closed_loop']['delay']:.2f} ms (closed loop), "
          f"{1e3 * fits['servo']['delay']:.2f} ms (servo); k_th {fits['closed_loop']['k_th']:.3f} (closed loop), "
          f"{fits['servo']['k_th']:.3f} V/rad (servo). Each day's k_th refitted alone on its training runs: "
          + "; ".join(f"{d} ({k['runs']} runs) {k['closed_loop']:.3f} / {k['servo']:.3f}" for d, k in kth.items()), "",
