@@ -77,11 +77,11 @@ def truncated(e, t_end: float):
 
 
 def fit_subset(proto, x, names, data, max_nfev=60):
-    """``x`` with only ``names`` refitted by bounded least squares on ``data`` (the rest held)."""
-    from scipy.optimize import least_squares
+    """``x`` with only ``names`` refitted by bounded least squares on ``data`` (the rest held; the
+    project's one fitter, ``optimize.lsq.least_squares_fit``)."""
+    from furuta_model.optimize.lsq import least_squares_fit
 
     idx = [proto.param_names.index(n) for n in names]
-    lo, hi = proto.bounds[idx, 0], proto.bounds[idx, 1]
     base = np.array(x, dtype=float)
 
     def res(z):
@@ -90,8 +90,7 @@ def fit_subset(proto, x, names, data, max_nfev=60):
         r = proto.residuals(xx, data)
         return np.where(np.isfinite(r), r, 1e3)
 
-    z0 = np.clip(base[idx], lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
-    sol = least_squares(res, z0, bounds=(lo, hi), x_scale="jac", max_nfev=max_nfev)
+    sol = least_squares_fit(res, base[idx], proto.bounds[idx], x_scale="jac", max_nfev=max_nfev, interior=1e-9)
     out = base.copy()
     out[idx] = sol.x
     return out
