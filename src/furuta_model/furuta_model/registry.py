@@ -619,7 +619,9 @@ _refresh()
 if set(_kx.PARAM_INDEX) != {e.param for e in EFFECTS.values()}:  # pragma: no cover - a kernel/registry mismatch
     raise ImportError(f"furuta_model.registry: the free-run kernel's terms {sorted(_kx.PARAM_INDEX)} and the "
                       f"registered free-run effects {sorted(e.param for e in EFFECTS.values())} differ")
+# (a built-in physical term given as an expression, Physical.kernel, is not in the kernel's fixed vector)
 if set(_kr.PHYS_NAMES) - {"a", "b", "gl", "d"} != {EFFECT_PARAMS[s.identifier] for s in _BUILTIN
-                                                     if s.physical is not None}:  # pragma: no cover
+                                                     if s.physical is not None
+                                                     and s.physical.kernel is None}:  # pragma: no cover
     raise ImportError("furuta_model.registry: the physical kernel's parameters and the registered physical "
                       "effects differ")
