@@ -17,6 +17,7 @@ Usage::
 
     ./run python scripts/bench_identify.py [--repeat 3] [--seed 0] [--json out.json] [--serial-too]
     ./run python scripts/bench_identify.py --against /tmp/old/src/furuta_model/furuta_model/_kernels.py --repeat 6
+    ./run python scripts/bench_identify.py --abandon-off-too --repeat 6
 
 ``--against`` runs the identification without polish on that kernel file's ``batch_cost`` (another tree's)
 and on the tree's, alternating in one process, so that both see the same load. ``--against-tree`` compares
@@ -53,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--serial-too", action="store_true",
                     help="also time the run without polish on the serial cost kernel (one chain per pair), "
                          "interleaved with the default one, for a same-load comparison")
+    ap.add_argument("--abandon-off-too", action="store_true",
+                    help="also time the run without polish with minimize's exact early abandon off "
+                         "(optimizer_options early_abandon: false) and on, alternating, --repeat pairs; "
+                         "checks that both give the same run to the bit")
     ap.add_argument("--against", metavar="KERNELS_PY", default=None,
                     help="also time the run without polish on this _kernels.py's batch_cost (another tree's), "
                          "alternating with the tree's, --repeat pairs")
@@ -124,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
               f"evaluations {v['evaluations']}")
     if args.against:
         _against(args.against, args.repeat, args.seed, train, test)
+    if args.abandon_off_too:
+        _abandon_off(args.repeat, args.seed, train, test)
     if args.serial_too:
         from furuta_model import _kernels
 
@@ -146,6 +153,28 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             json.dump({"batched_eval_ms": ev_ms, "jit_s": jit, "load": load, "runs": rows}, fh, indent=2)
     return 0
+
+
+def _abandon_off(pairs: int, seed: int, train, test) -> None:
+    """FOGWO without polish with the early abandon on and off, alternating (same load, same seeds)."""
+    from furuta_model.identification import IdentificationConfig, identify
+
+    t: dict[str, list] = {"on": [], "off": []}
+    load0 = os.getloadavg()[0]
+    for rep in range(pairs):
+        for k in (("off", "on") if rep % 2 == 0 else ("on", "off")):
+            opts = {} if k == "on" else {"early_abandon": False}
+            r = identify(train, test, IdentificationConfig(seed=seed + rep % 3, polish=False, optimizer_options=opts))
+            o = r.optimizer
+            t[k].append((r.elapsed_s, (r.evaluations, o.nfev, o.fun, o.x.tobytes(), o.history_fun.tobytes(),
+                                       o.history_x.tobytes(), r.params.to_array().tobytes())))
+    a = np.array([x[0] for x in t["off"]])
+    b = np.array([x[0] for x in t["on"]])
+    same = all(x[1] == y[1] for x, y in zip(t["off"], t["on"]))
+    print(f"without polish, elapsed s, early abandon off against on, {pairs} pairs alternating, load "
+          f"{load0:.2f} -> {os.getloadavg()[0]:.2f}: off median {np.median(a):.3f} (min {a.min():.3f}), on median "
+          f"{np.median(b):.3f} (min {b.min():.3f}); on/off, median of the pairs' ratios {np.median(b / a):.3f}; "
+          f"same leaders, history, evaluations and parameters to the bit: {same}")
 
 
 def _against(path: str, pairs: int, seed: int, train, test) -> None:

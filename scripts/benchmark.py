@@ -40,6 +40,17 @@ def _timeit(fn, repeat: int) -> tuple[float, float]:
     return float(np.median(ts)), float(np.percentile(ts, 10))
 
 
+def run_unit(K, P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, n_real, n_p, L, res):
+    """``K._batch_unit`` on pairs q0 .. q0+n_real-1 (experiment-major, as ``batch_cost`` lays them out),
+    for a kernel module of either signature (since the early abandon: the pairs' order and a bound)."""
+    if hasattr(K, "batch_cost_above"):
+        order = np.arange(P.shape[0] * U.shape[0], dtype=np.int64)
+        K._batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, order, q0, n_real, n_p, L,
+                      np.inf, res)
+    else:
+        K._batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, n_real, n_p, L, res)
+
+
 def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
     """What bounds the lane kernel: CPU time of one unit of work (32 lanes, the batch's unit; here all
     of one experiment; one thread) per set and sample at M = 50 and M = 1 (servo memory off), at 16
@@ -74,8 +85,8 @@ def _per_lane_figures(_kernels, P, U, Yth, Ybe) -> None:
     figs = []
     for lanes, m in ((32, 50), (32, 1), (16, 50), (64, 50)):
         def unit():
-            _kernels._batch_unit(Pb, X0, U[:1], lengths, Yth[:1], Ybe[:1], start, 0.002, m, 1.0, 3.0, 0, lanes, lanes,
-                                 lanes, res)
+            run_unit(_kernels, Pb, X0, U[:1], lengths, Yth[:1], Ybe[:1], start, 0.002, m, 1.0, 3.0, 0, lanes, lanes,
+                     lanes, res)
         unit()
         figs.append(f"{lanes} sets M={m} {cpu_min(unit, 15) * 1e9 / (lanes * n):.1f}")
     print(f"  one unit (one thread), CPU ns per set and sample: {'; '.join(figs)}; "
@@ -146,11 +157,11 @@ def against(path: str, rounds: int) -> int:
         outs[K is new] = out
 
     def unit(K, m):  # 32 sets on experiment 0
-        K._batch_unit(Pb, X0b, U[:1], lengths[:1], Yth[:1], Ybe[:1], start[:1], 0.002, m, 1.0, 3.0, 0, 32, 32, 32, res)
+        run_unit(K, Pb, X0b, U[:1], lengths[:1], Yth[:1], Ybe[:1], start[:1], 0.002, m, 1.0, 3.0, 0, 32, 32, 32, res)
 
     def mixed(K):  # the batch's first three units, each over two experiments
         for c in range(3):
-            K._batch_unit(P, X0, U, lengths, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, 32 * c, 32, n_set, 32, res)
+            run_unit(K, P, X0, U, lengths, Yth, Ybe, start, 0.002, 50, 1.0, 3.0, 32 * c, 32, n_set, 32, res)
 
     cases = (("batched call, wall ms", lambda K: batched(K), time.perf_counter, 1e3),
              ("one unit M=50, CPU ns a lane and sample", lambda K: unit(K, 50), time.process_time, 1e9 / (32 * n)),
@@ -189,12 +200,13 @@ def parts() -> int:
     @nb.njit(fastmath=K._FM)
     def run(P, X0, U, lengths, Yth, Ybe, start, ts, memory, q0, n_real, n_p, L, what):
         # _batch_unit's block loop with its parts switched on by the bits of `what`
-        nz, kmax = K._unit_memory(lengths, memory, q0, n_real, n_p)
+        order = np.arange(n_p * U.shape[0])
+        nz, kmax = K._unit_memory(lengths, memory, order, q0, n_real, n_p)
         Z, Q = np.zeros((nz + K.T_SERVO + 1, L)), np.zeros((nz + K.T_SERVO + 1, L))
         CU, C0, S = np.zeros(L), np.zeros(L), np.empty((K._NF, L))
         E, UB = np.zeros((3 * K.BLOCK + 2, L)), np.zeros((K.BLOCK, L))
         LE, NL, SL = np.empty(L, dtype=np.int64), np.empty(L, dtype=np.int64), np.empty(L, dtype=np.int64)
-        K._lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
+        K._lanes_setup(P, X0, lengths, start, ts, memory, order, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
         k0 = 0
         while k0 < kmax:
             nb_ = min(k0 + K.BLOCK, kmax) - k0

@@ -188,7 +188,8 @@ def _fig_convergence(plt: Any, result: Any) -> Any:
     it = np.arange(hf.size)
     ax.semilogy(it, hf, "C0", lw=1.5, label=f"best so far ({opt.method})")
     if hm.size == hf.size and np.any(np.isfinite(hm)):
-        ax.semilogy(it, hm, "C0:", lw=1.0, label="population mean")
+        ab = bool(getattr(opt, "options", {}).get("early_abandon", False))
+        ax.semilogy(it, hm, "C0:", lw=1.0, label="population mean" + (" (a lower bound: early abandon)" if ab else ""))
     ax.axvline(result.iterations_to_converge, color="0.5", ls="--", lw=0.8,
                label=f"iterations to converge ({result.iterations_to_converge})")
     if result.polish is not None:

@@ -725,12 +725,12 @@ def _fill_block(U, Yth, Ybe, lengths, start, LE, lb, le, k0, nb_, UB, E):
 
 
 @nb.njit(cache=True)
-def _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S):
-    """Taps, servo constants and initial states of pairs q0 .. q0+n_real-1 (pair q: set ``q % n_p`` on
-    experiment ``q // n_p``). Invalid sets and padding lanes get neutral values (zero input gain, taps
-    and state): they compute harmless zeros, and ``S[_F_OK]`` = 0 reports them as inf."""
+def _lanes_setup(P, X0, lengths, start, ts, memory, order, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S):
+    """Taps, servo constants and initial states of pairs ``order[q0 .. q0+n_real-1]`` (pair q: set
+    ``q % n_p`` on experiment ``q // n_p``). Invalid sets and padding lanes get neutral values (zero input
+    gain, taps and state): they compute harmless zeros, and ``S[_F_OK]`` = 0 reports them as inf."""
     for l in range(L):
-        q = q0 + min(l, n_real - 1)
+        q = order[q0 + min(l, n_real - 1)]
         e = q // n_p
         p = q % n_p
         LE[l] = e
@@ -780,24 +780,84 @@ def _live_lanes(S, L):
 
 
 @nb.njit(cache=True)
-def _unit_memory(lengths, memory, q0, n_real, n_p):
+def _unit_memory(lengths, memory, order, q0, n_real, n_p):
     # the longest memory among the unit's lanes, and the last sample any of them needs
     nz, kmax = 0, 0
-    for q in range(q0, q0 + n_real):
-        n = lengths[q // n_p]
+    for i in range(q0, q0 + n_real):
+        n = lengths[order[i] // n_p]
         m = min(memory, n) if memory > 0 else n
         nz = max(nz, m - 1)
         kmax = max(kmax, n)
     return nz, kmax
 
 
+# explicit flags (its caller's), so that no compile order picks them (see _lane_setup)
 @nb.njit(cache=True, fastmath=_FM)
-def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, n_real, n_p, L, res):
-    """Eq. 13 cost of pairs q0 .. q0+n_real-1 (set ``q % n_p``, experiment ``q // n_p``) into ``res``; the
-    arithmetic of :func:`_cost_one` lane by lane (sums in the same order up to FMA contraction), inf
-    where invalid or diverged. Lanes may belong to different experiments (own input, measurements,
-    length, start and memory); a lane is finished at its experiment's last sample."""
-    nz, kmax = _unit_memory(lengths, memory, q0, n_real, n_p)
+def _compact_lanes(S, E, Z, Q, CU, C0, LE, ID, POS, lb, le):
+    """Move the live lanes of ``lb .. le-1`` to ``lb ..`` in their order (their state, taps, memory and
+    experiment, column by column: a lane computes the same wherever it sits; ``ID[position]`` is the
+    unit's lane, ``POS[lane]`` its position, -1 once over) and make the rest neutral and over; returns
+    the new end. Called when it saves a vector of four."""
+    dst = lb
+    for l in range(lb, le):
+        if S[_F_OK, l] != 0.0:
+            if dst != l:
+                for f in range(_NF):
+                    S[f, dst] = S[f, l]
+                for r in range(Z.shape[0]):
+                    Z[r, dst] = Z[r, l]
+                    Q[r, dst] = Q[r, l]
+                CU[dst] = CU[l]
+                C0[dst] = C0[l]
+                LE[dst] = LE[l]
+                ID[dst] = ID[l]
+                POS[ID[l]] = dst
+            dst += 1
+        elif ID[l] >= 0:
+            POS[ID[l]] = -1
+    for l in range(dst, le):
+        # the last live lane's experiment: LE stays sorted, as _fill_block's runs of one experiment need
+        _neutral_lane(S, E, Z, Q, CU, C0, l)
+        LE[l] = LE[max(dst - 1, lb)]
+        ID[l] = -1
+    return dst
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _abandon_sets(S, E, Z, Q, CU, C0, ID, order, q0, n_real, n_p, res, cur, tot, thr):
+    """Stop the running lanes of every set whose partial cost, summed over the unit's lanes of that set
+    (running lanes: the sum so far; finished ones: their cost, inf if diverged or invalid), is at least
+    ``thr`` (with a margin of 1e-14 relative, which covers any order of the sum over experiments): each
+    term is a non-negative square times a non-negative weight and IEEE sums are monotone, so such a
+    set's full cost is ``>= thr`` too. Its stopped lanes report their partial sums (``res``), which are
+    not the costs. Lanes of the set in other units only add to the cost, so the rule holds for any
+    layout."""
+    for i in range(n_real):
+        cur[i] = res[i]
+        tot[order[q0 + i] % n_p] = 0.0
+    for l in range(ID.shape[0]):
+        if ID[l] >= 0 and S[_F_OK, l] != 0.0:
+            cur[ID[l]] = S[_F_ACC, l]
+    for i in range(n_real):
+        tot[order[q0 + i] % n_p] += cur[i]
+    for l in range(ID.shape[0]):
+        if ID[l] >= 0 and S[_F_OK, l] != 0.0 and tot[order[q0 + ID[l]] % n_p] * (1.0 - 1e-14) >= thr:
+            res[ID[l]] = S[_F_ACC, l]
+            _neutral_lane(S, E, Z, Q, CU, C0, l)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, order, q0, n_real, n_p, L,
+                thr, res):
+    """Eq. 13 cost of pairs ``order[q0 .. q0+n_real-1]`` (pair q: set ``q % n_p``, experiment ``q // n_p``)
+    into ``res``; the arithmetic of :func:`_cost_one` lane by lane (sums in the same order up to FMA
+    contraction), inf where invalid or diverged. Lanes may belong to different experiments (own input,
+    measurements, length, start and memory); a lane is finished at its experiment's last sample. When
+    the lanes that are over leave a whole vector of four free, the live ones are moved together
+    (:func:`_compact_lanes`). ``thr`` < inf: after each block, the lanes of sets whose partial cost has
+    reached ``thr`` stop (:func:`_abandon_sets`; their ``res`` are partial sums, ``>= thr`` summed
+    over the set's experiments)."""
+    nz, kmax = _unit_memory(lengths, memory, order, q0, n_real, n_p)
     rows = nz + T_SERVO + 1
     Z = np.zeros((rows, L))
     Q = np.zeros((rows, L))
@@ -809,36 +869,54 @@ def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta,
     LE = np.empty(L, dtype=np.int64)
     NL = np.empty(L, dtype=np.int64)
     SL = np.empty(L, dtype=np.int64)
-    _lanes_setup(P, X0, lengths, start, ts, memory, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
+    ID = np.empty(L, dtype=np.int64)
+    POS = np.empty(L, dtype=np.int64)
+    cur = np.empty(max(n_real, 1))
+    tot = np.zeros(n_p)
+    _lanes_setup(P, X0, lengths, start, ts, memory, order, q0, n_real, n_p, L, LE, NL, SL, Z, Q, CU, C0, S)
     for l in range(L):
+        ID[l] = l if l < n_real else -1
+        POS[l] = l
         res[l] = np.inf
         if l < n_real and NL[l] <= 0 and S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
             res[l] = 0.0  # an empty record: nothing to sum, as _cost_one
     k0 = 0
     jw = 3 * BLOCK
+    n_live = L  # lanes 0 .. n_live-1 may be live (the compacted range)
     while k0 < kmax:
-        lb, le = _live_lanes(S, L)
+        lb, le = _live_lanes(S, n_live)
         if lb >= le:
             break  # every lane is over: every cost is settled
+        n_on = 0
+        for l in range(lb, le):
+            if S[_F_OK, l] != 0.0:
+                n_on += 1
+        if (n_on + 3) // 4 * 4 < le - lb:
+            n_live = _compact_lanes(S, E, Z, Q, CU, C0, LE, ID, POS, lb, le)
+            lb, le = _live_lanes(S, n_live)
         # blocks end at every lane's end and first counted sample: a lane counts all of a block or none
         k1 = min(k0 + BLOCK, kmax)
-        for l in range(n_real):
+        for l in range(n_real):  # NL, SL: by the unit's lane (ID, POS: where it sits)
             if NL[l] > k0:
                 k1 = min(k1, NL[l])
             if SL[l] > k0:
                 k1 = min(k1, SL[l])
         for l in range(L):
-            E[jw, l] = w_theta if k0 >= SL[l] else 0.0
-            E[jw + 1, l] = w_beta if k0 >= SL[l] else 0.0
+            sl = SL[ID[l]] if ID[l] >= 0 else SL[l]
+            E[jw, l] = w_theta if k0 >= sl else 0.0
+            E[jw + 1, l] = w_beta if k0 >= sl else 0.0
         nb_ = k1 - k0
         _fill_block(U, Yth, Ybe, lengths, start, LE, lb, le, k0, nb_, UB, E)
         _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, lb, le)
         _pendulum_block(S, E, Z, Q, CU, C0, lb, le, k0, nb_, ts)
-        for l in range(n_real):
-            if NL[l] == k1:
+        for i in range(n_real):
+            l = POS[i]
+            if NL[i] == k1 and l >= 0:
                 if S[_F_OK, l] != 0.0 and _healthy(S[_F_TH, l], S[_F_DL, l], S[_F_ACC, l]):
-                    res[l] = S[_F_ACC, l]
+                    res[i] = S[_F_ACC, l]
                 _neutral_lane(S, E, Z, Q, CU, C0, l)
+        if thr < np.inf:
+            _abandon_sets(S, E, Z, Q, CU, C0, ID, order, q0, n_real, n_p, res, cur, tot, thr)
         k0 = k1
 
 
@@ -860,13 +938,69 @@ def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, 
     n_c = (n_q + LANES - 1) // LANES
     per = (n_q + n_c - 1) // n_c
     L = (per + 3) // 4 * 4
+    order = np.arange(n_q)
     for c in nb.prange(n_c):
         q0 = c * per
         nr = min(per, n_q - q0)
         res = np.empty(L)
-        _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, q0, nr, n_p, L, res)
+        _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, order, q0, nr, n_p, L,
+                    np.inf, res)
         for l in range(nr):
             q = q0 + l
+            out[q % n_p, q // n_p] = res[l]
+
+
+#: parameter sets per unit of work of :func:`batch_cost_above` (whole sets, so that a unit sees a set's
+#: whole partial cost): 25 sets make 4 units of 7, 6, 6, 6 sets (35 or 30 lanes of 5 experiments)
+SETS_PER_UNIT = 7
+
+
+@nb.njit(cache=True)
+def _set_major_order(n_p, n_e, n_c):
+    # pairs (q = e n_p + p) by units of whole sets (n_p // n_c sets, one more in the first n_p % n_c
+    # units), experiment-major inside a unit; unit c is order[first[c] .. first[c + 1] - 1]
+    sp, extra = n_p // n_c, n_p % n_c
+    order = np.empty(n_p * n_e, dtype=np.int64)
+    first = np.empty(n_c + 1, dtype=np.int64)
+    i = 0
+    for c in range(n_c):
+        a = c * sp + min(c, extra)
+        z = a + sp + (1 if c < extra else 0)
+        first[c] = i
+        for e in range(n_e):
+            for p in range(a, z):
+                order[i] = e * n_p + p
+                i += 1
+    first[n_c] = i
+    return order, first
+
+
+@nb.njit(cache=True, parallel=True)
+def batch_cost_above(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, above, out):
+    """:func:`batch_cost` with an exact early abandon: a set whose cost summed over the experiments is
+    ``>= above`` may stop early; its ``out`` row then holds partial sums, whose total over the
+    experiments is ``>= above`` (and ``<=`` its cost); every other row is :func:`batch_cost`'s, bit for
+    bit (the same lane arithmetic). The pairs are laid out by whole sets (:data:`SETS_PER_UNIT` a
+    unit, experiment-major inside it), the lanes of stopped sets are compacted away at block
+    boundaries. For an optimizer that only needs the costs below a bound (GWO/FOGWO's leaders:
+    ``above`` = the third leader's cost)."""
+    n_p = P.shape[0]
+    n_e = U.shape[0]
+    n_q = n_p * n_e
+    if n_q == 0:
+        return
+    n_c = (n_p + SETS_PER_UNIT - 1) // SETS_PER_UNIT
+    sp = n_p // n_c  # sets per unit: sp + 1 for the first n_p % n_c units
+    L = ((sp + 1) * n_e + 3) // 4 * 4
+    order, first = _set_major_order(n_p, n_e, n_c)
+    for c in nb.prange(n_c):
+        q0 = first[c]
+        nr = first[c + 1] - q0
+        res = np.empty(L)
+        _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, order, q0, nr, n_p, L,
+                    above, res)
+        for l in range(nr):
+            q = order[q0 + l]
             out[q % n_p, q // n_p] = res[l]
 
 

@@ -388,8 +388,17 @@ class EffectStructure(Structure):
                                     f"got shape {Xa.shape}")
         return Xa
 
-    def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None) -> NDArray[np.float64]:
+    #: :meth:`cost` takes ``above`` (an exact early abandon; the paper's kernels only)
+    accepts_above = True
+
+    def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None, *,
+             above: float = np.inf) -> NDArray[np.float64]:
         """Eq. 13 cost per (parameter set, experiment) on prepared data; inf for invalid/diverged.
+
+        ``above`` < inf (paper's structure only, :func:`furuta_model._kernels.batch_cost_above`): a set
+        whose cost summed over the experiments is ``>= above`` may stop early and return partial
+        costs instead, whose sum is ``>= above`` (a lower bound of its cost); the other rows are the
+        same to the bit.
 
         ``data`` is a :class:`furuta_model.structure.PreparedData` (fields ``U, lengths, Yth, Ybe, X0,
         start, ts, memory`` and the weights); ``x0`` overrides its initial states: ``(E, 4)`` or
@@ -409,7 +418,9 @@ class EffectStructure(Structure):
         Yth = np.ascontiguousarray(_data_field(data, "Yth"), dtype=np.float64)
         Ybe = np.ascontiguousarray(_data_field(data, "Ybe"), dtype=np.float64)
         ts, m = float(_data_field(data, "ts")), _memory_int(_data_field(data, "memory"))
-        if self.is_paper:
+        if self.is_paper and above < np.inf:
+            _kernels.batch_cost_above(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, float(above), out)
+        elif self.is_paper:
             _kernels.batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)
         else:
             self._kx.batch_cost_ext(P, U, lengths, X0, Yth, Ybe, start, ts, m, w_t, w_b, out)

@@ -405,11 +405,12 @@ class PaperStructure(EffectStructure):
         return X
 
     def cost(self, X: NDArray[np.float64], data: PreparedData,  # type: ignore[override]
-             x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """Eq. 13 per (set, experiment), fused with the simulation (see :meth:`ModelStructure.cost`)."""
+             x0: NDArray[np.float64] | None = None, *, above: float = np.inf) -> NDArray[np.float64]:
+        """Eq. 13 per (set, experiment), fused with the simulation (see :meth:`ModelStructure.cost`;
+        ``above``: the free run's early abandon, :meth:`EffectStructure.cost`)."""
         X = self._check_X(X)
         if self.horizon is None:
-            return super().cost(X, data, x0)
+            return super().cost(X, data, x0, above=above)
         out = np.empty((X.shape[0], data.n_experiments))
         X0 = pre_sample_states(X, data.x0_batch(X.shape[0], x0), data.U[:, 0], data.ts)
         _, BD = data.rates

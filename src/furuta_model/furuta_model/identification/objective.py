@@ -154,12 +154,21 @@ class Objective:
         return out
 
     # -- evaluation ----------------------------------------------------------------------------
-    def per_experiment(self, V: ArrayLike) -> NDArray[np.float64]:
-        """Cost ``(n, E)`` (inf for invalid or diverged)."""
+    @property
+    def accepts_above(self) -> bool:
+        """Whether ``above`` can stop a set early (the structure's cost takes it, no drift projection)."""
+        return self.drift_order < 0 and bool(getattr(self.structure, "accepts_above", False))
+
+    def per_experiment(self, V: ArrayLike, above: float = np.inf) -> NDArray[np.float64]:
+        """Cost ``(n, E)`` (inf for invalid or diverged). ``above`` < inf (:attr:`accepts_above`): a set whose
+        total cost is ``>= above`` may return partial costs summing to ``>= above`` instead."""
         P, X0 = self.split(V)
         self.nsets += P.shape[0]
         if self.drift_order < 0:
-            c = np.asarray(self.structure.cost(P, self.data, X0), dtype=np.float64)
+            if above < np.inf and self.accepts_above:
+                c = np.asarray(self.structure.cost(P, self.data, X0, above=above), dtype=np.float64)
+            else:
+                c = np.asarray(self.structure.cost(P, self.data, X0), dtype=np.float64)
             return np.where(np.isfinite(c), c, np.inf)
         R = self._residual_blocks(P, X0)
         out = np.empty((P.shape[0], self.data.n_experiments))
@@ -167,9 +176,11 @@ class Objective:
             out[:, e] = (rt ** 2).sum(axis=1) + (rb ** 2).sum(axis=1)
         return np.where(np.isfinite(out), out, np.inf)
 
-    def __call__(self, V: ArrayLike) -> NDArray[np.float64]:
-        """Total cost ``(n,)`` for a population ``V`` of shape ``(n, dim)``."""
-        c = self.per_experiment(V).sum(axis=1)
+    def __call__(self, V: ArrayLike, above: float = np.inf) -> NDArray[np.float64]:
+        """Total cost ``(n,)`` for a population ``V`` of shape ``(n, dim)``; with ``above`` < inf a cost
+        ``>= above`` may come back as a lower bound that is still ``>= above`` (an exact early abandon for
+        an optimizer that only needs the costs below it: :func:`furuta_model.optimize.minimize`)."""
+        c = self.per_experiment(V, above).sum(axis=1)
         return np.where(np.isfinite(c), c, np.inf)
 
     def _mask(self) -> NDArray[np.bool_]:

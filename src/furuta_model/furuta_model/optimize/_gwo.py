@@ -98,7 +98,10 @@ class OptimizeResult:
     history_x : ndarray, shape (nit + 1, d)
         Best-so-far position at the same instants.
     history_mean : ndarray, shape (nit + 1,)
-        Mean finite cost of the population evaluated at that instant (NaN if none was finite).
+        Mean finite cost of the population evaluated at that instant (NaN if none was finite). With
+        ``fun`` taking ``above`` (the early abandon of :func:`minimize`) a wolf that cannot become a
+        leader counts with the lower bound ``fun`` returned for it (``>=`` the third leader's cost), so
+        the mean is then a lower bound of the population's.
     iterations_to_converge : int
         :func:`iterations_to_converge` of ``history_fun`` (rtol 1 %).
     method : str
@@ -291,6 +294,9 @@ class GWO:
         self._f: Optional[NDArray[np.float64]] = None
         self._leader_z = np.empty((0, self.d))
         self._leader_f = np.empty(0)
+        self._n_distinct = 0
+        #: set by :func:`minimize` when it passes :attr:`cost_bound` to ``fun`` (history_mean: lower bounds)
+        self.early_abandon = False
         self._hist_f: list[float] = []
         self._hist_x: list[NDArray[np.float64]] = []  # caller's coordinates
         self._hist_mean: list[float] = []
@@ -361,6 +367,17 @@ class GWO:
         self._require_started()
         return float(self._leader_f[0])
 
+    @property
+    def cost_bound(self) -> float:
+        """A cost at or above which a new point cannot become a leader: the largest leader cost once three
+        distinct leaders exist (``inf`` before). Costs reported at or above it, exact or not, leave the
+        leaders, the best-so-far history and the run unchanged (only :attr:`OptimizeResult.history_mean`
+        sees them), which is what :func:`minimize`'s early abandon uses."""
+        f = self._leader_f
+        if f.shape[0] < 3 or (self.leader_rule != "reference-code" and self._n_distinct < 3):
+            return math.inf
+        return float(np.max(f))
+
     def _require_started(self) -> None:
         if not self.started:
             raise InvalidInputError("no population evaluated yet: call ask() then tell(costs) first")
@@ -424,7 +441,7 @@ class GWO:
         return {
             "population": self.n, "iterations": self.iterations, "repair": self.repair,
             "normalize": self.normalize, "leader_rule": self.leader_rule,
-            "bounds": self._bounds.tolist(),
+            "bounds": self._bounds.tolist(), "early_abandon": self.early_abandon,
         }
 
     # --- internals -------------------------------------------------------------------------------
@@ -453,6 +470,7 @@ class GWO:
                 rows.append(zi)
                 if len(chosen) == 3:
                     break
+        self._n_distinct = len(chosen)
         while len(chosen) < 3:  # fewer than three distinct points seen: repeat the best
             chosen.append(chosen[0])
         self._leader_z, self._leader_f = cz[chosen].copy(), cf[chosen].copy()
@@ -671,9 +689,11 @@ class _Evaluator:
                 f"method (concurrent.futures Executor, dask Client.get_executor()); got {workers!r}"
             )
 
-    def __call__(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+    def __call__(self, X: NDArray[np.float64], above: float = math.inf) -> NDArray[np.float64]:
         n = X.shape[0]
-        if self._map is None:
+        if self._map is None and above < math.inf and getattr(self.fun, "accepts_above", False):
+            out = self.fun(X, above=above)
+        elif self._map is None:
             out = self.fun(X)
         else:
             chunks = [c for c in np.array_split(X, min(self.n_chunks, n)) if c.shape[0]]
@@ -732,6 +752,7 @@ def minimize(
     callback: Optional[Callable[[OptimizeResult], Optional[bool]]] = None,
     repair: str = "clip",
     x0: Optional[ArrayLike] = None,
+    early_abandon: bool = True,
     **options: Any,
 ) -> OptimizeResult:
     """Minimise a batched cost over a box with GWO or FOGWO.
@@ -767,6 +788,13 @@ def minimize(
         Bound repair rule (see :class:`GWO`).
     x0 : array_like, optional
         Initial guesses (shape (d,) or (m, d)) placed in the initial population.
+    early_abandon : bool
+        If ``fun`` has a true ``accepts_above`` attribute (e.g. the identification's ``Objective`` on the
+        paper's structure) and runs in-process, call ``fun(X, above=b)`` with ``b`` the optimizer's
+        :attr:`GWO.cost_bound` (the largest leader cost): ``fun`` may then stop a point whose cost is
+        ``>= b`` early and return any value ``>= b`` for it. Such a point cannot become a leader, so the
+        leaders, ``x``, ``fun``, ``history_fun``/``history_x``, ``nfev`` and the run are those of
+        ``early_abandon=False`` to the bit; ``history_mean`` counts the returned lower bounds.
     **options
         Method options: ``alpha_p``, ``alpha_v``, ``memory`` (FOGWO); ``normalize``,
         ``leader_rule`` (GWO; see :class:`GWO`).
@@ -793,10 +821,12 @@ def minimize(
     if callback is not None and not callable(callback):
         raise InvalidInputError(f"callback must be callable or None, got {type(callback).__name__}")
     evaluate = _Evaluator(fun, workers)
+    early_abandon = bool(early_abandon and evaluate._map is None and getattr(fun, "accepts_above", False))
+    opt.early_abandon = early_abandon
     try:
         while not opt.done:
             X = opt.ask()
-            opt.tell(evaluate(X))
+            opt.tell(evaluate(X, opt.cost_bound if early_abandon else math.inf))
             if callback is not None:
                 try:
                     stop = bool(callback(opt.result()))

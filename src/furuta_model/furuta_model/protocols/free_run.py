@@ -135,10 +135,19 @@ class FreeRun(_OverStructure):
                                    float(x0[2]), float(x0[3]), 0, ts, *out))
         return out, ok
 
-    def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None) -> NDArray[np.float64]:
-        """Eq. 13 per (parameter set, experiment) ``(n, E)``; inf when invalid or diverged."""
+    @property
+    def accepts_above(self) -> bool:
+        """Whether :meth:`cost` passes ``above`` on (the GL scheme's structure's early abandon)."""
+        return not self.explicit and bool(getattr(self.structure, "accepts_above", False))
+
+    def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None, *,
+             above: float = np.inf) -> NDArray[np.float64]:
+        """Eq. 13 per (parameter set, experiment) ``(n, E)``; inf when invalid or diverged. ``above``
+        (:attr:`accepts_above`): the structure's exact early abandon, ignored otherwise."""
         data = self.prepared(data)
         if not self.explicit:
+            if above < np.inf and self.accepts_above:
+                return self.structure.cost(X, data, x0, above=above)  # type: ignore[attr-defined,no-any-return]
             return self.structure.cost(X, data, x0)  # type: ignore[attr-defined,no-any-return]
         X = self._sets(X)
         X0 = data.x0_batch(X.shape[0], x0)
