@@ -920,6 +920,16 @@ def _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta,
         k0 = k1
 
 
+@nb.njit(cache=True)
+def _pair_order(n_q):
+    # the pairs in their own order (batch_cost's experiment-major layout); not in the parallel function,
+    # where np.arange would become a parallel loop of its own (one more fork and join a call)
+    order = np.empty(n_q, dtype=np.int64)
+    for q in range(n_q):
+        order[q] = q
+    return order
+
+
 @nb.njit(cache=True, parallel=True)
 def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, out):
     """Fused simulation + Eq. 13 cost per (parameter set, experiment); inf where invalid or diverged.
@@ -938,7 +948,7 @@ def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, 
     n_c = (n_q + LANES - 1) // LANES
     per = (n_q + n_c - 1) // n_c
     L = (per + 3) // 4 * 4
-    order = np.arange(n_q)
+    order = _pair_order(n_q)
     for c in nb.prange(n_c):
         q0 = c * per
         nr = min(per, n_q - q0)
