@@ -961,8 +961,11 @@ def batch_cost(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_beta, 
 
 
 #: parameter sets per unit of work of :func:`batch_cost_above` (whole sets, so that a unit sees a set's
-#: whole partial cost): 25 sets make 4 units of 7, 6, 6, 6 sets (35 or 30 lanes of 5 experiments)
-SETS_PER_UNIT = 7
+#: whole partial cost): 25 sets make 2 units of 13 and 12 sets (65 and 60 lanes of 5 experiments), one
+#: per core. Larger than batch_cost's units because they shrink: once most sets have stopped, the few
+#: vectors left of a small unit leave the pendulum pass latency-bound (on the 61 generations of the
+#: paper's run, CPU against batch_cost's on one thread: 0.52 with units of 7 sets, 0.47 with 13)
+SETS_PER_UNIT = 13
 
 
 @nb.njit(cache=True)
