@@ -55,6 +55,17 @@ def test_without_a_bound_it_is_batch_cost_bit_for_bit():
     assert np.all(np.isinf(full[3])) and np.all(np.isinf(full[5:9])) and np.isfinite(full).sum() > 40
 
 
+def test_negative_weights_turn_the_abandon_off():
+    """The bound holds because the sums only grow: with a negative weight they need not, so no set stops."""
+    P, U, lens, X0, Yth, Ybe = _problem(9, [800, 500], seed=2)
+    start = np.array([0, 10])
+    full = np.empty((9, 2))
+    cut = np.empty_like(full)
+    _kernels.batch_cost(P, U, lens, X0, Yth, Ybe, start, TS, 50, 1.0, -3.0, full)
+    _kernels.batch_cost_above(P, U, lens, X0, Yth, Ybe, start, TS, 50, 1.0, -3.0, 0.0, cut)
+    np.testing.assert_array_equal(cut, full)
+
+
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), n_sets=st.integers(1, 31), q=st.floats(0.0, 1.0),
        memory=st.sampled_from([1, 7, 50]))

@@ -827,7 +827,8 @@ def _compact_lanes(S, E, Z, Q, CU, C0, LE, ID, POS, lb, le):
 def _abandon_sets(S, E, Z, Q, CU, C0, ID, order, q0, n_real, n_p, res, cur, tot, thr):
     """Stop the running lanes of every set whose partial cost, summed over the unit's lanes of that set
     (running lanes: the sum so far; finished ones: their cost, inf if diverged or invalid), is at least
-    ``thr`` (with a margin of 1e-14 relative, which covers any order of the sum over experiments): each
+    ``thr`` (which :func:`batch_cost_above` raises by a margin that covers any order of the sum over the
+    experiments): each
     term is a non-negative square times a non-negative weight and IEEE sums are monotone, so such a
     set's full cost is ``>= thr`` too. Its stopped lanes report their partial sums (``res``), which are
     not the costs. Lanes of the set in other units only add to the cost, so the rule holds for any
@@ -841,7 +842,7 @@ def _abandon_sets(S, E, Z, Q, CU, C0, ID, order, q0, n_real, n_p, res, cur, tot,
     for i in range(n_real):
         tot[order[q0 + i] % n_p] += cur[i]
     for l in range(ID.shape[0]):
-        if ID[l] >= 0 and S[_F_OK, l] != 0.0 and tot[order[q0 + ID[l]] % n_p] * (1.0 - 1e-14) >= thr:
+        if ID[l] >= 0 and S[_F_OK, l] != 0.0 and tot[order[q0 + ID[l]] % n_p] >= thr:
             res[ID[l]] = S[_F_ACC, l]
             _neutral_lane(S, E, Z, Q, CU, C0, l)
 
@@ -1006,12 +1007,18 @@ def batch_cost_above(P, U, lengths, X0, Yth, Ybe, start, ts, memory, w_theta, w_
     sp = n_p // n_c  # sets per unit: sp + 1 for the first n_p % n_c units
     L = ((sp + 1) * n_e + 3) // 4 * 4
     order, first = _set_major_order(n_p, n_e, n_c)
+    # the sums of n_e non-negative terms, here and the caller's, in any order, differ by less than
+    # 2 (n_e - 1) 1.1e-16 relative: so a partial sum of at least thr is one whose total is >= above.
+    # Negative or NaN weights would break the monotone sums: no abandon then.
+    thr = above * (1.0 + 1e-15 * (n_e + 10))
+    if not (w_theta >= 0.0 and w_beta >= 0.0):
+        thr = np.inf
     for c in nb.prange(n_c):
         q0 = first[c]
         nr = first[c + 1] - q0
         res = np.empty(L)
         _batch_unit(P, X0, U, lengths, Yth, Ybe, start, ts, memory, w_theta, w_beta, order, q0, nr, n_p, L,
-                    above, res)
+                    thr, res)
         for l in range(nr):
             q = order[q0 + l]
             out[q % n_p, q // n_p] = res[l]
