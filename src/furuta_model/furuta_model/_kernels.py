@@ -336,6 +336,53 @@ _NF = 11
 _V4 = ir.VectorType(ir.DoubleType(), 4)
 
 
+class _Lanes:
+    """IR emission over ``nv`` vectors of four lanes ``l .. l+4nv-1`` (the LLVM-IR passes below): the
+    integer and vector constants, element pointers ``A[r, l + 4v]`` of a C-contiguous array with row
+    stride ``stride``, vector loads and stores, the explicit fused multiply-add, and ``each`` (one
+    operation for every vector before the next one, so the ``nv`` chains interleave)."""
+
+    def __init__(self, builder, l_, nv):
+        self.b = builder
+        self.l = l_
+        self.V = range(nv)
+        self.i64 = ir.IntType(64)
+        self._vp = _V4.as_pointer()
+        self._fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
+
+    def c(self, v):
+        return ir.Constant(self.i64, v)
+
+    def cv(self, x):
+        return ir.Constant(_V4, [float(x)] * 4)
+
+    def splat(self, x):
+        v = self.b.insert_element(ir.Constant(_V4, None), x, ir.Constant(ir.IntType(32), 0))
+        return self.b.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), 4), None))
+
+    def at(self, r, stride, v):
+        """The flat index of ``A[r, l + 4v]``."""
+        return self.b.add(self.b.mul(r, stride), self.b.add(self.l, self.c(4 * v)))
+
+    def ptr(self, base, idx):
+        return self.b.bitcast(self.b.gep(base, [idx]), self._vp)
+
+    def vload(self, base, idx):
+        return self.b.load(self.ptr(base, idx), align=8)
+
+    def ld(self, A, stride, r, v):
+        return self.vload(A.data, self.at(r, stride, v))
+
+    def st(self, x, A, stride, r, v):
+        self.b.store(x, self.ptr(A.data, self.at(r, stride, v)), align=8)
+
+    def f(self, a, b, acc):
+        return self.b.call(self._fma, [a, b, acc])
+
+    def each(self, fn, *xs):
+        return [fn(*(x[v] if isinstance(x, list) else x for x in xs)) for v in self.V]
+
+
 def _make_servo_pass(nv):
     """Four servo samples of the ``4 * nv`` lanes ``l .. l+4nv-1``, as an LLVM intrinsic.
 
@@ -361,28 +408,11 @@ def _make_servo_pass(nv):
             za, qa, nz_, l_, ea, j_, ua, cua, c0a = args
             arr = [context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 1, 4, 6, 7, 8)]
             Zs, Qs, Es, Us, CUs, C0s = arr
-            i64 = ir.IntType(64)
-            vp = _V4.as_pointer()
+            lanes = _Lanes(builder, l_, nv)
+            i64, c, at, ptr, vload, f = lanes.i64, lanes.c, lanes.at, lanes.ptr, lanes.vload, lanes.f
             L = builder.extract_value(Zs.shape, 1)
             LE = builder.extract_value(Es.shape, 1)
             LU = builder.extract_value(Us.shape, 1)
-            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
-
-            def c(v):
-                return ir.Constant(i64, v)
-
-            def at(r, stride, v):
-                return builder.add(builder.mul(r, stride), builder.add(l_, c(4 * v)))
-
-            def ptr(base, idx):
-                return builder.bitcast(builder.gep(base, [idx]), vp)
-
-            def vload(base, idx):
-                return builder.load(ptr(base, idx), align=8)
-
-            def f(a, b, acc):
-                return builder.call(fma, [a, b, acc])
-
             e, w0 = [], []
             for v in range(nv):
                 lv = builder.add(l_, c(4 * v))
@@ -482,6 +512,66 @@ def _servo_block(Z, Q, nz, CU, C0, UB, nb_, E, lb, le):
                 Z[i, l] = Z[i + 1, l] + Q[i, l] * E[jj, l]
 
 
+def _pendulum_sample_ir(lanes, Ss, Es, j_, kpos_, ts_):
+    """The IR of :func:`_make_pendulum_pass`'s sample (its docstring says which operations, in which
+    order); returns the mask of the lanes that want a look."""
+    builder = lanes.b
+    c, cv, f, each, V = lanes.c, lanes.cv, lanes.f, lanes.each, lanes.V
+    LS = builder.extract_value(Ss.shape, 1)
+    LE = builder.extract_value(Es.shape, 1)
+    fabs = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4]), "llvm.fabs.v4f64")
+    mul, add, sub, neg = builder.fmul, builder.fadd, builder.fsub, builder.fneg
+    tsv = lanes.splat(ts_)
+    one = cv(1.0)
+    jt = builder.add(j_, c(BLOCK))
+    jb = builder.add(j_, c(2 * BLOCK))
+
+    def srow(fld):
+        return [lanes.ld(Ss, LS, c(fld), v) for v in V]
+
+    def sput(xs, fld):
+        for v in V:
+            lanes.st(xs[v], Ss, LS, c(fld), v)
+
+    def erow(r):
+        return [lanes.ld(Es, LE, r, v) for v in V]
+
+    w = each(add, srow(_F_W0), erow(j_))
+    th0 = srow(_F_TH)
+    th = each(lambda a, b: builder.select(kpos_, a, b), each(f, tsv, w, th0), th0)
+    sput(th, _F_TH)
+    bk, sb, cb = srow(_F_BT), srow(_F_SB), srow(_F_CB)
+    dl = each(mul, w, srow(_F_CK))
+    dl = each(mul, cb, dl)
+    dl = each(f, srow(_F_CD), srow(_F_DL), dl)
+    dl = each(f, each(neg, sb), srow(_F_CG), dl)
+    sput(each(add, bk, dl), _F_BT)
+    sput(dl, _F_DL)
+    x2 = each(mul, dl, dl)
+
+    def series(last, consts):
+        t = each(f, x2, cv(-last), one)
+        for k in consts:
+            t = each(f, each(neg, each(mul, x2, cv(k))), t, one)
+        return t
+
+    sd = each(mul, series(_I7, (_I5, _I3)), dl)
+    cd = series(_I8, (_I6, _I4, _I2))
+    sput(each(f, cb, sd, each(mul, sb, cd)), _F_SB)
+    sput(each(f, cb, cd, each(neg, each(mul, sb, sd))), _F_CB)
+    d1 = each(sub, erow(jt), th)
+    d2 = each(sub, erow(jb), bk)
+    acc = each(f, erow(c(3 * BLOCK + 1)), each(mul, d2, d2), srow(_F_ACC))
+    acc = each(f, erow(c(3 * BLOCK)), each(mul, d1, d1), acc)
+    sput(acc, _F_ACC)
+    mask = c(0)
+    for v in V:
+        big = builder.fcmp_unordered(">=", builder.call(fabs, [dl[v]]), cv(_SMALL))
+        bits = builder.zext(builder.bitcast(big, ir.IntType(4)), lanes.i64)
+        mask = builder.or_(mask, builder.shl(bits, c(4 * v)))
+    return mask
+
+
 def _make_pendulum_pass(nv):
     """One sample of the pendulum and the cost of the ``4 * nv`` lanes ``l .. l+4nv-1``, as an LLVM
     intrinsic: the pendulum half of :func:`_step` and the cost term of :func:`_cost_one` on vectors of
@@ -513,89 +603,7 @@ def _make_pendulum_pass(nv):
             sa, ea, l_, j_, kpos_, ts_ = args
             Ss = context.make_array(signature.args[0])(context, builder, sa)
             Es = context.make_array(signature.args[1])(context, builder, ea)
-            i64 = ir.IntType(64)
-            vp = _V4.as_pointer()
-            LS = builder.extract_value(Ss.shape, 1)
-            LE = builder.extract_value(Es.shape, 1)
-            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
-            fabs = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4]), "llvm.fabs.v4f64")
-
-            def c(v):
-                return ir.Constant(i64, v)
-
-            def cv(x):
-                return ir.Constant(_V4, [float(x)] * 4)
-
-            def splat(x):
-                v = builder.insert_element(ir.Constant(_V4, None), x, ir.Constant(ir.IntType(32), 0))
-                return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), 4), None))
-
-            def ptr(A, stride, r, v):
-                idx = builder.add(builder.mul(r, stride), builder.add(l_, c(4 * v)))
-                return builder.bitcast(builder.gep(A.data, [idx]), vp)
-
-            def ld(A, stride, r, v):
-                return builder.load(ptr(A, stride, r, v), align=8)
-
-            def st(x, A, stride, r, v):
-                builder.store(x, ptr(A, stride, r, v), align=8)
-
-            def f(a, b, acc):
-                return builder.call(fma, [a, b, acc])
-
-            mul, add, sub, neg = builder.fmul, builder.fadd, builder.fsub, builder.fneg
-            tsv = splat(ts_)
-            one = cv(1.0)
-            jt = builder.add(j_, c(BLOCK))
-            jb = builder.add(j_, c(2 * BLOCK))
-            V = range(nv)
-
-            # each operation for every vector before the next one, so that the nv independent chains are
-            # interleaved in the instruction stream (the out-of-order window then holds all of them)
-            def each(fn, *xs):
-                return [fn(*(x[v] if isinstance(x, list) else x for x in xs)) for v in V]
-
-            def srow(fld):
-                return [ld(Ss, LS, c(fld), v) for v in V]
-
-            def sput(xs, fld):
-                for v in V:
-                    st(xs[v], Ss, LS, c(fld), v)
-
-            w = each(add, srow(_F_W0), [ld(Es, LE, j_, v) for v in V])
-            th0 = srow(_F_TH)
-            th = each(lambda a, b: builder.select(kpos_, a, b), each(f, tsv, w, th0), th0)
-            sput(th, _F_TH)
-            bk, sb, cb = srow(_F_BT), srow(_F_SB), srow(_F_CB)
-            dl = each(mul, w, srow(_F_CK))
-            dl = each(mul, cb, dl)
-            dl = each(f, srow(_F_CD), srow(_F_DL), dl)
-            dl = each(f, each(neg, sb), srow(_F_CG), dl)
-            sput(each(add, bk, dl), _F_BT)
-            sput(dl, _F_DL)
-            x2 = each(mul, dl, dl)
-
-            def series(last, consts):
-                t = each(f, x2, cv(-last), one)
-                for k in consts:
-                    t = each(f, each(neg, each(mul, x2, cv(k))), t, one)
-                return t
-
-            sd = each(mul, series(_I7, (_I5, _I3)), dl)
-            cd = series(_I8, (_I6, _I4, _I2))
-            sput(each(f, cb, sd, each(mul, sb, cd)), _F_SB)
-            sput(each(f, cb, cd, each(neg, each(mul, sb, sd))), _F_CB)
-            d1 = each(sub, [ld(Es, LE, jt, v) for v in V], th)
-            d2 = each(sub, [ld(Es, LE, jb, v) for v in V], bk)
-            acc = each(f, [ld(Es, LE, c(3 * BLOCK + 1), v) for v in V], each(mul, d2, d2), srow(_F_ACC))
-            acc = each(f, [ld(Es, LE, c(3 * BLOCK), v) for v in V], each(mul, d1, d1), acc)
-            sput(acc, _F_ACC)
-            mask = c(0)
-            for v in V:
-                big = builder.fcmp_unordered(">=", builder.call(fabs, [dl[v]]), cv(_SMALL))
-                bits = builder.zext(builder.bitcast(big, ir.IntType(4)), i64)
-                mask = builder.or_(mask, builder.shl(bits, c(4 * v)))
-            return mask
+            return _pendulum_sample_ir(_Lanes(builder, l_, nv), Ss, Es, j_, kpos_, ts_)
 
         return sig, codegen
 
