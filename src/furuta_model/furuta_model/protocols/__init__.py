@@ -59,6 +59,7 @@ Modules, one idea each (this package re-exports their public names):
 * :mod:`.physical` -- :class:`PhysicalStructure`, and what every protocol over it shares (``_Physical``);
 * :mod:`.free_run` -- :class:`FreeRun`, the free run over any structure;
 * :mod:`.closed_loop` -- :class:`ClosedLoop`, the controller in the loop;
+* :mod:`.horizon` -- :class:`HorizonPrediction`, the twin's k-step-ahead criterion (from its own estimate);
 * :mod:`.closed_loop_gl` -- :class:`GLClosedLoop`, the same loop over a GL-scheme structure (``ClosedLoop(structure=...)``);
 * :mod:`.shooting` -- :class:`ShootingPendulum`, :class:`ShootingServo`, :func:`constant_velocity_baseline`;
 * :mod:`.fitting` -- :func:`search`, :func:`fit`, :func:`fit_per_run`, :func:`evaluate` and their results;
@@ -76,6 +77,7 @@ from .closed_loop import ClosedLoop
 from .closed_loop_gl import GLClosedLoop
 from .config import PROTOCOL_NAMES, RealDataConfig, is_real_data_config, load_real_config
 from .free_run import FreeRun
+from .horizon import HorizonPrediction
 from .fitting import ExperimentScore, ProtocolFit, bound_warnings, evaluate, fit, fit_per_run, search
 from .lead_in import LEAD_IN_ESTIMATES, lead_in_applied, lead_in_means, lead_in_shift, lead_in_unquiet
 from .parameters import (ALL_EFFECTS, BASE_BOUNDS, BASE_NAMES, BASE_NOMINAL, DEFAULT_BOUNDS, EFFECT_PARAMS, NEUTRAL,
@@ -87,7 +89,7 @@ from .signals import RealSignals, Smoothing, real_signals
 
 __all__ = [
     "PhysicalStructure", "DEFAULT_DELAY", "FreeRun", "search", "PHYS_NAMES", "SERVO_NAMES", "PEND_NAMES", "NOMINAL", "NEUTRAL", "DEFAULT_BOUNDS", "EFFECT_PARAMS", "ALL_EFFECTS",
-    "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "GLClosedLoop", "ShootingPendulum", "ShootingServo",
+    "Smoothing", "RealSignals", "real_signals", "ClosedLoop", "HorizonPrediction", "GLClosedLoop", "ShootingPendulum", "ShootingServo",
     "constant_velocity_baseline", "ProtocolFit", "fit", "fit_per_run", "bound_warnings", "evaluate", "ExperimentScore",
     "RealDataConfig", "RealDataResult", "load_real_config", "identify_real", "PROTOCOL_NAMES",
     "paper_free_run", "is_real_data_config", "LEAD_IN_ESTIMATES", "lead_in_applied", "lead_in_means", "lead_in_shift",

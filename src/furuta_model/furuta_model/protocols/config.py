@@ -10,6 +10,7 @@ from ..controller import PDController
 from ..errors import ConfigError, InvalidInputError
 from ..metrics import DEFAULT_TRANSIENT
 from .closed_loop import ClosedLoop
+from .horizon import HorizonPrediction
 from .lead_in import _check_lead_in
 from .parameters import ALL_EFFECTS, BASE_NAMES, EFFECT_PARAMS
 from .physical import PhysicalStructure
@@ -18,6 +19,9 @@ from .signals import Smoothing
 
 
 PROTOCOL_NAMES: tuple[str, ...] = ("free-run", "multiple-shooting", "closed-loop")
+#: The options of ``closed_loop.horizon_stage`` (:class:`HorizonPrediction`'s, and the stage's budget).
+HORIZON_STAGE_KEYS = ("horizon", "window", "stride", "iterations", "scored", "closed_loop_weight", "window_drive",
+                      "max_nfev")
 _REAL_KEYS = {"protocol", "structure", "effects", "delay", "controller", "start_time", "smoothing",
               "multiple_shooting", "closed_loop", "bounds", "split", "data", "fixed"}
 
@@ -74,6 +78,12 @@ class RealDataConfig:
     lead_in_estimate : tuple of str
     w_theta, w_beta : float
         Closed-loop cost weights.
+    horizon_stage : mapping or None
+        ``closed_loop.horizon_stage``: a last stage after the curriculum, the twin's own criterion
+        (:class:`HorizonPrediction`: the k-step-ahead prediction error from the horizon predictor's
+        moving-horizon estimate), its options (:data:`HORIZON_STAGE_KEYS`: ``horizon``, ``window``,
+        ``stride``, ``iterations``, ``scored``, ``closed_loop_weight``, ``window_drive``) and its
+        ``max_nfev``; its fit is then the closed-loop result. None (default): no such stage.
     bounds : dict
         Overrides of :data:`DEFAULT_BOUNDS`.
     fixed : dict
@@ -104,6 +114,7 @@ class RealDataConfig:
     lead_in_estimate: tuple[str, ...] = ()
     w_theta: float = 1.0
     w_beta: float = 10.0
+    horizon_stage: Mapping[str, Any] | None = None
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     fixed: Mapping[str, float] = field(default_factory=dict)
     train: tuple[str, ...] = ()
@@ -148,6 +159,21 @@ class RealDataConfig:
         bad = [need[p] for p in self.lead_in_estimate if p not in on]
         if bad:
             raise ConfigError(f"config key 'closed_loop.lead_in_estimate' needs the effects {bad} switched on")
+        if self.horizon_stage is not None:
+            hs = self.horizon_stage
+            if not isinstance(hs, Mapping) or set(hs) - set(HORIZON_STAGE_KEYS):
+                raise ConfigError(f"config key 'closed_loop.horizon_stage' must be a mapping of "
+                                  f"{list(HORIZON_STAGE_KEYS)}, got {hs!r}")
+            if self.per_run:
+                raise ConfigError("config key 'closed_loop.horizon_stage' fits shared parameters only: drop "
+                                  "'closed_loop.per_run'")
+            v = hs.get("max_nfev", self.max_nfev)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"config key 'closed_loop.horizon_stage.max_nfev' must be an integer >= 1, got {v!r}")
+            try:
+                HorizonPrediction(**{k: w for k, w in hs.items() if k != "max_nfev"})
+            except (InvalidInputError, TypeError) as e:
+                raise ConfigError(f"config key 'closed_loop.horizon_stage': {e}") from None
         bad = [p for p in self.per_run if p not in on or p in self.fixed]
         if bad:
             raise ConfigError(f"config key 'closed_loop.per_run': {bad} are not fitted parameters of the configured "
@@ -188,9 +214,10 @@ class RealDataConfig:
         kw.update(ms)
         cl = dict(m.get("closed_loop") or {})
         for k in cl:
-            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta", "per_run", "lead_in", "lead_in_estimate"):
+            if k not in ("curriculum", "max_nfev", "w_theta", "w_beta", "per_run", "lead_in", "lead_in_estimate",
+                         "horizon_stage"):
                 raise ConfigError(f"{source}: unknown key 'closed_loop.{k}' (curriculum, max_nfev, w_theta, w_beta, "
-                                  f"per_run, lead_in, lead_in_estimate)")
+                                  f"per_run, lead_in, lead_in_estimate, horizon_stage)")
         if "curriculum" in cl:
             cl["curriculum"] = tuple(cl["curriculum"])
         if "per_run" in cl:
@@ -241,6 +268,19 @@ class RealDataConfig:
             raise ConfigError(str(e)) from None
         return sv, pe, cl
 
+    def horizon_protocol(self, cl: ClosedLoop) -> HorizonPrediction:
+        """``closed_loop.horizon_stage``'s protocol over the closed loop ``cl``'s structure, controller,
+        start, smoothing and weights (:meth:`structures`); ConfigError without the key."""
+        if self.horizon_stage is None:
+            raise ConfigError("the configuration has no 'closed_loop.horizon_stage'")
+        opts = {k: v for k, v in self.horizon_stage.items() if k != "max_nfev"}
+        try:
+            return HorizonPrediction(structure=cl.structure, controller=cl.controller, start_time=cl.start_time,
+                                     smoothing=cl.smoothing, w_theta=cl.w_theta, w_beta=cl.w_beta, lead_in=cl.lead_in,
+                                     lead_in_estimate=cl.lead_in_estimate, **opts)
+        except InvalidInputError as e:
+            raise ConfigError(f"config key 'closed_loop.horizon_stage': {e}") from None
+
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in ("protocol", "structure", "delay", "start_time", "pendulum_horizon",
                                           "servo_horizon", "initial_angle", "pendulum_start_rate", "pendulum_fast_arm", "max_nfev", "w_theta", "w_beta", "data")}
@@ -254,6 +294,8 @@ class RealDataConfig:
         d["bounds"] = {k: list(v) for k, v in self.bounds.items()}
         d["fixed"] = dict(self.fixed)
         d["train"], d["test"] = list(self.train), list(self.test)
+        if self.horizon_stage is not None:  # only when set: a config without it records what it always did
+            d["horizon_stage"] = dict(self.horizon_stage)
         return d
 
 

@@ -88,7 +88,8 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
     servo's ``b``, ``delay`` and ``r_react`` from (1)), each by bounded least squares from the
     physics-based :data:`NOMINAL` values; (3) unless ``protocol`` is ``multiple-shooting``, the
     closed-loop output error from (1)+(2) through the restart ``curriculum``, ending with one
-    closed-loop run per experiment from ``start_time``. Then every fitted protocol is scored on
+    closed-loop run per experiment from ``start_time`` (and, with ``closed_loop.horizon_stage``, a last
+    stage on the twin's own k-step-ahead criterion, :class:`HorizonPrediction`, from that fit). Then every fitted protocol is scored on
     ``train`` and ``test`` (multiple shooting beside its constant-velocity baseline).
 
     ``progress(stage: str, info: str)`` is called between stages (the CLI prints it).
@@ -136,6 +137,13 @@ def identify_real(train: Sequence[Experiment], test: Sequence[Experiment], confi
                           per_run_start=start)
                 if cfg.per_run:
                     start = {p: [f.per_run[e.name][p] for e in tr] for p in cfg.per_run}
+                stages.append(f)
+                x = f.x
+            if cfg.horizon_stage is not None:  # the twin's own criterion, from the closed loop's fit
+                hp = cfg.horizon_protocol(cl)
+                say("closed-loop", f"{hp.k_ahead}-step-ahead prediction error from the twin's estimate "
+                    f"(window {hp.mhe_window}, stride {hp.stride})")
+                f = stage("closed_loop", hp, int(cfg.horizon_stage.get("max_nfev", cfg.max_nfev)), False, x_init=x)
                 stages.append(f)
                 x = f.x
             fits["closed_loop_stages"] = stages
