@@ -29,6 +29,13 @@ over the lead-in and swapped in at its end (in closed loop the free run re-ancho
 predictors run the fitted constants throughout (``lead_in_zero=False``). ``--stage N`` runs the model
 of the closed loop's N-th curriculum stage (a restart fit) instead of the
 result's final one.
+
+Is the estimator or the model the limit? ``--self-data QUANT`` replaces each run's angles (from
+``--start`` on) by the model's own closed loop with the run's controller and references, quantised to
+QUANT rad as the encoder does (the simulated controller sees the quantised angles too), and scores the
+predictors on that: data the model fits exactly but for the quantisation. ``--true-start`` adds
+``y(t | t - H)`` from the TRUE simulated state at ``t - H``. Horizon mode is then scored from the first
+window wholly inside the simulated part (``--start`` + window + H).
 """
 from __future__ import annotations
 
@@ -98,6 +105,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the model of the closed loop's curriculum stage N (0-based: the restart fit at the N-th "
                          "horizon of closed_loop.curriculum, result.json's fits.closed_loop_stages[N]) instead of the "
                          "result's final model")
+    ap.add_argument("--self-data", type=float, default=None, metavar="QUANT",
+                    help="diagnostic: replace each run's angles from --start on by the model's own closed loop with "
+                         "the run's controller, references and feed-forward (the simulated controller sees the angles "
+                         "quantised to QUANT rad, the recorded angles are quantised so; 2*pi/2048 = 0.003068 is the "
+                         "QUBE's encoder) and its applied voltage by the simulated one: what the predictors score on "
+                         "data the model fits exactly")
+    ap.add_argument("--true-start", action="store_true",
+                    help="with --self-data: also y(t | t - H) from the TRUE simulated state at t - H (the controller's "
+                         "filter states from the quantised angles, as any predictor has them): the estimator's share")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
 
@@ -127,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                 model = zero(exp)
             ctrl = controller_of(exp) or (None if model.controller is None else _ctrl(model.controller))
             k0 = int(round(a.start / exp.ts))
+            truth = None
+            if a.self_data is not None:
+                exp, truth = _self_data(model, exp, ctrl, k0, a.self_data)
             dist = {"disturbance": tuple(a.disturbance), "lead_in_zero": a.predictor_lead_in}
             if a.disturbance_weight is not None:
                 dist["disturbance_weight"] = a.disturbance_weight
@@ -135,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
             if not a.no_horizon:
                 opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations)) if v is not None}
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
-                row.update(_horizon_row(exp, hp, k0, H))
+                # on --self-data a window reaching back before the start would fit the measured lead into the
+                # simulated run (a splice no model follows): scored from the first window wholly simulated
+                k_score = k0 + (hp.window if truth is not None else 0)
+                row.update(_horizon_row(exp, hp, k_score, H))
             if not a.no_closed_loop and ctrl is not None:
                 opt = {} if a.cl_window is None else {"window": a.cl_window}
                 fp = FreeRunPredictor(model, controller=ctrl, **opt, **dist)
@@ -148,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                             "closed_loop.max_abs_beta_err_deg": float(np.max(np.abs(y_be - cbe))) * 180 / math.pi,
                             "closed_loop.max_abs_beta_err_at_s": (k0 + int(np.argmax(np.abs(y_be - cbe)))) * exp.ts,
                             "closed_loop.resets": fp.n_resets, "closed_loop.window": fp.window})
+            if truth is not None and a.true_start:
+                row.update(_true_start_row(model, exp, ctrl, truth, k_score if hp is not None else k0 + 1, H))
             if a.predictor_lead_in:
                 used = [pr for pr in (hp, fp) if pr is not None]
                 row["grav_off_shift_deg"] = math.degrees(used[0].lead_in_values.get("grav_off", base.params["grav_off"])
@@ -176,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{'+'.join(a.disturbance) or 'none'}{f' (weight {weight:g})' if a.disturbance else ''}, "
           f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}; "
           f"model {model.describe()}; load (1 min) {load:.2f}")
+    if a.self_data is not None:
+        print(f"on the model's own closed loop (--self-data {a.self_data:g} rad), not the measured angles"
+              + ("; true-start fits " + " / ".join(f"{mean[k]:.2f} ({worst[k]:.2f})" for k in
+                                                  ("true_start.theta_fit", "true_start.beta_fit")) if a.true_start else ""))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"rows": rows, "mean": mean, "worst": worst, "split": a.split, "horizon": H,
@@ -184,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                                            "disturbance": a.disturbance, "disturbance_weight": weight,
                                            "stage": a.stage, "lead_in_zero": a.lead_in_zero,
                                            "predictor_lead_in": a.predictor_lead_in, "start": a.start,
-                                           "model": str(a.model), "load_avg_1min": load}, indent=1) + "\n")
+                                           "model": str(a.model), "self_data": a.self_data, "load_avg_1min": load}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 0
 
@@ -205,6 +233,68 @@ def _horizon_row(exp, hp, k0: int, H: int) -> dict:
             "horizon.theta_rmse_deg": rmse(exp.theta[s], th[s], transient=0) * 180 / math.pi,
             "horizon.beta_rmse_deg": rmse(exp.beta[s], be[s], transient=0) * 180 / math.pi,
             "horizon.core_p99_ms": 1e3 * p99}
+
+
+def _self_data(model, exp, ctrl, k0: int, quant: float):
+    """The run with its angles from ``k0`` on replaced by the model's own closed loop (``--self-data``):
+    the simulated controller on angles quantised to ``quant``, the recorded angles quantised, the applied
+    voltage the simulated one. Returns the experiment and the true states ``(n, 4)`` (NaN before ``k0``)."""
+    from furuta_model.plant import make_plant
+
+    plant = make_plant(model, controller=ctrl)
+    x = exp.extras
+    tt, ta, ff = (np.ascontiguousarray(x[n], dtype=np.float64) for n in ("target_theta", "target_alpha", "feedforward"))
+    run = ctrl.run(exp.theta, exp.beta - math.pi, ts=exp.ts, target_theta=tt, target_alpha=ta, feedforward=ff)
+    F = (run.d_theta[k0 - 1], (exp.theta - tt)[k0 - 1], run.d_alpha[k0 - 1], (exp.beta - math.pi - ta)[k0 - 1])
+    g, c = ctrl.filter_coefficients(exp.ts)
+    n = exp.n
+    th, be, ub = np.empty(n), np.empty(n), np.empty(n)
+    d = np.gradient
+    x0 = (exp.theta[k0], float(d(exp.theta, exp.ts)[k0]), exp.beta[k0], float(d(exp.beta, exp.ts)[k0]))
+    ok = plant._kr.closed_loop_sim(plant.p, ff, tt, ta, np.ascontiguousarray(exp.u, dtype=np.float64), *map(float, x0),
+                                   k0, ctrl.kp_theta, ctrl.kd_theta, ctrl.kp_alpha, ctrl.kd_alpha, g, c, *map(float, F),
+                                   ctrl.u_max, exp.ts, th, be, ub, quant)
+    if not ok:
+        raise FurutaError(f"{exp.name}: the model's own closed loop diverged")
+    q = (lambda v: np.round(v / quant) * quant) if quant > 0 else (lambda v: v)
+    sth = np.concatenate([exp.theta[:k0], q(th[k0:])])
+    sbe = np.concatenate([exp.beta[:k0], q(be[k0:]) if quant <= 0 else math.pi + q(be[k0:] - math.pi)])
+    su = np.concatenate([exp.u[:k0], ub[k0:]])
+    truth = np.full((n, 4), np.nan)
+    truth[k0:, 0], truth[k0:, 2] = th[k0:], be[k0:]
+    truth[k0 + 1:, 1] = np.diff(th[k0:]) / exp.ts  # the scheme's own: theta[k+1] = theta[k] + Ts omega[k+1]
+    truth[k0 + 1:, 3] = np.diff(be[k0:]) / exp.ts
+    new = dataclasses.replace(exp, u=su, theta=sth, beta=sbe, omega=None, beta_dot=None)
+    return new, truth
+
+
+def _true_start_row(model, exp, ctrl, truth, k0: int, H: int) -> dict:
+    """``y(t | t - H)`` from the true state at ``t - H`` (``--true-start``), the filter states from the recorded
+    (quantised) angles; fits from ``k0 + H`` (``k0`` > the simulation's start: the horizon rows' samples)."""
+    from furuta_model.metrics import fit_percent
+    from furuta_model.plant import make_plant
+
+    plant = make_plant(model, controller=ctrl)
+    x = exp.extras
+    tt, ta, ff = (np.ascontiguousarray(x[n], dtype=np.float64) for n in ("target_theta", "target_alpha", "feedforward"))
+    run = ctrl.run(exp.theta, exp.beta - math.pi, ts=exp.ts, target_theta=tt, target_alpha=ta, feedforward=ff)
+    e_th, e_al = exp.theta - tt, exp.beta - math.pi - ta
+    g, c = ctrl.filter_coefficients(exp.ts)
+    u = np.ascontiguousarray(exp.u, dtype=np.float64)
+    D = plant.delay_samples
+    pt, pb = np.full(exp.n, np.nan), np.full(exp.n, np.nan)
+    th, be, ub = np.empty(D + H + 1), np.empty(D + H + 1), np.empty(D + H + 1)
+    for t in range(k0 + H, exp.n):
+        s = t - H
+        i0, i1 = s - D, t + 1
+        plant._kr.closed_loop_sim(plant.p, ff[i0:i1], tt[i0:i1], ta[i0:i1], u[i0:i1], *map(float, truth[s]), D,
+                                  ctrl.kp_theta, ctrl.kd_theta, ctrl.kp_alpha, ctrl.kd_alpha, g, c,
+                                  float(run.d_theta[s - 1]), float(e_th[s - 1]), float(run.d_alpha[s - 1]),
+                                  float(e_al[s - 1]), ctrl.u_max, exp.ts, th, be, ub, 0.0)
+        pt[t], pb[t] = th[-1], be[-1]
+    sl = slice(k0 + H, exp.n)
+    return {"true_start.theta_fit": fit_percent(exp.theta[sl], pt[sl], transient=0),
+            "true_start.beta_fit": fit_percent(exp.beta[sl], pb[sl], transient=0)}
 
 
 def _stage_model(result: dict, n: int, source: str, model_from_dict):
