@@ -61,10 +61,13 @@ def main(argv: list[str] | None = None) -> int:
     el = time.time() - t0
     print(f"{hp.name}: cost {c0:.6g} -> {pf.fun:.6g}, nfev {pf.nfev}, {el:.0f} s, {pf.message}; "
           f"load (1 min) {os.getloadavg()[0]:.2f}")
-    for n in hp.param_names:
-        print(f"  {n:10s} {res['params'][n]:+.6g} -> {pf.params[n]:+.6g}")
+    for n, v in zip(hp.param_names, x0):
+        print(f"  {n:10s} {v:+.6g} -> {pf.params[n]:+.6g}")
     out = dict(res)
     out["params"] = {**res["params"], **pf.params}
+    if isinstance(res.get("structure"), dict):  # a config with other effects (--config): the fitted structure's
+        out["structure"] = {**res["structure"], "effects": list(hp.effects)}
+        out["param_names"] = list(hp.param_names)
     out["horizon_refit"] = {"start_model": str(a.model), "structure": hp.describe(), "cost_start": c0,
                             "cost": pf.fun, "nfev": pf.nfev, "message": pf.message, "warnings": list(pf.warnings),
                             "elapsed_s": el, "train": train}
