@@ -148,3 +148,23 @@ def test_config_key_horizon_stage() -> None:
                 {"horizon_stage": {"max_nfev": 0}}, {"horizon_stage": {}, "per_run": ["u_off"]}):
         with pytest.raises(ConfigError, match="horizon_stage"):
             P.RealDataConfig.from_mapping({"closed_loop": bad})
+
+
+def test_identify_real_ends_with_the_horizon_stage() -> None:
+    """``closed_loop.horizon_stage`` in a config: identify_real's last closed-loop stage, whose fit is the
+    closed-loop result a result.json carries (and ``--stage`` reads back)."""
+    from furuta_model.io.results import model_from_dict, real_result_to_dict
+
+    exps = [_planted(10, 1500)]
+    cfg = P.RealDataConfig(effects=tuple(EFFECTS), curriculum=(None,), max_nfev=2, start_time=0.3,
+                           controller=CTRL, horizon_stage={"max_nfev": 2, "stride": 100, "scored": "window"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = P.identify_real(exps, [], cfg)
+    stages = r.fits["closed_loop_stages"]
+    assert len(stages) == 2 and stages[-1] is r.fits["closed_loop"]
+    assert stages[-1].structure["k_ahead"] == 50 and stages[-1].structure["stride"] == 100
+    d = real_result_to_dict(r, train=exps, test=[])
+    assert d["params"] == pytest.approx(stages[-1].params)
+    assert d["config"]["horizon_stage"]["max_nfev"] == 2
+    assert model_from_dict(d).params["gl"] == pytest.approx(stages[-1].params["gl"])
