@@ -14,6 +14,10 @@ Prints, mean (worst run) of theta / beta fit %:
   controller's only, the record's only, and both (scored from the first window wholly simulated);
 * ``residuals``: how much of the real runs' H-ahead errors a linear regression on the motion explains
   (omega, beta_dot, their signs, u, the feed-forward, the references' change, the angles at t - H).
+
+``--by-second STEM ...`` instead prints, for those runs (any split: a diagnosis, not a choice), the
+horizon fit, the mean beta error of y(t | t - H) and the mean arm angle in every second, and the
+largest |theta| after the start.
 """
 from __future__ import annotations
 
@@ -36,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="src/furuta_identifier/config/qube-servo2.yaml")
     ap.add_argument("--bags", nargs="+", default=["bags/qube"])
     ap.add_argument("--stride", type=int, default=10)
+    ap.add_argument("--by-second", nargs="+", default=None, metavar="STEM")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).parent))
     from eval_twin_real import _bag, _self_data
@@ -68,6 +73,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  theta {np.mean(ft):.2f} ({np.min(ft):.2f})  beta {np.mean(fb):.2f} ({np.min(fb):.2f})", flush=True)
         return out
 
+    if a.by_second:
+        p = hp()
+        x = p.x_init(res["params"])
+        for stem in a.by_second:
+            e = read_experiment(_bag(a.bags, stem))
+            th, be, _, ok = p.horizon_predict(x, e)
+            t = np.flatnonzero(p._scored_mask(e))
+            err = np.degrees(e.beta[t] - be[t])
+            sec = (t * e.ts).astype(int)
+            secs = range(int(sec.max()) + 1)
+            allsec = (np.arange(e.n) * e.ts).astype(int)
+            sse = np.array([np.sum(err[sec == k] ** 2) for k in secs])
+            print(f"{stem}: horizon beta fit {fit_percent(e.beta[t], be[t], transient=0):.2f} %, largest |theta| "
+                  f"{np.degrees(np.max(np.abs(e.theta[p._k0(e):]))):.0f} deg, the 3 worst seconds "
+                  f"{sorted(np.argsort(sse)[-3:].tolist())} carry {100 * np.sort(sse)[-3:].sum() / sse.sum():.0f} % "
+                  f"of the squared beta error")
+            print("  mean beta error, deg, each second: " + " ".join(f"{np.mean(err[sec == k]):+.2f}" for k in secs))
+            print("  mean theta, deg, each second:      " + " ".join(f"{np.degrees(np.mean(e.theta[allsec == k])):+.0f}"
+                                                               for k in secs))
+        print(f"model {a.model}; load (1 min) {os.getloadavg()[0]:.2f}")
+        return 0
     print("real runs: the twin (window 100, controller in the loop)")
     base = score(hp(), exps)
     print("real runs: window driven by the applied voltage")
