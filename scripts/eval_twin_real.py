@@ -83,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
                     "predictor's)")
     ap.add_argument("--iterations", type=int, default=None,
                     help="Gauss-Newton steps per sample of horizon mode (default: the predictor's)")
+    ap.add_argument("--reanchor-tol", type=float, default=None, metavar="COUNTS",
+                    help="horizon mode's re-anchor guard: a window fit worse than this RMS in encoder counts is "
+                         "re-estimated from the cold start (default: the predictor's, DEFAULT_REANCHOR_TOL)")
+    ap.add_argument("--no-reanchor", action="store_true", help="horizon mode without the re-anchor guard")
     ap.add_argument("--disturbance", nargs="*", default=[], help="disturbances estimated beside the state "
                     "(furuta_model.streaming.DISTURBANCES: grav_off, u_off)")
     ap.add_argument("--disturbance-weight", type=float, default=None,
@@ -152,7 +156,10 @@ def main(argv: list[str] | None = None) -> int:
             row = {"run": stem, "n_measurements": exp.n}
             hp = fp = None
             if not a.no_horizon:
-                opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations)) if v is not None}
+                opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations),
+                                         ("reanchor_tol", a.reanchor_tol)) if v is not None}
+                if a.no_reanchor:
+                    opt["reanchor_tol"] = None
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
                 # on --self-data a window reaching back before the start would fit the measured lead into the
                 # simulated run (a splice no model follows): scored from the first window wholly simulated
@@ -189,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
     # the targets hold on every run: the worst run of each figure (lowest fit, largest error)
-    larger_is_worse = ("fallbacks", "closed_loop.resets")
+    larger_is_worse = ("fallbacks", "reanchors", "reanchor_checks", "closed_loop.resets")
     worst = {k: float((np.max if ("err_deg" in k or "rmse" in k or k in larger_is_worse) else np.min)(
         [r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": "worst run", **worst}))
@@ -224,7 +231,8 @@ def _horizon_row(exp, hp, k0: int, H: int) -> dict:
     th, be, n_pred, p99 = stream(hp, exp)
     s = slice(k0 + H, exp.n)
     sb = slice(k0, exp.n - H)
-    return {"n_predictions": n_pred, "fallbacks": hp.n_fallbacks, "window": hp.window, "iterations": hp.iterations,
+    return {"n_predictions": n_pred, "fallbacks": hp.n_fallbacks, "reanchors": hp.n_reanchors,
+            "reanchor_checks": hp.n_reanchor_checks, "window": hp.window, "iterations": hp.iterations,
             "horizon.theta_fit": fit_percent(exp.theta[s], th[s], transient=0),
             "horizon.beta_fit": fit_percent(exp.beta[s], be[s], transient=0),
             "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),
@@ -359,7 +367,8 @@ def _line(r: dict) -> str:
     return (f"{r['run']:<36} horizon theta {g('horizon.theta_fit')} beta {g('horizon.beta_fit')} "
             f"(RMSE {g('horizon.theta_rmse_deg', 3)} / {g('horizon.beta_rmse_deg', 3)} deg) "
             f"(naive {g('naive.theta_fit')} / {g('naive.beta_fit')}), predictions {g('n_predictions', 0)}/"
-            f"{g('n_measurements', 0)}, fallbacks {g('fallbacks', 0)} | closed loop theta {g('closed_loop.theta_fit')} "
+            f"{g('n_measurements', 0)}, fallbacks {g('fallbacks', 0)}, re-anchors {g('reanchors', 0)} "
+            f"({g('reanchor_checks', 0)} checked) | closed loop theta {g('closed_loop.theta_fit')} "
             f"beta {g('closed_loop.beta_fit')} max |beta err| {g('closed_loop.max_abs_beta_err_deg')} deg")
 
 

@@ -3,6 +3,7 @@ and identification with the real-data configuration."""
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 
 import numpy as np
@@ -102,6 +103,7 @@ def test_horizon_mode_publishes_one_prediction_and_its_error_per_measurement(tmp
         h.spin_for(0.2)
         pred, err = f.got["/furuta/prediction"], f.got["/furuta/prediction_error"]
         assert len(pred) == len(err) == exp.n == node.n_predictions  # exactly one per measurement
+        assert node.n_reanchors == 0  # the re-anchor guard is silent on the model's own data
         # the node is the core's HorizonPredictor, sample for sample
         hp = HorizonPredictor(load_model(res), horizon=50, controller=CORE.CTRL)
         ref = CORE.stream(hp, exp)
@@ -116,6 +118,27 @@ def test_horizon_mode_publishes_one_prediction_and_its_error_per_measurement(tmp
         f.send(exp.n - 5, exp.n, every=1)  # a stamp jump back too, but the reset comes first
         assert h.spin_until(lambda: len(err) >= exp.n + 5, 10.0)
         assert err[exp.n].position[1] == 0.0
+
+
+def test_horizon_re_anchors_are_counted_by_the_node(tmp_path) -> None:
+    """A warm start planted a pendulum turn off mid-stream: the predictor's guard re-anchors the window
+    from the cold start, and the node counts it (``n_reanchors``), still one prediction per measurement."""
+    exp = CORE.closed_loop_run(n=600)
+    res = _physical_result(tmp_path)
+    with RosHarness(free_domain_id(76)) as h:
+        node = _node(h, model=str(res), mode="horizon", horizon=50, on_lag="hold_order")
+        f = Feeder(h, exp)
+        f.ready(node)
+        f.send(0, 400)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction_error"]) >= 400, 30.0)
+        node.predictor._guess = node.predictor._guess + np.array([0.0, 0.0, 2 * math.pi, 0.0])
+        f.send(400, exp.n)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction_error"]) >= exp.n, 30.0)
+        h.spin_for(0.2)
+        err = f.got["/furuta/prediction_error"]
+        assert len(err) == exp.n == node.n_predictions
+        assert node.n_reanchors == 1 == node.predictor.n_reanchors
+        assert np.max(np.abs([m.position[1] for m in err[200:]])) < 1e-5  # no sample lost the measurement
 
 
 def _lead_in_core():

@@ -76,7 +76,9 @@ SingleThreadedExecutor), else, in ``main`` (the EventsExecutor), the measurement
 smallest delay seen since the stream started. When a measurement is processed more than ``lag_budget`` s (0.05) after it
 arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up``, drops
 measurements until it is within budget, then re-initialises from the latest one (counted in
-``n_dropped``, logged); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
+``n_dropped``, logged). In ``horizon`` mode the predictor's re-anchor guard (a window's warm-started
+fit that lost the measurement, re-estimated from the cold start) is counted in ``n_reanchors`` and
+logged (a warning, throttled); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
 prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
 model of a new kind is warmed up where it is accepted (a throwaway predictor over a short stream at rest
 loads the compiled kernels, :func:`furuta_model.streaming.warm_up`), ``main`` freezes start-up's objects
@@ -284,6 +286,10 @@ class IdentifierNode(Node):
         self.n_predictions = 0
         self.n_measurements = 0
         self.n_dropped = 0
+        #: Horizon windows re-anchored by the predictor's guard (a warm-started fit that had lost the
+        #: measurement, replaced by the cold start's), summed over the predictors this node has run.
+        self.n_reanchors = 0
+        self._reanchors_seen = 0
         self._lagging = False
         self._dropped_run = 0
         if self._predict:
@@ -475,6 +481,7 @@ class IdentifierNode(Node):
     def _swap(self, model: IdentifiedModel, why: str) -> None:
         """Replace model and predictor at once (one re-initialisation, from the next measurement)."""
         self.predictor = self._make_predictor(model)
+        self._reanchors_seen = 0  # the new predictor counts its re-anchors from 0
         self.model = model
         if self._predict:
             self._ensure_ref_subscriptions()
@@ -769,6 +776,13 @@ class IdentifierNode(Node):
             return
         if pr.reset_reason is not None and pr.reset_reason != "start":
             self.get_logger().warning(f"predictor re-initialised: {pr.reset_reason}", throttle_duration_sec=1.0)
+        n_re = getattr(self.predictor, "n_reanchors", 0)
+        if n_re > self._reanchors_seen:  # the horizon guard re-anchored
+            self.n_reanchors += n_re - self._reanchors_seen
+            self._reanchors_seen = n_re
+            self.get_logger().warning(f"horizon: a window's warm-started fit had lost the measurement; re-anchored "
+                                      f"from the cold start (window fit {self.predictor.window_rms_counts:.2f} "
+                                      f"counts RMS; {self.n_reanchors} in all)", throttle_duration_sec=1.0)
         notes = getattr(self.predictor, "notes", None)
         if notes:  # the lead-in's swap and the zero it estimated (or why it kept the fitted one)
             for level, text in self.predictor.pop_notes():
@@ -852,7 +866,8 @@ def main(args: list[str] | None = None) -> int:
         s = node.latency_stats()
         if s["n"]:
             print(f"furuta_identifier: {node.n_predictions} predictions for {node.n_measurements} measurements "
-                  f"({node.n_dropped} dropped to catch up), latency from arrival p50 {1e3 * s['p50']:.3f} ms, "
+                  f"({node.n_dropped} dropped to catch up, {node.n_reanchors} horizon re-anchors), "
+                  f"latency from arrival p50 {1e3 * s['p50']:.3f} ms, "
                   f"p99 {1e3 * s['p99']:.3f} ms", file=sys.stderr, flush=True)
         return 0
 

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from .bias import DEFAULT_CUTOFF, CausalBiasCorrector
 from .errors import FurutaError, InvalidInputError
 from .experiment import Experiment
-from .initial_state import pre_sample_state
+from .initial_state import first_rates, pre_sample_state
 from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 from .plant import PhysicalPlant, make_plant
@@ -44,7 +44,8 @@ from .protocols.lead_in import lead_in_applied, lead_in_means, lead_in_unquiet
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
-           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT", "warm_up"]
+           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT", "warm_up", "DEFAULT_REANCHOR_TOL",
+           "ENCODER_QUANTIZATION"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
 DEFAULT_GAP_PERIODS = 5.0
@@ -272,6 +273,15 @@ DEFAULT_HORIZON = 50
 DEFAULT_WINDOW = 100
 DEFAULT_FREE_RUN_WINDOW = 250
 _FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the state (rad, rad/s)
+#: The QUBE-Servo 2's encoders: 2048 counts a revolution (rad a count), the measurement's resolution.
+ENCODER_QUANTIZATION = 2 * math.pi / 2048
+#: The re-anchor guard of :class:`HorizonPredictor`: a window's fit is poor when its RMS residual over the
+#: window's measured angles exceeds this many encoder counts (the quantisation noise alone is 1/sqrt(12)
+#: of a count RMS, 0.29). The shipped model's window fits on its 16 real runs: at most 2.5 counts from 0.6 s
+#: on, up to 13.4 in a run's first 0.4 s (windows reaching back to the stream's first samples); a warm
+#: start lost to another basin missed by 10-37 counts at the sample it was caught (docs/ros.md).
+DEFAULT_REANCHOR_TOL = 10.0
+_QUANT_RMS_COUNTS = 1.0 / math.sqrt(12.0)  # a uniform quantisation error's RMS, counts
 #: Slowly varying disturbances the moving-horizon estimate can carry beside the state (the disturbance
 #: model of MPC/MHE), each a constant over a window added to a parameter of the physical structure:
 #: ``grav_off`` (rad), a pendulum-zero offset (the QUBE's encoder zero differs per power-up; in the
@@ -495,6 +505,7 @@ class _Stream:
         # window asks for more than this weight), on the state it is 0 (the warm start is no prior)
         self._prior = np.concatenate([np.zeros(4), (w / unit) ** 2 if names else np.zeros(0)])
         self._d = np.zeros(len(names))
+        self._d_before = self._d  # the estimate before the current window's fit
 
     @property
     def disturbance_estimate(self) -> dict[str, float]:
@@ -574,7 +585,7 @@ class _Stream:
         ybe = self.h.a["beta"][a: s + 1]
         steps = s - a
         nd = len(self.disturbance)
-        d_prev = self._d
+        d_prev = self._d_before = self._d
         z = np.concatenate([x, d_prev])
         nz = z.size
         for _ in range(self.iterations):
@@ -675,6 +686,17 @@ class HorizonPredictor(_Stream):
         window and held over the horizon (the disturbance model of MPC/MHE); default none.
     disturbance_weight : float
         Weight of the disturbance's random-walk prior (:meth:`estimate`); 0: each window alone.
+    reanchor_tol : float or None
+        The re-anchor guard (the warm start can fall into another basin and, carried sample to sample,
+        never come back): a window whose fitted state misses the window's measured angles by more than
+        this RMS, in encoder counts (``quantization``), is fitted again from the cold start (the measured
+        angles at the window's start, their rates from a quadratic over its first 11 samples, Gauss-Newton
+        with a fresh Jacobian each step); the cold fit replaces the warm one when its RMS is lower by more
+        than the quantisation noise's (1/sqrt(12) count), counted in :attr:`n_reanchors`
+        (:attr:`n_reanchor_checks`: the windows re-fitted). Below the tolerance nothing changes, bit for
+        bit; a check costs about 3 updates' work. None: no guard. Default :data:`DEFAULT_REANCHOR_TOL`.
+    quantization : float
+        The measurement's resolution, rad (default the QUBE's encoders, 2 pi / 2048): the guard's unit.
 
     Examples
     --------
@@ -691,11 +713,26 @@ class HorizonPredictor(_Stream):
     def __init__(self, model: Any, *, horizon: int = DEFAULT_HORIZON, ts: float | None = None,
                  memory: int | None = DEFAULT_MEMORY, controller: Any = None, window: int = DEFAULT_WINDOW,
                  iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
-                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True) -> None:
+                 disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True,
+                 reanchor_tol: float | None = DEFAULT_REANCHOR_TOL,
+                 quantization: float = ENCODER_QUANTIZATION) -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
         super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
                          disturbance_weight, model=model, lead_in_zero=lead_in_zero)
+        q = _finite("quantization", quantization)
+        tol = None if reanchor_tol is None else _finite("reanchor_tol", reanchor_tol)
+        if q <= 0 or (tol is not None and tol < 0):
+            raise InvalidInputError(f"quantization must be > 0 rad and reanchor_tol >= 0 (counts) or None, got "
+                                    f"{quantization}, {reanchor_tol}")
+        self.quantization = q
+        self.reanchor_tol = tol
+        #: Windows whose warm-started fit was poor and re-estimated from the cold start (the better fit kept).
+        self.n_reanchor_checks = 0
+        #: Of those, the windows where the cold start fitted better and replaced the warm start's estimate.
+        self.n_reanchors = 0
+        #: The last window's RMS residual of the fitted state against the measured angles, encoder counts.
+        self.window_rms_counts = 0.0
 
     def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
                beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
@@ -718,6 +755,8 @@ class HorizonPredictor(_Stream):
             self._guess = self._first_guess(a, w, bd)
         x = self.estimate(a, s, self._guess)
         th, be, ok = self._run(a, x, t - a)
+        if ok and math.isfinite(th[-1]) and math.isfinite(be[-1]) and s - a >= 2:
+            th, be, x = self._guard(a, s, t, x, th, be)
         if ok and math.isfinite(th[-1]) and math.isfinite(be[-1]):
             # warm start of the next sample's window (one sample later): the state there, by the scheme's
             # own differences (theta[k+1] = theta[k] + Ts omega[k+1], the same for beta)
@@ -735,6 +774,78 @@ class HorizonPredictor(_Stream):
             reason = (reason + "; " if reason else "") + "prediction diverged: y(t - H) held"
         return Prediction(k=k, stamp=stamp, theta=pt, omega=pw, beta=pb, beta_dot=pbd, beta_corrected=pb, bias=0.0,
                           reset_reason=reason, horizon=t - s, error_theta=vals[1] - pt, error_beta=vals[2] - pb)
+
+
+    def _window_sse(self, a: int, s: int, th: NDArray[np.float64], be: NDArray[np.float64]) -> float:
+        """Sum of squared residuals of a run from ``a`` against the measured angles over the window ``a .. s``."""
+        n = s - a + 1
+        rt = self.h.a["theta"][a: s + 1] - th[:n]
+        rb = self.h.a["beta"][a: s + 1] - be[:n]
+        return float(rt @ rt + rb @ rb)
+
+    def _guard(self, a: int, s: int, t: int, x: NDArray[np.float64], th: NDArray[np.float64],
+               be: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The re-anchor guard: a window whose warm-started fit misses the measured angles by more than
+        ``reanchor_tol`` encoder counts RMS is estimated afresh from the cold start (the measured angles at
+        ``a``, their rates from a quadratic over the window's first samples), Gauss-Newton with a fresh
+        Jacobian each step; the estimate that fits the window better is kept. Nothing changes where the
+        warm fit is good (its residual is the run already made for the prediction)."""
+        sse = self._window_sse(a, s, th, be)
+        self.window_rms_counts = math.sqrt(sse / (2 * (s - a + 1))) / self.quantization
+        if self.reanchor_tol is None or not self.window_rms_counts > self.reanchor_tol:
+            return th, be, x
+        self.n_reanchor_checks += 1
+        d_warm = self._d
+        hist = self.h.a
+        w0, bd0 = first_rates(hist["theta"][a: s + 1], hist["beta"][a: s + 1], self.ts)
+        xc = self._cold_estimate(a, s, np.array([hist["theta"][a], w0, hist["beta"][a], bd0]))
+        thc, bec, okc = self._run(a, xc, t - a)
+        if okc and math.isfinite(thc[-1]) and math.isfinite(bec[-1]):
+            rms_c = math.sqrt(self._window_sse(a, s, thc, bec) / (2 * (s - a + 1))) / self.quantization
+            # better: by more than the quantisation noise's RMS (1/sqrt(12) count); two fits of one basin
+            # differ by less (the same poor fit of a window the model cannot follow, e.g. a stream's start)
+            if rms_c < self.window_rms_counts - _QUANT_RMS_COUNTS:
+                self.n_reanchors += 1
+                self._J = None  # the warm start's sensitivity belongs to the other basin
+                self.window_rms_counts = rms_c
+                return thc, bec, xc
+        self._d = d_warm
+        return th, be, x
+
+    def _cold_estimate(self, a: int, s: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`estimate`'s steps from ``x`` with a fresh Jacobian every step (the cached one stays as it
+        is); a disturbance starts from the estimate before this window's warm fit."""
+        yth = self.h.a["theta"][a: s + 1]
+        ybe = self.h.a["beta"][a: s + 1]
+        steps = s - a
+        nd = len(self.disturbance)
+        d_prev = self._d_before
+        z = np.concatenate([x, d_prev])
+        nz = z.size
+        for _ in range(self.iterations):
+            th, be, ok = self.plant.run(self.h, a, z[:4], steps, p=self._params(z[4:])) if nd else \
+                self.plant.run(self.h, a, z, steps)
+            if not ok:
+                break
+            J = self._jacobian(a, z, steps, th, be)
+            if J is None:
+                break
+            A = J.T @ J
+            A[np.diag_indices(nz)] *= 1.0 + 1e-6
+            A[np.diag_indices(nz)] += self._prior
+            g = J.T @ np.concatenate([yth - th, ybe - be])
+            if nd:
+                g[4:] -= self._prior[4:] * (z[4:] - d_prev)
+            try:
+                dz = np.linalg.solve(A + 1e-12 * np.eye(nz), g)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(dz)):
+                break
+            z = z + dz
+        if nd:
+            self._d = z[4:].copy()
+        return z[:4]
 
 
 class FreeRunPredictor(_Stream):
