@@ -94,3 +94,15 @@ def test_bad_guard_settings_are_refused() -> None:
     for kw in ({"reanchor_tol": -1.0}, {"quantization": 0.0}, {"reanchor_tol": math.nan}):
         with pytest.raises(InvalidInputError):
             HorizonPredictor(physical_model(), horizon=50, **kw)
+
+
+def test_the_guard_with_a_disturbance_estimate_keeps_it(quantised) -> None:
+    """With a disturbance estimated beside the state the cold fit starts the disturbance from the estimate
+    before the window (the warm fit's own is restored if the warm start is kept)."""
+    kw = dict(horizon=50, controller=CTRL, disturbance=("grav_off", "u_off"))
+    _, e_clean = _stream(HorizonPredictor(physical_model(), **kw), quantised)
+    guarded = HorizonPredictor(physical_model(), **kw)
+    _, e = _stream(guarded, quantised, (0.0, 0.0, 2 * math.pi, 0.0))
+    assert guarded.n_reanchors == 1
+    assert np.abs(e[K_BAD:]).max() < 1.5 * np.abs(e_clean[200:]).max()
+    assert all(abs(v) < 1e-3 for v in guarded.disturbance_estimate.values())  # the data have none
