@@ -111,11 +111,15 @@ def test_real_result_carries_every_setting_of_its_config(tmp_path) -> None:
                                 initial_angle="measured", curriculum=(500, None), max_nfev=20, w_theta=2.0, w_beta=5.0,
                                 controller=PDController.from_mapping({"kp_theta": 5.0, "kd_theta": 1.5, "kp_alpha": 28.0,
                                                                       "kd_alpha": 2.0, "tau": 40.0, "u_max": 9.0}))
+    # the twin's horizon stage fits shared parameters only (no per_run): its own configuration
+    staged = dataclasses.replace(both, horizon_stage={"horizon": 40, "window": 120, "closed_loop_weight": 0.1,
+                                                      "max_nfev": 5})
     default = RealDataConfig()
     off = [f.name for f in dataclasses.fields(RealDataConfig) if getattr(every, f.name) == getattr(default, f.name)
+           and getattr(staged, f.name) == getattr(default, f.name)
            and f.name != "structure"]  # identify_real fits the physical structure only
     assert off == [], f"fields left at their default, not checked by the round trip: {off}"
-    for cfg in (both, every):
+    for cfg in (both, every, staged):
         res, train, test = _real_result(cfg)
         write_result(real_result_to_dict(res, train=train, test=test, config_file="both.yaml"), tmp_path / cfg.protocol)
         d = read_result(tmp_path / cfg.protocol)

@@ -472,6 +472,8 @@ def _config_kwargs(cfg: Mapping[str, Any]) -> dict[str, Any]:
     if cfg.get("lead_in") is not None:  # per-run constants from each run's own lead-in (protocols.ClosedLoop)
         kw["lead_in"] = tuple(cfg["lead_in"])
     kw["lead_in_estimate"] = tuple(cfg.get("lead_in_estimate") or ())
+    if cfg.get("horizon_stage") is not None:  # the twin's k-step criterion as a last stage
+        kw["horizon_stage"] = dict(cfg["horizon_stage"])
     # a result's config: train/test are the bags actually used, split the configuration's own
     split = cfg["split"] if isinstance(cfg.get("split"), Mapping) else cfg
     kw["train"] = tuple(str(v) for v in (split.get("train") or ()))
