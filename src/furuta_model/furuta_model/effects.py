@@ -388,8 +388,11 @@ class EffectStructure(Structure):
                                     f"got shape {Xa.shape}")
         return Xa
 
-    #: :meth:`cost` takes ``above`` (an exact early abandon; the paper's kernels only)
-    accepts_above = True
+    @property
+    def accepts_above(self) -> bool:
+        """Whether :meth:`cost`'s ``above`` can stop a set early: the paper's kernels only (with an
+        effect switched on it is ignored, and the costs are exact)."""
+        return self.is_paper and getattr(self, "horizon", None) is None
 
     def cost(self, X: ArrayLike, data: Any, x0: ArrayLike | None = None, *,
              above: float = np.inf) -> NDArray[np.float64]:

@@ -567,7 +567,7 @@ class _Stream:
         a = self.h.a
         return np.array([a["theta"][i], omega or 0.0, a["beta"][i], beta_dot or 0.0])
 
-    def estimate(self, a: int, s: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def estimate(self, a: int, s: int, x: NDArray[np.float64], *, fresh: bool = False) -> NDArray[np.float64]:
         """Moving-horizon estimate of the state at sample ``a``: Gauss-Newton on the initial state so
         that the model over ``a .. s`` follows the measured angles (``iterations`` steps from ``x``).
 
@@ -578,14 +578,20 @@ class _Stream:
 
         The sensitivity (Jacobian, by forward differences) is refreshed every ``jacobian_every``
         samples and reused in between (the window moves by one sample, the sensitivity hardly): the
-        steps stay Gauss-Newton-like, warm-started from the previous sample's estimate."""
+        steps stay Gauss-Newton-like, warm-started from the previous sample's estimate. ``fresh``
+        (the re-anchor guard's cold start, :class:`HorizonPredictor`): a Jacobian of its own at every
+        step, the cached one left as it is, and the disturbance's prior at the estimate before this
+        sample's first fit."""
         if s - a < 2:
             return x
         yth = self.h.a["theta"][a: s + 1]
         ybe = self.h.a["beta"][a: s + 1]
         steps = s - a
         nd = len(self.disturbance)
-        d_prev = self._d_before = self._d
+        if fresh:
+            d_prev = self._d_before
+        else:
+            d_prev = self._d_before = self._d
         z = np.concatenate([x, d_prev])
         nz = z.size
         for _ in range(self.iterations):
@@ -594,27 +600,36 @@ class _Stream:
             if not ok:
                 break
             r = np.concatenate([yth - th, ybe - be])
-            if self._J is None or self._J[0].shape[0] != r.size or self._J_age >= self.jacobian_every:
+            if fresh or self._J is None or self._J[0].shape[0] != r.size or self._J_age >= self.jacobian_every:
                 J = self._jacobian(a, z, steps, th, be)
                 if J is None:
                     break
                 A = J.T @ J
                 A[np.diag_indices(nz)] *= 1.0 + 1e-6  # Levenberg damping: a flat direction stays put
                 A[np.diag_indices(nz)] += self._prior
-                try:
-                    self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(nz)))
-                except np.linalg.LinAlgError:
-                    break
-                self._J_age = 0
-            J, Ainv = self._J
+                if not fresh:
+                    try:
+                        self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(nz)))
+                    except np.linalg.LinAlgError:
+                        break
+                    self._J_age = 0
+            if not fresh:
+                J, Ainv = self._J
             g = J.T @ r
             if nd:
                 g[4:] -= self._prior[4:] * (z[4:] - d_prev)
-            dz = Ainv @ g
+            if fresh:
+                try:
+                    dz = np.linalg.solve(A + 1e-12 * np.eye(nz), g)
+                except np.linalg.LinAlgError:
+                    break
+            else:
+                dz = Ainv @ g
             if not np.all(np.isfinite(dz)):
                 break
             z = z + dz
-        self._J_age += 1
+        if not fresh:
+            self._J_age += 1
         if nd:
             self._d = z[4:].copy()
         return z[:4]
@@ -798,7 +813,7 @@ class HorizonPredictor(_Stream):
         d_warm = self._d
         hist = self.h.a
         w0, bd0 = first_rates(hist["theta"][a: s + 1], hist["beta"][a: s + 1], self.ts)
-        xc = self._cold_estimate(a, s, np.array([hist["theta"][a], w0, hist["beta"][a], bd0]))
+        xc = self.estimate(a, s, np.array([hist["theta"][a], w0, hist["beta"][a], bd0]), fresh=True)
         thc, bec, okc = self._run(a, xc, t - a)
         if okc and math.isfinite(thc[-1]) and math.isfinite(bec[-1]):
             rms_c = math.sqrt(self._window_sse(a, s, thc, bec) / (2 * (s - a + 1))) / self.quantization
@@ -811,41 +826,6 @@ class HorizonPredictor(_Stream):
                 return thc, bec, xc
         self._d = d_warm
         return th, be, x
-
-    def _cold_estimate(self, a: int, s: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """:meth:`estimate`'s steps from ``x`` with a fresh Jacobian every step (the cached one stays as it
-        is); a disturbance starts from the estimate before this window's warm fit."""
-        yth = self.h.a["theta"][a: s + 1]
-        ybe = self.h.a["beta"][a: s + 1]
-        steps = s - a
-        nd = len(self.disturbance)
-        d_prev = self._d_before
-        z = np.concatenate([x, d_prev])
-        nz = z.size
-        for _ in range(self.iterations):
-            th, be, ok = self.plant.run(self.h, a, z[:4], steps, p=self._params(z[4:])) if nd else \
-                self.plant.run(self.h, a, z, steps)
-            if not ok:
-                break
-            J = self._jacobian(a, z, steps, th, be)
-            if J is None:
-                break
-            A = J.T @ J
-            A[np.diag_indices(nz)] *= 1.0 + 1e-6
-            A[np.diag_indices(nz)] += self._prior
-            g = J.T @ np.concatenate([yth - th, ybe - be])
-            if nd:
-                g[4:] -= self._prior[4:] * (z[4:] - d_prev)
-            try:
-                dz = np.linalg.solve(A + 1e-12 * np.eye(nz), g)
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(dz)):
-                break
-            z = z + dz
-        if nd:
-            self._d = z[4:].copy()
-        return z[:4]
 
 
 class FreeRunPredictor(_Stream):
