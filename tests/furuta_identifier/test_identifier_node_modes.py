@@ -141,6 +141,18 @@ def test_horizon_re_anchors_are_counted_by_the_node(tmp_path) -> None:
         assert np.max(np.abs([m.position[1] for m in err[200:]])) < 1e-5  # no sample lost the measurement
 
 
+def test_reanchor_tol_parameter_reaches_the_horizon_predictor(tmp_path) -> None:
+    """``reanchor_tol`` sets the guard's threshold (counts RMS); a negative value switches it off, and
+    the default is the predictor's."""
+    from furuta_model.streaming import DEFAULT_REANCHOR_TOL
+
+    res = _physical_result(tmp_path)
+    with RosHarness(free_domain_id(77)) as h:
+        tols = [_node(h, model=str(res), mode="horizon", **kw).predictor.reanchor_tol
+                for kw in ({}, {"reanchor_tol": 3.5}, {"reanchor_tol": -1.0})]
+    assert tols == [DEFAULT_REANCHOR_TOL, 3.5, None]
+
+
 def _lead_in_core():
     import importlib.util
 

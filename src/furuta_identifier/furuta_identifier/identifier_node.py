@@ -77,7 +77,8 @@ smallest delay seen since the stream started. When a measurement is processed mo
 arrived, the node says so (a warning, throttled) and, with ``on_lag: catch_up``, drops
 measurements until it is within budget, then re-initialises from the latest one (counted in
 ``n_dropped``, logged). In ``horizon`` mode the predictor's re-anchor guard (a window's warm-started
-fit that lost the measurement, re-estimated from the cold start) is counted in ``n_reanchors`` and
+fit that lost the measurement, re-estimated from the cold start; its threshold the parameter
+``reanchor_tol``, encoder counts RMS, negative: off) is counted in ``n_reanchors`` and
 logged (a warning, throttled); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
 prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
 model of a new kind is warmed up where it is accepted (a throwaway predictor over a short stream at rest
@@ -116,7 +117,8 @@ from std_srvs.srv import Trigger
 from furuta_model import PAPER_PARAMS, FurutaError, FurutaParams
 from furuta_model.io.results import IdentifiedModel, load_model, model_from_dict
 from furuta_model.params import DEFAULT_MEMORY, DEFAULT_TS, PARAM_NAMES, memory_label, parse_memory
-from furuta_model.streaming import DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, MODES, make_predictor, warm_up
+from furuta_model.streaming import (DEFAULT_DISTURBANCE_WEIGHT, DEFAULT_HORIZON, DEFAULT_REANCHOR_TOL, MODES,
+                                    make_predictor, warm_up)
 from furuta_sim_node import qos
 from furuta_sim_node.spin import run_node
 
@@ -331,6 +333,10 @@ class IdentifierNode(Node):
         self._disturbance_weight = float(decl("disturbance_weight", DEFAULT_DISTURBANCE_WEIGHT, dyn).value)
         # a model identified with a lead-in rule takes each run's zero from its own lead-in (streaming._Stream)
         self._lead_in_zero = bool(decl("lead_in_zero", True).value)
+        # horizon mode's re-anchor guard: a window fit above this many encoder counts RMS is fitted again
+        # from a cold start (furuta_model.streaming.HorizonPredictor); a negative value switches it off
+        tol = float(decl("reanchor_tol", DEFAULT_REANCHOR_TOL, dyn).value)
+        self._reanchor_tol = None if tol < 0 else tol
         self._pairing = decl("pairing", "order").value
         self._gap = float(decl("gap_periods", 5.0, dyn).value)
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
@@ -447,7 +453,8 @@ class IdentifierNode(Node):
                                   ts=self._ts if model.structure == "paper" else model.ts, memory=model.memory,
                                   gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
                                   disturbance=self._disturbance if model.structure == "physical" else (),
-                                  disturbance_weight=self._disturbance_weight, lead_in_zero=self._lead_in_zero)
+                                  disturbance_weight=self._disturbance_weight, lead_in_zero=self._lead_in_zero,
+                                  reanchor_tol=self._reanchor_tol)
         return make
 
     def _warm(self, model: IdentifiedModel) -> None:

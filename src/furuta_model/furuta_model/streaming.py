@@ -973,7 +973,8 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
                    ts: float | None = None, memory: int | None = DEFAULT_MEMORY,
                    gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
                    window: int | None = None, disturbance: Sequence[str] = (),
-                   disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True) -> Any:
+                   disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True,
+                   reanchor_tol: float | None = DEFAULT_REANCHOR_TOL) -> Any:
     """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
 
     * ``open_loop``: the model from the first measured state, driven by the voltage
@@ -989,7 +990,8 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     with a lead-in rule (:attr:`~furuta_model.io.results.IdentifiedModel.lead_in`) takes the run's own
     constants from its lead-in, ``t_a .. t_b`` s after the stream's start or a reset, and predicts with them
     from ``t_b`` on (one model swap; the fitted values before); False: the fitted values throughout. A model
-    without a rule is unaffected.
+    without a rule is unaffected. ``reanchor_tol``: ``horizon``'s re-anchor guard
+    (:class:`HorizonPredictor`; encoder counts RMS, None: off); the other modes have none.
     """
     from .io.results import IdentifiedModel
 
@@ -1000,7 +1002,7 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
         return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller,
                                 window=DEFAULT_WINDOW if window is None else window,
                                 gap_periods=gap_periods, disturbance=disturbance, disturbance_weight=disturbance_weight,
-                                lead_in_zero=lead_in_zero)
+                                lead_in_zero=lead_in_zero, reanchor_tol=reanchor_tol)
     if mode == "closed_loop":
         if controller is None:
             raise InvalidInputError("closed_loop mode needs the run's controller (a controller file, as "
