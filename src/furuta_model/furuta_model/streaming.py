@@ -41,6 +41,7 @@ from .hybrid import DEFAULT_MEMORY, DEFAULT_TS, Stepper
 from .params import FurutaParams, ParamsLike, as_params, check_physical
 from .plant import PhysicalPlant, make_plant
 from .protocols.lead_in import lead_in_applied, lead_in_means, lead_in_unquiet
+from .state_fit import FD_STEP, fd_jacobian, gauss_newton_step, normal_matrix
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
@@ -272,7 +273,6 @@ MODES: tuple[str, ...] = ("open_loop", "horizon", "closed_loop")
 DEFAULT_HORIZON = 50
 DEFAULT_WINDOW = 100
 DEFAULT_FREE_RUN_WINDOW = 250
-_FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])  # finite-difference steps of the state (rad, rad/s)
 #: The QUBE-Servo 2's encoders: 2048 counts a revolution (rad a count), the measurement's resolution.
 ENCODER_QUANTIZATION = 2 * math.pi / 2048
 #: The re-anchor guard of :class:`HorizonPredictor`: a window's fit is poor when its RMS residual over the
@@ -604,9 +604,7 @@ class _Stream:
                 J = self._jacobian(a, z, steps, th, be)
                 if J is None:
                     break
-                A = J.T @ J
-                A[np.diag_indices(nz)] *= 1.0 + 1e-6  # Levenberg damping: a flat direction stays put
-                A[np.diag_indices(nz)] += self._prior
+                A = normal_matrix(J, self._prior)
                 if not fresh:
                     try:
                         self._J = (J, np.linalg.inv(A + 1e-12 * np.eye(nz)))
@@ -618,14 +616,8 @@ class _Stream:
             g = J.T @ r
             if nd:
                 g[4:] -= self._prior[4:] * (z[4:] - d_prev)
-            if fresh:
-                try:
-                    dz = np.linalg.solve(A + 1e-12 * np.eye(nz), g)
-                except np.linalg.LinAlgError:
-                    break
-            else:
-                dz = Ainv @ g
-            if not np.all(np.isfinite(dz)):
+            dz = gauss_newton_step(A, g) if fresh else Ainv @ g
+            if dz is None or not np.all(np.isfinite(dz)):
                 break
             z = z + dz
         if not fresh:
@@ -637,20 +629,15 @@ class _Stream:
     def _jacobian(self, a: int, z: NDArray[np.float64], steps: int, th: NDArray[np.float64],
                   be: NDArray[np.float64]) -> NDArray[np.float64] | None:
         nd = len(self.disturbance)
-        J = np.empty((2 * (steps + 1), 4 + nd))
-        for j in range(4 + nd):
-            zj = z.copy()
-            step = _FD_STEP[j] if j < 4 else self._d_fd[j - 4]
-            zj[j] += step
+
+        def run(zj: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
             if nd:
                 th2, be2, ok2 = self.plant.run(self.h, a, zj[:4], steps, p=self._params(zj[4:]))
             else:
                 th2, be2, ok2 = self.plant.run(self.h, a, zj, steps)
-            if not ok2:
-                return None
-            J[: steps + 1, j] = (th2 - th) / step
-            J[steps + 1:, j] = (be2 - be) / step
-        return J
+            return (th2, be2) if ok2 else None
+
+        return fd_jacobian(run, z, th, be, np.concatenate([FD_STEP, self._d_fd]) if nd else FD_STEP)
 
     def _run(self, a: int, x: NDArray[np.float64], steps: int, **kw: Any
              ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool]:

@@ -23,12 +23,11 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import InvalidInputError
 from ..experiment import Experiment
 from ..hybrid import Trajectory
+from ..state_fit import FD_STEP, fd_jacobian, gauss_newton_step, normal_matrix
 from .closed_loop import ClosedLoop
 from .parameters import _BAD_RESIDUAL
 from .signals import _check_int, _experiments
 
-#: Finite-difference steps of the state in the estimate (rad, rad/s): the streaming predictor's.
-_FD_STEP = np.array([1e-4, 1e-2, 1e-4, 1e-2])
 #: How a window's prediction is scored: every sample of ``(t - H, t]`` (horizons 1..H), or ``t`` alone.
 SCORED = ("window", "end")
 #: What drives the model over the estimation window: the prediction's own drive (``"controller"``: the
@@ -176,9 +175,11 @@ class HorizonPrediction(ClosedLoop):
                                            G[5], float(F[0]), float(F[1]), float(F[2]), float(F[3]), G[6], ts,
                                            th[: i1 - i0], be[: i1 - i0], ub[: i1 - i0], self.quantization))
 
+        def window(z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+            return (th[D: D + W + 1], be[D: D + W + 1]) if run(a, z, W, kw) else None
+
         ok = True
         whole = self.stride >= H
-        J = np.empty((2 * (W + 1), 4))
         for w, t in enumerate(ends):
             s = t - H
             a = s - W
@@ -188,29 +189,15 @@ class HorizonPrediction(ClosedLoop):
             ybe = exp.beta[a: s + 1]
             z = np.array(st["x0_all"][a], dtype=np.float64)
             good = True
-            for _ in range(self.iterations):
-                if not run(a, z, W, kw):
+            for _ in range(self.iterations):  # the predictor's fresh-Jacobian steps (furuta_model.state_fit)
+                r0 = window(z)
+                r0 = None if r0 is None else (r0[0].copy(), r0[1].copy())  # the buffer is run again below
+                J = None if r0 is None else fd_jacobian(window, z, r0[0], r0[1], FD_STEP)
+                if J is None:
                     good = False
                     break
-                r0th = th[D: D + W + 1].copy()
-                r0be = be[D: D + W + 1].copy()
-                for j in range(4):
-                    zj = z.copy()
-                    zj[j] += _FD_STEP[j]
-                    if not run(a, zj, W, kw):
-                        good = False
-                        break
-                    J[: W + 1, j] = (th[D: D + W + 1] - r0th) / _FD_STEP[j]
-                    J[W + 1:, j] = (be[D: D + W + 1] - r0be) / _FD_STEP[j]
-                if not good:
-                    break
-                A = J.T @ J
-                A[np.diag_indices(4)] *= 1.0 + 1e-6
-                try:
-                    dz = np.linalg.solve(A + 1e-12 * np.eye(4), J.T @ np.concatenate([yth - r0th, ybe - r0be]))
-                except np.linalg.LinAlgError:
-                    break
-                if not np.all(np.isfinite(dz)):
+                dz = gauss_newton_step(normal_matrix(J), J.T @ np.concatenate([yth - r0[0], ybe - r0[1]]))
+                if dz is None:
                     break
                 z = z + dz
             if not good:
