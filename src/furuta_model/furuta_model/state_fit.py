@@ -4,7 +4,8 @@ The moving-horizon estimates of the streaming predictors (:mod:`furuta_model.str
 twin's identification criterion (:class:`furuta_model.protocols.HorizonPrediction`) fit the start
 state of a window so that the model over the window follows the measured angles. Both take their
 sensitivities and their steps from here, so the criterion the twin is identified on is the estimate
-the twin runs. The module needs only numpy (the two callers import each other's packages).
+the twin runs. The module needs only numpy: :mod:`furuta_model.streaming` imports the protocols package,
+so the protocols cannot import it.
 """
 from __future__ import annotations
 
