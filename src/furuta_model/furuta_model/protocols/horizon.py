@@ -37,6 +37,14 @@ SCORED = ("window", "end")
 WINDOW_DRIVES = ("controller", "voltage")
 
 
+def _voltage_drive(exp: Experiment) -> dict[str, Any]:
+    """The closed-loop kernel's inputs that drive the plant by the applied voltage: every gain 0, so the
+    controller's output is its feed-forward, the voltage (as :class:`~furuta_model.plant.PhysicalPlant`
+    runs a plant without a controller)."""
+    u = np.ascontiguousarray(exp.u, dtype=np.float64)
+    return {"ff": u, "tt": u, "ta": u, "G": (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e300), "filt": None}
+
+
 class HorizonPrediction(ClosedLoop):
     """k-step-ahead prediction error from the twin's own start states (physical structure).
 
@@ -136,8 +144,7 @@ class HorizonPrediction(ClosedLoop):
         if self.controller_in_loop:
             return {"ff": st["ff"], "tt": st["tt"], "ta": st["ta"], "G": tuple(float(g) for g in st["gains"]),
                     "filt": st["filt_all"]}
-        u = np.ascontiguousarray(exp.u, dtype=np.float64)
-        return {"ff": u, "tt": u, "ta": u, "G": (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e300), "filt": None}
+        return _voltage_drive(exp)
 
     def horizon_predict(self, x: ArrayLike, exp: Experiment
                         ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], bool]:
@@ -156,10 +163,8 @@ class HorizonPrediction(ClosedLoop):
         st = self._setup(exp)
         ka = self._kernel_args(exp)
         u = np.ascontiguousarray(exp.u, dtype=np.float64)
-        # the drive over the estimation window: the prediction's own, or the applied voltage (zero gains:
-        # the controller's output is then the feed-forward, the voltage, as PhysicalPlant runs it)
-        kv = {"ff": u, "tt": u, "ta": u, "G": (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1e300), "filt": None}
-        kw = kv if self.window_drive == "voltage" else ka
+        # the drive over the estimation window: the prediction's own, or the applied voltage
+        kw = _voltage_drive(exp) if self.window_drive == "voltage" else ka
         D = int(math.floor(p[self._kr.I_DELAY] / ts)) + 2  # the delay line before a window (PhysicalPlant's)
         H, W = self.k_ahead, self.mhe_window
         L = D + H + W + 1
