@@ -16,24 +16,21 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 
 def _stream(hp, exp):
-    x, z = exp.extras, np.zeros(exp.n)
-    tt, ta, ff = (x.get(n, z) for n in ("target_theta", "target_alpha", "feedforward"))
+    from eval_twin_real import feed
+
     out, rms, lat, chk = np.empty((exp.n, 4)), np.empty(exp.n), np.empty(exp.n), np.zeros(exp.n, bool)
-    for k in range(exp.n):
-        c0 = hp.n_reanchor_checks
-        t0 = time.perf_counter()
-        p = hp.update(k * exp.ts, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=tt[k],
-                      target_alpha=ta[k], feedforward=ff[k])
-        lat[k] = time.perf_counter() - t0
+    checks = hp.n_reanchor_checks
+    for k, p, dt in feed(hp, exp):
+        lat[k] = dt
         out[k] = (p.theta, p.omega, p.beta, p.beta_dot)
-        rms[k], chk[k] = hp.window_rms_counts, hp.n_reanchor_checks != c0
+        rms[k], chk[k] = hp.window_rms_counts, hp.n_reanchor_checks != checks
+        checks = hp.n_reanchor_checks
     return out, rms, lat, chk
 
 
