@@ -94,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="horizon mode's re-anchor guard: a window fit worse than this RMS in encoder counts is "
                          "re-estimated from the cold start (default: the predictor's, DEFAULT_REANCHOR_TOL)")
     ap.add_argument("--no-reanchor", action="store_true", help="horizon mode without the re-anchor guard")
+    ap.add_argument("--no-noise-model", action="store_true",
+                    help="horizon mode with the plant model alone where the result.json carries a noise model "
+                         "(scripts/fit_noise_model.py)")
     ap.add_argument("--disturbance", nargs="*", default=[], help="disturbances estimated beside the state "
                     "(furuta_model.streaming.DISTURBANCES: grav_off, u_off)")
     ap.add_argument("--disturbance-weight", type=float, default=None,
@@ -167,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                                          ("reanchor_tol", a.reanchor_tol)) if v is not None}
                 if a.no_reanchor:
                     opt["reanchor_tol"] = None
+                if a.no_noise_model:
+                    opt["noise_model"] = None
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
                 # on --self-data a window reaching back before the start would fit the measured lead into the
                 # simulated run (a splice no model follows): scored from the first window wholly simulated
@@ -199,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FurutaError, OSError, KeyError) as e:
         print(f"eval_twin_real: error: {e}", file=sys.stderr)
         return 1
-    keys = [k for k in rows[0] if k != "run"]
+    keys = [k for k in rows[0] if k not in ("run", "noise_model")]
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
     # the targets hold on every run: the worst run of each figure (lowest fit, largest error)
@@ -212,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"horizon H = {H} samples, window {rows[0].get('window', '-')}, iterations {rows[0].get('iterations', '-')}; "
           f"closed loop window {rows[0].get('closed_loop.window', '-')}; disturbance "
           f"{'+'.join(a.disturbance) or 'none'}{f' (weight {weight:g})' if a.disturbance else ''}, "
-          f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}; "
+          f"{'driven by the applied voltage' if a.open_loop else 'the run controller in the loop'}, "
+          f"{'with the noise model' if rows[0].get('noise_model') else 'the plant model alone'}; "
           f"model {model.describe()}; load (1 min) {load:.2f}")
     if a.self_data is not None:
         print(f"on the model's own closed loop (--self-data {a.self_data:g} rad), not the measured angles"
@@ -240,6 +246,7 @@ def _horizon_row(exp, hp, k0: int, H: int) -> dict:
     sb = slice(k0, exp.n - H)
     return {"n_predictions": n_pred, "fallbacks": hp.n_fallbacks, "reanchors": hp.n_reanchors,
             "reanchor_checks": hp.n_reanchor_checks, "window": hp.window, "iterations": hp.iterations,
+            "noise_model": hp.noise_model is not None,
             "horizon.theta_fit": fit_percent(exp.theta[s], th[s], transient=0),
             "horizon.beta_fit": fit_percent(exp.beta[s], be[s], transient=0),
             "naive.theta_fit": fit_percent(exp.theta[s], exp.theta[sb], transient=0),

@@ -76,6 +76,10 @@ class Prediction:
         H once the stream is H samples long; 0 in the other modes).
     error_theta, error_beta : float
         Measured minus predicted angle, rad (the residual; NaN in open-loop mode).
+    noise_theta, noise_beta : float
+        The noise model's correction included in ``theta`` / ``beta`` (horizon mode with a noise model,
+        :mod:`furuta_model.noise_model`), rad: the plant model's own prediction is ``theta - noise_theta``;
+        0 otherwise.
     """
 
     k: int
@@ -90,6 +94,8 @@ class Prediction:
     horizon: int = 0
     error_theta: float = math.nan
     error_beta: float = math.nan
+    noise_theta: float = 0.0
+    noise_beta: float = 0.0
 
 
 def _finite(name: str, v: float) -> float:
@@ -699,6 +705,14 @@ class HorizonPredictor(_Stream):
         bit; a check costs about 3 updates' work. None: no guard. Default :data:`DEFAULT_REANCHOR_TOL`.
     quantization : float
         The measurement's resolution, rad (default the QUBE's encoders, 2 pi / 2048): the guard's unit.
+    noise_model : NoiseModel, "model" or None
+        The noise model of the H-ahead errors (:mod:`furuta_model.noise_model`): the prediction adds what
+        the plant model's own errors of samples up to t - H say about the error at t (still ``y(t | t - H)``;
+        ``Prediction.noise_theta`` / ``noise_beta`` carry the correction). ``"model"`` (default): the one a
+        ``result.json`` carries (:attr:`~furuta_model.io.results.IdentifiedModel.noise_model`) when it was
+        fitted for this horizon and sample period (:attr:`noise_model_note` says why not otherwise); None:
+        the plant model alone. The predictor's state fit and the plant model's prediction are the same
+        with and without it.
 
     Examples
     --------
@@ -717,9 +731,10 @@ class HorizonPredictor(_Stream):
                  iterations: int = 2, gap_periods: float = DEFAULT_GAP_PERIODS, disturbance: Sequence[str] = (),
                  disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True,
                  reanchor_tol: float | None = DEFAULT_REANCHOR_TOL,
-                 quantization: float = ENCODER_QUANTIZATION) -> None:
+                 quantization: float = ENCODER_QUANTIZATION, noise_model: Any = "model") -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
+        self._set_noise_model(model, noise_model, plant.ts)
         super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
                          disturbance_weight, model=model, lead_in_zero=lead_in_zero)
         q = _finite("quantization", quantization)
@@ -769,13 +784,48 @@ class HorizonPredictor(_Stream):
             pt, pb = float(th[-1]), float(be[-1])
             pw = float((th[-1] - th[-2]) / self.ts) if th.size > 1 else x[1]
             pbd = float((be[-1] - be[-2]) / self.ts) if be.size > 1 else x[3]
+            diverged = False
         else:
             self.n_fallbacks += 1
             self._guess = None
             pt, pb, pw, pbd = float(h.a["theta"][s]), float(h.a["beta"][s]), 0.0, 0.0
             reason = (reason + "; " if reason else "") + "prediction diverged: y(t - H) held"
+            diverged = True
+        ct = cb = 0.0
+        if self._noise is not None:
+            if reason is not None:  # a re-initialised stream (or a held fallback) starts its noise state afresh
+                self._noise.reset()
+            if not diverged:
+                ct, cb = self._noise.update(vals[1] - pt, vals[2] - pb)
+                pt, pb = pt + ct, pb + cb
         return Prediction(k=k, stamp=stamp, theta=pt, omega=pw, beta=pb, beta_dot=pbd, beta_corrected=pb, bias=0.0,
-                          reset_reason=reason, horizon=t - s, error_theta=vals[1] - pt, error_beta=vals[2] - pb)
+                          reset_reason=reason, horizon=t - s, error_theta=vals[1] - pt, error_beta=vals[2] - pb,
+                          noise_theta=ct, noise_beta=cb)
+
+    def _set_noise_model(self, model: Any, noise_model: Any, ts: float) -> None:
+        from .io.results import IdentifiedModel
+        from .noise_model import NoiseModel
+
+        #: Why the model's noise model is not used (None: it is, or none was asked for or carried).
+        self.noise_model_note: str | None = None
+        nm = noise_model
+        if isinstance(nm, str):
+            if nm != "model":
+                raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {nm!r}")
+            nm = model.noise_model if isinstance(model, IdentifiedModel) else None
+            if nm is not None and (nm.horizon != self.horizon or not math.isclose(nm.ts, ts, rel_tol=1e-9)):
+                self.noise_model_note = (f"the model's noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, "
+                                         f"not H = {self.horizon} at Ts = {ts:g} s: the plant model alone predicts")
+                nm = None
+        elif nm is not None:
+            if not isinstance(nm, NoiseModel):
+                raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {type(nm).__name__}")
+            if nm.horizon != self.horizon or not math.isclose(nm.ts, ts, rel_tol=1e-9):
+                raise InvalidInputError(f"the noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, not "
+                                        f"H = {self.horizon} at Ts = {ts:g} s")
+        #: The noise model in use (:mod:`furuta_model.noise_model`), or None.
+        self.noise_model = nm
+        self._noise = None if nm is None else nm.tracker()
 
 
     def _window_sse(self, a: int, s: int, th: NDArray[np.float64], be: NDArray[np.float64]) -> float:
@@ -961,7 +1011,7 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
                    gap_periods: float = DEFAULT_GAP_PERIODS, cutoff: float = DEFAULT_CUTOFF,
                    window: int | None = None, disturbance: Sequence[str] = (),
                    disturbance_weight: float = DEFAULT_DISTURBANCE_WEIGHT, lead_in_zero: bool = True,
-                   reanchor_tol: float | None = DEFAULT_REANCHOR_TOL) -> Any:
+                   reanchor_tol: float | None = DEFAULT_REANCHOR_TOL, noise_model: Any = "model") -> Any:
     """The predictor of ``mode`` (:data:`MODES`) for a model (IdentifiedModel, FurutaParams or mapping).
 
     * ``open_loop``: the model from the first measured state, driven by the voltage
@@ -979,6 +1029,8 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     from ``t_b`` on (one model swap; the fitted values before); False: the fitted values throughout. A model
     without a rule is unaffected. ``reanchor_tol``: ``horizon``'s re-anchor guard
     (:class:`HorizonPredictor`; encoder counts RMS, None: off); the other modes have none.
+    ``noise_model``: ``horizon``'s noise model (:class:`HorizonPredictor`: ``"model"``, the result's own for
+    this horizon; None: off; a :class:`~furuta_model.noise_model.NoiseModel`); the other modes have none.
     """
     from .io.results import IdentifiedModel
 
@@ -989,7 +1041,7 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
         return HorizonPredictor(model, horizon=horizon, ts=ts, memory=memory, controller=controller,
                                 window=DEFAULT_WINDOW if window is None else window,
                                 gap_periods=gap_periods, disturbance=disturbance, disturbance_weight=disturbance_weight,
-                                lead_in_zero=lead_in_zero, reanchor_tol=reanchor_tol)
+                                lead_in_zero=lead_in_zero, reanchor_tol=reanchor_tol, noise_model=noise_model)
     if mode == "closed_loop":
         if controller is None:
             raise InvalidInputError("closed_loop mode needs the run's controller (a controller file, as "

@@ -1,0 +1,100 @@
+"""Fit the twin's noise model (furuta_model.noise_model) to a model's own H-ahead errors on its training runs.
+
+Runs each training run through horizon mode (furuta_model.streaming.HorizonPredictor, the run's
+controller in the loop, the plant model alone), fits the regression of the errors at t on the slow bias
+and the errors of samples up to t - H, and writes a copy of the result.json with a ``noise_model``
+section. The identifier node and ``eval_twin_real.py`` then use it in horizon mode (for that horizon).
+
+  ./run python scripts/fit_noise_model.py --model results/qube-twin/result.json \
+        --out results/qube-twin-nm/result.json                        # about 25 s for 10 runs
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="result.json of furuta-identify (a physical structure)")
+    ap.add_argument("--out", required=True, help="where the result.json with its noise model is written")
+    ap.add_argument("--bags", nargs="+", default=["bags/qube"],
+                    help="directories of the imported runs; each run is read from the first that holds it")
+    ap.add_argument("--runs", nargs="*", default=None,
+                    help="run stems to fit on (default: the model's training runs, config.train)")
+    ap.add_argument("--horizon", type=int, default=50, help="H, samples (the noise model holds for this H only)")
+    ap.add_argument("--lags", type=float, nargs="+", default=None,
+                    help="the regressors' lags as fractions of H (default: 0 0.2 0.4 0.6 0.8 1)")
+    ap.add_argument("--start", type=float, default=0.5, help="s from each run's start before its errors are used")
+    a = ap.parse_args(argv)
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from eval_twin_real import _bag, _ctrl
+
+    from furuta_model.errors import FurutaError
+    from furuta_model.io.bags import read_experiment
+    from furuta_model.io.csv_import import controller_of
+    from furuta_model.io.results import load_model, model_from_dict, read_result
+    from furuta_model.metrics import fit_percent
+    from furuta_model.noise_model import corrections, fit_noise_model, horizon_errors
+
+    try:
+        t0 = time.perf_counter()
+        result = read_result(a.model)
+        model = load_model(a.model)
+        runs = a.runs if a.runs else [Path(b).name for b in result["config"]["train"]]
+        if not runs:
+            raise FurutaError("no runs: the model has no config.train; give --runs")
+        exps = [read_experiment(_bag(a.bags, s)) for s in runs]
+        ctrls = [controller_of(e) or (None if model.controller is None else _ctrl(model.controller)) for e in exps]
+        if any(c is None for c in ctrls):
+            raise FurutaError("a run carries no controller and the model has none: horizon mode needs one")
+        errs = horizon_errors(model, exps, ctrls, horizon=a.horizon,
+                              progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", flush=True))
+        start = int(round(a.start / model.ts))
+        nm = fit_noise_model(errs, horizon=a.horizon, ts=model.ts, lags=a.lags, start=start, runs=runs)
+        k0 = start + a.horizon  # scored as eval_twin_real scores (from --start + H)
+        fits = {}
+        for exp, (et, eb) in zip(exps, errs):
+            c = corrections(nm, et, eb)
+            s = slice(k0, exp.n)
+            pt, pb = exp.theta - et, exp.beta - eb
+            fits.setdefault("before", []).append((fit_percent(exp.theta[s], pt[s], transient=0),
+                                                  fit_percent(exp.beta[s], pb[s], transient=0)))
+            fits.setdefault("after", []).append((fit_percent(exp.theta[s], pt[s] + c[0, s], transient=0),
+                                                 fit_percent(exp.beta[s], pb[s] + c[1, s], transient=0)))
+        fig = {}
+        for k, v in fits.items():
+            arr = np.array(v)
+            fig.update({f"{k}.theta_fit_mean": float(arr[:, 0].mean()), f"{k}.theta_fit_worst": float(arr[:, 0].min()),
+                        f"{k}.beta_fit_mean": float(arr[:, 1].mean()), f"{k}.beta_fit_worst": float(arr[:, 1].min())})
+        nm = dataclasses.replace(nm, fit={**nm.fit, **fig})
+        out = dict(result)
+        out["noise_model"] = nm.to_dict()
+        model_from_dict(out, a.out)  # it loads
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(out, indent=1) + "\n")
+    except (FurutaError, OSError, KeyError) as e:
+        print(f"fit_noise_model: error: {e}", file=sys.stderr)
+        return 1
+    print(f"noise model H = {nm.horizon}, lags {list(nm.lags)}, bias filter {nm.cutoff:g} Hz, on {len(runs)} runs "
+          f"({nm.n_samples} samples, {time.perf_counter() - t0:.1f} s)")
+    print("on these runs, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), beta {:.2f} ({:.2f}) -> {:.2f} ({:.2f})"
+          .format(*(fig[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
+                    for m in ("mean", "worst"))))
+    rms = nm.fit
+    print(f"RMS error theta {math.degrees(rms['theta_rms_before']):.3f} -> {math.degrees(rms['theta_rms_after']):.3f} "
+          f"deg, beta {math.degrees(rms['beta_rms_before']):.3f} -> {math.degrees(rms['beta_rms_after']):.3f} deg")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
