@@ -56,10 +56,15 @@ def main(argv: list[str] | None = None) -> int:
         ctrls = [controller_of(e) or (None if model.controller is None else _ctrl(model.controller)) for e in exps]
         if any(c is None for c in ctrls):
             raise FurutaError("a run carries no controller and the model has none: horizon mode needs one")
+        others = sorted({s for s, c in zip(runs, ctrls) if c.as_dict() != ctrls[0].as_dict()})
+        if others:  # the errors are a closed loop's: their model is that loop's
+            raise FurutaError(f"the runs were recorded under more than one controller ({runs[0]} and {others[0]} "
+                              f"differ): fit one noise model per controller (--runs)")
         errs = horizon_errors(model, exps, ctrls, horizon=a.horizon,
                               progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", flush=True))
         start = int(round(a.start / model.ts))
-        nm = fit_noise_model(errs, horizon=a.horizon, ts=model.ts, lags=a.lags, start=start, runs=runs)
+        nm = fit_noise_model(errs, horizon=a.horizon, ts=model.ts, lags=a.lags, start=start, runs=runs,
+                             controller=ctrls[0])
         k0 = start + a.horizon  # scored as eval_twin_real scores (from --start + H)
         fits = {}
         for exp, (et, eb) in zip(exps, errs):

@@ -153,6 +153,39 @@ def test_reanchor_tol_parameter_reaches_the_horizon_predictor(tmp_path) -> None:
     assert tols == [DEFAULT_REANCHOR_TOL, 3.5, None]
 
 
+def test_the_noise_model_a_result_carries_reaches_the_horizon_predictor(tmp_path) -> None:
+    """A result.json with a noise model (furuta_model.noise_model): horizon mode publishes the plant model's
+    prediction plus its correction, as the core's predictor does sample for sample; ``noise_model`` false,
+    another horizon or another controller leave the plant model alone."""
+    from furuta_model.noise_model import NoiseModel
+
+    exp = CORE.closed_loop_run(n=700)
+    rng = np.random.default_rng(5)
+    nm = NoiseModel(50, (0, 10, 25), rng.normal(scale=0.3, size=(2, 6)), 0.002, start=100,
+                    controller=CORE.CTRL.as_dict())
+    res = _physical_result(tmp_path)
+    d = json.loads(res.read_text())
+    d["noise_model"] = nm.to_dict()
+    res = write_result(d, tmp_path / "with-nm")
+    ctrl2 = tmp_path / "other.toml"
+    ctrl2.write_text("kp_theta = 2.0\nkd_theta = 1.8\nkp_alpha = 30.0\nkd_alpha = 2.5\ntau = 50.0\n")
+    with RosHarness(free_domain_id(79)) as h:
+        used = [_node(h, model=str(res), mode="horizon", **kw).predictor.noise_model is not None
+                for kw in ({}, {"noise_model": False}, {"horizon": 30}, {"controller_file": str(ctrl2)})]
+    assert used == [True, False, False, False]
+    with RosHarness(free_domain_id(78)) as h:
+        node = _node(h, model=str(res), mode="horizon", horizon=50, on_lag="hold_order")
+        f = Feeder(h, exp)
+        f.ready(node)
+        f.send(0, exp.n)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction_error"]) >= exp.n, 30.0)
+        h.spin_for(0.2)
+        pred = f.got["/furuta/prediction"]
+        ref = CORE.stream(HorizonPredictor(load_model(res), horizon=50, controller=CORE.CTRL), exp)
+        assert any(r.noise_beta != 0.0 for r in ref)
+        np.testing.assert_allclose([m.position[1] for m in pred], [r.beta for r in ref], rtol=0, atol=1e-12)
+
+
 def _lead_in_core():
     import importlib.util
 

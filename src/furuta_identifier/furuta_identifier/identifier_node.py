@@ -79,7 +79,9 @@ measurements until it is within budget, then re-initialises from the latest one 
 ``n_dropped``, logged). In ``horizon`` mode the predictor's re-anchor guard (a window's warm-started
 fit that lost the measurement, re-estimated from the cold start; its threshold the parameter
 ``reanchor_tol``, encoder counts RMS, negative: off) is counted in ``n_reanchors`` and
-logged (a warning, throttled); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
+logged (a warning, throttled), and the noise model a ``model`` result.json carries
+(:mod:`furuta_model.noise_model`, fitted for that horizon and controller) is added to the plant model's
+prediction (``noise_model``, default true; false: the plant model alone); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
 prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
 model of a new kind is warmed up where it is accepted (a throwaway predictor over a short stream at rest
 loads the compiled kernels, :func:`furuta_model.streaming.warm_up`), ``main`` freezes start-up's objects
@@ -337,6 +339,8 @@ class IdentifierNode(Node):
         # from a cold start (furuta_model.streaming.HorizonPredictor); a negative value switches it off
         tol = float(decl("reanchor_tol", DEFAULT_REANCHOR_TOL, dyn).value)
         self._reanchor_tol = None if tol < 0 else tol
+        # horizon mode adds the noise model a result.json carries (furuta_model.noise_model); false: the plant alone
+        self._noise_model = bool(decl("noise_model", True).value)
         self._pairing = decl("pairing", "order").value
         self._gap = float(decl("gap_periods", 5.0, dyn).value)
         self._cutoff = float(decl("bias_cutoff", 0.1, dyn).value)
@@ -443,7 +447,15 @@ class IdentifierNode(Node):
         if self._disturbance and model.structure != "physical":
             self.get_logger().warning(f"disturbance {list(self._disturbance)} ignored: the disturbance model shifts "
                                       f"parameters of the physical structure, and the model is {model.describe()}")
-        return self._predictor_factory(model)()
+        pred = self._predictor_factory(model)()
+        nm = getattr(pred, "noise_model", None)
+        if nm is not None:
+            self.get_logger().info(f"horizon mode with the model's noise model (H = {nm.horizon}, fitted on "
+                                   f"{len(nm.runs)} runs): y(t | t - H) adds what the model's own errors up to "
+                                   f"t - H say (noise_model false: the plant model alone)")
+        elif getattr(pred, "noise_model_note", None):
+            self.get_logger().warning(pred.noise_model_note)
+        return pred
 
     def _predictor_factory(self, model: IdentifiedModel) -> Any:
         controller = self._controller_for(model)
@@ -454,7 +466,7 @@ class IdentifierNode(Node):
                                   gap_periods=self._gap, cutoff=self._cutoff, window=self._window or None,
                                   disturbance=self._disturbance if model.structure == "physical" else (),
                                   disturbance_weight=self._disturbance_weight, lead_in_zero=self._lead_in_zero,
-                                  reanchor_tol=self._reanchor_tol)
+                                  reanchor_tol=self._reanchor_tol, noise_model="model" if self._noise_model else None)
         return make
 
     def _warm(self, model: IdentifiedModel) -> None:

@@ -34,8 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from . import bias
 from .errors import DataError, InvalidInputError
 
-__all__ = ["NoiseModel", "NoiseTracker", "corrections", "fit_noise_model", "horizon_errors", "DEFAULT_LAGS",
-           "DEFAULT_START"]
+__all__ = ["NoiseModel", "NoiseTracker", "corrections", "fit_noise_model", "horizon_errors", "same_controller",
+           "DEFAULT_LAGS", "DEFAULT_START"]
 
 #: Lags (samples before t - H) of the regression, as multiples of H / 5: one horizon back, evenly.
 DEFAULT_LAGS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
@@ -72,7 +72,14 @@ class NoiseModel:
     n_samples : int
         Samples in the fit.
     fit : dict
-        Figures of the fit on its own runs (``theta_fit`` / ``beta_fit`` before and after, %).
+        Figures of the fit on its own runs (RMS errors before and after, rad; fit % where the fitting
+        script adds them).
+    controller : dict or None
+        The gains of the controller its runs were recorded under (:meth:`PDController.as_dict
+        <furuta_model.controller.PDController.as_dict>`). The errors are those of a closed loop, so their
+        model is that loop's: on the QUBE's runs of another controller (and day) one fitted under the first
+        costs 3.7 points of beta fit on average (docs/ros.md). A predictor with another controller does not
+        use it (:func:`same_controller`). None: not recorded, taken to hold for any loop.
     """
 
     horizon: int
@@ -84,6 +91,7 @@ class NoiseModel:
     runs: tuple[str, ...] = ()
     n_samples: int = 0
     fit: Mapping[str, float] = field(default_factory=dict)
+    controller: Mapping[str, float] | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.coef, dtype=np.float64)
@@ -107,7 +115,8 @@ class NoiseModel:
         return {"kind": "horizon_error_regression", "horizon": self.horizon, "lags": list(self.lags),
                 "coef": {"theta": [float(v) for v in self.coef[0]], "beta": [float(v) for v in self.coef[1]]},
                 "ts": self.ts, "cutoff_hz": self.cutoff, "start": self.start, "runs": list(self.runs),
-                "n_samples": self.n_samples, "fit": dict(self.fit)}
+                "n_samples": self.n_samples, "fit": dict(self.fit),
+                "controller": None if self.controller is None else dict(self.controller)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "noise_model") -> "NoiseModel":
@@ -119,7 +128,8 @@ class NoiseModel:
             return cls(int(d["horizon"]), tuple(int(v) for v in d["lags"]), coef, float(d["ts"]),
                        float(d.get("cutoff_hz", bias.DEFAULT_CUTOFF)), int(d.get("start", DEFAULT_START)),
                        tuple(str(v) for v in d.get("runs") or ()), int(d.get("n_samples", 0)),
-                       {str(k): float(v) for k, v in (d.get("fit") or {}).items()})
+                       {str(k): float(v) for k, v in (d.get("fit") or {}).items()},
+                       None if d.get("controller") is None else {str(k): float(v) for k, v in d["controller"].items()})
         except (KeyError, TypeError, ValueError, InvalidInputError) as e:
             raise DataError(f"{source}: not a noise model ({e})") from None
 
@@ -202,6 +212,18 @@ class NoiseTracker:
         return self._b
 
 
+def same_controller(nm: NoiseModel, controller: Any) -> bool:
+    """Whether a noise model holds for a predictor with ``controller`` (a PDController or None): the gains it
+    was fitted under equal (to 1e-9 relative), or it recorded none."""
+    if nm.controller is None:
+        return True
+    if controller is None:
+        return False
+    mine = controller.as_dict()
+    return set(mine) == set(nm.controller) and all(
+        math.isclose(float(mine[k]), float(nm.controller[k]), rel_tol=1e-9, abs_tol=1e-12) for k in mine)
+
+
 def _regressors(model_or_lags: Any, e_theta: NDArray[np.float64], e_beta: NDArray[np.float64], horizon: int,
                 cutoff: float, ts: float, start: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per sample t: the delayed bias b(t - H) (2, N) and the regressors o(t - H - lag) (2 L, N)."""
@@ -270,7 +292,7 @@ def horizon_errors(model: Any, experiments: Sequence[Any], controllers: Sequence
 
 def fit_noise_model(errors: Sequence[tuple[ArrayLike, ArrayLike]], *, horizon: int, ts: float,
                     lags: Sequence[float] | None = None, cutoff: float = bias.DEFAULT_CUTOFF,
-                    start: int = DEFAULT_START, runs: Sequence[str] = ()) -> NoiseModel:
+                    start: int = DEFAULT_START, runs: Sequence[str] = (), controller: Any = None) -> NoiseModel:
     """Fit the noise model to the model's own H-ahead errors of training runs (:func:`horizon_errors`).
 
     Parameters
@@ -289,6 +311,8 @@ def fit_noise_model(errors: Sequence[tuple[ArrayLike, ArrayLike]], *, horizon: i
         Samples from each run's start before its errors are used.
     runs : sequence of str
         Names recorded with it.
+    controller : PDController, optional
+        The controller every run was recorded under (recorded: a predictor with another does not use it).
 
     Returns
     -------
@@ -322,4 +346,5 @@ def fit_noise_model(errors: Sequence[tuple[ArrayLike, ArrayLike]], *, horizon: i
     E = np.hstack(Ys)
     fit = {f"{n}_rms_before": float(np.sqrt(np.mean(E[i] ** 2))) for i, n in enumerate(("theta", "beta"))}
     fit.update({f"{n}_rms_after": float(np.sqrt(np.mean(res[i] ** 2))) for i, n in enumerate(("theta", "beta"))})
-    return NoiseModel(horizon, lg, coef, float(ts), float(cutoff), int(start), tuple(runs), int(X.shape[1]), fit)
+    return NoiseModel(horizon, lg, coef, float(ts), float(cutoff), int(start), tuple(runs), int(X.shape[1]), fit,
+                      None if controller is None else {k: float(v) for k, v in controller.as_dict().items()})

@@ -734,7 +734,6 @@ class HorizonPredictor(_Stream):
                  quantization: float = ENCODER_QUANTIZATION, noise_model: Any = "model") -> None:
         plant = make_plant(model, ts=ts, controller=controller, memory=memory)
         self.horizon = _check_samples(horizon, "horizon", 1)
-        self._set_noise_model(model, noise_model, plant.ts)
         super().__init__(plant, plant.ts, window, self.horizon + window + 2, gap_periods, iterations, disturbance,
                          disturbance_weight, model=model, lead_in_zero=lead_in_zero)
         q = _finite("quantization", quantization)
@@ -750,6 +749,7 @@ class HorizonPredictor(_Stream):
         self.n_reanchors = 0
         #: The last window's RMS residual of the fitted state against the measured angles, encoder counts.
         self.window_rms_counts = 0.0
+        self._set_noise_model(model, noise_model, plant.ts)
 
     def update(self, stamp: float, u: float, *, theta: float, beta: float, omega: float | None = None,
                beta_dot: float | None = None, target_theta: float = 0.0, target_alpha: float = 0.0,
@@ -804,25 +804,32 @@ class HorizonPredictor(_Stream):
 
     def _set_noise_model(self, model: Any, noise_model: Any, ts: float) -> None:
         from .io.results import IdentifiedModel
-        from .noise_model import NoiseModel
+        from .noise_model import NoiseModel, same_controller
 
         #: Why the model's noise model is not used (None: it is, or none was asked for or carried).
         self.noise_model_note: str | None = None
         nm = noise_model
-        if isinstance(nm, str):
-            if nm != "model":
-                raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {nm!r}")
+        if isinstance(nm, str) and nm != "model":
+            raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {nm!r}")
+        if nm is not None and not isinstance(nm, (str, NoiseModel)):
+            raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {type(nm).__name__}")
+        carried = isinstance(nm, str)
+        if carried:
             nm = model.noise_model if isinstance(model, IdentifiedModel) else None
-            if nm is not None and (nm.horizon != self.horizon or not math.isclose(nm.ts, ts, rel_tol=1e-9)):
-                self.noise_model_note = (f"the model's noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, "
-                                         f"not H = {self.horizon} at Ts = {ts:g} s: the plant model alone predicts")
-                nm = None
-        elif nm is not None:
-            if not isinstance(nm, NoiseModel):
-                raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {type(nm).__name__}")
+        why = None
+        if nm is not None:
+            ctrl = getattr(self.plant, "controller", None)
             if nm.horizon != self.horizon or not math.isclose(nm.ts, ts, rel_tol=1e-9):
-                raise InvalidInputError(f"the noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, not "
-                                        f"H = {self.horizon} at Ts = {ts:g} s")
+                why = (f"the noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, not H = {self.horizon} "
+                       f"at Ts = {ts:g} s")
+            elif not same_controller(nm, ctrl):
+                why = (f"the noise model was fitted under the controller {dict(nm.controller or {})}, not "
+                       f"{None if ctrl is None else ctrl.as_dict()} (the errors' model is the loop's)")
+        if why is not None:
+            if not carried:
+                raise InvalidInputError(why)
+            self.noise_model_note = why + ": the plant model alone predicts"
+            nm = None
         #: The noise model in use (:mod:`furuta_model.noise_model`), or None.
         self.noise_model = nm
         self._noise = None if nm is None else nm.tracker()
