@@ -175,7 +175,7 @@ def test_the_noise_model_a_result_carries_reaches_the_horizon_predictor(tmp_path
     assert used == [True, False, False, False]
     with RosHarness(free_domain_id(78)) as h:
         node = _node(h, model=str(res), mode="horizon", horizon=50, on_lag="hold_order")
-        f = Feeder(h, exp)
+        f = Feeder(h, exp, outputs=("/furuta/prediction", "/furuta/prediction_error", "/furuta/prediction_model"))
         f.ready(node)
         f.send(0, exp.n)
         assert h.spin_until(lambda: len(f.got["/furuta/prediction_error"]) >= exp.n, 30.0)
@@ -184,6 +184,11 @@ def test_the_noise_model_a_result_carries_reaches_the_horizon_predictor(tmp_path
         ref = CORE.stream(HorizonPredictor(load_model(res), horizon=50, controller=CORE.CTRL), exp)
         assert any(r.noise_beta != 0.0 for r in ref)
         np.testing.assert_allclose([m.position[1] for m in pred], [r.beta for r in ref], rtol=0, atol=1e-12)
+        # beside it, the plant model's own prediction (the residual that shows a model going stale)
+        assert h.spin_until(lambda: len(f.got["/furuta/prediction_model"]) >= exp.n, 10.0)
+        alone = CORE.stream(HorizonPredictor(load_model(res), horizon=50, controller=CORE.CTRL, noise_model=None), exp)
+        np.testing.assert_allclose([m.position[0] for m in f.got["/furuta/prediction_model"]], [r.theta for r in alone],
+                                   rtol=0, atol=1e-12)
 
 
 def _lead_in_core():

@@ -41,7 +41,9 @@ free beside the machine, :class:`furuta_model.streaming.FreeRunPredictor`). Each
 beta and rates; stamp = the measurement's) and one ``/furuta/prediction_error`` (JointState, position
 = measured - predicted), unless it is dropped to catch up (below); ``open_loop`` with the paper's
 model also publishes ``/furuta/prediction_corrected`` (JointState, ``pendulum_joint``: beta with the
-causal bias correction of Eq. 24-25). Inputs: ``input_topic`` (default ``/furuta/applied_voltage``,
+causal bias correction of Eq. 24-25); ``horizon`` with a noise model also publishes
+``/furuta/prediction_model`` (JointState, both joints: the plant model's own y(t | t - H), without the
+noise model's correction: the residual against it is the one that shows a model going stale). Inputs: ``input_topic`` (default ``/furuta/applied_voltage``,
 the voltage the plant got, as identification uses) and, with a controller in the loop,
 ``/furuta/target_theta``, ``/furuta/target_alpha``, ``/furuta/feedforward`` (std_msgs/Float64; a
 topic nobody publishes counts as 0). ``controller_file`` (a ``controller.toml`` as the importer
@@ -128,6 +130,7 @@ JOINT_STATES = qos.JOINT_STATES
 PREDICTION = "/furuta/prediction"
 PREDICTION_CORRECTED = "/furuta/prediction_corrected"
 PREDICTION_ERROR = "/furuta/prediction_error"
+PREDICTION_MODEL = "/furuta/prediction_model"
 FORECAST = "/furuta/forecast"
 #: The loop's other inputs (std_msgs/Float64, one a sample), as furuta-import-csv writes them.
 REFERENCE_TOPICS = ("/furuta/target_theta", "/furuta/target_alpha", "/furuta/feedforward")
@@ -358,6 +361,7 @@ class IdentifierNode(Node):
         self._out_pred = _Outlet(self, PREDICTION, wait_subs, wait_timeout)
         self._out_err = _Outlet(self, PREDICTION_ERROR, wait_subs, wait_timeout)
         self._out_corr = _Outlet(self, PREDICTION_CORRECTED, wait_subs, wait_timeout)
+        self._out_model = _Outlet(self, PREDICTION_MODEL, wait_subs, wait_timeout)
         self.create_subscription(Float64, input_topic, lambda m: self._on_input("u", float64_value(m)), STREAM,
                                  raw=True)
         self._ref_subs: list[Any] = []
@@ -367,7 +371,8 @@ class IdentifierNode(Node):
         self._msg_pred = JointState(name=["arm_joint", "pendulum_joint"])
         self._msg_err = JointState(name=["arm_joint", "pendulum_joint"])
         self._msg_corr = JointState(name=["pendulum_joint"])
-        self._outlets = (self._out_pred, self._out_err, self._out_corr)
+        self._msg_model = JointState(name=["arm_joint", "pendulum_joint"])
+        self._outlets = (self._out_pred, self._out_err, self._out_corr, self._out_model)
         self._pub_forecast = self.create_publisher(JointState, FORECAST, STREAM)
         self._msg_fc = JointState(name=["arm_joint", "pendulum_joint"])
         if wait_subs > 0:
@@ -816,6 +821,11 @@ class IdentifierNode(Node):
         self._out_err.publish(me)
         if self._future is not None and self._mode == "closed_loop":
             self._forecast(msg.header.stamp)
+        if getattr(self.predictor, "noise_model", None) is not None:  # horizon mode with a noise model
+            mm = self._msg_model
+            mm.header.stamp = msg.header.stamp
+            mm.position = [pr.theta - pr.noise_theta, pr.beta - pr.noise_beta]
+            self._out_model.publish(mm)
         if self._mode == "open_loop" and self.model.structure == "paper":
             mc = self._msg_corr
             mc.header.stamp = msg.header.stamp
