@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-noise-model", action="store_true",
                     help="horizon mode with the plant model alone where the result.json carries a noise model "
                          "(scripts/fit_noise_model.py)")
+    ap.add_argument("--any-controller", action="store_true",
+                    help="diagnostic: apply the result's noise model also to runs of another controller than the "
+                         "one it was fitted under (which the predictors refuse)")
     ap.add_argument("--disturbance", nargs="*", default=[], help="disturbances estimated beside the state "
                     "(furuta_model.streaming.DISTURBANCES: grav_off, u_off)")
     ap.add_argument("--disturbance-weight", type=float, default=None,
@@ -172,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                     opt["reanchor_tol"] = None
                 if a.no_noise_model:
                     opt["noise_model"] = None
+                elif a.any_controller and model.noise_model is not None:
+                    opt["noise_model"] = dataclasses.replace(model.noise_model, controller=None)
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
                 # on --self-data a window reaching back before the start would fit the measured lead into the
                 # simulated run (a splice no model follows): scored from the first window wholly simulated

@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   fit_percent(exp.beta[s], pb[s], transient=0)))
             fits.setdefault("after", []).append((fit_percent(exp.theta[s], pt[s] + c[0, s], transient=0),
                                                  fit_percent(exp.beta[s], pb[s] + c[1, s], transient=0)))
+        coh = _coherence(exps, errs, start, model.ts)
         fig = {}
         for k, v in fits.items():
             arr = np.array(v)
@@ -94,11 +95,39 @@ def main(argv: list[str] | None = None) -> int:
     print("on these runs, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), beta {:.2f} ({:.2f}) -> {:.2f} ({:.2f})"
           .format(*(fig[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
                     for m in ("mean", "worst"))))
+    print("why: coherence of the runs' theta and beta errors (and of the beta error with the applied voltage), "
+          "mean over the runs, by band:")
+    for band, (c_tb, c_bu, share) in coh.items():
+        print(f"  {band:>9} Hz: theta-beta {c_tb:.2f}, beta-voltage {c_bu:.2f}; {100 * share:4.1f} % of the beta "
+              f"error's power")
     rms = nm.fit
     print(f"RMS error theta {math.degrees(rms['theta_rms_before']):.3f} -> {math.degrees(rms['theta_rms_after']):.3f} "
           f"deg, beta {math.degrees(rms['beta_rms_before']):.3f} -> {math.degrees(rms['beta_rms_after']):.3f} deg")
     print(f"wrote {a.out}")
     return 0
+
+
+BANDS = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 5.0), (5.0, 8.0), (8.0, 30.0), (30.0, 250.0))
+
+
+def _coherence(exps, errs, start: int, ts: float) -> dict[str, tuple[float, float, float]]:
+    """Per band: the mean over the runs of the coherence of the theta and beta errors, of the beta error
+    and the applied voltage, and the band's share of the beta error's power (scored samples only)."""
+    from scipy import signal
+
+    acc: dict[str, list[tuple[float, float, float]]] = {}
+    for exp, (et, eb) in zip(exps, errs):
+        k = slice(start, exp.n)
+        n = min(1024, exp.n - start)
+        f, c_tb = signal.coherence(et[k], eb[k], fs=1.0 / ts, nperseg=n)
+        _, c_bu = signal.coherence(eb[k], exp.u[k], fs=1.0 / ts, nperseg=n)
+        _, p = signal.welch(eb[k], fs=1.0 / ts, nperseg=n)
+        for lo, hi in BANDS:
+            m = (f >= lo) & (f < hi)
+            if m.any():
+                acc.setdefault(f"{lo:g}-{hi:g}", []).append((float(c_tb[m].mean()), float(c_bu[m].mean()),
+                                                             float(p[m].sum() / p.sum())))
+    return {b: tuple(float(np.mean([r[i] for r in v])) for i in range(3)) for b, v in acc.items()}
 
 
 if __name__ == "__main__":
