@@ -198,3 +198,30 @@ def test_a_noise_model_holds_for_the_loop_it_was_fitted_in(fitted) -> None:
     assert hp.noise_model is None and "controller" in hp.noise_model_note
     with pytest.raises(InvalidInputError, match="controller"):
         HorizonPredictor(model, horizon=50, controller=other, noise_model=keyed)
+
+
+QUBE = pathlib.Path(__file__).resolve().parents[3] / "shared" / "data" / "qube-servo2"
+CSVS = sorted(QUBE.glob("*.csv"))
+real = pytest.mark.skipif(len(CSVS) < 16, reason=f"real QUBE-Servo 2 data (16 CSVs) not found at {QUBE}")
+
+
+@real
+def test_on_real_runs_a_noise_model_of_two_shrinks_a_third_runs_errors(physical_model) -> None:
+    """The real QUBE-Servo 2: fitted on the H-ahead errors of two runs (a model near the identified one), the
+    noise model shrinks both angles' errors on a run it did not see."""
+    from furuta_model.controller import PDController
+    from furuta_model.io.csv_import import controller_of, read_qube_csv
+
+    qube = PDController.from_toml(QUBE / "controller.toml")
+    exps = [read_qube_csv(CSVS[i], controller=qube) for i in (0, 3, 9)]
+    ctrls = [controller_of(e) for e in exps]
+    model = physical_model()
+    nm = fit_noise_model(horizon_errors(model, exps[:2], ctrls[:2], horizon=50), horizon=50, ts=model.ts,
+                         controller=ctrls[0])
+    assert nm.controller == ctrls[2].as_dict()
+    (et, eb), = horizon_errors(model, exps[2:], ctrls[2:], horizon=50)
+    c = corrections(nm, et, eb)
+    k = slice(300, None)
+    before = np.sqrt([np.mean(et[k] ** 2), np.mean(eb[k] ** 2)])
+    after = np.sqrt([np.mean((et - c[0])[k] ** 2), np.mean((eb - c[1])[k] ** 2)])
+    assert after[0] < 0.8 * before[0] and after[1] < 0.92 * before[1]  # measured 0.67 x, 0.87 x
