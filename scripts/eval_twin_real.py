@@ -175,8 +175,10 @@ def main(argv: list[str] | None = None) -> int:
                     opt["reanchor_tol"] = None
                 if a.no_noise_model:
                     opt["noise_model"] = None
-                elif a.any_controller and model.noise_model is not None:
-                    opt["noise_model"] = dataclasses.replace(model.noise_model, controller=None)
+                elif a.any_controller and model.noise_models:
+                    same_h = [m for m in model.noise_models if m.horizon == H]
+                    if same_h:
+                        opt["noise_model"] = dataclasses.replace(same_h[0], controller=None)
                 hp = HorizonPredictor(model, horizon=H, controller=None if a.open_loop else ctrl, **opt, **dist)
                 # on --self-data a window reaching back before the start would fit the measured lead into the
                 # simulated run (a splice no model follows): scored from the first window wholly simulated

@@ -2,8 +2,10 @@
 
 Runs each training run through horizon mode (furuta_model.streaming.HorizonPredictor, the run's
 controller in the loop, the plant model alone), fits the regression of the errors at t on the slow bias
-and the errors of samples up to t - H, and writes a copy of the result.json with a ``noise_model``
-section. The identifier node and ``eval_twin_real.py`` then use it in horizon mode (for that horizon).
+and the errors of samples up to t - H, and writes a copy of the result.json with the fit as an
+entry in its ``noise_models`` (one per controller and horizon: fitting the runs of another controller adds
+one, refitting replaces it). The identifier node and ``eval_twin_real.py`` then use it in horizon mode,
+for that horizon and controller.
 
   ./run python scripts/fit_noise_model.py --model results/qube-twin/result.json \
         --out results/qube-twin-nm/result.json                        # about 25 s for 10 runs
@@ -83,7 +85,10 @@ def main(argv: list[str] | None = None) -> int:
                         f"{k}.beta_fit_mean": float(arr[:, 1].mean()), f"{k}.beta_fit_worst": float(arr[:, 1].min())})
         nm = dataclasses.replace(nm, fit={**nm.fit, **fig})
         out = dict(result)
-        out["noise_model"] = nm.to_dict()
+        # one noise model per controller and horizon: this one replaces the input's for the same pair
+        kept = [d for d in result.get("noise_models") or ()
+                if not (int(d.get("horizon", -1)) == nm.horizon and d.get("controller") == nm.controller)]
+        out["noise_models"] = kept + [nm.to_dict()]
         model_from_dict(out, a.out)  # it loads
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(out, indent=1) + "\n")

@@ -165,7 +165,7 @@ def test_the_noise_model_a_result_carries_reaches_the_horizon_predictor(tmp_path
                     controller=CORE.CTRL.as_dict())
     res = _physical_result(tmp_path)
     d = json.loads(res.read_text())
-    d["noise_model"] = nm.to_dict()
+    d["noise_models"] = [nm.to_dict()]
     res = write_result(d, tmp_path / "with-nm")
     ctrl2 = tmp_path / "other.toml"
     ctrl2.write_text("kp_theta = 2.0\nkd_theta = 1.8\nkp_alpha = 30.0\nkd_alpha = 2.5\ntau = 50.0\n")

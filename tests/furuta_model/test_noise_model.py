@@ -116,7 +116,7 @@ def _result_dict(model, nm: NoiseModel | None) -> dict:
                        "values": {k: float(model.params[k]) for k in PHYS_NAMES}},
          "params": dict(model.params), "ts": TS, "controller": None}
     if nm is not None:
-        d["noise_model"] = nm.to_dict()
+        d["noise_models"] = [nm.to_dict()]
     return d
 
 
@@ -157,7 +157,7 @@ def test_horizon_mode_with_a_noise_model_fitted_on_other_runs(fitted) -> None:
 def test_the_result_json_carries_it_to_the_predictor(fitted) -> None:
     model, nm = fitted
     im = model_from_dict(_result_dict(model, nm), "test")
-    assert im.noise_model is not None and im.noise_model.lags == nm.lags
+    assert len(im.noise_models) == 1 and im.noise_models[0].lags == nm.lags
     hp = HorizonPredictor(im, horizon=50, controller=CTRL)
     assert hp.noise_model is not None and hp.noise_model_note is None
     other = HorizonPredictor(im, horizon=30, controller=CTRL)  # fitted for H = 50: not used, and said why
@@ -166,8 +166,10 @@ def test_the_result_json_carries_it_to_the_predictor(fitted) -> None:
     with pytest.raises(InvalidInputError, match="H = 50"):
         HorizonPredictor(model, horizon=30, controller=CTRL, noise_model=nm)
     with pytest.raises(DataError, match="Ts"):
-        model_from_dict({**_result_dict(model, nm), "noise_model": {**nm.to_dict(), "ts": 0.001}}, "test")
-    assert model_from_dict(_result_dict(model, None), "test").noise_model is None
+        model_from_dict({**_result_dict(model, nm), "noise_models": [{**nm.to_dict(), "ts": 0.001}]}, "test")
+    with pytest.raises(DataError, match="list of mappings"):
+        model_from_dict({**_result_dict(model, nm), "noise_models": nm.to_dict()}, "test")
+    assert model_from_dict(_result_dict(model, None), "test").noise_models == ()
 
 
 def test_a_reset_starts_the_noise_state_afresh(fitted) -> None:
@@ -192,10 +194,15 @@ def test_a_noise_model_holds_for_the_loop_it_was_fitted_in(fitted) -> None:
     assert same_controller(keyed, CTRL) and not same_controller(keyed, other) and not same_controller(keyed, None)
     assert same_controller(nm, other)  # none recorded: any loop
     im = model_from_dict(_result_dict(model, keyed), "test")
-    assert im.noise_model.controller == CTRL.as_dict()
+    assert im.noise_models[0].controller == CTRL.as_dict()
     assert HorizonPredictor(im, horizon=50, controller=CTRL).noise_model is not None
     hp = HorizonPredictor(im, horizon=50, controller=other)
     assert hp.noise_model is None and "controller" in hp.noise_model_note
+    # one result.json, one noise model per controller: each predictor takes its own loop's
+    second = dataclasses.replace(nm, coef=-nm.coef, controller=other.as_dict())
+    both = model_from_dict({**_result_dict(model, keyed), "noise_models": [keyed.to_dict(), second.to_dict()]}, "t")
+    assert HorizonPredictor(both, horizon=50, controller=CTRL).noise_model == both.noise_models[0]
+    assert HorizonPredictor(both, horizon=50, controller=other).noise_model == both.noise_models[1]
     with pytest.raises(InvalidInputError, match="controller"):
         HorizonPredictor(model, horizon=50, controller=other, noise_model=keyed)
 

@@ -17,8 +17,8 @@ training runs (:func:`fit_noise_model`). Every error it uses is of a sample at o
 prediction was made from data before it: ``c(t)`` uses nothing after t - H, so the corrected
 prediction is still ``y(t | t - H)``.
 
-:class:`NoiseModel` is the fitted model (frozen; ``to_dict`` / ``from_dict`` for ``result.json``'s
-``noise_model``), :class:`NoiseTracker` applies it sample by sample, :func:`corrections` applies it
+:class:`NoiseModel` is the fitted model (frozen; ``to_dict`` / ``from_dict`` for the entries of
+``result.json``'s ``noise_models``), :class:`NoiseTracker` applies it sample by sample, :func:`corrections` applies it
 to whole records (the same arithmetic; what the fit and its tests use).
 """
 from __future__ import annotations
@@ -49,7 +49,7 @@ def _lags_for(horizon: int, lags: Sequence[float] | None) -> tuple[int, ...]:
     return tuple(sorted({int(round(f * horizon)) for f in fr}))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # coef is an array: equal is the same object
 class NoiseModel:
     """A fitted noise model of the H-ahead errors.
 
@@ -111,7 +111,7 @@ class NoiseModel:
         object.__setattr__(self, "coef", c)
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``noise_model`` section of a ``result.json``."""
+        """One entry of a ``result.json``'s ``noise_models``."""
         return {"kind": "horizon_error_regression", "horizon": self.horizon, "lags": list(self.lags),
                 "coef": {"theta": [float(v) for v in self.coef[0]], "beta": [float(v) for v in self.coef[1]]},
                 "ts": self.ts, "cutoff_hz": self.cutoff, "start": self.start, "runs": list(self.runs),

@@ -708,9 +708,10 @@ class HorizonPredictor(_Stream):
     noise_model : NoiseModel, "model" or None
         The noise model of the H-ahead errors (:mod:`furuta_model.noise_model`): the prediction adds what
         the plant model's own errors of samples up to t - H say about the error at t (still ``y(t | t - H)``;
-        ``Prediction.noise_theta`` / ``noise_beta`` carry the correction). ``"model"`` (default): the one a
-        ``result.json`` carries (:attr:`~furuta_model.io.results.IdentifiedModel.noise_model`) when it was
-        fitted for this horizon and sample period (:attr:`noise_model_note` says why not otherwise); None:
+        ``Prediction.noise_theta`` / ``noise_beta`` carry the correction). ``"model"`` (default): the first a
+        ``result.json`` carries (:attr:`~furuta_model.io.results.IdentifiedModel.noise_models`) that was
+        fitted for this horizon, sample period and controller (:attr:`noise_model_note` says why none was
+        otherwise); None:
         the plant model alone. The predictor's state fit and the plant model's prediction are the same
         with and without it.
 
@@ -813,27 +814,28 @@ class HorizonPredictor(_Stream):
             raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {nm!r}")
         if nm is not None and not isinstance(nm, (str, NoiseModel)):
             raise InvalidInputError(f"noise_model must be a NoiseModel, 'model' or None, got {type(nm).__name__}")
-        carried = isinstance(nm, str)
-        if carried:
-            nm = model.noise_model if isinstance(model, IdentifiedModel) else None
-        why = None
-        if nm is not None:
-            ctrl = getattr(self.plant, "controller", None)
-            if nm.horizon != self.horizon or not math.isclose(nm.ts, ts, rel_tol=1e-9):
-                why = (f"the noise model was fitted for H = {nm.horizon} at Ts = {nm.ts:g} s, not H = {self.horizon} "
-                       f"at Ts = {ts:g} s")
-            elif not same_controller(nm, ctrl):
-                why = (f"the noise model was fitted under the controller {dict(nm.controller or {})}, not "
-                       f"{None if ctrl is None else ctrl.as_dict()} (the errors' model is the loop's)")
-        if why is not None:
-            if not carried:
-                raise InvalidInputError(why)
-            self.noise_model_note = why + ": the plant model alone predicts"
-            nm = None
+        ctrl = getattr(self.plant, "controller", None)
+
+        def why_not(m: Any) -> str | None:
+            if m.horizon != self.horizon or not math.isclose(m.ts, ts, rel_tol=1e-9):
+                return f"fitted for H = {m.horizon} at Ts = {m.ts:g} s, not H = {self.horizon} at Ts = {ts:g} s"
+            if not same_controller(m, ctrl):
+                return (f"fitted under the controller {dict(m.controller or {})}, not "
+                        f"{None if ctrl is None else ctrl.as_dict()} (the errors' model is the loop's)")
+            return None
+
+        if isinstance(nm, str):  # the model's own: the first that fits this predictor
+            carried = tuple(model.noise_models) if isinstance(model, IdentifiedModel) else ()
+            reasons = [why_not(m) for m in carried]
+            nm = next((m for m, r in zip(carried, reasons) if r is None), None)
+            if nm is None and carried:
+                self.noise_model_note = ("the model's noise models do not fit this predictor (" + "; ".join(
+                    f"{i}: {r}" for i, r in enumerate(reasons)) + "): the plant model alone predicts")
+        elif nm is not None and why_not(nm) is not None:
+            raise InvalidInputError(f"the noise model was {why_not(nm)}")
         #: The noise model in use (:mod:`furuta_model.noise_model`), or None.
         self.noise_model = nm
         self._noise = None if nm is None else nm.tracker()
-
 
     def _window_sse(self, a: int, s: int, th: NDArray[np.float64], be: NDArray[np.float64]) -> float:
         """Sum of squared residuals of a run from ``a`` against the measured angles over the window ``a .. s``."""

@@ -556,10 +556,10 @@ class IdentifiedModel:
         the shared correction to them; None: the fitted values hold for every run.
     lead_in_estimate : tuple of str
         The constants taken from the lead-in (:data:`furuta_model.protocols.LEAD_IN_ESTIMATES`).
-    noise_model : NoiseModel or None
-        The noise model of the twin's H-ahead errors fitted with it (``result.json``'s ``noise_model``,
-        :mod:`furuta_model.noise_model`), which horizon mode adds to the plant model's prediction; None:
-        none was fitted.
+    noise_models : tuple of NoiseModel
+        The noise models of the twin's H-ahead errors fitted with it (``result.json``'s ``noise_models``,
+        :mod:`furuta_model.noise_model`), one per controller (and horizon) they were fitted under; horizon
+        mode adds the one that fits its own to the plant model's prediction. Empty: none was fitted.
     """
 
     structure: str
@@ -572,7 +572,7 @@ class IdentifiedModel:
     summary: Mapping[str, Any] = field(default_factory=dict)
     lead_in: tuple[float, float] | None = None
     lead_in_estimate: tuple[str, ...] = ()
-    noise_model: Any = None
+    noise_models: tuple[Any, ...] = ()
 
     def __post_init__(self) -> None:
         if self.structure not in STRUCTURES:
@@ -736,22 +736,24 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
 
     A ``result.json`` of ``identify`` over an :class:`~furuta_model.effects.EffectStructure` names its
     effects' parameters in ``named_params`` (beside the six of ``params``, ``k`` 0 where the coupling
-    was replaced): that is the ``effects`` structure. A ``noise_model`` section (the twin's,
-    :func:`furuta_model.noise_model.fit_noise_model`) becomes :attr:`IdentifiedModel.noise_model`.
-    Anything that cannot run raises :class:`~furuta_model.errors.DataError` naming it.
+    was replaced): that is the ``effects`` structure. A ``noise_models`` list (the twin's,
+    :func:`furuta_model.noise_model.fit_noise_model`, ``scripts/fit_noise_model.py``) becomes
+    :attr:`IdentifiedModel.noise_models`. Anything that cannot run raises
+    :class:`~furuta_model.errors.DataError` naming it.
     """
     model = _model_from_dict(d, source)
-    nm = d.get("noise_model")
-    if nm is None:
+    nms = d.get("noise_models")
+    if not nms:
         return model
     from ..noise_model import NoiseModel
 
-    if not isinstance(nm, Mapping):
-        raise DataError(f"{source}: noise_model must be a mapping, got {type(nm).__name__}")
-    parsed = NoiseModel.from_dict(nm, f"{source}: noise_model")
-    if not math.isclose(parsed.ts, model.ts, rel_tol=1e-9):
-        raise DataError(f"{source}: noise_model was fitted at Ts = {parsed.ts:g} s, the model's is {model.ts:g} s")
-    return replace(model, noise_model=parsed)
+    if not isinstance(nms, (list, tuple)) or not all(isinstance(v, Mapping) for v in nms):
+        raise DataError(f"{source}: noise_models must be a list of mappings, got {type(nms).__name__}")
+    parsed = tuple(NoiseModel.from_dict(v, f"{source}: noise_models[{i}]") for i, v in enumerate(nms))
+    for i, nm in enumerate(parsed):
+        if not math.isclose(nm.ts, model.ts, rel_tol=1e-9):
+            raise DataError(f"{source}: noise_models[{i}] was fitted at Ts = {nm.ts:g} s, the model's is {model.ts:g} s")
+    return replace(model, noise_models=parsed)
 
 
 def _model_from_dict(d: Mapping[str, Any], source: str) -> IdentifiedModel:
