@@ -97,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"noise model H = {nm.horizon}, lags {list(nm.lags)}, bias filter {nm.cutoff:g} Hz, on {len(runs)} runs "
           f"({nm.n_samples} samples, {time.perf_counter() - t0:.1f} s)")
-    print("on these runs, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), beta {:.2f} ({:.2f}) -> {:.2f} ({:.2f})"
-          .format(*(fig[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
+    print("on these runs, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), "
+          "beta {:.2f} ({:.2f}) -> {:.2f} ({:.2f})".format(*(fig[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
                     for m in ("mean", "worst"))))
     print("why: coherence of the runs' theta and beta errors (and of the beta error with the applied voltage), "
           "mean over the runs, by band:")

@@ -43,8 +43,8 @@ beta and rates; stamp = the measurement's) and one ``/furuta/prediction_error`` 
 model also publishes ``/furuta/prediction_corrected`` (JointState, ``pendulum_joint``: beta with the
 causal bias correction of Eq. 24-25); ``horizon`` with a noise model also publishes
 ``/furuta/prediction_model`` (JointState, both joints: the plant model's own y(t | t - H), without the
-noise model's correction: the residual against it is the one that shows a model going stale). Inputs: ``input_topic`` (default ``/furuta/applied_voltage``,
-the voltage the plant got, as identification uses) and, with a controller in the loop,
+noise model's correction: the residual against it is the one that shows a model going stale).
+Inputs: ``input_topic`` (default ``/furuta/applied_voltage``, the voltage the plant got, as identification uses) and, with a controller in the loop,
 ``/furuta/target_theta``, ``/furuta/target_alpha``, ``/furuta/feedforward`` (std_msgs/Float64; a
 topic nobody publishes counts as 0). ``controller_file`` (a ``controller.toml`` as the importer
 takes) names the controller; else the model's configuration's. In ``closed_loop`` mode with the
@@ -83,8 +83,8 @@ fit that lost the measurement, re-estimated from the cold start; its threshold t
 ``reanchor_tol``, encoder counts RMS, negative: off) is counted in ``n_reanchors`` and
 logged (a warning, throttled), and the noise model a ``model`` result.json carries
 (:mod:`furuta_model.noise_model`, fitted for that horizon and controller) is added to the plant model's
-prediction (``noise_model``, default true; false: the plant model alone); ``on_lag: hold_order`` (default: a lockstep graph and its recorder expect every
-prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
+prediction (``noise_model``, default true; false: the plant model alone); ``on_lag: hold_order``
+(default: a lockstep graph and its recorder expect every prediction) predicts every measurement in order however late. Nothing slow runs inside the stream: a
 model of a new kind is warmed up where it is accepted (a throwaway predictor over a short stream at rest
 loads the compiled kernels, :func:`furuta_model.streaming.warm_up`), ``main`` freezes start-up's objects
 out of the garbage collector, and the Float64 inputs are read raw from their CDR bytes

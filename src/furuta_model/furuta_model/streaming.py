@@ -711,9 +711,8 @@ class HorizonPredictor(_Stream):
         ``Prediction.noise_theta`` / ``noise_beta`` carry the correction). ``"model"`` (default): the first a
         ``result.json`` carries (:attr:`~furuta_model.io.results.IdentifiedModel.noise_models`) that was
         fitted for this horizon, sample period and controller (:attr:`noise_model_note` says why none was
-        otherwise); None:
-        the plant model alone. The predictor's state fit and the plant model's prediction are the same
-        with and without it.
+        otherwise); None: the plant model alone. The predictor's state fit and the plant model's
+        prediction are the same with and without it.
 
     Examples
     --------
@@ -807,7 +806,7 @@ class HorizonPredictor(_Stream):
         from .io.results import IdentifiedModel
         from .noise_model import NoiseModel, same_controller
 
-        #: Why the model's noise model is not used (None: it is, or none was asked for or carried).
+        #: Why none of the model's noise models is used (None: one is, or none was asked for or carried).
         self.noise_model_note: str | None = None
         nm = noise_model
         if isinstance(nm, str) and nm != "model":
@@ -1039,7 +1038,8 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     without a rule is unaffected. ``reanchor_tol``: ``horizon``'s re-anchor guard
     (:class:`HorizonPredictor`; encoder counts RMS, None: off); the other modes have none.
     ``noise_model``: ``horizon``'s noise model (:class:`HorizonPredictor`: ``"model"``, the result's own for
-    this horizon; None: off; a :class:`~furuta_model.noise_model.NoiseModel`); the other modes have none.
+    this horizon and controller; None: off; a :class:`~furuta_model.noise_model.NoiseModel`); the other modes
+    have none.
     """
     from .io.results import IdentifiedModel
 

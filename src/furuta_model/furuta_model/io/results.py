@@ -752,7 +752,8 @@ def model_from_dict(d: Mapping[str, Any], source: str = "result") -> IdentifiedM
     parsed = tuple(NoiseModel.from_dict(v, f"{source}: noise_models[{i}]") for i, v in enumerate(nms))
     for i, nm in enumerate(parsed):
         if not math.isclose(nm.ts, model.ts, rel_tol=1e-9):
-            raise DataError(f"{source}: noise_models[{i}] was fitted at Ts = {nm.ts:g} s, the model's is {model.ts:g} s")
+            raise DataError(f"{source}: noise_models[{i}] was fitted at Ts = {nm.ts:g} s, the model's is "
+                            f"{model.ts:g} s")
     return replace(model, noise_models=parsed)
 
 
