@@ -166,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
             dist = {"disturbance": tuple(a.disturbance), "lead_in_zero": a.predictor_lead_in}
             if a.disturbance_weight is not None:
                 dist["disturbance_weight"] = a.disturbance_weight
-            row = {"run": stem, "n_measurements": exp.n}
+            # the run's largest pendulum swing from the upright (scored samples): how far out the model is taken
+            row = {"run": stem, "n_measurements": exp.n,
+                   "max_swing_deg": math.degrees(float(np.max(np.abs(exp.beta[k0:] - math.pi))))}
             hp = fp = None
             if not a.no_horizon:
                 opt = {k: v for k, v in (("window", a.window), ("iterations", a.iterations),
@@ -215,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": f"mean of {len(rows)}", **mean}))
     # the targets hold on every run: the worst run of each figure (lowest fit, largest error)
-    larger_is_worse = ("fallbacks", "reanchors", "reanchor_checks", "closed_loop.resets")
+    larger_is_worse = ("fallbacks", "reanchors", "reanchor_checks", "closed_loop.resets", "max_swing_deg")
     worst = {k: float((np.max if ("err_deg" in k or "rmse" in k or k in larger_is_worse) else np.min)(
         [r[k] for r in rows if k in r])) for k in keys}
     print(_line({"run": "worst run", **worst}))
