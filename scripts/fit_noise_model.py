@@ -3,8 +3,8 @@
 Runs each training run through horizon mode (furuta_model.streaming.HorizonPredictor, the run's
 controller in the loop, the plant model alone), fits the regression of the errors at t on the slow bias
 and the errors of samples up to t - H, and writes a copy of the result.json with the fit as an
-entry in its ``noise_models`` (one per controller and horizon: fitting the runs of another controller adds
-one, refitting replaces it). The identifier node and ``eval_twin_real.py`` then use it in horizon mode,
+entry in its ``noise_models``: one per controller among the runs (the errors are a closed loop's, so
+their model is that loop's), each replacing an entry of the same controller and horizon, the others kept. The identifier node and ``eval_twin_real.py`` then use it in horizon mode,
 for that horizon and controller.
 
   ./run python scripts/fit_noise_model.py --model results/qube-twin/result.json \
@@ -13,7 +13,6 @@ for that horizon and controller.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -38,14 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from eval_twin_real import _bag, _ctrl
+    from eval_twin_real import _bag
 
     from furuta_model.errors import FurutaError
     from furuta_model.io.bags import read_experiment
-    from furuta_model.io.csv_import import controller_of
     from furuta_model.io.results import load_model, model_from_dict, read_result
-    from furuta_model.metrics import fit_percent
-    from furuta_model.noise_model import corrections, fit_noise_model, horizon_errors
+    from furuta_model.noise_model import describe, fit_noise_models, merge
 
     try:
         t0 = time.perf_counter()
@@ -55,59 +52,31 @@ def main(argv: list[str] | None = None) -> int:
         if not runs:
             raise FurutaError("no runs: the model has no config.train; give --runs")
         exps = [read_experiment(_bag(a.bags, s)) for s in runs]
-        ctrls = [controller_of(e) or (None if model.controller is None else _ctrl(model.controller)) for e in exps]
-        if any(c is None for c in ctrls):
-            raise FurutaError("a run carries no controller and the model has none: horizon mode needs one")
-        others = sorted({s for s, c in zip(runs, ctrls) if c.as_dict() != ctrls[0].as_dict()})
-        if others:  # the errors are a closed loop's: their model is that loop's
-            raise FurutaError(f"the runs were recorded under more than one controller ({runs[0]} and {others[0]} "
-                              f"differ): fit one noise model per controller (--runs)")
-        errs = horizon_errors(model, exps, ctrls, horizon=a.horizon,
-                              progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", flush=True))
         start = int(round(a.start / model.ts))
-        nm = fit_noise_model(errs, horizon=a.horizon, ts=model.ts, lags=a.lags, start=start, runs=runs,
-                             controller=ctrls[0])
-        k0 = start + a.horizon  # scored as eval_twin_real scores (from --start + H)
-        fits = {}
-        for exp, (et, eb) in zip(exps, errs):
-            c = corrections(nm, et, eb)
-            s = slice(k0, exp.n)
-            pt, pb = exp.theta - et, exp.beta - eb
-            fits.setdefault("before", []).append((fit_percent(exp.theta[s], pt[s], transient=0),
-                                                  fit_percent(exp.beta[s], pb[s], transient=0)))
-            fits.setdefault("after", []).append((fit_percent(exp.theta[s], pt[s] + c[0, s], transient=0),
-                                                 fit_percent(exp.beta[s], pb[s] + c[1, s], transient=0)))
-        coh = _coherence(exps, errs, start, model.ts)
-        fig = {}
-        for k, v in fits.items():
-            arr = np.array(v)
-            fig.update({f"{k}.theta_fit_mean": float(arr[:, 0].mean()), f"{k}.theta_fit_worst": float(arr[:, 0].min()),
-                        f"{k}.beta_fit_mean": float(arr[:, 1].mean()), f"{k}.beta_fit_worst": float(arr[:, 1].min())})
-        nm = dataclasses.replace(nm, fit={**nm.fit, **fig})
+        nms, errs = fit_noise_models(model, exps, horizon=a.horizon, lags=a.lags, start=start,
+                                     progress=lambda m: print(f"[{time.perf_counter() - t0:6.1f} s] {m}", flush=True))
         out = dict(result)
-        # one noise model per controller and horizon: this one replaces the input's for the same pair
-        kept = [d for d in result.get("noise_models") or ()
-                if not (int(d.get("horizon", -1)) == nm.horizon and d.get("controller") == nm.controller)]
-        out["noise_models"] = kept + [nm.to_dict()]
+        out["noise_models"] = merge(result.get("noise_models") or (), nms)
         model_from_dict(out, a.out)  # it loads
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(out, indent=1) + "\n")
     except (FurutaError, OSError, KeyError) as e:
         print(f"fit_noise_model: error: {e}", file=sys.stderr)
         return 1
-    print(f"noise model H = {nm.horizon}, lags {list(nm.lags)}, bias filter {nm.cutoff:g} Hz, on {len(runs)} runs "
-          f"({nm.n_samples} samples, {time.perf_counter() - t0:.1f} s)")
-    print("on these runs, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), "
-          "beta {:.2f} ({:.2f}) -> {:.2f} ({:.2f})".format(*(fig[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
-                    for m in ("mean", "worst"))))
-    print("why: coherence of the runs' theta and beta errors (and of the beta error with the applied voltage), "
-          "mean over the runs, by band:")
-    for band, (c_tb, c_bu, share) in coh.items():
-        print(f"  {band:>9} Hz: theta-beta {c_tb:.2f}, beta-voltage {c_bu:.2f}; {100 * share:4.1f} % of the beta "
-              f"error's power")
-    rms = nm.fit
-    print(f"RMS error theta {math.degrees(rms['theta_rms_before']):.3f} -> {math.degrees(rms['theta_rms_after']):.3f} "
-          f"deg, beta {math.degrees(rms['beta_rms_before']):.3f} -> {math.degrees(rms['beta_rms_after']):.3f} deg")
+    print(f"{len(nms)} noise model(s) from {len(runs)} runs, {time.perf_counter() - t0:.1f} s")
+    for nm in nms:
+        print(describe(nm))
+        rms = nm.fit
+        print(f"  RMS error theta {math.degrees(rms['theta_rms_before']):.3f} -> "
+              f"{math.degrees(rms['theta_rms_after']):.3f} deg, beta {math.degrees(rms['beta_rms_before']):.3f} -> "
+              f"{math.degrees(rms['beta_rms_after']):.3f} deg ({nm.n_samples} samples)")
+        idx = [i for i, e in enumerate(exps) if e.name in nm.runs]
+        print("  why: coherence of the runs' theta and beta errors (and of the beta error with the applied voltage), "
+              "mean over the runs, by band:")
+        for band, (c_tb, c_bu, share) in _coherence([exps[i] for i in idx], [errs[i] for i in idx], start,
+                                                    model.ts).items():
+            print(f"  {band:>11} Hz: theta-beta {c_tb:.2f}, beta-voltage {c_bu:.2f}; {100 * share:4.1f} % of the "
+                  f"beta error's power")
     print(f"wrote {a.out}")
     return 0
 

@@ -104,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="processes running the --starts in parallel")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler running the --starts")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--noise-model", nargs="?", type=int, const=50, default=None, metavar="H",
+                   help="real-data configs: also fit the twin's noise model of horizon mode's H-ahead errors (H "
+                        "samples, default 50) on the training runs, one per controller among them "
+                        "(furuta_model.noise_model; horizon mode adds it to the plant model's prediction)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--overwrite", action="store_true",
                    help="reuse a non-empty --out: removes what furuta-identify wrote there before (and only that)")
@@ -128,6 +132,10 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
 
         if is_real_data_config(args.config):
             return _main_real(args)
+    if args.noise_model is not None:
+        print("furuta-identify: error: --noise-model needs a real-data config (the physical structure, runs with "
+              "their controller): horizon mode's noise model is of the closed loop's errors", file=sys.stderr)
+        return 2
     bar = None if args.quiet else ProgressBar()
     try:
         from furuta_model.identification import identify, load_config
@@ -192,6 +200,19 @@ def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     return 0
 
 
+def _with_noise_models(result: dict, train: list, horizon: int, say, source: str) -> dict:
+    """The result with the noise models of horizon mode's errors on the training runs, one per controller."""
+    from furuta_model.io.results import model_from_dict
+    from furuta_model.noise_model import describe, fit_noise_models, merge
+
+    t0 = time.perf_counter()
+    model = model_from_dict(result, source)
+    nms, _ = fit_noise_models(model, train, horizon=horizon, progress=lambda m: say("noise model", m))
+    for nm in nms:
+        print(f"{describe(nm)} ({time.perf_counter() - t0:.1f} s)")
+    return {**result, "noise_models": merge((), nms)}
+
+
 def _main_real(args: argparse.Namespace) -> int:
     """A config with a ``real_data:`` section: the physical structure and protocols of
     :func:`furuta_model.protocols.identify_real` (closed loop, multiple shooting) on the given bags.
@@ -229,6 +250,8 @@ def _main_real(args: argparse.Namespace) -> int:
         rep.write_text("# Real-data identification report\n\n" + render_markdown(res) + "\n")
         result = real_result_to_dict(res, train=train, test=test, config_file=args.config,
                                      timing={"read": t_read, "report": time.perf_counter() - t1})
+        if args.noise_model is not None:
+            result = _with_noise_models(result, train, args.noise_model, say, args.config)
         res_path = write_result(result, out)
     except (FurutaError, OSError) as exc:
         print(f"furuta-identify: error: {exc}", file=sys.stderr)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -34,8 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from . import bias
 from .errors import DataError, InvalidInputError
 
-__all__ = ["NoiseModel", "NoiseTracker", "corrections", "fit_noise_model", "horizon_errors", "same_controller",
-           "DEFAULT_LAGS", "DEFAULT_START"]
+__all__ = ["NoiseModel", "NoiseTracker", "corrections", "describe", "fit_figures", "fit_noise_model", "fit_noise_models",
+           "horizon_errors", "merge", "same_controller", "DEFAULT_LAGS", "DEFAULT_START"]
 
 #: Lags (samples before t - H) of the regression, as multiples of H / 5: one horizon back, evenly.
 DEFAULT_LAGS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
@@ -348,3 +348,87 @@ def fit_noise_model(errors: Sequence[tuple[ArrayLike, ArrayLike]], *, horizon: i
     fit.update({f"{n}_rms_after": float(np.sqrt(np.mean(res[i] ** 2))) for i, n in enumerate(("theta", "beta"))})
     return NoiseModel(horizon, lg, coef, float(ts), float(cutoff), int(start), tuple(runs), int(X.shape[1]), fit,
                       None if controller is None else {k: float(v) for k, v in controller.as_dict().items()})
+
+
+def fit_noise_models(model: Any, experiments: Sequence[Any], *, horizon: int = 50,
+                     lags: Sequence[float] | None = None, start: int = DEFAULT_START,
+                     progress: Callable[[str], None] | None = None
+                     ) -> tuple[tuple[NoiseModel, ...], list[tuple[NDArray[np.float64], NDArray[np.float64]]]]:
+    """One noise model per controller among ``experiments`` (each run's own, ``controller_of``, else the
+    model's configuration's), each fitted on the H-ahead errors of that controller's runs.
+
+    Returns the noise models (in the order their controllers first appear) and every run's errors (in
+    the order of ``experiments``, for figures). A run with no controller at all is refused: horizon mode
+    runs the loop.
+    """
+    from .controller import PDController
+    from .io.csv_import import controller_of
+
+    ctrls = []
+    for exp in experiments:
+        c = controller_of(exp)
+        if c is None and getattr(model, "controller", None) is not None:
+            c = PDController.from_mapping(model.controller)
+        if c is None:
+            raise InvalidInputError(f"run {getattr(exp, 'name', '?')!r} carries no controller and the model has "
+                                    f"none: horizon mode runs the loop")
+        ctrls.append(c)
+    errs = horizon_errors(model, experiments, ctrls, horizon=horizon, progress=progress)
+    groups: dict[tuple[tuple[str, float], ...], list[int]] = {}
+    for i, c in enumerate(ctrls):
+        groups.setdefault(tuple(sorted(c.as_dict().items())), []).append(i)
+    out = []
+    for idx in groups.values():
+        nm = fit_noise_model([errs[i] for i in idx], horizon=horizon, ts=model.ts, lags=lags, start=start,
+                             runs=[getattr(experiments[i], "name", str(i)) for i in idx], controller=ctrls[idx[0]])
+        fig = fit_figures(nm, [experiments[i] for i in idx], [errs[i] for i in idx])
+        out.append(replace(nm, fit={**nm.fit, **fig}))
+    return tuple(out), errs
+
+
+def fit_figures(nm: NoiseModel, experiments: Sequence[Any], errors: Sequence[tuple[ArrayLike, ArrayLike]]
+                ) -> dict[str, float]:
+    """Horizon mode's fit % on runs, the plant model alone (``before``) and with ``nm`` (``after``), scored
+    from ``start + H`` as ``scripts/eval_twin_real.py`` scores: ``{before,after}.{theta,beta}_fit_{mean,worst}``."""
+    from .metrics import fit_percent
+
+    rows: dict[str, list[tuple[float, float]]] = {"before": [], "after": []}
+    k0 = nm.start + nm.horizon
+    for exp, (et, eb) in zip(experiments, errors):
+        et, eb = np.asarray(et, dtype=np.float64), np.asarray(eb, dtype=np.float64)
+        c = corrections(nm, et, eb)
+        s = slice(k0, exp.n)
+        pt, pb = exp.theta - et, exp.beta - eb
+        rows["before"].append((fit_percent(exp.theta[s], pt[s], transient=0), fit_percent(exp.beta[s], pb[s],
+                                                                                           transient=0)))
+        rows["after"].append((fit_percent(exp.theta[s], pt[s] + c[0, s], transient=0),
+                              fit_percent(exp.beta[s], pb[s] + c[1, s], transient=0)))
+    fig = {}
+    for k, v in rows.items():
+        arr = np.array(v)
+        for j, n in enumerate(("theta", "beta")):
+            fig[f"{k}.{n}_fit_mean"] = float(arr[:, j].mean())
+            fig[f"{k}.{n}_fit_worst"] = float(arr[:, j].min())
+    return fig
+
+
+def describe(nm: NoiseModel) -> str:
+    """One line: the noise model, its runs and controller, and its fit on them (where recorded)."""
+    f = nm.fit
+    ctrl = "any controller" if nm.controller is None else "controller " + ", ".join(
+        f"{k} {v:g}" for k, v in nm.controller.items())
+    line = f"noise model H = {nm.horizon}, lags {list(nm.lags)}, {nm.cutoff:g} Hz bias, {len(nm.runs)} runs of {ctrl}"
+    if "before.theta_fit_mean" in f:
+        line += ("; on them, mean (worst): theta {:.2f} ({:.2f}) -> {:.2f} ({:.2f}), beta {:.2f} ({:.2f}) -> {:.2f} "
+                 "({:.2f})").format(*(f[f"{w}.{n}_fit_{m}"] for n in ("theta", "beta") for w in ("before", "after")
+                                      for m in ("mean", "worst")))
+    return line
+
+
+def merge(existing: Sequence[Mapping[str, Any]], new: Sequence[NoiseModel]) -> list[dict[str, Any]]:
+    """``result.json``'s ``noise_models`` after fitting ``new``: each replaces an existing entry of the same
+    horizon and controller, the others are kept (one per controller and horizon)."""
+    keys = {(m.horizon, tuple(sorted((m.controller or {}).items()))) for m in new}
+    kept = [dict(d) for d in existing
+            if (int(d.get("horizon", -1)), tuple(sorted((d.get("controller") or {}).items()))) not in keys]
+    return kept + [m.to_dict() for m in new]
