@@ -2,10 +2,11 @@
 
 Runs each training run through horizon mode (furuta_model.streaming.HorizonPredictor, the run's
 controller in the loop, the plant model alone), fits the regression of the errors at t on the slow bias
-and the errors of samples up to t - H, and writes a copy of the result.json with the fit as an
-entry in its ``noise_models``: one per controller among the runs (the errors are a closed loop's, so
-their model is that loop's), each replacing an entry of the same controller and horizon, the others kept. The identifier node and ``eval_twin_real.py`` then use it in horizon mode,
-for that horizon and controller.
+and the errors of samples up to t - H, and writes a copy of the result.json with the fit in its
+``noise_models``: one per controller among the runs (the errors are a closed loop's, so their model is
+that loop's), each replacing an entry of the same controller and horizon, the others kept. The
+identifier node and ``eval_twin_real.py`` then use it in horizon mode, for that horizon and controller.
+``furuta-identify --noise-model`` does the same as the identification's last step.
 
   ./run python scripts/fit_noise_model.py --model results/qube-twin/result.json \
         --out results/qube-twin-nm/result.json                        # about 25 s for 10 runs

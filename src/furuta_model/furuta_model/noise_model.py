@@ -2,8 +2,8 @@
 
 The twin's horizon predictor (:class:`furuta_model.streaming.HorizonPredictor`) runs the plant model
 from the state estimated H samples back. On the real QUBE-Servo 2 its errors are not white: the arm's
-and the pendulum's are one mode (coherence 0.93-0.97 over 0.5-5 Hz, the pendulum's the physical
-coupling of the arm's, docs/ros.md) and they carry a slow bias. System identification's k-step
+and the pendulum's are one mode (coherence 0.93-0.97 over 0.5-5 Hz, where 75 % of the pendulum's error
+power lies; docs/ros.md) and they carry a slow bias. System identification's k-step
 predictor (MATLAB's ``predict(sys, data, k)`` of a model with a disturbance model, the Box-Jenkins
 form y = G u + H e) predicts that part of the output error from its past. Here, with ``e(s)`` the plant
 model's own error of sample s (``y(s) - y_model(s | s - H)``, both angles), the prediction of sample t
@@ -18,8 +18,9 @@ prediction was made from data before it: ``c(t)`` uses nothing after t - H, so t
 prediction is still ``y(t | t - H)``.
 
 :class:`NoiseModel` is the fitted model (frozen; ``to_dict`` / ``from_dict`` for the entries of
-``result.json``'s ``noise_models``), :class:`NoiseTracker` applies it sample by sample, :func:`corrections` applies it
-to whole records (the same arithmetic; what the fit and its tests use).
+``result.json``'s ``noise_models``), :class:`NoiseTracker` applies it sample by sample, and
+:func:`corrections` applies it to whole records (the same arithmetic; what the fit and its tests use).
+:func:`fit_noise_models` fits one per controller among a model's runs.
 """
 from __future__ import annotations
 
@@ -34,10 +35,10 @@ from numpy.typing import ArrayLike, NDArray
 from . import bias
 from .errors import DataError, InvalidInputError
 
-__all__ = ["NoiseModel", "NoiseTracker", "corrections", "describe", "fit_figures", "fit_noise_model", "fit_noise_models",
-           "horizon_errors", "merge", "same_controller", "DEFAULT_LAGS", "DEFAULT_START"]
+__all__ = ["NoiseModel", "NoiseTracker", "corrections", "describe", "fit_figures", "fit_noise_model",
+           "fit_noise_models", "horizon_errors", "merge", "same_controller", "DEFAULT_LAGS", "DEFAULT_START"]
 
-#: Lags (samples before t - H) of the regression, as multiples of H / 5: one horizon back, evenly.
+#: Lags of the regression (samples before t - H) as fractions of H: 0, H/5, ..., H, one horizon back evenly.
 DEFAULT_LAGS: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 #: Samples from a stream's start before its errors are used (0.5 s at 500 Hz: the real runs' saturated
 #: start, the real-data configuration's ``start_time``).
@@ -72,8 +73,8 @@ class NoiseModel:
     n_samples : int
         Samples in the fit.
     fit : dict
-        Figures of the fit on its own runs (RMS errors before and after, rad; fit % where the fitting
-        script adds them).
+        Figures of the fit on its own runs: RMS errors before and after, rad; horizon fit % before and
+        after (:func:`fit_figures`, where :func:`fit_noise_models` adds them).
     controller : dict or None
         The gains of the controller its runs were recorded under (:meth:`PDController.as_dict
         <furuta_model.controller.PDController.as_dict>`). The errors are those of a closed loop, so their
@@ -224,12 +225,11 @@ def same_controller(nm: NoiseModel, controller: Any) -> bool:
         math.isclose(float(mine[k]), float(nm.controller[k]), rel_tol=1e-9, abs_tol=1e-12) for k in mine)
 
 
-def _regressors(model_or_lags: Any, e_theta: NDArray[np.float64], e_beta: NDArray[np.float64], horizon: int,
+def _regressors(lags: Sequence[int], e_theta: NDArray[np.float64], e_beta: NDArray[np.float64], horizon: int,
                 cutoff: float, ts: float, start: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per sample t: the delayed bias b(t - H) (2, N) and the regressors o(t - H - lag) (2 L, N)."""
     from scipy import signal
 
-    lags = model_or_lags
     n = e_theta.size
     sos = bias.design(ts, cutoff)
     e = np.vstack([e_theta, e_beta]).astype(np.float64)
