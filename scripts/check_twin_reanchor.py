@@ -22,7 +22,7 @@ import numpy as np
 
 
 def _stream(hp, exp):
-    from eval_twin_real import feed
+    from furuta_model.streaming import feed
 
     out, rms, lat, chk = np.empty((exp.n, 4)), np.empty(exp.n), np.empty(exp.n), np.zeros(exp.n, bool)
     checks = hp.n_reanchor_checks

@@ -45,27 +45,16 @@ import json
 import math
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 
-def feed(pred, exp, k0: int = 0):
-    """Feed an experiment to a predictor from sample k0, as the node does (the loop inputs, the applied
-    voltage, the measured angles); yields ``(k, prediction, seconds the update took)``."""
-    x = exp.extras
-    zeros = np.zeros(exp.n)
-    tt, ta, ff = (x.get(n, zeros) for n in ("target_theta", "target_alpha", "feedforward"))
-    for k in range(k0, exp.n):
-        t0 = time.perf_counter()
-        p = pred.update(k * exp.ts, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=tt[k],
-                        target_alpha=ta[k], feedforward=ff[k])
-        yield k, p, time.perf_counter() - t0
-
-
 def stream(pred, exp, k0: int = 0) -> tuple[np.ndarray, np.ndarray, int, float]:
-    """Feed an experiment to a predictor from sample k0; predicted theta, beta, count, p99 latency (s)."""
+    """Feed an experiment to a predictor from sample k0 (:func:`furuta_model.streaming.feed`, as the node
+    does); predicted theta, beta, count, p99 latency (s)."""
+    from furuta_model.streaming import feed
+
     th, be, lat = [], [], []
     for _, p, dt in feed(pred, exp, k0):
         lat.append(dt)

@@ -2,6 +2,7 @@
 and identification with the real-data configuration."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -163,10 +164,8 @@ def test_the_noise_model_a_result_carries_reaches_the_horizon_predictor(tmp_path
     rng = np.random.default_rng(5)
     nm = NoiseModel(50, (0, 10, 25), rng.normal(scale=0.3, size=(2, 6)), 0.002, start=100,
                     controller=CORE.CTRL.as_dict())
-    res = _physical_result(tmp_path)
-    d = json.loads(res.read_text())
-    d["noise_models"] = [nm.to_dict()]
-    res = write_result(d, tmp_path / "with-nm")
+    with_nm = dataclasses.replace(load_model(_physical_result(tmp_path)), noise_models=(nm,))
+    res = write_result(model_to_dict(with_nm), tmp_path / "with-nm")
     ctrl2 = tmp_path / "other.toml"
     ctrl2.write_text("kp_theta = 2.0\nkd_theta = 1.8\nkp_alpha = 30.0\nkd_alpha = 2.5\ntau = 50.0\n")
     with RosHarness(free_domain_id(79)) as h:

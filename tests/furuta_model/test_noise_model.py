@@ -109,15 +109,10 @@ def test_round_trip_and_refusals() -> None:
 
 
 def _result_dict(model, nm: NoiseModel | None) -> dict:
-    """A result.json dict of the physical model (as furuta-identify writes its structure) with a noise model."""
-    from furuta_model._kernels_real import PHYS_NAMES
+    """A result.json dict of the physical model with a noise model (``model_to_dict`` writes it)."""
+    from furuta_model.io.results import model_to_dict
 
-    d = {"structure": {"name": "physical", "effects": list(model.effects),
-                       "values": {k: float(model.params[k]) for k in PHYS_NAMES}},
-         "params": dict(model.params), "ts": TS, "controller": None}
-    if nm is not None:
-        d["noise_models"] = [nm.to_dict()]
-    return d
+    return model_to_dict(dataclasses.replace(model, noise_models=() if nm is None else (nm,)))
 
 
 def _disturbed(seed: int):

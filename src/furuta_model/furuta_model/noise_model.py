@@ -271,18 +271,13 @@ def horizon_errors(model: Any, experiments: Sequence[Any], controllers: Sequence
     """The plant model's own H-ahead errors (theta, beta) of each run, as the twin streams it
     (:class:`~furuta_model.streaming.HorizonPredictor` without a noise model, the run's controller in
     the loop); ``predictor``: its other options (window, iterations, ...)."""
-    from .streaming import HorizonPredictor
+    from .streaming import HorizonPredictor, feed
 
     out = []
     for exp, ctrl in zip(experiments, controllers):
         hp = HorizonPredictor(model, horizon=horizon, controller=ctrl, noise_model=None, **predictor)
-        x = exp.extras
-        zeros = np.zeros(exp.n)
-        tt, ta, ff = (x.get(n, zeros) for n in ("target_theta", "target_alpha", "feedforward"))
         et, eb = np.empty(exp.n), np.empty(exp.n)
-        for k in range(exp.n):
-            p = hp.update(k * exp.ts, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=tt[k],
-                          target_alpha=ta[k], feedforward=ff[k])
+        for k, p, _ in feed(hp, exp):
             et[k], eb[k] = p.error_theta, p.error_beta
         if progress is not None:
             progress(f"H-ahead errors of {getattr(exp, 'name', 'a run')}: {exp.n} samples")

@@ -27,8 +27,9 @@ Rates: a measured state may lack velocities; they are then estimated from the pr
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +46,7 @@ from .state_fit import FD_STEP, fd_jacobian, gauss_newton_step, normal_matrix
 
 __all__ = ["Prediction", "StreamingPredictor", "DEFAULT_GAP_PERIODS", "HorizonPredictor", "FreeRunPredictor",
            "make_plant", "make_predictor", "MODES", "DEFAULT_HORIZON", "DEFAULT_WINDOW", "DEFAULT_FREE_RUN_WINDOW",
-           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT", "warm_up", "DEFAULT_REANCHOR_TOL",
+           "DISTURBANCES", "DEFAULT_DISTURBANCE_WEIGHT", "warm_up", "feed", "DEFAULT_REANCHOR_TOL",
            "ENCODER_QUANTIZATION"]
 
 #: A stamp step longer than this many sample periods counts as a gap (the predictor re-initialises).
@@ -1069,6 +1070,20 @@ def make_predictor(model: Any, mode: str = "open_loop", *, horizon: int = DEFAUL
     mem = model.memory if isinstance(model, IdentifiedModel) else memory
     tsv = ts if ts is not None else (model.ts if isinstance(model, IdentifiedModel) else DEFAULT_TS)
     return StreamingPredictor(params, ts=tsv, memory=mem, gap_periods=gap_periods, cutoff=cutoff)
+
+
+def feed(pred: Any, exp: Any, k0: int = 0) -> Iterator[tuple[int, Prediction, float]]:
+    """Feed an experiment to a predictor from sample ``k0``, as the node does (the loop inputs, the applied
+    voltage, the measured angles; a loop input the record lacks is 0); yields ``(k, prediction, seconds the
+    update took)``."""
+    x = exp.extras
+    zeros = np.zeros(exp.n)
+    tt, ta, ff = (x.get(n, zeros) for n in ("target_theta", "target_alpha", "feedforward"))
+    for k in range(k0, exp.n):
+        t0 = time.perf_counter()
+        p = pred.update(k * exp.ts, exp.u[k], theta=exp.theta[k], beta=exp.beta[k], target_theta=tt[k],
+                        target_alpha=ta[k], feedforward=ff[k])
+        yield k, p, time.perf_counter() - t0
 
 
 def warm_up(make: Callable[[], Any], samples: int | None = None, ts: float | None = None) -> int:

@@ -830,6 +830,8 @@ def model_to_dict(model: IdentifiedModel) -> dict[str, Any]:
             d["protocol"] = {"lead_in": list(model.lead_in), "lead_in_estimate": list(model.lead_in_estimate)}
     else:
         d["structure"] = {"name": "paper", "effects": [], "scheme": "gl"}
+    if model.noise_models:
+        d["noise_models"] = [nm.to_dict() for nm in model.noise_models]
     return _clean(d)  # type: ignore[no-any-return]
 
 
